@@ -1,0 +1,120 @@
+"""Plain reference implementations of the projection kernels, pixel by pixel in numpy.
+
+Slow on purpose and written straight from the definitions; the tests compare the batched kernels in
+:mod:`engine.project` against these on small inputs.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def sample_reference(texture: np.ndarray, uv: np.ndarray, mode: str) -> np.ndarray:
+    """Sample a (C, T, T) texture at uv (N, H, W, 2) -> (N, C, H, W), wrapping addressing."""
+    c, t, _ = texture.shape
+    n, h, w, _ = uv.shape
+    out = np.zeros((n, c, h, w))
+    for i in range(n):
+        for y in range(h):
+            for x in range(w):
+                u, v = uv[i, y, x]
+                px, py = u * t - 0.5, (1.0 - v) * t - 0.5  # texel centres at integers
+                if mode == "nearest":
+                    col, row = math.floor(px + 0.5) % t, math.floor(py + 0.5) % t
+                    out[i, :, y, x] = texture[:, row, col]
+                    continue
+                x0, y0 = math.floor(px), math.floor(py)
+                fx, fy = px - x0, py - y0
+                acc = np.zeros(c)
+                for dy, wy in ((0, 1 - fy), (1, fy)):
+                    for dx, wx in ((0, 1 - fx), (1, fx)):
+                        acc += wx * wy * texture[:, (y0 + dy) % t, (x0 + dx) % t]
+                out[i, :, y, x] = acc
+    return out
+
+
+def backproject_reference(
+    images: np.ndarray, uv: np.ndarray, weights: np.ndarray, size: int, mode: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """(value sum (C, T, T), weight sum (T, T)): each pixel adds weight * tap * value to its taps."""
+    n, c, h, w = images.shape
+    value = np.zeros((c, size, size))
+    weight = np.zeros((size, size))
+    for i in range(n):
+        for y in range(h):
+            for x in range(w):
+                wt = weights[i, y, x]
+                if wt <= 0:
+                    continue
+                u, v = uv[i, y, x]
+                px, py = u * size - 0.5, (1.0 - v) * size - 0.5
+                if mode == "nearest":
+                    taps = [(math.floor(py + 0.5), math.floor(px + 0.5), 1.0)]
+                else:
+                    x0, y0 = math.floor(px), math.floor(py)
+                    fx, fy = px - x0, py - y0
+                    taps = [
+                        (y0, x0, (1 - fx) * (1 - fy)),
+                        (y0, x0 + 1, fx * (1 - fy)),
+                        (y0 + 1, x0, (1 - fx) * fy),
+                        (y0 + 1, x0 + 1, fx * fy),
+                    ]
+                for row, col, tw in taps:
+                    value[:, row % size, col % size] += wt * tw * images[i, :, y, x]
+                    weight[row % size, col % size] += wt * tw
+    return value, weight
+
+
+def sh_basis_reference(direction: np.ndarray, order: int) -> np.ndarray:
+    """Real SH of one unit direction, written out term by term."""
+    x, y, z = direction
+    terms = [0.282094791773878]
+    if order >= 1:
+        terms += [0.488602511902920 * y, 0.488602511902920 * z, 0.488602511902920 * x]
+    if order >= 2:
+        terms += [
+            1.092548430592079 * x * y,
+            1.092548430592079 * y * z,
+            0.315391565252520 * (3 * z * z - 1),
+            1.092548430592079 * x * z,
+            0.546274215296040 * (x * x - y * y),
+        ]
+    return np.asarray(terms)
+
+
+def sh_lstsq_reference(
+    images: np.ndarray,
+    uv: np.ndarray,
+    weights: np.ndarray,
+    view_dirs: np.ndarray,
+    size: int,
+    order: int,
+    ridge: float,
+) -> np.ndarray:
+    """(K, C, T, T) per-texel weighted least squares with nearest taps, solved texel by texel."""
+    n, c, h, w = images.shape
+    k = (order + 1) ** 2
+    rows: dict[tuple[int, int], list[tuple[np.ndarray, np.ndarray, float]]] = {}
+    for i in range(n):
+        basis = sh_basis_reference(view_dirs[i], order)
+        for y in range(h):
+            for x in range(w):
+                wt = weights[i, y, x]
+                if wt <= 0:
+                    continue
+                u, v = uv[i, y, x]
+                col = math.floor(u * size) % size
+                row = math.floor((1.0 - v) * size) % size
+                rows.setdefault((row, col), []).append((basis, images[i, :, y, x], wt))
+    out = np.zeros((k, c, size, size))
+    reg = np.ones(k)
+    reg[0] = 0.0
+    for (row, col), obs in rows.items():
+        a = sum(wt * np.outer(b, b) for b, _, wt in obs)
+        rhs = sum(wt * np.outer(b, val) for b, val, wt in obs)
+        total = sum(wt for _, _, wt in obs)
+        a = a + ridge * total * np.diag(reg)
+        out[:, :, row, col] = np.linalg.solve(a, rhs)
+    return out

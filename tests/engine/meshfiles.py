@@ -1,0 +1,65 @@
+"""Write generated meshes to files in every supported format (test helpers)."""
+
+from __future__ import annotations
+
+import io
+import zipfile
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from engine.mesh import Mesh
+
+
+def write_obj_bundle(mesh: Mesh, folder: Path, stem: str = "model", texture_name: str = "tex.png") -> Path:
+    """OBJ + MTL + PNG in ``folder``; returns the OBJ path."""
+    folder.mkdir(parents=True, exist_ok=True)
+    lines = [f"mtllib {stem}.mtl"]
+    lines += [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in mesh.vertices]
+    lines += [f"vt {u:.9g} {v:.9g}" for u, v in mesh.uv]
+    lines.append("usemtl skin")
+    lines += [f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in mesh.faces + 1]
+    (folder / f"{stem}.obj").write_text("\n".join(lines) + "\n")
+    (folder / f"{stem}.mtl").write_text(f"newmtl skin\nKd 1 1 1\nmap_Kd {texture_name}\n")
+    Image.fromarray(mesh.materials[0].image).save(folder / texture_name)
+    return folder / f"{stem}.obj"
+
+
+def zip_folder(folder: Path, target: Path) -> Path:
+    with zipfile.ZipFile(target, "w") as zf:
+        for path in sorted(folder.rglob("*")):
+            if path.is_file():
+                zf.write(path, path.relative_to(folder).as_posix())
+    return target
+
+
+def trimesh_of(mesh: Mesh):
+    import trimesh
+
+    material = trimesh.visual.material.PBRMaterial(baseColorTexture=Image.fromarray(mesh.materials[0].image))
+    return trimesh.Trimesh(
+        mesh.vertices,
+        mesh.faces,
+        visual=trimesh.visual.TextureVisuals(uv=mesh.uv, material=material),
+        process=False,
+    )
+
+
+def write_format(mesh: Mesh, path: Path) -> Path:
+    """Export geometry (and for GLB, the texture) in the format of ``path``'s suffix."""
+    tm = trimesh_of(mesh)
+    fmt = path.suffix.lstrip(".")
+    if fmt in ("ply", "stl", "off"):
+        import trimesh
+
+        tm = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+    data = tm.export(file_type=fmt)
+    path.write_bytes(data if isinstance(data, bytes) else data.encode())
+    return path
+
+
+def png(image: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(image).save(buf, format="PNG")
+    return buf.getvalue()
