@@ -108,8 +108,11 @@ TRI = "v 0 0 0\nv 1 0 0\nv 0 1 0\n"
     [
         (b"", "empty_file"),
         (b"\x00\x01\x02 definitely not a mesh" * 10, "unknown_format"),
-        (b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\n"
-         b"end_header\n0 0 0\n1 1 1\n", "no_faces"),
+        (
+            b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\n"
+            b"end_header\n0 0 0\n1 1 1\n",
+            "no_faces",
+        ),
         ((TRI.replace("v 1 0 0", "v nan 0 0") + "f 1 2 3\n").encode(), "non_finite"),
         (b"v 0 0 0\nv 1 1 1\nv 2 2 2\nf 1 2 3\n", "zero_area"),
         (b"glTF\x02\x00\x00\x00\xff\xff\x00\x00truncated", "parse_error"),
@@ -151,7 +154,9 @@ def test_texture_paths_outside_the_bundle_are_refused(tmp_path, mtl_line):
     secret = tmp_path / "secret.png"
     Image.new("RGB", (4, 4), (255, 0, 0)).save(secret)
     (folder / "m.mtl").write_text(f"newmtl a\n{mtl_line}\n")
-    (folder / "m.obj").write_text("mtllib m.mtl\n" + TRI + "vt 0 0\nvt 1 0\nvt 0 1\nusemtl a\nf 1/1 2/2 3/3\n")
+    (folder / "m.obj").write_text(
+        "mtllib m.mtl\n" + TRI + "vt 0 0\nvt 1 0\nvt 0 1\nusemtl a\nf 1/1 2/2 3/3\n"
+    )
     with pytest.raises(UnsafePathError) as err:
         load_mesh(folder / "m.obj")
     assert err.value.code == "unsafe_path"

@@ -1,0 +1,53 @@
+"""Fitting a texture to views, filling unseen texels and dilating gutters."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from engine.bake import dilate_gutters, fit_texture, push_pull_fill
+from engine.cameras import make_cameras
+from engine.project import psnr, sample_texture, view_weights
+from engine.raster import rasterize, rasterize_uv
+from engine.render import image_to_tensor
+from engine.samples import torus
+
+
+def test_fit_reproduces_the_views_of_a_known_texture(glctx):
+    mesh = torus(segments=48, rings=24, texture_size=128)
+    truth = image_to_tensor(mesh.materials[0].image)
+    cams = make_cameras(8)
+    gb = rasterize(glctx, mesh.normalized_vertices(), mesh.faces, cams, 128, uv=mesh.uv)
+    views = sample_texture(truth, gb.uv) * gb.mask[:, None]
+    w = view_weights(gb.normal, gb.mask, gb.view_dirs)
+    charts = rasterize_uv(glctx, mesh.uv, mesh.faces, 128).mask
+    baked = fit_texture(views, gb.uv, w, 128, chart_mask=charts, iterations=40)
+    again = sample_texture(baked.texture, gb.uv)
+    assert psnr(again, views, gb.mask) >= 35.0
+    # where the views saw the surface the texture is the truth
+    seen = baked.observed
+    assert psnr(baked.texture[:, seen], truth[:, seen]) >= 30.0
+    assert baked.texture.shape == (3, 128, 128) and baked.residual < 0.1
+
+
+def test_push_pull_fills_holes_from_known_texels():
+    tex = torch.zeros(3, 16, 16)
+    known = torch.zeros(16, 16, dtype=torch.bool)
+    known[2:6, 2:6] = True
+    tex[:, known] = torch.tensor([0.2, 0.4, 0.6])[:, None]
+    filled = push_pull_fill(tex, known)
+    torch.testing.assert_close(filled, torch.tensor([0.2, 0.4, 0.6])[:, None, None].expand(3, 16, 16))
+    # known texels never change
+    tex2 = torch.rand(3, 16, 16)
+    assert torch.equal(push_pull_fill(tex2, known)[:, known], tex2[:, known])
+
+
+def test_dilation_extends_chart_colours_into_gutters():
+    tex = torch.zeros(1, 12, 12)
+    chart = torch.zeros(12, 12, dtype=torch.bool)
+    chart[4:8, 4:8] = True
+    tex[0, 4:8, 4:8] = 0.8
+    tex[0, ~chart] = 0.1  # what a fill left there
+    out = dilate_gutters(tex, chart, pixels=2)
+    assert torch.allclose(out[0, 2:10, 2:10], torch.tensor(0.8))
+    assert float(out[0, 0, 0]) == np.float32(0.1)  # beyond the dilation radius: untouched
