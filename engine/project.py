@@ -197,6 +197,38 @@ class SHTexture:
         return torch.einsum("k,kctu->ctu", basis, self.coeffs)
 
 
+def _sh_accumulate(images, uv, weights, size: int, mode: str):
+    """Per-view weight sums (N, T*T) and weighted value sums (C, N, T*T) in float64."""
+    n, c = images.shape[:2]
+    values, puv, pw, view = _selected(images, uv, weights)
+    t = taps(puv, size, mode)
+    flat_index = (view[:, None] * (size * size) + t.index).reshape(-1)
+    tw = t.weight.to(torch.float64) * pw[:, None].to(torch.float64)  # (P, K)
+    per_view_w = torch.zeros(n * size * size, dtype=torch.float64).index_add_(0, flat_index, tw.reshape(-1))
+    vv = (values.to(torch.float64)[:, :, None] * tw[None]).reshape(c, -1)
+    per_view_v = torch.zeros(c, n * size * size, dtype=torch.float64).index_add_(1, flat_index, vv)
+    return per_view_w.reshape(n, size * size), per_view_v.reshape(c, n, size * size)
+
+
+def _sh_solve(per_view_w, per_view_v, basis, ridge: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(coeffs (K, C, T*T), total weight (T*T,)) from the per-view sums and each view's SH basis (N, K)."""
+    k = basis.shape[1]
+    c, _, tt = per_view_v.shape
+    total = per_view_w.sum(0)
+    seen = total > 1e-12
+    coeffs = torch.zeros(k, c, tt, dtype=torch.float64)
+    if k == 1:
+        coeffs[0][:, seen] = per_view_v[:, :, seen].sum(1) / (total[seen] * basis[0, 0])
+        return coeffs, total
+    a = torch.einsum("nt,nk,nl->tkl", per_view_w[:, seen], basis, basis)
+    b = torch.einsum("cnt,nk->tkc", per_view_v[:, :, seen], basis)
+    reg = torch.ones(k, dtype=torch.float64)
+    reg[0] = 0.0
+    a = a + ridge * total[seen][:, None, None] * torch.diag(reg)[None]
+    coeffs[:, :, seen] = torch.linalg.solve(a, b).permute(1, 2, 0)
+    return coeffs, total
+
+
 def sh_lstsq(
     images: torch.Tensor,
     uv: torch.Tensor,
@@ -214,35 +246,40 @@ def sh_lstsq(
     where W is the texel's total weight: the ridge touches only l > 0, so a texel seen from too few
     directions falls back to the order-0 (view-independent) answer instead of an arbitrary one.
     """
-    k = sh_num_coeffs(order)
-    n, c = images.shape[:2]
-    basis = sh_basis(view_dirs.to(torch.float64), order)  # (N, K)
-    values, puv, pw, view = _selected(images, uv, weights)
-    t = taps(puv, size, mode)
-    # Orthographic views: every pixel of a view shares its direction, so split the sums per view.
-    per_view_w = torch.zeros(n, size * size, dtype=torch.float64)
-    per_view_v = torch.zeros(c, n * size * size, dtype=torch.float64)
-    flat_index = (view[:, None] * (size * size) + t.index).reshape(-1)
-    tw = (t.weight.to(torch.float64) * pw[:, None].to(torch.float64)).reshape(-1)
-    per_view_w.view(-1).index_add_(0, flat_index, tw)
-    vv = (
-        values.to(torch.float64)[:, :, None] * t.weight.to(torch.float64)[None] * pw[None, :, None]
-    ).reshape(c, -1)
-    per_view_v.index_add_(1, flat_index, vv)
-    per_view_v = per_view_v.reshape(c, n, size * size)
-    total = per_view_w.sum(0)  # (T*T,)
-    seen = total > 1e-12
-    a = torch.einsum("nt,nk,nl->tkl", per_view_w[:, seen], basis, basis)
-    b = torch.einsum("cnt,nk->tkc", per_view_v[:, :, seen], basis)
-    reg = torch.ones(k, dtype=torch.float64)
-    reg[0] = 0.0
-    a = a + ridge * total[seen][:, None, None] * torch.diag(reg)[None]
-    if k == 1:
-        sol = b / a
+    sh_num_coeffs(order)
+    per_view_w, per_view_v = _sh_accumulate(images, uv, weights, size, mode)
+    basis = sh_basis(view_dirs.to(torch.float64), order)
+    coeffs, total = _sh_solve(per_view_w, per_view_v, basis, ridge)
+    k, c = coeffs.shape[:2]
+    return SHTexture(
+        coeffs.reshape(k, c, size, size).to(images.dtype), total.reshape(size, size).to(images.dtype)
+    )
+
+
+def sh_fuse(
+    images: torch.Tensor,
+    uv: torch.Tensor,
+    weights: torch.Tensor,
+    view_dirs: torch.Tensor,
+    size: int,
+    order: int,
+    alpha: float,
+    *,
+    mode: str = "nearest",
+    ridge: float = 1e-3,
+) -> SHTexture:
+    """The paper's update ``U = (1 - alpha) * LSQ_order_N + alpha * LSQ_order_0`` from one accumulation."""
+    if not 0.0 <= alpha <= 1.0:
+        raise ValueError(f"alpha must be in [0, 1], got {alpha}")
+    per_view_w, per_view_v = _sh_accumulate(images, uv, weights, size, mode)
+    dirs = view_dirs.to(torch.float64)
+    coeffs0, total = _sh_solve(per_view_w, per_view_v, sh_basis(dirs, 0), ridge)
+    if order == 0:
+        coeffs = coeffs0
     else:
-        sol = torch.linalg.solve(a, b)  # (S, K, C)
-    coeffs = torch.zeros(k, c, size * size, dtype=torch.float64)
-    coeffs[:, :, seen] = sol.permute(1, 2, 0)
+        coeffs = (1.0 - alpha) * _sh_solve(per_view_w, per_view_v, sh_basis(dirs, order), ridge)[0]
+        coeffs[0] += alpha * coeffs0[0]
+    k, c = coeffs.shape[:2]
     return SHTexture(
         coeffs.reshape(k, c, size, size).to(images.dtype), total.reshape(size, size).to(images.dtype)
     )

@@ -67,6 +67,174 @@ def _rebake_and_write(source, args: argparse.Namespace) -> int:
     return 0
 
 
+class ProgressBar:
+    """A one-line progress bar on stderr: stage, bar, step/total."""
+
+    def __init__(self, stream=sys.stderr, width: int = 30) -> None:
+        self.stream, self.width, self.stage = stream, width, None
+
+    def __call__(self, stage: str, step: int, total: int) -> None:
+        if stage != self.stage and self.stage is not None:
+            self.stream.write("\n")
+        self.stage = stage
+        frac = step / total if total else 1.0
+        filled = int(round(frac * self.width))
+        self.stream.write(f"\r{stage:>9} [{'#' * filled}{'.' * (self.width - filled)}] {step}/{total}")
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.stage is not None:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def _backend(args: argparse.Namespace):
+    from engine.backends import load_backend
+
+    return load_backend(
+        args.model,
+        device=args.device,
+        model_path=args.model_path,
+        scheduler=args.scheduler,
+        oracle_shift=args.oracle_shift,
+        oracle_offset=args.oracle_offset,
+        oracle_scale=args.oracle_scale,
+        oracle_texture=args.oracle_texture,
+    )
+
+
+def cmd_texture(args: argparse.Namespace) -> int:
+    from engine.mesh import MeshLimits, load_mesh
+    from engine.raster import GLContext
+    from engine.texture import TextureParams, texture_mesh, write_outputs
+
+    params = TextureParams(
+        prompt=args.prompt,
+        negative_prompt=args.negative_prompt,
+        seed=args.seed,
+        steps=args.steps,
+        guidance_scale=args.guidance_scale,
+        scheduler=args.scheduler,
+        eta=args.eta,
+        views=args.views,
+        camera_layout=args.camera_layout,
+        angles=tuple(args.angles) if args.angles else None,
+        front_weight=args.front_weight,
+        view_prompts=not args.no_view_prompts,
+        sh_order=args.sh_order,
+        alpha=args.alpha,
+        latent_texture_size=args.latent_texture_size,
+        weight_power=args.weight_power,
+        resolution=args.resolution,
+        texture_size=args.texture_size,
+        uv=args.uv,
+        background=args.background,
+        invert=not args.no_invert,
+        invert_steps=args.invert_steps,
+        invert_lr=args.invert_lr,
+        invert_texture_size=args.invert_texture_size,
+    )
+    params.check()
+    mesh = load_mesh(args.mesh, limits=MeshLimits(max_faces=args.max_faces))
+    glctx = GLContext.create()
+    backend = _backend(args)
+    bar = ProgressBar()
+    start = time.perf_counter()
+    try:
+        result = texture_mesh(mesh, params, backend=backend, glctx=glctx, progress=bar)
+        bar("export", 0, 1)
+        write_outputs(glctx, result, args.out, mesh_name=Path(args.mesh).name)
+        bar("export", 1, 1)
+    finally:
+        bar.close()
+    m = result.metrics
+    print(
+        json.dumps(
+            {
+                "out": str(args.out),
+                "coverage": round(m["coverage"], 4),
+                "cross_view_spread": round(m["cross_view_spread"], 4),
+                "seam": round(m["seam"], 4),
+                "reprojection_psnr_db": round(m["reprojection_psnr_db"], 2),
+                "seconds": round(time.perf_counter() - start, 2),
+            }
+        )
+    )
+    return 0
+
+
+def cmd_images(args: argparse.Namespace) -> int:
+    import numpy as np
+    import torch
+    from PIL import Image
+
+    from engine.export import atomic_write, png_bytes
+    from engine.images import ImagesParams, center_crop_mask, consistent_images
+    from engine.render import grid, tensor_to_image
+
+    params = ImagesParams(
+        prompts=tuple(args.prompt),
+        negative_prompt=args.negative_prompt,
+        alpha=args.alpha,
+        seed=args.seed,
+        steps=args.steps,
+        guidance_scale=args.guidance_scale,
+        resolution=args.resolution,
+    )
+    params.check()
+    if (args.mask is None) == (args.center_crop is None):
+        raise ValueError("give exactly one of --mask and --center-crop")
+    if args.mask is not None:
+        img = Image.open(args.mask).convert("L").resize((args.resolution, args.resolution), Image.NEAREST)
+        mask = torch.from_numpy(np.asarray(img) > 127)
+    else:
+        mask = center_crop_mask(args.resolution, args.center_crop)
+    if args.model.startswith("oracle"):
+        raise ValueError("model must be sd2-depth or tiny for images (the oracle needs a mesh)")
+    backend = _backend(args)
+    bar = ProgressBar()
+    try:
+        images = consistent_images(backend, params, mask, progress=bar)
+    finally:
+        bar.close()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for i, image in enumerate(images):
+        atomic_write(out / f"image_{i:02d}.png", png_bytes(tensor_to_image(image)))
+    atomic_write(out / "grid.png", png_bytes(grid(images, columns=len(images))))
+    print(json.dumps({"out": str(out), "images": len(images)}))
+    return 0
+
+
+def _add_model_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", default="sd2-depth", help="sd2-depth | tiny | oracle:REFERENCE_MESH")
+    p.add_argument(
+        "--model-path",
+        default=None,
+        help="local SD2-depth directory (else MESHTEX_MODEL_PATH or the HF cache)",
+    )
+    p.add_argument("--device", default="cuda" if _has_cuda() else "cpu")
+    p.add_argument("--scheduler", default="ddim", choices=["ddim", "euler", "dpmsolver++", "unipc"])
+    p.add_argument("--oracle-shift", type=float, default=0.0, help="oracle: per-view colour shift (std)")
+    p.add_argument("--oracle-offset", type=int, default=0, help="oracle: per-view pixel offset (max)")
+    p.add_argument("--oracle-scale", type=int, default=1, choices=[1, 2], help="oracle: VAE scale factor")
+    p.add_argument("--oracle-texture", default=None, help="oracle: attach this image to the reference mesh")
+
+
+def _has_cuda() -> bool:
+    import importlib.util
+
+    if importlib.util.find_spec("torch") is None:
+        return False
+    import torch
+
+    return torch.cuda.is_available()
+
+
+def _latent_size(text: str):
+    return text if text == "auto" else int(text)
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from engine.samples import torus
 
@@ -110,6 +278,50 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="rebake the generated sample mesh (a textured torus) onto a new atlas")
     _add_rebake_options(p, default_uv="unwrap")
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("texture", help="texture a mesh from a prompt (the paper's pipeline)")
+    p.add_argument("mesh", type=Path)
+    p.add_argument("--prompt", required=True)
+    p.add_argument("--negative-prompt", default="")
+    p.add_argument("--out", required=True, type=Path)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--steps", type=int, default=50)
+    p.add_argument("--guidance-scale", type=float, default=7.5)
+    p.add_argument("--eta", type=float, default=0.0, help="DDIM eta (its noise is drawn in texture space)")
+    p.add_argument("--views", type=int, default=8)
+    p.add_argument("--camera-layout", choices=["sphere", "hemisphere", "ring", "list"], default="sphere")
+    p.add_argument("--angles", type=_angles, default=None)
+    p.add_argument("--front-weight", type=float, default=1.0)
+    p.add_argument("--no-view-prompts", action="store_true", help="do not append ', front view' etc.")
+    p.add_argument("--sh-order", type=int, default=1, choices=[0, 1, 2])
+    p.add_argument("--alpha", type=float, default=0.9)
+    p.add_argument("--latent-texture-size", type=_latent_size, default="auto")
+    p.add_argument("--weight-power", type=float, default=1.0)
+    p.add_argument("--resolution", type=int, default=512)
+    p.add_argument("--texture-size", type=int, default=1024)
+    p.add_argument("--uv", choices=["auto", "keep", "unwrap"], default="auto")
+    p.add_argument("--background", choices=["noise", "fixed"], default="noise")
+    p.add_argument("--no-invert", action="store_true", help="skip GAN inversion (the ablation)")
+    p.add_argument("--invert-steps", type=int, default=40)
+    p.add_argument("--invert-lr", type=float, default=0.02)
+    p.add_argument("--invert-texture-size", type=int, default=512)
+    p.add_argument("--max-faces", type=int, default=500_000)
+    _add_model_options(p)
+    p.set_defaults(func=cmd_texture)
+
+    p = sub.add_parser("images", help="consistent 2D diffusion (Alg. 1): N prompts, one agreeing region")
+    p.add_argument("--prompt", action="append", required=True, help="repeat for each image")
+    p.add_argument("--negative-prompt", default="")
+    p.add_argument("--mask", type=Path, default=None, help="white = shared region")
+    p.add_argument("--center-crop", type=int, default=None, help="share the centred square of this side")
+    p.add_argument("--alpha", type=float, default=0.97)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--steps", type=int, default=50)
+    p.add_argument("--guidance-scale", type=float, default=7.5)
+    p.add_argument("--resolution", type=int, default=512)
+    p.add_argument("--out", required=True, type=Path)
+    _add_model_options(p)
+    p.set_defaults(func=cmd_images)
 
     p = sub.add_parser("sample", help="write the generated sample mesh as a textured GLB")
     p.add_argument("out", type=Path)

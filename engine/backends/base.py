@@ -1,0 +1,108 @@
+"""The diffusion backend interface shared by ``sd2-depth``, ``tiny`` and ``oracle``."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+
+@dataclass(frozen=True)
+class ViewSet:
+    """What a backend may know of the views being denoised (the oracle renders its reference there).
+
+    cameras: the N cameras. latent_resolution: h = w of the latents. glctx: the caller's GL context.
+    """
+
+    cameras: Sequence
+    latent_resolution: int
+    glctx: object
+
+
+class DiffusionBackend(ABC):
+    """Prompt encoding, guided noise prediction with a depth condition, a VAE and a scheduler.
+
+    Latents are (N, latent_channels, h, w) with h = image resolution / vae_scale_factor; images are
+    (N, 3, H, W) in [0, 1]. Every call runs on ``self.device`` in ``self.dtype``.
+    """
+
+    name: str = "backend"
+    model_id: str = ""
+    latent_channels: int = 4
+    vae_scale_factor: int = 8
+    resolution_multiple: int = 64
+    device: torch.device = torch.device("cpu")
+    dtype: torch.dtype = torch.float32
+    scheduler = None
+
+    @abstractmethod
+    def encode_prompts(self, prompts: Sequence[str], negative: Sequence[str]) -> torch.Tensor:
+        """(2N, L, D) text embeddings: the N negative (unconditional) ones, then the N prompts."""
+
+    @abstractmethod
+    def predict_noise(
+        self,
+        latents: torch.Tensor,
+        timestep,
+        embeds: torch.Tensor,
+        depth: torch.Tensor,
+        guidance_scale: float,
+    ) -> torch.Tensor:
+        """Guided model output (in the scheduler's ``prediction_type``) for (N, C, h, w) latents.
+
+        depth: (N, 1, h, w) in [-1, 1] as the depth2img pipeline normalizes it (near is high).
+        """
+
+    @abstractmethod
+    def decode(self, latents: torch.Tensor) -> torch.Tensor:
+        """(N, 3, H, W) images in [0, 1]; differentiable."""
+
+    @abstractmethod
+    def encode(self, images: torch.Tensor) -> torch.Tensor:
+        """(N, C, h, w) latents of images in [0, 1]."""
+
+    def prepare(self, views: ViewSet) -> None:  # noqa: B027 - optional hook
+        """Called once before denoising a set of views; most backends need nothing."""
+
+    @property
+    def prediction_type(self) -> str:
+        return str(getattr(self.scheduler.config, "prediction_type", "epsilon"))
+
+    def weights_hash(self) -> str:
+        return ""
+
+    def describe(self) -> dict:
+        return {
+            "backend": self.name,
+            "model_id": self.model_id,
+            "weights_sha256": self.weights_hash(),
+            "latent_channels": self.latent_channels,
+            "vae_scale_factor": self.vae_scale_factor,
+            "prediction_type": self.prediction_type,
+            "device": str(self.device),
+            "dtype": str(self.dtype).replace("torch.", ""),
+        }
+
+
+def depth_condition(depth: torch.Tensor, mask: torch.Tensor, size: int) -> torch.Tensor:
+    """Rendered depth (N, H, W) (distance, background 0) -> (N, 1, size, size) depth2img condition.
+
+    The SD2 depth model was trained on MiDaS-style inverse depth: near is high and the background is the
+    farthest. Object depth is mapped to [0.5, 1] (near = 1), the background to 0 (as TEXTure does), then
+    resized bicubic and min-max normalized per image to [-1, 1] as diffusers' depth2img pipeline does:
+    the background becomes -1 and the nearest point 1.
+    """
+    d = depth.to(torch.float32)
+    m = mask.to(torch.bool)
+    big = torch.finfo(torch.float32).max
+    dmin = torch.where(m, d, big).flatten(1).amin(1).view(-1, 1, 1)
+    dmax = torch.where(m, d, -big).flatten(1).amax(1).view(-1, 1, 1)
+    inv = 1.0 - (d - dmin) / (dmax - dmin).clamp_min(1e-6)
+    disparity = torch.where(m, 0.5 + 0.5 * inv, 0.0)
+    resized = F.interpolate(disparity[:, None], size=(size, size), mode="bicubic", align_corners=False)
+    lo = resized.flatten(1).amin(1).view(-1, 1, 1, 1)
+    hi = resized.flatten(1).amax(1).view(-1, 1, 1, 1)
+    return 2.0 * (resized - lo) / (hi - lo).clamp_min(1e-6) - 1.0

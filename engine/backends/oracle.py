@@ -1,0 +1,126 @@
+"""``oracle``: a test instrument whose right answer is known.
+
+Its "denoiser" predicts, for each view, the noise that leads to the rendering of a textured reference
+mesh from that view (x0 known), so texturing a mesh with it must reproduce the reference. Its VAE is a
+pointwise, almost invertible colour codec (a latent pixel is a colour, 3 channels, scale factor 1 or 2),
+so the figure it gives measures geometry, projection, fusion and the bake, not a codec. Optional seeded
+per-view perturbations (a colour shift, a small pixel offset) make the views disagree.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+
+from engine.backends.base import DiffusionBackend, ViewSet
+from engine.mesh import Mesh
+
+BACKGROUND = 0.5
+
+
+class OracleBackend(DiffusionBackend):
+    name = "oracle"
+    latent_channels = 3
+
+    def __init__(
+        self,
+        reference: Mesh,
+        *,
+        scale_factor: int = 1,
+        color_shift: float = 0.0,
+        offset_px: int = 0,
+        seed: int = 0,
+        device: str | torch.device = "cpu",
+    ) -> None:
+        from diffusers import DDIMScheduler
+
+        if scale_factor not in (1, 2):
+            raise ValueError(f"scale_factor must be 1 or 2, got {scale_factor}")
+        if not 0.0 <= color_shift <= 0.5:
+            raise ValueError(f"color_shift must be in [0, 0.5], got {color_shift}")
+        if not 0 <= offset_px <= 8:
+            raise ValueError(f"offset_px must be in [0, 8], got {offset_px}")
+        self.reference = reference
+        self.vae_scale_factor = scale_factor
+        self.resolution_multiple = 8
+        self.color_shift, self.offset_px, self.seed = color_shift, offset_px, seed
+        self.device = torch.device(device)
+        self.dtype = torch.float32
+        self.model_id = f"oracle:{reference.name}"
+        self.scheduler = DDIMScheduler(
+            beta_start=0.00085,
+            beta_end=0.012,
+            beta_schedule="scaled_linear",
+            clip_sample=False,
+            set_alpha_to_one=False,
+            steps_offset=1,
+        )
+        self._targets: torch.Tensor | None = None
+
+    def prepare(self, views: ViewSet) -> None:
+        """Render the reference at the views (latent resolution) and keep the encoded x0 targets."""
+        from engine.raster import rasterize
+        from engine.render import material_colors
+
+        ref = self.reference
+        gbuf = rasterize(
+            views.glctx,
+            ref.normalized_vertices(),
+            ref.faces,
+            views.cameras,
+            views.latent_resolution,
+            uv=ref.uv,
+            face_mask=ref.valid_faces(),
+        )
+        colors = material_colors(ref, gbuf)
+        gen = torch.Generator().manual_seed(self.seed)
+        n = colors.shape[0]
+        if self.color_shift > 0:
+            shift = torch.randn(n, 3, 1, 1, generator=gen) * self.color_shift
+            colors = (colors + shift).clamp(0.0, 1.0)
+        if self.offset_px > 0:
+            offsets = torch.randint(-self.offset_px, self.offset_px + 1, (n, 2), generator=gen)
+            colors = torch.stack(
+                [torch.roll(colors[i], tuple(offsets[i].tolist()), dims=(1, 2)) for i in range(n)]
+            )
+        img = torch.where(gbuf.mask[:, None], colors, BACKGROUND)
+        self._targets = self.encode(img).to(self.device)
+
+    def encode_prompts(self, prompts: Sequence[str], negative: Sequence[str]) -> torch.Tensor:
+        return torch.zeros(len(prompts) + len(negative), 1, 1, device=self.device)
+
+    def predict_noise(self, latents, timestep, embeds, depth, guidance_scale: float) -> torch.Tensor:
+        if self._targets is None:
+            raise RuntimeError("OracleBackend.prepare() must run before predict_noise()")
+        if self._targets.shape != latents.shape:
+            raise ValueError(
+                f"latents {tuple(latents.shape)} do not match the oracle's views {tuple(self._targets.shape)}"
+            )
+        t = int(timestep)
+        abar = self.scheduler.alphas_cumprod[t].to(latents.dtype)
+        return (latents - abar.sqrt() * self._targets) / (1.0 - abar).sqrt()
+
+    def encode(self, images: torch.Tensor) -> torch.Tensor:
+        x = images.to(self.device, torch.float32) * 2.0 - 1.0
+        if self.vae_scale_factor > 1:
+            x = F.avg_pool2d(x, self.vae_scale_factor)
+        return x
+
+    def decode(self, latents: torch.Tensor) -> torch.Tensor:
+        x = latents.to(self.device, torch.float32)
+        if self.vae_scale_factor > 1:
+            x = F.interpolate(x, scale_factor=self.vae_scale_factor, mode="bilinear", align_corners=False)
+        return ((x + 1.0) / 2.0).clamp(0.0, 1.0)
+
+    def weights_hash(self) -> str:
+        h = hashlib.sha256()
+        h.update(self.reference.vertices.tobytes())
+        h.update(self.reference.faces.tobytes())
+        for m in self.reference.materials:
+            if m.image is not None:
+                h.update(m.image.tobytes())
+        h.update(f"{self.vae_scale_factor}:{self.color_shift}:{self.offset_px}:{self.seed}".encode())
+        return h.hexdigest()

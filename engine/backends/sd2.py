@@ -1,0 +1,375 @@
+"""Stable Diffusion 2 depth through diffusers components, and ``tiny``: the same code path with small
+random-initialised components built in code.
+
+The real weights load strictly offline from a local directory (``MESHTEX_MODEL_PATH``) or the Hugging
+Face cache; they are never downloaded at run time.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+
+from engine.backends.base import DiffusionBackend
+from engine.errors import EngineError
+
+SD2_DEPTH_REPO = "stabilityai/stable-diffusion-2-depth"
+COMPONENTS = ("unet", "vae", "text_encoder", "tokenizer", "scheduler")
+SCHEDULERS = ("ddim", "euler", "dpmsolver++", "unipc")
+
+
+class ModelNotFoundError(EngineError):
+    """The model's weights are not on this machine."""
+
+    code = "model_not_found"
+
+
+def make_scheduler(name: str, config):
+    """A diffusers scheduler by name, built from a model's scheduler config."""
+    from diffusers import (
+        DDIMScheduler,
+        DPMSolverMultistepScheduler,
+        EulerDiscreteScheduler,
+        UniPCMultistepScheduler,
+    )
+
+    classes = {
+        "ddim": DDIMScheduler,
+        "euler": EulerDiscreteScheduler,
+        "dpmsolver++": DPMSolverMultistepScheduler,
+        "unipc": UniPCMultistepScheduler,
+    }
+    if name not in classes:
+        raise ValueError(f"scheduler must be one of {SCHEDULERS}, got {name!r}")
+    return classes[name].from_config(config)
+
+
+def _placed(module, device: torch.device, dtype: torch.dtype):
+    """Move a module (casting only when its dtype differs) and freeze it for inference."""
+    current = next(module.parameters()).dtype
+    module = module.to(device) if current == dtype else module.to(device, dtype)
+    return module.eval().requires_grad_(False)
+
+
+class DepthUNetBackend(DiffusionBackend):
+    """A depth-conditioned latent diffusion model (5-channel UNet, VAE, CLIP text encoder)."""
+
+    def __init__(
+        self,
+        *,
+        unet,
+        vae,
+        text_encoder,
+        tokenizer,
+        scheduler,
+        name: str,
+        model_id: str,
+        device: torch.device,
+        dtype: torch.dtype,
+        weights_hash: str = "",
+    ) -> None:
+        if unet.config.in_channels != vae.config.latent_channels + 1:
+            raise EngineError(
+                f"the UNet takes {unet.config.in_channels} channels; a depth model takes latents "
+                f"({vae.config.latent_channels}) plus depth (1)",
+                code="model_invalid",
+            )
+        self.name, self.model_id = name, model_id
+        self.device, self.dtype = torch.device(device), dtype
+        self.unet, self.vae, self.text_encoder = (
+            _placed(m, self.device, dtype) for m in (unet, vae, text_encoder)
+        )
+        self.tokenizer = tokenizer
+        self.scheduler = scheduler
+        self.latent_channels = int(vae.config.latent_channels)
+        self.vae_scale_factor = 2 ** (len(vae.config.block_out_channels) - 1)
+        self.resolution_multiple = self.vae_scale_factor * 2 ** (len(unet.config.block_out_channels) - 1)
+        self.scaling_factor = float(getattr(vae.config, "scaling_factor", 0.18215))
+        self._hash = weights_hash
+
+    @torch.no_grad()
+    def encode_prompts(self, prompts: Sequence[str], negative: Sequence[str]) -> torch.Tensor:
+        texts = list(negative) + list(prompts)
+        ids = self.tokenizer(
+            texts,
+            padding="max_length",
+            max_length=self.tokenizer.model_max_length,
+            truncation=True,
+            return_tensors="pt",
+        ).input_ids.to(self.device)
+        return self.text_encoder(ids)[0].to(self.dtype)
+
+    @torch.no_grad()
+    def predict_noise(self, latents, timestep, embeds, depth, guidance_scale: float) -> torch.Tensor:
+        n = latents.shape[0]
+        lat = latents.to(self.device, self.dtype)
+        dep = depth.to(self.device, self.dtype)
+        if guidance_scale > 1.0:
+            model_in = torch.cat([torch.cat([lat, lat]), torch.cat([dep, dep])], dim=1)
+            out = self.unet(model_in, timestep, encoder_hidden_states=embeds).sample
+            uncond, cond = out[:n], out[n:]
+            out = uncond + guidance_scale * (cond - uncond)
+        else:
+            out = self.unet(torch.cat([lat, dep], dim=1), timestep, encoder_hidden_states=embeds[n:]).sample
+        return out.to(torch.float32)
+
+    def decode(self, latents: torch.Tensor) -> torch.Tensor:
+        images = self.vae.decode(latents.to(self.device, self.dtype) / self.scaling_factor).sample
+        return ((images.to(torch.float32) + 1.0) / 2.0).clamp(0.0, 1.0)
+
+    @torch.no_grad()
+    def encode(self, images: torch.Tensor) -> torch.Tensor:
+        x = images.to(self.device, self.dtype) * 2.0 - 1.0
+        return (self.vae.encode(x).latent_dist.mean * self.scaling_factor).to(torch.float32)
+
+    def weights_hash(self) -> str:
+        if not self._hash:
+            h = hashlib.sha256()
+            for module in (self.unet, self.vae, self.text_encoder):
+                for key, tensor in sorted(module.state_dict().items()):
+                    h.update(key.encode())
+                    h.update(tensor.detach().cpu().contiguous().float().numpy().tobytes())
+            self._hash = h.hexdigest()
+        return self._hash
+
+
+# --------------------------------------------------------------------------------------------------
+# the real model
+
+
+def _candidate_dirs(model_path: str | os.PathLike[str] | None) -> list[Path]:
+    if model_path:
+        return [Path(model_path)]
+    found: list[Path] = []
+    env = os.environ.get("MESHTEX_MODEL_PATH")
+    if env:
+        found.append(Path(env))
+    try:
+        from huggingface_hub import snapshot_download
+
+        found.append(Path(snapshot_download(SD2_DEPTH_REPO, local_files_only=True)))
+    except Exception:
+        pass
+    return found
+
+
+def _hf_cache_dir() -> str:
+    try:
+        from huggingface_hub.constants import HF_HUB_CACHE
+
+        return str(HF_HUB_CACHE)
+    except Exception:  # pragma: no cover
+        return "~/.cache/huggingface/hub"
+
+
+def find_sd2_depth(model_path: str | os.PathLike[str] | None = None) -> Path:
+    """The directory of a complete SD2-depth pipeline, or :class:`ModelNotFoundError` saying where."""
+    looked = []
+    for path in _candidate_dirs(model_path):
+        missing = [c for c in COMPONENTS if not (path / c).is_dir()]
+        if path.is_dir() and (path / "model_index.json").is_file() and not missing:
+            return path
+        looked.append(f"{path} ({'missing ' + ', '.join(missing) if path.is_dir() else 'no such directory'})")
+    where = "; ".join(looked) if looked else "MESHTEX_MODEL_PATH is unset"
+    raise ModelNotFoundError(
+        f"Stable Diffusion 2 depth weights not found (looked in: {where}; and the Hugging Face cache "
+        f"{_hf_cache_dir()} for {SD2_DEPTH_REPO}). Weights are never downloaded at run time: put a "
+        f"diffusers-format copy in a directory and set MESHTEX_MODEL_PATH to it."
+    )
+
+
+def _files_hash(path: Path) -> str:
+    """sha256 over the names, sizes and first/last MiB of the weight files (cheap and stable)."""
+    h = hashlib.sha256()
+    for f in sorted(path.rglob("*")):
+        if f.is_file() and f.suffix in (".safetensors", ".bin", ".json", ".txt"):
+            h.update(str(f.relative_to(path)).encode())
+            size = f.stat().st_size
+            h.update(str(size).encode())
+            with open(f, "rb") as fh:
+                h.update(fh.read(1 << 20))
+                if size > 2 << 20:
+                    fh.seek(-(1 << 20), os.SEEK_END)
+                    h.update(fh.read())
+    return h.hexdigest()
+
+
+def load_sd2_depth(
+    model_path: str | os.PathLike[str] | None = None,
+    *,
+    device: str | torch.device = "cpu",
+    dtype: torch.dtype | None = None,
+    scheduler: str = "ddim",
+    name: str = "sd2-depth",
+) -> DepthUNetBackend:
+    """Load SD2-depth components offline (diffusers layout: unet, vae, text_encoder, tokenizer, scheduler)."""
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    path = find_sd2_depth(model_path)
+    from diffusers import AutoencoderKL, UNet2DConditionModel
+    from transformers import CLIPTextModel, CLIPTokenizer
+
+    device = torch.device(device)
+    if dtype is None:
+        dtype = torch.float16 if device.type == "cuda" else torch.float32
+    try:
+        unet = UNet2DConditionModel.from_pretrained(path, subfolder="unet", local_files_only=True)
+        vae = AutoencoderKL.from_pretrained(path, subfolder="vae", local_files_only=True)
+        text_encoder = CLIPTextModel.from_pretrained(path, subfolder="text_encoder", local_files_only=True)
+        tokenizer = CLIPTokenizer.from_pretrained(path, subfolder="tokenizer", local_files_only=True)
+        config = json.loads((path / "scheduler" / "scheduler_config.json").read_text())
+    except (OSError, ValueError, json.JSONDecodeError) as exc:
+        raise ModelNotFoundError(f"the model in {path} is incomplete or unreadable: {exc}") from exc
+    return DepthUNetBackend(
+        unet=unet,
+        vae=vae,
+        text_encoder=text_encoder,
+        tokenizer=tokenizer,
+        scheduler=make_scheduler(scheduler, config),
+        name=name,
+        model_id=str(path),
+        device=device,
+        dtype=dtype,
+        weights_hash=_files_hash(path),
+    )
+
+
+# --------------------------------------------------------------------------------------------------
+# tiny: small random components, seeded
+
+
+def _bytes_to_unicode() -> dict[int, str]:
+    """GPT-2's reversible byte -> printable character table (CLIP's BPE alphabet)."""
+    bs = (
+        list(range(ord("!"), ord("~") + 1))
+        + list(range(ord("¡"), ord("¬") + 1))
+        + list(range(ord("®"), ord("ÿ") + 1))
+    )
+    cs = bs[:]
+    extra = 0
+    for b in range(256):
+        if b not in bs:
+            bs.append(b)
+            cs.append(256 + extra)
+            extra += 1
+    return dict(zip(bs, [chr(c) for c in cs]))
+
+
+def tiny_tokenizer(folder: Path | None = None):
+    """A character-level CLIPTokenizer from a vocab.json and merges.txt written here (no merges)."""
+    from transformers import CLIPTokenizer
+
+    folder = Path(folder or tempfile.mkdtemp(prefix="meshtex-tok-"))
+    folder.mkdir(parents=True, exist_ok=True)
+    chars = list(_bytes_to_unicode().values())
+    vocab: dict[str, int] = {}
+    for c in chars:
+        vocab[c] = len(vocab)
+    for c in chars:
+        vocab[c + "</w>"] = len(vocab)
+    vocab["<|startoftext|>"] = len(vocab)
+    vocab["<|endoftext|>"] = len(vocab)
+    (folder / "vocab.json").write_text(json.dumps(vocab))
+    (folder / "merges.txt").write_text("#version: 0.2\n")
+    return CLIPTokenizer(str(folder / "vocab.json"), str(folder / "merges.txt"), model_max_length=77)
+
+
+def tiny_components(seed: int = 0, prediction_type: str = "epsilon") -> dict:
+    """UNet (widths 32, 64), a 4-level VAE (16-32), a 2-layer CLIP text model (32), DDIM; seeded."""
+    from diffusers import AutoencoderKL, DDIMScheduler, UNet2DConditionModel
+    from transformers import CLIPTextConfig, CLIPTextModel
+
+    tokenizer = tiny_tokenizer()
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        unet = UNet2DConditionModel(
+            sample_size=64,
+            in_channels=5,
+            out_channels=4,
+            block_out_channels=(32, 64),
+            layers_per_block=1,
+            down_block_types=("CrossAttnDownBlock2D", "DownBlock2D"),
+            up_block_types=("UpBlock2D", "CrossAttnUpBlock2D"),
+            cross_attention_dim=32,
+            attention_head_dim=(2, 4),
+            use_linear_projection=True,
+            norm_num_groups=8,
+        )
+        vae = AutoencoderKL(
+            in_channels=3,
+            out_channels=3,
+            block_out_channels=(16, 32, 32, 32),
+            down_block_types=("DownEncoderBlock2D",) * 4,
+            up_block_types=("UpDecoderBlock2D",) * 4,
+            latent_channels=4,
+            layers_per_block=1,
+            norm_num_groups=8,
+            sample_size=128,
+        )
+        text_encoder = CLIPTextModel(
+            CLIPTextConfig(
+                hidden_size=32,
+                intermediate_size=37,
+                num_attention_heads=4,
+                num_hidden_layers=2,
+                vocab_size=len(tokenizer),
+                max_position_embeddings=77,
+                bos_token_id=tokenizer.bos_token_id,
+                eos_token_id=tokenizer.eos_token_id,
+                pad_token_id=tokenizer.pad_token_id,
+                projection_dim=32,
+            )
+        )
+    scheduler = DDIMScheduler(
+        beta_start=0.00085,
+        beta_end=0.012,
+        beta_schedule="scaled_linear",
+        clip_sample=False,
+        set_alpha_to_one=False,
+        steps_offset=1,
+        prediction_type=prediction_type,
+    )
+    return {
+        "unet": unet,
+        "vae": vae,
+        "text_encoder": text_encoder,
+        "tokenizer": tokenizer,
+        "scheduler": scheduler,
+    }
+
+
+def save_tiny_pipeline(
+    folder: str | os.PathLike[str], seed: int = 0, prediction_type: str = "epsilon"
+) -> Path:
+    """Save tiny components in the SD2-depth diffusers layout (what the real loader reads)."""
+    from diffusers import StableDiffusionDepth2ImgPipeline
+
+    pipe = StableDiffusionDepth2ImgPipeline(
+        **tiny_components(seed, prediction_type), depth_estimator=None, feature_extractor=None
+    )
+    pipe.save_pretrained(folder)
+    return Path(folder)
+
+
+def load_tiny(
+    *,
+    seed: int = 0,
+    device: str | torch.device = "cpu",
+    scheduler: str = "ddim",
+    dtype: torch.dtype | None = None,
+) -> DepthUNetBackend:
+    parts = tiny_components(seed)
+    parts["scheduler"] = make_scheduler(scheduler, parts["scheduler"].config)
+    device = torch.device(device)
+    return DepthUNetBackend(
+        **parts,
+        name="tiny",
+        model_id=f"meshtex/tiny-seed{seed}",
+        device=device,
+        dtype=dtype or torch.float32,
+    )

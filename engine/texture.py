@@ -1,0 +1,515 @@
+"""The paper's pipeline (Alg. 3 with Alg. 2 inside): multi-view MultiDiffusion on a spherical-harmonic
+latent texture, GAN inversion in latent space, and the bake. One entry point, :func:`texture_mesh`.
+
+It reads top to bottom: check inputs, then the numbered stages, the denoising loop written out.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+
+from engine.backends.base import DiffusionBackend, ViewSet, depth_condition
+from engine.bake import fit_texture
+from engine.cameras import LAYOUTS, Camera, make_cameras
+from engine.errors import CanceledError
+from engine.mesh import Mesh
+from engine.project import SHTexture, psnr, render_sh, sample_texture, sh_fuse, taps, view_weights
+from engine.raster import GBuffers, GLContext, rasterize, rasterize_uv
+from engine.uv import UV_MODES, UVReport, prepare_uv
+
+Progress = Callable[[str, int, int], None]
+CancelCheck = Callable[[], bool]
+STAGES = ("uv", "cameras", "rasterize", "diffuse", "invert", "bake")
+
+
+@dataclass(frozen=True)
+class TextureParams:
+    """Every parameter of a texturing job, with its bounds (:meth:`check` raises ``ValueError``)."""
+
+    prompt: str
+    negative_prompt: str = ""
+    seed: int = 0
+    steps: int = 50
+    guidance_scale: float = 7.5
+    scheduler: str = "ddim"
+    eta: float = 0.0
+    views: int = 8
+    camera_layout: str = "sphere"
+    angles: tuple[tuple[float, float], ...] | None = None
+    front_weight: float = 1.0
+    view_prompts: bool = True
+    sh_order: int = 1
+    alpha: float = 0.9
+    latent_texture_size: int | str = "auto"
+    weight_power: float = 1.0
+    resolution: int = 512
+    texture_size: int = 1024
+    uv: str = "auto"
+    background: str = "noise"
+    invert: bool = True
+    invert_steps: int = 40
+    invert_lr: float = 0.02
+    invert_tol: float = 1e-3
+    invert_texture_size: int = 512
+
+    def check(self) -> None:
+        def bound(name: str, lo, hi) -> None:
+            value = getattr(self, name)
+            if not lo <= value <= hi:
+                raise ValueError(f"{name} must be in [{lo}, {hi}], got {value!r}")
+
+        if not isinstance(self.prompt, str) or not self.prompt.strip():
+            raise ValueError("prompt must be a non-empty string")
+        if len(self.prompt) > 1000 or len(self.negative_prompt) > 1000:
+            raise ValueError("prompt and negative_prompt must be at most 1000 characters")
+        bound("seed", 0, 2**63 - 1)
+        bound("steps", 1, 200)
+        bound("guidance_scale", 0.0, 50.0)
+        bound("eta", 0.0, 1.0)
+        bound("views", 1, 32)
+        bound("front_weight", 0.1, 10.0)
+        bound("alpha", 0.0, 1.0)
+        bound("weight_power", 0.0, 8.0)
+        bound("resolution", 64, 1024)
+        bound("texture_size", 512, 4096)
+        bound("invert_steps", 0, 500)
+        bound("invert_lr", 1e-5, 1.0)
+        bound("invert_tol", 0.0, 1.0)
+        bound("invert_texture_size", 64, 2048)
+        if self.sh_order not in (0, 1, 2):
+            raise ValueError(f"sh_order must be 0, 1 or 2, got {self.sh_order!r}")
+        if self.camera_layout not in LAYOUTS:
+            raise ValueError(f"camera_layout must be one of {LAYOUTS}, got {self.camera_layout!r}")
+        if self.uv not in UV_MODES:
+            raise ValueError(f"uv must be one of {UV_MODES}, got {self.uv!r}")
+        if self.background not in ("noise", "fixed"):
+            raise ValueError(f"background must be 'noise' or 'fixed', got {self.background!r}")
+        if self.latent_texture_size != "auto" and not (
+            isinstance(self.latent_texture_size, int) and 16 <= self.latent_texture_size <= 2048
+        ):
+            raise ValueError(
+                f"latent_texture_size must be 'auto' or in [16, 2048], got {self.latent_texture_size!r}"
+            )
+
+
+@dataclass(frozen=True)
+class TextureResult:
+    """A textured mesh.
+
+    mesh: the mesh with the UVs of ``texture`` (input coordinates and face order). texture: (3, T, T)
+    float32 in [0, 1]. views: (N, 3, H, W) decoded view images that were baked. cameras: the N views.
+    metrics, timings (seconds per stage), uv_report, latent_texture_size.
+    """
+
+    mesh: Mesh
+    texture: torch.Tensor
+    views: torch.Tensor
+    cameras: list[Camera]
+    metrics: dict
+    timings: dict
+    uv_report: UVReport
+    latent_texture_size: int
+    params: TextureParams
+    backend: dict = field(default_factory=dict)
+
+
+def auto_latent_size(gbuf: GBuffers, mesh: Mesh, utilization: float) -> int:
+    """A latent texture size giving about one texel per latent pixel over the surface a view sees.
+
+    T^2 * utilization * (share of the surface area one view sees) ~ on-mesh pixels of one view.
+    """
+    areas = mesh.face_areas()
+    total = float(areas.sum()) or 1.0
+    seen_share = []
+    for i in range(gbuf.num_views):
+        ids = torch.unique(gbuf.face_id[i][gbuf.mask[i]]).numpy()
+        seen_share.append(float(areas[ids].sum()) / total)
+    pixels = float(gbuf.mask.flatten(1).sum(1).float().mean())
+    share = max(float(np.mean(seen_share)), 1e-3)
+    size = math.sqrt(pixels / max(utilization * share, 1e-3))
+    return int(min(2048, max(32, 4 * round(size / 4))))
+
+
+def _check_cancel(should_cancel: CancelCheck | None) -> None:
+    if should_cancel is not None and should_cancel():
+        raise CanceledError("the job was canceled")
+
+
+def view_prompt(prompt: str, label: str, enabled: bool) -> str:
+    return f"{prompt}, {label} view" if enabled else prompt
+
+
+def texture_mesh(
+    mesh: Mesh,
+    params: TextureParams,
+    *,
+    backend: DiffusionBackend,
+    glctx: GLContext,
+    progress: Progress | None = None,
+    should_cancel: CancelCheck | None = None,
+) -> TextureResult:
+    """Texture a loaded mesh from a prompt (Alg. 3). Raises ``ValueError`` for bad parameters,
+    :class:`engine.errors.EngineError` subclasses for unusable input, :class:`CanceledError` when
+    ``should_cancel`` turns true (checked at every diffusion and inversion step)."""
+    params.check()
+    if params.resolution % backend.resolution_multiple:
+        raise ValueError(
+            f"resolution must be a multiple of {backend.resolution_multiple} for {backend.name}, "
+            f"got {params.resolution}"
+        )
+    report = progress or (lambda stage, step, total: None)
+    timings: dict[str, float] = {}
+    device = backend.device
+
+    # 1. UVs
+    t0 = time.perf_counter()
+    report("uv", 0, 1)
+    target, uv_report = prepare_uv(mesh, params.uv, glctx, texture_size=params.texture_size)
+    valid = target.valid_faces()
+    timings["uv"] = time.perf_counter() - t0
+
+    # 2. cameras
+    t0 = time.perf_counter()
+    report("cameras", 0, 1)
+    cameras = make_cameras(
+        params.views, params.camera_layout, angles=params.angles, front_weight=params.front_weight
+    )
+    timings["cameras"] = time.perf_counter() - t0
+
+    # 3. rasterize at image and latent resolution; weights
+    t0 = time.perf_counter()
+    report("rasterize", 0, 1)
+    latent_res = params.resolution // backend.vae_scale_factor
+    verts = target.normalized_vertices()
+    img_buf = rasterize(glctx, verts, target.faces, cameras, params.resolution, uv=target.uv, face_mask=valid)
+    lat_buf = rasterize(glctx, verts, target.faces, cameras, latent_res, uv=target.uv, face_mask=valid)
+    view_w = [c.weight for c in cameras]
+    img_w = view_weights(
+        img_buf.normal, img_buf.mask, img_buf.view_dirs, power=params.weight_power, view_weight=view_w
+    )
+    lat_w = view_weights(
+        lat_buf.normal, lat_buf.mask, lat_buf.view_dirs, power=params.weight_power, view_weight=view_w
+    )
+    charts = rasterize_uv(glctx, target.uv, target.faces[valid], params.texture_size).mask
+    depth = depth_condition(img_buf.depth, img_buf.mask, latent_res).to(device)
+    latent_size = (
+        auto_latent_size(lat_buf, target, uv_report.utilization)
+        if params.latent_texture_size == "auto"
+        else int(params.latent_texture_size)
+    )
+    timings["rasterize"] = time.perf_counter() - t0
+
+    # 4. diffuse: MultiDiffusion on the SH latent texture
+    t0 = time.perf_counter()
+    latents = multiview_diffusion(
+        backend, glctx, params, cameras, lat_buf, lat_w, depth, latent_size, report, should_cancel
+    )
+    timings["diffuse"] = time.perf_counter() - t0
+
+    # 5. invert (Alg. 2): make the decoded views agree in texture space
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        decoded_before = backend.decode(latents).float().cpu()
+    spread_before = cross_view_spread(decoded_before, img_buf, img_w, params.invert_texture_size)
+    inversion: dict = {"steps_run": 0}
+    if params.invert and params.invert_steps > 0:
+        latents, inversion = gan_inversion(backend, latents, img_buf, img_w, params, report, should_cancel)
+        with torch.no_grad():
+            views = backend.decode(latents).float().cpu()
+    else:
+        views = decoded_before
+    spread = cross_view_spread(views, img_buf, img_w, params.invert_texture_size)
+    timings["invert"] = time.perf_counter() - t0
+
+    # 6. bake the decoded views into the output texture
+    t0 = time.perf_counter()
+    report("bake", 0, 1)
+    baked = fit_texture(views, img_buf.uv, img_w, params.texture_size, chart_mask=charts)
+    timings["bake"] = time.perf_counter() - t0
+
+    reproj = sample_texture(baked.texture, img_buf.uv)
+    chart_texels = int(charts.sum())
+    metrics = {
+        "coverage": float((baked.observed & charts).sum()) / chart_texels if chart_texels else 0.0,
+        "cross_view_spread": spread,
+        "cross_view_spread_before_inversion": spread_before,
+        "seam": seam_figure(target, baked.texture),
+        "reprojection_psnr_db": psnr(reproj, views, img_w > 0),
+        "latent_texture_size": latent_size,
+        "inversion": inversion,
+        "uv": {"mode": uv_report.mode, "utilization": uv_report.utilization, "overlap": uv_report.overlap},
+        "views": [
+            {"label": c.label, "azimuth": c.azimuth, "elevation": c.elevation, "weight": c.weight}
+            for c in cameras
+        ],
+    }
+    return TextureResult(
+        target,
+        baked.texture,
+        views,
+        cameras,
+        metrics,
+        timings,
+        uv_report,
+        latent_size,
+        params,
+        backend.describe(),
+    )
+
+
+def multiview_diffusion(
+    backend: DiffusionBackend,
+    glctx: GLContext,
+    params: TextureParams,
+    cameras: list[Camera],
+    lat_buf: GBuffers,
+    lat_w: torch.Tensor,
+    depth: torch.Tensor,
+    latent_size: int,
+    report: Progress,
+    should_cancel: CancelCheck | None,
+) -> torch.Tensor:
+    """Alg. 3's loop: render U per view, one batched guided UNet call, a scheduler step per view,
+    back-project and solve the SH least squares. Returns the views' final latents (N, C, h, w)."""
+    n, c = len(cameras), backend.latent_channels
+    h = lat_buf.resolution
+    mask = lat_buf.mask[:, None]
+    gen = torch.Generator().manual_seed(params.seed)
+    backend.prepare(ViewSet(cameras, h, glctx))
+    prompts = [view_prompt(params.prompt, cam.label, params.view_prompts) for cam in cameras]
+    embeds = backend.encode_prompts(prompts, [params.negative_prompt] * n)
+
+    scheduler = backend.scheduler
+    scheduler.set_timesteps(params.steps)
+    sigma0 = float(getattr(scheduler, "init_noise_sigma", 1.0))
+    order = params.sh_order
+    k = (order + 1) ** 2
+    dirs = lat_buf.view_dirs
+
+    def texture_noise() -> SHTexture:
+        """Gaussian noise in texture space as order-0 SH, so every view sees the same noise."""
+        coeffs = torch.zeros(k, c, latent_size, latent_size)
+        coeffs[0] = torch.randn(c, latent_size, latent_size, generator=gen) * (2.0 * math.sqrt(math.pi))
+        return SHTexture(coeffs, torch.ones(latent_size, latent_size))
+
+    def render(sh: SHTexture) -> torch.Tensor:
+        return render_sh(sh, lat_buf.uv, dirs, "nearest")
+
+    u = texture_noise()
+    u = SHTexture(u.coeffs * sigma0, u.weight)
+    background = torch.randn(n, c, h, h, generator=gen) * sigma0
+    fixed_bg = None
+    if params.background == "fixed":
+        fixed_bg = backend.encode(
+            torch.full((1, 3, h * backend.vae_scale_factor, h * backend.vae_scale_factor), 0.5)
+        ).cpu()
+        bg_noise = torch.randn(n, c, h, h, generator=gen)
+
+    timesteps = list(scheduler.timesteps)
+    for i, t in enumerate(timesteps):
+        _check_cancel(should_cancel)
+        report("diffuse", i, len(timesteps))
+        # a. every view's latent from the shared texture; off-mesh pixels keep their own
+        if fixed_bg is not None:
+            background = scheduler.add_noise(fixed_bg.expand(n, -1, -1, -1), bg_noise, torch.tensor([int(t)]))
+        x = torch.where(mask, render(u), background)
+        # b. one batched, guided UNet call for all views
+        model_in = scheduler.scale_model_input(x, t)
+        out = backend.predict_noise(model_in.to(backend.device), t, embeds, depth, params.guidance_scale)
+        # c. the scheduler step per view (its noise, if any, drawn in texture space too)
+        extra = {}
+        if params.scheduler == "ddim" and params.eta > 0:
+            noise_views = torch.where(mask, render(texture_noise()), torch.randn(n, c, h, h, generator=gen))
+            extra = {"eta": params.eta, "variance_noise": noise_views}
+        x_prev = scheduler.step(out.cpu(), t, x, **extra).prev_sample
+        # d. back-project and solve U = (1 - alpha) LSQ_N + alpha LSQ_0
+        u = sh_fuse(x_prev, lat_buf.uv, lat_w, dirs, latent_size, order, params.alpha)
+        background = x_prev
+    report("diffuse", len(timesteps), len(timesteps))
+    return torch.where(mask, render(u), background)
+
+
+def _per_view_texture_sums(images: torch.Tensor, buf: GBuffers, weights: torch.Tensor, size: int):
+    """Per-view weighted sums in texture space (nearest taps), differentiable in ``images``.
+
+    Returns (value (N, C, S*S), weight (N, S*S)).
+    """
+    n, c = images.shape[:2]
+    sel = weights > 0
+    view = torch.nonzero(sel, as_tuple=True)[0]
+    t = taps(buf.uv[sel], size, "nearest")
+    index = view * (size * size) + t.index[:, 0]
+    w = weights[sel].to(images.dtype)
+    vals = images.permute(1, 0, 2, 3)[:, sel] * w
+    value = torch.zeros(c, n * size * size, dtype=images.dtype, device=images.device).index_add(
+        1, index, vals
+    )
+    weight = torch.zeros(n * size * size, dtype=images.dtype).index_add(0, index, w)
+    return value.reshape(c, n, -1).permute(1, 0, 2), weight.reshape(n, -1)
+
+
+def cross_view_spread(images: torch.Tensor, buf: GBuffers, weights: torch.Tensor, size: int) -> float:
+    """Weighted per-texel standard deviation of the views' colours, averaged over texels that two or
+    more views see (0 = the views agree everywhere)."""
+    with torch.no_grad():
+        value, weight = _per_view_texture_sums(images.float(), buf, weights, size)
+        seen = weight > 1e-8
+        per_view = torch.where(seen[:, None], value / weight.clamp_min(1e-8)[:, None], 0.0)
+        total = weight.sum(0)
+        mean = value.sum(0) / total.clamp_min(1e-8)
+        var = (weight[:, None] * (per_view - mean[None]) ** 2 * seen[:, None]).sum(0) / total.clamp_min(1e-8)
+        multi = seen.sum(0) >= 2
+        if not bool(multi.any()):
+            return 0.0
+        return float(var.sum(0).sqrt()[multi].mean())
+
+
+def gan_inversion(
+    backend: DiffusionBackend,
+    latents: torch.Tensor,
+    buf: GBuffers,
+    weights: torch.Tensor,
+    params: TextureParams,
+    report: Progress,
+    should_cancel: CancelCheck | None,
+) -> tuple[torch.Tensor, dict]:
+    """Alg. 2: per iteration, the weighted average texture of all decoded views (held fixed), then each
+    view's l1 difference to it back-propagated through its own decode and back-projection; Adam.
+    Stops early when the loss improves by less than ``invert_tol`` (relative) over 5 iterations."""
+    size = params.invert_texture_size
+    param = latents.detach().clone().to(backend.device).requires_grad_(True)
+    opt = torch.optim.Adam([param], lr=params.invert_lr)
+    use_amp = backend.device.type == "cuda"
+    history: list[float] = []
+    steps = params.invert_steps
+    for it in range(steps):
+        _check_cancel(should_cancel)
+        report("invert", it, steps)
+        opt.zero_grad(set_to_none=True)
+        with torch.autocast(device_type=backend.device.type, dtype=torch.bfloat16, enabled=use_amp):
+            images = backend.decode(param).float().cpu()
+        value, weight = _per_view_texture_sums(images, buf, weights, size)
+        with torch.no_grad():
+            average = value.sum(0) / weight.sum(0).clamp_min(1e-8)
+        # sum_v sum_t w_v |avg_v - average| without dividing by w_v: |value_v - w_v * average|
+        loss = (value - weight[:, None] * average[None]).abs().sum() / weight.sum().clamp_min(1e-8)
+        loss.backward()
+        opt.step()
+        history.append(loss.item())
+        if len(history) > 5 and history[-6] - history[-1] < params.invert_tol * history[-6]:
+            break
+    report("invert", steps, steps)
+    info = {
+        "steps_run": len(history),
+        "loss_first": history[0] if history else None,
+        "loss_last": history[-1] if history else None,
+    }
+    return param.detach(), info
+
+
+def seam_figure(mesh: Mesh, texture: torch.Tensor) -> float:
+    """Mean colour jump across UV seams: for mesh edges whose two faces map them to different UVs,
+    the mean |difference| of the texture sampled along the edge on each side (0 with no seams)."""
+    pos = np.round(mesh.vertices / (np.abs(mesh.vertices).max() + 1e-12), 6)
+    _, pos_id = np.unique(pos, axis=0, return_inverse=True)
+    pos_id = pos_id.reshape(-1)
+    edges: dict[tuple[int, int], tuple[int, int]] = {}
+    pairs = []
+    faces = mesh.faces
+    for tri in faces:
+        for a, b in ((tri[0], tri[1]), (tri[1], tri[2]), (tri[2], tri[0])):
+            pa, pb = int(pos_id[a]), int(pos_id[b])
+            key = (pa, pb) if pa < pb else (pb, pa)
+            ends = (a, b) if pa < pb else (b, a)
+            if key in edges:
+                other = edges.pop(key)
+                pairs.append((other, ends))
+            else:
+                edges[key] = ends
+    uv = mesh.uv
+    seams = [
+        (e1, e2)
+        for e1, e2 in pairs
+        if not (np.allclose(uv[e1[0]], uv[e2[0]]) and np.allclose(uv[e1[1]], uv[e2[1]]))
+    ]
+    if not seams:
+        return 0.0
+    ts = np.array([0.25, 0.5, 0.75])
+    side = []
+    for e1, e2 in seams:
+        for ends in (e1, e2):
+            a, b = uv[ends[0]], uv[ends[1]]
+            side.append(a[None] + ts[:, None] * (b - a)[None])
+    pts = torch.from_numpy(np.asarray(side, np.float64).reshape(len(seams), 2, len(ts), 2))
+    vals = sample_texture(texture.double(), pts.reshape(1, -1, 1, 2)).reshape(3, len(seams), 2, len(ts))
+    return float((vals[:, :, 0] - vals[:, :, 1]).abs().mean())
+
+
+def manifest(result: TextureResult, mesh_name: str, glctx: GLContext, peak_memory: dict) -> dict:
+    """Everything needed to reproduce and audit a result."""
+    import importlib.metadata as md
+
+    versions = {}
+    for pkg in ("meshtex", "torch", "diffusers", "transformers", "trimesh", "xatlas", "moderngl", "numpy"):
+        try:
+            versions[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            versions[pkg] = None
+    return {
+        "mesh": mesh_name,
+        "params": asdict(result.params),
+        "seed": result.params.seed,
+        "model": result.backend,
+        "latent_texture_size": result.latent_texture_size,
+        "uv": asdict(result.uv_report),
+        "renderer": glctx.renderer,
+        "versions": versions,
+        "seconds": result.timings,
+        "peak_memory": peak_memory,
+    }
+
+
+def peak_memory(device: torch.device) -> dict:
+    import resource
+
+    out = {"host_max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+    if device.type == "cuda":
+        out["gpu_max_allocated_mb"] = torch.cuda.max_memory_allocated(device) / 2**20
+    return out
+
+
+def write_outputs(
+    glctx: GLContext, result: TextureResult, out_dir, *, mesh_name: str = "mesh", preview_res: int = 384
+) -> dict:
+    """Write model.glb, model.zip, texture.png, preview.png, views.png, metrics.json and manifest.json
+    (each written then renamed). Returns the manifest."""
+    import json
+    from pathlib import Path
+
+    from engine.export import atomic_write, glb_bytes, obj_zip_bytes, png_bytes, texture_image
+    from engine.rebake import _jsonable, preview_cameras
+    from engine.render import grid, render_textured
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    atomic_write(out / "model.glb", glb_bytes(result.mesh, result.texture))
+    atomic_write(out / "model.zip", obj_zip_bytes(result.mesh, result.texture))
+    atomic_write(out / "texture.png", png_bytes(texture_image(result.texture)))
+    cams = list(result.cameras) + preview_cameras(4)
+    renders = render_textured(glctx, result.mesh, cams, preview_res, texture=result.texture)
+    atomic_write(out / "preview.png", png_bytes(grid(renders, columns=max(4, len(result.cameras)))))
+    atomic_write(out / "views.png", png_bytes(grid(result.views, columns=min(8, len(result.cameras)))))
+    timings = {**result.timings, "export": time.perf_counter() - t0}
+    metrics = {**result.metrics, "seconds": timings}
+    atomic_write(out / "metrics.json", (json.dumps(_jsonable(metrics), indent=2) + "\n").encode())
+    man = manifest(result, mesh_name, glctx, peak_memory(torch.device(result.backend.get("device", "cpu"))))
+    man["seconds"] = timings
+    atomic_write(out / "manifest.json", (json.dumps(_jsonable(man), indent=2, default=str) + "\n").encode())
+    return man
