@@ -294,7 +294,7 @@ def _load_single(path: Path, fmt: str, limits: MeshLimits) -> Mesh:
     try:
         with open(path, "rb") as fh:
             loaded = trimesh.load(
-                fh, file_type=fmt, resolver=resolver, process=False, maintain_order=True, skip_materials=False
+                fh, file_type=fmt, resolver=resolver, process=False, skip_materials=False
             )
     except UnsafePathError:
         raise

@@ -119,10 +119,11 @@ class TextureResult:
     backend: dict = field(default_factory=dict)
 
 
-def auto_latent_size(gbuf: GBuffers, mesh: Mesh, utilization: float) -> int:
-    """A latent texture size giving about one texel per latent pixel over the surface a view sees.
-
-    T^2 * utilization * (share of the surface area one view sees) ~ on-mesh pixels of one view.
+def auto_latent_size(gbuf: GBuffers, mesh: Mesh, utilization: float, texels_per_pixel: float = 2.0) -> int:
+    """A latent texture size from the UV layout's texel usage: ``texels_per_pixel`` chart texels per
+    on-mesh latent pixel over the surface one view sees (too few texels blur, too many let every view
+    go its own way):  T^2 * utilization * (surface share one view sees) = texels_per_pixel * pixels.
+    For SD2 (64^2 latents) on a typical atlas this lands between the paper's 128 and 196.
     """
     areas = mesh.face_areas()
     total = float(areas.sum()) or 1.0
@@ -132,7 +133,7 @@ def auto_latent_size(gbuf: GBuffers, mesh: Mesh, utilization: float) -> int:
         seen_share.append(float(areas[ids].sum()) / total)
     pixels = float(gbuf.mask.flatten(1).sum(1).float().mean())
     share = max(float(np.mean(seen_share)), 1e-3)
-    size = math.sqrt(pixels / max(utilization * share, 1e-3))
+    size = math.sqrt(texels_per_pixel * pixels / max(utilization * share, 1e-3))
     return int(min(2048, max(32, 4 * round(size / 4))))
 
 

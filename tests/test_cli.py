@@ -75,3 +75,120 @@ def test_bad_parameter_names_itself(tmp_path):
         "rebake", str(src), "--out", str(tmp_path / "o"), "--uv", "keep", "--camera-layout", "list"
     )
     assert proc.returncode == 2 and "angles" in proc.stderr
+
+
+def test_texture_with_tiny_writes_every_artifact(tmp_path):
+    src = write_obj_bundle(torus(segments=24, rings=12, texture_size=64), tmp_path / "src")
+    out = tmp_path / "tex"
+    proc = meshtex(
+        "texture",
+        str(src),
+        "--prompt",
+        "a glazed donut",
+        "--out",
+        str(out),
+        "--model",
+        "tiny",
+        "--steps",
+        "3",
+        "--resolution",
+        "128",
+        "--texture-size",
+        "512",
+        "--views",
+        "4",
+        "--invert-steps",
+        "2",
+        "--invert-texture-size",
+        "128",
+        "--device",
+        "cpu",
+    )
+    assert proc.returncode == 0, proc.stderr
+    for name in (
+        "model.glb",
+        "model.zip",
+        "texture.png",
+        "preview.png",
+        "views.png",
+        "metrics.json",
+        "manifest.json",
+    ):
+        assert (out / name).is_file(), name
+    assert "diffuse [" in proc.stderr and "3/3" in proc.stderr  # the progress bar
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["params"]["steps"] == 3 and manifest["model"]["backend"] == "tiny"
+
+
+def test_texture_with_oracle_reference(tmp_path):
+    src = write_obj_bundle(torus(segments=24, rings=12, texture_size=64), tmp_path / "src")
+    proc = meshtex(
+        "texture",
+        str(src),
+        "--prompt",
+        "ignored",
+        "--out",
+        str(tmp_path / "o"),
+        "--model",
+        f"oracle:{src}",
+        "--steps",
+        "5",
+        "--resolution",
+        "128",
+        "--texture-size",
+        "512",
+        "--device",
+        "cpu",
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout.strip().splitlines()[-1])["reprojection_psnr_db"] > 30
+
+
+def test_missing_model_weights_are_a_clear_error(tmp_path):
+    src = write_obj_bundle(torus(segments=8, rings=4, texture_size=16), tmp_path / "s")
+    proc = meshtex(
+        "texture",
+        str(src),
+        "--prompt",
+        "x",
+        "--out",
+        str(tmp_path / "o"),
+        "--model",
+        "sd2-depth",
+        "--model-path",
+        str(tmp_path / "no-weights"),
+        "--device",
+        "cpu",
+    )
+    assert proc.returncode == 2
+    assert "error [model_not_found]" in proc.stderr and str(tmp_path / "no-weights") in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_images_with_a_center_crop(tmp_path):
+    out = tmp_path / "imgs"
+    proc = meshtex(
+        "images",
+        "--prompt",
+        "a jungle",
+        "--prompt",
+        "gears",
+        "--center-crop",
+        "64",
+        "--alpha",
+        "0.97",
+        "--out",
+        str(out),
+        "--model",
+        "tiny",
+        "--steps",
+        "3",
+        "--resolution",
+        "128",
+        "--device",
+        "cpu",
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert (
+        (out / "image_00.png").is_file() and (out / "image_01.png").is_file() and (out / "grid.png").is_file()
+    )

@@ -100,6 +100,7 @@ def _backend(args: argparse.Namespace):
         oracle_offset=args.oracle_offset,
         oracle_scale=args.oracle_scale,
         oracle_texture=args.oracle_texture,
+        oracle_perturb=args.oracle_perturb,
     )
 
 
@@ -219,6 +220,7 @@ def _add_model_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--oracle-offset", type=int, default=0, help="oracle: per-view pixel offset (max)")
     p.add_argument("--oracle-scale", type=int, default=1, choices=[1, 2], help="oracle: VAE scale factor")
     p.add_argument("--oracle-texture", default=None, help="oracle: attach this image to the reference mesh")
+    p.add_argument("--oracle-perturb", default="targets", choices=["targets", "decoder"])
 
 
 def _has_cuda() -> bool:

@@ -21,6 +21,7 @@ def load_backend(
     oracle_offset: int = 0,
     oracle_scale: int = 1,
     oracle_texture: str | None = None,
+    oracle_perturb: str = "targets",
 ) -> DiffusionBackend:
     """A backend from its spec: ``sd2-depth``, ``tiny`` or ``oracle:PATH`` (a textured reference mesh)."""
     name, _, arg = spec.partition(":")

@@ -4,7 +4,10 @@ Its "denoiser" predicts, for each view, the noise that leads to the rendering of
 mesh from that view (x0 known), so texturing a mesh with it must reproduce the reference. Its VAE is a
 pointwise, almost invertible colour codec (a latent pixel is a colour, 3 channels, scale factor 1 or 2),
 so the figure it gives measures geometry, projection, fusion and the bake, not a codec. Optional seeded
-per-view perturbations (a colour shift, a small pixel offset) make the views disagree.
+per-view perturbations (a colour shift, a small pixel offset) make the views disagree: in the targets
+(``perturb="targets"``: the views want different things, which SH order and alpha arbitrate) or in the
+decoder (``perturb="decoder"``: the same latents decode differently per view, as SD's VAE does, which is
+what GAN inversion repairs).
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ class OracleBackend(DiffusionBackend):
         color_shift: float = 0.0,
         offset_px: int = 0,
         seed: int = 0,
+        perturb: str = "targets",
         device: str | torch.device = "cpu",
     ) -> None:
         from diffusers import DDIMScheduler
@@ -43,7 +47,10 @@ class OracleBackend(DiffusionBackend):
             raise ValueError(f"color_shift must be in [0, 0.5], got {color_shift}")
         if not 0 <= offset_px <= 8:
             raise ValueError(f"offset_px must be in [0, 8], got {offset_px}")
+        if perturb not in ("targets", "decoder"):
+            raise ValueError(f"perturb must be 'targets' or 'decoder', got {perturb!r}")
         self.reference = reference
+        self.perturb = perturb
         self.vae_scale_factor = scale_factor
         self.resolution_multiple = 8
         self.color_shift, self.offset_px, self.seed = color_shift, offset_px, seed
@@ -59,9 +66,11 @@ class OracleBackend(DiffusionBackend):
             steps_offset=1,
         )
         self._targets: torch.Tensor | None = None
+        self._shift: torch.Tensor | None = None
+        self._offsets: torch.Tensor | None = None
 
     def prepare(self, views: ViewSet) -> None:
-        """Render the reference at the views (latent resolution) and keep the encoded x0 targets."""
+        """Render the reference at the views (image resolution) and keep the encoded x0 targets."""
         from engine.raster import rasterize
         from engine.render import material_colors
 
@@ -71,23 +80,28 @@ class OracleBackend(DiffusionBackend):
             ref.normalized_vertices(),
             ref.faces,
             views.cameras,
-            views.latent_resolution,
+            views.latent_resolution * self.vae_scale_factor,
             uv=ref.uv,
             face_mask=ref.valid_faces(),
         )
         colors = material_colors(ref, gbuf)
         gen = torch.Generator().manual_seed(self.seed)
         n = colors.shape[0]
-        if self.color_shift > 0:
-            shift = torch.randn(n, 3, 1, 1, generator=gen) * self.color_shift
-            colors = (colors + shift).clamp(0.0, 1.0)
-        if self.offset_px > 0:
-            offsets = torch.randint(-self.offset_px, self.offset_px + 1, (n, 2), generator=gen)
-            colors = torch.stack(
-                [torch.roll(colors[i], tuple(offsets[i].tolist()), dims=(1, 2)) for i in range(n)]
-            )
+        self._shift = torch.randn(n, 3, 1, 1, generator=gen) * self.color_shift
+        self._offsets = torch.randint(-self.offset_px, self.offset_px + 1, (n, 2), generator=gen)
+        if self.perturb == "targets":
+            colors = self._perturbed(colors)
         img = torch.where(gbuf.mask[:, None], colors, BACKGROUND)
         self._targets = self.encode(img).to(self.device)
+
+    def _perturbed(self, images: torch.Tensor) -> torch.Tensor:
+        """Each view's colour shift and pixel offset (view i is batch element i)."""
+        out = images + self._shift.to(images.device)
+        if self.offset_px > 0:
+            out = torch.stack(
+                [torch.roll(out[i], tuple(self._offsets[i].tolist()), dims=(1, 2)) for i in range(len(out))]
+            )
+        return out.clamp(0.0, 1.0)
 
     def encode_prompts(self, prompts: Sequence[str], negative: Sequence[str]) -> torch.Tensor:
         return torch.zeros(len(prompts) + len(negative), 1, 1, device=self.device)
@@ -113,7 +127,10 @@ class OracleBackend(DiffusionBackend):
         x = latents.to(self.device, torch.float32)
         if self.vae_scale_factor > 1:
             x = F.interpolate(x, scale_factor=self.vae_scale_factor, mode="bilinear", align_corners=False)
-        return ((x + 1.0) / 2.0).clamp(0.0, 1.0)
+        images = ((x + 1.0) / 2.0).clamp(0.0, 1.0)
+        if self.perturb == "decoder" and self._shift is not None and len(images) == len(self._shift):
+            images = self._perturbed(images)
+        return images
 
     def weights_hash(self) -> str:
         h = hashlib.sha256()
@@ -122,5 +139,5 @@ class OracleBackend(DiffusionBackend):
         for m in self.reference.materials:
             if m.image is not None:
                 h.update(m.image.tobytes())
-        h.update(f"{self.vae_scale_factor}:{self.color_shift}:{self.offset_px}:{self.seed}".encode())
+        h.update(f"{self.vae_scale_factor}:{self.color_shift}:{self.offset_px}:{self.seed}:{self.perturb}".encode())
         return h.hexdigest()

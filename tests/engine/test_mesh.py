@@ -234,3 +234,25 @@ def test_shared_meshes_load(shared_meshes):
         assert mesh.num_faces == faces, rel
         assert mesh.has_complete_uv == complete_uv, rel
         assert mesh.textured == textured, rel
+
+
+def test_obj_corners_get_the_uv_their_face_names(tmp_path):
+    # vt indices differ from v indices: every face corner must keep its own texture coordinate
+    text = "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\n"
+    text += "vt 0.9 0.9\nvt 0.1 0.9\nvt 0.1 0.1\nvt 0.9 0.1\nvt 0.5 0.5\n"
+    text += "f 1/3 2/4 3/1\nf 1/5 3/1 4/2\n"
+    mesh = load_mesh(_obj(text, tmp_path))
+    corner_uv = mesh.uv[mesh.faces]
+    np.testing.assert_allclose(corner_uv[0], [[0.1, 0.1], [0.9, 0.1], [0.9, 0.9]])
+    np.testing.assert_allclose(corner_uv[1], [[0.5, 0.5], [0.9, 0.9], [0.1, 0.9]])
+    np.testing.assert_allclose(mesh.vertices[mesh.faces[1]], [[0, 0, 0], [1, 1, 0], [0, 1, 0]])
+
+
+@pytest.mark.slow
+def test_shared_obj_uvs_do_not_overlap(glctx, shared_meshes):
+    from engine.uv import uv_quality
+
+    for rel in ("spot/spot_triangulated.obj", "blub/blub_triangulated.obj"):
+        mesh = load_mesh(shared_meshes / rel)
+        _, overlap = uv_quality(glctx, mesh.uv, mesh.faces)
+        assert overlap < 0.01, rel

@@ -1,0 +1,122 @@
+"""Backends: the depth convention, guidance, the VAE, the offline SD2-depth loader, the oracle."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from engine.backends import depth_condition, load_backend
+from engine.backends.oracle import OracleBackend
+from engine.backends.sd2 import ModelNotFoundError, load_sd2_depth, load_tiny, save_tiny_pipeline
+from engine.samples import torus
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return load_tiny(seed=0)
+
+
+def test_depth_condition_near_is_high_and_background_is_minus_one():
+    depth = torch.zeros(1, 16, 16)
+    mask = torch.zeros(1, 16, 16, dtype=torch.bool)
+    mask[0, 4:12, 4:12] = True
+    depth[0, 4:12, 4:8] = 1.5  # nearer half
+    depth[0, 4:12, 8:12] = 2.5  # farther half
+    cond = depth_condition(depth, mask, 16)[0, 0]
+    assert float(cond[0, 0]) == pytest.approx(-1.0, abs=1e-5)  # background is the farthest
+    assert float(cond[8, 5]) > float(cond[8, 10]) > -1.0  # nearer pixel gets the larger value
+    assert float(cond.max()) == pytest.approx(1.0, abs=1e-5)
+    assert depth_condition(depth, mask, 8).shape == (1, 1, 8, 8)
+
+
+def test_tiny_backend_shapes_and_differentiable_decode(tiny):
+    emb = tiny.encode_prompts(["a red chair, front view", "a red chair, back view"], ["", ""])
+    assert emb.shape == (4, 77, 32)
+    lat = torch.randn(2, 4, 16, 16, generator=torch.Generator().manual_seed(0))
+    out = tiny.predict_noise(lat, 500, emb, torch.zeros(2, 1, 16, 16), 7.5)
+    assert out.shape == lat.shape and torch.isfinite(out).all()
+    x = lat.clone().requires_grad_(True)
+    img = tiny.decode(x)
+    assert img.shape == (2, 3, 128, 128) and float(img.min()) >= 0 and float(img.max()) <= 1
+    img.mean().backward()
+    assert float(x.grad.abs().sum()) > 0
+    assert tiny.encode(img.detach()).shape == lat.shape
+    assert tiny.vae_scale_factor == 8 and tiny.latent_channels == 4
+
+
+def test_classifier_free_guidance_is_uncond_plus_scale_times_difference(tiny):
+    emb = tiny.encode_prompts(["a cat"], ["blurry"])
+    lat = torch.randn(1, 4, 8, 8, generator=torch.Generator().manual_seed(1))
+    depth = torch.rand(1, 1, 8, 8) * 2 - 1
+    guided = tiny.predict_noise(lat, 300, emb, depth, 5.0)
+    with torch.no_grad():
+        uncond = tiny.unet(torch.cat([lat, depth], 1), 300, encoder_hidden_states=emb[:1]).sample
+        cond = tiny.unet(torch.cat([lat, depth], 1), 300, encoder_hidden_states=emb[1:]).sample
+    torch.testing.assert_close(guided, uncond + 5.0 * (cond - uncond), atol=1e-5, rtol=1e-4)
+    # the depth really conditions the model
+    other = tiny.predict_noise(lat, 300, emb, -depth, 5.0)
+    assert not torch.allclose(guided, other)
+
+
+def test_sd2_loader_reads_a_saved_pipeline_offline(tmp_path, tiny, monkeypatch):
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    folder = save_tiny_pipeline(tmp_path / "sd2", seed=0, prediction_type="v_prediction")
+    vae_cfg = folder / "vae" / "config.json"
+    cfg = json.loads(vae_cfg.read_text())
+    cfg["scaling_factor"] = 0.3
+    vae_cfg.write_text(json.dumps(cfg))
+    backend = load_sd2_depth(folder)
+    assert backend.prediction_type == "v_prediction"  # read from the config, not assumed
+    assert backend.scaling_factor == pytest.approx(0.3)
+    assert len(backend.weights_hash()) == 64
+    # same weights as the in-code tiny model: the same prediction
+    emb = backend.encode_prompts(["a vase"], [""])
+    lat = torch.randn(1, 4, 8, 8, generator=torch.Generator().manual_seed(2))
+    a = backend.predict_noise(lat, 400, emb, torch.zeros(1, 1, 8, 8), 3.0)
+    b = tiny.predict_noise(lat, 400, tiny.encode_prompts(["a vase"], [""]), torch.zeros(1, 1, 8, 8), 3.0)
+    torch.testing.assert_close(a, b)
+    monkeypatch.setenv("MESHTEX_MODEL_PATH", str(folder))
+    assert load_backend("sd2-depth").model_id == str(folder)
+
+
+def test_missing_weights_say_where_they_were_looked_for(tmp_path, monkeypatch):
+    monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "hf"))
+    monkeypatch.delenv("MESHTEX_MODEL_PATH", raising=False)
+    with pytest.raises(ModelNotFoundError) as err:
+        load_sd2_depth(tmp_path / "nowhere")
+    assert str(tmp_path / "nowhere") in err.value.message and "never downloaded" in err.value.message
+    assert err.value.code == "model_not_found"
+    partial = tmp_path / "partial"
+    (partial / "vae").mkdir(parents=True)
+    (partial / "model_index.json").write_text("{}")
+    with pytest.raises(ModelNotFoundError, match="missing unet"):
+        load_sd2_depth(partial)
+    with pytest.raises(ModelNotFoundError, match="stable-diffusion-2-depth"):
+        load_backend("sd2-depth")
+
+
+def test_oracle_predicts_the_noise_that_leads_to_its_reference(glctx):
+    from engine.backends.base import ViewSet
+    from engine.cameras import make_cameras
+
+    oracle = OracleBackend(torus(segments=16, rings=8, texture_size=32))
+    oracle.prepare(ViewSet(make_cameras(2), 16, glctx))
+    x0 = oracle._targets
+    eps = torch.randn(x0.shape, generator=torch.Generator().manual_seed(0))
+    t = 601
+    abar = oracle.scheduler.alphas_cumprod[t]
+    xt = abar.sqrt() * x0 + (1 - abar).sqrt() * eps
+    torch.testing.assert_close(oracle.predict_noise(xt, t, None, None, 7.5), eps, atol=1e-5, rtol=1e-5)
+    img = torch.rand(1, 3, 8, 8)
+    torch.testing.assert_close(oracle.decode(oracle.encode(img)), img)
+    with pytest.raises(ValueError, match="color_shift"):
+        OracleBackend(oracle.reference, color_shift=2.0)
+
+
+def test_unknown_model_and_scheduler_are_clear_errors():
+    with pytest.raises(ValueError, match="model must be one of"):
+        load_backend("sd3")
+    with pytest.raises(ValueError, match="scheduler must be one of"):
+        load_backend("tiny", scheduler="lms")
