@@ -293,9 +293,7 @@ def _load_single(path: Path, fmt: str, limits: MeshLimits) -> Mesh:
     resolver = SafeResolver(path.parent)
     try:
         with open(path, "rb") as fh:
-            loaded = trimesh.load(
-                fh, file_type=fmt, resolver=resolver, process=False, skip_materials=False
-            )
+            loaded = trimesh.load(fh, file_type=fmt, resolver=resolver, process=False, skip_materials=False)
     except UnsafePathError:
         raise
     except MemoryError as exc:

@@ -197,36 +197,64 @@ class SHTexture:
         return torch.einsum("k,kctu->ctu", basis, self.coeffs)
 
 
-def _sh_accumulate(images, uv, weights, size: int, mode: str):
-    """Per-view weight sums (N, T*T) and weighted value sums (C, N, T*T) in float64."""
+@dataclass(frozen=True)
+class _SHSums:
+    """Per-view sums over the M texels that some pixel touched.
+
+    texels: (M,) flat texel indices. weight: (N, M) weight sums. value: (C, N, M) weighted value sums.
+    """
+
+    texels: torch.Tensor
+    weight: torch.Tensor
+    value: torch.Tensor
+    size: int
+
+
+def _sh_accumulate(images, uv, weights, size: int, mode: str) -> _SHSums:
+    """Per-view weighted sums in texture space, over touched texels only (float64)."""
     n, c = images.shape[:2]
     values, puv, pw, view = _selected(images, uv, weights)
     t = taps(puv, size, mode)
-    flat_index = (view[:, None] * (size * size) + t.index).reshape(-1)
     tw = t.weight.to(torch.float64) * pw[:, None].to(torch.float64)  # (P, K)
-    per_view_w = torch.zeros(n * size * size, dtype=torch.float64).index_add_(0, flat_index, tw.reshape(-1))
+    touched = torch.zeros(size * size, dtype=torch.bool)
+    touched[t.index.reshape(-1)] = True
+    texels = torch.nonzero(touched, as_tuple=True)[0]
+    lut = torch.full((size * size,), -1, dtype=torch.long)
+    lut[texels] = torch.arange(len(texels))
+    m = len(texels)
+    flat_index = (view[:, None] * m + lut[t.index]).reshape(-1)
+    weight = torch.zeros(n * m, dtype=torch.float64).index_add_(0, flat_index, tw.reshape(-1))
     vv = (values.to(torch.float64)[:, :, None] * tw[None]).reshape(c, -1)
-    per_view_v = torch.zeros(c, n * size * size, dtype=torch.float64).index_add_(1, flat_index, vv)
-    return per_view_w.reshape(n, size * size), per_view_v.reshape(c, n, size * size)
+    value = torch.zeros(c, n * m, dtype=torch.float64).index_add_(1, flat_index, vv)
+    return _SHSums(texels, weight.reshape(n, m), value.reshape(c, n, m), size)
 
 
-def _sh_solve(per_view_w, per_view_v, basis, ridge: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """(coeffs (K, C, T*T), total weight (T*T,)) from the per-view sums and each view's SH basis (N, K)."""
-    k = basis.shape[1]
-    c, _, tt = per_view_v.shape
-    total = per_view_w.sum(0)
-    seen = total > 1e-12
-    coeffs = torch.zeros(k, c, tt, dtype=torch.float64)
+def _sh_solve(sums: _SHSums, basis: torch.Tensor, ridge: float) -> torch.Tensor:
+    """(K, C, T*T) coefficients from the per-view sums and each view's SH basis (N, K)."""
+    n, k = basis.shape
+    c, _, m = sums.value.shape
+    total = sums.weight.sum(0)  # (M,)
+    ok = total > 1e-12
+    coeffs = torch.zeros(k, c, sums.size * sums.size, dtype=torch.float64)
     if k == 1:
-        coeffs[0][:, seen] = per_view_v[:, :, seen].sum(1) / (total[seen] * basis[0, 0])
-        return coeffs, total
-    a = torch.einsum("nt,nk,nl->tkl", per_view_w[:, seen], basis, basis)
-    b = torch.einsum("cnt,nk->tkc", per_view_v[:, :, seen], basis)
-    reg = torch.ones(k, dtype=torch.float64)
-    reg[0] = 0.0
-    a = a + ridge * total[seen][:, None, None] * torch.diag(reg)[None]
-    coeffs[:, :, seen] = torch.linalg.solve(a, b).permute(1, 2, 0)
-    return coeffs, total
+        sol = (sums.value.sum(1) / (total.clamp_min(1e-12) * basis[0, 0]))[None]  # (1, C, M)
+    else:
+        outer = (basis[:, :, None] * basis[:, None, :]).reshape(n, k * k)
+        a = (sums.weight.T @ outer).reshape(m, k, k)  # sum_views W * Y Y^T
+        b = torch.einsum("cnm,nk->mkc", sums.value, basis)  # sum_views W * Y * value
+        reg = torch.ones(k, dtype=torch.float64)
+        reg[0] = 0.0
+        a = a + ridge * total[:, None, None] * torch.diag(reg)[None]
+        a = a + torch.diag_embed((~ok).to(torch.float64)[:, None].expand(m, k))  # keep unseen solvable
+        sol = torch.linalg.solve(a, b).permute(1, 2, 0)  # (K, C, M)
+    coeffs[:, :, sums.texels] = torch.where(ok, sol, 0.0)
+    return coeffs
+
+
+def _sh_weight(sums: _SHSums) -> torch.Tensor:
+    total = torch.zeros(sums.size * sums.size, dtype=torch.float64)
+    total[sums.texels] = sums.weight.sum(0)
+    return total
 
 
 def sh_lstsq(
@@ -247,9 +275,9 @@ def sh_lstsq(
     directions falls back to the order-0 (view-independent) answer instead of an arbitrary one.
     """
     sh_num_coeffs(order)
-    per_view_w, per_view_v = _sh_accumulate(images, uv, weights, size, mode)
-    basis = sh_basis(view_dirs.to(torch.float64), order)
-    coeffs, total = _sh_solve(per_view_w, per_view_v, basis, ridge)
+    sums = _sh_accumulate(images, uv, weights, size, mode)
+    coeffs = _sh_solve(sums, sh_basis(view_dirs.to(torch.float64), order), ridge)
+    total = _sh_weight(sums)
     k, c = coeffs.shape[:2]
     return SHTexture(
         coeffs.reshape(k, c, size, size).to(images.dtype), total.reshape(size, size).to(images.dtype)
@@ -271,14 +299,15 @@ def sh_fuse(
     """The paper's update ``U = (1 - alpha) * LSQ_order_N + alpha * LSQ_order_0`` from one accumulation."""
     if not 0.0 <= alpha <= 1.0:
         raise ValueError(f"alpha must be in [0, 1], got {alpha}")
-    per_view_w, per_view_v = _sh_accumulate(images, uv, weights, size, mode)
+    sums = _sh_accumulate(images, uv, weights, size, mode)
     dirs = view_dirs.to(torch.float64)
-    coeffs0, total = _sh_solve(per_view_w, per_view_v, sh_basis(dirs, 0), ridge)
+    coeffs0 = _sh_solve(sums, sh_basis(dirs, 0), ridge)
     if order == 0:
         coeffs = coeffs0
     else:
-        coeffs = (1.0 - alpha) * _sh_solve(per_view_w, per_view_v, sh_basis(dirs, order), ridge)[0]
+        coeffs = (1.0 - alpha) * _sh_solve(sums, sh_basis(dirs, order), ridge)
         coeffs[0] += alpha * coeffs0[0]
+    total = _sh_weight(sums)
     k, c = coeffs.shape[:2]
     return SHTexture(
         coeffs.reshape(k, c, size, size).to(images.dtype), total.reshape(size, size).to(images.dtype)
@@ -309,3 +338,95 @@ def psnr(a: torch.Tensor, b: torch.Tensor, mask: torch.Tensor | None = None, pea
     else:
         mse = float(diff.mean())
     return 100.0 if mse <= peak * peak * 1e-10 else 10.0 * math.log10(peak * peak / mse)
+
+
+class SHProjector:
+    """The diffusion loop's fast path for fixed views: uv buffers, weights and directions do not change
+    between steps, so the taps, the texel bookkeeping and each texel's normal matrix (and its inverse)
+    are computed once. ``fuse`` equals :func:`sh_fuse` and ``render`` equals :func:`render_sh` with
+    nearest taps; the tests compare them.
+
+    uv: (N, H, W, 2). weights: (N, H, W). view_dirs: (N, 3). size: T of the latent texture.
+    """
+
+    def __init__(
+        self,
+        uv: torch.Tensor,
+        weights: torch.Tensor,
+        view_dirs: torch.Tensor,
+        size: int,
+        order: int,
+        alpha: float,
+        *,
+        ridge: float = 1e-3,
+    ) -> None:
+        if not 0.0 <= alpha <= 1.0:
+            raise ValueError(f"alpha must be in [0, 1], got {alpha}")
+        self.k = sh_num_coeffs(order)
+        self.order, self.alpha, self.size = order, alpha, size
+        self.shape = uv.shape[:3]
+        n = uv.shape[0]
+        dirs = view_dirs.to(torch.float64)
+        self.basis = sh_basis(dirs, order)  # (N, K)
+        # rendering: every pixel's texel
+        self.render_index = taps(uv, size, "nearest").index[:, 0]  # (N*H*W,)
+        self.pixel_view = torch.arange(n).repeat_interleave(self.shape[1] * self.shape[2])
+        self.pixel_basis = self.basis[self.pixel_view].T.contiguous()  # (K, P)
+        # fusing: the pixels with weight, their texels, compacted to the M touched texels
+        sel = (weights > 0).reshape(-1)
+        self.sel = torch.nonzero(sel, as_tuple=True)[0]
+        texel = self.render_index[self.sel]
+        touched = torch.zeros(size * size, dtype=torch.bool)
+        touched[texel] = True
+        self.texels = torch.nonzero(touched, as_tuple=True)[0]
+        lut = torch.full((size * size,), -1, dtype=torch.long)
+        lut[self.texels] = torch.arange(len(self.texels))
+        m = len(self.texels)
+        self.m = m
+        self.flat = self.pixel_view[self.sel] * m + lut[texel]
+        self.w = weights.reshape(-1)[self.sel].to(torch.float64)
+        per_view_w = torch.zeros(n * m, dtype=torch.float64).index_add_(0, self.flat, self.w).reshape(n, m)
+        self.total = per_view_w.sum(0)
+        # order 0: the weighted mean; order N: a fixed K x K normal matrix per texel, inverted once
+        self.inv0 = 1.0 / (self.total * float(self.basis[0, 0] if order == 0 else sh_basis(dirs, 0)[0, 0]))
+        if self.k > 1:
+            outer = (self.basis[:, :, None] * self.basis[:, None, :]).reshape(n, self.k * self.k)
+            a = (per_view_w.T @ outer).reshape(m, self.k, self.k)
+            reg = torch.ones(self.k, dtype=torch.float64)
+            reg[0] = 0.0
+            a = a + ridge * self.total[:, None, None] * torch.diag(reg)[None]
+            self.inv = torch.linalg.inv(a)  # (M, K, K)
+        self.y00 = float(sh_basis(dirs[:1], 0)[0, 0])
+
+    def render(self, sh: SHTexture) -> torch.Tensor:
+        """(N, C, H, W) views of an SH texture (nearest texels)."""
+        k, c = sh.coeffs.shape[:2]
+        flat = sh.coeffs.reshape(k, c, -1)[:, :, self.render_index]  # (K, C, P)
+        basis = self.pixel_basis[:k].to(flat.dtype)  # (K, P)
+        out = (flat * basis[:, None, :]).sum(0)
+        n, h, w = self.shape
+        return out.reshape(c, n, h, w).permute(1, 0, 2, 3)
+
+    def fuse(self, images: torch.Tensor) -> SHTexture:
+        """``(1 - alpha) * LSQ_order_N + alpha * LSQ_order_0`` of view images (N, C, H, W)."""
+        n, c = images.shape[:2]
+        values = images.permute(1, 0, 2, 3).reshape(c, -1)[:, self.sel].to(torch.float64) * self.w
+        sums = torch.zeros(c, n * self.m, dtype=torch.float64).index_add_(1, self.flat, values)
+        sums = sums.reshape(c, n, self.m)
+        mean = sums.sum(1) / self.total  # (C, M) weighted mean of the views
+        coeffs = torch.zeros(self.k, c, self.size * self.size, dtype=torch.float64)
+        if self.k == 1:
+            coeffs[0][:, self.texels] = mean / self.y00
+        else:
+            b = torch.einsum("cnm,nk->mkc", sums, self.basis)
+            sol = torch.bmm(self.inv, b).permute(1, 2, 0)  # (K, C, M)
+            sol = (1.0 - self.alpha) * sol
+            sol[0] += self.alpha * mean / self.y00
+            coeffs[:, :, self.texels] = sol
+        weight = torch.zeros(self.size * self.size, dtype=torch.float64)
+        weight[self.texels] = self.total
+        k = self.k
+        return SHTexture(
+            coeffs.reshape(k, c, self.size, self.size).to(images.dtype),
+            weight.reshape(self.size, self.size).to(images.dtype),
+        )

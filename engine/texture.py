@@ -19,7 +19,7 @@ from engine.bake import fit_texture
 from engine.cameras import LAYOUTS, Camera, make_cameras
 from engine.errors import CanceledError
 from engine.mesh import Mesh
-from engine.project import SHTexture, psnr, render_sh, sample_texture, sh_fuse, taps, view_weights
+from engine.project import SHProjector, SHTexture, psnr, sample_texture, taps, view_weights
 from engine.raster import GBuffers, GLContext, rasterize, rasterize_uv
 from engine.uv import UV_MODES, UVReport, prepare_uv
 
@@ -299,8 +299,8 @@ def multiview_diffusion(
         coeffs[0] = torch.randn(c, latent_size, latent_size, generator=gen) * (2.0 * math.sqrt(math.pi))
         return SHTexture(coeffs, torch.ones(latent_size, latent_size))
 
-    def render(sh: SHTexture) -> torch.Tensor:
-        return render_sh(sh, lat_buf.uv, dirs, "nearest")
+    projector = SHProjector(lat_buf.uv, lat_w, dirs, latent_size, order, params.alpha)
+    render = projector.render
 
     u = texture_noise()
     u = SHTexture(u.coeffs * sigma0, u.weight)
@@ -330,7 +330,7 @@ def multiview_diffusion(
             extra = {"eta": params.eta, "variance_noise": noise_views}
         x_prev = scheduler.step(out.cpu(), t, x, **extra).prev_sample
         # d. back-project and solve U = (1 - alpha) LSQ_N + alpha LSQ_0
-        u = sh_fuse(x_prev, lat_buf.uv, lat_w, dirs, latent_size, order, params.alpha)
+        u = projector.fuse(x_prev)
         background = x_prev
     report("diffuse", len(timesteps), len(timesteps))
     return torch.where(mask, render(u), background)

@@ -139,5 +139,7 @@ class OracleBackend(DiffusionBackend):
         for m in self.reference.materials:
             if m.image is not None:
                 h.update(m.image.tobytes())
-        h.update(f"{self.vae_scale_factor}:{self.color_shift}:{self.offset_px}:{self.seed}:{self.perturb}".encode())
+        h.update(
+            f"{self.vae_scale_factor}:{self.color_shift}:{self.offset_px}:{self.seed}:{self.perturb}".encode()
+        )
         return h.hexdigest()

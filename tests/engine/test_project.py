@@ -162,3 +162,19 @@ def test_texel_seen_by_one_view_falls_back_to_order_zero():
     other = torch.tensor([[1.0, 0.0, 0.0]], dtype=torch.float64)
     # seen once: the same value from an unseen direction, not an extrapolation
     torch.testing.assert_close(render_sh(sh, uv, other), images, atol=1e-9, rtol=0)
+
+
+@pytest.mark.parametrize("order", [0, 1, 2])
+def test_projector_fast_path_equals_the_plain_ops(rng, order):
+    from engine.project import SHProjector, SHTexture, sh_fuse
+
+    images = torch.from_numpy(rng.random((6, 3, 10, 10)))
+    uv = torch.from_numpy(rng.uniform(0, 1, size=(6, 10, 10, 2)))
+    weights = torch.from_numpy(rng.random((6, 10, 10)) * (rng.random((6, 10, 10)) > 0.2))
+    dirs = torch.tensor([c.direction for c in make_cameras(6)], dtype=torch.float64)
+    proj = SHProjector(uv, weights, dirs, 9, order, 0.7)
+    fast, plain = proj.fuse(images), sh_fuse(images, uv, weights, dirs, 9, order, 0.7)
+    torch.testing.assert_close(fast.coeffs, plain.coeffs, atol=1e-9, rtol=1e-9)
+    torch.testing.assert_close(fast.weight, plain.weight)
+    sh = SHTexture(torch.from_numpy(rng.normal(size=((order + 1) ** 2, 3, 9, 9))), torch.ones(9, 9))
+    torch.testing.assert_close(proj.render(sh), render_sh(sh, uv, dirs, "nearest"), atol=1e-9, rtol=1e-9)
