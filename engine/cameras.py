@@ -13,7 +13,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-LAYOUTS = ("sphere", "hemisphere", "ring", "list")
+from engine.params import LAYOUTS
+
 CAMERA_DISTANCE = 2.0
 
 

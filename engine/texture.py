@@ -16,86 +16,17 @@ import torch
 
 from engine.backends.base import DiffusionBackend, ViewSet, depth_condition
 from engine.bake import fit_texture
-from engine.cameras import LAYOUTS, Camera, make_cameras
+from engine.cameras import Camera, make_cameras
 from engine.errors import CanceledError
 from engine.mesh import Mesh
+from engine.params import TextureParams
 from engine.project import SHProjector, SHTexture, psnr, sample_texture, taps, view_weights
 from engine.raster import GBuffers, GLContext, rasterize, rasterize_uv
-from engine.uv import UV_MODES, UVReport, prepare_uv
+from engine.uv import UVReport, prepare_uv
 
 Progress = Callable[[str, int, int], None]
 CancelCheck = Callable[[], bool]
 STAGES = ("uv", "cameras", "rasterize", "diffuse", "invert", "bake")
-
-
-@dataclass(frozen=True)
-class TextureParams:
-    """Every parameter of a texturing job, with its bounds (:meth:`check` raises ``ValueError``)."""
-
-    prompt: str
-    negative_prompt: str = ""
-    seed: int = 0
-    steps: int = 50
-    guidance_scale: float = 7.5
-    scheduler: str = "ddim"
-    eta: float = 0.0
-    views: int = 8
-    camera_layout: str = "sphere"
-    angles: tuple[tuple[float, float], ...] | None = None
-    front_weight: float = 1.0
-    view_prompts: bool = True
-    sh_order: int = 1
-    alpha: float = 0.9
-    latent_texture_size: int | str = "auto"
-    weight_power: float = 1.0
-    resolution: int = 512
-    texture_size: int = 1024
-    uv: str = "auto"
-    background: str = "noise"
-    invert: bool = True
-    invert_steps: int = 40
-    invert_lr: float = 0.02
-    invert_tol: float = 1e-3
-    invert_texture_size: int = 512
-
-    def check(self) -> None:
-        def bound(name: str, lo, hi) -> None:
-            value = getattr(self, name)
-            if not lo <= value <= hi:
-                raise ValueError(f"{name} must be in [{lo}, {hi}], got {value!r}")
-
-        if not isinstance(self.prompt, str) or not self.prompt.strip():
-            raise ValueError("prompt must be a non-empty string")
-        if len(self.prompt) > 1000 or len(self.negative_prompt) > 1000:
-            raise ValueError("prompt and negative_prompt must be at most 1000 characters")
-        bound("seed", 0, 2**63 - 1)
-        bound("steps", 1, 200)
-        bound("guidance_scale", 0.0, 50.0)
-        bound("eta", 0.0, 1.0)
-        bound("views", 1, 32)
-        bound("front_weight", 0.1, 10.0)
-        bound("alpha", 0.0, 1.0)
-        bound("weight_power", 0.0, 8.0)
-        bound("resolution", 64, 1024)
-        bound("texture_size", 512, 4096)
-        bound("invert_steps", 0, 500)
-        bound("invert_lr", 1e-5, 1.0)
-        bound("invert_tol", 0.0, 1.0)
-        bound("invert_texture_size", 64, 2048)
-        if self.sh_order not in (0, 1, 2):
-            raise ValueError(f"sh_order must be 0, 1 or 2, got {self.sh_order!r}")
-        if self.camera_layout not in LAYOUTS:
-            raise ValueError(f"camera_layout must be one of {LAYOUTS}, got {self.camera_layout!r}")
-        if self.uv not in UV_MODES:
-            raise ValueError(f"uv must be one of {UV_MODES}, got {self.uv!r}")
-        if self.background not in ("noise", "fixed"):
-            raise ValueError(f"background must be 'noise' or 'fixed', got {self.background!r}")
-        if self.latent_texture_size != "auto" and not (
-            isinstance(self.latent_texture_size, int) and 16 <= self.latent_texture_size <= 2048
-        ):
-            raise ValueError(
-                f"latent_texture_size must be 'auto' or in [16, 2048], got {self.latent_texture_size!r}"
-            )
 
 
 @dataclass(frozen=True)

@@ -17,9 +17,9 @@ import numpy as np
 
 from engine.errors import UVError
 from engine.mesh import Mesh
+from engine.params import UV_MODES
 from engine.raster import GLContext, rasterize_uv
 
-UV_MODES = ("auto", "keep", "unwrap")
 MAX_AUTO_OVERLAP = 0.05
 
 

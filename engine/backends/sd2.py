@@ -18,10 +18,10 @@ import torch
 
 from engine.backends.base import DiffusionBackend
 from engine.errors import EngineError
+from engine.params import SCHEDULERS
 
 SD2_DEPTH_REPO = "stabilityai/stable-diffusion-2-depth"
 COMPONENTS = ("unet", "vae", "text_encoder", "tokenizer", "scheduler")
-SCHEDULERS = ("ddim", "euler", "dpmsolver++", "unipc")
 
 
 class ModelNotFoundError(EngineError):

@@ -1,0 +1,94 @@
+"""Figure: GAN inversion (Alg. 2) repairs views that the decoder makes disagree.
+
+``texture_mesh`` on the generated torus (segments 48, rings 24, texture 256), re-unwrapped (``uv="unwrap"``),
+with the ``oracle`` backend whose decoder shifts each view's colours and offsets it by up to 1 pixel
+(``color_shift=0.08, offset_px=1, seed=3, perturb="decoder"``), 10 steps, resolution 256, texture 512,
+without and with inversion (40 steps, 256 inversion texture). Per run: ``cross_view_spread`` of the
+decoded views, ``metrics["seam"]`` and the PSNR of the baked texture rendered at the job's cameras vs the
+reference render, over the mesh mask.
+
+Usage: .venv/bin/python bench/figure_gan_inversion.py [--steps 10] [--invert-steps 40]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+from _common import machine
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--resolution", type=int, default=256)
+    ap.add_argument("--texture-size", type=int, default=512)
+    ap.add_argument("--invert-steps", type=int, default=40)
+    ap.add_argument("--invert-texture-size", type=int, default=256)
+    args = ap.parse_args()
+
+    from engine.backends.oracle import OracleBackend
+    from engine.project import psnr
+    from engine.raster import GLContext, rasterize
+    from engine.render import render_textured
+    from engine.samples import torus
+    from engine.texture import TextureParams, texture_mesh
+
+    mesh = torus(segments=48, rings=24, texture_size=256)
+    res = args.resolution
+    rows = []
+    glctx = GLContext.create()
+    try:
+        for invert in (False, True):
+            oracle = OracleBackend(mesh, color_shift=0.08, offset_px=1, seed=3, perturb="decoder")
+            params = TextureParams(
+                prompt="oracle",
+                steps=args.steps,
+                resolution=res,
+                texture_size=args.texture_size,
+                uv="unwrap",
+                invert=invert,
+                invert_steps=args.invert_steps,
+                invert_texture_size=args.invert_texture_size,
+            )
+            t0 = time.perf_counter()
+            result = texture_mesh(mesh, params, backend=oracle, glctx=glctx)
+            seconds = time.perf_counter() - t0
+            reference = render_textured(glctx, mesh, result.cameras, res, lit=False)
+            baked = render_textured(
+                glctx, result.mesh, result.cameras, res, texture=result.texture, lit=False
+            )
+            mask = rasterize(glctx, mesh.normalized_vertices(), mesh.faces, result.cameras, res).mask
+            m = result.metrics
+            rows.append(
+                {
+                    "invert": invert,
+                    "inversion_steps_run": m["inversion"]["steps_run"],
+                    "cross_view_spread_before_inversion": round(m["cross_view_spread_before_inversion"], 4),
+                    "cross_view_spread": round(m["cross_view_spread"], 4),
+                    "seam": round(m["seam"], 4),
+                    "psnr_texture_vs_reference_db": round(psnr(baked, reference, mask), 2),
+                    "uv_mode": m["uv"]["mode"],
+                    "seconds": round(seconds, 2),
+                }
+            )
+            print(f"done invert={invert}: {rows[-1]}", flush=True)
+    finally:
+        glctx.release()
+    print("| inversion | steps run | cross-view spread | seam | PSNR texture vs reference (dB) |")
+    print("|---|---|---|---|---|")
+    for r in rows:
+        print(
+            f"| {'on' if r['invert'] else 'off'} | {r['inversion_steps_run']} | {r['cross_view_spread']:.4f} "
+            f"| {r['seam']:.4f} | {r['psnr_texture_vs_reference_db']:.2f} |"
+        )
+    print(
+        json.dumps(
+            {"figure": "gan_inversion", "machine": machine(), "params": vars(args), "rows": rows}, indent=2
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,107 @@
+"""Texturing parameters with their bounds. Plain Python (no torch), so the service can validate and
+document requests with the same numbers the engine enforces."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+LAYOUTS = ("sphere", "hemisphere", "ring", "list")
+UV_MODES = ("auto", "keep", "unwrap")
+SCHEDULERS = ("ddim", "euler", "dpmsolver++", "unipc")
+BACKGROUNDS = ("noise", "fixed")
+
+# name: (low, high), inclusive
+BOUNDS: dict[str, tuple[float, float]] = {
+    "seed": (0, 2**63 - 1),
+    "steps": (1, 200),
+    "guidance_scale": (0.0, 50.0),
+    "eta": (0.0, 1.0),
+    "views": (1, 32),
+    "front_weight": (0.1, 10.0),
+    "alpha": (0.0, 1.0),
+    "weight_power": (0.0, 8.0),
+    "resolution": (64, 1024),
+    "texture_size": (512, 4096),
+    "invert_steps": (0, 500),
+    "invert_lr": (1e-5, 1.0),
+    "invert_tol": (0.0, 1.0),
+    "invert_texture_size": (64, 2048),
+    "latent_texture_size": (16, 2048),
+}
+MAX_PROMPT = 1000
+
+
+@dataclass(frozen=True)
+class TextureParams:
+    """Every parameter of a texturing job, with its bounds (:meth:`check` raises ``ValueError``)."""
+
+    prompt: str
+    negative_prompt: str = ""
+    seed: int = 0
+    steps: int = 50
+    guidance_scale: float = 7.5
+    scheduler: str = "ddim"
+    eta: float = 0.0
+    views: int = 8
+    camera_layout: str = "sphere"
+    angles: tuple[tuple[float, float], ...] | None = None
+    front_weight: float = 1.0
+    view_prompts: bool = True
+    sh_order: int = 1
+    alpha: float = 0.9
+    latent_texture_size: int | str = "auto"
+    weight_power: float = 1.0
+    resolution: int = 512
+    texture_size: int = 1024
+    uv: str = "auto"
+    background: str = "noise"
+    invert: bool = True
+    invert_steps: int = 40
+    invert_lr: float = 0.02
+    invert_tol: float = 1e-3
+    invert_texture_size: int = 512
+
+    def check(self) -> None:
+        def bound(name: str) -> None:
+            lo, hi = BOUNDS[name]
+            value = getattr(self, name)
+            if not lo <= value <= hi:
+                raise ValueError(f"{name} must be in [{lo}, {hi}], got {value!r}")
+
+        if not isinstance(self.prompt, str) or not self.prompt.strip():
+            raise ValueError("prompt must be a non-empty string")
+        if len(self.prompt) > MAX_PROMPT or len(self.negative_prompt) > MAX_PROMPT:
+            raise ValueError(f"prompt and negative_prompt must be at most {MAX_PROMPT} characters")
+        bound("seed")
+        bound("steps")
+        bound("guidance_scale")
+        bound("eta")
+        bound("views")
+        bound("front_weight")
+        bound("alpha")
+        bound("weight_power")
+        bound("resolution")
+        bound("texture_size")
+        bound("invert_steps")
+        bound("invert_lr")
+        bound("invert_tol")
+        bound("invert_texture_size")
+        if self.sh_order not in (0, 1, 2):
+            raise ValueError(f"sh_order must be 0, 1 or 2, got {self.sh_order!r}")
+        if self.camera_layout not in LAYOUTS:
+            raise ValueError(f"camera_layout must be one of {LAYOUTS}, got {self.camera_layout!r}")
+        if self.uv not in UV_MODES:
+            raise ValueError(f"uv must be one of {UV_MODES}, got {self.uv!r}")
+        if self.scheduler not in SCHEDULERS:
+            raise ValueError(f"scheduler must be one of {SCHEDULERS}, got {self.scheduler!r}")
+        if self.background not in BACKGROUNDS:
+            raise ValueError(f"background must be 'noise' or 'fixed', got {self.background!r}")
+        if self.latent_texture_size != "auto" and not (
+            isinstance(self.latent_texture_size, int)
+            and BOUNDS["latent_texture_size"][0]
+            <= self.latent_texture_size
+            <= BOUNDS["latent_texture_size"][1]
+        ):
+            raise ValueError(
+                f"latent_texture_size must be 'auto' or in [16, 2048], got {self.latent_texture_size!r}"
+            )
