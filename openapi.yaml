@@ -1,6 +1,595 @@
-# Placeholder until the job API lands: `meshtex openapi` will generate this file from the app.
 openapi: 3.1.0
 info:
   title: meshtex
+  summary: Text-to-texture for existing 3D meshes
   version: 0.1.0
-paths: {}
+paths:
+  /v1/jobs:
+    post:
+      summary: 'Submit a job (multipart: file + params JSON)'
+      operationId: create_job_v1_jobs_post
+      parameters:
+      - name: idempotency-key
+        in: header
+        required: false
+        schema:
+          anyOf:
+          - type: string
+            maxLength: 200
+          - type: 'null'
+          title: Idempotency-Key
+      - name: authorization
+        in: header
+        required: false
+        schema:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Authorization
+      - name: x-api-key
+        in: header
+        required: false
+        schema:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: X-Api-Key
+      responses:
+        '202':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/JobPublic'
+        4XX:
+          description: problem+json
+          content:
+            application/problem+json: {}
+      requestBody:
+        required: true
+        content:
+          multipart/form-data:
+            schema:
+              type: object
+              required:
+              - params
+              properties:
+                file:
+                  type: string
+                  format: binary
+                  description: mesh or .zip bundle
+                params:
+                  type: string
+                  description: 'JSON: TextureJobParams or ImagesJobParams'
+                kind:
+                  type: string
+                  enum:
+                  - texture
+                  - images
+                  default: texture
+                webhook_url:
+                  type: string
+                webhook_events:
+                  type: string
+                  description: 'comma-separated: status,stage,progress,log,terminal'
+    get:
+      summary: The caller's jobs, newest first
+      operationId: list_jobs_v1_jobs_get
+      parameters:
+      - name: status
+        in: query
+        required: false
+        schema:
+          anyOf:
+          - type: string
+          - type: 'null'
+          description: 'filter: queued | running | succeeded | failed | canceled'
+          title: Status
+        description: 'filter: queued | running | succeeded | failed | canceled'
+      - name: cursor
+        in: query
+        required: false
+        schema:
+          anyOf:
+          - type: string
+            maxLength: 200
+          - type: 'null'
+          title: Cursor
+      - name: limit
+        in: query
+        required: false
+        schema:
+          type: integer
+          maximum: 100
+          minimum: 1
+          default: 20
+          title: Limit
+      - name: authorization
+        in: header
+        required: false
+        schema:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Authorization
+      - name: x-api-key
+        in: header
+        required: false
+        schema:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: X-Api-Key
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/JobList'
+        4XX:
+          description: problem+json
+          content:
+            application/problem+json: {}
+  /v1/jobs/{job_id}:
+    get:
+      summary: One job
+      operationId: get_job_v1_jobs__job_id__get
+      parameters:
+      - name: job_id
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Job Id
+      - name: authorization
+        in: header
+        required: false
+        schema:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Authorization
+      - name: x-api-key
+        in: header
+        required: false
+        schema:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: X-Api-Key
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/JobPublic'
+        4XX:
+          description: problem+json
+          content:
+            application/problem+json: {}
+    delete:
+      summary: Delete a job's record and artifacts
+      operationId: delete_job_v1_jobs__job_id__delete
+      parameters:
+      - name: job_id
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Job Id
+      - name: authorization
+        in: header
+        required: false
+        schema:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Authorization
+      - name: x-api-key
+        in: header
+        required: false
+        schema:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: X-Api-Key
+      responses:
+        '204':
+          description: Successful Response
+        4XX:
+          description: problem+json
+          content:
+            application/problem+json: {}
+  /v1/jobs/{job_id}/cancel:
+    post:
+      summary: Cancel a job
+      operationId: cancel_job_v1_jobs__job_id__cancel_post
+      parameters:
+      - name: job_id
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Job Id
+      - name: authorization
+        in: header
+        required: false
+        schema:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Authorization
+      - name: x-api-key
+        in: header
+        required: false
+        schema:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: X-Api-Key
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/JobPublic'
+        4XX:
+          description: problem+json
+          content:
+            application/problem+json: {}
+  /v1/jobs/{job_id}/artifacts/{name}:
+    get:
+      summary: Download an artifact (ETag, Range)
+      operationId: get_artifact_v1_jobs__job_id__artifacts__name__get
+      parameters:
+      - name: job_id
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Job Id
+      - name: name
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Name
+      - name: authorization
+        in: header
+        required: false
+        schema:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Authorization
+      - name: x-api-key
+        in: header
+        required: false
+        schema:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: X-Api-Key
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema: {}
+        4XX:
+          description: problem+json
+          content:
+            application/problem+json: {}
+  /v1/jobs/{job_id}/events:
+    get:
+      summary: Server-Sent Events of a job (resumable with Last-Event-ID)
+      operationId: job_events_v1_jobs__job_id__events_get
+      parameters:
+      - name: job_id
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Job Id
+      - name: last-event-id
+        in: header
+        required: false
+        schema:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Last-Event-Id
+      - name: authorization
+        in: header
+        required: false
+        schema:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Authorization
+      - name: x-api-key
+        in: header
+        required: false
+        schema:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: X-Api-Key
+      responses:
+        '200':
+          description: Successful Response
+        4XX:
+          description: problem+json
+          content:
+            application/problem+json: {}
+  /v1/models:
+    get:
+      summary: Backends and whether a live worker can run each
+      operationId: list_models_v1_models_get
+      parameters:
+      - name: authorization
+        in: header
+        required: false
+        schema:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Authorization
+      - name: x-api-key
+        in: header
+        required: false
+        schema:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: X-Api-Key
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ModelList'
+        4XX:
+          description: problem+json
+          content:
+            application/problem+json: {}
+  /healthz:
+    get:
+      summary: The process is up
+      operationId: healthz_healthz_get
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Health'
+        4XX:
+          description: problem+json
+          content:
+            application/problem+json: {}
+  /readyz:
+    get:
+      summary: Redis, storage and a live worker with its model
+      operationId: readyz_readyz_get
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Health'
+        4XX:
+          description: problem+json
+          content:
+            application/problem+json: {}
+  /metrics:
+    get:
+      summary: Prometheus metrics
+      operationId: metrics_metrics_get
+      responses:
+        '200':
+          description: Successful Response
+        4XX:
+          description: problem+json
+          content:
+            application/problem+json: {}
+components:
+  schemas:
+    Health:
+      properties:
+        status:
+          type: string
+          title: Status
+        checks:
+          additionalProperties:
+            type: string
+          type: object
+          title: Checks
+          default: {}
+      type: object
+      required:
+      - status
+      title: Health
+    JobErrorInfo:
+      properties:
+        code:
+          type: string
+          title: Code
+        message:
+          type: string
+          title: Message
+      type: object
+      required:
+      - code
+      - message
+      title: JobErrorInfo
+    JobList:
+      properties:
+        items:
+          items:
+            $ref: '#/components/schemas/JobPublic'
+          type: array
+          title: Items
+        next_cursor:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Next Cursor
+      type: object
+      required:
+      - items
+      title: JobList
+    JobPublic:
+      properties:
+        id:
+          type: string
+          title: Id
+        kind:
+          type: string
+          enum:
+          - texture
+          - images
+          title: Kind
+        status:
+          type: string
+          enum:
+          - queued
+          - running
+          - succeeded
+          - failed
+          - canceled
+          title: Status
+        queue_position:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Queue Position
+        progress:
+          $ref: '#/components/schemas/Progress'
+          default:
+            step: 0
+            total: 0
+            fraction: 0.0
+        created_at:
+          type: string
+          format: date-time
+          title: Created At
+        started_at:
+          anyOf:
+          - type: string
+            format: date-time
+          - type: 'null'
+          title: Started At
+        finished_at:
+          anyOf:
+          - type: string
+            format: date-time
+          - type: 'null'
+          title: Finished At
+        params:
+          additionalProperties: true
+          type: object
+          title: Params
+        input_name:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Input Name
+        error:
+          anyOf:
+          - $ref: '#/components/schemas/JobErrorInfo'
+          - type: 'null'
+        artifacts:
+          additionalProperties:
+            type: string
+          type: object
+          title: Artifacts
+          default: {}
+        metrics:
+          anyOf:
+          - additionalProperties: true
+            type: object
+          - type: 'null'
+          title: Metrics
+        attempts:
+          type: integer
+          title: Attempts
+          default: 0
+        webhook_url:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Webhook Url
+        links:
+          additionalProperties:
+            type: string
+          type: object
+          title: Links
+          default: {}
+      type: object
+      required:
+      - id
+      - kind
+      - status
+      - created_at
+      - params
+      title: JobPublic
+    ModelInfo:
+      properties:
+        name:
+          type: string
+          title: Name
+        available:
+          type: boolean
+          title: Available
+        detail:
+          type: string
+          title: Detail
+          default: ''
+      type: object
+      required:
+      - name
+      - available
+      title: ModelInfo
+    ModelList:
+      properties:
+        items:
+          items:
+            $ref: '#/components/schemas/ModelInfo'
+          type: array
+          title: Items
+      type: object
+      required:
+      - items
+      title: ModelList
+    Progress:
+      properties:
+        stage:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Stage
+        step:
+          type: integer
+          title: Step
+          default: 0
+        total:
+          type: integer
+          title: Total
+          default: 0
+        fraction:
+          type: number
+          title: Fraction
+          default: 0.0
+        eta_s:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Eta S
+      type: object
+      title: Progress

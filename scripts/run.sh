@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# The main job: set up, then rebake the generated sample mesh onto a fresh xatlas atlas in out/demo.
+# The main job: set up, then run the service with its embedded defaults (the API and one worker thread
+# over an in-process Redis) on http://127.0.0.1:8000. Extra arguments go to `meshtex serve`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/bootstrap.sh
-exec .venv/bin/meshtex demo --out "${MESHTEX_DEMO_OUT:-out/demo}" "$@"
+exec .venv/bin/meshtex serve "$@"

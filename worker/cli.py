@@ -256,6 +256,78 @@ def cmd_sample(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_serve(args: argparse.Namespace) -> int:
+    import logging
+
+    from service.settings import Settings
+    from worker.serve import serve
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    settings = Settings()
+    serve(settings, host=args.host, port=args.port, device=args.device)
+    return 0
+
+
+def cmd_worker(args: argparse.Namespace) -> int:
+    import logging
+    import signal
+    import threading
+
+    import redis as redis_lib
+
+    from service.settings import Settings
+    from worker import runner
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    settings = Settings()
+    if settings.embedded:
+        raise ValueError(
+            "meshtex worker needs MESHTEX_REDIS_URL (embedded mode runs its worker inside serve)"
+        )
+    stop = threading.Event()
+
+    def on_term(signum, frame) -> None:
+        # finish the running job, or requeue it once the grace period is over
+        stop.set()
+        if runner._CONTEXT is not None:
+            import time as _t
+
+            runner._CONTEXT.shutdown_deadline = _t.time() + settings.shutdown_grace_s
+
+    signal.signal(signal.SIGTERM, on_term)
+    signal.signal(signal.SIGINT, on_term)
+    done = runner.run_worker(
+        settings,
+        redis_lib.Redis.from_url(settings.redis_url),
+        stop=stop,
+        max_jobs=args.max_jobs,
+        device=args.device,
+        name=args.name,
+    )
+    print(json.dumps({"jobs": done}))
+    return 0
+
+
+def cmd_openapi(args: argparse.Namespace) -> int:
+    from service.openapi import openapi_yaml
+
+    sys.stdout.write(openapi_yaml())
+    return 0
+
+
+def cmd_hash_key(args: argparse.Namespace) -> int:
+    from service.settings import hash_key
+
+    print(hash_key(args.key))
+    return 0
+
+
+def cmd_submit(args: argparse.Namespace) -> int:
+    from worker.client import submit
+
+    return submit(args)
+
+
 def _add_rebake_options(p: argparse.ArgumentParser, default_uv: str = "keep") -> None:
     p.add_argument("--out", required=True, type=Path, help="output directory")
     p.add_argument("--uv", choices=["keep", "unwrap", "auto"], default=default_uv)
@@ -324,6 +396,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, type=Path)
     _add_model_options(p)
     p.set_defaults(func=cmd_images)
+
+    p = sub.add_parser("serve", help="run the HTTP API (embedded: with one worker thread, no Redis needed)")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--device", default=None, help="embedded worker device (default: MESHTEX_DEVICE or auto)")
+    p.set_defaults(func=cmd_serve)
+
+    p = sub.add_parser("worker", help="run a GPU worker on MESHTEX_REDIS_URL's queue")
+    p.add_argument("--device", default=None, help="cuda, cuda:1, cpu (default: MESHTEX_DEVICE or auto)")
+    p.add_argument("--max-jobs", type=int, default=None, help="exit after this many jobs (recycle)")
+    p.add_argument("--name", default=None)
+    p.set_defaults(func=cmd_worker)
+
+    p = sub.add_parser("submit", help="post a job to a server, follow its progress, download the results")
+    p.add_argument("mesh", type=Path)
+    p.add_argument("--prompt", required=True)
+    p.add_argument("--server", default="http://127.0.0.1:8000")
+    p.add_argument("--api-key", default=None, help="or MESHTEX_API_KEY")
+    p.add_argument("--params", default="{}", help="extra job parameters as JSON")
+    p.add_argument("--wait", action="store_true", help="follow the job and download its artifacts")
+    p.add_argument("--out", type=Path, default=Path("out/job"))
+    p.set_defaults(func=cmd_submit)
+
+    p = sub.add_parser("openapi", help="print the API's OpenAPI document (YAML)")
+    p.set_defaults(func=cmd_openapi)
+
+    p = sub.add_parser("hash-key", help="print the sha256 of an API key, for MESHTEX_API_KEYS")
+    p.add_argument("key")
+    p.set_defaults(func=cmd_hash_key)
 
     p = sub.add_parser("sample", help="write the generated sample mesh as a textured GLB")
     p.add_argument("out", type=Path)

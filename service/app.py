@@ -1,0 +1,697 @@
+"""The HTTP face: FastAPI routes for jobs, events, artifacts, health, metrics and models.
+
+Routes raise :class:`ProblemError`; domain code raises its own exceptions. No torch here: the service
+enqueues ``worker.tasks.run_job`` by dotted path with the job id.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import json
+import logging
+import time
+import uuid
+from contextlib import asynccontextmanager, suppress
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, FastAPI, Header, Query, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response, StreamingResponse
+from pydantic import ValidationError
+from starlette.concurrency import run_in_threadpool
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from service import metrics as prom
+from service.errors import (
+    ProblemError,
+    http_handler,
+    problem_handler,
+    problem_response,
+    unhandled_handler,
+    validation_handler,
+)
+from service.queue import enqueue, queue_position, reap_lost_jobs, remove_from_queue, rq_queue
+from service.schemas import (
+    ARTIFACTS,
+    EVENTS,
+    STATUSES,
+    Health,
+    ImagesJobParams,
+    JobErrorInfo,
+    JobList,
+    JobPublic,
+    ModelInfo,
+    ModelList,
+    Progress,
+    TextureJobParams,
+)
+from service.settings import Settings, hash_key
+from service.storage import LocalStorage, open_storage
+from service.store import TERMINAL, JobStore, new_job_id, now
+from service.uploads import BadUpload, UploadTooLarge, parse_upload
+from service.webhooks import WebhookURLError, check_webhook_url
+
+log = logging.getLogger("meshtex")
+
+
+@dataclass(frozen=True)
+class Principal:
+    owner: str
+    admin: bool
+
+
+# --------------------------------------------------------------------------------------------------
+# dependencies
+
+
+def get_settings(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+def get_store(request: Request) -> JobStore:
+    return request.app.state.store
+
+
+def get_storage(request: Request) -> LocalStorage:
+    return request.app.state.storage
+
+
+def get_principal(
+    request: Request,
+    authorization: Annotated[str | None, Header()] = None,
+    x_api_key: Annotated[str | None, Header()] = None,
+) -> Principal:
+    settings: Settings = request.app.state.settings
+    if not settings.auth_enabled:
+        return Principal("anonymous", True)
+    key = x_api_key
+    if key is None and authorization and authorization.lower().startswith("bearer "):
+        key = authorization[7:].strip()
+    if not key:
+        raise ProblemError(
+            401,
+            "unauthorized",
+            "an API key is required (Authorization: Bearer KEY or X-API-Key)",
+            headers={"WWW-Authenticate": "Bearer"},
+        )
+    entry = request.app.state.keys.get(hash_key(key))
+    if entry is None:
+        raise ProblemError(
+            401, "unauthorized", "the API key is not valid", headers={"WWW-Authenticate": "Bearer"}
+        )
+    return Principal(*entry)
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+StoreDep = Annotated[JobStore, Depends(get_store)]
+StorageDep = Annotated[LocalStorage, Depends(get_storage)]
+PrincipalDep = Annotated[Principal, Depends(get_principal)]
+
+
+def _iso(ts: float | None) -> datetime | None:
+    return None if ts is None else datetime.fromtimestamp(ts, UTC)
+
+
+def to_public(rec: dict, request: Request | None = None) -> JobPublic:
+    base = f"/v1/jobs/{rec['id']}"
+    settings: Settings | None = request.app.state.settings if request is not None else None
+    position = None
+    if rec["status"] == "queued" and request is not None and rec.get("rq_id"):
+        try:
+            position = queue_position(request.app.state.redis, settings.queue_name, rec["rq_id"])
+        except Exception:  # pragma: no cover - the record stays readable when RQ's keys are not
+            position = None
+    progress = Progress(**(rec.get("progress") or {}))
+    return JobPublic(
+        id=rec["id"],
+        kind=rec.get("kind", "texture"),
+        status=rec["status"],
+        queue_position=position,
+        progress=progress,
+        created_at=_iso(rec["created_at"]),
+        started_at=_iso(rec.get("started_at")),
+        finished_at=_iso(rec.get("finished_at")),
+        params=rec.get("params") or {},
+        input_name=rec.get("input_name"),
+        error=JobErrorInfo(**rec["error"]) if rec.get("error") else None,
+        artifacts={name: f"{base}/artifacts/{name}" for name in rec.get("artifacts") or []},
+        metrics=rec.get("metrics"),
+        attempts=rec.get("attempts", 0),
+        webhook_url=rec.get("webhook_url") or None,
+        links={"self": base, "events": f"{base}/events", "cancel": f"{base}/cancel"},
+    )
+
+
+def _job_or_404(store: JobStore, job_id: str, who: Principal) -> dict:
+    try:
+        uuid.UUID(job_id)
+    except ValueError:
+        raise ProblemError(422, "invalid_job_id", f"job id must be a UUID, got {job_id[:64]!r}") from None
+    rec = store.get(job_id)
+    if rec is None or (not who.admin and rec.get("owner") != who.owner):
+        raise ProblemError(404, "job_not_found", f"no job {job_id}")
+    return rec
+
+
+# --------------------------------------------------------------------------------------------------
+# routes
+
+router = APIRouter(prefix="/v1")
+
+
+@router.post(
+    "/jobs",
+    status_code=202,
+    response_model=JobPublic,
+    summary="Submit a job (multipart: file + params JSON)",
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {
+                "multipart/form-data": {
+                    "schema": {
+                        "type": "object",
+                        "required": ["params"],
+                        "properties": {
+                            "file": {
+                                "type": "string",
+                                "format": "binary",
+                                "description": "mesh or .zip bundle",
+                            },
+                            "params": {
+                                "type": "string",
+                                "description": "JSON: TextureJobParams or ImagesJobParams",
+                            },
+                            "kind": {"type": "string", "enum": ["texture", "images"], "default": "texture"},
+                            "webhook_url": {"type": "string"},
+                            "webhook_events": {
+                                "type": "string",
+                                "description": "comma-separated: " + ",".join(EVENTS),
+                            },
+                        },
+                    }
+                }
+            },
+        }
+    },
+)
+async def create_job(
+    request: Request,
+    settings: SettingsDep,
+    store: StoreDep,
+    storage: StorageDep,
+    who: PrincipalDep,
+    idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
+) -> JSONResponse:
+    retry = store.hit_rate(who.owner, settings.rate_limit_per_minute)
+    if retry is not None:
+        raise ProblemError(
+            429,
+            "rate_limited",
+            f"more than {settings.rate_limit_per_minute} requests a minute",
+            headers={"Retry-After": str(retry)},
+        )
+    job_id = new_job_id()
+    prefix = f"jobs/{job_id}/input"
+    try:
+        form = await parse_upload(request, storage, prefix, settings.max_upload_bytes)
+    except UploadTooLarge as exc:
+        storage.delete_prefix(f"jobs/{job_id}")
+        raise ProblemError(413, "file_too_large", str(exc)) from None
+    except BadUpload as exc:
+        storage.delete_prefix(f"jobs/{job_id}")
+        raise ProblemError(400, "bad_upload", str(exc)) from None
+    try:
+        return await _accept(request, settings, store, storage, who, job_id, form, idempotency_key)
+    except BaseException:
+        storage.delete_prefix(f"jobs/{job_id}")
+        raise
+
+
+async def _accept(request, settings, store, storage, who, job_id, form, idempotency_key) -> JSONResponse:
+    from engine.mesh import sniff_format
+
+    kind = form.fields.get("kind", "texture")
+    if kind not in ("texture", "images"):
+        raise ProblemError(
+            422,
+            "invalid_request",
+            f"kind must be 'texture' or 'images', got {kind[:40]!r}",
+            errors=[{"field": "kind", "message": "texture or images"}],
+        )
+    raw = form.fields.get("params")
+    if raw is None:
+        raise ProblemError(
+            422,
+            "invalid_request",
+            "the params part is missing",
+            errors=[{"field": "params", "message": "required"}],
+        )
+    try:
+        model = (TextureJobParams if kind == "texture" else ImagesJobParams).model_validate_json(raw)
+    except ValidationError as exc:
+        errors = [
+            {
+                "field": "params." + ".".join(str(p) for p in e["loc"]) if e["loc"] else "params",
+                "message": e["msg"],
+                "type": e["type"],
+            }
+            for e in exc.errors()
+        ]
+        raise ProblemError(422, "invalid_params", "the params are not valid", errors=errors) from None
+    params = model.model_dump()
+    webhook_url = form.fields.get("webhook_url") or None
+    events = [e.strip() for e in (form.fields.get("webhook_events") or "terminal").split(",") if e.strip()]
+    if any(e not in EVENTS for e in events):
+        raise ProblemError(
+            422,
+            "invalid_request",
+            f"webhook_events must be among {EVENTS}",
+            errors=[{"field": "webhook_events", "message": "unknown event"}],
+        )
+    if webhook_url:
+        try:
+            await run_in_threadpool(check_webhook_url, webhook_url, settings.webhook_hosts)
+        except WebhookURLError as exc:
+            raise ProblemError(
+                422, "webhook_url_forbidden", str(exc), errors=[{"field": "webhook_url", "message": str(exc)}]
+            ) from None
+
+    files = [f for f in form.files if f.field == "file"]
+    upload = files[0] if files else None
+    if kind == "texture":
+        if upload is None:
+            raise ProblemError(
+                422,
+                "invalid_request",
+                "a mesh file part named 'file' is required",
+                errors=[{"field": "file", "message": "required"}],
+            )
+        if upload.size == 0:
+            raise ProblemError(
+                400,
+                "empty_file",
+                "the uploaded file is empty",
+                errors=[{"field": "file", "message": "empty"}],
+            )
+        if sniff_format(upload.head, upload.size) is None:
+            raise ProblemError(
+                415,
+                "unsupported_media_type",
+                "the file is not a mesh this service reads (OBJ, zip bundle, GLB/glTF, PLY, STL, OFF)",
+                errors=[{"field": "file", "message": "unknown format"}],
+            )
+        await _validate_mesh(storage.local_path(upload.key), settings)
+
+    fingerprint = hashlib.sha256(
+        json.dumps(
+            {
+                "kind": kind,
+                "params": params,
+                "file": upload.sha256 if upload else None,
+                "webhook": webhook_url,
+            },
+            sort_keys=True,
+        ).encode()
+    ).hexdigest()
+    if idempotency_key:
+        seen = store.idempotency(who.owner, idempotency_key)
+        if seen is not None:
+            return _replay(request, store, seen, fingerprint)
+    if store.active_count(who.owner) >= settings.max_active_jobs_per_key:
+        raise ProblemError(
+            429,
+            "too_many_active_jobs",
+            f"at most {settings.max_active_jobs_per_key} queued or running jobs per key",
+            headers={"Retry-After": "30"},
+        )
+    if idempotency_key and not store.remember_idempotency(who.owner, idempotency_key, fingerprint, job_id):
+        return _replay(request, store, store.idempotency(who.owner, idempotency_key), fingerprint)
+
+    rec = {
+        "id": job_id,
+        "kind": kind,
+        "owner": who.owner,
+        "status": "queued",
+        "created_at": now(),
+        "params": params,
+        "input_name": upload.filename if upload else None,
+        "input_key": upload.key if upload else None,
+        "progress": {"stage": "queued"},
+        "attempts": 0,
+        "webhook_url": webhook_url,
+        "webhook_events": events,
+        "fingerprint": fingerprint,
+    }
+    store.create(rec)
+    store.add_event(job_id, "status", {"status": "queued"})
+    rid = enqueue(request.app.state.redis, settings.queue_name, job_id, 0)
+    store.update(job_id, rq_id=rid)
+    prom.JOBS_SUBMITTED.labels(kind).inc()
+    body = to_public(store.get(job_id), request)
+    return JSONResponse(
+        body.model_dump(mode="json"), status_code=202, headers={"Location": f"/v1/jobs/{job_id}"}
+    )
+
+
+def _replay(request: Request, store: JobStore, seen: dict, fingerprint: str) -> JSONResponse:
+    if seen["fingerprint"] != fingerprint:
+        raise ProblemError(
+            422, "idempotency_key_reused", "this Idempotency-Key was used with a different payload"
+        )
+    rec = store.get(seen["job_id"])
+    if rec is None:
+        raise ProblemError(409, "idempotency_job_gone", "the job this Idempotency-Key created is gone")
+    body = to_public(rec, request)
+    return JSONResponse(
+        body.model_dump(mode="json"),
+        status_code=202,
+        headers={"Location": f"/v1/jobs/{rec['id']}", "Idempotent-Replayed": "true"},
+    )
+
+
+async def _validate_mesh(path, settings: Settings) -> None:
+    from engine.errors import MeshError
+    from engine.mesh import MeshLimits, load_mesh
+
+    try:
+        await run_in_threadpool(
+            load_mesh,
+            path,
+            limits=MeshLimits(max_bytes=settings.max_upload_bytes, max_faces=settings.max_faces),
+        )
+    except MeshError as exc:
+        status = 413 if exc.code in ("too_many_faces", "file_too_large", "bundle_too_large") else 422
+        raise ProblemError(
+            status, exc.code, exc.message, errors=[{"field": "file", "message": exc.message}]
+        ) from None
+
+
+@router.get("/jobs", response_model=JobList, summary="The caller's jobs, newest first")
+def list_jobs(
+    request: Request,
+    store: StoreDep,
+    who: PrincipalDep,
+    status: Annotated[str | None, Query(description="filter: " + " | ".join(STATUSES))] = None,
+    cursor: Annotated[str | None, Query(max_length=200)] = None,
+    limit: Annotated[int, Query(ge=1, le=100)] = 20,
+) -> JobList:
+    if status is not None and status not in STATUSES:
+        raise ProblemError(
+            422,
+            "invalid_request",
+            f"status must be one of {STATUSES}",
+            errors=[{"field": "status", "message": "unknown status"}],
+        )
+    if cursor is not None:
+        score, sep, _ = cursor.partition(":")
+        try:
+            float(score)
+        except ValueError:
+            sep = ""
+        if not sep:
+            raise ProblemError(422, "invalid_cursor", "the cursor is not one this server issued")
+    items, nxt = store.list(
+        None if who.admin and who.owner == "anonymous" else (None if who.admin else who.owner),
+        status=status,
+        cursor=cursor,
+        limit=limit,
+    )
+    return JobList(items=[to_public(r, request) for r in items], next_cursor=nxt)
+
+
+@router.get("/jobs/{job_id}", response_model=JobPublic, summary="One job")
+def get_job(job_id: str, request: Request, store: StoreDep, who: PrincipalDep) -> JobPublic:
+    return to_public(_job_or_404(store, job_id, who), request)
+
+
+@router.post("/jobs/{job_id}/cancel", response_model=JobPublic, summary="Cancel a job")
+def cancel_job(
+    job_id: str, request: Request, settings: SettingsDep, store: StoreDep, who: PrincipalDep
+) -> JobPublic:
+    rec = _job_or_404(store, job_id, who)
+    if rec["status"] == "queued":
+        if store.transition(
+            job_id,
+            ["queued"],
+            "canceled",
+            finished_at=now(),
+            error={"code": "canceled", "message": "canceled before it ran"},
+        ):
+            if rec.get("rq_id"):
+                remove_from_queue(request.app.state.redis, settings.queue_name, rec["rq_id"])
+            store.add_event(job_id, "terminal", {"status": "canceled"})
+        else:
+            store.update(job_id, cancel_requested="1")
+    elif rec["status"] == "running":
+        store.update(job_id, cancel_requested="1")
+        store.add_event(job_id, "log", {"message": "cancel requested"})
+    return to_public(store.get(job_id), request)
+
+
+@router.delete("/jobs/{job_id}", status_code=204, summary="Delete a job's record and artifacts")
+def delete_job(job_id: str, store: StoreDep, storage: StorageDep, who: PrincipalDep) -> Response:
+    rec = _job_or_404(store, job_id, who)
+    if rec["status"] in ("queued", "running"):
+        store.update(job_id, cancel_requested="1")
+        store.transition(job_id, ["queued"], "canceled", finished_at=now())
+    store.delete(job_id, rec["owner"])
+    storage.delete_prefix(f"jobs/{job_id}")
+    return Response(status_code=204)
+
+
+@router.get("/jobs/{job_id}/artifacts/{name}", summary="Download an artifact (ETag, Range)")
+def get_artifact(
+    job_id: str, name: str, request: Request, store: StoreDep, storage: StorageDep, who: PrincipalDep
+) -> Response:
+    if name not in ARTIFACTS:
+        raise ProblemError(
+            404, "artifact_not_found", f"no artifact named {name[:80]!r}; known: {sorted(ARTIFACTS)}"
+        )
+    rec = _job_or_404(store, job_id, who)
+    if name not in (rec.get("artifacts") or []):
+        raise ProblemError(404, "artifact_not_found", f"job {job_id} has no {name} (status {rec['status']})")
+    key = f"jobs/{job_id}/out/{name}"
+    if not storage.exists(key):
+        raise ProblemError(404, "artifact_not_found", f"{name} is gone from storage")
+    etag = f'"{storage.etag(key)}"'
+    if request.headers.get("if-none-match") == etag:
+        return Response(status_code=304, headers={"ETag": etag})
+    return FileResponse(
+        storage.local_path(key), media_type=ARTIFACTS[name], headers={"ETag": etag}, filename=name
+    )
+
+
+@router.get(
+    "/jobs/{job_id}/events",
+    summary="Server-Sent Events of a job (resumable with Last-Event-ID)",
+    response_class=StreamingResponse,
+)
+async def job_events(
+    job_id: str,
+    request: Request,
+    settings: SettingsDep,
+    store: StoreDep,
+    who: PrincipalDep,
+    last_event_id: Annotated[str | None, Header()] = None,
+) -> StreamingResponse:
+    _job_or_404(store, job_id, who)
+    after = last_event_id or request.query_params.get("last_event_id") or "0-0"
+    if not _valid_stream_id(after):
+        raise ProblemError(422, "invalid_last_event_id", "Last-Event-ID must be an id this server sent")
+    return StreamingResponse(
+        _event_stream(request, store, settings, job_id, after),
+        media_type="text/event-stream",
+        headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
+    )
+
+
+def _valid_stream_id(text: str) -> bool:
+    a, sep, b = text.partition("-")
+    return a.isdigit() and (not sep or b.isdigit())
+
+
+async def _event_stream(request: Request, store: JobStore, settings: Settings, job_id: str, after: str):
+    areader = request.app.state.aredis
+    last_ping = time.monotonic()
+    prom.SSE_OPEN.inc()
+    try:
+        yield "retry: 2000\n\n"
+        while True:
+            if await request.is_disconnected():
+                return
+            entries = await _read_events(areader, store, job_id, after, settings)
+            for eid, kind, data in entries:
+                after = eid
+                if kind == "terminal":
+                    rec = store.get(job_id)
+                    data = to_public(rec, request).model_dump(mode="json") if rec else data
+                yield f"id: {eid}\nevent: {kind}\ndata: {json.dumps(data)}\n\n"
+                if kind == "terminal":
+                    return
+            if not entries:
+                rec = store.get(job_id)
+                if rec is None:
+                    return
+                if rec["status"] in TERMINAL and not await _read_events(
+                    areader, store, job_id, after, settings, block=False
+                ):
+                    return
+                if time.monotonic() - last_ping >= settings.sse_ping_s:
+                    last_ping = time.monotonic()
+                    yield ": ping\n\n"
+    finally:
+        prom.SSE_OPEN.dec()
+
+
+async def _read_events(
+    areader, store: JobStore, job_id: str, after: str, settings: Settings, block: bool = True
+):
+    key = store.k_events(job_id)
+    if areader is not None and block:
+        res = await areader.xread({key: after}, count=100, block=int(min(settings.sse_ping_s, 5.0) * 1000))
+    elif areader is not None:
+        res = await areader.xread({key: after}, count=100)
+    else:
+        res = None
+    if areader is None:
+        res = store.r.xread({key: after}, count=100)
+        if not res and block:
+            await asyncio.sleep(0.2)
+    out = []
+    for _stream, items in res or []:
+        for eid, fields in items:
+            f = {
+                (k.decode() if isinstance(k, bytes) else k): (v.decode() if isinstance(v, bytes) else v)
+                for k, v in fields.items()
+            }
+            out.append((eid.decode() if isinstance(eid, bytes) else eid, f["type"], json.loads(f["data"])))
+    return out
+
+
+@router.get("/models", response_model=ModelList, summary="Backends and whether a live worker can run each")
+def list_models(store: StoreDep, who: PrincipalDep) -> ModelList:
+    workers = store.live_workers()
+    out = []
+    for name in ("sd2-depth", "tiny", "oracle"):
+        able = [w for w in workers if (w.get("models") or {}).get(name)]
+        detail = (
+            f"{len(able)} live worker(s)"
+            if able
+            else ("no live worker" if not workers else "not on any worker")
+        )
+        out.append(ModelInfo(name=name, available=bool(able), detail=detail))
+    return ModelList(items=out)
+
+
+# --------------------------------------------------------------------------------------------------
+# the app
+
+
+def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
+    """Build the app. ``redis``: a sync client (a fakeredis one in embedded mode); ``aredis``: an asyncio
+    client for event streams, or None to poll with the sync one."""
+    settings.check_safety()
+    if redis is None:
+        import redis as redis_lib
+        import redis.asyncio as aredis_lib
+
+        redis = redis_lib.Redis.from_url(settings.redis_url)
+        aredis = aredis_lib.Redis.from_url(settings.redis_url)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        stop = asyncio.Event()
+        task = asyncio.create_task(_reaper(app, stop))
+        try:
+            yield
+        finally:
+            stop.set()
+            task.cancel()
+
+    app = FastAPI(
+        title="meshtex",
+        version="0.1.0",
+        summary="Text-to-texture for existing 3D meshes",
+        lifespan=lifespan,
+        responses={"4XX": {"description": "problem+json", "content": {"application/problem+json": {}}}},
+    )
+    app.state.settings = settings
+    app.state.redis = redis
+    app.state.aredis = aredis
+    app.state.store = JobStore(
+        redis, prefix=settings.key_prefix, ttl_s=settings.job_ttl_s, events_max_len=settings.events_max_len
+    )
+    app.state.storage = open_storage(settings.storage_url)
+    app.state.keys = settings.key_table
+    app.add_exception_handler(ProblemError, problem_handler)
+    app.add_exception_handler(RequestValidationError, validation_handler)
+    app.add_exception_handler(StarletteHTTPException, http_handler)
+    app.add_exception_handler(Exception, unhandled_handler)
+    if settings.cors_list:
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.cors_list,
+            allow_methods=["*"],
+            allow_headers=["*"],
+            expose_headers=["Location", "ETag"],
+        )
+    prom.install(app)
+    app.include_router(router)
+
+    @app.get("/healthz", response_model=Health, summary="The process is up")
+    def healthz() -> Health:
+        return Health(status="ok")
+
+    @app.get("/readyz", response_model=Health, summary="Redis, storage and a live worker with its model")
+    def readyz() -> JSONResponse:
+        checks: dict[str, str] = {}
+        ok = True
+        try:
+            app.state.redis.ping()
+            checks["redis"] = "ok"
+        except Exception as exc:
+            ok, checks["redis"] = False, f"down: {exc}"
+        try:
+            app.state.storage.check()
+            checks["storage"] = "ok"
+        except Exception as exc:
+            ok, checks["storage"] = False, f"not writable: {exc}"
+        workers = [w for w in app.state.store.live_workers() if w.get("model_loaded")]
+        checks["workers"] = f"{len(workers)} live with a model loaded"
+        ok = ok and bool(workers)
+        body = Health(status="ready" if ok else "not ready", checks=checks)
+        return JSONResponse(body.model_dump(), status_code=200 if ok else 503)
+
+    @app.get("/metrics", summary="Prometheus metrics", response_class=Response)
+    def metrics() -> Response:
+        return prom.render(app.state.store, rq_queue(app.state.redis, settings.queue_name))
+
+    @app.get("/", response_class=HTMLResponse, include_in_schema=False)
+    def index() -> HTMLResponse:
+        return HTMLResponse(
+            "<!doctype html><title>meshtex</title><h1>meshtex</h1>"
+            "<p>API: <a href='/docs'>/docs</a>, <code>/v1/jobs</code></p>"
+        )
+
+    return app
+
+
+async def _reaper(app: FastAPI, stop: asyncio.Event) -> None:
+    settings: Settings = app.state.settings
+    while not stop.is_set():
+        try:
+            await run_in_threadpool(
+                reap_lost_jobs, app.state.store, settings.queue_name, settings.max_attempts
+            )
+        except Exception:  # pragma: no cover - logged, the loop goes on
+            log.exception("reaper pass failed")
+        with suppress(TimeoutError):
+            await asyncio.wait_for(stop.wait(), timeout=settings.worker_heartbeat_s)
+
+
+__all__ = ["create_app", "problem_response", "to_public"]

@@ -1,0 +1,97 @@
+"""RFC 9457 problem details: every HTTP error is ``application/problem+json`` with a stable ``code``."""
+
+from __future__ import annotations
+
+from fastapi import Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+PROBLEM = "application/problem+json"
+
+
+class ProblemError(Exception):
+    """Raised in routes: becomes a problem+json response."""
+
+    def __init__(
+        self,
+        status: int,
+        code: str,
+        detail: str,
+        *,
+        title: str | None = None,
+        headers: dict[str, str] | None = None,
+        errors: list[dict] | None = None,
+    ) -> None:
+        super().__init__(detail)
+        self.status, self.code, self.detail = status, code, detail
+        self.title = title or code.replace("_", " ")
+        self.headers = headers or {}
+        self.errors = errors
+
+
+def problem_response(
+    status: int, code: str, detail: str, *, title=None, headers=None, errors=None, instance: str | None = None
+) -> JSONResponse:
+    body = {
+        "type": f"https://meshtex.dev/problems/{code}",
+        "title": title or code.replace("_", " "),
+        "status": status,
+        "detail": detail,
+        "code": code,
+    }
+    if instance:
+        body["instance"] = instance
+    if errors:
+        body["errors"] = errors
+    return JSONResponse(body, status_code=status, headers=headers, media_type=PROBLEM)
+
+
+async def problem_handler(request: Request, exc: ProblemError) -> JSONResponse:
+    return problem_response(
+        exc.status,
+        exc.code,
+        exc.detail,
+        title=exc.title,
+        headers=exc.headers,
+        errors=exc.errors,
+        instance=request.url.path,
+    )
+
+
+def _field(loc) -> str:
+    parts = [str(p) for p in loc if p not in ("body",)]
+    return ".".join(parts) or "body"
+
+
+async def validation_handler(request: Request, exc: RequestValidationError) -> JSONResponse:
+    errors = [
+        {"field": _field(e.get("loc", ())), "message": e.get("msg", ""), "type": e.get("type", "")}
+        for e in exc.errors()
+    ]
+    return problem_response(
+        422, "invalid_request", "the request is not valid", errors=errors, instance=request.url.path
+    )
+
+
+_HTTP_CODES = {404: "not_found", 405: "method_not_allowed", 401: "unauthorized", 403: "forbidden"}
+
+
+async def http_handler(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+    code = _HTTP_CODES.get(exc.status_code, f"http_{exc.status_code}")
+    return problem_response(
+        exc.status_code,
+        code,
+        str(exc.detail),
+        headers=getattr(exc, "headers", None),
+        instance=request.url.path,
+    )
+
+
+async def unhandled_handler(request: Request, exc: Exception) -> JSONResponse:
+    import logging
+
+    logging.getLogger("meshtex").exception("unhandled error on %s", request.url.path)
+    return problem_response(
+        500, "internal_error", "an internal error occurred; it has been logged", instance=request.url.path
+    )

@@ -1,0 +1,131 @@
+"""Pydantic schema families per resource: job creation parameters, the public job, lists, models."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from engine.params import BOUNDS, MAX_PROMPT
+
+STATUSES = ("queued", "running", "succeeded", "failed", "canceled")
+Status = Literal["queued", "running", "succeeded", "failed", "canceled"]
+EVENTS = ("status", "stage", "progress", "log", "terminal")
+ARTIFACTS = {
+    "model.glb": "model/gltf-binary",
+    "model.zip": "application/zip",
+    "texture.png": "image/png",
+    "preview.png": "image/png",
+    "views.png": "image/png",
+    "grid.png": "image/png",
+    "metrics.json": "application/json",
+    "manifest.json": "application/json",
+}
+
+
+def _b(name: str, **kw):
+    lo, hi = BOUNDS[name]
+    return Field(ge=lo, le=hi, **kw)
+
+
+class TextureJobParams(BaseModel):
+    """The engine's texturing parameters (bounds as the engine enforces them)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    prompt: Annotated[str, Field(min_length=1, max_length=MAX_PROMPT)]
+    negative_prompt: Annotated[str, Field(max_length=MAX_PROMPT)] = ""
+    model: Literal["auto", "sd2-depth", "tiny", "oracle"] = "auto"
+    seed: Annotated[int, _b("seed")] = 0
+    steps: Annotated[int, _b("steps")] = 50
+    guidance_scale: Annotated[float, _b("guidance_scale")] = 7.5
+    scheduler: Literal["ddim", "euler", "dpmsolver++", "unipc"] = "ddim"
+    eta: Annotated[float, _b("eta")] = 0.0
+    views: Annotated[int, _b("views")] = 8
+    camera_layout: Literal["sphere", "hemisphere", "ring", "list"] = "sphere"
+    angles: list[tuple[float, float]] | None = Field(default=None, max_length=32)
+    front_weight: Annotated[float, _b("front_weight")] = 1.0
+    view_prompts: bool = True
+    sh_order: Literal[0, 1, 2] = 1
+    alpha: Annotated[float, _b("alpha")] = 0.9
+    latent_texture_size: Literal["auto"] | Annotated[int, _b("latent_texture_size")] = "auto"
+    weight_power: Annotated[float, _b("weight_power")] = 1.0
+    resolution: Annotated[int, _b("resolution")] = 512
+    texture_size: Annotated[int, _b("texture_size")] = 1024
+    uv: Literal["auto", "keep", "unwrap"] = "auto"
+    background: Literal["noise", "fixed"] = "noise"
+    invert: bool = True
+    invert_steps: Annotated[int, _b("invert_steps")] = 40
+    invert_lr: Annotated[float, _b("invert_lr")] = 0.02
+    invert_texture_size: Annotated[int, _b("invert_texture_size")] = 512
+
+
+class ImagesJobParams(BaseModel):
+    """Consistent 2D diffusion (Alg. 1): N prompts, a centred shared square (or an uploaded mask)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    prompts: list[Annotated[str, Field(min_length=1, max_length=MAX_PROMPT)]] = Field(
+        min_length=1, max_length=16
+    )
+    negative_prompt: Annotated[str, Field(max_length=MAX_PROMPT)] = ""
+    model: Literal["auto", "sd2-depth", "tiny"] = "auto"
+    alpha: Annotated[float, Field(ge=0.0, le=1.0)] = 0.97
+    seed: Annotated[int, _b("seed")] = 0
+    steps: Annotated[int, _b("steps")] = 50
+    guidance_scale: Annotated[float, _b("guidance_scale")] = 7.5
+    resolution: Annotated[int, _b("resolution")] = 512
+    center_crop: Annotated[int, Field(ge=1, le=1024)] | None = 256
+
+
+class Progress(BaseModel):
+    stage: str | None = None
+    step: int = 0
+    total: int = 0
+    fraction: float = 0.0
+    eta_s: float | None = None
+
+
+class JobErrorInfo(BaseModel):
+    code: str
+    message: str
+
+
+class JobPublic(BaseModel):
+    id: str
+    kind: Literal["texture", "images"]
+    status: Status
+    queue_position: int | None = None
+    progress: Progress = Progress()
+    created_at: datetime
+    started_at: datetime | None = None
+    finished_at: datetime | None = None
+    params: dict
+    input_name: str | None = None
+    error: JobErrorInfo | None = None
+    artifacts: dict[str, str] = {}
+    metrics: dict | None = None
+    attempts: int = 0
+    webhook_url: str | None = None
+    links: dict[str, str] = {}
+
+
+class JobList(BaseModel):
+    items: list[JobPublic]
+    next_cursor: str | None = None
+
+
+class ModelInfo(BaseModel):
+    name: str
+    available: bool
+    detail: str = ""
+
+
+class ModelList(BaseModel):
+    items: list[ModelInfo]
+
+
+class Health(BaseModel):
+    status: str
+    checks: dict[str, str] = {}

@@ -1,0 +1,116 @@
+"""One validated settings object per process, read from ``MESHTEX_*`` environment variables."""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from functools import lru_cache
+from pathlib import Path
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+log = logging.getLogger("meshtex")
+
+
+def hash_key(key: str) -> str:
+    """How API keys are stored: the hex sha256 of the key."""
+    return hashlib.sha256(key.encode()).hexdigest()
+
+
+class Settings(BaseSettings):
+    """Service and worker settings. With no ``redis_url`` the process runs embedded (fakeredis, one
+    worker thread): a development mode, where no API key is also allowed."""
+
+    model_config = SettingsConfigDict(env_prefix="MESHTEX_", extra="ignore")
+
+    redis_url: str | None = None
+    storage_url: str = "file://./data"
+    # "name=sha256hex" entries (``meshtex hash-key KEY`` prints the hash); admin keys see every job
+    api_keys: str = ""
+    admin_keys: str = ""
+    allow_insecure: bool = False
+    max_upload_bytes: int = Field(100 * 1024 * 1024, ge=1024)
+    max_faces: int = Field(500_000, ge=1)
+    max_active_jobs_per_key: int = Field(4, ge=1)
+    rate_limit_per_minute: int = Field(60, ge=1)
+    default_model: str = "auto"
+    model_path: str | None = None
+    device: str = "auto"
+    job_ttl_s: int = Field(7 * 24 * 3600, ge=60)
+    job_timeout_s: int = Field(3600, ge=1)
+    max_attempts: int = Field(3, ge=1, le=10)
+    worker_heartbeat_s: float = Field(5.0, gt=0)
+    worker_ttl_s: float = Field(20.0, gt=0)
+    shutdown_grace_s: float = Field(30.0, ge=0)
+    events_max_len: int = Field(2000, ge=10)
+    sse_ping_s: float = Field(15.0, gt=0)
+    webhook_secret: str | None = None
+    webhook_allow_hosts: str = ""
+    webhook_max_attempts: int = Field(6, ge=1)
+    cors_origins: str = ""
+    queue_name: str = "meshtex"
+    key_prefix: str = "meshtex"
+
+    @field_validator("storage_url")
+    @classmethod
+    def _storage(cls, value: str) -> str:
+        if not value.startswith("file://"):
+            raise ValueError("storage_url must be a file:// URL (S3 comes later)")
+        return value
+
+    @property
+    def embedded(self) -> bool:
+        return not self.redis_url
+
+    @property
+    def storage_root(self) -> Path:
+        return Path(self.storage_url[len("file://") :]).expanduser().resolve()
+
+    def _parse_keys(self, text: str) -> dict[str, str]:
+        out: dict[str, str] = {}
+        for item in filter(None, (p.strip() for p in text.split(","))):
+            name, sep, digest = item.partition("=")
+            if not sep or len(digest) != 64:
+                raise ValueError(f"API key entries look like name=<sha256 hex>, got {item[:20]!r}")
+            out[digest.lower()] = name
+        return out
+
+    @property
+    def key_table(self) -> dict[str, tuple[str, bool]]:
+        """sha256 -> (owner name, is admin)."""
+        table = {h: (n, False) for h, n in self._parse_keys(self.api_keys).items()}
+        table.update({h: (n, True) for h, n in self._parse_keys(self.admin_keys).items()})
+        return table
+
+    @property
+    def auth_enabled(self) -> bool:
+        return bool(self.key_table)
+
+    @property
+    def cors_list(self) -> list[str]:
+        return [o.strip() for o in self.cors_origins.split(",") if o.strip()]
+
+    @property
+    def webhook_hosts(self) -> set[str]:
+        return {h.strip().lower() for h in self.webhook_allow_hosts.split(",") if h.strip()}
+
+    def check_safety(self) -> None:
+        """Refuse unsafe production settings; shout about unsafe development ones."""
+        self.key_table  # noqa: B018 - validates the entries
+        if not self.auth_enabled:
+            if not self.embedded and not self.allow_insecure:
+                raise ValueError(
+                    "no API keys configured (MESHTEX_API_KEYS) with a real Redis: set keys, or "
+                    "MESHTEX_ALLOW_INSECURE=1 to run an open server on purpose"
+                )
+            log.warning("!!! meshtex runs WITHOUT API keys: anyone who reaches this port can submit jobs !!!")
+        if self.embedded:
+            log.warning(
+                "!!! meshtex runs EMBEDDED (in-process fake Redis, one worker thread): dev mode only !!!"
+            )
+
+
+@lru_cache
+def get_settings() -> Settings:
+    return Settings()

@@ -1,0 +1,241 @@
+"""The project's own job records (a Redis hash per job), their indexes and event streams.
+
+RQ only executes; the record is the source of truth. Status changes go through one Lua script so that
+two processes (a worker finishing, an API cancelling, a reaper requeueing) never both win.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import uuid
+from collections.abc import Iterable
+
+TERMINAL = ("succeeded", "failed", "canceled")
+JSON_FIELDS = ("params", "progress", "error", "artifacts", "metrics", "webhook_events")
+
+_TRANSITION = """
+local cur = redis.call('HGET', KEYS[1], 'status')
+if not cur then return -1 end
+local allowed = cjson.decode(ARGV[1])
+local ok = false
+for _, s in ipairs(allowed) do if s == cur then ok = true end end
+if not ok then return 0 end
+for i = 3, #ARGV, 2 do redis.call('HSET', KEYS[1], ARGV[i], ARGV[i + 1]) end
+redis.call('HSET', KEYS[1], 'status', ARGV[2])
+redis.call('HINCRBY', KEYS[2], cur, -1)
+redis.call('HINCRBY', KEYS[2], ARGV[2], 1)
+return 1
+"""
+
+
+def now() -> float:
+    return time.time()
+
+
+def new_job_id() -> str:
+    return str(uuid.uuid4())
+
+
+class JobStore:
+    """Job records, owner indexes, event streams, idempotency and rate-limit keys in Redis."""
+
+    def __init__(
+        self, redis, *, prefix: str = "meshtex", ttl_s: int = 7 * 24 * 3600, events_max_len: int = 2000
+    ):
+        self.r = redis
+        self.p = prefix
+        self.ttl = ttl_s
+        self.max_events = events_max_len
+        self._transition = redis.register_script(_TRANSITION)
+
+    # keys
+    def k_job(self, job_id: str) -> str:
+        return f"{self.p}:job:{job_id}"
+
+    def k_events(self, job_id: str) -> str:
+        return f"{self.p}:events:{job_id}"
+
+    def k_owner(self, owner: str) -> str:
+        return f"{self.p}:jobs:{owner}"
+
+    @property
+    def k_all(self) -> str:
+        return f"{self.p}:jobs:*all*"
+
+    @property
+    def k_counts(self) -> str:
+        return f"{self.p}:status_counts"
+
+    @property
+    def k_running(self) -> str:
+        return f"{self.p}:running"
+
+    def k_active(self, owner: str) -> str:
+        return f"{self.p}:active:{owner}"
+
+    def k_worker(self, name: str) -> str:
+        return f"{self.p}:worker:{name}"
+
+    # records
+    def create(self, job: dict) -> None:
+        record = {k: (json.dumps(v) if k in JSON_FIELDS else v) for k, v in job.items() if v is not None}
+        score = float(job["created_at"])
+        pipe = self.r.pipeline()
+        pipe.hset(self.k_job(job["id"]), mapping=record)
+        pipe.expire(self.k_job(job["id"]), self.ttl)
+        pipe.zadd(self.k_owner(job["owner"]), {job["id"]: score})
+        pipe.zadd(self.k_all, {job["id"]: score})
+        pipe.sadd(self.k_active(job["owner"]), job["id"])
+        pipe.hincrby(self.k_counts, job["status"], 1)
+        pipe.execute()
+
+    def get(self, job_id: str) -> dict | None:
+        raw = self.r.hgetall(self.k_job(job_id))
+        if not raw:
+            return None
+        rec = {_s(k): _s(v) for k, v in raw.items()}
+        for key in JSON_FIELDS:
+            if key in rec:
+                rec[key] = json.loads(rec[key])
+        for key in ("created_at", "started_at", "finished_at", "heartbeat_at"):
+            if key in rec:
+                rec[key] = float(rec[key])
+        rec["attempts"] = int(rec.get("attempts", 0))
+        return rec
+
+    def update(self, job_id: str, **fields) -> None:
+        mapping = {k: (json.dumps(v) if k in JSON_FIELDS else v) for k, v in fields.items() if v is not None}
+        if mapping:
+            self.r.hset(self.k_job(job_id), mapping=mapping)
+
+    def transition(self, job_id: str, allowed: Iterable[str], status: str, **fields) -> bool:
+        """Set ``status`` (and fields) only if the current status is in ``allowed``; keeps indexes."""
+        args = [json.dumps(list(allowed)), status]
+        for k, v in fields.items():
+            if v is not None:
+                args += [k, json.dumps(v) if k in JSON_FIELDS else str(v)]
+        ok = self._transition(keys=[self.k_job(job_id), self.k_counts], args=args) == 1
+        if ok:
+            rec_owner = _s(self.r.hget(self.k_job(job_id), "owner") or b"")
+            pipe = self.r.pipeline()
+            if status == "running":
+                pipe.sadd(self.k_running, job_id)
+            else:
+                pipe.srem(self.k_running, job_id)
+            if status in TERMINAL and rec_owner:
+                pipe.srem(self.k_active(rec_owner), job_id)
+            pipe.execute()
+        return ok
+
+    def delete(self, job_id: str, owner: str) -> None:
+        status = self.r.hget(self.k_job(job_id), "status")
+        pipe = self.r.pipeline()
+        if status:
+            pipe.hincrby(self.k_counts, _s(status), -1)
+        pipe.delete(self.k_job(job_id), self.k_events(job_id))
+        pipe.zrem(self.k_owner(owner), job_id)
+        pipe.zrem(self.k_all, job_id)
+        pipe.srem(self.k_active(owner), job_id)
+        pipe.srem(self.k_running, job_id)
+        pipe.execute()
+
+    def list(
+        self, owner: str | None, *, status: str | None = None, cursor: str | None = None, limit: int = 20
+    ):
+        """Newest first. ``cursor`` is the opaque value returned as ``next_cursor``."""
+        key = self.k_all if owner is None else self.k_owner(owner)
+        max_score = "+inf"
+        skip_id = None
+        if cursor:
+            score_text, _, skip_id = cursor.partition(":")
+            max_score = score_text
+        items: list[dict] = []
+        start = 0
+        batch = max(limit * 2, 50)
+        while len(items) < limit:
+            ids = self.r.zrevrangebyscore(key, max_score, "-inf", start=start, num=batch, withscores=True)
+            if not ids:
+                break
+            start += len(ids)
+            for raw_id, _score in ids:
+                jid = _s(raw_id)
+                if skip_id is not None:
+                    if jid == skip_id:
+                        skip_id = None
+                    continue
+                rec = self.get(jid)
+                if rec is None:
+                    continue
+                if status and rec["status"] != status:
+                    continue
+                items.append(rec)
+                if len(items) == limit:
+                    break
+        next_cursor = None
+        if len(items) == limit:
+            last = items[-1]
+            next_cursor = f"{last['created_at']!r}:{last['id']}"
+        return items, next_cursor
+
+    def status_counts(self) -> dict[str, int]:
+        return {_s(k): int(v) for k, v in self.r.hgetall(self.k_counts).items()}
+
+    def active_count(self, owner: str) -> int:
+        return int(self.r.scard(self.k_active(owner)))
+
+    def running_ids(self) -> list[str]:
+        return [_s(x) for x in self.r.smembers(self.k_running)]
+
+    # events
+    def add_event(self, job_id: str, kind: str, data: dict) -> str:
+        key = self.k_events(job_id)
+        event_id = self.r.xadd(
+            key, {"type": kind, "data": json.dumps(data)}, maxlen=self.max_events, approximate=False
+        )
+        self.r.expire(key, self.ttl)
+        return _s(event_id)
+
+    def read_events(self, job_id: str, after: str = "0-0", block_ms: int | None = None, count: int = 100):
+        """[(event id, type, data)] after ``after``; blocks up to ``block_ms`` when there are none."""
+        res = self.r.xread({self.k_events(job_id): after}, count=count, block=block_ms)
+        out = []
+        for _stream, entries in res or []:
+            for eid, fields in entries:
+                f = {_s(k): _s(v) for k, v in fields.items()}
+                out.append((_s(eid), f["type"], json.loads(f["data"])))
+        return out
+
+    # limits
+    def hit_rate(self, owner: str, limit: int) -> int | None:
+        """Count one request; None when under ``limit`` this minute, else seconds until the next one."""
+        window = int(now() // 60)
+        key = f"{self.p}:rate:{owner}:{window}"
+        count = self.r.incr(key)
+        if count == 1:
+            self.r.expire(key, 61)
+        if count > limit:
+            return max(1, 60 - int(now() % 60))
+        return None
+
+    def idempotency(self, owner: str, key: str) -> dict | None:
+        raw = self.r.get(f"{self.p}:idem:{owner}:{key}")
+        return json.loads(raw) if raw else None
+
+    def remember_idempotency(self, owner: str, key: str, fingerprint: str, job_id: str) -> bool:
+        """Store key -> (fingerprint, job) if new; False when another request stored it first."""
+        value = json.dumps({"fingerprint": fingerprint, "job_id": job_id})
+        return bool(self.r.set(f"{self.p}:idem:{owner}:{key}", value, nx=True, ex=24 * 3600))
+
+    # workers
+    def live_workers(self) -> list[dict]:
+        out = []
+        for key in self.r.scan_iter(match=f"{self.p}:worker:*", count=100):
+            raw = self.r.get(key)
+            if raw:
+                out.append(json.loads(raw))
+        return out
+
+
+def _s(value) -> str:
+    return value.decode() if isinstance(value, bytes) else str(value)

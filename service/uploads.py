@@ -1,0 +1,148 @@
+"""Streaming multipart parsing: the file part goes straight to storage while its bytes are counted, so
+an upload is never held in memory and stops at the size limit."""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import re
+from dataclasses import dataclass, field
+
+from python_multipart.multipart import MultipartParser, parse_options_header
+from starlette.requests import Request
+
+from service.storage import LocalStorage
+
+MAX_FIELD_BYTES = 1 << 20
+HEAD_BYTES = 4096
+
+
+class UploadTooLarge(Exception):
+    """The body passed the configured limit."""
+
+
+class BadUpload(Exception):
+    """The body is not the multipart form we expect."""
+
+
+@dataclass
+class UploadedFile:
+    field: str
+    filename: str
+    key: str
+    size: int = 0
+    sha256: str = ""
+    head: bytes = b""
+
+
+@dataclass
+class ParsedUpload:
+    fields: dict[str, str] = field(default_factory=dict)
+    files: list[UploadedFile] = field(default_factory=list)
+
+
+def safe_filename(name: str | None, default: str = "upload.bin") -> str:
+    base = re.split(r"[\\/]", name or "")[-1]
+    base = re.sub(r"[^A-Za-z0-9._-]", "_", base).lstrip(".")
+    return base[:120] or default
+
+
+async def parse_upload(
+    request: Request, storage: LocalStorage, key_prefix: str, max_bytes: int
+) -> ParsedUpload:
+    """Parse ``multipart/form-data`` from the request stream; file parts land under ``key_prefix``."""
+    ctype, options = parse_options_header(request.headers.get("content-type", ""))
+    if ctype != b"multipart/form-data" or b"boundary" not in options:
+        raise BadUpload("the body must be multipart/form-data with a boundary")
+    declared = request.headers.get("content-length")
+    if declared and declared.isdigit() and int(declared) > max_bytes + MAX_FIELD_BYTES:
+        raise UploadTooLarge(f"the upload declares {declared} bytes; the limit is {max_bytes}")
+
+    result = ParsedUpload()
+    state: dict = {"headers": {}, "field": "", "value": b"", "name": b"", "writer": None, "file": None}
+    total = {"bytes": 0}
+
+    def on_part_begin() -> None:
+        state.update(headers={}, value=b"", writer=None, file=None)
+
+    def on_header_field(data: bytes, start: int, end: int) -> None:
+        state["name"] += data[start:end]
+
+    def on_header_value(data: bytes, start: int, end: int) -> None:
+        key = state["name"].decode("latin-1").lower()
+        state["headers"][key] = state["headers"].get(key, b"") + data[start:end]
+
+    def on_header_end() -> None:
+        state["name"] = b""
+
+    def on_headers_finished() -> None:
+        _disp, params = parse_options_header(state["headers"].get("content-disposition", b""))
+        state["field"] = params.get(b"name", b"").decode("utf-8", "replace")
+        if b"filename" in params:
+            name = safe_filename(params[b"filename"].decode("utf-8", "replace"))
+            up = UploadedFile(state["field"], name, f"{key_prefix}/{name}")
+            cm = storage.writer(up.key)
+            state.update(file=up, writer=(cm, cm.__enter__(), hashlib.sha256()))
+
+    def on_part_data(data: bytes, start: int, end: int) -> None:
+        chunk = data[start:end]
+        if state["writer"] is not None:
+            up: UploadedFile = state["file"]
+            up.size += len(chunk)
+            total["bytes"] += len(chunk)
+            if total["bytes"] > max_bytes:
+                raise UploadTooLarge(f"the upload is larger than {max_bytes} bytes")
+            if len(up.head) < HEAD_BYTES:
+                up.head += chunk[: HEAD_BYTES - len(up.head)]
+            _, fh, digest = state["writer"]
+            fh.write(chunk)
+            digest.update(chunk)
+        else:
+            if len(state["value"]) + len(chunk) > MAX_FIELD_BYTES:
+                raise BadUpload(f"form field {state['field']!r} is over {MAX_FIELD_BYTES} bytes")
+            state["value"] += chunk
+
+    def on_part_end() -> None:
+        if state["writer"] is not None:
+            cm, _, digest = state["writer"]
+            cm.__exit__(None, None, None)
+            state["file"].sha256 = digest.hexdigest()
+            result.files.append(state["file"])
+            state["writer"] = None
+        else:
+            result.fields[state["field"]] = state["value"].decode("utf-8", "replace")
+
+    parser = MultipartParser(
+        options[b"boundary"],
+        {
+            "on_part_begin": on_part_begin,
+            "on_part_data": on_part_data,
+            "on_part_end": on_part_end,
+            "on_header_field": on_header_field,
+            "on_header_value": on_header_value,
+            "on_header_end": on_header_end,
+            "on_headers_finished": on_headers_finished,
+        },
+    )
+    try:
+        async for chunk in request.stream():
+            parser.write(chunk)
+        parser.finalize()
+    except (UploadTooLarge, BadUpload):
+        _abort(state)
+        raise
+    except Exception as exc:  # the multipart parser's own errors
+        _abort(state)
+        raise BadUpload(f"the multipart body cannot be parsed: {exc}") from exc
+    if state["writer"] is not None:
+        _abort(state)
+        raise BadUpload("the multipart body ended inside a file part (truncated upload)")
+    return result
+
+
+def _abort(state: dict) -> None:
+    if state.get("writer") is not None:
+        cm = state["writer"][0]
+        with contextlib.suppress(BadUpload):
+            cm.__exit__(BadUpload, BadUpload("aborted"), None)
+        state["writer"] = None

@@ -1,0 +1,107 @@
+"""``meshtex submit``: post a mesh and a prompt, follow the event stream with a progress bar, download."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+
+def _headers(args) -> dict[str, str]:
+    key = args.api_key or os.environ.get("MESHTEX_API_KEY")
+    return {"Authorization": f"Bearer {key}"} if key else {}
+
+
+def submit(args) -> int:
+    import httpx
+
+    params = {"prompt": args.prompt, **json.loads(args.params)}
+    base = args.server.rstrip("/")
+    with httpx.Client(
+        base_url=base, headers=_headers(args), timeout=httpx.Timeout(60.0, read=None)
+    ) as client:
+        with open(args.mesh, "rb") as fh:
+            resp = client.post(
+                "/v1/jobs", files={"file": (Path(args.mesh).name, fh)}, data={"params": json.dumps(params)}
+            )
+        if resp.status_code != 202:
+            _problem(resp)
+            return 2
+        job = resp.json()
+        print(json.dumps({"id": job["id"], "status": job["status"]}))
+        if not args.wait:
+            return 0
+        job = follow(client, job["id"])
+        if job["status"] != "succeeded":
+            err = job.get("error") or {}
+            print(f"error [{err.get('code', job['status'])}]: {err.get('message', '')}", file=sys.stderr)
+            return 1
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        for name, url in job["artifacts"].items():
+            with client.stream("GET", url) as r:
+                r.raise_for_status()
+                with open(out / name, "wb") as fh:
+                    for chunk in r.iter_bytes():
+                        fh.write(chunk)
+        print(
+            json.dumps(
+                {
+                    "id": job["id"],
+                    "status": job["status"],
+                    "out": str(out),
+                    "artifacts": sorted(job["artifacts"]),
+                }
+            )
+        )
+        return 0
+
+
+def follow(client, job_id: str) -> dict:
+    """Read the job's SSE stream until its terminal event (resuming with Last-Event-ID on a drop)."""
+    import httpx
+
+    last_id = None
+    width = 30
+    while True:
+        headers = {"Last-Event-ID": last_id} if last_id else {}
+        try:
+            with client.stream("GET", f"/v1/jobs/{job_id}/events", headers=headers) as resp:
+                event = {}
+                for line in resp.iter_lines():
+                    if line.startswith("id: "):
+                        event["id"] = line[4:]
+                    elif line.startswith("event: "):
+                        event["type"] = line[7:]
+                    elif line.startswith("data: "):
+                        event["data"] = json.loads(line[6:])
+                    elif line == "" and "type" in event:
+                        last_id = event.get("id", last_id)
+                        if event["type"] == "progress":
+                            p = event["data"]
+                            filled = int(round(p.get("fraction", 0) * width))
+                            eta = p.get("eta_s")
+                            sys.stderr.write(
+                                f"\r{p.get('stage', ''):>9} [{'#' * filled}{'.' * (width - filled)}] "
+                                f"{p.get('step', 0)}/{p.get('total', 0)}"
+                                f"{'' if eta is None else f' eta {eta:.0f}s'}   "
+                            )
+                            sys.stderr.flush()
+                        if event["type"] == "terminal":
+                            sys.stderr.write("\n")
+                            return event["data"]
+                        event = {}
+        except httpx.TransportError:
+            continue
+        job = client.get(f"/v1/jobs/{job_id}").json()
+        if job["status"] in ("succeeded", "failed", "canceled"):
+            return job
+
+
+def _problem(resp) -> None:
+    try:
+        body = resp.json()
+        print(f"error [{body.get('code')}]: {body.get('detail')} {body.get('errors') or ''}", file=sys.stderr)
+    except ValueError:
+        print(f"error [http_{resp.status_code}]: {resp.text[:500]}", file=sys.stderr)

@@ -1,0 +1,208 @@
+"""The GPU worker: an RQ worker that never forks (CUDA cannot survive a fork) and keeps its model loaded
+across jobs, with its own heartbeat, cooperative cancel, a graceful stop and webhook delivery on a side
+thread. Runs in the main thread (``meshtex worker``) or as a thread (embedded ``meshtex serve``)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import socket
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+
+from rq.serializers import JSONSerializer
+from rq.timeouts import BaseDeathPenalty
+from rq.worker import SimpleWorker
+
+from service.queue import reap_lost_jobs, rq_queue
+from service.settings import Settings
+from service.storage import open_storage
+from service.store import JobStore
+
+log = logging.getLogger("meshtex.worker")
+
+
+class CooperativeTimeout(BaseDeathPenalty):
+    """No alarm signal (it would need the main thread): jobs enforce their time limit themselves, in
+    the cancel check they pass to the engine at every step."""
+
+    def setup_death_penalty(self) -> None:
+        return None
+
+    def cancel_death_penalty(self) -> None:
+        return None
+
+
+class ThreadSafeWorker(SimpleWorker):
+    """SimpleWorker runs jobs in-process; this one also leaves signal handling to its owner and uses no
+    alarm, so that ``work()`` may run outside the main thread."""
+
+    death_penalty_class = CooperativeTimeout
+
+    def _install_signal_handlers(self) -> None:
+        return None
+
+
+@dataclass
+class WorkerContext:
+    """What a job needs from its worker: settings, Redis, storage, the GL context and loaded models."""
+
+    settings: Settings
+    redis: object
+    store: JobStore
+    storage: object
+    name: str
+    device: str
+    glctx: object = None
+    backends: dict = field(default_factory=dict)
+    current_job: str | None = None
+    jobs_done: int = 0
+    stop: threading.Event = field(default_factory=threading.Event)
+    shutdown_deadline: float | None = None
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def gl(self):
+        if self.glctx is None:
+            from engine.raster import GLContext
+
+            self.glctx = GLContext.create()
+        return self.glctx
+
+    def resolve_model(self, name: str) -> str:
+        if name != "auto":
+            return name
+        configured = self.settings.default_model
+        if configured != "auto":
+            return configured
+        return "sd2-depth" if self.sd2_available() else "tiny"
+
+    def sd2_available(self) -> bool:
+        from engine.backends.sd2 import ModelNotFoundError, find_sd2_depth
+
+        try:
+            find_sd2_depth(self.settings.model_path)
+            return True
+        except ModelNotFoundError:
+            return False
+
+    def backend(self, name: str):
+        """A resident backend (loaded once per worker); the oracle is built per job by the task."""
+        with self.lock:
+            if name not in self.backends:
+                from engine.backends import load_backend
+
+                if name == "tiny":
+                    log.warning(
+                        "using the 'tiny' model: it makes noise, not textures (no SD2-depth weights here)"
+                    )
+                self.backends[name] = load_backend(
+                    name, device=self.device, model_path=self.settings.model_path
+                )
+            return self.backends[name]
+
+
+_CONTEXT: WorkerContext | None = None
+
+
+def current_context() -> WorkerContext:
+    if _CONTEXT is None:
+        raise RuntimeError("worker.tasks.run_job runs inside a meshtex worker (no worker context is set)")
+    return _CONTEXT
+
+
+def _pick_device(setting: str) -> str:
+    if setting != "auto":
+        return setting
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def heartbeat(ctx: WorkerContext, model_loaded: bool) -> None:
+    info = {
+        "name": ctx.name,
+        "pid": os.getpid(),
+        "host": socket.gethostname(),
+        "device": ctx.device,
+        "model_loaded": model_loaded,
+        "models": {
+            "sd2-depth": "sd2-depth" in ctx.backends or ctx.sd2_available(),
+            "tiny": True,
+            "oracle": True,
+        },
+        "current_job": ctx.current_job,
+        "jobs_done": ctx.jobs_done,
+        "at": time.time(),
+    }
+    ctx.redis.set(ctx.store.k_worker(ctx.name), json.dumps(info), ex=max(1, int(ctx.settings.worker_ttl_s)))
+
+
+def run_worker(
+    settings: Settings,
+    redis,
+    *,
+    stop: threading.Event | None = None,
+    max_jobs: int | None = None,
+    device: str | None = None,
+    preload: bool = True,
+    name: str | None = None,
+) -> int:
+    """Work until ``stop`` is set or ``max_jobs`` jobs ran (then the process recycles). Returns jobs run."""
+    global _CONTEXT
+    from service.webhooks_sender import WebhookSender
+
+    store = JobStore(
+        redis, prefix=settings.key_prefix, ttl_s=settings.job_ttl_s, events_max_len=settings.events_max_len
+    )
+    ctx = WorkerContext(
+        settings=settings,
+        redis=redis,
+        store=store,
+        storage=open_storage(settings.storage_url),
+        name=name or f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}",
+        device=device or _pick_device(settings.device),
+        stop=stop or threading.Event(),
+    )
+    _CONTEXT = ctx
+    loaded = threading.Event()
+    beat_stop = threading.Event()
+
+    def beat() -> None:
+        while not beat_stop.is_set():
+            try:
+                heartbeat(ctx, loaded.is_set())
+            except Exception:  # pragma: no cover - Redis hiccup; the next beat retries
+                log.exception("heartbeat failed")
+            beat_stop.wait(settings.worker_heartbeat_s)
+
+    beater = threading.Thread(target=beat, name="meshtex-heartbeat", daemon=True)
+    beater.start()
+    sender = WebhookSender(redis, settings)
+    sender.start()
+    try:
+        ctx.gl()
+        if preload:
+            ctx.backend(ctx.resolve_model("auto"))
+        loaded.set()
+        heartbeat(ctx, True)
+        queue = rq_queue(redis, settings.queue_name)
+        worker = ThreadSafeWorker([queue], connection=redis, serializer=JSONSerializer, name=ctx.name)
+        done = 0
+        while not ctx.stop.is_set():
+            reap_lost_jobs(store, settings.queue_name, settings.max_attempts)
+            before = ctx.jobs_done
+            worker.work(burst=True, max_jobs=1, logging_level="WARNING")
+            done += ctx.jobs_done - before
+            if max_jobs is not None and done >= max_jobs:
+                break
+            if ctx.jobs_done == before:
+                ctx.stop.wait(0.25)
+        return done
+    finally:
+        beat_stop.set()
+        sender.stop()
+        redis.delete(store.k_worker(ctx.name))
+        _CONTEXT = None

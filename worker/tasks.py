@@ -1,0 +1,252 @@
+"""The job function RQ runs (by dotted path, with the job id only): input from storage, the engine
+with progress and a cancel check, outputs to storage, status and events in the job's record."""
+
+from __future__ import annotations
+
+import logging
+import tempfile
+import time
+from pathlib import Path
+
+from service.store import now
+from worker.runner import WorkerContext, current_context
+
+log = logging.getLogger("meshtex.worker")
+
+# share of a job's work per stage, for the overall fraction and the ETA
+STAGE_WEIGHTS = {
+    "load": 0.01,
+    "uv": 0.03,
+    "cameras": 0.0,
+    "rasterize": 0.02,
+    "diffuse": 0.6,
+    "invert": 0.25,
+    "bake": 0.06,
+    "export": 0.03,
+}
+OUTPUTS_TEXTURE = (
+    "model.glb",
+    "model.zip",
+    "texture.png",
+    "preview.png",
+    "views.png",
+    "metrics.json",
+    "manifest.json",
+)
+PROGRESS_EVERY_S = 0.25
+
+
+class _Requeue(Exception):
+    """The worker is shutting down; put the job back."""
+
+
+def run_job(job_id: str) -> str:
+    """Run one job to a terminal status (or back to the queue on shutdown). Never raises for bad input."""
+    ctx = current_context()
+    store = ctx.store
+    rec = store.get(job_id)
+    if rec is None or rec["status"] != "queued":
+        return "skipped"
+    attempts = rec["attempts"] + 1
+    if not store.transition(
+        job_id,
+        ["queued"],
+        "running",
+        worker=ctx.name,
+        started_at=now(),
+        attempts=attempts,
+        progress={"stage": "load", "step": 0, "total": 0, "fraction": 0.0},
+    ):
+        return "skipped"
+    ctx.current_job = job_id
+    store.add_event(job_id, "status", {"status": "running", "worker": ctx.name, "attempt": attempts})
+    _notify(ctx, job_id, "status")
+    started = time.monotonic()
+    deadline = started + ctx.settings.job_timeout_s
+    reporter = _Reporter(ctx, job_id, started)
+
+    def should_cancel() -> bool:
+        if ctx.shutdown_deadline is not None and time.time() > ctx.shutdown_deadline:
+            raise _Requeue()
+        if time.monotonic() > deadline:
+            return True
+        return store.r.hget(store.k_job(job_id), "cancel_requested") is not None
+
+    try:
+        outputs, metrics = _execute(ctx, rec, reporter, should_cancel)
+        store.transition(
+            job_id,
+            ["running"],
+            "succeeded",
+            finished_at=now(),
+            artifacts=outputs,
+            metrics=metrics,
+            progress={"stage": "done", "step": 1, "total": 1, "fraction": 1.0, "eta_s": 0.0},
+        )
+        store.add_event(job_id, "terminal", {"status": "succeeded"})
+        _notify(ctx, job_id, "terminal")
+        return "succeeded"
+    except _Requeue:
+        from service.queue import enqueue
+
+        if store.transition(
+            job_id, ["running"], "queued", worker="", attempts=attempts - 1, progress={"stage": "queued"}
+        ):
+            store.add_event(job_id, "log", {"message": "worker shutting down; requeued"})
+            store.add_event(job_id, "status", {"status": "queued"})
+            store.update(job_id, rq_id=enqueue(store.r, ctx.settings.queue_name, job_id, attempts + 100))
+        return "requeued"
+    except Exception as exc:  # every failure ends in a terminal status with a code
+        status, error = _classify(
+            exc,
+            store.r.hget(store.k_job(job_id), "cancel_requested") is not None,
+            time.monotonic() > deadline,
+        )
+        if status == "failed" and error["code"] == "internal_error":
+            log.exception("job %s failed", job_id)
+        store.transition(job_id, ["running"], status, finished_at=now(), error=error)
+        store.add_event(job_id, "terminal", {"status": status, "error": error})
+        _notify(ctx, job_id, "terminal")
+        return status
+    finally:
+        ctx.current_job = None
+        ctx.jobs_done += 1
+
+
+def on_rq_failure(job, connection, type, value, traceback) -> None:
+    """RQ could not run the job function at all: never leave the record queued or running."""
+    ctx = current_context()
+    job_id = job.args[0] if job.args else None
+    if not job_id:
+        return
+    error = {"code": "internal_error", "message": f"the worker could not run the job: {value}"[:500]}
+    if ctx.store.transition(job_id, ["queued", "running"], "failed", finished_at=now(), error=error):
+        ctx.store.add_event(job_id, "terminal", {"status": "failed", "error": error})
+
+
+def _classify(exc: Exception, cancel_requested: bool, timed_out: bool) -> tuple[str, dict]:
+    from engine.errors import CanceledError, EngineError
+
+    if isinstance(exc, CanceledError):
+        if timed_out and not cancel_requested:
+            return "failed", {"code": "job_timeout", "message": "the job ran past its time limit"}
+        return "canceled", {"code": "canceled", "message": "canceled while running"}
+    if isinstance(exc, EngineError):
+        return "failed", {"code": exc.code, "message": exc.message}
+    if isinstance(exc, ValueError):
+        return "failed", {"code": "invalid_params", "message": str(exc)}
+    return "failed", {"code": "internal_error", "message": f"{type(exc).__name__}: {exc}"[:500]}
+
+
+class _Reporter:
+    """Progress into the record (snapshot) and the stream (throttled), with an overall fraction and ETA."""
+
+    def __init__(self, ctx: WorkerContext, job_id: str, started: float) -> None:
+        self.ctx, self.job_id, self.started = ctx, job_id, started
+        self.stage: str | None = None
+        self.stage_started = started
+        self.last_emit = 0.0
+        self.stage_seconds: dict[str, float] = {}
+
+    def __call__(self, stage: str, step: int, total: int) -> None:
+        store = self.ctx.store
+        t = time.monotonic()
+        if stage != self.stage:
+            if self.stage is not None:
+                self.stage_seconds[self.stage] = t - self.stage_started
+                store.r.hincrbyfloat(f"{store.p}:stage_seconds", self.stage, t - self.stage_started)
+                store.r.hincrby(f"{store.p}:stage_runs", self.stage, 1)
+            self.stage, self.stage_started = stage, t
+            store.add_event(self.job_id, "stage", {"stage": stage})
+            _notify(self.ctx, self.job_id, "stage")
+        done = sum(w for s, w in STAGE_WEIGHTS.items() if s in self.stage_seconds)
+        within = (step / total) if total else 0.0
+        fraction = min(0.999, done + STAGE_WEIGHTS.get(stage, 0.0) * within)
+        elapsed = t - self.started
+        eta = elapsed * (1 - fraction) / fraction if fraction > 0.02 else None
+        snapshot = {
+            "stage": stage,
+            "step": step,
+            "total": total,
+            "fraction": round(fraction, 4),
+            "eta_s": None if eta is None else round(eta, 1),
+        }
+        if t - self.last_emit >= PROGRESS_EVERY_S or step == total:
+            self.last_emit = t
+            store.update(self.job_id, progress=snapshot, heartbeat_at=time.time())
+            store.add_event(self.job_id, "progress", snapshot)
+            _notify(self.ctx, self.job_id, "progress")
+
+    def finish(self) -> None:
+        if self.stage is not None:
+            self("done", 1, 1)
+
+
+def _execute(ctx: WorkerContext, rec: dict, report: _Reporter, should_cancel) -> tuple[list[str], dict]:
+    from engine.mesh import MeshLimits, load_mesh
+
+    job_id, params = rec["id"], dict(rec["params"])
+    report("load", 0, 1)
+    out_prefix = f"jobs/{job_id}/out"
+    with tempfile.TemporaryDirectory(prefix=f"meshtex-{job_id[:8]}-") as tmp:
+        if rec["kind"] == "images":
+            names, metrics = _images(ctx, rec, params, Path(tmp), report, should_cancel)
+        else:
+            mesh_path = ctx.storage.local_path(rec["input_key"])
+            mesh = load_mesh(
+                mesh_path,
+                limits=MeshLimits(max_bytes=ctx.settings.max_upload_bytes, max_faces=ctx.settings.max_faces),
+            )
+            names, metrics = _texture(ctx, rec, params, mesh, Path(tmp), report, should_cancel)
+        for name in names:
+            ctx.storage.put_file(f"{out_prefix}/{name}", Path(tmp) / name)
+    report.finish()
+    return list(names), metrics
+
+
+def _texture(ctx, rec, params, mesh, tmp: Path, report, should_cancel):
+    from engine.backends.oracle import OracleBackend
+    from engine.texture import TextureParams, texture_mesh, write_outputs
+
+    model = ctx.resolve_model(params.pop("model", "auto"))
+    if params.get("angles"):
+        params["angles"] = tuple(tuple(a) for a in params["angles"])
+    tp = TextureParams(**params)
+    backend = OracleBackend(mesh, device=ctx.device) if model == "oracle" else ctx.backend(model)
+    result = texture_mesh(
+        mesh, tp, backend=backend, glctx=ctx.gl(), progress=report, should_cancel=should_cancel
+    )
+    report("export", 0, 1)
+    write_outputs(ctx.gl(), result, tmp, mesh_name=rec.get("input_name") or "mesh")
+    report("export", 1, 1)
+    metrics = {k: v for k, v in result.metrics.items() if k != "views"}
+    metrics["seconds"] = dict(result.timings)
+    return OUTPUTS_TEXTURE, metrics
+
+
+def _images(ctx, rec, params, tmp: Path, report, should_cancel):
+    from engine.export import png_bytes
+    from engine.images import ImagesParams, center_crop_mask, consistent_images
+    from engine.render import grid
+
+    model = ctx.resolve_model(params.pop("model", "auto"))
+    crop = params.pop("center_crop", None) or params["resolution"] // 2
+    ip = ImagesParams(prompts=tuple(params.pop("prompts")), **params)
+    images = consistent_images(
+        ctx.backend(model),
+        ip,
+        center_crop_mask(ip.resolution, crop),
+        progress=report,
+        should_cancel=should_cancel,
+    )
+    (tmp / "grid.png").write_bytes(png_bytes(grid(images, columns=len(images))))
+    return ("grid.png",), {"images": len(images)}
+
+
+def _notify(ctx: WorkerContext, job_id: str, event: str) -> None:
+    """Queue a webhook delivery when the job asked for this event (sent off the GPU path)."""
+    from service.webhooks_sender import queue_delivery
+
+    rec = ctx.store.get(job_id)
+    if rec and rec.get("webhook_url") and event in (rec.get("webhook_events") or []):
+        queue_delivery(ctx.redis, ctx.settings, rec, event)
