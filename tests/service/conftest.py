@@ -1,0 +1,98 @@
+"""Service fixtures: the app over fakeredis, optionally with a real worker thread running ``tiny``."""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+
+import pytest
+from fastapi.testclient import TestClient
+
+from service.settings import Settings, hash_key
+
+KEYS = {"alice": "alice-key-123", "bob": "bob-key-456", "root": "root-key-789"}
+FAST = {
+    "model": "tiny",
+    "steps": 3,
+    "resolution": 128,
+    "texture_size": 512,
+    "views": 4,
+    "invert_steps": 2,
+    "invert_texture_size": 128,
+}
+
+
+@dataclass
+class Stack:
+    client: TestClient
+    app: object
+    settings: Settings
+    make_redis: object
+    worker: threading.Thread | None = None
+    stop: threading.Event | None = None
+
+    def start_worker(self) -> None:
+        from worker.runner import run_worker
+
+        self.stop = threading.Event()
+        self.worker = threading.Thread(
+            target=run_worker,
+            args=(self.settings, self.make_redis()),
+            kwargs={"stop": self.stop, "device": "cpu"},
+            daemon=True,
+        )
+        self.worker.start()
+        deadline = time.time() + 60
+        while time.time() < deadline:
+            if self.client.get("/readyz").status_code == 200:
+                return
+            time.sleep(0.1)
+        raise RuntimeError("the worker did not become ready")
+
+    def close(self) -> None:
+        if self.stop is not None:
+            self.stop.set()
+            self.worker.join(timeout=60)
+        self.client.__exit__(None, None, None)
+
+
+def make_stack(tmp_path, **overrides) -> Stack:
+    from service.app import create_app
+    from worker.serve import embedded_clients
+
+    values = {
+        "storage_url": f"file://{tmp_path / 'data'}",
+        "api_keys": f"alice={hash_key(KEYS['alice'])},bob={hash_key(KEYS['bob'])}",
+        "admin_keys": f"root={hash_key(KEYS['root'])}",
+        "worker_heartbeat_s": 0.2,
+        "worker_ttl_s": 2.0,
+        "sse_ping_s": 0.5,
+        **overrides,
+    }
+    settings = Settings(**values)
+    sync, aio, make = embedded_clients()
+    app = create_app(settings, redis=sync, aredis=aio)
+    client = TestClient(app)
+    client.__enter__()
+    return Stack(client, app, settings, make)
+
+
+@pytest.fixture
+def stack(tmp_path):
+    s = make_stack(tmp_path)
+    yield s
+    s.close()
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory):
+    """One stack with a worker thread for the module (loading the model once)."""
+    s = make_stack(tmp_path_factory.mktemp("live"))
+    s.start_worker()
+    yield s
+    s.close()
+
+
+def auth(name: str) -> dict[str, str]:
+    return {"Authorization": f"Bearer {KEYS[name]}"}

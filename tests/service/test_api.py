@@ -1,0 +1,305 @@
+"""The HTTP API over fakeredis: submit, read, list, events, cancel, delete, artifacts, errors, auth."""
+
+from __future__ import annotations
+
+import io
+import json
+import time
+
+import pytest
+
+from engine.export import glb_bytes
+from engine.samples import torus
+from tests.service.conftest import FAST, auth
+
+
+@pytest.fixture(scope="module")
+def glb() -> bytes:
+    mesh = torus(segments=16, rings=8, texture_size=32)
+    return glb_bytes(mesh, mesh.materials[0].image[..., :3])
+
+
+def post(
+    client, data: bytes | None, params: dict | None, who="alice", name="mesh.glb", headers=None, **fields
+):
+    """A multipart POST /v1/jobs (always multipart, even without a file part)."""
+    parts = {k: (None, v) for k, v in fields.items()}
+    if params is not None:
+        parts["params"] = (None, json.dumps(params))
+    if data is not None:
+        parts["file"] = (name, io.BytesIO(data), "application/octet-stream")
+    return client.post("/v1/jobs", files=parts, headers={**auth(who), **(headers or {})})
+
+
+def wait_for(
+    client, job_id: str, statuses=("succeeded", "failed", "canceled"), who="alice", timeout=120
+) -> dict:
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        job = client.get(f"/v1/jobs/{job_id}", headers=auth(who)).json()
+        if job["status"] in statuses:
+            return job
+        time.sleep(0.1)
+    raise AssertionError(f"job {job_id} stuck in {job['status']}")
+
+
+def assert_problem(resp, status: int, code: str) -> dict:
+    assert resp.status_code == status, resp.text
+    assert resp.headers["content-type"].startswith("application/problem+json")
+    body = resp.json()
+    assert body["code"] == code and body["status"] == status and body["detail"]
+    return body
+
+
+def test_submit_queues_a_job_with_location(stack, glb):
+    resp = post(stack.client, glb, {"prompt": "a donut", **FAST})
+    assert resp.status_code == 202, resp.text
+    job = resp.json()
+    assert resp.headers["location"] == f"/v1/jobs/{job['id']}"
+    assert job["status"] == "queued" and job["queue_position"] == 0
+    assert job["params"]["prompt"] == "a donut" and job["params"]["guidance_scale"] == 7.5  # defaults filled
+    again = stack.client.get(job["links"]["self"], headers=auth("alice")).json()
+    assert again["id"] == job["id"]
+    second = post(stack.client, glb, {"prompt": "another", **FAST}).json()
+    assert second["queue_position"] == 1
+    listed = stack.client.get("/v1/jobs", headers=auth("alice")).json()
+    assert [j["id"] for j in listed["items"]] == [second["id"], job["id"]]  # newest first
+
+
+def test_list_filters_and_pages(stack, glb):
+    ids = [post(stack.client, glb, {"prompt": f"p{i}", **FAST}).json()["id"] for i in range(3)]
+    stack.client.post(f"/v1/jobs/{ids[0]}/cancel", headers=auth("alice"))
+    page1 = stack.client.get("/v1/jobs?limit=2", headers=auth("alice")).json()
+    assert [j["id"] for j in page1["items"]] == [ids[2], ids[1]] and page1["next_cursor"]
+    page2 = stack.client.get(f"/v1/jobs?limit=2&cursor={page1['next_cursor']}", headers=auth("alice")).json()
+    assert [j["id"] for j in page2["items"]] == [ids[0]] and page2["next_cursor"] is None
+    canceled = stack.client.get("/v1/jobs?status=canceled", headers=auth("alice")).json()
+    assert [j["id"] for j in canceled["items"]] == [ids[0]]
+    assert_problem(stack.client.get("/v1/jobs?status=done", headers=auth("alice")), 422, "invalid_request")
+    assert_problem(stack.client.get("/v1/jobs?cursor=garbage", headers=auth("alice")), 422, "invalid_cursor")
+
+
+def test_a_job_runs_to_success_with_events_and_artifacts(live, glb):
+    client = live.client
+    job = post(client, glb, {"prompt": "a donut", **FAST}).json()
+    done = wait_for(client, job["id"])
+    assert done["status"] == "succeeded", done
+    assert done["progress"]["fraction"] == 1.0 and done["started_at"] and done["finished_at"]
+    assert set(done["artifacts"]) == {
+        "model.glb",
+        "model.zip",
+        "texture.png",
+        "preview.png",
+        "views.png",
+        "metrics.json",
+        "manifest.json",
+    }
+    assert done["metrics"]["coverage"] > 0
+    glb_resp = client.get(done["artifacts"]["model.glb"], headers=auth("alice"))
+    assert glb_resp.status_code == 200 and glb_resp.headers["content-type"] == "model/gltf-binary"
+    assert glb_resp.content[:4] == b"glTF"
+    etag = glb_resp.headers["etag"]
+    assert (
+        client.get(
+            done["artifacts"]["model.glb"], headers={**auth("alice"), "If-None-Match": etag}
+        ).status_code
+        == 304
+    )
+    part = client.get(done["artifacts"]["texture.png"], headers={**auth("alice"), "Range": "bytes=0-7"})
+    assert part.status_code == 206 and part.content == b"\x89PNG\r\n\x1a\n"
+    manifest = client.get(done["artifacts"]["manifest.json"], headers=auth("alice")).json()
+    assert manifest["params"]["steps"] == 3
+    # the event stream, whole, then resumed after an event: no gaps, no duplicates
+    events = read_sse(client, done["links"]["events"])
+    kinds = [e["event"] for e in events]
+    assert kinds[0] == "status" and kinds[-1] == "terminal" and "stage" in kinds and "progress" in kinds
+    assert events[-1]["data"]["status"] == "succeeded" and events[-1]["data"]["id"] == job["id"]
+    middle = events[len(events) // 2]["id"]
+    resumed = read_sse(client, done["links"]["events"], last_event_id=middle)
+    assert [e["id"] for e in resumed] == [e["id"] for e in events[len(events) // 2 + 1 :]]
+    metrics = client.get("/metrics").text
+    assert 'meshtex_jobs{status="succeeded"}' in metrics and "meshtex_stage_seconds_total" in metrics
+    models = {
+        m["name"]: m["available"] for m in client.get("/v1/models", headers=auth("alice")).json()["items"]
+    }
+    assert models["tiny"] is True
+
+
+def read_sse(client, url: str, last_event_id: str | None = None) -> list[dict]:
+    headers = {**auth("alice"), **({"Last-Event-ID": last_event_id} if last_event_id else {})}
+    events, cur = [], {}
+    with client.stream("GET", url, headers=headers) as resp:
+        assert resp.headers["content-type"].startswith("text/event-stream")
+        for line in resp.iter_lines():
+            if line.startswith("id: "):
+                cur["id"] = line[4:]
+            elif line.startswith("event: "):
+                cur["event"] = line[7:]
+            elif line.startswith("data: "):
+                cur["data"] = json.loads(line[6:])
+            elif line == "" and "event" in cur:
+                events.append(cur)
+                cur = {}
+    return events
+
+
+def test_cancel_queued_never_runs_and_cancel_running_stops(live, glb):
+    client = live.client
+    running = post(client, glb, {"prompt": "slow", **FAST, "steps": 200}).json()
+    queued = post(client, glb, {"prompt": "waiting", **FAST}).json()
+    wait_for(client, running["id"], statuses=("running",))
+    stopped_queued = client.post(f"/v1/jobs/{queued['id']}/cancel", headers=auth("alice")).json()
+    assert stopped_queued["status"] == "canceled"
+    client.post(f"/v1/jobs/{running['id']}/cancel", headers=auth("alice"))
+    final = wait_for(client, running["id"])
+    assert final["status"] == "canceled" and final["error"]["code"] == "canceled"
+    time.sleep(0.5)
+    after = client.get(f"/v1/jobs/{queued['id']}", headers=auth("alice")).json()
+    assert after["status"] == "canceled" and after["started_at"] is None and after["artifacts"] == {}
+    # cancelling a finished job is a no-op
+    assert (
+        client.post(f"/v1/jobs/{queued['id']}/cancel", headers=auth("alice")).json()["status"] == "canceled"
+    )
+
+
+def test_a_failing_job_ends_failed_with_a_code(live):
+    # a mesh without UVs with uv=keep: valid upload, fails in the engine with a stable code
+    obj = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf 1 2 4\nf 1 3 4\nf 2 3 4\n"
+    job = post(live.client, obj, {"prompt": "x", **FAST, "uv": "keep"}, name="t.obj").json()
+    final = wait_for(live.client, job["id"])
+    assert final["status"] == "failed" and final["error"]["code"] == "no_uv"
+
+
+def test_delete_removes_record_and_artifacts(stack, glb):
+    job = post(stack.client, glb, {"prompt": "x", **FAST}).json()
+    folder = stack.settings.storage_root / "jobs" / job["id"]
+    assert folder.is_dir()
+    assert stack.client.delete(f"/v1/jobs/{job['id']}", headers=auth("alice")).status_code == 204
+    assert_problem(stack.client.get(f"/v1/jobs/{job['id']}", headers=auth("alice")), 404, "job_not_found")
+    assert not folder.exists()
+
+
+@pytest.mark.parametrize(
+    ("data", "params", "status", "code"),
+    [
+        (b"", {"prompt": "x"}, 400, "empty_file"),
+        (b"\x00\x01garbage" * 50, {"prompt": "x"}, 415, "unsupported_media_type"),
+        (b"glTF\x02\x00\x00\x00\xff\xff\x00\x00truncated", {"prompt": "x"}, 422, "parse_error"),
+        (b"v 0 0 0\nv 1 1 1\nv 2 2 2\nf 1 2 3\n", {"prompt": "x"}, 422, "zero_area"),
+        (None, {"prompt": "x"}, 422, "invalid_request"),
+        ("glb", {"prompt": "x", "steps": "many"}, 422, "invalid_params"),
+        ("glb", {"prompt": "x", "steps": 0}, 422, "invalid_params"),
+        ("glb", {"prompt": "x", "guidance_scale": 51}, 422, "invalid_params"),
+        ("glb", {"prompt": "x", "colour": "red"}, 422, "invalid_params"),
+        ("glb", {"prompt": ""}, 422, "invalid_params"),
+        ("glb", None, 422, "invalid_request"),
+    ],
+)
+def test_bad_input_is_a_4xx_problem(stack, glb, data, params, status, code):
+    body = assert_problem(post(stack.client, glb if data == "glb" else data, params), status, code)
+    if code == "invalid_params":
+        assert body["errors"] and all(e["field"].startswith("params") for e in body["errors"])
+    assert stack.client.get("/healthz").status_code == 200
+
+
+def test_oversized_upload_is_413_and_nothing_is_kept(tmp_path, glb):
+    from tests.service.conftest import make_stack
+
+    s = make_stack(tmp_path, max_upload_bytes=2048)
+    try:
+        assert_problem(post(s.client, glb, {"prompt": "x"}), 413, "file_too_large")
+        jobs = s.settings.storage_root / "jobs"
+        assert not jobs.exists() or not any(jobs.iterdir())
+    finally:
+        s.close()
+
+
+def test_bad_ids_and_artifact_names(stack, glb):
+    assert_problem(stack.client.get("/v1/jobs/not-a-uuid", headers=auth("alice")), 422, "invalid_job_id")
+    job = post(stack.client, glb, {"prompt": "x", **FAST}).json()
+    for name in ("secret.txt", "model.glb", ".env", "..model.glb"):
+        resp = stack.client.get(f"/v1/jobs/{job['id']}/artifacts/{name}", headers=auth("alice"))
+        assert resp.status_code == 404 and resp.json()["code"] == "artifact_not_found"
+    for path in ("../../../etc/passwd", "..%2F..%2Fetc%2Fpasswd", "%2Fetc%2Fpasswd"):
+        resp = stack.client.get(f"/v1/jobs/{job['id']}/artifacts/{path}", headers=auth("alice"))
+        assert resp.status_code == 404 and resp.headers["content-type"].startswith("application/problem+json")
+    assert (
+        stack.client.get(
+            f"/v1/jobs/{job['id']}/events", headers={**auth("alice"), "Last-Event-ID": "x"}
+        ).status_code
+        == 422
+    )
+
+
+def test_idempotency_key_replays_or_refuses(stack, glb):
+    first = post(stack.client, glb, {"prompt": "x", **FAST}, headers={"Idempotency-Key": "k1"})
+    again = post(stack.client, glb, {"prompt": "x", **FAST}, headers={"Idempotency-Key": "k1"})
+    assert first.status_code == again.status_code == 202
+    assert again.json()["id"] == first.json()["id"] and again.headers["idempotent-replayed"] == "true"
+    assert len(stack.client.get("/v1/jobs", headers=auth("alice")).json()["items"]) == 1
+    other = post(stack.client, glb, {"prompt": "y", **FAST}, headers={"Idempotency-Key": "k1"})
+    assert_problem(other, 422, "idempotency_key_reused")
+
+
+def test_keys_own_their_jobs(stack, glb):
+    assert_problem(stack.client.get("/v1/jobs"), 401, "unauthorized")
+    assert_problem(stack.client.get("/v1/jobs", headers={"X-API-Key": "wrong"}), 401, "unauthorized")
+    job = post(stack.client, glb, {"prompt": "x", **FAST}).json()
+    assert_problem(stack.client.get(f"/v1/jobs/{job['id']}", headers=auth("bob")), 404, "job_not_found")
+    assert stack.client.get("/v1/jobs", headers=auth("bob")).json()["items"] == []
+    assert_problem(
+        stack.client.post(f"/v1/jobs/{job['id']}/cancel", headers=auth("bob")), 404, "job_not_found"
+    )
+    assert stack.client.get(f"/v1/jobs/{job['id']}", headers=auth("root")).status_code == 200  # admin
+    assert (
+        stack.client.get(f"/v1/jobs/{job['id']}", headers={"X-API-Key": "alice-key-123"}).status_code == 200
+    )
+
+
+def test_active_job_cap_and_rate_limit(tmp_path, glb):
+    from tests.service.conftest import make_stack
+
+    s = make_stack(tmp_path, max_active_jobs_per_key=2, rate_limit_per_minute=4)
+    try:
+        for _ in range(2):
+            assert post(s.client, glb, {"prompt": "x", **FAST}).status_code == 202
+        assert_problem(post(s.client, glb, {"prompt": "x", **FAST}), 429, "too_many_active_jobs")
+        assert post(s.client, glb, {"prompt": "x", **FAST}, who="bob").status_code == 202  # per key
+        post(s.client, glb, {"prompt": "x", **FAST})
+        limited = post(s.client, glb, {"prompt": "x", **FAST})
+        assert_problem(limited, 429, "rate_limited")
+        assert int(limited.headers["retry-after"]) >= 1
+    finally:
+        s.close()
+
+
+def test_webhook_urls_to_internal_addresses_are_refused(stack, glb):
+    for url in (
+        "http://127.0.0.1:9/hook",
+        "http://10.0.0.5/hook",
+        "http://169.254.169.254/latest",
+        "ftp://x.org/",
+    ):
+        body = assert_problem(
+            post(stack.client, glb, {"prompt": "x", **FAST}, webhook_url=url), 422, "webhook_url_forbidden"
+        )
+        assert body["errors"][0]["field"] == "webhook_url"
+
+
+def test_health_readiness_and_openapi_in_sync(stack):
+    from pathlib import Path
+
+    from service.openapi import openapi_yaml
+
+    assert stack.client.get("/healthz").json()["status"] == "ok"
+    ready = stack.client.get("/readyz")
+    assert ready.status_code == 503 and "0 live" in ready.json()["checks"]["workers"]  # no worker yet
+    on_disk = (Path(__file__).resolve().parents[2] / "openapi.yaml").read_text()
+    assert on_disk == openapi_yaml(), "openapi.yaml is stale: run `meshtex openapi > openapi.yaml`"
+
+
+def test_a_body_that_is_not_multipart_is_400(stack):
+    resp = stack.client.post(
+        "/v1/jobs", content=b'{"prompt": "x"}', headers={**auth("alice"), "Content-Type": "application/json"}
+    )
+    assert_problem(resp, 400, "bad_upload")
