@@ -303,3 +303,25 @@ def test_a_body_that_is_not_multipart_is_400(stack):
         "/v1/jobs", content=b'{"prompt": "x"}', headers={**auth("alice"), "Content-Type": "application/json"}
     )
     assert_problem(resp, 400, "bad_upload")
+
+
+def test_shutdown_requeues_the_running_job_and_a_new_worker_finishes_it(tmp_path, glb):
+    from tests.service.conftest import make_stack
+    from worker import runner
+
+    s = make_stack(tmp_path)
+    try:
+        s.start_worker()
+        job = post(s.client, glb, {"prompt": "slow", **FAST, "steps": 200}).json()
+        wait_for(s.client, job["id"], statuses=("running",))
+        runner._CONTEXT.shutdown_deadline = time.time() - 1  # the grace period is over
+        s.stop.set()
+        s.worker.join(timeout=60)
+        requeued = s.client.get(f"/v1/jobs/{job['id']}", headers=auth("alice")).json()
+        assert requeued["status"] == "queued" and requeued["attempts"] == 0
+        s.stop = None
+        s.start_worker()
+        final = wait_for(s.client, job["id"], timeout=300)
+        assert final["status"] == "succeeded" and final["attempts"] == 1
+    finally:
+        s.close()

@@ -1,0 +1,159 @@
+"""Queue mechanics on fakeredis: the reaper, webhook signing and delivery, graceful requeue, layering."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+import time
+from http.server import BaseHTTPRequestHandler, HTTPServer
+from typing import ClassVar
+
+import fakeredis
+import pytest
+
+from service.queue import reap_lost_jobs, rq_queue
+from service.settings import Settings
+from service.store import JobStore, now
+from service.webhooks import build_delivery, check_webhook_url, sign, verify
+from service.webhooks_sender import WebhookSender
+
+
+def _running_job(store: JobStore, attempts: int, worker: str = "ghost") -> str:
+    job_id = "5b0f1c3e-0000-4000-8000-000000000001"
+    store.create(
+        {
+            "id": job_id,
+            "owner": "o",
+            "kind": "texture",
+            "status": "queued",
+            "created_at": now(),
+            "params": {},
+            "attempts": 0,
+        }
+    )
+    assert store.transition(job_id, ["queued"], "running", worker=worker, attempts=attempts)
+    return job_id
+
+
+def test_reaper_requeues_a_job_whose_worker_died():
+    r = fakeredis.FakeStrictRedis()
+    store = JobStore(r)
+    job_id = _running_job(store, attempts=1)
+    assert reap_lost_jobs(store, "meshtex", max_attempts=3) == [job_id]
+    rec = store.get(job_id)
+    assert rec["status"] == "queued" and rec["attempts"] == 1
+    assert rq_queue(r, "meshtex").count == 1
+    assert reap_lost_jobs(store, "meshtex", max_attempts=3) == []  # not running any more
+
+
+def test_reaper_fails_a_job_lost_too_often_and_spares_live_workers():
+    r = fakeredis.FakeStrictRedis()
+    store = JobStore(r)
+    job_id = _running_job(store, attempts=3)
+    reap_lost_jobs(store, "meshtex", max_attempts=3)
+    rec = store.get(job_id)
+    assert rec["status"] == "failed" and rec["error"]["code"] == "worker_lost"
+    assert [e[1] for e in store.read_events(job_id)] == ["terminal"]
+    r2 = fakeredis.FakeStrictRedis()
+    store2 = JobStore(r2)
+    alive = _running_job(store2, attempts=1, worker="w1")
+    r2.set(store2.k_worker("w1"), json.dumps({"name": "w1"}), ex=10)
+    assert reap_lost_jobs(store2, "meshtex", max_attempts=3) == []
+    assert store2.get(alive)["status"] == "running"
+
+
+def test_status_changes_are_exclusive():
+    store = JobStore(fakeredis.FakeStrictRedis())
+    job_id = _running_job(store, attempts=1)
+    assert store.transition(job_id, ["running"], "canceled")
+    assert not store.transition(job_id, ["running"], "succeeded")  # a late finisher loses
+    assert store.get(job_id)["status"] == "canceled"
+    assert store.status_counts() == {"queued": 0, "running": 0, "canceled": 1}
+
+
+def test_standard_webhooks_signature_vector():
+    # the test vector of the Standard Webhooks specification
+    secret = "whsec_MfKQ9r8GKYqrTwjUPD8ILPZIo2LaLaSw"
+    body = b'{"test": 2432232314}'
+    assert sign(secret, "msg_p5jXN8AQM9LWM0D4loKWxJek", 1614265330, body) == (
+        "v1,g0hM9SsE+OTPJTGt/tmIKtSyZlE3uFJELVlNIOLJ1OE="
+    )
+    headers, payload = build_delivery(secret, "terminal", {"id": "x"})
+    assert verify(secret, headers, payload)
+    assert not verify(secret, headers, payload + b" ")
+
+
+def test_webhook_url_checks():
+    for bad in (
+        "http://localhost/x",
+        "http://127.0.0.1/x",
+        "http://[::1]/x",
+        "http://192.168.1.2/x",
+        "file:///etc",
+    ):
+        with pytest.raises(ValueError):
+            check_webhook_url(bad, set())
+    check_webhook_url("http://127.0.0.1:9999/hook", {"127.0.0.1"})  # allow-listed
+    check_webhook_url("https://93.184.215.14/hook", set(), resolve=False)
+
+
+class _Hook(BaseHTTPRequestHandler):
+    received: ClassVar[list] = []
+    status = 200
+
+    def do_POST(self):
+        body = self.rfile.read(int(self.headers["content-length"]))
+        _Hook.received.append(({k.lower(): v for k, v in self.headers.items()}, body))
+        self.send_response(_Hook.status)
+        self.end_headers()
+
+    def log_message(self, *args):
+        pass
+
+
+@pytest.fixture
+def hook_server():
+    server = HTTPServer(("127.0.0.1", 0), _Hook)
+    _Hook.received = []
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    yield f"http://127.0.0.1:{server.server_port}/hook"
+    server.shutdown()
+
+
+def test_webhook_delivery_is_signed_and_retried(hook_server):
+    r = fakeredis.FakeStrictRedis()
+    settings = Settings(
+        webhook_secret="whsec_" + "c2VjcmV0LXNlY3JldC1zZWNyZXQ=", webhook_allow_hosts="127.0.0.1"
+    )
+    sender = WebhookSender(r, settings)
+    item = {
+        "url": hook_server,
+        "event": "terminal",
+        "payload": {"id": "j1", "status": "succeeded"},
+        "attempt": 0,
+    }
+    _Hook.status = 200
+    assert sender.deliver(dict(item))
+    headers, body = _Hook.received[-1]
+    assert verify(settings.webhook_secret, headers, body)
+    assert json.loads(body)["data"]["status"] == "succeeded" and json.loads(body)["type"] == "job.terminal"
+    _Hook.status = 500
+    assert not sender.deliver(dict(item))
+    retry = r.zrange("meshtex:webhooks:retry", 0, -1, withscores=True)
+    assert len(retry) == 1 and retry[0][1] > time.time()
+    assert json.loads(retry[0][0])["attempt"] == 1
+
+
+def test_service_layer_never_imports_torch():
+    code = (
+        "import sys; import service.app, service.store, service.queue, service.webhooks_sender;"
+        "import service.openapi;"
+        "heavy = ('torch', 'moderngl', 'diffusers', 'engine.texture', 'engine.raster');"
+        "bad = [m for m in heavy if m in sys.modules];"
+        "print(bad); sys.exit(1 if bad else 0)"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
