@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Set up everything meshtex needs on a fresh Debian/Ubuntu machine with Python 3.11:
-# the headless EGL packages, a virtual environment at .venv with the project, the CPU torch build where
+# the headless EGL packages (and, for the tests, redis-server), a virtual environment at .venv with the project, the CPU torch build where
 # there is no NVIDIA GPU, and (for the tests) the Khronos glTF validator from the npm registry.
 # Safe to run again: each step is skipped when already done.
 set -euo pipefail
@@ -24,6 +24,8 @@ apt_install() {
 
 if command -v dpkg >/dev/null 2>&1; then
     apt_install libegl1 libegl-mesa0 libgl1-mesa-dri
+    # the tests' integration tier starts its own redis-server
+    [ "$want_dev" = 1 ] && apt_install redis-server
 fi
 
 PY=${PYTHON:-}

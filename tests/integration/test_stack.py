@@ -1,0 +1,121 @@
+"""The whole stack in separate processes on a real Redis: jobs over HTTP, SSE resume, cancel, a worker
+killed with SIGKILL mid-job, ownership."""
+
+from __future__ import annotations
+
+import json
+import time
+
+import httpx
+import pytest
+
+from engine.export import glb_bytes
+from engine.samples import torus
+from tests.integration.conftest import client
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
+FAST = {
+    "model": "tiny",
+    "steps": 3,
+    "resolution": 128,
+    "texture_size": 512,
+    "views": 4,
+    "invert_steps": 2,
+    "invert_texture_size": 128,
+}
+
+
+@pytest.fixture(scope="module")
+def glb() -> bytes:
+    mesh = torus(segments=16, rings=8, texture_size=32)
+    return glb_bytes(mesh, mesh.materials[0].image[..., :3])
+
+
+def submit(c: httpx.Client, glb: bytes, **params) -> dict:
+    resp = c.post(
+        "/v1/jobs",
+        files={"file": ("m.glb", glb), "params": (None, json.dumps({"prompt": "x", **FAST, **params}))},
+    )
+    assert resp.status_code == 202, resp.text
+    return resp.json()
+
+
+def wait(c: httpx.Client, job_id: str, statuses=("succeeded", "failed", "canceled"), timeout=240) -> dict:
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        job = c.get(f"/v1/jobs/{job_id}").json()
+        if job["status"] in statuses:
+            return job
+        time.sleep(0.2)
+    raise AssertionError(f"job stuck in {job['status']}: {job}")
+
+
+def sse(
+    c: httpx.Client, job_id: str, last_id: str | None = None, stop_after: int | None = None
+) -> list[dict]:
+    events, cur = [], {}
+    headers = {"Last-Event-ID": last_id} if last_id else {}
+    with c.stream("GET", f"/v1/jobs/{job_id}/events", headers=headers, timeout=120) as resp:
+        for line in resp.iter_lines():
+            if line.startswith("id: "):
+                cur["id"] = line[4:]
+            elif line.startswith("event: "):
+                cur["event"] = line[7:]
+            elif line.startswith("data: "):
+                cur["data"] = json.loads(line[6:])
+            elif line == "" and "event" in cur:
+                events.append(cur)
+                cur = {}
+                if stop_after is not None and len(events) >= stop_after:
+                    break
+    return events
+
+
+def test_job_over_http_end_to_end_and_sse_resume(api, workers, glb):
+    workers.start("w-main")
+    c = client(api)
+    job = submit(c, glb, steps=30)
+    first = sse(c, job["id"], stop_after=4)  # drop the connection mid-job
+    rest = sse(c, job["id"], last_id=first[-1]["id"])
+    whole = sse(c, job["id"])
+    assert [e["id"] for e in first + rest] == [e["id"] for e in whole]  # no gap, no duplicate
+    assert whole[-1]["event"] == "terminal" and whole[-1]["data"]["status"] == "succeeded"
+    done = c.get(f"/v1/jobs/{job['id']}").json()
+    glb_out = c.get(done["artifacts"]["model.glb"])
+    assert glb_out.status_code == 200 and glb_out.content[:4] == b"glTF"
+    ready = httpx.get(f"{api}/readyz").json()
+    assert ready["status"] == "ready"
+
+
+def test_cancel_while_queued_and_while_running(api, workers, glb):
+    c = client(api)
+    running = submit(c, glb, steps=200)
+    queued = submit(c, glb)
+    wait(c, running["id"], statuses=("running",))
+    assert c.post(f"/v1/jobs/{queued['id']}/cancel").json()["status"] == "canceled"
+    c.post(f"/v1/jobs/{running['id']}/cancel")
+    assert wait(c, running["id"])["status"] == "canceled"
+    time.sleep(1.0)
+    assert c.get(f"/v1/jobs/{queued['id']}").json()["started_at"] is None
+
+
+def test_a_worker_killed_mid_job_is_recovered(api, workers, glb):
+    c = client(api)
+    workers.stop_all()
+    victim = workers.start("w-victim")
+    job = submit(c, glb, steps=200)
+    running = wait(c, job["id"], statuses=("running",), timeout=120)
+    assert running["attempts"] == 1
+    victim.kill9()  # no goodbye: its heartbeat just stops
+    workers.start("w-rescue")
+    final = wait(c, job["id"], timeout=600)
+    assert final["status"] == "succeeded" and final["attempts"] == 2, final
+
+
+def test_another_key_cannot_see_the_job(api, glb):
+    alice, bob = client(api, "alice"), client(api, "bob")
+    job = submit(alice, glb)
+    resp = bob.get(f"/v1/jobs/{job['id']}")
+    assert resp.status_code == 404 and resp.headers["content-type"].startswith("application/problem+json")
+    assert job["id"] not in [j["id"] for j in bob.get("/v1/jobs").json()["items"]]
+    alice.post(f"/v1/jobs/{job['id']}/cancel")
