@@ -593,3 +593,250 @@ components:
           title: Eta S
       type: object
       title: Progress
+    TextureJobParams:
+      additionalProperties: false
+      description: The engine's texturing parameters (bounds as the engine enforces
+        them).
+      properties:
+        prompt:
+          maxLength: 1000
+          minLength: 1
+          title: Prompt
+          type: string
+        negative_prompt:
+          default: ''
+          maxLength: 1000
+          title: Negative Prompt
+          type: string
+        model:
+          default: auto
+          enum:
+          - auto
+          - sd2-depth
+          - tiny
+          - oracle
+          title: Model
+          type: string
+        seed:
+          default: 0
+          maximum: 9223372036854775807
+          minimum: 0
+          title: Seed
+          type: integer
+        steps:
+          default: 50
+          maximum: 200
+          minimum: 1
+          title: Steps
+          type: integer
+        guidance_scale:
+          default: 7.5
+          maximum: 50.0
+          minimum: 0.0
+          title: Guidance Scale
+          type: number
+        scheduler:
+          default: ddim
+          enum:
+          - ddim
+          - euler
+          - dpmsolver++
+          - unipc
+          title: Scheduler
+          type: string
+        eta:
+          default: 0.0
+          maximum: 1.0
+          minimum: 0.0
+          title: Eta
+          type: number
+        views:
+          default: 8
+          maximum: 32
+          minimum: 1
+          title: Views
+          type: integer
+        camera_layout:
+          default: sphere
+          enum:
+          - sphere
+          - hemisphere
+          - ring
+          - list
+          title: Camera Layout
+          type: string
+        angles:
+          anyOf:
+          - items:
+              maxItems: 2
+              minItems: 2
+              prefixItems:
+              - type: number
+              - type: number
+              type: array
+            maxItems: 32
+            type: array
+          - type: 'null'
+          default: null
+          title: Angles
+        front_weight:
+          default: 1.0
+          maximum: 10.0
+          minimum: 0.1
+          title: Front Weight
+          type: number
+        view_prompts:
+          default: true
+          title: View Prompts
+          type: boolean
+        sh_order:
+          default: 1
+          enum:
+          - 0
+          - 1
+          - 2
+          title: Sh Order
+          type: integer
+        alpha:
+          default: 0.9
+          maximum: 1.0
+          minimum: 0.0
+          title: Alpha
+          type: number
+        latent_texture_size:
+          anyOf:
+          - const: auto
+            type: string
+          - maximum: 2048
+            minimum: 16
+            type: integer
+          default: auto
+          title: Latent Texture Size
+        weight_power:
+          default: 1.0
+          maximum: 8.0
+          minimum: 0.0
+          title: Weight Power
+          type: number
+        resolution:
+          default: 512
+          maximum: 1024
+          minimum: 64
+          title: Resolution
+          type: integer
+        texture_size:
+          default: 1024
+          maximum: 4096
+          minimum: 512
+          title: Texture Size
+          type: integer
+        uv:
+          default: auto
+          enum:
+          - auto
+          - keep
+          - unwrap
+          title: Uv
+          type: string
+        background:
+          default: noise
+          enum:
+          - noise
+          - fixed
+          title: Background
+          type: string
+        invert:
+          default: true
+          title: Invert
+          type: boolean
+        invert_steps:
+          default: 40
+          maximum: 500
+          minimum: 0
+          title: Invert Steps
+          type: integer
+        invert_lr:
+          default: 0.02
+          maximum: 1.0
+          minimum: 1.0e-05
+          title: Invert Lr
+          type: number
+        invert_texture_size:
+          default: 512
+          maximum: 2048
+          minimum: 64
+          title: Invert Texture Size
+          type: integer
+      required:
+      - prompt
+      title: TextureJobParams
+      type: object
+    ImagesJobParams:
+      additionalProperties: false
+      description: 'Consistent 2D diffusion (Alg. 1): N prompts, a centred shared
+        square (or an uploaded mask).'
+      properties:
+        prompts:
+          items:
+            maxLength: 1000
+            minLength: 1
+            type: string
+          maxItems: 16
+          minItems: 1
+          title: Prompts
+          type: array
+        negative_prompt:
+          default: ''
+          maxLength: 1000
+          title: Negative Prompt
+          type: string
+        model:
+          default: auto
+          enum:
+          - auto
+          - sd2-depth
+          - tiny
+          title: Model
+          type: string
+        alpha:
+          default: 0.97
+          maximum: 1.0
+          minimum: 0.0
+          title: Alpha
+          type: number
+        seed:
+          default: 0
+          maximum: 9223372036854775807
+          minimum: 0
+          title: Seed
+          type: integer
+        steps:
+          default: 50
+          maximum: 200
+          minimum: 1
+          title: Steps
+          type: integer
+        guidance_scale:
+          default: 7.5
+          maximum: 50.0
+          minimum: 0.0
+          title: Guidance Scale
+          type: number
+        resolution:
+          default: 512
+          maximum: 1024
+          minimum: 64
+          title: Resolution
+          type: integer
+        center_crop:
+          anyOf:
+          - maximum: 1024
+            minimum: 1
+            type: integer
+          - type: 'null'
+          default: 256
+          title: Center Crop
+      required:
+      - prompts
+      title: ImagesJobParams
+      type: object

@@ -15,6 +15,7 @@ import uuid
 from contextlib import asynccontextmanager, suppress
 from dataclasses import dataclass
 from datetime import UTC, datetime
+from pathlib import Path
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, FastAPI, Header, Query, Request
@@ -24,6 +25,7 @@ from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.staticfiles import StaticFiles
 
 from service import metrics as prom
 from service.errors import (
@@ -56,6 +58,7 @@ from service.uploads import BadUpload, UploadTooLarge, parse_upload
 from service.webhooks import WebhookURLError, check_webhook_url
 
 log = logging.getLogger("meshtex")
+STATIC_DIR = Path(__file__).resolve().parent / "static"
 
 
 @dataclass(frozen=True)
@@ -671,12 +674,25 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
     def metrics() -> Response:
         return prom.render(app.state.store, rq_queue(app.state.redis, settings.queue_name))
 
+    app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+
+    def openapi_with_params() -> dict:
+        # the params part of POST /v1/jobs is JSON inside multipart: publish its schemas too
+        if app.openapi_schema is None:
+            from fastapi.openapi.utils import get_openapi
+
+            schema = get_openapi(title=app.title, version=app.version, summary=app.summary, routes=app.routes)
+            components = schema.setdefault("components", {}).setdefault("schemas", {})
+            for model in (TextureJobParams, ImagesJobParams):
+                components[model.__name__] = model.model_json_schema(ref_template="#/components/schemas/{model}")
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi_with_params
+
     @app.get("/", response_class=HTMLResponse, include_in_schema=False)
-    def index() -> HTMLResponse:
-        return HTMLResponse(
-            "<!doctype html><title>meshtex</title><h1>meshtex</h1>"
-            "<p>API: <a href='/docs'>/docs</a>, <code>/v1/jobs</code></p>"
-        )
+    def index() -> FileResponse:
+        return FileResponse(STATIC_DIR / "index.html", media_type="text/html")
 
     return app
 

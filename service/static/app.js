@@ -1,0 +1,442 @@
+// meshtex dashboard: uses only the public /v1 API (and /openapi.json for the parameter bounds).
+const STAGES = ["load", "uv", "cameras", "rasterize", "diffuse", "invert", "bake", "export"];
+const FORM_PARAMS = ["model", "seed", "views", "camera_layout", "guidance_scale", "steps", "sh_order", "alpha",
+  "resolution", "invert_steps",
+  "latent_texture_size", "texture_size", "uv"];
+const TERMINAL = ["succeeded", "failed", "canceled"];
+const state = { key: localStorage.getItem("meshtex.apiKey") || "", schema: null, stop: [], blobs: new Map() };
+
+const $ = (sel, root = document) => root.querySelector(sel);
+const el = (tag, attrs = {}, ...kids) => {
+  const node = document.createElement(tag);
+  for (const [k, v] of Object.entries(attrs)) {
+    if (k === "class") node.className = v;
+    else if (k.startsWith("on")) node.addEventListener(k.slice(2), v);
+    else if (v !== undefined && v !== null) node.setAttribute(k, v);
+  }
+  for (const kid of kids) if (kid !== null && kid !== undefined) node.append(kid);
+  return node;
+};
+
+function authHeaders() { return state.key ? { Authorization: `Bearer ${state.key}` } : {}; }
+
+class ApiError extends Error {
+  constructor(status, problem) { super(problem.detail || `HTTP ${status}`); this.status = status; this.problem = problem; }
+}
+
+async function api(path, opts = {}) {
+  const resp = await fetch(path, { ...opts, headers: { ...authHeaders(), ...(opts.headers || {}) } });
+  if (!resp.ok) {
+    let problem;
+    try { problem = await resp.json(); } catch { problem = { code: `http_${resp.status}`, detail: resp.statusText }; }
+    throw new ApiError(resp.status, problem);
+  }
+  return resp;
+}
+
+function explain(err) {
+  if (!(err instanceof ApiError)) return `The server cannot be reached (${err.message}).`;
+  if (err.status === 401) return "This server needs an API key: enter it at the top and save.";
+  if (err.status === 403) return "This API key may not do that.";
+  if (err.status === 404) return "Not found: it does not exist, or it belongs to another API key.";
+  return `${err.problem.detail} (${err.problem.code})`;
+}
+
+function notice(message, kind = "error") {
+  const box = $("#notice");
+  if (!message) { box.hidden = true; box.textContent = ""; return; }
+  box.hidden = false;
+  box.className = `notice ${kind}`;
+  box.textContent = message;
+}
+
+function fmtSeconds(s) {
+  if (s === null || s === undefined || Number.isNaN(s)) return "";
+  if (s < 60) return `${s.toFixed(s < 10 ? 1 : 0)} s`;
+  const m = Math.floor(s / 60);
+  return m < 60 ? `${m} min ${Math.round(s % 60)} s` : `${Math.floor(m / 60)} h ${m % 60} min`;
+}
+
+function age(iso) { return iso ? fmtSeconds((Date.now() - Date.parse(iso)) / 1000) + " ago" : ""; }
+
+function duration(job) {
+  if (!job.started_at) return "";
+  const end = job.finished_at ? Date.parse(job.finished_at) : Date.now();
+  return fmtSeconds((end - Date.parse(job.started_at)) / 1000);
+}
+
+function progressBar(job) {
+  const p = job.progress || {};
+  const done = job.status === "succeeded";
+  const fraction = done ? 1 : (p.fraction || 0);
+  const label = done ? "done" : job.status === "running"
+    ? `${p.stage || "starting"} ${p.total ? `${p.step}/${p.total}` : ""}${p.eta_s != null ? ` · ETA ${fmtSeconds(p.eta_s)}` : ""}`
+    : job.status;
+  return el("div", { class: "progress", role: "progressbar", "aria-valuemin": "0", "aria-valuemax": "100",
+      "aria-valuenow": String(Math.round(fraction * 100)), "data-stage": done ? "done" : (p.stage || job.status) },
+    el("div", { class: "bar", style: `width:${(fraction * 100).toFixed(1)}%` }),
+    el("span", { class: "label" }, label));
+}
+
+async function blobUrl(url) {
+  if (state.blobs.has(url)) return state.blobs.get(url);
+  const resp = await api(url);
+  const obj = URL.createObjectURL(await resp.blob());
+  state.blobs.set(url, obj);
+  return obj;
+}
+
+// ---------------------------------------------------------------------------------------------------
+// SSE over fetch (EventSource cannot send an Authorization header); resumes with Last-Event-ID
+
+function followEvents(jobId, onEvent) {
+  const ctrl = new AbortController();
+  let lastId = null;
+  let stopped = false;
+  (async () => {
+    while (!stopped) {
+      try {
+        const headers = lastId ? { "Last-Event-ID": lastId } : {};
+        const resp = await api(`/v1/jobs/${jobId}/events`, { headers, signal: ctrl.signal });
+        const reader = resp.body.getReader();
+        const decoder = new TextDecoder();
+        let buf = "";
+        for (;;) {
+          const { value, done } = await reader.read();
+          if (done) break;
+          buf += decoder.decode(value, { stream: true });
+          let cut;
+          while ((cut = buf.indexOf("\n\n")) >= 0) {
+            const block = buf.slice(0, cut);
+            buf = buf.slice(cut + 2);
+            const ev = {};
+            for (const line of block.split("\n")) {
+              if (line.startsWith("id: ")) ev.id = line.slice(4);
+              else if (line.startsWith("event: ")) ev.type = line.slice(7);
+              else if (line.startsWith("data: ")) ev.data = JSON.parse(line.slice(6));
+            }
+            if (ev.id) lastId = ev.id;
+            if (ev.type) onEvent(ev);
+            if (ev.type === "terminal") { stopped = true; return; }
+          }
+        }
+        return;
+      } catch (err) {
+        if (stopped || ctrl.signal.aborted) return;
+        if (err instanceof ApiError) { notice(explain(err)); return; }
+        await new Promise((r) => setTimeout(r, 1000));
+      }
+    }
+  })();
+  return () => { stopped = true; ctrl.abort(); };
+}
+
+// ---------------------------------------------------------------------------------------------------
+// home: submit form and jobs list
+
+async function loadSchema() {
+  if (state.schema) return state.schema;
+  const resp = await fetch("/openapi.json");
+  state.schema = (await resp.json()).components.schemas;
+  return state.schema;
+}
+
+function paramField(name, prop) {
+  const id = `f-${name}`;
+  const label = name.replace(/_/g, " ");
+  const options = prop.enum || (prop.anyOf || []).flatMap((a) => a.enum || (a.const !== undefined ? [a.const] : []));
+  let input;
+  let hint = `default ${prop.default}`;
+  if (prop.enum || (prop.type === "integer" && options.length)) {
+    input = el("select", { id, name });
+    for (const opt of prop.enum || options) input.append(el("option", { value: String(opt) }, String(opt)));
+    input.value = String(prop.default);
+  } else if (prop.anyOf) {
+    const num = prop.anyOf.find((a) => a.type === "integer" || a.type === "number") || {};
+    input = el("input", { id, name, value: String(prop.default), inputmode: "numeric" });
+    hint += `; "auto" or ${num.minimum}–${num.maximum}`;
+  } else {
+    const step = prop.type === "integer" ? "1" : "any";
+    input = el("input", { id, name, type: "number", step, value: String(prop.default),
+      min: prop.minimum, max: prop.maximum });
+    if (prop.minimum !== undefined) hint += `; ${prop.minimum}–${prop.maximum}`;
+  }
+  input.dataset.kind = prop.type || (prop.anyOf ? "mixed" : "string");
+  return el("div", { class: "field" }, el("label", { for: id }, label), input,
+    el("small", { class: "hint" }, hint), el("p", { class: "error", "data-error-for": name }));
+}
+
+function clearErrors(form) { for (const p of form.querySelectorAll(".error")) p.textContent = ""; }
+
+function showProblem(form, err) {
+  if (!(err instanceof ApiError)) { $("[data-error-for=form]", form).textContent = explain(err); return; }
+  const errors = err.problem.errors || [];
+  let placed = false;
+  for (const e of errors) {
+    const field = (e.field || "").replace(/^params\.?/, "").split(".")[0] || "form";
+    const slot = form.querySelector(`[data-error-for="${field}"]`);
+    if (slot) { slot.textContent = e.message || err.problem.detail; placed = true; }
+  }
+  if (!placed) {
+    const target = ["empty_file", "unsupported_media_type", "parse_error", "file_too_large", "too_many_faces",
+      "zero_area", "no_faces", "non_finite", "unsafe_path"].includes(err.problem.code) ? "file" : "form";
+    form.querySelector(`[data-error-for="${target}"]`).textContent = explain(err);
+  }
+}
+
+function collectParams(form) {
+  const params = { prompt: form.prompt.value.trim() };
+  if (form.negative_prompt.value.trim()) params.negative_prompt = form.negative_prompt.value.trim();
+  for (const name of FORM_PARAMS) {
+    const input = form.querySelector(`[name="${name}"]`);
+    if (!input || input.value === "") continue;
+    const raw = input.value.trim();
+    if (input.dataset.kind === "integer") params[name] = Number.parseInt(raw, 10);
+    else if (input.dataset.kind === "number") params[name] = Number(raw);
+    else if (input.dataset.kind === "mixed") params[name] = raw === "auto" ? "auto" : Number(raw);
+    else params[name] = /^\d+$/.test(raw) && name === "sh_order" ? Number(raw) : raw;
+  }
+  return params;
+}
+
+async function renderHome(view) {
+  view.replaceChildren($("#tpl-home").content.cloneNode(true));
+  const form = $("#submit-form");
+  const fields = $("#param-fields");
+  try {
+    const schema = await loadSchema();
+    const props = schema.TextureJobParams.properties;
+    for (const name of FORM_PARAMS) if (props[name]) fields.append(paramField(name, props[name]));
+  } catch (err) { notice(`The parameter schema cannot be loaded (${err.message}).`); }
+
+  const file = $("#f-file");
+  const drop = $("#drop");
+  const showName = () => { $("#drop-name").textContent = file.files[0] ? file.files[0].name : "Drop a file here or choose one"; };
+  file.addEventListener("change", showName);
+  drop.addEventListener("dragover", (e) => { e.preventDefault(); drop.classList.add("over"); });
+  drop.addEventListener("dragleave", () => drop.classList.remove("over"));
+  drop.addEventListener("drop", (e) => {
+    e.preventDefault(); drop.classList.remove("over");
+    if (e.dataTransfer.files.length) { file.files = e.dataTransfer.files; showName(); }
+  });
+  drop.addEventListener("keydown", (e) => { if (e.key === "Enter" || e.key === " ") { e.preventDefault(); file.click(); } });
+
+  form.addEventListener("submit", async (e) => {
+    e.preventDefault();
+    clearErrors(form);
+    if (!file.files[0]) { $("[data-error-for=file]", form).textContent = "Choose a mesh file."; return; }
+    if (!form.prompt.value.trim()) { $("[data-error-for=prompt]", form).textContent = "Write a prompt."; return; }
+    const body = new FormData();
+    body.append("params", JSON.stringify(collectParams(form)));
+    body.append("file", file.files[0]);
+    const button = $("#submit-button");
+    button.disabled = true;
+    try {
+      const resp = await api("/v1/jobs", { method: "POST", body });
+      const job = await resp.json();
+      notice(`Job ${job.id.slice(0, 8)} queued.`, "ok");
+      await refreshJobs(true);
+    } catch (err) {
+      showProblem(form, err);
+    } finally {
+      button.disabled = false;
+    }
+  });
+
+  $("#status-filter").addEventListener("change", () => refreshJobs(true));
+  $("#more").addEventListener("click", () => refreshJobs(false, true));
+  await refreshJobs(true);
+  const timer = setInterval(() => refreshJobs(false), 1000);
+  state.stop.push(() => clearInterval(timer));
+}
+
+let listCursor = null;
+let listLimit = 20;
+
+async function refreshJobs(reset, more = false) {
+  const list = $("#jobs");
+  if (!list) return;
+  if (reset) listLimit = 20;
+  if (more) listLimit += 20;
+  const status = $("#status-filter").value;
+  let data;
+  try {
+    data = await (await api(`/v1/jobs?limit=${listLimit}${status ? `&status=${status}` : ""}`)).json();
+  } catch (err) { notice(explain(err)); return; }
+  listCursor = data.next_cursor;
+  $("#more").hidden = !listCursor;
+  const rows = data.items.map((job) => jobRow(job));
+  list.replaceChildren(...rows);
+  if (!rows.length) list.append(el("li", { class: "empty" }, "No jobs yet."));
+}
+
+function jobRow(job) {
+  const thumb = el("img", { class: "thumb", alt: "", width: "64", height: "64" });
+  if (job.artifacts["preview.png"]) blobUrl(job.artifacts["preview.png"]).then((u) => { thumb.src = u; }).catch(() => {});
+  const prompt = job.params.prompt || (job.params.prompts || []).join(" | ");
+  return el("li", { class: "job", "data-job-id": job.id, "data-status": job.status },
+    thumb,
+    el("div", { class: "meta" },
+      el("a", { href: `#/jobs/${job.id}`, class: "prompt" }, prompt || job.id),
+      el("div", { class: "row small" }, el("span", { class: `badge ${job.status}` }, job.status),
+        el("span", {}, age(job.created_at)), el("span", {}, duration(job) ? `ran ${duration(job)}` : "")),
+      progressBar(job)));
+}
+
+// ---------------------------------------------------------------------------------------------------
+// job page
+
+async function renderJob(view, jobId) {
+  view.replaceChildren($("#tpl-job").content.cloneNode(true));
+  let job;
+  try { job = await (await api(`/v1/jobs/${jobId}`)).json(); } catch (err) { notice(explain(err)); return; }
+  paintJob(job);
+  $("#cancel").addEventListener("click", async () => {
+    try { paintJob(await (await api(`/v1/jobs/${jobId}/cancel`, { method: "POST" })).json()); }
+    catch (err) { notice(explain(err)); }
+  });
+  $("#delete").addEventListener("click", async () => {
+    if (!window.confirm("Delete this job and its files?")) return;
+    try { await api(`/v1/jobs/${jobId}`, { method: "DELETE" }); location.hash = "#/"; }
+    catch (err) { notice(explain(err)); }
+  });
+  if (!TERMINAL.includes(job.status)) {
+    const stop = followEvents(jobId, async (ev) => {
+      if (ev.type === "progress" || ev.type === "stage" || ev.type === "status") {
+        job = await (await api(`/v1/jobs/${jobId}`)).json();
+        paintJob(job);
+      }
+      if (ev.type === "terminal") { paintJob(ev.data); await loadResults(ev.data); }
+    });
+    state.stop.push(stop);
+  } else {
+    await loadResults(job);
+  }
+}
+
+function paintJob(job) {
+  if (!$("#job-title")) return;
+  $("#job-title").textContent = job.params.prompt || `Job ${job.id.slice(0, 8)}`;
+  const badge = $("#job-status");
+  badge.textContent = job.status;
+  badge.className = `badge ${job.status}`;
+  $("#job-progress").replaceChildren(progressBar(job));
+  $("#job-error").textContent = job.error ? `${job.error.message} (${job.error.code})` : "";
+  $("#cancel").disabled = TERMINAL.includes(job.status);
+  document.body.dataset.jobStatus = job.status;
+}
+
+async function loadResults(job) {
+  const downloads = $("#downloads");
+  downloads.replaceChildren(...Object.entries(job.artifacts).map(([name, url]) => {
+    const a = el("a", { href: url, download: name, class: "download", "data-artifact": name }, name);
+    if (state.key) {
+      a.addEventListener("click", async (e) => {
+        e.preventDefault();
+        try {
+          const link = el("a", { href: await blobUrl(url), download: name });
+          document.body.append(link); link.click(); link.remove();
+        } catch (err) { notice(explain(err)); }
+      });
+    }
+    return el("li", {}, a);
+  }));
+  const set = async (id, name) => {
+    if (job.artifacts[name]) {
+      try { $(id).src = await blobUrl(job.artifacts[name]); } catch (err) { notice(explain(err)); }
+    } else { $(id).alt = `no ${name}`; }
+  };
+  await Promise.all([set("#preview", "preview.png"), set("#views", "views.png")]);
+  const metrics = job.metrics || {};
+  const rows = [["coverage", metrics.coverage, (v) => `${(v * 100).toFixed(1)} %`],
+    ["cross-view spread", metrics.cross_view_spread, (v) => v.toFixed(4)],
+    ["spread before inversion", metrics.cross_view_spread_before_inversion, (v) => v.toFixed(4)],
+    ["seam", metrics.seam, (v) => v.toFixed(4)],
+    ["reprojection PSNR", metrics.reprojection_psnr_db, (v) => `${v.toFixed(2)} dB`],
+    ["latent texture", metrics.latent_texture_size, (v) => `${v}²`]];
+  $("#metrics").replaceChildren(...rows.filter(([, v]) => v !== undefined && v !== null)
+    .flatMap(([k, v, f]) => [el("dt", {}, k), el("dd", {}, f(v))]));
+  const seconds = metrics.seconds || {};
+  const total = Object.values(seconds).reduce((a, b) => a + b, 0) || 1;
+  $("#timeline").replaceChildren(...STAGES.filter((s) => seconds[s] !== undefined).map((s) =>
+    el("li", {}, el("span", { class: "stage" }, s), el("span", { class: "dur" }, fmtSeconds(seconds[s])),
+      el("span", { class: "tbar", style: `width:${Math.max(2, (100 * seconds[s]) / total).toFixed(1)}%` }))));
+  if (job.artifacts["manifest.json"]) {
+    try {
+      const manifest = await (await api(job.artifacts["manifest.json"])).json();
+      $("#manifest").textContent = JSON.stringify(manifest, null, 2);
+    } catch (err) { notice(explain(err)); }
+  } else {
+    $("#manifest").textContent = JSON.stringify(job.params, null, 2);
+  }
+  if (job.artifacts["model.glb"]) await showModel(job.artifacts["model.glb"]);
+}
+
+async function showModel(url) {
+  const box = $("#viewer");
+  if (!box) return;
+  const THREE = await import("three");
+  const { GLTFLoader } = await import("three/addons/loaders/GLTFLoader.js");
+  const { OrbitControls } = await import("three/addons/controls/OrbitControls.js");
+  const data = await (await api(url)).arrayBuffer();
+  const width = box.clientWidth || 480;
+  const height = Math.max(240, Math.round(width * 0.6));
+  let renderer;
+  try {
+    renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
+  } catch (err) {
+    box.textContent = "This browser cannot show WebGL; download model.glb instead.";
+    return;
+  }
+  renderer.setPixelRatio(window.devicePixelRatio || 1);
+  renderer.setSize(width, height);
+  renderer.setClearColor(0x2b2f36);
+  box.replaceChildren(renderer.domElement);
+  const scene = new THREE.Scene();
+  scene.add(new THREE.HemisphereLight(0xffffff, 0x444444, 2.0));
+  const sun = new THREE.DirectionalLight(0xffffff, 1.5);
+  sun.position.set(2, 3, 4);
+  scene.add(sun);
+  const gltf = await new Promise((resolve, reject) => new GLTFLoader().parse(data, "", resolve, reject));
+  scene.add(gltf.scene);
+  const bounds = new THREE.Box3().setFromObject(gltf.scene);
+  const center = bounds.getCenter(new THREE.Vector3());
+  const radius = bounds.getSize(new THREE.Vector3()).length() / 2 || 1;
+  const camera = new THREE.PerspectiveCamera(40, width / height, radius / 100, radius * 100);
+  camera.position.copy(center).add(new THREE.Vector3(0, radius * 0.6, radius * 2.6));
+  const controls = new OrbitControls(camera, renderer.domElement);
+  controls.target.copy(center);
+  controls.update();
+  const draw = () => renderer.render(scene, camera);
+  controls.addEventListener("change", draw);
+  draw();
+  box.dataset.ready = "true";
+  state.stop.push(() => { controls.dispose(); renderer.dispose(); });
+}
+
+// ---------------------------------------------------------------------------------------------------
+// routing
+
+async function route() {
+  for (const stop of state.stop.splice(0)) stop();
+  notice("");
+  delete document.body.dataset.jobStatus;
+  const view = $("#view");
+  const match = location.hash.match(/^#\/jobs\/([0-9a-f-]{36})$/);
+  if (match) await renderJob(view, match[1]);
+  else await renderHome(view);
+}
+
+$("#api-key").value = state.key;
+$("#key-form").addEventListener("submit", (e) => {
+  e.preventDefault();
+  state.key = $("#api-key").value.trim();
+  if (state.key) localStorage.setItem("meshtex.apiKey", state.key);
+  else localStorage.removeItem("meshtex.apiKey");
+  state.blobs.clear();
+  notice("API key saved.", "ok");
+  route();
+});
+window.addEventListener("hashchange", route);
+window.addEventListener("unhandledrejection", (e) => { e.preventDefault(); notice(explain(e.reason)); });
+route();
