@@ -53,6 +53,7 @@ SCRIPT = Path(__file__).resolve()
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 GET_TARGET_RATIO = 0.7
 UPLOAD_TARGET_MB = 50.0
+LOGS: dict[str, Any] = {"dir": None, "bench": ""}  # set from --logs
 
 
 # --------------------------------------------------------------------------------------------------
@@ -131,6 +132,15 @@ class Stack:
         return self
 
     def __exit__(self, *exc) -> None:
+        self._stop()
+        if LOGS["dir"] is not None:
+            dest = LOGS["dir"] / f"{LOGS['bench']}-{self.tmp.name}"
+            dest.mkdir(parents=True, exist_ok=True)
+            for log in self.tmp.glob("*.log"):
+                shutil.copy(log, dest / log.name)
+        shutil.rmtree(self.tmp, ignore_errors=True)
+
+    def _stop(self) -> None:
         for p in reversed(self.procs):
             if p.poll() is None:
                 p.terminate()
@@ -139,7 +149,6 @@ class Stack:
                 except subprocess.TimeoutExpired:
                     p.kill()
                     p.wait(timeout=10)
-        shutil.rmtree(self.tmp, ignore_errors=True)
 
     def _spawn(self, args: list[str], log: str, env: dict | None = None) -> subprocess.Popen:
         fh = open(self.tmp / log, "ab")  # noqa: SIM115 - the child owns it
@@ -216,12 +225,12 @@ def serve_meshtex(port: int) -> None:
     uvicorn.run(app, host="127.0.0.1", port=port, log_level="warning")
 
 
-def serve_bare(port: int, redis_url: str, mode: str) -> None:
-    """A bare FastAPI app: one endpoint, one HGETALL of the job hash, the fields as JSON."""
+def build_bare_app(redis_url: str, mode: str, middleware: bool = False):
+    """A bare FastAPI app: one endpoint, one HGETALL of the job hash, the fields as JSON. ``middleware``
+    adds one no-op ``@app.middleware("http")`` (the kind ``service.metrics.install`` adds)."""
     import redis
     import redis.asyncio
-    import uvicorn
-    from fastapi import FastAPI
+    from fastapi import FastAPI, Request
     from fastapi.responses import JSONResponse
 
     app = FastAPI()
@@ -245,7 +254,19 @@ def serve_bare(port: int, redis_url: str, mode: str) -> None:
         def get_job_sync(job_id: str) -> Any:
             return body(client.hgetall(f"meshtex:job:{job_id}"))
 
-    uvicorn.run(app, host="127.0.0.1", port=port, log_level="warning")
+    if middleware:
+
+        @app.middleware("http")
+        async def _noop(request: Request, call_next):
+            return await call_next(request)
+
+    return app
+
+
+def serve_bare(port: int, redis_url: str, mode: str) -> None:
+    import uvicorn
+
+    uvicorn.run(build_bare_app(redis_url, mode), host="127.0.0.1", port=port, log_level="warning")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -588,7 +609,8 @@ async def _sse(args, st: Stack, pid: int, port: int, job_id: str) -> dict:
         clients_after = int(st.redis.info("clients")["connected_clients"])
         rss_after = rss_mb(pid)
     expected = int(args.hold // args.ping) - 1
-    ok_pings = [p for s, p in zip(streams, in_hold) if s in ok_open]
+    ok_ids = {id(s) for s in ok_open}
+    ok_pings = [p for s, p in zip(streams, in_hold) if id(s) in ok_ids]
     errors = Counter(s.error for s in streams if s.error)
     all_ok = len(ok_open) == args.streams and min(ok_pings or [0]) >= max(1, expected)
     return {
@@ -711,6 +733,7 @@ def bench_upload(args) -> dict:
             timeout=600,
         )
         t_done = time.perf_counter()
+        hwm_whole = hwm_mb(pid)
         time.sleep(0.2)
         stop.set()
         th.join()
@@ -743,6 +766,7 @@ def bench_upload(args) -> dict:
                 "vmhwm_at_stored": round(stored_at["hwm"], 1) if "hwm" in stored_at else None,
                 "vmhwm_reset": hwm_ok,
                 "peak_whole_request": round(max(whole), 1),
+                "vmhwm_whole_request": round(hwm_whole, 1) if hwm_ok else None,
                 "after": round(rss_mb(pid), 1),
             },
             "client_rss_mb": {"start": round(client_rss0, 1), "peak": round(client_peak, 1)},
@@ -752,11 +776,144 @@ def bench_upload(args) -> dict:
 
 
 # --------------------------------------------------------------------------------------------------
+# 5. where the GET time goes (in-process, no sockets)
+
+
+async def _asgi_get(app, path: str, n: int) -> float:
+    """Mean seconds per ``GET path`` called straight on the ASGI app, one at a time (no HTTP parsing)."""
+    never = asyncio.Event()
+    scope = {
+        "type": "http",
+        "asgi": {"version": "3.0"},
+        "http_version": "1.1",
+        "method": "GET",
+        "scheme": "http",
+        "path": path,
+        "raw_path": path.encode(),
+        "query_string": b"",
+        "root_path": "",
+        "headers": [(b"host", b"127.0.0.1"), (b"accept", b"application/json")],
+        "client": ("127.0.0.1", 50000),
+        "server": ("127.0.0.1", 8000),
+    }
+    status = {}
+
+    async def one() -> None:
+        sent = {"body": False}
+
+        async def receive():
+            if not sent["body"]:
+                sent["body"] = True
+                return {"type": "http.request", "body": b"", "more_body": False}
+            await never.wait()
+            return {"type": "http.disconnect"}
+
+        async def send(message):
+            if message["type"] == "http.response.start":
+                status["last"] = message["status"]
+
+        await app({**scope, "state": {}}, receive, send)
+
+    for _ in range(max(1, n // 10)):
+        await one()
+    t0 = time.perf_counter()
+    for _ in range(n):
+        await one()
+    dt = (time.perf_counter() - t0) / n
+    if status.get("last") != 200:
+        raise RuntimeError(f"{path} answered {status}")
+    return dt
+
+
+def _per_call(fn, n: int) -> float:
+    for _ in range(max(1, n // 10)):
+        fn()
+    t0 = time.perf_counter()
+    for _ in range(n):
+        fn()
+    return (time.perf_counter() - t0) / n
+
+
+def bench_breakdown(args) -> dict:
+    """Microseconds per piece of ``GET /v1/jobs/{id}``, one call at a time in this process."""
+    import logging
+    from types import SimpleNamespace
+
+    from service.app import create_app, to_public
+    from service.queue import enqueue, queue_position
+    from service.settings import Settings
+    from service.store import JobStore, new_job_id, now
+
+    logging.getLogger("meshtex").setLevel(logging.ERROR)
+    n = args.breakdown_n
+    with Stack() as st:
+        settings = Settings(redis_url=st.redis_url, storage_url=f"file://{st.storage}", allow_insecure=True)
+        import redis
+
+        r = redis.Redis.from_url(st.redis_url)
+        store = JobStore(r)
+        job_id = new_job_id()
+        rec = {
+            "id": job_id,
+            "kind": "texture",
+            "owner": "anonymous",
+            "status": "queued",
+            "created_at": now(),
+            "params": {"prompt": "x", "model": "tiny"},
+            "input_name": "torus.glb",
+            "input_key": f"jobs/{job_id}/input/torus.glb",
+            "progress": {"stage": "queued"},
+            "attempts": 0,
+            "webhook_events": ["terminal"],
+            "fingerprint": "0" * 64,
+        }
+        store.create(rec)
+        store.update(job_id, rq_id=enqueue(r, settings.queue_name, job_id, 0))
+        full = store.get(job_id)
+        fake = SimpleNamespace(app=SimpleNamespace(state=SimpleNamespace(settings=settings, redis=r)))
+        key = store.k_job(job_id)
+        body = to_public(full, fake)
+        pieces = {
+            "redis HGETALL (sync client)": _per_call(lambda: r.hgetall(key), n),
+            "JobStore.get": _per_call(lambda: store.get(job_id), n),
+            "queue_position (RQ Queue + LPOS)": _per_call(
+                lambda: queue_position(r, settings.queue_name, full["rq_id"]), n
+            ),
+            "to_public without queue_position": _per_call(lambda: to_public(full), n),
+            "to_public with queue_position": _per_call(lambda: to_public(full, fake), n),
+            "JobPublic dump + re-validate + JSON": _per_call(
+                lambda: json.dumps(
+                    type(body).model_validate(body.model_dump()).model_dump(mode="json")
+                ).encode(),
+                n,
+            ),
+        }
+        path = f"/v1/jobs/{job_id}"
+        apps = {
+            "bare async def + redis.asyncio": build_bare_app(st.redis_url, "async"),
+            "bare def + sync redis (threadpool)": build_bare_app(st.redis_url, "sync"),
+            "bare async + one no-op http middleware": build_bare_app(st.redis_url, "async", True),
+            "meshtex create_app": create_app(settings),
+        }
+
+        async def run_apps() -> dict:
+            return {name: await _asgi_get(app, path, n) for name, app in apps.items()}
+
+        asgi = asyncio.run(run_apps())
+    return {
+        "benchmark": "breakdown",
+        "calls_each": n,
+        "pieces_us": {k: round(v * 1e6, 1) for k, v in pieces.items()},
+        "asgi_us_per_request": {k: round(v * 1e6, 1) for k, v in asgi.items()},
+    }
+
+
+# --------------------------------------------------------------------------------------------------
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    commands = ["all", "get", "submit", "sse", "upload", "_serve-meshtex", "_serve-bare"]
+    commands = ["all", "get", "submit", "sse", "upload", "breakdown", "_serve-meshtex", "_serve-bare"]
     ap.add_argument("what", choices=commands)
     ap.add_argument("--concurrency", type=int, default=32)
     ap.add_argument("--duration", type=float, default=5.0, help="measured seconds per server per round")
@@ -768,6 +925,8 @@ def main() -> None:
     ap.add_argument("--hold", type=float, default=10.0)
     ap.add_argument("--ping", type=float, default=2.0, help="MESHTEX_SSE_PING_S for the sse benchmark")
     ap.add_argument("--upload-mb", type=int, default=200, help="MiB")
+    ap.add_argument("--breakdown-n", type=int, default=2000, help="calls per piece for breakdown")
+    ap.add_argument("--logs", type=Path, help="copy the servers' logs into this folder")
     ap.add_argument("--out", type=Path, help="also write the JSON here")
     ap.add_argument("--port", type=int)
     ap.add_argument("--redis-url")
@@ -780,11 +939,19 @@ def main() -> None:
         serve_bare(args.port, args.redis_url, args.mode)
         return
 
-    runs = {"get": bench_get, "submit": bench_submit, "sse": bench_sse, "upload": bench_upload}
+    runs = {
+        "get": bench_get,
+        "submit": bench_submit,
+        "sse": bench_sse,
+        "upload": bench_upload,
+        "breakdown": bench_breakdown,
+    }
     chosen = list(runs) if args.what == "all" else [args.what]
     results = []
     t0 = time.perf_counter()
+    LOGS["dir"] = args.logs
     for name in chosen:
+        LOGS["bench"] = name
         t = time.perf_counter()
         res = runs[name](args)
         res["bench_wall_s"] = round(time.perf_counter() - t, 1)

@@ -25,7 +25,11 @@ apt_install() {
 if command -v dpkg >/dev/null 2>&1; then
     apt_install libegl1 libegl-mesa0 libgl1-mesa-dri
     # the tests' integration tier starts its own redis-server
-    [ "$want_dev" = 1 ] && apt_install redis-server
+    # the browser tests drive Debian's chromium through Playwright
+    if [ "$want_dev" = 1 ]; then
+        apt_install redis-server
+        apt_install chromium || apt_install chromium-browser
+    fi
 fi
 
 PY=${PYTHON:-}

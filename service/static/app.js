@@ -175,7 +175,7 @@ function showProblem(form, err) {
   for (const e of errors) {
     const field = (e.field || "").replace(/^params\.?/, "").split(".")[0] || "form";
     const slot = form.querySelector(`[data-error-for="${field}"]`);
-    if (slot) { slot.textContent = e.message || err.problem.detail; placed = true; }
+    if (slot) { slot.textContent = field === "file" ? explain(err) : (e.message || err.problem.detail); placed = true; }
   }
   if (!placed) {
     const target = ["empty_file", "unsupported_media_type", "parse_error", "file_too_large", "too_many_faces",

@@ -1,0 +1,245 @@
+"""The dashboard in a real browser (Debian's Chromium driven by Playwright) against the service in
+embedded mode with the ``tiny`` model, started by the fixture."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+from PIL import Image
+
+from engine.export import glb_bytes
+from engine.samples import torus
+from service.settings import hash_key
+from tests.integration.conftest import free_port
+
+pytestmark = pytest.mark.slow
+ROOT = Path(__file__).resolve().parents[2]
+CHROMIUM = "/usr/bin/chromium"
+KEY = "dashboard-key-1"
+ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--enable-unsafe-swiftshader",
+    "--use-angle=swiftshader",
+]
+FAST = {
+    "#f-model": "tiny",
+    "#f-steps": "3",
+    "#f-views": "4",
+    "#f-texture_size": "512",
+    "#f-resolution": "128",
+    "#f-invert_steps": "2",
+}
+IGNORED = ("GPU stall", "Failed to load resource")  # driver chatter; failed requests are asserted elsewhere
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    port = free_port()
+    env = {
+        **os.environ,
+        "PYTHONPATH": str(ROOT),
+        "MESHTEX_STORAGE_URL": f"file://{tmp_path_factory.mktemp('d')}",
+        "MESHTEX_API_KEYS": f"ui={hash_key(KEY)}",
+        "MESHTEX_DEFAULT_MODEL": "tiny",
+        "MESHTEX_DEVICE": "cpu",
+        "MESHTEX_WORKER_HEARTBEAT_S": "0.5",
+    }
+    log = open(tmp_path_factory.mktemp("log") / "serve.log", "wb")  # noqa: SIM115 - the child writes it
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "worker.cli", "serve", "--port", str(port)],
+        env=env,
+        cwd=ROOT,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
+    base = f"http://127.0.0.1:{port}"
+    deadline = time.time() + 90
+    while time.time() < deadline:
+        try:
+            if httpx.get(f"{base}/readyz").status_code == 200:
+                break
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.2)
+    else:
+        proc.kill()
+        raise RuntimeError("the embedded server did not become ready")
+    yield base
+    proc.terminate()
+    proc.wait(timeout=30)
+
+
+@pytest.fixture(scope="module")
+def browser():
+    if not Path(CHROMIUM).exists():
+        if os.environ.get("CI"):
+            pytest.fail("chromium is not installed (scripts/bootstrap.sh --dev installs it)")
+        pytest.skip("chromium is not installed")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        yield b
+        b.close()
+
+
+@pytest.fixture
+def page(browser, server, artifacts):
+    context = browser.new_context(viewport={"width": 1280, "height": 900})
+    pg = context.new_page()
+    pg.errors = []
+    pg.on(
+        "console",
+        lambda m: pg.errors.append(m.text) if m.type == "error" and not m.text.startswith(IGNORED) else None,
+    )
+    pg.on("pageerror", lambda e: pg.errors.append(str(e)))
+    pg.goto(server + "/")
+    pg.fill("#api-key", KEY)
+    pg.click("#key-form button")
+    pg.wait_for_selector("#f-steps")
+    yield pg
+    context.close()
+
+
+@pytest.fixture(scope="module")
+def mesh_file(tmp_path_factory) -> Path:
+    mesh = torus(segments=16, rings=8, texture_size=32)
+    path = tmp_path_factory.mktemp("m") / "donut.glb"
+    path.write_bytes(glb_bytes(mesh, mesh.materials[0].image[..., :3]))
+    return path
+
+
+def fill_fast(page, mesh_file: Path, prompt: str, **extra) -> None:
+    page.set_input_files("#f-file", str(mesh_file))
+    page.fill("#f-prompt", prompt)
+    for sel, value in {**FAST, **extra}.items():
+        if sel == "#f-model":
+            page.select_option(sel, value)
+        else:
+            page.fill(sel, value)
+
+
+def test_submit_watch_and_inspect_a_job(page, server, mesh_file, artifacts):
+    fill_fast(page, mesh_file, "a glazed donut", **{"#f-steps": "40"})
+    page.click("#submit-button")
+    row = page.locator("li.job").first
+    row.wait_for()
+    assert "a glazed donut" in row.inner_text()
+    seen = set()
+    deadline = time.time() + 180
+    while time.time() < deadline:
+        bar = row.locator(".progress")
+        seen.add((bar.get_attribute("data-stage"), int(bar.get_attribute("aria-valuenow"))))
+        if row.get_attribute("data-status") == "succeeded":
+            break
+        time.sleep(0.1)
+    assert row.get_attribute("data-status") == "succeeded"
+    values = sorted(v for _, v in seen)
+    assert len(set(values)) >= 3 and values[-1] == 100  # the bar moved, then reached done
+    assert {"diffuse"} <= {s for s, _ in seen} or len(seen) > 3
+    page.wait_for_function("document.querySelector('li.job img.thumb').naturalWidth > 0")
+    page.screenshot(path=str(artifacts / "dashboard_list.png"), full_page=True)
+
+    row.locator("a.prompt").click()
+    page.wait_for_selector("#viewer[data-ready=true]", timeout=60000)
+    page.wait_for_function("document.querySelector('#preview').naturalWidth > 0")
+    shot = Image.open(io.BytesIO(page.locator("#viewer canvas").screenshot()))
+    pixels = np.asarray(shot.convert("RGB"), np.float32)
+    assert pixels.std() > 5.0, "the 3D viewer drew a blank canvas"
+    links = page.locator("a.download")
+    names = links.all_inner_texts()
+    assert set(names) >= {
+        "model.glb",
+        "model.zip",
+        "texture.png",
+        "preview.png",
+        "views.png",
+        "metrics.json",
+        "manifest.json",
+    }
+    for i in range(links.count()):
+        resp = page.request.get(
+            server + links.nth(i).get_attribute("href"), headers={"Authorization": f"Bearer {KEY}"}
+        )
+        assert resp.status == 200, names[i]
+    assert "coverage" in page.inner_text("#metrics")
+    assert "diffuse" in page.inner_text("#timeline")
+    manifest = json.loads(page.inner_text("#manifest"))
+    assert manifest["params"]["prompt"] == "a glazed donut"
+    page.screenshot(path=str(artifacts / "dashboard_job.png"), full_page=True)
+    assert page.errors == []
+
+
+def test_bad_upload_shows_the_api_error_next_to_the_file_field(page, tmp_path):
+    junk = tmp_path / "notes.obj"
+    junk.write_bytes(b"\x00\x01 this is not a mesh" * 20)
+    page.set_input_files("#f-file", str(junk))
+    page.fill("#f-prompt", "x")
+    page.click("#submit-button")
+    file_error = page.locator("[data-error-for=file]")
+    file_error.wait_for()
+    page.wait_for_function("document.querySelector('[data-error-for=file]').textContent.length > 0")
+    assert "not a mesh" in file_error.inner_text() and "unsupported_media_type" in file_error.inner_text()
+    assert page.inner_text("[data-error-for=prompt]") == ""
+    assert page.errors == []
+
+
+def test_bad_parameter_error_lands_next_to_its_field(page, mesh_file):
+    fill_fast(page, mesh_file, "x", **{"#f-guidance_scale": "99"})
+    page.click("#submit-button")
+    page.wait_for_function("document.querySelector('[data-error-for=guidance_scale]').textContent.length > 0")
+    assert "50" in page.inner_text("[data-error-for=guidance_scale]")
+    assert page.errors == []
+
+
+def test_cancel_a_running_job_from_its_page(page, mesh_file):
+    fill_fast(page, mesh_file, "a slow donut", **{"#f-steps": "200"})
+    page.click("#submit-button")
+    row = page.locator("li.job", has_text="a slow donut").first
+    row.wait_for()
+    row.locator("a.prompt").click()
+    page.wait_for_selector("body[data-job-status=running]", timeout=60000)
+    page.click("#cancel")
+    page.wait_for_selector("body[data-job-status=canceled]", timeout=60000)
+    assert page.inner_text("#job-status") == "canceled"
+    assert page.errors == []
+
+
+def test_without_a_key_the_page_says_so(browser, server):
+    context = browser.new_context()
+    pg = context.new_page()
+    pg.goto(server + "/")
+    pg.wait_for_selector("#notice:not([hidden])")
+    assert "API key" in pg.inner_text("#notice")
+    context.close()
+
+
+def test_phone_width_and_keyboard(browser, server, artifacts):
+    context = browser.new_context(viewport={"width": 390, "height": 844}, is_mobile=True)
+    pg = context.new_page()
+    pg.goto(server + "/")
+    pg.fill("#api-key", KEY)
+    pg.keyboard.press("Enter")
+    pg.wait_for_selector("#f-steps")
+    overflow = pg.evaluate("document.scrollingElement.scrollWidth - window.innerWidth")
+    assert overflow <= 1, f"{overflow}px of horizontal overflow at phone width"
+    reached = False
+    for _ in range(60):
+        pg.keyboard.press("Tab")
+        if pg.evaluate("document.activeElement && document.activeElement.id") == "submit-button":
+            reached = True
+            break
+    assert reached, "the submit button is not reachable with the keyboard"
+    pg.screenshot(path=str(artifacts / "dashboard_phone.png"), full_page=True)
+    context.close()
