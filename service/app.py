@@ -684,7 +684,8 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
             schema = get_openapi(title=app.title, version=app.version, summary=app.summary, routes=app.routes)
             components = schema.setdefault("components", {}).setdefault("schemas", {})
             for model in (TextureJobParams, ImagesJobParams):
-                components[model.__name__] = model.model_json_schema(ref_template="#/components/schemas/{model}")
+                ref = "#/components/schemas/{model}"
+                components[model.__name__] = model.model_json_schema(ref_template=ref)
             app.openapi_schema = schema
         return app.openapi_schema
 
