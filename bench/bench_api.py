@@ -44,9 +44,10 @@ import threading
 import time
 from collections import Counter
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 from _common import ROOT, machine
+from fastapi import Depends, Header, Request  # module level: FastAPI resolves the string annotations here
 
 PY = sys.executable
 SCRIPT = Path(__file__).resolve()
@@ -225,12 +226,25 @@ def serve_meshtex(port: int) -> None:
     uvicorn.run(app, host="127.0.0.1", port=port, log_level="warning")
 
 
-def build_bare_app(redis_url: str, mode: str, middleware: bool = False):
+def _dep_client(request: Request) -> Any:
+    return request.app.state.client
+
+
+def _dep_who(
+    authorization: Annotated[str | None, Header()] = None,
+    x_api_key: Annotated[str | None, Header()] = None,
+) -> str:
+    return x_api_key or authorization or "anonymous"
+
+
+def build_bare_app(redis_url: str, mode: str, middleware: bool = False, deps: bool = False):
     """A bare FastAPI app: one endpoint, one HGETALL of the job hash, the fields as JSON. ``middleware``
-    adds one no-op ``@app.middleware("http")`` (the kind ``service.metrics.install`` adds)."""
+    adds one no-op ``@app.middleware("http")`` (the kind ``service.metrics.install`` adds); ``deps``
+    (sync mode only) gives the endpoint two plain ``def`` dependencies, one reading two headers (the
+    shape of meshtex's ``get_store`` and ``get_principal``)."""
     import redis
     import redis.asyncio
-    from fastapi import FastAPI, Request
+    from fastapi import FastAPI
     from fastapi.responses import JSONResponse
 
     app = FastAPI()
@@ -247,12 +261,23 @@ def build_bare_app(redis_url: str, mode: str, middleware: bool = False):
         async def get_job_async(job_id: str) -> Any:
             return body(await aclient.hgetall(f"meshtex:job:{job_id}"))
 
-    else:
+    elif not deps:
         client = redis.Redis.from_url(redis_url)
 
         @app.get("/v1/jobs/{job_id}")
         def get_job_sync(job_id: str) -> Any:
             return body(client.hgetall(f"meshtex:job:{job_id}"))
+
+    else:
+        app.state.client = redis.Redis.from_url(redis_url)
+
+        @app.get("/v1/jobs/{job_id}")
+        def get_job_deps(
+            job_id: str,
+            c: Annotated[Any, Depends(_dep_client)],
+            who: Annotated[str, Depends(_dep_who)],
+        ) -> Any:
+            return body(c.hgetall(f"meshtex:job:{job_id}"))
 
     if middleware:
 
@@ -893,6 +918,10 @@ def bench_breakdown(args) -> dict:
             "bare async def + redis.asyncio": build_bare_app(st.redis_url, "async"),
             "bare def + sync redis (threadpool)": build_bare_app(st.redis_url, "sync"),
             "bare async + one no-op http middleware": build_bare_app(st.redis_url, "async", True),
+            "bare def + two def dependencies (threadpool x3)": build_bare_app(
+                st.redis_url, "sync", deps=True
+            ),
+            "the same + one no-op http middleware": build_bare_app(st.redis_url, "sync", True, True),
             "meshtex create_app": create_app(settings),
         }
 

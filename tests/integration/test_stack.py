@@ -119,3 +119,44 @@ def test_another_key_cannot_see_the_job(api, glb):
     assert resp.status_code == 404 and resp.headers["content-type"].startswith("application/problem+json")
     assert job["id"] not in [j["id"] for j in bob.get("/v1/jobs").json()["items"]]
     alice.post(f"/v1/jobs/{job['id']}/cancel")
+
+
+def test_submit_command_follows_and_downloads(api, workers, glb, tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    from tests.integration.conftest import KEYS, ROOT
+
+    mesh = tmp_path / "m.glb"
+    mesh.write_bytes(glb)
+    out = tmp_path / "out"
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "worker.cli",
+            "submit",
+            str(mesh),
+            "--prompt",
+            "a donut",
+            "--server",
+            api,
+            "--api-key",
+            KEYS["alice"],
+            "--params",
+            json.dumps(FAST),
+            "--wait",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout.strip().splitlines()[-1])["status"] == "succeeded"
+    assert (out / "model.glb").read_bytes()[:4] == b"glTF"
+    assert "diffuse [" in proc.stderr  # the progress bar from the event stream

@@ -325,3 +325,59 @@ def test_shutdown_requeues_the_running_job_and_a_new_worker_finishes_it(tmp_path
         assert final["status"] == "succeeded" and final["attempts"] == 1
     finally:
         s.close()
+
+
+def test_job_timeout_fails_the_job_with_a_code(tmp_path, glb):
+    from tests.service.conftest import make_stack
+
+    s = make_stack(tmp_path, job_timeout_s=1)
+    try:
+        s.start_worker()
+        job = post(s.client, glb, {"prompt": "slow", **FAST, "steps": 200}).json()
+        final = wait_for(s.client, job["id"], timeout=120)
+        assert final["status"] == "failed" and final["error"]["code"] == "job_timeout"
+    finally:
+        s.close()
+
+
+def test_webhook_arrives_signed_when_the_job_ends(tmp_path, glb):
+    import threading
+    from http.server import BaseHTTPRequestHandler, HTTPServer
+
+    from service.webhooks import verify
+    from tests.service.conftest import make_stack
+
+    received = []
+
+    class Hook(BaseHTTPRequestHandler):
+        def do_POST(self):
+            body = self.rfile.read(int(self.headers["content-length"]))
+            received.append(({k.lower(): v for k, v in self.headers.items()}, body))
+            self.send_response(204)
+            self.end_headers()
+
+        def log_message(self, *args):
+            pass
+
+    server = HTTPServer(("127.0.0.1", 0), Hook)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    secret = "whsec_dGVzdC1zZWNyZXQtZm9yLXdlYmhvb2tz"
+    s = make_stack(tmp_path, webhook_allow_hosts="127.0.0.1", webhook_secret=secret)
+    try:
+        s.start_worker()
+        url = f"http://127.0.0.1:{server.server_port}/hook"
+        job = post(
+            s.client, glb, {"prompt": "x", **FAST}, webhook_url=url, webhook_events="status,terminal"
+        ).json()
+        wait_for(s.client, job["id"])
+        deadline = time.time() + 30
+        while time.time() < deadline and not any(b'"job.terminal"' in b for _, b in received):
+            time.sleep(0.1)
+        kinds = [json.loads(b)["type"] for _, b in received]
+        assert "job.status" in kinds and "job.terminal" in kinds
+        headers, body = next((h, b) for h, b in received if b'"job.terminal"' in b)
+        assert verify(secret, headers, body)
+        assert json.loads(body)["data"]["status"] == "succeeded"
+    finally:
+        s.close()
+        server.shutdown()
