@@ -39,7 +39,7 @@ class OracleBackend(DiffusionBackend):
         perturb: str = "targets",
         device: str | torch.device = "cpu",
     ) -> None:
-        from diffusers import DDIMScheduler
+        from engine.backends.sd2 import sd2_ddim
 
         if scale_factor not in (1, 2):
             raise ValueError(f"scale_factor must be 1 or 2, got {scale_factor}")
@@ -57,14 +57,7 @@ class OracleBackend(DiffusionBackend):
         self.device = torch.device(device)
         self.dtype = torch.float32
         self.model_id = f"oracle:{reference.name}"
-        self.scheduler = DDIMScheduler(
-            beta_start=0.00085,
-            beta_end=0.012,
-            beta_schedule="scaled_linear",
-            clip_sample=False,
-            set_alpha_to_one=False,
-            steps_offset=1,
-        )
+        self.scheduler = sd2_ddim()
         self._targets: torch.Tensor | None = None
         self._shift: torch.Tensor | None = None
         self._offsets: torch.Tensor | None = None

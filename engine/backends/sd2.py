@@ -30,6 +30,21 @@ class ModelNotFoundError(EngineError):
     code = "model_not_found"
 
 
+def sd2_ddim(prediction_type: str = "epsilon"):
+    """DDIM with Stable Diffusion 2's noise schedule (scaled linear betas 0.00085 to 0.012)."""
+    from diffusers import DDIMScheduler
+
+    return DDIMScheduler(
+        beta_start=0.00085,
+        beta_end=0.012,
+        beta_schedule="scaled_linear",
+        clip_sample=False,
+        set_alpha_to_one=False,
+        steps_offset=1,
+        prediction_type=prediction_type,
+    )
+
+
 def make_scheduler(name: str, config):
     """A diffusers scheduler by name, built from a model's scheduler config."""
     from diffusers import (
@@ -281,7 +296,7 @@ def tiny_tokenizer(folder: Path | None = None):
 
 def tiny_components(seed: int = 0, prediction_type: str = "epsilon") -> dict:
     """UNet (widths 32, 64), a 4-level VAE (16-32), a 2-layer CLIP text model (32), DDIM; seeded."""
-    from diffusers import AutoencoderKL, DDIMScheduler, UNet2DConditionModel
+    from diffusers import AutoencoderKL, UNet2DConditionModel
     from transformers import CLIPTextConfig, CLIPTextModel
 
     tokenizer = tiny_tokenizer()
@@ -325,15 +340,7 @@ def tiny_components(seed: int = 0, prediction_type: str = "epsilon") -> dict:
                 projection_dim=32,
             )
         )
-    scheduler = DDIMScheduler(
-        beta_start=0.00085,
-        beta_end=0.012,
-        beta_schedule="scaled_linear",
-        clip_sample=False,
-        set_alpha_to_one=False,
-        steps_offset=1,
-        prediction_type=prediction_type,
-    )
+    scheduler = sd2_ddim(prediction_type)
     return {
         "unet": unet,
         "vae": vae,
