@@ -124,8 +124,11 @@ def workers(env, tmp_path_factory):
     started: list[Proc] = []
 
     class Workers:
-        def start(self, name: str) -> Proc:
-            p = Proc(["worker", "--device", "cpu", "--name", name], env, logs / f"{name}.log").start()
+        def start(self, name: str, **extra_env: str) -> Proc:
+            p = Proc(
+                ["worker", "--device", "cpu", "--name", name], {**env, **extra_env}, logs / f"{name}.log"
+            )
+            p.start()
             started.append(p)
             return p
 

@@ -160,3 +160,17 @@ def test_submit_command_follows_and_downloads(api, workers, glb, tmp_path):
     assert json.loads(proc.stdout.strip().splitlines()[-1])["status"] == "succeeded"
     assert (out / "model.glb").read_bytes()[:4] == b"glTF"
     assert "diffuse [" in proc.stderr  # the progress bar from the event stream
+
+
+def test_sigterm_requeues_a_long_job_after_the_grace_period(api, workers, glb):
+    c = client(api)
+    workers.stop_all()
+    leaving = workers.start("w-leaving", MESHTEX_SHUTDOWN_GRACE_S="0.5")
+    job = submit(c, glb, steps=200)
+    wait(c, job["id"], statuses=("running",), timeout=120)
+    leaving.proc.terminate()  # SIGTERM: finish within the grace period, else put the job back
+    leaving.proc.wait(timeout=60)
+    assert c.get(f"/v1/jobs/{job['id']}").json()["status"] in ("queued", "succeeded")
+    workers.start("w-after")
+    final = wait(c, job["id"], timeout=600)
+    assert final["status"] == "succeeded"
