@@ -1,7 +1,7 @@
 """Job service benchmarks against a real redis-server and the API under uvicorn, all on 127.0.0.1.
 
-Subcommands (``all`` runs the four in order; each starts its own redis-server and servers on free ports
-and stops them, by pid, when it is done):
+Subcommands (``all`` runs the five in order; each starts its own redis-server and servers on free ports
+and stops them, by pid, when it is done; ``--logs DIR`` keeps the servers' logs):
 
 - ``get``: ``GET /v1/jobs/{id}`` of one queued job under ``--concurrency`` keep-alive connections for
   ``--duration`` seconds per server (``--rounds`` interleaved rounds), against a bare FastAPI app whose
@@ -19,12 +19,17 @@ and stops them, by pid, when it is done):
 - ``upload``: API RSS growth over its idle baseline while a ``--upload-mb`` MiB body streams in
   (a GLB header over zero bytes, so validation fails fast with 422), sampled every 50 ms from
   ``/proc/PID/status`` (target: < 50 MB growth); the client streams the multipart body from a generator.
+- ``breakdown``: where the GET time goes, in this process with no sockets: microseconds per call of the
+  pieces (``JobStore.get``, ``queue_position``, ``to_public``, response validation) and per request
+  called straight on the ASGI app for the bare app, bare variants with the threadpool dependencies and
+  middleware meshtex uses, and meshtex's ``create_app``.
 
 Usage: .venv/bin/python bench/bench_api.py all [--out result.json]
        .venv/bin/python bench/bench_api.py get [--concurrency 32] [--duration 5] [--rounds 2]
        .venv/bin/python bench/bench_api.py submit [--submits 40] [--submit-concurrency 4]
        .venv/bin/python bench/bench_api.py sse [--streams 500] [--hold 10]
        .venv/bin/python bench/bench_api.py upload [--upload-mb 200]
+       .venv/bin/python bench/bench_api.py breakdown [--breakdown-n 2000]
 """
 
 from __future__ import annotations
@@ -779,6 +784,8 @@ def bench_upload(args) -> dict:
             "status": r.status_code,
             "code": answer.get("code") or answer.get("title"),
             "detail": str(answer.get("detail", ""))[:160],
+            # the stored file is seen only if it outlives one 50 ms sample; else stream_s = response_s
+            "stored_file_seen": "t" in stored_at,
             "stream_s": round(t_stored - t0, 2),
             "client_sent_s": round(marks.get("client_sent", t_done) - t0, 2),
             "response_s": round(t_done - t0, 2),

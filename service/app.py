@@ -71,19 +71,19 @@ class Principal:
 # dependencies
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_store(request: Request) -> JobStore:
+async def get_store(request: Request) -> JobStore:
     return request.app.state.store
 
 
-def get_storage(request: Request) -> LocalStorage:
+async def get_storage(request: Request) -> LocalStorage:
     return request.app.state.storage
 
 
-def get_principal(
+async def get_principal(
     request: Request,
     authorization: Annotated[str | None, Header()] = None,
     x_api_key: Annotated[str | None, Header()] = None,
@@ -119,15 +119,16 @@ def _iso(ts: float | None) -> datetime | None:
     return None if ts is None else datetime.fromtimestamp(ts, UTC)
 
 
-def to_public(rec: dict, request: Request | None = None) -> JobPublic:
+def _position(request: Request | None, rec: dict) -> int | None:
+    if request is None or rec["status"] != "queued" or not rec.get("rq_id"):
+        return None
+    return queue_position(request.app.state.redis, request.app.state.settings.queue_name, rec["rq_id"])
+
+
+def to_public(rec: dict, request: Request | None = None, *, position: int | None = None) -> JobPublic:
     base = f"/v1/jobs/{rec['id']}"
-    settings: Settings | None = request.app.state.settings if request is not None else None
-    position = None
-    if rec["status"] == "queued" and request is not None and rec.get("rq_id"):
-        try:
-            position = queue_position(request.app.state.redis, settings.queue_name, rec["rq_id"])
-        except Exception:  # pragma: no cover - the record stays readable when RQ's keys are not
-            position = None
+    if position is None:
+        position = _position(request, rec)
     progress = Progress(**(rec.get("progress") or {}))
     return JobPublic(
         id=rec["id"],
@@ -149,15 +150,22 @@ def to_public(rec: dict, request: Request | None = None) -> JobPublic:
     )
 
 
-def _job_or_404(store: JobStore, job_id: str, who: Principal) -> dict:
+def _check_id(job_id: str) -> None:
     try:
         uuid.UUID(job_id)
     except ValueError:
         raise ProblemError(422, "invalid_job_id", f"job id must be a UUID, got {job_id[:64]!r}") from None
-    rec = store.get(job_id)
+
+
+def _visible(rec: dict | None, job_id: str, who: Principal) -> dict:
     if rec is None or (not who.admin and rec.get("owner") != who.owner):
         raise ProblemError(404, "job_not_found", f"no job {job_id}")
     return rec
+
+
+def _job_or_404(store: JobStore, job_id: str, who: Principal) -> dict:
+    _check_id(job_id)
+    return _visible(store.get(job_id), job_id, who)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -309,6 +317,8 @@ async def _accept(request, settings, store, storage, who, job_id, form, idempote
                 errors=[{"field": "file", "message": "unknown format"}],
             )
         await _validate_mesh(storage.local_path(upload.key), settings)
+    elif upload is not None:
+        await _validate_mask(storage.local_path(upload.key), params["resolution"])
 
     fingerprint = hashlib.sha256(
         json.dumps(
@@ -377,6 +387,27 @@ def _replay(request: Request, store: JobStore, seen: dict, fingerprint: str) -> 
     )
 
 
+async def _validate_mask(path, resolution: int) -> None:
+    """An images job's optional file part is its mask: a PNG or JPEG (white = the shared region)."""
+
+    def check() -> None:
+        from PIL import Image, UnidentifiedImageError
+
+        try:
+            with Image.open(path) as im:
+                if im.format not in ("PNG", "JPEG") or min(im.size) < 8:
+                    raise ValueError(f"{im.format} {im.size}")
+        except (UnidentifiedImageError, OSError, ValueError) as exc:
+            raise ProblemError(
+                415,
+                "unsupported_media_type",
+                f"the mask must be a PNG or JPEG image ({exc})",
+                errors=[{"field": "file", "message": "not an image"}],
+            ) from None
+
+    await run_in_threadpool(check)
+
+
 async def _validate_mesh(path, settings: Settings) -> None:
     from engine.errors import MeshError
     from engine.mesh import MeshLimits, load_mesh
@@ -419,7 +450,7 @@ def list_jobs(
         if not sep:
             raise ProblemError(422, "invalid_cursor", "the cursor is not one this server issued")
     items, nxt = store.list(
-        None if who.admin and who.owner == "anonymous" else (None if who.admin else who.owner),
+        None if who.admin else who.owner,
         status=status,
         cursor=cursor,
         limit=limit,
@@ -428,8 +459,18 @@ def list_jobs(
 
 
 @router.get("/jobs/{job_id}", response_model=JobPublic, summary="One job")
-def get_job(job_id: str, request: Request, store: StoreDep, who: PrincipalDep) -> JobPublic:
-    return to_public(_job_or_404(store, job_id, who), request)
+async def get_job(job_id: str, request: Request, store: StoreDep, who: PrincipalDep) -> JobPublic:
+    # the hot polling path: asyncio Redis, no thread hops
+    _check_id(job_id)
+    aredis = request.app.state.aredis
+    if aredis is None:
+        return to_public(_job_or_404(store, job_id, who), request)
+    rec = _visible(await store.aget(aredis, job_id), job_id, who)
+    position = None
+    if rec["status"] == "queued" and rec.get("rq_id"):
+        key = f"rq:queue:{request.app.state.settings.queue_name}"
+        position = await aredis.lpos(key, rec["rq_id"])
+    return to_public(rec, position=position)
 
 
 @router.post("/jobs/{job_id}/cancel", response_model=JobPublic, summary="Cancel a job")
@@ -503,6 +544,13 @@ async def job_events(
     last_event_id: Annotated[str | None, Header()] = None,
 ) -> StreamingResponse:
     _job_or_404(store, job_id, who)
+    if prom.SSE_OPEN._value.get() >= settings.max_event_streams:
+        raise ProblemError(
+            503,
+            "too_many_streams",
+            f"{settings.max_event_streams} event streams are open; poll GET /v1/jobs/{{id}} or retry",
+            headers={"Retry-After": "5"},
+        )
     after = last_event_id or request.query_params.get("last_event_id") or "0-0"
     if not _valid_stream_id(after):
         raise ProblemError(422, "invalid_last_event_id", "Last-Event-ID must be an id this server sent")
@@ -604,7 +652,10 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
         import redis.asyncio as aredis_lib
 
         redis = redis_lib.Redis.from_url(settings.redis_url)
-        aredis = aredis_lib.Redis.from_url(settings.redis_url)
+        # each open event stream holds one connection for its blocking read
+        aredis = aredis_lib.Redis.from_url(
+            settings.redis_url, max_connections=settings.max_event_streams + 64
+        )
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):

@@ -45,6 +45,7 @@ class Settings(BaseSettings):
     shutdown_grace_s: float = Field(30.0, ge=0)
     events_max_len: int = Field(2000, ge=10)
     sse_ping_s: float = Field(15.0, gt=0)
+    max_event_streams: int = Field(1000, ge=1)
     webhook_secret: str | None = None
     webhook_allow_hosts: str = ""
     webhook_max_attempts: int = Field(6, ge=1)

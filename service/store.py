@@ -91,7 +91,14 @@ class JobStore:
         pipe.execute()
 
     def get(self, job_id: str) -> dict | None:
-        raw = self.r.hgetall(self.k_job(job_id))
+        return self.decode(self.r.hgetall(self.k_job(job_id)))
+
+    async def aget(self, aredis, job_id: str) -> dict | None:
+        """The same read through an asyncio Redis client."""
+        return self.decode(await aredis.hgetall(self.k_job(job_id)))
+
+    @staticmethod
+    def decode(raw: dict) -> dict | None:
         if not raw:
             return None
         rec = {_s(k): _s(v) for k, v in raw.items()}

@@ -264,7 +264,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     settings = Settings()
-    serve(settings, host=args.host, port=args.port, device=args.device)
+    serve(settings, host=args.host, port=args.port, device=args.device, access_log=args.access_log)
     return 0
 
 
@@ -289,10 +289,10 @@ def cmd_worker(args: argparse.Namespace) -> int:
     def on_term(signum, frame) -> None:
         # finish the running job, or requeue it once the grace period is over
         stop.set()
-        if runner._CONTEXT is not None:
-            import time as _t
+        import time as _t
 
-            runner._CONTEXT.shutdown_deadline = _t.time() + settings.shutdown_grace_s
+        for ctx in runner.contexts():
+            ctx.shutdown_deadline = _t.time() + settings.shutdown_grace_s
 
     signal.signal(signal.SIGTERM, on_term)
     signal.signal(signal.SIGINT, on_term)
@@ -401,6 +401,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--device", default=None, help="embedded worker device (default: MESHTEX_DEVICE or auto)")
+    p.add_argument(
+        "--access-log", action="store_true", help="log every request (off: Prometheus counts them)"
+    )
     p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("worker", help="run a GPU worker on MESHTEX_REDIS_URL's queue")

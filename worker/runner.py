@@ -104,13 +104,20 @@ class WorkerContext:
             return self.backends[name]
 
 
-_CONTEXT: WorkerContext | None = None
+# one context per worker thread: RQ's SimpleWorker runs each job in the thread that dequeued it
+_CONTEXTS: dict[int, WorkerContext] = {}
 
 
 def current_context() -> WorkerContext:
-    if _CONTEXT is None:
+    ctx = _CONTEXTS.get(threading.get_ident())
+    if ctx is None:
         raise RuntimeError("worker.tasks.run_job runs inside a meshtex worker (no worker context is set)")
-    return _CONTEXT
+    return ctx
+
+
+def contexts() -> list[WorkerContext]:
+    """The workers running in this process (the SIGTERM handler sets their shutdown deadline)."""
+    return list(_CONTEXTS.values())
 
 
 def _pick_device(setting: str) -> str:
@@ -151,7 +158,6 @@ def run_worker(
     name: str | None = None,
 ) -> int:
     """Work until ``stop`` is set or ``max_jobs`` jobs ran (then the process recycles). Returns jobs run."""
-    global _CONTEXT
     from service.webhooks_sender import WebhookSender
 
     store = JobStore(
@@ -166,7 +172,7 @@ def run_worker(
         device=device or _pick_device(settings.device),
         stop=stop or threading.Event(),
     )
-    _CONTEXT = ctx
+    _CONTEXTS[threading.get_ident()] = ctx
     loaded = threading.Event()
     beat_stop = threading.Event()
 
@@ -205,4 +211,4 @@ def run_worker(
         beat_stop.set()
         sender.stop()
         redis.delete(store.k_worker(ctx.name))
-        _CONTEXT = None
+        _CONTEXTS.pop(threading.get_ident(), None)

@@ -47,7 +47,13 @@ def build(settings: Settings, *, start_worker: bool = True, device: str | None =
     return app, thread, stop
 
 
-def serve(settings: Settings, host: str = "127.0.0.1", port: int = 8000, device: str | None = None) -> None:
+def serve(
+    settings: Settings,
+    host: str = "127.0.0.1",
+    port: int = 8000,
+    device: str | None = None,
+    access_log: bool = False,
+) -> None:
     import uvicorn
 
     app, thread, stop = build(settings, device=device)
@@ -58,7 +64,7 @@ def serve(settings: Settings, host: str = "127.0.0.1", port: int = 8000, device:
         "embedded" if settings.embedded else settings.redis_url,
     )
     try:
-        uvicorn.run(app, host=host, port=port, log_level="info")
+        uvicorn.run(app, host=host, port=port, log_level="info", access_log=access_log)
     finally:
         if stop is not None:
             stop.set()

@@ -232,13 +232,17 @@ def _images(ctx, rec, params, tmp: Path, report, should_cancel):
     model = ctx.resolve_model(params.pop("model", "auto"))
     crop = params.pop("center_crop", None) or params["resolution"] // 2
     ip = ImagesParams(prompts=tuple(params.pop("prompts")), **params)
-    images = consistent_images(
-        ctx.backend(model),
-        ip,
-        center_crop_mask(ip.resolution, crop),
-        progress=report,
-        should_cancel=should_cancel,
-    )
+    if rec.get("input_key"):
+        import numpy as np
+        import torch
+        from PIL import Image
+
+        with Image.open(ctx.storage.local_path(rec["input_key"])) as im:
+            gray = im.convert("L").resize((ip.resolution, ip.resolution), Image.NEAREST)
+        mask = torch.from_numpy(np.asarray(gray) > 127)
+    else:
+        mask = center_crop_mask(ip.resolution, crop)
+    images = consistent_images(ctx.backend(model), ip, mask, progress=report, should_cancel=should_cancel)
     (tmp / "grid.png").write_bytes(png_bytes(grid(images, columns=len(images))))
     return ("grid.png",), {"images": len(images)}
 

@@ -314,7 +314,13 @@ def test_shutdown_requeues_the_running_job_and_a_new_worker_finishes_it(tmp_path
         s.start_worker()
         job = post(s.client, glb, {"prompt": "slow", **FAST, "steps": 200}).json()
         wait_for(s.client, job["id"], statuses=("running",))
-        runner._CONTEXT.shutdown_deadline = time.time() - 1  # the grace period is over
+        (ctx,) = [
+            c
+            for c in runner.contexts()
+            if c.store.r.connection_pool is not None
+            and c.name in {w["name"] for w in s.app.state.store.live_workers()}
+        ]
+        ctx.shutdown_deadline = time.time() - 1  # the grace period is over
         s.stop.set()
         s.worker.join(timeout=60)
         requeued = s.client.get(f"/v1/jobs/{job['id']}", headers=auth("alice")).json()
@@ -381,3 +387,30 @@ def test_webhook_arrives_signed_when_the_job_ends(tmp_path, glb):
     finally:
         s.close()
         server.shutdown()
+
+
+def test_images_jobs_with_a_center_crop_or_an_uploaded_mask(live):
+    from PIL import Image
+
+    client = live.client
+    params = {
+        "prompts": ["a jungle", "gears"],
+        "model": "tiny",
+        "steps": 3,
+        "resolution": 128,
+        "center_crop": 64,
+    }
+    job = post(client, None, params, kind="images").json()
+    done = wait_for(client, job["id"])
+    assert done["status"] == "succeeded" and set(done["artifacts"]) == {"grid.png"}
+    grid = Image.open(io.BytesIO(client.get(done["artifacts"]["grid.png"], headers=auth("alice")).content))
+    assert grid.width > 2 * 128
+    mask = io.BytesIO()
+    Image.new("L", (128, 128), 255).save(mask, format="PNG")
+    masked = post(
+        client, mask.getvalue(), {**params, "center_crop": None}, name="mask.png", kind="images"
+    ).json()
+    assert wait_for(client, masked["id"])["status"] == "succeeded"
+    bad = post(client, b"not an image at all", params, name="mask.png", kind="images")
+    assert_problem(bad, 415, "unsupported_media_type")
+    assert_problem(post(client, None, {"prompts": []}, kind="images"), 422, "invalid_params")
