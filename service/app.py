@@ -43,12 +43,10 @@ from service.schemas import (
     STATUSES,
     Health,
     ImagesJobParams,
-    JobErrorInfo,
     JobList,
     JobPublic,
     ModelInfo,
     ModelList,
-    Progress,
     TextureJobParams,
 )
 from service.settings import Settings, hash_key
@@ -125,29 +123,47 @@ def _position(request: Request | None, rec: dict) -> int | None:
     return queue_position(request.app.state.redis, request.app.state.settings.queue_name, rec["rq_id"])
 
 
-def to_public(rec: dict, request: Request | None = None, *, position: int | None = None) -> JobPublic:
+def public_dict(rec: dict, position: int | None) -> dict:
+    """The JSON form of :class:`JobPublic` built straight from a record (the polling hot path skips
+    model validation; :func:`to_public` validates this same dict)."""
     base = f"/v1/jobs/{rec['id']}"
+    progress = {
+        "stage": None,
+        "step": 0,
+        "total": 0,
+        "fraction": 0.0,
+        "eta_s": None,
+        **(rec.get("progress") or {}),
+    }
+    return {
+        "id": rec["id"],
+        "kind": rec.get("kind", "texture"),
+        "status": rec["status"],
+        "queue_position": position,
+        "progress": progress,
+        "created_at": _iso_text(rec["created_at"]),
+        "started_at": _iso_text(rec.get("started_at")),
+        "finished_at": _iso_text(rec.get("finished_at")),
+        "params": rec.get("params") or {},
+        "input_name": rec.get("input_name"),
+        "error": rec.get("error") or None,
+        "artifacts": {name: f"{base}/artifacts/{name}" for name in rec.get("artifacts") or []},
+        "metrics": rec.get("metrics"),
+        "attempts": rec.get("attempts", 0),
+        "webhook_url": rec.get("webhook_url") or None,
+        "links": {"self": base, "events": f"{base}/events", "cancel": f"{base}/cancel"},
+    }
+
+
+def _iso_text(ts: float | None) -> str | None:
+    """Timestamps as pydantic writes UTC datetimes."""
+    return None if ts is None else _iso(ts).isoformat().replace("+00:00", "Z")
+
+
+def to_public(rec: dict, request: Request | None = None, *, position: int | None = None) -> JobPublic:
     if position is None:
         position = _position(request, rec)
-    progress = Progress(**(rec.get("progress") or {}))
-    return JobPublic(
-        id=rec["id"],
-        kind=rec.get("kind", "texture"),
-        status=rec["status"],
-        queue_position=position,
-        progress=progress,
-        created_at=_iso(rec["created_at"]),
-        started_at=_iso(rec.get("started_at")),
-        finished_at=_iso(rec.get("finished_at")),
-        params=rec.get("params") or {},
-        input_name=rec.get("input_name"),
-        error=JobErrorInfo(**rec["error"]) if rec.get("error") else None,
-        artifacts={name: f"{base}/artifacts/{name}" for name in rec.get("artifacts") or []},
-        metrics=rec.get("metrics"),
-        attempts=rec.get("attempts", 0),
-        webhook_url=rec.get("webhook_url") or None,
-        links={"self": base, "events": f"{base}/events", "cancel": f"{base}/cancel"},
-    )
+    return JobPublic.model_validate(public_dict(rec, position))
 
 
 def _check_id(job_id: str) -> None:
@@ -459,18 +475,17 @@ def list_jobs(
 
 
 @router.get("/jobs/{job_id}", response_model=JobPublic, summary="One job")
-async def get_job(job_id: str, request: Request, store: StoreDep, who: PrincipalDep) -> JobPublic:
+async def get_job(job_id: str, request: Request, store: StoreDep, who: PrincipalDep) -> Response:
     # the hot polling path: asyncio Redis, no thread hops
     _check_id(job_id)
     aredis = request.app.state.aredis
     if aredis is None:
         return to_public(_job_or_404(store, job_id, who), request)
-    rec = _visible(await store.aget(aredis, job_id), job_id, who)
-    position = None
-    if rec["status"] == "queued" and rec.get("rq_id"):
-        key = f"rq:queue:{request.app.state.settings.queue_name}"
-        position = await aredis.lpos(key, rec["rq_id"])
-    return to_public(rec, position=position)
+    rec, position = await store.aget_with_position(
+        aredis, job_id, f"rq:queue:{request.app.state.settings.queue_name}"
+    )
+    rec = _visible(rec, job_id, who)
+    return Response(json.dumps(public_dict(rec, position)), media_type="application/json")
 
 
 @router.post("/jobs/{job_id}/cancel", response_model=JobPublic, summary="Cancel a job")

@@ -29,6 +29,17 @@ return 1
 """
 
 
+_READ_WITH_POSITION = """
+local rec = redis.call('HGETALL', KEYS[1])
+local pos = false
+if redis.call('HGET', KEYS[1], 'status') == 'queued' then
+  local rid = redis.call('HGET', KEYS[1], 'rq_id')
+  if rid then pos = redis.call('LPOS', KEYS[2], rid) end
+end
+return {rec, pos}
+"""
+
+
 def now() -> float:
     return time.time()
 
@@ -48,6 +59,7 @@ class JobStore:
         self.ttl = ttl_s
         self.max_events = events_max_len
         self._transition = redis.register_script(_TRANSITION)
+        self._aread = None
 
     # keys
     def k_job(self, job_id: str) -> str:
@@ -96,6 +108,14 @@ class JobStore:
     async def aget(self, aredis, job_id: str) -> dict | None:
         """The same read through an asyncio Redis client."""
         return self.decode(await aredis.hgetall(self.k_job(job_id)))
+
+    async def aget_with_position(self, aredis, job_id: str, queue_key: str) -> tuple[dict | None, int | None]:
+        """The record and, while queued, its queue position: one round trip (a Lua script)."""
+        if self._aread is None:
+            self._aread = aredis.register_script(_READ_WITH_POSITION)
+        flat, pos = await self._aread(keys=[self.k_job(job_id), queue_key])
+        raw = dict(zip(flat[::2], flat[1::2]))
+        return self.decode(raw), (None if pos is None or pos is False else int(pos))
 
     @staticmethod
     def decode(raw: dict) -> dict | None:

@@ -414,3 +414,13 @@ def test_images_jobs_with_a_center_crop_or_an_uploaded_mask(live):
     bad = post(client, b"not an image at all", params, name="mask.png", kind="images")
     assert_problem(bad, 415, "unsupported_media_type")
     assert_problem(post(client, None, {"prompts": []}, kind="images"), 422, "invalid_params")
+
+
+def test_the_fast_job_view_equals_the_validated_model(live, glb):
+    from service.app import public_dict, to_public
+
+    job = post(live.client, glb, {"prompt": "x", **FAST}).json()
+    done = wait_for(live.client, job["id"])
+    rec = live.app.state.store.get(job["id"])
+    assert json.loads(json.dumps(public_dict(rec, None))) == to_public(rec).model_dump(mode="json")
+    assert done == to_public(rec).model_dump(mode="json")
