@@ -74,6 +74,9 @@ def run_job(job_id: str) -> str:
 
     try:
         outputs, metrics = _execute(ctx, rec, reporter, should_cancel)
+        if store.get(job_id) is None:  # deleted while it ran: leave nothing behind
+            ctx.storage.delete_prefix(f"jobs/{job_id}")
+            return "deleted"
         store.transition(
             job_id,
             ["running"],
