@@ -12,17 +12,10 @@ import pytest
 from engine.export import glb_bytes
 from engine.samples import torus
 from tests.integration.conftest import client
+from tests.service.conftest import FAST
+from tests.sse import parse_sse
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
-FAST = {
-    "model": "tiny",
-    "steps": 3,
-    "resolution": 128,
-    "texture_size": 512,
-    "views": 4,
-    "invert_steps": 2,
-    "invert_texture_size": 128,
-}
 
 
 @pytest.fixture(scope="module")
@@ -53,21 +46,13 @@ def wait(c: httpx.Client, job_id: str, statuses=("succeeded", "failed", "cancele
 def sse(
     c: httpx.Client, job_id: str, last_id: str | None = None, stop_after: int | None = None
 ) -> list[dict]:
-    events, cur = [], {}
+    events = []
     headers = {"Last-Event-ID": last_id} if last_id else {}
     with c.stream("GET", f"/v1/jobs/{job_id}/events", headers=headers, timeout=120) as resp:
-        for line in resp.iter_lines():
-            if line.startswith("id: "):
-                cur["id"] = line[4:]
-            elif line.startswith("event: "):
-                cur["event"] = line[7:]
-            elif line.startswith("data: "):
-                cur["data"] = json.loads(line[6:])
-            elif line == "" and "event" in cur:
-                events.append(cur)
-                cur = {}
-                if stop_after is not None and len(events) >= stop_after:
-                    break
+        for event in parse_sse(resp.iter_lines()):
+            events.append(event)
+            if stop_after is not None and len(events) >= stop_after:
+                break
     return events
 
 

@@ -11,6 +11,7 @@ import pytest
 from engine.export import glb_bytes
 from engine.samples import torus
 from tests.service.conftest import FAST, auth
+from tests.sse import parse_sse
 
 
 @pytest.fixture(scope="module")
@@ -127,20 +128,9 @@ def test_a_job_runs_to_success_with_events_and_artifacts(live, glb):
 
 def read_sse(client, url: str, last_event_id: str | None = None) -> list[dict]:
     headers = {**auth("alice"), **({"Last-Event-ID": last_event_id} if last_event_id else {})}
-    events, cur = [], {}
     with client.stream("GET", url, headers=headers) as resp:
         assert resp.headers["content-type"].startswith("text/event-stream")
-        for line in resp.iter_lines():
-            if line.startswith("id: "):
-                cur["id"] = line[4:]
-            elif line.startswith("event: "):
-                cur["event"] = line[7:]
-            elif line.startswith("data: "):
-                cur["data"] = json.loads(line[6:])
-            elif line == "" and "event" in cur:
-                events.append(cur)
-                cur = {}
-    return events
+        return list(parse_sse(resp.iter_lines()))
 
 
 def test_cancel_queued_never_runs_and_cancel_running_stops(live, glb):
