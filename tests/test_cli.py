@@ -192,3 +192,30 @@ def test_images_with_a_center_crop(tmp_path):
     assert (
         (out / "image_00.png").is_file() and (out / "image_01.png").is_file() and (out / "grid.png").is_file()
     )
+
+
+def test_render_grid_and_turntable(tmp_path):
+    from PIL import Image
+
+    src = write_obj_bundle(torus(segments=16, rings=8, texture_size=32), tmp_path / "s")
+    grid_png, strip_png = tmp_path / "grid.png", tmp_path / "strip.png"
+    proc = meshtex(
+        "render",
+        str(src),
+        "--out",
+        str(grid_png),
+        "--camera-layout",
+        "list",
+        "--angles",
+        "0,0;90,0;180,0;0,80",
+        "--resolution",
+        "64",
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout.strip().splitlines()[-1])["views"] == ["front", "side", "back", "top"]
+    proc = meshtex("render", str(src), "--out", str(strip_png), "--turntable", "6", "--resolution", "64")
+    assert proc.returncode == 0, proc.stderr
+    grid, strip = Image.open(grid_png), Image.open(strip_png)
+    assert grid.size == (2 * 64 + 3 * 4, 2 * 64 + 3 * 4)  # 2 x 2 tiles with 4 px padding
+    assert strip.size == (6 * 64 + 7 * 4, 64 + 2 * 4)
+    assert len(set(strip.convert("RGB").getdata())) > 50  # the mesh is drawn, textured

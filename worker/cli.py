@@ -237,6 +237,34 @@ def _latent_size(text: str):
     return text if text == "auto" else int(text)
 
 
+def cmd_render(args: argparse.Namespace) -> int:
+    import numpy as np
+    from PIL import Image
+
+    from engine.cameras import make_cameras
+    from engine.export import atomic_write, png_bytes
+    from engine.mesh import MeshLimits, load_mesh
+    from engine.raster import GLContext
+    from engine.render import grid, render_textured
+
+    mesh = load_mesh(args.mesh, limits=MeshLimits(max_faces=args.max_faces))
+    if args.texture:
+        mesh = mesh.with_texture(np.asarray(Image.open(args.texture).convert("RGBA")))
+    if args.turntable:
+        cams = make_cameras(
+            layout="list",
+            angles=[(i * 360.0 / args.turntable, args.elevation) for i in range(args.turntable)],
+        )
+        columns = args.turntable
+    else:
+        cams = make_cameras(args.views, args.camera_layout, angles=args.angles)
+        columns = None
+    images = render_textured(GLContext.create(), mesh, cams, args.resolution, lit=not args.unlit)
+    atomic_write(args.out, png_bytes(grid(images, columns=columns)))
+    print(json.dumps({"out": str(args.out), "views": [c.label for c in cams]}))
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from engine.samples import torus
 
@@ -348,6 +376,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-faces", type=int, default=500_000)
     _add_rebake_options(p)
     p.set_defaults(func=cmd_rebake)
+
+    p = sub.add_parser("render", help="render a textured mesh from cameras into one PNG (grid or turntable)")
+    p.add_argument("mesh", type=Path)
+    p.add_argument("--out", required=True, type=Path, help="PNG to write")
+    p.add_argument("--texture", type=Path, default=None, help="attach this image as the mesh's texture")
+    p.add_argument("--views", type=int, default=8)
+    p.add_argument("--camera-layout", choices=["sphere", "hemisphere", "ring", "list"], default="sphere")
+    p.add_argument("--angles", type=_angles, default=None, help="for --camera-layout list: 'az,el;az,el;...'")
+    p.add_argument("--turntable", type=int, default=0, help="N views around +Y in one row instead")
+    p.add_argument("--elevation", type=float, default=20.0, help="turntable elevation in degrees")
+    p.add_argument("--resolution", type=int, default=384)
+    p.add_argument("--unlit", action="store_true", help="base colour only, no headlight shading")
+    p.add_argument("--max-faces", type=int, default=500_000)
+    p.set_defaults(func=cmd_render)
 
     p = sub.add_parser("demo", help="rebake the generated sample mesh (a textured torus) onto a new atlas")
     _add_rebake_options(p, default_uv="unwrap")
