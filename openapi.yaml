@@ -774,7 +774,9 @@ components:
     ImagesJobParams:
       additionalProperties: false
       description: 'Consistent 2D diffusion (Alg. 1): N prompts, a centred shared
-        square (or an uploaded mask).'
+        square (half the resolution when
+
+        ``center_crop`` is unset) or an uploaded mask.'
       properties:
         prompts:
           items:
@@ -834,7 +836,7 @@ components:
             minimum: 1
             type: integer
           - type: 'null'
-          default: 256
+          default: null
           title: Center Crop
       required:
       - prompts

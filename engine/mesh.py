@@ -12,6 +12,7 @@ import re
 import stat
 import tempfile
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 
@@ -224,19 +225,25 @@ def _extract_bundle(path: Path, dest: Path, limits: MeshLimits) -> Path:
             rel = check_relative_name(info.filename)
             if stat.S_ISLNK(info.external_attr >> 16):
                 raise UnsafePathError(f"bundle member {info.filename!r} is a symbolic link")
-            if rel.parts[0] == "__MACOSX" or rel.name.startswith("._"):
+            if not rel.parts or rel.parts[0] == "__MACOSX" or rel.name.startswith("._"):
                 continue
             target = dest / rel
             target.parent.mkdir(parents=True, exist_ok=True)
-            with archive.open(info) as src, open(target, "wb") as out:
-                while chunk := src.read(1 << 20):
-                    total += len(chunk)
-                    if total > limits.max_bundle_bytes:
-                        raise MeshError(
-                            f"the bundle unpacks to more than {limits.max_bundle_bytes} bytes",
-                            code="file_too_large",
-                        )
-                    out.write(chunk)
+            try:
+                with archive.open(info) as src, open(target, "wb") as out:
+                    while chunk := src.read(1 << 20):
+                        total += len(chunk)
+                        if total > limits.max_bundle_bytes:
+                            raise MeshError(
+                                f"the bundle unpacks to more than {limits.max_bundle_bytes} bytes",
+                                code="file_too_large",
+                            )
+                        out.write(chunk)
+            except (zipfile.BadZipFile, zlib.error, RuntimeError, NotImplementedError, EOFError) as exc:
+                raise MeshError(
+                    f"bundle member {info.filename!r} is damaged or uses an unsupported format: {exc}",
+                    code="parse_error",
+                ) from exc
             if rel.suffix.lower() in MESH_EXTENSIONS:
                 meshes.append(target)
     if not meshes:

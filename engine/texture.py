@@ -249,7 +249,7 @@ def multiview_diffusion(
         report("diffuse", i, len(timesteps))
         # a. every view's latent from the shared texture; off-mesh pixels keep their own
         if fixed_bg is not None:
-            background = scheduler.add_noise(fixed_bg.expand(n, -1, -1, -1), bg_noise, torch.tensor([int(t)]))
+            background = scheduler.add_noise(fixed_bg.expand(n, -1, -1, -1), bg_noise, t.reshape(1))
         x = torch.where(mask, render(u), background)
         # b. one batched, guided UNet call for all views
         model_in = scheduler.scale_model_input(x, t)

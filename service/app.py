@@ -10,6 +10,8 @@ import asyncio
 import hashlib
 import json
 import logging
+import math
+import re
 import time
 import uuid
 from contextlib import asynccontextmanager, suppress
@@ -36,7 +38,7 @@ from service.errors import (
     unhandled_handler,
     validation_handler,
 )
-from service.queue import enqueue, queue_position, reap_lost_jobs, remove_from_queue, rq_queue
+from service.queue import enqueue_or_fail, finish, queue_position, reap_lost_jobs, remove_from_queue, rq_queue
 from service.schemas import (
     ARTIFACTS,
     EVENTS,
@@ -350,6 +352,7 @@ async def _accept(request, settings, store, storage, who, job_id, form, idempote
     if idempotency_key:
         seen = store.idempotency(who.owner, idempotency_key)
         if seen is not None:
+            storage.delete_prefix(f"jobs/{job_id}")  # the first request's job owns its own upload
             return _replay(request, store, seen, fingerprint)
     if store.active_count(who.owner) >= settings.max_active_jobs_per_key:
         raise ProblemError(
@@ -359,6 +362,7 @@ async def _accept(request, settings, store, storage, who, job_id, form, idempote
             headers={"Retry-After": "30"},
         )
     if idempotency_key and not store.remember_idempotency(who.owner, idempotency_key, fingerprint, job_id):
+        storage.delete_prefix(f"jobs/{job_id}")
         return _replay(request, store, store.idempotency(who.owner, idempotency_key), fingerprint)
 
     rec = {
@@ -378,8 +382,13 @@ async def _accept(request, settings, store, storage, who, job_id, form, idempote
     }
     store.create(rec)
     store.add_event(job_id, "status", {"status": "queued"})
-    rid = enqueue(request.app.state.redis, settings.queue_name, job_id, 0)
-    store.update(job_id, rq_id=rid)
+    if not enqueue_or_fail(store, settings.queue_name, job_id):
+        raise ProblemError(
+            503,
+            "queue_unavailable",
+            "the job could not be queued; it is marked failed",
+            headers={"Retry-After": "5"},
+        )
     prom.JOBS_SUBMITTED.labels(kind).inc()
     body = to_public(store.get(job_id), request)
     return JSONResponse(
@@ -413,7 +422,7 @@ async def _validate_mask(path, resolution: int) -> None:
             with Image.open(path) as im:
                 if im.format not in ("PNG", "JPEG") or min(im.size) < 8:
                     raise ValueError(f"{im.format} {im.size}")
-        except (UnidentifiedImageError, OSError, ValueError) as exc:
+        except (UnidentifiedImageError, Image.DecompressionBombError, OSError, ValueError) as exc:
             raise ProblemError(
                 415,
                 "unsupported_media_type",
@@ -457,14 +466,8 @@ def list_jobs(
             f"status must be one of {STATUSES}",
             errors=[{"field": "status", "message": "unknown status"}],
         )
-    if cursor is not None:
-        score, sep, _ = cursor.partition(":")
-        try:
-            float(score)
-        except ValueError:
-            sep = ""
-        if not sep:
-            raise ProblemError(422, "invalid_cursor", "the cursor is not one this server issued")
+    if cursor is not None and not _valid_cursor(cursor):
+        raise ProblemError(422, "invalid_cursor", "the cursor is not one this server issued")
     items, nxt = store.list(
         None if who.admin else who.owner,
         status=status,
@@ -503,7 +506,7 @@ def cancel_job(
         ):
             if rec.get("rq_id"):
                 remove_from_queue(request.app.state.redis, settings.queue_name, rec["rq_id"])
-            store.add_event(job_id, "terminal", {"status": "canceled"})
+            finish(store, job_id, "canceled")
         else:
             store.update(job_id, cancel_requested="1")
     elif rec["status"] == "running":
@@ -574,6 +577,18 @@ async def job_events(
         media_type="text/event-stream",
         headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
     )
+
+
+def _valid_cursor(cursor: str) -> bool:
+    """``<finite score>:<job uuid>`` as :meth:`JobStore.list` issues it."""
+    score, sep, job_id = cursor.partition(":")
+    if not sep or not re.fullmatch(r"[0-9]+(\.[0-9]+)?(e[+-]?[0-9]+)?", score):
+        return False
+    try:
+        uuid.UUID(job_id)
+    except ValueError:
+        return False
+    return math.isfinite(float(score))
 
 
 def _valid_stream_id(text: str) -> bool:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import uuid
+
 from service.store import JobStore, now
 
 JOB_FUNCTION = "worker.tasks.run_job"
@@ -15,20 +17,26 @@ def rq_queue(redis, name: str):
     return Queue(name, connection=redis, serializer=JSONSerializer)
 
 
-def rq_job_id(job_id: str, attempt: int) -> str:
-    return f"{job_id}_{attempt}"
+def rq_job_id(job_id: str) -> str:
+    """A fresh RQ id for each enqueue of a job (a requeue never reuses an id RQ may still hold)."""
+    return f"{job_id}_{uuid.uuid4().hex[:12]}"
 
 
-def enqueue(redis, queue_name: str, job_id: str, attempt: int) -> str:
+# RQ's SimpleWorker sends no execution heartbeat; the time limit only keeps RQ's own cleanup from calling
+# a long job abandoned (the job enforces job_timeout_s itself, cooperatively)
+RQ_TIMEOUT_S = 7 * 24 * 3600
+
+
+def enqueue(redis, queue_name: str, job_id: str) -> str:
     """Put the job on the RQ queue; RQ's own result expires quickly, the record is ours."""
-    rid = rq_job_id(job_id, attempt)
     from rq import Callback
 
+    rid = rq_job_id(job_id)
     rq_queue(redis, queue_name).enqueue_call(
         JOB_FUNCTION,
         args=(job_id,),
         job_id=rid,
-        timeout=-1,
+        timeout=RQ_TIMEOUT_S,
         result_ttl=300,
         failure_ttl=3600,
         on_failure=Callback(FAILURE_CALLBACK),
@@ -60,19 +68,43 @@ def reap_lost_jobs(store: JobStore, queue_name: str, max_attempts: int) -> list[
             continue
         if not store.r.set(f"{store.p}:reap:{job_id}:{rec['attempts']}", "1", nx=True, ex=300):
             continue
-        if rec["attempts"] < max_attempts:
+        if rec.get("cancel_requested"):
+            error = {"code": "canceled", "message": "canceled while running (its worker was lost)"}
+            if store.transition(job_id, ["running"], "canceled", error=error, finished_at=now()):
+                finish(store, job_id, "canceled", error)
+                handled.append(job_id)
+        elif rec["attempts"] < max_attempts:
             if store.transition(job_id, ["running"], "queued", worker="", progress={"stage": "queued"}):
                 store.add_event(job_id, "log", {"message": f"worker {worker} was lost; requeued"})
                 store.add_event(job_id, "status", {"status": "queued"})
-                rid = enqueue(store.r, queue_name, job_id, rec["attempts"] + 1)
-                store.update(job_id, rq_id=rid)
+                enqueue_or_fail(store, queue_name, job_id)
                 handled.append(job_id)
         else:
-            error = {
-                "code": "worker_lost",
-                "message": f"the worker running this job was lost {rec['attempts']} times",
-            }
+            lost = f"the worker running this job was lost {rec['attempts']} times"
+            error = {"code": "worker_lost", "message": lost}
             if store.transition(job_id, ["running"], "failed", error=error, finished_at=now()):
-                store.add_event(job_id, "terminal", {"status": "failed", "error": error})
+                finish(store, job_id, "failed", error)
                 handled.append(job_id)
     return handled
+
+
+def finish(store: JobStore, job_id: str, status: str, error: dict | None = None) -> None:
+    """The terminal event of a job whose status was just set, and its webhook when asked for."""
+    store.add_event(job_id, "terminal", {"status": status, **({"error": error} if error else {})})
+    rec = store.get(job_id)
+    if rec and rec.get("webhook_url") and "terminal" in (rec.get("webhook_events") or []):
+        from service.webhooks_sender import queue_delivery
+
+        queue_delivery(store.r, store.p, rec, "terminal")
+
+
+def enqueue_or_fail(store: JobStore, queue_name: str, job_id: str) -> bool:
+    """Enqueue a queued record; if Redis refuses, fail it rather than leave it queued forever."""
+    try:
+        store.update(job_id, rq_id=enqueue(store.r, queue_name, job_id))
+        return True
+    except Exception as exc:
+        error = {"code": "enqueue_failed", "message": f"the job could not be queued: {exc}"[:300]}
+        if store.transition(job_id, ["queued"], "failed", error=error, finished_at=now()):
+            finish(store, job_id, "failed", error)
+        return False

@@ -5,7 +5,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from engine.params import BOUNDS, MAX_PROMPT
 
@@ -62,7 +62,8 @@ class TextureJobParams(BaseModel):
 
 
 class ImagesJobParams(BaseModel):
-    """Consistent 2D diffusion (Alg. 1): N prompts, a centred shared square (or an uploaded mask)."""
+    """Consistent 2D diffusion (Alg. 1): N prompts, a centred shared square (half the resolution when
+    ``center_crop`` is unset) or an uploaded mask."""
 
     model_config = ConfigDict(extra="forbid")
 
@@ -76,7 +77,15 @@ class ImagesJobParams(BaseModel):
     steps: Annotated[int, _b("steps")] = 50
     guidance_scale: Annotated[float, _b("guidance_scale")] = 7.5
     resolution: Annotated[int, _b("resolution")] = 512
-    center_crop: Annotated[int, Field(ge=1, le=1024)] | None = 256
+    center_crop: Annotated[int, Field(ge=1, le=1024)] | None = None
+
+    @model_validator(mode="after")
+    def _crop_fits(self) -> ImagesJobParams:
+        if self.center_crop is not None and self.center_crop > self.resolution:
+            raise ValueError(
+                f"center_crop ({self.center_crop}) must not exceed resolution ({self.resolution})"
+            )
+        return self
 
 
 class Progress(BaseModel):

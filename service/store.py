@@ -29,6 +29,12 @@ return 1
 """
 
 
+_UPDATE = """
+if redis.call('EXISTS', KEYS[1]) == 0 then return 0 end
+for i = 1, #ARGV, 2 do redis.call('HSET', KEYS[1], ARGV[i], ARGV[i + 1]) end
+return 1
+"""
+
 _READ_WITH_POSITION = """
 local rec = redis.call('HGETALL', KEYS[1])
 local pos = false
@@ -60,6 +66,7 @@ class JobStore:
         self.max_events = events_max_len
         self._transition = redis.register_script(_TRANSITION)
         self._aread = None
+        self._update = redis.register_script(_UPDATE)
 
     # keys
     def k_job(self, job_id: str) -> str:
@@ -131,10 +138,13 @@ class JobStore:
         rec["attempts"] = int(rec.get("attempts", 0))
         return rec
 
-    def update(self, job_id: str, **fields) -> None:
-        mapping = {k: (json.dumps(v) if k in JSON_FIELDS else v) for k, v in fields.items() if v is not None}
-        if mapping:
-            self.r.hset(self.k_job(job_id), mapping=mapping)
+    def update(self, job_id: str, **fields) -> bool:
+        """Set fields of an existing record (never recreates a deleted one); False when it is gone."""
+        args = []
+        for k, v in fields.items():
+            if v is not None:
+                args += [k, json.dumps(v) if k in JSON_FIELDS else str(v)]
+        return bool(args) and self._update(keys=[self.k_job(job_id)], args=args) == 1
 
     def transition(self, job_id: str, allowed: Iterable[str], status: str, **fields) -> bool:
         """Set ``status`` (and fields) only if the current status is in ``allowed``; keeps indexes."""
@@ -173,10 +183,11 @@ class JobStore:
         """Newest first. ``cursor`` is the opaque value returned as ``next_cursor``."""
         key = self.k_all if owner is None else self.k_owner(owner)
         max_score = "+inf"
-        skip_id = None
+        after: tuple[float, str] | None = None
         if cursor:
-            score_text, _, skip_id = cursor.partition(":")
+            score_text, _, last_id = cursor.partition(":")
             max_score = score_text
+            after = (float(score_text), last_id)
         items: list[dict] = []
         start = 0
         batch = max(limit * 2, 50)
@@ -185,11 +196,10 @@ class JobStore:
             if not ids:
                 break
             start += len(ids)
-            for raw_id, _score in ids:
+            for raw_id, score in ids:
                 jid = _s(raw_id)
-                if skip_id is not None:
-                    if jid == skip_id:
-                        skip_id = None
+                # equal scores come in descending member order: skip up to and including the cursor's
+                if after is not None and score == after[0] and jid >= after[1]:
                     continue
                 rec = self.get(jid)
                 if rec is None:
@@ -209,7 +219,17 @@ class JobStore:
         return {_s(k): int(v) for k, v in self.r.hgetall(self.k_counts).items()}
 
     def active_count(self, owner: str) -> int:
-        return int(self.r.scard(self.k_active(owner)))
+        """Queued or running jobs of an owner; members whose record expired are pruned."""
+        members = [_s(m) for m in self.r.smembers(self.k_active(owner))]
+        if not members:
+            return 0
+        pipe = self.r.pipeline()
+        for m in members:
+            pipe.exists(self.k_job(m))
+        gone = [m for m, alive in zip(members, pipe.execute()) if not alive]
+        if gone:
+            self.r.srem(self.k_active(owner), *gone)
+        return len(members) - len(gone)
 
     def running_ids(self) -> list[str]:
         return [_s(x) for x in self.r.smembers(self.k_running)]

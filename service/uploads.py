@@ -14,6 +14,7 @@ from starlette.requests import Request
 from service.storage import LocalStorage
 
 MAX_FIELD_BYTES = 1 << 20
+MAX_PARTS = 16
 HEAD_BYTES = 4096
 
 
@@ -63,6 +64,9 @@ async def parse_upload(
     total = {"bytes": 0}
 
     def on_part_begin() -> None:
+        state["parts"] = state.get("parts", 0) + 1
+        if state["parts"] > MAX_PARTS:
+            raise BadUpload(f"the form has more than {MAX_PARTS} parts")
         state.update(headers={}, value=b"", writer=None, file=None)
 
     def on_header_field(data: bytes, start: int, end: int) -> None:
@@ -79,6 +83,8 @@ async def parse_upload(
         _disp, params = parse_options_header(state["headers"].get("content-disposition", b""))
         state["field"] = params.get(b"name", b"").decode("utf-8", "replace")
         if b"filename" in params:
+            if result.files or state["field"] != "file":
+                raise BadUpload("send one file, in the part named 'file'")
             name = safe_filename(params[b"filename"].decode("utf-8", "replace"))
             up = UploadedFile(state["field"], name, f"{key_prefix}/{name}")
             cm = storage.writer(up.key)
@@ -86,6 +92,9 @@ async def parse_upload(
 
     def on_part_data(data: bytes, start: int, end: int) -> None:
         chunk = data[start:end]
+        total["body"] = total.get("body", 0) + len(chunk)
+        if total["body"] > max_bytes + MAX_FIELD_BYTES:
+            raise UploadTooLarge(f"the upload is larger than {max_bytes} bytes")
         if state["writer"] is not None:
             up: UploadedFile = state["file"]
             up.size += len(chunk)

@@ -18,12 +18,16 @@ class WebhookURLError(ValueError):
 
 
 def check_webhook_url(url: str, allow_hosts: set[str], *, resolve: bool = True) -> None:
-    """Refuse non-HTTP(S) URLs and hosts resolving to loopback, private, link-local or reserved
-    addresses, unless the host is allow-listed."""
-    parts = urlsplit(url)
-    if parts.scheme not in ("http", "https") or not parts.hostname:
+    """Refuse non-HTTP(S) URLs and hosts resolving to any address that is not globally routable
+    (loopback, private, carrier-grade NAT, link-local, reserved), unless the host is allow-listed."""
+    try:
+        parts = urlsplit(url)
+        port = parts.port
+        host = (parts.hostname or "").lower()
+    except ValueError as exc:
+        raise WebhookURLError(f"webhook_url is not a valid URL ({exc}): {url[:200]!r}") from None
+    if parts.scheme not in ("http", "https") or not host:
         raise WebhookURLError(f"webhook_url must be an http(s) URL with a host, got {url[:200]!r}")
-    host = parts.hostname.lower()
     if host in allow_hosts:
         return
     try:
@@ -32,19 +36,12 @@ def check_webhook_url(url: str, allow_hosts: set[str], *, resolve: bool = True) 
         if not resolve:
             return
         try:
-            infos = socket.getaddrinfo(host, parts.port or 443, proto=socket.IPPROTO_TCP)
+            infos = socket.getaddrinfo(host, port or 443, proto=socket.IPPROTO_TCP)
         except socket.gaierror as exc:
             raise WebhookURLError(f"webhook host {host!r} does not resolve") from exc
         addrs = [ipaddress.ip_address(info[4][0]) for info in infos]
     for addr in addrs:
-        if (
-            addr.is_loopback
-            or addr.is_private
-            or addr.is_link_local
-            or addr.is_reserved
-            or addr.is_multicast
-            or addr.is_unspecified
-        ):
+        if not addr.is_global or addr.is_multicast:
             raise WebhookURLError(f"webhook host {host!r} resolves to a non-public address ({addr})")
 
 

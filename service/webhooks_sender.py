@@ -14,16 +14,17 @@ log = logging.getLogger("meshtex.webhooks")
 BACKOFF_S = (1, 5, 30, 120, 600, 1800)
 
 
-def _keys(settings: Settings) -> tuple[str, str]:
-    return f"{settings.key_prefix}:webhooks", f"{settings.key_prefix}:webhooks:retry"
+def _keys(prefix: str) -> tuple[str, str]:
+    return f"{prefix}:webhooks", f"{prefix}:webhooks:retry"
 
 
-def queue_delivery(redis, settings: Settings, rec: dict, event: str) -> None:
+def queue_delivery(redis, prefix: str, rec: dict, event: str) -> None:
+    """Queue the job (as the API shows it) for its webhook; the sender thread posts it."""
     from service.app import to_public
 
     payload = to_public(rec).model_dump(mode="json")
     item = {"url": rec["webhook_url"], "event": event, "payload": payload, "attempt": 0}
-    redis.rpush(_keys(settings)[0], json.dumps(item))
+    redis.rpush(_keys(prefix)[0], json.dumps(item))
 
 
 class WebhookSender:
@@ -42,7 +43,7 @@ class WebhookSender:
         self._thread.join(timeout=5)
 
     def _run(self) -> None:
-        pending, retry = _keys(self.settings)
+        pending, retry = _keys(self.settings.key_prefix)
         while not self._stop.is_set():
             try:
                 for raw in self.redis.zrangebyscore(retry, "-inf", time.time(), start=0, num=50):
@@ -60,7 +61,7 @@ class WebhookSender:
     def deliver(self, item: dict) -> bool:
         import httpx
 
-        _, retry = _keys(self.settings)
+        _, retry = _keys(self.settings.key_prefix)
         try:
             check_webhook_url(item["url"], self.settings.webhook_hosts)
         except WebhookURLError as exc:

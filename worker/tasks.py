@@ -40,6 +40,10 @@ class _Requeue(Exception):
     """The worker is shutting down; put the job back."""
 
 
+class _Lost(Exception):
+    """The job is no longer this worker's (deleted, or requeued by the reaper): stop quietly."""
+
+
 def run_job(job_id: str) -> str:
     """Run one job to a terminal status (or back to the queue on shutdown). Never raises for bad input."""
     ctx = current_context()
@@ -66,18 +70,16 @@ def run_job(job_id: str) -> str:
     reporter = _Reporter(ctx, job_id, started)
 
     def should_cancel() -> bool:
+        status, worker, cancel = store.r.hmget(store.k_job(job_id), "status", "worker", "cancel_requested")
+        if status is None or status != b"running" or (worker or b"").decode() != ctx.name:
+            raise _Lost()
         if ctx.shutdown_deadline is not None and time.time() > ctx.shutdown_deadline:
             raise _Requeue()
-        if time.monotonic() > deadline:
-            return True
-        return store.r.hget(store.k_job(job_id), "cancel_requested") is not None
+        return cancel is not None or time.monotonic() > deadline
 
     try:
         outputs, metrics = _execute(ctx, rec, reporter, should_cancel)
-        if store.get(job_id) is None:  # deleted while it ran: leave nothing behind
-            ctx.storage.delete_prefix(f"jobs/{job_id}")
-            return "deleted"
-        store.transition(
+        done = store.transition(
             job_id,
             ["running"],
             "succeeded",
@@ -86,18 +88,24 @@ def run_job(job_id: str) -> str:
             metrics=metrics,
             progress={"stage": "done", "step": 1, "total": 1, "fraction": 1.0, "eta_s": 0.0},
         )
+        if not done:
+            raise _Lost()
         store.add_event(job_id, "terminal", {"status": "succeeded"})
         _notify(ctx, job_id, "terminal")
         return "succeeded"
+    except _Lost:
+        if store.get(job_id) is None:  # deleted while it ran: leave nothing behind
+            ctx.storage.delete_prefix(f"jobs/{job_id}")
+        return "lost"
     except _Requeue:
-        from service.queue import enqueue
+        from service.queue import enqueue_or_fail
 
         if store.transition(
             job_id, ["running"], "queued", worker="", attempts=attempts - 1, progress={"stage": "queued"}
         ):
             store.add_event(job_id, "log", {"message": "worker shutting down; requeued"})
             store.add_event(job_id, "status", {"status": "queued"})
-            store.update(job_id, rq_id=enqueue(store.r, ctx.settings.queue_name, job_id, attempts + 100))
+            enqueue_or_fail(store, ctx.settings.queue_name, job_id)
         return "requeued"
     except Exception as exc:  # every failure ends in a terminal status with a code
         status, error = _classify(
@@ -107,9 +115,11 @@ def run_job(job_id: str) -> str:
         )
         if status == "failed" and error["code"] == "internal_error":
             log.exception("job %s failed", job_id)
-        store.transition(job_id, ["running"], status, finished_at=now(), error=error)
-        store.add_event(job_id, "terminal", {"status": status, "error": error})
-        _notify(ctx, job_id, "terminal")
+        if store.transition(job_id, ["running"], status, finished_at=now(), error=error):
+            store.add_event(job_id, "terminal", {"status": status, "error": error})
+            _notify(ctx, job_id, "terminal")
+        elif store.get(job_id) is None:
+            ctx.storage.delete_prefix(f"jobs/{job_id}")
         return status
     finally:
         ctx.current_job = None
@@ -117,14 +127,23 @@ def run_job(job_id: str) -> str:
 
 
 def on_rq_failure(job, connection, type, value, traceback) -> None:
-    """RQ could not run the job function at all: never leave the record queued or running."""
+    """RQ could not run the job function at all: never leave the record queued or running. Only for
+    the record's current RQ job (an old, requeued RQ id is not this attempt); worker loss is the
+    reaper's business."""
+    from rq.exceptions import AbandonedJobError
+
+    from service.queue import finish
+
     ctx = current_context()
     job_id = job.args[0] if job.args else None
-    if not job_id:
+    if not job_id or isinstance(value, AbandonedJobError):
+        return
+    rec = ctx.store.get(job_id)
+    if rec is None or rec.get("rq_id") != job.id:
         return
     error = {"code": "internal_error", "message": f"the worker could not run the job: {value}"[:500]}
     if ctx.store.transition(job_id, ["queued", "running"], "failed", finished_at=now(), error=error):
-        ctx.store.add_event(job_id, "terminal", {"status": "failed", "error": error})
+        finish(ctx.store, job_id, "failed", error)
 
 
 def _classify(exc: Exception, cancel_requested: bool, timed_out: bool) -> tuple[str, dict]:
@@ -215,7 +234,16 @@ def _texture(ctx, rec, params, mesh, tmp: Path, report, should_cancel):
     if params.get("angles"):
         params["angles"] = tuple(tuple(a) for a in params["angles"])
     tp = TextureParams(**params)
-    backend = OracleBackend(mesh, device=ctx.device) if model == "oracle" else ctx.backend(model)
+    if model == "oracle":
+        if tp.scheduler != "ddim":
+            raise ValueError(f"the oracle runs with the ddim scheduler, got {tp.scheduler!r}")
+        backend = OracleBackend(mesh, device=ctx.device)
+    else:
+        backend = ctx.backend(model)
+        from engine.backends.sd2 import make_scheduler
+
+        # each job gets its own scheduler of the kind it asked for (the model stays resident)
+        backend.scheduler = make_scheduler(tp.scheduler, backend.scheduler.config)
     result = texture_mesh(
         mesh, tp, backend=backend, glctx=ctx.gl(), progress=report, should_cancel=should_cancel
     )
@@ -256,4 +284,4 @@ def _notify(ctx: WorkerContext, job_id: str, event: str) -> None:
 
     rec = ctx.store.get(job_id)
     if rec and rec.get("webhook_url") and event in (rec.get("webhook_events") or []):
-        queue_delivery(ctx.redis, ctx.settings, rec, event)
+        queue_delivery(ctx.redis, ctx.settings.key_prefix, rec, event)

@@ -123,8 +123,11 @@ function followEvents(jobId, onEvent) {
         return;
       } catch (err) {
         if (stopped || ctrl.signal.aborted) return;
-        if (err instanceof ApiError) { notice(explain(err)); return; }
-        await new Promise((r) => setTimeout(r, 1000));
+        if (err instanceof ApiError && err.status < 500) { notice(explain(err)); return; }
+        // the server is busy (503 too_many_streams) or gone for a moment: poll until it takes us again
+        onEvent({ type: "poll" });
+        const wait = err instanceof ApiError ? 5000 : 1000;
+        await new Promise((r) => setTimeout(r, wait));
       }
     }
   })();
@@ -257,14 +260,14 @@ async function refreshJobs(reset, more = false) {
   const list = $("#jobs");
   if (!list) return;
   if (reset) listLimit = 20;
-  if (more) listLimit += 20;
+  if (more) listLimit = Math.min(100, listLimit + 20);
   const status = $("#status-filter").value;
   let data;
   try {
     data = await (await api(`/v1/jobs?limit=${listLimit}${status ? `&status=${status}` : ""}`)).json();
   } catch (err) { notice(explain(err)); return; }
   listCursor = data.next_cursor;
-  $("#more").hidden = !listCursor;
+  $("#more").hidden = !listCursor || listLimit >= 100;
   const rows = data.items.map((job) => jobRow(job));
   list.replaceChildren(...rows);
   if (!rows.length) list.append(el("li", { class: "empty" }, "No jobs yet."));
@@ -302,11 +305,17 @@ async function renderJob(view, jobId) {
   });
   if (!TERMINAL.includes(job.status)) {
     const stop = followEvents(jobId, async (ev) => {
-      if (ev.type === "progress" || ev.type === "stage" || ev.type === "status") {
-        job = await (await api(`/v1/jobs/${jobId}`)).json();
-        paintJob(job);
-      }
-      if (ev.type === "terminal") { paintJob(ev.data); await loadResults(ev.data); }
+      try {
+        if (["progress", "stage", "status", "poll"].includes(ev.type)) {
+          job = await (await api(`/v1/jobs/${jobId}`)).json();
+          paintJob(job);
+        }
+        if (ev.type === "terminal") {
+          job = await (await api(`/v1/jobs/${jobId}`)).json();
+          paintJob(job);
+          await loadResults(job);
+        }
+      } catch (err) { notice(explain(err)); }
     });
     state.stop.push(stop);
   } else {

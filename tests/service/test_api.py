@@ -414,3 +414,73 @@ def test_the_fast_job_view_equals_the_validated_model(live, glb):
     rec = live.app.state.store.get(job["id"])
     assert json.loads(json.dumps(public_dict(rec, None))) == to_public(rec).model_dump(mode="json")
     assert done == to_public(rec).model_dump(mode="json")
+
+
+def test_review_edge_cases_are_4xx_not_500(stack, glb):
+    for url in ("http://example.com:99999/x", "http://[::1/x", "http://100.100.100.200/latest"):
+        resp = post(stack.client, glb, {"prompt": "x", **FAST}, webhook_url=url)
+        assert_problem(resp, 422, "webhook_url_forbidden")
+    assert_problem(stack.client.get("/v1/jobs?cursor=nan:x", headers=auth("alice")), 422, "invalid_cursor")
+    fake = "1.5:5b0f1c3e-0000-4000-8000-000000000001"
+    assert stack.client.get(f"/v1/jobs?cursor={fake}", headers=auth("alice")).status_code == 200
+    many = {f"f{i}": (None, "x") for i in range(20)}
+    assert_problem(stack.client.post("/v1/jobs", files=many, headers=auth("alice")), 400, "bad_upload")
+    two = {"params": (None, json.dumps({"prompt": "x"})), "file": ("a.glb", glb), "other": ("b.glb", glb)}
+    assert_problem(stack.client.post("/v1/jobs", files=two, headers=auth("alice")), 400, "bad_upload")
+    # a zip whose member fails its CRC check
+    import zipfile
+
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED) as zf:
+        zf.writestr("m.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    data = bytearray(buf.getvalue())
+    data[data.index(b"v 0 0 0")] ^= 0x01
+    assert_problem(post(stack.client, bytes(data), {"prompt": "x"}, name="b.zip"), 422, "parse_error")
+    crop = {"prompts": ["a"], "model": "tiny", "resolution": 128, "center_crop": 256}
+    assert_problem(post(stack.client, None, crop, kind="images"), 422, "invalid_params")
+
+
+def test_pages_go_on_when_the_cursor_job_is_gone(stack, glb):
+    ids = [post(stack.client, glb, {"prompt": f"p{i}", **FAST}).json()["id"] for i in range(4)]
+    for job_id in ids:
+        stack.client.post(f"/v1/jobs/{job_id}/cancel", headers=auth("alice"))
+    page1 = stack.client.get("/v1/jobs?limit=2", headers=auth("alice")).json()
+    assert [j["id"] for j in page1["items"]] == [ids[3], ids[2]]
+    stack.client.delete(f"/v1/jobs/{ids[2]}", headers=auth("alice"))
+    page2 = stack.client.get(f"/v1/jobs?limit=2&cursor={page1['next_cursor']}", headers=auth("alice")).json()
+    assert [j["id"] for j in page2["items"]] == [ids[1], ids[0]]
+
+
+def test_idempotent_replay_keeps_no_second_upload(stack, glb):
+    headers = {"Idempotency-Key": "same"}
+    first = post(stack.client, glb, {"prompt": "x", **FAST}, headers=headers).json()
+    post(stack.client, glb, {"prompt": "x", **FAST}, headers=headers)
+    jobs = stack.settings.storage_root / "jobs"
+    assert sorted(p.name for p in jobs.iterdir()) == [first["id"]]
+
+
+def test_deleting_a_running_job_stops_it_and_leaves_nothing(live, glb):
+    client = live.client
+    job = post(client, glb, {"prompt": "slow", **FAST, "steps": 200}).json()
+    wait_for(client, job["id"], statuses=("running",))
+    assert client.delete(f"/v1/jobs/{job['id']}", headers=auth("alice")).status_code == 204
+    time.sleep(2.0)
+    store = live.app.state.store
+    assert not store.r.exists(store.k_job(job["id"]))  # no record brought back by a progress write
+    assert not (live.settings.storage_root / "jobs" / job["id"]).exists()
+    assert_problem(client.get(f"/v1/jobs/{job['id']}", headers=auth("root")), 404, "job_not_found")
+    # the worker is free again
+    assert (
+        wait_for(client, post(client, glb, {"prompt": "next", **FAST}).json()["id"])["status"] == "succeeded"
+    )
+
+
+def test_each_job_gets_the_scheduler_it_asked_for(live, glb):
+    job = post(live.client, glb, {"prompt": "x", **FAST, "scheduler": "euler", "background": "fixed"}).json()
+    done = wait_for(live.client, job["id"])
+    assert done["status"] == "succeeded", done
+    manifest = live.client.get(done["artifacts"]["manifest.json"], headers=auth("alice")).json()
+    assert manifest["params"]["scheduler"] == "euler"
+    oracle = post(live.client, glb, {"prompt": "x", **FAST, "model": "oracle", "scheduler": "euler"}).json()
+    failed = wait_for(live.client, oracle["id"])
+    assert failed["status"] == "failed" and failed["error"]["code"] == "invalid_params"

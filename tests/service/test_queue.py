@@ -157,3 +157,28 @@ def test_service_layer_never_imports_torch():
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_rq_failure_of_an_old_attempt_leaves_the_record_alone():
+    from types import SimpleNamespace
+
+    from worker import runner
+    from worker.tasks import on_rq_failure
+
+    r = fakeredis.FakeStrictRedis()
+    store = JobStore(r)
+    job_id = _running_job(store, attempts=1)
+    store.update(job_id, rq_id="current-attempt")
+    ctx = SimpleNamespace(store=store)
+    runner._CONTEXTS[threading.get_ident()] = ctx
+    try:
+        on_rq_failure(
+            SimpleNamespace(args=[job_id], id="old-attempt"), r, RuntimeError, RuntimeError("x"), None
+        )
+        assert store.get(job_id)["status"] == "running"
+        on_rq_failure(
+            SimpleNamespace(args=[job_id], id="current-attempt"), r, RuntimeError, RuntimeError("x"), None
+        )
+        assert store.get(job_id)["status"] == "failed"
+    finally:
+        runner._CONTEXTS.pop(threading.get_ident(), None)
