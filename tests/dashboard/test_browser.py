@@ -131,7 +131,7 @@ def fill_fast(page, mesh_file: Path, prompt: str, **extra) -> None:
 
 
 def test_submit_watch_and_inspect_a_job(page, server, mesh_file, artifacts):
-    fill_fast(page, mesh_file, "a glazed donut", **{"#f-steps": "40"})
+    fill_fast(page, mesh_file, "a glazed donut", **{"#f-steps": "120"})
     page.click("#submit-button")
     row = page.locator("li.job").first
     row.wait_for()
@@ -145,6 +145,11 @@ def test_submit_watch_and_inspect_a_job(page, server, mesh_file, artifacts):
             break
         time.sleep(0.1)
     assert row.get_attribute("data-status") == "succeeded"
+    page.wait_for_function(
+        "document.querySelector('li.job .progress').getAttribute('aria-valuenow') === '100'"
+    )
+    bar = row.locator(".progress")
+    seen.add((bar.get_attribute("data-stage"), int(bar.get_attribute("aria-valuenow"))))
     values = sorted(v for _, v in seen)
     assert len(set(values)) >= 3 and values[-1] == 100  # the bar moved, then reached done
     assert {"diffuse"} <= {s for s, _ in seen} or len(seen) > 3
