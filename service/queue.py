@@ -54,10 +54,43 @@ def remove_from_queue(redis, queue_name: str, rq_id: str) -> None:
     rq_queue(redis, queue_name).remove(rq_id)
 
 
+def requeue_orphans(store: JobStore, queue_name: str, grace_s: float = 30.0) -> list[str]:
+    """Queued records whose RQ job is gone (never enqueued, expired or evicted): enqueue them again.
+    ``grace_s`` after the last enqueue keeps a job that a worker is just picking up out of it."""
+    from rq.exceptions import NoSuchJobError
+    from rq.job import Job, JobStatus
+    from rq.serializers import JSONSerializer
+
+    fixed = []
+    for job_id in store.queued_ids():
+        rec = store.get(job_id)
+        if rec is None:
+            store.r.srem(store.k_queued, job_id)
+            continue
+        if rec["status"] != "queued" or now() - float(rec.get("enqueued_at") or rec["created_at"]) < grace_s:
+            continue
+        rid = rec.get("rq_id")
+        if rid:
+            try:
+                state = Job.fetch(rid, connection=store.r, serializer=JSONSerializer).get_status(
+                    refresh=False
+                )
+            except NoSuchJobError:
+                state = None
+            if state in (JobStatus.QUEUED, JobStatus.STARTED, JobStatus.DEFERRED, JobStatus.SCHEDULED):
+                continue
+        if not store.r.set(f"{store.p}:orphan:{job_id}:{rid}", "1", nx=True, ex=300):
+            continue
+        store.add_event(job_id, "log", {"message": "its queue entry was lost; queued again"})
+        if enqueue_or_fail(store, queue_name, job_id):
+            fixed.append(job_id)
+    return fixed
+
+
 def reap_lost_jobs(store: JobStore, queue_name: str, max_attempts: int) -> list[str]:
     """Running jobs whose worker stopped sending heartbeats: requeue them a bounded number of times,
     then fail them with ``worker_lost``. Safe to run from several processes at once."""
-    handled = []
+    handled = requeue_orphans(store, queue_name)
     for job_id in store.running_ids():
         rec = store.get(job_id)
         if rec is None:
@@ -101,7 +134,7 @@ def finish(store: JobStore, job_id: str, status: str, error: dict | None = None)
 def enqueue_or_fail(store: JobStore, queue_name: str, job_id: str) -> bool:
     """Enqueue a queued record; if Redis refuses, fail it rather than leave it queued forever."""
     try:
-        store.update(job_id, rq_id=enqueue(store.r, queue_name, job_id))
+        store.update(job_id, rq_id=enqueue(store.r, queue_name, job_id), enqueued_at=now())
         return True
     except Exception as exc:
         error = {"code": "enqueue_failed", "message": f"the job could not be queued: {exc}"[:300]}

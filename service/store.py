@@ -87,6 +87,10 @@ class JobStore:
         return f"{self.p}:status_counts"
 
     @property
+    def k_queued(self) -> str:
+        return f"{self.p}:queued"
+
+    @property
     def k_running(self) -> str:
         return f"{self.p}:running"
 
@@ -107,6 +111,8 @@ class JobStore:
         pipe.zadd(self.k_all, {job["id"]: score})
         pipe.sadd(self.k_active(job["owner"]), job["id"])
         pipe.hincrby(self.k_counts, job["status"], 1)
+        if job["status"] == "queued":
+            pipe.sadd(self.k_queued, job["id"])
         pipe.execute()
 
     def get(self, job_id: str) -> dict | None:
@@ -160,6 +166,10 @@ class JobStore:
                 pipe.sadd(self.k_running, job_id)
             else:
                 pipe.srem(self.k_running, job_id)
+            if status == "queued":
+                pipe.sadd(self.k_queued, job_id)
+            else:
+                pipe.srem(self.k_queued, job_id)
             if status in TERMINAL and rec_owner:
                 pipe.srem(self.k_active(rec_owner), job_id)
             pipe.execute()
@@ -175,6 +185,7 @@ class JobStore:
         pipe.zrem(self.k_all, job_id)
         pipe.srem(self.k_active(owner), job_id)
         pipe.srem(self.k_running, job_id)
+        pipe.srem(self.k_queued, job_id)
         pipe.execute()
 
     def list(
@@ -233,6 +244,9 @@ class JobStore:
 
     def running_ids(self) -> list[str]:
         return [_s(x) for x in self.r.smembers(self.k_running)]
+
+    def queued_ids(self) -> list[str]:
+        return [_s(x) for x in self.r.smembers(self.k_queued)]
 
     # events
     def add_event(self, job_id: str, kind: str, data: dict) -> str:

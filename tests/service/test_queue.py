@@ -182,3 +182,33 @@ def test_rq_failure_of_an_old_attempt_leaves_the_record_alone():
         assert store.get(job_id)["status"] == "failed"
     finally:
         runner._CONTEXTS.pop(threading.get_ident(), None)
+
+
+def test_a_queued_job_whose_queue_entry_vanished_is_queued_again():
+    from service.queue import enqueue_or_fail, requeue_orphans
+
+    r = fakeredis.FakeStrictRedis()
+    store = JobStore(r)
+    job_id = "5b0f1c3e-0000-4000-8000-000000000002"
+    store.create(
+        {
+            "id": job_id,
+            "owner": "o",
+            "kind": "texture",
+            "status": "queued",
+            "created_at": now() - 100,
+            "params": {},
+            "attempts": 0,
+        }
+    )
+    assert requeue_orphans(store, "meshtex") == [job_id]  # never enqueued (say the API died in between)
+    assert rq_queue(r, "meshtex").count == 1
+    assert requeue_orphans(store, "meshtex") == []  # within the grace period, and in the queue
+    rq_id = store.get(job_id)["rq_id"]
+    r.delete(f"rq:job:{rq_id}")  # RQ's entry is gone (evicted, expired)
+    store.update(job_id, enqueued_at=now() - 100)
+    assert requeue_orphans(store, "meshtex") == [job_id]
+    assert store.get(job_id)["rq_id"] != rq_id
+    assert store.transition(job_id, ["queued"], "running", worker="w")
+    assert store.queued_ids() == []
+    assert enqueue_or_fail  # the same helper the API uses
