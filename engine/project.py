@@ -274,14 +274,7 @@ def sh_lstsq(
     where W is the texel's total weight: the ridge touches only l > 0, so a texel seen from too few
     directions falls back to the order-0 (view-independent) answer instead of an arbitrary one.
     """
-    sh_num_coeffs(order)
-    sums = _sh_accumulate(images, uv, weights, size, mode)
-    coeffs = _sh_solve(sums, sh_basis(view_dirs.to(torch.float64), order), ridge)
-    total = _sh_weight(sums)
-    k, c = coeffs.shape[:2]
-    return SHTexture(
-        coeffs.reshape(k, c, size, size).to(images.dtype), total.reshape(size, size).to(images.dtype)
-    )
+    return sh_fuse(images, uv, weights, view_dirs, size, order, 0.0, mode=mode, ridge=ridge)
 
 
 def sh_fuse(
@@ -299,14 +292,15 @@ def sh_fuse(
     """The paper's update ``U = (1 - alpha) * LSQ_order_N + alpha * LSQ_order_0`` from one accumulation."""
     if not 0.0 <= alpha <= 1.0:
         raise ValueError(f"alpha must be in [0, 1], got {alpha}")
+    sh_num_coeffs(order)
     sums = _sh_accumulate(images, uv, weights, size, mode)
     dirs = view_dirs.to(torch.float64)
-    coeffs0 = _sh_solve(sums, sh_basis(dirs, 0), ridge)
     if order == 0:
-        coeffs = coeffs0
+        coeffs = _sh_solve(sums, sh_basis(dirs, 0), ridge)
     else:
         coeffs = (1.0 - alpha) * _sh_solve(sums, sh_basis(dirs, order), ridge)
-        coeffs[0] += alpha * coeffs0[0]
+        if alpha > 0.0:
+            coeffs[0] += alpha * _sh_solve(sums, sh_basis(dirs, 0), ridge)[0]
     total = _sh_weight(sums)
     k, c = coeffs.shape[:2]
     return SHTexture(
