@@ -124,7 +124,7 @@ def dilate_gutters(texture: torch.Tensor, chart_mask: torch.Tensor, pixels: int 
         return texture
     filled = chart_mask.clone()
     out = torch.where(filled[None], texture, 0.0)
-    kernel = torch.ones(1, 1, 3, 3, dtype=texture.dtype)
+    kernel = torch.ones(1, 1, 3, 3, dtype=texture.dtype, device=texture.device)
     for _ in range(pixels):
         wf = filled.to(texture.dtype)[None, None]
         count = F.conv2d(F.pad(wf, (1, 1, 1, 1)), kernel)[0, 0]

@@ -55,18 +55,21 @@ class Camera:
         return m
 
 
+HORIZONTAL_LABELS = ("front", "front right", "right", "back right", "back", "back left", "left", "front left")
+
+
 def _label(direction: np.ndarray) -> str:
-    x, y, z = direction
-    if y > 0.8:
+    """What an artist calls the view from ``direction``: top/bottom above 60 degrees of elevation, else
+    one of eight 45-degree sectors of azimuth (``right`` is the camera on +X, the viewer's right when
+    facing the front, as in Maya's and Blender's right view)."""
+    x, y, z = (float(a) for a in direction)
+    el = math.degrees(math.asin(max(-1.0, min(1.0, y))))
+    if el > 60.0:
         return "top"
-    if y < -0.8:
+    if el < -60.0:
         return "bottom"
-    az = math.degrees(math.atan2(x, z))
-    if abs(az) <= 45.0:
-        return "front"
-    if abs(az) >= 135.0:
-        return "back"
-    return "side"
+    az = math.degrees(math.atan2(x, z)) % 360.0
+    return HORIZONTAL_LABELS[int(((az + 22.5) % 360.0) // 45.0)]
 
 
 def camera_from_direction(direction: Sequence[float], *, margin: float = 0.05, weight: float = 1.0) -> Camera:
@@ -110,6 +113,32 @@ def fibonacci_directions(count: int) -> np.ndarray:
     return np.stack([r * np.sin(phi), y, r * np.cos(phi)], axis=1)
 
 
+def fibonacci_hemisphere(count: int) -> np.ndarray:
+    """(count, 3) Fibonacci points on the upper hemisphere, the first one on the horizon."""
+    i = np.arange(count, dtype=np.float64)
+    y = i / count
+    r = np.sqrt(np.clip(1.0 - y * y, 0.0, 1.0))
+    phi = i * math.pi * (3.0 - math.sqrt(5.0))
+    return np.stack([r * np.sin(phi), y, r * np.cos(phi)], axis=1)
+
+
+def rotate_to_front(dirs: np.ndarray) -> np.ndarray:
+    """Rotate a point set rigidly (its spacing kept) so that its point nearest the horizon looks exactly
+    at the front (+Z): a turn about +Y to azimuth 0, then a tilt about +X to elevation 0. The front
+    point comes first, the others keep their order."""
+    j = int(np.argmin(np.abs(dirs[:, 1]) - 1e-9 * dirs[:, 2]))
+    x, y, z = dirs[j]
+    yaw = -math.atan2(x, z)
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    turn = np.array([[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]])
+    pitch = math.asin(max(-1.0, min(1.0, y)))  # tilt the point down to the horizon
+    cp, sp = math.cos(pitch), math.sin(pitch)
+    tilt = np.array([[1.0, 0.0, 0.0], [0.0, cp, -sp], [0.0, sp, cp]])
+    out = dirs @ (tilt @ turn).T
+    out[j] = (0.0, 0.0, 1.0)  # exact, not 1e-17 away
+    return np.roll(out, -j, axis=0)  # the front view first
+
+
 def make_cameras(
     count: int = 8,
     layout: str = "sphere",
@@ -119,9 +148,9 @@ def make_cameras(
     front_weight: float = 1.0,
     ring_elevation: float = 0.0,
 ) -> list[Camera]:
-    """Cameras for a layout: ``sphere`` and ``hemisphere`` (Fibonacci, |y|), ``ring`` (XZ plane from the
-    front), or ``list`` with explicit ``angles`` as (azimuth, elevation) degrees. Views labelled front get
-    ``front_weight``."""
+    """Cameras for a layout: ``sphere`` and ``hemisphere`` (Fibonacci points, rotated rigidly so that
+    with 4 or more views one looks exactly at the front), ``ring`` (XZ plane from the front), or ``list``
+    with explicit ``angles`` as (azimuth, elevation) degrees. Views labelled front get ``front_weight``."""
     if layout not in LAYOUTS:
         raise ValueError(f"layout must be one of {LAYOUTS}, got {layout!r}")
     if not 0.0 <= margin <= 1.0:
@@ -139,8 +168,8 @@ def make_cameras(
             az = np.arange(count) * 360.0 / count
             dirs = np.stack([direction_from_angles(a, ring_elevation) for a in az])
         else:
-            dirs = fibonacci_directions(count)
-            if layout == "hemisphere":
-                dirs[:, 1] = np.abs(dirs[:, 1])
+            dirs = fibonacci_directions(count) if layout == "sphere" else fibonacci_hemisphere(count)
+            if count >= 4:
+                dirs = rotate_to_front(dirs)
     cams = [camera_from_direction(d, margin=margin) for d in dirs]
     return [Camera(**{**c.__dict__, "weight": front_weight if c.label == "front" else 1.0}) for c in cams]

@@ -9,6 +9,37 @@ LAYOUTS = ("sphere", "hemisphere", "ring", "list")
 UV_MODES = ("auto", "keep", "unwrap")
 SCHEDULERS = ("ddim", "euler", "dpmsolver++", "unipc")
 BACKGROUNDS = ("noise", "fixed")
+QUALITIES = ("draft", "standard", "high")
+
+# Each quality preset sets these together; a parameter given explicitly wins over its preset.
+# standard is the paper's defaults; draft is for previews and CPU hosts; high for final assets.
+PRESETS: dict[str, dict[str, int | str]] = {
+    "draft": {
+        "steps": 20,
+        "views": 6,
+        "resolution": 256,
+        "invert_steps": 10,
+        "texture_size": 512,
+        "latent_texture_size": 96,
+    },
+    "standard": {
+        "steps": 50,
+        "views": 8,
+        "resolution": 512,
+        "invert_steps": 40,
+        "texture_size": 1024,
+        "latent_texture_size": "auto",
+    },
+    "high": {
+        "steps": 75,
+        "views": 16,
+        "resolution": 512,
+        "invert_steps": 80,
+        "texture_size": 2048,
+        "latent_texture_size": 196,
+    },
+}
+PRESET_FIELDS = tuple(PRESETS["standard"])
 
 # name: (low, high), inclusive
 BOUNDS: dict[str, tuple[float, float]] = {
@@ -27,39 +58,60 @@ BOUNDS: dict[str, tuple[float, float]] = {
     "invert_tol": (0.0, 1.0),
     "invert_texture_size": (64, 2048),
     "latent_texture_size": (16, 2048),
+    "view_chunk": (1, 32),
 }
 MAX_PROMPT = 1000
 
 
+def preset_value(quality: str, name: str) -> int | str:
+    """The value ``quality``'s preset gives ``name``."""
+    if quality not in PRESETS:
+        raise ValueError(f"quality must be one of {QUALITIES}, got {quality!r}")
+    return PRESETS[quality][name]
+
+
 @dataclass(frozen=True)
 class TextureParams:
-    """Every parameter of a texturing job, with its bounds (:meth:`check` raises ``ValueError``)."""
+    """Every parameter of a texturing job, with its bounds (:meth:`check` raises ``ValueError``).
+
+    ``quality`` fills the preset fields (steps, views, resolution, invert_steps, texture_size,
+    latent_texture_size) left as None; explicit values win. ``view_chunk`` bounds how many views one
+    batched op (UNet, decode, inversion backward) takes at once: "auto" sizes it from free device memory;
+    it changes memory and speed, not the result.
+    """
 
     prompt: str
     negative_prompt: str = ""
+    quality: str = "standard"
     seed: int = 0
-    steps: int = 50
+    steps: int | None = None
     guidance_scale: float = 7.5
     scheduler: str = "ddim"
     eta: float = 0.0
-    views: int = 8
+    views: int | None = None
     camera_layout: str = "sphere"
     angles: tuple[tuple[float, float], ...] | None = None
     front_weight: float = 1.0
     view_prompts: bool = True
     sh_order: int = 1
     alpha: float = 0.9
-    latent_texture_size: int | str = "auto"
+    latent_texture_size: int | str | None = None
     weight_power: float = 1.0
-    resolution: int = 512
-    texture_size: int = 1024
+    resolution: int | None = None
+    texture_size: int | None = None
     uv: str = "auto"
     background: str = "noise"
     invert: bool = True
-    invert_steps: int = 40
+    invert_steps: int | None = None
     invert_lr: float = 0.02
     invert_tol: float = 1e-3
     invert_texture_size: int = 512
+    view_chunk: int | str = "auto"
+
+    def __post_init__(self) -> None:
+        for name in PRESET_FIELDS:
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, preset_value(self.quality, name))
 
     def check(self) -> None:
         def bound(name: str) -> None:
@@ -86,6 +138,10 @@ class TextureParams:
         bound("invert_lr")
         bound("invert_tol")
         bound("invert_texture_size")
+        lo, hi = BOUNDS["view_chunk"]
+        chunk = self.view_chunk
+        if chunk != "auto" and not (isinstance(chunk, int) and lo <= chunk <= hi):
+            raise ValueError(f"view_chunk must be 'auto' or in [1, 32], got {self.view_chunk!r}")
         if self.sh_order not in (0, 1, 2):
             raise ValueError(f"sh_order must be 0, 1 or 2, got {self.sh_order!r}")
         if self.camera_layout not in LAYOUTS:

@@ -48,7 +48,8 @@ def taps(uv: torch.Tensor, size: int, mode: str = "bilinear") -> Taps:
     if mode == "nearest":
         col = torch.floor(x + 0.5).long().remainder(size)
         row = torch.floor(y + 0.5).long().remainder(size)
-        return Taps((row * size + col)[:, None], torch.ones(col.shape + (1,), dtype=torch.float32), size)
+        ones = torch.ones(col.shape + (1,), dtype=torch.float32, device=col.device)
+        return Taps((row * size + col)[:, None], ones, size)
     x0, y0 = torch.floor(x), torch.floor(y)
     fx, fy = (x - x0).float(), (y - y0).float()
     c0, r0 = x0.long().remainder(size), y0.long().remainder(size)
@@ -340,7 +341,9 @@ class SHProjector:
     are computed once. ``fuse`` equals :func:`sh_fuse` and ``render`` equals :func:`render_sh` with
     nearest taps; the tests compare them.
 
-    uv: (N, H, W, 2). weights: (N, H, W). view_dirs: (N, 3). size: T of the latent texture.
+    uv: (N, H, W, 2). weights: (N, H, W). view_dirs: (N, 3). size: T of the latent texture. The set-up
+    runs once on the CPU in float64; render and fuse run on ``device`` in float64 on the CPU and float32
+    elsewhere (each texel's K x K inverse is well conditioned by the ridge, and GPUs are slow at float64).
     """
 
     def __init__(
@@ -353,9 +356,11 @@ class SHProjector:
         alpha: float,
         *,
         ridge: float = 1e-3,
+        device: torch.device | str = "cpu",
     ) -> None:
         if not 0.0 <= alpha <= 1.0:
             raise ValueError(f"alpha must be in [0, 1], got {alpha}")
+        uv, weights, view_dirs = uv.cpu(), weights.cpu(), view_dirs.cpu()
         self.k = sh_num_coeffs(order)
         self.order, self.alpha, self.size = order, alpha, size
         self.shape = uv.shape[:3]
@@ -382,7 +387,6 @@ class SHProjector:
         per_view_w = torch.zeros(n * m, dtype=torch.float64).index_add_(0, self.flat, self.w).reshape(n, m)
         self.total = per_view_w.sum(0)
         # order 0: the weighted mean; order N: a fixed K x K normal matrix per texel, inverted once
-        self.inv0 = 1.0 / (self.total * float(self.basis[0, 0] if order == 0 else sh_basis(dirs, 0)[0, 0]))
         if self.k > 1:
             outer = (self.basis[:, :, None] * self.basis[:, None, :]).reshape(n, self.k * self.k)
             a = (per_view_w.T @ outer).reshape(m, self.k, self.k)
@@ -391,6 +395,12 @@ class SHProjector:
             a = a + ridge * self.total[:, None, None] * torch.diag(reg)[None]
             self.inv = torch.linalg.inv(a)  # (M, K, K)
         self.y00 = float(sh_basis(dirs[:1], 0)[0, 0])
+        self.device = torch.device(device)
+        self.dtype = torch.float64 if self.device.type == "cpu" else torch.float32
+        for name in ("basis", "render_index", "pixel_basis", "sel", "texels", "flat", "w", "total", "inv"):
+            if hasattr(self, name):
+                t = getattr(self, name)
+                setattr(self, name, t.to(self.device, self.dtype if t.is_floating_point() else t.dtype))
 
     def render(self, sh: SHTexture) -> torch.Tensor:
         """(N, C, H, W) views of an SH texture (nearest texels)."""
@@ -404,11 +414,12 @@ class SHProjector:
     def fuse(self, images: torch.Tensor) -> SHTexture:
         """``(1 - alpha) * LSQ_order_N + alpha * LSQ_order_0`` of view images (N, C, H, W)."""
         n, c = images.shape[:2]
-        values = images.permute(1, 0, 2, 3).reshape(c, -1)[:, self.sel].to(torch.float64) * self.w
-        sums = torch.zeros(c, n * self.m, dtype=torch.float64).index_add_(1, self.flat, values)
+        dt, dev = self.dtype, self.device
+        values = images.permute(1, 0, 2, 3).reshape(c, -1)[:, self.sel].to(dt) * self.w
+        sums = torch.zeros(c, n * self.m, dtype=dt, device=dev).index_add_(1, self.flat, values)
         sums = sums.reshape(c, n, self.m)
         mean = sums.sum(1) / self.total  # (C, M) weighted mean of the views
-        coeffs = torch.zeros(self.k, c, self.size * self.size, dtype=torch.float64)
+        coeffs = torch.zeros(self.k, c, self.size * self.size, dtype=dt, device=dev)
         if self.k == 1:
             coeffs[0][:, self.texels] = mean / self.y00
         else:
@@ -417,7 +428,7 @@ class SHProjector:
             sol = (1.0 - self.alpha) * sol
             sol[0] += self.alpha * mean / self.y00
             coeffs[:, :, self.texels] = sol
-        weight = torch.zeros(self.size * self.size, dtype=torch.float64)
+        weight = torch.zeros(self.size * self.size, dtype=dt, device=dev)
         weight[self.texels] = self.total
         k = self.k
         return SHTexture(

@@ -17,6 +17,7 @@ import torch
 from engine.backends.base import DiffusionBackend, ViewSet, depth_condition
 from engine.bake import fit_texture
 from engine.cameras import Camera, make_cameras
+from engine.chunks import FREE_SHARE, Chunker, auto_chunk, free_bytes, resolve_chunk, slices
 from engine.errors import CanceledError
 from engine.mesh import Mesh
 from engine.params import TextureParams
@@ -146,32 +147,43 @@ def texture_mesh(
 
     # 5. invert (Alg. 2): make the decoded views agree in texture space
     t0 = time.perf_counter()
-    with torch.no_grad():
-        decoded_before = backend.decode(latents).float().cpu()
-    spread_before = cross_view_spread(decoded_before, img_buf, img_w, params.invert_texture_size)
+    n = len(cameras)
+    texels = ViewTexels(img_buf.uv, img_w, params.invert_texture_size, device)
+    decoder = Chunker(
+        n,
+        resolve_chunk(params.view_chunk, n, backend.decode_bytes(params.resolution, grad=False), device),
+        device,
+    )
+    decoded_before = decode_views(backend, latents, decoder)
+    spread_before = cross_view_spread(decoded_before, texels)
     inversion: dict = {"steps_run": 0}
     if params.invert and params.invert_steps > 0:
-        latents, inversion = gan_inversion(backend, latents, img_buf, img_w, params, report, should_cancel)
-        with torch.no_grad():
-            views = backend.decode(latents).float().cpu()
+        latents, inversion = gan_inversion(
+            backend, latents, texels, params, report, should_cancel, initial=decoded_before
+        )
+        views = decode_views(backend, latents, decoder)
     else:
         views = decoded_before
-    spread = cross_view_spread(views, img_buf, img_w, params.invert_texture_size)
+    spread = cross_view_spread(views, texels)
     timings["invert"] = time.perf_counter() - t0
 
-    # 6. bake the decoded views into the output texture
+    # 6. bake the decoded views into the output texture (on the backend's device)
     t0 = time.perf_counter()
     report("bake", 0, 1)
-    baked = fit_texture(views, img_buf.uv, img_w, params.texture_size, chart_mask=charts)
+    baked = fit_texture(
+        views, img_buf.uv.to(device), img_w.to(device), params.texture_size, chart_mask=charts.to(device)
+    )
+    texture, observed = baked.texture.cpu(), baked.observed.cpu()
+    views = views.cpu()
     timings["bake"] = time.perf_counter() - t0
 
-    reproj = sample_texture(baked.texture, img_buf.uv)
+    reproj = sample_texture(texture, img_buf.uv)
     chart_texels = int(charts.sum())
     metrics = {
-        "coverage": float((baked.observed & charts).sum()) / chart_texels if chart_texels else 0.0,
+        "coverage": float((observed & charts).sum()) / chart_texels if chart_texels else 0.0,
         "cross_view_spread": spread,
         "cross_view_spread_before_inversion": spread_before,
-        "seam": seam_figure(target, baked.texture),
+        "seam": seam_figure(target, texture),
         "reprojection_psnr_db": psnr(reproj, views, img_w > 0),
         "latent_texture_size": latent_size,
         "inversion": inversion,
@@ -183,7 +195,7 @@ def texture_mesh(
     }
     return TextureResult(
         target,
-        baked.texture,
+        texture,
         views,
         cameras,
         metrics,
@@ -207,41 +219,49 @@ def multiview_diffusion(
     report: Progress,
     should_cancel: CancelCheck | None,
 ) -> torch.Tensor:
-    """Alg. 3's loop: render U per view, one batched guided UNet call, a scheduler step per view,
-    back-project and solve the SH least squares. Returns the views' final latents (N, C, h, w)."""
+    """Alg. 3's loop: render U per view, one guided UNet call over the views (in chunks of views when
+    they do not fit), a scheduler step per view, back-project and solve the SH least squares. Everything
+    stays on the backend's device, in float32 (the UNet runs in the model's dtype inside the backend).
+    Returns the views' final latents (N, C, h, w) on that device."""
     n, c = len(cameras), backend.latent_channels
     h = lat_buf.resolution
-    mask = lat_buf.mask[:, None]
-    gen = torch.Generator().manual_seed(params.seed)
+    device = backend.device
+    mask = lat_buf.mask[:, None].to(device)
+    depth = depth.to(device)
+    gen = torch.Generator(device=device).manual_seed(params.seed)
     backend.prepare(ViewSet(cameras, h, glctx))
     prompts = [view_prompt(params.prompt, cam.label, params.view_prompts) for cam in cameras]
     embeds = backend.encode_prompts(prompts, [params.negative_prompt] * n)
+    unet = Chunker(n, resolve_chunk(params.view_chunk, n, backend.unet_bytes(h), device), device)
 
     scheduler = backend.scheduler
     scheduler.set_timesteps(params.steps)
     sigma0 = float(getattr(scheduler, "init_noise_sigma", 1.0))
     order = params.sh_order
     k = (order + 1) ** 2
-    dirs = lat_buf.view_dirs
+
+    def randn(*shape: int) -> torch.Tensor:
+        return torch.randn(*shape, generator=gen, device=device)
 
     def texture_noise() -> SHTexture:
         """Gaussian noise in texture space as order-0 SH, so every view sees the same noise."""
-        coeffs = torch.zeros(k, c, latent_size, latent_size)
-        coeffs[0] = torch.randn(c, latent_size, latent_size, generator=gen) * (2.0 * math.sqrt(math.pi))
-        return SHTexture(coeffs, torch.ones(latent_size, latent_size))
+        coeffs = torch.zeros(k, c, latent_size, latent_size, device=device)
+        coeffs[0] = randn(c, latent_size, latent_size) * (2.0 * math.sqrt(math.pi))
+        return SHTexture(coeffs, torch.ones(latent_size, latent_size, device=device))
 
-    projector = SHProjector(lat_buf.uv, lat_w, dirs, latent_size, order, params.alpha)
+    projector = SHProjector(
+        lat_buf.uv, lat_w, lat_buf.view_dirs, latent_size, order, params.alpha, device=device
+    )
     render = projector.render
 
     u = texture_noise()
     u = SHTexture(u.coeffs * sigma0, u.weight)
-    background = torch.randn(n, c, h, h, generator=gen) * sigma0
+    background = randn(n, c, h, h) * sigma0
     fixed_bg = None
     if params.background == "fixed":
-        fixed_bg = backend.encode(
-            torch.full((1, 3, h * backend.vae_scale_factor, h * backend.vae_scale_factor), 0.5)
-        ).cpu()
-        bg_noise = torch.randn(n, c, h, h, generator=gen)
+        grey = torch.full((1, 3, h * backend.vae_scale_factor, h * backend.vae_scale_factor), 0.5)
+        fixed_bg = backend.encode(grey).to(device)
+        bg_noise = randn(n, c, h, h)
 
     timesteps = list(scheduler.timesteps)
     for i, t in enumerate(timesteps):
@@ -251,15 +271,19 @@ def multiview_diffusion(
         if fixed_bg is not None:
             background = scheduler.add_noise(fixed_bg.expand(n, -1, -1, -1), bg_noise, t.reshape(1))
         x = torch.where(mask, render(u), background)
-        # b. one batched, guided UNet call for all views
+        # b. the guided UNet over all views (2 x views with CFG), chunked by views
         model_in = scheduler.scale_model_input(x, t)
-        out = backend.predict_noise(model_in.to(backend.device), t, embeds, depth, params.guidance_scale)
+        out = unet.map(
+            lambda s, model_in=model_in, t=t: backend.predict_noise(
+                model_in[s], t, embeds, depth[s], params.guidance_scale, views=s
+            )
+        )
         # c. the scheduler step per view (its noise, if any, drawn in texture space too)
         extra = {}
         if params.scheduler == "ddim" and params.eta > 0:
-            noise_views = torch.where(mask, render(texture_noise()), torch.randn(n, c, h, h, generator=gen))
+            noise_views = torch.where(mask, render(texture_noise()), randn(n, c, h, h))
             extra = {"eta": params.eta, "variance_noise": noise_views}
-        x_prev = scheduler.step(out.cpu(), t, x, **extra).prev_sample
+        x_prev = scheduler.step(out, t, x, **extra).prev_sample
         # d. back-project and solve U = (1 - alpha) LSQ_N + alpha LSQ_0
         u = projector.fuse(x_prev)
         background = x_prev
@@ -267,80 +291,201 @@ def multiview_diffusion(
     return torch.where(mask, render(u), background)
 
 
-def _per_view_texture_sums(images: torch.Tensor, buf: GBuffers, weights: torch.Tensor, size: int):
-    """Per-view weighted sums in texture space (nearest taps), differentiable in ``images``.
-
-    Returns (value (N, C, S*S), weight (N, S*S)).
-    """
-    n, c = images.shape[:2]
-    sel = weights > 0
-    view = torch.nonzero(sel, as_tuple=True)[0]
-    t = taps(buf.uv[sel], size, "nearest")
-    index = view * (size * size) + t.index[:, 0]
-    w = weights[sel].to(images.dtype)
-    vals = images.permute(1, 0, 2, 3)[:, sel] * w
-    value = torch.zeros(c, n * size * size, dtype=images.dtype, device=images.device).index_add(
-        1, index, vals
-    )
-    weight = torch.zeros(n * size * size, dtype=images.dtype).index_add(0, index, w)
-    return value.reshape(c, n, -1).permute(1, 0, 2), weight.reshape(n, -1)
-
-
-def cross_view_spread(images: torch.Tensor, buf: GBuffers, weights: torch.Tensor, size: int) -> float:
-    """Weighted per-texel standard deviation of the views' colours, averaged over texels that two or
-    more views see (0 = the views agree everywhere)."""
+def decode_views(backend: DiffusionBackend, latents: torch.Tensor, chunker: Chunker) -> torch.Tensor:
+    """(N, 3, H, W) float32 images of (N, C, h, w) latents, decoded in chunks of views, no grad."""
     with torch.no_grad():
-        value, weight = _per_view_texture_sums(images.float(), buf, weights, size)
-        seen = weight > 1e-8
-        per_view = torch.where(seen[:, None], value / weight.clamp_min(1e-8)[:, None], 0.0)
-        total = weight.sum(0)
-        mean = value.sum(0) / total.clamp_min(1e-8)
-        var = (weight[:, None] * (per_view - mean[None]) ** 2 * seen[:, None]).sum(0) / total.clamp_min(1e-8)
-        multi = seen.sum(0) >= 2
+        return chunker.map(lambda s: backend.decode(latents[s], views=s).float())
+
+
+class ViewTexels:
+    """Nearest-texel taps of every weighted pixel of N views, kept on a device, for per-view sums in
+    texture space over any chunk of views (the inversion's loss, the cross-view spread).
+
+    texel, weight, view, pixel: (P,) flat texel index, pixel weight, view index and flat pixel index
+    within its view, for the P pixels with weight > 0, sorted by view; offsets: N + 1 starts into P.
+    total: (S*S,) float32 summed weight per texel over all views. size: S.
+    """
+
+    def __init__(self, uv: torch.Tensor, weights: torch.Tensor, size: int, device: torch.device) -> None:
+        uv, weights = uv.cpu(), weights.cpu()
+        n, h, w = weights.shape
+        sel = weights > 0
+        view, row, col = torch.nonzero(sel, as_tuple=True)
+        self.size, self.n, self.pixels = size, n, h * w
+        self.texel = taps(uv[sel], size, "nearest").index[:, 0].to(device)
+        self.weight = weights[sel].to(device, torch.float32)
+        self.view = view.to(device)
+        self.pixel = (row * w + col).to(device)
+        self.offsets = [0, *torch.cumsum(sel.flatten(1).sum(1), 0).tolist()]
+        self.total = torch.zeros(size * size, device=device).index_add_(0, self.texel, self.weight)
+        self.weight_sum = float(self.weight.sum())
+
+    def sums(self, images: torch.Tensor, views: slice) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-view weighted sums of ``images`` (n, C, H, W), the views ``views``, differentiable.
+
+        Returns value (n, S*S, C) and weight (n, S*S)."""
+        a, b = views.start or 0, views.stop
+        lo, hi = self.offsets[a], self.offsets[b]
+        local = self.view[lo:hi] - a
+        dest = local * (self.size * self.size) + self.texel[lo:hi]
+        w = self.weight[lo:hi]
+        c = images.shape[1]
+        flat = images.permute(0, 2, 3, 1).reshape(-1, c)
+        vals = flat[local * self.pixels + self.pixel[lo:hi]].float() * w[:, None]
+        cells = (b - a) * self.size * self.size
+        value = torch.zeros(cells, c, device=images.device).index_add(0, dest, vals)
+        weight = torch.zeros(cells, device=images.device).index_add_(0, dest, w)
+        return value.view(b - a, -1, c), weight.view(b - a, -1)
+
+    def chunk(self, channels: int, setting: int | str = "auto") -> int:
+        """Views per chunk for the dense per-view sums (value, weight and their products)."""
+        per_view = 4.0 * 4 * self.size * self.size * (channels + 1)
+        return resolve_chunk(setting, self.n, per_view, self.texel.device)
+
+
+def cross_view_spread(images: torch.Tensor, texels: ViewTexels) -> float:
+    """Weighted per-texel standard deviation of the views' colours, averaged over texels that two or
+    more views see (0 = the views agree everywhere). Accumulated over chunks of views:
+    ``var = (sum_v value_v^2 / w_v - (sum_v value_v)^2 / W) / W`` per texel and channel."""
+    n, c = images.shape[:2]
+    device = texels.texel.device
+    cells = texels.size * texels.size
+    sq = torch.zeros(cells, c, dtype=torch.float64, device=device)
+    total_value = torch.zeros(cells, c, dtype=torch.float64, device=device)
+    seen_count = torch.zeros(cells, dtype=torch.int32, device=device)
+    with torch.no_grad():
+        for s in slices(n, texels.chunk(c)):
+            value, weight = texels.sums(images[s].to(device), s)
+            value, weight = value.double(), weight.double()
+            seen = weight > 1e-8
+            sq += torch.where(seen[..., None], value * value / weight.clamp_min(1e-8)[..., None], 0.0).sum(0)
+            total_value += value.sum(0)
+            seen_count += seen.sum(0, dtype=torch.int32)
+        total = texels.total.double().clamp_min(1e-8)[:, None]
+        var = ((sq - total_value * total_value / total) / total).clamp_min(0.0)
+        multi = seen_count >= 2
         if not bool(multi.any()):
             return 0.0
-        return float(var.sum(0).sqrt()[multi].mean())
+        return float(var.sum(1).sqrt()[multi].mean())
+
+
+def inversion_plan(backend: DiffusionBackend, views: int, params: TextureParams) -> tuple[int, bool]:
+    """(views per chunk, decoder checkpointing) for the inversion's decode-and-backward passes.
+
+    ``view_chunk`` "auto": all views at once when they fit in free device memory, else checkpoint the
+    decoder's blocks (if that fits more views per chunk) and take as many views as then fit. An explicit
+    chunk size is kept; checkpointing is then turned on only when that chunk would not fit without."""
+    device = backend.device
+    backend.set_checkpointing(False)
+    plain = backend.decode_bytes(params.resolution, grad=True)
+    fit_plain = auto_chunk(views, plain, device)
+    if params.view_chunk != "auto":
+        chunk = min(int(params.view_chunk), views)
+        need_ckpt = chunk * plain > FREE_SHARE * free_bytes(device)
+        return chunk, need_ckpt and _checkpointing_saves(backend, params.resolution, plain)
+    if fit_plain >= views:
+        return views, False
+    if _checkpointing_saves(backend, params.resolution, plain):
+        backend.set_checkpointing(True)
+        fit_ckpt = auto_chunk(views, backend.decode_bytes(params.resolution, grad=True), device)
+        backend.set_checkpointing(False)
+        if fit_ckpt > fit_plain:
+            return fit_ckpt, True
+    return fit_plain, False
+
+
+def _checkpointing_saves(backend: DiffusionBackend, resolution: int, plain: float) -> bool:
+    backend.set_checkpointing(True)
+    try:
+        return backend.checkpointing and backend.decode_bytes(resolution, grad=True) < plain
+    finally:
+        backend.set_checkpointing(False)
 
 
 def gan_inversion(
     backend: DiffusionBackend,
     latents: torch.Tensor,
-    buf: GBuffers,
-    weights: torch.Tensor,
+    texels: ViewTexels,
     params: TextureParams,
     report: Progress,
     should_cancel: CancelCheck | None,
+    *,
+    initial: torch.Tensor | None = None,
+    fresh_average: bool = False,
 ) -> tuple[torch.Tensor, dict]:
     """Alg. 2: per iteration, the weighted average texture of all decoded views (held fixed), then each
     view's l1 difference to it back-propagated through its own decode and back-projection; Adam.
-    Stops early when the loss improves by less than ``invert_tol`` (relative) over 5 iterations."""
-    size = params.invert_texture_size
-    param = latents.detach().clone().to(backend.device).requires_grad_(True)
+
+    The views are decoded and back-propagated in chunks (:func:`inversion_plan`), the gradient summed
+    over chunks, so the result does not depend on the chunk size. The average comes from the previous
+    iteration's decodes (the first from ``initial``, the views decoded before inversion), which saves a
+    decode of every view per iteration; ``fresh_average`` decodes them again first, as Alg. 2 is written.
+    Stops early when the loss improves by less than ``invert_tol`` (relative) over 5 iterations (checked
+    every 5 iterations: the only host read of the loop). Latents and Adam run in float32 on the
+    backend's device, the decoder in the model's dtype.
+    """
+    n, c = latents.shape[0], 3
+    device = backend.device
+    param = latents.detach().to(device, torch.float32).clone().requires_grad_(True)
     opt = torch.optim.Adam([param], lr=params.invert_lr)
-    use_amp = backend.device.type == "cuda"
+    chunk, checkpoint = inversion_plan(backend, n, params)
+    chunker = Chunker(n, chunk, device)
+    total = texels.total.clamp_min(1e-8)[:, None]  # (S*S, 1)
+
+    def average_of(images_of: Callable[[slice], torch.Tensor]) -> torch.Tensor:
+        value = torch.zeros(texels.size * texels.size, c, device=device)
+        for s in slices(n, chunker.chunk):
+            value += texels.sums(images_of(s), s)[0].sum(0)
+        return value / total
+
+    def fresh(s: slice) -> torch.Tensor:
+        with torch.no_grad():
+            return backend.decode(param[s], views=s)
+
+    def one_pass(chunk: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Decode, loss and backward per chunk; returns the loss sum and the decodes' texture sums."""
+        opt.zero_grad(set_to_none=True)
+        loss = torch.zeros((), device=device)
+        value_sum = torch.zeros(texels.size * texels.size, c, device=device)
+        for s in slices(n, chunk):
+            value, weight = texels.sums(backend.decode(param[s], views=s), s)
+            # sum_t w_v |avg_v - average| without dividing by w_v: |value_v - w_v * average|
+            part = (value - weight[..., None] * average[None]).abs().sum()
+            part.backward()  # Adam is scale-free: the unnormalized sum keeps fp16 gradients in range
+            loss += part.detach()
+            value_sum += value.detach().sum(0)
+        return loss, value_sum
+
+    average = average_of(lambda s: initial[s].to(device)) if initial is not None else average_of(fresh)
+    losses: list[torch.Tensor] = []
     history: list[float] = []
     steps = params.invert_steps
-    for it in range(steps):
-        _check_cancel(should_cancel)
-        report("invert", it, steps)
-        opt.zero_grad(set_to_none=True)
-        with torch.autocast(device_type=backend.device.type, dtype=torch.bfloat16, enabled=use_amp):
-            images = backend.decode(param).float().cpu()
-        value, weight = _per_view_texture_sums(images, buf, weights, size)
-        with torch.no_grad():
-            average = value.sum(0) / weight.sum(0).clamp_min(1e-8)
-        # sum_v sum_t w_v |avg_v - average| without dividing by w_v: |value_v - w_v * average|
-        loss = (value - weight[:, None] * average[None]).abs().sum() / weight.sum().clamp_min(1e-8)
-        loss.backward()
-        opt.step()
-        history.append(loss.item())
-        if len(history) > 5 and history[-6] - history[-1] < params.invert_tol * history[-6]:
-            break
+    backend.set_checkpointing(checkpoint)
+    try:
+        for it in range(steps):
+            _check_cancel(should_cancel)
+            report("invert", it, steps)
+            if fresh_average and it > 0:
+                average = average_of(fresh)
+            loss, value_sum = chunker.run(one_pass)
+            opt.step()
+            losses.append(loss)
+            average = value_sum / total  # the next iteration's average, from these decodes
+            if len(losses) % 5 == 0:
+                history = (torch.stack(losses) / texels.weight_sum).tolist()
+                if len(history) > 5 and history[-6] - history[-1] < params.invert_tol * history[-6]:
+                    break
+    finally:
+        backend.set_checkpointing(False)
+    history = (torch.stack(losses) / texels.weight_sum).tolist() if losses else []
     report("invert", steps, steps)
     info = {
         "steps_run": len(history),
         "loss_first": history[0] if history else None,
         "loss_last": history[-1] if history else None,
+        "view_chunk": chunker.chunk,
+        "checkpointing": checkpoint,
+        "average": "fresh" if fresh_average else "previous_iteration",
     }
     return param.detach(), info
 

@@ -212,7 +212,7 @@ def test_render_grid_and_turntable(tmp_path):
         "64",
     )
     assert proc.returncode == 0, proc.stderr
-    assert json.loads(proc.stdout.strip().splitlines()[-1])["views"] == ["front", "side", "back", "top"]
+    assert json.loads(proc.stdout.strip().splitlines()[-1])["views"] == ["front", "right", "back", "top"]
     proc = meshtex("render", str(src), "--out", str(strip_png), "--turntable", "6", "--resolution", "64")
     assert proc.returncode == 0, proc.stderr
     grid, strip = Image.open(grid_png), Image.open(strip_png)

@@ -26,7 +26,9 @@ class DiffusionBackend(ABC):
     """Prompt encoding, guided noise prediction with a depth condition, a VAE and a scheduler.
 
     Latents are (N, latent_channels, h, w) with h = image resolution / vae_scale_factor; images are
-    (N, 3, H, W) in [0, 1]. Every call runs on ``self.device`` in ``self.dtype``.
+    (N, 3, H, W) in [0, 1]. Every call runs on ``self.device`` in ``self.dtype`` and returns float32
+    on that device. ``views`` (a slice) says which of the views given to :meth:`prepare` a chunk of
+    latents holds, so that callers may run any batch over views in chunks.
     """
 
     name: str = "backend"
@@ -50,15 +52,18 @@ class DiffusionBackend(ABC):
         embeds: torch.Tensor,
         depth: torch.Tensor,
         guidance_scale: float,
+        views: slice | None = None,
     ) -> torch.Tensor:
-        """Guided model output (in the scheduler's ``prediction_type``) for (N, C, h, w) latents.
+        """Guided model output (in the scheduler's ``prediction_type``) for (n, C, h, w) latents.
 
-        depth: (N, 1, h, w) in [-1, 1] as the depth2img pipeline normalizes it (near is high).
+        depth: (n, 1, h, w) in [-1, 1] as the depth2img pipeline normalizes it (near is high).
+        embeds: all N views' embeddings from :meth:`encode_prompts`; ``views`` picks this chunk's
+        (all of them when None).
         """
 
     @abstractmethod
-    def decode(self, latents: torch.Tensor) -> torch.Tensor:
-        """(N, 3, H, W) images in [0, 1]; differentiable."""
+    def decode(self, latents: torch.Tensor, views: slice | None = None) -> torch.Tensor:
+        """(n, 3, H, W) images in [0, 1]; differentiable."""
 
     @abstractmethod
     def encode(self, images: torch.Tensor) -> torch.Tensor:
@@ -66,6 +71,22 @@ class DiffusionBackend(ABC):
 
     def prepare(self, views: ViewSet) -> None:  # noqa: B027 - optional hook
         """Called once before denoising a set of views; most backends need nothing."""
+
+    def decode_bytes(self, resolution: int, *, grad: bool) -> float:
+        """Estimated peak bytes of decoding one view at ``resolution`` (with ``grad``: the activations
+        kept for the backward), for sizing chunks of views."""
+        return (64.0 if grad else 16.0) * resolution * resolution
+
+    def unet_bytes(self, latent_resolution: int) -> float:
+        """Estimated peak bytes of one view's guided noise prediction (both CFG halves)."""
+        return 64.0 * latent_resolution * latent_resolution
+
+    def set_checkpointing(self, enabled: bool) -> None:  # noqa: B027 - optional hook
+        """Gradient checkpointing of the decoder (less memory per view for some recomputation)."""
+
+    @property
+    def checkpointing(self) -> bool:
+        return False
 
     @property
     def prediction_type(self) -> str:

@@ -87,28 +87,32 @@ class OracleBackend(DiffusionBackend):
         img = torch.where(gbuf.mask[:, None], colors, BACKGROUND)
         self._targets = self.encode(img).to(self.device)
 
-    def _perturbed(self, images: torch.Tensor) -> torch.Tensor:
-        """Each view's colour shift and pixel offset (view i is batch element i)."""
-        out = images + self._shift.to(images.device)
+    def _perturbed(self, images: torch.Tensor, views: slice | None = None) -> torch.Tensor:
+        """Each view's colour shift and pixel offset (``images`` are the views ``views``, all if None)."""
+        pick = views or slice(0, len(images))
+        out = images + self._shift[pick].to(images.device)
         if self.offset_px > 0:
+            offsets = self._offsets[pick]
             out = torch.stack(
-                [torch.roll(out[i], tuple(self._offsets[i].tolist()), dims=(1, 2)) for i in range(len(out))]
+                [torch.roll(out[i], tuple(offsets[i].tolist()), dims=(1, 2)) for i in range(len(out))]
             )
         return out.clamp(0.0, 1.0)
 
     def encode_prompts(self, prompts: Sequence[str], negative: Sequence[str]) -> torch.Tensor:
         return torch.zeros(len(prompts) + len(negative), 1, 1, device=self.device)
 
-    def predict_noise(self, latents, timestep, embeds, depth, guidance_scale: float) -> torch.Tensor:
+    def predict_noise(
+        self, latents, timestep, embeds, depth, guidance_scale: float, views: slice | None = None
+    ) -> torch.Tensor:
         if self._targets is None:
             raise RuntimeError("OracleBackend.prepare() must run before predict_noise()")
-        if self._targets.shape != latents.shape:
+        targets = self._targets[views or slice(None)]
+        if targets.shape != latents.shape:
             raise ValueError(
-                f"latents {tuple(latents.shape)} do not match the oracle's views {tuple(self._targets.shape)}"
+                f"latents {tuple(latents.shape)} do not match the oracle's views {tuple(targets.shape)}"
             )
-        t = int(timestep)
-        abar = self.scheduler.alphas_cumprod[t].to(latents.dtype)
-        return (latents - abar.sqrt() * self._targets) / (1.0 - abar).sqrt()
+        abar = self.scheduler.alphas_cumprod[int(timestep)].to(latents.device, latents.dtype)
+        return (latents - abar.sqrt() * targets) / (1.0 - abar).sqrt()
 
     def encode(self, images: torch.Tensor) -> torch.Tensor:
         x = images.to(self.device, torch.float32) * 2.0 - 1.0
@@ -116,13 +120,15 @@ class OracleBackend(DiffusionBackend):
             x = F.avg_pool2d(x, self.vae_scale_factor)
         return x
 
-    def decode(self, latents: torch.Tensor) -> torch.Tensor:
+    def decode(self, latents: torch.Tensor, views: slice | None = None) -> torch.Tensor:
         x = latents.to(self.device, torch.float32)
         if self.vae_scale_factor > 1:
             x = F.interpolate(x, scale_factor=self.vae_scale_factor, mode="bilinear", align_corners=False)
         images = ((x + 1.0) / 2.0).clamp(0.0, 1.0)
-        if self.perturb == "decoder" and self._shift is not None and len(images) == len(self._shift):
-            images = self._perturbed(images)
+        if self.perturb == "decoder" and self._shift is not None:
+            pick = views or slice(0, len(images))
+            if len(self._shift[pick]) == len(images):
+                images = self._perturbed(images, pick)
         return images
 
     def weights_hash(self) -> str:

@@ -67,8 +67,9 @@ def make_scheduler(name: str, config):
 
 def _placed(module, device: torch.device, dtype: torch.dtype):
     """Move a module (casting only when its dtype differs) and freeze it for inference."""
-    current = next(module.parameters()).dtype
-    module = module.to(device) if current == dtype else module.to(device, dtype)
+    first = next(module.parameters())
+    if first.device != device or first.dtype != dtype:  # loaded in place already: leave it
+        module = module.to(device) if first.dtype == dtype else module.to(device, dtype)
     return module.eval().requires_grad_(False)
 
 
@@ -121,22 +122,64 @@ class DepthUNetBackend(DiffusionBackend):
         return self.text_encoder(ids)[0].to(self.dtype)
 
     @torch.no_grad()
-    def predict_noise(self, latents, timestep, embeds, depth, guidance_scale: float) -> torch.Tensor:
+    def predict_noise(
+        self, latents, timestep, embeds, depth, guidance_scale: float, views: slice | None = None
+    ) -> torch.Tensor:
         n = latents.shape[0]
+        total = embeds.shape[0] // 2
+        pick = views or slice(0, total)
+        uncond, cond = embeds[:total][pick], embeds[total:][pick]
         lat = latents.to(self.device, self.dtype)
         dep = depth.to(self.device, self.dtype)
         if guidance_scale > 1.0:
             model_in = torch.cat([torch.cat([lat, lat]), torch.cat([dep, dep])], dim=1)
-            out = self.unet(model_in, timestep, encoder_hidden_states=embeds).sample
-            uncond, cond = out[:n], out[n:]
-            out = uncond + guidance_scale * (cond - uncond)
+            out = self.unet(model_in, timestep, encoder_hidden_states=torch.cat([uncond, cond])).sample
+            out_u, out_c = out[:n].float(), out[n:].float()
+            out = out_u + guidance_scale * (out_c - out_u)  # guidance in float32
         else:
-            out = self.unet(torch.cat([lat, dep], dim=1), timestep, encoder_hidden_states=embeds[n:]).sample
+            out = self.unet(torch.cat([lat, dep], dim=1), timestep, encoder_hidden_states=cond).sample
         return out.to(torch.float32)
 
-    def decode(self, latents: torch.Tensor) -> torch.Tensor:
+    def decode(self, latents: torch.Tensor, views: slice | None = None) -> torch.Tensor:
         images = self.vae.decode(latents.to(self.device, self.dtype) / self.scaling_factor).sample
         return ((images.to(torch.float32) + 1.0) / 2.0).clamp(0.0, 1.0)
+
+    def _level_elements(self, resolution: int) -> list[int]:
+        """Channels x pixels of one view at each decoder level (lowest resolution first)."""
+        chans = list(reversed(self.vae.config.block_out_channels))
+        levels = len(chans)
+        return [c * (resolution >> (levels - 1 - i)) ** 2 for i, c in enumerate(chans)]
+
+    def decode_bytes(self, resolution: int, *, grad: bool) -> float:
+        # a resnet keeps about 6 tensors of its level's size for the backward (2 norms, 2 activations,
+        # 2 convs), layers_per_block + 1 resnets and an upsampler per level; without grad about 4 live
+        # tensors of the largest level; the float32 output and a 1.5x margin on top
+        elem = torch.finfo(self.dtype).bits // 8
+        levels = self._level_elements(resolution)
+        per_block = (int(self.vae.config.layers_per_block) + 1) * 6 + 2
+        if not grad:
+            core = 4 * max(levels) * elem
+        elif self.checkpointing:
+            core = (max(levels) * per_block + sum(levels)) * elem  # one block's activations at a time
+        else:
+            core = sum(levels) * per_block * elem
+        return 1.5 * (core + 2 * 3 * resolution * resolution * 4)
+
+    def unet_bytes(self, latent_resolution: int) -> float:
+        # two CFG samples; about 16 live tensors of the first level's width at full latent resolution
+        elem = torch.finfo(self.dtype).bits // 8
+        width = int(self.unet.config.block_out_channels[0])
+        return 2.0 * 16 * width * latent_resolution * latent_resolution * elem
+
+    def set_checkpointing(self, enabled: bool) -> None:
+        if enabled:
+            self.vae.enable_gradient_checkpointing()
+        else:
+            self.vae.disable_gradient_checkpointing()
+
+    @property
+    def checkpointing(self) -> bool:
+        return bool(getattr(self.vae.decoder, "gradient_checkpointing", False))
 
     @torch.no_grad()
     def encode(self, images: torch.Tensor) -> torch.Tensor:
@@ -215,6 +258,18 @@ def _files_hash(path: Path) -> str:
     return h.hexdigest()
 
 
+def weights_variant(path: Path, dtype: torch.dtype) -> str | None:
+    """``"fp16"`` when the snapshot's UNet has fp16 variant files and either fp16 is wanted or they are
+    the only weights there (diffusers then upcasts on load); None for the plain files."""
+    unet = path / "unet"
+    names = [f.name for f in unet.iterdir() if f.suffix in (".safetensors", ".bin")] if unet.is_dir() else []
+    has_fp16 = any(".fp16." in n for n in names)
+    has_plain = any(".fp16." not in n for n in names)
+    if has_fp16 and (dtype == torch.float16 or not has_plain):
+        return "fp16"
+    return None
+
+
 def load_sd2_depth(
     model_path: str | os.PathLike[str] | None = None,
     *,
@@ -232,10 +287,19 @@ def load_sd2_depth(
     device = torch.device(device)
     if dtype is None:
         dtype = torch.float16 if device.type == "cuda" else torch.float32
+    variant = weights_variant(path, dtype)
+    # straight to the device in the target dtype: no float32 copy in host memory
+    placement = {"device_map": str(device)} if device.type == "cuda" else {}
     try:
-        unet = UNet2DConditionModel.from_pretrained(path, subfolder="unet", local_files_only=True)
-        vae = AutoencoderKL.from_pretrained(path, subfolder="vae", local_files_only=True)
-        text_encoder = CLIPTextModel.from_pretrained(path, subfolder="text_encoder", local_files_only=True)
+        unet = UNet2DConditionModel.from_pretrained(
+            path, subfolder="unet", torch_dtype=dtype, variant=variant, local_files_only=True, **placement
+        )
+        vae = AutoencoderKL.from_pretrained(
+            path, subfolder="vae", torch_dtype=dtype, variant=variant, local_files_only=True, **placement
+        )
+        text_encoder = CLIPTextModel.from_pretrained(
+            path, subfolder="text_encoder", dtype=dtype, variant=variant, local_files_only=True, **placement
+        )
         tokenizer = CLIPTokenizer.from_pretrained(path, subfolder="tokenizer", local_files_only=True)
         config = json.loads((path / "scheduler" / "scheduler_config.json").read_text())
     except (OSError, ValueError, json.JSONDecodeError) as exc:
