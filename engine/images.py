@@ -13,7 +13,8 @@ import torch
 import torch.nn.functional as F
 
 from engine.backends.base import DiffusionBackend
-from engine.texture import CancelCheck, Progress, _check_cancel
+from engine.chunks import Chunker, resolve_chunk
+from engine.texture import CancelCheck, Progress, _check_cancel, decode_views
 
 
 @dataclass(frozen=True)
@@ -71,19 +72,22 @@ def consistent_images(
     report = progress or (lambda stage, step, total: None)
     n, c = len(params.prompts), backend.latent_channels
     h = params.resolution // backend.vae_scale_factor
-    m = F.interpolate(mask[None, None].float(), size=(h, h), mode="nearest")[0, 0].bool()
+    device = backend.device
+    m = F.interpolate(mask[None, None].float(), size=(h, h), mode="nearest")[0, 0].bool().to(device)
 
-    # 1. shared noise in the mask, independent noise outside
-    gen = torch.Generator().manual_seed(params.seed)
-    shared = torch.randn(1, c, h, h, generator=gen)
-    independent = torch.randn(n, c, h, h, generator=gen)
+    # 1. shared noise in the mask, independent noise outside (on the backend's device, float32)
+    gen = torch.Generator(device=device).manual_seed(params.seed)
+    shared = torch.randn(1, c, h, h, generator=gen, device=device)
+    independent = torch.randn(n, c, h, h, generator=gen, device=device)
     scheduler = backend.scheduler
     scheduler.set_timesteps(params.steps)
     u = torch.where(m, shared, independent) * float(getattr(scheduler, "init_noise_sigma", 1.0))
 
-    # 2. prompts and a flat depth condition (the model is depth-conditioned; Alg. 1 has no geometry)
+    # 2. prompts, and a flat depth condition for a depth-conditioned model (Alg. 1 has no geometry;
+    #    a text-to-image model ignores it)
     embeds = backend.encode_prompts(list(params.prompts), [params.negative_prompt] * n)
-    depth = torch.zeros(n, 1, h, h, device=backend.device)
+    depth = torch.zeros(n, 1, h, h, device=device)
+    unet = Chunker(n, resolve_chunk("auto", n, backend.unet_bytes(h), device), device)
 
     # 3. the denoising loop with the joint update
     timesteps = list(scheduler.timesteps)
@@ -91,16 +95,22 @@ def consistent_images(
         _check_cancel(should_cancel)
         report("diffuse", i, len(timesteps))
         model_in = scheduler.scale_model_input(u, t)
-        out = backend.predict_noise(model_in.to(backend.device), t, embeds, depth, params.guidance_scale)
-        stepped = scheduler.step(out.cpu(), t, u).prev_sample
+        out = unet.map(
+            lambda s, model_in=model_in, t=t: backend.predict_noise(
+                model_in[s], t, embeds, depth[s], params.guidance_scale, views=s
+            )
+        )
+        stepped = scheduler.step(out, t, u).prev_sample
         mean = stepped.mean(dim=0, keepdim=True)
         u = torch.where(m, params.alpha * stepped + (1.0 - params.alpha) * mean, stepped)
     report("diffuse", len(timesteps), len(timesteps))
 
     # 4. decode
-    with torch.no_grad():
-        images = backend.decode(u).float().cpu()
-    return (images, u) if return_latents else images
+    decoder = Chunker(
+        n, resolve_chunk("auto", n, backend.decode_bytes(params.resolution, grad=False), device), device
+    )
+    images = decode_views(backend, u, decoder).cpu()
+    return (images, u.cpu()) if return_latents else images
 
 
 def independent_images(
@@ -111,15 +121,15 @@ def independent_images(
     for i, prompt in enumerate(params.prompts):
         scheduler = backend.scheduler
         scheduler.set_timesteps(params.steps)
-        u = initial[i : i + 1]
+        u = initial[i : i + 1].to(backend.device)
         embeds = backend.encode_prompts([prompt], [params.negative_prompt])
         depth = torch.zeros(1, 1, u.shape[2], u.shape[3], device=backend.device)
         for t in scheduler.timesteps:
             noise = backend.predict_noise(
                 scheduler.scale_model_input(u, t), t, embeds, depth, params.guidance_scale
             )
-            u = scheduler.step(noise.cpu(), t, u).prev_sample
-        out.append(u)
+            u = scheduler.step(noise, t, u).prev_sample
+        out.append(u.cpu())
     return torch.cat(out)
 
 

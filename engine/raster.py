@@ -62,20 +62,113 @@ void main() {
 """
 
 
-class GLContext:
-    """A headless OpenGL 3.3+ context with its compiled programs; not thread-safe, one per process."""
+EGL_EXTENSIONS = 0x3055
+EGL_CUDA_DEVICE_NV = 0x323A
+EGL_DRM_DEVICE_FILE_EXT = 0x3233
 
-    def __init__(self, ctx) -> None:
+
+@dataclass(frozen=True)
+class EGLDevice:
+    """One device of ``eglQueryDevicesEXT``, in its order (the ``device_index`` moderngl takes).
+
+    cuda_device: the CUDA ordinal the NVIDIA driver reports for it (EGL_NV_device_cuda), else None.
+    drm_file: its DRM node (EGL_EXT_device_drm), else None. extensions: the device's extension string.
+    """
+
+    index: int
+    cuda_device: int | None
+    drm_file: str | None
+    extensions: str
+
+
+def egl_devices(libegl: str | None = None) -> list[EGLDevice]:
+    """The EGL devices of this host (empty when EGL or its device enumeration is missing)."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        lib = ctypes.CDLL(libegl or ctypes.util.find_library("EGL") or "libEGL.so.1")
+        proc = lib.eglGetProcAddress
+        proc.restype, proc.argtypes = ctypes.c_void_p, [ctypes.c_char_p]
+        addr = {name: proc(name.encode()) for name in ("eglQueryDevicesEXT", "eglQueryDeviceAttribEXT")}
+        addr["eglQueryDeviceStringEXT"] = proc(b"eglQueryDeviceStringEXT")
+        if not all(addr.values()):
+            return []
+        query = ctypes.CFUNCTYPE(
+            ctypes.c_uint, ctypes.c_int, ctypes.POINTER(ctypes.c_void_p), ctypes.POINTER(ctypes.c_int)
+        )(addr["eglQueryDevicesEXT"])
+        attrib = ctypes.CFUNCTYPE(
+            ctypes.c_uint, ctypes.c_void_p, ctypes.c_int, ctypes.POINTER(ctypes.c_ssize_t)
+        )(addr["eglQueryDeviceAttribEXT"])
+        string = ctypes.CFUNCTYPE(ctypes.c_char_p, ctypes.c_void_p, ctypes.c_int)(
+            addr["eglQueryDeviceStringEXT"]
+        )
+        count = ctypes.c_int(0)
+        if not query(0, None, ctypes.byref(count)) or count.value <= 0:
+            return []
+        handles = (ctypes.c_void_p * count.value)()
+        if not query(count.value, handles, ctypes.byref(count)):
+            return []
+        out = []
+        for i in range(count.value):
+            ext = (string(handles[i], EGL_EXTENSIONS) or b"").decode(errors="replace")
+            cuda = drm = None
+            value = ctypes.c_ssize_t(-1)
+            if "EGL_NV_device_cuda" in ext and attrib(handles[i], EGL_CUDA_DEVICE_NV, ctypes.byref(value)):
+                cuda = int(value.value)
+            if "EGL_EXT_device_drm" in ext:
+                raw = string(handles[i], EGL_DRM_DEVICE_FILE_EXT)
+                drm = raw.decode(errors="replace") if raw else None
+            out.append(EGLDevice(i, cuda, drm, ext))
+        return out
+    except (OSError, AttributeError, TypeError):
+        return []
+
+
+def egl_device_index(device: str | None, devices: Sequence[EGLDevice]) -> int | None:
+    """The EGL device index to render on for a torch device string: for ``cuda`` / ``cuda:N`` the EGL
+    device whose CUDA ordinal is N (0 for plain ``cuda``), else None (no such EGL device: the caller
+    says so); for ``cpu`` or None, 0, the first device (Mesa's on a host without a GPU)."""
+    if not device or not device.startswith("cuda"):
+        return 0
+    _, _, num = device.partition(":")
+    try:
+        ordinal = int(num) if num else 0
+    except ValueError as exc:
+        raise ValueError(f"device must be cpu, cuda or cuda:N, got {device!r}") from exc
+    for d in devices:
+        if d.cuda_device == ordinal:
+            return d.index
+    return None
+
+
+class GLContext:
+    """A headless OpenGL 3.3+ context with its compiled programs; not thread-safe, one per process.
+
+    device: the torch device it was opened for (None: no preference); device_index: its EGL device.
+    """
+
+    def __init__(self, ctx, *, device: str | None = None, device_index: int = 0) -> None:
         self.ctx = ctx
+        self.device, self.device_index = device, device_index
         self._programs: dict[str, object] = {}
 
     @classmethod
-    def create(cls, backend: str = "egl", device_index: int = 0) -> GLContext:
-        """Create a standalone context; a missing EGL raises :class:`RenderContextError`."""
+    def create(
+        cls, backend: str = "egl", device_index: int | None = None, *, device: str | None = None
+    ) -> GLContext:
+        """Create a standalone context; a missing EGL raises :class:`RenderContextError`.
+
+        ``device`` (a torch device string such as ``cuda:1``) picks the EGL device on the same GPU;
+        without a match (no NVIDIA EGL) the first device is used, and :attr:`on_requested_gpu` is False.
+        An explicit ``device_index`` wins."""
         try:
             import moderngl
         except ImportError as exc:  # pragma: no cover - a dependency of the package
             raise RenderContextError(f"moderngl is not installed: {exc}") from exc
+        if device_index is None:
+            device_index = egl_device_index(device, egl_devices()) if backend == "egl" else 0
+            device_index = 0 if device_index is None else device_index
         try:
             kwargs = {"standalone": True, "backend": backend}
             if backend == "egl" and device_index:
@@ -86,7 +179,18 @@ class GLContext:
                 f"no headless OpenGL context ({backend}): {exc}. On Debian/Ubuntu install the EGL "
                 f"packages: apt-get install {EGL_PACKAGES} (on NVIDIA hosts, the driver's EGL)"
             ) from exc
-        return cls(ctx)
+        return cls(ctx, device=device, device_index=device_index)
+
+    @property
+    def software(self) -> bool:
+        """True on a CPU rasterizer (Mesa llvmpipe / softpipe / swrast)."""
+        name = self.renderer.lower()
+        return any(s in name for s in ("llvmpipe", "softpipe", "swrast", "software"))
+
+    @property
+    def on_requested_gpu(self) -> bool:
+        """False when a CUDA device was asked for and the context is not on a GPU."""
+        return not (self.device or "").startswith("cuda") or not self.software
 
     @property
     def renderer(self) -> str:

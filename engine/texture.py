@@ -303,7 +303,8 @@ class ViewTexels:
 
     texel, weight, view, pixel: (P,) flat texel index, pixel weight, view index and flat pixel index
     within its view, for the P pixels with weight > 0, sorted by view; offsets: N + 1 starts into P.
-    total: (S*S,) float32 summed weight per texel over all views. size: S.
+    total: (S*S,) float32 summed weight per texel over all views. shared: (S*S,) bool, texels that two
+    or more views see. size: S.
     """
 
     def __init__(self, uv: torch.Tensor, weights: torch.Tensor, size: int, device: torch.device) -> None:
@@ -319,6 +320,9 @@ class ViewTexels:
         self.offsets = [0, *torch.cumsum(sel.flatten(1).sum(1), 0).tolist()]
         self.total = torch.zeros(size * size, device=device).index_add_(0, self.texel, self.weight)
         self.weight_sum = float(self.weight.sum())
+        cells = size * size
+        views_per_texel = torch.bincount(torch.unique(self.view * cells + self.texel) % cells, minlength=cells)
+        self.shared = views_per_texel >= 2
 
     def sums(self, images: torch.Tensor, views: slice) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-view weighted sums of ``images`` (n, C, H, W), the views ``views``, differentiable.
@@ -431,6 +435,7 @@ def gan_inversion(
     chunk, checkpoint = inversion_plan(backend, n, params)
     chunker = Chunker(n, chunk, device)
     total = texels.total.clamp_min(1e-8)[:, None]  # (S*S, 1)
+    shared = texels.shared[None, :, None]
 
     def average_of(images_of: Callable[[slice], torch.Tensor]) -> torch.Tensor:
         value = torch.zeros(texels.size * texels.size, c, device=device)
@@ -449,8 +454,9 @@ def gan_inversion(
         value_sum = torch.zeros(texels.size * texels.size, c, device=device)
         for s in slices(n, chunk):
             value, weight = texels.sums(backend.decode(param[s], views=s), s)
-            # sum_t w_v |avg_v - average| without dividing by w_v: |value_v - w_v * average|
-            part = (value - weight[..., None] * average[None]).abs().sum()
+            # sum_t w_v |avg_v - average| without dividing by w_v: |value_v - w_v * average|, over the
+            # texels other views see too (elsewhere it is 0, and its subgradient rounding noise)
+            part = ((value - weight[..., None] * average[None]).abs() * shared).sum()
             part.backward()  # Adam is scale-free: the unnormalized sum keeps fp16 gradients in range
             loss += part.detach()
             value_sum += value.detach().sum(0)

@@ -57,4 +57,36 @@ def load_backend(
     raise ValueError(f"model must be one of {MODELS} (oracle as oracle:PATH), got {spec!r}")
 
 
-__all__ = ["MODELS", "DiffusionBackend", "ViewSet", "depth_condition", "load_backend"]
+def load_images_backend(
+    spec: str,
+    *,
+    device: str = "cpu",
+    model_path: str | os.PathLike[str] | None = None,
+    t2i_model_path: str | os.PathLike[str] | None = None,
+    scheduler: str = "ddim",
+    seed: int = 0,
+) -> tuple[DiffusionBackend, list[str]]:
+    """The backend for Alg. 1 (consistent 2D diffusion) and its warnings. Alg. 1 has no geometry, so it
+    runs on a text-to-image SD 2.x model (SD 2.1 base, looked for in ``t2i_model_path``, then
+    MESHTEX_T2I_MODEL_PATH, then the Hugging Face cache); without one, ``sd2-depth`` with a flat depth map
+    (outside what it was trained on), and a warning saying so. ``tiny`` is the tiny text-to-image model."""
+    name = spec.partition(":")[0]
+    if name == "tiny":
+        from engine.backends.sd2 import load_tiny
+
+        return load_tiny(seed=seed, device=device, scheduler=scheduler, depth=False), []
+    if name != "sd2-depth":
+        raise ValueError(f"model must be sd2-depth or tiny for images (the oracle needs a mesh): {spec!r}")
+    from engine.backends.sd2 import ModelNotFoundError, load_sd2_depth, load_sd2_t2i
+
+    try:
+        return load_sd2_t2i(t2i_model_path, device=device, scheduler=scheduler), []
+    except ModelNotFoundError as exc:
+        backend = load_sd2_depth(model_path, device=device, scheduler=scheduler)
+        return backend, [
+            "no text-to-image SD 2.x model was found, so Alg. 1 ran on sd2-depth with a flat depth map, "
+            f"which it was not trained on: {exc.message}"
+        ]
+
+
+__all__ = ["MODELS", "DiffusionBackend", "ViewSet", "depth_condition", "load_backend", "load_images_backend"]

@@ -21,6 +21,7 @@ from engine.errors import EngineError
 from engine.params import SCHEDULERS
 
 SD2_DEPTH_REPO = "stabilityai/stable-diffusion-2-depth"
+SD2_T2I_REPO = "stabilityai/stable-diffusion-2-1-base"
 COMPONENTS = ("unet", "vae", "text_encoder", "tokenizer", "scheduler")
 
 
@@ -74,7 +75,9 @@ def _placed(module, device: torch.device, dtype: torch.dtype):
 
 
 class DepthUNetBackend(DiffusionBackend):
-    """A depth-conditioned latent diffusion model (5-channel UNet, VAE, CLIP text encoder)."""
+    """A latent diffusion model (UNet, VAE, CLIP text encoder): depth-conditioned (the UNet takes the
+    latents plus one depth channel, as SD2-depth) or, with ``depth=False``, plain text-to-image (as SD
+    2.1 base, for Alg. 1; the depth argument of :meth:`predict_noise` is then ignored)."""
 
     def __init__(
         self,
@@ -89,13 +92,21 @@ class DepthUNetBackend(DiffusionBackend):
         device: torch.device,
         dtype: torch.dtype,
         weights_hash: str = "",
+        depth: bool = True,
     ) -> None:
-        if unet.config.in_channels != vae.config.latent_channels + 1:
+        want = vae.config.latent_channels + (1 if depth else 0)
+        if unet.config.in_channels != want:
+            kind = (
+                "a depth model takes latents plus depth (1)"
+                if depth
+                else "a text-to-image model takes latents"
+            )
             raise EngineError(
-                f"the UNet takes {unet.config.in_channels} channels; a depth model takes latents "
-                f"({vae.config.latent_channels}) plus depth (1)",
+                f"the UNet takes {unet.config.in_channels} channels; {kind} "
+                f"({vae.config.latent_channels} latent channels)",
                 code="model_invalid",
             )
+        self.depth_conditioned = depth
         self.name, self.model_id = name, model_id
         self.device, self.dtype = torch.device(device), dtype
         self.unet, self.vae, self.text_encoder = (
@@ -130,14 +141,15 @@ class DepthUNetBackend(DiffusionBackend):
         pick = views or slice(0, total)
         uncond, cond = embeds[:total][pick], embeds[total:][pick]
         lat = latents.to(self.device, self.dtype)
-        dep = depth.to(self.device, self.dtype)
+        if self.depth_conditioned:
+            lat = torch.cat([lat, depth.to(self.device, self.dtype)], dim=1)
         if guidance_scale > 1.0:
-            model_in = torch.cat([torch.cat([lat, lat]), torch.cat([dep, dep])], dim=1)
+            model_in = torch.cat([lat, lat])
             out = self.unet(model_in, timestep, encoder_hidden_states=torch.cat([uncond, cond])).sample
             out_u, out_c = out[:n].float(), out[n:].float()
             out = out_u + guidance_scale * (out_c - out_u)  # guidance in float32
         else:
-            out = self.unet(torch.cat([lat, dep], dim=1), timestep, encoder_hidden_states=cond).sample
+            out = self.unet(lat, timestep, encoder_hidden_states=cond).sample
         return out.to(torch.float32)
 
     def decode(self, latents: torch.Tensor, views: slice | None = None) -> torch.Tensor:
@@ -201,17 +213,16 @@ class DepthUNetBackend(DiffusionBackend):
 # the real model
 
 
-def _candidate_dirs(model_path: str | os.PathLike[str] | None) -> list[Path]:
+def _candidate_dirs(model_path: str | os.PathLike[str] | None, env: str, repo: str) -> list[Path]:
     if model_path:
         return [Path(model_path)]
     found: list[Path] = []
-    env = os.environ.get("MESHTEX_MODEL_PATH")
-    if env:
-        found.append(Path(env))
+    if os.environ.get(env):
+        found.append(Path(os.environ[env]))
     try:
         from huggingface_hub import snapshot_download
 
-        found.append(Path(snapshot_download(SD2_DEPTH_REPO, local_files_only=True)))
+        found.append(Path(snapshot_download(repo, local_files_only=True)))
     except Exception:
         pass
     return found
@@ -226,19 +237,30 @@ def _hf_cache_dir() -> str:
         return "~/.cache/huggingface/hub"
 
 
-def find_sd2_depth(model_path: str | os.PathLike[str] | None = None) -> Path:
-    """The directory of a complete SD2-depth pipeline, or :class:`ModelNotFoundError` saying where."""
+def _find(model_path, env: str, repo: str, what: str) -> Path:
     looked = []
-    for path in _candidate_dirs(model_path):
+    for path in _candidate_dirs(model_path, env, repo):
         missing = [c for c in COMPONENTS if not (path / c).is_dir()]
         if path.is_dir() and (path / "model_index.json").is_file() and not missing:
             return path
         looked.append(f"{path} ({'missing ' + ', '.join(missing) if path.is_dir() else 'no such directory'})")
-    where = "; ".join(looked) if looked else "MESHTEX_MODEL_PATH is unset"
+    where = "; ".join(looked) if looked else f"{env} is unset"
     raise ModelNotFoundError(
-        f"Stable Diffusion 2 depth weights not found (looked in: {where}; and the Hugging Face cache "
-        f"{_hf_cache_dir()} for {SD2_DEPTH_REPO}). Weights are never downloaded at run time: put a "
-        f"diffusers-format copy in a directory and set MESHTEX_MODEL_PATH to it."
+        f"{what} weights not found (looked in: {where}; and the Hugging Face cache "
+        f"{_hf_cache_dir()} for {repo}). Weights are never downloaded at run time: put a "
+        f"diffusers-format copy in a directory and set {env} to it."
+    )
+
+
+def find_sd2_depth(model_path: str | os.PathLike[str] | None = None) -> Path:
+    """The directory of a complete SD2-depth pipeline, or :class:`ModelNotFoundError` saying where."""
+    return _find(model_path, "MESHTEX_MODEL_PATH", SD2_DEPTH_REPO, "Stable Diffusion 2 depth")
+
+
+def find_sd2_t2i(model_path: str | os.PathLike[str] | None = None) -> Path:
+    """The directory of a text-to-image SD 2.x pipeline (SD 2.1 base layout) for Alg. 1."""
+    return _find(
+        model_path, "MESHTEX_T2I_MODEL_PATH", SD2_T2I_REPO, "Stable Diffusion 2.1 base (text-to-image)"
     )
 
 
@@ -270,6 +292,25 @@ def weights_variant(path: Path, dtype: torch.dtype) -> str | None:
     return None
 
 
+def _load_components(path: Path, device: torch.device, dtype: torch.dtype):
+    from diffusers import AutoencoderKL, UNet2DConditionModel
+    from transformers import CLIPTextModel, CLIPTokenizer
+
+    variant = weights_variant(path, dtype)
+    # straight to the device in the target dtype: no float32 copy in host memory
+    placement = {"device_map": str(device)} if device.type == "cuda" else {}
+    common = {"variant": variant, "local_files_only": True, **placement}
+    try:
+        unet = UNet2DConditionModel.from_pretrained(path, subfolder="unet", torch_dtype=dtype, **common)
+        vae = AutoencoderKL.from_pretrained(path, subfolder="vae", torch_dtype=dtype, **common)
+        text_encoder = CLIPTextModel.from_pretrained(path, subfolder="text_encoder", dtype=dtype, **common)
+        tokenizer = CLIPTokenizer.from_pretrained(path, subfolder="tokenizer", local_files_only=True)
+        config = json.loads((path / "scheduler" / "scheduler_config.json").read_text())
+    except (OSError, ValueError, json.JSONDecodeError) as exc:
+        raise ModelNotFoundError(f"the model in {path} is incomplete or unreadable: {exc}") from exc
+    return {"unet": unet, "vae": vae, "text_encoder": text_encoder, "tokenizer": tokenizer}, config
+
+
 def load_sd2_depth(
     model_path: str | os.PathLike[str] | None = None,
     *,
@@ -278,43 +319,39 @@ def load_sd2_depth(
     scheduler: str = "ddim",
     name: str = "sd2-depth",
 ) -> DepthUNetBackend:
-    """Load SD2-depth components offline (diffusers layout: unet, vae, text_encoder, tokenizer, scheduler)."""
-    os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    path = find_sd2_depth(model_path)
-    from diffusers import AutoencoderKL, UNet2DConditionModel
-    from transformers import CLIPTextModel, CLIPTokenizer
+    """Load SD2-depth components offline (diffusers layout: unet, vae, text_encoder, tokenizer, scheduler).
+    On CUDA the weights load in fp16 (the ``fp16`` variant files when the snapshot has them) straight
+    onto the device; a snapshot with only the fp16 variant loads on the CPU too (upcast)."""
+    return _load_pipeline(find_sd2_depth(model_path), device, dtype, scheduler, name, depth=True)
 
+
+def load_sd2_t2i(
+    model_path: str | os.PathLike[str] | None = None,
+    *,
+    device: str | torch.device = "cpu",
+    dtype: torch.dtype | None = None,
+    scheduler: str = "ddim",
+    name: str = "sd2-t2i",
+) -> DepthUNetBackend:
+    """Load a text-to-image SD 2.x model (SD 2.1 base layout) offline, as :func:`load_sd2_depth`."""
+    return _load_pipeline(find_sd2_t2i(model_path), device, dtype, scheduler, name, depth=False)
+
+
+def _load_pipeline(path: Path, device, dtype, scheduler: str, name: str, *, depth: bool) -> DepthUNetBackend:
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
     device = torch.device(device)
     if dtype is None:
         dtype = torch.float16 if device.type == "cuda" else torch.float32
-    variant = weights_variant(path, dtype)
-    # straight to the device in the target dtype: no float32 copy in host memory
-    placement = {"device_map": str(device)} if device.type == "cuda" else {}
-    try:
-        unet = UNet2DConditionModel.from_pretrained(
-            path, subfolder="unet", torch_dtype=dtype, variant=variant, local_files_only=True, **placement
-        )
-        vae = AutoencoderKL.from_pretrained(
-            path, subfolder="vae", torch_dtype=dtype, variant=variant, local_files_only=True, **placement
-        )
-        text_encoder = CLIPTextModel.from_pretrained(
-            path, subfolder="text_encoder", dtype=dtype, variant=variant, local_files_only=True, **placement
-        )
-        tokenizer = CLIPTokenizer.from_pretrained(path, subfolder="tokenizer", local_files_only=True)
-        config = json.loads((path / "scheduler" / "scheduler_config.json").read_text())
-    except (OSError, ValueError, json.JSONDecodeError) as exc:
-        raise ModelNotFoundError(f"the model in {path} is incomplete or unreadable: {exc}") from exc
+    parts, config = _load_components(path, device, dtype)
     return DepthUNetBackend(
-        unet=unet,
-        vae=vae,
-        text_encoder=text_encoder,
-        tokenizer=tokenizer,
+        **parts,
         scheduler=make_scheduler(scheduler, config),
         name=name,
         model_id=str(path),
         device=device,
         dtype=dtype,
         weights_hash=_files_hash(path),
+        depth=depth,
     )
 
 
@@ -358,8 +395,9 @@ def tiny_tokenizer(folder: Path | None = None):
     return CLIPTokenizer(str(folder / "vocab.json"), str(folder / "merges.txt"), model_max_length=77)
 
 
-def tiny_components(seed: int = 0, prediction_type: str = "epsilon") -> dict:
-    """UNet (widths 32, 64), a 4-level VAE (16-32), a 2-layer CLIP text model (32), DDIM; seeded."""
+def tiny_components(seed: int = 0, prediction_type: str = "epsilon", *, depth: bool = True) -> dict:
+    """UNet (widths 32, 64; 5 input channels with ``depth``, else 4), a 4-level VAE (16-32), a 2-layer
+    CLIP text model (32), DDIM; seeded."""
     from diffusers import AutoencoderKL, UNet2DConditionModel
     from transformers import CLIPTextConfig, CLIPTextModel
 
@@ -368,7 +406,7 @@ def tiny_components(seed: int = 0, prediction_type: str = "epsilon") -> dict:
         torch.manual_seed(seed)
         unet = UNet2DConditionModel(
             sample_size=64,
-            in_channels=5,
+            in_channels=5 if depth else 4,
             out_channels=4,
             block_out_channels=(32, 64),
             layers_per_block=1,
@@ -415,15 +453,28 @@ def tiny_components(seed: int = 0, prediction_type: str = "epsilon") -> dict:
 
 
 def save_tiny_pipeline(
-    folder: str | os.PathLike[str], seed: int = 0, prediction_type: str = "epsilon"
+    folder: str | os.PathLike[str],
+    seed: int = 0,
+    prediction_type: str = "epsilon",
+    *,
+    depth: bool = True,
+    variant: str | None = None,
 ) -> Path:
-    """Save tiny components in the SD2-depth diffusers layout (what the real loader reads)."""
-    from diffusers import StableDiffusionDepth2ImgPipeline
+    """Save tiny components in the SD2-depth diffusers layout (what the real loader reads), or with
+    ``depth=False`` in the SD 2.1 base (text-to-image) layout; ``variant="fp16"`` saves fp16 variant
+    files only, as fp16-only snapshots hold."""
+    from diffusers import StableDiffusionDepth2ImgPipeline, StableDiffusionPipeline
 
-    pipe = StableDiffusionDepth2ImgPipeline(
-        **tiny_components(seed, prediction_type), depth_estimator=None, feature_extractor=None
-    )
-    pipe.save_pretrained(folder)
+    parts = tiny_components(seed, prediction_type, depth=depth)
+    if depth:
+        pipe = StableDiffusionDepth2ImgPipeline(**parts, depth_estimator=None, feature_extractor=None)
+    else:
+        pipe = StableDiffusionPipeline(
+            **parts, safety_checker=None, feature_extractor=None, requires_safety_checker=False
+        )
+    if variant == "fp16":
+        pipe = pipe.to(torch.float16)
+    pipe.save_pretrained(folder, variant=variant)
     return Path(folder)
 
 
@@ -433,14 +484,17 @@ def load_tiny(
     device: str | torch.device = "cpu",
     scheduler: str = "ddim",
     dtype: torch.dtype | None = None,
+    depth: bool = True,
 ) -> DepthUNetBackend:
-    parts = tiny_components(seed)
+    """``tiny``: small random components (the depth model, or with ``depth=False`` the text-to-image one)."""
+    parts = tiny_components(seed, depth=depth)
     parts["scheduler"] = make_scheduler(scheduler, parts["scheduler"].config)
     device = torch.device(device)
     return DepthUNetBackend(
         **parts,
-        name="tiny",
-        model_id=f"meshtex/tiny-seed{seed}",
+        name="tiny" if depth else "tiny-t2i",
+        model_id=f"meshtex/tiny{'' if depth else '-t2i'}-seed{seed}",
         device=device,
         dtype=dtype or torch.float32,
+        depth=depth,
     )

@@ -120,3 +120,86 @@ def test_unknown_model_and_scheduler_are_clear_errors():
         load_backend("sd3")
     with pytest.raises(ValueError, match="scheduler must be one of"):
         load_backend("tiny", scheduler="lms")
+
+
+def test_an_fp16_only_snapshot_loads_in_fp16_straight_from_its_variant_files(tmp_path, tiny, monkeypatch):
+    import diffusers
+    import transformers
+
+    from engine.backends.sd2 import weights_variant
+
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    folder = save_tiny_pipeline(tmp_path / "fp16", seed=0, variant="fp16")
+    names = {f.name for f in (folder / "unet").iterdir()}
+    assert any(".fp16." in n for n in names) and not any(n.endswith(".safetensors") and ".fp16." not in n for n in names)
+    assert weights_variant(folder, torch.float16) == "fp16"
+    assert weights_variant(folder, torch.float32) == "fp16"  # the only weights there
+
+    calls = []
+    for cls in (diffusers.UNet2DConditionModel, diffusers.AutoencoderKL, transformers.CLIPTextModel):
+        original = cls.from_pretrained.__func__
+
+        def spy(klass, *args, _original=original, **kwargs):
+            calls.append((klass.__name__, kwargs))
+            return _original(klass, *args, **kwargs)
+
+        monkeypatch.setattr(cls, "from_pretrained", classmethod(spy))
+    half = load_sd2_depth(folder, dtype=torch.float16)
+    assert half.dtype == torch.float16
+    assert all(next(m.parameters()).dtype == torch.float16 for m in (half.unet, half.vae, half.text_encoder))
+    # every weight file is read as fp16 in fp16: no float32 model is built first and cast
+    assert {name for name, _ in calls} == {"UNet2DConditionModel", "AutoencoderKL", "CLIPTextModel"}
+    for name, kwargs in calls:
+        assert kwargs["variant"] == "fp16"
+        assert kwargs.get("torch_dtype", kwargs.get("dtype")) == torch.float16, name
+    full = load_sd2_depth(folder)  # the CPU default, float32, upcast from the fp16 files
+    assert full.dtype == torch.float32 and next(full.unet.parameters()).dtype == torch.float32
+    emb = full.encode_prompts(["a vase"], [""])
+    lat = torch.randn(1, 4, 8, 8, generator=torch.Generator().manual_seed(2))
+    a = full.predict_noise(lat, 400, emb, torch.zeros(1, 1, 8, 8), 3.0)
+    b = tiny.predict_noise(lat, 400, tiny.encode_prompts(["a vase"], [""]), torch.zeros(1, 1, 8, 8), 3.0)
+    torch.testing.assert_close(a, b, atol=2e-2, rtol=2e-2)  # the same model, rounded to fp16
+
+
+def test_a_snapshot_with_both_variants_loads_the_full_precision_files_on_cpu(tmp_path):
+    from engine.backends.sd2 import weights_variant
+
+    folder = save_tiny_pipeline(tmp_path / "both", seed=0)
+    save_tiny_pipeline(folder, seed=0, variant="fp16")
+    assert weights_variant(folder, torch.float32) is None
+    assert weights_variant(folder, torch.float16) == "fp16"
+
+
+def test_images_use_a_text_to_image_model_when_there_is_one(tmp_path, monkeypatch):
+    from engine.backends import load_images_backend
+    from engine.backends.sd2 import load_sd2_t2i
+
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "hf"))
+    monkeypatch.delenv("MESHTEX_T2I_MODEL_PATH", raising=False)
+    depth = save_tiny_pipeline(tmp_path / "depth", seed=0)
+    t2i = save_tiny_pipeline(tmp_path / "t2i", seed=1, depth=False)
+
+    backend, warnings = load_images_backend("sd2-depth", model_path=depth, t2i_model_path=t2i)
+    assert warnings == [] and backend.name == "sd2-t2i" and not backend.depth_conditioned
+    assert backend.unet.config.in_channels == 4 and backend.model_id == str(t2i)
+    monkeypatch.setenv("MESHTEX_T2I_MODEL_PATH", str(t2i))
+    assert load_sd2_t2i().model_id == str(t2i)
+    monkeypatch.delenv("MESHTEX_T2I_MODEL_PATH")
+
+    # without one: sd2-depth, with a warning that says why and where it looked
+    backend, warnings = load_images_backend("sd2-depth", model_path=depth)
+    assert backend.name == "sd2-depth" and backend.depth_conditioned
+    assert len(warnings) == 1 and "flat depth map" in warnings[0] and "stable-diffusion-2-1-base" in warnings[0]
+    tiny_t2i, warnings = load_images_backend("tiny")
+    assert not tiny_t2i.depth_conditioned and warnings == []
+    with pytest.raises(ValueError, match="oracle"):
+        load_images_backend("oracle:x.glb")
+
+
+def test_a_depth_loader_refuses_a_text_to_image_snapshot(tmp_path):
+    from engine.errors import EngineError
+
+    t2i = save_tiny_pipeline(tmp_path / "t2i", seed=1, depth=False)
+    with pytest.raises(EngineError, match="4 channels"):
+        load_sd2_depth(t2i)
