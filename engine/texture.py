@@ -321,8 +321,8 @@ class ViewTexels:
         self.total = torch.zeros(size * size, device=device).index_add_(0, self.texel, self.weight)
         self.weight_sum = float(self.weight.sum())
         cells = size * size
-        views_per_texel = torch.bincount(torch.unique(self.view * cells + self.texel) % cells, minlength=cells)
-        self.shared = views_per_texel >= 2
+        pairs = torch.unique(self.view * cells + self.texel)  # (view, texel) pairs that occur
+        self.shared = torch.bincount(pairs % cells, minlength=cells) >= 2
 
     def sums(self, images: torch.Tensor, views: slice) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-view weighted sums of ``images`` (n, C, H, W), the views ``views``, differentiable.

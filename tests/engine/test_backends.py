@@ -131,7 +131,8 @@ def test_an_fp16_only_snapshot_loads_in_fp16_straight_from_its_variant_files(tmp
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     folder = save_tiny_pipeline(tmp_path / "fp16", seed=0, variant="fp16")
     names = {f.name for f in (folder / "unet").iterdir()}
-    assert any(".fp16." in n for n in names) and not any(n.endswith(".safetensors") and ".fp16." not in n for n in names)
+    assert any(".fp16." in n for n in names)
+    assert not any(n.endswith(".safetensors") and ".fp16." not in n for n in names)
     assert weights_variant(folder, torch.float16) == "fp16"
     assert weights_variant(folder, torch.float32) == "fp16"  # the only weights there
 
@@ -190,7 +191,8 @@ def test_images_use_a_text_to_image_model_when_there_is_one(tmp_path, monkeypatc
     # without one: sd2-depth, with a warning that says why and where it looked
     backend, warnings = load_images_backend("sd2-depth", model_path=depth)
     assert backend.name == "sd2-depth" and backend.depth_conditioned
-    assert len(warnings) == 1 and "flat depth map" in warnings[0] and "stable-diffusion-2-1-base" in warnings[0]
+    assert len(warnings) == 1 and "flat depth map" in warnings[0]
+    assert "stable-diffusion-2-1-base" in warnings[0]
     tiny_t2i, warnings = load_images_backend("tiny")
     assert not tiny_t2i.depth_conditioned and warnings == []
     with pytest.raises(ValueError, match="oracle"):

@@ -155,7 +155,9 @@ def test_fresh_and_previous_iteration_averages_both_reduce_the_spread(glctx, don
     params = TextureParams(prompt="x", **{**FAST, "invert_steps": 10})
     losses = {}
     for fresh in (False, True):
-        out, info = gan_inversion(backend, latents, texels, params, lambda *a: None, None, fresh_average=fresh)
+        out, info = gan_inversion(
+            backend, latents, texels, params, lambda *a: None, None, fresh_average=fresh
+        )
         assert info["loss_last"] < info["loss_first"]
         losses[fresh] = info["loss_last"]
         assert decode_views(backend, out, Chunker(4, 4, torch.device("cpu"))).shape == (4, 3, 64, 64)
