@@ -617,6 +617,19 @@ components:
           - oracle
           title: Model
           type: string
+        quality:
+          anyOf:
+          - enum:
+            - draft
+            - standard
+            - high
+            type: string
+          - type: 'null'
+          default: null
+          description: 'preset for steps, views, resolution, invert_steps, texture_size
+            and latent_texture_size; unset: the server''s default (standard; draft
+            where it runs the tiny model)'
+          title: Quality
         seed:
           default: 0
           maximum: 9223372036854775807
@@ -624,11 +637,15 @@ components:
           title: Seed
           type: integer
         steps:
-          default: 50
-          maximum: 200
-          minimum: 1
+          anyOf:
+          - maximum: 200
+            minimum: 1
+            type: integer
+          - type: 'null'
+          default: null
+          description: 'unset: from the quality preset (draft 20, standard 50, high
+            75); a value given here wins'
           title: Steps
-          type: integer
         guidance_scale:
           default: 7.5
           maximum: 50.0
@@ -651,11 +668,15 @@ components:
           title: Eta
           type: number
         views:
-          default: 8
-          maximum: 32
-          minimum: 1
+          anyOf:
+          - maximum: 32
+            minimum: 1
+            type: integer
+          - type: 'null'
+          default: null
+          description: 'unset: from the quality preset (draft 6, standard 8, high
+            16); a value given here wins'
           title: Views
-          type: integer
         camera_layout:
           default: sphere
           enum:
@@ -710,7 +731,10 @@ components:
           - maximum: 2048
             minimum: 16
             type: integer
-          default: auto
+          - type: 'null'
+          default: null
+          description: 'unset: from the quality preset (draft 96, standard auto, high
+            196); a value given here wins'
           title: Latent Texture Size
         weight_power:
           default: 1.0
@@ -719,17 +743,25 @@ components:
           title: Weight Power
           type: number
         resolution:
-          default: 512
-          maximum: 1024
-          minimum: 64
+          anyOf:
+          - maximum: 1024
+            minimum: 64
+            type: integer
+          - type: 'null'
+          default: null
+          description: 'unset: from the quality preset (draft 256, standard 512, high
+            512); a value given here wins'
           title: Resolution
-          type: integer
         texture_size:
-          default: 1024
-          maximum: 4096
-          minimum: 512
+          anyOf:
+          - maximum: 4096
+            minimum: 512
+            type: integer
+          - type: 'null'
+          default: null
+          description: 'unset: from the quality preset (draft 512, standard 1024,
+            high 2048); a value given here wins'
           title: Texture Size
-          type: integer
         uv:
           default: auto
           enum:
@@ -750,11 +782,15 @@ components:
           title: Invert
           type: boolean
         invert_steps:
-          default: 40
-          maximum: 500
-          minimum: 0
+          anyOf:
+          - maximum: 500
+            minimum: 0
+            type: integer
+          - type: 'null'
+          default: null
+          description: 'unset: from the quality preset (draft 10, standard 40, high
+            80); a value given here wins'
           title: Invert Steps
-          type: integer
         invert_lr:
           default: 0.02
           maximum: 1.0
@@ -767,6 +803,18 @@ components:
           minimum: 64
           title: Invert Texture Size
           type: integer
+        view_chunk:
+          anyOf:
+          - const: auto
+            type: string
+          - maximum: 32
+            minimum: 1
+            type: integer
+          default: auto
+          description: 'views per batched GPU op (UNet, decode, inversion backward):
+            auto sizes it from free device memory; it changes memory and speed, not
+            the result'
+          title: View Chunk
       required:
       - prompt
       title: TextureJobParams

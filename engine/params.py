@@ -161,3 +161,22 @@ class TextureParams:
             raise ValueError(
                 f"latent_texture_size must be 'auto' or in [16, 2048], got {self.latent_texture_size!r}"
             )
+
+
+def stage_work(p: TextureParams) -> dict[str, float]:
+    """Units of work of each stage of a texturing job, in pipeline order, for a whole-job progress
+    fraction and ETA: megapixels each stage pushes through its model or kernels (a worker learns each
+    stage's seconds per unit for its model)."""
+    mp = p.resolution * p.resolution / 1e6
+    texture = (p.texture_size / 1024) ** 2
+    inversion = (p.invert_steps if p.invert else 0) * p.views * mp
+    return {
+        "load": 1.0,
+        "uv": 1.0,
+        "cameras": 0.0,
+        "rasterize": p.views * mp,
+        "diffuse": p.steps * p.views * mp,
+        "invert": inversion + 2 * p.views * mp,  # the decodes before and after
+        "bake": p.views * mp + texture,
+        "export": 1.0 + texture,
+    }

@@ -7,7 +7,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from engine.params import BOUNDS, MAX_PROMPT
+from engine.params import BOUNDS, MAX_PROMPT, PRESETS
 
 STATUSES = ("queued", "running", "succeeded", "failed", "canceled")
 Status = Literal["queued", "running", "succeeded", "failed", "canceled"]
@@ -29,6 +29,11 @@ def _b(name: str, **kw):
     return Field(ge=lo, le=hi, **kw)
 
 
+def _preset(name: str) -> str:
+    values = ", ".join(f"{q} {p[name]}" for q, p in PRESETS.items())
+    return f"unset: from the quality preset ({values}); a value given here wins"
+
+
 class TextureJobParams(BaseModel):
     """The engine's texturing parameters (bounds as the engine enforces them)."""
 
@@ -37,28 +42,46 @@ class TextureJobParams(BaseModel):
     prompt: Annotated[str, Field(min_length=1, max_length=MAX_PROMPT)]
     negative_prompt: Annotated[str, Field(max_length=MAX_PROMPT)] = ""
     model: Literal["auto", "sd2-depth", "tiny", "oracle"] = "auto"
+    quality: Literal["draft", "standard", "high"] | None = Field(
+        default=None,
+        description="preset for steps, views, resolution, invert_steps, texture_size and "
+        "latent_texture_size; unset: the server's default (standard; draft where it runs the tiny model)",
+    )
     seed: Annotated[int, _b("seed")] = 0
-    steps: Annotated[int, _b("steps")] = 50
+    steps: Annotated[int, _b("steps")] | None = Field(default=None, description=_preset("steps"))
     guidance_scale: Annotated[float, _b("guidance_scale")] = 7.5
     scheduler: Literal["ddim", "euler", "dpmsolver++", "unipc"] = "ddim"
     eta: Annotated[float, _b("eta")] = 0.0
-    views: Annotated[int, _b("views")] = 8
+    views: Annotated[int, _b("views")] | None = Field(default=None, description=_preset("views"))
     camera_layout: Literal["sphere", "hemisphere", "ring", "list"] = "sphere"
     angles: list[tuple[float, float]] | None = Field(default=None, max_length=32)
     front_weight: Annotated[float, _b("front_weight")] = 1.0
     view_prompts: bool = True
     sh_order: Literal[0, 1, 2] = 1
     alpha: Annotated[float, _b("alpha")] = 0.9
-    latent_texture_size: Literal["auto"] | Annotated[int, _b("latent_texture_size")] = "auto"
+    latent_texture_size: Literal["auto"] | Annotated[int, _b("latent_texture_size")] | None = Field(
+        default=None, description=_preset("latent_texture_size")
+    )
     weight_power: Annotated[float, _b("weight_power")] = 1.0
-    resolution: Annotated[int, _b("resolution")] = 512
-    texture_size: Annotated[int, _b("texture_size")] = 1024
+    resolution: Annotated[int, _b("resolution")] | None = Field(
+        default=None, description=_preset("resolution")
+    )
+    texture_size: Annotated[int, _b("texture_size")] | None = Field(
+        default=None, description=_preset("texture_size")
+    )
     uv: Literal["auto", "keep", "unwrap"] = "auto"
     background: Literal["noise", "fixed"] = "noise"
     invert: bool = True
-    invert_steps: Annotated[int, _b("invert_steps")] = 40
+    invert_steps: Annotated[int, _b("invert_steps")] | None = Field(
+        default=None, description=_preset("invert_steps")
+    )
     invert_lr: Annotated[float, _b("invert_lr")] = 0.02
     invert_texture_size: Annotated[int, _b("invert_texture_size")] = 512
+    view_chunk: Literal["auto"] | Annotated[int, _b("view_chunk")] = Field(
+        default="auto",
+        description="views per batched GPU op (UNet, decode, inversion backward): auto sizes it from "
+        "free device memory; it changes memory and speed, not the result",
+    )
 
 
 class ImagesJobParams(BaseModel):

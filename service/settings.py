@@ -6,6 +6,7 @@ import hashlib
 import logging
 from functools import lru_cache
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -35,7 +36,11 @@ class Settings(BaseSettings):
     max_active_jobs_per_key: int = Field(4, ge=1)
     rate_limit_per_minute: int = Field(60, ge=1)
     default_model: str = "auto"
+    # the quality preset of jobs that name none: auto = draft where the worker runs ``tiny`` (a CPU
+    # host without the real weights, so that a first job ends in seconds), standard elsewhere
+    default_quality: Literal["auto", "draft", "standard", "high"] = "auto"
     model_path: str | None = None
+    t2i_model_path: str | None = None
     device: str = "auto"
     job_ttl_s: int = Field(7 * 24 * 3600, ge=60)
     job_timeout_s: int = Field(3600, ge=1)

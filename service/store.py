@@ -100,6 +100,10 @@ class JobStore:
     def k_worker(self, name: str) -> str:
         return f"{self.p}:worker:{name}"
 
+    def k_stage_rates(self, model: str) -> str:
+        """Hash: stage -> measured seconds per unit of work for a model (for ETAs)."""
+        return f"{self.p}:stage_rates:{model}"
+
     # records
     def create(self, job: dict) -> None:
         record = {k: (json.dumps(v) if k in JSON_FIELDS else v) for k, v in job.items() if v is not None}

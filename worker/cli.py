@@ -8,6 +8,8 @@ import sys
 import time
 from pathlib import Path
 
+from engine.params import QUALITIES
+
 
 def _angles(text: str) -> list[tuple[float, float]]:
     """ "az,el;az,el" -> [(az, el), ...]."""
@@ -112,6 +114,7 @@ def cmd_texture(args: argparse.Namespace) -> int:
     params = TextureParams(
         prompt=args.prompt,
         negative_prompt=args.negative_prompt,
+        quality=args.quality,
         seed=args.seed,
         steps=args.steps,
         guidance_scale=args.guidance_scale,
@@ -134,10 +137,17 @@ def cmd_texture(args: argparse.Namespace) -> int:
         invert_steps=args.invert_steps,
         invert_lr=args.invert_lr,
         invert_texture_size=args.invert_texture_size,
+        view_chunk=args.view_chunk,
     )
     params.check()
     mesh = load_mesh(args.mesh, limits=MeshLimits(max_faces=args.max_faces))
-    glctx = GLContext.create()
+    glctx = GLContext.create(device=args.device)
+    if not glctx.on_requested_gpu:
+        print(
+            f"warning: rendering on a CPU rasterizer ({glctx.renderer}) while the model runs on "
+            f"{args.device}: install the NVIDIA driver's EGL library",
+            file=sys.stderr,
+        )
     backend = _backend(args)
     bar = ProgressBar()
     start = time.perf_counter()
@@ -190,9 +200,17 @@ def cmd_images(args: argparse.Namespace) -> int:
         mask = torch.from_numpy(np.asarray(img) > 127)
     else:
         mask = center_crop_mask(args.resolution, args.center_crop)
-    if args.model.startswith("oracle"):
-        raise ValueError("model must be sd2-depth or tiny for images (the oracle needs a mesh)")
-    backend = _backend(args)
+    from engine.backends import load_images_backend
+
+    backend, warnings = load_images_backend(
+        args.model,
+        device=args.device,
+        model_path=args.model_path,
+        t2i_model_path=args.t2i_model_path,
+        scheduler=args.scheduler,
+    )
+    for warning in warnings:
+        print(f"warning: {warning}", file=sys.stderr)
     bar = ProgressBar()
     try:
         images = consistent_images(backend, params, mask, progress=bar)
@@ -203,7 +221,9 @@ def cmd_images(args: argparse.Namespace) -> int:
     for i, image in enumerate(images):
         atomic_write(out / f"image_{i:02d}.png", png_bytes(tensor_to_image(image)))
     atomic_write(out / "grid.png", png_bytes(grid(images, columns=len(images))))
-    print(json.dumps({"out": str(out), "images": len(images)}))
+    manifest = {"kind": "images", "model": backend.describe(), "params": vars(params), "warnings": warnings}
+    atomic_write(out / "manifest.json", (json.dumps(manifest, indent=2, default=str) + "\n").encode())
+    print(json.dumps({"out": str(out), "images": len(images), "model": backend.name, "warnings": warnings}))
     return 0
 
 
@@ -213,6 +233,11 @@ def _add_model_options(p: argparse.ArgumentParser) -> None:
         "--model-path",
         default=None,
         help="local SD2-depth directory (else MESHTEX_MODEL_PATH or the HF cache)",
+    )
+    p.add_argument(
+        "--t2i-model-path",
+        default=None,
+        help="images: local SD 2.1 base directory (else MESHTEX_T2I_MODEL_PATH or the HF cache)",
     )
     p.add_argument("--device", default="cuda" if _has_cuda() else "cpu")
     p.add_argument("--scheduler", default="ddim", choices=["ddim", "euler", "dpmsolver++", "unipc"])
@@ -234,7 +259,13 @@ def _has_cuda() -> bool:
 
 
 def _latent_size(text: str):
-    return text if text == "auto" else int(text)
+    """ "auto" or an int."""
+    if text == "auto":
+        return text
+    try:
+        return int(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected auto or an integer, got {text!r}") from exc
 
 
 def cmd_render(args: argparse.Namespace) -> int:
@@ -400,27 +431,39 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--prompt", required=True)
     p.add_argument("--negative-prompt", default="")
     p.add_argument("--out", required=True, type=Path)
+    p.add_argument(
+        "--quality",
+        choices=list(QUALITIES),
+        default="standard",
+        help="preset for the options marked (preset); an option given explicitly wins",
+    )
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--steps", type=int, default=50)
+    p.add_argument("--steps", type=int, default=None, help="(preset)")
     p.add_argument("--guidance-scale", type=float, default=7.5)
     p.add_argument("--eta", type=float, default=0.0, help="DDIM eta (its noise is drawn in texture space)")
-    p.add_argument("--views", type=int, default=8)
+    p.add_argument("--views", type=int, default=None, help="(preset)")
     p.add_argument("--camera-layout", choices=["sphere", "hemisphere", "ring", "list"], default="sphere")
     p.add_argument("--angles", type=_angles, default=None)
     p.add_argument("--front-weight", type=float, default=1.0)
     p.add_argument("--no-view-prompts", action="store_true", help="do not append ', front view' etc.")
     p.add_argument("--sh-order", type=int, default=1, choices=[0, 1, 2])
     p.add_argument("--alpha", type=float, default=0.9)
-    p.add_argument("--latent-texture-size", type=_latent_size, default="auto")
+    p.add_argument("--latent-texture-size", type=_latent_size, default=None, help="auto or N (preset)")
     p.add_argument("--weight-power", type=float, default=1.0)
-    p.add_argument("--resolution", type=int, default=512)
-    p.add_argument("--texture-size", type=int, default=1024)
+    p.add_argument("--resolution", type=int, default=None, help="(preset)")
+    p.add_argument("--texture-size", type=int, default=None, help="(preset)")
     p.add_argument("--uv", choices=["auto", "keep", "unwrap"], default="auto")
     p.add_argument("--background", choices=["noise", "fixed"], default="noise")
     p.add_argument("--no-invert", action="store_true", help="skip GAN inversion (the ablation)")
-    p.add_argument("--invert-steps", type=int, default=40)
+    p.add_argument("--invert-steps", type=int, default=None, help="(preset)")
     p.add_argument("--invert-lr", type=float, default=0.02)
     p.add_argument("--invert-texture-size", type=int, default=512)
+    p.add_argument(
+        "--view-chunk",
+        type=_latent_size,
+        default="auto",
+        help="views per batched GPU op: auto (from free device memory) or N; memory, not the result",
+    )
     p.add_argument("--max-faces", type=int, default=500_000)
     _add_model_options(p)
     p.set_defaults(func=cmd_texture)

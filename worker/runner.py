@@ -65,11 +65,19 @@ class WorkerContext:
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     def gl(self):
+        """The worker's GL context, opened on the EGL device of its torch device's GPU."""
         if self.glctx is None:
             from engine.raster import GLContext
 
-            self.glctx = GLContext.create()
+            self.glctx = GLContext.create(device=self.device)
         return self.glctx
+
+    def default_quality(self, model: str) -> str:
+        """The preset of jobs that name none (``MESHTEX_DEFAULT_QUALITY``; auto: draft for tiny)."""
+        configured = self.settings.default_quality
+        if configured != "auto":
+            return configured
+        return "draft" if model == "tiny" else "standard"
 
     def resolve_model(self, name: str) -> str:
         if name != "auto":
@@ -103,6 +111,24 @@ class WorkerContext:
                 )
             return self.backends[name]
 
+    def images_backend(self, name: str):
+        """The resident backend for Alg. 1 and its warnings: a text-to-image SD 2.x model when there is
+        one (else sd2-depth, warned), the tiny text-to-image model for ``tiny``."""
+        key = f"images:{name}"
+        with self.lock:
+            if key not in self.backends:
+                from engine.backends import load_images_backend
+
+                self.backends[key] = load_images_backend(
+                    name,
+                    device=self.device,
+                    model_path=self.settings.model_path,
+                    t2i_model_path=self.settings.t2i_model_path,
+                )
+                for warning in self.backends[key][1]:
+                    log.warning("%s", warning)
+            return self.backends[key]
+
 
 # one context per worker thread: RQ's SimpleWorker runs each job in the thread that dequeued it
 _CONTEXTS: dict[int, WorkerContext] = {}
@@ -128,12 +154,37 @@ def _pick_device(setting: str) -> str:
     return "cuda" if torch.cuda.is_available() else "cpu"
 
 
+def describe_devices(ctx: WorkerContext) -> str:
+    """Log (and return) the torch device and the GL renderer; a GPU worker whose rendering fell back to
+    a CPU rasterizer says so loudly, because every job then renders on the CPU."""
+    glctx = ctx.gl()
+    torch_device = ctx.device
+    if ctx.device.startswith("cuda"):
+        import torch
+
+        index = torch.device(ctx.device).index
+        torch_device = f"{ctx.device} ({torch.cuda.get_device_name(index or 0)})"
+    line = f"worker {ctx.name}: torch device {torch_device}; GL renderer {glctx.renderer} (EGL device "
+    line += f"{glctx.device_index})"
+    log.info("%s", line)
+    if not glctx.on_requested_gpu:
+        log.warning(
+            "!!! worker %s runs its model on %s but renders on a CPU rasterizer (%s): jobs will be slow. "
+            "Install the NVIDIA driver's EGL library (libnvidia-egl / libEGL_nvidia) on this host !!!",
+            ctx.name,
+            ctx.device,
+            glctx.renderer,
+        )
+    return line
+
+
 def heartbeat(ctx: WorkerContext, model_loaded: bool) -> None:
     info = {
         "name": ctx.name,
         "pid": os.getpid(),
         "host": socket.gethostname(),
         "device": ctx.device,
+        "gl_renderer": ctx.glctx.renderer if ctx.glctx is not None else None,
         "model_loaded": model_loaded,
         "models": {
             "sd2-depth": "sd2-depth" in ctx.backends or ctx.sd2_available(),
@@ -189,9 +240,20 @@ def run_worker(
     sender = WebhookSender(redis, settings)
     sender.start()
     try:
-        ctx.gl()
+        describe_devices(ctx)
+        model = ctx.resolve_model("auto")
         if preload:
-            ctx.backend(ctx.resolve_model("auto"))
+            ctx.backend(model)
+        quality = ctx.default_quality(model)
+        log.warning(
+            "worker %s: model %s; texture jobs that name no quality run the %r preset%s",
+            ctx.name,
+            model,
+            quality,
+            " (the tiny model makes noise, not textures: draft keeps a first job to seconds)"
+            if model == "tiny" and quality == "draft"
+            else "",
+        )
         loaded.set()
         heartbeat(ctx, True)
         queue = rq_queue(redis, settings.queue_name)

@@ -13,17 +13,19 @@ from worker.runner import WorkerContext, current_context
 
 log = logging.getLogger("meshtex.worker")
 
-# share of a job's work per stage, for the overall fraction and the ETA
-STAGE_WEIGHTS = {
-    "load": 0.01,
-    "uv": 0.03,
+# seconds per unit of engine.params.stage_work until a worker has measured its model (tiny on 2 CPU
+# cores); each finished stage updates its model's rates in Redis, shared by every worker
+DEFAULT_STAGE_RATES = {
+    "load": 0.5,
+    "uv": 1.0,
     "cameras": 0.0,
-    "rasterize": 0.02,
-    "diffuse": 0.6,
-    "invert": 0.25,
-    "bake": 0.06,
-    "export": 0.03,
+    "rasterize": 2.0,
+    "diffuse": 0.5,
+    "invert": 2.5,
+    "bake": 1.7,
+    "export": 1.0,
 }
+RATE_MEMORY = 0.5  # weight of the old rate in the moving average
 OUTPUTS_TEXTURE = (
     "model.glb",
     "model.zip",
@@ -161,7 +163,9 @@ def _classify(exc: Exception, cancel_requested: bool, timed_out: bool) -> tuple[
 
 
 class _Reporter:
-    """Progress into the record (snapshot) and the stream (throttled), with an overall fraction and ETA."""
+    """Progress into the record (snapshot) and the stream (throttled), with a whole-job fraction and
+    ETA: the running stage's remaining time from its own pace, plus every later stage's expected
+    seconds (its work, from the job's parameters, times its model's measured seconds per unit)."""
 
     def __init__(self, ctx: WorkerContext, job_id: str, started: float) -> None:
         self.ctx, self.job_id, self.started = ctx, job_id, started
@@ -169,23 +173,56 @@ class _Reporter:
         self.stage_started = started
         self.last_emit = 0.0
         self.stage_seconds: dict[str, float] = {}
+        self.work: dict[str, float] = {}
+        self.rates: dict[str, float] = dict(DEFAULT_STAGE_RATES)
+        self.model: str | None = None
+
+    def plan(self, model: str, work: dict[str, float]) -> None:
+        """The job's stages in order with their units of work, and the model that runs them."""
+        self.model, self.work = model, dict(work)
+        stored = self.ctx.store.r.hgetall(self.ctx.store.k_stage_rates(model))
+        for key, value in stored.items():
+            self.rates[key.decode() if isinstance(key, bytes) else key] = float(value)
+
+    def expected(self, stage: str) -> float:
+        return self.work.get(stage, 0.0) * self.rates.get(stage, 1.0)
+
+    def _finish_stage(self, t: float) -> None:
+        store, stage = self.ctx.store, self.stage
+        seconds = t - self.stage_started
+        self.stage_seconds[stage] = seconds
+        store.r.hincrbyfloat(f"{store.p}:stage_seconds", stage, seconds)
+        store.r.hincrby(f"{store.p}:stage_runs", stage, 1)
+        units = self.work.get(stage, 0.0)
+        if self.model and units > 0:
+            rate = RATE_MEMORY * self.rates.get(stage, seconds / units) + (1 - RATE_MEMORY) * seconds / units
+            self.rates[stage] = rate
+            store.r.hset(store.k_stage_rates(self.model), stage, rate)
+
+    def eta(self, stage: str, step: int, total: int, t: float) -> float | None:
+        if not self.work:
+            return None
+        in_stage = t - self.stage_started
+        if total > 1 and step > 0:
+            current = in_stage * (total - step) / step
+        else:
+            current = max(0.0, self.expected(stage) - in_stage)
+        names = list(self.work)
+        later = names[names.index(stage) + 1 :] if stage in names else []
+        return current + sum(self.expected(s) for s in later)
 
     def __call__(self, stage: str, step: int, total: int) -> None:
         store = self.ctx.store
         t = time.monotonic()
         if stage != self.stage:
             if self.stage is not None:
-                self.stage_seconds[self.stage] = t - self.stage_started
-                store.r.hincrbyfloat(f"{store.p}:stage_seconds", self.stage, t - self.stage_started)
-                store.r.hincrby(f"{store.p}:stage_runs", self.stage, 1)
+                self._finish_stage(t)
             self.stage, self.stage_started = stage, t
             store.add_event(self.job_id, "stage", {"stage": stage})
             _notify(self.ctx, self.job_id, "stage")
-        done = sum(w for s, w in STAGE_WEIGHTS.items() if s in self.stage_seconds)
-        within = (step / total) if total else 0.0
-        fraction = min(0.999, done + STAGE_WEIGHTS.get(stage, 0.0) * within)
         elapsed = t - self.started
-        eta = elapsed * (1 - fraction) / fraction if fraction > 0.02 else None
+        eta = self.eta(stage, step, total, t)
+        fraction = 0.0 if eta is None else min(0.999, elapsed / max(elapsed + eta, 1e-9))
         snapshot = {
             "stage": stage,
             "step": step,
@@ -228,12 +265,15 @@ def _execute(ctx: WorkerContext, rec: dict, report: _Reporter, should_cancel) ->
 
 def _texture(ctx, rec, params, mesh, tmp: Path, report, should_cancel):
     from engine.backends.oracle import OracleBackend
+    from engine.params import stage_work
     from engine.texture import TextureParams, texture_mesh, write_outputs
 
     model = ctx.resolve_model(params.pop("model", "auto"))
     if params.get("angles"):
         params["angles"] = tuple(tuple(a) for a in params["angles"])
+    params["quality"] = params.get("quality") or ctx.default_quality(model)
     tp = TextureParams(**params)
+    report.plan(model, stage_work(tp))
     if model == "oracle":
         if tp.scheduler != "ddim":
             raise ValueError(f"the oracle runs with the ddim scheduler, got {tp.scheduler!r}")
@@ -252,10 +292,13 @@ def _texture(ctx, rec, params, mesh, tmp: Path, report, should_cancel):
     report("export", 1, 1)
     metrics = {k: v for k, v in result.metrics.items() if k != "views"}
     metrics["seconds"] = dict(result.timings)
+    metrics["quality"] = tp.quality
     return OUTPUTS_TEXTURE, metrics
 
 
 def _images(ctx, rec, params, tmp: Path, report, should_cancel):
+    import json
+
     from engine.export import png_bytes
     from engine.images import ImagesParams, center_crop_mask, consistent_images
     from engine.render import grid
@@ -263,6 +306,9 @@ def _images(ctx, rec, params, tmp: Path, report, should_cancel):
     model = ctx.resolve_model(params.pop("model", "auto"))
     crop = params.pop("center_crop", None) or params["resolution"] // 2
     ip = ImagesParams(prompts=tuple(params.pop("prompts")), **params)
+    backend, warnings = ctx.images_backend(model)
+    mp = ip.resolution * ip.resolution / 1e6
+    report.plan(model, {"load": 1.0, "diffuse": ip.steps * len(ip.prompts) * mp, "export": 1.0})
     if rec.get("input_key"):
         import numpy as np
         import torch
@@ -273,9 +319,13 @@ def _images(ctx, rec, params, tmp: Path, report, should_cancel):
         mask = torch.from_numpy(np.asarray(gray) > 127)
     else:
         mask = center_crop_mask(ip.resolution, crop)
-    images = consistent_images(ctx.backend(model), ip, mask, progress=report, should_cancel=should_cancel)
+    images = consistent_images(backend, ip, mask, progress=report, should_cancel=should_cancel)
+    report("export", 0, 1)
     (tmp / "grid.png").write_bytes(png_bytes(grid(images, columns=len(images))))
-    return ("grid.png",), {"images": len(images)}
+    manifest = {"kind": "images", "model": backend.describe(), "params": rec["params"], "warnings": warnings}
+    (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2, default=str) + "\n")
+    report("export", 1, 1)
+    return ("grid.png", "manifest.json"), {"images": len(images), "warnings": warnings}
 
 
 def _notify(ctx: WorkerContext, job_id: str, event: str) -> None:

@@ -1,6 +1,6 @@
 // meshtex dashboard: uses only the public /v1 API (and /openapi.json for the parameter bounds).
 const STAGES = ["load", "uv", "cameras", "rasterize", "diffuse", "invert", "bake", "export"];
-const FORM_PARAMS = ["model", "seed", "views", "camera_layout", "guidance_scale", "steps", "sh_order", "alpha",
+const FORM_PARAMS = ["model", "quality", "seed", "views", "camera_layout", "guidance_scale", "steps", "sh_order", "alpha",
   "resolution", "invert_steps",
   "latent_texture_size", "texture_size", "uv"];
 const TERMINAL = ["succeeded", "failed", "canceled"];
@@ -144,19 +144,35 @@ async function loadSchema() {
   return state.schema;
 }
 
+// a parameter whose unset value (null) means "from the quality preset" or "the server's default"
+function presetHint(prop) {
+  const m = /\(([^)]*)\)/.exec(prop.description || "");
+  return m ? `preset: ${m[1]}` : "server default";
+}
+
 function paramField(name, prop) {
   const id = `f-${name}`;
   const label = name.replace(/_/g, " ");
-  const options = prop.enum || (prop.anyOf || []).flatMap((a) => a.enum || (a.const !== undefined ? [a.const] : []));
+  const kinds = prop.anyOf || [];
+  const options = prop.enum || kinds.flatMap((a) => a.enum || (a.const !== undefined ? [a.const] : []));
+  const nullable = kinds.some((a) => a.type === "null");
+  const num = kinds.find((a) => a.type === "integer" || a.type === "number") || {};
   let input;
-  let hint = `default ${prop.default}`;
-  if (prop.enum || (prop.type === "integer" && options.length)) {
+  let hint = nullable ? presetHint(prop) : `default ${prop.default}`;
+  if (prop.enum || (prop.type === "integer" && options.length) || (options.length && !num.type)) {
     input = el("select", { id, name });
+    if (nullable) input.append(el("option", { value: "" }, "server default"));
     for (const opt of prop.enum || options) input.append(el("option", { value: String(opt) }, String(opt)));
-    input.value = String(prop.default);
+    input.value = prop.default === null ? "" : String(prop.default);
+  } else if (nullable && num.type && !options.length) {
+    const step = num.type === "integer" ? "1" : "any";
+    input = el("input", { id, name, type: "number", step, value: "", placeholder: "preset",
+      min: num.minimum, max: num.maximum });
+    hint += `; ${num.minimum}–${num.maximum}`;
+    input.dataset.kind = num.type;
   } else if (prop.anyOf) {
-    const num = prop.anyOf.find((a) => a.type === "integer" || a.type === "number") || {};
-    input = el("input", { id, name, value: String(prop.default), inputmode: "numeric" });
+    input = el("input", { id, name, value: prop.default === null ? "" : String(prop.default),
+      inputmode: "numeric", placeholder: nullable ? "preset" : "" });
     hint += `; "auto" or ${num.minimum}–${num.maximum}`;
   } else {
     const step = prop.type === "integer" ? "1" : "any";
@@ -164,7 +180,7 @@ function paramField(name, prop) {
       min: prop.minimum, max: prop.maximum });
     if (prop.minimum !== undefined) hint += `; ${prop.minimum}–${prop.maximum}`;
   }
-  input.dataset.kind = prop.type || (prop.anyOf ? "mixed" : "string");
+  input.dataset.kind ||= prop.type || (prop.anyOf && num.type ? "mixed" : "string");
   return el("div", { class: "field" }, el("label", { for: id }, label), input,
     el("small", { class: "hint" }, hint), el("p", { class: "error", "data-error-for": name }));
 }

@@ -392,9 +392,12 @@ def test_images_jobs_with_a_center_crop_or_an_uploaded_mask(live):
     }
     job = post(client, None, params, kind="images").json()
     done = wait_for(client, job["id"])
-    assert done["status"] == "succeeded" and set(done["artifacts"]) == {"grid.png"}
+    assert done["status"] == "succeeded" and set(done["artifacts"]) == {"grid.png", "manifest.json"}
     grid = Image.open(io.BytesIO(client.get(done["artifacts"]["grid.png"], headers=auth("alice")).content))
     assert grid.width > 2 * 128
+    manifest = client.get(done["artifacts"]["manifest.json"], headers=auth("alice")).json()
+    # Alg. 1 runs on the text-to-image model: 4 latent channels in, no depth
+    assert manifest["model"]["backend"] == "tiny-t2i" and manifest["warnings"] == []
     mask = io.BytesIO()
     Image.new("L", (128, 128), 255).save(mask, format="PNG")
     masked = post(
