@@ -4,6 +4,13 @@ from __future__ import annotations
 
 import uuid
 
+# imported here, not in the functions: the reaper thread and a worker thread importing rq lazily at
+# the same time can meet its modules half-initialized (rq's own import cycle)
+from rq import Callback, Queue
+from rq.exceptions import NoSuchJobError
+from rq.job import Job, JobStatus
+from rq.serializers import JSONSerializer
+
 from service.store import JobStore, now
 
 JOB_FUNCTION = "worker.tasks.run_job"
@@ -11,9 +18,6 @@ FAILURE_CALLBACK = "worker.tasks.on_rq_failure"
 
 
 def rq_queue(redis, name: str):
-    from rq import Queue
-    from rq.serializers import JSONSerializer
-
     return Queue(name, connection=redis, serializer=JSONSerializer)
 
 
@@ -29,8 +33,6 @@ RQ_TIMEOUT_S = 7 * 24 * 3600
 
 def enqueue(redis, queue_name: str, job_id: str) -> str:
     """Put the job on the RQ queue; RQ's own result expires quickly, the record is ours."""
-    from rq import Callback
-
     rid = rq_job_id(job_id)
     rq_queue(redis, queue_name).enqueue_call(
         JOB_FUNCTION,
@@ -57,10 +59,6 @@ def remove_from_queue(redis, queue_name: str, rq_id: str) -> None:
 def requeue_orphans(store: JobStore, queue_name: str, grace_s: float = 30.0) -> list[str]:
     """Queued records whose RQ job is gone (never enqueued, expired or evicted): enqueue them again.
     ``grace_s`` after the last enqueue keeps a job that a worker is just picking up out of it."""
-    from rq.exceptions import NoSuchJobError
-    from rq.job import Job, JobStatus
-    from rq.serializers import JSONSerializer
-
     fixed = []
     for job_id in store.queued_ids():
         rec = store.get(job_id)

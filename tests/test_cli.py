@@ -103,6 +103,8 @@ def test_texture_with_tiny_writes_every_artifact(tmp_path):
         "128",
         "--device",
         "cpu",
+        "--quality",
+        "draft",
     )
     assert proc.returncode == 0, proc.stderr
     for name in (
@@ -118,6 +120,8 @@ def test_texture_with_tiny_writes_every_artifact(tmp_path):
     assert "diffuse [" in proc.stderr and "3/3" in proc.stderr  # the progress bar
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["params"]["steps"] == 3 and manifest["model"]["backend"] == "tiny"
+    # the preset fills what was not given; what was given wins
+    assert manifest["params"]["quality"] == "draft" and manifest["params"]["latent_texture_size"] == 96
 
 
 def test_texture_with_oracle_reference(tmp_path):

@@ -129,3 +129,35 @@ def test_uv_coverage_counts_overlaps(glctx):
 def test_missing_egl_names_the_packages():
     with pytest.raises(RenderContextError, match="libegl1"):
         GLContext.create(backend="no-such-backend")
+
+
+def test_the_egl_device_follows_the_torch_device():
+    from engine.raster import EGLDevice, egl_device_index
+
+    mesa = EGLDevice(0, None, None, "EGL_MESA_device_software")
+    gpus = [EGLDevice(1, 1, "/dev/dri/card1", "EGL_NV_device_cuda"), EGLDevice(2, 0, "/dev/dri/card0", "")]
+    devices = [mesa, *gpus]
+    assert egl_device_index("cuda:0", devices) == 2  # by the CUDA ordinal, not the EGL order
+    assert egl_device_index("cuda:1", devices) == 1
+    assert egl_device_index("cuda", devices) == 2
+    assert egl_device_index("cuda:3", devices) is None  # no EGL device on that GPU: the caller warns
+    assert egl_device_index("cpu", devices) == 0 and egl_device_index(None, devices) == 0
+    with pytest.raises(ValueError, match="device"):
+        egl_device_index("cuda:x", devices)
+
+
+def test_a_context_asked_for_a_gpu_on_a_cpu_host_says_it_is_not_on_one():
+    from engine.raster import GLContext, egl_devices
+
+    devices = egl_devices()
+    assert devices and all(d.cuda_device is None for d in devices)  # this host: Mesa only
+    ctx = GLContext.create(device="cuda:0")
+    try:
+        assert ctx.software and not ctx.on_requested_gpu and ctx.device_index == 0
+    finally:
+        ctx.release()
+    cpu = GLContext.create(device="cpu")
+    try:
+        assert cpu.on_requested_gpu  # nothing was asked of a GPU
+    finally:
+        cpu.release()

@@ -110,6 +110,9 @@ def test_a_job_runs_to_success_with_events_and_artifacts(live, glb):
     assert part.status_code == 206 and part.content == b"\x89PNG\r\n\x1a\n"
     manifest = client.get(done["artifacts"]["manifest.json"], headers=auth("alice")).json()
     assert manifest["params"]["steps"] == 3
+    # no quality named, the tiny model: the server's default is draft; given values win over it
+    assert manifest["params"]["quality"] == "draft" and done["metrics"]["quality"] == "draft"
+    assert manifest["params"]["latent_texture_size"] == 96 and done["params"]["latent_texture_size"] is None
     # the event stream, whole, then resumed after an event: no gaps, no duplicates
     events = read_sse(client, done["links"]["events"])
     kinds = [e["event"] for e in events]

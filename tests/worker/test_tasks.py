@@ -1,0 +1,85 @@
+"""The job function's progress: a whole-job fraction and ETA from each stage's expected work, and
+stage rates learned per model; the worker's default quality."""
+
+from __future__ import annotations
+
+import fakeredis
+import pytest
+
+from service.settings import Settings
+from service.store import JobStore
+from tests.service.test_queue import _running_job
+from worker import tasks
+from worker.runner import WorkerContext
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 1000.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+@pytest.fixture
+def ctx():
+    r = fakeredis.FakeStrictRedis()
+    store = JobStore(r)
+    return WorkerContext(settings=Settings(), redis=r, store=store, storage=None, name="w", device="cpu")
+
+
+def test_the_eta_covers_every_stage_left_and_the_fraction_is_of_the_whole_job(ctx, monkeypatch):
+    clock = Clock()
+    monkeypatch.setattr(tasks.time, "monotonic", clock)
+    job_id = _running_job(ctx.store, attempts=1, worker="w")
+    report = tasks._Reporter(ctx, job_id, clock())
+    report("load", 0, 1)
+    assert ctx.store.get(job_id)["progress"]["eta_s"] is None  # nothing planned yet
+    work = {"load": 1.0, "diffuse": 10.0, "invert": 4.0, "export": 1.0}
+    report.plan("tiny", work)
+    rates = tasks.DEFAULT_STAGE_RATES
+    clock.t += 2.0
+    report("diffuse", 0, 10)
+    expected_rest = 10 * rates["diffuse"] + 4 * rates["invert"] + 1 * rates["export"]
+    progress = ctx.store.get(job_id)["progress"]
+    assert progress["eta_s"] == pytest.approx(expected_rest, abs=0.1)
+    # half the steps in 6 s: 6 s more for diffuse, then the later stages as expected
+    clock.t += 6.0
+    report("diffuse", 5, 10)
+    progress = ctx.store.get(job_id)["progress"]
+    later = 4 * rates["invert"] + 1 * rates["export"]
+    assert progress["eta_s"] == pytest.approx(6.0 + later, abs=0.1)
+    assert progress["fraction"] == pytest.approx(8.0 / (8.0 + 6.0 + later), abs=1e-3)
+    # the fraction and the ETA move the right way through the job
+    clock.t += 6.0
+    report("invert", 0, 4)
+    after = ctx.store.get(job_id)["progress"]
+    assert after["fraction"] > progress["fraction"] and after["eta_s"] < progress["eta_s"]
+
+
+def test_finished_stages_teach_their_model_its_seconds_per_unit(ctx, monkeypatch):
+    clock = Clock()
+    monkeypatch.setattr(tasks.time, "monotonic", clock)
+    job_id = _running_job(ctx.store, attempts=1, worker="w")
+    report = tasks._Reporter(ctx, job_id, clock())
+    report.plan("tiny", {"load": 1.0, "diffuse": 10.0, "export": 1.0})
+    report("diffuse", 0, 10)
+    clock.t += 30.0  # 3 s per unit against the default 0.5
+    report("export", 0, 1)
+    stored = float(ctx.redis.hget(ctx.store.k_stage_rates("tiny"), "diffuse"))
+    old = tasks.DEFAULT_STAGE_RATES["diffuse"]
+    assert stored == pytest.approx(tasks.RATE_MEMORY * old + (1 - tasks.RATE_MEMORY) * 3.0)
+    # the next job of that model plans with what was learned; another model does not
+    nxt = tasks._Reporter(ctx, job_id, clock())
+    nxt.plan("tiny", {"diffuse": 10.0})
+    assert nxt.expected("diffuse") == pytest.approx(10 * stored)
+    other = tasks._Reporter(ctx, job_id, clock())
+    other.plan("sd2-depth", {"diffuse": 10.0})
+    assert other.expected("diffuse") == pytest.approx(10 * old)
+
+
+def test_default_quality_is_draft_for_tiny_unless_configured(ctx):
+    assert ctx.default_quality("tiny") == "draft"
+    assert ctx.default_quality("sd2-depth") == "standard"
+    ctx.settings = Settings(default_quality="high")
+    assert ctx.default_quality("tiny") == "high"
