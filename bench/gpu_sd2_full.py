@@ -1,20 +1,20 @@
-"""End-to-end seconds and peak GPU memory of one texturing job with the FULL-SIZE Stable Diffusion 2
-depth architecture (UNet, VAE, 23-layer OpenCLIP-H-sized text encoder) with random weights: the same
-FLOPs and memory as the real model, no download. The output is noise; this is a timing benchmark only.
+"""End-to-end seconds and peak GPU memory of texturing jobs with the FULL-SIZE Stable Diffusion 2 depth
+architecture (UNet, VAE, 23-layer OpenCLIP-H-sized text encoder) with random weights and epsilon
+prediction, as SD2-depth: the same FLOPs and memory as the real model, no download. The output is
+noise; this is a timing and memory benchmark only.
 
-Target (one H100, fp16): <= 30 s end to end and <= 12 GiB peak GPU memory (``max_memory_allocated``)
-for the paper's defaults on the generated torus: 8 views, 50 DDIM steps, resolution 512, texture 1024,
-SH order 1, alpha 0.9, GAN inversion on with its defaults (40 steps, 512 texture). The paper reports
-about 5 minutes on an RTX 3090.
+Runs (``--runs``, default ``standard:8,standard:16,draft``), each on the generated torus after one warm-up
+job, with ``view_chunk`` auto (sized from free GPU memory) unless ``--view-chunk`` is given:
+- ``standard:8``, the paper's defaults (8 views, 50 DDIM steps, 512, texture 1024, SH order 1, alpha 0.9,
+  GAN inversion 40 steps at a 512 texture). Target on one H100: <= 30 s end to end (aim: 15 s) and
+  <= 12 GiB peak (``max_memory_allocated``). The paper reports about 5 minutes on an RTX 3090.
+- ``standard:16``, 16 views: must fit in 16 GiB.
+- ``draft``: the draft preset, <= 3 s.
 
-One short warm-up job (2 steps, 2 inversion steps; CUDA context, cuDNN / kernel selection) runs first
-and is reported separately (``--no-warmup`` skips it). Weights are initialised under
-``torch.manual_seed(--seed)``, built directly on the device in fp32 and cast to ``--dtype``.
+``--smoke`` exercises the same code path on the CPU with scaled-down widths, 2 steps, resolution 128 and
+1 inversion step (seconds, not a measurement).
 
-``--smoke`` exercises the same code path on the CPU with scaled-down widths, 2 views, 2 steps,
-resolution 128 and 1 inversion step (seconds, not a measurement).
-
-Usage (GPU host):  python bench/gpu_sd2_full.py [--device cuda] [--steps 50] [--views 8] [--resolution 512]
+Usage (GPU host):  python bench/gpu_sd2_full.py [--device cuda] [--runs standard:8,standard:16,draft]
 Smoke (here):      .venv/bin/python bench/gpu_sd2_full.py --smoke
 """
 
@@ -27,8 +27,8 @@ import time
 
 from _common import machine
 
-TARGET_S = 30.0
-TARGET_GIB = 12.0
+# run name -> (seconds, GiB) targets on one H100
+TARGETS = {"standard:8": (30.0, 12.0), "standard:16": (None, 16.0), "draft": (3.0, None)}
 
 
 def build_backend(device, dtype, seed: int, smoke: bool):
@@ -99,7 +99,7 @@ def build_backend(device, dtype, seed: int, smoke: bool):
         clip_sample=False,
         set_alpha_to_one=False,
         steps_offset=1,
-        prediction_type="v_prediction",
+        prediction_type="epsilon",  # as stabilityai/stable-diffusion-2-depth
     )
     params = {
         name: sum(p.numel() for p in m.parameters())
@@ -120,18 +120,29 @@ def build_backend(device, dtype, seed: int, smoke: bool):
     return backend, params
 
 
+def run_params(name: str, smoke: bool, args):
+    """The TextureParams of a run named QUALITY[:VIEWS]."""
+    from engine.texture import TextureParams
+
+    quality, _, views = name.partition(":")
+    kw: dict = {"quality": quality, "view_chunk": args.view_chunk}
+    if views:
+        kw["views"] = int(views)
+    if smoke:
+        kw.update(steps=2, resolution=128, texture_size=512, invert_steps=1, invert_texture_size=128)
+    return TextureParams(prompt="a glazed ceramic donut", **kw)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--smoke", action="store_true", help="tiny sizes on the CPU: exercise the code path only")
     ap.add_argument("--device", default=None, help="default cuda (cpu with --smoke)")
     ap.add_argument("--dtype", choices=("float16", "bfloat16", "float32"), default=None)
-    ap.add_argument("--steps", type=int, default=None, help="default 50 (2 with --smoke)")
-    ap.add_argument("--views", type=int, default=None, help="default 8 (2 with --smoke)")
-    ap.add_argument("--resolution", type=int, default=None, help="default 512 (128 with --smoke)")
-    ap.add_argument("--texture-size", type=int, default=1024)
-    ap.add_argument("--invert-steps", type=int, default=None, help="default 40 (1 with --smoke)")
+    ap.add_argument("--runs", default="standard:8,standard:16,draft", help="QUALITY[:VIEWS],...")
+    ap.add_argument("--view-chunk", default="auto", type=lambda t: t if t == "auto" else int(t))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-warmup", action="store_true")
+    ap.add_argument("--out", default=None, help="also write the JSON report here")
     args = ap.parse_args()
 
     import torch
@@ -151,105 +162,95 @@ def main() -> None:
         if cuda:
             torch.cuda.synchronize(device)
 
-    params = TextureParams(
-        prompt="a glazed ceramic donut",
-        steps=args.steps or (2 if smoke else 50),
-        views=args.views or (2 if smoke else 8),
-        resolution=args.resolution or (128 if smoke else 512),
-        texture_size=args.texture_size if not smoke else 512,
-        sh_order=1,
-        alpha=0.9,
-        invert=True,
-        invert_steps=args.invert_steps if args.invert_steps is not None else (1 if smoke else 40),
-        invert_texture_size=128 if smoke else TextureParams.invert_texture_size,
-    )
-
     sync()
     t0 = time.perf_counter()
     backend, n_params = build_backend(device, dtype, args.seed, smoke)
     sync()
     build_s = time.perf_counter() - t0
-    build_peak = torch.cuda.max_memory_allocated(device) if cuda else None
+    weights_gib = torch.cuda.memory_allocated(device) / 2**30 if cuda else None
 
     mesh = torus()
-    glctx = GLContext.create()
+    glctx = GLContext.create(device=str(device))
+    gpu = torch.cuda.get_device_name(device) if cuda else None
+    dtype_name = str(dtype).replace("torch.", "")
+    print(f"# gpu_sd2_full{' (smoke)' if smoke else ''} on {gpu or device}, {dtype_name}")
+    print(f"GL renderer: {glctx.renderer} (EGL device {glctx.device_index})")
+    print("parameters: " + ", ".join(f"{k} {v / 1e6:.1f}M" for k, v in n_params.items()))
+    weights = "" if weights_gib is None else f", weights {weights_gib:.2f} GiB"
+    print(f"model build: {build_s:.2f} s{weights}")
+    runs = []
     try:
-        warm_s = None
         if not args.no_warmup:
-            warm = TextureParams(
-                **{**params.__dict__, "steps": 2, "invert_steps": min(2, params.invert_steps)}
-            )
+            warm = run_params(args.runs.split(",")[0], smoke, args)
+            warm = TextureParams(**{**warm.__dict__, "steps": 2, "invert_steps": min(2, warm.invert_steps)})
             sync()
             t0 = time.perf_counter()
             texture_mesh(mesh, warm, backend=backend, glctx=glctx)
             sync()
-            warm_s = time.perf_counter() - t0
-        if cuda:
-            torch.cuda.empty_cache()
-            torch.cuda.reset_peak_memory_stats(device)
-        sync()
-        t0 = time.perf_counter()
-        result = texture_mesh(mesh, params, backend=backend, glctx=glctx, progress=lambda *_: sync())
-        sync()
-        wall_s = time.perf_counter() - t0
+            print(f"warm-up job: {time.perf_counter() - t0:.2f} s")
+        for name in args.runs.split(","):
+            params = run_params(name, smoke, args)
+            if cuda:
+                torch.cuda.empty_cache()
+                torch.cuda.reset_peak_memory_stats(device)
+            sync()
+            t0 = time.perf_counter()
+            result = texture_mesh(mesh, params, backend=backend, glctx=glctx, progress=lambda *_: sync())
+            sync()
+            wall_s = time.perf_counter() - t0
+            peak = torch.cuda.max_memory_allocated(device) / 2**30 if cuda else None
+            target_s, target_gib = TARGETS.get(name, (None, None))
+            checks = []
+            if not smoke and cuda:
+                if target_s is not None:
+                    cmp = "<=" if wall_s <= target_s else ">"
+                    checks.append(f"{wall_s:.1f} s {cmp} {target_s:.0f} s")
+                if target_gib is not None:
+                    cmp = "<=" if peak <= target_gib else ">"
+                    checks.append(f"{peak:.2f} GiB {cmp} {target_gib:.0f} GiB")
+            ok = all("<=" in c for c in checks)
+            verdict = "n/a (smoke or not CUDA)"
+            if checks:
+                verdict = f"{'pass' if ok else 'FAIL'}: {', '.join(checks)}"
+            runs.append(
+                {
+                    "run": name,
+                    "params": dataclasses.asdict(params),
+                    "latent_texture_size": result.latent_texture_size,
+                    "inversion": result.metrics["inversion"],
+                    "seconds": {s: round(result.timings.get(s, 0.0), 3) for s in STAGES},
+                    "wall_s": round(wall_s, 3),
+                    "diffusion_ms_per_step": round(1000 * result.timings["diffuse"] / params.steps, 1),
+                    "peak_gpu_gib": None if peak is None else round(peak, 3),
+                    "verdict": verdict,
+                }
+            )
     finally:
         glctx.release()
-    peak = torch.cuda.max_memory_allocated(device) if cuda else None
-    peak_reserved = torch.cuda.max_memory_reserved(device) if cuda else None
 
-    timings = {s: round(result.timings.get(s, 0.0), 3) for s in STAGES}
-    gib = None if peak is None else peak / 2**30
-    if smoke:
-        verdict = "n/a (smoke run: scaled-down model on the CPU, not a measurement)"
-    elif gib is None:
-        verdict = "n/a (not on CUDA)"
-    else:
-        ok_t, ok_m = wall_s <= TARGET_S, gib <= TARGET_GIB
-        verdict = (
-            f"{'pass' if ok_t and ok_m else 'FAIL'}: {wall_s:.1f} s ({'<=' if ok_t else '>'} "
-            f"{TARGET_S:.0f} s), {gib:.2f} GiB ({'<=' if ok_m else '>'} {TARGET_GIB:.0f} GiB)"
-        )
-    gpu = torch.cuda.get_device_name(device) if cuda else None
-    print(
-        f"# gpu_sd2_full{' (smoke)' if smoke else ''} on {gpu or device}, {str(dtype).replace('torch.', '')}"
-    )
-    print("parameters: " + ", ".join(f"{k} {v / 1e6:.1f}M" for k, v in n_params.items()))
-    print(f"model build: {build_s:.2f} s" + ("" if warm_s is None else f"; warm-up job: {warm_s:.2f} s"))
-    print(f"{'stage':<12} {'seconds':>9}")
-    for stage, sec in timings.items():
-        print(f"{stage:<12} {sec:>9.3f}")
-    print(f"{'total':<12} {sum(result.timings.values()):>9.3f}   (texture_mesh wall {wall_s:.3f} s)")
-    print(f"diffusion: {1000 * result.timings['diffuse'] / params.steps:.1f} ms per step")
-    if gib is not None:
-        print(f"peak GPU memory: {gib:.2f} GiB allocated, {peak_reserved / 2**30:.2f} GiB reserved")
-    print(f"verdict: {verdict}")
-    print(
-        json.dumps(
-            {
-                "benchmark": "gpu_sd2_full",
-                "smoke": smoke,
-                "machine": machine(),
-                "gpu": gpu,
-                "device": str(device),
-                "dtype": str(dtype).replace("torch.", ""),
-                "parameters": n_params,
-                "params": dataclasses.asdict(params),
-                "latent_texture_size": result.latent_texture_size,
-                "inversion_steps_run": result.metrics["inversion"]["steps_run"],
-                "build_s": round(build_s, 3),
-                "build_peak_gpu_bytes": build_peak,
-                "warmup_s": None if warm_s is None else round(warm_s, 3),
-                "seconds": timings,
-                "total_s": round(sum(result.timings.values()), 3),
-                "wall_s": round(wall_s, 3),
-                "peak_gpu_allocated_bytes": peak,
-                "peak_gpu_reserved_bytes": peak_reserved,
-                "target": {"wall_s": TARGET_S, "peak_gpu_gib": TARGET_GIB},
-                "verdict": verdict,
-            },
-            indent=2,
-        )
-    )
+    print(f"{'run':<13}" + "".join(f"{s:>10}" for s in STAGES) + f"{'wall':>9}{'peak GiB':>10}  verdict")
+    for r in runs:
+        peak = "-" if r["peak_gpu_gib"] is None else f"{r['peak_gpu_gib']:.2f}"
+        row = "".join(f"{r['seconds'][s]:>10.2f}" for s in STAGES)
+        print(f"{r['run']:<13}{row}{r['wall_s']:>9.2f}{peak:>10}  {r['verdict']}")
+    report = {
+        "benchmark": "gpu_sd2_full",
+        "smoke": smoke,
+        "machine": machine(),
+        "gpu": gpu,
+        "gl_renderer": glctx.renderer,
+        "device": str(device),
+        "dtype": dtype_name,
+        "parameters": n_params,
+        "build_s": round(build_s, 3),
+        "weights_gib": weights_gib,
+        "runs": runs,
+    }
+    text = json.dumps(report, indent=2, default=str)
+    print(text)
+    if args.out:
+        with open(args.out, "w") as fh:
+            fh.write(text + "\n")
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ top-left of the view, image right is the camera's ``right`` and image up its ``u
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -194,7 +195,8 @@ class GLContext:
 
     @property
     def renderer(self) -> str:
-        return str(self.ctx.info.get("GL_RENDERER", "unknown"))
+        with self.ctx:
+            return str(self.ctx.info.get("GL_RENDERER", "unknown"))
 
     def program(self, name: str):
         if name not in self._programs:
@@ -203,9 +205,10 @@ class GLContext:
         return self._programs[name]
 
     def release(self) -> None:
-        for prog in self._programs.values():
-            prog.release()
-        self._programs.clear()
+        with self.ctx:
+            for prog in self._programs.values():
+                prog.release()
+            self._programs.clear()
         self.ctx.release()
 
 
@@ -246,6 +249,19 @@ def face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.where(length > 0, n / np.maximum(length, 1e-30), 0.0)
 
 
+def _made_current(fn):
+    """Run a GL function with its context current: a process may hold several contexts (a worker
+    thread each, a test's own), and the last one created is current until another is entered."""
+
+    @functools.wraps(fn)
+    def wrapper(glctx: GLContext, *args, **kwargs):
+        with glctx.ctx:
+            return fn(glctx, *args, **kwargs)
+
+    return wrapper
+
+
+@_made_current
 def rasterize(
     glctx: GLContext,
     vertices: np.ndarray | torch.Tensor,
@@ -357,6 +373,7 @@ def wrapped_face_uvs(uv: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return tri - np.floor(tri.mean(axis=1, keepdims=True))
 
 
+@_made_current
 def rasterize_uv(glctx: GLContext, uv: np.ndarray, faces: np.ndarray, size: int) -> UVCoverage:
     """Rasterize the UV layout (wrapping UVs outside [0, 1]) and count the triangles over each texel."""
     if not 1 <= size <= 8192:

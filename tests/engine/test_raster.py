@@ -146,7 +146,7 @@ def test_the_egl_device_follows_the_torch_device():
         egl_device_index("cuda:x", devices)
 
 
-def test_a_context_asked_for_a_gpu_on_a_cpu_host_says_it_is_not_on_one():
+def test_a_context_asked_for_a_gpu_on_a_cpu_host_says_it_is_not_on_one(glctx):
     from engine.raster import GLContext, egl_devices
 
     devices = egl_devices()
@@ -159,5 +159,12 @@ def test_a_context_asked_for_a_gpu_on_a_cpu_host_says_it_is_not_on_one():
     cpu = GLContext.create(device="cpu")
     try:
         assert cpu.on_requested_gpu  # nothing was asked of a GPU
+        # several contexts in one process: each call renders with its own
+        mesh = box_with_marker_faces()
+        for ctx in (glctx, cpu, glctx):
+            buf = rasterize(ctx, mesh.normalized_vertices(), mesh.faces, make_cameras(2), 32)
+            assert int(buf.mask.sum()) > 100
     finally:
         cpu.release()
+    buf = rasterize(glctx, mesh.normalized_vertices(), mesh.faces, make_cameras(2), 32)
+    assert int(buf.mask.sum()) > 100
