@@ -183,6 +183,10 @@ class DepthUNetBackend(DiffusionBackend):
         width = int(self.unet.config.block_out_channels[0])
         return 2.0 * 16 * width * latent_resolution * latent_resolution * elem
 
+    def describe(self) -> dict:
+        attention = sorted({type(p).__name__ for p in self.unet.attn_processors.values()})
+        return {**super().describe(), "depth_conditioned": self.depth_conditioned, "attention": attention}
+
     def set_checkpointing(self, enabled: bool) -> None:
         if enabled:
             self.vae.enable_gradient_checkpointing()

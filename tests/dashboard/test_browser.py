@@ -200,6 +200,23 @@ def test_bad_upload_shows_the_api_error_next_to_the_file_field(page, tmp_path):
     assert page.errors == []
 
 
+def test_the_quality_preset_is_a_choice_and_preset_fields_start_empty(page, server, mesh_file):
+    options = page.eval_on_selector_all("#f-quality option", "els => els.map(e => e.value)")
+    assert options == ["", "draft", "standard", "high"]  # "" = the server's default
+    assert page.input_value("#f-latent_texture_size") == ""
+    assert page.get_attribute("#f-latent_texture_size", "placeholder") == "preset"
+    assert "draft 96" in page.inner_text("label[for=f-latent_texture_size] ~ small")
+    fill_fast(page, mesh_file, "a preset donut")
+    page.select_option("#f-quality", "high")
+    page.click("#submit-button")
+    page.locator("li.job", has_text="a preset donut").first.wait_for()
+    jobs = httpx.get(f"{server}/v1/jobs", headers={"Authorization": f"Bearer {KEY}"}).json()["items"]
+    params = next(j["params"] for j in jobs if j["params"].get("prompt") == "a preset donut")
+    # the choice is sent; a field left empty is not, so the preset fills it
+    assert params["quality"] == "high" and params["steps"] == 3 and params["latent_texture_size"] is None
+    assert page.errors == []
+
+
 def test_bad_parameter_error_lands_next_to_its_field(page, mesh_file):
     fill_fast(page, mesh_file, "x", **{"#f-guidance_scale": "99"})
     page.click("#submit-button")

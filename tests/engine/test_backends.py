@@ -205,3 +205,8 @@ def test_a_depth_loader_refuses_a_text_to_image_snapshot(tmp_path):
     t2i = save_tiny_pipeline(tmp_path / "t2i", seed=1, depth=False)
     with pytest.raises(EngineError, match="4 channels"):
         load_sd2_depth(t2i)
+
+
+def test_attention_runs_through_pytorch_sdpa(tiny):
+    # diffusers' AttnProcessor2_0 is torch.nn.functional.scaled_dot_product_attention; no xformers
+    assert tiny.describe()["attention"] == ["AttnProcessor2_0"]
