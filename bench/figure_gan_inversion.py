@@ -3,9 +3,11 @@
 ``texture_mesh`` on the generated torus (segments 48, rings 24, texture 256), re-unwrapped (``uv="unwrap"``),
 with the ``oracle`` backend whose decoder shifts each view's colours and offsets it by up to 1 pixel
 (``color_shift=0.08, offset_px=1, seed=3, perturb="decoder"``), 10 steps, resolution 256, texture 512,
-without and with inversion (40 steps, 256 inversion texture). Per run: ``cross_view_spread`` of the
-decoded views, ``metrics["seam"]`` and the PSNR of the baked texture rendered at the job's cameras vs the
-reference render, over the mesh mask.
+without inversion, and with it (40 steps, 256 inversion texture) in two forms: each iteration's
+average from the previous iteration's decodes (the default: one decode-and-backward of every view per
+iteration) and from a fresh no-grad decode (Alg. 2 as written: one more decode per iteration).
+Per run: ``cross_view_spread`` of the decoded views, ``metrics["seam"]`` and the PSNR of the baked
+texture rendered at the job's cameras vs the reference render, over the mesh mask.
 
 Usage: .venv/bin/python bench/figure_gan_inversion.py [--steps 10] [--invert-steps 40]
 """
@@ -28,6 +30,9 @@ def main() -> None:
     ap.add_argument("--invert-texture-size", type=int, default=256)
     args = ap.parse_args()
 
+    import functools
+
+    import engine.texture as texture_module
     from engine.backends.oracle import OracleBackend
     from engine.project import psnr
     from engine.raster import GLContext, rasterize
@@ -40,7 +45,9 @@ def main() -> None:
     rows = []
     glctx = GLContext.create()
     try:
-        for invert in (False, True):
+        plain = texture_module.gan_inversion
+        for invert, average in ((False, "-"), (True, "previous_iteration"), (True, "fresh")):
+            texture_module.gan_inversion = functools.partial(plain, fresh_average=average == "fresh")
             oracle = OracleBackend(mesh, color_shift=0.08, offset_px=1, seed=3, perturb="decoder")
             params = TextureParams(
                 prompt="oracle",
@@ -64,6 +71,7 @@ def main() -> None:
             rows.append(
                 {
                     "invert": invert,
+                    "average": average,
                     "inversion_steps_run": m["inversion"]["steps_run"],
                     "cross_view_spread_before_inversion": round(m["cross_view_spread_before_inversion"], 4),
                     "cross_view_spread": round(m["cross_view_spread"], 4),
@@ -75,13 +83,15 @@ def main() -> None:
             )
             print(f"done invert={invert}: {rows[-1]}", flush=True)
     finally:
+        texture_module.gan_inversion = plain
         glctx.release()
-    print("| inversion | steps run | cross-view spread | seam | PSNR texture vs reference (dB) |")
-    print("|---|---|---|---|---|")
+    print("| inversion | average | steps run | cross-view spread | seam | PSNR vs reference (dB) | seconds |")
+    print("|---|---|---|---|---|---|---|")
     for r in rows:
         print(
-            f"| {'on' if r['invert'] else 'off'} | {r['inversion_steps_run']} | {r['cross_view_spread']:.4f} "
-            f"| {r['seam']:.4f} | {r['psnr_texture_vs_reference_db']:.2f} |"
+            f"| {'on' if r['invert'] else 'off'} | {r['average']} | {r['inversion_steps_run']} "
+            f"| {r['cross_view_spread']:.4f} | {r['seam']:.4f} | {r['psnr_texture_vs_reference_db']:.2f} "
+            f"| {r['seconds']:.1f} |"
         )
     print(
         json.dumps(
