@@ -54,8 +54,12 @@ def slices(count: int, chunk: int) -> Iterator[slice]:
         yield slice(start, min(count, start + chunk))
 
 
+OOM_MESSAGES = ("out of memory", "cublas_status_alloc_failed", "cudnn_status_alloc_failed")
+
+
 def _is_oom(exc: BaseException) -> bool:
-    return isinstance(exc, torch.OutOfMemoryError) or "out of memory" in str(exc).lower()
+    text = str(exc).lower()
+    return isinstance(exc, torch.OutOfMemoryError) or any(m in text for m in OOM_MESSAGES)
 
 
 class Chunker:
@@ -67,19 +71,17 @@ class Chunker:
             raise ValueError(f"chunk must be >= 1, got {chunk}")
         self.count, self.chunk, self.device = count, min(chunk, count), device
 
-    def _shrink(self, exc: BaseException) -> None:
-        if self.device.type != "cuda" or self.chunk == 1 or not _is_oom(exc):
-            raise exc
+    def _retryable(self, exc: BaseException) -> bool:
+        return self.device.type == "cuda" and self.chunk > 1 and _is_oom(exc)
+
+    def _shrink(self) -> None:
+        # outside the except block: its traceback no longer pins the failed attempt's tensors
         self.chunk = max(1, self.chunk // 2)
         torch.cuda.empty_cache()
 
     def map(self, fn: Callable[[slice], torch.Tensor]) -> torch.Tensor:
         """``cat([fn(s) for s in chunks])`` along dim 0."""
-        while True:
-            try:
-                return torch.cat([fn(s) for s in slices(self.count, self.chunk)])
-            except RuntimeError as exc:
-                self._shrink(exc)
+        return self.run(lambda chunk: torch.cat([fn(s) for s in slices(self.count, chunk)]))
 
     def run(self, fn: Callable[[int], object]) -> object:
         """``fn(chunk)`` for a whole pass that iterates its own chunks (e.g. a chunked backward that
@@ -88,4 +90,6 @@ class Chunker:
             try:
                 return fn(self.chunk)
             except RuntimeError as exc:
-                self._shrink(exc)
+                if not self._retryable(exc):
+                    raise
+            self._shrink()

@@ -100,7 +100,7 @@ def view_weights(
     cos = (normal * view_dirs[:, None, None, :].to(normal.dtype)).sum(-1).abs().clamp(0.0, 1.0)
     w = cos.pow(power) * mask.to(cos.dtype)
     if view_weight is not None:
-        w = w * torch.as_tensor(view_weight, dtype=w.dtype)[:, None, None]
+        w = w * torch.as_tensor(view_weight, dtype=w.dtype, device=w.device)[:, None, None]
     return w
 
 

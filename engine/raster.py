@@ -153,6 +153,8 @@ class GLContext:
         self.ctx = ctx
         self.device, self.device_index = device, device_index
         self._programs: dict[str, object] = {}
+        with ctx:  # read once, on the creating thread: other threads never make this context current
+            self._renderer = str(ctx.info.get("GL_RENDERER", "unknown"))
 
     @classmethod
     def create(
@@ -195,8 +197,7 @@ class GLContext:
 
     @property
     def renderer(self) -> str:
-        with self.ctx:
-            return str(self.ctx.info.get("GL_RENDERER", "unknown"))
+        return self._renderer
 
     def program(self, name: str):
         if name not in self._programs:

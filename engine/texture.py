@@ -99,6 +99,8 @@ def texture_mesh(
     report = progress or (lambda stage, step, total: None)
     timings: dict[str, float] = {}
     device = backend.device
+    if device.type == "cuda":  # the manifest's peak is this job's, not the resident worker's
+        torch.cuda.reset_peak_memory_stats(device)
 
     # 1. UVs
     t0 = time.perf_counter()
@@ -466,6 +468,8 @@ def gan_inversion(
     losses: list[torch.Tensor] = []
     history: list[float] = []
     steps = params.invert_steps
+    good = param.detach().clone()  # the latents at the last check with finite losses
+    nonfinite = False
     backend.set_checkpointing(checkpoint)
     try:
         for it in range(steps):
@@ -477,8 +481,15 @@ def gan_inversion(
             opt.step()
             losses.append(loss)
             average = value_sum / total  # the next iteration's average, from these decodes
-            if len(losses) % 5 == 0:
+            if len(losses) % 5 == 0 or it == steps - 1:
                 history = (torch.stack(losses) / texels.weight_sum).tolist()
+                if not all(math.isfinite(v) for v in history[-5:]):
+                    # an fp16 overflow in the decoder's backward: keep the last good latents
+                    nonfinite = True
+                    with torch.no_grad():
+                        param.copy_(good)
+                    break
+                good = param.detach().clone()
                 if len(history) > 5 and history[-6] - history[-1] < params.invert_tol * history[-6]:
                     break
     finally:
@@ -492,6 +503,7 @@ def gan_inversion(
         "view_chunk": chunker.chunk,
         "checkpointing": checkpoint,
         "average": "fresh" if fresh_average else "previous_iteration",
+        "stopped_nonfinite": nonfinite,
     }
     return param.detach(), info
 

@@ -42,6 +42,8 @@ class Settings(BaseSettings):
     model_path: str | None = None
     t2i_model_path: str | None = None
     device: str = "auto"
+    # CUDA workers use deterministic kernels (same inputs and seed, same texture); off trades that for speed
+    deterministic: bool = True
     job_ttl_s: int = Field(7 * 24 * 3600, ge=60)
     job_timeout_s: int = Field(3600, ge=1)
     max_attempts: int = Field(3, ge=1, le=10)

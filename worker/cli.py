@@ -91,8 +91,9 @@ class ProgressBar:
 
 
 def _backend(args: argparse.Namespace):
-    from engine.backends import load_backend
+    from engine.backends import deterministic_cuda, load_backend
 
+    deterministic_cuda(args.device)
     return load_backend(
         args.model,
         device=args.device,
@@ -200,8 +201,9 @@ def cmd_images(args: argparse.Namespace) -> int:
         mask = torch.from_numpy(np.asarray(img) > 127)
     else:
         mask = center_crop_mask(args.resolution, args.center_crop)
-    from engine.backends import load_images_backend
+    from engine.backends import deterministic_cuda, load_images_backend
 
+    deterministic_cuda(args.device)
     backend, warnings = load_images_backend(
         args.model,
         device=args.device,

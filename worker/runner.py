@@ -162,8 +162,7 @@ def describe_devices(ctx: WorkerContext) -> str:
     if ctx.device.startswith("cuda"):
         import torch
 
-        index = torch.device(ctx.device).index
-        torch_device = f"{ctx.device} ({torch.cuda.get_device_name(index or 0)})"
+        torch_device = f"{ctx.device} ({torch.cuda.get_device_name(torch.device(ctx.device))})"
     line = f"worker {ctx.name}: torch device {torch_device}; GL renderer {glctx.renderer} (EGL device "
     line += f"{glctx.device_index})"
     log.info("%s", line)
@@ -240,6 +239,10 @@ def run_worker(
     sender = WebhookSender(redis, settings)
     sender.start()
     try:
+        if settings.deterministic:
+            from engine.backends import deterministic_cuda
+
+            deterministic_cuda(ctx.device)
         describe_devices(ctx)
         model = ctx.resolve_model("auto")
         if preload:

@@ -57,6 +57,21 @@ def load_backend(
     raise ValueError(f"model must be one of {MODELS} (oracle as oracle:PATH), got {spec!r}")
 
 
+def deterministic_cuda(device: str) -> bool:
+    """Make a CUDA process give the same texture for the same inputs and seed: deterministic kernels
+    where torch has them (``index_add_``, which the texture-space sums use, convolutions; cuBLAS with a
+    fixed workspace), a warning where it has none. A no-op (False) for other devices. Call it once,
+    before the first CUDA work (the worker and the CLI do)."""
+    if not str(device).startswith("cuda"):
+        return False
+    os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+    import torch
+
+    torch.backends.cudnn.benchmark = False
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    return True
+
+
 def load_images_backend(
     spec: str,
     *,
@@ -89,4 +104,12 @@ def load_images_backend(
         ]
 
 
-__all__ = ["MODELS", "DiffusionBackend", "ViewSet", "depth_condition", "load_backend", "load_images_backend"]
+__all__ = [
+    "MODELS",
+    "DiffusionBackend",
+    "ViewSet",
+    "depth_condition",
+    "deterministic_cuda",
+    "load_backend",
+    "load_images_backend",
+]

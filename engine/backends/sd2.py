@@ -108,7 +108,10 @@ class DepthUNetBackend(DiffusionBackend):
             )
         self.depth_conditioned = depth
         self.name, self.model_id = name, model_id
-        self.device, self.dtype = torch.device(device), dtype
+        device = torch.device(device)
+        if device.type == "cuda" and device.index is None:  # "cuda" -> the current GPU, by its index
+            device = torch.device("cuda", torch.cuda.current_device())
+        self.device, self.dtype = device, dtype
         self.unet, self.vae, self.text_encoder = (
             _placed(m, self.device, dtype) for m in (unet, vae, text_encoder)
         )
@@ -284,11 +287,11 @@ def _files_hash(path: Path) -> str:
     return h.hexdigest()
 
 
-def weights_variant(path: Path, dtype: torch.dtype) -> str | None:
-    """``"fp16"`` when the snapshot's UNet has fp16 variant files and either fp16 is wanted or they are
-    the only weights there (diffusers then upcasts on load); None for the plain files."""
-    unet = path / "unet"
-    names = [f.name for f in unet.iterdir() if f.suffix in (".safetensors", ".bin")] if unet.is_dir() else []
+def weights_variant(folder: Path, dtype: torch.dtype) -> str | None:
+    """``"fp16"`` when a component's folder (``unet``, ``vae``, ...) has fp16 variant files and either
+    fp16 is wanted or they are its only weights (then upcast on load); None for the plain files."""
+    files = folder.iterdir() if folder.is_dir() else ()
+    names = [f.name for f in files if f.suffix in (".safetensors", ".bin")]
     has_fp16 = any(".fp16." in n for n in names)
     has_plain = any(".fp16." not in n for n in names)
     if has_fp16 and (dtype == torch.float16 or not has_plain):
@@ -300,14 +303,17 @@ def _load_components(path: Path, device: torch.device, dtype: torch.dtype):
     from diffusers import AutoencoderKL, UNet2DConditionModel
     from transformers import CLIPTextModel, CLIPTokenizer
 
-    variant = weights_variant(path, dtype)
     # straight to the device in the target dtype: no float32 copy in host memory
     placement = {"device_map": str(device)} if device.type == "cuda" else {}
-    common = {"variant": variant, "local_files_only": True, **placement}
+
+    def common(component: str) -> dict:
+        variant = weights_variant(path / component, dtype)  # per component: snapshots mix them
+        return {"subfolder": component, "variant": variant, "local_files_only": True, **placement}
+
     try:
-        unet = UNet2DConditionModel.from_pretrained(path, subfolder="unet", torch_dtype=dtype, **common)
-        vae = AutoencoderKL.from_pretrained(path, subfolder="vae", torch_dtype=dtype, **common)
-        text_encoder = CLIPTextModel.from_pretrained(path, subfolder="text_encoder", dtype=dtype, **common)
+        unet = UNet2DConditionModel.from_pretrained(path, torch_dtype=dtype, **common("unet"))
+        vae = AutoencoderKL.from_pretrained(path, torch_dtype=dtype, **common("vae"))
+        text_encoder = CLIPTextModel.from_pretrained(path, dtype=dtype, **common("text_encoder"))
         tokenizer = CLIPTokenizer.from_pretrained(path, subfolder="tokenizer", local_files_only=True)
         config = json.loads((path / "scheduler" / "scheduler_config.json").read_text())
     except (OSError, ValueError, json.JSONDecodeError) as exc:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import pytest
 import torch
@@ -133,8 +134,8 @@ def test_an_fp16_only_snapshot_loads_in_fp16_straight_from_its_variant_files(tmp
     names = {f.name for f in (folder / "unet").iterdir()}
     assert any(".fp16." in n for n in names)
     assert not any(n.endswith(".safetensors") and ".fp16." not in n for n in names)
-    assert weights_variant(folder, torch.float16) == "fp16"
-    assert weights_variant(folder, torch.float32) == "fp16"  # the only weights there
+    assert weights_variant(folder / "unet", torch.float16) == "fp16"
+    assert weights_variant(folder / "vae", torch.float32) == "fp16"  # the only weights there
 
     calls = []
     for cls in (diffusers.UNet2DConditionModel, diffusers.AutoencoderKL, transformers.CLIPTextModel):
@@ -167,8 +168,14 @@ def test_a_snapshot_with_both_variants_loads_the_full_precision_files_on_cpu(tmp
 
     folder = save_tiny_pipeline(tmp_path / "both", seed=0)
     save_tiny_pipeline(folder, seed=0, variant="fp16")
-    assert weights_variant(folder, torch.float32) is None
-    assert weights_variant(folder, torch.float16) == "fp16"
+    assert weights_variant(folder / "unet", torch.float32) is None
+    assert weights_variant(folder / "unet", torch.float16) == "fp16"
+    # a snapshot whose UNet alone has the fp16 variant: each component loads what it has
+    for f in (folder / "vae").glob("*.fp16.*"):
+        f.unlink()
+    assert weights_variant(folder / "vae", torch.float16) is None
+    half = load_sd2_depth(folder, dtype=torch.float16)
+    assert next(half.vae.parameters()).dtype == torch.float16
 
 
 def test_images_use_a_text_to_image_model_when_there_is_one(tmp_path, monkeypatch):
@@ -210,3 +217,17 @@ def test_a_depth_loader_refuses_a_text_to_image_snapshot(tmp_path):
 def test_attention_runs_through_pytorch_sdpa(tiny):
     # diffusers' AttnProcessor2_0 is torch.nn.functional.scaled_dot_product_attention; no xformers
     assert tiny.describe()["attention"] == ["AttnProcessor2_0"]
+
+
+def test_cuda_processes_ask_for_deterministic_kernels(monkeypatch):
+    from engine.backends import deterministic_cuda
+
+    monkeypatch.delenv("CUBLAS_WORKSPACE_CONFIG", raising=False)
+    assert deterministic_cuda("cpu") is False and not torch.are_deterministic_algorithms_enabled()
+    try:
+        assert deterministic_cuda("cuda:1") is True
+        assert torch.are_deterministic_algorithms_enabled()
+        assert torch.is_deterministic_algorithms_warn_only_enabled()
+        assert os.environ["CUBLAS_WORKSPACE_CONFIG"] == ":4096:8"
+    finally:
+        torch.use_deterministic_algorithms(False)

@@ -211,3 +211,31 @@ def test_decoder_estimates_grow_with_resolution_and_shrink_with_checkpointing():
     assert tiny.checkpointing and tiny.decode_bytes(512, grad=True) < big
     tiny.set_checkpointing(False)
     assert not tiny.checkpointing
+
+
+def test_an_inversion_that_overflows_keeps_its_last_finite_latents(glctx, donut):
+    from engine.cameras import make_cameras
+    from engine.project import view_weights
+    from engine.raster import rasterize
+    from engine.texture import ViewTexels, decode_views, gan_inversion
+
+    tiny = load_tiny(seed=0)
+    buf = rasterize(glctx, donut.normalized_vertices(), donut.faces, make_cameras(4), 64, uv=donut.uv)
+    texels = ViewTexels(buf.uv, view_weights(buf.normal, buf.mask, buf.view_dirs), 64, torch.device("cpu"))
+    latents = torch.randn(4, 4, 8, 8, generator=torch.Generator().manual_seed(0))
+    initial = decode_views(tiny, latents, Chunker(4, 4, torch.device("cpu")))
+    decode, calls = tiny.decode, []
+
+    def overflowing(z, views=None):  # as an fp16 backward can: the 8th decode with grad is inf
+        out = decode(z, views=views)
+        if torch.is_grad_enabled():
+            calls.append(1)
+            if len(calls) >= 8:
+                out = out * float("inf")
+        return out
+
+    tiny.decode = overflowing
+    params = TextureParams(prompt="x", **{**FAST, "invert_steps": 20, "invert_tol": 0.0})
+    out, info = gan_inversion(tiny, latents, texels, params, lambda *a: None, None, initial=initial)
+    assert info["stopped_nonfinite"] and info["steps_run"] == 10
+    assert bool(torch.isfinite(out).all()) and not torch.equal(out, latents)  # the 5 good steps stay
