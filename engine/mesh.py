@@ -294,9 +294,46 @@ def load_mesh(path: str | os.PathLike[str], *, limits: MeshLimits | None = None)
     return _load_single(path, fmt, limits)
 
 
+# required glTF extensions whose content the loader reads right or may ignore (materials, lights);
+# any other required one (Draco, meshopt, quantized or basisu data) would be read wrong
+READABLE_REQUIRED_EXTENSIONS = ("KHR_materials_", "KHR_lights_punctual", "KHR_texture_transform")
+
+
+def gltf_json(path: Path, fmt: str) -> dict:
+    """The JSON document of a .gltf or .glb file (a .glb's first chunk), or MeshError(parse_error)."""
+    import json
+    import struct
+
+    try:
+        with open(path, "rb") as fh:
+            if fmt == "gltf":
+                return json.loads(fh.read())
+            magic, _version, _length = struct.unpack("<4sII", fh.read(12))
+            chunk_length, chunk_type = struct.unpack("<II", fh.read(8))
+            if magic != b"glTF" or chunk_type != 0x4E4F534A or chunk_length > path.stat().st_size:
+                raise ValueError("not a binary glTF with a JSON chunk first")
+            return json.loads(fh.read(chunk_length))
+    except (OSError, ValueError, struct.error) as exc:
+        raise MeshError(f"the {fmt} file cannot be parsed: {exc}", code="parse_error") from exc
+
+
+def check_gltf_extensions(doc: dict) -> None:
+    """Refuse a glTF that requires an extension the loader cannot read (``unsupported_extension``)."""
+    required = doc.get("extensionsRequired") or []
+    bad = [str(e) for e in required if not str(e).startswith(READABLE_REQUIRED_EXTENSIONS)]
+    if bad:
+        raise MeshError(
+            f"the glTF requires extensions meshtex cannot read: {', '.join(bad)}; decompress or "
+            "re-export it without them (e.g. gltf-transform's 'copy' command writes plain buffers)",
+            code="unsupported_extension",
+        )
+
+
 def _load_single(path: Path, fmt: str, limits: MeshLimits) -> Mesh:
     import trimesh
 
+    if fmt in ("glb", "gltf"):
+        check_gltf_extensions(gltf_json(path, fmt))
     resolver = SafeResolver(path.parent)
     try:
         with open(path, "rb") as fh:

@@ -198,7 +198,7 @@ function showProblem(form, err) {
   }
   if (!placed) {
     const target = ["empty_file", "unsupported_media_type", "parse_error", "file_too_large", "too_many_faces",
-      "zero_area", "no_faces", "non_finite", "unsafe_path"].includes(err.problem.code) ? "file" : "form";
+      "zero_area", "no_faces", "non_finite", "unsafe_path", "unsupported_extension"].includes(err.problem.code) ? "file" : "form";
     form.querySelector(`[data-error-for="${target}"]`).textContent = explain(err);
   }
 }

@@ -195,6 +195,15 @@ def test_bad_input_is_a_4xx_problem(stack, glb, data, params, status, code):
     assert stack.client.get("/healthz").status_code == 200
 
 
+def test_a_draco_compressed_glb_is_refused_with_its_extension_named(stack):
+    from tests.engine.test_mesh import _glb_with
+
+    ext = "KHR_draco_mesh_compression"
+    data = _glb_with({"extensionsUsed": [ext], "extensionsRequired": [ext]}, torus(segments=8, rings=4))
+    body = assert_problem(post(stack.client, data, {"prompt": "x"}), 422, "unsupported_extension")
+    assert ext in body["detail"]
+
+
 def test_oversized_upload_is_413_and_nothing_is_kept(tmp_path, glb):
     from tests.service.conftest import make_stack
 
