@@ -82,3 +82,69 @@ def obj_zip_bytes(mesh: Mesh, texture: torch.Tensor | np.ndarray, *, stem: str =
         zf.writestr(f"{stem}.mtl", mtl)
         zf.writestr("texture.png", png_bytes(texture_image(texture)))
     return buf.getvalue()
+
+
+def scene_glb_bytes(scene, textures: dict[int, torch.Tensor | np.ndarray]) -> bytes:
+    """The input binary glTF of ``scene`` (:class:`engine.scene.SceneMap`) as an edit: each material in
+    ``textures`` gets its generated image as ``baseColorTexture`` (on the TEXCOORD set its base colour
+    used) and a white ``baseColorFactor``; every other node, mesh, primitive, material property,
+    extension, animation and skin is the input's. The input's binary buffer is kept byte for byte; the
+    new PNGs are appended after it."""
+    import struct
+
+    from pygltflib import (
+        GLTF2,
+        Buffer,
+        BufferView,
+        Image,
+        PbrMetallicRoughness,
+        Sampler,
+        Texture,
+        TextureInfo,
+    )
+
+    from engine.scene import _glb_parts
+
+    json_chunk, blob = _glb_parts(scene.source)
+    doc = GLTF2.from_json(json_chunk.decode("utf-8"))
+    out = bytearray(blob)
+    if not doc.buffers:
+        doc.buffers.append(Buffer(byteLength=0))
+    sampler = len(doc.samplers)
+    doc.samplers.append(Sampler(magFilter=9729, minFilter=9987, wrapS=10497, wrapT=10497))
+    for material, texture in sorted(textures.items()):
+        png = png_bytes(texture_image(texture))
+        out += b"\x00" * (-len(out) % 4)
+        doc.bufferViews.append(BufferView(buffer=0, byteOffset=len(out), byteLength=len(png)))
+        out += png
+        mat = doc.materials[material]
+        doc.images.append(
+            Image(
+                bufferView=len(doc.bufferViews) - 1,
+                mimeType="image/png",
+                name=f"meshtex {mat.name or material}",
+            )
+        )
+        doc.textures.append(Texture(sampler=sampler, source=len(doc.images) - 1))
+        pbr = mat.pbrMetallicRoughness or PbrMetallicRoughness()
+        old = pbr.baseColorTexture
+        # the bake used the raw TEXCOORD set, so a KHR_texture_transform of the old texture does not apply
+        pbr.baseColorTexture = TextureInfo(
+            index=len(doc.textures) - 1, texCoord=(old.texCoord or 0) if old else 0
+        )
+        pbr.baseColorFactor = [1.0, 1.0, 1.0, 1.0]
+        mat.pbrMetallicRoughness = pbr
+    out += b"\x00" * (-len(out) % 4)
+    doc.buffers[0].byteLength = len(out)
+    body = doc.gltf_to_json(separators=(",", ":"), indent=None).encode("utf-8")
+    body += b" " * (-len(body) % 4)
+    total = 12 + 8 + len(body) + 8 + len(out)
+    return b"".join(
+        [
+            struct.pack("<4sII", b"glTF", 2, total),
+            struct.pack("<II", len(body), 0x4E4F534A),
+            body,
+            struct.pack("<II", len(out), 0x004E4942),
+            bytes(out),
+        ]
+    )

@@ -52,7 +52,8 @@ class Mesh:
 
     vertices: (V, 3) float64. faces: (F, 3) int64. uv: (V, 2) float64 in the OpenGL convention (v up),
     NaN where a part has no UVs, or None when no part has any. face_material: (F,) int64 into
-    ``materials``.
+    ``materials``. scene: for a binary glTF, the :class:`engine.scene.SceneMap` from each face back to
+    its primitive (face order is kept by every copy below), else None.
     """
 
     vertices: np.ndarray
@@ -62,6 +63,7 @@ class Mesh:
     materials: tuple[Material, ...]
     source_format: str = "obj"
     name: str = "mesh"
+    scene: object | None = field(default=None, repr=False)
 
     @property
     def num_faces(self) -> int:
@@ -110,6 +112,7 @@ class Mesh:
             materials=self.materials,
             source_format=self.source_format,
             name=self.name,
+            scene=self.scene,
         )
 
     def with_texture(self, image: np.ndarray, name: str = "texture") -> Mesh:
@@ -122,6 +125,7 @@ class Mesh:
             materials=(Material(name=name, image=_rgba(image)),),
             source_format=self.source_format,
             name=self.name,
+            scene=self.scene,
         )
 
 
@@ -290,6 +294,7 @@ def load_mesh(path: str | os.PathLike[str], *, limits: MeshLimits | None = None)
             mesh.materials,
             mesh.source_format,
             path.stem,
+            scene=mesh.scene,
         )
     return _load_single(path, fmt, limits)
 
@@ -334,6 +339,15 @@ def _load_single(path: Path, fmt: str, limits: MeshLimits) -> Mesh:
 
     if fmt in ("glb", "gltf"):
         check_gltf_extensions(gltf_json(path, fmt))
+    if fmt == "glb":  # read as a scene, so that the output can be an edit of this document
+        from engine.scene import load_glb_scene
+
+        try:
+            mesh = load_glb_scene(path)
+        except MemoryError as exc:
+            raise MeshError("the mesh is too large to load", code="file_too_large") from exc
+        validate_mesh(mesh, limits)
+        return mesh
     resolver = SafeResolver(path.parent)
     try:
         with open(path, "rb") as fh:

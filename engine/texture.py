@@ -36,7 +36,9 @@ class TextureResult:
 
     mesh: the mesh with the UVs of ``texture`` (input coordinates and face order). texture: (3, T, T)
     float32 in [0, 1]. views: (N, 3, H, W) decoded view images that were baked. cameras: the N views.
-    metrics, timings (seconds per stage), uv_report, latent_texture_size.
+    metrics, timings (seconds per stage), uv_report, latent_texture_size. material_textures: for a
+    glTF scene, {glTF material index: (3, T, T) texture in its primitives' own UVs} (else empty); the
+    export writes them into the input document.
     """
 
     mesh: Mesh
@@ -49,6 +51,7 @@ class TextureResult:
     latent_texture_size: int
     params: TextureParams
     backend: dict = field(default_factory=dict)
+    material_textures: dict = field(default_factory=dict)
 
 
 def auto_latent_size(gbuf: GBuffers, mesh: Mesh, utilization: float, texels_per_pixel: float = 2.0) -> int:
@@ -176,6 +179,12 @@ def texture_mesh(
         views, img_buf.uv.to(device), img_w.to(device), params.texture_size, chart_mask=charts.to(device)
     )
     texture, observed = baked.texture.cpu(), baked.observed.cpu()
+    # a glTF scene also gets one texture per material, in its primitives' own UVs
+    material_textures, material_report = {}, []
+    if mesh.scene is not None and params.uv != "unwrap":
+        material_textures, material_report = bake_materials(
+            glctx, mesh, cameras, views, img_w, params.texture_size, fallback=texture
+        )
     views = views.cpu()
     timings["bake"] = time.perf_counter() - t0
 
@@ -190,6 +199,7 @@ def texture_mesh(
         "latent_texture_size": latent_size,
         "inversion": inversion,
         "uv": {"mode": uv_report.mode, "utilization": uv_report.utilization, "overlap": uv_report.overlap},
+        "materials": material_report,
         "views": [
             {"label": c.label, "azimuth": c.azimuth, "elevation": c.elevation, "weight": c.weight}
             for c in cameras
@@ -206,7 +216,67 @@ def texture_mesh(
         latent_size,
         params,
         backend.describe(),
+        material_textures,
     )
+
+
+def bake_materials(
+    glctx: GLContext,
+    mesh: Mesh,
+    cameras: list[Camera],
+    views: torch.Tensor,
+    weights: torch.Tensor,
+    size: int,
+    *,
+    fallback: torch.Tensor,
+) -> tuple[dict[int, torch.Tensor], list[dict]]:
+    """One texture per glTF material of a scene, baked from the decoded views (N, 3, H, W) in its
+    primitives' own UVs (the TEXCOORD set its base colour uses): instances of a mesh share its texels,
+    so every place a primitive is seen counts. A material no view saw is filled with the mean colour of
+    ``fallback`` (the atlas texture); one whose primitives have no UVs is left as it was.
+
+    Returns ({glTF material: (3, size, size) float32 CPU texture}, a report per material)."""
+    scene = mesh.scene
+    device = views.device
+    valid = mesh.valid_faces()
+    has_uv = np.array([p.texcoord is not None for p in scene.primitives], dtype=bool)[scene.face_primitive]
+    uv = np.nan_to_num(mesh.uv, nan=0.0) if mesh.uv is not None else np.zeros((len(mesh.vertices), 2))
+    res = views.shape[-1]
+    buf = rasterize(glctx, mesh.normalized_vertices(), mesh.faces, cameras, res, uv=uv, face_mask=valid)
+    face_id = buf.face_id
+    textures: dict[int, torch.Tensor] = {}
+    report = []
+    for m in scene.materials:
+        faces = scene.material_faces(m) & valid
+        entry = {"material": m, "name": scene.material_names.get(m, str(m)), "faces": int(faces.sum())}
+        if not faces.any():
+            report.append({**entry, "textured": False, "reason": "no node of the scene uses it"})
+            continue
+        if not (faces & has_uv).any():
+            report.append({**entry, "textured": False, "reason": "its primitives have no TEXCOORD set"})
+            continue
+        faces &= has_uv
+        pick = torch.from_numpy(faces)[face_id.clamp_min(0)] & (face_id >= 0)
+        w = weights * pick.to(weights.dtype)
+        charts = rasterize_uv(glctx, uv, mesh.faces[faces], size).mask
+        baked = fit_texture(views, buf.uv.to(device), w.to(device), size, chart_mask=charts.to(device))
+        observed = baked.observed.cpu() & charts
+        coverage = float(observed.sum()) / max(1, int(charts.sum()))
+        tex = baked.texture.cpu()
+        if not observed.any():
+            tex = fallback.mean(dim=(1, 2), keepdim=True).expand(-1, size, size).contiguous()
+        textures[m] = tex
+        report.append(
+            {
+                **entry,
+                "textured": True,
+                "uv": "keep",
+                "texture_size": size,
+                "coverage": coverage,
+                "seen": bool(observed.any()),
+            }
+        )
+    return textures, report
 
 
 def multiview_diffusion(
@@ -583,18 +653,29 @@ def write_outputs(
     glctx: GLContext, result: TextureResult, out_dir, *, mesh_name: str = "mesh", preview_res: int = 384
 ) -> dict:
     """Write model.glb, model.zip, texture.png, preview.png, views.png, metrics.json and manifest.json
-    (each written then renamed). Returns the manifest."""
+    (each written then renamed). Returns the manifest. For a glTF scene, model.glb is the input
+    document with its materials' base colours replaced; the others hold the flattened atlas result."""
     import json
     from pathlib import Path
 
-    from engine.export import atomic_write, glb_bytes, obj_zip_bytes, png_bytes, texture_image
+    from engine.export import (
+        atomic_write,
+        glb_bytes,
+        obj_zip_bytes,
+        png_bytes,
+        scene_glb_bytes,
+        texture_image,
+    )
     from engine.rebake import _jsonable, preview_cameras
     from engine.render import grid, render_textured
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    atomic_write(out / "model.glb", glb_bytes(result.mesh, result.texture))
+    if result.material_textures:  # a glTF scene comes back as an edit of its own document
+        atomic_write(out / "model.glb", scene_glb_bytes(result.mesh.scene, result.material_textures))
+    else:
+        atomic_write(out / "model.glb", glb_bytes(result.mesh, result.texture))
     atomic_write(out / "model.zip", obj_zip_bytes(result.mesh, result.texture))
     atomic_write(out / "texture.png", png_bytes(texture_image(result.texture)))
     cams = list(result.cameras) + preview_cameras(4)

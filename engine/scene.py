@@ -1,0 +1,308 @@
+"""glTF scenes kept as scenes: read a binary glTF's document (pygltflib), flatten its node hierarchy into
+the world-space :class:`~engine.mesh.Mesh` that rendering works on, and remember where every flattened
+face came from, so that the bake can write each material's own texture in its primitives' own UVs and
+the export can hand back the input document with only the base colour textures replaced.
+"""
+
+from __future__ import annotations
+
+import io
+import struct
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from engine.errors import MeshError
+
+COMPONENTS = {
+    5120: np.int8,
+    5121: np.uint8,
+    5122: np.int16,
+    5123: np.uint16,
+    5125: np.uint32,
+    5126: np.float32,
+}
+WIDTHS = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
+TRIANGLES, TRIANGLE_STRIP, TRIANGLE_FAN = 4, 5, 6
+
+
+@dataclass(frozen=True)
+class Primitive:
+    """One glTF primitive as the flattened mesh holds it.
+
+    mesh, index: its glTF mesh and position in that mesh's primitives. material: its glTF material
+    (None: the default material). texcoord: the TEXCOORD set its base colour uses (the material's
+    ``texCoord``, else 0), or None when the primitive has no such set. faces: its triangle count.
+    """
+
+    mesh: int
+    index: int
+    material: int | None
+    texcoord: int | None
+    faces: int
+
+
+@dataclass(frozen=True)
+class SceneMap:
+    """Where each face of a flattened glTF scene came from.
+
+    primitives: the scene's primitives (each stored once, however many nodes use its mesh).
+    face_primitive: (F,) int64 index into ``primitives``. face_node: (F,) int64 glTF node of the
+    instance. source: the input file's bytes (the export edits this document).
+    """
+
+    primitives: tuple[Primitive, ...]
+    face_primitive: np.ndarray
+    face_node: np.ndarray
+    source: bytes = field(repr=False)
+    material_names: dict = field(default_factory=dict)
+
+    def material_faces(self, material: int) -> np.ndarray:
+        """(F,) bool: the flattened faces whose primitive uses glTF material ``material``."""
+        uses = np.array([p.material == material for p in self.primitives], dtype=bool)
+        return uses[self.face_primitive]
+
+    @property
+    def materials(self) -> list[int]:
+        """The glTF materials the scene's primitives use, in order."""
+        return sorted({p.material for p in self.primitives if p.material is not None})
+
+
+def _glb_parts(data: bytes) -> tuple[bytes, bytes]:
+    """(JSON chunk, BIN chunk or b"") of a binary glTF."""
+    if len(data) < 20 or data[:4] != b"glTF":
+        raise MeshError("not a binary glTF file", code="parse_error")
+    offset, json_chunk, bin_chunk = 12, b"", b""
+    while offset + 8 <= len(data):
+        length, kind = struct.unpack_from("<II", data, offset)
+        chunk = data[offset + 8 : offset + 8 + length]
+        if kind == 0x4E4F534A and not json_chunk:
+            json_chunk = chunk
+        elif kind == 0x004E4942 and not bin_chunk:
+            bin_chunk = chunk
+        offset += 8 + length
+    if not json_chunk:
+        raise MeshError("the binary glTF has no JSON chunk", code="parse_error")
+    return json_chunk, bin_chunk
+
+
+def _buffer_view(doc, blob: bytes, index: int) -> tuple[bytes, int | None]:
+    view = doc.bufferViews[index]
+    if view.buffer != 0 or (doc.buffers[0].uri or None) is not None:
+        raise MeshError(
+            "the glTF refers to an external buffer; upload a .glb or a .zip bundle", code="parse_error"
+        )
+    start = view.byteOffset or 0
+    return blob[start : start + view.byteLength], view.byteStride
+
+
+def read_accessor(doc, blob: bytes, index: int) -> np.ndarray:
+    """An accessor's elements as a (count, width) array (normalized integers scaled to [0, 1] / [-1, 1])."""
+    acc = doc.accessors[index]
+    if acc.sparse is not None:
+        raise MeshError("sparse glTF accessors are not supported", code="unsupported_extension")
+    dtype = np.dtype(COMPONENTS[acc.componentType]).newbyteorder("<")
+    width = WIDTHS[acc.type]
+    if acc.bufferView is None:
+        return np.zeros((acc.count, width), dtype=np.float64)
+    data, stride = _buffer_view(doc, blob, acc.bufferView)
+    item = dtype.itemsize * width
+    stride = stride or item
+    start = acc.byteOffset or 0
+    need = start + stride * (acc.count - 1) + item if acc.count else 0
+    if need > len(data):
+        raise MeshError(f"accessor {index} reads past its buffer view", code="parse_error")
+    raw = (
+        np.frombuffer(data, dtype=np.uint8, count=need - start, offset=start)
+        if acc.count
+        else np.zeros(0, np.uint8)
+    )
+    rows = (
+        np.lib.stride_tricks.as_strided(raw, shape=(acc.count, item), strides=(stride, 1))
+        if acc.count
+        else raw.reshape(0, item)
+    )
+    out = np.ascontiguousarray(rows).view(dtype).reshape(acc.count, width)
+    if acc.normalized and dtype.kind in "iu":
+        out = np.maximum(out / float(np.iinfo(dtype).max), -1.0)
+    return out
+
+
+def _local_matrix(node) -> np.ndarray:
+    if node.matrix is not None:
+        return np.asarray(node.matrix, dtype=np.float64).reshape(4, 4).T  # column-major in glTF
+    t = np.asarray(node.translation or (0.0, 0.0, 0.0), dtype=np.float64)
+    x, y, z, w = (float(a) for a in (node.rotation or (0.0, 0.0, 0.0, 1.0)))
+    s = np.asarray(node.scale or (1.0, 1.0, 1.0), dtype=np.float64)
+    r = np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+    m = np.eye(4)
+    m[:3, :3] = r * s[None, :]
+    m[:3, 3] = t
+    return m
+
+
+def _triangles(indices: np.ndarray, mode: int) -> np.ndarray:
+    if mode == TRIANGLES:
+        return indices[: len(indices) // 3 * 3].reshape(-1, 3)
+    if mode == TRIANGLE_STRIP and len(indices) >= 3:
+        tri = np.stack([indices[:-2], indices[1:-1], indices[2:]], axis=1)
+        tri[1::2] = tri[1::2][:, [1, 0, 2]]  # every other triangle flips to keep the winding
+        return tri
+    if mode == TRIANGLE_FAN and len(indices) >= 3:
+        return np.stack([np.full(len(indices) - 2, indices[0]), indices[1:-1], indices[2:]], axis=1)
+    return np.zeros((0, 3), dtype=np.int64)
+
+
+def _texcoord_set(doc, material: int | None) -> int:
+    if material is None:
+        return 0
+    pbr = doc.materials[material].pbrMetallicRoughness
+    info = pbr.baseColorTexture if pbr is not None else None
+    return int(info.texCoord or 0) if info is not None else 0
+
+
+def _base_color(doc, blob: bytes, material: int | None, name: str):
+    from PIL import Image
+
+    from engine.mesh import Material, _rgba
+
+    if material is None:
+        return Material(name="default")
+    mat = doc.materials[material]
+    pbr = mat.pbrMetallicRoughness
+    factor = tuple(float(c) for c in (pbr.baseColorFactor if pbr and pbr.baseColorFactor else (1, 1, 1, 1)))
+    image = None
+    info = pbr.baseColorTexture if pbr is not None else None
+    if info is not None and info.index is not None:
+        source = doc.textures[info.index].source
+        img = doc.images[source] if source is not None else None
+        if img is not None and img.bufferView is not None:
+            data, _ = _buffer_view(doc, blob, img.bufferView)
+            try:
+                with Image.open(io.BytesIO(data)) as im:
+                    image = _rgba(im)
+            except Exception as exc:
+                raise MeshError(
+                    f"image {source} of material {mat.name!r} cannot be read: {exc}", code="parse_error"
+                ) from exc
+        elif img is not None and img.uri:
+            raise MeshError(
+                "the glTF refers to an external image; upload a .glb or a .zip bundle", code="parse_error"
+            )
+    return Material(name=mat.name or name, base_color=factor, image=image)  # type: ignore[arg-type]
+
+
+def load_glb_scene(path: str | Path, name: str | None = None):
+    """Flatten a binary glTF (the default scene's node tree, every instance) into a world-space Mesh
+    with its :class:`SceneMap` (``mesh.scene``). Raises :class:`MeshError` with a code."""
+    from pygltflib import GLTF2
+
+    from engine.mesh import Mesh
+
+    path = Path(path)
+    data = path.read_bytes()
+    json_chunk, blob = _glb_parts(data)
+    try:
+        doc = GLTF2.from_json(json_chunk.decode("utf-8"))
+    except Exception as exc:
+        raise MeshError(f"the glb file cannot be parsed: {exc}", code="parse_error") from exc
+    try:
+        return _flatten_doc(doc, blob, data, name or path.stem, Mesh)
+    except MeshError:
+        raise
+    except (IndexError, KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise MeshError(f"the glb file cannot be parsed: {exc}", code="parse_error") from exc
+
+
+def _flatten_doc(doc, blob: bytes, data: bytes, name: str, mesh_cls):
+    primitives: list[Primitive] = []
+    geometry: list[tuple[np.ndarray, np.ndarray, np.ndarray | None]] = []
+    prim_of: dict[tuple[int, int], int] = {}
+    for mi, mesh in enumerate(doc.meshes):
+        for pi, prim in enumerate(mesh.primitives):
+            mode = TRIANGLES if prim.mode is None else prim.mode
+            if prim.attributes.POSITION is None or mode not in (TRIANGLES, TRIANGLE_STRIP, TRIANGLE_FAN):
+                continue
+            pos = read_accessor(doc, blob, prim.attributes.POSITION).astype(np.float64)
+            if prim.indices is not None:
+                idx = read_accessor(doc, blob, prim.indices).reshape(-1).astype(np.int64)
+            else:
+                idx = np.arange(len(pos), dtype=np.int64)
+            tri = _triangles(idx, mode)
+            if len(tri) == 0:
+                continue
+            if tri.max() >= len(pos) or tri.min() < 0:
+                raise MeshError(f"primitive {pi} of mesh {mi} indexes past its vertices", code="parse_error")
+            tex = _texcoord_set(doc, prim.material)
+            accessor = getattr(prim.attributes, f"TEXCOORD_{tex}", None)
+            uv = None
+            if accessor is not None:
+                uv = read_accessor(doc, blob, accessor).astype(np.float64)[:, :2].copy()
+                uv[:, 1] = 1.0 - uv[:, 1]  # glTF's v runs down the image; ours is OpenGL's (v up)
+            prim_of[(mi, pi)] = len(primitives)
+            primitives.append(Primitive(mi, pi, prim.material, tex if uv is not None else None, len(tri)))
+            geometry.append((pos, tri, uv))
+
+    scene_index = doc.scene if doc.scene is not None else 0
+    roots = doc.scenes[scene_index].nodes if doc.scenes else range(len(doc.nodes))
+    instances: list[tuple[int, np.ndarray]] = []  # (node, world matrix)
+    stack = [(int(n), np.eye(4), 0) for n in reversed(list(roots))]
+    while stack:
+        node_index, parent, depth = stack.pop()
+        if depth > 64:
+            raise MeshError("the glTF node hierarchy is deeper than 64 levels (a cycle?)", code="parse_error")
+        node = doc.nodes[node_index]
+        world = parent @ _local_matrix(node)
+        if node.mesh is not None:
+            instances.append((node_index, world))
+        stack.extend((int(c), world, depth + 1) for c in reversed(node.children or []))
+
+    verts, faces, uvs, face_prim, face_node, face_mat = [], [], [], [], [], []
+    material_slot: dict[int | None, int] = {}
+    materials = []
+    offset = 0
+    any_uv = False
+    for node_index, world in instances:
+        for pi in range(len(doc.meshes[doc.nodes[node_index].mesh].primitives)):
+            k = prim_of.get((doc.nodes[node_index].mesh, pi))
+            if k is None:
+                continue
+            pos, tri, uv = geometry[k]
+            v = pos @ world[:3, :3].T + world[:3, 3]
+            f = tri
+            if np.linalg.det(world[:3, :3]) < 0:  # a mirroring transform flips the winding
+                f = f[:, [0, 2, 1]]
+            mat = primitives[k].material
+            if mat not in material_slot:
+                material_slot[mat] = len(materials)
+                materials.append(_base_color(doc, blob, mat, f"material_{len(materials)}"))
+            verts.append(v)
+            faces.append(f + offset)
+            uvs.append(uv if uv is not None else np.full((len(v), 2), np.nan))
+            any_uv = any_uv or uv is not None
+            face_prim.append(np.full(len(f), k, dtype=np.int64))
+            face_node.append(np.full(len(f), node_index, dtype=np.int64))
+            face_mat.append(np.full(len(f), material_slot[mat], dtype=np.int64))
+            offset += len(v)
+    if not faces:
+        raise MeshError("the file has no triangle faces (a point cloud or lines?)", code="no_faces")
+    names = {i: m.name or f"material_{i}" for i, m in enumerate(doc.materials)}
+    scene = SceneMap(tuple(primitives), np.concatenate(face_prim), np.concatenate(face_node), data, names)
+    mesh = mesh_cls(
+        vertices=np.concatenate(verts),
+        faces=np.concatenate(faces).astype(np.int64),
+        uv=np.concatenate(uvs) if any_uv else None,
+        face_material=np.concatenate(face_mat),
+        materials=tuple(materials),
+        source_format="glb",
+        name=name,
+        scene=scene,
+    )
+    return mesh

@@ -1,0 +1,147 @@
+"""glTF scenes in, the same scenes out: the flattening, the per-material bake in each primitive's own
+UVs, and model.glb as an edit of the input document."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from pygltflib import GLTF2
+
+from engine.backends.oracle import OracleBackend
+from engine.backends.sd2 import load_tiny
+from engine.mesh import load_mesh
+from engine.project import backproject, psnr
+from engine.raster import rasterize
+from engine.scene import _glb_parts, read_accessor
+from engine.texture import TextureParams, texture_mesh, write_outputs
+from tests.engine.gltf import validate_glb
+from tests.engine.scenes import write_scene_glb
+
+FAST = {
+    "steps": 3,
+    "resolution": 128,
+    "texture_size": 512,
+    "views": 6,
+    "invert_steps": 2,
+    "invert_texture_size": 128,
+    "uv": "keep",
+}
+
+
+def _doc(path):
+    data = path.read_bytes()
+    json_chunk, blob = _glb_parts(data)
+    return GLTF2.from_json(json_chunk.decode()), blob, json.loads(json_chunk)
+
+
+@pytest.fixture(scope="module")
+def scene_glb(tmp_path_factory):
+    return write_scene_glb(tmp_path_factory.mktemp("scene") / "scene.glb")
+
+
+def test_a_scene_flattens_every_instance_and_remembers_its_primitives(scene_glb):
+    mesh = load_mesh(scene_glb)
+    scene = mesh.scene
+    assert [p.mesh for p in scene.primitives] == [0, 1] and scene.materials == [0, 1]
+    assert mesh.num_faces == 4 * 256  # the body and three instances of the wheel
+    nodes, counts = np.unique(scene.face_node, return_counts=True)
+    assert nodes.tolist() == [1, 3, 4, 5] and counts.tolist() == [256] * 4
+    # world transforms: the spare wheel sits where root (y + 0.5) and its own transform put it
+    spare = mesh.vertices[np.unique(mesh.faces[scene.face_node == 5])]
+    np.testing.assert_allclose(0.5 * (spare.min(0) + spare.max(0)), [0.0, 1.1, -1.1], atol=1e-6)
+    assert [m.name for m in mesh.materials] == ["paint", "rubber"]
+    assert mesh.materials[0].image is not None and mesh.materials[0].base_color[0] == pytest.approx(0.9)
+
+
+def test_a_textured_scene_comes_back_as_an_edit_of_its_document(glctx, scene_glb, tmp_path):
+    mesh = load_mesh(scene_glb)
+    result = texture_mesh(mesh, TextureParams(prompt="a toy truck", **FAST), backend=load_tiny(), glctx=glctx)
+    assert set(result.material_textures) == {0, 1}
+    report = {m["name"]: m for m in result.metrics["materials"]}
+    assert report["paint"]["textured"] and report["rubber"]["textured"]
+    assert 0 < report["rubber"]["coverage"] <= 1
+    write_outputs(glctx, result, tmp_path, mesh_name="scene.glb")
+    validate_glb(tmp_path / "model.glb")
+
+    before, blob_in, raw_in = _doc(scene_glb)
+    after, blob_out, raw_out = _doc(tmp_path / "model.glb")
+    # the hierarchy, names, transforms and extras are the input's; the instanced mesh is stored once
+    assert raw_out["nodes"] == raw_in["nodes"] and raw_out["scenes"] == raw_in["scenes"]
+    assert raw_out["meshes"] == raw_in["meshes"] and len(after.meshes) == 2
+    assert raw_out["accessors"] == raw_in["accessors"]
+    assert raw_out["extensionsUsed"] == raw_in["extensionsUsed"]
+    # untouched buffer bytes are carried over byte for byte; positions and indices read the same
+    assert blob_out[: len(blob_in)] == blob_in
+    for prim_in, prim_out in zip(before.meshes[0].primitives, after.meshes[0].primitives):
+        for accessor in (prim_in.attributes.POSITION, prim_in.indices):
+            np.testing.assert_array_equal(
+                read_accessor(after, blob_out, accessor), read_accessor(before, blob_in, accessor)
+            )
+        assert prim_out.indices == prim_in.indices
+    # only the base colour changed: it points at a new image, its factor is white
+    for m_in, m_out, raw_m_in, raw_m_out in zip(
+        before.materials, after.materials, raw_in["materials"], raw_out["materials"]
+    ):
+        assert m_out.name == m_in.name
+        assert m_out.pbrMetallicRoughness.baseColorTexture.index >= len(before.textures)
+        assert m_out.pbrMetallicRoughness.baseColorFactor == [1.0, 1.0, 1.0, 1.0]
+        kept = {k: v for k, v in raw_m_in.items() if k != "pbrMetallicRoughness"}
+        assert {k: v for k, v in raw_m_out.items() if k != "pbrMetallicRoughness"} == kept
+        pbr_in = {k: v for k, v in raw_m_in["pbrMetallicRoughness"].items() if not k.startswith("baseColor")}
+        pbr_out = {
+            k: v for k, v in raw_m_out["pbrMetallicRoughness"].items() if not k.startswith("baseColor")
+        }
+        assert pbr_out == pbr_in
+    assert raw_out["materials"][0]["normalTexture"] == raw_in["materials"][0]["normalTexture"]
+    assert raw_out["materials"][0]["extensions"] == raw_in["materials"][0]["extensions"]
+    assert len(after.images) == len(before.images) + 2
+    # and it loads back as the same scene, with the generated texture on each material
+    again = load_mesh(tmp_path / "model.glb")
+    assert again.num_faces == mesh.num_faces
+    np.testing.assert_allclose(again.vertices, mesh.vertices, atol=1e-6)
+    assert again.materials[1].image.shape[:2] == (512, 512)
+
+
+def test_uv_unwrap_keeps_todays_flattened_output_for_now(glctx, scene_glb):
+    mesh = load_mesh(scene_glb)
+    params = TextureParams(prompt="x", **{**FAST, "uv": "unwrap"})
+    result = texture_mesh(mesh, params, backend=load_tiny(), glctx=glctx)
+    assert result.material_textures == {} and result.metrics["materials"] == []
+
+
+@pytest.mark.slow
+def test_oracle_retexturing_of_the_milk_truck_reproduces_each_material(glctx, shared_meshes, tmp_path):
+    """Each textured material of the truck, baked in its own UVs from renders of the truck itself,
+    agrees with its own texture over the texels the views see."""
+    mesh = load_mesh(shared_meshes / "milk_truck" / "CesiumMilkTruck.glb")
+    params = TextureParams(
+        prompt="oracle", steps=10, views=8, resolution=512, texture_size=1024, invert=False, uv="auto"
+    )
+    result = texture_mesh(mesh, params, backend=OracleBackend(mesh), glctx=glctx)
+    report = {m["name"]: m for m in result.metrics["materials"]}
+    assert report["truck"]["textured"] and report["wheels"]["textured"]
+    assert not report["glass"]["textured"] and "TEXCOORD" in report["glass"]["reason"]
+    write_outputs(glctx, result, tmp_path, mesh_name="truck.glb")
+    validate_glb(tmp_path / "model.glb")
+    _, _, raw_in = _doc(shared_meshes / "milk_truck" / "CesiumMilkTruck.glb")
+    _, _, raw_out = _doc(tmp_path / "model.glb")
+    assert raw_out["nodes"] == raw_in["nodes"] and raw_out["meshes"] == raw_in["meshes"]
+
+    from PIL import Image
+
+    scene = mesh.scene
+    cams = result.cameras
+    buf = rasterize(glctx, mesh.normalized_vertices(), mesh.faces, cams, 512, uv=np.nan_to_num(mesh.uv))
+    for name, material in (("truck", 0), ("wheels", 3)):
+        slot = [m.name for m in mesh.materials].index(name)
+        original = Image.fromarray(mesh.materials[slot].image[..., :3]).resize((1024, 1024), Image.BILINEAR)
+        reference = torch.from_numpy(np.array(original)).permute(2, 0, 1).float() / 255.0
+        faces = torch.from_numpy(scene.material_faces(material))
+        pick = faces[buf.face_id.clamp_min(0)] & (buf.face_id >= 0)
+        seen = backproject(torch.zeros(len(cams), 1, 512, 512), buf.uv, pick.float(), 1024, "nearest").seen
+        figure = psnr(result.material_textures[material], reference, seen)
+        print(f"{name}: {figure:.2f} dB over {int(seen.sum())} seen texels")
+        assert figure >= 24.0, name
