@@ -108,7 +108,10 @@ def texture_mesh(
     # 1. UVs
     t0 = time.perf_counter()
     report("uv", 0, 1)
-    target, uv_report = prepare_uv(mesh, params.uv, glctx, texture_size=params.texture_size)
+    # a glTF scene keeps its UVs in the output (each material baked in its primitives' own UVs); the
+    # diffusion's latent texture needs one non-overlapping layout, so there "keep" means "auto"
+    diffusion_uv = "auto" if mesh.scene is not None and params.uv == "keep" else params.uv
+    target, uv_report = prepare_uv(mesh, diffusion_uv, glctx, texture_size=params.texture_size)
     valid = target.valid_faces()
     timings["uv"] = time.perf_counter() - t0
 

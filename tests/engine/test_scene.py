@@ -62,7 +62,9 @@ def test_a_textured_scene_comes_back_as_an_edit_of_its_document(glctx, scene_glb
     assert set(result.material_textures) == {0, 1}
     report = {m["name"]: m for m in result.metrics["materials"]}
     assert report["paint"]["textured"] and report["rubber"]["textured"]
-    assert 0 < report["rubber"]["coverage"] <= 1
+    assert 0 < report["rubber"]["coverage"] <= 1 and report["paint"]["uv"] == "keep"
+    # body and wheel share the 0..1 UV square: the diffusion works on its own atlas of the scene
+    assert result.metrics["uv"]["mode"] == "unwrap" and "overlap" in result.uv_report.reason
     write_outputs(glctx, result, tmp_path, mesh_name="scene.glb")
     validate_glb(tmp_path / "model.glb")
 
