@@ -76,17 +76,24 @@ def test_one_view_at_a_time_gives_the_all_views_result_with_tiny(glctx, donut):
         assert float(diff.mean()) < 1e-4 and float(diff.max()) < 2e-2
 
 
-def test_inversion_in_chunks_of_one_view_equals_all_views_at_once(glctx, donut):
+def _inversion_inputs(glctx, donut):
+    """tiny, the texels of 4 views at 64², random latents and their decodes."""
     from engine.cameras import make_cameras
     from engine.project import view_weights
     from engine.raster import rasterize
-    from engine.texture import ViewTexels, decode_views, gan_inversion
+    from engine.texture import ViewTexels, decode_views
 
     tiny = load_tiny(seed=0)
     buf = rasterize(glctx, donut.normalized_vertices(), donut.faces, make_cameras(4), 64, uv=donut.uv)
     texels = ViewTexels(buf.uv, view_weights(buf.normal, buf.mask, buf.view_dirs), 64, torch.device("cpu"))
     latents = torch.randn(4, 4, 8, 8, generator=torch.Generator().manual_seed(0))
-    initial = decode_views(tiny, latents, Chunker(4, 4, torch.device("cpu")))
+    return tiny, texels, latents, decode_views(tiny, latents, Chunker(4, 4, torch.device("cpu")))
+
+
+def test_inversion_in_chunks_of_one_view_equals_all_views_at_once(glctx, donut):
+    from engine.texture import gan_inversion
+
+    tiny, texels, latents, initial = _inversion_inputs(glctx, donut)
     out = {}
     for chunk in (4, 2, 1):
         params = TextureParams(prompt="x", **{**FAST, "invert_steps": 20}, view_chunk=chunk)
@@ -214,16 +221,9 @@ def test_decoder_estimates_grow_with_resolution_and_shrink_with_checkpointing():
 
 
 def test_an_inversion_that_overflows_keeps_its_last_finite_latents(glctx, donut):
-    from engine.cameras import make_cameras
-    from engine.project import view_weights
-    from engine.raster import rasterize
-    from engine.texture import ViewTexels, decode_views, gan_inversion
+    from engine.texture import gan_inversion
 
-    tiny = load_tiny(seed=0)
-    buf = rasterize(glctx, donut.normalized_vertices(), donut.faces, make_cameras(4), 64, uv=donut.uv)
-    texels = ViewTexels(buf.uv, view_weights(buf.normal, buf.mask, buf.view_dirs), 64, torch.device("cpu"))
-    latents = torch.randn(4, 4, 8, 8, generator=torch.Generator().manual_seed(0))
-    initial = decode_views(tiny, latents, Chunker(4, 4, torch.device("cpu")))
+    tiny, texels, latents, initial = _inversion_inputs(glctx, donut)
     decode, calls = tiny.decode, []
 
     def overflowing(z, views=None):  # as an fp16 backward can: the 8th decode with grad is inf
