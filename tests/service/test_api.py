@@ -499,3 +499,20 @@ def test_each_job_gets_the_scheduler_it_asked_for(live, glb):
     oracle = post(live.client, glb, {"prompt": "x", **FAST, "model": "oracle", "scheduler": "euler"}).json()
     failed = wait_for(live.client, oracle["id"])
     assert failed["status"] == "failed" and failed["error"]["code"] == "invalid_params"
+
+
+def test_a_glb_scene_job_returns_the_scene_with_new_base_colours(live, tmp_path):
+    from engine.scene import _glb_parts
+    from tests.engine.scenes import write_scene_glb
+
+    data = write_scene_glb(tmp_path / "scene.glb").read_bytes()
+    job = post(live.client, data, {"prompt": "a toy truck", **FAST, "uv": "keep"}, name="scene.glb").json()
+    done = wait_for(live.client, job["id"])
+    assert done["status"] == "succeeded", done
+    assert [m["name"] for m in done["metrics"]["materials"]] == ["paint", "rubber"]
+    assert all(m["textured"] for m in done["metrics"]["materials"])
+    out = live.client.get(done["artifacts"]["model.glb"], headers=auth("alice")).content
+    (json_in, blob_in), (json_out, blob_out) = _glb_parts(data), _glb_parts(out)
+    doc_in, doc_out = json.loads(json_in), json.loads(json_out)
+    assert doc_out["nodes"] == doc_in["nodes"] and doc_out["meshes"] == doc_in["meshes"]
+    assert blob_out[: len(blob_in)] == blob_in and len(doc_out["images"]) == len(doc_in["images"]) + 2
