@@ -84,57 +84,152 @@ def obj_zip_bytes(mesh: Mesh, texture: torch.Tensor | np.ndarray, *, stem: str =
     return buf.getvalue()
 
 
-def scene_glb_bytes(scene, textures: dict[int, torch.Tensor | np.ndarray]) -> bytes:
-    """The input binary glTF of ``scene`` (:class:`engine.scene.SceneMap`) as an edit: each material in
-    ``textures`` gets its generated image as ``baseColorTexture`` (on the TEXCOORD set its base colour
-    used) and a white ``baseColorFactor``; every other node, mesh, primitive, material property,
-    extension, animation and skin is the input's. The input's binary buffer is kept byte for byte; the
-    new PNGs are appended after it."""
+def scene_glb_bytes(
+    scene,
+    textures: dict[int, torch.Tensor | np.ndarray],
+    *,
+    plan=None,
+    atlas: torch.Tensor | np.ndarray | None = None,
+) -> bytes:
+    """The input binary glTF of ``scene`` (:class:`engine.scene.SceneMap`) as an edit.
+
+    Each material in ``textures`` gets its generated image as ``baseColorTexture`` (on the TEXCOORD set
+    its base colour used) and a white ``baseColorFactor``. Each primitive that ``plan``
+    (:class:`engine.scene_uv.SceneUV`) unwrapped gets the ``atlas``: its vertex attributes (and morph
+    targets) are re-indexed at the atlas seams, the atlas UVs added as a new TEXCOORD set (the old ones
+    kept), and its material pointed at the atlas (a copy of the material when other primitives still
+    use it with their own UVs). Every other node, mesh, primitive, material property, extension,
+    animation and skin is the input's; the input's binary buffer is kept byte for byte, new data is
+    appended after it."""
+    import copy
     import struct
 
     from pygltflib import (
         GLTF2,
+        Accessor,
         Buffer,
         BufferView,
         Image,
+        Material,
         PbrMetallicRoughness,
         Sampler,
         Texture,
         TextureInfo,
     )
 
-    from engine.scene import _glb_parts
+    from engine.scene import _glb_parts, read_accessor
 
     json_chunk, blob = _glb_parts(scene.source)
     doc = GLTF2.from_json(json_chunk.decode("utf-8"))
     out = bytearray(blob)
     if not doc.buffers:
         doc.buffers.append(Buffer(byteLength=0))
+
+    def append(data: bytes, *, stride: int | None = None, target: int | None = None) -> int:
+        out.extend(b"\x00" * (-len(out) % 4))
+        doc.bufferViews.append(
+            BufferView(buffer=0, byteOffset=len(out), byteLength=len(data), byteStride=stride, target=target)
+        )
+        out.extend(data)
+        return len(doc.bufferViews) - 1
+
     sampler = len(doc.samplers)
     doc.samplers.append(Sampler(magFilter=9729, minFilter=9987, wrapS=10497, wrapT=10497))
-    for material, texture in sorted(textures.items()):
-        png = png_bytes(texture_image(texture))
-        out += b"\x00" * (-len(out) % 4)
-        doc.bufferViews.append(BufferView(buffer=0, byteOffset=len(out), byteLength=len(png)))
-        out += png
-        mat = doc.materials[material]
-        doc.images.append(
-            Image(
-                bufferView=len(doc.bufferViews) - 1,
-                mimeType="image/png",
-                name=f"meshtex {mat.name or material}",
-            )
-        )
+
+    def add_texture(texture, name: str) -> int:
+        view = append(png_bytes(texture_image(texture)))
+        doc.images.append(Image(bufferView=view, mimeType="image/png", name=name))
         doc.textures.append(Texture(sampler=sampler, source=len(doc.images) - 1))
+        return len(doc.textures) - 1
+
+    def point(mat, texture: int, texcoord: int) -> None:
         pbr = mat.pbrMetallicRoughness or PbrMetallicRoughness()
-        old = pbr.baseColorTexture
         # the bake used the raw TEXCOORD set, so a KHR_texture_transform of the old texture does not apply
-        pbr.baseColorTexture = TextureInfo(
-            index=len(doc.textures) - 1, texCoord=(old.texCoord or 0) if old else 0
-        )
+        pbr.baseColorTexture = TextureInfo(index=texture, texCoord=texcoord or None)
         pbr.baseColorFactor = [1.0, 1.0, 1.0, 1.0]
         mat.pbrMetallicRoughness = pbr
-    out += b"\x00" * (-len(out) % 4)
+
+    for material, texture in sorted(textures.items()):
+        mat = doc.materials[material]
+        old = mat.pbrMetallicRoughness.baseColorTexture if mat.pbrMetallicRoughness else None
+        point(mat, add_texture(texture, f"meshtex {mat.name or material}"), (old.texCoord or 0) if old else 0)
+
+    unwrapped = [k for k, p in enumerate(plan.primitives) if p.mode == "unwrap"] if plan else []
+    if unwrapped and atlas is not None:
+        atlas_index = add_texture(atlas, "meshtex atlas")
+
+        def gathered(accessor: int, vmap: np.ndarray, target: int | None) -> int:
+            acc = doc.accessors[accessor]
+            data = read_accessor(doc, blob, accessor, raw=True)[vmap]
+            rows = data.astype(data.dtype.newbyteorder("<")).tobytes()
+            item = data.dtype.itemsize * data.shape[1]
+            stride = None
+            if target == 34962 and item % 4:  # vertex attributes are 4-byte aligned per element
+                stride = item + (-item % 4)
+                padded = np.zeros((len(data), stride), np.uint8)
+                padded[:, :item] = np.frombuffer(rows, np.uint8).reshape(len(data), item)
+                rows = padded.tobytes()
+            view = append(rows, stride=stride, target=target)
+            extra = {"min": data.min(0).tolist(), "max": data.max(0).tolist()} if len(data) else {}
+            doc.accessors.append(
+                Accessor(
+                    bufferView=view,
+                    componentType=acc.componentType,
+                    normalized=acc.normalized,
+                    count=len(data),
+                    type=acc.type,
+                    **(extra if doc.accessors[accessor].min is not None else {}),
+                )
+            )
+            return len(doc.accessors) - 1
+
+        def new_accessor(array: np.ndarray, component: int, kind: str, target: int, bounds: bool) -> int:
+            view = append(array.tobytes(), target=target)
+            extra = {"min": array.min(0).tolist(), "max": array.max(0).tolist()} if bounds else {}
+            doc.accessors.append(
+                Accessor(bufferView=view, componentType=component, count=len(array), type=kind, **extra)
+            )
+            return len(doc.accessors) - 1
+
+        kept_materials = {
+            scene.primitives[k].material for k, p in enumerate(plan.primitives) if p.mode != "unwrap"
+        }
+        atlas_material: dict[tuple[int | None, int], int] = {}
+        for k in unwrapped:
+            info, p = scene.primitives[k], plan.primitives[k]
+            prim = doc.meshes[info.mesh].primitives[info.index]
+            attrs = prim.attributes
+            for name, accessor in list(vars(attrs).items()):
+                if accessor is not None:
+                    setattr(attrs, name, gathered(accessor, p.vertex_map, 34962))
+            for target in prim.targets or []:
+                for name, accessor in list(target.items()):
+                    if accessor is not None:
+                        target[name] = gathered(accessor, p.vertex_map, 34962)
+            uv = p.uv.astype(np.float32).copy()
+            uv[:, 1] = 1.0 - uv[:, 1]  # glTF's v runs down the image
+            setattr(attrs, f"TEXCOORD_{p.texcoord}", new_accessor(uv, 5126, "VEC2", 34962, False))
+            big = len(p.vertex_map) > 65535
+            idx = p.faces.astype(np.uint32 if big else np.uint16).reshape(-1, 1)
+            prim.indices = new_accessor(idx, 5125 if big else 5123, "SCALAR", 34963, False)
+            prim.mode = 4
+            key = (info.material, p.texcoord)
+            if key not in atlas_material:
+                if info.material is None:
+                    doc.materials.append(Material(name="meshtex atlas", doubleSided=True))
+                    mat_index = len(doc.materials) - 1
+                elif info.material in kept_materials or any(m == info.material for m, _ in atlas_material):
+                    doc.materials.append(copy.deepcopy(doc.materials[info.material]))
+                    mat_index = len(doc.materials) - 1
+                    base = doc.materials[info.material].name or f"material_{info.material}"
+                    doc.materials[mat_index].name = f"{base} (meshtex atlas)"
+                else:
+                    mat_index = info.material
+                point(doc.materials[mat_index], atlas_index, p.texcoord)
+                atlas_material[key] = mat_index
+            prim.material = atlas_material[key]
+
+    out.extend(b"\x00" * (-len(out) % 4))
     doc.buffers[0].byteLength = len(out)
     body = doc.gltf_to_json(separators=(",", ":"), indent=None).encode("utf-8")
     body += b" " * (-len(body) % 4)

@@ -34,6 +34,7 @@ class Primitive:
     mesh, index: its glTF mesh and position in that mesh's primitives. material: its glTF material
     (None: the default material). texcoord: the TEXCOORD set its base colour uses (the material's
     ``texCoord``, else 0), or None when the primitive has no such set. faces: its triangle count.
+    texcoord_sets: how many TEXCOORD_n sets it has (n = 0, 1, ...).
     """
 
     mesh: int
@@ -41,6 +42,23 @@ class Primitive:
     material: int | None
     texcoord: int | None
     faces: int
+    texcoord_sets: int = 0
+
+
+@dataclass(frozen=True)
+class Instance:
+    """One placement of a primitive in the flattened mesh: glTF ``node``, ``primitive`` (index into
+    :attr:`SceneMap.primitives`), its vertices ``vertex_start : vertex_start + vertex_count`` (the
+    primitive's accessor order) and faces ``face_start : face_start + face_count`` (its triangle
+    order); ``flipped``: a mirroring transform reversed each triangle's winding."""
+
+    node: int
+    primitive: int
+    vertex_start: int
+    vertex_count: int
+    face_start: int
+    face_count: int
+    flipped: bool
 
 
 @dataclass(frozen=True)
@@ -57,11 +75,16 @@ class SceneMap:
     face_node: np.ndarray
     source: bytes = field(repr=False)
     material_names: dict = field(default_factory=dict)
+    instances: tuple[Instance, ...] = ()
 
     def material_faces(self, material: int) -> np.ndarray:
         """(F,) bool: the flattened faces whose primitive uses glTF material ``material``."""
         uses = np.array([p.material == material for p in self.primitives], dtype=bool)
         return uses[self.face_primitive]
+
+    def first_instance(self, primitive: int) -> Instance | None:
+        """The first placement of ``primitive`` in face order (None: no node uses it)."""
+        return next((i for i in self.instances if i.primitive == primitive), None)
 
     @property
     def materials(self) -> list[int]:
@@ -97,15 +120,16 @@ def _buffer_view(doc, blob: bytes, index: int) -> tuple[bytes, int | None]:
     return blob[start : start + view.byteLength], view.byteStride
 
 
-def read_accessor(doc, blob: bytes, index: int) -> np.ndarray:
-    """An accessor's elements as a (count, width) array (normalized integers scaled to [0, 1] / [-1, 1])."""
+def read_accessor(doc, blob: bytes, index: int, *, raw: bool = False) -> np.ndarray:
+    """An accessor's elements as a (count, width) array: normalized integers scaled to [0, 1] / [-1, 1],
+    or with ``raw`` in the accessor's own component type."""
     acc = doc.accessors[index]
     if acc.sparse is not None:
         raise MeshError("sparse glTF accessors are not supported", code="unsupported_extension")
     dtype = np.dtype(COMPONENTS[acc.componentType]).newbyteorder("<")
     width = WIDTHS[acc.type]
     if acc.bufferView is None:
-        return np.zeros((acc.count, width), dtype=np.float64)
+        return np.zeros((acc.count, width), dtype=dtype if raw else np.float64)
     data, stride = _buffer_view(doc, blob, acc.bufferView)
     item = dtype.itemsize * width
     stride = stride or item
@@ -113,18 +137,18 @@ def read_accessor(doc, blob: bytes, index: int) -> np.ndarray:
     need = start + stride * (acc.count - 1) + item if acc.count else 0
     if need > len(data):
         raise MeshError(f"accessor {index} reads past its buffer view", code="parse_error")
-    raw = (
+    octets = (
         np.frombuffer(data, dtype=np.uint8, count=need - start, offset=start)
         if acc.count
         else np.zeros(0, np.uint8)
     )
     rows = (
-        np.lib.stride_tricks.as_strided(raw, shape=(acc.count, item), strides=(stride, 1))
+        np.lib.stride_tricks.as_strided(octets, shape=(acc.count, item), strides=(stride, 1))
         if acc.count
-        else raw.reshape(0, item)
+        else octets.reshape(0, item)
     )
     out = np.ascontiguousarray(rows).view(dtype).reshape(acc.count, width)
-    if acc.normalized and dtype.kind in "iu":
+    if acc.normalized and dtype.kind in "iu" and not raw:
         out = np.maximum(out / float(np.iinfo(dtype).max), -1.0)
     return out
 
@@ -247,7 +271,12 @@ def _flatten_doc(doc, blob: bytes, data: bytes, name: str, mesh_cls):
                 uv = read_accessor(doc, blob, accessor).astype(np.float64)[:, :2].copy()
                 uv[:, 1] = 1.0 - uv[:, 1]  # glTF's v runs down the image; ours is OpenGL's (v up)
             prim_of[(mi, pi)] = len(primitives)
-            primitives.append(Primitive(mi, pi, prim.material, tex if uv is not None else None, len(tri)))
+            sets = 0
+            while getattr(prim.attributes, f"TEXCOORD_{sets}", None) is not None:
+                sets += 1
+            primitives.append(
+                Primitive(mi, pi, prim.material, tex if uv is not None else None, len(tri), sets)
+            )
             geometry.append((pos, tri, uv))
 
     scene_index = doc.scene if doc.scene is not None else 0
@@ -268,6 +297,8 @@ def _flatten_doc(doc, blob: bytes, data: bytes, name: str, mesh_cls):
     material_slot: dict[int | None, int] = {}
     materials = []
     offset = 0
+    face_offset = 0
+    placed: list[Instance] = []
     any_uv = False
     for node_index, world in instances:
         for pi in range(len(doc.meshes[doc.nodes[node_index].mesh].primitives)):
@@ -277,8 +308,10 @@ def _flatten_doc(doc, blob: bytes, data: bytes, name: str, mesh_cls):
             pos, tri, uv = geometry[k]
             v = pos @ world[:3, :3].T + world[:3, 3]
             f = tri
-            if np.linalg.det(world[:3, :3]) < 0:  # a mirroring transform flips the winding
+            flipped = bool(np.linalg.det(world[:3, :3]) < 0)
+            if flipped:  # a mirroring transform flips the winding
                 f = f[:, [0, 2, 1]]
+            placed.append(Instance(node_index, k, offset, len(v), face_offset, len(f), flipped))
             mat = primitives[k].material
             if mat not in material_slot:
                 material_slot[mat] = len(materials)
@@ -291,10 +324,13 @@ def _flatten_doc(doc, blob: bytes, data: bytes, name: str, mesh_cls):
             face_node.append(np.full(len(f), node_index, dtype=np.int64))
             face_mat.append(np.full(len(f), material_slot[mat], dtype=np.int64))
             offset += len(v)
+            face_offset += len(f)
     if not faces:
         raise MeshError("the file has no triangle faces (a point cloud or lines?)", code="no_faces")
     names = {i: m.name or f"material_{i}" for i, m in enumerate(doc.materials)}
-    scene = SceneMap(tuple(primitives), np.concatenate(face_prim), np.concatenate(face_node), data, names)
+    scene = SceneMap(
+        tuple(primitives), np.concatenate(face_prim), np.concatenate(face_node), data, names, tuple(placed)
+    )
     mesh = mesh_cls(
         vertices=np.concatenate(verts),
         faces=np.concatenate(faces).astype(np.int64),

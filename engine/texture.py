@@ -23,6 +23,7 @@ from engine.mesh import Mesh
 from engine.params import TextureParams
 from engine.project import SHProjector, SHTexture, psnr, sample_texture, taps, view_weights
 from engine.raster import GBuffers, GLContext, rasterize, rasterize_uv
+from engine.scene_uv import ATLAS, UNTEXTURED, SceneUV, plan_scene_uv
 from engine.uv import UVReport, prepare_uv
 
 Progress = Callable[[str, int, int], None]
@@ -37,8 +38,10 @@ class TextureResult:
     mesh: the mesh with the UVs of ``texture`` (input coordinates and face order). texture: (3, T, T)
     float32 in [0, 1]. views: (N, 3, H, W) decoded view images that were baked. cameras: the N views.
     metrics, timings (seconds per stage), uv_report, latent_texture_size. material_textures: for a
-    glTF scene, {glTF material index: (3, T, T) texture in its primitives' own UVs} (else empty); the
-    export writes them into the input document.
+    glTF scene, {glTF material index: (3, T, T) texture in its primitives' own UVs} (else empty).
+    atlas_texture: (3, T, T), the scene's shared atlas of unwrapped primitives, or None. scene_uv: the
+    scene's output UVs per primitive (None for other inputs). The export writes them into the input
+    document.
     """
 
     mesh: Mesh
@@ -52,6 +55,8 @@ class TextureResult:
     params: TextureParams
     backend: dict = field(default_factory=dict)
     material_textures: dict = field(default_factory=dict)
+    atlas_texture: torch.Tensor | None = None
+    scene_uv: SceneUV | None = None
 
 
 def auto_latent_size(gbuf: GBuffers, mesh: Mesh, utilization: float, texels_per_pixel: float = 2.0) -> int:
@@ -113,6 +118,12 @@ def texture_mesh(
     diffusion_uv = "auto" if mesh.scene is not None and params.uv == "keep" else params.uv
     target, uv_report = prepare_uv(mesh, diffusion_uv, glctx, texture_size=params.texture_size)
     valid = target.valid_faces()
+    # and the output's UVs, decided per primitive (its own TEXCOORD set or the scene's shared atlas)
+    scene_uv = (
+        plan_scene_uv(mesh, params.uv, glctx, texture_size=params.texture_size)
+        if mesh.scene is not None
+        else None
+    )
     timings["uv"] = time.perf_counter() - t0
 
     # 2. cameras
@@ -182,11 +193,11 @@ def texture_mesh(
         views, img_buf.uv.to(device), img_w.to(device), params.texture_size, chart_mask=charts.to(device)
     )
     texture, observed = baked.texture.cpu(), baked.observed.cpu()
-    # a glTF scene also gets one texture per material, in its primitives' own UVs
-    material_textures, material_report = {}, []
-    if mesh.scene is not None and params.uv != "unwrap":
-        material_textures, material_report = bake_materials(
-            glctx, mesh, cameras, views, img_w, params.texture_size, fallback=texture
+    # a glTF scene also gets its textures in its output UVs: per material, and the shared atlas
+    material_textures, atlas_texture, material_report = {}, None, []
+    if scene_uv is not None:
+        material_textures, atlas_texture, material_report = bake_scene(
+            glctx, mesh, scene_uv, cameras, views, img_w, params.texture_size, fallback=texture
         )
     views = views.cpu()
     timings["bake"] = time.perf_counter() - t0
@@ -203,6 +214,8 @@ def texture_mesh(
         "inversion": inversion,
         "uv": {"mode": uv_report.mode, "utilization": uv_report.utilization, "overlap": uv_report.overlap},
         "materials": material_report,
+        "primitives": scene_uv.report(mesh.scene) if scene_uv is not None else [],
+        "scene_atlas": asdict(scene_uv.atlas) if scene_uv is not None and scene_uv.atlas else None,
         "views": [
             {"label": c.label, "azimuth": c.azimuth, "elevation": c.elevation, "weight": c.weight}
             for c in cameras
@@ -220,34 +233,56 @@ def texture_mesh(
         params,
         backend.describe(),
         material_textures,
+        atlas_texture,
+        scene_uv,
     )
 
 
-def bake_materials(
+def bake_scene(
     glctx: GLContext,
     mesh: Mesh,
+    plan: SceneUV,
     cameras: list[Camera],
     views: torch.Tensor,
     weights: torch.Tensor,
     size: int,
     *,
     fallback: torch.Tensor,
-) -> tuple[dict[int, torch.Tensor], list[dict]]:
-    """One texture per glTF material of a scene, baked from the decoded views (N, 3, H, W) in its
-    primitives' own UVs (the TEXCOORD set its base colour uses): instances of a mesh share its texels,
-    so every place a primitive is seen counts. A material no view saw is filled with the mean colour of
-    ``fallback`` (the atlas texture); one whose primitives have no UVs is left as it was.
+) -> tuple[dict[int, torch.Tensor], torch.Tensor | None, list[dict]]:
+    """The textures of a glTF scene, baked from the decoded views (N, 3, H, W) in its output UVs
+    (``plan``): one per material for the primitives that keep their own UVs, one shared atlas for the
+    unwrapped ones. Instances of a mesh share its texels, so every place a primitive is seen counts. A
+    texture no view saw is filled with the mean colour of ``fallback`` (the diffusion's atlas).
 
-    Returns ({glTF material: (3, size, size) float32 CPU texture}, a report per material)."""
+    Returns ({glTF material: (3, size, size) float32 CPU texture}, the atlas or None, a report per
+    material)."""
     scene = mesh.scene
     device = views.device
     valid = mesh.valid_faces()
-    has_uv = np.array([p.texcoord is not None for p in scene.primitives], dtype=bool)[scene.face_primitive]
-    uv = np.nan_to_num(mesh.uv, nan=0.0) if mesh.uv is not None else np.zeros((len(mesh.vertices), 2))
-    res = views.shape[-1]
-    buf = rasterize(glctx, mesh.normalized_vertices(), mesh.faces, cameras, res, uv=uv, face_mask=valid)
+    f = mesh.num_faces
+    verts = mesh.normalized_vertices()[mesh.faces].reshape(-1, 3)
+    corners = np.arange(3 * f, dtype=np.int64).reshape(f, 3)
+    uv = plan.corner_uv.reshape(-1, 2)
+    drawn = valid & (plan.face_target != UNTEXTURED)
+    # every valid face is drawn, so untextured parts still hide what lies behind them
+    buf = rasterize(glctx, verts, corners, cameras, views.shape[-1], uv=uv, face_mask=valid)
     face_id = buf.face_id
+
+    def bake(faces: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        pick = torch.from_numpy(faces)[face_id.clamp_min(0)] & (face_id >= 0)
+        w = weights * pick.to(weights.dtype)
+        charts = rasterize_uv(glctx, uv, corners[faces], size).mask
+        baked = fit_texture(views, buf.uv.to(device), w.to(device), size, chart_mask=charts.to(device))
+        observed = baked.observed.cpu() & charts
+        tex = baked.texture.cpu()
+        if not observed.any():
+            tex = fallback.mean(dim=(1, 2), keepdim=True).expand(-1, size, size).contiguous()
+        return tex, observed, charts
+
     textures: dict[int, torch.Tensor] = {}
+    atlas, atlas_seen = None, None
+    if (drawn & (plan.face_target == ATLAS)).any():
+        atlas, atlas_seen, _ = bake(drawn & (plan.face_target == ATLAS))
     report = []
     for m in scene.materials:
         faces = scene.material_faces(m) & valid
@@ -255,31 +290,33 @@ def bake_materials(
         if not faces.any():
             report.append({**entry, "textured": False, "reason": "no node of the scene uses it"})
             continue
-        if not (faces & has_uv).any():
-            report.append({**entry, "textured": False, "reason": "its primitives have no TEXCOORD set"})
+        kept, atlased = faces & (plan.face_target == m), faces & (plan.face_target == ATLAS)
+        if not (kept.any() or atlased.any()):
+            reasons = {plan.primitives[k].reason for k, p in enumerate(scene.primitives) if p.material == m}
+            report.append({**entry, "textured": False, "reason": "; ".join(sorted(reasons))})
             continue
-        faces &= has_uv
-        pick = torch.from_numpy(faces)[face_id.clamp_min(0)] & (face_id >= 0)
-        w = weights * pick.to(weights.dtype)
-        charts = rasterize_uv(glctx, uv, mesh.faces[faces], size).mask
-        baked = fit_texture(views, buf.uv.to(device), w.to(device), size, chart_mask=charts.to(device))
-        observed = baked.observed.cpu() & charts
-        coverage = float(observed.sum()) / max(1, int(charts.sum()))
-        tex = baked.texture.cpu()
-        if not observed.any():
-            tex = fallback.mean(dim=(1, 2), keepdim=True).expand(-1, size, size).contiguous()
-        textures[m] = tex
+        seen, covered, modes = 0, 0, []
+        if kept.any():
+            textures[m], observed, charts = bake(kept)
+            seen, covered = seen + int(observed.sum()), covered + int(charts.sum())
+            modes.append("keep")
+        if atlased.any():
+            charts = rasterize_uv(glctx, uv, corners[atlased], size).mask
+            seen, covered = seen + int((atlas_seen & charts).sum()), covered + int(charts.sum())
+            modes.append("unwrap")
         report.append(
             {
                 **entry,
                 "textured": True,
-                "uv": "keep",
+                "uv": "+".join(modes),
+                "texture": "+".join(("own" if x == "keep" else "atlas") for x in modes),
                 "texture_size": size,
-                "coverage": coverage,
-                "seen": bool(observed.any()),
+                "coverage": seen / max(1, covered),
+                "seen": seen > 0,
+                "filled": seen == 0,
             }
         )
-    return textures, report
+    return textures, atlas, report
 
 
 def multiview_diffusion(
@@ -675,8 +712,11 @@ def write_outputs(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    if result.material_textures:  # a glTF scene comes back as an edit of its own document
-        atomic_write(out / "model.glb", scene_glb_bytes(result.mesh.scene, result.material_textures))
+    if result.scene_uv is not None:  # a glTF scene comes back as an edit of its own document
+        glb = scene_glb_bytes(
+            result.mesh.scene, result.material_textures, plan=result.scene_uv, atlas=result.atlas_texture
+        )
+        atomic_write(out / "model.glb", glb)
     else:
         atomic_write(out / "model.glb", glb_bytes(result.mesh, result.texture))
     atomic_write(out / "model.zip", obj_zip_bytes(result.mesh, result.texture))

@@ -20,8 +20,10 @@ def _png(color: tuple[int, int, int], size: int = 16) -> bytes:
     return buf.getvalue()
 
 
-def write_scene_glb(path: Path) -> Path:
-    """Write the scene to ``path`` and return it."""
+def write_scene_glb(path: Path, *, wheel_uv: bool = True) -> Path:
+    """Write the scene to ``path`` and return it. The body has normals, the wheel vertex colours (3
+    unsigned bytes, so re-indexed copies need a padded stride); ``wheel_uv=False`` leaves the wheel
+    without TEXCOORD_0."""
     from pygltflib import (
         GLTF2,
         Accessor,
@@ -59,14 +61,30 @@ def write_scene_glb(path: Path) -> Path:
         )
         return len(doc.accessors) - 1
 
-    def add_mesh(name: str, major: float, minor: float, material: int) -> int:
+    def add_mesh(name: str, major: float, minor: float, material: int, uvs: bool, extra: str) -> int:
         t = torus(major=major, minor=minor, segments=16, rings=8, texture_size=8)
         pos = add_accessor(t.vertices.astype(np.float32), "VEC3", 5126, 34962, minmax=True)
-        uv = t.uv.astype(np.float32).copy()
-        uv[:, 1] = 1.0 - uv[:, 1]  # glTF's v runs down
-        tex = add_accessor(uv, "VEC2", 5126, 34962)
+        attrs = Attributes(POSITION=pos)
+        if uvs:
+            uv = t.uv.astype(np.float32).copy()
+            uv[:, 1] = 1.0 - uv[:, 1]  # glTF's v runs down
+            attrs.TEXCOORD_0 = add_accessor(uv, "VEC2", 5126, 34962)
+        if extra == "normals":
+            ring = t.vertices * [1.0, 0.0, 1.0]
+            n = t.vertices - major * ring / np.linalg.norm(ring, axis=1)[:, None]
+            n /= np.linalg.norm(n, axis=1)[:, None]
+            attrs.NORMAL = add_accessor(n.astype(np.float32), "VEC3", 5126, 34962)
+        else:
+            rgb = np.zeros((len(t.vertices), 4), np.uint8)  # 3 bytes each, in a 4-byte stride
+            rgb[:, :3] = (np.abs(t.vertices) / np.abs(t.vertices).max() * 255).astype(np.uint8)
+            view = add_view(rgb.tobytes(), 34962)
+            doc.bufferViews[view].byteStride = 4
+            doc.accessors.append(
+                Accessor(bufferView=view, componentType=5121, normalized=True, count=len(rgb), type="VEC3")
+            )
+            attrs.COLOR_0 = len(doc.accessors) - 1
         idx = add_accessor(t.faces.astype(np.uint32).reshape(-1, 1), "SCALAR", 5125, 34963)
-        prim = Primitive(attributes=Attributes(POSITION=pos, TEXCOORD_0=tex), indices=idx, material=material)
+        prim = Primitive(attributes=attrs, indices=idx, material=material)
         doc.meshes.append(Mesh(name=name, primitives=[prim]))
         return len(doc.meshes) - 1
 
@@ -108,8 +126,8 @@ def write_scene_glb(path: Path) -> Path:
             doubleSided=True,
         ),
     ]
-    body = add_mesh("body", 1.0, 0.35, 0)
-    wheel = add_mesh("wheel", 0.3, 0.12, 1)
+    body = add_mesh("body", 1.0, 0.35, 0, True, "normals")
+    wheel = add_mesh("wheel", 0.3, 0.12, 1, wheel_uv, "colors")
     doc.nodes = [
         Node(name="root", children=[1, 2], translation=[0.0, 0.5, 0.0], extras={"lod": 0}),
         Node(name="body", mesh=body, rotation=[0.0, 0.0, 0.0, 1.0]),

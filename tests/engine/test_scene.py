@@ -107,17 +107,89 @@ def test_a_textured_scene_comes_back_as_an_edit_of_its_document(glctx, scene_glb
     assert again.materials[1].image.shape[:2] == (512, 512)
 
 
-def test_uv_unwrap_keeps_todays_flattened_output_for_now(glctx, scene_glb):
+def _triangles(doc, blob, prim, attribute: str) -> np.ndarray:
+    """(F, 3, width): a primitive's attribute at each triangle corner (what the renderer draws)."""
+    values = read_accessor(doc, blob, getattr(prim.attributes, attribute))
+    return values[read_accessor(doc, blob, prim.indices).reshape(-1, 3)]
+
+
+def test_uv_unwrap_packs_every_primitive_into_one_atlas_as_a_new_texcoord_set(glctx, scene_glb, tmp_path):
     mesh = load_mesh(scene_glb)
-    params = TextureParams(prompt="x", **{**FAST, "uv": "unwrap"})
+    params = TextureParams(prompt="a toy truck", **{**FAST, "uv": "unwrap"})
     result = texture_mesh(mesh, params, backend=load_tiny(), glctx=glctx)
-    assert result.material_textures == {} and result.metrics["materials"] == []
+    assert result.material_textures == {} and result.atlas_texture is not None
+    assert [p["uv"] for p in result.metrics["primitives"]] == ["unwrap", "unwrap"]
+    assert [p["instances"] for p in result.metrics["primitives"]] == [1, 3]
+    atlas = result.metrics["scene_atlas"]
+    assert atlas["utilization"] > 0.3 and atlas["overlap"] < 0.01
+    assert all(m["textured"] and m["texture"] == "atlas" for m in result.metrics["materials"])
+    write_outputs(glctx, result, tmp_path, mesh_name="scene.glb")
+    validate_glb(tmp_path / "model.glb")
+
+    before, blob_in, raw_in = _doc(scene_glb)
+    after, blob_out, raw_out = _doc(tmp_path / "model.glb")
+    assert raw_out["nodes"] == raw_in["nodes"] and raw_out["scenes"] == raw_in["scenes"]
+    assert len(after.meshes) == 2 and [m.name for m in after.meshes] == ["body", "wheel"]
+    assert blob_out[: len(blob_in)] == blob_in
+    # both materials read the one atlas, on the new set TEXCOORD_1 (body) / TEXCOORD_0 (uv-less wheel)
+    atlas_textures = {m.pbrMetallicRoughness.baseColorTexture.index for m in after.materials}
+    assert len(atlas_textures) == 1 and len(after.materials) == 2
+    for m_in, m_out in zip(raw_in["materials"], raw_out["materials"]):
+        assert m_out["normalTexture"] == m_in["normalTexture"] and m_out["name"] == m_in["name"]
+    for mesh_in, mesh_out in zip(before.meshes, after.meshes):
+        prim_in, prim_out = mesh_in.primitives[0], mesh_out.primitives[0]
+        new_set = 1 if prim_in.attributes.TEXCOORD_0 is not None else 0
+        assert after.materials[prim_out.material].pbrMetallicRoughness.baseColorTexture.texCoord in (
+            new_set,
+            None if new_set == 0 else new_set,
+        )
+        # what is drawn is unchanged: every corner's position and old attributes, in the same order
+        for attribute in ("POSITION", "TEXCOORD_0", "NORMAL", "COLOR_0"):
+            if getattr(prim_in.attributes, attribute) is None:
+                continue
+            np.testing.assert_array_equal(
+                _triangles(after, blob_out, prim_out, attribute),
+                _triangles(before, blob_in, prim_in, attribute),
+            )
+        uv = _triangles(after, blob_out, prim_out, f"TEXCOORD_{new_set}")
+        assert np.isfinite(uv).all() and uv.min() >= 0.0 and uv.max() <= 1.0
+    # it loads back with complete UVs from the atlas set, as the same geometry
+    again = load_mesh(tmp_path / "model.glb")
+    assert again.has_complete_uv and again.num_faces == mesh.num_faces
+    np.testing.assert_allclose(again.vertices[again.faces], mesh.vertices[mesh.faces], atol=1e-6)
+
+
+def test_uv_auto_keeps_usable_uvs_and_unwraps_a_primitive_without_them(glctx, tmp_path):
+    path = write_scene_glb(tmp_path / "no_wheel_uv.glb", wheel_uv=False)
+    mesh = load_mesh(path)
+    params = TextureParams(prompt="a toy truck", **{**FAST, "uv": "auto"})
+    result = texture_mesh(mesh, params, backend=load_tiny(), glctx=glctx)
+    primitives = result.metrics["primitives"]
+    assert [p["uv"] for p in primitives] == ["keep", "unwrap"]
+    assert "usable TEXCOORD_0" in primitives[0]["reason"] and "no TEXCOORD" in primitives[1]["reason"]
+    report = {m["name"]: m for m in result.metrics["materials"]}
+    assert report["paint"]["texture"] == "own" and report["rubber"]["texture"] == "atlas"
+    assert 0 < report["rubber"]["coverage"] <= 1
+    write_outputs(glctx, result, tmp_path / "out", mesh_name="scene.glb")
+    validate_glb(tmp_path / "out" / "model.glb")
+    after, _, _ = _doc(tmp_path / "out" / "model.glb")
+    paint, rubber = after.materials
+    assert (
+        paint.pbrMetallicRoughness.baseColorTexture.index
+        != rubber.pbrMetallicRoughness.baseColorTexture.index
+    )
+    assert set(vars(after.meshes[1].primitives[0].attributes)) >= {"POSITION", "COLOR_0", "TEXCOORD_0"}
+    # under keep, the wheel without UVs is left as it was, and the report says how to texture it
+    keep = texture_mesh(mesh, TextureParams(prompt="x", **FAST), backend=load_tiny(), glctx=glctx)
+    rubber_keep = {m["name"]: m for m in keep.metrics["materials"]}["rubber"]
+    assert not rubber_keep["textured"] and "uv=auto" in rubber_keep["reason"]
 
 
 @pytest.mark.slow
 def test_oracle_retexturing_of_the_milk_truck_reproduces_each_material(glctx, shared_meshes, tmp_path):
     """Each textured material of the truck, baked in its own UVs from renders of the truck itself,
-    agrees with its own texture over the texels the views see."""
+    agrees with its own texture over the texels the views see; the UV-less glass and trim, baked into
+    the scene's atlas, agree with their base colours."""
     mesh = load_mesh(shared_meshes / "milk_truck" / "CesiumMilkTruck.glb")
     params = TextureParams(
         prompt="oracle", steps=10, views=8, resolution=512, texture_size=1024, invert=False, uv="auto"
@@ -125,12 +197,18 @@ def test_oracle_retexturing_of_the_milk_truck_reproduces_each_material(glctx, sh
     result = texture_mesh(mesh, params, backend=OracleBackend(mesh), glctx=glctx)
     report = {m["name"]: m for m in result.metrics["materials"]}
     assert report["truck"]["textured"] and report["wheels"]["textured"]
-    assert not report["glass"]["textured"] and "TEXCOORD" in report["glass"]["reason"]
+    # glass and window trim have no UVs: uv=auto gives them the scene's atlas
+    assert report["glass"]["textured"] and report["glass"]["texture"] == "atlas"
     write_outputs(glctx, result, tmp_path, mesh_name="truck.glb")
     validate_glb(tmp_path / "model.glb")
     _, _, raw_in = _doc(shared_meshes / "milk_truck" / "CesiumMilkTruck.glb")
     _, _, raw_out = _doc(tmp_path / "model.glb")
-    assert raw_out["nodes"] == raw_in["nodes"] and raw_out["meshes"] == raw_in["meshes"]
+    assert raw_out["nodes"] == raw_in["nodes"] and raw_out["meshes"][1] == raw_in["meshes"][1]
+    truck_in, truck_out = raw_in["meshes"][0]["primitives"], raw_out["meshes"][0]["primitives"]
+    assert truck_out[0] == truck_in[0]  # the body keeps its own UVs
+    for p_in, p_out in zip(truck_in[1:], truck_out[1:]):
+        assert "TEXCOORD_0" not in p_in["attributes"] and "TEXCOORD_0" in p_out["attributes"]
+        assert p_out["material"] == p_in["material"]  # only these use glass and trim: edited in place
 
     from PIL import Image
 
@@ -146,4 +224,18 @@ def test_oracle_retexturing_of_the_milk_truck_reproduces_each_material(glctx, sh
         seen = backproject(torch.zeros(len(cams), 1, 512, 512), buf.uv, pick.float(), 1024, "nearest").seen
         figure = psnr(result.material_textures[material], reference, seen)
         print(f"{name}: {figure:.2f} dB over {int(seen.sum())} seen texels")
+        assert figure >= 24.0, name
+    # glass and trim: the atlas agrees with their base colour over their seen texels
+    corner = result.scene_uv.corner_uv.reshape(-1, 2)
+    soup = mesh.normalized_vertices()[mesh.faces].reshape(-1, 3)
+    tri = np.arange(len(soup)).reshape(-1, 3)
+    buf = rasterize(glctx, soup, tri, cams, 512, uv=corner)
+    for name, material in (("glass", 1), ("window_trim", 2)):
+        slot = [m.name for m in mesh.materials].index(name)
+        colour = torch.tensor(mesh.materials[slot].base_color[:3]).view(3, 1, 1).expand(3, 1024, 1024)
+        faces = torch.from_numpy(scene.material_faces(material))
+        pick = faces[buf.face_id.clamp_min(0)] & (buf.face_id >= 0)
+        seen = backproject(torch.zeros(len(cams), 1, 512, 512), buf.uv, pick.float(), 1024, "nearest").seen
+        figure = psnr(result.atlas_texture, colour, seen)
+        print(f"{name} (atlas): {figure:.2f} dB over {int(seen.sum())} seen texels")
         assert figure >= 24.0, name
