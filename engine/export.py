@@ -66,22 +66,66 @@ def glb_bytes(mesh: Mesh, texture: torch.Tensor | np.ndarray, *, name: str = "me
     return tm.export(file_type="glb")
 
 
-def obj_zip_bytes(mesh: Mesh, texture: torch.Tensor | np.ndarray, *, stem: str = "model") -> bytes:
-    """A zip of ``stem``.obj, ``stem``.mtl and texture.png (1-based OBJ indices, v up UVs)."""
-    if mesh.uv is None or not np.isfinite(mesh.uv).all():
-        raise ValueError("mesh must have complete UVs to export a textured OBJ")
-    lines = [f"mtllib {stem}.mtl", "o meshtex"]
-    lines += [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in mesh.vertices]
-    lines += [f"vt {u:.9g} {v:.9g}" for u, v in mesh.uv]
-    lines.append("usemtl meshtex")
-    lines += [f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in (mesh.faces + 1)]
-    mtl = "newmtl meshtex\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nd 1\nillum 1\nmap_Kd texture.png\n"
+def obj_zip_bytes(
+    mesh: Mesh,
+    texture: torch.Tensor | np.ndarray,
+    *,
+    stem: str = "model",
+    layout=None,
+    textures: dict | None = None,
+    geometry: Mesh | None = None,
+) -> bytes:
+    """A zip of ``stem``.obj, ``stem``.mtl and texture.png (1-based OBJ indices, v up UVs).
+
+    With an OBJ input's ``layout`` (:class:`engine.obj.ObjLayout`) the OBJ keeps its objects, groups
+    and material slots, and the MTL each slot's other maps (copied into the zip) and values. With
+    ``textures`` ({slot: (3, T, T)}), each slot's ``map_Kd`` names its own texture, baked in the UVs of
+    ``geometry`` (the mesh as loaded); otherwise every slot's names texture.png on ``mesh``'s UVs.
+    """
+    if layout is None:
+        if mesh.uv is None or not np.isfinite(mesh.uv).all():
+            raise ValueError("mesh must have complete UVs to export a textured OBJ")
+        lines = [f"mtllib {stem}.mtl", "o meshtex"]
+        lines += [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in mesh.vertices]
+        lines += [f"vt {u:.9g} {v:.9g}" for u, v in mesh.uv]
+        lines.append("usemtl meshtex")
+        lines += [f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in (mesh.faces + 1)]
+        mtl = "newmtl meshtex\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nd 1\nillum 1\nmap_Kd texture.png\n"
+        images = {"texture.png": texture}
+        obj, files = "\n".join(lines) + "\n", {}
+    else:
+        from engine.obj import mtl_text, obj_text
+
+        geo = geometry if textures and geometry is not None else mesh
+        if not textures and (mesh.uv is None or not np.isfinite(mesh.uv).all()):
+            raise ValueError("mesh must have complete UVs to export a textured OBJ")
+        if textures:
+            names = {slot: f"texture_{slot}.png" for slot in sorted(textures)}
+            images = {names[slot]: textures[slot] for slot in names}
+        else:
+            names = dict.fromkeys(range(len(mesh.materials)), "texture.png")
+            images = {"texture.png": texture}
+        obj, mtl = obj_text(geo, layout, mtllib=f"{stem}.mtl"), mtl_text(geo, layout, names)
+        files = {name: data for name, data in layout.files.items() if name not in images}
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
-        zf.writestr(f"{stem}.obj", "\n".join(lines) + "\n")
+        zf.writestr(f"{stem}.obj", obj)
         zf.writestr(f"{stem}.mtl", mtl)
-        zf.writestr("texture.png", png_bytes(texture_image(texture)))
+        for name, image in images.items():
+            zf.writestr(name, png_bytes(texture_image(image)))
+        for name, data in files.items():
+            zf.writestr(name, data)
     return buf.getvalue()
+
+
+def obj_structure(result) -> dict:
+    """:func:`obj_zip_bytes`' keyword arguments that keep an OBJ input's structure (none otherwise)."""
+    mesh = result.mesh
+    if mesh.obj is None:
+        return {}
+    if mesh.scene is None and result.material_textures and result.source is not None:
+        return {"layout": mesh.obj, "textures": result.material_textures, "geometry": result.source}
+    return {"layout": mesh.obj}
 
 
 def scene_glb_bytes(

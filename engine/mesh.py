@@ -53,7 +53,8 @@ class Mesh:
     vertices: (V, 3) float64. faces: (F, 3) int64. uv: (V, 2) float64 in the OpenGL convention (v up),
     NaN where a part has no UVs, or None when no part has any. face_material: (F,) int64 into
     ``materials``. scene: for a binary glTF, the :class:`engine.scene.SceneMap` from each face back to
-    its primitive (face order is kept by every copy below), else None.
+    its primitive (face order is kept by every copy below), else None. obj: for an OBJ, the
+    :class:`engine.obj.ObjLayout` of its objects, groups and MTL blocks by face, else None.
     """
 
     vertices: np.ndarray
@@ -64,6 +65,7 @@ class Mesh:
     source_format: str = "obj"
     name: str = "mesh"
     scene: object | None = field(default=None, repr=False)
+    obj: object | None = field(default=None, repr=False)
 
     @property
     def num_faces(self) -> int:
@@ -113,6 +115,7 @@ class Mesh:
             source_format=self.source_format,
             name=self.name,
             scene=self.scene,
+            obj=self.obj,
         )
 
     def with_texture(self, image: np.ndarray, name: str = "texture") -> Mesh:
@@ -126,6 +129,7 @@ class Mesh:
             source_format=self.source_format,
             name=self.name,
             scene=self.scene,
+            obj=self.obj,
         )
 
 
@@ -295,6 +299,7 @@ def load_mesh(path: str | os.PathLike[str], *, limits: MeshLimits | None = None)
             mesh.source_format,
             path.stem,
             scene=mesh.scene,
+            obj=mesh.obj,
         )
     return _load_single(path, fmt, limits)
 
@@ -349,6 +354,19 @@ def _load_single(path: Path, fmt: str, limits: MeshLimits) -> Mesh:
         validate_mesh(mesh, limits)
         return mesh
     resolver = SafeResolver(path.parent)
+    if fmt == "obj":  # read with its objects, groups and material slots in file order
+        from engine.obj import load_obj
+
+        try:
+            mesh = load_obj(path, resolver, path.stem)
+        except MemoryError as exc:
+            raise MeshError("the mesh is too large to load", code="file_too_large") from exc
+        if resolver.refused:
+            raise UnsafePathError(
+                f"resource path {resolver.refused[0]!r} points outside the bundle; it was not read"
+            )
+        validate_mesh(mesh, limits)
+        return mesh
     try:
         with open(path, "rb") as fh:
             loaded = trimesh.load(fh, file_type=fmt, resolver=resolver, process=False, skip_materials=False)

@@ -182,3 +182,12 @@ def plan_scene_uv(
                 corner[rows] = own[rows]
                 target[rows] = prim.material
     return SceneUV(tuple(plans), atlas_report, corner, target)
+
+
+def obj_material_uv(mesh: Mesh) -> SceneUV:
+    """The output UVs of a multi-material OBJ: each slot bakes its own texture in the file's own UVs
+    (faces without UVs stay untextured)."""
+    uv = np.nan_to_num(mesh.uv, nan=0.0)[mesh.faces].astype(np.float32)
+    has = np.isfinite(mesh.uv[mesh.faces]).all(axis=(1, 2))
+    target = np.where(has, mesh.face_material, UNTEXTURED).astype(np.int64)
+    return SceneUV((), None, uv, target)

@@ -23,7 +23,7 @@ from engine.mesh import Mesh
 from engine.params import TextureParams
 from engine.project import SHProjector, SHTexture, psnr, sample_texture, taps, view_weights
 from engine.raster import GBuffers, GLContext, rasterize, rasterize_uv
-from engine.scene_uv import ATLAS, UNTEXTURED, SceneUV, plan_scene_uv
+from engine.scene_uv import ATLAS, UNTEXTURED, SceneUV, obj_material_uv, plan_scene_uv
 from engine.uv import UVReport, prepare_uv
 
 Progress = Callable[[str, int, int], None]
@@ -40,8 +40,8 @@ class TextureResult:
     metrics, timings (seconds per stage), uv_report, latent_texture_size. material_textures: for a
     glTF scene, {glTF material index: (3, T, T) texture in its primitives' own UVs} (else empty).
     atlas_texture: (3, T, T), the scene's shared atlas of unwrapped primitives, or None. scene_uv: the
-    scene's output UVs per primitive (None for other inputs). The export writes them into the input
-    document.
+    scene's output UVs per primitive, or a multi-material OBJ's own UVs (None otherwise). source: the
+    mesh as loaded (its own UVs). The export writes them into the input document.
     """
 
     mesh: Mesh
@@ -57,6 +57,7 @@ class TextureResult:
     material_textures: dict = field(default_factory=dict)
     atlas_texture: torch.Tensor | None = None
     scene_uv: SceneUV | None = None
+    source: Mesh | None = None
 
 
 def auto_latent_size(gbuf: GBuffers, mesh: Mesh, utilization: float, texels_per_pixel: float = 2.0) -> int:
@@ -119,11 +120,11 @@ def texture_mesh(
     target, uv_report = prepare_uv(mesh, diffusion_uv, glctx, texture_size=params.texture_size)
     valid = target.valid_faces()
     # and the output's UVs, decided per primitive (its own TEXCOORD set or the scene's shared atlas)
-    scene_uv = (
-        plan_scene_uv(mesh, params.uv, glctx, texture_size=params.texture_size)
-        if mesh.scene is not None
-        else None
-    )
+    scene_uv = None
+    if mesh.scene is not None:
+        scene_uv = plan_scene_uv(mesh, params.uv, glctx, texture_size=params.texture_size)
+    elif mesh.obj is not None and params.uv != "unwrap" and len(mesh.materials) > 1 and mesh.uv is not None:
+        scene_uv = obj_material_uv(mesh)  # an OBJ's slots keep their own UVs, one texture each
     timings["uv"] = time.perf_counter() - t0
 
     # 2. cameras
@@ -214,7 +215,7 @@ def texture_mesh(
         "inversion": inversion,
         "uv": {"mode": uv_report.mode, "utilization": uv_report.utilization, "overlap": uv_report.overlap},
         "materials": material_report,
-        "primitives": scene_uv.report(mesh.scene) if scene_uv is not None else [],
+        "primitives": scene_uv.report(mesh.scene) if mesh.scene is not None else [],
         "scene_atlas": asdict(scene_uv.atlas) if scene_uv is not None and scene_uv.atlas else None,
         "views": [
             {"label": c.label, "azimuth": c.azimuth, "elevation": c.elevation, "weight": c.weight}
@@ -235,6 +236,7 @@ def texture_mesh(
         material_textures,
         atlas_texture,
         scene_uv,
+        mesh,
     )
 
 
@@ -249,14 +251,31 @@ def bake_scene(
     *,
     fallback: torch.Tensor,
 ) -> tuple[dict[int, torch.Tensor], torch.Tensor | None, list[dict]]:
-    """The textures of a glTF scene, baked from the decoded views (N, 3, H, W) in its output UVs
-    (``plan``): one per material for the primitives that keep their own UVs, one shared atlas for the
-    unwrapped ones. Instances of a mesh share its texels, so every place a primitive is seen counts. A
-    texture no view saw is filled with the mean colour of ``fallback`` (the diffusion's atlas).
+    """The textures of a glTF scene or a multi-material OBJ, baked from the decoded views (N, 3, H, W)
+    in its output UVs (``plan``): one per material (glTF material, or OBJ slot) for the faces that keep
+    their own UVs, one shared atlas for a scene's unwrapped primitives. Instances of a mesh share its
+    texels, so every place a primitive is seen counts. A texture no view saw is filled with the mean
+    colour of ``fallback`` (the diffusion's atlas).
 
-    Returns ({glTF material: (3, size, size) float32 CPU texture}, the atlas or None, a report per
+    Returns ({material: (3, size, size) float32 CPU texture}, the atlas or None, a report per
     material)."""
     scene = mesh.scene
+    if scene is not None:
+        names = {m: scene.material_names.get(m, str(m)) for m in scene.materials}
+        faces_of = scene.material_faces
+
+        def why(m: int) -> str:
+            prims = (k for k, p in enumerate(scene.primitives) if p.material == m)
+            return "; ".join(sorted({plan.primitives[k].reason for k in prims}))
+    else:
+        names = {i: material.name for i, material in enumerate(mesh.materials)}
+
+        def faces_of(m: int) -> np.ndarray:
+            return mesh.face_material == m
+
+        def why(m: int) -> str:
+            return "its faces have no texture coordinates"
+
     device = views.device
     valid = mesh.valid_faces()
     f = mesh.num_faces
@@ -284,16 +303,15 @@ def bake_scene(
     if (drawn & (plan.face_target == ATLAS)).any():
         atlas, atlas_seen, _ = bake(drawn & (plan.face_target == ATLAS))
     report = []
-    for m in scene.materials:
-        faces = scene.material_faces(m) & valid
-        entry = {"material": m, "name": scene.material_names.get(m, str(m)), "faces": int(faces.sum())}
+    for m, name in names.items():
+        faces = faces_of(m) & valid
+        entry = {"material": m, "name": name, "faces": int(faces.sum())}
         if not faces.any():
             report.append({**entry, "textured": False, "reason": "no node of the scene uses it"})
             continue
         kept, atlased = faces & (plan.face_target == m), faces & (plan.face_target == ATLAS)
         if not (kept.any() or atlased.any()):
-            reasons = {plan.primitives[k].reason for k, p in enumerate(scene.primitives) if p.material == m}
-            report.append({**entry, "textured": False, "reason": "; ".join(sorted(reasons))})
+            report.append({**entry, "textured": False, "reason": why(m)})
             continue
         seen, covered, modes = 0, 0, []
         if kept.any():
@@ -701,6 +719,7 @@ def write_outputs(
     from engine.export import (
         atomic_write,
         glb_bytes,
+        obj_structure,
         obj_zip_bytes,
         png_bytes,
         scene_glb_bytes,
@@ -712,14 +731,14 @@ def write_outputs(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    if result.scene_uv is not None:  # a glTF scene comes back as an edit of its own document
+    if result.mesh.scene is not None and result.scene_uv is not None:  # an edit of the input document
         glb = scene_glb_bytes(
             result.mesh.scene, result.material_textures, plan=result.scene_uv, atlas=result.atlas_texture
         )
         atomic_write(out / "model.glb", glb)
     else:
         atomic_write(out / "model.glb", glb_bytes(result.mesh, result.texture))
-    atomic_write(out / "model.zip", obj_zip_bytes(result.mesh, result.texture))
+    atomic_write(out / "model.zip", obj_zip_bytes(result.mesh, result.texture, **obj_structure(result)))
     atomic_write(out / "texture.png", png_bytes(texture_image(result.texture)))
     cams = list(result.cameras) + preview_cameras(4)
     renders = render_textured(glctx, result.mesh, cams, preview_res, texture=result.texture)

@@ -1,0 +1,118 @@
+"""OBJ in and out with its structure: objects, groups and usemtl slots in file order, each slot's own
+texture in its own UVs, and the MTL's other maps and values carried into the OBJ zip."""
+
+from __future__ import annotations
+
+import io
+import zipfile
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from engine.backends.sd2 import load_tiny
+from engine.errors import MeshError
+from engine.mesh import load_mesh
+from engine.obj import parse_mtl_blocks
+from engine.samples import torus
+from engine.texture import TextureParams, texture_mesh, write_outputs
+
+FAST = {"steps": 3, "resolution": 128, "texture_size": 512, "views": 6, "invert_steps": 2}
+FAST["invert_texture_size"] = 128
+
+
+def _png(color, path):
+    ramp = np.linspace(0.5, 1.0, 8)[None, :, None] * np.asarray(color)[None, None, :]
+    Image.fromarray(np.repeat(ramp, 8, axis=0).astype(np.uint8)).save(path)
+
+
+@pytest.fixture
+def two_slot_obj(tmp_path):
+    """Two tori, each its own object, group and material, each with its own 0..1 UV layout; the MTL
+    has a normal map and specular values besides map_Kd."""
+    lines, offset = ["# two slots", "mtllib parts.mtl"], 0
+    for name, group, material, shift in (("body", "shell", "paint", 0.0), ("wheel", "rim", "rubber", 2.5)):
+        t = torus(major=1.0, minor=0.3, segments=12, rings=6, texture_size=8)
+        lines += [f"o {name}", f"g {group}"]
+        lines += [f"v {x + shift} {y} {z}" for x, y, z in t.vertices]
+        lines += [f"vt {u} {v}" for u, v in t.uv]
+        lines.append(f"usemtl {material}")
+        lines += [f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in t.faces + 1 + offset]
+        offset += len(t.vertices)
+    (tmp_path / "parts.obj").write_text("\n".join(lines) + "\n")
+    (tmp_path / "parts.mtl").write_text(
+        "newmtl paint\nKd 0.8 0.1 0.1\nKs 0.5 0.5 0.5\nNs 40\nmap_Kd paint.png\n"
+        "map_Bump -bm 0.7 normal.png\n\n"
+        "newmtl rubber\nKd 0.1 0.1 0.1\nd 0.9\nillum 2\n"
+    )
+    _png((200, 30, 30), tmp_path / "paint.png")
+    _png((128, 128, 255), tmp_path / "normal.png")
+    return tmp_path / "parts.obj"
+
+
+def test_an_obj_loads_with_its_objects_groups_and_slots_in_file_order(two_slot_obj):
+    mesh = load_mesh(two_slot_obj)
+    assert [m.name for m in mesh.materials] == ["paint", "rubber"]
+    assert mesh.obj.objects == ("body", "wheel") and mesh.obj.groups == ("shell", "rim")
+    half = mesh.num_faces // 2
+    assert (mesh.face_material[:half] == 0).all() and (mesh.face_material[half:] == 1).all()
+    assert (mesh.obj.face_object[half:] == 1).all() and mesh.materials[0].image is not None
+    assert "normal.png" in mesh.obj.files
+
+
+def test_a_bad_obj_line_is_a_parse_error(tmp_path):
+    (tmp_path / "bad.obj").write_text("v 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    with pytest.raises(MeshError) as err:
+        load_mesh(tmp_path / "bad.obj")
+    assert err.value.code == "parse_error" and "line 1" in str(err.value)
+    (tmp_path / "far.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n")
+    with pytest.raises(MeshError, match="vertex 9"):
+        load_mesh(tmp_path / "far.obj")
+
+
+def _zip(path):
+    with zipfile.ZipFile(path) as zf:
+        return {name: zf.read(name) for name in zf.namelist()}
+
+
+def _reload(files, tmp_path):
+    out = tmp_path / "reloaded"
+    out.mkdir()
+    for name, data in files.items():
+        (out / name).write_bytes(data)
+    return load_mesh(out / "model.obj")
+
+
+@pytest.mark.parametrize("uv", ["keep", "unwrap"])
+def test_the_obj_zip_keeps_objects_groups_slots_and_the_mtls_other_maps(glctx, two_slot_obj, tmp_path, uv):
+    mesh = load_mesh(two_slot_obj)
+    result = texture_mesh(
+        mesh, TextureParams(prompt="a toy", uv=uv, **FAST), backend=load_tiny(), glctx=glctx
+    )
+    write_outputs(glctx, result, tmp_path / "out", mesh_name="parts.obj")
+    files = _zip(tmp_path / "out" / "model.zip")
+    again = _reload(files, tmp_path)
+    assert again.obj.objects == mesh.obj.objects and again.obj.groups == mesh.obj.groups
+    assert [m.name for m in again.materials] == ["paint", "rubber"]
+    np.testing.assert_array_equal(again.face_material, mesh.face_material)
+    np.testing.assert_array_equal(again.obj.face_group, mesh.obj.face_group)
+    np.testing.assert_allclose(again.vertices[again.faces], mesh.vertices[mesh.faces], atol=1e-6)
+    assert again.has_complete_uv
+    blocks = parse_mtl_blocks(files["model.mtl"].decode())
+    assert "map_Bump -bm 0.7 normal.png" in blocks["paint"] and "Ns 40" in blocks["paint"]
+    assert "d 0.9" in blocks["rubber"] and "illum 2" in blocks["rubber"]
+    assert files["normal.png"] == (two_slot_obj.parent / "normal.png").read_bytes()
+    maps = {name: [ln.split()[-1] for ln in b if ln.startswith("map_Kd")] for name, b in blocks.items()}
+    if uv == "keep":  # each slot its own texture, in its own (overlapping) 0..1 layout
+        assert maps == {"paint": ["texture_0.png"], "rubber": ["texture_1.png"]}
+        np.testing.assert_allclose(again.uv[again.faces], mesh.uv[mesh.faces], atol=1e-6)
+        assert set(result.material_textures) == {0, 1}
+        assert {m["name"]: m["texture"] for m in result.metrics["materials"]} == {
+            "paint": "own",
+            "rubber": "own",
+        }
+    else:  # one atlas for all slots
+        assert maps == {"paint": ["texture.png"], "rubber": ["texture.png"]}
+    for textures in maps.values():
+        image = Image.open(io.BytesIO(files[textures[0]]))
+        assert image.size == (512, 512)
