@@ -815,6 +815,26 @@ components:
             auto sizes it from free device memory; it changes memory and speed, not
             the result'
           title: View Chunk
+        outputs:
+          default:
+          - glb
+          - zip
+          - png
+          description: 'formats to write: glb (model.glb), zip (model.zip: OBJ + MTL
+            + PNGs), png (texture.png), usdz (model.usdz); preview.png, views.png,
+            metrics.json and manifest.json are always written, and the job lists only
+            what was written'
+          items:
+            enum:
+            - glb
+            - zip
+            - png
+            - usdz
+            type: string
+          maxItems: 4
+          minItems: 1
+          title: Outputs
+          type: array
       required:
       - prompt
       title: TextureJobParams

@@ -10,6 +10,10 @@ UV_MODES = ("auto", "keep", "unwrap")
 SCHEDULERS = ("ddim", "euler", "dpmsolver++", "unipc")
 BACKGROUNDS = ("noise", "fixed")
 QUALITIES = ("draft", "standard", "high")
+# the formats a job can write: model.glb, model.zip (OBJ + MTL + PNGs), texture.png, model.usdz
+OUTPUT_FORMATS = ("glb", "zip", "png", "usdz")
+DEFAULT_OUTPUTS = ("glb", "zip", "png")
+OUTPUT_ARTIFACTS = {"glb": "model.glb", "zip": "model.zip", "png": "texture.png", "usdz": "model.usdz"}
 
 # Each quality preset sets these together; a parameter given explicitly wins over its preset.
 # standard is the paper's defaults; draft is for previews and CPU hosts; high for final assets.
@@ -77,7 +81,8 @@ class TextureParams:
     ``quality`` fills the preset fields (steps, views, resolution, invert_steps, texture_size,
     latent_texture_size) left as None; explicit values win. ``view_chunk`` bounds how many views one
     batched op (UNet, decode, inversion backward) takes at once: "auto" sizes it from free device memory;
-    it changes memory and speed, not the result.
+    it changes memory and speed, not the result. ``outputs``: the formats to write (OUTPUT_FORMATS);
+    previews, metrics and the manifest are always written.
     """
 
     prompt: str
@@ -107,6 +112,7 @@ class TextureParams:
     invert_tol: float = 1e-3
     invert_texture_size: int = 512
     view_chunk: int | str = "auto"
+    outputs: tuple[str, ...] = DEFAULT_OUTPUTS
 
     def __post_init__(self) -> None:
         for name in PRESET_FIELDS:
@@ -148,6 +154,9 @@ class TextureParams:
             raise ValueError(f"camera_layout must be one of {LAYOUTS}, got {self.camera_layout!r}")
         if self.uv not in UV_MODES:
             raise ValueError(f"uv must be one of {UV_MODES}, got {self.uv!r}")
+        outputs = tuple(self.outputs)
+        if not outputs or len(set(outputs)) != len(outputs) or not set(outputs) <= set(OUTPUT_FORMATS):
+            raise ValueError(f"outputs must be distinct formats among {OUTPUT_FORMATS}, got {self.outputs!r}")
         if self.scheduler not in SCHEDULERS:
             raise ValueError(f"scheduler must be one of {SCHEDULERS}, got {self.scheduler!r}")
         if self.background not in BACKGROUNDS:

@@ -20,7 +20,7 @@ from engine.cameras import Camera, make_cameras
 from engine.chunks import FREE_SHARE, Chunker, auto_chunk, free_bytes, resolve_chunk, slices
 from engine.errors import CanceledError
 from engine.mesh import Mesh
-from engine.params import TextureParams
+from engine.params import OUTPUT_ARTIFACTS, OUTPUT_FORMATS, TextureParams
 from engine.project import SHProjector, SHTexture, psnr, sample_texture, taps, view_weights
 from engine.raster import GBuffers, GLContext, rasterize, rasterize_uv
 from engine.scene_uv import ATLAS, UNTEXTURED, SceneUV, obj_material_uv, plan_scene_uv
@@ -710,8 +710,9 @@ def peak_memory(device: torch.device) -> dict:
 def write_outputs(
     glctx: GLContext, result: TextureResult, out_dir, *, mesh_name: str = "mesh", preview_res: int = 384
 ) -> dict:
-    """Write model.glb, model.zip, texture.png, preview.png, views.png, metrics.json and manifest.json
-    (each written then renamed). Returns the manifest. For a glTF scene, model.glb is the input
+    """Write the formats of ``params.outputs`` (model.glb, model.zip, texture.png, model.usdz), then
+    preview.png, views.png, metrics.json and manifest.json (each written then renamed). Returns the
+    manifest, whose ``artifacts`` lists what was written. For a glTF scene, model.glb is the input
     document with its materials' base colours replaced; the others hold the flattened atlas result."""
     import json
     from pathlib import Path
@@ -731,15 +732,25 @@ def write_outputs(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    if result.mesh.scene is not None and result.scene_uv is not None:  # an edit of the input document
-        glb = scene_glb_bytes(
-            result.mesh.scene, result.material_textures, plan=result.scene_uv, atlas=result.atlas_texture
-        )
+    formats = result.params.outputs
+    written = []
+    if "glb" in formats:
+        if result.mesh.scene is not None and result.scene_uv is not None:  # an edit of the input document
+            glb = scene_glb_bytes(
+                result.mesh.scene, result.material_textures, plan=result.scene_uv, atlas=result.atlas_texture
+            )
+        else:
+            glb = glb_bytes(result.mesh, result.texture)
         atomic_write(out / "model.glb", glb)
-    else:
-        atomic_write(out / "model.glb", glb_bytes(result.mesh, result.texture))
-    atomic_write(out / "model.zip", obj_zip_bytes(result.mesh, result.texture, **obj_structure(result)))
-    atomic_write(out / "texture.png", png_bytes(texture_image(result.texture)))
+    if "zip" in formats:
+        atomic_write(out / "model.zip", obj_zip_bytes(result.mesh, result.texture, **obj_structure(result)))
+    if "png" in formats:
+        atomic_write(out / "texture.png", png_bytes(texture_image(result.texture)))
+    if "usdz" in formats:
+        from engine.usdz import usdz_bytes
+
+        atomic_write(out / "model.usdz", usdz_bytes(result))
+    written += [OUTPUT_ARTIFACTS[f] for f in OUTPUT_FORMATS if f in formats]
     cams = list(result.cameras) + preview_cameras(4)
     renders = render_textured(glctx, result.mesh, cams, preview_res, texture=result.texture)
     atomic_write(out / "preview.png", png_bytes(grid(renders, columns=max(4, len(result.cameras)))))
@@ -749,5 +760,6 @@ def write_outputs(
     atomic_write(out / "metrics.json", (json.dumps(_jsonable(metrics), indent=2) + "\n").encode())
     man = manifest(result, mesh_name, glctx, peak_memory(torch.device(result.backend.get("device", "cpu"))))
     man["seconds"] = timings
+    man["artifacts"] = written + ["preview.png", "views.png", "metrics.json", "manifest.json"]
     atomic_write(out / "manifest.json", (json.dumps(_jsonable(man), indent=2, default=str) + "\n").encode())
     return man

@@ -7,7 +7,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from engine.params import BOUNDS, MAX_PROMPT, PRESETS
+from engine.params import BOUNDS, DEFAULT_OUTPUTS, MAX_PROMPT, PRESETS
 
 STATUSES = ("queued", "running", "succeeded", "failed", "canceled")
 Status = Literal["queued", "running", "succeeded", "failed", "canceled"]
@@ -15,6 +15,7 @@ EVENTS = ("status", "stage", "progress", "log", "terminal")
 ARTIFACTS = {
     "model.glb": "model/gltf-binary",
     "model.zip": "application/zip",
+    "model.usdz": "model/vnd.usdz+zip",
     "texture.png": "image/png",
     "preview.png": "image/png",
     "views.png": "image/png",
@@ -82,6 +83,20 @@ class TextureJobParams(BaseModel):
         description="views per batched GPU op (UNet, decode, inversion backward): auto sizes it from "
         "free device memory; it changes memory and speed, not the result",
     )
+    outputs: list[Literal["glb", "zip", "png", "usdz"]] = Field(
+        default=list(DEFAULT_OUTPUTS),
+        min_length=1,
+        max_length=4,
+        description="formats to write: glb (model.glb), zip (model.zip: OBJ + MTL + PNGs), png "
+        "(texture.png), usdz (model.usdz); preview.png, views.png, metrics.json and manifest.json are "
+        "always written, and the job lists only what was written",
+    )
+
+    @model_validator(mode="after")
+    def _distinct_outputs(self) -> TextureJobParams:
+        if len(set(self.outputs)) != len(self.outputs):
+            raise ValueError(f"outputs must not repeat a format, got {self.outputs}")
+        return self
 
 
 class ImagesJobParams(BaseModel):

@@ -75,6 +75,8 @@ def test_bad_parameter_names_itself(tmp_path):
         "rebake", str(src), "--out", str(tmp_path / "o"), "--uv", "keep", "--camera-layout", "list"
     )
     assert proc.returncode == 2 and "angles" in proc.stderr
+    proc = meshtex("texture", str(src), "--prompt", "x", "--out", str(tmp_path / "o"), "--outputs", "glb,fbx")
+    assert proc.returncode == 2 and "--outputs" in proc.stderr and "fbx" in proc.stderr
 
 
 def test_texture_with_tiny_writes_every_artifact(tmp_path):
@@ -105,11 +107,14 @@ def test_texture_with_tiny_writes_every_artifact(tmp_path):
         "cpu",
         "--quality",
         "draft",
+        "--outputs",
+        "glb,zip,png,usdz",
     )
     assert proc.returncode == 0, proc.stderr
     for name in (
         "model.glb",
         "model.zip",
+        "model.usdz",
         "texture.png",
         "preview.png",
         "views.png",

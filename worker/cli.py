@@ -8,7 +8,7 @@ import sys
 import time
 from pathlib import Path
 
-from engine.params import QUALITIES
+from engine.params import DEFAULT_OUTPUTS, OUTPUT_FORMATS, QUALITIES
 
 
 def _angles(text: str) -> list[tuple[float, float]]:
@@ -139,6 +139,7 @@ def cmd_texture(args: argparse.Namespace) -> int:
         invert_lr=args.invert_lr,
         invert_texture_size=args.invert_texture_size,
         view_chunk=args.view_chunk,
+        outputs=args.outputs,
     )
     params.check()
     mesh = load_mesh(args.mesh, limits=MeshLimits(max_faces=args.max_faces))
@@ -389,6 +390,16 @@ def cmd_submit(args: argparse.Namespace) -> int:
     return submit(args)
 
 
+def _outputs(text: str) -> tuple[str, ...]:
+    formats = tuple(f.strip() for f in text.split(",") if f.strip())
+    unknown = [f for f in formats if f not in OUTPUT_FORMATS]
+    if not formats or unknown or len(set(formats)) != len(formats):
+        raise argparse.ArgumentTypeError(
+            f"expected distinct formats of {', '.join(OUTPUT_FORMATS)}, got {text!r}"
+        )
+    return formats
+
+
 def _add_rebake_options(p: argparse.ArgumentParser, default_uv: str = "keep") -> None:
     p.add_argument("--out", required=True, type=Path, help="output directory")
     p.add_argument("--uv", choices=["keep", "unwrap", "auto"], default=default_uv)
@@ -465,6 +476,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=_latent_size,
         default="auto",
         help="views per batched GPU op: auto (from free device memory) or N; memory, not the result",
+    )
+    p.add_argument(
+        "--outputs",
+        type=_outputs,
+        default=DEFAULT_OUTPUTS,
+        help=f"comma-separated formats to write, of {','.join(OUTPUT_FORMATS)} (default: glb,zip,png)",
     )
     p.add_argument("--max-faces", type=int, default=500_000)
     _add_model_options(p)

@@ -26,15 +26,6 @@ DEFAULT_STAGE_RATES = {
     "export": 1.0,
 }
 RATE_MEMORY = 0.5  # weight of the old rate in the moving average
-OUTPUTS_TEXTURE = (
-    "model.glb",
-    "model.zip",
-    "texture.png",
-    "preview.png",
-    "views.png",
-    "metrics.json",
-    "manifest.json",
-)
 PROGRESS_EVERY_S = 0.25
 
 
@@ -271,6 +262,8 @@ def _texture(ctx, rec, params, mesh, tmp: Path, report, should_cancel):
     model = ctx.resolve_model(params.pop("model", "auto"))
     if params.get("angles"):
         params["angles"] = tuple(tuple(a) for a in params["angles"])
+    if params.get("outputs"):
+        params["outputs"] = tuple(params["outputs"])
     params["quality"] = params.get("quality") or ctx.default_quality(model)
     tp = TextureParams(**params)
     report.plan(model, stage_work(tp))
@@ -288,12 +281,12 @@ def _texture(ctx, rec, params, mesh, tmp: Path, report, should_cancel):
         mesh, tp, backend=backend, glctx=ctx.gl(), progress=report, should_cancel=should_cancel
     )
     report("export", 0, 1)
-    write_outputs(ctx.gl(), result, tmp, mesh_name=rec.get("input_name") or "mesh")
+    written = write_outputs(ctx.gl(), result, tmp, mesh_name=rec.get("input_name") or "mesh")["artifacts"]
     report("export", 1, 1)
     metrics = {k: v for k, v in result.metrics.items() if k != "views"}
     metrics["seconds"] = dict(result.timings)
     metrics["quality"] = tp.quality
-    return OUTPUTS_TEXTURE, metrics
+    return tuple(written), metrics
 
 
 def _images(ctx, rec, params, tmp: Path, report, should_cancel):

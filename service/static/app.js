@@ -2,7 +2,7 @@
 const STAGES = ["load", "uv", "cameras", "rasterize", "diffuse", "invert", "bake", "export"];
 const FORM_PARAMS = ["model", "quality", "seed", "views", "camera_layout", "guidance_scale", "steps", "sh_order", "alpha",
   "resolution", "invert_steps",
-  "latent_texture_size", "texture_size", "uv"];
+  "latent_texture_size", "texture_size", "uv", "outputs"];
 const TERMINAL = ["succeeded", "failed", "canceled"];
 const state = { key: localStorage.getItem("meshtex.apiKey") || "", schema: null, stop: [], blobs: new Map() };
 
@@ -153,6 +153,14 @@ function presetHint(prop) {
 function paramField(name, prop) {
   const id = `f-${name}`;
   const label = name.replace(/_/g, " ");
+  if (prop.type === "array" && prop.items && prop.items.enum) {  // a set of choices: one checkbox each
+    const boxes = prop.items.enum.map((opt) => el("label", { class: "choice" },
+      el("input", { type: "checkbox", name, value: opt, ...((prop.default || []).includes(opt) ? { checked: "" } : {}) }),
+      ` ${opt}`));
+    return el("div", { class: "field", id }, el("span", { class: "label" }, label), el("div", {}, ...boxes),
+      el("small", { class: "hint" }, `default ${(prop.default || []).join(", ")}`),
+      el("p", { class: "error", "data-error-for": name }));
+  }
   const kinds = prop.anyOf || [];
   const options = prop.enum || kinds.flatMap((a) => a.enum || (a.const !== undefined ? [a.const] : []));
   const nullable = kinds.some((a) => a.type === "null");
@@ -208,6 +216,10 @@ function collectParams(form) {
   if (form.negative_prompt.value.trim()) params.negative_prompt = form.negative_prompt.value.trim();
   for (const name of FORM_PARAMS) {
     const input = form.querySelector(`[name="${name}"]`);
+    if (input && input.type === "checkbox") {
+      params[name] = [...form.querySelectorAll(`[name="${name}"]:checked`)].map((b) => b.value);
+      continue;
+    }
     if (!input || input.value === "") continue;
     const raw = input.value.trim();
     if (input.dataset.kind === "integer") params[name] = Number.parseInt(raw, 10);

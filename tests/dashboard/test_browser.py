@@ -132,6 +132,9 @@ def fill_fast(page, mesh_file: Path, prompt: str, **extra) -> None:
 
 def test_submit_watch_and_inspect_a_job(page, server, mesh_file, artifacts):
     fill_fast(page, mesh_file, "a glazed donut", **{"#f-steps": "120"})
+    boxes = page.eval_on_selector_all("#f-outputs input", "els => els.map(e => [e.value, e.checked])")
+    assert boxes == [["glb", True], ["zip", True], ["png", True], ["usdz", False]]
+    page.check("#f-outputs input[value=usdz]")
     page.click("#submit-button")
     row = page.locator("li.job").first
     row.wait_for()
@@ -166,6 +169,7 @@ def test_submit_watch_and_inspect_a_job(page, server, mesh_file, artifacts):
     names = links.all_inner_texts()
     assert set(names) >= {
         "model.glb",
+        "model.usdz",
         "model.zip",
         "texture.png",
         "preview.png",

@@ -86,9 +86,8 @@ def _reload(files, tmp_path):
 @pytest.mark.parametrize("uv", ["keep", "unwrap"])
 def test_the_obj_zip_keeps_objects_groups_slots_and_the_mtls_other_maps(glctx, two_slot_obj, tmp_path, uv):
     mesh = load_mesh(two_slot_obj)
-    result = texture_mesh(
-        mesh, TextureParams(prompt="a toy", uv=uv, **FAST), backend=load_tiny(), glctx=glctx
-    )
+    params = TextureParams(prompt="a toy", uv=uv, outputs=("glb", "zip", "png", "usdz"), **FAST)
+    result = texture_mesh(mesh, params, backend=load_tiny(), glctx=glctx)
     write_outputs(glctx, result, tmp_path / "out", mesh_name="parts.obj")
     files = _zip(tmp_path / "out" / "model.zip")
     again = _reload(files, tmp_path)
@@ -116,3 +115,15 @@ def test_the_obj_zip_keeps_objects_groups_slots_and_the_mtls_other_maps(glctx, t
     for textures in maps.values():
         image = Image.open(io.BytesIO(files[textures[0]]))
         assert image.size == (512, 512)
+    if uv == "keep":  # model.usdz: one subset per slot, each bound to its own texture
+        pxr = pytest.importorskip("pxr")
+        from pxr import Usd, UsdGeom, UsdShade
+
+        stage = Usd.Stage.Open(str(tmp_path / "out" / "model.usdz"))
+        (prim,) = [p for p in stage.Traverse() if p.GetTypeName() == "Mesh"]
+        subsets = UsdGeom.Subset.GetAllGeomSubsets(UsdGeom.Imageable(prim))
+        assert [s.GetPrim().GetName() for s in subsets] == ["paint", "rubber"] and pxr
+        counts = [len(s.GetIndicesAttr().Get()) for s in subsets]
+        assert counts == [int((mesh.face_material == k).sum()) for k in (0, 1)]
+        bound = [UsdShade.MaterialBindingAPI(s.GetPrim()).ComputeBoundMaterial()[0] for s in subsets]
+        assert [m.GetPrim().GetName() for m in bound] == ["paint", "rubber"]

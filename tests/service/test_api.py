@@ -516,3 +516,25 @@ def test_a_glb_scene_job_returns_the_scene_with_new_base_colours(live, tmp_path)
     doc_in, doc_out = json.loads(json_in), json.loads(json_out)
     assert doc_out["nodes"] == doc_in["nodes"] and doc_out["meshes"] == doc_in["meshes"]
     assert blob_out[: len(blob_in)] == blob_in and len(doc_out["images"]) == len(doc_in["images"]) + 2
+
+
+def test_outputs_choose_the_formats_and_the_job_lists_only_what_was_written(live, tmp_path):
+    from tests.engine.scenes import write_scene_glb
+
+    data = write_scene_glb(tmp_path / "scene.glb", wheel_uv=False).read_bytes()
+    params = {"prompt": "a toy truck", **FAST, "outputs": ["glb", "usdz"]}
+    done = wait_for(live.client, post(live.client, data, params, name="scene.glb").json()["id"])
+    assert done["status"] == "succeeded", done
+    assert set(done["artifacts"]) == {"model.glb", "model.usdz", "preview.png", "views.png"} | {
+        "metrics.json",
+        "manifest.json",
+    }
+    usdz = live.client.get(done["artifacts"]["model.usdz"], headers=auth("alice"))
+    assert usdz.status_code == 200 and usdz.headers["content-type"] == "model/vnd.usdz+zip"
+    assert usdz.content[:2] == b"PK"  # a usdz is a zip package
+    assert [p["uv"] for p in done["metrics"]["primitives"]] == ["keep", "unwrap"]
+    missing = live.client.get(f"/v1/jobs/{done['id']}/artifacts/model.zip", headers=auth("alice"))
+    assert_problem(missing, 404, "artifact_not_found")
+    for bad in (["glb", "glb"], [], ["fbx"]):
+        resp = post(live.client, data, {"prompt": "x", **FAST, "outputs": bad}, name="scene.glb")
+        assert_problem(resp, 422, "invalid_params")
