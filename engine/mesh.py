@@ -344,11 +344,13 @@ def _load_single(path: Path, fmt: str, limits: MeshLimits) -> Mesh:
 
     if fmt in ("glb", "gltf"):
         check_gltf_extensions(gltf_json(path, fmt))
-    if fmt == "glb":  # read as a scene, so that the output can be an edit of this document
+    if fmt in ("glb", "gltf"):  # read as a scene, so that the output can be an edit of this document
+        from engine.gltf_io import gltf_as_glb
         from engine.scene import load_glb_scene
 
         try:
-            mesh = load_glb_scene(path)
+            packed = gltf_as_glb(path.read_bytes(), SafeResolver(path.parent)) if fmt == "gltf" else None
+            mesh = load_glb_scene(path, data=packed)
         except MemoryError as exc:
             raise MeshError("the mesh is too large to load", code="file_too_large") from exc
         validate_mesh(mesh, limits)

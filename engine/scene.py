@@ -223,15 +223,16 @@ def _base_color(doc, blob: bytes, material: int | None, name: str):
     return Material(name=mat.name or name, base_color=factor, image=image)  # type: ignore[arg-type]
 
 
-def load_glb_scene(path: str | Path, name: str | None = None):
+def load_glb_scene(path: str | Path, name: str | None = None, *, data: bytes | None = None):
     """Flatten a binary glTF (the default scene's node tree, every instance) into a world-space Mesh
-    with its :class:`SceneMap` (``mesh.scene``). Raises :class:`MeshError` with a code."""
+    with its :class:`SceneMap` (``mesh.scene``); ``data``: the file's bytes when they are not at
+    ``path`` (a .gltf packed as a .glb). Raises :class:`MeshError` with a code."""
     from pygltflib import GLTF2
 
     from engine.mesh import Mesh
 
     path = Path(path)
-    data = path.read_bytes()
+    data = path.read_bytes() if data is None else data
     json_chunk, blob = _glb_parts(data)
     try:
         doc = GLTF2.from_json(json_chunk.decode("utf-8"))

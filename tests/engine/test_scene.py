@@ -4,6 +4,7 @@ UVs, and model.glb as an edit of the input document."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -239,3 +240,60 @@ def test_oracle_retexturing_of_the_milk_truck_reproduces_each_material(glctx, sh
         figure = psnr(result.atlas_texture, colour, seen)
         print(f"{name} (atlas): {figure:.2f} dB over {int(seen.sum())} seen texels")
         assert figure >= 24.0, name
+
+
+def _as_gltf(glb: Path, folder: Path, *, embed: bool) -> Path:
+    """The scene as a .gltf: its buffer and images as files beside it, or as data URIs."""
+    import base64
+
+    (folder / "textures").mkdir(parents=True, exist_ok=True)
+    json_chunk, blob = _glb_parts(glb.read_bytes())
+    doc = json.loads(json_chunk)
+
+    def uri(name: str, data: bytes, mime: str) -> str:
+        if embed:
+            return f"data:{mime};base64," + base64.b64encode(data).decode()
+        (folder / name).write_bytes(data)
+        return name.replace(" ", "%20")  # a URI, percent-encoded
+
+    for i, image in enumerate(doc["images"]):
+        view = doc["bufferViews"][image.pop("bufferView")]
+        start = view.get("byteOffset", 0)
+        image["uri"] = uri(
+            f"textures/image {i}.png", blob[start : start + view["byteLength"]], image.pop("mimeType")
+        )
+    doc["buffers"][0]["uri"] = uri("scene.bin", blob, "application/octet-stream")
+    out = folder / "scene.gltf"
+    out.write_text(json.dumps(doc))
+    return out
+
+
+@pytest.mark.parametrize("embed", [True, False])
+def test_a_gltf_with_data_uris_or_its_files_in_a_bundle_is_the_same_scene(glctx, scene_glb, tmp_path, embed):
+    from tests.engine.meshfiles import zip_folder
+
+    gltf = _as_gltf(scene_glb, tmp_path / "src", embed=embed)
+    upload = gltf if embed else zip_folder(tmp_path / "src", tmp_path / "scene.zip")
+    mesh, reference = load_mesh(upload), load_mesh(scene_glb)
+    assert mesh.scene is not None and mesh.num_faces == reference.num_faces
+    np.testing.assert_array_equal(mesh.vertices, reference.vertices)
+    np.testing.assert_array_equal(mesh.materials[0].image, reference.materials[0].image)
+    result = texture_mesh(mesh, TextureParams(prompt="a toy truck", **FAST), backend=load_tiny(), glctx=glctx)
+    write_outputs(glctx, result, tmp_path / "out", mesh_name="scene.gltf")
+    validate_glb(tmp_path / "out" / "model.glb")
+    _, _, raw_out = _doc(tmp_path / "out" / "model.glb")
+    raw_in = json.loads(gltf.read_text())
+    assert raw_out["nodes"] == raw_in["nodes"] and raw_out["meshes"] == raw_in["meshes"]
+    assert [m["name"] for m in raw_out["materials"]] == [m["name"] for m in raw_in["materials"]]
+
+
+def test_a_gltf_whose_files_are_not_in_the_upload_is_refused(scene_glb, tmp_path):
+    from engine.errors import MeshError
+
+    gltf = _as_gltf(scene_glb, tmp_path / "src", embed=False)
+    alone = tmp_path / "alone"
+    alone.mkdir()
+    (alone / "scene.gltf").write_bytes(gltf.read_bytes())
+    with pytest.raises(MeshError) as err:
+        load_mesh(alone / "scene.gltf")
+    assert err.value.code == "parse_error" and "not in the upload" in str(err.value)
