@@ -100,7 +100,10 @@ def obj_zip_bytes(
         if not textures and (mesh.uv is None or not np.isfinite(mesh.uv).all()):
             raise ValueError("mesh must have complete UVs to export a textured OBJ")
         if textures:
-            names = {slot: f"texture_{slot}.png" for slot in sorted(textures)}
+            first = {}  # slots that share a texture share its file
+            for slot in sorted(textures):
+                first.setdefault(id(textures[slot]), slot)
+            names = {slot: f"texture_{first[id(textures[slot])]}.png" for slot in sorted(textures)}
             images = {names[slot]: textures[slot] for slot in names}
         else:
             names = dict.fromkeys(range(len(mesh.materials)), "texture.png")
@@ -146,65 +149,68 @@ def scene_glb_bytes(
     animation and skin is the input's; the input's binary buffer is kept byte for byte, new data is
     appended after it."""
     import copy
+    import json
     import struct
 
-    from pygltflib import (
-        GLTF2,
-        Accessor,
-        Buffer,
-        BufferView,
-        Image,
-        Material,
-        PbrMetallicRoughness,
-        Sampler,
-        Texture,
-        TextureInfo,
-    )
+    from pygltflib import GLTF2
 
     from engine.scene import _glb_parts, read_accessor
 
     json_chunk, blob = _glb_parts(scene.source)
-    doc = GLTF2.from_json(json_chunk.decode("utf-8"))
+    doc = json.loads(json_chunk)  # edited as JSON, so every value and default stays as it was written
+    reader = GLTF2.from_json(json_chunk.decode("utf-8"))  # only to read accessors
     out = bytearray(blob)
-    if not doc.buffers:
-        doc.buffers.append(Buffer(byteLength=0))
+    buffers = doc.setdefault("buffers", [])
+    if not buffers:
+        buffers.append({"byteLength": 0})
+
+    def listed(key: str) -> list:
+        return doc.setdefault(key, [])
 
     def append(data: bytes, *, stride: int | None = None, target: int | None = None) -> int:
         out.extend(b"\x00" * (-len(out) % 4))
-        doc.bufferViews.append(
-            BufferView(buffer=0, byteOffset=len(out), byteLength=len(data), byteStride=stride, target=target)
-        )
+        view = {"buffer": 0, "byteOffset": len(out), "byteLength": len(data)}
+        if stride is not None:
+            view["byteStride"] = stride
+        if target is not None:
+            view["target"] = target
+        listed("bufferViews").append(view)
         out.extend(data)
-        return len(doc.bufferViews) - 1
+        return len(doc["bufferViews"]) - 1
 
-    sampler = len(doc.samplers)
-    doc.samplers.append(Sampler(magFilter=9729, minFilter=9987, wrapS=10497, wrapT=10497))
+    samplers = listed("samplers")
+    samplers.append({"magFilter": 9729, "minFilter": 9987, "wrapS": 10497, "wrapT": 10497})
+    sampler = len(samplers) - 1
 
     def add_texture(texture, name: str) -> int:
         view = append(png_bytes(texture_image(texture)))
-        doc.images.append(Image(bufferView=view, mimeType="image/png", name=name))
-        doc.textures.append(Texture(sampler=sampler, source=len(doc.images) - 1))
-        return len(doc.textures) - 1
+        listed("images").append({"bufferView": view, "mimeType": "image/png", "name": name})
+        listed("textures").append({"sampler": sampler, "source": len(doc["images"]) - 1})
+        return len(doc["textures"]) - 1
 
-    def point(mat, texture: int, texcoord: int) -> None:
-        pbr = mat.pbrMetallicRoughness or PbrMetallicRoughness()
+    def point(mat: dict, texture: int, texcoord: int) -> None:
+        pbr = mat.setdefault("pbrMetallicRoughness", {})
         # the bake used the raw TEXCOORD set, so a KHR_texture_transform of the old texture does not apply
-        pbr.baseColorTexture = TextureInfo(index=texture, texCoord=texcoord or None)
-        pbr.baseColorFactor = [1.0, 1.0, 1.0, 1.0]
-        mat.pbrMetallicRoughness = pbr
+        pbr["baseColorTexture"] = {"index": texture, **({"texCoord": texcoord} if texcoord else {})}
+        pbr["baseColorFactor"] = [1.0, 1.0, 1.0, 1.0]
 
+    materials = listed("materials")
+    added: dict[int, int] = {}  # one image for a texture that several materials share
     for material, texture in sorted(textures.items()):
-        mat = doc.materials[material]
-        old = mat.pbrMetallicRoughness.baseColorTexture if mat.pbrMetallicRoughness else None
-        point(mat, add_texture(texture, f"meshtex {mat.name or material}"), (old.texCoord or 0) if old else 0)
+        mat = materials[material]
+        old = mat.get("pbrMetallicRoughness", {}).get("baseColorTexture") or {}
+        if id(texture) not in added:
+            added[id(texture)] = add_texture(texture, f"meshtex {mat.get('name') or material}")
+        point(mat, added[id(texture)], int(old.get("texCoord", 0)))
 
     unwrapped = [k for k, p in enumerate(plan.primitives) if p.mode == "unwrap"] if plan else []
     if unwrapped and atlas is not None:
         atlas_index = add_texture(atlas, "meshtex atlas")
+        accessors = listed("accessors")
 
         def gathered(accessor: int, vmap: np.ndarray, target: int | None) -> int:
-            acc = doc.accessors[accessor]
-            data = read_accessor(doc, blob, accessor, raw=True)[vmap]
+            acc = accessors[accessor]
+            data = read_accessor(reader, blob, accessor, raw=True)[vmap]
             rows = data.astype(data.dtype.newbyteorder("<")).tobytes()
             item = data.dtype.itemsize * data.shape[1]
             stride = None
@@ -213,27 +219,25 @@ def scene_glb_bytes(
                 padded = np.zeros((len(data), stride), np.uint8)
                 padded[:, :item] = np.frombuffer(rows, np.uint8).reshape(len(data), item)
                 rows = padded.tobytes()
-            view = append(rows, stride=stride, target=target)
-            extra = {"min": data.min(0).tolist(), "max": data.max(0).tolist()} if len(data) else {}
-            doc.accessors.append(
-                Accessor(
-                    bufferView=view,
-                    componentType=acc.componentType,
-                    normalized=acc.normalized,
-                    count=len(data),
-                    type=acc.type,
-                    **(extra if doc.accessors[accessor].min is not None else {}),
-                )
-            )
-            return len(doc.accessors) - 1
+            new = {
+                "bufferView": append(rows, stride=stride, target=target),
+                "componentType": acc["componentType"],
+                "count": len(data),
+                "type": acc["type"],
+            }
+            if acc.get("normalized"):
+                new["normalized"] = True
+            if "min" in acc and len(data):
+                new["min"], new["max"] = data.min(0).tolist(), data.max(0).tolist()
+            accessors.append(new)
+            return len(accessors) - 1
 
-        def new_accessor(array: np.ndarray, component: int, kind: str, target: int, bounds: bool) -> int:
+        def new_accessor(array: np.ndarray, component: int, kind: str, target: int) -> int:
             view = append(array.tobytes(), target=target)
-            extra = {"min": array.min(0).tolist(), "max": array.max(0).tolist()} if bounds else {}
-            doc.accessors.append(
-                Accessor(bufferView=view, componentType=component, count=len(array), type=kind, **extra)
+            accessors.append(
+                {"bufferView": view, "componentType": component, "count": len(array), "type": kind}
             )
-            return len(doc.accessors) - 1
+            return len(accessors) - 1
 
         kept_materials = {
             scene.primitives[k].material for k, p in enumerate(plan.primitives) if p.mode != "unwrap"
@@ -241,41 +245,39 @@ def scene_glb_bytes(
         atlas_material: dict[tuple[int | None, int], int] = {}
         for k in unwrapped:
             info, p = scene.primitives[k], plan.primitives[k]
-            prim = doc.meshes[info.mesh].primitives[info.index]
-            attrs = prim.attributes
-            for name, accessor in list(vars(attrs).items()):
-                if accessor is not None:
-                    setattr(attrs, name, gathered(accessor, p.vertex_map, 34962))
-            for target in prim.targets or []:
+            prim = doc["meshes"][info.mesh]["primitives"][info.index]
+            attrs = prim["attributes"]
+            for name, accessor in list(attrs.items()):
+                attrs[name] = gathered(accessor, p.vertex_map, 34962)
+            for target in prim.get("targets") or []:
                 for name, accessor in list(target.items()):
-                    if accessor is not None:
-                        target[name] = gathered(accessor, p.vertex_map, 34962)
+                    target[name] = gathered(accessor, p.vertex_map, 34962)
             uv = p.uv.astype(np.float32).copy()
             uv[:, 1] = 1.0 - uv[:, 1]  # glTF's v runs down the image
-            setattr(attrs, f"TEXCOORD_{p.texcoord}", new_accessor(uv, 5126, "VEC2", 34962, False))
+            attrs[f"TEXCOORD_{p.texcoord}"] = new_accessor(uv, 5126, "VEC2", 34962)
             big = len(p.vertex_map) > 65535
             idx = p.faces.astype(np.uint32 if big else np.uint16).reshape(-1, 1)
-            prim.indices = new_accessor(idx, 5125 if big else 5123, "SCALAR", 34963, False)
-            prim.mode = 4
+            prim["indices"] = new_accessor(idx, 5125 if big else 5123, "SCALAR", 34963)
+            prim["mode"] = 4
             key = (info.material, p.texcoord)
             if key not in atlas_material:
                 if info.material is None:
-                    doc.materials.append(Material(name="meshtex atlas", doubleSided=True))
-                    mat_index = len(doc.materials) - 1
+                    materials.append({"name": "meshtex atlas", "doubleSided": True})
+                    mat_index = len(materials) - 1
                 elif info.material in kept_materials or any(m == info.material for m, _ in atlas_material):
-                    doc.materials.append(copy.deepcopy(doc.materials[info.material]))
-                    mat_index = len(doc.materials) - 1
-                    base = doc.materials[info.material].name or f"material_{info.material}"
-                    doc.materials[mat_index].name = f"{base} (meshtex atlas)"
+                    materials.append(copy.deepcopy(materials[info.material]))
+                    mat_index = len(materials) - 1
+                    base = materials[info.material].get("name") or f"material_{info.material}"
+                    materials[mat_index]["name"] = f"{base} (meshtex atlas)"
                 else:
                     mat_index = info.material
-                point(doc.materials[mat_index], atlas_index, p.texcoord)
+                point(materials[mat_index], atlas_index, p.texcoord)
                 atlas_material[key] = mat_index
-            prim.material = atlas_material[key]
+            prim["material"] = atlas_material[key]
 
     out.extend(b"\x00" * (-len(out) % 4))
-    doc.buffers[0].byteLength = len(out)
-    body = doc.gltf_to_json(separators=(",", ":"), indent=None).encode("utf-8")
+    buffers[0]["byteLength"] = len(out)
+    body = json.dumps(doc, separators=(",", ":")).encode("utf-8")
     body += b" " * (-len(body) % 4)
     total = 12 + 8 + len(body) + 8 + len(out)
     return b"".join(

@@ -28,6 +28,7 @@ from engine.uv import UVReport, prepare_uv
 
 Progress = Callable[[str, int, int], None]
 CancelCheck = Callable[[], bool]
+MAX_SHARED_OVERLAP = 0.02  # share of texels two materials' own UVs may both cover and still share a texture
 STAGES = ("uv", "cameras", "rasterize", "diffuse", "invert", "bake")
 
 
@@ -302,6 +303,17 @@ def bake_scene(
     atlas, atlas_seen = None, None
     if (drawn & (plan.face_target == ATLAS)).any():
         atlas, atlas_seen, _ = bake(drawn & (plan.face_target == ATLAS))
+    # materials whose own UV layouts do not overlap one another share one texture (as the input's
+    # materials often share one image); overlapping ones (each its own 0..1 square) get one each
+    kept_of = {m: faces_of(m) & valid & (plan.face_target == m) for m in names}
+    kept_of = {m: f for m, f in kept_of.items() if f.any()}
+    shared = None
+    if len(kept_of) > 1:
+        masks = torch.stack([rasterize_uv(glctx, uv, corners[f], 512).mask for f in kept_of.values()])
+        layers = masks.sum(0)
+        covered = int((layers > 0).sum())
+        if covered and int((layers > 1).sum()) / covered <= MAX_SHARED_OVERLAP:
+            shared = bake(np.logical_or.reduce(list(kept_of.values())))
     report = []
     for m, name in names.items():
         faces = faces_of(m) & valid
@@ -315,7 +327,12 @@ def bake_scene(
             continue
         seen, covered, modes = 0, 0, []
         if kept.any():
-            textures[m], observed, charts = bake(kept)
+            if shared is not None:
+                textures[m] = shared[0]
+                charts = rasterize_uv(glctx, uv, corners[kept], size).mask
+                observed = shared[1] & charts
+            else:
+                textures[m], observed, charts = bake(kept)
             seen, covered = seen + int(observed.sum()), covered + int(charts.sum())
             modes.append("keep")
         if atlased.any():
@@ -327,7 +344,9 @@ def bake_scene(
                 **entry,
                 "textured": True,
                 "uv": "+".join(modes),
-                "texture": "+".join(("own" if x == "keep" else "atlas") for x in modes),
+                "texture": "+".join(
+                    ("atlas" if x == "unwrap" else "shared" if shared is not None else "own") for x in modes
+                ),
                 "texture_size": size,
                 "coverage": seen / max(1, covered),
                 "seen": seen > 0,
@@ -691,6 +710,9 @@ def manifest(result: TextureResult, mesh_name: str, glctx: GLContext, peak_memor
         "model": result.backend,
         "latent_texture_size": result.latent_texture_size,
         "uv": asdict(result.uv_report),
+        # what the output did per material and (for a glTF scene) per primitive
+        "materials": result.metrics.get("materials", []),
+        "primitives": result.metrics.get("primitives", []),
         "renderer": glctx.renderer,
         "versions": versions,
         "seconds": result.timings,

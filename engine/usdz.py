@@ -34,16 +34,20 @@ class _Writer:
 
         self.stage, self.tmp = stage, tmp
         self.images: list[str] = []
+        self.written: dict[int, str] = {}
         self.material_names: set[str] = set()
         UsdGeom.Scope.Define(stage, "/Root/Materials")
 
     def texture_file(self, texture) -> str:
         from engine.export import png_bytes, texture_image
 
+        if id(texture) in self.written:  # a texture several materials share is packaged once
+            return self.written[id(texture)]
         name = f"texture_{len(self.images)}.png"
         (self.tmp / name).write_bytes(png_bytes(texture_image(texture)))
         self.images.append(name)
-        return f"./{name}"  # anchored to the layer (a bare name is a search path in USD)
+        self.written[id(texture)] = f"./{name}"  # anchored to the layer (a bare name is a search path)
+        return self.written[id(texture)]
 
     def material(
         self, name: str, *, texture_file: str | None, color=(1.0, 1.0, 1.0), metallic=0.0, rough=1.0

@@ -171,7 +171,9 @@ def test_uv_auto_keeps_usable_uvs_and_unwraps_a_primitive_without_them(glctx, tm
     report = {m["name"]: m for m in result.metrics["materials"]}
     assert report["paint"]["texture"] == "own" and report["rubber"]["texture"] == "atlas"
     assert 0 < report["rubber"]["coverage"] <= 1
-    write_outputs(glctx, result, tmp_path / "out", mesh_name="scene.glb")
+    manifest = write_outputs(glctx, result, tmp_path / "out", mesh_name="scene.glb")
+    assert [p["uv"] for p in manifest["primitives"]] == ["keep", "unwrap"]
+    assert [m["name"] for m in manifest["materials"]] == ["paint", "rubber"]
     validate_glb(tmp_path / "out" / "model.glb")
     after, _, _ = _doc(tmp_path / "out" / "model.glb")
     paint, rubber = after.materials
@@ -198,6 +200,9 @@ def test_oracle_retexturing_of_the_milk_truck_reproduces_each_material(glctx, sh
     result = texture_mesh(mesh, params, backend=OracleBackend(mesh), glctx=glctx)
     report = {m["name"]: m for m in result.metrics["materials"]}
     assert report["truck"]["textured"] and report["wheels"]["textured"]
+    # as in the input, truck and wheels (UVs apart in one square) share one texture
+    assert report["truck"]["texture"] == report["wheels"]["texture"] == "shared"
+    assert result.material_textures[0] is result.material_textures[3]
     # glass and window trim have no UVs: uv=auto gives them the scene's atlas
     assert report["glass"]["textured"] and report["glass"]["texture"] == "atlas"
     write_outputs(glctx, result, tmp_path, mesh_name="truck.glb")
@@ -205,6 +210,9 @@ def test_oracle_retexturing_of_the_milk_truck_reproduces_each_material(glctx, sh
     _, _, raw_in = _doc(shared_meshes / "milk_truck" / "CesiumMilkTruck.glb")
     _, _, raw_out = _doc(tmp_path / "model.glb")
     assert raw_out["nodes"] == raw_in["nodes"] and raw_out["meshes"][1] == raw_in["meshes"][1]
+    assert raw_out["animations"] == raw_in["animations"]
+    assert raw_out["accessors"][: len(raw_in["accessors"])] == raw_in["accessors"]
+    assert len(raw_out["images"]) == len(raw_in["images"]) + 2  # the shared texture and the atlas
     truck_in, truck_out = raw_in["meshes"][0]["primitives"], raw_out["meshes"][0]["primitives"]
     assert truck_out[0] == truck_in[0]  # the body keeps its own UVs
     for p_in, p_out in zip(truck_in[1:], truck_out[1:]):
