@@ -66,13 +66,22 @@ def map_file(line: str) -> str | None:
     return parts[-1] if len(parts) > 1 and parts[0].lower() in MAP_KEYS else None
 
 
-def load_obj(path: Path, resolver, name: str):
-    """Read an OBJ (with its MTL and images through ``resolver``) into a Mesh with ``obj`` layout."""
-    import trimesh.exchange.obj as tobj
+@dataclass(frozen=True)
+class _Parsed:
+    positions: np.ndarray  # (P, 3) float64
+    texcoords: np.ndarray  # (T, 2) float64
+    corners: np.ndarray  # (3F, 2) int64: (position, texcoord or -1) of each triangle corner
+    face_object: np.ndarray  # (F,) int64, and the same for groups and material slots
+    face_group: np.ndarray
+    face_slot: np.ndarray
+    objects: list[str]
+    groups: list[str]
+    slots: list[str]
+    mtllibs: list[str]
 
-    from engine.mesh import Material, Mesh, _material_of
 
-    text = path.read_bytes().decode("utf-8", errors="replace")
+def parse_obj_plain(text: str) -> _Parsed:
+    """The reference reader: line by line, any polygon (fanned), relative (negative) indices."""
     pos: list[list[float]] = []
     tex: list[list[float]] = []
     corners: list[tuple[int, int]] = []
@@ -125,23 +134,148 @@ def load_obj(path: Path, resolver, name: str):
             elif key == "mtllib":
                 mtllibs.append(raw.strip()[6:].strip())
         except (ValueError, IndexError) as exc:
-            raise MeshError(
-                f"line {lineno} of the OBJ cannot be read: {raw.strip()[:80]!r}", code="parse_error"
-            ) from exc
-    if not corners:
-        raise MeshError("the file has no triangle faces (a point cloud or lines?)", code="no_faces")
+            line = raw.strip()[:80]
+            raise MeshError(f"line {lineno} of the OBJ cannot be read: {line!r}", code="parse_error") from exc
+    return _Parsed(
+        np.asarray(pos, dtype=np.float64).reshape(-1, 3),
+        np.asarray(tex, dtype=np.float64).reshape(-1, 2),
+        np.asarray(corners, dtype=np.int64).reshape(-1, 2),
+        np.asarray(face_obj, dtype=np.int64),
+        np.asarray(face_grp, dtype=np.int64),
+        np.asarray(face_mat, dtype=np.int64),
+        list(objects),
+        list(groups),
+        list(slots),
+        mtllibs,
+    )
 
-    pairs = np.asarray(corners, dtype=np.int64)
-    unique, inverse = np.unique(pairs, axis=0, return_inverse=True)
-    vertices = np.asarray(pos, dtype=np.float64)[unique[:, 0]]
+
+def _numbers(lines: list[str], width: int, skip: int) -> np.ndarray | None:
+    """(len(lines), width) floats of statements that hold exactly ``width`` numbers after ``skip``
+    characters, or None when some line holds another count."""
+    try:
+        flat = np.array(" ".join(line[skip:] for line in lines).split(), dtype=np.float64)
+    except ValueError:
+        return None
+    return flat.reshape(-1, width) if flat.size == width * len(lines) else None
+
+
+def parse_obj(text: str) -> _Parsed:
+    """Read an OBJ: whole statements at once with numpy when every face is a triangle written in one
+    form with absolute indices (what exporters write); :func:`parse_obj_plain` otherwise."""
+    v_lines: list[str] = []
+    vt_lines: list[str] = []
+    f_lines: list[str] = []
+    events: list[tuple[int, str, str]] = []  # (faces before it, statement, name)
+    mtllibs: list[str] = []
+    for raw in text.splitlines():
+        line = raw.strip()
+        if line.startswith("v "):
+            v_lines.append(line)
+        elif line.startswith("vt "):
+            vt_lines.append(line)
+        elif line.startswith("f "):
+            f_lines.append(line)
+        elif line.startswith(("o ", "g ", "usemtl ")) or line in ("o", "g"):
+            key, _, name = line.partition(" ")
+            events.append((len(f_lines), key, name.strip()))
+        elif line.startswith("mtllib "):
+            mtllibs.append(line[6:].strip())
+        elif not line or line.startswith(("#", "vn ", "s ", "vp ", "l ", "p ")):
+            continue
+        elif line.split(maxsplit=1)[0] in ("v", "vt", "f", "o", "g", "usemtl", "mtllib"):
+            return parse_obj_plain(text)  # tabs or other spacing
+    if not f_lines:
+        return parse_obj_plain(text)
+    first = f_lines[0].split()[1]
+    form = first.count("/") + (0 if "//" not in first else -1)  # 0: v, 1: v/vt, 2: v/vt/vn, -1: v//vn
+    slashes = 3 * first.count("/")
+    if any(line.count("/") != slashes for line in f_lines):
+        return parse_obj_plain(text)  # faces written in several forms, or polygons
+    body = " ".join(line[2:] for line in f_lines)
+    if len(body.split()) != 3 * len(f_lines):
+        return parse_obj_plain(text)  # polygons
+    if form == -1:
+        body = body.replace("//", " ")
+    else:
+        body = body.replace("/", " ")
+    per = {0: 1, 1: 2, 2: 3, -1: 2}[form]
+    try:
+        ids = np.array(body.split(), dtype=np.int64)
+    except ValueError:
+        return parse_obj_plain(text)
+    if ids.size != len(f_lines) * 3 * per or (ids <= 0).any():
+        return parse_obj_plain(text)  # polygons, mixed forms or relative indices
+    ids = ids.reshape(-1, 3, per) - 1
+    pos = _numbers(v_lines, 3, 2)
+    if pos is None:  # colours after the position, or a malformed line (which the reference names)
+        try:
+            pos = np.array([line.split()[1:4] for line in v_lines], dtype=np.float64).reshape(-1, 3)
+        except ValueError:
+            return parse_obj_plain(text)
+    tex = _numbers(vt_lines, 2, 3)
+    if tex is None:
+        try:
+            tex = np.array([(line.split()[1:3] + ["0"])[:2] for line in vt_lines], dtype=np.float64).reshape(
+                -1, 2
+            )
+        except ValueError:
+            return parse_obj_plain(text)
+    vt = ids[..., 1] if form in (1, 2) else np.full(ids.shape[:2], -1, np.int64)
+    if ids[..., 0].max() >= len(pos) or vt.max() >= len(tex):
+        return parse_obj_plain(text)  # the reference reader names the bad index
+    corners = np.stack([ids[..., 0], vt], axis=-1).reshape(-1, 2)
+
+    faces = len(f_lines)
+    named: dict[str, dict[str, int]] = {"o": {}, "g": {}, "usemtl": {}}
+    per_face = {}
+    for key in named:
+        marks = [(at, name) for at, k, name in events if k == key]
+        table = named[key]
+        if not marks or marks[0][0] > 0:  # faces before the first statement: the unnamed one
+            marks.insert(0, (0, ""))
+        values = [table.setdefault(name, len(table)) for _, name in marks]
+        starts = np.array([at for at, _ in marks], dtype=np.int64)
+        per_face[key] = np.asarray(values, dtype=np.int64)[
+            np.searchsorted(starts, np.arange(faces), side="right") - 1
+        ]
+    return _Parsed(
+        pos,
+        tex,
+        corners,
+        per_face["o"],
+        per_face["g"],
+        per_face["usemtl"],
+        list(named["o"]),
+        list(named["g"]),
+        list(named["usemtl"]),
+        mtllibs,
+    )
+
+
+def load_obj(path: Path, resolver, name: str):
+    """Read an OBJ (with its MTL and images through ``resolver``) into a Mesh with ``obj`` layout."""
+    import trimesh.exchange.obj as tobj
+
+    from engine.mesh import Material, Mesh, _material_of
+
+    parsed = parse_obj(path.read_bytes().decode("utf-8", errors="replace"))
+    if not len(parsed.corners):
+        raise MeshError("the file has no triangle faces (a point cloud or lines?)", code="no_faces")
+    pairs = parsed.corners
+    key = pairs[:, 0] * (len(parsed.texcoords) + 1) + (pairs[:, 1] + 1)
+    unique_keys, inverse = np.unique(key, return_inverse=True)
+    vi, ti = unique_keys // (len(parsed.texcoords) + 1), unique_keys % (len(parsed.texcoords) + 1) - 1
+    vertices = parsed.positions[vi]
     uv = None
-    if tex and (unique[:, 1] >= 0).any():
-        t = np.asarray(tex, dtype=np.float64)
-        uv = np.where((unique[:, 1] >= 0)[:, None], t[np.maximum(unique[:, 1], 0)], np.nan)
+    if len(parsed.texcoords) and (ti >= 0).any():
+        uv = np.where((ti >= 0)[:, None], parsed.texcoords[np.maximum(ti, 0)], np.nan)
+    objects, groups, slots, mtllibs = parsed.objects, parsed.groups, parsed.slots, parsed.mtllibs
+    face_obj, face_grp, face_mat = parsed.face_object, parsed.face_group, parsed.face_slot
 
     blocks: dict[str, list[str]] = {}
     files: dict[str, bytes] = {}
-    parsed: dict = {}
+    mtl_materials: dict = {}
     for lib in mtllibs:
         try:
             data = resolver.get(lib)
@@ -149,7 +283,7 @@ def load_obj(path: Path, resolver, name: str):
             continue
         mtl_text = data.decode("utf-8", errors="replace")
         blocks.update(parse_mtl_blocks(mtl_text))
-        parsed.update(tobj.parse_mtl(mtl_text, resolver=resolver))
+        mtl_materials.update(tobj.parse_mtl(mtl_text, resolver=resolver))
     for lines in blocks.values():
         for line in lines:
             ref = map_file(line)
@@ -165,7 +299,7 @@ def load_obj(path: Path, resolver, name: str):
 
     materials = []
     for slot_name in slots:
-        kwargs = dict(parsed.get(slot_name, {}))
+        kwargs = dict(mtl_materials.get(slot_name, {}))
         if not kwargs:
             materials.append(Material(name=slot_name or "default"))
             continue

@@ -127,3 +127,46 @@ def test_the_obj_zip_keeps_objects_groups_slots_and_the_mtls_other_maps(glctx, t
         assert counts == [int((mesh.face_material == k).sum()) for k in (0, 1)]
         bound = [UsdShade.MaterialBindingAPI(s.GetPrim()).ComputeBoundMaterial()[0] for s in subsets]
         assert [m.GetPrim().GetName() for m in bound] == ["paint", "rubber"]
+
+
+CASES = {
+    "v/vt": "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nvt 0 0\nvt 1 0\nvt 0 1\nf 1/1 2/2 3/3\nf 2/2 4/1 3/3\n",
+    "v//vn with names": (
+        "mtllib a.mtl\no first\ng one\nusemtl red\nv 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 1\nvn 0 0 1\n"
+        "f 1//1 2//1 3//1\nusemtl blue\ng two\nf 2//1 4//1 3//1\no second\no third\nusemtl red\n"
+        "f 1//1 2//1 4//1\n"
+    ),
+    "faces before names": "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\ng later\nusemtl m\nf 3 2 1\n",
+    "v/vt/vn, colours, 3-value vt": (
+        "v 0 0 0 1 0 0\nv 1 0 0 0 1 0\nv 0 1 0 0 0 1\nvt 0 0 0\nvt 1 0 0\nvt 0 1 0\nvn 0 0 1\n"
+        "f 1/1/1 2/2/1 3/3/1\n"
+    ),
+    "quads": "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nv 0 0 1\nf 1 2 3 4\nf 1 2 5\n",
+    "relative indices": "v 0 0 0\nv 1 0 0\nv 0 1 0\nf -3 -2 -1\n",
+    "mixed forms": "v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nf 1/1 2/1 3/1\nf 1 2 3\n",
+    "tabs": "v\t0 0 0\nv 1 0 0\nv 0 1 0\nf\t1 2 3\n",
+}
+
+
+def _same(a, b) -> bool:
+    arrays = ("positions", "texcoords", "corners", "face_object", "face_group", "face_slot")
+    names = ("objects", "groups", "slots", "mtllibs")
+    return all(np.array_equal(getattr(a, k), getattr(b, k)) for k in arrays) and all(
+        getattr(a, k) == getattr(b, k) for k in names
+    )
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_the_fast_obj_reader_matches_the_reference_reader(case):
+    from engine.obj import parse_obj, parse_obj_plain
+
+    fast, plain = parse_obj(CASES[case]), parse_obj_plain(CASES[case])
+    assert _same(fast, plain) and len(plain.corners) > 0
+
+
+def test_the_fast_obj_reader_matches_the_reference_on_the_shared_meshes(shared_meshes):
+    from engine.obj import parse_obj, parse_obj_plain
+
+    for path in sorted(shared_meshes.rglob("*.obj")):
+        text = path.read_text(errors="replace")
+        assert _same(parse_obj(text), parse_obj_plain(text)), path.name
