@@ -242,7 +242,7 @@ paths:
             application/problem+json: {}
   /v1/jobs/{job_id}/artifacts/{name}:
     get:
-      summary: Download an artifact (ETag, Range)
+      summary: Download an artifact (ETag, Range, or a redirect)
       operationId: get_artifact_v1_jobs__job_id__artifacts__name__get
       parameters:
       - name: job_id

@@ -35,10 +35,19 @@ from service.errors import (
     http_handler,
     problem_handler,
     problem_response,
+    storage_handler,
     unhandled_handler,
     validation_handler,
 )
-from service.queue import enqueue_or_fail, finish, queue_position, reap_lost_jobs, remove_from_queue, rq_queue
+from service.queue import (
+    enqueue_or_fail,
+    finish,
+    queue_position,
+    reap_lost_jobs,
+    remove_from_queue,
+    rq_queue,
+    sweep_orphans,
+)
 from service.schemas import (
     ARTIFACTS,
     EVENTS,
@@ -52,7 +61,7 @@ from service.schemas import (
     TextureJobParams,
 )
 from service.settings import Settings, hash_key
-from service.storage import LocalStorage, open_storage
+from service.storage import Storage, StorageError, StorageUnavailable, open_storage
 from service.store import TERMINAL, JobStore, new_job_id, now
 from service.uploads import BadUpload, UploadTooLarge, parse_upload
 from service.webhooks import WebhookURLError, check_webhook_url
@@ -79,7 +88,7 @@ async def get_store(request: Request) -> JobStore:
     return request.app.state.store
 
 
-async def get_storage(request: Request) -> LocalStorage:
+async def get_storage(request: Request) -> Storage:
     return request.app.state.storage
 
 
@@ -111,7 +120,7 @@ async def get_principal(
 
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 StoreDep = Annotated[JobStore, Depends(get_store)]
-StorageDep = Annotated[LocalStorage, Depends(get_storage)]
+StorageDep = Annotated[Storage, Depends(get_storage)]
 PrincipalDep = Annotated[Principal, Depends(get_principal)]
 
 
@@ -246,19 +255,27 @@ async def create_job(
         )
     job_id = new_job_id()
     prefix = f"jobs/{job_id}/input"
+    store.mark_upload(job_id)  # the sweeper leaves an upload in flight alone
+    spools: list[Path] = []
     try:
-        form = await parse_upload(request, storage, prefix, settings.max_upload_bytes)
-    except UploadTooLarge as exc:
-        storage.delete_prefix(f"jobs/{job_id}")
-        raise ProblemError(413, "file_too_large", str(exc)) from None
-    except BadUpload as exc:
-        storage.delete_prefix(f"jobs/{job_id}")
-        raise ProblemError(400, "bad_upload", str(exc)) from None
-    try:
-        return await _accept(request, settings, store, storage, who, job_id, form, idempotency_key)
-    except BaseException:
-        storage.delete_prefix(f"jobs/{job_id}")
-        raise
+        try:
+            form = await parse_upload(request, storage, prefix, settings.max_upload_bytes, spools=spools)
+        except UploadTooLarge as exc:
+            await run_in_threadpool(storage.delete_prefix, f"jobs/{job_id}")
+            raise ProblemError(413, "file_too_large", str(exc)) from None
+        except BadUpload as exc:
+            await run_in_threadpool(storage.delete_prefix, f"jobs/{job_id}")
+            raise ProblemError(400, "bad_upload", str(exc)) from None
+        try:
+            return await _accept(request, settings, store, storage, who, job_id, form, idempotency_key)
+        except BaseException:
+            with suppress(StorageError):
+                await run_in_threadpool(storage.delete_prefix, f"jobs/{job_id}")
+            raise
+    finally:
+        for spool in spools:  # the local copies for validation go on every path
+            spool.unlink(missing_ok=True)
+        store.unmark_upload(job_id)
 
 
 async def _accept(request, settings, store, storage, who, job_id, form, idempotency_key) -> JSONResponse:
@@ -334,9 +351,9 @@ async def _accept(request, settings, store, storage, who, job_id, form, idempote
                 "the file is not a mesh this service reads (OBJ, zip bundle, GLB/glTF, PLY, STL, OFF)",
                 errors=[{"field": "file", "message": "unknown format"}],
             )
-        await _validate_mesh(storage.local_path(upload.key), settings)
+        await _validate_mesh(upload.spool, settings)
     elif upload is not None:
-        await _validate_mask(storage.local_path(upload.key), params["resolution"])
+        await _validate_mask(upload.spool, params["resolution"])
 
     fingerprint = hashlib.sha256(
         json.dumps(
@@ -526,9 +543,15 @@ def delete_job(job_id: str, store: StoreDep, storage: StorageDep, who: Principal
     return Response(status_code=204)
 
 
-@router.get("/jobs/{job_id}/artifacts/{name}", summary="Download an artifact (ETag, Range)")
+@router.get("/jobs/{job_id}/artifacts/{name}", summary="Download an artifact (ETag, Range, or a redirect)")
 def get_artifact(
-    job_id: str, name: str, request: Request, store: StoreDep, storage: StorageDep, who: PrincipalDep
+    job_id: str,
+    name: str,
+    request: Request,
+    settings: SettingsDep,
+    store: StoreDep,
+    storage: StorageDep,
+    who: PrincipalDep,
 ) -> Response:
     if name not in ARTIFACTS:
         raise ProblemError(
@@ -538,14 +561,73 @@ def get_artifact(
     if name not in (rec.get("artifacts") or []):
         raise ProblemError(404, "artifact_not_found", f"job {job_id} has no {name} (status {rec['status']})")
     key = f"jobs/{job_id}/out/{name}"
-    if not storage.exists(key):
-        raise ProblemError(404, "artifact_not_found", f"{name} is gone from storage")
-    etag = f'"{storage.etag(key)}"'
+    try:
+        info = storage.info(key)
+    except StorageUnavailable:
+        raise
+    except StorageError:
+        raise ProblemError(404, "artifact_not_found", f"{name} is gone from storage") from None
+    if settings.artifact_redirect:
+        url = storage.presigned_url(key, settings.presign_expiry_s, name)
+        if url is not None:
+            return Response(status_code=307, headers={"Location": url, "Cache-Control": "no-store"})
+    etag = f'"{info.etag}"'
+    headers = {
+        "ETag": etag,
+        "Accept-Ranges": "bytes",
+        "Content-Disposition": f'attachment; filename="{name}"',
+    }
     if request.headers.get("if-none-match") == etag:
         return Response(status_code=304, headers={"ETag": etag})
-    return FileResponse(
-        storage.local_path(key), media_type=ARTIFACTS[name], headers={"ETag": etag}, filename=name
-    )
+    start, end = 0, info.size - 1
+    status = 200
+    wanted = request.headers.get("range")
+    if wanted and request.headers.get("if-range", etag) == etag:
+        span = _byte_range(wanted, info.size)
+        if span is None:
+            raise ProblemError(
+                416,
+                "range_not_satisfiable",
+                f"{wanted[:40]!r} is outside the {info.size} bytes of {name}",
+                headers={"Content-Range": f"bytes */{info.size}"},
+            )
+        start, end = span
+        status = 206
+        headers["Content-Range"] = f"bytes {start}-{end}/{info.size}"
+    headers["Content-Length"] = str(end - start + 1)
+
+    def body():
+        with storage.reader(key) as fh:
+            fh.seek(start)
+            left = end - start + 1
+            while left > 0:
+                chunk = fh.read(min(1 << 20, left))
+                if not chunk:
+                    break
+                left -= len(chunk)
+                yield chunk
+
+    return StreamingResponse(body(), status_code=status, media_type=ARTIFACTS[name], headers=headers)
+
+
+def _byte_range(header: str, size: int) -> tuple[int, int] | None:
+    """(first, last) byte of a single ``bytes=a-b`` / ``a-`` / ``-n`` range, or None if unsatisfiable;
+    several ranges are answered with the first (a client may always get less than it asked)."""
+    unit, _, spec = header.partition("=")
+    if unit.strip() != "bytes" or not spec:
+        return None
+    first, _, last = spec.split(",")[0].strip().partition("-")
+    try:
+        if first == "":
+            n = int(last)
+            return (max(0, size - n), size - 1) if n > 0 and size else None
+        a = int(first)
+        b = int(last) if last else size - 1
+    except ValueError:
+        return None
+    if a >= size or b < a:
+        return None
+    return a, min(b, size - 1)
 
 
 @router.get(
@@ -689,6 +771,15 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
+        try:
+            await run_in_threadpool(app.state.storage.check)
+        except StorageError as exc:  # the API starts (and /readyz says why it is not ready)
+            log.error(
+                "storage check failed for MESHTEX_STORAGE_URL=%s (S3: AWS_ENDPOINT_URL, AWS_ACCESS_KEY_ID, "
+                "AWS_SECRET_ACCESS_KEY, AWS_REGION): %s",
+                settings.storage_url,
+                exc,
+            )
         stop = asyncio.Event()
         task = asyncio.create_task(_reaper(app, stop))
         try:
@@ -710,9 +801,10 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
     app.state.store = JobStore(
         redis, prefix=settings.key_prefix, ttl_s=settings.job_ttl_s, events_max_len=settings.events_max_len
     )
-    app.state.storage = open_storage(settings.storage_url)
+    app.state.storage = open_storage(settings.storage_url, block_size=settings.storage_part_bytes)
     app.state.keys = settings.key_table
     app.add_exception_handler(ProblemError, problem_handler)
+    app.add_exception_handler(StorageUnavailable, storage_handler)
     app.add_exception_handler(RequestValidationError, validation_handler)
     app.add_exception_handler(StarletteHTTPException, http_handler)
     app.add_exception_handler(Exception, unhandled_handler)
@@ -744,7 +836,7 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
             app.state.storage.check()
             checks["storage"] = "ok"
         except Exception as exc:
-            ok, checks["storage"] = False, f"not writable: {exc}"
+            ok, checks["storage"] = False, f"unavailable: {exc}"
         workers = [w for w in app.state.store.live_workers() if w.get("model_loaded")]
         checks["workers"] = f"{len(workers)} live with a model loaded"
         ok = ok and bool(workers)
@@ -780,7 +872,9 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
 
 
 async def _reaper(app: FastAPI, stop: asyncio.Event) -> None:
+    """Requeue the jobs of lost workers; now and then, remove stored objects no record owns."""
     settings: Settings = app.state.settings
+    next_sweep = time.monotonic() + settings.sweep_interval_s
     while not stop.is_set():
         try:
             await run_in_threadpool(
@@ -788,6 +882,14 @@ async def _reaper(app: FastAPI, stop: asyncio.Event) -> None:
             )
         except Exception:  # pragma: no cover - logged, the loop goes on
             log.exception("reaper pass failed")
+        if time.monotonic() >= next_sweep:
+            next_sweep = time.monotonic() + settings.sweep_interval_s
+            try:
+                removed = await run_in_threadpool(sweep_orphans, app.state.store, app.state.storage)
+                if removed:
+                    log.info("sweeper removed the stored objects of %d jobs without a record", removed)
+            except Exception:  # pragma: no cover - logged, the loop goes on
+                log.exception("sweeper pass failed")
         with suppress(TimeoutError):
             await asyncio.wait_for(stop.wait(), timeout=settings.worker_heartbeat_s)
 

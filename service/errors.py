@@ -95,3 +95,17 @@ async def unhandled_handler(request: Request, exc: Exception) -> JSONResponse:
     return problem_response(
         500, "internal_error", "an internal error occurred; it has been logged", instance=request.url.path
     )
+
+
+async def storage_handler(request: Request, exc: Exception) -> JSONResponse:
+    """The object store is down or refuses us: 503, to be retried; the detail is logged, not shown."""
+    import logging
+
+    logging.getLogger("meshtex").error("storage unavailable on %s: %s", request.url.path, exc)
+    return problem_response(
+        503,
+        "storage_unavailable",
+        "the object store is unavailable; try again shortly",
+        headers={"Retry-After": "10"},
+        instance=request.url.path,
+    )

@@ -139,3 +139,15 @@ def enqueue_or_fail(store: JobStore, queue_name: str, job_id: str) -> bool:
         if store.transition(job_id, ["queued"], "failed", error=error, finished_at=now()):
             finish(store, job_id, "failed", error)
         return False
+
+
+def sweep_orphans(store: JobStore, storage) -> int:
+    """Delete the stored objects of jobs that no record owns any more (deleted, or expired with their
+    record's TTL) and that no upload is writing. Returns how many jobs' objects went."""
+    removed = 0
+    for prefix in storage.children("jobs"):
+        job_id = prefix.rsplit("/", 1)[-1]
+        if not store.owns_objects(job_id):
+            storage.delete_prefix(prefix)
+            removed += 1
+    return removed

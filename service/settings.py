@@ -27,6 +27,15 @@ class Settings(BaseSettings):
 
     redis_url: str | None = None
     storage_url: str = "file://./data"
+    # S3 stores: objects upload in parts of this size (memory per upload stays one part); artifacts are
+    # served by the API, or with artifact_redirect by a 307 to a presigned URL valid presign_expiry_s
+    storage_part_bytes: int = Field(8 * 1024 * 1024, ge=5 * 1024 * 1024)
+    artifact_redirect: bool = False
+    presign_expiry_s: int = Field(300, ge=1, le=7 * 24 * 3600)
+    # how often the API removes stored objects of jobs whose record is gone (deleted or expired)
+    sweep_interval_s: float = Field(600.0, gt=0)
+    # a job that meets an unavailable store goes back to the queue after this many seconds x attempt
+    storage_retry_s: float = Field(10.0, ge=0)
     # "name=sha256hex" entries (``meshtex hash-key KEY`` prints the hash); admin keys see every job
     api_keys: str = ""
     admin_keys: str = ""
@@ -63,9 +72,11 @@ class Settings(BaseSettings):
     @field_validator("storage_url")
     @classmethod
     def _storage(cls, value: str) -> str:
-        if not value.startswith("file://"):
-            raise ValueError("storage_url must be a file:// URL (S3 comes later)")
-        return value
+        if value.startswith("file://") and len(value) > len("file://"):
+            return value
+        if value.startswith("s3://") and value[len("s3://") :].strip("/"):
+            return value
+        raise ValueError("storage_url must be file://DIR or s3://BUCKET[/PREFIX]")
 
     @property
     def embedded(self) -> bool:
@@ -73,6 +84,9 @@ class Settings(BaseSettings):
 
     @property
     def storage_root(self) -> Path:
+        """The directory of a file:// store."""
+        if not self.storage_url.startswith("file://"):
+            raise ValueError(f"storage_url {self.storage_url!r} is not a directory")
         return Path(self.storage_url[len("file://") :]).expanduser().resolve()
 
     def _parse_keys(self, text: str) -> dict[str, str]:

@@ -1,53 +1,83 @@
-"""Artifact storage behind a small interface (a local directory now; S3 later). Writes are atomic:
-data goes to a temporary name and is renamed into place, so a reader never sees half a file."""
+"""Object storage behind one interface: a local directory (``file://DIR``) or any S3-compatible store
+(``s3://BUCKET/PREFIX``: AWS, MinIO, R2) through fsspec + s3fs, whose endpoint and credentials come from
+the standard AWS variables (``AWS_ENDPOINT_URL`` / ``AWS_ENDPOINT_URL_S3``, ``AWS_ACCESS_KEY_ID``,
+``AWS_SECRET_ACCESS_KEY``, ``AWS_REGION``).
+
+Writes are atomic: an object appears under its key only when its writer's block succeeds (a temporary
+file renamed into place; an S3 multipart upload completed, or aborted on failure), so a reader never
+sees half an object. Keys are relative POSIX paths; nothing outside this module sees a local path.
+"""
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import shutil
 import uuid
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager
+from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import BinaryIO, Protocol
+
+CHUNK = 1 << 20
 
 
 class StorageError(Exception):
     """A storage key is invalid or an object is missing."""
 
 
+class StorageUnavailable(StorageError):
+    """The store cannot be reached or refuses the request (down, bad credentials, no bucket)."""
+
+
+@dataclass(frozen=True)
+class ObjectInfo:
+    """size: bytes. etag: an opaque validator that changes when the object does."""
+
+    size: int
+    etag: str
+
+
 class Storage(Protocol):
-    def writer(self, key: str) -> contextmanager: ...
+    url: str
+
+    def writer(self, key: str) -> AbstractContextManager[BinaryIO]: ...
+    def reader(self, key: str) -> AbstractContextManager[BinaryIO]: ...
     def put_file(self, key: str, src: Path) -> None: ...
-    def local_path(self, key: str) -> Path: ...
+    def get_file(self, key: str, dst: Path) -> None: ...
+    def put_bytes(self, key: str, data: bytes) -> None: ...
     def exists(self, key: str) -> bool: ...
-    def etag(self, key: str) -> str: ...
+    def info(self, key: str) -> ObjectInfo: ...
     def delete_prefix(self, prefix: str) -> None: ...
+    def children(self, prefix: str) -> list[str]: ...
+    def presigned_url(self, key: str, expires_s: int, filename: str) -> str | None: ...
     def check(self) -> None: ...
 
 
 def _clean(key: str) -> PurePosixPath:
     p = PurePosixPath(key)
-    if p.is_absolute() or any(part in ("..", "") for part in p.parts) or "\\" in key:
+    if not key or p.is_absolute() or ".." in p.parts or "//" in key or "\\" in key:
         raise StorageError(f"invalid storage key {key!r}")
     return p
 
 
 class LocalStorage:
-    """Objects are files under ``root``; keys are relative POSIX paths."""
+    """Objects are files under ``root``."""
 
     def __init__(self, root: Path) -> None:
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
+        self.url = f"file://{self.root}"
 
-    def local_path(self, key: str) -> Path:
+    def _path(self, key: str) -> Path:
         return self.root / _clean(key)
 
     @contextmanager
     def writer(self, key: str) -> Iterator[BinaryIO]:
         """Stream into a temporary file; it appears under ``key`` only when the block succeeds."""
-        target = self.local_path(key)
+        target = self._path(key)
         target.parent.mkdir(parents=True, exist_ok=True)
         tmp = target.with_name(f".{target.name}.{uuid.uuid4().hex}.part")
         fh = open(tmp, "wb")  # noqa: SIM115 - closed on both paths below
@@ -62,35 +92,204 @@ class LocalStorage:
             tmp.unlink(missing_ok=True)
             raise
 
+    @contextmanager
+    def reader(self, key: str) -> Iterator[BinaryIO]:
+        try:
+            fh = open(self._path(key), "rb")  # noqa: SIM115 - closed below
+        except FileNotFoundError as exc:
+            raise StorageError(f"no object {key!r}") from exc
+        try:
+            yield fh
+        finally:
+            fh.close()
+
     def put_file(self, key: str, src: Path) -> None:
         with self.writer(key) as out, open(src, "rb") as fh:
-            shutil.copyfileobj(fh, out, 1 << 20)
+            shutil.copyfileobj(fh, out, CHUNK)
+
+    def get_file(self, key: str, dst: Path) -> None:
+        with self.reader(key) as fh, open(dst, "wb") as out:
+            shutil.copyfileobj(fh, out, CHUNK)
 
     def put_bytes(self, key: str, data: bytes) -> None:
         with self.writer(key) as out:
             out.write(data)
 
     def exists(self, key: str) -> bool:
-        return self.local_path(key).is_file()
+        return self._path(key).is_file()
 
-    def etag(self, key: str) -> str:
-        st = self.local_path(key).stat()
-        return hashlib.sha256(f"{key}:{st.st_size}:{st.st_mtime_ns}".encode()).hexdigest()[:32]
+    def info(self, key: str) -> ObjectInfo:
+        try:
+            st = self._path(key).stat()
+        except FileNotFoundError as exc:
+            raise StorageError(f"no object {key!r}") from exc
+        digest = hashlib.sha256(f"{key}:{st.st_size}:{st.st_mtime_ns}".encode()).hexdigest()[:32]
+        return ObjectInfo(st.st_size, digest)
 
     def delete_prefix(self, prefix: str) -> None:
-        path = self.local_path(prefix)
+        path = self._path(prefix)
         if path.is_dir():
             shutil.rmtree(path, ignore_errors=True)
         elif path.exists():
             path.unlink()
 
+    def children(self, prefix: str) -> list[str]:
+        path = self._path(prefix)
+        return sorted(f"{prefix}/{p.name}" for p in path.iterdir()) if path.is_dir() else []
+
+    def presigned_url(self, key: str, expires_s: int, filename: str) -> str | None:
+        return None  # a directory has no URLs of its own; the API streams the file
+
     def check(self) -> None:
         probe = self.root / f".probe-{uuid.uuid4().hex}"
-        probe.write_bytes(b"ok")
-        probe.unlink()
+        try:
+            probe.write_bytes(b"ok")
+            probe.unlink()
+        except OSError as exc:
+            raise StorageUnavailable(f"the storage directory {self.root} is not writable: {exc}") from exc
 
 
-def open_storage(url: str) -> LocalStorage:
+class S3Storage:
+    """Objects under ``s3://bucket/prefix``; multipart uploads in ``block_size`` parts, so memory stays
+    bounded by one part whatever the object's size."""
+
+    def __init__(self, url: str, *, block_size: int = 8 << 20) -> None:
+        import s3fs
+
+        rest = url[len("s3://") :].strip("/")
+        bucket, _, prefix = rest.partition("/")
+        if not bucket:
+            raise StorageError(f"the storage URL {url!r} names no bucket (s3://BUCKET/PREFIX)")
+        self.url, self.bucket, self.prefix = url, bucket, prefix.strip("/")
+        self.block_size = max(5 << 20, block_size)  # S3's smallest multipart part
+        # no listing cache: several processes write the same bucket
+        self.fs = s3fs.S3FileSystem(
+            use_listings_cache=False,
+            skip_instance_cache=True,
+            config_kwargs={"connect_timeout": 5, "read_timeout": 60, "retries": {"max_attempts": 3}},
+        )
+
+    def _path(self, key: str) -> str:
+        clean = _clean(key).as_posix()
+        return f"{self.bucket}/{self.prefix}/{clean}" if self.prefix else f"{self.bucket}/{clean}"
+
+    def _fail(self, exc: BaseException, what: str) -> StorageError:
+        if isinstance(exc, FileNotFoundError):
+            return StorageError(f"no object {what!r}")
+        detail = f"{type(exc).__name__}: {exc}"
+        return StorageUnavailable(f"the object store {self.url} failed on {what!r}: {detail}")
+
+    @contextmanager
+    def writer(self, key: str) -> Iterator[BinaryIO]:
+        """A multipart upload past one part; completed when the block succeeds, aborted otherwise."""
+        try:
+            fh = self.fs.open(self._path(key), "wb", block_size=self.block_size)
+        except Exception as exc:
+            raise self._fail(exc, key) from exc
+        try:
+            yield fh
+        except BaseException:
+            self._discard(fh)
+            raise
+        try:
+            fh.close()
+        except Exception as exc:
+            self._discard(fh)
+            raise self._fail(exc, key) from exc
+
+    @staticmethod
+    def _discard(fh) -> None:
+        """Abort the multipart upload: nothing appears under the key."""
+        with contextlib.suppress(Exception):  # the store may be what failed; S3 expires stale uploads
+            fh.discard()
+        fh.closed = True
+
+    @contextmanager
+    def reader(self, key: str) -> Iterator[BinaryIO]:
+        try:
+            fh = self.fs.open(self._path(key), "rb", block_size=CHUNK)
+        except Exception as exc:
+            raise self._fail(exc, key) from exc
+        try:
+            yield fh
+        finally:
+            fh.close()
+
+    def put_file(self, key: str, src: Path) -> None:
+        with self.writer(key) as out, open(src, "rb") as fh:
+            shutil.copyfileobj(fh, out, CHUNK)
+
+    def get_file(self, key: str, dst: Path) -> None:
+        try:
+            self.fs.get_file(self._path(key), str(dst))
+        except Exception as exc:
+            Path(dst).unlink(missing_ok=True)
+            raise self._fail(exc, key) from exc
+
+    def put_bytes(self, key: str, data: bytes) -> None:
+        with self.writer(key) as out:
+            out.write(data)
+
+    def exists(self, key: str) -> bool:
+        try:
+            return bool(self.fs.isfile(self._path(key)))
+        except Exception as exc:
+            raise self._fail(exc, key) from exc
+
+    def info(self, key: str) -> ObjectInfo:
+        try:
+            meta = self.fs.info(self._path(key))
+        except Exception as exc:
+            raise self._fail(exc, key) from exc
+        return ObjectInfo(int(meta["size"]), str(meta.get("ETag", "")).strip('"') or str(meta["size"]))
+
+    def delete_prefix(self, prefix: str) -> None:
+        path = self._path(prefix)
+        try:
+            if self.fs.exists(path):
+                self.fs.rm(path, recursive=True)
+        except FileNotFoundError:
+            return
+        except Exception as exc:
+            raise self._fail(exc, prefix) from exc
+
+    def children(self, prefix: str) -> list[str]:
+        try:
+            entries = self.fs.ls(self._path(prefix), detail=False)
+        except FileNotFoundError:
+            return []
+        except Exception as exc:
+            raise self._fail(exc, prefix) from exc
+        return sorted(f"{prefix}/{PurePosixPath(e).name}" for e in entries)
+
+    def presigned_url(self, key: str, expires_s: int, filename: str) -> str | None:
+        try:
+            return self.fs.sign(
+                self._path(key),
+                expiration=expires_s,
+                ResponseContentDisposition=f'attachment; filename="{filename}"',
+            )
+        except Exception as exc:
+            raise self._fail(exc, key) from exc
+
+    def check(self) -> None:
+        """Write, read and delete a probe object: the bucket exists and the credentials may write."""
+        key = f".probe/{uuid.uuid4().hex}"
+        try:
+            self.put_bytes(key, b"ok")
+            with self.reader(key) as fh:
+                fh.read()
+            self.fs.rm(self._path(key))
+        except StorageError:
+            raise
+        except Exception as exc:
+            raise self._fail(exc, key) from exc
+
+
+def open_storage(url: str, *, block_size: int = 8 << 20) -> LocalStorage | S3Storage:
+    """The store a ``MESHTEX_STORAGE_URL`` names."""
     if url.startswith("file://"):
         return LocalStorage(Path(url[len("file://") :]).expanduser())
-    raise StorageError(f"unsupported storage URL {url!r}")
+    if url.startswith("s3://"):
+        return S3Storage(url, block_size=block_size)
+    raise StorageError(f"unsupported storage URL {url!r}: use file://DIR or s3://BUCKET/PREFIX")

@@ -100,6 +100,20 @@ class JobStore:
     def k_worker(self, name: str) -> str:
         return f"{self.p}:worker:{name}"
 
+    def k_upload(self, job_id: str) -> str:
+        return f"{self.p}:upload:{job_id}"
+
+    def mark_upload(self, job_id: str, ttl_s: int = 6 * 3600) -> None:
+        """An upload for ``job_id`` is being received: its objects are not orphans yet."""
+        self.r.set(self.k_upload(job_id), "1", ex=ttl_s)
+
+    def unmark_upload(self, job_id: str) -> None:
+        self.r.delete(self.k_upload(job_id))
+
+    def owns_objects(self, job_id: str) -> bool:
+        """Whether a record or an upload in flight still owns the job's stored objects."""
+        return bool(self.r.exists(self.k_job(job_id), self.k_upload(job_id)))
+
     def k_stage_rates(self, model: str) -> str:
         """Hash: stage -> measured seconds per unit of work for a model (for ETAs)."""
         return f"{self.p}:stage_rates:{model}"

@@ -1,17 +1,24 @@
 """Streaming multipart parsing: the file part goes straight to storage while its bytes are counted, so
-an upload is never held in memory and stops at the size limit."""
+an upload is never held in memory and stops at the size limit. Storage writes (an S3 multipart upload's
+parts) run in the thread pool, off the event loop; a copy spools to a local temporary file for the
+API's synchronous validation, which the caller removes on every path (:func:`discard_spools`)."""
 
 from __future__ import annotations
 
 import contextlib
 import hashlib
+import os
 import re
+import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from python_multipart.multipart import MultipartParser, parse_options_header
+from starlette.concurrency import run_in_threadpool
 from starlette.requests import Request
 
-from service.storage import LocalStorage
+from service.storage import Storage
 
 MAX_FIELD_BYTES = 1 << 20
 MAX_PARTS = 16
@@ -34,6 +41,7 @@ class UploadedFile:
     size: int = 0
     sha256: str = ""
     head: bytes = b""
+    spool: Path | None = None  # a local copy for validation; removed by discard_spools
 
 
 @dataclass
@@ -48,10 +56,17 @@ def safe_filename(name: str | None, default: str = "upload.bin") -> str:
     return base[:120] or default
 
 
+def discard_spools(upload: ParsedUpload | None) -> None:
+    for f in upload.files if upload else []:
+        if f.spool is not None:
+            f.spool.unlink(missing_ok=True)
+
+
 async def parse_upload(
-    request: Request, storage: LocalStorage, key_prefix: str, max_bytes: int
+    request: Request, storage: Storage, key_prefix: str, max_bytes: int, *, spools: list[Path] | None = None
 ) -> ParsedUpload:
-    """Parse ``multipart/form-data`` from the request stream; file parts land under ``key_prefix``."""
+    """Parse ``multipart/form-data`` from the request stream; file parts land under ``key_prefix``.
+    ``spools`` collects the local copies made (so the caller removes them even when parsing fails)."""
     ctype, options = parse_options_header(request.headers.get("content-type", ""))
     if ctype != b"multipart/form-data" or b"boundary" not in options:
         raise BadUpload("the body must be multipart/form-data with a boundary")
@@ -62,6 +77,9 @@ async def parse_upload(
     result = ParsedUpload()
     state: dict = {"headers": {}, "field": "", "value": b"", "name": b"", "writer": None, "file": None}
     total = {"bytes": 0}
+    ops: list[Callable[[], None]] = []  # storage calls, run after each parsed chunk in the thread pool
+    writers: list[list] = []  # [storage writer, its open file, sha256, spool file] of each file part
+    spools = spools if spools is not None else []
 
     def on_part_begin() -> None:
         state["parts"] = state.get("parts", 0) + 1
@@ -87,8 +105,17 @@ async def parse_upload(
                 raise BadUpload("send one file, in the part named 'file'")
             name = safe_filename(params[b"filename"].decode("utf-8", "replace"))
             up = UploadedFile(state["field"], name, f"{key_prefix}/{name}")
+            fd, spool = tempfile.mkstemp(prefix="meshtex-upload-", suffix=Path(name).suffix[:16])
+            up.spool = Path(spool)
+            spools.append(up.spool)
             cm = storage.writer(up.key)
-            state.update(file=up, writer=(cm, cm.__enter__(), hashlib.sha256()))
+            state.update(file=up, writer=[cm, None, hashlib.sha256(), os.fdopen(fd, "wb")])
+            writers.append(state["writer"])
+
+            def enter(w=state["writer"]) -> None:
+                w[1] = w[0].__enter__()
+
+            ops.append(enter)
 
     def on_part_data(data: bytes, start: int, end: int) -> None:
         chunk = data[start:end]
@@ -103,9 +130,10 @@ async def parse_upload(
                 raise UploadTooLarge(f"the upload is larger than {max_bytes} bytes")
             if len(up.head) < HEAD_BYTES:
                 up.head += chunk[: HEAD_BYTES - len(up.head)]
-            _, fh, digest = state["writer"]
-            fh.write(chunk)
-            digest.update(chunk)
+            writer = state["writer"]
+            writer[2].update(chunk)
+            writer[3].write(chunk)
+            ops.append(lambda w=writer, c=bytes(chunk): w[1].write(c))
         else:
             if len(state["value"]) + len(chunk) > MAX_FIELD_BYTES:
                 raise BadUpload(f"form field {state['field']!r} is over {MAX_FIELD_BYTES} bytes")
@@ -113,11 +141,17 @@ async def parse_upload(
 
     def on_part_end() -> None:
         if state["writer"] is not None:
-            cm, _, digest = state["writer"]
-            cm.__exit__(None, None, None)
-            state["file"].sha256 = digest.hexdigest()
+            writer = state["writer"]
+            writer[3].close()
+            state["file"].sha256 = writer[2].hexdigest()
             result.files.append(state["file"])
             state["writer"] = None
+
+            def commit(w=writer) -> None:
+                w[0].__exit__(None, None, None)
+                w[1] = None
+
+            ops.append(commit)
         else:
             result.fields[state["field"]] = state["value"].decode("utf-8", "replace")
 
@@ -133,25 +167,40 @@ async def parse_upload(
             "on_headers_finished": on_headers_finished,
         },
     )
+
+    def run_ops() -> None:
+        while ops:
+            ops.pop(0)()
+
     try:
         async for chunk in request.stream():
             parser.write(chunk)
+            if ops:
+                await run_in_threadpool(run_ops)
         parser.finalize()
+        if ops:
+            await run_in_threadpool(run_ops)
     except (UploadTooLarge, BadUpload):
-        _abort(state)
+        await run_in_threadpool(_abort, writers, state)
         raise
-    except Exception as exc:  # the multipart parser's own errors
-        _abort(state)
+    except Exception as exc:  # the multipart parser's own errors; storage failures pass through
+        await run_in_threadpool(_abort, writers, state)
+        if type(exc).__module__.startswith("service.storage"):
+            raise
         raise BadUpload(f"the multipart body cannot be parsed: {exc}") from exc
     if state["writer"] is not None:
-        _abort(state)
+        await run_in_threadpool(_abort, writers, state)
         raise BadUpload("the multipart body ended inside a file part (truncated upload)")
     return result
 
 
-def _abort(state: dict) -> None:
-    if state.get("writer") is not None:
-        cm = state["writer"][0]
-        with contextlib.suppress(BadUpload):
-            cm.__exit__(BadUpload, BadUpload("aborted"), None)
-        state["writer"] = None
+def _abort(writers: list[list], state: dict) -> None:
+    """Abort every storage write still open (nothing appears under its key)."""
+    for w in writers:
+        if w[1] is not None:
+            with contextlib.suppress(Exception):
+                w[0].__exit__(BadUpload, BadUpload("aborted"), None)
+            w[1] = None
+        with contextlib.suppress(Exception):
+            w[3].close()
+    state["writer"] = None

@@ -217,7 +217,7 @@ def run_worker(
         settings=settings,
         redis=redis,
         store=store,
-        storage=open_storage(settings.storage_url),
+        storage=open_storage(settings.storage_url, block_size=settings.storage_part_bytes),
         name=name or f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}",
         device=device or _pick_device(settings.device),
         stop=stop or threading.Event(),

@@ -3,11 +3,13 @@ with progress and a cancel check, outputs to storage, status and events in the j
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import tempfile
 import time
 from pathlib import Path
 
+from service.storage import StorageError, StorageUnavailable
 from service.store import now
 from worker.runner import WorkerContext, current_context
 
@@ -100,6 +102,23 @@ def run_job(job_id: str) -> str:
             store.add_event(job_id, "status", {"status": "queued"})
             enqueue_or_fail(store, ctx.settings.queue_name, job_id)
         return "requeued"
+    except StorageUnavailable as exc:  # the store is down: the job waits and runs again, not lost
+        from service.queue import enqueue_or_fail
+
+        if attempts < ctx.settings.max_attempts and store.transition(
+            job_id, ["running"], "queued", worker="", progress={"stage": "queued"}
+        ):
+            log.warning("job %s: object store unavailable (attempt %d); retrying: %s", job_id, attempts, exc)
+            store.add_event(job_id, "log", {"message": "the object store is unavailable; the job will retry"})
+            store.add_event(job_id, "status", {"status": "queued"})
+            ctx.stop.wait(ctx.settings.storage_retry_s * attempts)
+            enqueue_or_fail(store, ctx.settings.queue_name, job_id)
+            return "requeued"
+        error = {"code": "storage_error", "message": f"the object store failed {attempts} times: {exc}"[:500]}
+        if store.transition(job_id, ["running"], "failed", finished_at=now(), error=error):
+            store.add_event(job_id, "terminal", {"status": "failed", "error": error})
+            _notify(ctx, job_id, "terminal")
+        return "failed"
     except Exception as exc:  # every failure ends in a terminal status with a code
         status, error = _classify(
             exc,
@@ -148,6 +167,8 @@ def _classify(exc: Exception, cancel_requested: bool, timed_out: bool) -> tuple[
         return "canceled", {"code": "canceled", "message": "canceled while running"}
     if isinstance(exc, EngineError):
         return "failed", {"code": exc.code, "message": exc.message}
+    if isinstance(exc, StorageError):
+        return "failed", {"code": "storage_error", "message": f"the object store failed: {exc}"[:500]}
     if isinstance(exc, ValueError):
         return "failed", {"code": "invalid_params", "message": str(exc)}
     return "failed", {"code": "internal_error", "message": f"{type(exc).__name__}: {exc}"[:500]}
@@ -242,14 +263,22 @@ def _execute(ctx: WorkerContext, rec: dict, report: _Reporter, should_cancel) ->
         if rec["kind"] == "images":
             names, metrics = _images(ctx, rec, params, Path(tmp), report, should_cancel)
         else:
-            mesh_path = ctx.storage.local_path(rec["input_key"])
+            # the input comes down to this job's scratch directory, which goes on every path
+            mesh_path = Path(tmp) / "input" / (rec.get("input_name") or "mesh.bin")
+            mesh_path.parent.mkdir()
+            ctx.storage.get_file(rec["input_key"], mesh_path)
             mesh = load_mesh(
                 mesh_path,
                 limits=MeshLimits(max_bytes=ctx.settings.max_upload_bytes, max_faces=ctx.settings.max_faces),
             )
             names, metrics = _texture(ctx, rec, params, mesh, Path(tmp), report, should_cancel)
-        for name in names:
-            ctx.storage.put_file(f"{out_prefix}/{name}", Path(tmp) / name)
+        try:
+            for name in names:
+                ctx.storage.put_file(f"{out_prefix}/{name}", Path(tmp) / name)
+        except BaseException:
+            with contextlib.suppress(Exception):  # nothing of a failed attempt stays in the store
+                ctx.storage.delete_prefix(out_prefix)
+            raise
     report.finish()
     return list(names), metrics
 
@@ -307,7 +336,9 @@ def _images(ctx, rec, params, tmp: Path, report, should_cancel):
         import torch
         from PIL import Image
 
-        with Image.open(ctx.storage.local_path(rec["input_key"])) as im:
+        mask_path = tmp / "mask.bin"
+        ctx.storage.get_file(rec["input_key"], mask_path)
+        with Image.open(mask_path) as im:
             gray = im.convert("L").resize((ip.resolution, ip.resolution), Image.NEAREST)
         mask = torch.from_numpy(np.asarray(gray) > 127)
     else:

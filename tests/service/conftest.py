@@ -32,7 +32,7 @@ class Stack:
     worker: threading.Thread | None = None
     stop: threading.Event | None = None
 
-    def start_worker(self) -> None:
+    def start_worker(self, wait: bool = True) -> None:
         from worker.runner import run_worker
 
         self.stop = threading.Event()
@@ -43,6 +43,8 @@ class Stack:
             daemon=True,
         )
         self.worker.start()
+        if not wait:
+            return
         deadline = time.time() + 60
         while time.time() < deadline:
             if self.client.get("/readyz").status_code == 200:
