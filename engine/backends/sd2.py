@@ -390,7 +390,10 @@ def tiny_tokenizer(folder: Path | None = None):
     """A character-level CLIPTokenizer from a vocab.json and merges.txt written here (no merges)."""
     from transformers import CLIPTokenizer
 
-    folder = Path(folder or tempfile.mkdtemp(prefix="meshtex-tok-"))
+    if folder is None:  # the tokenizer reads its files once: a scratch folder that goes after
+        with tempfile.TemporaryDirectory(prefix="meshtex-tok-") as tmp:
+            return tiny_tokenizer(Path(tmp))
+    folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     chars = list(_bytes_to_unicode().values())
     vocab: dict[str, int] = {}

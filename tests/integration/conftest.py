@@ -79,8 +79,8 @@ def env(redis_url, tmp_path_factory):
 
 
 class Proc:
-    def __init__(self, args: list[str], env: dict, log: Path) -> None:
-        self.args, self.env, self.log = args, env, log
+    def __init__(self, args: list[str], env: dict, log: Path, cwd: Path = ROOT) -> None:
+        self.args, self.env, self.log, self.cwd = args, env, log, cwd
         self.proc: subprocess.Popen | None = None
 
     def start(self) -> Proc:
@@ -88,7 +88,7 @@ class Proc:
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "worker.cli", *self.args],
             env=self.env,
-            cwd=ROOT,
+            cwd=self.cwd,
             stdout=fh,
             stderr=subprocess.STDOUT,
         )

@@ -1,0 +1,141 @@
+"""Many hosts: the API and two workers as separate processes, each in its own working directory and
+with its own temporary directory, sharing nothing but a redis-server and an S3 server. Jobs spread over
+both workers; one worker is killed with SIGKILL mid-job and its job finishes on the other."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import httpx
+import pytest
+
+from engine.export import glb_bytes
+from engine.samples import torus
+from service.settings import hash_key
+from tests.integration.conftest import KEYS, ROOT, Proc, _wait, client, free_port
+from tests.s3server import s3_server
+from tests.service.conftest import FAST
+
+pytestmark = [pytest.mark.integration, pytest.mark.slow]
+BUCKET = "meshtex-farm"
+
+
+@pytest.fixture(scope="module")
+def farm(redis_url, tmp_path_factory):
+    with s3_server(BUCKET) as s3:
+        hosts = {}
+        for name in ("api", "gpu-a", "gpu-b"):
+            root = tmp_path_factory.mktemp(name)
+            (root / "work").mkdir()
+            (root / "tmp").mkdir()
+            hosts[name] = root
+        base_env = {
+            **os.environ,
+            **s3.env,
+            "PYTHONPATH": str(ROOT),
+            "MESHTEX_REDIS_URL": redis_url,
+            "MESHTEX_STORAGE_URL": f"s3://{BUCKET}/farm",
+            "MESHTEX_API_KEYS": ",".join(f"{n}={hash_key(k)}" for n, k in KEYS.items()),
+            "MESHTEX_WORKER_HEARTBEAT_S": "0.5",
+            "MESHTEX_WORKER_TTL_S": "3",
+            "MESHTEX_DEFAULT_MODEL": "tiny",
+            "MESHTEX_DEVICE": "cpu",
+            "MESHTEX_KEY_PREFIX": "farm",
+            "MESHTEX_QUEUE_NAME": "farm",
+            "MESHTEX_MAX_ACTIVE_JOBS_PER_KEY": "16",
+        }
+
+        def env_of(host: str) -> dict:
+            return {**base_env, "TMPDIR": str(hosts[host] / "tmp")}
+
+        port = free_port()
+        logs = tmp_path_factory.mktemp("farm-logs")
+        api = Proc(
+            ["serve", "--host", "127.0.0.1", "--port", str(port)],
+            env_of("api"),
+            logs / "api.log",
+            hosts["api"] / "work",
+        ).start()
+        base = f"http://127.0.0.1:{port}"
+        _wait(lambda: httpx.get(f"{base}/healthz").status_code == 200, 60, "the API")
+        workers = {
+            host: Proc(
+                ["worker", "--device", "cpu", "--name", host],
+                env_of(host),
+                logs / f"{host}.log",
+                hosts[host] / "work",
+            ).start()
+            for host in ("gpu-a", "gpu-b")
+        }
+        try:
+            import redis
+
+            from service.store import JobStore
+
+            store = JobStore(redis.Redis.from_url(redis_url), prefix="farm")
+            yield base, store, workers, hosts
+        finally:
+            for p in (api, *workers.values()):
+                p.stop()
+
+
+def _leftovers(root) -> list[str]:
+    return sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file())
+
+
+def test_jobs_spread_over_two_hosts_survive_a_killed_worker(farm):
+    base, store, workers, hosts = farm
+    c = client(base)
+    mesh = torus(segments=16, rings=8, texture_size=32)
+    glb = glb_bytes(mesh, mesh.materials[0].image[..., :3])
+    _wait(lambda: httpx.get(f"{base}/readyz").status_code == 200, 120, "a worker with its model")
+    ids = []
+    for i in range(8):
+        params = {"prompt": f"job {i}", **FAST, "steps": 12}
+        resp = c.post("/v1/jobs", files={"file": ("m.glb", glb), "params": (None, json.dumps(params))})
+        assert resp.status_code == 202, resp.text
+        ids.append(resp.json()["id"])
+
+    # kill gpu-a in the middle of one of its jobs
+    victim_job = None
+    deadline = time.time() + 120
+    while victim_job is None and time.time() < deadline:
+        for job_id in ids:
+            rec = c.get(f"/v1/jobs/{job_id}").json()
+            running = rec["status"] == "running" and rec["progress"].get("stage") == "diffuse"
+            if running and (store.get(job_id) or {}).get("worker") == "gpu-a":
+                victim_job = job_id
+                break
+        time.sleep(0.1)
+    assert victim_job is not None, "gpu-a never ran a job"
+    workers["gpu-a"].kill9()
+
+    finals = {}
+    deadline = time.time() + 600
+    while len(finals) < len(ids) and time.time() < deadline:
+        for job_id in ids:
+            if job_id not in finals:
+                rec = c.get(f"/v1/jobs/{job_id}").json()
+                if rec["status"] in ("succeeded", "failed", "canceled"):
+                    finals[job_id] = rec
+        time.sleep(0.2)
+    assert {r["status"] for r in finals.values()} == {"succeeded"}, finals
+    assert len(finals) == len(ids)
+    assert finals[victim_job]["attempts"] == 2 and _attempts(store, victim_job) == ["gpu-a", "gpu-b"]
+    finished_on = {_attempts(store, job_id)[-1] for job_id in ids}
+    assert "gpu-b" in finished_on and len(finished_on | {"gpu-a"}) == 2  # both hosts took jobs
+    for job_id in ids:  # artifacts come through the API from the shared store
+        art = c.get(finals[job_id]["artifacts"]["model.glb"])
+        assert art.status_code == 200 and art.content[:4] == b"glTF"
+    # nothing of a job stays on the API's disk or the surviving worker's (the killed one's scratch
+    # directory is what SIGKILL leaves; its host's tmp is wiped on reboot)
+    assert _leftovers(hosts["api"]) == []
+    assert _leftovers(hosts["gpu-b"]) == []
+
+
+def _attempts(store, job_id: str) -> list[str]:
+    """The workers that ran the job, in order (from its status events)."""
+    events = store.read_events(job_id, count=10_000)
+    return [data["worker"] for _, kind, data in events if kind == "status" and data.get("worker")]
