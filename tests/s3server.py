@@ -28,6 +28,9 @@ class S3Server:
         self._server = None
 
     def start(self) -> None:
+        import logging
+
+        logging.getLogger("werkzeug").setLevel(logging.ERROR)  # one line per request otherwise
         self._server = self._server_cls(ip_address="127.0.0.1", port=self.port, verbose=False)
         self._server.start()
 

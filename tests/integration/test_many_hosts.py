@@ -1,6 +1,9 @@
 """Many hosts: the API and two workers as separate processes, each in its own working directory and
 with its own temporary directory, sharing nothing but a redis-server and an S3 server. Jobs spread over
-both workers; one worker is killed with SIGKILL mid-job and its job finishes on the other."""
+both workers; one worker is killed with SIGKILL mid-job and its job finishes on the other.
+
+The processes run the commands and the environment that docker/compose.yml gives its ``api`` and
+``worker-cpu`` services (with the test's Redis and S3 endpoint in place of the containers')."""
 
 from __future__ import annotations
 
@@ -10,6 +13,7 @@ import time
 
 import httpx
 import pytest
+import yaml
 
 from engine.export import glb_bytes
 from engine.samples import torus
@@ -19,7 +23,17 @@ from tests.s3server import s3_server
 from tests.service.conftest import FAST
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
-BUCKET = "meshtex-farm"
+COMPOSE = yaml.safe_load((ROOT / "docker" / "compose.yml").read_text())
+STORAGE_URL = COMPOSE["x-meshtex-env"]["MESHTEX_STORAGE_URL"]
+BUCKET = STORAGE_URL[len("s3://") :].split("/")[0]
+
+
+def compose_command(service: str, **replace: str) -> list[str]:
+    """A compose service's command, with some option values replaced (``port="8123"``)."""
+    args = list(COMPOSE["services"][service]["command"])
+    for option, value in replace.items():
+        args[args.index(f"--{option}") + 1] = value
+    return args
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +50,7 @@ def farm(redis_url, tmp_path_factory):
             **s3.env,
             "PYTHONPATH": str(ROOT),
             "MESHTEX_REDIS_URL": redis_url,
-            "MESHTEX_STORAGE_URL": f"s3://{BUCKET}/farm",
+            "MESHTEX_STORAGE_URL": STORAGE_URL,
             "MESHTEX_API_KEYS": ",".join(f"{n}={hash_key(k)}" for n, k in KEYS.items()),
             "MESHTEX_WORKER_HEARTBEAT_S": "0.5",
             "MESHTEX_WORKER_TTL_S": "3",
@@ -52,17 +66,13 @@ def farm(redis_url, tmp_path_factory):
 
         port = free_port()
         logs = tmp_path_factory.mktemp("farm-logs")
-        api = Proc(
-            ["serve", "--host", "127.0.0.1", "--port", str(port)],
-            env_of("api"),
-            logs / "api.log",
-            hosts["api"] / "work",
-        ).start()
+        api_args = compose_command("api", host="127.0.0.1", port=str(port))
+        api = Proc(api_args, env_of("api"), logs / "api.log", hosts["api"] / "work").start()
         base = f"http://127.0.0.1:{port}"
         _wait(lambda: httpx.get(f"{base}/healthz").status_code == 200, 60, "the API")
         workers = {
             host: Proc(
-                ["worker", "--device", "cpu", "--name", host],
+                [*compose_command("worker-cpu"), "--name", host],
                 env_of(host),
                 logs / f"{host}.log",
                 hosts[host] / "work",
