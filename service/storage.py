@@ -280,10 +280,12 @@ class S3Storage:
             with self.reader(key) as fh:
                 fh.read()
             self.fs.rm(self._path(key))
-        except StorageError:
+        except StorageUnavailable:
             raise
-        except Exception as exc:
-            raise self._fail(exc, key) from exc
+        except Exception as exc:  # a missing bucket reads as a missing object
+            raise StorageUnavailable(
+                f"the bucket {self.bucket!r} of {self.url} does not exist or cannot be written: {exc}"
+            ) from exc
 
 
 def open_storage(url: str, *, block_size: int = 8 << 20) -> LocalStorage | S3Storage:

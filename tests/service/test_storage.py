@@ -178,3 +178,15 @@ def test_a_store_that_cannot_be_reached_is_a_clear_error(monkeypatch):
         open_storage(f"s3://{BUCKET}/x").check()
     with pytest.raises(StorageError, match="file://DIR or s3://BUCKET"):
         open_storage("ftp://somewhere")
+
+
+def test_an_api_on_a_missing_bucket_starts_but_is_not_ready_and_says_why(s3, tmp_path, caplog):
+    with pytest.raises(StorageUnavailable, match="no-such-bucket"):
+        open_storage("s3://no-such-bucket/x").check()
+    stack = make_stack(tmp_path, storage_url="s3://no-such-bucket/jobs")
+    try:
+        ready = stack.client.get("/readyz")
+        assert ready.status_code == 503 and ready.json()["checks"]["storage"].startswith("unavailable")
+        assert any("MESHTEX_STORAGE_URL" in r.getMessage() for r in caplog.records)
+    finally:
+        stack.close()
