@@ -32,6 +32,8 @@ class MeshLimits:
     max_faces: int = 500_000
     max_bundle_bytes: int = 512 * 1024 * 1024
     max_bundle_members: int = 256
+    max_image_pixels: int = 64 * 1024 * 1024  # one decoded texture (8192 x 8192)
+    textures: bool = True  # False: geometry only (the API's validation decodes no image)
 
 
 @dataclass(frozen=True)
@@ -235,10 +237,26 @@ def _extract_bundle(path: Path, dest: Path, limits: MeshLimits) -> Path:
                 raise UnsafePathError(f"bundle member {info.filename!r} is a symbolic link")
             if not rel.parts or rel.parts[0] == "__MACOSX" or rel.name.startswith("._"):
                 continue
+            if rel.suffix.lower() == ".zip":
+                raise MeshError(
+                    f"bundle member {info.filename[:80]!r} is a zip; send one level of bundle",
+                    code="nested_archive",
+                )
+            if len(info.filename) > 240 or any(len(part) > 200 for part in rel.parts):
+                raise MeshError(
+                    f"bundle member {info.filename[:80]!r}... has too long a name", code="parse_error"
+                )
             target = dest / rel
-            target.parent.mkdir(parents=True, exist_ok=True)
             try:
-                with archive.open(info) as src, open(target, "wb") as out:
+                target.parent.mkdir(parents=True, exist_ok=True)
+                out = open(target, "xb")  # noqa: SIM115 - closed below
+            except OSError as exc:  # a member named like another member's folder, or twice
+                raise MeshError(
+                    f"bundle member {info.filename[:80]!r} conflicts with another member ({exc.strerror})",
+                    code="parse_error",
+                ) from exc
+            try:
+                with archive.open(info) as src, out:
                     while chunk := src.read(1 << 20):
                         total += len(chunk)
                         if total > limits.max_bundle_bytes:
@@ -289,6 +307,12 @@ def load_mesh(path: str | os.PathLike[str], *, limits: MeshLimits | None = None)
     if fmt == "zip":
         with tempfile.TemporaryDirectory(prefix="meshtex-bundle-") as tmp:
             inner = _extract_bundle(path, Path(tmp), limits)
+            with open(inner, "rb") as fh:
+                if sniff_format(fh.read(4096), inner.stat().st_size) == "zip":
+                    raise MeshError(
+                        "the bundle's mesh file is itself a zip; send one level of bundle",
+                        code="nested_archive",
+                    )
             mesh = load_mesh(inner, limits=limits)
         return Mesh(
             mesh.vertices,
@@ -350,7 +374,7 @@ def _load_single(path: Path, fmt: str, limits: MeshLimits) -> Mesh:
 
         try:
             packed = gltf_as_glb(path.read_bytes(), SafeResolver(path.parent)) if fmt == "gltf" else None
-            mesh = load_glb_scene(path, data=packed)
+            mesh = load_glb_scene(path, data=packed, limits=limits)
         except MemoryError as exc:
             raise MeshError("the mesh is too large to load", code="file_too_large") from exc
         validate_mesh(mesh, limits)
@@ -360,7 +384,7 @@ def _load_single(path: Path, fmt: str, limits: MeshLimits) -> Mesh:
         from engine.obj import load_obj
 
         try:
-            mesh = load_obj(path, resolver, path.stem)
+            mesh = load_obj(path, resolver, path.stem, limits=limits)
         except MemoryError as exc:
             raise MeshError("the mesh is too large to load", code="file_too_large") from exc
         if resolver.refused:

@@ -15,6 +15,17 @@ import numpy as np
 
 from engine.errors import MeshError
 
+
+def check_pixels(size: tuple[int, int], cap: int, what: str) -> None:
+    """Refuse an image whose decoded size passes the pixel cap (``image_too_large``), before decoding."""
+    width, height = size
+    if width * height > cap:
+        raise MeshError(
+            f"{what} is {width} x {height} pixels; the limit is {cap} pixels (MESHTEX_MAX_IMAGE_PIXELS)",
+            code="image_too_large",
+        )
+
+
 # MTL statements whose last argument names a file (the other maps travel with the output)
 MAP_KEYS = ("map_ka", "map_kd", "map_ks", "map_ns", "map_d", "map_bump", "bump", "disp", "decal", "norm")
 MAP_KEYS += ("map_pr", "map_pm", "map_ps", "map_ke", "refl")
@@ -253,8 +264,9 @@ def parse_obj(text: str) -> _Parsed:
     )
 
 
-def load_obj(path: Path, resolver, name: str):
-    """Read an OBJ (with its MTL and images through ``resolver``) into a Mesh with ``obj`` layout."""
+def load_obj(path: Path, resolver, name: str, *, limits=None):
+    """Read an OBJ (with its MTL and images through ``resolver``) into a Mesh with ``obj`` layout.
+    ``limits`` (:class:`engine.mesh.MeshLimits`): the decoded-pixel cap, or no images at all."""
     import trimesh.exchange.obj as tobj
 
     from engine.mesh import Material, Mesh, _material_of
@@ -283,7 +295,9 @@ def load_obj(path: Path, resolver, name: str):
             continue
         mtl_text = data.decode("utf-8", errors="replace")
         blocks.update(parse_mtl_blocks(mtl_text))
-        mtl_materials.update(tobj.parse_mtl(mtl_text, resolver=resolver))
+        # images are read only when textures are wanted (the API's validation checks geometry alone)
+        textures = limits is None or limits.textures
+        mtl_materials.update(tobj.parse_mtl(mtl_text, resolver=resolver if textures else None))
     for lines in blocks.values():
         for line in lines:
             ref = map_file(line)
@@ -304,6 +318,9 @@ def load_obj(path: Path, resolver, name: str):
             materials.append(Material(name=slot_name or "default"))
             continue
         kwargs.pop("name", None)
+        image = kwargs.get("image")
+        if image is not None and limits is not None:
+            check_pixels(image.size, limits.max_image_pixels, f"the texture of material {slot_name!r}")
         simple = trimesh.visual.material.SimpleMaterial(name=slot_name, **kwargs)
         materials.append(_material_of(trimesh.visual.TextureVisuals(material=simple), slot_name))
     layout = ObjLayout(

@@ -192,10 +192,13 @@ def _texcoord_set(doc, material: int | None) -> int:
     return int(info.texCoord or 0) if info is not None else 0
 
 
-def _base_color(doc, blob: bytes, material: int | None, name: str):
+def _base_color(doc, blob: bytes, material: int | None, name: str, images: dict, limits):
+    """The material's base colour; ``images`` caches decoded images (each is decoded once however many
+    materials share it); ``limits`` caps decoded pixels, or asks for no image at all."""
     from PIL import Image
 
     from engine.mesh import Material, _rgba
+    from engine.obj import check_pixels
 
     if material is None:
         return Material(name="default")
@@ -204,18 +207,25 @@ def _base_color(doc, blob: bytes, material: int | None, name: str):
     factor = tuple(float(c) for c in (pbr.baseColorFactor if pbr and pbr.baseColorFactor else (1, 1, 1, 1)))
     image = None
     info = pbr.baseColorTexture if pbr is not None else None
-    if info is not None and info.index is not None:
+    if info is not None and info.index is not None and limits.textures:
         source = doc.textures[info.index].source
         img = doc.images[source] if source is not None else None
-        if img is not None and img.bufferView is not None:
+        if source in images:
+            image = images[source]
+        elif img is not None and img.bufferView is not None:
             data, _ = _buffer_view(doc, blob, img.bufferView)
             try:
                 with Image.open(io.BytesIO(data)) as im:
+                    check_pixels(im.size, limits.max_image_pixels, f"image {source} of material {mat.name!r}")
                     image = _rgba(im)
+            except MeshError:
+                raise
             except Exception as exc:
                 raise MeshError(
-                    f"image {source} of material {mat.name!r} cannot be read: {exc}", code="parse_error"
+                    f"image {source} of material {mat.name!r} cannot be read: {type(exc).__name__}",
+                    code="parse_error",
                 ) from exc
+            images[source] = image
         elif img is not None and img.uri:
             raise MeshError(
                 "the glTF refers to an external image; upload a .glb or a .zip bundle", code="parse_error"
@@ -223,30 +233,31 @@ def _base_color(doc, blob: bytes, material: int | None, name: str):
     return Material(name=mat.name or name, base_color=factor, image=image)  # type: ignore[arg-type]
 
 
-def load_glb_scene(path: str | Path, name: str | None = None, *, data: bytes | None = None):
+def load_glb_scene(path: str | Path, name: str | None = None, *, data: bytes | None = None, limits=None):
     """Flatten a binary glTF (the default scene's node tree, every instance) into a world-space Mesh
     with its :class:`SceneMap` (``mesh.scene``); ``data``: the file's bytes when they are not at
     ``path`` (a .gltf packed as a .glb). Raises :class:`MeshError` with a code."""
     from pygltflib import GLTF2
 
-    from engine.mesh import Mesh
+    from engine.mesh import Mesh, MeshLimits
 
     path = Path(path)
     data = path.read_bytes() if data is None else data
+    limits = limits or MeshLimits()
     json_chunk, blob = _glb_parts(data)
     try:
         doc = GLTF2.from_json(json_chunk.decode("utf-8"))
     except Exception as exc:
         raise MeshError(f"the glb file cannot be parsed: {exc}", code="parse_error") from exc
     try:
-        return _flatten_doc(doc, blob, data, name or path.stem, Mesh)
+        return _flatten_doc(doc, blob, data, name or path.stem, Mesh, limits)
     except MeshError:
         raise
     except (IndexError, KeyError, TypeError, ValueError, AttributeError) as exc:
         raise MeshError(f"the glb file cannot be parsed: {exc}", code="parse_error") from exc
 
 
-def _flatten_doc(doc, blob: bytes, data: bytes, name: str, mesh_cls):
+def _flatten_doc(doc, blob: bytes, data: bytes, name: str, mesh_cls, limits):
     primitives: list[Primitive] = []
     geometry: list[tuple[np.ndarray, np.ndarray, np.ndarray | None]] = []
     prim_of: dict[tuple[int, int], int] = {}
@@ -282,6 +293,13 @@ def _flatten_doc(doc, blob: bytes, data: bytes, name: str, mesh_cls):
 
     scene_index = doc.scene if doc.scene is not None else 0
     roots = doc.scenes[scene_index].nodes if doc.scenes else range(len(doc.nodes))
+    # count what the instances add up to while placing them, before any vertex is copied: 500 nodes
+    # sharing one mesh cost 500 copies once flattened, from a file that holds the mesh once
+    mesh_faces = [
+        sum(geometry[prim_of[(mi, pi)]][1].shape[0] for pi in range(len(m.primitives)) if (mi, pi) in prim_of)
+        for mi, m in enumerate(doc.meshes)
+    ]
+    placed_faces = 0
     instances: list[tuple[int, np.ndarray]] = []  # (node, world matrix)
     stack = [(int(n), np.eye(4), 0) for n in reversed(list(roots))]
     while stack:
@@ -292,8 +310,18 @@ def _flatten_doc(doc, blob: bytes, data: bytes, name: str, mesh_cls):
         world = parent @ _local_matrix(node)
         if node.mesh is not None:
             instances.append((node_index, world))
+            placed_faces += mesh_faces[node.mesh]
+            if placed_faces > limits.max_faces:
+                raise MeshError(
+                    f"the scene has more than {limits.max_faces} faces once its mesh instances are placed "
+                    f"({len(instances)} so far); the limit is MESHTEX_MAX_FACES",
+                    code="too_many_faces",
+                )
+        if len(stack) > 1_000_000:
+            raise MeshError("the glTF node graph places over a million nodes", code="parse_error")
         stack.extend((int(c), world, depth + 1) for c in reversed(node.children or []))
 
+    decoded: dict = {}
     verts, faces, uvs, face_prim, face_node, face_mat = [], [], [], [], [], []
     material_slot: dict[int | None, int] = {}
     materials = []
@@ -316,7 +344,7 @@ def _flatten_doc(doc, blob: bytes, data: bytes, name: str, mesh_cls):
             mat = primitives[k].material
             if mat not in material_slot:
                 material_slot[mat] = len(materials)
-                materials.append(_base_color(doc, blob, mat, f"material_{len(materials)}"))
+                materials.append(_base_color(doc, blob, mat, f"material_{len(materials)}", decoded, limits))
             verts.append(v)
             faces.append(f + offset)
             uvs.append(uv if uv is not None else np.full((len(v), 2), np.nan))

@@ -253,6 +253,13 @@ async def create_job(
             f"more than {settings.rate_limit_per_minute} requests a minute",
             headers={"Retry-After": str(retry)},
         )
+    if store.active_count(who.owner) >= settings.max_active_jobs_per_key:  # before a byte is read
+        raise ProblemError(
+            429,
+            "too_many_active_jobs",
+            f"at most {settings.max_active_jobs_per_key} queued or running jobs per key",
+            headers={"Retry-After": "30"},
+        )
     job_id = new_job_id()
     prefix = f"jobs/{job_id}/input"
     store.mark_upload(job_id)  # the sweeper leaves an upload in flight alone
@@ -351,9 +358,9 @@ async def _accept(request, settings, store, storage, who, job_id, form, idempote
                 "the file is not a mesh this service reads (OBJ, zip bundle, GLB/glTF, PLY, STL, OFF)",
                 errors=[{"field": "file", "message": "unknown format"}],
             )
-        await _validate_mesh(upload.spool, settings)
+        await _validate_mesh(upload.spool, settings, job_id)
     elif upload is not None:
-        await _validate_mask(upload.spool, params["resolution"])
+        await _validate_mask(upload.spool, params["resolution"], settings.max_image_pixels)
 
     fingerprint = hashlib.sha256(
         json.dumps(
@@ -429,8 +436,9 @@ def _replay(request: Request, store: JobStore, seen: dict, fingerprint: str) -> 
     )
 
 
-async def _validate_mask(path, resolution: int) -> None:
-    """An images job's optional file part is its mask: a PNG or JPEG (white = the shared region)."""
+async def _validate_mask(path, resolution: int, max_pixels: int) -> None:
+    """An images job's optional file part is its mask: a PNG or JPEG (white = the shared region),
+    decoded here under the pixel cap (a truncated or oversized image is refused before it is queued)."""
 
     def check() -> None:
         from PIL import Image, UnidentifiedImageError
@@ -438,30 +446,73 @@ async def _validate_mask(path, resolution: int) -> None:
         try:
             with Image.open(path) as im:
                 if im.format not in ("PNG", "JPEG") or min(im.size) < 8:
-                    raise ValueError(f"{im.format} {im.size}")
-        except (UnidentifiedImageError, Image.DecompressionBombError, OSError, ValueError) as exc:
+                    raise ValueError(f"a {im.format} image of {im.size[0]} x {im.size[1]} pixels")
+                if im.size[0] * im.size[1] > max_pixels:
+                    raise ProblemError(
+                        413,
+                        "image_too_large",
+                        f"the mask is {im.size[0]} x {im.size[1]} pixels; the limit is {max_pixels} pixels",
+                        errors=[{"field": "file", "message": "too many pixels"}],
+                    )
+                im.load()
+        except ProblemError:
+            raise
+        except Image.DecompressionBombError:
+            raise ProblemError(
+                413,
+                "image_too_large",
+                f"the mask has more than {max_pixels} pixels",
+                errors=[{"field": "file", "message": "too many pixels"}],
+            ) from None
+        except ValueError as exc:
             raise ProblemError(
                 415,
                 "unsupported_media_type",
-                f"the mask must be a PNG or JPEG image ({exc})",
+                f"the mask must be a PNG or JPEG of at least 8 x 8 pixels, not {exc}",
+                errors=[{"field": "file", "message": "not a PNG or JPEG"}],
+            ) from None
+        except (UnidentifiedImageError, OSError, SyntaxError) as exc:
+            raise ProblemError(
+                415,
+                "unsupported_media_type",
+                f"the mask must be a PNG or JPEG image; it cannot be decoded ({type(exc).__name__})",
                 errors=[{"field": "file", "message": "not an image"}],
             ) from None
 
     await run_in_threadpool(check)
 
 
-async def _validate_mesh(path, settings: Settings) -> None:
+async def _validate_mesh(path, settings: Settings, job_id: str) -> None:
+    """Load the geometry (no texture is decoded here) under the limits; every failure is a 4xx."""
     from engine.errors import MeshError
     from engine.mesh import MeshLimits, load_mesh
 
+    limits = MeshLimits(
+        max_bytes=settings.max_upload_bytes,
+        max_faces=settings.max_faces,
+        max_image_pixels=settings.max_image_pixels,
+        textures=False,
+    )
     try:
-        await run_in_threadpool(
-            load_mesh,
-            path,
-            limits=MeshLimits(max_bytes=settings.max_upload_bytes, max_faces=settings.max_faces),
-        )
-    except MeshError as exc:
-        status = 413 if exc.code in ("too_many_faces", "file_too_large", "bundle_too_large") else 422
+        await run_in_threadpool(load_mesh, path, limits=limits)
+    except MemoryError:
+        raise ProblemError(
+            413,
+            "file_too_large",
+            "the mesh is too large to load",
+            errors=[{"field": "file", "message": "too large"}],
+        ) from None
+    except Exception as exc:
+        if not isinstance(exc, MeshError):  # a reader's own failure: logged with the job, not shown
+            log.warning("job %s: the upload could not be read", job_id, exc_info=True)
+            raise ProblemError(
+                422,
+                "parse_error",
+                "the mesh file cannot be read",
+                errors=[{"field": "file", "message": "unreadable"}],
+            ) from None
+        too_big = ("too_many_faces", "file_too_large", "bundle_too_large", "image_too_large")
+        status = 413 if exc.code in too_big else 422
         raise ProblemError(
             status, exc.code, exc.message, errors=[{"field": "file", "message": exc.message}]
         ) from None
@@ -802,6 +853,7 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
         redis, prefix=settings.key_prefix, ttl_s=settings.job_ttl_s, events_max_len=settings.events_max_len
     )
     app.state.storage = open_storage(settings.storage_url, block_size=settings.storage_part_bytes)
+    _cap_pillow(settings.max_image_pixels)
     app.state.keys = settings.key_table
     app.add_exception_handler(ProblemError, problem_handler)
     app.add_exception_handler(StorageUnavailable, storage_handler)
@@ -869,6 +921,13 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
         return FileResponse(STATIC_DIR / "index.html", media_type="text/html")
 
     return app
+
+
+def _cap_pillow(max_pixels: int) -> None:
+    """Pillow refuses (DecompressionBombError) images past twice this; ours refuse past it."""
+    from PIL import Image
+
+    Image.MAX_IMAGE_PIXELS = max_pixels
 
 
 async def _reaper(app: FastAPI, stop: asyncio.Event) -> None:

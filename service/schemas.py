@@ -38,7 +38,7 @@ def _preset(name: str) -> str:
 class TextureJobParams(BaseModel):
     """The engine's texturing parameters (bounds as the engine enforces them)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     prompt: Annotated[str, Field(min_length=1, max_length=MAX_PROMPT)]
     negative_prompt: Annotated[str, Field(max_length=MAX_PROMPT)] = ""
@@ -103,7 +103,7 @@ class ImagesJobParams(BaseModel):
     """Consistent 2D diffusion (Alg. 1): N prompts, a centred shared square (half the resolution when
     ``center_crop`` is unset) or an uploaded mask."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     prompts: list[Annotated[str, Field(min_length=1, max_length=MAX_PROMPT)]] = Field(
         min_length=1, max_length=16

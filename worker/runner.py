@@ -223,6 +223,9 @@ def run_worker(
         stop=stop or threading.Event(),
     )
     _CONTEXTS[threading.get_ident()] = ctx
+    from PIL import Image
+
+    Image.MAX_IMAGE_PIXELS = settings.max_image_pixels  # Pillow's own bomb check, at the same cap
     loaded = threading.Event()
     beat_stop = threading.Event()
 

@@ -269,7 +269,11 @@ def _execute(ctx: WorkerContext, rec: dict, report: _Reporter, should_cancel) ->
             ctx.storage.get_file(rec["input_key"], mesh_path)
             mesh = load_mesh(
                 mesh_path,
-                limits=MeshLimits(max_bytes=ctx.settings.max_upload_bytes, max_faces=ctx.settings.max_faces),
+                limits=MeshLimits(
+                    max_bytes=ctx.settings.max_upload_bytes,
+                    max_faces=ctx.settings.max_faces,
+                    max_image_pixels=ctx.settings.max_image_pixels,
+                ),
             )
             names, metrics = _texture(ctx, rec, params, mesh, Path(tmp), report, should_cancel)
         try:
