@@ -68,6 +68,7 @@ from service.webhooks import WebhookURLError, check_webhook_url
 
 log = logging.getLogger("meshtex")
 STATIC_DIR = Path(__file__).resolve().parent / "static"
+MAX_WEBHOOK_URL = 2048
 
 
 @dataclass(frozen=True)
@@ -318,6 +319,13 @@ async def _accept(request, settings, store, storage, who, job_id, form, idempote
         raise ProblemError(422, "invalid_params", "the params are not valid", errors=errors) from None
     params = model.model_dump()
     webhook_url = form.fields.get("webhook_url") or None
+    if webhook_url and len(webhook_url) > MAX_WEBHOOK_URL:
+        raise ProblemError(
+            422,
+            "invalid_request",
+            f"webhook_url is {len(webhook_url)} characters; at most {MAX_WEBHOOK_URL} are allowed",
+            errors=[{"field": "webhook_url", "message": "too long"}],
+        )
     events = [e.strip() for e in (form.fields.get("webhook_events") or "terminal").split(",") if e.strip()]
     if any(e not in EVENTS for e in events):
         raise ProblemError(
@@ -870,6 +878,7 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
         )
     prom.install(app)
     app.include_router(router)
+    app.add_middleware(SecurityHeaders, csp=_dashboard_csp())
 
     @app.get("/healthz", response_model=Health, summary="The process is up")
     def healthz() -> Health:
@@ -882,13 +891,15 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
         try:
             app.state.redis.ping()
             checks["redis"] = "ok"
-        except Exception as exc:
-            ok, checks["redis"] = False, f"down: {exc}"
+        except Exception as exc:  # the detail goes to the log, not to whoever asks
+            log.warning("readyz: redis: %s", exc)
+            ok, checks["redis"] = False, "unavailable"
         try:
             app.state.storage.check()
             checks["storage"] = "ok"
         except Exception as exc:
-            ok, checks["storage"] = False, f"unavailable: {exc}"
+            log.warning("readyz: storage: %s", exc)
+            ok, checks["storage"] = False, "unavailable"
         workers = [w for w in app.state.store.live_workers() if w.get("model_loaded")]
         checks["workers"] = f"{len(workers)} live with a model loaded"
         ok = ok and bool(workers)
@@ -896,8 +907,14 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
         return JSONResponse(body.model_dump(), status_code=200 if ok else 503)
 
     @app.get("/metrics", summary="Prometheus metrics", response_class=Response)
-    def metrics() -> Response:
-        return prom.render(app.state.store, rq_queue(app.state.redis, settings.queue_name))
+    async def metrics(request: Request) -> Response:
+        if settings.metrics_require_key:
+            await get_principal(
+                request, request.headers.get("authorization"), request.headers.get("x-api-key")
+            )
+        return await run_in_threadpool(
+            prom.render, app.state.store, rq_queue(app.state.redis, settings.queue_name)
+        )
 
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
 
@@ -921,6 +938,50 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
         return FileResponse(STATIC_DIR / "index.html", media_type="text/html")
 
     return app
+
+
+def _dashboard_csp() -> str:
+    """Self only; the page's one inline script (its import map) is allowed by its hash."""
+    import base64
+    import re as _re
+
+    html = (STATIC_DIR / "index.html").read_text()
+    hashes = [
+        "'sha256-" + base64.b64encode(hashlib.sha256(body.encode()).digest()).decode() + "'"
+        for body in _re.findall(r"<script[^>]*>(.*?)</script>", html, flags=_re.S)
+        if body.strip()
+    ]
+    return (
+        f"default-src 'self'; script-src 'self' {' '.join(hashes)}; style-src 'self'; "
+        "img-src 'self' blob: data:; connect-src 'self' blob:; object-src 'none'; base-uri 'none'; "
+        "frame-ancestors 'none'; form-action 'self'"
+    )
+
+
+class SecurityHeaders:
+    """Pure ASGI (streams, SSE included, pass through untouched): every response says nosniff, no
+    framing, no referrer; the dashboard's CSP allows its own origin only."""
+
+    def __init__(self, app, csp: str) -> None:
+        self.app = app
+        self.headers = [
+            (b"x-content-type-options", b"nosniff"),
+            (b"x-frame-options", b"DENY"),
+            (b"referrer-policy", b"no-referrer"),
+            (b"content-security-policy", csp.encode()),
+        ]
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+
+        async def with_headers(message) -> None:
+            if message["type"] == "http.response.start":
+                message["headers"] = list(message.get("headers", [])) + self.headers
+            await send(message)
+
+        await self.app(scope, receive, with_headers)
 
 
 def _cap_pillow(max_pixels: int) -> None:

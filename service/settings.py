@@ -68,8 +68,23 @@ class Settings(BaseSettings):
     webhook_allow_hosts: str = ""
     webhook_max_attempts: int = Field(6, ge=1)
     cors_origins: str = ""
+    # /metrics answers only requests with a valid API key
+    metrics_require_key: bool = False
     queue_name: str = "meshtex"
     key_prefix: str = "meshtex"
+
+    @field_validator("redis_url")
+    @classmethod
+    def _redis(cls, value: str | None) -> str | None:
+        if value is None:
+            return None
+        if not value.strip():
+            raise ValueError(
+                "MESHTEX_REDIS_URL is set but empty: unset it for the embedded mode, or give a URL"
+            )
+        if not value.startswith(("redis://", "rediss://", "unix://")):
+            raise ValueError(f"MESHTEX_REDIS_URL must be redis://, rediss:// or unix://, got {value[:40]!r}")
+        return value
 
     @field_validator("storage_url")
     @classmethod

@@ -56,6 +56,15 @@ def serve(
 ) -> None:
     import uvicorn
 
+    if (
+        host not in ("127.0.0.1", "localhost", "::1")
+        and not settings.auth_enabled
+        and not settings.allow_insecure
+    ):
+        raise ValueError(
+            f"meshtex serve --host {host} without API keys would let anyone on the network submit jobs: "
+            "set MESHTEX_API_KEYS, or MESHTEX_ALLOW_INSECURE=1 to run an open server on purpose"
+        )
     app, thread, stop = build(settings, device=device)
     log.warning(
         "meshtex API on http://%s:%d (%s)",

@@ -11,6 +11,12 @@ const el = (tag, attrs = {}, ...kids) => {
   const node = document.createElement(tag);
   for (const [k, v] of Object.entries(attrs)) {
     if (k === "class") node.className = v;
+    else if (k === "style") {  // through the CSSOM: the page's CSP refuses style attributes
+      for (const decl of String(v).split(";")) {
+        const [prop, ...rest] = decl.split(":");
+        if (prop.trim()) node.style.setProperty(prop.trim(), rest.join(":").trim());
+      }
+    }
     else if (k.startsWith("on")) node.addEventListener(k.slice(2), v);
     else if (v !== undefined && v !== null) node.setAttribute(k, v);
   }

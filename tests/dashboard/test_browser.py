@@ -120,6 +120,17 @@ def mesh_file(tmp_path_factory) -> Path:
     return path
 
 
+def wait_js(page, expression: str, timeout: float = 60.0) -> None:
+    """Poll an expression in the page until it is true (``page.wait_for_function`` compiles its
+    predicate with eval, which the dashboard's CSP forbids, as it should)."""
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        if page.evaluate(f"() => {{ try {{ return !!({expression}); }} catch (e) {{ return false; }} }}"):
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {expression}")
+
+
 def fill_fast(page, mesh_file: Path, prompt: str, **extra) -> None:
     page.set_input_files("#f-file", str(mesh_file))
     page.fill("#f-prompt", prompt)
@@ -148,20 +159,18 @@ def test_submit_watch_and_inspect_a_job(page, server, mesh_file, artifacts):
             break
         time.sleep(0.1)
     assert row.get_attribute("data-status") == "succeeded"
-    page.wait_for_function(
-        "document.querySelector('li.job .progress').getAttribute('aria-valuenow') === '100'"
-    )
+    wait_js(page, "document.querySelector('li.job .progress').getAttribute('aria-valuenow') === '100'")
     bar = row.locator(".progress")
     seen.add((bar.get_attribute("data-stage"), int(bar.get_attribute("aria-valuenow"))))
     values = sorted(v for _, v in seen)
     assert len(set(values)) >= 3 and values[-1] == 100  # the bar moved, then reached done
     assert {"diffuse"} <= {s for s, _ in seen} or len(seen) > 3
-    page.wait_for_function("document.querySelector('li.job img.thumb').naturalWidth > 0")
+    wait_js(page, "document.querySelector('li.job img.thumb').naturalWidth > 0")
     page.screenshot(path=str(artifacts / "dashboard_list.png"), full_page=True)
 
     row.locator("a.prompt").click()
     page.wait_for_selector("#viewer[data-ready=true]", timeout=60000)
-    page.wait_for_function("document.querySelector('#preview').naturalWidth > 0")
+    wait_js(page, "document.querySelector('#preview').naturalWidth > 0")
     shot = Image.open(io.BytesIO(page.locator("#viewer canvas").screenshot()))
     pixels = np.asarray(shot.convert("RGB"), np.float32)
     assert pixels.std() > 5.0, "the 3D viewer drew a blank canvas"
@@ -198,7 +207,7 @@ def test_bad_upload_shows_the_api_error_next_to_the_file_field(page, tmp_path):
     page.click("#submit-button")
     file_error = page.locator("[data-error-for=file]")
     file_error.wait_for()
-    page.wait_for_function("document.querySelector('[data-error-for=file]').textContent.length > 0")
+    wait_js(page, "document.querySelector('[data-error-for=file]').textContent.length > 0")
     assert "not a mesh" in file_error.inner_text() and "unsupported_media_type" in file_error.inner_text()
     assert page.inner_text("[data-error-for=prompt]") == ""
     assert page.errors == []
@@ -224,7 +233,7 @@ def test_the_quality_preset_is_a_choice_and_preset_fields_start_empty(page, serv
 def test_bad_parameter_error_lands_next_to_its_field(page, mesh_file):
     fill_fast(page, mesh_file, "x", **{"#f-guidance_scale": "99"})
     page.click("#submit-button")
-    page.wait_for_function("document.querySelector('[data-error-for=guidance_scale]').textContent.length > 0")
+    wait_js(page, "document.querySelector('[data-error-for=guidance_scale]').textContent.length > 0")
     assert "50" in page.inner_text("[data-error-for=guidance_scale]")
     assert page.errors == []
 

@@ -229,3 +229,40 @@ def test_masks_are_decoded_under_the_pixel_cap_and_errors_show_no_paths(tmp_path
         stack.close()
         Image.MAX_IMAGE_PIXELS = 64 * 1024 * 1024  # the setting is process-wide in Pillow
     assert json.dumps(body)  # the problem is plain JSON
+
+
+def test_responses_carry_security_headers_and_the_dashboard_a_self_only_csp(api):
+    page = api.client.get("/")
+    csp = page.headers["content-security-policy"]
+    assert "default-src 'self'" in csp and "script-src 'self' 'sha256-" in csp and "unsafe-inline" not in csp
+    for resp in (page, api.client.get("/healthz"), api.client.get("/v1/jobs", headers=auth("alice"))):
+        assert resp.headers["x-content-type-options"] == "nosniff"
+        assert resp.headers["x-frame-options"] == "DENY" and resp.headers["referrer-policy"] == "no-referrer"
+
+
+def test_metrics_can_require_a_key(tmp_path):
+    stack = make_stack(tmp_path, metrics_require_key=True)
+    try:
+        assert_problem(stack.client.get("/metrics"), 401, "unauthorized")
+        assert stack.client.get("/metrics", headers=auth("alice")).status_code == 200
+    finally:
+        stack.close()
+
+
+def test_a_long_webhook_url_is_refused(api):
+    url = "https://hooks.example.com/" + "a" * 2100
+    resp = post(api.client, OBJ, {"prompt": "x", **FAST}, name="m.obj", webhook_url=url)
+    body = assert_problem(resp, 422, "invalid_request")
+    assert "2048" in body["detail"]
+
+
+def test_unsafe_exposure_settings_refuse_to_start():
+    from service.settings import Settings
+    from worker.serve import serve
+
+    with pytest.raises(ValueError, match="empty"):
+        Settings(redis_url="  ")
+    with pytest.raises(ValueError, match="redis://"):
+        Settings(redis_url="localhost:6379")
+    with pytest.raises(ValueError, match="MESHTEX_ALLOW_INSECURE"):
+        serve(Settings(), host="0.0.0.0", port=1)
