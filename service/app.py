@@ -35,6 +35,7 @@ from service.errors import (
     http_handler,
     problem_handler,
     problem_response,
+    redis_handler,
     storage_handler,
     unhandled_handler,
     validation_handler,
@@ -865,6 +866,11 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
     app.state.keys = settings.key_table
     app.add_exception_handler(ProblemError, problem_handler)
     app.add_exception_handler(StorageUnavailable, storage_handler)
+    from redis.exceptions import ConnectionError as RedisConnectionError
+    from redis.exceptions import TimeoutError as RedisTimeoutError
+
+    app.add_exception_handler(RedisConnectionError, redis_handler)
+    app.add_exception_handler(RedisTimeoutError, redis_handler)
     app.add_exception_handler(RequestValidationError, validation_handler)
     app.add_exception_handler(StarletteHTTPException, http_handler)
     app.add_exception_handler(Exception, unhandled_handler)
@@ -900,8 +906,11 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
         except Exception as exc:
             log.warning("readyz: storage: %s", exc)
             ok, checks["storage"] = False, "unavailable"
-        workers = [w for w in app.state.store.live_workers() if w.get("model_loaded")]
-        checks["workers"] = f"{len(workers)} live with a model loaded"
+        try:
+            workers = [w for w in app.state.store.live_workers() if w.get("model_loaded")]
+            checks["workers"] = f"{len(workers)} live with a model loaded"
+        except Exception:  # Redis is down: already said above
+            workers, checks["workers"] = [], "unknown"
         ok = ok and bool(workers)
         body = Health(status="ready" if ok else "not ready", checks=checks)
         return JSONResponse(body.model_dump(), status_code=200 if ok else 503)

@@ -109,3 +109,17 @@ async def storage_handler(request: Request, exc: Exception) -> JSONResponse:
         headers={"Retry-After": "10"},
         instance=request.url.path,
     )
+
+
+async def redis_handler(request: Request, exc: Exception) -> JSONResponse:
+    """Redis is down or restarting: 503 with Retry-After on every route, never a 500."""
+    import logging
+
+    logging.getLogger("meshtex").error("redis unavailable on %s: %s", request.url.path, exc)
+    return problem_response(
+        503,
+        "redis_unavailable",
+        "the job store is unavailable; try again shortly",
+        headers={"Retry-After": "5"},
+        instance=request.url.path,
+    )

@@ -39,7 +39,8 @@ def submit(args) -> int:
             return 1
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        for name, url in job["artifacts"].items():
+        wanted = safe_artifacts(job["artifacts"], out)
+        for name, url in wanted.items():
             with client.stream("GET", url) as r:
                 r.raise_for_status()
                 with open(out / name, "wb") as fh:
@@ -51,23 +52,49 @@ def submit(args) -> int:
                     "id": job["id"],
                     "status": job["status"],
                     "out": str(out),
-                    "artifacts": sorted(job["artifacts"]),
+                    "artifacts": sorted(wanted),
                 }
             )
         )
         return 0
 
 
-def follow(client, job_id: str) -> dict:
-    """Read the job's SSE stream until its terminal event (resuming with Last-Event-ID on a drop)."""
+def safe_artifacts(artifacts: dict[str, str], out: Path) -> dict[str, str]:
+    """The artifacts to download: only names this service writes, only into ``out`` itself, only
+    from the same server (a hostile or broken server cannot make ``submit`` write elsewhere)."""
+    from service.schemas import ARTIFACTS
+
+    keep = {}
+    for name, url in artifacts.items():
+        target = (out / name).resolve()
+        if name in ARTIFACTS and target.parent == out.resolve() and str(url).startswith("/v1/jobs/"):
+            keep[name] = url
+        else:
+            print(f"warning: skipping unexpected artifact {name[:80]!r}", file=sys.stderr)
+    return keep
+
+
+def follow(client, job_id: str, *, sleep=None) -> dict:
+    """Read the job's SSE stream until its terminal event (resuming with Last-Event-ID on a drop), backing
+    off exponentially (0.5 s doubling to 30 s) while the server cannot be reached or answers 5xx/429."""
+    import time
+
     import httpx
 
+    sleep = sleep or time.sleep
     last_id = None
     width = 30
+    delay = 0.0
     while True:
+        if delay:
+            sleep(delay)
         headers = {"Last-Event-ID": last_id} if last_id else {}
         try:
             with client.stream("GET", f"/v1/jobs/{job_id}/events", headers=headers) as resp:
+                if resp.status_code == 429 or resp.status_code >= 500:
+                    raise httpx.TransportError(f"HTTP {resp.status_code}")
+                resp.raise_for_status()
+                delay = 0.0
                 event = {}
                 for line in resp.iter_lines():
                     if line.startswith("id: "):
@@ -93,8 +120,17 @@ def follow(client, job_id: str) -> dict:
                             return event["data"]
                         event = {}
         except httpx.TransportError:
+            delay = min(30.0, max(0.5, delay * 2))
             continue
-        job = client.get(f"/v1/jobs/{job_id}").json()
+        try:
+            resp = client.get(f"/v1/jobs/{job_id}")
+        except httpx.TransportError:
+            delay = min(30.0, max(0.5, delay * 2))
+            continue
+        if resp.status_code == 429 or resp.status_code >= 500:
+            delay = min(30.0, max(0.5, delay * 2))
+            continue
+        job = resp.json()
         if job["status"] in ("succeeded", "failed", "canceled"):
             return job
 

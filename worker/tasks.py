@@ -356,9 +356,22 @@ def _images(ctx, rec, params, tmp: Path, report, should_cancel):
     return ("grid.png", "manifest.json"), {"images": len(images), "warnings": warnings}
 
 
+PROGRESS_WEBHOOK_EVERY_S = 1.0
+_last_progress_hook: dict[str, float] = {}
+
+
 def _notify(ctx: WorkerContext, job_id: str, event: str) -> None:
-    """Queue a webhook delivery when the job asked for this event (sent off the GPU path)."""
+    """Queue a webhook delivery when the job asked for this event (sent off the GPU path); progress
+    deliveries at most once a second per job."""
     from service.webhooks_sender import queue_delivery
+
+    if event == "progress":
+        t = time.monotonic()
+        if t - _last_progress_hook.get(job_id, -1e9) < PROGRESS_WEBHOOK_EVERY_S:
+            return
+        _last_progress_hook[job_id] = t
+    elif event == "terminal":
+        _last_progress_hook.pop(job_id, None)
 
     rec = ctx.store.get(job_id)
     if rec and rec.get("webhook_url") and event in (rec.get("webhook_events") or []):

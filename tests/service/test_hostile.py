@@ -266,3 +266,40 @@ def test_unsafe_exposure_settings_refuse_to_start():
         Settings(redis_url="localhost:6379")
     with pytest.raises(ValueError, match="MESHTEX_ALLOW_INSECURE"):
         serve(Settings(), host="0.0.0.0", port=1)
+
+
+def test_redis_down_is_a_503_with_retry_after_on_every_route_and_comes_back(api):
+    server = api.app.state.redis.connection_pool.connection_kwargs["server"]
+    server.connected = False
+    try:
+        for method, url in (("GET", "/v1/jobs"), ("GET", "/v1/jobs/0b6c7e2e-0000-4000-8000-000000000000")):
+            resp = api.client.request(method, url, headers=auth("alice"))
+            assert_problem(resp, 503, "redis_unavailable")
+            assert resp.headers["retry-after"] == "5"
+        resp = post(api.client, OBJ, {"prompt": "x", **FAST}, name="m.obj")
+        assert_problem(resp, 503, "redis_unavailable")
+        ready = api.client.get("/readyz")
+        assert ready.status_code == 503 and ready.json()["checks"]["redis"] == "unavailable"
+    finally:
+        server.connected = True
+    assert api.client.get("/v1/jobs", headers=auth("alice")).status_code == 200
+
+
+def test_progress_webhooks_are_sent_at_most_once_a_second_per_job(monkeypatch):
+    import worker.tasks as tasks
+
+    sent = []
+    monkeypatch.setattr("service.webhooks_sender.queue_delivery", lambda r, p, rec, event: sent.append(event))
+
+    class Store:
+        def get(self, job_id):
+            return {"webhook_url": "https://hooks.example.com/x", "webhook_events": ["progress", "terminal"]}
+
+    class Ctx:
+        store, redis = Store(), None
+        settings = type("S", (), {"key_prefix": "meshtex"})()
+
+    for _ in range(50):
+        tasks._notify(Ctx(), "job-1", "progress")
+    tasks._notify(Ctx(), "job-1", "terminal")
+    assert sent == ["progress", "terminal"]
