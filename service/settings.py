@@ -8,7 +8,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 log = logging.getLogger("meshtex")
@@ -64,7 +64,12 @@ class Settings(BaseSettings):
     events_max_len: int = Field(2000, ge=10)
     sse_ping_s: float = Field(15.0, gt=0)
     max_event_streams: int = Field(1000, ge=1)
+    # Standard Webhooks signing secrets (whsec_<base64>): one per API key owner ("name=whsec_..."
+    # entries), else the default webhook_secret; deliveries are signed with their job owner's
     webhook_secret: str | None = None
+    webhook_secrets: str = ""
+    webhook_max_response_bytes: int = Field(64 * 1024, ge=0)
+    webhook_deadline_s: float = Field(10.0, gt=0)
     webhook_allow_hosts: str = ""
     webhook_max_attempts: int = Field(6, ge=1)
     cors_origins: str = ""
@@ -129,6 +134,30 @@ class Settings(BaseSettings):
     @property
     def cors_list(self) -> list[str]:
         return [o.strip() for o in self.cors_origins.split(",") if o.strip()]
+
+    @property
+    def webhook_secret_table(self) -> dict[str, str]:
+        """API key owner -> its webhook signing secret."""
+        out = {}
+        for item in filter(None, (p.strip() for p in self.webhook_secrets.split(","))):
+            name, sep, secret = item.partition("=")
+            if not sep:
+                raise ValueError(f"webhook_secrets entries look like name=whsec_..., got {item[:12]!r}")
+            out[name.strip()] = secret.strip()
+        return out
+
+    def secret_for(self, owner: str | None) -> str | None:
+        return self.webhook_secret_table.get(owner or "", self.webhook_secret)
+
+    @model_validator(mode="after")
+    def _secrets(self) -> Settings:
+        from service.webhooks import check_secret
+
+        if self.webhook_secret is not None:
+            check_secret(self.webhook_secret, "MESHTEX_WEBHOOK_SECRET")
+        for name, secret in self.webhook_secret_table.items():
+            check_secret(secret, f"the webhook secret of {name!r} (MESHTEX_WEBHOOK_SECRETS)")
+        return self
 
     @property
     def webhook_hosts(self) -> set[str]:

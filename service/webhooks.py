@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import base64
+import binascii
 import hashlib
 import hmac
 import ipaddress
 import json
+import os
 import socket
 import time
 import uuid
+from dataclasses import dataclass
 from urllib.parse import urlsplit
 
 
@@ -17,9 +20,37 @@ class WebhookURLError(ValueError):
     """The webhook URL is malformed or points at an address that is not allowed."""
 
 
-def check_webhook_url(url: str, allow_hosts: set[str], *, resolve: bool = True) -> None:
-    """Refuse non-HTTP(S) URLs and hosts resolving to any address that is not globally routable
-    (loopback, private, carrier-grade NAT, link-local, reserved), unless the host is allow-listed."""
+# prefixes that reach IPv4 space through a translator or a tunnel: a way around the address checks
+TRANSLATED = (ipaddress.ip_network("64:ff9b::/96"), ipaddress.ip_network("64:ff9b:1::/48"))
+TUNNELED = (ipaddress.ip_network("2002::/16"), ipaddress.ip_network("2001::/32"))
+
+
+@dataclass(frozen=True)
+class Target:
+    """A checked webhook destination: ``url`` as given, its ``host``, ``port`` and ``scheme``, and the
+    ``addresses`` it resolved to, every one of them checked (None: an allow-listed host, resolved by
+    the client as usual)."""
+
+    url: str
+    scheme: str
+    host: str
+    port: int
+    addresses: tuple[str, ...] | None
+
+
+def _forbidden(addr: ipaddress.IPv4Address | ipaddress.IPv6Address) -> bool:
+    if isinstance(addr, ipaddress.IPv6Address):
+        if addr.ipv4_mapped is not None:
+            return _forbidden(addr.ipv4_mapped)
+        if any(addr in net for net in TRANSLATED + TUNNELED):
+            return True
+    return not addr.is_global or addr.is_multicast
+
+
+def resolve_webhook(url: str, allow_hosts: set[str], *, resolve: bool = True) -> Target:
+    """Parse and check a webhook URL: http(s) with a host, and every address its host resolves to
+    globally routable (not loopback, private, carrier-grade NAT, link-local, reserved, NAT64 or 6to4),
+    unless the host is allow-listed. Resolved once: the delivery connects to these addresses."""
     try:
         parts = urlsplit(url)
         port = parts.port
@@ -28,27 +59,48 @@ def check_webhook_url(url: str, allow_hosts: set[str], *, resolve: bool = True) 
         raise WebhookURLError(f"webhook_url is not a valid URL ({exc}): {url[:200]!r}") from None
     if parts.scheme not in ("http", "https") or not host:
         raise WebhookURLError(f"webhook_url must be an http(s) URL with a host, got {url[:200]!r}")
+    port = port or (443 if parts.scheme == "https" else 80)
     if host in allow_hosts:
-        return
+        return Target(url, parts.scheme, host, port, None)
     try:
         addrs = [ipaddress.ip_address(host)]
     except ValueError:
         if not resolve:
-            return
+            return Target(url, parts.scheme, host, port, None)
         try:
-            infos = socket.getaddrinfo(host, port or 443, proto=socket.IPPROTO_TCP)
+            infos = socket.getaddrinfo(host, port, proto=socket.IPPROTO_TCP)
         except socket.gaierror as exc:
             raise WebhookURLError(f"webhook host {host!r} does not resolve") from exc
-        addrs = [ipaddress.ip_address(info[4][0]) for info in infos]
+        addrs = [ipaddress.ip_address(info[4][0].split("%")[0]) for info in infos]
     for addr in addrs:
-        if not addr.is_global or addr.is_multicast:
+        if _forbidden(addr):
             raise WebhookURLError(f"webhook host {host!r} resolves to a non-public address ({addr})")
+    return Target(url, parts.scheme, host, port, tuple(dict.fromkeys(str(a) for a in addrs)))
+
+
+def check_webhook_url(url: str, allow_hosts: set[str], *, resolve: bool = True) -> None:
+    """Refuse a webhook URL that :func:`resolve_webhook` would refuse."""
+    resolve_webhook(url, allow_hosts, resolve=resolve)
+
+
+def check_secret(secret: str, name: str) -> None:
+    """A signing secret in the Standard Webhooks form: ``whsec_`` and base64 of at least 24 bytes."""
+    if not secret.startswith("whsec_"):
+        raise ValueError(f"{name} must be a whsec_<base64> secret (Standard Webhooks), got {secret[:6]!r}...")
+    try:
+        raw = base64.b64decode(secret[len("whsec_") :], validate=True)
+    except (binascii.Error, ValueError) as exc:
+        raise ValueError(f"{name} is not whsec_ followed by base64") from exc
+    if len(raw) < 24:
+        raise ValueError(f"{name} holds {len(raw)} bytes; use at least 24 (e.g. 32 random bytes)")
+
+
+def new_secret() -> str:
+    return "whsec_" + base64.b64encode(os.urandom(32)).decode()
 
 
 def _secret_bytes(secret: str) -> bytes:
-    if secret.startswith("whsec_"):
-        return base64.b64decode(secret[len("whsec_") :])
-    return secret.encode()
+    return base64.b64decode(secret[len("whsec_") :]) if secret.startswith("whsec_") else secret.encode()
 
 
 def sign(secret: str, msg_id: str, timestamp: int, body: bytes) -> str:

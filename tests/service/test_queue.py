@@ -126,7 +126,8 @@ def hook_server():
 def test_webhook_delivery_is_signed_and_retried(hook_server):
     r = fakeredis.FakeStrictRedis()
     settings = Settings(
-        webhook_secret="whsec_" + "c2VjcmV0LXNlY3JldC1zZWNyZXQ=", webhook_allow_hosts="127.0.0.1"
+        webhook_secret="whsec_" + "c2VjcmV0LXNlY3JldC1zZWNyZXQtc2VjcmV0LXNlY3JldA==",
+        webhook_allow_hosts="127.0.0.1",
     )
     sender = WebhookSender(r, settings)
     item = {
