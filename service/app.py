@@ -704,21 +704,75 @@ async def job_events(
     last_event_id: Annotated[str | None, Header()] = None,
 ) -> StreamingResponse:
     _job_or_404(store, job_id, who)
-    if prom.SSE_OPEN._value.get() >= settings.max_event_streams:
-        raise ProblemError(
-            503,
-            "too_many_streams",
-            f"{settings.max_event_streams} event streams are open; poll GET /v1/jobs/{{id}} or retry",
-            headers={"Retry-After": "5"},
-        )
     after = last_event_id or request.query_params.get("last_event_id") or "0-0"
     if not _valid_stream_id(after):
         raise ProblemError(422, "invalid_last_event_id", "Last-Event-ID must be an id this server sent")
+    slot = request.app.state.streams.acquire(who.owner)  # check and count in one step (no await between)
+    if slot is None:
+        raise ProblemError(
+            503,
+            "too_many_streams",
+            f"too many event streams are open (at most {settings.max_event_streams}, "
+            f"{settings.max_event_streams_per_key} per key); poll GET /v1/jobs/{{id}} or retry",
+            headers={"Retry-After": "5"},
+        )
     return StreamingResponse(
-        _event_stream(request, store, settings, job_id, after),
+        _Released(_event_stream(request, store, settings, job_id, after), slot),
         media_type="text/event-stream",
         headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
     )
+
+
+class StreamSlots:
+    """Open event streams, counted in all and per key. ``acquire`` checks and counts in one step; the
+    event loop runs it without an await in between, so concurrent opens cannot all pass the check."""
+
+    def __init__(self, total: int, per_key: int) -> None:
+        self.total, self.per_key = total, per_key
+        self.open = 0
+        self.by_key: dict[str, int] = {}
+
+    def acquire(self, owner: str):
+        if self.open >= self.total or self.by_key.get(owner, 0) >= self.per_key:
+            return None
+        self.open += 1
+        self.by_key[owner] = self.by_key.get(owner, 0) + 1
+        released = False
+
+        def release() -> None:
+            nonlocal released
+            if not released:
+                released = True
+                self.open -= 1
+                self.by_key[owner] -= 1
+                if not self.by_key[owner]:
+                    del self.by_key[owner]
+
+        return release
+
+
+class _Released:
+    """An async iterator that frees its stream slot when it ends, is closed, or is dropped unstarted."""
+
+    def __init__(self, inner, release) -> None:
+        self.inner, self.release = inner, release
+
+    def __aiter__(self):
+        return self
+
+    async def __anext__(self):
+        try:
+            return await self.inner.__anext__()
+        except BaseException:
+            self.release()
+            raise
+
+    async def aclose(self) -> None:
+        self.release()
+        await self.inner.aclose()
+
+    def __del__(self) -> None:
+        self.release()
 
 
 def _valid_cursor(cursor: str) -> bool:
@@ -739,7 +793,7 @@ def _valid_stream_id(text: str) -> bool:
 
 
 async def _event_stream(request: Request, store: JobStore, settings: Settings, job_id: str, after: str):
-    areader = request.app.state.aredis
+    areader = request.app.state.stream_redis
     last_ping = time.monotonic()
     prom.SSE_OPEN.inc()
     try:
@@ -824,10 +878,14 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
         import redis.asyncio as aredis_lib
 
         redis = redis_lib.Redis.from_url(settings.redis_url)
-        # each open event stream holds one connection for its blocking read
-        aredis = aredis_lib.Redis.from_url(
-            settings.redis_url, max_connections=settings.max_event_streams + 64
+        aredis = aredis_lib.Redis.from_url(settings.redis_url, max_connections=256)
+        # each open event stream holds one connection for its blocking read: its own pool, so that
+        # streams can never take the connections that status polls need
+        stream_redis = aredis_lib.Redis.from_url(
+            settings.redis_url, max_connections=settings.max_event_streams
         )
+    else:
+        stream_redis = aredis
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -858,6 +916,8 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
     app.state.settings = settings
     app.state.redis = redis
     app.state.aredis = aredis
+    app.state.stream_redis = stream_redis
+    app.state.streams = StreamSlots(settings.max_event_streams, settings.max_event_streams_per_key)
     app.state.store = JobStore(
         redis, prefix=settings.key_prefix, ttl_s=settings.job_ttl_s, events_max_len=settings.events_max_len
     )

@@ -64,6 +64,7 @@ class Settings(BaseSettings):
     events_max_len: int = Field(2000, ge=10)
     sse_ping_s: float = Field(15.0, gt=0)
     max_event_streams: int = Field(1000, ge=1)
+    max_event_streams_per_key: int = Field(100, ge=1)
     # Standard Webhooks signing secrets (whsec_<base64>): one per API key owner ("name=whsec_..."
     # entries), else the default webhook_secret; deliveries are signed with their job owner's
     webhook_secret: str | None = None

@@ -15,16 +15,28 @@ TERMINAL = ("succeeded", "failed", "canceled")
 JSON_FIELDS = ("params", "progress", "error", "artifacts", "metrics", "webhook_events")
 
 _TRANSITION = """
+-- KEYS: job, counts, running set, queued set. ARGV: allowed statuses (JSON), new status, the worker that
+-- must own the job ('' for none), the active-set key prefix, then field/value pairs. The status, its
+-- counts and every index set change together, or nothing does.
 local cur = redis.call('HGET', KEYS[1], 'status')
 if not cur then return -1 end
 local allowed = cjson.decode(ARGV[1])
 local ok = false
 for _, s in ipairs(allowed) do if s == cur then ok = true end end
 if not ok then return 0 end
-for i = 3, #ARGV, 2 do redis.call('HSET', KEYS[1], ARGV[i], ARGV[i + 1]) end
-redis.call('HSET', KEYS[1], 'status', ARGV[2])
+if ARGV[3] ~= '' and redis.call('HGET', KEYS[1], 'worker') ~= ARGV[3] then return -2 end
+for i = 5, #ARGV, 2 do redis.call('HSET', KEYS[1], ARGV[i], ARGV[i + 1]) end
+local status = ARGV[2]
+local id = string.match(KEYS[1], '[^:]+$')
+redis.call('HSET', KEYS[1], 'status', status)
 redis.call('HINCRBY', KEYS[2], cur, -1)
-redis.call('HINCRBY', KEYS[2], ARGV[2], 1)
+redis.call('HINCRBY', KEYS[2], status, 1)
+if status == 'running' then redis.call('SADD', KEYS[3], id) else redis.call('SREM', KEYS[3], id) end
+if status == 'queued' then redis.call('SADD', KEYS[4], id) else redis.call('SREM', KEYS[4], id) end
+if status == 'succeeded' or status == 'failed' or status == 'canceled' then
+  local owner = redis.call('HGET', KEYS[1], 'owner')
+  if owner then redis.call('SREM', ARGV[4] .. owner, id) end
+end
 return 1
 """
 
@@ -170,28 +182,17 @@ class JobStore:
                 args += [k, json.dumps(v) if k in JSON_FIELDS else str(v)]
         return bool(args) and self._update(keys=[self.k_job(job_id)], args=args) == 1
 
-    def transition(self, job_id: str, allowed: Iterable[str], status: str, **fields) -> bool:
-        """Set ``status`` (and fields) only if the current status is in ``allowed``; keeps indexes."""
-        args = [json.dumps(list(allowed)), status]
+    def transition(
+        self, job_id: str, allowed: Iterable[str], status: str, *, owner_worker: str | None = None, **fields
+    ) -> bool:
+        """Set ``status`` (and fields) only if the current status is in ``allowed`` and, with
+        ``owner_worker``, the job is that worker's; the counts and index sets change in the same script."""
+        args = [json.dumps(list(allowed)), status, owner_worker or "", self.k_active("")]
         for k, v in fields.items():
             if v is not None:
                 args += [k, json.dumps(v) if k in JSON_FIELDS else str(v)]
-        ok = self._transition(keys=[self.k_job(job_id), self.k_counts], args=args) == 1
-        if ok:
-            rec_owner = _s(self.r.hget(self.k_job(job_id), "owner") or b"")
-            pipe = self.r.pipeline()
-            if status == "running":
-                pipe.sadd(self.k_running, job_id)
-            else:
-                pipe.srem(self.k_running, job_id)
-            if status == "queued":
-                pipe.sadd(self.k_queued, job_id)
-            else:
-                pipe.srem(self.k_queued, job_id)
-            if status in TERMINAL and rec_owner:
-                pipe.srem(self.k_active(rec_owner), job_id)
-            pipe.execute()
-        return ok
+        keys = [self.k_job(job_id), self.k_counts, self.k_running, self.k_queued]
+        return self._transition(keys=keys, args=args) == 1
 
     def delete(self, job_id: str, owner: str) -> None:
         status = self.r.hget(self.k_job(job_id), "status")

@@ -78,6 +78,7 @@ def run_job(job_id: str) -> str:
             job_id,
             ["running"],
             "succeeded",
+            owner_worker=ctx.name,
             finished_at=now(),
             artifacts=outputs,
             metrics=metrics,
@@ -96,7 +97,13 @@ def run_job(job_id: str) -> str:
         from service.queue import enqueue_or_fail
 
         if store.transition(
-            job_id, ["running"], "queued", worker="", attempts=attempts - 1, progress={"stage": "queued"}
+            job_id,
+            ["running"],
+            "queued",
+            owner_worker=ctx.name,
+            worker="",
+            attempts=attempts - 1,
+            progress={"stage": "queued"},
         ):
             store.add_event(job_id, "log", {"message": "worker shutting down; requeued"})
             store.add_event(job_id, "status", {"status": "queued"})
@@ -106,7 +113,7 @@ def run_job(job_id: str) -> str:
         from service.queue import enqueue_or_fail
 
         if attempts < ctx.settings.max_attempts and store.transition(
-            job_id, ["running"], "queued", worker="", progress={"stage": "queued"}
+            job_id, ["running"], "queued", owner_worker=ctx.name, worker="", progress={"stage": "queued"}
         ):
             log.warning("job %s: object store unavailable (attempt %d); retrying: %s", job_id, attempts, exc)
             store.add_event(job_id, "log", {"message": "the object store is unavailable; the job will retry"})
@@ -115,7 +122,9 @@ def run_job(job_id: str) -> str:
             enqueue_or_fail(store, ctx.settings.queue_name, job_id)
             return "requeued"
         error = {"code": "storage_error", "message": f"the object store failed {attempts} times: {exc}"[:500]}
-        if store.transition(job_id, ["running"], "failed", finished_at=now(), error=error):
+        if store.transition(
+            job_id, ["running"], "failed", owner_worker=ctx.name, finished_at=now(), error=error
+        ):
             store.add_event(job_id, "terminal", {"status": "failed", "error": error})
             _notify(ctx, job_id, "terminal")
         return "failed"
@@ -127,7 +136,9 @@ def run_job(job_id: str) -> str:
         )
         if status == "failed" and error["code"] == "internal_error":
             log.exception("job %s failed", job_id)
-        if store.transition(job_id, ["running"], status, finished_at=now(), error=error):
+        if store.transition(
+            job_id, ["running"], status, owner_worker=ctx.name, finished_at=now(), error=error
+        ):
             store.add_event(job_id, "terminal", {"status": status, "error": error})
             _notify(ctx, job_id, "terminal")
         elif store.get(job_id) is None:
