@@ -16,7 +16,8 @@ JSON_FIELDS = ("params", "progress", "error", "artifacts", "metrics", "webhook_e
 
 _TRANSITION = """
 -- KEYS: job, counts, running set, queued set. ARGV: allowed statuses (JSON), new status, the worker that
--- must own the job ('' for none), the active-set key prefix, then field/value pairs. The status, its
+-- must own the job ('' for none), the active-set key prefix, the by-status index prefix, then
+-- field/value pairs. The status, its
 -- counts and every index set change together, or nothing does.
 local cur = redis.call('HGET', KEYS[1], 'status')
 if not cur then return -1 end
@@ -25,17 +26,22 @@ local ok = false
 for _, s in ipairs(allowed) do if s == cur then ok = true end end
 if not ok then return 0 end
 if ARGV[3] ~= '' and redis.call('HGET', KEYS[1], 'worker') ~= ARGV[3] then return -2 end
-for i = 5, #ARGV, 2 do redis.call('HSET', KEYS[1], ARGV[i], ARGV[i + 1]) end
+for i = 6, #ARGV, 2 do redis.call('HSET', KEYS[1], ARGV[i], ARGV[i + 1]) end
 local status = ARGV[2]
 local id = string.match(KEYS[1], '[^:]+$')
+local owner = redis.call('HGET', KEYS[1], 'owner') or ''
+local created = tonumber(redis.call('HGET', KEYS[1], 'created_at') or '0')
+redis.call('ZREM', ARGV[5] .. owner .. ':' .. cur, id)
+redis.call('ZREM', ARGV[5] .. '*all*:' .. cur, id)
+redis.call('ZADD', ARGV[5] .. owner .. ':' .. status, created, id)
+redis.call('ZADD', ARGV[5] .. '*all*:' .. status, created, id)
 redis.call('HSET', KEYS[1], 'status', status)
 redis.call('HINCRBY', KEYS[2], cur, -1)
 redis.call('HINCRBY', KEYS[2], status, 1)
 if status == 'running' then redis.call('SADD', KEYS[3], id) else redis.call('SREM', KEYS[3], id) end
 if status == 'queued' then redis.call('SADD', KEYS[4], id) else redis.call('SREM', KEYS[4], id) end
 if status == 'succeeded' or status == 'failed' or status == 'canceled' then
-  local owner = redis.call('HGET', KEYS[1], 'owner')
-  if owner then redis.call('SREM', ARGV[4] .. owner, id) end
+  redis.call('SREM', ARGV[4] .. owner, id)
 end
 return 1
 """
@@ -94,6 +100,11 @@ class JobStore:
     def k_all(self) -> str:
         return f"{self.p}:jobs:*all*"
 
+    def k_by_status(self, owner: str | None, status: str) -> str:
+        """Jobs of ``status`` (of ``owner``, or of everyone), scored by creation time: a filtered list
+        reads one page of this, however many jobs have other statuses."""
+        return f"{self.p}:jobs-by-status:{'*all*' if owner is None else owner}:{status}"
+
     @property
     def k_counts(self) -> str:
         return f"{self.p}:status_counts"
@@ -139,6 +150,8 @@ class JobStore:
         pipe.expire(self.k_job(job["id"]), self.ttl)
         pipe.zadd(self.k_owner(job["owner"]), {job["id"]: score})
         pipe.zadd(self.k_all, {job["id"]: score})
+        pipe.zadd(self.k_by_status(job["owner"], job["status"]), {job["id"]: score})
+        pipe.zadd(self.k_by_status(None, job["status"]), {job["id"]: score})
         pipe.sadd(self.k_active(job["owner"]), job["id"])
         pipe.hincrby(self.k_counts, job["status"], 1)
         if job["status"] == "queued":
@@ -187,7 +200,8 @@ class JobStore:
     ) -> bool:
         """Set ``status`` (and fields) only if the current status is in ``allowed`` and, with
         ``owner_worker``, the job is that worker's; the counts and index sets change in the same script."""
-        args = [json.dumps(list(allowed)), status, owner_worker or "", self.k_active("")]
+        by_status = self.k_by_status("", "")[:-1]  # "<prefix>:jobs-by-status:" + owner + ":" + status
+        args = [json.dumps(list(allowed)), status, owner_worker or "", self.k_active(""), by_status]
         for k, v in fields.items():
             if v is not None:
                 args += [k, json.dumps(v) if k in JSON_FIELDS else str(v)]
@@ -202,6 +216,9 @@ class JobStore:
         pipe.delete(self.k_job(job_id), self.k_events(job_id))
         pipe.zrem(self.k_owner(owner), job_id)
         pipe.zrem(self.k_all, job_id)
+        if status:
+            pipe.zrem(self.k_by_status(owner, _s(status)), job_id)
+            pipe.zrem(self.k_by_status(None, _s(status)), job_id)
         pipe.srem(self.k_active(owner), job_id)
         pipe.srem(self.k_running, job_id)
         pipe.srem(self.k_queued, job_id)
@@ -210,8 +227,12 @@ class JobStore:
     def list(
         self, owner: str | None, *, status: str | None = None, cursor: str | None = None, limit: int = 20
     ):
-        """Newest first. ``cursor`` is the opaque value returned as ``next_cursor``."""
+        """Newest first. ``cursor`` is the opaque value returned as ``next_cursor``. A status filter reads
+        that status's own index, and each page's records come in one round trip, so a page costs O(page)
+        Redis calls; index entries whose record expired are pruned as they are met."""
         key = self.k_all if owner is None else self.k_owner(owner)
+        if status:
+            key = self.k_by_status(owner, status)
         max_score = "+inf"
         after: tuple[float, str] | None = None
         if cursor:
@@ -220,25 +241,36 @@ class JobStore:
             after = (float(score_text), last_id)
         items: list[dict] = []
         start = 0
-        batch = max(limit * 2, 50)
+        batch = limit + 1
         while len(items) < limit:
             ids = self.r.zrevrangebyscore(key, max_score, "-inf", start=start, num=batch, withscores=True)
             if not ids:
                 break
             start += len(ids)
-            for raw_id, score in ids:
-                jid = _s(raw_id)
-                # equal scores come in descending member order: skip up to and including the cursor's
-                if after is not None and score == after[0] and jid >= after[1]:
-                    continue
-                rec = self.get(jid)
+            # equal scores come in descending member order: skip up to and including the cursor's
+            wanted = [
+                _s(raw_id)
+                for raw_id, score in ids
+                if not (after is not None and score == after[0] and _s(raw_id) >= after[1])
+            ]
+            pipe = self.r.pipeline(transaction=False)
+            for jid in wanted:
+                pipe.hgetall(self.k_job(jid))
+            gone = []
+            for jid, raw in zip(wanted, pipe.execute()):
+                rec = self.decode(raw)
                 if rec is None:
+                    gone.append(jid)
                     continue
                 if status and rec["status"] != status:
                     continue
                 items.append(rec)
                 if len(items) == limit:
                     break
+            if gone:  # expired records: drop their index entries so later pages skip them for free
+                self.r.zrem(key, *gone)
+                start -= len(gone)
+            batch = max(batch * 2, 50)
         next_cursor = None
         if len(items) == limit:
             last = items[-1]

@@ -56,3 +56,60 @@ def test_a_worker_cannot_finish_a_job_it_no_longer_owns(store):
     rec = store.get(job_id)
     assert rec["status"] == "running" and rec["worker"] == "w2" and "finished_at" not in rec
     assert store.transition(job_id, ["running"], "succeeded", owner_worker="w2", finished_at=now())
+
+
+class _Counting:
+    """A Redis client that counts round trips (a pipeline's execute is one)."""
+
+    def __init__(self, inner) -> None:
+        self.inner, self.trips = inner, 0
+
+    def pipeline(self, *a, **k):
+        outer, pipe = self, self.inner.pipeline(*a, **k)
+
+        class Pipe:
+            def __getattr__(self, name):
+                attr = getattr(pipe, name)
+                if name != "execute":
+                    return attr
+
+                def execute(*a, **k):
+                    outer.trips += 1
+                    return attr(*a, **k)
+
+                return execute
+
+        return Pipe()
+
+    def __getattr__(self, name):
+        attr = getattr(self.inner, name)
+        if not callable(attr):
+            return attr
+
+        def call(*a, **k):
+            self.trips += 1
+            return attr(*a, **k)
+
+        return call
+
+
+def test_a_filtered_page_costs_o_page_round_trips_even_after_mass_expiry(store):
+    ids = [_job(store) for _ in range(300)]
+    for job_id in ids[:280]:
+        store.transition(job_id, ["queued"], "canceled", finished_at=now())
+    for job_id in ids[:200]:
+        store.r.delete(store.k_job(job_id))  # their records expired; their index entries did not
+    counting = _Counting(store.r)
+    store.r = counting
+    items, cursor = store.list("alice", status="queued", limit=10)
+    assert len(items) == 10 and all(r["status"] == "queued" for r in items) and cursor
+    assert counting.trips <= 3, counting.trips
+    counting.trips = 0
+    first_page = items
+    items, _ = store.list("alice", limit=20)  # unfiltered, through 200 expired entries
+    assert len(items) == 20 and counting.trips <= 12, counting.trips
+    counting.trips = 0
+    store.list("alice", limit=20)  # the expired entries were pruned the first time
+    assert counting.trips <= 3, counting.trips
+    rest, _ = store.list("alice", status="queued", cursor=cursor, limit=10)
+    assert len(rest) == 10 and not {r["id"] for r in rest} & {r["id"] for r in first_page}
