@@ -384,6 +384,10 @@ def _notify(ctx: WorkerContext, job_id: str, event: str) -> None:
     elif event == "terminal":
         _last_progress_hook.pop(job_id, None)
 
+    from worker.runner import wait_for_redis
+
     rec = ctx.store.get(job_id)
     if rec and rec.get("webhook_url") and event in (rec.get("webhook_events") or []):
-        queue_delivery(ctx.redis, ctx.settings.key_prefix, rec, event)
+        wait_for_redis(
+            lambda: queue_delivery(ctx.redis, ctx.settings.key_prefix, rec, event), ctx.stop, "webhook"
+        )

@@ -296,7 +296,7 @@ def test_progress_webhooks_are_sent_at_most_once_a_second_per_job(monkeypatch):
             return {"webhook_url": "https://hooks.example.com/x", "webhook_events": ["progress", "terminal"]}
 
     class Ctx:
-        store, redis = Store(), None
+        store, redis, stop = Store(), None, None
         settings = type("S", (), {"key_prefix": "meshtex"})()
 
     for _ in range(50):
