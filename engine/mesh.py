@@ -33,6 +33,7 @@ class MeshLimits:
     max_bundle_bytes: int = 512 * 1024 * 1024
     max_bundle_members: int = 256
     max_image_pixels: int = 64 * 1024 * 1024  # one decoded texture (8192 x 8192)
+    max_placements: int = 20_000  # glTF primitives placed by all nodes together (each costs a copy)
     textures: bool = True  # False: geometry only (the API's validation decodes no image)
 
 

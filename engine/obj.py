@@ -221,8 +221,10 @@ def parse_obj(text: str) -> _Parsed:
     pos = _numbers(v_lines, 3, 2)
     if pos is None:  # colours after the position, or a malformed line (which the reference names)
         try:
-            pos = np.array([line.split()[1:4] for line in v_lines], dtype=np.float64).reshape(-1, 3)
+            pos = np.array([line.split()[1:4] for line in v_lines], dtype=np.float64)
         except ValueError:
+            return parse_obj_plain(text)
+        if pos.ndim != 2 or pos.shape[1] != 3:  # a line with fewer than three coordinates
             return parse_obj_plain(text)
     tex = _numbers(vt_lines, 2, 3)
     if tex is None:

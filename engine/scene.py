@@ -299,7 +299,7 @@ def _flatten_doc(doc, blob: bytes, data: bytes, name: str, mesh_cls, limits):
         sum(geometry[prim_of[(mi, pi)]][1].shape[0] for pi in range(len(m.primitives)) if (mi, pi) in prim_of)
         for mi, m in enumerate(doc.meshes)
     ]
-    placed_faces = 0
+    placed_faces = placements = 0
     instances: list[tuple[int, np.ndarray]] = []  # (node, world matrix)
     stack = [(int(n), np.eye(4), 0) for n in reversed(list(roots))]
     while stack:
@@ -311,6 +311,13 @@ def _flatten_doc(doc, blob: bytes, data: bytes, name: str, mesh_cls, limits):
         if node.mesh is not None:
             instances.append((node_index, world))
             placed_faces += mesh_faces[node.mesh]
+            placements += len(doc.meshes[node.mesh].primitives)
+            if placements > limits.max_placements:
+                raise MeshError(
+                    f"the scene places more than {limits.max_placements} primitives ({len(instances)} nodes "
+                    "so far); merge its parts or raise MESHTEX_MAX_PLACEMENTS",
+                    code="too_many_parts",
+                )
             if placed_faces > limits.max_faces:
                 raise MeshError(
                     f"the scene has more than {limits.max_faces} faces once its mesh instances are placed "

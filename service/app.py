@@ -500,6 +500,7 @@ async def _validate_mesh(path, settings: Settings, job_id: str) -> None:
         max_bytes=settings.max_upload_bytes,
         max_faces=settings.max_faces,
         max_image_pixels=settings.max_image_pixels,
+        max_placements=settings.max_placements,
         textures=False,
     )
     try:
@@ -520,7 +521,13 @@ async def _validate_mesh(path, settings: Settings, job_id: str) -> None:
                 "the mesh file cannot be read",
                 errors=[{"field": "file", "message": "unreadable"}],
             ) from None
-        too_big = ("too_many_faces", "file_too_large", "bundle_too_large", "image_too_large")
+        too_big = (
+            "too_many_faces",
+            "too_many_parts",
+            "file_too_large",
+            "bundle_too_large",
+            "image_too_large",
+        )
         status = 413 if exc.code in too_big else 422
         raise ProblemError(
             status, exc.code, exc.message, errors=[{"field": "file", "message": exc.message}]

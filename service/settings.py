@@ -44,6 +44,8 @@ class Settings(BaseSettings):
     max_faces: int = Field(500_000, ge=1)
     # one decoded texture or mask at most (8192 x 8192); Pillow's own bomb limit is set to the same
     max_image_pixels: int = Field(64 * 1024 * 1024, ge=64 * 64)
+    # glTF primitives placed by all nodes together: each placement is a copy in the flattened mesh
+    max_placements: int = Field(20_000, ge=1)
     max_active_jobs_per_key: int = Field(4, ge=1)
     rate_limit_per_minute: int = Field(60, ge=1)
     default_model: str = "auto"

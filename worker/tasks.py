@@ -284,6 +284,7 @@ def _execute(ctx: WorkerContext, rec: dict, report: _Reporter, should_cancel) ->
                     max_bytes=ctx.settings.max_upload_bytes,
                     max_faces=ctx.settings.max_faces,
                     max_image_pixels=ctx.settings.max_image_pixels,
+                    max_placements=ctx.settings.max_placements,
                 ),
             )
             names, metrics = _texture(ctx, rec, params, mesh, Path(tmp), report, should_cancel)

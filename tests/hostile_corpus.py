@@ -1,0 +1,175 @@
+"""A corpus of hostile and broken uploads, generated: 21 categories, 15 variants each (315 files).
+
+python -m tests.hostile_corpus OUT_DIR      # writes the files and prints a line per category
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import random
+import struct
+import sys
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+TRI = "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"
+
+
+def _glb(doc: dict, blob: bytes = b"", *, json_bytes: bytes | None = None) -> bytes:
+    body = json_bytes if json_bytes is not None else json.dumps(doc).encode()
+    body += b" " * (-len(body) % 4)
+    blob += b"\x00" * (-len(blob) % 4)
+    chunks = struct.pack("<II", len(body), 0x4E4F534A) + body
+    if blob:
+        chunks += struct.pack("<II", len(blob), 0x004E4942) + blob
+    return struct.pack("<4sII", b"glTF", 2, 12 + len(chunks)) + chunks
+
+
+def _triangle_doc(count: int = 3, index_count: int = 3, **extra) -> tuple[dict, bytes]:
+    pos = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32).tobytes()
+    idx = np.array([0, 1, 2], np.uint16).tobytes() + b"\x00\x00"
+    doc = {
+        "asset": {"version": "2.0"},
+        "buffers": [{"byteLength": len(pos) + len(idx)}],
+        "bufferViews": [
+            {"buffer": 0, "byteOffset": 0, "byteLength": len(pos)},
+            {"buffer": 0, "byteOffset": len(pos), "byteLength": len(idx)},
+        ],
+        "accessors": [
+            {
+                "bufferView": 0,
+                "componentType": 5126,
+                "count": count,
+                "type": "VEC3",
+                "min": [0, 0, 0],
+                "max": [1, 1, 0],
+            },
+            {"bufferView": 1, "componentType": 5123, "count": index_count, "type": "SCALAR"},
+        ],
+        "meshes": [{"primitives": [{"attributes": {"POSITION": 0}, "indices": 1}]}],
+        "nodes": [{"mesh": 0}],
+        "scenes": [{"nodes": [0]}],
+        "scene": 0,
+        **extra,
+    }
+    return doc, pos + idx
+
+
+def _zip(members: dict[str, bytes], *, symlink: str | None = None) -> bytes:
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        for name, data in members.items():
+            zf.writestr(name, data)
+        if symlink:
+            info = zipfile.ZipInfo(symlink)
+            info.external_attr = 0o120777 << 16
+            zf.writestr(info, "/etc/passwd")
+    return buf.getvalue()
+
+
+def categories(rng: random.Random) -> dict[str, list[tuple[str, bytes]]]:
+    """{category: [(file name, bytes)] * 15}."""
+    out: dict[str, list[tuple[str, bytes]]] = {}
+
+    def add(name: str, make) -> None:
+        out[name] = [make(i) for i in range(15)]
+
+    add("empty", lambda i: (f"empty{i}.obj", b""))
+    add("noise", lambda i: (f"noise{i}.glb", rng.randbytes(64 + 97 * i)))
+    add("glb_truncated", lambda i: (f"cut{i}.glb", _glb(*_triangle_doc())[: 12 + 3 * i]))
+    add("glb_bad_json", lambda i: (f"json{i}.glb", _glb({}, json_bytes=b"{" + rng.randbytes(10 + i))))
+    add(
+        "glb_chunk_overflow",
+        lambda i: (
+            f"over{i}.glb",
+            struct.pack("<4sII", b"glTF", 2, 40) + struct.pack("<II", 2**31 - i, 0x4E4F534A) + b"{}  ",
+        ),
+    )
+    add("glb_index_past_vertices", lambda i: (f"idx{i}.glb", _glb(*_triangle_doc(count=1 + i % 2))))
+    add(
+        "glb_accessor_count_huge",
+        lambda i: (f"huge{i}.glb", _glb(*_triangle_doc(count=10**9 + i, index_count=3))),
+    )
+    add(
+        "glb_required_draco",
+        lambda i: (
+            f"draco{i}.glb",
+            _glb(
+                *_triangle_doc(
+                    extensionsUsed=["KHR_draco_mesh_compression"],
+                    extensionsRequired=["KHR_draco_mesh_compression"],
+                )
+            ),
+        ),
+    )
+
+    def bomb(i: int) -> tuple[str, bytes]:
+        doc, blob = _triangle_doc()
+        doc["nodes"] = [{"children": list(range(1, 2001))}] + [{"mesh": 0}] * 2000
+        doc["meshes"][0]["primitives"] = doc["meshes"][0]["primitives"] * (100 + i)
+        return f"bomb{i}.glb", _glb(doc, blob)
+
+    add("glb_instancing_bomb", bomb)
+
+    def cycle(i: int) -> tuple[str, bytes]:
+        doc, blob = _triangle_doc()
+        doc["nodes"] = [{"children": [1]}, {"children": [0], "mesh": 0}]
+        return f"cycle{i}.glb", _glb(doc, blob)
+
+    add("glb_node_cycle", cycle)
+
+    def bad_refs(i: int) -> tuple[str, bytes]:
+        doc, blob = _triangle_doc()
+        doc["meshes"][0]["primitives"][0]["attributes"]["POSITION"] = 5 + i
+        return f"ref{i}.glb", _glb(doc, blob)
+
+    add("glb_dangling_reference", bad_refs)
+    add("obj_two_coordinates", lambda i: (f"flat{i}.obj", ("v 0 0\n" * (3 + i) + "f 1 2 3\n").encode()))
+    add("obj_index_out_of_range", lambda i: (f"far{i}.obj", (TRI + f"f 1 2 {99 + i}\n").encode()))
+    add(
+        "obj_nan_vertices",
+        lambda i: (f"nan{i}.obj", ("v nan 0 0\nv inf 1 0\nv 0 -inf 0\nf 1 2 3\n" * (i + 1)).encode()),
+    )
+    add("obj_no_faces", lambda i: (f"points{i}.obj", ("v 0 0 0\n" * (i + 1)).encode()))
+    add("obj_binary_garbage", lambda i: (f"garbage{i}.obj", b"v " + rng.randbytes(2000 + i) + b"\nf 1 2 3\n"))
+    add("zip_bomb", lambda i: (f"bomb{i}.zip", _zip({"m.obj": TRI.encode() + b"#" * (2**20 * (20 + i))})))
+    add("zip_nested", lambda i: (f"nested{i}.zip", _zip({"inner.zip": _zip({"m.obj": TRI.encode()})})))
+    add("zip_traversal", lambda i: (f"trav{i}.zip", _zip({"../" * (i + 1) + "m.obj": TRI.encode()})))
+    add("zip_symlink", lambda i: (f"link{i}.zip", _zip({"m.obj": TRI.encode()}, symlink=f"tex{i}.png")))
+
+    def gltf_uri(i: int) -> tuple[str, bytes]:
+        doc, _ = _triangle_doc()
+        doc["buffers"][0]["uri"] = [
+            "http://169.254.169.254/x.bin",
+            "file:///etc/passwd",
+            "data:application/octet-stream;base64,@@@",
+        ][i % 3]
+        return f"uri{i}.gltf", json.dumps(doc).encode()
+
+    add("gltf_bad_uri", gltf_uri)
+    return out
+
+
+def write(folder: Path, seed: int = 0) -> list[tuple[str, Path]]:
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = random.Random(seed)
+    files = []
+    for category, items in categories(rng).items():
+        for name, data in items:
+            path = folder / f"{category}__{name}"
+            path.write_bytes(data)
+            files.append((category, path))
+    return files
+
+
+if __name__ == "__main__":
+    files = write(Path(sys.argv[1]))
+    counts: dict[str, int] = {}
+    for category, _ in files:
+        counts[category] = counts.get(category, 0) + 1
+    for category, n in counts.items():
+        print(f"{category}: {n}")
+    print(f"{len(files)} files in {len(counts)} categories")

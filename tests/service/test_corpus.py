@@ -1,0 +1,74 @@
+"""The hostile-upload corpus (tests/hostile_corpus.py: 315 files in 21 categories) posted to the API:
+no 5xx, every refusal a problem+json with a code, no accepted job ending in internal_error, the worker
+alive after, and the API process's memory growth bounded."""
+
+from __future__ import annotations
+
+import collections
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.hostile_corpus import write
+from tests.service.conftest import FAST, auth, make_stack
+from tests.service.test_api import post
+
+pytestmark = pytest.mark.slow
+
+
+def _rss_mb() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return 0.0
+
+
+def test_the_hostile_corpus_gets_no_5xx_and_leaves_the_service_healthy(tmp_path):
+    files = write(tmp_path / "corpus")
+    assert len(files) >= 300 and len({c for c, _ in files}) >= 20
+    stack = make_stack(tmp_path, max_active_jobs_per_key=1000, rate_limit_per_minute=100_000)
+    try:
+        before = _rss_mb()  # the API alone (the worker thread, and its model, start after the uploads)
+        codes: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
+        accepted = []
+        for category, path in files:
+            resp = post(
+                stack.client,
+                path.read_bytes(),
+                {"prompt": "x", **FAST, "steps": 1},
+                name=path.name.split("__")[1],
+            )
+            assert resp.status_code < 500, (category, path.name, resp.text)
+            if resp.status_code == 202:
+                accepted.append(resp.json()["id"])
+                codes[category]["accepted"] += 1
+            else:
+                body = resp.json()
+                assert resp.headers["content-type"].startswith("application/problem+json")
+                assert (
+                    body["code"] and "Traceback" not in body["detail"] and str(tmp_path) not in body["detail"]
+                )
+                codes[category][body["code"]] += 1
+        growth = _rss_mb() - before
+        stack.start_worker()
+        deadline = time.time() + 600
+        finals = {}
+        while len(finals) < len(accepted) and time.time() < deadline:
+            for job_id in accepted:
+                if job_id not in finals:
+                    rec = stack.client.get(f"/v1/jobs/{job_id}", headers=auth("alice")).json()
+                    if rec["status"] in ("succeeded", "failed", "canceled"):
+                        finals[job_id] = rec
+            time.sleep(0.2)
+        assert len(finals) == len(accepted)
+        internal = [r for r in finals.values() if (r.get("error") or {}).get("code") == "internal_error"]
+        assert internal == [], internal[:3]
+        assert stack.worker.is_alive() and stack.client.get("/readyz").status_code == 200
+        print(
+            {c: dict(v) for c, v in codes.items()},
+            f"accepted {len(accepted)}, API RSS growth {growth:.0f} MB",
+        )
+        assert growth < 200, f"{growth:.0f} MB"
+    finally:
+        stack.close()
