@@ -97,29 +97,24 @@ async def unhandled_handler(request: Request, exc: Exception) -> JSONResponse:
     )
 
 
-async def storage_handler(request: Request, exc: Exception) -> JSONResponse:
-    """The object store is down or refuses us: 503, to be retried; the detail is logged, not shown."""
-    import logging
+def unavailable_handler(code: str, what: str, retry_after_s: int):
+    """A handler for a dependency that is down or restarting: 503 with ``Retry-After``, never a 500;
+    the exception's detail goes to the log, not to the client."""
 
-    logging.getLogger("meshtex").error("storage unavailable on %s: %s", request.url.path, exc)
-    return problem_response(
-        503,
-        "storage_unavailable",
-        "the object store is unavailable; try again shortly",
-        headers={"Retry-After": "10"},
-        instance=request.url.path,
-    )
+    async def handler(request: Request, exc: Exception) -> JSONResponse:
+        import logging
+
+        logging.getLogger("meshtex").error("%s on %s: %s", code, request.url.path, exc)
+        return problem_response(
+            503,
+            code,
+            f"{what} is unavailable; try again shortly",
+            headers={"Retry-After": str(retry_after_s)},
+            instance=request.url.path,
+        )
+
+    return handler
 
 
-async def redis_handler(request: Request, exc: Exception) -> JSONResponse:
-    """Redis is down or restarting: 503 with Retry-After on every route, never a 500."""
-    import logging
-
-    logging.getLogger("meshtex").error("redis unavailable on %s: %s", request.url.path, exc)
-    return problem_response(
-        503,
-        "redis_unavailable",
-        "the job store is unavailable; try again shortly",
-        headers={"Retry-After": "5"},
-        instance=request.url.path,
-    )
+storage_handler = unavailable_handler("storage_unavailable", "the object store", 10)
+redis_handler = unavailable_handler("redis_unavailable", "the job store", 5)

@@ -63,7 +63,19 @@ def _clean(key: str) -> PurePosixPath:
     return p
 
 
-class LocalStorage:
+class _Objects:
+    """What every store derives from its own ``writer`` (a subclass defines it)."""
+
+    def put_file(self, key: str, src: Path) -> None:
+        with self.writer(key) as out, open(src, "rb") as fh:
+            shutil.copyfileobj(fh, out, CHUNK)
+
+    def put_bytes(self, key: str, data: bytes) -> None:
+        with self.writer(key) as out:
+            out.write(data)
+
+
+class LocalStorage(_Objects):
     """Objects are files under ``root``."""
 
     def __init__(self, root: Path) -> None:
@@ -103,17 +115,9 @@ class LocalStorage:
         finally:
             fh.close()
 
-    def put_file(self, key: str, src: Path) -> None:
-        with self.writer(key) as out, open(src, "rb") as fh:
-            shutil.copyfileobj(fh, out, CHUNK)
-
     def get_file(self, key: str, dst: Path) -> None:
         with self.reader(key) as fh, open(dst, "wb") as out:
             shutil.copyfileobj(fh, out, CHUNK)
-
-    def put_bytes(self, key: str, data: bytes) -> None:
-        with self.writer(key) as out:
-            out.write(data)
 
     def exists(self, key: str) -> bool:
         return self._path(key).is_file()
@@ -149,7 +153,7 @@ class LocalStorage:
             raise StorageUnavailable(f"the storage directory {self.root} is not writable: {exc}") from exc
 
 
-class S3Storage:
+class S3Storage(_Objects):
     """Objects under ``s3://bucket/prefix``; multipart uploads in ``block_size`` parts, so memory stays
     bounded by one part whatever the object's size."""
 
@@ -215,20 +219,12 @@ class S3Storage:
         finally:
             fh.close()
 
-    def put_file(self, key: str, src: Path) -> None:
-        with self.writer(key) as out, open(src, "rb") as fh:
-            shutil.copyfileobj(fh, out, CHUNK)
-
     def get_file(self, key: str, dst: Path) -> None:
         try:
             self.fs.get_file(self._path(key), str(dst))
         except Exception as exc:
             Path(dst).unlink(missing_ok=True)
             raise self._fail(exc, key) from exc
-
-    def put_bytes(self, key: str, data: bytes) -> None:
-        with self.writer(key) as out:
-            out.write(data)
 
     def exists(self, key: str) -> bool:
         try:
