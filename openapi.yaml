@@ -2,12 +2,36 @@ openapi: 3.1.0
 info:
   title: meshtex
   summary: Text-to-texture for existing 3D meshes
+  description: 'Every error is application/problem+json with a stable `code`.
+
+
+    Limits (settings, `MESHTEX_*`; the values of this server):
+
+    - upload: at most 104857600 bytes (413 file_too_large)
+
+    - faces: at most 500000 after placing every node (413 too_many_faces)
+
+    - placed primitives: at most 20000 (413 too_many_parts)
+
+    - decoded image pixels: at most 67108864 per texture or mask (413 image_too_large)
+
+    - queued or running jobs per key: 4 (429 too_many_active_jobs)
+
+    - requests a minute per key on POST /v1/jobs: 60 (429 rate_limited)
+
+    - a job runs at most 3600 s and its record is kept 604800 s
+
+    - event streams: 1000 open, 100 per key (503 too_many_streams); each ends after
+    600 s (reconnect with Last-Event-ID)'
   version: 0.1.0
 paths:
   /v1/jobs:
     post:
       summary: 'Submit a job (multipart: file + params JSON)'
       operationId: create_job_v1_jobs_post
+      security:
+      - bearer: []
+      - apiKey: []
       parameters:
       - name: idempotency-key
         in: header
@@ -18,22 +42,6 @@ paths:
             maxLength: 200
           - type: 'null'
           title: Idempotency-Key
-      - name: authorization
-        in: header
-        required: false
-        schema:
-          anyOf:
-          - type: string
-          - type: 'null'
-          title: Authorization
-      - name: x-api-key
-        in: header
-        required: false
-        schema:
-          anyOf:
-          - type: string
-          - type: 'null'
-          title: X-Api-Key
       responses:
         '202':
           description: Successful Response
@@ -41,10 +49,57 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/JobPublic'
+          links:
+            GetJob:
+              operationId: get_job_v1_jobs__job_id__get
+              parameters:
+                job_id: $response.body#/id
+            CancelJob:
+              operationId: cancel_job_v1_jobs__job_id__cancel_post
+              parameters:
+                job_id: $response.body#/id
+            DeleteJob:
+              operationId: delete_job_v1_jobs__job_id__delete
+              parameters:
+                job_id: $response.body#/id
+            JobEvents:
+              operationId: job_events_v1_jobs__job_id__events_get
+              parameters:
+                job_id: $response.body#/id
+          headers:
+            Location:
+              schema:
+                type: string
         4XX:
-          description: problem+json
+          description: problem+json with a stable code
           content:
-            application/problem+json: {}
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: Redis or the object store is unavailable; see Retry-After
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '413':
+          description: the upload is over the size limit
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '415':
+          description: the file is not a mesh this service reads
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '429':
+          description: rate limit or active-job cap; see Retry-After
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Problem'
       requestBody:
         required: true
         content:
@@ -54,38 +109,90 @@ paths:
               required:
               - params
               properties:
-                file:
-                  type: string
-                  format: binary
-                  description: mesh or .zip bundle
-                params:
-                  type: string
-                  description: 'JSON: TextureJobParams or ImagesJobParams'
                 kind:
                   type: string
                   enum:
                   - texture
                   - images
                   default: texture
+                params:
+                  description: 'JSON: TextureJobParams (kind texture) or ImagesJobParams'
+                  anyOf:
+                  - $ref: '#/components/schemas/TextureJobParams'
+                  - $ref: '#/components/schemas/ImagesJobParams'
+                file:
+                  type: string
+                  format: binary
+                  description: 'texture: the mesh (OBJ, a .zip bundle, GLB or glTF,
+                    PLY, STL, OFF), within the server''s limits on bytes, faces, parts
+                    and image pixels'
+                mask:
+                  type: string
+                  format: binary
+                  description: 'images: an optional PNG or JPEG mask of at least 8
+                    x 8 pixels (white is the shared region), within the image pixel
+                    limit'
                 webhook_url:
                   type: string
+                  format: uri
+                  pattern: ^https?://
+                  maxLength: 2048
+                  description: an http(s) URL whose host resolves only to public addresses
+                    (or is on the server's allow list); 422 webhook_url_forbidden
+                    otherwise
                 webhook_events:
                   type: string
+                  pattern: ^(status|stage|progress|log|terminal)(,(status|stage|progress|log|terminal))*$
+                  default: terminal
                   description: 'comma-separated: status,stage,progress,log,terminal'
+              oneOf:
+              - properties:
+                  kind:
+                    const: texture
+                  params:
+                    $ref: '#/components/schemas/TextureJobParams'
+                  mask: false
+                required:
+                - file
+              - properties:
+                  kind:
+                    const: images
+                  params:
+                    $ref: '#/components/schemas/ImagesJobParams'
+                  file: false
+                required:
+                - kind
+            encoding:
+              params:
+                contentType: application/json
+              file:
+                contentType: model/gltf-binary, model/gltf+json, model/obj, model/stl,
+                  model/x-ply, model/x-off, application/zip
+              mask:
+                contentType: image/png, image/jpeg
     get:
       summary: The caller's jobs, newest first
       operationId: list_jobs_v1_jobs_get
+      security:
+      - bearer: []
+      - apiKey: []
       parameters:
       - name: status
         in: query
         required: false
         schema:
           anyOf:
-          - type: string
+          - enum:
+            - queued
+            - running
+            - succeeded
+            - failed
+            - canceled
+            type: string
           - type: 'null'
-          description: 'filter: queued | running | succeeded | failed | canceled'
+          description: only the jobs with this status
           title: Status
-        description: 'filter: queued | running | succeeded | failed | canceled'
+        description: only the jobs with this status
       - name: cursor
         in: query
         required: false
@@ -94,7 +201,10 @@ paths:
           - type: string
             maxLength: 200
           - type: 'null'
+          description: next_cursor of the page before
+          pattern: ^[0-9]{1,20}(\.[0-9]{1,20})?(e[+-]?[0-9]{1,2})?:[0-9a-fA-F]{8}-[0-9a-fA-F]{4}-[0-9a-fA-F]{4}-[0-9a-fA-F]{4}-[0-9a-fA-F]{12}$
           title: Cursor
+        description: next_cursor of the page before
       - name: limit
         in: query
         required: false
@@ -104,22 +214,6 @@ paths:
           minimum: 1
           default: 20
           title: Limit
-      - name: authorization
-        in: header
-        required: false
-        schema:
-          anyOf:
-          - type: string
-          - type: 'null'
-          title: Authorization
-      - name: x-api-key
-        in: header
-        required: false
-        schema:
-          anyOf:
-          - type: string
-          - type: 'null'
-          title: X-Api-Key
       responses:
         '200':
           description: Successful Response
@@ -128,36 +222,34 @@ paths:
               schema:
                 $ref: '#/components/schemas/JobList'
         4XX:
-          description: problem+json
+          description: problem+json with a stable code
           content:
-            application/problem+json: {}
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: Redis or the object store is unavailable; see Retry-After
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
   /v1/jobs/{job_id}:
     get:
       summary: One job
       operationId: get_job_v1_jobs__job_id__get
+      security:
+      - bearer: []
+      - apiKey: []
       parameters:
       - name: job_id
         in: path
         required: true
         schema:
           type: string
+          description: the job's id (a UUID)
+          format: uuid
           title: Job Id
-      - name: authorization
-        in: header
-        required: false
-        schema:
-          anyOf:
-          - type: string
-          - type: 'null'
-          title: Authorization
-      - name: x-api-key
-        in: header
-        required: false
-        schema:
-          anyOf:
-          - type: string
-          - type: 'null'
-          title: X-Api-Key
+        description: the job's id (a UUID)
       responses:
         '200':
           description: Successful Response
@@ -166,69 +258,65 @@ paths:
               schema:
                 $ref: '#/components/schemas/JobPublic'
         4XX:
-          description: problem+json
+          description: problem+json with a stable code
           content:
-            application/problem+json: {}
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: Redis or the object store is unavailable; see Retry-After
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
     delete:
       summary: Delete a job's record and artifacts
       operationId: delete_job_v1_jobs__job_id__delete
+      security:
+      - bearer: []
+      - apiKey: []
       parameters:
       - name: job_id
         in: path
         required: true
         schema:
           type: string
+          description: the job's id (a UUID)
+          format: uuid
           title: Job Id
-      - name: authorization
-        in: header
-        required: false
-        schema:
-          anyOf:
-          - type: string
-          - type: 'null'
-          title: Authorization
-      - name: x-api-key
-        in: header
-        required: false
-        schema:
-          anyOf:
-          - type: string
-          - type: 'null'
-          title: X-Api-Key
+        description: the job's id (a UUID)
       responses:
         '204':
           description: Successful Response
         4XX:
-          description: problem+json
+          description: problem+json with a stable code
           content:
-            application/problem+json: {}
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: Redis or the object store is unavailable; see Retry-After
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
   /v1/jobs/{job_id}/cancel:
     post:
       summary: Cancel a job
       operationId: cancel_job_v1_jobs__job_id__cancel_post
+      security:
+      - bearer: []
+      - apiKey: []
       parameters:
       - name: job_id
         in: path
         required: true
         schema:
           type: string
+          description: the job's id (a UUID)
+          format: uuid
           title: Job Id
-      - name: authorization
-        in: header
-        required: false
-        schema:
-          anyOf:
-          - type: string
-          - type: 'null'
-          title: Authorization
-      - name: x-api-key
-        in: header
-        required: false
-        schema:
-          anyOf:
-          - type: string
-          - type: 'null'
-          title: X-Api-Key
+        description: the job's id (a UUID)
       responses:
         '200':
           description: Successful Response
@@ -237,42 +325,52 @@ paths:
               schema:
                 $ref: '#/components/schemas/JobPublic'
         4XX:
-          description: problem+json
+          description: problem+json with a stable code
           content:
-            application/problem+json: {}
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: Redis or the object store is unavailable; see Retry-After
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
   /v1/jobs/{job_id}/artifacts/{name}:
     get:
       summary: Download an artifact (ETag, Range, or a redirect)
       operationId: get_artifact_v1_jobs__job_id__artifacts__name__get
+      security:
+      - bearer: []
+      - apiKey: []
       parameters:
       - name: job_id
         in: path
         required: true
         schema:
           type: string
+          description: the job's id (a UUID)
+          format: uuid
           title: Job Id
+        description: the job's id (a UUID)
       - name: name
         in: path
         required: true
         schema:
           type: string
+          description: an artifact's name
+          enum:
+          - grid.png
+          - manifest.json
+          - metrics.json
+          - model.glb
+          - model.usdz
+          - model.zip
+          - preview.png
+          - texture.png
+          - views.png
           title: Name
-      - name: authorization
-        in: header
-        required: false
-        schema:
-          anyOf:
-          - type: string
-          - type: 'null'
-          title: Authorization
-      - name: x-api-key
-        in: header
-        required: false
-        schema:
-          anyOf:
-          - type: string
-          - type: 'null'
-          title: X-Api-Key
+        description: an artifact's name
       responses:
         '200':
           description: Successful Response
@@ -280,72 +378,93 @@ paths:
             application/json:
               schema: {}
         4XX:
-          description: problem+json
+          description: problem+json with a stable code
           content:
-            application/problem+json: {}
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: Redis or the object store is unavailable; see Retry-After
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
   /v1/jobs/{job_id}/events:
     get:
       summary: Server-Sent Events of a job (resumable with Last-Event-ID)
       operationId: job_events_v1_jobs__job_id__events_get
+      security:
+      - bearer: []
+      - apiKey: []
       parameters:
       - name: job_id
         in: path
         required: true
         schema:
           type: string
+          description: the job's id (a UUID)
+          format: uuid
           title: Job Id
-      - name: last-event-id
+        description: the job's id (a UUID)
+      - name: Last-Event-ID
         in: header
         required: false
+        description: resume after this event id (EventSource sends it on reconnect)
         schema:
-          anyOf:
-          - type: string
-          - type: 'null'
-          title: Last-Event-Id
-      - name: authorization
-        in: header
+          type: string
+          pattern: ^[0-9]{1,19}(-[0-9]{1,19})?$
+      - name: last_event_id
+        in: query
         required: false
+        description: the same, for clients that cannot set headers
         schema:
-          anyOf:
-          - type: string
-          - type: 'null'
-          title: Authorization
-      - name: x-api-key
-        in: header
-        required: false
-        schema:
-          anyOf:
-          - type: string
-          - type: 'null'
-          title: X-Api-Key
+          type: string
+          pattern: ^[0-9]{1,19}(-[0-9]{1,19})?$
       responses:
         '200':
           description: Successful Response
-        4XX:
-          description: problem+json
           content:
-            application/problem+json: {}
+            text/event-stream:
+              schema:
+                description: 'one event: a JobPublic-shaped job in data for terminal,
+                  its change for the others'
+                type: object
+                required:
+                - data
+                properties:
+                  id:
+                    type: string
+                    pattern: ^[0-9]{1,19}(-[0-9]{1,19})?$
+                  event:
+                    type: string
+                    enum:
+                    - status
+                    - stage
+                    - progress
+                    - log
+                    - terminal
+                  data:
+                    type: string
+                    contentMediaType: application/json
+                  retry:
+                    type: integer
+                    minimum: 0
+        4XX:
+          description: problem+json with a stable code
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: Redis or the object store is unavailable; see Retry-After
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
   /v1/models:
     get:
       summary: Backends and whether a live worker can run each
       operationId: list_models_v1_models_get
-      parameters:
-      - name: authorization
-        in: header
-        required: false
-        schema:
-          anyOf:
-          - type: string
-          - type: 'null'
-          title: Authorization
-      - name: x-api-key
-        in: header
-        required: false
-        schema:
-          anyOf:
-          - type: string
-          - type: 'null'
-          title: X-Api-Key
       responses:
         '200':
           description: Successful Response
@@ -354,9 +473,20 @@ paths:
               schema:
                 $ref: '#/components/schemas/ModelList'
         4XX:
-          description: problem+json
+          description: problem+json with a stable code
           content:
-            application/problem+json: {}
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: Redis or the object store is unavailable; see Retry-After
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+      security:
+      - bearer: []
+      - apiKey: []
   /healthz:
     get:
       summary: The process is up
@@ -369,9 +499,17 @@ paths:
               schema:
                 $ref: '#/components/schemas/Health'
         4XX:
-          description: problem+json
+          description: problem+json with a stable code
           content:
-            application/problem+json: {}
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: Redis or the object store is unavailable; see Retry-After
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
   /readyz:
     get:
       summary: Redis, storage and a live worker with its model
@@ -384,9 +522,20 @@ paths:
               schema:
                 $ref: '#/components/schemas/Health'
         4XX:
-          description: problem+json
+          description: problem+json with a stable code
           content:
-            application/problem+json: {}
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: 'not ready: checks says what is missing'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+            application/json:
+              schema:
+                $ref: '#/components/schemas/Health'
   /metrics:
     get:
       summary: Prometheus metrics
@@ -395,9 +544,17 @@ paths:
         '200':
           description: Successful Response
         4XX:
-          description: problem+json
+          description: problem+json with a stable code
           content:
-            application/problem+json: {}
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: Redis or the object store is unavailable; see Retry-After
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
 components:
   schemas:
     Health:
@@ -448,6 +605,7 @@ components:
       properties:
         id:
           type: string
+          format: uuid
           title: Id
         kind:
           type: string
@@ -492,9 +650,14 @@ components:
           - type: 'null'
           title: Finished At
         params:
+          anyOf:
+          - $ref: '#/components/schemas/TextureJobParams'
+          - $ref: '#/components/schemas/ImagesJobParams'
           additionalProperties: true
           type: object
           title: Params
+          description: 'the job''s parameters as accepted: TextureJobParams (kind
+            texture) or ImagesJobParams'
         input_name:
           anyOf:
           - type: string
@@ -567,6 +730,47 @@ components:
       required:
       - items
       title: ModelList
+    Problem:
+      description: RFC 9457 problem details; ``code`` is stable and names the problem.
+      properties:
+        type:
+          title: Type
+          type: string
+        title:
+          title: Title
+          type: string
+        status:
+          title: Status
+          type: integer
+        detail:
+          title: Detail
+          type: string
+        code:
+          title: Code
+          type: string
+        instance:
+          anyOf:
+          - type: string
+          - type: 'null'
+          default: null
+          title: Instance
+        errors:
+          anyOf:
+          - items:
+              additionalProperties: true
+              type: object
+            type: array
+          - type: 'null'
+          default: null
+          title: Errors
+      required:
+      - type
+      - title
+      - status
+      - detail
+      - code
+      title: Problem
+      type: object
     Progress:
       properties:
         stage:
@@ -597,10 +801,17 @@ components:
       additionalProperties: false
       description: The engine's texturing parameters (bounds as the engine enforces
         them).
+      if:
+        properties:
+          camera_layout:
+            const: list
+        required:
+        - camera_layout
       properties:
         prompt:
           maxLength: 1000
           minLength: 1
+          pattern: \S
           title: Prompt
           type: string
         negative_prompt:
@@ -693,12 +904,17 @@ components:
               minItems: 2
               prefixItems:
               - type: number
-              - type: number
+              - maximum: 90.0
+                minimum: -90.0
+                type: number
               type: array
             maxItems: 32
+            minItems: 1
             type: array
           - type: 'null'
           default: null
+          description: (azimuth, elevation) degrees of each view, for camera_layout
+            list (and only there)
           title: Angles
         front_weight:
           default: 1.0
@@ -835,8 +1051,16 @@ components:
           minItems: 1
           title: Outputs
           type: array
+          uniqueItems: true
       required:
       - prompt
+      then:
+        properties:
+          angles:
+            minItems: 1
+            type: array
+        required:
+        - angles
       title: TextureJobParams
       type: object
     ImagesJobParams:
@@ -850,6 +1074,7 @@ components:
           items:
             maxLength: 1000
             minLength: 1
+            pattern: \S
             type: string
           maxItems: 16
           minItems: 1
@@ -905,8 +1130,19 @@ components:
             type: integer
           - type: 'null'
           default: null
+          description: 'side of the centred shared square in pixels (a side over resolution
+            shares the whole image); unset: half the resolution, or the uploaded mask'
           title: Center Crop
       required:
       - prompts
       title: ImagesJobParams
       type: object
+  securitySchemes:
+    bearer:
+      type: http
+      description: an API key as a bearer token
+      scheme: bearer
+    apiKey:
+      type: apiKey
+      in: header
+      name: X-API-Key

@@ -10,10 +10,8 @@ import asyncio
 import hashlib
 import json
 import logging
-import math
 import re
 import time
-import uuid
 from contextlib import asynccontextmanager, suppress
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -21,9 +19,11 @@ from pathlib import Path
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, FastAPI, Header, Query, Request
+from fastapi import Path as PathParam
 from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response, StreamingResponse
+from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -31,6 +31,7 @@ from starlette.staticfiles import StaticFiles
 
 from service import metrics as prom
 from service.errors import (
+    PROBLEM,
     ProblemError,
     http_handler,
     problem_handler,
@@ -52,13 +53,14 @@ from service.queue import (
 from service.schemas import (
     ARTIFACTS,
     EVENTS,
-    STATUSES,
     Health,
     ImagesJobParams,
     JobList,
     JobPublic,
     ModelInfo,
     ModelList,
+    Problem,
+    Status,
     TextureJobParams,
 )
 from service.settings import Settings, hash_key
@@ -94,17 +96,15 @@ async def get_storage(request: Request) -> Storage:
     return request.app.state.storage
 
 
-async def get_principal(
-    request: Request,
-    authorization: Annotated[str | None, Header()] = None,
-    x_api_key: Annotated[str | None, Header()] = None,
-) -> Principal:
+bearer_scheme = HTTPBearer(auto_error=False, scheme_name="bearer", description="an API key as a bearer token")
+api_key_scheme = APIKeyHeader(name="X-API-Key", auto_error=False, scheme_name="apiKey")
+
+
+def principal_for(request: Request, key: str | None) -> Principal:
+    """Who holds ``key`` (any caller when the server has no keys); 401 problem when nobody does."""
     settings: Settings = request.app.state.settings
     if not settings.auth_enabled:
         return Principal("anonymous", True)
-    key = x_api_key
-    if key is None and authorization and authorization.lower().startswith("bearer "):
-        key = authorization[7:].strip()
     if not key:
         raise ProblemError(
             401,
@@ -118,6 +118,14 @@ async def get_principal(
             401, "unauthorized", "the API key is not valid", headers={"WWW-Authenticate": "Bearer"}
         )
     return Principal(*entry)
+
+
+async def get_principal(
+    request: Request,
+    bearer: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer_scheme)],
+    api_key: Annotated[str | None, Depends(api_key_scheme)],
+) -> Principal:
+    return principal_for(request, api_key or (bearer.credentials.strip() if bearer else None))
 
 
 SettingsDep = Annotated[Settings, Depends(get_settings)]
@@ -179,11 +187,23 @@ def to_public(rec: dict, request: Request | None = None, *, position: int | None
     return JobPublic.model_validate(public_dict(rec, position))
 
 
+UUID_PATTERN = "[0-9a-fA-F]{8}-[0-9a-fA-F]{4}-[0-9a-fA-F]{4}-[0-9a-fA-F]{4}-[0-9a-fA-F]{12}"
+UUID_RE = re.compile(UUID_PATTERN)
+# ``<score>:<job id>`` as JobStore.list issues it (the exponent's two digits keep every score finite)
+CURSOR_PATTERN = r"^[0-9]{1,20}(\.[0-9]{1,20})?(e[+-]?[0-9]{1,2})?:" + UUID_PATTERN + "$"
+# a Redis stream id: milliseconds and a sequence, each below 2**64
+STREAM_ID_PATTERN = r"^[0-9]{1,19}(-[0-9]{1,19})?$"
+JobIdPath = Annotated[
+    str, PathParam(description="the job's id (a UUID)", json_schema_extra={"format": "uuid"})
+]
+ArtifactName = Annotated[
+    str, PathParam(description="an artifact's name", json_schema_extra={"enum": sorted(ARTIFACTS)})
+]
+
+
 def _check_id(job_id: str) -> None:
-    try:
-        uuid.UUID(job_id)
-    except ValueError:
-        raise ProblemError(422, "invalid_job_id", f"job id must be a UUID, got {job_id[:64]!r}") from None
+    if not UUID_RE.fullmatch(job_id):  # the canonical 8-4-4-4-12 form, as the spec says
+        raise ProblemError(422, "invalid_job_id", f"job id must be a UUID, got {job_id[:64]!r}")
 
 
 def _visible(rec: dict | None, job_id: str, who: Principal) -> dict:
@@ -203,41 +223,117 @@ def _job_or_404(store: JobStore, job_id: str, who: Principal) -> dict:
 router = APIRouter(prefix="/v1")
 
 
+MESH_MEDIA_TYPES = (
+    "model/gltf-binary",
+    "model/gltf+json",
+    "model/obj",
+    "model/stl",
+    "model/x-ply",
+    "model/x-off",
+    "application/zip",
+)
+MASK_MEDIA_TYPES = ("image/png", "image/jpeg")
+
+
+def _job_links() -> dict:
+    """OpenAPI links from a created job to the operations on it (clients and schemathesis follow them)."""
+    ops = {
+        "GetJob": "get_job_v1_jobs__job_id__get",
+        "CancelJob": "cancel_job_v1_jobs__job_id__cancel_post",
+        "DeleteJob": "delete_job_v1_jobs__job_id__delete",
+        "JobEvents": "job_events_v1_jobs__job_id__events_get",
+    }
+    by_id = {"job_id": "$response.body#/id"}
+    return {name: {"operationId": op, "parameters": by_id} for name, op in ops.items()}
+
+
+def _create_job_body() -> dict:
+    """The multipart body of POST /v1/jobs: ``params`` is a JSON part whose schema depends on ``kind``."""
+    events = "|".join(EVENTS)
+    return {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["params"],
+                    "properties": {
+                        "kind": {"type": "string", "enum": ["texture", "images"], "default": "texture"},
+                        "params": {
+                            "description": "JSON: TextureJobParams (kind texture) or ImagesJobParams",
+                            "anyOf": [
+                                {"$ref": "#/components/schemas/TextureJobParams"},
+                                {"$ref": "#/components/schemas/ImagesJobParams"},
+                            ],
+                        },
+                        "file": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "texture: the mesh (OBJ, a .zip bundle, GLB or glTF, PLY, "
+                            "STL, OFF), within the server's limits on bytes, faces, parts and image pixels",
+                        },
+                        "mask": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "images: an optional PNG or JPEG mask of at least 8 x 8 pixels "
+                            "(white is the shared region), within the image pixel limit",
+                        },
+                        "webhook_url": {
+                            "type": "string",
+                            "format": "uri",
+                            "pattern": "^https?://",
+                            "maxLength": MAX_WEBHOOK_URL,
+                            "description": "an http(s) URL whose host resolves only to public addresses "
+                            "(or is on the server's allow list); 422 webhook_url_forbidden otherwise",
+                        },
+                        "webhook_events": {
+                            "type": "string",
+                            "pattern": f"^({events})(,({events}))*$",
+                            "default": "terminal",
+                            "description": "comma-separated: " + ",".join(EVENTS),
+                        },
+                    },
+                    "oneOf": [
+                        {
+                            "properties": {
+                                "kind": {"const": "texture"},
+                                "params": {"$ref": "#/components/schemas/TextureJobParams"},
+                                "mask": False,
+                            },
+                            "required": ["file"],
+                        },
+                        {
+                            "properties": {
+                                "kind": {"const": "images"},
+                                "params": {"$ref": "#/components/schemas/ImagesJobParams"},
+                                "file": False,
+                            },
+                            "required": ["kind"],
+                        },
+                    ],
+                },
+                "encoding": {
+                    "params": {"contentType": "application/json"},
+                    "file": {"contentType": ", ".join(MESH_MEDIA_TYPES)},
+                    "mask": {"contentType": ", ".join(MASK_MEDIA_TYPES)},
+                },
+            }
+        },
+    }
+
+
 @router.post(
     "/jobs",
     status_code=202,
     response_model=JobPublic,
     summary="Submit a job (multipart: file + params JSON)",
-    openapi_extra={
-        "requestBody": {
-            "required": True,
-            "content": {
-                "multipart/form-data": {
-                    "schema": {
-                        "type": "object",
-                        "required": ["params"],
-                        "properties": {
-                            "file": {
-                                "type": "string",
-                                "format": "binary",
-                                "description": "mesh or .zip bundle",
-                            },
-                            "params": {
-                                "type": "string",
-                                "description": "JSON: TextureJobParams or ImagesJobParams",
-                            },
-                            "kind": {"type": "string", "enum": ["texture", "images"], "default": "texture"},
-                            "webhook_url": {"type": "string"},
-                            "webhook_events": {
-                                "type": "string",
-                                "description": "comma-separated: " + ",".join(EVENTS),
-                            },
-                        },
-                    }
-                }
-            },
-        }
+    responses={
+        202: {"links": _job_links(), "headers": {"Location": {"schema": {"type": "string"}}}},
+        413: {"description": "the upload is over the size limit", "model": Problem},
+        415: {"description": "the file is not a mesh this service reads", "model": Problem},
+        429: {"description": "rate limit or active-job cap; see Retry-After", "model": Problem},
     },
+    openapi_extra={"requestBody": _create_job_body()},
 )
 async def create_job(
     request: Request,
@@ -343,10 +439,9 @@ async def _accept(request, settings, store, storage, who, job_id, form, idempote
                 422, "webhook_url_forbidden", str(exc), errors=[{"field": "webhook_url", "message": str(exc)}]
             ) from None
 
-    files = [f for f in form.files if f.field == "file"]
-    upload = files[0] if files else None
+    upload = form.files[0] if form.files else None
     if kind == "texture":
-        if upload is None:
+        if upload is None or upload.field != "file":
             raise ProblemError(
                 422,
                 "invalid_request",
@@ -369,6 +464,13 @@ async def _accept(request, settings, store, storage, who, job_id, form, idempote
             )
         await _validate_mesh(upload.spool, settings, job_id)
     elif upload is not None:
+        if upload.field != "mask":
+            raise ProblemError(
+                422,
+                "invalid_request",
+                "an images job takes no mesh; its optional mask goes in a part named 'mask'",
+                errors=[{"field": upload.field, "message": "not for images jobs"}],
+            )
         await _validate_mask(upload.spool, params["resolution"], settings.max_image_pixels)
 
     fingerprint = hashlib.sha256(
@@ -539,17 +641,17 @@ def list_jobs(
     request: Request,
     store: StoreDep,
     who: PrincipalDep,
-    status: Annotated[str | None, Query(description="filter: " + " | ".join(STATUSES))] = None,
-    cursor: Annotated[str | None, Query(max_length=200)] = None,
+    status: Annotated[Status | None, Query(description="only the jobs with this status")] = None,
+    cursor: Annotated[
+        str | None,
+        Query(
+            max_length=200,
+            description="next_cursor of the page before",
+            json_schema_extra={"pattern": CURSOR_PATTERN},
+        ),
+    ] = None,
     limit: Annotated[int, Query(ge=1, le=100)] = 20,
 ) -> JobList:
-    if status is not None and status not in STATUSES:
-        raise ProblemError(
-            422,
-            "invalid_request",
-            f"status must be one of {STATUSES}",
-            errors=[{"field": "status", "message": "unknown status"}],
-        )
     if cursor is not None and not _valid_cursor(cursor):
         raise ProblemError(422, "invalid_cursor", "the cursor is not one this server issued")
     items, nxt = store.list(
@@ -562,7 +664,7 @@ def list_jobs(
 
 
 @router.get("/jobs/{job_id}", response_model=JobPublic, summary="One job")
-async def get_job(job_id: str, request: Request, store: StoreDep, who: PrincipalDep) -> Response:
+async def get_job(job_id: JobIdPath, request: Request, store: StoreDep, who: PrincipalDep) -> Response:
     # the hot polling path: asyncio Redis, no thread hops
     _check_id(job_id)
     aredis = request.app.state.aredis
@@ -577,7 +679,7 @@ async def get_job(job_id: str, request: Request, store: StoreDep, who: Principal
 
 @router.post("/jobs/{job_id}/cancel", response_model=JobPublic, summary="Cancel a job")
 def cancel_job(
-    job_id: str, request: Request, settings: SettingsDep, store: StoreDep, who: PrincipalDep
+    job_id: JobIdPath, request: Request, settings: SettingsDep, store: StoreDep, who: PrincipalDep
 ) -> JobPublic:
     rec = _job_or_404(store, job_id, who)
     if rec["status"] == "queued":
@@ -600,7 +702,7 @@ def cancel_job(
 
 
 @router.delete("/jobs/{job_id}", status_code=204, summary="Delete a job's record and artifacts")
-def delete_job(job_id: str, store: StoreDep, storage: StorageDep, who: PrincipalDep) -> Response:
+def delete_job(job_id: JobIdPath, store: StoreDep, storage: StorageDep, who: PrincipalDep) -> Response:
     rec = _job_or_404(store, job_id, who)
     if rec["status"] in ("queued", "running"):
         store.update(job_id, cancel_requested="1")
@@ -612,8 +714,8 @@ def delete_job(job_id: str, store: StoreDep, storage: StorageDep, who: Principal
 
 @router.get("/jobs/{job_id}/artifacts/{name}", summary="Download an artifact (ETag, Range, or a redirect)")
 def get_artifact(
-    job_id: str,
-    name: str,
+    job_id: JobIdPath,
+    name: ArtifactName,
     request: Request,
     settings: SettingsDep,
     store: StoreDep,
@@ -697,23 +799,55 @@ def _byte_range(header: str, size: int) -> tuple[int, int] | None:
     return a, min(b, size - 1)
 
 
+_EVENT_SCHEMA = {
+    "description": "one event: a JobPublic-shaped job in data for terminal, its change for the others",
+    "type": "object",
+    "required": ["data"],
+    "properties": {
+        "id": {"type": "string", "pattern": STREAM_ID_PATTERN},
+        "event": {"type": "string", "enum": list(EVENTS)},
+        "data": {"type": "string", "contentMediaType": "application/json"},
+        "retry": {"type": "integer", "minimum": 0},
+    },
+}
+
+
 @router.get(
     "/jobs/{job_id}/events",
     summary="Server-Sent Events of a job (resumable with Last-Event-ID)",
     response_class=StreamingResponse,
+    responses={200: {"content": {"text/event-stream": {"schema": _EVENT_SCHEMA}}}},
+    openapi_extra={
+        "parameters": [
+            {
+                "name": "Last-Event-ID",
+                "in": "header",
+                "required": False,
+                "description": "resume after this event id (EventSource sends it on reconnect)",
+                "schema": {"type": "string", "pattern": STREAM_ID_PATTERN},
+            },
+            {
+                "name": "last_event_id",
+                "in": "query",
+                "required": False,
+                "description": "the same, for clients that cannot set headers",
+                "schema": {"type": "string", "pattern": STREAM_ID_PATTERN},
+            },
+        ]
+    },
 )
 async def job_events(
-    job_id: str,
+    job_id: JobIdPath,
     request: Request,
     settings: SettingsDep,
     store: StoreDep,
     who: PrincipalDep,
-    last_event_id: Annotated[str | None, Header()] = None,
 ) -> StreamingResponse:
     _job_or_404(store, job_id, who)
-    after = last_event_id or request.query_params.get("last_event_id") or "0-0"
-    if not _valid_stream_id(after):
+    given = (request.headers.get("last-event-id"), request.query_params.get("last_event_id"))
+    if any(value is not None and not _valid_stream_id(value) for value in given):
         raise ProblemError(422, "invalid_last_event_id", "Last-Event-ID must be an id this server sent")
+    after = given[0] or given[1] or "0-0"
     slot = request.app.state.streams.acquire(who.owner)  # check and count in one step (no await between)
     if slot is None:
         raise ProblemError(
@@ -784,29 +918,21 @@ class _Released:
 
 def _valid_cursor(cursor: str) -> bool:
     """``<finite score>:<job uuid>`` as :meth:`JobStore.list` issues it."""
-    score, sep, job_id = cursor.partition(":")
-    if not sep or not re.fullmatch(r"[0-9]+(\.[0-9]+)?(e[+-]?[0-9]+)?", score):
-        return False
-    try:
-        uuid.UUID(job_id)
-    except ValueError:
-        return False
-    return math.isfinite(float(score))
+    return re.fullmatch(CURSOR_PATTERN, cursor) is not None
 
 
 def _valid_stream_id(text: str) -> bool:
-    a, sep, b = text.partition("-")
-    return a.isdigit() and (not sep or b.isdigit())
+    return re.fullmatch(STREAM_ID_PATTERN, text) is not None
 
 
 async def _event_stream(request: Request, store: JobStore, settings: Settings, job_id: str, after: str):
     areader = request.app.state.stream_redis
-    last_ping = time.monotonic()
+    last_ping = opened = time.monotonic()
     prom.SSE_OPEN.inc()
     try:
         yield "retry: 2000\n\n"
         while True:
-            if await request.is_disconnected():
+            if await request.is_disconnected() or time.monotonic() - opened >= settings.sse_max_s:
                 return
             entries = await _read_events(areader, store, job_id, after, settings)
             for eid, kind, data in entries:
@@ -917,8 +1043,18 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
         title="meshtex",
         version="0.1.0",
         summary="Text-to-texture for existing 3D meshes",
+        description=_limits_text(settings),
         lifespan=lifespan,
-        responses={"4XX": {"description": "problem+json", "content": {"application/problem+json": {}}}},
+        responses={
+            "4XX": {
+                "description": "problem+json with a stable code",
+                "content": {PROBLEM: {"schema": {"$ref": "#/components/schemas/Problem"}}},
+            },
+            "503": {
+                "description": "Redis or the object store is unavailable; see Retry-After",
+                "content": {PROBLEM: {"schema": {"$ref": "#/components/schemas/Problem"}}},
+            },
+        },
     )
     app.state.settings = settings
     app.state.redis = redis
@@ -957,7 +1093,12 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
     def healthz() -> Health:
         return Health(status="ok")
 
-    @app.get("/readyz", response_model=Health, summary="Redis, storage and a live worker with its model")
+    @app.get(
+        "/readyz",
+        response_model=Health,
+        summary="Redis, storage and a live worker with its model",
+        responses={503: {"model": Health, "description": "not ready: checks says what is missing"}},
+    )
     def readyz() -> JSONResponse:
         checks: dict[str, str] = {}
         ok = True
@@ -985,9 +1126,11 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
     @app.get("/metrics", summary="Prometheus metrics", response_class=Response)
     async def metrics(request: Request) -> Response:
         if settings.metrics_require_key:
-            await get_principal(
-                request, request.headers.get("authorization"), request.headers.get("x-api-key")
-            )
+            key = request.headers.get("x-api-key")
+            auth = request.headers.get("authorization") or ""
+            if key is None and auth.lower().startswith("bearer "):
+                key = auth[7:].strip()
+            principal_for(request, key)
         return await run_in_threadpool(
             prom.render, app.state.store, rq_queue(app.state.redis, settings.queue_name)
         )
@@ -999,9 +1142,15 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
         if app.openapi_schema is None:
             from fastapi.openapi.utils import get_openapi
 
-            schema = get_openapi(title=app.title, version=app.version, summary=app.summary, routes=app.routes)
+            schema = get_openapi(
+                title=app.title,
+                version=app.version,
+                summary=app.summary,
+                description=app.description,
+                routes=app.routes,
+            )
             components = schema.setdefault("components", {}).setdefault("schemas", {})
-            for model in (TextureJobParams, ImagesJobParams):
+            for model in (TextureJobParams, ImagesJobParams, Problem):
                 ref = "#/components/schemas/{model}"
                 components[model.__name__] = model.model_json_schema(ref_template=ref)
             app.openapi_schema = schema
@@ -1014,6 +1163,24 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
         return FileResponse(STATIC_DIR / "index.html", media_type="text/html")
 
     return app
+
+
+def _limits_text(settings: Settings) -> str:
+    """The limits this server enforces, for the spec (the published openapi.yaml shows the defaults)."""
+    return (
+        "Every error is application/problem+json with a stable `code`.\n\n"
+        "Limits (settings, `MESHTEX_*`; the values of this server):\n"
+        f"- upload: at most {settings.max_upload_bytes} bytes (413 file_too_large)\n"
+        f"- faces: at most {settings.max_faces} after placing every node (413 too_many_faces)\n"
+        f"- placed primitives: at most {settings.max_placements} (413 too_many_parts)\n"
+        f"- decoded image pixels: at most {settings.max_image_pixels} per texture or mask "
+        "(413 image_too_large)\n"
+        f"- queued or running jobs per key: {settings.max_active_jobs_per_key} (429 too_many_active_jobs)\n"
+        f"- requests a minute per key on POST /v1/jobs: {settings.rate_limit_per_minute} (429 rate_limited)\n"
+        f"- a job runs at most {settings.job_timeout_s} s and its record is kept {settings.job_ttl_s} s\n"
+        f"- event streams: {settings.max_event_streams} open, {settings.max_event_streams_per_key} per key "
+        f"(503 too_many_streams); each ends after {settings.sse_max_s:g} s (reconnect with Last-Event-ID)"
+    )
 
 
 def _dashboard_csp() -> str:

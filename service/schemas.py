@@ -25,6 +25,9 @@ ARTIFACTS = {
 }
 
 
+NOT_BLANK = r"\S"  # a prompt has a character other than white space
+
+
 def _b(name: str, **kw):
     lo, hi = BOUNDS[name]
     return Field(ge=lo, le=hi, **kw)
@@ -38,9 +41,17 @@ def _preset(name: str) -> str:
 class TextureJobParams(BaseModel):
     """The engine's texturing parameters (bounds as the engine enforces them)."""
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    model_config = ConfigDict(
+        extra="forbid",
+        allow_inf_nan=False,
+        # what the validator below checks, stated in the schema
+        json_schema_extra={
+            "if": {"properties": {"camera_layout": {"const": "list"}}, "required": ["camera_layout"]},
+            "then": {"properties": {"angles": {"type": "array", "minItems": 1}}, "required": ["angles"]},
+        },
+    )
 
-    prompt: Annotated[str, Field(min_length=1, max_length=MAX_PROMPT)]
+    prompt: Annotated[str, Field(min_length=1, max_length=MAX_PROMPT, pattern=NOT_BLANK)]
     negative_prompt: Annotated[str, Field(max_length=MAX_PROMPT)] = ""
     model: Literal["auto", "sd2-depth", "tiny", "oracle"] = "auto"
     quality: Literal["draft", "standard", "high"] | None = Field(
@@ -55,7 +66,12 @@ class TextureJobParams(BaseModel):
     eta: Annotated[float, _b("eta")] = 0.0
     views: Annotated[int, _b("views")] | None = Field(default=None, description=_preset("views"))
     camera_layout: Literal["sphere", "hemisphere", "ring", "list"] = "sphere"
-    angles: list[tuple[float, float]] | None = Field(default=None, max_length=32)
+    angles: list[tuple[float, Annotated[float, Field(ge=-90.0, le=90.0)]]] | None = Field(
+        default=None,
+        min_length=1,
+        max_length=32,
+        description="(azimuth, elevation) degrees of each view, for camera_layout list (and only there)",
+    )
     front_weight: Annotated[float, _b("front_weight")] = 1.0
     view_prompts: bool = True
     sh_order: Literal[0, 1, 2] = 1
@@ -87,15 +103,18 @@ class TextureJobParams(BaseModel):
         default=list(DEFAULT_OUTPUTS),
         min_length=1,
         max_length=4,
+        json_schema_extra={"uniqueItems": True},
         description="formats to write: glb (model.glb), zip (model.zip: OBJ + MTL + PNGs), png "
         "(texture.png), usdz (model.usdz); preview.png, views.png, metrics.json and manifest.json are "
         "always written, and the job lists only what was written",
     )
 
     @model_validator(mode="after")
-    def _distinct_outputs(self) -> TextureJobParams:
+    def _consistent(self) -> TextureJobParams:
         if len(set(self.outputs)) != len(self.outputs):
             raise ValueError(f"outputs must not repeat a format, got {self.outputs}")
+        if self.camera_layout == "list" and not self.angles:
+            raise ValueError("camera_layout 'list' needs angles: (azimuth, elevation) pairs")
         return self
 
 
@@ -105,7 +124,7 @@ class ImagesJobParams(BaseModel):
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    prompts: list[Annotated[str, Field(min_length=1, max_length=MAX_PROMPT)]] = Field(
+    prompts: list[Annotated[str, Field(min_length=1, max_length=MAX_PROMPT, pattern=NOT_BLANK)]] = Field(
         min_length=1, max_length=16
     )
     negative_prompt: Annotated[str, Field(max_length=MAX_PROMPT)] = ""
@@ -115,15 +134,11 @@ class ImagesJobParams(BaseModel):
     steps: Annotated[int, _b("steps")] = 50
     guidance_scale: Annotated[float, _b("guidance_scale")] = 7.5
     resolution: Annotated[int, _b("resolution")] = 512
-    center_crop: Annotated[int, Field(ge=1, le=1024)] | None = None
-
-    @model_validator(mode="after")
-    def _crop_fits(self) -> ImagesJobParams:
-        if self.center_crop is not None and self.center_crop > self.resolution:
-            raise ValueError(
-                f"center_crop ({self.center_crop}) must not exceed resolution ({self.resolution})"
-            )
-        return self
+    center_crop: Annotated[int, Field(ge=1, le=1024)] | None = Field(
+        default=None,
+        description="side of the centred shared square in pixels (a side over resolution shares the "
+        "whole image); unset: half the resolution, or the uploaded mask",
+    )
 
 
 class Progress(BaseModel):
@@ -139,16 +154,27 @@ class JobErrorInfo(BaseModel):
     message: str
 
 
+JobKind = Literal["texture", "images"]
+UUID_FORMAT = {"format": "uuid"}
+PARAMS_SCHEMA = {
+    "description": "the job's parameters as accepted: TextureJobParams (kind texture) or ImagesJobParams",
+    "anyOf": [
+        {"$ref": "#/components/schemas/TextureJobParams"},
+        {"$ref": "#/components/schemas/ImagesJobParams"},
+    ],
+}
+
+
 class JobPublic(BaseModel):
-    id: str
-    kind: Literal["texture", "images"]
+    id: str = Field(json_schema_extra=UUID_FORMAT)
+    kind: JobKind
     status: Status
     queue_position: int | None = None
     progress: Progress = Progress()
     created_at: datetime
     started_at: datetime | None = None
     finished_at: datetime | None = None
-    params: dict
+    params: dict = Field(json_schema_extra=PARAMS_SCHEMA)
     input_name: str | None = None
     error: JobErrorInfo | None = None
     artifacts: dict[str, str] = {}
@@ -171,6 +197,18 @@ class ModelInfo(BaseModel):
 
 class ModelList(BaseModel):
     items: list[ModelInfo]
+
+
+class Problem(BaseModel):
+    """RFC 9457 problem details; ``code`` is stable and names the problem."""
+
+    type: str
+    title: str
+    status: int
+    detail: str
+    code: str
+    instance: str | None = None
+    errors: list[dict] | None = None
 
 
 class Health(BaseModel):

@@ -65,6 +65,9 @@ class Settings(BaseSettings):
     shutdown_grace_s: float = Field(30.0, ge=0)
     events_max_len: int = Field(2000, ge=10)
     sse_ping_s: float = Field(15.0, gt=0)
+    # an event stream ends after this long; clients reconnect with Last-Event-ID (EventSource does), so a
+    # stream never outlives a proxy's timeout or holds its slot forever
+    sse_max_s: float = Field(600.0, gt=0)
     max_event_streams: int = Field(1000, ge=1)
     max_event_streams_per_key: int = Field(100, ge=1)
     # Standard Webhooks signing secrets (whsec_<base64>): one per API key owner ("name=whsec_..."

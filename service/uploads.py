@@ -33,6 +33,9 @@ class BadUpload(Exception):
     """The body is not the multipart form we expect."""
 
 
+FILE_PARTS = ("file", "mask")
+
+
 @dataclass
 class UploadedFile:
     field: str
@@ -101,8 +104,8 @@ async def parse_upload(
         _disp, params = parse_options_header(state["headers"].get("content-disposition", b""))
         state["field"] = params.get(b"name", b"").decode("utf-8", "replace")
         if b"filename" in params:
-            if result.files or state["field"] != "file":
-                raise BadUpload("send one file, in the part named 'file'")
+            if result.files or state["field"] not in FILE_PARTS:
+                raise BadUpload("send one file: a mesh in the part 'file', or an images job's mask in 'mask'")
             name = safe_filename(params[b"filename"].decode("utf-8", "replace"))
             up = UploadedFile(state["field"], name, f"{key_prefix}/{name}")
             fd, spool = tempfile.mkstemp(prefix="meshtex-upload-", suffix=Path(name).suffix[:16])

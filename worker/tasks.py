@@ -342,7 +342,7 @@ def _images(ctx, rec, params, tmp: Path, report, should_cancel):
     from engine.render import grid
 
     model = ctx.resolve_model(params.pop("model", "auto"))
-    crop = params.pop("center_crop", None) or params["resolution"] // 2
+    crop = min(params.pop("center_crop", None) or params["resolution"] // 2, params["resolution"])
     ip = ImagesParams(prompts=tuple(params.pop("prompts")), **params)
     backend, warnings = ctx.images_backend(model)
     mp = ip.resolution * ip.resolution / 1e6

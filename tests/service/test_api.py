@@ -21,14 +21,23 @@ def glb() -> bytes:
 
 
 def post(
-    client, data: bytes | None, params: dict | None, who="alice", name="mesh.glb", headers=None, **fields
+    client,
+    data: bytes | None,
+    params: dict | None,
+    who="alice",
+    name="mesh.glb",
+    headers=None,
+    part: str | None = None,
+    **fields,
 ):
-    """A multipart POST /v1/jobs (always multipart, even without a file part)."""
+    """A multipart POST /v1/jobs (always multipart, even without a file part); the file goes in the
+    part ``file`` (a mesh) or, for an images job, ``mask``."""
     parts = {k: (None, v) for k, v in fields.items()}
     if params is not None:
         parts["params"] = (None, json.dumps(params))
     if data is not None:
-        parts["file"] = (name, io.BytesIO(data), "application/octet-stream")
+        part = part or ("mask" if fields.get("kind") == "images" else "file")
+        parts[part] = (name, io.BytesIO(data), "application/octet-stream")
     return client.post("/v1/jobs", files=parts, headers={**auth(who), **(headers or {})})
 
 
@@ -451,8 +460,12 @@ def test_review_edge_cases_are_4xx_not_500(stack, glb):
     data = bytearray(buf.getvalue())
     data[data.index(b"v 0 0 0")] ^= 0x01
     assert_problem(post(stack.client, bytes(data), {"prompt": "x"}, name="b.zip"), 422, "parse_error")
+    # a shared square wider than the image shares all of it
     crop = {"prompts": ["a"], "model": "tiny", "resolution": 128, "center_crop": 256}
-    assert_problem(post(stack.client, None, crop, kind="images"), 422, "invalid_params")
+    assert post(stack.client, None, crop, kind="images").status_code == 202
+    # a mesh is no part of an images job, and an images job's mask has its own part
+    mesh_part = post(stack.client, b"v 0 0 0\n", crop, name="m.obj", part="file", kind="images")
+    assert_problem(mesh_part, 422, "invalid_request")
 
 
 def test_pages_go_on_when_the_cursor_job_is_gone(stack, glb):

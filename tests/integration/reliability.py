@@ -1,0 +1,260 @@
+"""The reliability run, shared by the integration test and ``bench/bench_reliability.py``: N jobs over W
+worker processes on a real redis-server, one worker SIGKILLed every few seconds and started again.
+
+Every job must end in a terminal state, none twice (one terminal event, one finishing attempt), and
+every succeeded job's artifacts must be listed in full and download whole. The jobs are the service's
+own cheapest real work: tiny images jobs, with every ``texture_every``-th one a draft-sized tiny
+texturing job (mesh upload, unwrap, render, bake, export).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import httpx
+
+ROOT = Path(__file__).resolve().parents[2]
+TERMINAL = ("succeeded", "failed", "canceled")
+EXPECTED = {
+    "texture": {"model.glb", "texture.png", "preview.png", "views.png", "metrics.json", "manifest.json"},
+    "images": {"grid.png", "manifest.json"},
+}
+TEXTURE_PARAMS = {
+    "prompt": "a painted torus",
+    "model": "tiny",
+    "quality": "draft",
+    "steps": 2,
+    "views": 2,
+    "resolution": 64,
+    "texture_size": 512,
+    "invert": False,
+    "latent_texture_size": 64,
+    "outputs": ["glb", "png"],
+}
+IMAGES_PARAMS = {"prompts": ["a", "b"], "model": "tiny", "steps": 2, "resolution": 64}
+
+
+@dataclass(frozen=True)
+class ReliabilityResult:
+    jobs: int
+    workers: int
+    kills: int
+    seconds: float
+    terminal: int
+    lost: int
+    duplicates: int
+    succeeded: int
+    failed: int
+    incomplete_artifacts: int
+    jobs_retried: int
+    max_attempts_seen: int
+    failures: dict[str, int]
+
+    @property
+    def ok(self) -> bool:
+        return not self.lost and not self.duplicates and not self.incomplete_artifacts and not self.failed
+
+    def as_dict(self) -> dict:
+        return {**asdict(self), "ok": self.ok}
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _mesh_bytes() -> bytes:
+    lines = []
+    n = 12
+    import math
+
+    for i in range(n):  # a coarse torus: 12 x 6 quads, as OBJ text
+        for j in range(6):
+            a, b = 2 * math.pi * i / n, 2 * math.pi * j / 6
+            r = 1 + 0.35 * math.cos(b)
+            lines.append(f"v {r * math.cos(a):.5f} {0.35 * math.sin(b):.5f} {r * math.sin(a):.5f}")
+    for i in range(n):
+        for j in range(6):
+            q = [(i * 6 + j), ((i + 1) % n) * 6 + j, ((i + 1) % n) * 6 + (j + 1) % 6, i * 6 + (j + 1) % 6]
+            lines.append("f " + " ".join(str(k + 1) for k in q))
+    return ("\n".join(lines) + "\n").encode()
+
+
+def run_reliability(
+    *,
+    jobs: int = 200,
+    workers: int = 4,
+    kill_every: float = 4.0,
+    texture_every: int = 10,
+    timeout: float = 900.0,
+    seed: int = 0,
+    workdir: Path | None = None,
+    log=print,
+) -> ReliabilityResult:
+    redis_bin = shutil.which("redis-server")
+    if redis_bin is None:
+        raise RuntimeError("redis-server is not installed (scripts/bootstrap.sh --dev installs it)")
+    tmp = Path(workdir or tempfile.mkdtemp(prefix="meshtex-reliability-"))
+    rport, port = _free_port(), _free_port()
+    procs: list[subprocess.Popen] = []
+    redis = subprocess.Popen(
+        [redis_bin, "--port", str(rport), "--save", "", "--appendonly", "no", "--bind", "127.0.0.1"],
+        stdout=subprocess.DEVNULL,
+    )
+    env = {
+        **os.environ,
+        "PYTHONPATH": str(ROOT),
+        "MESHTEX_REDIS_URL": f"redis://127.0.0.1:{rport}/0",
+        "MESHTEX_STORAGE_URL": f"file://{tmp / 'data'}",
+        "MESHTEX_ALLOW_INSECURE": "1",
+        "MESHTEX_MAX_ACTIVE_JOBS_PER_KEY": str(jobs + 10),
+        "MESHTEX_RATE_LIMIT_PER_MINUTE": "100000",
+        "MESHTEX_WORKER_HEARTBEAT_S": "0.5",
+        "MESHTEX_WORKER_TTL_S": "3",
+        "MESHTEX_MAX_ATTEMPTS": "10",
+        "MESHTEX_DEFAULT_MODEL": "tiny",
+        "MESHTEX_DEVICE": "cpu",
+        # workers share two cores here: one thread each, so that four do not thrash
+        "OMP_NUM_THREADS": "1",
+        "MKL_NUM_THREADS": "1",
+    }
+
+    def spawn(*cmd: str, log_name: str) -> subprocess.Popen:
+        with open(tmp / log_name, "ab") as fh:
+            p = subprocess.Popen(
+                [sys.executable, "-m", "worker.cli", *cmd],
+                env=env,
+                cwd=ROOT,
+                stdout=fh,
+                stderr=subprocess.STDOUT,
+            )
+        procs.append(p)
+        return p
+
+    try:
+        spawn("serve", "--host", "127.0.0.1", "--port", str(port), log_name="api.log")
+        pool = {f"w{i}": spawn("worker", "--name", f"w{i}-0", log_name=f"w{i}.log") for i in range(workers)}
+        c = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60)
+        deadline = time.time() + 120
+        while True:
+            try:
+                if c.get("/healthz").status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if time.time() > deadline:
+                raise RuntimeError("the API did not start")
+            time.sleep(0.2)
+        mesh = _mesh_bytes()
+        kinds: dict[str, str] = {}
+        t0 = time.time()
+        for i in range(jobs):
+            if texture_every and i % texture_every == 0:
+                files = {"file": ("torus.obj", mesh), "params": (None, json.dumps(TEXTURE_PARAMS))}
+                kind = "texture"
+            else:
+                params = {**IMAGES_PARAMS, "seed": i}
+                files = {"params": (None, json.dumps(params)), "kind": (None, "images")}
+                kind = "images"
+            resp = c.post("/v1/jobs", files=files)
+            if resp.status_code != 202:
+                raise RuntimeError(f"submit {i}: {resp.status_code} {resp.text[:300]}")
+            kinds[resp.json()["id"]] = kind
+        log(f"{jobs} jobs submitted in {time.time() - t0:.1f} s")
+        rng, kills, generation = random.Random(seed), 0, 0
+        next_kill = time.time() + kill_every
+        finals: dict[str, dict] = {}
+        while len(finals) < len(kinds) and time.time() - t0 < timeout:
+            if time.time() >= next_kill:
+                slot = rng.choice(sorted(pool))
+                pool[slot].send_signal(signal.SIGKILL)
+                pool[slot].wait()
+                generation += 1
+                pool[slot] = spawn("worker", "--name", f"{slot}-{generation}", log_name=f"{slot}.log")
+                kills += 1
+                next_kill = time.time() + kill_every
+            cursor = None
+            while True:
+                page = c.get(
+                    "/v1/jobs", params={"limit": 100, **({"cursor": cursor} if cursor else {})}
+                ).json()
+                for rec in page["items"]:
+                    if rec["status"] in TERMINAL:
+                        finals[rec["id"]] = rec
+                cursor = page.get("next_cursor")
+                if not cursor:
+                    break
+            time.sleep(0.5)
+        seconds = time.time() - t0
+        log(f"{len(finals)} of {jobs} terminal after {seconds:.1f} s and {kills} kills")
+
+        import redis as redis_lib
+
+        from service.store import JobStore
+
+        store = JobStore(redis_lib.Redis(port=rport))
+        duplicates = 0
+        for job_id in kinds:
+            terminal_events = sum(
+                1 for _, kind, _ in store.read_events(job_id, count=10_000) if kind == "terminal"
+            )
+            duplicates += terminal_events > 1
+        incomplete = 0
+        for job_id, rec in finals.items():
+            if rec["status"] != "succeeded":
+                continue
+            want = EXPECTED[kinds[job_id]]
+            if set(rec["artifacts"]) != want:
+                incomplete += 1
+                continue
+            for name, href in rec["artifacts"].items():
+                got = c.get(href)
+                if got.status_code != 200 or not got.content:
+                    incomplete += 1
+                    break
+                if name.endswith(".png"):
+                    from PIL import Image
+
+                    Image.open(io.BytesIO(got.content)).verify()
+        attempts = [r["attempts"] for r in finals.values()]
+        failures: dict[str, int] = {}
+        for r in finals.values():
+            if r["status"] != "succeeded":
+                code = (r.get("error") or {}).get("code", r["status"])
+                failures[code] = failures.get(code, 0) + 1
+        return ReliabilityResult(
+            jobs=jobs,
+            workers=workers,
+            kills=kills,
+            seconds=round(seconds, 1),
+            terminal=len(finals),
+            lost=len(kinds) - len(finals),
+            duplicates=duplicates,
+            succeeded=sum(1 for r in finals.values() if r["status"] == "succeeded"),
+            failed=sum(1 for r in finals.values() if r["status"] != "succeeded"),
+            incomplete_artifacts=incomplete,
+            jobs_retried=sum(1 for a in attempts if a > 1),
+            max_attempts_seen=max(attempts or [0]),
+            failures=failures,
+        )
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+        redis.kill()
+        redis.wait()
