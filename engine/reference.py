@@ -7,8 +7,14 @@ Slow on purpose and written straight from the definitions; the tests compare the
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    import torch
+
+    from engine.mesh import Mesh
 
 
 def sample_reference(texture: np.ndarray, uv: np.ndarray, mode: str) -> np.ndarray:
@@ -118,3 +124,44 @@ def sh_lstsq_reference(
         a = a + ridge * total * np.diag(reg)
         out[:, :, row, col] = np.linalg.solve(a, rhs)
     return out
+
+
+def seam_figure_loop(mesh: Mesh, texture: torch.Tensor) -> float:
+    """:func:`engine.texture.seam_figure` as a plain loop over faces and edges (a dict of open edges)."""
+    import torch
+
+    from engine.project import sample_texture
+
+    pos = np.round(mesh.vertices / (np.abs(mesh.vertices).max() + 1e-12), 6)
+    _, pos_id = np.unique(pos, axis=0, return_inverse=True)
+    pos_id = pos_id.reshape(-1)
+    edges: dict[tuple[int, int], tuple[int, int]] = {}
+    pairs = []
+    faces = mesh.faces
+    for tri in faces:
+        for a, b in ((tri[0], tri[1]), (tri[1], tri[2]), (tri[2], tri[0])):
+            pa, pb = int(pos_id[a]), int(pos_id[b])
+            key = (pa, pb) if pa < pb else (pb, pa)
+            ends = (a, b) if pa < pb else (b, a)
+            if key in edges:
+                other = edges.pop(key)
+                pairs.append((other, ends))
+            else:
+                edges[key] = ends
+    uv = mesh.uv
+    seams = [
+        (e1, e2)
+        for e1, e2 in pairs
+        if not (np.allclose(uv[e1[0]], uv[e2[0]]) and np.allclose(uv[e1[1]], uv[e2[1]]))
+    ]
+    if not seams:
+        return 0.0
+    ts = np.array([0.25, 0.5, 0.75])
+    side = []
+    for e1, e2 in seams:
+        for ends in (e1, e2):
+            a, b = uv[ends[0]], uv[ends[1]]
+            side.append(a[None] + ts[:, None] * (b - a)[None])
+    pts = torch.from_numpy(np.asarray(side, np.float64).reshape(len(seams), 2, len(ts), 2))
+    vals = sample_texture(texture.double(), pts.reshape(1, -1, 1, 2)).reshape(3, len(seams), 2, len(ts))
+    return float((vals[:, :, 0] - vals[:, :, 1]).abs().mean())

@@ -657,39 +657,35 @@ def gan_inversion(
 
 def seam_figure(mesh: Mesh, texture: torch.Tensor) -> float:
     """Mean colour jump across UV seams: for mesh edges whose two faces map them to different UVs,
-    the mean |difference| of the texture sampled along the edge on each side (0 with no seams)."""
+    the mean |difference| of the texture sampled along the edge on each side (0 with no seams).
+
+    Edges are matched by position with one sort (O(F log F)); :func:`engine.reference.seam_figure_loop`
+    is the plain per-face loop it is tested against."""
     pos = np.round(mesh.vertices / (np.abs(mesh.vertices).max() + 1e-12), 6)
     _, pos_id = np.unique(pos, axis=0, return_inverse=True)
     pos_id = pos_id.reshape(-1)
-    edges: dict[tuple[int, int], tuple[int, int]] = {}
-    pairs = []
-    faces = mesh.faces
-    for tri in faces:
-        for a, b in ((tri[0], tri[1]), (tri[1], tri[2]), (tri[2], tri[0])):
-            pa, pb = int(pos_id[a]), int(pos_id[b])
-            key = (pa, pb) if pa < pb else (pb, pa)
-            ends = (a, b) if pa < pb else (b, a)
-            if key in edges:
-                other = edges.pop(key)
-                pairs.append((other, ends))
-            else:
-                edges[key] = ends
+    edges = np.asarray(mesh.faces, np.int64)[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)  # face order
+    pe = pos_id[edges]
+    ends = np.where((pe[:, 0] > pe[:, 1])[:, None], edges[:, ::-1], edges)  # lower position id first
+    key = np.sort(pe, axis=1)
+    order = np.lexsort((np.arange(len(key)), key[:, 1], key[:, 0]))
+    ks = key[order]
+    starts = np.r_[True, np.any(ks[1:] != ks[:-1], axis=1)] if len(ks) else np.zeros(0, bool)
+    rank = np.arange(len(ks)) - np.flatnonzero(starts)[np.cumsum(starts) - 1]
+    # the 2nd, 4th, ... edge at one position pairs with the one before it (a non-manifold edge's
+    # extra faces pair up in face order)
+    second = np.flatnonzero(rank % 2 == 1)
+    e1, e2 = ends[order[second - 1]], ends[order[second]]
     uv = mesh.uv
-    seams = [
-        (e1, e2)
-        for e1, e2 in pairs
-        if not (np.allclose(uv[e1[0]], uv[e2[0]]) and np.allclose(uv[e1[1]], uv[e2[1]]))
-    ]
-    if not seams:
+    same = np.isclose(uv[e1], uv[e2]).all(axis=(1, 2))
+    e1, e2 = e1[~same], e2[~same]
+    if not len(e1):
         return 0.0
     ts = np.array([0.25, 0.5, 0.75])
-    side = []
-    for e1, e2 in seams:
-        for ends in (e1, e2):
-            a, b = uv[ends[0]], uv[ends[1]]
-            side.append(a[None] + ts[:, None] * (b - a)[None])
-    pts = torch.from_numpy(np.asarray(side, np.float64).reshape(len(seams), 2, len(ts), 2))
-    vals = sample_texture(texture.double(), pts.reshape(1, -1, 1, 2)).reshape(3, len(seams), 2, len(ts))
+    sides = np.stack([e1, e2], 1)  # (S, 2, 2): seam, side, end
+    a, b = uv[sides[..., 0]], uv[sides[..., 1]]  # (S, 2, 2)
+    pts = torch.from_numpy(a[:, :, None] + ts[None, None, :, None] * (b - a)[:, :, None])  # (S, 2, 3, 2)
+    vals = sample_texture(texture.double(), pts.reshape(1, -1, 1, 2)).reshape(3, len(e1), 2, len(ts))
     return float((vals[:, :, 0] - vals[:, :, 1]).abs().mean())
 
 

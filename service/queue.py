@@ -56,10 +56,18 @@ def remove_from_queue(redis, queue_name: str, rq_id: str) -> None:
     rq_queue(redis, queue_name).remove(rq_id)
 
 
+def _waiting(redis, queue_name: str) -> set[str]:
+    """RQ job ids in the queue or its intermediate list (taken by a worker, not yet started)."""
+    q = rq_queue(redis, queue_name)
+    ids = redis.lrange(q.key, 0, -1) + redis.lrange(q.intermediate_queue_key, 0, -1)
+    return {i.decode() if isinstance(i, bytes) else i for i in ids}
+
+
 def requeue_orphans(store: JobStore, queue_name: str, grace_s: float = 30.0) -> list[str]:
     """Queued records whose RQ job is gone (never enqueued, expired or evicted): enqueue them again.
     ``grace_s`` after the last enqueue keeps a job that a worker is just picking up out of it."""
     fixed = []
+    waiting: set[str] | None = None  # read once a pass, and only when a record needs it
     for job_id in store.queued_ids():
         rec = store.get(job_id)
         if rec is None:
@@ -70,12 +78,23 @@ def requeue_orphans(store: JobStore, queue_name: str, grace_s: float = 30.0) -> 
         rid = rec.get("rq_id")
         if rid:
             try:
-                state = Job.fetch(rid, connection=store.r, serializer=JSONSerializer).get_status(
-                    refresh=False
-                )
+                job = Job.fetch(rid, connection=store.r, serializer=JSONSerializer)
+                state = job.get_status(refresh=False)
             except NoSuchJobError:
-                state = None
-            if state in (JobStatus.QUEUED, JobStatus.STARTED, JobStatus.DEFERRED, JobStatus.SCHEDULED):
+                job, state = None, None
+            if state in (JobStatus.DEFERRED, JobStatus.SCHEDULED):
+                continue
+            if state == JobStatus.QUEUED:
+                waiting = _waiting(store.r, queue_name) if waiting is None else waiting
+                if rid in waiting:
+                    continue
+            # started by a worker that still beats: it is claiming the record right now. A worker killed
+            # between taking the RQ job and claiming the record leaves it STARTED for good.
+            if (
+                state == JobStatus.STARTED
+                and job.worker_name
+                and store.r.exists(store.k_worker(job.worker_name))
+            ):
                 continue
         if not store.r.set(f"{store.p}:orphan:{job_id}:{rid}", "1", nx=True, ex=300):
             continue

@@ -188,3 +188,40 @@ def test_oracle_on_real_meshes(glctx, shared_meshes, name):
     mesh = mesh.with_texture(np.asarray(Image.open(folder / f"{name}_texture.png").convert("RGBA")))
     value, _ = _oracle_psnr(glctx, mesh, OracleBackend(mesh), resolution=512, texture_size=1024)
     assert value >= 28.0, value
+
+
+def _grid_mesh(n: int, rng: np.random.Generator, split_uv: bool):
+    """An n x n grid of quads; with ``split_uv`` every quad gets its own UV copy (a seam on every edge)."""
+    from engine.mesh import Mesh
+
+    u, v = np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij")
+    verts = np.stack([u, v, rng.random(u.shape) * 0.2], -1).reshape(-1, 3).astype(np.float64)
+    faces = []
+    for i in range(n):
+        for j in range(n):
+            a, b = i * (n + 1) + j, (i + 1) * (n + 1) + j
+            faces += [(a, b, b + 1), (a, b + 1, a + 1)]
+    faces = np.array(faces, np.int64)
+    uv = verts[:, :2] / n
+    if split_uv:  # every triangle its own vertices, UVs jittered per copy
+        verts, faces = verts[faces.reshape(-1)], np.arange(faces.size).reshape(-1, 3)
+        uv = verts[:, :2] / n + rng.normal(0, 0.01, (len(verts), 2))
+    # a third face on one edge: a non-manifold edge pairs its faces in face order
+    faces = np.vstack([faces, faces[:1, [1, 0, 2]]])
+    return Mesh(verts, faces, uv, np.zeros(len(faces), np.int64), ())
+
+
+@pytest.mark.parametrize("split_uv", [False, True])
+def test_seam_figure_matches_the_plain_loop(split_uv):
+    from engine.reference import seam_figure_loop
+    from engine.texture import seam_figure
+
+    rng = np.random.default_rng(3)
+    mesh = _grid_mesh(6, rng, split_uv)
+    texture = torch.from_numpy(rng.random((3, 32, 32))).float()
+    fast, loop = seam_figure(mesh, texture), seam_figure_loop(mesh, texture)
+    assert fast == pytest.approx(loop, rel=1e-9, abs=1e-12)
+    assert (fast > 0) == split_uv
+    sample = torus(segments=12, rings=6, texture_size=16)  # periodic UVs: seams where the UVs wrap
+    tex = torch.from_numpy(rng.random((3, 16, 16))).float()
+    assert seam_figure(sample, tex) == pytest.approx(seam_figure_loop(sample, tex), rel=1e-9)

@@ -213,3 +213,48 @@ def test_a_queued_job_whose_queue_entry_vanished_is_queued_again():
     assert store.transition(job_id, ["queued"], "running", worker="w")
     assert store.queued_ids() == []
     assert enqueue_or_fail  # the same helper the API uses
+
+
+def test_a_job_taken_by_a_worker_that_died_before_claiming_it_is_queued_again():
+    """A worker SIGKILLed between taking the RQ job (RQ marks it started, or it sits in the intermediate
+    list) and claiming the record leaves a queued record that no queue holds: it is queued again, and
+    only once its worker is seen dead."""
+    from rq.job import Job
+    from rq.serializers import JSONSerializer
+
+    from service.queue import enqueue_or_fail, requeue_orphans
+
+    r = fakeredis.FakeStrictRedis()
+    store = JobStore(r)
+    job_id = "5b0f1c3e-0000-4000-8000-000000000003"
+    store.create(
+        {
+            "id": job_id,
+            "owner": "o",
+            "kind": "texture",
+            "status": "queued",
+            "created_at": now() - 100,
+            "params": {},
+            "attempts": 0,
+        }
+    )
+    assert enqueue_or_fail(store, "meshtex", job_id)
+    store.update(job_id, enqueued_at=now() - 100)
+    q = rq_queue(r, "meshtex")
+    rq_id = store.get(job_id)["rq_id"]
+    # taken into the intermediate list (RQ's LMOVE), not yet started: the taker may be alive
+    r.lmove(q.key, q.intermediate_queue_key, "RIGHT", "LEFT")
+    assert requeue_orphans(store, "meshtex") == []
+    # started by w1, which beats: it is claiming the record
+    r.lrem(q.intermediate_queue_key, 0, rq_id)
+    job = Job.fetch(rq_id, connection=r, serializer=JSONSerializer)
+    job.worker_name = "w1"
+    job.set_status("started")
+    job.save()
+    r.set(store.k_worker("w1"), json.dumps({"model_loaded": True}), ex=20)
+    assert requeue_orphans(store, "meshtex") == []
+    # w1 dies before claiming: its heartbeat lapses and the job goes back to the queue, once
+    r.delete(store.k_worker("w1"))
+    assert requeue_orphans(store, "meshtex") == [job_id]
+    assert store.get(job_id)["rq_id"] != rq_id and q.count == 1
+    assert requeue_orphans(store, "meshtex") == []
