@@ -1,7 +1,7 @@
 """Child process for xatlas (it can segfault on some inputs): ``python -m engine._xatlas_child IN OUT``.
 
 IN is an .npz with ``vertices`` (V, 3) float32, ``faces`` (F, 3) uint32 and ``resolution`` (); OUT gets
-``vmapping`` (V',), ``indices`` (F, 3) and ``uvs`` (V', 2). Imports only numpy and xatlas.
+``vmapping`` (V',), ``indices`` (F, 3), ``uvs`` (V', 2) and ``charts`` (). Imports only numpy and xatlas.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ def main(argv: list[str]) -> int:
         pack.bilinear = True
     atlas.generate(xatlas.ChartOptions(), pack)
     vmapping, indices, uvs = atlas[0]
-    np.savez(dst, vmapping=vmapping, indices=indices, uvs=uvs)
+    np.savez(dst, vmapping=vmapping, indices=indices, uvs=uvs, charts=atlas.chart_count)
     return 0
 
 

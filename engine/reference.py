@@ -14,6 +14,7 @@ import numpy as np
 if TYPE_CHECKING:
     import torch
 
+    from engine.bake import BakeResult
     from engine.mesh import Mesh
 
 
@@ -165,3 +166,63 @@ def seam_figure_loop(mesh: Mesh, texture: torch.Tensor) -> float:
     pts = torch.from_numpy(np.asarray(side, np.float64).reshape(len(seams), 2, len(ts), 2))
     vals = sample_texture(texture.double(), pts.reshape(1, -1, 1, 2)).reshape(3, len(seams), 2, len(ts))
     return float((vals[:, :, 0] - vals[:, :, 1]).abs().mean())
+
+
+def fit_texture_cg(
+    images: torch.Tensor,
+    uv: torch.Tensor,
+    weights: torch.Tensor,
+    size: int,
+    *,
+    chart_mask: torch.Tensor | None = None,
+    iterations: int = 60,
+    smoothness: float = 1e-3,
+    dilate_px: int = 8,
+) -> BakeResult:
+    """:func:`engine.bake.fit_texture` as plain conjugate gradients, gathering and splatting every sample
+    point in each iteration (the fit before its normal matrix and preconditioner)."""
+    import torch
+
+    from engine.bake import BakeResult, _laplacian, dilate_gutters, push_pull_fill
+    from engine.project import _selected, gather, splat, taps
+
+    if not 1 <= size <= 8192:
+        raise ValueError(f"size must be in [1, 8192], got {size}")
+    if iterations < 0:
+        raise ValueError(f"iterations must be >= 0, got {iterations}")
+    c = images.shape[1]
+    values, puv, pw, _ = _selected(images.float(), uv, weights.float())
+    t = taps(puv, size, "bilinear")
+    pw = pw.float()
+    wsum = splat(pw[None], t).reshape(size, size)
+    observed = wsum > 1e-6
+    rhs = splat(values * pw, t).reshape(c, size, size)
+    # Start from the back-projected average, filled, so unobserved texels begin somewhere sensible.
+    x = torch.where(observed, rhs / wsum.clamp_min(1e-6), 0.0)
+    x = push_pull_fill(x, observed)
+    lam = smoothness * float(wsum[observed].mean()) if observed.any() else 0.0
+
+    def normal_op(z: torch.Tensor) -> torch.Tensor:
+        sampled = gather(z, t) * pw
+        return splat(sampled, t).reshape(c, size, size) + lam * _laplacian(z)
+
+    r = rhs - normal_op(x)
+    p = r.clone()
+    rs = (r * r).sum(dim=(1, 2))
+    rs0 = rs.clamp_min(1e-30)
+    for _ in range(iterations):
+        ap = normal_op(p)
+        alpha = rs / (p * ap).sum(dim=(1, 2)).clamp_min(1e-30)
+        x = x + alpha[:, None, None] * p
+        r = r - alpha[:, None, None] * ap
+        rs_new = (r * r).sum(dim=(1, 2))
+        if bool((rs_new / rs0 < 1e-10).all()):
+            rs = rs_new
+            break
+        p = r + (rs_new / rs.clamp_min(1e-30))[:, None, None] * p
+        rs = rs_new
+    residual = float((rs / rs0).sqrt().max())
+    x = torch.where(observed, x, push_pull_fill(x, observed))
+    if chart_mask is not None:
+        x = dilate_gutters(x, chart_mask, dilate_px)
+    return BakeResult(x.clamp(0.0, 1.0), observed, residual)

@@ -17,7 +17,8 @@ import numpy as np
 from engine.mesh import Mesh
 from engine.params import UV_MODES
 from engine.raster import GLContext
-from engine.uv import MAX_AUTO_OVERLAP, UVReport, run_xatlas, uv_quality
+from engine.uv import MAX_AUTO_OVERLAP, UNWRAP_BUDGET_S, UVReport, uv_quality
+from engine.uv import unwrap as make_atlas
 
 ATLAS = -1  # face_target of a face baked into the shared atlas
 UNTEXTURED = -2  # face_target of a face left as it was
@@ -112,12 +113,12 @@ def plan_scene_uv(
     glctx: GLContext,
     *,
     texture_size: int = 1024,
-    timeout_s: float = 120.0,
+    budget_s: float = UNWRAP_BUDGET_S,
 ) -> SceneUV:
     """Decide and build the output UVs of ``mesh`` (a flattened glTF scene, ``mesh.scene`` set).
 
-    An unwrapped primitive's atlas UVs become its next TEXCOORD set. Raises
-    :class:`engine.errors.UVError` when xatlas cannot unwrap.
+    An unwrapped primitive's atlas UVs become its next TEXCOORD set; the atlas is xatlas's when it
+    finishes within ``budget_s``, else a projection atlas (:func:`engine.uv.unwrap`).
     """
     if mode not in UV_MODES:
         raise ValueError(f"uv mode must be one of {UV_MODES}, got {mode!r}")
@@ -146,9 +147,8 @@ def plan_scene_uv(
         v, f = np.concatenate(verts), np.concatenate(faces)
         center = 0.5 * (v.min(0) + v.max(0))
         scale = 1.0 / max(float(np.linalg.norm(v - center, axis=1).max()), 1e-12)
-        vmapping, new_faces, uvs, attempts = run_xatlas(
-            (v - center) * scale, f, resolution=texture_size, timeout_s=timeout_s
-        )
+        made = make_atlas((v - center) * scale, f, resolution=texture_size, budget_s=budget_s)
+        vmapping, new_faces, uvs = made.vmapping, made.faces, made.uvs
         row = 0
         for k, (v0, count) in zip(unwrap, spans):
             tri = new_faces[row : row + count]
@@ -157,7 +157,15 @@ def plan_scene_uv(
             atlas[k] = (vmapping[used] - v0, local.reshape(-1, 3), uvs[used])
         util, overlap = uv_quality(glctx, uvs, new_faces)
         atlas_report = UVReport(
-            "unwrap", util, overlap, time.perf_counter() - start, attempts=attempts, reason="scene atlas"
+            "unwrap",
+            util,
+            overlap,
+            time.perf_counter() - start,
+            attempts=made.attempts,
+            reason="scene atlas",
+            method=made.method,
+            charts=made.charts,
+            fallback=made.fallback,
         )
 
     corner = np.zeros((mesh.num_faces, 3, 2), np.float32)

@@ -631,8 +631,16 @@ async def _validate_mesh(path, settings: Settings, job_id: str) -> None:
             "image_too_large",
         )
         status = 413 if exc.code in too_big else 422
+        raise_with = {  # the setting that sets each limit, for whoever runs the server
+            "too_many_faces": "MESHTEX_MAX_FACES",
+            "too_many_parts": "MESHTEX_MAX_PLACEMENTS",
+            "image_too_large": "MESHTEX_MAX_IMAGE_PIXELS",
+        }
+        detail = exc.message
+        if exc.code in raise_with and raise_with[exc.code] not in detail:
+            detail += f" (the server's {raise_with[exc.code]}; simplify the asset or ask for a higher limit)"
         raise ProblemError(
-            status, exc.code, exc.message, errors=[{"field": "file", "message": exc.message}]
+            status, exc.code, detail, errors=[{"field": "file", "message": exc.message}]
         ) from None
 
 

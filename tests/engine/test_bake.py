@@ -51,3 +51,47 @@ def test_dilation_extends_chart_colours_into_gutters():
     out = dilate_gutters(tex, chart, pixels=2)
     assert torch.allclose(out[0, 2:10, 2:10], torch.tensor(0.8))
     assert float(out[0, 0, 0]) == np.float32(0.1)  # beyond the dilation radius: untouched
+
+
+def _case(glctx, size: int = 96):
+    mesh = torus(segments=40, rings=20, texture_size=size)
+    truth = image_to_tensor(mesh.materials[0].image)
+    cams = make_cameras(6)
+    gb = rasterize(glctx, mesh.normalized_vertices(), mesh.faces, cams, 96, uv=mesh.uv)
+    views = sample_texture(truth, gb.uv) * gb.mask[:, None]
+    w = view_weights(gb.normal, gb.mask, gb.view_dirs)
+    charts = rasterize_uv(glctx, mesh.uv, mesh.faces, size).mask
+    return views, gb, w, charts
+
+
+def test_the_normal_matrix_is_the_gather_splat_operator():
+    from engine.bake import _laplacian, normal_matrix
+    from engine.project import gather, splat, taps
+
+    rng = torch.Generator().manual_seed(0)
+    size, lam = 17, 0.3  # odd, so that wrapping at the borders shows
+    puv = torch.rand(500, 2, generator=rng) * 1.4 - 0.2  # some points outside [0, 1]: wrapped
+    pw = torch.rand(500, generator=rng)
+    z = torch.rand(3, size, size, generator=rng)
+    t = taps(puv, size)
+    want = splat(gather(z, t) * pw, t).reshape(3, size, size) + lam * _laplacian(z)
+    got = (normal_matrix(puv, pw, size, lam) @ z.reshape(3, -1).T.contiguous()).T.reshape(3, size, size)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+
+
+def test_the_preconditioned_fit_matches_plain_cg(glctx):
+    from engine.reference import fit_texture_cg
+
+    views, gb, w, charts = _case(glctx)
+    # both solved to convergence: the same minimizer
+    fast = fit_texture(views, gb.uv, w, 96, chart_mask=charts, iterations=2000, tol=1e-9)
+    slow = fit_texture_cg(views, gb.uv, w, 96, chart_mask=charts, iterations=2000)
+    torch.testing.assert_close(fast.texture, slow.texture, rtol=0, atol=2e-3)
+    assert torch.equal(fast.observed, slow.observed)
+    # at the defaults (a tolerance against 60 plain iterations) they agree where the views saw
+    quick = fit_texture(views, gb.uv, w, 96, chart_mask=charts)
+    before = fit_texture_cg(views, gb.uv, w, 96, chart_mask=charts)
+    diff = (quick.texture - before.texture).abs()[:, charts]
+    assert float(diff.mean()) < 2e-3 and float(diff.max()) < 0.1
+    assert quick.residual <= 5e-6
+    assert psnr(sample_texture(quick.texture, gb.uv), views, gb.mask) >= 35.0

@@ -77,3 +77,63 @@ def test_xatlas_crash_is_isolated_and_retried_with_jitter():
     np.testing.assert_allclose(
         np.asarray(sphere.vertices)[vmapping][faces], np.asarray(sphere.vertices)[sphere.faces], atol=0
     )
+
+
+def _jittered_sphere(subdivisions: int, noise: float, seed: int = 0) -> trimesh.Trimesh:
+    s = trimesh.creation.icosphere(subdivisions=subdivisions)
+    rng = np.random.default_rng(seed)
+    return trimesh.Trimesh(
+        s.vertices * (1 + noise * rng.normal(size=(len(s.vertices), 1))), s.faces, process=False
+    )
+
+
+def _check_atlas(vertices, faces, atlas, glctx) -> tuple[float, float]:
+    """The atlas keeps every face (in order, on the same positions), its UVs are in [0, 1], no triangle
+    is flipped within a chart, and the charts' boxes are disjoint."""
+    assert len(atlas.faces) == len(faces)
+    np.testing.assert_array_equal(atlas.vmapping[atlas.faces], faces)
+    assert np.isfinite(atlas.uvs).all() and atlas.uvs.min() >= 0 and atlas.uvs.max() <= 1
+    tri = atlas.uvs[atlas.faces]
+    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    signed = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    # projection charts keep the faces' winding: no triangle folds over its neighbours
+    assert (signed >= -1e-12).all()
+    n = int(atlas.chart.max()) + 1
+    lo = np.full((n, 2), np.inf)
+    hi = np.full((n, 2), -np.inf)
+    np.minimum.at(lo, atlas.chart, tri.min(1))
+    np.maximum.at(hi, atlas.chart, tri.max(1))
+    apart = (lo[:, None, 0] >= hi[None, :, 0]) | (lo[None, :, 0] >= hi[:, None, 0])
+    apart |= (lo[:, None, 1] >= hi[None, :, 1]) | (lo[None, :, 1] >= hi[:, None, 1])
+    np.fill_diagonal(apart, True)
+    assert apart.all(), "two charts' boxes overlap"
+    return uv_quality(glctx, atlas.uvs, atlas.faces, 512)
+
+
+def test_projection_unwrap_makes_valid_disjoint_charts(glctx):
+    from engine.uv_project import project_unwrap
+
+    noisy = _jittered_sphere(4, 0.01)
+    parts = trimesh.util.concatenate(
+        [trimesh.creation.box(), trimesh.creation.torus(1.0, 0.3).apply_translation([3, 0, 0])]
+    )
+    for tm in (noisy, parts):
+        atlas = project_unwrap(tm.vertices, tm.faces, resolution=512)
+        util, overlap = _check_atlas(np.asarray(tm.vertices), np.asarray(tm.faces), atlas, glctx)
+        assert util >= 0.4 and overlap < 1e-3, (util, overlap)
+
+
+def test_unwrap_falls_back_to_the_projection_when_xatlas_runs_out_of_time(glctx):
+    from engine.uv import unwrap
+
+    sphere = _jittered_sphere(4, 0.005)
+    made = unwrap(sphere.vertices, sphere.faces, resolution=512, budget_s=0.05)
+    assert made.method == "projection" and "timed out" in made.fallback
+    _check_atlas(np.asarray(sphere.vertices), np.asarray(sphere.faces), made, glctx)
+    # through the stage: the report (and so the manifest) says which method and why
+    out, report = prepare_uv(_plain(sphere), "unwrap", glctx, texture_size=512, budget_s=0.05)
+    assert report.method == "projection" and report.charts == made.charts and "timed out" in report.fallback
+    assert report.overlap < 1e-3 and report.utilization > 0.4 and out.num_faces == len(sphere.faces)
+    # with time enough, xatlas's atlas as before
+    made = unwrap(sphere.vertices, sphere.faces, resolution=512, budget_s=120)
+    assert made.method == "xatlas" and made.fallback == "" and made.charts > 0
