@@ -113,6 +113,9 @@ class TextureParams:
     invert_texture_size: int = 512
     view_chunk: int | str = "auto"
     outputs: tuple[str, ...] = DEFAULT_OUTPUTS
+    # seconds an unwrap may take (xatlas within it, else a projection atlas): a host setting, not a
+    # job parameter (MESHTEX_UV_BUDGET_S on workers)
+    uv_budget_s: float = 60.0
 
     def __post_init__(self) -> None:
         for name in PRESET_FIELDS:
@@ -157,6 +160,8 @@ class TextureParams:
         outputs = tuple(self.outputs)
         if not outputs or len(set(outputs)) != len(outputs) or not set(outputs) <= set(OUTPUT_FORMATS):
             raise ValueError(f"outputs must be distinct formats among {OUTPUT_FORMATS}, got {self.outputs!r}")
+        if not self.uv_budget_s > 0:
+            raise ValueError(f"uv_budget_s must be > 0, got {self.uv_budget_s!r}")
         if self.scheduler not in SCHEDULERS:
             raise ValueError(f"scheduler must be one of {SCHEDULERS}, got {self.scheduler!r}")
         if self.background not in BACKGROUNDS:

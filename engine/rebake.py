@@ -38,6 +38,7 @@ class RebakeOptions:
     weight_power: float = 1.0
     front_weight: float = 1.0
     iterations: int = 60
+    uv_budget_s: float = 60.0
 
     def check(self) -> None:
         if self.uv not in ("keep", "unwrap", "auto"):
@@ -105,7 +106,9 @@ def rebake(
 
     # 3. target UVs
     t = stage("uv", 2)
-    target, uv_report = prepare_uv(source, opts.uv, glctx, texture_size=opts.texture_size)
+    target, uv_report = prepare_uv(
+        source, opts.uv, glctx, texture_size=opts.texture_size, budget_s=opts.uv_budget_s
+    )
     timings["uv"] = time.perf_counter() - t
 
     # 4. target G-buffers and weights
@@ -155,6 +158,10 @@ def rebake(
             "overlap": uv_report.overlap,
             "xatlas_attempts": uv_report.attempts,
             "reason": uv_report.reason,
+            "method": uv_report.method,
+            "charts": uv_report.charts,
+            "fallback": uv_report.fallback,
+            "seconds": uv_report.seconds,
         },
         "bake_residual": baked.residual,
         "faces": source.num_faces,

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import math
+from dataclasses import replace
+
 import numpy as np
 
 from engine.mesh import Material, Mesh
@@ -117,3 +120,20 @@ def box_with_marker_faces(texture_size: int = 256) -> Mesh:
         "generated",
         "box",
     )
+
+
+def rough_torus(faces: int, seed: int = 0, roughness: float = 0.005) -> Mesh:
+    """A textured torus of about ``faces`` faces, its surface displaced by noise along the normal (a
+    scan's roughness: ``roughness`` of the tube radius, about a quarter of an edge at 500k faces), with
+    its periodic UVs."""
+    rings = max(4, int(round(math.sqrt(faces / 4))))
+    segments = max(4, int(round(faces / (2 * rings))))
+    mesh = torus(segments=segments, rings=rings, texture_size=1024)
+    v = mesh.vertices
+    key = np.round(v, 6)
+    _, inverse = np.unique(key, axis=0, return_inverse=True)  # seam copies move together
+    noise = np.random.default_rng(seed).normal(size=inverse.max() + 1)[inverse.reshape(-1)] * roughness * 0.4
+    ring_center = v * np.array([1, 0, 1]) / np.maximum(np.linalg.norm(v[:, [0, 2]], axis=1), 1e-9)[:, None]
+    normal = v - ring_center
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-9)
+    return replace(mesh, vertices=v + noise[:, None] * normal)

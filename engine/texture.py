@@ -118,12 +118,16 @@ def texture_mesh(
     # a glTF scene keeps its UVs in the output (each material baked in its primitives' own UVs); the
     # diffusion's latent texture needs one non-overlapping layout, so there "keep" means "auto"
     diffusion_uv = "auto" if mesh.scene is not None and params.uv == "keep" else params.uv
-    target, uv_report = prepare_uv(mesh, diffusion_uv, glctx, texture_size=params.texture_size)
+    target, uv_report = prepare_uv(
+        mesh, diffusion_uv, glctx, texture_size=params.texture_size, budget_s=params.uv_budget_s
+    )
     valid = target.valid_faces()
     # and the output's UVs, decided per primitive (its own TEXCOORD set or the scene's shared atlas)
     scene_uv = None
     if mesh.scene is not None:
-        scene_uv = plan_scene_uv(mesh, params.uv, glctx, texture_size=params.texture_size)
+        scene_uv = plan_scene_uv(
+            mesh, params.uv, glctx, texture_size=params.texture_size, budget_s=params.uv_budget_s
+        )
     elif mesh.obj is not None and params.uv != "unwrap" and len(mesh.materials) > 1 and mesh.uv is not None:
         scene_uv = obj_material_uv(mesh)  # an OBJ's slots keep their own UVs, one texture each
     timings["uv"] = time.perf_counter() - t0

@@ -165,15 +165,15 @@ def unwrap(
     if len(faces) > PROJECT_FIRST_FACES:
         projected = project_unwrap(vertices, faces, resolution=resolution)
     # without a projection ready, keep a share of the budget for making it after a failure
-    left = budget_s - (time.perf_counter() - start)
-    share = 1.0 if projected is not None else 0.9
-    try:
-        vm, f, uv, attempts, charts = _xatlas(
-            vertices, faces, resolution, max(left * share, 0.5), jitter_seed
-        )
-        return Unwrapped(vm, f, uv, "xatlas", attempts, charts)
-    except UVError as exc:
-        why = exc.message
+    left = (budget_s - (time.perf_counter() - start)) * (1.0 if projected is not None else 0.9)
+    if left >= 1.0:
+        try:
+            vm, f, uv, attempts, charts = _xatlas(vertices, faces, resolution, left, jitter_seed)
+            return Unwrapped(vm, f, uv, "xatlas", attempts, charts)
+        except UVError as exc:
+            why = exc.message
+    else:
+        why = f"no time was left for xatlas in the {budget_s:g} s budget"
     if projected is None:
         projected = project_unwrap(vertices, faces, resolution=resolution)
     return Unwrapped(

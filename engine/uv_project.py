@@ -1,5 +1,6 @@
 """A fast projection unwrap for meshes xatlas would not finish in the time budget (dense scans).
 
+Charts are made on a smoothed copy of the surface (so that a scan's noise does not shatter them).
 Faces are grouped by the axis (±X, ±Y, ±Z) of their smoothed normal, each group split into connected
 charts, and every chart projected on its axis plane: a face goes to an axis it faces (positive raw
 normal component), so no triangle flips. Charts of a few faces are merged into a neighbouring chart
@@ -69,6 +70,22 @@ def connected_labels(n: int, pairs: np.ndarray) -> np.ndarray:
                 break
             labels = nxt
     return labels
+
+
+def smoothed_positions(vertices: np.ndarray, faces: np.ndarray, rounds: int = 8) -> np.ndarray:
+    """Vertices moved halfway to the mean of their neighbours ``rounds`` times (Laplacian smoothing):
+    the charts are cut and projected on this copy, so a scan's noise flips no projected triangle. The
+    mesh keeps its own positions; only its UVs come from here."""
+    corners = faces.reshape(-1)
+    nbr = faces[:, [1, 2, 0, 2, 0, 1]].reshape(-1, 2)  # the two other corners of each corner's face
+    count = np.bincount(corners, minlength=len(vertices)).astype(np.float64) * 2
+    count = np.maximum(count, 1)[:, None]
+    v = vertices.copy()
+    for _ in range(rounds):
+        ring = v[nbr].sum(1)  # (3F, 3)
+        mean = np.stack([np.bincount(corners, ring[:, k], minlength=len(v)) for k in range(3)], 1) / count
+        v = 0.5 * v + 0.5 * mean
+    return v
 
 
 def _smoothed_normals(vertices: np.ndarray, faces: np.ndarray, rounds: int = 3) -> np.ndarray:
@@ -211,6 +228,7 @@ def project_unwrap(
     if not len(f):
         raise ValueError("faces must not be empty")
     planes = np.array(PLANES, np.float64)  # (6, 2, 3)
+    v = smoothed_positions(v, f)
     axis, chart = _charts(v, f, min_faces)
     corners = np.einsum("fcj,fkj->fck", v[f], planes[axis])
     chart = _split_sparse_charts(corners, chart, min_fill, min_faces)

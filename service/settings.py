@@ -42,6 +42,8 @@ class Settings(BaseSettings):
     allow_insecure: bool = False
     max_upload_bytes: int = Field(100 * 1024 * 1024, ge=1024)
     max_faces: int = Field(500_000, ge=1)
+    # seconds a worker's UV unwrap may take: xatlas within it, else a projection atlas (dense scans)
+    uv_budget_s: float = Field(60.0, gt=0)
     # one decoded texture or mask at most (8192 x 8192); Pillow's own bomb limit is set to the same
     max_image_pixels: int = Field(64 * 1024 * 1024, ge=64 * 64)
     # glTF primitives placed by all nodes together: each placement is a copy in the flattened mesh

@@ -310,7 +310,7 @@ def _texture(ctx, rec, params, mesh, tmp: Path, report, should_cancel):
     if params.get("outputs"):
         params["outputs"] = tuple(params["outputs"])
     params["quality"] = params.get("quality") or ctx.default_quality(model)
-    tp = TextureParams(**params)
+    tp = TextureParams(**params, uv_budget_s=ctx.settings.uv_budget_s)
     report.plan(model, stage_work(tp))
     if model == "oracle":
         if tp.scheduler != "ddim":

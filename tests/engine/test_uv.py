@@ -126,14 +126,16 @@ def test_projection_unwrap_makes_valid_disjoint_charts(glctx):
 def test_unwrap_falls_back_to_the_projection_when_xatlas_runs_out_of_time(glctx):
     from engine.uv import unwrap
 
-    sphere = _jittered_sphere(4, 0.005)
-    made = unwrap(sphere.vertices, sphere.faces, resolution=512, budget_s=0.05)
+    sphere = _jittered_sphere(5, 0.002)  # 20,480 faces: xatlas needs several seconds
+    made = unwrap(sphere.vertices, sphere.faces, resolution=512, budget_s=1.5)
     assert made.method == "projection" and "timed out" in made.fallback
     _check_atlas(np.asarray(sphere.vertices), np.asarray(sphere.faces), made, glctx)
     # through the stage: the report (and so the manifest) says which method and why
-    out, report = prepare_uv(_plain(sphere), "unwrap", glctx, texture_size=512, budget_s=0.05)
+    out, report = prepare_uv(_plain(sphere), "unwrap", glctx, texture_size=512, budget_s=1.5)
     assert report.method == "projection" and report.charts == made.charts and "timed out" in report.fallback
     assert report.overlap < 1e-3 and report.utilization > 0.4 and out.num_faces == len(sphere.faces)
+    assert report.seconds < 1.5 + 2.0
     # with time enough, xatlas's atlas as before
-    made = unwrap(sphere.vertices, sphere.faces, resolution=512, budget_s=120)
+    small = _jittered_sphere(3, 0.002)
+    made = unwrap(small.vertices, small.faces, resolution=512, budget_s=120)
     assert made.method == "xatlas" and made.fallback == "" and made.charts > 0

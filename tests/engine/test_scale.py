@@ -1,0 +1,46 @@
+"""A dense scan at the API's face limit through the whole tiny job (slow tier): the unwrap keeps its
+time budget by falling back to the projection atlas, and every output is written."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from engine.backends.sd2 import load_tiny
+from engine.samples import rough_torus
+from engine.texture import TextureParams, texture_mesh, write_outputs
+
+pytestmark = pytest.mark.slow
+
+
+def test_a_500k_face_scan_goes_through_the_whole_tiny_job(glctx, tmp_path):
+    import time
+
+    mesh = rough_torus(500_000)
+    assert mesh.num_faces >= 499_000
+    params = TextureParams(
+        prompt="a weathered stone ring",
+        steps=1,
+        views=2,
+        resolution=64,
+        texture_size=512,
+        invert=False,
+        latent_texture_size=64,
+        uv="unwrap",
+        uv_budget_s=8.0,
+        outputs=("glb", "png"),
+    )
+    start = time.perf_counter()
+    result = texture_mesh(mesh, params, backend=load_tiny(seed=0), glctx=glctx)
+    written = write_outputs(glctx, result, tmp_path, mesh_name="scan")
+    report = result.uv_report
+    # xatlas cannot unwrap this in 8 s: the projection atlas, made first, is used, within the budget
+    assert report.method == "projection" and report.fallback
+    assert report.seconds < params.uv_budget_s + 5.0
+    assert report.overlap < 1e-3 and report.utilization >= 0.5, report
+    assert {"model.glb", "texture.png", "manifest.json"} <= set(written["artifacts"])
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    assert manifest["uv"]["method"] == "projection" and manifest["uv"]["charts"] == report.charts
+    assert (tmp_path / "model.glb").stat().st_size > 10 * 2**20  # 500k faces' worth of geometry
+    assert time.perf_counter() - start < 240
