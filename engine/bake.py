@@ -98,7 +98,7 @@ def fit_texture(
     size: int,
     *,
     chart_mask: torch.Tensor | None = None,
-    iterations: int = 60,
+    iterations: int = 40,
     tol: float = 5e-6,
     smoothness: float = 1e-3,
     dilate_px: int = 8,
@@ -136,24 +136,25 @@ def fit_texture(
     def normal_op(z: torch.Tensor) -> torch.Tensor:  # (T*T, C) -> (T*T, C)
         return a @ z
 
-    # 4. preconditioned conjugate gradients, one column per channel
+    # 4. preconditioned conjugate gradients, one column per channel (in place: the vectors are T*T x C)
     b = rhs.reshape(c, -1).T.contiguous()
     xs = x.reshape(c, -1).T.contiguous()
+    inv = inv_diag[:, None]
     r = b - normal_op(xs)
-    z = r * inv_diag[:, None]
+    z = r * inv
     p = z.clone()
-    rz = (r * z).sum(0)
+    rz = torch.linalg.vecdot(r, z, dim=0)
     stop = (tol * b.norm(dim=0)) ** 2
     for _ in range(iterations):
-        if bool(((r * r).sum(0) <= stop).all()):
+        if bool((torch.linalg.vecdot(r, r, dim=0) <= stop).all()):
             break
         ap = normal_op(p)
-        alpha = rz / (p * ap).sum(0).clamp_min(1e-30)
-        xs = xs + alpha * p
-        r = r - alpha * ap
-        z = r * inv_diag[:, None]
-        rz_new = (r * z).sum(0)
-        p = z + (rz_new / rz.clamp_min(1e-30)) * p
+        alpha = rz / torch.linalg.vecdot(p, ap, dim=0).clamp_min(1e-30)
+        xs.addcmul_(p, alpha)
+        r.addcmul_(ap, -alpha)
+        torch.mul(r, inv, out=z)
+        rz_new = torch.linalg.vecdot(r, z, dim=0)
+        p.mul_(rz_new / rz.clamp_min(1e-30)).add_(z)
         rz = rz_new
     residual = float(((r * r).sum(0).sqrt() / b.norm(dim=0).clamp_min(1e-30)).max())
     x = xs.T.reshape(c, size, size)

@@ -37,7 +37,7 @@ class RebakeOptions:
     texture_size: int = 1024
     weight_power: float = 1.0
     front_weight: float = 1.0
-    iterations: int = 60
+    iterations: int = 40
     uv_budget_s: float = 60.0
 
     def check(self) -> None:

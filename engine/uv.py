@@ -28,6 +28,10 @@ MAX_AUTO_OVERLAP = 0.05
 UNWRAP_BUDGET_S = 60.0
 # above this many faces the projection atlas is made before xatlas starts (a few seconds at 500k)
 PROJECT_FIRST_FACES = 20_000
+# xatlas's fastest rate seen on this 2-core CPU (0.15 ms a face on 44 smooth parts; 0.3-0.4 on one
+# noisy surface): a mesh whose faces would take longer than the time left even at this rate is not
+# tried (the budget stays a time budget; this only skips attempts that cannot finish)
+XATLAS_MIN_S_PER_FACE = 1.5e-4
 
 
 @dataclass(frozen=True)
@@ -165,15 +169,20 @@ def unwrap(
     if len(faces) > PROJECT_FIRST_FACES:
         projected = project_unwrap(vertices, faces, resolution=resolution)
     # without a projection ready, keep a share of the budget for making it after a failure
-    left = (budget_s - (time.perf_counter() - start)) * (1.0 if projected is not None else 0.9)
-    if left >= 1.0:
+    # what is left, less a margin for measuring the atlas after (and for the projection if not made)
+    left = (budget_s - (time.perf_counter() - start)) * (1.0 if projected is not None else 0.9) - 1.0
+    hopeless = len(faces) * XATLAS_MIN_S_PER_FACE
+    if hopeless > left:
+        why = (
+            f"xatlas would need at least {hopeless:.0f} s for {len(faces)} faces, more than the "
+            f"{max(left, 0):.0f} s left of the {budget_s:g} s budget"
+        )
+    else:
         try:
             vm, f, uv, attempts, charts = _xatlas(vertices, faces, resolution, left, jitter_seed)
             return Unwrapped(vm, f, uv, "xatlas", attempts, charts)
         except UVError as exc:
             why = exc.message
-    else:
-        why = f"no time was left for xatlas in the {budget_s:g} s budget"
     if projected is None:
         projected = project_unwrap(vertices, faces, resolution=resolution)
     return Unwrapped(

@@ -123,18 +123,26 @@ def test_projection_unwrap_makes_valid_disjoint_charts(glctx):
         assert util >= 0.4 and overlap < 1e-3, (util, overlap)
 
 
-def test_unwrap_falls_back_to_the_projection_when_xatlas_runs_out_of_time(glctx):
+def test_unwrap_falls_back_to_the_projection_when_xatlas_runs_out_of_time(glctx, monkeypatch):
+    from engine.samples import rough_torus
     from engine.uv import unwrap
 
-    sphere = _jittered_sphere(5, 0.002)  # 20,480 faces: xatlas needs several seconds
-    made = unwrap(sphere.vertices, sphere.faces, resolution=512, budget_s=1.5)
+    scan = rough_torus(60_000)
+    v, f = scan.normalized_vertices(), scan.faces
+    # xatlas is tried whatever the size, and its child process is given under a second: it times out
+    monkeypatch.setattr("engine.uv.XATLAS_MIN_S_PER_FACE", 0.0)
+    made = unwrap(v, f, resolution=512, budget_s=2.5)
     assert made.method == "projection" and "timed out" in made.fallback
-    _check_atlas(np.asarray(sphere.vertices), np.asarray(sphere.faces), made, glctx)
+    _check_atlas(v, f, made, glctx)
     # through the stage: the report (and so the manifest) says which method and why
-    out, report = prepare_uv(_plain(sphere), "unwrap", glctx, texture_size=512, budget_s=1.5)
+    out, report = prepare_uv(scan, "unwrap", glctx, texture_size=512, budget_s=2.5)
     assert report.method == "projection" and report.charts == made.charts and "timed out" in report.fallback
-    assert report.overlap < 1e-3 and report.utilization > 0.4 and out.num_faces == len(sphere.faces)
-    assert report.seconds < 1.5 + 2.0
+    assert report.overlap < 1e-3 and report.utilization > 0.45 and out.num_faces == len(f)
+    assert report.seconds < 2.5 + 2.0
+    # a mesh that xatlas could not finish even at its best rate is not tried at all
+    monkeypatch.undo()
+    made = unwrap(v, f, resolution=512, budget_s=2.5)
+    assert made.method == "projection" and "would need at least" in made.fallback
     # with time enough, xatlas's atlas as before
     small = _jittered_sphere(3, 0.002)
     made = unwrap(small.vertices, small.faces, resolution=512, budget_s=120)
