@@ -118,15 +118,16 @@ def exponents(rows: list[dict]) -> dict[str, float]:
     return out
 
 
-def plot(rows: list[dict], path: Path) -> None:
-    """A log-log plot of seconds against faces per stage (Pillow only)."""
+def plot(rows: list[dict], path: Path, extra: list[dict] = ()) -> None:
+    """A log-log plot of seconds against faces per stage (Pillow only): lines through the generated
+    meshes, open circles for the ``extra`` ones (real meshes)."""
     from PIL import Image, ImageDraw
 
     w, h, m = 900, 560, 70
     img = Image.new("RGB", (w, h), "white")
     d = ImageDraw.Draw(img)
-    fx = [math.log10(r["faces"]) for r in rows]
-    ys = [math.log10(max(r["seconds"][s], 1e-3)) for r in rows for s in STAGES]
+    fx = [math.log10(r["faces"]) for r in [*rows, *extra]]
+    ys = [math.log10(max(r["seconds"][s], 1e-3)) for r in [*rows, *extra] for s in STAGES]
     x0, x1 = math.floor(min(fx) * 2) / 2, math.ceil(max(fx) * 2) / 2
     y0, y1 = math.floor(min(ys)), math.ceil(max(ys))
 
@@ -149,8 +150,12 @@ def plot(rows: list[dict], path: Path) -> None:
         d.line(pts, fill=colours[i], width=3)
         for x, y in pts:
             d.ellipse([x - 4, y - 4, x + 4, y + 4], fill=colours[i])
+        for r in extra:
+            x, y = px(math.log10(r["faces"]), math.log10(max(r["seconds"][stage], 1e-3)))
+            d.ellipse([x - 6, y - 6, x + 6, y + 6], outline=colours[i], width=2)
         d.text((w - m + 8, m + 18 * i), stage, fill=colours[i])
-    d.text((m, 20), "meshtex rebake --uv unwrap: seconds per stage against faces (log-log)", fill="black")
+    title = "meshtex rebake --uv unwrap: seconds per stage against faces (log-log); circles: "
+    d.text((m, 20), title + ", ".join(r["mesh"] for r in extra), fill="black")
     path.parent.mkdir(parents=True, exist_ok=True)
     img.save(path)
 
@@ -182,7 +187,7 @@ def main() -> None:
         "exponents": exponents(rows) if len(rows) > 1 else {},
     }
     if args.plot:
-        plot(rows + extra, args.plot)
+        plot(rows, args.plot, extra)
         result["plot"] = str(args.plot)
     print(json.dumps(result, indent=2))
 
