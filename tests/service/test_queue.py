@@ -185,12 +185,8 @@ def test_rq_failure_of_an_old_attempt_leaves_the_record_alone():
         runner._CONTEXTS.pop(threading.get_ident(), None)
 
 
-def test_a_queued_job_whose_queue_entry_vanished_is_queued_again():
-    from service.queue import enqueue_or_fail, requeue_orphans
-
-    r = fakeredis.FakeStrictRedis()
-    store = JobStore(r)
-    job_id = "5b0f1c3e-0000-4000-8000-000000000002"
+def _queued_record(store: JobStore, job_id: str) -> str:
+    """A queued record created 100 s ago, never enqueued."""
     store.create(
         {
             "id": job_id,
@@ -202,6 +198,15 @@ def test_a_queued_job_whose_queue_entry_vanished_is_queued_again():
             "attempts": 0,
         }
     )
+    return job_id
+
+
+def test_a_queued_job_whose_queue_entry_vanished_is_queued_again():
+    from service.queue import enqueue_or_fail, requeue_orphans
+
+    r = fakeredis.FakeStrictRedis()
+    store = JobStore(r)
+    job_id = _queued_record(store, "5b0f1c3e-0000-4000-8000-000000000002")
     assert requeue_orphans(store, "meshtex") == [job_id]  # never enqueued (say the API died in between)
     assert rq_queue(r, "meshtex").count == 1
     assert requeue_orphans(store, "meshtex") == []  # within the grace period, and in the queue
@@ -226,18 +231,7 @@ def test_a_job_taken_by_a_worker_that_died_before_claiming_it_is_queued_again():
 
     r = fakeredis.FakeStrictRedis()
     store = JobStore(r)
-    job_id = "5b0f1c3e-0000-4000-8000-000000000003"
-    store.create(
-        {
-            "id": job_id,
-            "owner": "o",
-            "kind": "texture",
-            "status": "queued",
-            "created_at": now() - 100,
-            "params": {},
-            "attempts": 0,
-        }
-    )
+    job_id = _queued_record(store, "5b0f1c3e-0000-4000-8000-000000000003")
     assert enqueue_or_fail(store, "meshtex", job_id)
     store.update(job_id, enqueued_at=now() - 100)
     q = rq_queue(r, "meshtex")
