@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from engine.project import _selected, splat, taps, texel_coords
+from engine.project import _selected, gather, splat, taps, texel_coords
 
 
 @dataclass(frozen=True)
@@ -91,6 +91,12 @@ def normal_matrix(puv: torch.Tensor, pw: torch.Tensor, size: int, lam: float) ->
         return torch.sparse_csr_tensor(crow, cols, values, (size * size, size * size))
 
 
+def sparse_products_ok(device: torch.device) -> bool:
+    """Whether the fit may use sparse matrix products here: not on CUDA in deterministic mode, where
+    cuSPARSE does not promise the same sums run to run."""
+    return not (device.type == "cuda" and torch.are_deterministic_algorithms_enabled())
+
+
 def fit_texture(
     images: torch.Tensor,
     uv: torch.Tensor,
@@ -133,8 +139,17 @@ def fit_texture(
     a = normal_matrix(puv, pw, size, lam)
     inv_diag = 1.0 / a.values().reshape(-1, 9)[:, OFFSETS.index((0, 0))].clamp_min(1e-12)
 
-    def normal_op(z: torch.Tensor) -> torch.Tensor:  # (T*T, C) -> (T*T, C)
-        return a @ z
+    if not sparse_products_ok(a.device):  # the same operator by gather and splat
+
+        def normal_op(z: torch.Tensor) -> torch.Tensor:  # (T*T, C) -> (T*T, C)
+            zt = z.T.reshape(c, size, size)
+            out = splat(gather(zt, t) * pw, t).reshape(c, size, size) + lam * _laplacian(zt)
+            return out.reshape(c, -1).T.contiguous()
+
+    else:
+
+        def normal_op(z: torch.Tensor) -> torch.Tensor:  # (T*T, C) -> (T*T, C)
+            return a @ z
 
     # 4. preconditioned conjugate gradients, one column per channel (in place: the vectors are T*T x C)
     b = rhs.reshape(c, -1).T.contiguous()

@@ -95,3 +95,12 @@ def test_the_preconditioned_fit_matches_plain_cg(glctx):
     assert float(diff.mean()) < 2e-3 and float(diff.max()) < 0.1
     assert quick.residual <= 5e-6
     assert psnr(sample_texture(quick.texture, gb.uv), views, gb.mask) >= 35.0
+
+
+def test_the_fit_without_sparse_products_is_the_same_fit(glctx, monkeypatch):
+    # deterministic CUDA hosts apply the normal operator by gather and splat instead of a sparse product
+    views, gb, w, charts = _case(glctx)
+    sparse = fit_texture(views, gb.uv, w, 96, chart_mask=charts)
+    monkeypatch.setattr("engine.bake.sparse_products_ok", lambda device: False)
+    dense = fit_texture(views, gb.uv, w, 96, chart_mask=charts)
+    torch.testing.assert_close(dense.texture, sparse.texture, rtol=0, atol=1e-4)
