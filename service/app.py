@@ -14,7 +14,6 @@ import re
 import time
 from contextlib import asynccontextmanager, suppress
 from dataclasses import dataclass
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import Annotated
 
@@ -41,6 +40,7 @@ from service.errors import (
     unhandled_handler,
     validation_handler,
 )
+from service.jobview import job_public, public_dict
 from service.queue import (
     enqueue_or_fail,
     finish,
@@ -134,57 +134,16 @@ StorageDep = Annotated[Storage, Depends(get_storage)]
 PrincipalDep = Annotated[Principal, Depends(get_principal)]
 
 
-def _iso(ts: float | None) -> datetime | None:
-    return None if ts is None else datetime.fromtimestamp(ts, UTC)
-
-
 def _position(request: Request | None, rec: dict) -> int | None:
     if request is None or rec["status"] != "queued" or not rec.get("rq_id"):
         return None
     return queue_position(request.app.state.redis, request.app.state.settings.queue_name, rec["rq_id"])
 
 
-def public_dict(rec: dict, position: int | None) -> dict:
-    """The JSON form of :class:`JobPublic` built straight from a record (the polling hot path skips
-    model validation; :func:`to_public` validates this same dict)."""
-    base = f"/v1/jobs/{rec['id']}"
-    progress = {
-        "stage": None,
-        "step": 0,
-        "total": 0,
-        "fraction": 0.0,
-        "eta_s": None,
-        **(rec.get("progress") or {}),
-    }
-    return {
-        "id": rec["id"],
-        "kind": rec.get("kind", "texture"),
-        "status": rec["status"],
-        "queue_position": position,
-        "progress": progress,
-        "created_at": _iso_text(rec["created_at"]),
-        "started_at": _iso_text(rec.get("started_at")),
-        "finished_at": _iso_text(rec.get("finished_at")),
-        "params": rec.get("params") or {},
-        "input_name": rec.get("input_name"),
-        "error": rec.get("error") or None,
-        "artifacts": {name: f"{base}/artifacts/{name}" for name in rec.get("artifacts") or []},
-        "metrics": rec.get("metrics"),
-        "attempts": rec.get("attempts", 0),
-        "webhook_url": rec.get("webhook_url") or None,
-        "links": {"self": base, "events": f"{base}/events", "cancel": f"{base}/cancel"},
-    }
-
-
-def _iso_text(ts: float | None) -> str | None:
-    """Timestamps as pydantic writes UTC datetimes."""
-    return None if ts is None else _iso(ts).isoformat().replace("+00:00", "Z")
-
-
 def to_public(rec: dict, request: Request | None = None, *, position: int | None = None) -> JobPublic:
     if position is None:
         position = _position(request, rec)
-    return JobPublic.model_validate(public_dict(rec, position))
+    return job_public(rec, position)
 
 
 UUID_PATTERN = "[0-9a-fA-F]{8}-[0-9a-fA-F]{4}-[0-9a-fA-F]{4}-[0-9a-fA-F]{4}-[0-9a-fA-F]{12}"
@@ -679,7 +638,7 @@ async def get_job(job_id: JobIdPath, request: Request, store: StoreDep, who: Pri
     if aredis is None:
         return to_public(_job_or_404(store, job_id, who), request)
     rec, position = await store.aget_with_position(
-        aredis, job_id, f"rq:queue:{request.app.state.settings.queue_name}"
+        aredis, job_id, rq_queue(request.app.state.redis, request.app.state.settings.queue_name).key
     )
     rec = _visible(rec, job_id, who)
     return Response(json.dumps(public_dict(rec, position)), media_type="application/json")

@@ -7,6 +7,7 @@ import logging
 import threading
 import time
 
+from service.jobview import job_public
 from service.settings import Settings
 from service.webhooks import Target, WebhookURLError, build_delivery, resolve_webhook
 
@@ -20,9 +21,7 @@ def _keys(prefix: str) -> tuple[str, str]:
 
 def queue_delivery(redis, prefix: str, rec: dict, event: str) -> None:
     """Queue the job (as the API shows it) for its webhook; the sender thread posts it."""
-    from service.app import to_public
-
-    payload = to_public(rec).model_dump(mode="json")
+    payload = job_public(rec).model_dump(mode="json")
     item = {
         "url": rec["webhook_url"],
         "event": event,

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 import threading
 import time
 from http.server import BaseHTTPRequestHandler, HTTPServer
@@ -146,18 +144,6 @@ def test_webhook_delivery_is_signed_and_retried(hook_server):
     retry = r.zrange("meshtex:webhooks:retry", 0, -1, withscores=True)
     assert len(retry) == 1 and retry[0][1] > time.time()
     assert json.loads(retry[0][0])["attempt"] == 1
-
-
-def test_service_layer_never_imports_torch():
-    code = (
-        "import sys; import service.app, service.store, service.queue, service.webhooks_sender;"
-        "import service.openapi;"
-        "heavy = ('torch', 'moderngl', 'diffusers', 'engine.texture', 'engine.raster');"
-        "bad = [m for m in heavy if m in sys.modules];"
-        "print(bad); sys.exit(1 if bad else 0)"
-    )
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
 
 
 def test_rq_failure_of_an_old_attempt_leaves_the_record_alone():
