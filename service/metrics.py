@@ -76,11 +76,11 @@ class _RedisCollector:
             "meshtex_stage_seconds", "Seconds spent per engine stage", labels=["stage"]
         )
         runs = CounterMetricFamily("meshtex_stage_runs", "Completed engine stages", labels=["stage"])
-        r, p = self.store.r, self.store.p
-        for stage, total in sorted(r.hgetall(f"{p}:stage_seconds").items()):
-            seconds.add_metric([stage.decode()], float(total))
-        for stage, total in sorted(r.hgetall(f"{p}:stage_runs").items()):
-            runs.add_metric([stage.decode()], float(total))
+        totals, counts = self.store.stage_totals()
+        for stage, total in sorted(totals.items()):
+            seconds.add_metric([stage], total)
+        for stage, count in sorted(counts.items()):
+            runs.add_metric([stage], float(count))
         yield seconds
         yield runs
 

@@ -96,7 +96,7 @@ def requeue_orphans(store: JobStore, queue_name: str, grace_s: float = 30.0) -> 
                 and store.r.exists(store.k_worker(job.worker_name))
             ):
                 continue
-        if not store.r.set(f"{store.p}:orphan:{job_id}:{rid}", "1", nx=True, ex=300):
+        if not store.claim_once(f"orphan:{job_id}:{rid}"):
             continue
         store.add_event(job_id, "log", {"message": "its queue entry was lost; queued again"})
         if enqueue_or_fail(store, queue_name, job_id):
@@ -116,7 +116,7 @@ def reap_lost_jobs(store: JobStore, queue_name: str, max_attempts: int) -> list[
         worker = rec.get("worker")
         if rec["status"] != "running" or (worker and store.r.exists(store.k_worker(worker))):
             continue
-        if not store.r.set(f"{store.p}:reap:{job_id}:{rec['attempts']}", "1", nx=True, ex=300):
+        if not store.claim_once(f"reap:{job_id}:{rec['attempts']}"):
             continue
         if rec.get("cancel_requested"):
             error = {"code": "canceled", "message": "canceled while running (its worker was lost)"}

@@ -137,6 +137,26 @@ class JobStore:
         """Whether a record or an upload in flight still owns the job's stored objects."""
         return bool(self.r.exists(self.k_job(job_id), self.k_upload(job_id)))
 
+    def record_stage(self, stage: str, seconds: float) -> None:
+        """Add one finished engine stage to the totals that /metrics shows."""
+        pipe = self.r.pipeline(transaction=False)
+        pipe.hincrbyfloat(f"{self.p}:stage_seconds", stage, seconds)
+        pipe.hincrby(f"{self.p}:stage_runs", stage, 1)
+        pipe.execute()
+
+    def stage_totals(self) -> tuple[dict[str, float], dict[str, int]]:
+        """(seconds, runs) per engine stage, over all workers."""
+        seconds = self.r.hgetall(f"{self.p}:stage_seconds")
+        runs = self.r.hgetall(f"{self.p}:stage_runs")
+        return (
+            {k.decode(): float(v) for k, v in seconds.items()},
+            {k.decode(): int(v) for k, v in runs.items()},
+        )
+
+    def claim_once(self, what: str, ttl_s: int = 300) -> bool:
+        """True for the first process to claim ``what`` (a reap or an orphan requeue) within ``ttl_s``."""
+        return bool(self.r.set(f"{self.p}:once:{what}", "1", nx=True, ex=ttl_s))
+
     def k_stage_rates(self, model: str) -> str:
         """Hash: stage -> measured seconds per unit of work for a model (for ETAs)."""
         return f"{self.p}:stage_rates:{model}"

@@ -70,24 +70,30 @@ def _rebake_and_write(source, args: argparse.Namespace) -> int:
 
 
 class ProgressBar:
-    """A one-line progress bar on stderr: stage, bar, step/total."""
+    """The engine's ``progress(stage, step, total)`` as tqdm bars on stderr, one bar a stage; ``eta_s``
+    (from a server) is shown beside the bar when given."""
 
-    def __init__(self, stream=sys.stderr, width: int = 30) -> None:
-        self.stream, self.width, self.stage = stream, width, None
+    def __init__(self, stream=sys.stderr) -> None:
+        self.stream, self.stage, self.bar = stream, None, None
 
-    def __call__(self, stage: str, step: int, total: int) -> None:
-        if stage != self.stage and self.stage is not None:
-            self.stream.write("\n")
-        self.stage = stage
-        frac = step / total if total else 1.0
-        filled = int(round(frac * self.width))
-        self.stream.write(f"\r{stage:>9} [{'#' * filled}{'.' * (self.width - filled)}] {step}/{total}")
-        self.stream.flush()
+    def __call__(self, stage: str, step: int, total: int, eta_s: float | None = None) -> None:
+        from tqdm import tqdm
+
+        if stage != self.stage or self.bar is None:
+            self.close()
+            self.stage = stage
+            self.bar = tqdm(total=max(total, 1), desc=f"{stage:>9}", file=self.stream, leave=True, ncols=80)
+        if total and self.bar.total != total:
+            self.bar.total = total
+        self.bar.n = min(step, self.bar.total)
+        if eta_s is not None:
+            self.bar.set_postfix_str(f"eta {eta_s:.0f}s", refresh=False)
+        self.bar.refresh()
 
     def close(self) -> None:
-        if self.stage is not None:
-            self.stream.write("\n")
-            self.stream.flush()
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
 
 
 def _backend(args: argparse.Namespace):

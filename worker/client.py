@@ -81,9 +81,11 @@ def follow(client, job_id: str, *, sleep=None) -> dict:
 
     import httpx
 
+    from worker.cli import ProgressBar
+
     sleep = sleep or time.sleep
     last_id = None
-    width = 30
+    bar = ProgressBar()
     delay = 0.0
     while True:
         if delay:
@@ -107,16 +109,9 @@ def follow(client, job_id: str, *, sleep=None) -> dict:
                         last_id = event.get("id", last_id)
                         if event["type"] == "progress":
                             p = event["data"]
-                            filled = int(round(p.get("fraction", 0) * width))
-                            eta = p.get("eta_s")
-                            sys.stderr.write(
-                                f"\r{p.get('stage', ''):>9} [{'#' * filled}{'.' * (width - filled)}] "
-                                f"{p.get('step', 0)}/{p.get('total', 0)}"
-                                f"{'' if eta is None else f' eta {eta:.0f}s'}   "
-                            )
-                            sys.stderr.flush()
+                            bar(p.get("stage") or "", p.get("step", 0), p.get("total", 0), p.get("eta_s"))
                         if event["type"] == "terminal":
-                            sys.stderr.write("\n")
+                            bar.close()
                             return event["data"]
                         event = {}
         except httpx.TransportError:

@@ -214,8 +214,7 @@ class _Reporter:
         store, stage = self.ctx.store, self.stage
         seconds = t - self.stage_started
         self.stage_seconds[stage] = seconds
-        store.r.hincrbyfloat(f"{store.p}:stage_seconds", stage, seconds)
-        store.r.hincrby(f"{store.p}:stage_runs", stage, 1)
+        store.record_stage(stage, seconds)
         units = self.work.get(stage, 0.0)
         if self.model and units > 0:
             rate = RATE_MEMORY * self.rates.get(stage, seconds / units) + (1 - RATE_MEMORY) * seconds / units
