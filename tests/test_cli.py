@@ -122,7 +122,7 @@ def test_texture_with_tiny_writes_every_artifact(tmp_path):
         "manifest.json",
     ):
         assert (out / name).is_file(), name
-    assert "diffuse [" in proc.stderr and "3/3" in proc.stderr  # the progress bar
+    assert "diffuse:" in proc.stderr and "3/3" in proc.stderr  # the tqdm progress bar
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["params"]["steps"] == 3 and manifest["model"]["backend"] == "tiny"
     # the preset fills what was not given; what was given wins

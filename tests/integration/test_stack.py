@@ -144,7 +144,7 @@ def test_submit_command_follows_and_downloads(api, workers, glb, tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout.strip().splitlines()[-1])["status"] == "succeeded"
     assert (out / "model.glb").read_bytes()[:4] == b"glTF"
-    assert "diffuse [" in proc.stderr  # the progress bar from the event stream
+    assert "diffuse:" in proc.stderr and "|" in proc.stderr  # the tqdm bar from the event stream
 
 
 def test_sigterm_requeues_a_long_job_after_the_grace_period(api, workers, glb):
