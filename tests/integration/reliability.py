@@ -24,6 +24,8 @@ from pathlib import Path
 
 import httpx
 
+from tests.integration.conftest import free_port
+
 ROOT = Path(__file__).resolve().parents[2]
 TERMINAL = ("succeeded", "failed", "canceled")
 EXPECTED = {
@@ -69,14 +71,6 @@ class ReliabilityResult:
         return {**asdict(self), "ok": self.ok}
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _mesh_bytes() -> bytes:
     lines = []
     n = 12
@@ -109,7 +103,7 @@ def run_reliability(
     if redis_bin is None:
         raise RuntimeError("redis-server is not installed (scripts/bootstrap.sh --dev installs it)")
     tmp = Path(workdir or tempfile.mkdtemp(prefix="meshtex-reliability-"))
-    rport, port = _free_port(), _free_port()
+    rport, port = free_port(), free_port()
     procs: list[subprocess.Popen] = []
     redis = subprocess.Popen(
         [redis_bin, "--port", str(rport), "--save", "", "--appendonly", "no", "--bind", "127.0.0.1"],
