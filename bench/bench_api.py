@@ -7,7 +7,7 @@ and stops them, by pid, when it is done; ``--logs DIR`` keeps the servers' logs)
   ``--duration`` seconds per server (``--rounds`` interleaved rounds), against a bare FastAPI app whose
   one endpoint does one ``HGETALL meshtex:job:{id}`` on the same redis-server (``redis.asyncio`` in an
   ``async def``, and a second variant with the sync client in a ``def``). meshtex runs twice: under
-  uvicorn at log level warning (as the bare app; ``worker.serve.build``, no worker) and as shipped
+  uvicorn at log level warning (as the bare app; ``service.cli.serve.build``, no worker) and as shipped
   (``meshtex serve``: log level info, access log on). Requests/s, p50, p99 and the throughput ratio
   (target: meshtex >= 0.7 of the bare endpoint). The load generator is a raw-asyncio HTTP/1.1 client in
   this process and shares the machine's cores with the server.
@@ -180,7 +180,7 @@ class Stack:
         ``bare-async`` or ``bare-sync``; waits until it answers."""
         port = free_port()
         if kind == "cli":
-            args = [PY, "-m", "worker.cli", "serve", "--host", "127.0.0.1", "--port", str(port)]
+            args = [PY, "-m", "service.cli.main", "serve", "--host", "127.0.0.1", "--port", str(port)]
         elif kind == "warning":
             args = [PY, str(SCRIPT), "_serve-meshtex", "--port", str(port)]
         elif kind in ("bare-async", "bare-sync"):
@@ -223,8 +223,8 @@ def serve_meshtex(port: int) -> None:
 
     import uvicorn
 
-    from service.settings import Settings
-    from worker.serve import build
+    from service.cli.serve import build
+    from service.domain.settings import Settings
 
     logging.basicConfig(level=logging.WARNING)
     app, _, _ = build(Settings(), start_worker=False)
@@ -244,7 +244,7 @@ def _dep_who(
 
 def build_bare_app(redis_url: str, mode: str, middleware: bool = False, deps: bool = False):
     """A bare FastAPI app: one endpoint, one HGETALL of the job hash, the fields as JSON. ``middleware``
-    adds one no-op ``@app.middleware("http")`` (the kind ``service.metrics.install`` adds); ``deps``
+    adds one no-op ``@app.middleware("http")`` (the kind ``service.api.metrics.install`` adds); ``deps``
     (sync mode only) gives the endpoint two plain ``def`` dependencies, one reading two headers (the
     shape of meshtex's ``get_store`` and ``get_principal``)."""
     import redis
@@ -871,10 +871,11 @@ def bench_breakdown(args) -> dict:
     import logging
     from types import SimpleNamespace
 
-    from service.app import create_app, to_public
-    from service.queue import enqueue, queue_position
-    from service.settings import Settings
-    from service.store import JobStore, new_job_id, now
+    from service.api.app import create_app
+    from service.api.deps import to_public
+    from service.domain.queue import enqueue, queue_position
+    from service.domain.settings import Settings
+    from service.domain.store import JobStore, new_job_id, now
 
     logging.getLogger("meshtex").setLevel(logging.ERROR)
     n = args.breakdown_n

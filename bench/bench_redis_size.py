@@ -64,7 +64,7 @@ def main() -> int:
         return 1
     import redis
 
-    from service.store import JobStore
+    from service.domain.store import JobStore
 
     port = free_port()
     proc = subprocess.Popen(

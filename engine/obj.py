@@ -271,7 +271,7 @@ def load_obj(path: Path, resolver, name: str, *, limits=None):
     ``limits`` (:class:`engine.mesh.MeshLimits`): the decoded-pixel cap, or no images at all."""
     import trimesh.exchange.obj as tobj
 
-    from engine.mesh import Material, Mesh, _material_of
+    from engine.meshdata import Material, Mesh, _material_of
 
     parsed = parse_obj(path.read_bytes().decode("utf-8", errors="replace"))
     if not len(parsed.corners):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+MODELS = ("sd2-depth", "tiny", "oracle")  # the diffusion backends, as jobs and GET /v1/models name them
 LAYOUTS = ("sphere", "hemisphere", "ring", "list")
 UV_MODES = ("auto", "keep", "unwrap")
 SCHEDULERS = ("ddim", "euler", "dpmsolver++", "unipc")

@@ -197,7 +197,7 @@ def _base_color(doc, blob: bytes, material: int | None, name: str, images: dict,
     materials share it); ``limits`` caps decoded pixels, or asks for no image at all."""
     from PIL import Image
 
-    from engine.mesh import Material, _rgba
+    from engine.meshdata import Material, _rgba
     from engine.obj import check_pixels
 
     if material is None:
@@ -239,7 +239,7 @@ def load_glb_scene(path: str | Path, name: str | None = None, *, data: bytes | N
     ``path`` (a .gltf packed as a .glb). Raises :class:`MeshError` with a code."""
     from pygltflib import GLTF2
 
-    from engine.mesh import Mesh, MeshLimits
+    from engine.meshdata import Mesh, MeshLimits
 
     path = Path(path)
     data = path.read_bytes() if data is None else data

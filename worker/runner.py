@@ -17,10 +17,10 @@ from rq.serializers import JSONSerializer
 from rq.timeouts import BaseDeathPenalty
 from rq.worker import SimpleWorker
 
-from service.queue import reap_lost_jobs, rq_queue
-from service.settings import Settings
-from service.storage import open_storage
-from service.store import JobStore
+from service.domain.queue import reap_lost_jobs, rq_queue
+from service.domain.settings import Settings
+from service.domain.storage import open_storage
+from service.domain.store import JobStore
 
 log = logging.getLogger("meshtex.worker")
 REDIS_BACKOFF_S = (0.25, 0.5, 1.0, 2.0, 5.0, 10.0)
@@ -286,7 +286,7 @@ def run_worker(
     name: str | None = None,
 ) -> int:
     """Work until ``stop`` is set or ``max_jobs`` jobs ran (then the process recycles). Returns jobs run."""
-    from service.webhooks_sender import WebhookSender
+    from service.domain.webhooks_sender import WebhookSender
 
     stop = stop or threading.Event()
     store = JobStore(

@@ -9,8 +9,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from service.storage import StorageError, StorageUnavailable
-from service.store import now
+from service.domain.storage import StorageError, StorageUnavailable
+from service.domain.store import now
 from worker.runner import WorkerContext, current_context
 
 log = logging.getLogger("meshtex.worker")
@@ -94,7 +94,7 @@ def run_job(job_id: str) -> str:
             ctx.storage.delete_prefix(f"jobs/{job_id}")
         return "lost"
     except _Requeue:
-        from service.queue import enqueue_or_fail
+        from service.domain.queue import enqueue_or_fail
 
         if store.transition(
             job_id,
@@ -110,7 +110,7 @@ def run_job(job_id: str) -> str:
             enqueue_or_fail(store, ctx.settings.queue_name, job_id)
         return "requeued"
     except StorageUnavailable as exc:  # the store is down: the job waits and runs again, not lost
-        from service.queue import enqueue_or_fail
+        from service.domain.queue import enqueue_or_fail
 
         if attempts < ctx.settings.max_attempts and store.transition(
             job_id, ["running"], "queued", owner_worker=ctx.name, worker="", progress={"stage": "queued"}
@@ -155,7 +155,7 @@ def on_rq_failure(job, connection, type, value, traceback) -> None:
     reaper's business."""
     from rq.exceptions import AbandonedJobError
 
-    from service.queue import finish
+    from service.domain.queue import finish
 
     ctx = current_context()
     job_id = job.args[0] if job.args else None
@@ -374,7 +374,7 @@ _last_progress_hook: dict[str, float] = {}
 def _notify(ctx: WorkerContext, job_id: str, event: str) -> None:
     """Queue a webhook delivery when the job asked for this event (sent off the GPU path); progress
     deliveries at most once a second per job."""
-    from service.webhooks_sender import queue_delivery
+    from service.domain.webhooks_sender import queue_delivery
 
     if event == "progress":
         t = time.monotonic()

@@ -6,8 +6,7 @@ from __future__ import annotations
 import os
 
 from engine.backends.base import DiffusionBackend, ViewSet, depth_condition
-
-MODELS = ("sd2-depth", "tiny", "oracle")
+from engine.params import MODELS
 
 
 def load_backend(

@@ -18,7 +18,7 @@ from PIL import Image
 
 from engine.export import glb_bytes
 from engine.samples import torus
-from service.settings import hash_key
+from service.domain.settings import hash_key
 from tests.integration.conftest import free_port
 
 pytestmark = pytest.mark.slow
@@ -57,7 +57,7 @@ def server(tmp_path_factory):
     }
     log = open(tmp_path_factory.mktemp("log") / "serve.log", "wb")  # noqa: SIM115 - the child writes it
     proc = subprocess.Popen(
-        [sys.executable, "-m", "worker.cli", "serve", "--port", str(port)],
+        [sys.executable, "-m", "service.cli.main", "serve", "--port", str(port)],
         env=env,
         cwd=ROOT,
         stdout=log,

@@ -15,7 +15,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from service.settings import hash_key
+from service.domain.settings import hash_key
 
 ROOT = Path(__file__).resolve().parents[2]
 KEYS = {"alice": "alice-integration-key", "bob": "bob-integration-key"}
@@ -86,7 +86,7 @@ class Proc:
     def start(self) -> Proc:
         fh = open(self.log, "ab")  # noqa: SIM115 - the child owns it
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "worker.cli", *self.args],
+            [sys.executable, "-m", "service.cli.main", *self.args],
             env=self.env,
             cwd=self.cwd,
             stdout=fh,

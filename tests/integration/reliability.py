@@ -130,7 +130,7 @@ def run_reliability(
     def spawn(*cmd: str, log_name: str) -> subprocess.Popen:
         with open(tmp / log_name, "ab") as fh:
             p = subprocess.Popen(
-                [sys.executable, "-m", "worker.cli", *cmd],
+                [sys.executable, "-m", "service.cli.main", *cmd],
                 env=env,
                 cwd=ROOT,
                 stdout=fh,
@@ -198,7 +198,7 @@ def run_reliability(
 
         import redis as redis_lib
 
-        from service.store import JobStore
+        from service.domain.store import JobStore
 
         store = JobStore(redis_lib.Redis(port=rport))
         duplicates = 0

@@ -13,7 +13,7 @@ import sys
 import httpx
 import pytest
 
-from service.settings import hash_key
+from service.domain.settings import hash_key
 from tests.integration.conftest import ROOT, Proc, _wait, free_port
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]

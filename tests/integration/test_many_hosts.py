@@ -17,7 +17,7 @@ import yaml
 
 from engine.export import glb_bytes
 from engine.samples import torus
-from service.settings import hash_key
+from service.domain.settings import hash_key
 from tests.integration.conftest import KEYS, ROOT, Proc, _wait, client, free_port
 from tests.s3server import s3_server
 from tests.service.conftest import FAST
@@ -82,7 +82,7 @@ def farm(redis_url, tmp_path_factory):
         try:
             import redis
 
-            from service.store import JobStore
+            from service.domain.store import JobStore
 
             store = JobStore(redis.Redis.from_url(redis_url), prefix="farm")
             yield base, store, workers, hosts

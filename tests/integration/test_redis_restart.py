@@ -14,7 +14,7 @@ import pytest
 
 from engine.export import glb_bytes
 from engine.samples import torus
-from service.settings import hash_key
+from service.domain.settings import hash_key
 from tests.integration.conftest import KEYS, ROOT, Proc, _wait, client, free_port
 from tests.service.conftest import FAST
 

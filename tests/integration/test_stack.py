@@ -120,7 +120,7 @@ def test_submit_command_follows_and_downloads(api, workers, glb, tmp_path):
         [
             sys.executable,
             "-m",
-            "worker.cli",
+            "service.cli.main",
             "submit",
             str(mesh),
             "--prompt",

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import pytest
 from fastapi.testclient import TestClient
 
-from service.settings import Settings, hash_key
+from service.domain.settings import Settings, hash_key
 
 KEYS = {"alice": "alice-key-123", "bob": "bob-key-456", "root": "root-key-789"}
 FAST = {
@@ -60,8 +60,8 @@ class Stack:
 
 
 def make_stack(tmp_path, **overrides) -> Stack:
-    from service.app import create_app
-    from worker.serve import embedded_clients
+    from service.api.app import create_app
+    from service.cli.serve import embedded_clients
 
     values = {
         "storage_url": f"file://{tmp_path / 'data'}",

@@ -6,9 +6,9 @@ from __future__ import annotations
 import fakeredis
 import pytest
 
-from service.settings import Settings
-from service.store import JobStore
-from tests.service.test_queue import _running_job
+from service.domain.settings import Settings
+from service.domain.store import JobStore
+from tests.service.domain.test_queue import _running_job
 from worker import tasks
 from worker.runner import WorkerContext
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import fakeredis
 import pytest
 
-from service.store import JobStore, new_job_id, now
+from service.domain.store import JobStore, new_job_id, now
 
 
 @pytest.fixture

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from datetime import UTC, datetime
 
-from service.schemas import JobPublic
+from service.domain.schemas import JobPublic
 
 
 def _iso(ts: float | None) -> datetime | None:

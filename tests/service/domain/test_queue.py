@@ -11,11 +11,11 @@ from typing import ClassVar
 import fakeredis
 import pytest
 
-from service.queue import reap_lost_jobs, rq_queue
-from service.settings import Settings
-from service.store import JobStore, now
-from service.webhooks import build_delivery, check_webhook_url, sign, verify
-from service.webhooks_sender import WebhookSender
+from service.domain.queue import reap_lost_jobs, rq_queue
+from service.domain.settings import Settings
+from service.domain.store import JobStore, now
+from service.domain.webhooks import build_delivery, check_webhook_url, sign, verify
+from service.domain.webhooks_sender import WebhookSender
 
 
 def _running_job(store: JobStore, attempts: int, worker: str = "ghost") -> str:
@@ -188,7 +188,7 @@ def _queued_record(store: JobStore, job_id: str) -> str:
 
 
 def test_a_queued_job_whose_queue_entry_vanished_is_queued_again():
-    from service.queue import enqueue_or_fail, requeue_orphans
+    from service.domain.queue import enqueue_or_fail, requeue_orphans
 
     r = fakeredis.FakeStrictRedis()
     store = JobStore(r)
@@ -213,7 +213,7 @@ def test_a_job_taken_by_a_worker_that_died_before_claiming_it_is_queued_again():
     from rq.job import Job
     from rq.serializers import JSONSerializer
 
-    from service.queue import enqueue_or_fail, requeue_orphans
+    from service.domain.queue import enqueue_or_fail, requeue_orphans
 
     r = fakeredis.FakeStrictRedis()
     store = JobStore(r)

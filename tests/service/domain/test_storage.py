@@ -10,10 +10,10 @@ import time
 import httpx
 import pytest
 
-from service.storage import StorageError, StorageUnavailable, open_storage
+from service.domain.storage import StorageError, StorageUnavailable, open_storage
 from tests.s3server import s3_server
+from tests.service.api.test_api import assert_problem, post, wait_for
 from tests.service.conftest import FAST, auth, make_stack
-from tests.service.test_api import assert_problem, post, wait_for
 
 BUCKET = "meshtex-test"
 
@@ -131,7 +131,7 @@ def test_artifacts_can_be_a_redirect_to_a_presigned_url(s3, tmp_path):
 
 
 def test_orphaned_objects_are_swept_and_live_ones_kept(s3_stack):
-    from service.queue import sweep_orphans
+    from service.domain.queue import sweep_orphans
 
     stack = s3_stack
     storage, store = stack.app.state.storage, stack.app.state.store

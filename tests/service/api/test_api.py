@@ -300,12 +300,12 @@ def test_webhook_urls_to_internal_addresses_are_refused(stack, glb):
 def test_health_readiness_and_openapi_in_sync(stack):
     from pathlib import Path
 
-    from service.openapi import openapi_yaml
+    from service.api.openapi import openapi_yaml
 
     assert stack.client.get("/healthz").json()["status"] == "ok"
     ready = stack.client.get("/readyz")
     assert ready.status_code == 503 and "0 live" in ready.json()["checks"]["workers"]  # no worker yet
-    on_disk = (Path(__file__).resolve().parents[2] / "openapi.yaml").read_text()
+    on_disk = (Path(__file__).resolve().parents[3] / "openapi.yaml").read_text()
     assert on_disk == openapi_yaml(), "openapi.yaml is stale: run `meshtex openapi > openapi.yaml`"
 
 
@@ -361,7 +361,7 @@ def test_webhook_arrives_signed_when_the_job_ends(tmp_path, glb):
     import threading
     from http.server import BaseHTTPRequestHandler, HTTPServer
 
-    from service.webhooks import verify
+    from service.domain.webhooks import verify
     from tests.service.conftest import make_stack
 
     received = []
@@ -431,7 +431,8 @@ def test_images_jobs_with_a_center_crop_or_an_uploaded_mask(live):
 
 
 def test_the_fast_job_view_equals_the_validated_model(live, glb):
-    from service.app import public_dict, to_public
+    from service.api.deps import to_public
+    from service.domain.jobview import public_dict
 
     job = post(live.client, glb, {"prompt": "x", **FAST}).json()
     done = wait_for(live.client, job["id"])

@@ -11,7 +11,7 @@ from rq.exceptions import NoSuchJobError
 from rq.job import Job, JobStatus
 from rq.serializers import JSONSerializer
 
-from service.store import JobStore, now
+from service.domain.store import JobStore, now
 
 JOB_FUNCTION = "worker.tasks.run_job"
 FAILURE_CALLBACK = "worker.tasks.on_rq_failure"
@@ -143,7 +143,7 @@ def finish(store: JobStore, job_id: str, status: str, error: dict | None = None)
     store.add_event(job_id, "terminal", {"status": status, **({"error": error} if error else {})})
     rec = store.get(job_id)
     if rec and rec.get("webhook_url") and "terminal" in (rec.get("webhook_events") or []):
-        from service.webhooks_sender import queue_delivery
+        from service.domain.webhooks_sender import queue_delivery
 
         queue_delivery(store.r, store.p, rec, "terminal")
 

@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 from engine.params import DEFAULT_OUTPUTS, OUTPUT_FORMATS, QUALITIES
+from service.cli.progress import ProgressBar
 
 
 def _angles(text: str) -> list[tuple[float, float]]:
@@ -67,33 +68,6 @@ def _rebake_and_write(source, args: argparse.Namespace) -> int:
     }
     print(json.dumps(summary))
     return 0
-
-
-class ProgressBar:
-    """The engine's ``progress(stage, step, total)`` as tqdm bars on stderr, one bar a stage; ``eta_s``
-    (from a server) is shown beside the bar when given."""
-
-    def __init__(self, stream=sys.stderr) -> None:
-        self.stream, self.stage, self.bar = stream, None, None
-
-    def __call__(self, stage: str, step: int, total: int, eta_s: float | None = None) -> None:
-        from tqdm import tqdm
-
-        if stage != self.stage or self.bar is None:
-            self.close()
-            self.stage = stage
-            self.bar = tqdm(total=max(total, 1), desc=f"{stage:>9}", file=self.stream, leave=True, ncols=80)
-        if total and self.bar.total != total:
-            self.bar.total = total
-        self.bar.n = min(step, self.bar.total)
-        if eta_s is not None:
-            self.bar.set_postfix_str(f"eta {eta_s:.0f}s", refresh=False)
-        self.bar.refresh()
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
-            self.bar = None
 
 
 def _backend(args: argparse.Namespace):
@@ -327,8 +301,8 @@ def cmd_sample(args: argparse.Namespace) -> int:
 def cmd_serve(args: argparse.Namespace) -> int:
     import logging
 
-    from service.settings import Settings
-    from worker.serve import serve
+    from service.cli.serve import serve
+    from service.domain.settings import Settings
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     settings = Settings()
@@ -343,7 +317,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
 
     import redis as redis_lib
 
-    from service.settings import Settings
+    from service.domain.settings import Settings
     from worker import runner
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -377,21 +351,21 @@ def cmd_worker(args: argparse.Namespace) -> int:
 
 
 def cmd_openapi(args: argparse.Namespace) -> int:
-    from service.openapi import openapi_yaml
+    from service.api.openapi import openapi_yaml
 
     sys.stdout.write(openapi_yaml())
     return 0
 
 
 def cmd_hash_key(args: argparse.Namespace) -> int:
-    from service.settings import hash_key
+    from service.domain.settings import hash_key
 
     print(hash_key(args.key))
     return 0
 
 
 def cmd_submit(args: argparse.Namespace) -> int:
-    from worker.client import submit
+    from service.cli.client import submit
 
     return submit(args)
 

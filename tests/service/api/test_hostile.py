@@ -15,8 +15,8 @@ from PIL import Image
 from engine.errors import MeshError
 from engine.mesh import load_mesh
 from engine.samples import torus
+from tests.service.api.test_api import assert_problem, post
 from tests.service.conftest import FAST, auth, make_stack
-from tests.service.test_api import assert_problem, post
 
 
 def _glb(nodes: int, materials: int = 1, image: bytes | None = None) -> bytes:
@@ -257,8 +257,8 @@ def test_a_long_webhook_url_is_refused(api):
 
 
 def test_unsafe_exposure_settings_refuse_to_start():
-    from service.settings import Settings
-    from worker.serve import serve
+    from service.cli.serve import serve
+    from service.domain.settings import Settings
 
     with pytest.raises(ValueError, match="empty"):
         Settings(redis_url="  ")
@@ -289,7 +289,9 @@ def test_progress_webhooks_are_sent_at_most_once_a_second_per_job(monkeypatch):
     import worker.tasks as tasks
 
     sent = []
-    monkeypatch.setattr("service.webhooks_sender.queue_delivery", lambda r, p, rec, event: sent.append(event))
+    monkeypatch.setattr(
+        "service.domain.webhooks_sender.queue_delivery", lambda r, p, rec, event: sent.append(event)
+    )
 
     class Store:
         def get(self, job_id):
@@ -327,7 +329,7 @@ def test_event_streams_are_capped_per_key_and_a_closed_stream_frees_its_slot(tmp
 
 
 def test_concurrent_opens_cannot_all_pass_the_check():
-    from service.app import StreamSlots
+    from service.api.routes.events import StreamSlots
 
     slots = StreamSlots(total=3, per_key=2)
     got = [slots.acquire("alice") for _ in range(5)]

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import httpx
 
-from worker.client import follow, safe_artifacts
+from service.cli.client import follow, safe_artifacts
 
 
 def test_only_known_artifact_names_inside_out_from_the_same_server_are_downloaded(tmp_path):

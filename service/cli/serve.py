@@ -6,7 +6,7 @@ from __future__ import annotations
 import logging
 import threading
 
-from service.settings import Settings
+from service.domain.settings import Settings
 
 log = logging.getLogger("meshtex")
 
@@ -25,7 +25,7 @@ def embedded_clients():
 
 def build(settings: Settings, *, start_worker: bool = True, device: str | None = None):
     """The app and, embedded, the worker thread and its stop event."""
-    from service.app import create_app
+    from service.api.app import create_app
 
     if not settings.embedded:
         return create_app(settings), None, None

@@ -13,12 +13,12 @@ import pytest
 from engine.samples import torus
 from tests.engine.meshfiles import write_obj_bundle, zip_folder
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[3]
 
 
 def meshtex(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "worker.cli", *args],
+        [sys.executable, "-m", "service.cli.main", *args],
         capture_output=True,
         text=True,
         timeout=timeout,

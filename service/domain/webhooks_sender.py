@@ -7,9 +7,9 @@ import logging
 import threading
 import time
 
-from service.jobview import job_public
-from service.settings import Settings
-from service.webhooks import Target, WebhookURLError, build_delivery, resolve_webhook
+from service.domain.jobview import job_public
+from service.domain.settings import Settings
+from service.domain.webhooks import Target, WebhookURLError, build_delivery, resolve_webhook
 
 log = logging.getLogger("meshtex.webhooks")
 BACKOFF_S = (1, 5, 30, 120, 600, 1800)

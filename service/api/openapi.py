@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import yaml
 
-from service.settings import Settings
+from service.domain.settings import Settings
 
 
 def openapi_yaml() -> str:
     import fakeredis
 
-    from service.app import create_app
+    from service.api.app import create_app
 
     settings = Settings(redis_url=None, storage_url="file:///tmp/meshtex-openapi")
     app = create_app(settings, redis=fakeredis.FakeStrictRedis(), aredis=None)

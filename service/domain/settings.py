@@ -159,7 +159,7 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _secrets(self) -> Settings:
-        from service.webhooks import check_secret
+        from service.domain.webhooks import check_secret
 
         if self.webhook_secret is not None:
             check_secret(self.webhook_secret, "MESHTEX_WEBHOOK_SECRET")

@@ -12,9 +12,9 @@ from typing import ClassVar
 
 import pytest
 
-from service.settings import Settings
-from service.webhooks import WebhookURLError, build_delivery, new_secret, resolve_webhook
-from service.webhooks_sender import post_pinned
+from service.domain.settings import Settings
+from service.domain.webhooks import WebhookURLError, build_delivery, new_secret, resolve_webhook
+from service.domain.webhooks_sender import post_pinned
 
 REAL_GETADDRINFO = socket.getaddrinfo
 
@@ -65,7 +65,7 @@ def test_a_dns_answer_that_changes_after_the_check_cannot_redirect_the_delivery(
     calls: list[str] = []
     # first answer public, every later one the loopback receiver: a rebinding attack
     monkeypatch.setattr(socket, "getaddrinfo", _resolver(["192.0.0.9", "127.0.0.1"], calls))
-    monkeypatch.setattr("service.webhooks._forbidden", lambda addr: str(addr) == "127.0.0.1")
+    monkeypatch.setattr("service.domain.webhooks._forbidden", lambda addr: str(addr) == "127.0.0.1")
     target = resolve_webhook(f"http://hooks.example.com:{hook}/in", set())
     assert target.addresses == ("192.0.0.9",)
     status, _ = post_pinned(target, {}, b"{}", deadline_s=1.0, max_response_bytes=1024)
@@ -74,7 +74,7 @@ def test_a_dns_answer_that_changes_after_the_check_cannot_redirect_the_delivery(
 
 def test_the_pinned_connection_keeps_the_url_host(monkeypatch, hook):
     monkeypatch.setattr(socket, "getaddrinfo", _resolver(["127.0.0.1"], []))
-    monkeypatch.setattr("service.webhooks._forbidden", lambda addr: False)
+    monkeypatch.setattr("service.domain.webhooks._forbidden", lambda addr: False)
     target = resolve_webhook(f"http://hooks.example.com:{hook}/in", set())
     status, _ = post_pinned(
         target, {"content-type": "application/json"}, b"{}", deadline_s=5, max_response_bytes=1024

@@ -18,7 +18,7 @@ from python_multipart.multipart import MultipartParser, parse_options_header
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import Request
 
-from service.storage import Storage
+from service.domain.storage import Storage
 
 MAX_FIELD_BYTES = 1 << 20
 MAX_PARTS = 16
@@ -188,7 +188,7 @@ async def parse_upload(
         raise
     except Exception as exc:  # the multipart parser's own errors; storage failures pass through
         await run_in_threadpool(_abort, writers, state)
-        if type(exc).__module__.startswith("service.storage"):
+        if type(exc).__module__.startswith("service.domain.storage"):
             raise
         raise BadUpload(f"the multipart body cannot be parsed: {exc}") from exc
     if state["writer"] is not None:

@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 
 from tests.hostile_corpus import write
+from tests.service.api.test_api import post
 from tests.service.conftest import FAST, auth, make_stack
-from tests.service.test_api import post
 
 pytestmark = pytest.mark.slow
 

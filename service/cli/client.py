@@ -62,7 +62,7 @@ def submit(args) -> int:
 def safe_artifacts(artifacts: dict[str, str], out: Path) -> dict[str, str]:
     """The artifacts to download: only names this service writes, only into ``out`` itself, only
     from the same server (a hostile or broken server cannot make ``submit`` write elsewhere)."""
-    from service.schemas import ARTIFACTS
+    from service.domain.schemas import ARTIFACTS
 
     keep = {}
     for name, url in artifacts.items():
@@ -81,7 +81,7 @@ def follow(client, job_id: str, *, sleep=None) -> dict:
 
     import httpx
 
-    from worker.cli import ProgressBar
+    from service.cli.progress import ProgressBar
 
     sleep = sleep or time.sleep
     last_id = None

@@ -1,0 +1,269 @@
+"""The app factory: the wiring of the settings, Redis, storage, the routes, the error handlers, the
+security headers and the background reaper.
+
+Routes raise :class:`ProblemError`; domain code raises its own exceptions. No torch here: the service
+enqueues ``worker.tasks.run_job`` by dotted path with the job id.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import logging
+import time
+from contextlib import asynccontextmanager, suppress
+
+from fastapi import FastAPI
+from fastapi.exceptions import RequestValidationError
+from fastapi.middleware.cors import CORSMiddleware
+from starlette.concurrency import run_in_threadpool
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.staticfiles import StaticFiles
+
+from service.api import metrics as prom
+from service.api.problems import (
+    PROBLEM,
+    ProblemError,
+    http_handler,
+    problem_handler,
+    redis_handler,
+    storage_handler,
+    unhandled_handler,
+    validation_handler,
+)
+from service.api.routes import artifacts, events, jobs, system
+from service.api.routes.events import StreamSlots
+from service.api.routes.system import STATIC_DIR
+from service.domain.queue import (
+    reap_lost_jobs,
+    sweep_orphans,
+)
+from service.domain.schemas import (
+    ImagesJobParams,
+    Problem,
+    TextureJobParams,
+)
+from service.domain.settings import Settings
+from service.domain.storage import StorageError, StorageUnavailable, open_storage
+from service.domain.store import JobStore
+
+log = logging.getLogger("meshtex")
+EVENT_STREAM = "text/event-stream"
+
+
+# --------------------------------------------------------------------------------------------------
+# the app
+
+
+def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
+    """Build the app. ``redis``: a sync client (a fakeredis one in embedded mode); ``aredis``: an asyncio
+    client for event streams, or None to poll with the sync one."""
+    settings.check_safety()
+    if redis is None:
+        import redis as redis_lib
+        import redis.asyncio as aredis_lib
+
+        redis = redis_lib.Redis.from_url(settings.redis_url)
+        aredis = aredis_lib.Redis.from_url(settings.redis_url, max_connections=256)
+        # each open event stream holds one connection for its blocking read: its own pool, so that
+        # streams can never take the connections that status polls need
+        stream_redis = aredis_lib.Redis.from_url(
+            settings.redis_url, max_connections=settings.max_event_streams
+        )
+    else:
+        stream_redis = aredis
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        try:
+            await run_in_threadpool(app.state.storage.check)
+        except StorageError as exc:  # the API starts (and /readyz says why it is not ready)
+            log.error(
+                "storage check failed for MESHTEX_STORAGE_URL=%s (S3: AWS_ENDPOINT_URL, AWS_ACCESS_KEY_ID, "
+                "AWS_SECRET_ACCESS_KEY, AWS_REGION): %s",
+                settings.storage_url,
+                exc,
+            )
+        stop = asyncio.Event()
+        task = asyncio.create_task(_reaper(app, stop))
+        try:
+            yield
+        finally:
+            stop.set()
+            task.cancel()
+
+    app = FastAPI(
+        title="meshtex",
+        version="0.1.0",
+        summary="Text-to-texture for existing 3D meshes",
+        description=_limits_text(settings),
+        lifespan=lifespan,
+        responses={
+            "4XX": {
+                "description": "problem+json with a stable code",
+                "content": {PROBLEM: {"schema": {"$ref": "#/components/schemas/Problem"}}},
+            },
+            "503": {
+                "description": "Redis or the object store is unavailable; see Retry-After",
+                "content": {PROBLEM: {"schema": {"$ref": "#/components/schemas/Problem"}}},
+            },
+        },
+    )
+    app.state.settings = settings
+    app.state.redis = redis
+    app.state.aredis = aredis
+    app.state.stream_redis = stream_redis
+    app.state.streams = StreamSlots(settings.max_event_streams, settings.max_event_streams_per_key)
+    app.state.store = JobStore(
+        redis, prefix=settings.key_prefix, ttl_s=settings.job_ttl_s, events_max_len=settings.events_max_len
+    )
+    app.state.storage = open_storage(settings.storage_url, block_size=settings.storage_part_bytes)
+    _cap_pillow(settings.max_image_pixels)
+    app.state.keys = settings.key_table
+    app.add_exception_handler(ProblemError, problem_handler)
+    app.add_exception_handler(StorageUnavailable, storage_handler)
+    from redis.exceptions import ConnectionError as RedisConnectionError
+    from redis.exceptions import TimeoutError as RedisTimeoutError
+
+    app.add_exception_handler(RedisConnectionError, redis_handler)
+    app.add_exception_handler(RedisTimeoutError, redis_handler)
+    app.add_exception_handler(RequestValidationError, validation_handler)
+    app.add_exception_handler(StarletteHTTPException, http_handler)
+    app.add_exception_handler(Exception, unhandled_handler)
+    if settings.cors_list:
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.cors_list,
+            allow_methods=["*"],
+            allow_headers=["*"],
+            expose_headers=["Location", "ETag"],
+        )
+    prom.install(app)
+    for routes in (jobs.router, artifacts.router, events.router, system.router, system.root):
+        app.include_router(routes)
+    app.add_middleware(SecurityHeaders, csp=_dashboard_csp())
+
+    app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+
+    def openapi_with_params() -> dict:
+        # the params part of POST /v1/jobs is JSON inside multipart: publish its schemas too
+        if app.openapi_schema is None:
+            from fastapi.openapi.utils import get_openapi
+
+            schema = get_openapi(
+                title=app.title,
+                version=app.version,
+                summary=app.summary,
+                description=app.description,
+                routes=app.routes,
+            )
+            components = schema.setdefault("components", {}).setdefault("schemas", {})
+            for model in (TextureJobParams, ImagesJobParams, Problem):
+                ref = "#/components/schemas/{model}"
+                components[model.__name__] = model.model_json_schema(ref_template=ref)
+            for path in schema["paths"].values():  # the spec is OpenAPI 3.1, which has no itemSchema
+                for op in path.values():
+                    sse = op.get("responses", {}).get("200", {}).get("content", {}).get(EVENT_STREAM)
+                    if sse:
+                        sse.pop("itemSchema", None)
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi_with_params
+
+    return app
+
+
+def _limits_text(settings: Settings) -> str:
+    """The limits this server enforces, for the spec (the published openapi.yaml shows the defaults)."""
+    return (
+        "Every error is application/problem+json with a stable `code`.\n\n"
+        "Limits (settings, `MESHTEX_*`; the values of this server):\n"
+        f"- upload: at most {settings.max_upload_bytes} bytes (413 file_too_large)\n"
+        f"- faces: at most {settings.max_faces} after placing every node (413 too_many_faces)\n"
+        f"- placed primitives: at most {settings.max_placements} (413 too_many_parts)\n"
+        f"- decoded image pixels: at most {settings.max_image_pixels} per texture or mask "
+        "(413 image_too_large)\n"
+        f"- queued or running jobs per key: {settings.max_active_jobs_per_key} (429 too_many_active_jobs)\n"
+        f"- requests a minute per key on POST /v1/jobs: {settings.rate_limit_per_minute} (429 rate_limited)\n"
+        f"- a job runs at most {settings.job_timeout_s} s and its record is kept {settings.job_ttl_s} s\n"
+        f"- event streams: {settings.max_event_streams} open, {settings.max_event_streams_per_key} per key "
+        f"(503 too_many_streams); each ends after {settings.sse_max_s:g} s (reconnect with Last-Event-ID)"
+    )
+
+
+def _dashboard_csp() -> str:
+    """Self only; the page's one inline script (its import map) is allowed by its hash."""
+    import base64
+    import re as _re
+
+    html = (STATIC_DIR / "index.html").read_text()
+    hashes = [
+        "'sha256-" + base64.b64encode(hashlib.sha256(body.encode()).digest()).decode() + "'"
+        for body in _re.findall(r"<script[^>]*>(.*?)</script>", html, flags=_re.S)
+        if body.strip()
+    ]
+    return (
+        f"default-src 'self'; script-src 'self' {' '.join(hashes)}; style-src 'self'; "
+        "img-src 'self' blob: data:; connect-src 'self' blob:; object-src 'none'; base-uri 'none'; "
+        "frame-ancestors 'none'; form-action 'self'"
+    )
+
+
+class SecurityHeaders:
+    """Pure ASGI (streams, SSE included, pass through untouched): every response says nosniff, no
+    framing, no referrer; the dashboard's CSP allows its own origin only."""
+
+    def __init__(self, app, csp: str) -> None:
+        self.app = app
+        self.headers = [
+            (b"x-content-type-options", b"nosniff"),
+            (b"x-frame-options", b"DENY"),
+            (b"referrer-policy", b"no-referrer"),
+            (b"content-security-policy", csp.encode()),
+        ]
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+
+        async def with_headers(message) -> None:
+            if message["type"] == "http.response.start":
+                message["headers"] = list(message.get("headers", [])) + self.headers
+            await send(message)
+
+        await self.app(scope, receive, with_headers)
+
+
+def _cap_pillow(max_pixels: int) -> None:
+    """Pillow refuses (DecompressionBombError) images past twice this; ours refuse past it."""
+    from PIL import Image
+
+    Image.MAX_IMAGE_PIXELS = max_pixels
+
+
+async def _reaper(app: FastAPI, stop: asyncio.Event) -> None:
+    """Requeue the jobs of lost workers; now and then, remove stored objects no record owns."""
+    settings: Settings = app.state.settings
+    next_sweep = time.monotonic() + settings.sweep_interval_s
+    while not stop.is_set():
+        try:
+            await run_in_threadpool(
+                reap_lost_jobs, app.state.store, settings.queue_name, settings.max_attempts
+            )
+        except Exception:  # pragma: no cover - logged, the loop goes on
+            log.exception("reaper pass failed")
+        if time.monotonic() >= next_sweep:
+            next_sweep = time.monotonic() + settings.sweep_interval_s
+            try:
+                removed = await run_in_threadpool(sweep_orphans, app.state.store, app.state.storage)
+                if removed:
+                    log.info("sweeper removed the stored objects of %d jobs without a record", removed)
+            except Exception:  # pragma: no cover - logged, the loop goes on
+                log.exception("sweeper pass failed")
+        with suppress(TimeoutError):
+            await asyncio.wait_for(stop.wait(), timeout=settings.worker_heartbeat_s)
+
+
+__all__ = ["create_app"]

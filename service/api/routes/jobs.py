@@ -1,0 +1,561 @@
+"""Jobs: submit, list, read, cancel and delete."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import re
+from contextlib import suppress
+from pathlib import Path
+from typing import Annotated
+
+from fastapi import APIRouter, Header, Query, Request
+from fastapi.responses import JSONResponse, Response
+from pydantic import ValidationError
+from starlette.concurrency import run_in_threadpool
+
+from service.api import metrics as prom
+from service.api.deps import (
+    CURSOR_PATTERN,
+    JobIdPath,
+    PrincipalDep,
+    SettingsDep,
+    StorageDep,
+    StoreDep,
+    check_job_id,
+    job_or_404,
+    to_public,
+    visible,
+)
+from service.api.problems import (
+    ProblemError,
+)
+from service.api.uploads import BadUpload, UploadTooLarge, parse_upload
+from service.domain.jobview import public_dict
+from service.domain.queue import (
+    enqueue_or_fail,
+    finish,
+    remove_from_queue,
+    rq_queue,
+)
+from service.domain.schemas import (
+    EVENTS,
+    ImagesJobParams,
+    JobList,
+    JobPublic,
+    Problem,
+    Status,
+    TextureJobParams,
+)
+from service.domain.settings import Settings
+from service.domain.storage import StorageError
+from service.domain.store import JobStore, new_job_id, now
+from service.domain.webhooks import WebhookURLError, check_webhook_url
+
+log = logging.getLogger("meshtex")
+MAX_WEBHOOK_URL = 2048
+
+
+router = APIRouter(prefix="/v1")
+
+MESH_MEDIA_TYPES = (
+    "model/gltf-binary",
+    "model/gltf+json",
+    "model/obj",
+    "model/stl",
+    "model/x-ply",
+    "model/x-off",
+    "application/zip",
+)
+MASK_MEDIA_TYPES = ("image/png", "image/jpeg")
+
+
+def _job_links() -> dict:
+    """OpenAPI links from a created job to the operations on it (clients and schemathesis follow them)."""
+    ops = {
+        "GetJob": "get_job_v1_jobs__job_id__get",
+        "CancelJob": "cancel_job_v1_jobs__job_id__cancel_post",
+        "DeleteJob": "delete_job_v1_jobs__job_id__delete",
+        "JobEvents": "job_events_v1_jobs__job_id__events_get",
+    }
+    by_id = {"job_id": "$response.body#/id"}
+    return {name: {"operationId": op, "parameters": by_id} for name, op in ops.items()}
+
+
+def _create_job_body() -> dict:
+    """The multipart body of POST /v1/jobs: ``params`` is a JSON part whose schema depends on ``kind``."""
+    events = "|".join(EVENTS)
+    return {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["params"],
+                    "properties": {
+                        "kind": {"type": "string", "enum": ["texture", "images"], "default": "texture"},
+                        "params": {
+                            "description": "JSON: TextureJobParams (kind texture) or ImagesJobParams",
+                            "anyOf": [
+                                {"$ref": "#/components/schemas/TextureJobParams"},
+                                {"$ref": "#/components/schemas/ImagesJobParams"},
+                            ],
+                        },
+                        "file": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "texture: the mesh (OBJ, a .zip bundle, GLB or glTF, PLY, "
+                            "STL, OFF), within the server's limits on bytes, faces, parts and image pixels",
+                        },
+                        "mask": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "images: an optional PNG or JPEG mask of at least 8 x 8 pixels "
+                            "(white is the shared region), within the image pixel limit",
+                        },
+                        "webhook_url": {
+                            "type": "string",
+                            "format": "uri",
+                            "pattern": "^https?://",
+                            "maxLength": MAX_WEBHOOK_URL,
+                            "description": "an http(s) URL whose host resolves only to public addresses "
+                            "(or is on the server's allow list); 422 webhook_url_forbidden otherwise",
+                        },
+                        "webhook_events": {
+                            "type": "string",
+                            "pattern": f"^({events})(,({events}))*$",
+                            "default": "terminal",
+                            "description": "comma-separated: " + ",".join(EVENTS),
+                        },
+                    },
+                    "oneOf": [
+                        {
+                            "properties": {
+                                "kind": {"const": "texture"},
+                                "params": {"$ref": "#/components/schemas/TextureJobParams"},
+                                "mask": False,
+                            },
+                            "required": ["file"],
+                        },
+                        {
+                            "properties": {
+                                "kind": {"const": "images"},
+                                "params": {"$ref": "#/components/schemas/ImagesJobParams"},
+                                "file": False,
+                            },
+                            "required": ["kind"],
+                        },
+                    ],
+                },
+                "encoding": {
+                    "params": {"contentType": "application/json"},
+                    "file": {"contentType": ", ".join(MESH_MEDIA_TYPES)},
+                    "mask": {"contentType": ", ".join(MASK_MEDIA_TYPES)},
+                },
+            }
+        },
+    }
+
+
+@router.post(
+    "/jobs",
+    status_code=202,
+    response_model=JobPublic,
+    summary="Submit a job (multipart: file + params JSON)",
+    responses={
+        202: {"links": _job_links(), "headers": {"Location": {"schema": {"type": "string"}}}},
+        413: {"description": "the upload is over the size limit", "model": Problem},
+        415: {"description": "the file is not a mesh this service reads", "model": Problem},
+        429: {"description": "rate limit or active-job cap; see Retry-After", "model": Problem},
+    },
+    openapi_extra={"requestBody": _create_job_body()},
+)
+async def create_job(
+    request: Request,
+    settings: SettingsDep,
+    store: StoreDep,
+    storage: StorageDep,
+    who: PrincipalDep,
+    idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
+) -> JSONResponse:
+    retry = store.hit_rate(who.owner, settings.rate_limit_per_minute)
+    if retry is not None:
+        raise ProblemError(
+            429,
+            "rate_limited",
+            f"more than {settings.rate_limit_per_minute} requests a minute",
+            headers={"Retry-After": str(retry)},
+        )
+    if store.active_count(who.owner) >= settings.max_active_jobs_per_key:  # before a byte is read
+        raise ProblemError(
+            429,
+            "too_many_active_jobs",
+            f"at most {settings.max_active_jobs_per_key} queued or running jobs per key",
+            headers={"Retry-After": "30"},
+        )
+    job_id = new_job_id()
+    prefix = f"jobs/{job_id}/input"
+    store.mark_upload(job_id)  # the sweeper leaves an upload in flight alone
+    spools: list[Path] = []
+    try:
+        try:
+            form = await parse_upload(request, storage, prefix, settings.max_upload_bytes, spools=spools)
+        except UploadTooLarge as exc:
+            await run_in_threadpool(storage.delete_prefix, f"jobs/{job_id}")
+            raise ProblemError(413, "file_too_large", str(exc)) from None
+        except BadUpload as exc:
+            await run_in_threadpool(storage.delete_prefix, f"jobs/{job_id}")
+            raise ProblemError(400, "bad_upload", str(exc)) from None
+        try:
+            return await _accept(request, settings, store, storage, who, job_id, form, idempotency_key)
+        except BaseException:
+            with suppress(StorageError):
+                await run_in_threadpool(storage.delete_prefix, f"jobs/{job_id}")
+            raise
+    finally:
+        for spool in spools:  # the local copies for validation go on every path
+            spool.unlink(missing_ok=True)
+        store.unmark_upload(job_id)
+
+
+async def _accept(request, settings, store, storage, who, job_id, form, idempotency_key) -> JSONResponse:
+    from engine.mesh import sniff_format
+
+    kind = form.fields.get("kind", "texture")
+    if kind not in ("texture", "images"):
+        raise ProblemError(
+            422,
+            "invalid_request",
+            f"kind must be 'texture' or 'images', got {kind[:40]!r}",
+            errors=[{"field": "kind", "message": "texture or images"}],
+        )
+    raw = form.fields.get("params")
+    if raw is None:
+        raise ProblemError(
+            422,
+            "invalid_request",
+            "the params part is missing",
+            errors=[{"field": "params", "message": "required"}],
+        )
+    try:
+        model = (TextureJobParams if kind == "texture" else ImagesJobParams).model_validate_json(raw)
+    except ValidationError as exc:
+        errors = [
+            {
+                "field": "params." + ".".join(str(p) for p in e["loc"]) if e["loc"] else "params",
+                "message": e["msg"],
+                "type": e["type"],
+            }
+            for e in exc.errors()
+        ]
+        raise ProblemError(422, "invalid_params", "the params are not valid", errors=errors) from None
+    params = model.model_dump()
+    webhook_url = form.fields.get("webhook_url") or None
+    if webhook_url and len(webhook_url) > MAX_WEBHOOK_URL:
+        raise ProblemError(
+            422,
+            "invalid_request",
+            f"webhook_url is {len(webhook_url)} characters; at most {MAX_WEBHOOK_URL} are allowed",
+            errors=[{"field": "webhook_url", "message": "too long"}],
+        )
+    events = [e.strip() for e in (form.fields.get("webhook_events") or "terminal").split(",") if e.strip()]
+    if any(e not in EVENTS for e in events):
+        raise ProblemError(
+            422,
+            "invalid_request",
+            f"webhook_events must be among {EVENTS}",
+            errors=[{"field": "webhook_events", "message": "unknown event"}],
+        )
+    if webhook_url:
+        try:
+            await run_in_threadpool(check_webhook_url, webhook_url, settings.webhook_hosts)
+        except WebhookURLError as exc:
+            raise ProblemError(
+                422, "webhook_url_forbidden", str(exc), errors=[{"field": "webhook_url", "message": str(exc)}]
+            ) from None
+
+    upload = form.files[0] if form.files else None
+    if kind == "texture":
+        if upload is None or upload.field != "file":
+            raise ProblemError(
+                422,
+                "invalid_request",
+                "a mesh file part named 'file' is required",
+                errors=[{"field": "file", "message": "required"}],
+            )
+        if upload.size == 0:
+            raise ProblemError(
+                400,
+                "empty_file",
+                "the uploaded file is empty",
+                errors=[{"field": "file", "message": "empty"}],
+            )
+        if sniff_format(upload.head, upload.size) is None:
+            raise ProblemError(
+                415,
+                "unsupported_media_type",
+                "the file is not a mesh this service reads (OBJ, zip bundle, GLB/glTF, PLY, STL, OFF)",
+                errors=[{"field": "file", "message": "unknown format"}],
+            )
+        await _validate_mesh(upload.spool, settings, job_id)
+    elif upload is not None:
+        if upload.field != "mask":
+            raise ProblemError(
+                422,
+                "invalid_request",
+                "an images job takes no mesh; its optional mask goes in a part named 'mask'",
+                errors=[{"field": upload.field, "message": "not for images jobs"}],
+            )
+        await _validate_mask(upload.spool, params["resolution"], settings.max_image_pixels)
+
+    fingerprint = hashlib.sha256(
+        json.dumps(
+            {
+                "kind": kind,
+                "params": params,
+                "file": upload.sha256 if upload else None,
+                "webhook": webhook_url,
+            },
+            sort_keys=True,
+        ).encode()
+    ).hexdigest()
+    if idempotency_key:
+        seen = store.idempotency(who.owner, idempotency_key)
+        if seen is not None:
+            storage.delete_prefix(f"jobs/{job_id}")  # the first request's job owns its own upload
+            return _replay(request, store, seen, fingerprint)
+    if store.active_count(who.owner) >= settings.max_active_jobs_per_key:
+        raise ProblemError(
+            429,
+            "too_many_active_jobs",
+            f"at most {settings.max_active_jobs_per_key} queued or running jobs per key",
+            headers={"Retry-After": "30"},
+        )
+    if idempotency_key and not store.remember_idempotency(who.owner, idempotency_key, fingerprint, job_id):
+        storage.delete_prefix(f"jobs/{job_id}")
+        return _replay(request, store, store.idempotency(who.owner, idempotency_key), fingerprint)
+
+    rec = {
+        "id": job_id,
+        "kind": kind,
+        "owner": who.owner,
+        "status": "queued",
+        "created_at": now(),
+        "params": params,
+        "input_name": upload.filename if upload else None,
+        "input_key": upload.key if upload else None,
+        "progress": {"stage": "queued"},
+        "attempts": 0,
+        "webhook_url": webhook_url,
+        "webhook_events": events,
+        "fingerprint": fingerprint,
+    }
+    store.create(rec)
+    store.add_event(job_id, "status", {"status": "queued"})
+    if not enqueue_or_fail(store, settings.queue_name, job_id):
+        raise ProblemError(
+            503,
+            "queue_unavailable",
+            "the job could not be queued; it is marked failed",
+            headers={"Retry-After": "5"},
+        )
+    prom.JOBS_SUBMITTED.labels(kind).inc()
+    body = to_public(store.get(job_id), request)
+    return JSONResponse(
+        body.model_dump(mode="json"), status_code=202, headers={"Location": f"/v1/jobs/{job_id}"}
+    )
+
+
+def _replay(request: Request, store: JobStore, seen: dict, fingerprint: str) -> JSONResponse:
+    if seen["fingerprint"] != fingerprint:
+        raise ProblemError(
+            422, "idempotency_key_reused", "this Idempotency-Key was used with a different payload"
+        )
+    rec = store.get(seen["job_id"])
+    if rec is None:
+        raise ProblemError(409, "idempotency_job_gone", "the job this Idempotency-Key created is gone")
+    body = to_public(rec, request)
+    return JSONResponse(
+        body.model_dump(mode="json"),
+        status_code=202,
+        headers={"Location": f"/v1/jobs/{rec['id']}", "Idempotent-Replayed": "true"},
+    )
+
+
+async def _validate_mask(path, resolution: int, max_pixels: int) -> None:
+    """An images job's optional file part is its mask: a PNG or JPEG (white = the shared region),
+    decoded here under the pixel cap (a truncated or oversized image is refused before it is queued)."""
+
+    def check() -> None:
+        from PIL import Image, UnidentifiedImageError
+
+        try:
+            with Image.open(path) as im:
+                if im.format not in ("PNG", "JPEG") or min(im.size) < 8:
+                    raise ValueError(f"a {im.format} image of {im.size[0]} x {im.size[1]} pixels")
+                if im.size[0] * im.size[1] > max_pixels:
+                    raise ProblemError(
+                        413,
+                        "image_too_large",
+                        f"the mask is {im.size[0]} x {im.size[1]} pixels; the limit is {max_pixels} pixels",
+                        errors=[{"field": "file", "message": "too many pixels"}],
+                    )
+                im.load()
+        except ProblemError:
+            raise
+        except Image.DecompressionBombError:
+            raise ProblemError(
+                413,
+                "image_too_large",
+                f"the mask has more than {max_pixels} pixels",
+                errors=[{"field": "file", "message": "too many pixels"}],
+            ) from None
+        except ValueError as exc:
+            raise ProblemError(
+                415,
+                "unsupported_media_type",
+                f"the mask must be a PNG or JPEG of at least 8 x 8 pixels, not {exc}",
+                errors=[{"field": "file", "message": "not a PNG or JPEG"}],
+            ) from None
+        except (UnidentifiedImageError, OSError, SyntaxError) as exc:
+            raise ProblemError(
+                415,
+                "unsupported_media_type",
+                f"the mask must be a PNG or JPEG image; it cannot be decoded ({type(exc).__name__})",
+                errors=[{"field": "file", "message": "not an image"}],
+            ) from None
+
+    await run_in_threadpool(check)
+
+
+async def _validate_mesh(path, settings: Settings, job_id: str) -> None:
+    """Load the geometry (no texture is decoded here) under the limits; every failure is a 4xx."""
+    from engine.errors import MeshError
+    from engine.mesh import MeshLimits, load_mesh
+
+    limits = MeshLimits(
+        max_bytes=settings.max_upload_bytes,
+        max_faces=settings.max_faces,
+        max_image_pixels=settings.max_image_pixels,
+        max_placements=settings.max_placements,
+        textures=False,
+    )
+    try:
+        await run_in_threadpool(load_mesh, path, limits=limits)
+    except MemoryError:
+        raise ProblemError(
+            413,
+            "file_too_large",
+            "the mesh is too large to load",
+            errors=[{"field": "file", "message": "too large"}],
+        ) from None
+    except Exception as exc:
+        if not isinstance(exc, MeshError):  # a reader's own failure: logged with the job, not shown
+            log.warning("job %s: the upload could not be read", job_id, exc_info=True)
+            raise ProblemError(
+                422,
+                "parse_error",
+                "the mesh file cannot be read",
+                errors=[{"field": "file", "message": "unreadable"}],
+            ) from None
+        too_big = (
+            "too_many_faces",
+            "too_many_parts",
+            "file_too_large",
+            "bundle_too_large",
+            "image_too_large",
+        )
+        status = 413 if exc.code in too_big else 422
+        raise_with = {  # the setting that sets each limit, for whoever runs the server
+            "too_many_faces": "MESHTEX_MAX_FACES",
+            "too_many_parts": "MESHTEX_MAX_PLACEMENTS",
+            "image_too_large": "MESHTEX_MAX_IMAGE_PIXELS",
+        }
+        detail = exc.message
+        if exc.code in raise_with and raise_with[exc.code] not in detail:
+            detail += f" (the server's {raise_with[exc.code]}; simplify the asset or ask for a higher limit)"
+        raise ProblemError(
+            status, exc.code, detail, errors=[{"field": "file", "message": exc.message}]
+        ) from None
+
+
+@router.get("/jobs", response_model=JobList, summary="The caller's jobs, newest first")
+def list_jobs(
+    request: Request,
+    store: StoreDep,
+    who: PrincipalDep,
+    status: Annotated[Status | None, Query(description="only the jobs with this status")] = None,
+    cursor: Annotated[
+        str | None,
+        Query(
+            max_length=200,
+            description="next_cursor of the page before",
+            json_schema_extra={"pattern": CURSOR_PATTERN},
+        ),
+    ] = None,
+    limit: Annotated[int, Query(ge=1, le=100)] = 20,
+) -> JobList:
+    if cursor is not None and not _valid_cursor(cursor):
+        raise ProblemError(422, "invalid_cursor", "the cursor is not one this server issued")
+    items, nxt = store.list(
+        None if who.admin else who.owner,
+        status=status,
+        cursor=cursor,
+        limit=limit,
+    )
+    return JobList(items=[to_public(r, request) for r in items], next_cursor=nxt)
+
+
+@router.get("/jobs/{job_id}", response_model=JobPublic, summary="One job")
+async def get_job(job_id: JobIdPath, request: Request, store: StoreDep, who: PrincipalDep) -> Response:
+    # the hot polling path: asyncio Redis, no thread hops
+    check_job_id(job_id)
+    aredis = request.app.state.aredis
+    if aredis is None:
+        return to_public(job_or_404(store, job_id, who), request)
+    rec, position = await store.aget_with_position(
+        aredis, job_id, rq_queue(request.app.state.redis, request.app.state.settings.queue_name).key
+    )
+    rec = visible(rec, job_id, who)
+    return Response(json.dumps(public_dict(rec, position)), media_type="application/json")
+
+
+@router.post("/jobs/{job_id}/cancel", response_model=JobPublic, summary="Cancel a job")
+def cancel_job(
+    job_id: JobIdPath, request: Request, settings: SettingsDep, store: StoreDep, who: PrincipalDep
+) -> JobPublic:
+    rec = job_or_404(store, job_id, who)
+    if rec["status"] == "queued":
+        if store.transition(
+            job_id,
+            ["queued"],
+            "canceled",
+            finished_at=now(),
+            error={"code": "canceled", "message": "canceled before it ran"},
+        ):
+            if rec.get("rq_id"):
+                remove_from_queue(request.app.state.redis, settings.queue_name, rec["rq_id"])
+            finish(store, job_id, "canceled")
+        else:
+            store.update(job_id, cancel_requested="1")
+    elif rec["status"] == "running":
+        store.update(job_id, cancel_requested="1")
+        store.add_event(job_id, "log", {"message": "cancel requested"})
+    return to_public(store.get(job_id), request)
+
+
+@router.delete("/jobs/{job_id}", status_code=204, summary="Delete a job's record and artifacts")
+def delete_job(job_id: JobIdPath, store: StoreDep, storage: StorageDep, who: PrincipalDep) -> Response:
+    rec = job_or_404(store, job_id, who)
+    if rec["status"] in ("queued", "running"):
+        store.update(job_id, cancel_requested="1")
+        store.transition(job_id, ["queued"], "canceled", finished_at=now())
+    store.delete(job_id, rec["owner"])
+    storage.delete_prefix(f"jobs/{job_id}")
+    return Response(status_code=204)
+
+
+def _valid_cursor(cursor: str) -> bool:
+    """``<finite score>:<job uuid>`` as :meth:`JobStore.list` issues it."""
+    return re.fullmatch(CURSOR_PATTERN, cursor) is not None
