@@ -799,8 +799,8 @@ components:
       title: Progress
     TextureJobParams:
       additionalProperties: false
-      description: The engine's texturing parameters (bounds as the engine enforces
-        them).
+      description: The engine's texturing parameters (declared once, in engine.params)
+        and the model to run.
       if:
         properties:
           camera_layout:
@@ -809,6 +809,7 @@ components:
         - camera_layout
       properties:
         prompt:
+          description: what the texture should show
           maxLength: 1000
           minLength: 1
           pattern: \S
@@ -816,17 +817,9 @@ components:
           type: string
         negative_prompt:
           default: ''
+          description: what the result should not show
           maxLength: 1000
           title: Negative Prompt
-          type: string
-        model:
-          default: auto
-          enum:
-          - auto
-          - sd2-depth
-          - tiny
-          - oracle
-          title: Model
           type: string
         quality:
           anyOf:
@@ -838,11 +831,13 @@ components:
           - type: 'null'
           default: null
           description: 'preset for steps, views, resolution, invert_steps, texture_size
-            and latent_texture_size; unset: the server''s default (standard; draft
+            and latent_texture_size; unset: standard (a server: its default, draft
             where it runs the tiny model)'
           title: Quality
         seed:
           default: 0
+          description: 'the seed of every random draw: the same inputs and seed give
+            the same texture'
           maximum: 9223372036854775807
           minimum: 0
           title: Seed
@@ -854,17 +849,19 @@ components:
             type: integer
           - type: 'null'
           default: null
-          description: 'unset: from the quality preset (draft 20, standard 50, high
-            75); a value given here wins'
+          description: 'denoising steps; unset: from the quality preset (draft 20,
+            standard 50, high 75), and a value given here wins'
           title: Steps
         guidance_scale:
           default: 7.5
+          description: classifier-free guidance
           maximum: 50.0
           minimum: 0.0
           title: Guidance Scale
           type: number
         scheduler:
           default: ddim
+          description: the diffusion scheduler
           enum:
           - ddim
           - euler
@@ -874,6 +871,7 @@ components:
           type: string
         eta:
           default: 0.0
+          description: DDIM eta (its noise is drawn in texture space)
           maximum: 1.0
           minimum: 0.0
           title: Eta
@@ -885,11 +883,12 @@ components:
             type: integer
           - type: 'null'
           default: null
-          description: 'unset: from the quality preset (draft 6, standard 8, high
-            16); a value given here wins'
+          description: 'views around the mesh; unset: from the quality preset (draft
+            6, standard 8, high 16), and a value given here wins'
           title: Views
         camera_layout:
           default: sphere
+          description: where the cameras are
           enum:
           - sphere
           - hemisphere
@@ -918,16 +917,19 @@ components:
           title: Angles
         front_weight:
           default: 1.0
+          description: weight of the front view in the texture update
           maximum: 10.0
           minimum: 0.1
           title: Front Weight
           type: number
         view_prompts:
           default: true
+          description: append ', front view', ', back view' etc. to the prompt
           title: View Prompts
           type: boolean
         sh_order:
           default: 1
+          description: spherical-harmonic order of the latent texture
           enum:
           - 0
           - 1
@@ -936,6 +938,8 @@ components:
           type: integer
         alpha:
           default: 0.9
+          description: how strongly the views are pulled to the latent texture at
+            each step
           maximum: 1.0
           minimum: 0.0
           title: Alpha
@@ -949,11 +953,12 @@ components:
             type: integer
           - type: 'null'
           default: null
-          description: 'unset: from the quality preset (draft 96, standard auto, high
-            196); a value given here wins'
+          description: 'side of the latent texture, or auto; unset: from the quality
+            preset (draft 96, standard auto, high 196), and a value given here wins'
           title: Latent Texture Size
         weight_power:
           default: 1.0
+          description: exponent of the view-angle weights
           maximum: 8.0
           minimum: 0.0
           title: Weight Power
@@ -965,8 +970,8 @@ components:
             type: integer
           - type: 'null'
           default: null
-          description: 'unset: from the quality preset (draft 256, standard 512, high
-            512); a value given here wins'
+          description: 'side of each view in pixels; unset: from the quality preset
+            (draft 256, standard 512, high 512), and a value given here wins'
           title: Resolution
         texture_size:
           anyOf:
@@ -975,11 +980,12 @@ components:
             type: integer
           - type: 'null'
           default: null
-          description: 'unset: from the quality preset (draft 512, standard 1024,
-            high 2048); a value given here wins'
+          description: 'side of the baked texture in pixels; unset: from the quality
+            preset (draft 512, standard 1024, high 2048), and a value given here wins'
           title: Texture Size
         uv:
           default: auto
+          description: keep the mesh's UVs, unwrap new ones, or auto (keep when usable)
           enum:
           - auto
           - keep
@@ -988,6 +994,7 @@ components:
           type: string
         background:
           default: noise
+          description: the background behind the mesh
           enum:
           - noise
           - fixed
@@ -995,6 +1002,7 @@ components:
           type: string
         invert:
           default: true
+          description: GAN inversion of the views into the latent texture
           title: Invert
           type: boolean
         invert_steps:
@@ -1004,17 +1012,26 @@ components:
             type: integer
           - type: 'null'
           default: null
-          description: 'unset: from the quality preset (draft 10, standard 40, high
-            80); a value given here wins'
+          description: 'steps of the inversion; unset: from the quality preset (draft
+            10, standard 40, high 80), and a value given here wins'
           title: Invert Steps
         invert_lr:
           default: 0.02
+          description: learning rate of the inversion
           maximum: 1.0
           minimum: 1.0e-05
           title: Invert Lr
           type: number
+        invert_tol:
+          default: 0.001
+          description: the inversion stops when its loss improves by less than this
+          maximum: 1.0
+          minimum: 0.0
+          title: Invert Tol
+          type: number
         invert_texture_size:
           default: 512
+          description: side of the texture the inversion fits
           maximum: 2048
           minimum: 64
           title: Invert Texture Size
@@ -1052,6 +1069,16 @@ components:
           title: Outputs
           type: array
           uniqueItems: true
+        model:
+          default: auto
+          description: 'the backend; auto: sd2-depth where it is loaded'
+          enum:
+          - auto
+          - sd2-depth
+          - tiny
+          - oracle
+          title: Model
+          type: string
       required:
       - prompt
       then:
@@ -1071,6 +1098,7 @@ components:
         ``center_crop`` is unset) or an uploaded mask.'
       properties:
         prompts:
+          description: one prompt per image
           items:
             maxLength: 1000
             minLength: 1
@@ -1082,43 +1110,41 @@ components:
           type: array
         negative_prompt:
           default: ''
+          description: what the result should not show
           maxLength: 1000
           title: Negative Prompt
           type: string
-        model:
-          default: auto
-          enum:
-          - auto
-          - sd2-depth
-          - tiny
-          title: Model
-          type: string
         alpha:
           default: 0.97
+          description: how strongly the shared region agrees
           maximum: 1.0
           minimum: 0.0
           title: Alpha
           type: number
         seed:
           default: 0
+          description: the seed of every random draw
           maximum: 9223372036854775807
           minimum: 0
           title: Seed
           type: integer
         steps:
           default: 50
+          description: denoising steps
           maximum: 200
           minimum: 1
           title: Steps
           type: integer
         guidance_scale:
           default: 7.5
+          description: classifier-free guidance
           maximum: 50.0
           minimum: 0.0
           title: Guidance Scale
           type: number
         resolution:
           default: 512
+          description: side of each image
           maximum: 1024
           minimum: 64
           title: Resolution
@@ -1131,8 +1157,17 @@ components:
           - type: 'null'
           default: null
           description: 'side of the centred shared square in pixels (a side over resolution
-            shares the whole image); unset: half the resolution, or the uploaded mask'
+            shares the whole image); unset: half the resolution, or the mask'
           title: Center Crop
+        model:
+          default: auto
+          description: the backend
+          enum:
+          - auto
+          - sd2-depth
+          - tiny
+          title: Model
+          type: string
       required:
       - prompts
       title: ImagesJobParams

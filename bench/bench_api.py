@@ -58,6 +58,7 @@ PY = sys.executable
 SCRIPT = Path(__file__).resolve()
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 GET_TARGET_RATIO = 0.7
+GET_P99_RATIO = 1.5
 UPLOAD_TARGET_MB = 50.0
 LOGS: dict[str, Any] = {"dir": None, "bench": ""}  # set from --logs
 
@@ -464,6 +465,7 @@ def bench_get(args) -> dict:
             for b in ("bare-async", "bare-sync")
         }
         primary = ratios["warning/bare-async"]
+        p99_ratio = round(by["warning"]["p99_ms"] / by["bare-async"]["p99_ms"], 3)
         return {
             "benchmark": "get",
             "concurrency": args.concurrency,
@@ -473,8 +475,10 @@ def bench_get(args) -> dict:
             "job_status": job["status"],
             "rows": rows,
             "ratios": ratios,
-            "target": f"meshtex >= {GET_TARGET_RATIO} x bare (meshtex warning / bare-async)",
-            "verdict": "pass" if primary >= GET_TARGET_RATIO else "FAIL",
+            "p99_ratio_warning/bare-async": p99_ratio,
+            "target": f"meshtex >= {GET_TARGET_RATIO} x bare throughput and p99 <= {GET_P99_RATIO} x bare's "
+            "(meshtex warning / bare-async)",
+            "verdict": "pass" if primary >= GET_TARGET_RATIO and p99_ratio <= GET_P99_RATIO else "FAIL",
         }
 
 

@@ -14,7 +14,6 @@ Usage: .venv/bin/python bench/bench_tiny_job.py [--quality draft] [--mesh PATH] 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import tempfile
 import time
@@ -96,7 +95,7 @@ def main() -> None:
             {
                 "benchmark": "tiny_job",
                 "machine": machine(),
-                "params": dataclasses.asdict(params),
+                "params": params.model_dump(mode="json"),
                 "mesh": args.mesh or "torus",
                 "latent_texture_size": result.latent_texture_size,
                 "inversion_steps_run": result.metrics["inversion"]["steps_run"],

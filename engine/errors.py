@@ -18,6 +18,16 @@ class EngineError(Exception):
         return str(self.args[0]) if self.args else self.code
 
 
+class ParamError(EngineError, ValueError):
+    """A parameter is out of its bounds or choices; ``errors`` lists each {"field", "message", "type"}."""
+
+    code = "invalid_params"
+
+    def __init__(self, message: str, *, errors: list[dict[str, str]] | None = None) -> None:
+        super().__init__(message)
+        self.errors = errors or []
+
+
 class MeshError(EngineError):
     """The uploaded mesh cannot be used (empty, unknown format, no faces, over a limit, ...)."""
 

@@ -7,38 +7,13 @@ latents are identical.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 import torch.nn.functional as F
 
 from engine.backends.base import DiffusionBackend
 from engine.chunks import Chunker, resolve_chunk
+from engine.params import ImagesParams
 from engine.texture import CancelCheck, Progress, _check_cancel, decode_views
-
-
-@dataclass(frozen=True)
-class ImagesParams:
-    prompts: tuple[str, ...]
-    negative_prompt: str = ""
-    alpha: float = 0.97
-    seed: int = 0
-    steps: int = 50
-    guidance_scale: float = 7.5
-    resolution: int = 512
-
-    def check(self) -> None:
-        if not 1 <= len(self.prompts) <= 16 or any(not p.strip() for p in self.prompts):
-            raise ValueError(f"prompts must hold 1 to 16 non-empty prompts, got {len(self.prompts)}")
-        for name, lo, hi in (
-            ("alpha", 0.0, 1.0),
-            ("steps", 1, 200),
-            ("guidance_scale", 0.0, 50.0),
-            ("resolution", 64, 1024),
-        ):
-            value = getattr(self, name)
-            if not lo <= value <= hi:
-                raise ValueError(f"{name} must be in [{lo}, {hi}], got {value!r}")
 
 
 def center_crop_mask(resolution: int, pixels: int) -> torch.Tensor:

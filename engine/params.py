@@ -1,9 +1,14 @@
-"""Texturing parameters with their bounds. Plain Python (no torch), so the service can validate and
-document requests with the same numbers the engine enforces."""
+"""The parameters of a job, declared once: pydantic models with their bounds, choices and
+descriptions. No torch, so the service validates and publishes requests with them (its
+``TextureJobParams`` and ``ImagesJobParams`` extend these), and the CLI derives its options from them."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from engine.errors import ParamError
 
 MODELS = ("sd2-depth", "tiny", "oracle")  # the diffusion backends, as jobs and GET /v1/models name them
 LAYOUTS = ("sphere", "hemisphere", "ring", "list")
@@ -15,6 +20,20 @@ QUALITIES = ("draft", "standard", "high")
 OUTPUT_FORMATS = ("glb", "zip", "png", "usdz")
 DEFAULT_OUTPUTS = ("glb", "zip", "png")
 OUTPUT_ARTIFACTS = {"glb": "model.glb", "zip": "model.zip", "png": "texture.png", "usdz": "model.usdz"}
+# every artifact a job can write, with its media type (the API serves and lists only these)
+ARTIFACTS: dict[str, str] = {
+    "model.glb": "model/gltf-binary",
+    "model.zip": "application/zip",
+    "model.usdz": "model/vnd.usdz+zip",
+    "texture.png": "image/png",
+    "preview.png": "image/png",
+    "views.png": "image/png",
+    "grid.png": "image/png",
+    "metrics.json": "application/json",
+    "manifest.json": "application/json",
+}
+# the stages of a texturing job in order, as its progress names them (texture_mesh reports the middle ones)
+JOB_STAGES = ("load", "uv", "cameras", "rasterize", "diffuse", "invert", "bake", "export")
 
 # Each quality preset sets these together; a parameter given explicitly wins over its preset.
 # standard is the paper's defaults; draft is for previews and CPU hosts; high for final assets.
@@ -46,8 +65,7 @@ PRESETS: dict[str, dict[str, int | str]] = {
 }
 PRESET_FIELDS = tuple(PRESETS["standard"])
 
-# name: (low, high), inclusive
-BOUNDS: dict[str, tuple[float, float]] = {
+BOUNDS: dict[str, tuple[float, float]] = {  # name: (low, high), inclusive
     "seed": (0, 2**63 - 1),
     "steps": (1, 200),
     "guidance_scale": (0.0, 50.0),
@@ -75,107 +93,206 @@ def preset_value(quality: str, name: str) -> int | str:
     return PRESETS[quality][name]
 
 
-@dataclass(frozen=True)
-class TextureParams:
-    """Every parameter of a texturing job, with its bounds (:meth:`check` raises ``ValueError``).
+Quality = Literal["draft", "standard", "high"]
+Scheduler = Literal["ddim", "euler", "dpmsolver++", "unipc"]
+Layout = Literal["sphere", "hemisphere", "ring", "list"]
+OutputFormat = Literal["glb", "zip", "png", "usdz"]
+NOT_BLANK = r"\S"  # a prompt has a character other than white space
+Prompt = Annotated[str, Field(min_length=1, max_length=MAX_PROMPT, pattern=NOT_BLANK)]
+NegativePrompt = Annotated[str, Field(max_length=MAX_PROMPT, description="what the result should not show")]
 
-    ``quality`` fills the preset fields (steps, views, resolution, invert_steps, texture_size,
-    latent_texture_size) left as None; explicit values win. ``view_chunk`` bounds how many views one
-    batched op (UNet, decode, inversion backward) takes at once: "auto" sizes it from free device memory;
-    it changes memory and speed, not the result. ``outputs``: the formats to write (OUTPUT_FORMATS);
-    previews, metrics and the manifest are always written.
-    """
 
-    prompt: str
-    negative_prompt: str = ""
-    quality: str = "standard"
-    seed: int = 0
-    steps: int | None = None
-    guidance_scale: float = 7.5
-    scheduler: str = "ddim"
-    eta: float = 0.0
-    views: int | None = None
-    camera_layout: str = "sphere"
-    angles: tuple[tuple[float, float], ...] | None = None
-    front_weight: float = 1.0
-    view_prompts: bool = True
-    sh_order: int = 1
-    alpha: float = 0.9
-    latent_texture_size: int | str | None = None
-    weight_power: float = 1.0
-    resolution: int | None = None
-    texture_size: int | None = None
-    uv: str = "auto"
-    background: str = "noise"
-    invert: bool = True
-    invert_steps: int | None = None
-    invert_lr: float = 0.02
-    invert_tol: float = 1e-3
-    invert_texture_size: int = 512
-    view_chunk: int | str = "auto"
-    outputs: tuple[str, ...] = DEFAULT_OUTPUTS
-    # seconds an unwrap may take (xatlas within it, else a projection atlas): a host setting, not a
-    # job parameter (MESHTEX_UV_BUDGET_S on workers)
-    uv_budget_s: float = 60.0
+def _b(name: str, description: str = "", default: Any = ...) -> Any:
+    lo, hi = BOUNDS[name]
+    return Field(default, ge=lo, le=hi, description=description or None)
 
-    def __post_init__(self) -> None:
-        for name in PRESET_FIELDS:
-            if getattr(self, name) is None:
-                object.__setattr__(self, name, preset_value(self.quality, name))
+
+def _preset(name: str, what: str) -> str:
+    values = ", ".join(f"{q} {p[name]}" for q, p in PRESETS.items())
+    return f"{what}; unset: from the quality preset ({values}), and a value given here wins"
+
+
+def param_errors(exc: ValidationError) -> list[dict[str, str]]:
+    """Each problem of a validation as {"field", "message", "type"}."""
+    return [
+        {"field": ".".join(str(p) for p in e["loc"]) or "params", "message": e["msg"], "type": e["type"]}
+        for e in exc.errors()
+    ]
+
+
+class Params(BaseModel):
+    """Frozen, no unknown fields, no inf or NaN; constructing one with a bad value raises
+    :class:`ParamError` (``invalid_params``) naming each field and the value."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+    def __init__(self, **data: Any) -> None:
+        try:
+            super().__init__(**data)
+        except ValidationError as exc:
+            errors = param_errors(exc)
+            detail = "; ".join(
+                f"{e['field']}: {e['message']}" + (f" (got {i['input']!r:.60})" if "input" in i else "")
+                for e, i in zip(errors, exc.errors())
+            )
+            raise ParamError(f"invalid {type(self).__name__}: {detail}", errors=errors) from None
 
     def check(self) -> None:
-        def bound(name: str) -> None:
-            lo, hi = BOUNDS[name]
-            value = getattr(self, name)
-            if not lo <= value <= hi:
-                raise ValueError(f"{name} must be in [{lo}, {hi}], got {value!r}")
+        """Validate again (for an instance built without validation, e.g. ``model_construct``)."""
+        type(self)(**self.model_dump())
 
-        if not isinstance(self.prompt, str) or not self.prompt.strip():
-            raise ValueError("prompt must be a non-empty string")
-        if len(self.prompt) > MAX_PROMPT or len(self.negative_prompt) > MAX_PROMPT:
-            raise ValueError(f"prompt and negative_prompt must be at most {MAX_PROMPT} characters")
-        bound("seed")
-        bound("steps")
-        bound("guidance_scale")
-        bound("eta")
-        bound("views")
-        bound("front_weight")
-        bound("alpha")
-        bound("weight_power")
-        bound("resolution")
-        bound("texture_size")
-        bound("invert_steps")
-        bound("invert_lr")
-        bound("invert_tol")
-        bound("invert_texture_size")
-        lo, hi = BOUNDS["view_chunk"]
-        chunk = self.view_chunk
-        if chunk != "auto" and not (isinstance(chunk, int) and lo <= chunk <= hi):
-            raise ValueError(f"view_chunk must be 'auto' or in [1, 32], got {self.view_chunk!r}")
-        if self.sh_order not in (0, 1, 2):
-            raise ValueError(f"sh_order must be 0, 1 or 2, got {self.sh_order!r}")
-        if self.camera_layout not in LAYOUTS:
-            raise ValueError(f"camera_layout must be one of {LAYOUTS}, got {self.camera_layout!r}")
-        if self.uv not in UV_MODES:
-            raise ValueError(f"uv must be one of {UV_MODES}, got {self.uv!r}")
-        outputs = tuple(self.outputs)
-        if not outputs or len(set(outputs)) != len(outputs) or not set(outputs) <= set(OUTPUT_FORMATS):
-            raise ValueError(f"outputs must be distinct formats among {OUTPUT_FORMATS}, got {self.outputs!r}")
-        if not self.uv_budget_s > 0:
-            raise ValueError(f"uv_budget_s must be > 0, got {self.uv_budget_s!r}")
-        if self.scheduler not in SCHEDULERS:
-            raise ValueError(f"scheduler must be one of {SCHEDULERS}, got {self.scheduler!r}")
-        if self.background not in BACKGROUNDS:
-            raise ValueError(f"background must be 'noise' or 'fixed', got {self.background!r}")
-        if self.latent_texture_size != "auto" and not (
-            isinstance(self.latent_texture_size, int)
-            and BOUNDS["latent_texture_size"][0]
-            <= self.latent_texture_size
-            <= BOUNDS["latent_texture_size"][1]
-        ):
-            raise ValueError(
-                f"latent_texture_size must be 'auto' or in [16, 2048], got {self.latent_texture_size!r}"
-            )
+
+class TextureFields(Params):
+    """The texturing parameters a job may set, as the caller gives them (preset fields may be unset)."""
+
+    model_config = ConfigDict(
+        # what the validator below checks, stated in the schema
+        json_schema_extra={
+            "if": {"properties": {"camera_layout": {"const": "list"}}, "required": ["camera_layout"]},
+            "then": {"properties": {"angles": {"type": "array", "minItems": 1}}, "required": ["angles"]},
+        },
+    )
+
+    prompt: Prompt = Field(description="what the texture should show")
+    negative_prompt: NegativePrompt = ""
+    quality: Quality | None = Field(
+        default=None,
+        description="preset for steps, views, resolution, invert_steps, texture_size and "
+        "latent_texture_size; unset: standard (a server: its default, draft where it runs the tiny model)",
+    )
+    seed: int = _b("seed", "the seed of every random draw: the same inputs and seed give the same texture", 0)
+    steps: Annotated[int, _b("steps")] | None = Field(
+        default=None, description=_preset("steps", "denoising steps")
+    )
+    guidance_scale: float = _b("guidance_scale", "classifier-free guidance", 7.5)
+    scheduler: Scheduler = Field(default="ddim", description="the diffusion scheduler")
+    eta: float = _b("eta", "DDIM eta (its noise is drawn in texture space)", 0.0)
+    views: Annotated[int, _b("views")] | None = Field(
+        default=None, description=_preset("views", "views around the mesh")
+    )
+    camera_layout: Layout = Field(default="sphere", description="where the cameras are")
+    angles: tuple[tuple[float, Annotated[float, Field(ge=-90.0, le=90.0)]], ...] | None = Field(
+        default=None,
+        min_length=1,
+        max_length=32,
+        description="(azimuth, elevation) degrees of each view, for camera_layout list (and only there)",
+    )
+    front_weight: float = _b("front_weight", "weight of the front view in the texture update", 1.0)
+    view_prompts: bool = Field(
+        default=True, description="append ', front view', ', back view' etc. to the prompt"
+    )
+    sh_order: Literal[0, 1, 2] = Field(
+        default=1, description="spherical-harmonic order of the latent texture"
+    )
+    alpha: float = _b("alpha", "how strongly the views are pulled to the latent texture at each step", 0.9)
+    latent_texture_size: Literal["auto"] | Annotated[int, _b("latent_texture_size")] | None = Field(
+        default=None, description=_preset("latent_texture_size", "side of the latent texture, or auto")
+    )
+    weight_power: float = _b("weight_power", "exponent of the view-angle weights", 1.0)
+    resolution: Annotated[int, _b("resolution")] | None = Field(
+        default=None, description=_preset("resolution", "side of each view in pixels")
+    )
+    texture_size: Annotated[int, _b("texture_size")] | None = Field(
+        default=None, description=_preset("texture_size", "side of the baked texture in pixels")
+    )
+    uv: Literal["auto", "keep", "unwrap"] = Field(
+        default="auto", description="keep the mesh's UVs, unwrap new ones, or auto (keep when usable)"
+    )
+    background: Literal["noise", "fixed"] = Field(
+        default="noise", description="the background behind the mesh"
+    )
+    invert: bool = Field(default=True, description="GAN inversion of the views into the latent texture")
+    invert_steps: Annotated[int, _b("invert_steps")] | None = Field(
+        default=None, description=_preset("invert_steps", "steps of the inversion")
+    )
+    invert_lr: float = _b("invert_lr", "learning rate of the inversion", 0.02)
+    invert_tol: float = _b(
+        "invert_tol", "the inversion stops when its loss improves by less than this", 0.001
+    )
+    invert_texture_size: int = _b("invert_texture_size", "side of the texture the inversion fits", 512)
+    view_chunk: Literal["auto"] | Annotated[int, _b("view_chunk")] = Field(
+        default="auto",
+        description="views per batched GPU op (UNet, decode, inversion backward): auto sizes it from "
+        "free device memory; it changes memory and speed, not the result",
+    )
+    outputs: tuple[OutputFormat, ...] = Field(
+        default=DEFAULT_OUTPUTS,
+        min_length=1,
+        max_length=4,
+        json_schema_extra={"uniqueItems": True},
+        description="formats to write: glb (model.glb), zip (model.zip: OBJ + MTL + PNGs), png "
+        "(texture.png), usdz (model.usdz); preview.png, views.png, metrics.json and manifest.json are "
+        "always written, and the job lists only what was written",
+    )
+
+    @model_validator(mode="after")
+    def _consistent(self) -> TextureFields:
+        if len(set(self.outputs)) != len(self.outputs):
+            raise ValueError(f"outputs must not repeat a format, got {list(self.outputs)}")
+        if self.camera_layout == "list" and not self.angles:
+            raise ValueError("camera_layout 'list' needs angles: (azimuth, elevation) pairs")
+        return self
+
+
+class TextureParams(TextureFields):
+    """Every parameter of a texturing run, presets filled.
+
+    ``quality`` fills the preset fields (steps, views, resolution, invert_steps, texture_size,
+    latent_texture_size) left unset; explicit values win. ``view_chunk`` bounds how many views one
+    batched op takes at once; it changes memory and speed, not the result.
+    """
+
+    quality: Quality = Field(
+        default="standard", description=TextureFields.model_fields["quality"].description
+    )
+    uv_budget_s: float = Field(
+        default=60.0,
+        gt=0,
+        description="seconds an unwrap may take (xatlas within it, else a projection atlas): a host "
+        "setting (MESHTEX_UV_BUDGET_S on workers), not a job parameter",
+    )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _fill_presets(cls, data: Any) -> Any:
+        if isinstance(data, dict):
+            quality = data.get("quality") or "standard"
+            if quality in PRESETS:  # otherwise the field's own check names it
+                data = {**data, "quality": quality}
+                for name in PRESET_FIELDS:
+                    if data.get(name) is None:
+                        data[name] = PRESETS[quality][name]
+        return data
+
+
+class ImagesFields(Params):
+    """Consistent 2D diffusion (Alg. 1): N prompts, a centred shared square (half the resolution when
+    ``center_crop`` is unset) or a mask."""
+
+    prompts: tuple[Prompt, ...] = Field(min_length=1, max_length=16, description="one prompt per image")
+    negative_prompt: NegativePrompt = ""
+    alpha: float = Field(default=0.97, ge=0.0, le=1.0, description="how strongly the shared region agrees")
+    seed: int = _b("seed", "the seed of every random draw", 0)
+    steps: int = Field(
+        default=50, ge=BOUNDS["steps"][0], le=BOUNDS["steps"][1], description="denoising steps"
+    )
+    guidance_scale: float = _b("guidance_scale", "classifier-free guidance", 7.5)
+    resolution: int = Field(
+        default=512, ge=BOUNDS["resolution"][0], le=BOUNDS["resolution"][1], description="side of each image"
+    )
+    center_crop: Annotated[int, Field(ge=1, le=1024)] | None = Field(
+        default=None,
+        description="side of the centred shared square in pixels (a side over resolution shares the "
+        "whole image); unset: half the resolution, or the mask",
+    )
+
+
+class ImagesParams(ImagesFields):
+    """The parameters of a consistent-images run."""
+
+    def crop(self) -> int:
+        """The side of the shared centred square."""
+        return min(self.center_crop or self.resolution // 2, self.resolution)
 
 
 def stage_work(p: TextureParams) -> dict[str, float]:
@@ -185,7 +302,7 @@ def stage_work(p: TextureParams) -> dict[str, float]:
     mp = p.resolution * p.resolution / 1e6
     texture = (p.texture_size / 1024) ** 2
     inversion = (p.invert_steps if p.invert else 0) * p.views * mp
-    return {
+    work = {
         "load": 1.0,
         "uv": 1.0,
         "cameras": 0.0,
@@ -195,3 +312,5 @@ def stage_work(p: TextureParams) -> dict[str, float]:
         "bake": p.views * mp + texture,
         "export": 1.0 + texture,
     }
+    assert tuple(work) == JOB_STAGES
+    return work

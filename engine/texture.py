@@ -20,7 +20,7 @@ from engine.cameras import Camera, make_cameras
 from engine.chunks import FREE_SHARE, Chunker, auto_chunk, free_bytes, resolve_chunk, slices
 from engine.errors import CanceledError
 from engine.mesh import Mesh
-from engine.params import OUTPUT_ARTIFACTS, OUTPUT_FORMATS, TextureParams
+from engine.params import JOB_STAGES, OUTPUT_ARTIFACTS, OUTPUT_FORMATS, TextureParams
 from engine.project import SHProjector, SHTexture, psnr, sample_texture, taps, view_weights
 from engine.raster import GBuffers, GLContext, rasterize, rasterize_uv
 from engine.scene_uv import ATLAS, UNTEXTURED, SceneUV, obj_material_uv, plan_scene_uv
@@ -29,7 +29,7 @@ from engine.uv import UVReport, prepare_uv
 Progress = Callable[[str, int, int], None]
 CancelCheck = Callable[[], bool]
 MAX_SHARED_OVERLAP = 0.02  # share of texels two materials' own UVs may both cover and still share a texture
-STAGES = ("uv", "cameras", "rasterize", "diffuse", "invert", "bake")
+STAGES = JOB_STAGES[1:-1]  # the stages texture_mesh reports; the job adds load and export
 
 
 @dataclass(frozen=True)
@@ -711,7 +711,7 @@ def manifest(result: TextureResult, mesh_name: str, glctx: GLContext, peak_memor
             versions[pkg] = None
     return {
         "mesh": mesh_name,
-        "params": asdict(result.params),
+        "params": result.params.model_dump(mode="json"),
         "seed": result.params.seed,
         "model": result.backend,
         "latent_texture_size": result.latent_texture_size,

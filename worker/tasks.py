@@ -9,25 +9,20 @@ import tempfile
 import time
 from pathlib import Path
 
+from engine.params import JOB_STAGES
+from service.domain.queue import end_job, enqueue_or_fail
 from service.domain.storage import StorageError, StorageUnavailable
 from service.domain.store import now
-from worker.runner import WorkerContext, current_context
+from service.domain.webhooks_sender import queue_delivery
+from worker.runner import WorkerContext, current_context, wait_for_redis
 
 log = logging.getLogger("meshtex.worker")
 
 # seconds per unit of engine.params.stage_work until a worker has measured its model (tiny on 2 CPU
 # cores); each finished stage updates its model's rates in Redis, shared by every worker
-DEFAULT_STAGE_RATES = {
-    "load": 0.5,
-    "uv": 1.0,
-    "cameras": 0.0,
-    "rasterize": 2.0,
-    "diffuse": 0.5,
-    "invert": 2.5,
-    "bake": 1.7,
-    "export": 1.0,
-}
+DEFAULT_STAGE_RATES = dict(zip(JOB_STAGES, (0.5, 1.0, 0.0, 2.0, 0.5, 2.5, 1.7, 1.0), strict=True))
 RATE_MEMORY = 0.5  # weight of the old rate in the moving average
+PROGRESS_WEBHOOK_EVERY_S = 1.0
 PROGRESS_EVERY_S = 0.25
 
 
@@ -59,10 +54,11 @@ def run_job(job_id: str) -> str:
         return "skipped"
     ctx.current_job = job_id
     store.add_event(job_id, "status", {"status": "running", "worker": ctx.name, "attempt": attempts})
-    _notify(ctx, job_id, "status")
+    view = {**rec, "status": "running", "worker": ctx.name, "attempts": attempts, "started_at": now()}
+    _notify(ctx, view, "status")
     started = time.monotonic()
     deadline = started + ctx.settings.job_timeout_s
-    reporter = _Reporter(ctx, job_id, started)
+    reporter = _Reporter(ctx, view, started)
 
     def should_cancel() -> bool:
         status, worker, cancel = store.r.hmget(store.k_job(job_id), "status", "worker", "cancel_requested")
@@ -74,28 +70,24 @@ def run_job(job_id: str) -> str:
 
     try:
         outputs, metrics = _execute(ctx, rec, reporter, should_cancel)
-        done = store.transition(
+        done = end_job(
+            store,
             job_id,
             ["running"],
             "succeeded",
             owner_worker=ctx.name,
-            finished_at=now(),
             artifacts=outputs,
             metrics=metrics,
             progress={"stage": "done", "step": 1, "total": 1, "fraction": 1.0, "eta_s": 0.0},
         )
         if not done:
             raise _Lost()
-        store.add_event(job_id, "terminal", {"status": "succeeded"})
-        _notify(ctx, job_id, "terminal")
         return "succeeded"
     except _Lost:
         if store.get(job_id) is None:  # deleted while it ran: leave nothing behind
             ctx.storage.delete_prefix(f"jobs/{job_id}")
         return "lost"
     except _Requeue:
-        from service.domain.queue import enqueue_or_fail
-
         if store.transition(
             job_id,
             ["running"],
@@ -110,8 +102,6 @@ def run_job(job_id: str) -> str:
             enqueue_or_fail(store, ctx.settings.queue_name, job_id)
         return "requeued"
     except StorageUnavailable as exc:  # the store is down: the job waits and runs again, not lost
-        from service.domain.queue import enqueue_or_fail
-
         if attempts < ctx.settings.max_attempts and store.transition(
             job_id, ["running"], "queued", owner_worker=ctx.name, worker="", progress={"stage": "queued"}
         ):
@@ -122,11 +112,7 @@ def run_job(job_id: str) -> str:
             enqueue_or_fail(store, ctx.settings.queue_name, job_id)
             return "requeued"
         error = {"code": "storage_error", "message": f"the object store failed {attempts} times: {exc}"[:500]}
-        if store.transition(
-            job_id, ["running"], "failed", owner_worker=ctx.name, finished_at=now(), error=error
-        ):
-            store.add_event(job_id, "terminal", {"status": "failed", "error": error})
-            _notify(ctx, job_id, "terminal")
+        end_job(store, job_id, ["running"], "failed", error, owner_worker=ctx.name)
         return "failed"
     except Exception as exc:  # every failure ends in a terminal status with a code
         status, error = _classify(
@@ -136,12 +122,9 @@ def run_job(job_id: str) -> str:
         )
         if status == "failed" and error["code"] == "internal_error":
             log.exception("job %s failed", job_id)
-        if store.transition(
-            job_id, ["running"], status, owner_worker=ctx.name, finished_at=now(), error=error
+        if not end_job(store, job_id, ["running"], status, error, owner_worker=ctx.name) and (
+            store.get(job_id) is None
         ):
-            store.add_event(job_id, "terminal", {"status": status, "error": error})
-            _notify(ctx, job_id, "terminal")
-        elif store.get(job_id) is None:
             ctx.storage.delete_prefix(f"jobs/{job_id}")
         return status
     finally:
@@ -155,8 +138,6 @@ def on_rq_failure(job, connection, type, value, traceback) -> None:
     reaper's business."""
     from rq.exceptions import AbandonedJobError
 
-    from service.domain.queue import finish
-
     ctx = current_context()
     job_id = job.args[0] if job.args else None
     if not job_id or isinstance(value, AbandonedJobError):
@@ -165,8 +146,7 @@ def on_rq_failure(job, connection, type, value, traceback) -> None:
     if rec is None or rec.get("rq_id") != job.id:
         return
     error = {"code": "internal_error", "message": f"the worker could not run the job: {value}"[:500]}
-    if ctx.store.transition(job_id, ["queued", "running"], "failed", finished_at=now(), error=error):
-        finish(ctx.store, job_id, "failed", error)
+    end_job(ctx.store, job_id, ["queued", "running"], "failed", error)
 
 
 def _classify(exc: Exception, cancel_requested: bool, timed_out: bool) -> tuple[str, dict]:
@@ -180,8 +160,6 @@ def _classify(exc: Exception, cancel_requested: bool, timed_out: bool) -> tuple[
         return "failed", {"code": exc.code, "message": exc.message}
     if isinstance(exc, StorageError):
         return "failed", {"code": "storage_error", "message": f"the object store failed: {exc}"[:500]}
-    if isinstance(exc, ValueError):
-        return "failed", {"code": "invalid_params", "message": str(exc)}
     return "failed", {"code": "internal_error", "message": f"{type(exc).__name__}: {exc}"[:500]}
 
 
@@ -190,8 +168,10 @@ class _Reporter:
     ETA: the running stage's remaining time from its own pace, plus every later stage's expected
     seconds (its work, from the job's parameters, times its model's measured seconds per unit)."""
 
-    def __init__(self, ctx: WorkerContext, job_id: str, started: float) -> None:
-        self.ctx, self.job_id, self.started = ctx, job_id, started
+    def __init__(self, ctx: WorkerContext, view: dict, started: float) -> None:
+        """``view``: the job's record as this worker last wrote it (what its webhooks carry)."""
+        self.ctx, self.view, self.job_id, self.started = ctx, view, view["id"], started
+        self.last_hook = -1e9
         self.stage: str | None = None
         self.stage_started = started
         self.last_emit = 0.0
@@ -241,7 +221,7 @@ class _Reporter:
                 self._finish_stage(t)
             self.stage, self.stage_started = stage, t
             store.add_event(self.job_id, "stage", {"stage": stage})
-            _notify(self.ctx, self.job_id, "stage")
+            _notify(self.ctx, {**self.view, "progress": {"stage": stage}}, "stage")
         elapsed = t - self.started
         eta = self.eta(stage, step, total, t)
         fraction = 0.0 if eta is None else min(0.999, elapsed / max(elapsed + eta, 1e-9))
@@ -256,7 +236,10 @@ class _Reporter:
             self.last_emit = t
             store.update(self.job_id, progress=snapshot, heartbeat_at=time.time())
             store.add_event(self.job_id, "progress", snapshot)
-            _notify(self.ctx, self.job_id, "progress")
+            self.view = {**self.view, "progress": snapshot}
+            if t - self.last_hook >= PROGRESS_WEBHOOK_EVERY_S:  # progress webhooks at most once a second
+                self.last_hook = t
+                _notify(self.ctx, self.view, "progress")
 
     def finish(self) -> None:
         if self.stage is not None:
@@ -300,20 +283,17 @@ def _execute(ctx: WorkerContext, rec: dict, report: _Reporter, should_cancel) ->
 
 def _texture(ctx, rec, params, mesh, tmp: Path, report, should_cancel):
     from engine.backends.oracle import OracleBackend
-    from engine.params import stage_work
-    from engine.texture import TextureParams, texture_mesh, write_outputs
+    from engine.errors import ParamError
+    from engine.params import TextureParams, stage_work
+    from engine.texture import texture_mesh, write_outputs
 
     model = ctx.resolve_model(params.pop("model", "auto"))
-    if params.get("angles"):
-        params["angles"] = tuple(tuple(a) for a in params["angles"])
-    if params.get("outputs"):
-        params["outputs"] = tuple(params["outputs"])
     params["quality"] = params.get("quality") or ctx.default_quality(model)
     tp = TextureParams(**params, uv_budget_s=ctx.settings.uv_budget_s)
     report.plan(model, stage_work(tp))
     if model == "oracle":
         if tp.scheduler != "ddim":
-            raise ValueError(f"the oracle runs with the ddim scheduler, got {tp.scheduler!r}")
+            raise ParamError(f"the oracle runs with the ddim scheduler, got {tp.scheduler!r}")
         backend = OracleBackend(mesh, device=ctx.device)
     else:
         backend = ctx.backend(model)
@@ -337,12 +317,12 @@ def _images(ctx, rec, params, tmp: Path, report, should_cancel):
     import json
 
     from engine.export import png_bytes
-    from engine.images import ImagesParams, center_crop_mask, consistent_images
+    from engine.images import center_crop_mask, consistent_images
+    from engine.params import ImagesParams
     from engine.render import grid
 
     model = ctx.resolve_model(params.pop("model", "auto"))
-    crop = min(params.pop("center_crop", None) or params["resolution"] // 2, params["resolution"])
-    ip = ImagesParams(prompts=tuple(params.pop("prompts")), **params)
+    ip = ImagesParams(**params)
     backend, warnings = ctx.images_backend(model)
     mp = ip.resolution * ip.resolution / 1e6
     report.plan(model, {"load": 1.0, "diffuse": ip.steps * len(ip.prompts) * mp, "export": 1.0})
@@ -357,7 +337,7 @@ def _images(ctx, rec, params, tmp: Path, report, should_cancel):
             gray = im.convert("L").resize((ip.resolution, ip.resolution), Image.NEAREST)
         mask = torch.from_numpy(np.asarray(gray) > 127)
     else:
-        mask = center_crop_mask(ip.resolution, crop)
+        mask = center_crop_mask(ip.resolution, ip.crop())
     images = consistent_images(backend, ip, mask, progress=report, should_cancel=should_cancel)
     report("export", 0, 1)
     (tmp / "grid.png").write_bytes(png_bytes(grid(images, columns=len(images))))
@@ -367,27 +347,10 @@ def _images(ctx, rec, params, tmp: Path, report, should_cancel):
     return ("grid.png", "manifest.json"), {"images": len(images), "warnings": warnings}
 
 
-PROGRESS_WEBHOOK_EVERY_S = 1.0
-_last_progress_hook: dict[str, float] = {}
-
-
-def _notify(ctx: WorkerContext, job_id: str, event: str) -> None:
-    """Queue a webhook delivery when the job asked for this event (sent off the GPU path); progress
-    deliveries at most once a second per job."""
-    from service.domain.webhooks_sender import queue_delivery
-
-    if event == "progress":
-        t = time.monotonic()
-        if t - _last_progress_hook.get(job_id, -1e9) < PROGRESS_WEBHOOK_EVERY_S:
-            return
-        _last_progress_hook[job_id] = t
-    elif event == "terminal":
-        _last_progress_hook.pop(job_id, None)
-
-    from worker.runner import wait_for_redis
-
-    rec = ctx.store.get(job_id)
-    if rec and rec.get("webhook_url") and event in (rec.get("webhook_events") or []):
+def _notify(ctx: WorkerContext, view: dict, event: str) -> None:
+    """Queue a webhook delivery of ``view`` (the job as this worker last wrote it, not read again) when
+    the job asked for this event; the sender thread posts it, off the GPU path."""
+    if view.get("webhook_url") and event in (view.get("webhook_events") or []):
         wait_for_redis(
-            lambda: queue_delivery(ctx.redis, ctx.settings.key_prefix, rec, event), ctx.stop, "webhook"
+            lambda: queue_delivery(ctx.redis, ctx.settings.key_prefix, view, event), ctx.stop, "webhook"
         )

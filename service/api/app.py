@@ -36,6 +36,7 @@ from service.api.routes.events import StreamSlots
 from service.api.routes.system import STATIC_DIR
 from service.domain.queue import (
     reap_lost_jobs,
+    rq_queue,
     sweep_orphans,
 )
 from service.domain.schemas import (
@@ -113,6 +114,7 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
     app.state.redis = redis
     app.state.aredis = aredis
     app.state.stream_redis = stream_redis
+    app.state.queue_key = rq_queue(redis, settings.queue_name).key  # RQ's own name for it, asked once
     app.state.streams = StreamSlots(settings.max_event_streams, settings.max_event_streams_per_key)
     app.state.store = JobStore(
         redis, prefix=settings.key_prefix, ttl_s=settings.job_ttl_s, events_max_len=settings.events_max_len

@@ -108,14 +108,14 @@ async def parse_upload(
                 raise BadUpload("send one file: a mesh in the part 'file', or an images job's mask in 'mask'")
             name = safe_filename(params[b"filename"].decode("utf-8", "replace"))
             up = UploadedFile(state["field"], name, f"{key_prefix}/{name}")
-            fd, spool = tempfile.mkstemp(prefix="meshtex-upload-", suffix=Path(name).suffix[:16])
-            up.spool = Path(spool)
-            spools.append(up.spool)
-            cm = storage.writer(up.key)
-            state.update(file=up, writer=[cm, None, hashlib.sha256(), os.fdopen(fd, "wb")])
+            state.update(file=up, writer=[storage.writer(up.key), None, hashlib.sha256(), None])
             writers.append(state["writer"])
 
-            def enter(w=state["writer"]) -> None:
+            def enter(w=state["writer"], up=up) -> None:  # in the thread pool, as every file operation
+                fd, spool = tempfile.mkstemp(prefix="meshtex-upload-", suffix=Path(up.filename).suffix[:16])
+                up.spool = Path(spool)
+                spools.append(up.spool)
+                w[3] = os.fdopen(fd, "wb")
                 w[1] = w[0].__enter__()
 
             ops.append(enter)
@@ -133,10 +133,7 @@ async def parse_upload(
                 raise UploadTooLarge(f"the upload is larger than {max_bytes} bytes")
             if len(up.head) < HEAD_BYTES:
                 up.head += chunk[: HEAD_BYTES - len(up.head)]
-            writer = state["writer"]
-            writer[2].update(chunk)
-            writer[3].write(chunk)
-            ops.append(lambda w=writer, c=bytes(chunk): w[1].write(c))
+            ops.append(lambda w=state["writer"], c=bytes(chunk): _write(w, c))
         else:
             if len(state["value"]) + len(chunk) > MAX_FIELD_BYTES:
                 raise BadUpload(f"form field {state['field']!r} is over {MAX_FIELD_BYTES} bytes")
@@ -144,15 +141,15 @@ async def parse_upload(
 
     def on_part_end() -> None:
         if state["writer"] is not None:
-            writer = state["writer"]
-            writer[3].close()
-            state["file"].sha256 = writer[2].hexdigest()
             result.files.append(state["file"])
-            state["writer"] = None
 
-            def commit(w=writer) -> None:
+            def commit(w=state["writer"], up=state["file"]) -> None:
+                w[3].close()
+                up.sha256 = w[2].hexdigest()
                 w[0].__exit__(None, None, None)
                 w[1] = None
+
+            state["writer"] = None
 
             ops.append(commit)
         else:
@@ -197,6 +194,13 @@ async def parse_upload(
     return result
 
 
+def _write(writer: list, chunk: bytes) -> None:
+    """One chunk of a file part: to storage, to the local spool, into the hash."""
+    writer[1].write(chunk)
+    writer[3].write(chunk)
+    writer[2].update(chunk)
+
+
 def _abort(writers: list[list], state: dict) -> None:
     """Abort every storage write still open (nothing appears under its key)."""
     for w in writers:
@@ -204,6 +208,7 @@ def _abort(writers: list[list], state: dict) -> None:
             with contextlib.suppress(Exception):
                 w[0].__exit__(BadUpload, BadUpload("aborted"), None)
             w[1] = None
-        with contextlib.suppress(Exception):
-            w[3].close()
+        if w[3] is not None:
+            with contextlib.suppress(Exception):
+                w[3].close()
     state["writer"] = None

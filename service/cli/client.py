@@ -5,7 +5,59 @@ from __future__ import annotations
 import json
 import os
 import sys
+import time
+import uuid
 from pathlib import Path
+
+TERMINAL = ("succeeded", "failed", "canceled")
+POST_ATTEMPTS = 6  # about 30 s of backoff (longer when the server asks, with Retry-After)
+DOWNLOAD_ATTEMPTS = 6
+
+
+class Unavailable(Exception):
+    """The server answered 5xx or 429: worth another try, after ``retry_after`` seconds if it said."""
+
+    def __init__(self, resp) -> None:
+        super().__init__(f"HTTP {resp.status_code}")
+        try:
+            self.retry_after = float(resp.headers.get("retry-after", ""))
+        except ValueError:
+            self.retry_after = None
+
+
+def _check(resp):
+    if resp.status_code == 429 or resp.status_code >= 500:
+        raise Unavailable(resp)
+    return resp
+
+
+def _wait(state) -> float:
+    """Exponential backoff, 0.5 s doubling to 30 s; at least what the server asked for (up to 60 s)."""
+    from tenacity import wait_exponential
+
+    base = wait_exponential(multiplier=0.5, min=0.5, max=30)(state)
+    asked = getattr(state.outcome.exception(), "retry_after", None)
+    return max(base, min(asked, 60.0)) if asked else base
+
+
+def _say(state) -> None:
+    exc = state.outcome.exception()
+    print(f"server unavailable ({exc}); retrying in {state.next_action.sleep:.1f} s", file=sys.stderr)
+
+
+def retrying(*, attempts: int | None = None, sleep=None):
+    """A tenacity policy: retry transport errors and 5xx/429 answers with backoff; others go through."""
+    import httpx
+    from tenacity import Retrying, retry_if_exception_type, stop_after_attempt, stop_never
+
+    return Retrying(
+        retry=retry_if_exception_type((httpx.TransportError, Unavailable)),
+        wait=_wait,
+        stop=stop_never if attempts is None else stop_after_attempt(attempts),
+        sleep=sleep or time.sleep,
+        before_sleep=_say,
+        reraise=True,
+    )
 
 
 def _headers(args) -> dict[str, str]:
@@ -13,18 +65,41 @@ def _headers(args) -> dict[str, str]:
     return {"Authorization": f"Bearer {key}"} if key else {}
 
 
-def submit(args) -> int:
+def job_params(args) -> dict:
+    """The job's parameters: the options given (derived from TextureJobParams) over ``--params`` JSON."""
+    from service.cli.params import param_values
+    from service.domain.schemas import TextureJobParams
+
+    return {**json.loads(args.params), **param_values(args, TextureJobParams)}
+
+
+def submit(args, *, transport=None, sleep=None) -> int:
     import httpx
 
-    params = {"prompt": args.prompt, **json.loads(args.params)}
+    params = job_params(args)
     base = args.server.rstrip("/")
-    with httpx.Client(
-        base_url=base, headers=_headers(args), timeout=httpx.Timeout(60.0, read=None)
-    ) as client:
+    # one key for every try of this POST: a retry after a lost answer cannot make a second job
+    idempotency = {"Idempotency-Key": str(uuid.uuid4())}
+
+    def post(client):
         with open(args.mesh, "rb") as fh:
-            resp = client.post(
-                "/v1/jobs", files={"file": (Path(args.mesh).name, fh)}, data={"params": json.dumps(params)}
+            return _check(
+                client.post(
+                    "/v1/jobs",
+                    files={"file": (Path(args.mesh).name, fh)},
+                    data={"params": json.dumps(params)},
+                    headers=idempotency,
+                )
             )
+
+    with httpx.Client(
+        base_url=base, headers=_headers(args), timeout=httpx.Timeout(60.0, read=None), transport=transport
+    ) as client:
+        try:
+            resp = retrying(attempts=POST_ATTEMPTS, sleep=sleep)(post, client)
+        except (httpx.TransportError, Unavailable) as exc:
+            print(f"error [unavailable]: {base} did not take the job ({exc})", file=sys.stderr)
+            return 2
         if resp.status_code != 202:
             _problem(resp)
             return 2
@@ -32,7 +107,7 @@ def submit(args) -> int:
         print(json.dumps({"id": job["id"], "status": job["status"]}))
         if not args.wait:
             return 0
-        job = follow(client, job["id"])
+        job = follow(client, job["id"], sleep=sleep)
         if job["status"] != "succeeded":
             err = job.get("error") or {}
             print(f"error [{err.get('code', job['status'])}]: {err.get('message', '')}", file=sys.stderr)
@@ -41,11 +116,7 @@ def submit(args) -> int:
         out.mkdir(parents=True, exist_ok=True)
         wanted = safe_artifacts(job["artifacts"], out)
         for name, url in wanted.items():
-            with client.stream("GET", url) as r:
-                r.raise_for_status()
-                with open(out / name, "wb") as fh:
-                    for chunk in r.iter_bytes():
-                        fh.write(chunk)
+            retrying(attempts=DOWNLOAD_ATTEMPTS, sleep=sleep)(_download, client, url, out / name)
         print(
             json.dumps(
                 {
@@ -57,6 +128,14 @@ def submit(args) -> int:
             )
         )
         return 0
+
+
+def _download(client, url: str, target: Path) -> None:
+    with client.stream("GET", url) as r:
+        _check(r).raise_for_status()
+        with open(target, "wb") as fh:
+            for chunk in r.iter_bytes():
+                fh.write(chunk)
 
 
 def safe_artifacts(artifacts: dict[str, str], out: Path) -> dict[str, str]:
@@ -75,59 +154,47 @@ def safe_artifacts(artifacts: dict[str, str], out: Path) -> dict[str, str]:
 
 
 def follow(client, job_id: str, *, sleep=None) -> dict:
-    """Read the job's SSE stream until its terminal event (resuming with Last-Event-ID on a drop), backing
-    off exponentially (0.5 s doubling to 30 s) while the server cannot be reached or answers 5xx/429."""
-    import time
-
-    import httpx
-
+    """Read the job's SSE stream until its terminal event, resuming with Last-Event-ID when it drops,
+    backing off (:func:`retrying`) while the server cannot be reached or answers 5xx/429."""
     from service.cli.progress import ProgressBar
 
-    sleep = sleep or time.sleep
-    last_id = None
     bar = ProgressBar()
-    delay = 0.0
-    while True:
-        if delay:
-            sleep(delay)
-        headers = {"Last-Event-ID": last_id} if last_id else {}
-        try:
-            with client.stream("GET", f"/v1/jobs/{job_id}/events", headers=headers) as resp:
-                if resp.status_code == 429 or resp.status_code >= 500:
-                    raise httpx.TransportError(f"HTTP {resp.status_code}")
-                resp.raise_for_status()
-                delay = 0.0
+    seen: dict[str, str] = {}
+    try:
+        while True:
+            job = retrying(sleep=sleep)(_read_events, client, job_id, seen, bar)
+            if job is not None:
+                return job
+            job = retrying(sleep=sleep)(lambda: _check(client.get(f"/v1/jobs/{job_id}")).json())
+            if job["status"] in TERMINAL:
+                return job
+    finally:
+        bar.close()
+
+
+def _read_events(client, job_id: str, seen: dict[str, str], bar) -> dict | None:
+    """The terminal event's job, or None when the stream ended before it."""
+    headers = {"Last-Event-ID": seen["id"]} if "id" in seen else {}
+    with client.stream("GET", f"/v1/jobs/{job_id}/events", headers=headers) as resp:
+        _check(resp).raise_for_status()
+        event: dict = {}
+        for line in resp.iter_lines():
+            if line.startswith("id: "):
+                event["id"] = line[4:]
+            elif line.startswith("event: "):
+                event["type"] = line[7:]
+            elif line.startswith("data: "):
+                event["data"] = json.loads(line[6:])
+            elif line == "" and "type" in event:
+                if "id" in event:
+                    seen["id"] = event["id"]
+                if event["type"] == "progress":
+                    p = event["data"]
+                    bar(p.get("stage") or "", p.get("step", 0), p.get("total", 0), p.get("eta_s"))
+                if event["type"] == "terminal":
+                    return event["data"]
                 event = {}
-                for line in resp.iter_lines():
-                    if line.startswith("id: "):
-                        event["id"] = line[4:]
-                    elif line.startswith("event: "):
-                        event["type"] = line[7:]
-                    elif line.startswith("data: "):
-                        event["data"] = json.loads(line[6:])
-                    elif line == "" and "type" in event:
-                        last_id = event.get("id", last_id)
-                        if event["type"] == "progress":
-                            p = event["data"]
-                            bar(p.get("stage") or "", p.get("step", 0), p.get("total", 0), p.get("eta_s"))
-                        if event["type"] == "terminal":
-                            bar.close()
-                            return event["data"]
-                        event = {}
-        except httpx.TransportError:
-            delay = min(30.0, max(0.5, delay * 2))
-            continue
-        try:
-            resp = client.get(f"/v1/jobs/{job_id}")
-        except httpx.TransportError:
-            delay = min(30.0, max(0.5, delay * 2))
-            continue
-        if resp.status_code == 429 or resp.status_code >= 500:
-            delay = min(30.0, max(0.5, delay * 2))
-            continue
-        job = resp.json()
-        if job["status"] in ("succeeded", "failed", "canceled"):
-            return job
+    return None
 
 
 def _problem(resp) -> None:

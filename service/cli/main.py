@@ -8,19 +8,10 @@ import sys
 import time
 from pathlib import Path
 
-from engine.params import DEFAULT_OUTPUTS, OUTPUT_FORMATS, QUALITIES
+from engine.params import SCHEDULERS, ImagesParams, TextureParams
+from service.cli.params import add_param_options, pairs, param_values
 from service.cli.progress import ProgressBar
-
-
-def _angles(text: str) -> list[tuple[float, float]]:
-    """ "az,el;az,el" -> [(az, el), ...]."""
-    try:
-        pairs = [tuple(float(x) for x in item.split(",")) for item in text.split(";") if item.strip()]
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"angles must look like '0,0;90,30', got {text!r}") from exc
-    if not pairs or any(len(p) != 2 for p in pairs):
-        raise argparse.ArgumentTypeError(f"angles must look like '0,0;90,30', got {text!r}")
-    return pairs  # type: ignore[return-value]
+from service.domain.schemas import TextureJobParams
 
 
 def _progress(stage: str, step: int, total: int) -> None:
@@ -70,7 +61,7 @@ def _rebake_and_write(source, args: argparse.Namespace) -> int:
     return 0
 
 
-def _backend(args: argparse.Namespace):
+def _backend(args: argparse.Namespace, scheduler: str):
     from engine.backends import deterministic_cuda, load_backend
 
     deterministic_cuda(args.device)
@@ -78,7 +69,7 @@ def _backend(args: argparse.Namespace):
         args.model,
         device=args.device,
         model_path=args.model_path,
-        scheduler=args.scheduler,
+        scheduler=scheduler,
         oracle_shift=args.oracle_shift,
         oracle_offset=args.oracle_offset,
         oracle_scale=args.oracle_scale,
@@ -90,38 +81,9 @@ def _backend(args: argparse.Namespace):
 def cmd_texture(args: argparse.Namespace) -> int:
     from engine.mesh import MeshLimits, load_mesh
     from engine.raster import GLContext
-    from engine.texture import TextureParams, texture_mesh, write_outputs
+    from engine.texture import texture_mesh, write_outputs
 
-    params = TextureParams(
-        prompt=args.prompt,
-        negative_prompt=args.negative_prompt,
-        quality=args.quality,
-        seed=args.seed,
-        steps=args.steps,
-        guidance_scale=args.guidance_scale,
-        scheduler=args.scheduler,
-        eta=args.eta,
-        views=args.views,
-        camera_layout=args.camera_layout,
-        angles=tuple(args.angles) if args.angles else None,
-        front_weight=args.front_weight,
-        view_prompts=not args.no_view_prompts,
-        sh_order=args.sh_order,
-        alpha=args.alpha,
-        latent_texture_size=args.latent_texture_size,
-        weight_power=args.weight_power,
-        resolution=args.resolution,
-        texture_size=args.texture_size,
-        uv=args.uv,
-        background=args.background,
-        invert=not args.no_invert,
-        invert_steps=args.invert_steps,
-        invert_lr=args.invert_lr,
-        invert_texture_size=args.invert_texture_size,
-        view_chunk=args.view_chunk,
-        outputs=args.outputs,
-    )
-    params.check()
+    params = TextureParams(**param_values(args, TextureParams))
     mesh = load_mesh(args.mesh, limits=MeshLimits(max_faces=args.max_faces))
     glctx = GLContext.create(device=args.device)
     if not glctx.on_requested_gpu:
@@ -130,7 +92,7 @@ def cmd_texture(args: argparse.Namespace) -> int:
             f"{args.device}: install the NVIDIA driver's EGL library",
             file=sys.stderr,
         )
-    backend = _backend(args)
+    backend = _backend(args, params.scheduler)
     bar = ProgressBar()
     start = time.perf_counter()
     try:
@@ -162,26 +124,17 @@ def cmd_images(args: argparse.Namespace) -> int:
     from PIL import Image
 
     from engine.export import atomic_write, png_bytes
-    from engine.images import ImagesParams, center_crop_mask, consistent_images
+    from engine.images import center_crop_mask, consistent_images
     from engine.render import grid, tensor_to_image
 
-    params = ImagesParams(
-        prompts=tuple(args.prompt),
-        negative_prompt=args.negative_prompt,
-        alpha=args.alpha,
-        seed=args.seed,
-        steps=args.steps,
-        guidance_scale=args.guidance_scale,
-        resolution=args.resolution,
-    )
-    params.check()
-    if (args.mask is None) == (args.center_crop is None):
-        raise ValueError("give exactly one of --mask and --center-crop")
+    params = ImagesParams(**param_values(args, ImagesParams))
+    if args.mask is not None and args.center_crop is not None:
+        raise ValueError("give --mask or --center-crop, not both")
     if args.mask is not None:
-        img = Image.open(args.mask).convert("L").resize((args.resolution, args.resolution), Image.NEAREST)
+        img = Image.open(args.mask).convert("L").resize((params.resolution, params.resolution), Image.NEAREST)
         mask = torch.from_numpy(np.asarray(img) > 127)
     else:
-        mask = center_crop_mask(args.resolution, args.center_crop)
+        mask = center_crop_mask(params.resolution, params.crop())
     from engine.backends import deterministic_cuda, load_images_backend
 
     deterministic_cuda(args.device)
@@ -210,7 +163,7 @@ def cmd_images(args: argparse.Namespace) -> int:
     return 0
 
 
-def _add_model_options(p: argparse.ArgumentParser) -> None:
+def _add_model_options(p: argparse.ArgumentParser, *, scheduler: bool = True) -> None:
     p.add_argument("--model", default="sd2-depth", help="sd2-depth | tiny | oracle:REFERENCE_MESH")
     p.add_argument(
         "--model-path",
@@ -223,7 +176,8 @@ def _add_model_options(p: argparse.ArgumentParser) -> None:
         help="images: local SD 2.1 base directory (else MESHTEX_T2I_MODEL_PATH or the HF cache)",
     )
     p.add_argument("--device", default="cuda" if _has_cuda() else "cpu")
-    p.add_argument("--scheduler", default="ddim", choices=["ddim", "euler", "dpmsolver++", "unipc"])
+    if scheduler:  # texture takes it from its parameters
+        p.add_argument("--scheduler", default="ddim", choices=list(SCHEDULERS))
     p.add_argument("--oracle-shift", type=float, default=0.0, help="oracle: per-view colour shift (std)")
     p.add_argument("--oracle-offset", type=int, default=0, help="oracle: per-view pixel offset (max)")
     p.add_argument("--oracle-scale", type=int, default=1, choices=[1, 2], help="oracle: VAE scale factor")
@@ -239,16 +193,6 @@ def _has_cuda() -> bool:
     import torch
 
     return torch.cuda.is_available()
-
-
-def _latent_size(text: str):
-    """ "auto" or an int."""
-    if text == "auto":
-        return text
-    try:
-        return int(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"expected auto or an integer, got {text!r}") from exc
 
 
 def cmd_render(args: argparse.Namespace) -> int:
@@ -370,22 +314,12 @@ def cmd_submit(args: argparse.Namespace) -> int:
     return submit(args)
 
 
-def _outputs(text: str) -> tuple[str, ...]:
-    formats = tuple(f.strip() for f in text.split(",") if f.strip())
-    unknown = [f for f in formats if f not in OUTPUT_FORMATS]
-    if not formats or unknown or len(set(formats)) != len(formats):
-        raise argparse.ArgumentTypeError(
-            f"expected distinct formats of {', '.join(OUTPUT_FORMATS)}, got {text!r}"
-        )
-    return formats
-
-
 def _add_rebake_options(p: argparse.ArgumentParser, default_uv: str = "keep") -> None:
     p.add_argument("--out", required=True, type=Path, help="output directory")
     p.add_argument("--uv", choices=["keep", "unwrap", "auto"], default=default_uv)
     p.add_argument("--views", type=int, default=8)
     p.add_argument("--camera-layout", choices=["sphere", "hemisphere", "ring", "list"], default="sphere")
-    p.add_argument("--angles", type=_angles, default=None, help="for --camera-layout list: 'az,el;az,el;...'")
+    p.add_argument("--angles", type=pairs, default=None, help="for --camera-layout list: 'az,el;az,el;...'")
     p.add_argument("--resolution", type=int, default=512)
     p.add_argument("--texture-size", type=int, default=1024)
 
@@ -407,7 +341,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--texture", type=Path, default=None, help="attach this image as the mesh's texture")
     p.add_argument("--views", type=int, default=8)
     p.add_argument("--camera-layout", choices=["sphere", "hemisphere", "ring", "list"], default="sphere")
-    p.add_argument("--angles", type=_angles, default=None, help="for --camera-layout list: 'az,el;az,el;...'")
+    p.add_argument("--angles", type=pairs, default=None, help="for --camera-layout list: 'az,el;az,el;...'")
     p.add_argument("--turntable", type=int, default=0, help="N views around +Y in one row instead")
     p.add_argument("--elevation", type=float, default=20.0, help="turntable elevation in degrees")
     p.add_argument("--resolution", type=int, default=384)
@@ -421,62 +355,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("texture", help="texture a mesh from a prompt (the paper's pipeline)")
     p.add_argument("mesh", type=Path)
-    p.add_argument("--prompt", required=True)
-    p.add_argument("--negative-prompt", default="")
     p.add_argument("--out", required=True, type=Path)
-    p.add_argument(
-        "--quality",
-        choices=list(QUALITIES),
-        default="standard",
-        help="preset for the options marked (preset); an option given explicitly wins",
-    )
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--steps", type=int, default=None, help="(preset)")
-    p.add_argument("--guidance-scale", type=float, default=7.5)
-    p.add_argument("--eta", type=float, default=0.0, help="DDIM eta (its noise is drawn in texture space)")
-    p.add_argument("--views", type=int, default=None, help="(preset)")
-    p.add_argument("--camera-layout", choices=["sphere", "hemisphere", "ring", "list"], default="sphere")
-    p.add_argument("--angles", type=_angles, default=None)
-    p.add_argument("--front-weight", type=float, default=1.0)
-    p.add_argument("--no-view-prompts", action="store_true", help="do not append ', front view' etc.")
-    p.add_argument("--sh-order", type=int, default=1, choices=[0, 1, 2])
-    p.add_argument("--alpha", type=float, default=0.9)
-    p.add_argument("--latent-texture-size", type=_latent_size, default=None, help="auto or N (preset)")
-    p.add_argument("--weight-power", type=float, default=1.0)
-    p.add_argument("--resolution", type=int, default=None, help="(preset)")
-    p.add_argument("--texture-size", type=int, default=None, help="(preset)")
-    p.add_argument("--uv", choices=["auto", "keep", "unwrap"], default="auto")
-    p.add_argument("--background", choices=["noise", "fixed"], default="noise")
-    p.add_argument("--no-invert", action="store_true", help="skip GAN inversion (the ablation)")
-    p.add_argument("--invert-steps", type=int, default=None, help="(preset)")
-    p.add_argument("--invert-lr", type=float, default=0.02)
-    p.add_argument("--invert-texture-size", type=int, default=512)
-    p.add_argument(
-        "--view-chunk",
-        type=_latent_size,
-        default="auto",
-        help="views per batched GPU op: auto (from free device memory) or N; memory, not the result",
-    )
-    p.add_argument(
-        "--outputs",
-        type=_outputs,
-        default=DEFAULT_OUTPUTS,
-        help=f"comma-separated formats to write, of {','.join(OUTPUT_FORMATS)} (default: glb,zip,png)",
-    )
+    add_param_options(p, TextureParams)
     p.add_argument("--max-faces", type=int, default=500_000)
-    _add_model_options(p)
+    _add_model_options(p, scheduler=False)
     p.set_defaults(func=cmd_texture)
 
     p = sub.add_parser("images", help="consistent 2D diffusion (Alg. 1): N prompts, one agreeing region")
-    p.add_argument("--prompt", action="append", required=True, help="repeat for each image")
-    p.add_argument("--negative-prompt", default="")
+    add_param_options(p, ImagesParams, flags={"prompts": "--prompt"})
     p.add_argument("--mask", type=Path, default=None, help="white = shared region")
-    p.add_argument("--center-crop", type=int, default=None, help="share the centred square of this side")
-    p.add_argument("--alpha", type=float, default=0.97)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--steps", type=int, default=50)
-    p.add_argument("--guidance-scale", type=float, default=7.5)
-    p.add_argument("--resolution", type=int, default=512)
     p.add_argument("--out", required=True, type=Path)
     _add_model_options(p)
     p.set_defaults(func=cmd_images)
@@ -498,10 +385,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("submit", help="post a job to a server, follow its progress, download the results")
     p.add_argument("mesh", type=Path)
-    p.add_argument("--prompt", required=True)
+    add_param_options(p, TextureJobParams)
     p.add_argument("--server", default="http://127.0.0.1:8000")
     p.add_argument("--api-key", default=None, help="or MESHTEX_API_KEY")
-    p.add_argument("--params", default="{}", help="extra job parameters as JSON")
+    p.add_argument("--params", default="{}", help="job parameters as JSON (the options above win)")
     p.add_argument("--wait", action="store_true", help="follow the job and download its artifacts")
     p.add_argument("--out", type=Path, default=Path("out/job"))
     p.set_defaults(func=cmd_submit)

@@ -12,6 +12,7 @@ from rq.job import Job, JobStatus
 from rq.serializers import JSONSerializer
 
 from service.domain.store import JobStore, now
+from service.domain.webhooks_sender import queue_delivery
 
 JOB_FUNCTION = "worker.tasks.run_job"
 FAILURE_CALLBACK = "worker.tasks.on_rq_failure"
@@ -120,8 +121,7 @@ def reap_lost_jobs(store: JobStore, queue_name: str, max_attempts: int) -> list[
             continue
         if rec.get("cancel_requested"):
             error = {"code": "canceled", "message": "canceled while running (its worker was lost)"}
-            if store.transition(job_id, ["running"], "canceled", error=error, finished_at=now()):
-                finish(store, job_id, "canceled", error)
+            if end_job(store, job_id, ["running"], "canceled", error):
                 handled.append(job_id)
         elif rec["attempts"] < max_attempts:
             if store.transition(job_id, ["running"], "queued", worker="", progress={"stage": "queued"}):
@@ -132,20 +132,33 @@ def reap_lost_jobs(store: JobStore, queue_name: str, max_attempts: int) -> list[
         else:
             lost = f"the worker running this job was lost {rec['attempts']} times"
             error = {"code": "worker_lost", "message": lost}
-            if store.transition(job_id, ["running"], "failed", error=error, finished_at=now()):
-                finish(store, job_id, "failed", error)
+            if end_job(store, job_id, ["running"], "failed", error):
                 handled.append(job_id)
     return handled
 
 
-def finish(store: JobStore, job_id: str, status: str, error: dict | None = None) -> None:
-    """The terminal event of a job whose status was just set, and its webhook when asked for."""
+def end_job(
+    store: JobStore,
+    job_id: str,
+    allowed: list[str],
+    status: str,
+    error: dict | None = None,
+    *,
+    owner_worker: str | None = None,
+    **fields,
+) -> bool:
+    """The one way a job ends: its terminal status (only from ``allowed`` and, with ``owner_worker``,
+    only while the job is that worker's), then its terminal event and, when asked for, its terminal
+    webhook. False when the job had moved on (another path ended it first)."""
+    if not store.transition(
+        job_id, allowed, status, owner_worker=owner_worker, error=error, finished_at=now(), **fields
+    ):
+        return False
     store.add_event(job_id, "terminal", {"status": status, **({"error": error} if error else {})})
     rec = store.get(job_id)
     if rec and rec.get("webhook_url") and "terminal" in (rec.get("webhook_events") or []):
-        from service.domain.webhooks_sender import queue_delivery
-
         queue_delivery(store.r, store.p, rec, "terminal")
+    return True
 
 
 def enqueue_or_fail(store: JobStore, queue_name: str, job_id: str) -> bool:
@@ -155,8 +168,7 @@ def enqueue_or_fail(store: JobStore, queue_name: str, job_id: str) -> bool:
         return True
     except Exception as exc:
         error = {"code": "enqueue_failed", "message": f"the job could not be queued: {exc}"[:300]}
-        if store.transition(job_id, ["queued"], "failed", error=error, finished_at=now()):
-            finish(store, job_id, "failed", error)
+        end_job(store, job_id, ["queued"], "failed", error)
         return False
 
 

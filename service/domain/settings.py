@@ -3,15 +3,21 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
 from functools import lru_cache
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import Field, field_validator, model_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 log = logging.getLogger("meshtex")
+
+
+# a list read from one variable: comma-separated ("a,b") or a JSON array; NoDecode keeps
+# pydantic-settings from insisting on JSON, the validator below splits
+CommaList = Annotated[list[str], NoDecode]
 
 
 def hash_key(key: str) -> str:
@@ -37,8 +43,8 @@ class Settings(BaseSettings):
     # a job that meets an unavailable store goes back to the queue after this many seconds x attempt
     storage_retry_s: float = Field(10.0, ge=0)
     # "name=sha256hex" entries (``meshtex hash-key KEY`` prints the hash); admin keys see every job
-    api_keys: str = ""
-    admin_keys: str = ""
+    api_keys: CommaList = []
+    admin_keys: CommaList = []
     allow_insecure: bool = False
     max_upload_bytes: int = Field(100 * 1024 * 1024, ge=1024)
     max_faces: int = Field(500_000, ge=1)
@@ -75,16 +81,45 @@ class Settings(BaseSettings):
     # Standard Webhooks signing secrets (whsec_<base64>): one per API key owner ("name=whsec_..."
     # entries), else the default webhook_secret; deliveries are signed with their job owner's
     webhook_secret: str | None = None
-    webhook_secrets: str = ""
+    webhook_secrets: CommaList = []
     webhook_max_response_bytes: int = Field(64 * 1024, ge=0)
     webhook_deadline_s: float = Field(10.0, gt=0)
-    webhook_allow_hosts: str = ""
+    webhook_allow_hosts: CommaList = []
     webhook_max_attempts: int = Field(6, ge=1)
-    cors_origins: str = ""
+    cors_origins: CommaList = []
     # /metrics answers only requests with a valid API key
     metrics_require_key: bool = False
     queue_name: str = "meshtex"
     key_prefix: str = "meshtex"
+
+    @field_validator(
+        "api_keys", "admin_keys", "webhook_secrets", "webhook_allow_hosts", "cors_origins", mode="before"
+    )
+    @classmethod
+    def _split(cls, value: object) -> object:
+        if isinstance(value, str):
+            text = value.strip()
+            if text.startswith("["):
+                return json.loads(text)
+            return [item.strip() for item in text.split(",") if item.strip()]
+        return value
+
+    @field_validator("api_keys", "admin_keys")
+    @classmethod
+    def _key_entries(cls, entries: list[str]) -> list[str]:
+        for item in entries:
+            name, sep, digest = item.partition("=")
+            if not sep or not name.strip() or len(digest.strip()) != 64:
+                raise ValueError(f"API key entries look like name=<sha256 hex>, got {item[:20]!r}")
+        return entries
+
+    @field_validator("webhook_secrets")
+    @classmethod
+    def _secret_entries(cls, entries: list[str]) -> list[str]:
+        for item in entries:
+            if "=" not in item:
+                raise ValueError(f"webhook_secrets entries look like name=whsec_..., got {item[:12]!r}")
+        return entries
 
     @field_validator("redis_url")
     @classmethod
@@ -119,20 +154,20 @@ class Settings(BaseSettings):
             raise ValueError(f"storage_url {self.storage_url!r} is not a directory")
         return Path(self.storage_url[len("file://") :]).expanduser().resolve()
 
-    def _parse_keys(self, text: str) -> dict[str, str]:
+    @staticmethod
+    def _entries(entries: list[str]) -> dict[str, str]:
+        """``name=value`` entries as {value: name}."""
         out: dict[str, str] = {}
-        for item in filter(None, (p.strip() for p in text.split(","))):
-            name, sep, digest = item.partition("=")
-            if not sep or len(digest) != 64:
-                raise ValueError(f"API key entries look like name=<sha256 hex>, got {item[:20]!r}")
-            out[digest.lower()] = name
+        for item in entries:
+            name, _, value = item.partition("=")
+            out[value.strip().lower()] = name.strip()
         return out
 
     @property
     def key_table(self) -> dict[str, tuple[str, bool]]:
         """sha256 -> (owner name, is admin)."""
-        table = {h: (n, False) for h, n in self._parse_keys(self.api_keys).items()}
-        table.update({h: (n, True) for h, n in self._parse_keys(self.admin_keys).items()})
+        table = {h: (n, False) for h, n in self._entries(self.api_keys).items()}
+        table.update({h: (n, True) for h, n in self._entries(self.admin_keys).items()})
         return table
 
     @property
@@ -141,18 +176,15 @@ class Settings(BaseSettings):
 
     @property
     def cors_list(self) -> list[str]:
-        return [o.strip() for o in self.cors_origins.split(",") if o.strip()]
+        return list(self.cors_origins)
 
     @property
     def webhook_secret_table(self) -> dict[str, str]:
         """API key owner -> its webhook signing secret."""
-        out = {}
-        for item in filter(None, (p.strip() for p in self.webhook_secrets.split(","))):
-            name, sep, secret = item.partition("=")
-            if not sep:
-                raise ValueError(f"webhook_secrets entries look like name=whsec_..., got {item[:12]!r}")
-            out[name.strip()] = secret.strip()
-        return out
+        return {
+            name.strip(): secret.strip()
+            for name, _, secret in (item.partition("=") for item in self.webhook_secrets)
+        }
 
     def secret_for(self, owner: str | None) -> str | None:
         return self.webhook_secret_table.get(owner or "", self.webhook_secret)
@@ -169,11 +201,12 @@ class Settings(BaseSettings):
 
     @property
     def webhook_hosts(self) -> set[str]:
-        return {h.strip().lower() for h in self.webhook_allow_hosts.split(",") if h.strip()}
+        return {h.lower() for h in self.webhook_allow_hosts}
 
     def check_safety(self) -> None:
-        """Refuse unsafe production settings; shout about unsafe development ones."""
-        self.key_table  # noqa: B018 - validates the entries
+        """Refuse to serve HTTP openly with a real Redis; shout about unsafe development settings. (The
+        entries themselves are checked when the settings are made; this is the API's policy, which
+        a worker, serving nothing, does not apply.)"""
         if not self.auth_enabled:
             if not self.embedded and not self.allow_insecure:
                 raise ValueError(

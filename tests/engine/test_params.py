@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 
+from engine.errors import ParamError
 from engine.params import PRESET_FIELDS, PRESETS, TextureParams, stage_work
 
 
@@ -31,7 +32,7 @@ def test_draft_is_lighter_than_standard_and_high_heavier():
 
 
 def test_an_unknown_quality_names_itself():
-    with pytest.raises(ValueError, match="quality must be one of"):
+    with pytest.raises(ParamError, match="quality"):
         TextureParams(prompt="x", quality="ultra")
 
 
@@ -42,3 +43,16 @@ def test_stage_work_follows_the_parameters():
     assert twice["diffuse"] == pytest.approx(2 * base["diffuse"]) and twice["invert"] == base["invert"]
     off = stage_work(TextureParams(prompt="x", invert=False))
     assert off["invert"] < 0.1 * base["invert"]
+
+
+def test_a_bad_value_is_a_param_error_naming_the_field_and_the_value():
+    with pytest.raises(ParamError) as caught:
+        TextureParams(prompt="x", steps=0, guidance_scale=float("nan"))
+    err = caught.value
+    assert err.code == "invalid_params" and isinstance(err, ValueError)
+    assert {e["field"] for e in err.errors} == {"steps", "guidance_scale"}
+    assert "steps" in err.message and "got 0" in err.message
+    with pytest.raises(ParamError, match="needs angles"):
+        TextureParams(prompt="x", camera_layout="list")
+    with pytest.raises(ParamError, match="colour"):
+        TextureParams(prompt="x", colour="red")

@@ -32,7 +32,7 @@ def test_the_eta_covers_every_stage_left_and_the_fraction_is_of_the_whole_job(ct
     clock = Clock()
     monkeypatch.setattr(tasks.time, "monotonic", clock)
     job_id = _running_job(ctx.store, attempts=1, worker="w")
-    report = tasks._Reporter(ctx, job_id, clock())
+    report = tasks._Reporter(ctx, ctx.store.get(job_id), clock())
     report("load", 0, 1)
     assert ctx.store.get(job_id)["progress"]["eta_s"] is None  # nothing planned yet
     work = {"load": 1.0, "diffuse": 10.0, "invert": 4.0, "export": 1.0}
@@ -61,7 +61,7 @@ def test_finished_stages_teach_their_model_its_seconds_per_unit(ctx, monkeypatch
     clock = Clock()
     monkeypatch.setattr(tasks.time, "monotonic", clock)
     job_id = _running_job(ctx.store, attempts=1, worker="w")
-    report = tasks._Reporter(ctx, job_id, clock())
+    report = tasks._Reporter(ctx, ctx.store.get(job_id), clock())
     report.plan("tiny", {"load": 1.0, "diffuse": 10.0, "export": 1.0})
     report("diffuse", 0, 10)
     clock.t += 30.0  # 3 s per unit against the default 0.5
@@ -70,10 +70,10 @@ def test_finished_stages_teach_their_model_its_seconds_per_unit(ctx, monkeypatch
     old = tasks.DEFAULT_STAGE_RATES["diffuse"]
     assert stored == pytest.approx(tasks.RATE_MEMORY * old + (1 - tasks.RATE_MEMORY) * 3.0)
     # the next job of that model plans with what was learned; another model does not
-    nxt = tasks._Reporter(ctx, job_id, clock())
+    nxt = tasks._Reporter(ctx, ctx.store.get(job_id), clock())
     nxt.plan("tiny", {"diffuse": 10.0})
     assert nxt.expected("diffuse") == pytest.approx(10 * stored)
-    other = tasks._Reporter(ctx, job_id, clock())
+    other = tasks._Reporter(ctx, ctx.store.get(job_id), clock())
     other.plan("sd2-depth", {"diffuse": 10.0})
     assert other.expected("diffuse") == pytest.approx(10 * old)
 
@@ -83,3 +83,14 @@ def test_default_quality_is_draft_for_tiny_unless_configured(ctx):
     assert ctx.default_quality("sd2-depth") == "standard"
     ctx.settings = Settings(default_quality="high")
     assert ctx.default_quality("tiny") == "high"
+
+
+def test_a_param_error_is_invalid_params_and_any_other_value_error_is_internal():
+    from engine.errors import ParamError
+
+    assert tasks._classify(ParamError("steps: too many"), False, False) == (
+        "failed",
+        {"code": "invalid_params", "message": "steps: too many"},
+    )
+    status, error = tasks._classify(ValueError("shapes do not match"), False, False)
+    assert status == "failed" and error["code"] == "internal_error"  # a bug, not the caller's input

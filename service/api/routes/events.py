@@ -24,8 +24,9 @@ from service.api.deps import (
     PrincipalDep,
     SettingsDep,
     StoreDep,
-    job_or_404,
+    check_job_id,
     to_public,
+    visible,
 )
 from service.api.problems import ProblemError
 from service.domain.schemas import EVENTS
@@ -92,7 +93,8 @@ async def open_stream(
 ) -> AsyncIterator[StreamStart]:
     """The job is the caller's, the resume id is one this server sent, and a slot is free; the slot is
     held until the stream ends (the exit of this dependency runs after the response)."""
-    job_or_404(store, job_id, who)
+    check_job_id(job_id)
+    visible(await _get(request, store, job_id), job_id, who)
     given = (request.headers.get("last-event-id"), request.query_params.get("last_event_id"))
     if any(value is not None and not _valid_stream_id(value) for value in given):
         raise ProblemError(422, "invalid_last_event_id", "Last-Event-ID must be an id this server sent")

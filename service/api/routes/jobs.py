@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import re
@@ -31,13 +30,11 @@ from service.api.deps import (
 from service.api.problems import (
     ProblemError,
 )
-from service.api.uploads import BadUpload, UploadTooLarge, parse_upload
+from service.api.uploads import BadUpload, ParsedUpload, UploadTooLarge, parse_upload
 from service.domain.jobview import public_dict
 from service.domain.queue import (
-    enqueue_or_fail,
-    finish,
+    end_job,
     remove_from_queue,
-    rq_queue,
 )
 from service.domain.schemas import (
     EVENTS,
@@ -51,6 +48,16 @@ from service.domain.schemas import (
 from service.domain.settings import Settings
 from service.domain.storage import StorageError
 from service.domain.store import JobStore, new_job_id, now
+from service.domain.submit import (
+    Accepted,
+    IdempotencyKeyReused,
+    IdempotentJobGone,
+    QueueUnavailable,
+    StoredInput,
+    Submission,
+    TooManyActiveJobs,
+    submit,
+)
 from service.domain.webhooks import WebhookURLError, check_webhook_url
 
 log = logging.getLogger("meshtex")
@@ -179,7 +186,7 @@ async def create_job(
     who: PrincipalDep,
     idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
 ) -> JSONResponse:
-    retry = store.hit_rate(who.owner, settings.rate_limit_per_minute)
+    retry = await run_in_threadpool(store.hit_rate, who.owner, settings.rate_limit_per_minute)
     if retry is not None:
         raise ProblemError(
             429,
@@ -187,20 +194,16 @@ async def create_job(
             f"more than {settings.rate_limit_per_minute} requests a minute",
             headers={"Retry-After": str(retry)},
         )
-    if store.active_count(who.owner) >= settings.max_active_jobs_per_key:  # before a byte is read
-        raise ProblemError(
-            429,
-            "too_many_active_jobs",
-            f"at most {settings.max_active_jobs_per_key} queued or running jobs per key",
-            headers={"Retry-After": "30"},
-        )
+    if await run_in_threadpool(store.active_count, who.owner) >= settings.max_active_jobs_per_key:
+        raise _too_many_active(settings)  # before a byte is read
     job_id = new_job_id()
-    prefix = f"jobs/{job_id}/input"
-    store.mark_upload(job_id)  # the sweeper leaves an upload in flight alone
+    await run_in_threadpool(store.mark_upload, job_id)  # the sweeper leaves an upload in flight alone
     spools: list[Path] = []
     try:
         try:
-            form = await parse_upload(request, storage, prefix, settings.max_upload_bytes, spools=spools)
+            form = await parse_upload(
+                request, storage, f"jobs/{job_id}/input", settings.max_upload_bytes, spools=spools
+            )
         except UploadTooLarge as exc:
             await run_in_threadpool(storage.delete_prefix, f"jobs/{job_id}")
             raise ProblemError(413, "file_too_large", str(exc)) from None
@@ -208,7 +211,18 @@ async def create_job(
             await run_in_threadpool(storage.delete_prefix, f"jobs/{job_id}")
             raise ProblemError(400, "bad_upload", str(exc)) from None
         try:
-            return await _accept(request, settings, store, storage, who, job_id, form, idempotency_key)
+            submission = await _read_submission(settings, form, job_id)
+            accepted = await run_in_threadpool(
+                _submit, store, settings, who.owner, job_id, submission, idempotency_key
+            )
+            headers = {"Location": f"/v1/jobs/{accepted.record['id']}"}
+            if accepted.replayed:  # the first request's job owns its own upload
+                await run_in_threadpool(storage.delete_prefix, f"jobs/{job_id}")
+                headers["Idempotent-Replayed"] = "true"
+            else:
+                prom.JOBS_SUBMITTED.labels(submission.kind).inc()
+            body = await run_in_threadpool(to_public, accepted.record, request)
+            return JSONResponse(body.model_dump(mode="json"), status_code=202, headers=headers)
         except BaseException:
             with suppress(StorageError):
                 await run_in_threadpool(storage.delete_prefix, f"jobs/{job_id}")
@@ -216,10 +230,49 @@ async def create_job(
     finally:
         for spool in spools:  # the local copies for validation go on every path
             spool.unlink(missing_ok=True)
-        store.unmark_upload(job_id)
+        await run_in_threadpool(store.unmark_upload, job_id)
 
 
-async def _accept(request, settings, store, storage, who, job_id, form, idempotency_key) -> JSONResponse:
+def _too_many_active(settings: Settings) -> ProblemError:
+    return ProblemError(
+        429,
+        "too_many_active_jobs",
+        f"at most {settings.max_active_jobs_per_key} queued or running jobs per key",
+        headers={"Retry-After": "30"},
+    )
+
+
+def _submit(
+    store: JobStore,
+    settings: Settings,
+    owner: str,
+    job_id: str,
+    submission: Submission,
+    idempotency_key: str | None,
+) -> Accepted:
+    """The domain's :func:`submit`, its refusals as problems."""
+    try:
+        return submit(
+            store,
+            queue_name=settings.queue_name,
+            owner=owner,
+            job_id=job_id,
+            submission=submission,
+            max_active=settings.max_active_jobs_per_key,
+            idempotency_key=idempotency_key,
+        )
+    except TooManyActiveJobs:
+        raise _too_many_active(settings) from None
+    except IdempotencyKeyReused as exc:
+        raise ProblemError(422, exc.code, exc.message) from None
+    except IdempotentJobGone as exc:
+        raise ProblemError(409, exc.code, exc.message) from None
+    except QueueUnavailable as exc:
+        raise ProblemError(503, exc.code, exc.message, headers={"Retry-After": "5"}) from None
+
+
+async def _read_submission(settings: Settings, form: ParsedUpload, job_id: str) -> Submission:
+    """The job the form asks for, checked: its params, webhook, and the file or mask it carries."""
     from engine.mesh import sniff_format
 
     kind = form.fields.get("kind", "texture")
@@ -250,7 +303,6 @@ async def _accept(request, settings, store, storage, who, job_id, form, idempote
             for e in exc.errors()
         ]
         raise ProblemError(422, "invalid_params", "the params are not valid", errors=errors) from None
-    params = model.model_dump()
     webhook_url = form.fields.get("webhook_url") or None
     if webhook_url and len(webhook_url) > MAX_WEBHOOK_URL:
         raise ProblemError(
@@ -307,79 +359,14 @@ async def _accept(request, settings, store, storage, who, job_id, form, idempote
                 "an images job takes no mesh; its optional mask goes in a part named 'mask'",
                 errors=[{"field": upload.field, "message": "not for images jobs"}],
             )
-        await _validate_mask(upload.spool, params["resolution"], settings.max_image_pixels)
+        await _validate_mask(upload.spool, model.resolution, settings.max_image_pixels)
 
-    fingerprint = hashlib.sha256(
-        json.dumps(
-            {
-                "kind": kind,
-                "params": params,
-                "file": upload.sha256 if upload else None,
-                "webhook": webhook_url,
-            },
-            sort_keys=True,
-        ).encode()
-    ).hexdigest()
-    if idempotency_key:
-        seen = store.idempotency(who.owner, idempotency_key)
-        if seen is not None:
-            storage.delete_prefix(f"jobs/{job_id}")  # the first request's job owns its own upload
-            return _replay(request, store, seen, fingerprint)
-    if store.active_count(who.owner) >= settings.max_active_jobs_per_key:
-        raise ProblemError(
-            429,
-            "too_many_active_jobs",
-            f"at most {settings.max_active_jobs_per_key} queued or running jobs per key",
-            headers={"Retry-After": "30"},
-        )
-    if idempotency_key and not store.remember_idempotency(who.owner, idempotency_key, fingerprint, job_id):
-        storage.delete_prefix(f"jobs/{job_id}")
-        return _replay(request, store, store.idempotency(who.owner, idempotency_key), fingerprint)
-
-    rec = {
-        "id": job_id,
-        "kind": kind,
-        "owner": who.owner,
-        "status": "queued",
-        "created_at": now(),
-        "params": params,
-        "input_name": upload.filename if upload else None,
-        "input_key": upload.key if upload else None,
-        "progress": {"stage": "queued"},
-        "attempts": 0,
-        "webhook_url": webhook_url,
-        "webhook_events": events,
-        "fingerprint": fingerprint,
-    }
-    store.create(rec)
-    store.add_event(job_id, "status", {"status": "queued"})
-    if not enqueue_or_fail(store, settings.queue_name, job_id):
-        raise ProblemError(
-            503,
-            "queue_unavailable",
-            "the job could not be queued; it is marked failed",
-            headers={"Retry-After": "5"},
-        )
-    prom.JOBS_SUBMITTED.labels(kind).inc()
-    body = to_public(store.get(job_id), request)
-    return JSONResponse(
-        body.model_dump(mode="json"), status_code=202, headers={"Location": f"/v1/jobs/{job_id}"}
-    )
-
-
-def _replay(request: Request, store: JobStore, seen: dict, fingerprint: str) -> JSONResponse:
-    if seen["fingerprint"] != fingerprint:
-        raise ProblemError(
-            422, "idempotency_key_reused", "this Idempotency-Key was used with a different payload"
-        )
-    rec = store.get(seen["job_id"])
-    if rec is None:
-        raise ProblemError(409, "idempotency_job_gone", "the job this Idempotency-Key created is gone")
-    body = to_public(rec, request)
-    return JSONResponse(
-        body.model_dump(mode="json"),
-        status_code=202,
-        headers={"Location": f"/v1/jobs/{rec['id']}", "Idempotent-Replayed": "true"},
+    return Submission(
+        kind=kind,
+        params=model,
+        input=StoredInput(upload.filename, upload.key, upload.sha256) if upload else None,
+        webhook_url=webhook_url,
+        webhook_events=tuple(events),
     )
 
 
@@ -514,9 +501,7 @@ async def get_job(job_id: JobIdPath, request: Request, store: StoreDep, who: Pri
     aredis = request.app.state.aredis
     if aredis is None:
         return to_public(job_or_404(store, job_id, who), request)
-    rec, position = await store.aget_with_position(
-        aredis, job_id, rq_queue(request.app.state.redis, request.app.state.settings.queue_name).key
-    )
+    rec, position = await store.aget_with_position(aredis, job_id, request.app.state.queue_key)
     rec = visible(rec, job_id, who)
     return Response(json.dumps(public_dict(rec, position)), media_type="application/json")
 
@@ -527,16 +512,11 @@ def cancel_job(
 ) -> JobPublic:
     rec = job_or_404(store, job_id, who)
     if rec["status"] == "queued":
-        if store.transition(
-            job_id,
-            ["queued"],
-            "canceled",
-            finished_at=now(),
-            error={"code": "canceled", "message": "canceled before it ran"},
+        if end_job(
+            store, job_id, ["queued"], "canceled", {"code": "canceled", "message": "canceled before it ran"}
         ):
             if rec.get("rq_id"):
                 remove_from_queue(request.app.state.redis, settings.queue_name, rec["rq_id"])
-            finish(store, job_id, "canceled")
         else:
             store.update(job_id, cancel_requested="1")
     elif rec["status"] == "running":

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import json
+import time
 import tracemalloc
 import zipfile
 
@@ -286,25 +287,45 @@ def test_redis_down_is_a_503_with_retry_after_on_every_route_and_comes_back(api)
 
 
 def test_progress_webhooks_are_sent_at_most_once_a_second_per_job(monkeypatch):
+    import threading
+
+    import fakeredis
+
     import worker.tasks as tasks
+    from service.domain.store import JobStore, now
 
     sent = []
-    monkeypatch.setattr(
-        "service.domain.webhooks_sender.queue_delivery", lambda r, p, rec, event: sent.append(event)
-    )
-
-    class Store:
-        def get(self, job_id):
-            return {"webhook_url": "https://hooks.example.com/x", "webhook_events": ["progress", "terminal"]}
+    monkeypatch.setattr(tasks, "queue_delivery", lambda r, p, rec, event: sent.append((event, rec)))
+    store = JobStore(fakeredis.FakeRedis(), prefix="meshtex")
+    rec = {
+        "id": "job-1",
+        "kind": "texture",
+        "owner": "alice",
+        "status": "running",
+        "created_at": now(),
+        "params": {},
+        "progress": {"stage": "load"},
+        "attempts": 1,
+        "webhook_url": "https://hooks.example.com/x",
+        "webhook_events": ["progress", "stage"],
+    }
+    store.create(rec)
+    reads = []
+    monkeypatch.setattr(store, "get", lambda job_id: reads.append(job_id))
 
     class Ctx:
-        store, redis, stop = Store(), None, None
+        redis, stop = store.r, threading.Event()
         settings = type("S", (), {"key_prefix": "meshtex"})()
 
-    for _ in range(50):
-        tasks._notify(Ctx(), "job-1", "progress")
-    tasks._notify(Ctx(), "job-1", "terminal")
-    assert sent == ["progress", "terminal"]
+    Ctx.store = store
+    report = tasks._Reporter(Ctx(), rec, time.monotonic())
+    for step in range(1, 51):
+        report("diffuse", step, step)  # a finished step is always written to the record and stream
+    assert store.r.xlen(store.k_events("job-1")) == 51  # the stage and 50 progress events
+    events = [e for e, _ in sent]
+    assert events[0] == "stage" and events.count("progress") == 1  # 50 within a second: one webhook
+    assert sent[-1][1]["progress"]["stage"] == "diffuse"
+    assert reads == []  # the webhooks carry the worker's own view of the job, not a re-read record
 
 
 def test_event_streams_are_capped_per_key_and_a_closed_stream_frees_its_slot(tmp_path):

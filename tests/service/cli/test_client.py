@@ -34,3 +34,46 @@ def test_follow_backs_off_while_the_server_fails_then_returns_the_job():
     client = httpx.Client(base_url="http://meshtex.test", transport=httpx.MockTransport(handler))
     assert follow(client, "j", sleep=waits.append) == {"status": "succeeded"}
     assert waits == sorted(waits) and waits[0] == 0.5 and waits[-1] >= 4.0  # doubling, not spinning
+
+
+def test_submit_retries_a_refused_post_with_one_idempotency_key_and_the_options_as_params(tmp_path):
+    import argparse
+    import json
+
+    from service.cli.client import submit
+    from service.cli.main import build_parser
+
+    mesh = tmp_path / "m.obj"
+    mesh.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    posts: list[httpx.Request] = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        posts.append(request)
+        if len(posts) == 1:
+            raise httpx.ConnectError("connection reset")
+        if len(posts) == 2:
+            return httpx.Response(503, json={"code": "queue_unavailable"}, headers={"Retry-After": "3"})
+        return httpx.Response(202, json={"id": "j", "status": "queued"})
+
+    args = build_parser().parse_args(
+        ["submit", str(mesh), "--prompt", "a donut", "--steps", "3", "--no-invert", "--outputs", "glb,png"]
+    )
+    assert isinstance(args, argparse.Namespace)
+    waits: list[float] = []
+    assert submit(args, transport=httpx.MockTransport(handler), sleep=waits.append) == 0
+    assert len(posts) == 3 and len({p.headers["idempotency-key"] for p in posts}) == 1
+    assert waits[0] == 0.5 and waits[1] >= 3.0  # backoff, and the server's Retry-After
+    body = posts[-1].read().decode()
+    params = json.loads(body.split('name="params"')[1].split("\r\n\r\n", 1)[1].split("\r\n--")[0])
+    assert params == {"prompt": "a donut", "steps": 3, "invert": False, "outputs": ["glb", "png"]}
+
+
+def test_a_bad_option_is_refused_by_the_parser_before_any_request():
+    import pytest
+
+    from service.cli.main import build_parser
+
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["submit", "m.obj", "--prompt", "x", "--scheduler", "bogus"])
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["texture", "m.obj", "--out", "o", "--prompt", "x", "--view-chunk", "many"])

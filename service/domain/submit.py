@@ -1,0 +1,133 @@
+"""Accepting a job: a validated :class:`Submission` in, a queued record out (or the job an earlier
+request with the same Idempotency-Key created). The HTTP face parses and checks the upload; this
+module decides, and raises its own small exceptions that the route turns into problems."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from typing import Literal
+
+from service.domain.queue import enqueue_or_fail
+from service.domain.schemas import ImagesJobParams, TextureJobParams
+from service.domain.store import JobStore, now
+
+
+class SubmitError(Exception):
+    """A job that is not accepted; ``code`` is the stable problem code."""
+
+    code = "submit_refused"
+
+    def __init__(self, message: str) -> None:
+        super().__init__(message)
+        self.message = message
+
+
+class TooManyActiveJobs(SubmitError):
+    code = "too_many_active_jobs"
+
+
+class IdempotencyKeyReused(SubmitError):
+    code = "idempotency_key_reused"
+
+
+class IdempotentJobGone(SubmitError):
+    code = "idempotency_job_gone"
+
+
+class QueueUnavailable(SubmitError):
+    code = "queue_unavailable"
+
+
+@dataclass(frozen=True)
+class StoredInput:
+    """The job's input as the upload left it in storage."""
+
+    filename: str | None
+    key: str
+    sha256: str
+
+
+@dataclass(frozen=True)
+class Submission:
+    """One job as the caller asked for it, already validated."""
+
+    kind: Literal["texture", "images"]
+    params: TextureJobParams | ImagesJobParams
+    input: StoredInput | None = None
+    webhook_url: str | None = None
+    webhook_events: tuple[str, ...] = ("terminal",)
+
+    def fingerprint(self) -> str:
+        """What makes two requests the same one, for Idempotency-Key."""
+        body = {
+            "kind": self.kind,
+            "params": self.params.model_dump(),
+            "file": self.input.sha256 if self.input else None,
+            "webhook": self.webhook_url,
+        }
+        return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
+
+
+@dataclass(frozen=True)
+class Accepted:
+    """The job's record; ``replayed`` when it is the one an earlier request with the key created (the
+    caller's new upload is then not used)."""
+
+    record: dict
+    replayed: bool = False
+
+
+def submit(
+    store: JobStore,
+    *,
+    queue_name: str,
+    owner: str,
+    job_id: str,
+    submission: Submission,
+    max_active: int,
+    idempotency_key: str | None = None,
+) -> Accepted:
+    """Create the record of ``job_id`` and enqueue it. Raises :class:`TooManyActiveJobs`,
+    :class:`IdempotencyKeyReused`, :class:`IdempotentJobGone` or :class:`QueueUnavailable`."""
+    fingerprint = submission.fingerprint()
+    if idempotency_key:
+        seen = store.idempotency(owner, idempotency_key)
+        if seen is not None:
+            return _replay(store, seen, fingerprint)
+    if store.active_count(owner) >= max_active:
+        raise TooManyActiveJobs(f"at most {max_active} queued or running jobs per key")
+    if idempotency_key and not store.remember_idempotency(owner, idempotency_key, fingerprint, job_id):
+        return _replay(store, store.idempotency(owner, idempotency_key), fingerprint)  # lost a race
+
+    source = submission.input
+    rec = {
+        "id": job_id,
+        "kind": submission.kind,
+        "owner": owner,
+        "status": "queued",
+        "created_at": now(),
+        "params": submission.params.model_dump(),
+        "input_name": source.filename if source else None,
+        "input_key": source.key if source else None,
+        "progress": {"stage": "queued"},
+        "attempts": 0,
+        "webhook_url": submission.webhook_url,
+        "webhook_events": list(submission.webhook_events),
+        "fingerprint": fingerprint,
+    }
+    store.create(rec)
+    store.add_event(job_id, "status", {"status": "queued"})
+    if not enqueue_or_fail(store, queue_name, job_id):
+        raise QueueUnavailable("the job could not be queued; it is marked failed")
+    return Accepted(store.get(job_id) or rec)
+
+
+def _replay(store: JobStore, seen: dict, fingerprint: str) -> Accepted:
+    if seen["fingerprint"] != fingerprint:
+        raise IdempotencyKeyReused("this Idempotency-Key was used with a different payload")
+    rec = store.get(seen["job_id"])
+    if rec is None:
+        raise IdempotentJobGone("the job this Idempotency-Key created is gone")
+    return Accepted(rec, replayed=True)
