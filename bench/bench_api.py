@@ -174,6 +174,8 @@ class Stack:
             "MESHTEX_MAX_ACTIVE_JOBS_PER_KEY": "1000000",
             "MESHTEX_MAX_UPLOAD_BYTES": "300000000",
             "MESHTEX_SSE_PING_S": str(self.sse_ping_s),
+            # one anonymous caller opens every stream: capacity, not the per-key cap, is measured
+            "MESHTEX_MAX_EVENT_STREAMS_PER_KEY": "1000",
         }
 
     def server(self, kind: str) -> tuple[subprocess.Popen, int]:
@@ -905,7 +907,7 @@ def bench_breakdown(args) -> dict:
             "fingerprint": "0" * 64,
         }
         store.create(rec)
-        store.update(job_id, rq_id=enqueue(r, settings.queue_name, job_id, 0))
+        store.update(job_id, rq_id=enqueue(r, settings.queue_name, job_id))
         full = store.get(job_id)
         fake = SimpleNamespace(app=SimpleNamespace(state=SimpleNamespace(settings=settings, redis=r)))
         key = store.k_job(job_id)

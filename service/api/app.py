@@ -8,6 +8,7 @@ enqueues ``worker.tasks.run_job`` by dotted path with the job id.
 from __future__ import annotations
 
 import asyncio
+import gc
 import hashlib
 import logging
 import time
@@ -16,11 +17,13 @@ from contextlib import asynccontextmanager, suppress
 from fastapi import FastAPI
 from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
+from fastapi.routing import APIRoute
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.staticfiles import StaticFiles
 
 from service.api import metrics as prom
+from service.api.deps import get_principal, security_schemes
 from service.api.problems import (
     PROBLEM,
     ProblemError,
@@ -49,6 +52,7 @@ from service.domain.storage import StorageError, StorageUnavailable, open_storag
 from service.domain.store import JobStore
 
 log = logging.getLogger("meshtex")
+ROUTERS = (jobs.router, artifacts.router, events.router, system.router, system.root)
 EVENT_STREAM = "text/event-stream"
 
 
@@ -85,6 +89,9 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
                 settings.storage_url,
                 exc,
             )
+        # what start-up made (modules, routes, schemas) lives as long as the process: out of the
+        # collector's sight, so that a full collection under load does not walk it and stall the loop
+        gc.freeze()
         stop = asyncio.Event()
         task = asyncio.create_task(_reaper(app, stop))
         try:
@@ -141,7 +148,7 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
             expose_headers=["Location", "ETag"],
         )
     prom.install(app)
-    for routes in (jobs.router, artifacts.router, events.router, system.router, system.root):
+    for routes in ROUTERS:
         app.include_router(routes)
     app.add_middleware(SecurityHeaders, csp=_dashboard_csp())
 
@@ -163,6 +170,13 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
             for model in (TextureJobParams, ImagesJobParams, Problem):
                 ref = "#/components/schemas/{model}"
                 components[model.__name__] = model.model_json_schema(ref_template=ref)
+            schemes, requirement = security_schemes()  # declared here, not solved per request
+            schema["components"]["securitySchemes"] = schemes
+            for route in (r for routes in ROUTERS for r in routes.routes):
+                if isinstance(route, APIRoute) and route.include_in_schema and _takes_caller(route.dependant):
+                    for method in route.methods:
+                        ops = schema["paths"][route.path_format]
+                        ops[method.lower()] = _with_security(ops[method.lower()], requirement)
             for path in schema["paths"].values():  # the spec is OpenAPI 3.1, which has no itemSchema
                 for op in path.values():
                     sse = op.get("responses", {}).get("200", {}).get("content", {}).get(EVENT_STREAM)
@@ -174,6 +188,23 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
     app.openapi = openapi_with_params
 
     return app
+
+
+def _with_security(op: dict, requirement: list[dict]) -> dict:
+    """``op`` with its security requirement where FastAPI puts it: before the parameters, if any."""
+    security = [{name: list(scopes) for name, scopes in r.items()} for r in requirement]
+    if "parameters" not in op:
+        return {**op, "security": security}
+    out = {}
+    for key, value in op.items():
+        if key == "parameters":
+            out["security"] = security
+        out[key] = value
+    return out
+
+
+def _takes_caller(dependant) -> bool:
+    return any(d.call is get_principal or _takes_caller(d) for d in dependant.dependencies)
 
 
 def _limits_text(settings: Settings) -> str:

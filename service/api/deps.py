@@ -8,7 +8,7 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 from fastapi import Path as PathParam
-from fastapi.security import APIKeyHeader, HTTPAuthorizationCredentials, HTTPBearer
+from fastapi.security import APIKeyHeader, HTTPBearer
 
 from service.api.problems import (
     ProblemError,
@@ -72,12 +72,30 @@ def principal_for(request: Request, key: str | None) -> Principal:
     return Principal(*entry)
 
 
-async def get_principal(
-    request: Request,
-    bearer: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer_scheme)],
-    api_key: Annotated[str | None, Depends(api_key_scheme)],
-) -> Principal:
-    return principal_for(request, api_key or (bearer.credentials.strip() if bearer else None))
+def presented_key(request: Request) -> str | None:
+    """The API key a request carries: ``X-API-Key``, else ``Authorization: Bearer KEY``."""
+    key = request.headers.get("x-api-key")
+    if key:
+        return key
+    scheme, _, credentials = (request.headers.get("authorization") or "").partition(" ")
+    return credentials.strip() or None if scheme.lower() == "bearer" else None
+
+
+async def get_principal(request: Request) -> Principal:
+    """The caller. One dependency that reads both headers itself: the two schemes are declared in the
+    spec (:func:`security_schemes`) rather than solved per request, on the hottest path there is."""
+    return principal_for(request, presented_key(request))
+
+
+def security_schemes() -> tuple[dict, list[dict]]:
+    """The spec's securitySchemes and the requirement of the operations that take a caller."""
+    from fastapi.encoders import jsonable_encoder
+
+    schemes = {
+        s.scheme_name: jsonable_encoder(s.model, by_alias=True, exclude_none=True)
+        for s in (bearer_scheme, api_key_scheme)
+    }
+    return schemes, [{name: []} for name in schemes]
 
 
 SettingsDep = Annotated[Settings, Depends(get_settings)]

@@ -495,9 +495,11 @@ def list_jobs(
 
 
 @router.get("/jobs/{job_id}", response_model=JobPublic, summary="One job")
-async def get_job(job_id: JobIdPath, request: Request, store: StoreDep, who: PrincipalDep) -> Response:
-    # the hot polling path: asyncio Redis, no thread hops
+async def get_job(job_id: JobIdPath, request: Request, who: PrincipalDep) -> Response:
+    # the hot polling path: asyncio Redis in one round trip, no thread hop, the fewest dependencies
+    # (each costs a solve per request), the JSON written straight from the record
     check_job_id(job_id)
+    store: JobStore = request.app.state.store
     aredis = request.app.state.aredis
     if aredis is None:
         return to_public(job_or_404(store, job_id, who), request)

@@ -11,7 +11,7 @@ from starlette.concurrency import run_in_threadpool
 
 from engine.params import MODELS
 from service.api import metrics as prom
-from service.api.deps import PrincipalDep, SettingsDep, StoreDep, principal_for
+from service.api.deps import PrincipalDep, SettingsDep, StoreDep, presented_key, principal_for
 from service.domain.queue import rq_queue
 from service.domain.schemas import Health, ModelInfo, ModelList
 
@@ -77,11 +77,7 @@ def readyz(request: Request) -> JSONResponse:
 @root.get("/metrics", summary="Prometheus metrics", response_class=Response)
 async def metrics(request: Request, settings: SettingsDep, store: StoreDep) -> Response:
     if settings.metrics_require_key:
-        key = request.headers.get("x-api-key")
-        auth = request.headers.get("authorization") or ""
-        if key is None and auth.lower().startswith("bearer "):
-            key = auth[7:].strip()
-        principal_for(request, key)
+        principal_for(request, presented_key(request))
     return await run_in_threadpool(prom.render, store, rq_queue(request.app.state.redis, settings.queue_name))
 
 
