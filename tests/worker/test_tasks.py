@@ -3,6 +3,8 @@ stage rates learned per model; the worker's default quality."""
 
 from __future__ import annotations
 
+import time
+
 import fakeredis
 import pytest
 
@@ -94,3 +96,45 @@ def test_a_param_error_is_invalid_params_and_any_other_value_error_is_internal()
     )
     status, error = tasks._classify(ValueError("shapes do not match"), False, False)
     assert status == "failed" and error["code"] == "internal_error"  # a bug, not the caller's input
+
+
+def test_progress_webhooks_are_sent_at_most_once_a_second_per_job(monkeypatch):
+    import threading
+
+    import fakeredis
+
+    import worker.tasks as tasks
+    from service.domain.store import JobStore, now
+
+    sent = []
+    monkeypatch.setattr(tasks, "queue_delivery", lambda r, p, rec, event: sent.append((event, rec)))
+    store = JobStore(fakeredis.FakeRedis(), prefix="meshtex")
+    rec = {
+        "id": "job-1",
+        "kind": "texture",
+        "owner": "alice",
+        "status": "running",
+        "created_at": now(),
+        "params": {},
+        "progress": {"stage": "load"},
+        "attempts": 1,
+        "webhook_url": "https://hooks.example.com/x",
+        "webhook_events": ["progress", "stage"],
+    }
+    store.create(rec)
+    reads = []
+    monkeypatch.setattr(store, "get", lambda job_id: reads.append(job_id))
+
+    class Ctx:
+        redis, stop = store.r, threading.Event()
+        settings = type("S", (), {"key_prefix": "meshtex"})()
+
+    Ctx.store = store
+    report = tasks._Reporter(Ctx(), rec, time.monotonic())
+    for step in range(1, 51):
+        report("diffuse", step, step)  # a finished step is always written to the record and stream
+    assert store.r.xlen(store.k_events("job-1")) == 51  # the stage and 50 progress events
+    events = [e for e, _ in sent]
+    assert events[0] == "stage" and events.count("progress") == 1  # 50 within a second: one webhook
+    assert sent[-1][1]["progress"]["stage"] == "diffuse"
+    assert reads == []  # the webhooks carry the worker's own view of the job, not a re-read record

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from tests.hostile_corpus import write
-from tests.service.api.test_api import post
+from tests.service.api.routes.test_jobs import post
 from tests.service.conftest import FAST, auth, make_stack
 
 pytestmark = pytest.mark.slow

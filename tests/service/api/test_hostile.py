@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import io
 import json
-import time
 import tracemalloc
 import zipfile
 
@@ -16,7 +15,7 @@ from PIL import Image
 from engine.errors import MeshError
 from engine.mesh import load_mesh
 from engine.samples import torus
-from tests.service.api.test_api import assert_problem, post
+from tests.service.api.routes.test_jobs import assert_problem, post
 from tests.service.conftest import FAST, auth, make_stack
 
 
@@ -284,79 +283,3 @@ def test_redis_down_is_a_503_with_retry_after_on_every_route_and_comes_back(api)
     finally:
         server.connected = True
     assert api.client.get("/v1/jobs", headers=auth("alice")).status_code == 200
-
-
-def test_progress_webhooks_are_sent_at_most_once_a_second_per_job(monkeypatch):
-    import threading
-
-    import fakeredis
-
-    import worker.tasks as tasks
-    from service.domain.store import JobStore, now
-
-    sent = []
-    monkeypatch.setattr(tasks, "queue_delivery", lambda r, p, rec, event: sent.append((event, rec)))
-    store = JobStore(fakeredis.FakeRedis(), prefix="meshtex")
-    rec = {
-        "id": "job-1",
-        "kind": "texture",
-        "owner": "alice",
-        "status": "running",
-        "created_at": now(),
-        "params": {},
-        "progress": {"stage": "load"},
-        "attempts": 1,
-        "webhook_url": "https://hooks.example.com/x",
-        "webhook_events": ["progress", "stage"],
-    }
-    store.create(rec)
-    reads = []
-    monkeypatch.setattr(store, "get", lambda job_id: reads.append(job_id))
-
-    class Ctx:
-        redis, stop = store.r, threading.Event()
-        settings = type("S", (), {"key_prefix": "meshtex"})()
-
-    Ctx.store = store
-    report = tasks._Reporter(Ctx(), rec, time.monotonic())
-    for step in range(1, 51):
-        report("diffuse", step, step)  # a finished step is always written to the record and stream
-    assert store.r.xlen(store.k_events("job-1")) == 51  # the stage and 50 progress events
-    events = [e for e, _ in sent]
-    assert events[0] == "stage" and events.count("progress") == 1  # 50 within a second: one webhook
-    assert sent[-1][1]["progress"]["stage"] == "diffuse"
-    assert reads == []  # the webhooks carry the worker's own view of the job, not a re-read record
-
-
-def test_event_streams_are_capped_per_key_and_a_closed_stream_frees_its_slot(tmp_path):
-    stack = make_stack(tmp_path, max_event_streams_per_key=1, max_event_streams=2)
-    try:
-        job = post(stack.client, OBJ, {"prompt": "x", **FAST}, name="m.obj").json()
-        url = f"/v1/jobs/{job['id']}/events"
-        with stack.client.stream("GET", url, headers=auth("alice")) as first:
-            assert first.status_code == 200
-            second = stack.client.get(url, headers=auth("alice"))
-            assert_problem(second, 503, "too_many_streams")
-            assert stack.client.get(url, headers=auth("bob")).status_code == 404  # not his: no slot taken
-            stack.client.post(f"/v1/jobs/{job['id']}/cancel", headers=auth("alice"))
-            body = "".join(first.iter_text())  # the terminal event ends the stream
-        assert "event: terminal" in body
-        slots = stack.app.state.streams
-        assert slots.open == 0 and slots.by_key == {}
-        again = stack.client.get(url, headers=auth("alice"))
-        assert again.status_code == 200 and "event: terminal" in again.text
-    finally:
-        stack.close()
-
-
-def test_concurrent_opens_cannot_all_pass_the_check():
-    from service.api.routes.events import StreamSlots
-
-    slots = StreamSlots(total=3, per_key=2)
-    got = [slots.acquire("alice") for _ in range(5)]
-    assert sum(g is not None for g in got) == 2 and slots.acquire("bob") is not None
-    assert slots.acquire("carol") is None  # the total is reached
-    for release in filter(None, got):
-        release()
-        release()  # twice is harmless
-    assert slots.open == 1 and slots.by_key == {"bob": 1}

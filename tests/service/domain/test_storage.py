@@ -12,7 +12,7 @@ import pytest
 
 from service.domain.storage import StorageError, StorageUnavailable, open_storage
 from tests.s3server import s3_server
-from tests.service.api.test_api import assert_problem, post, wait_for
+from tests.service.api.routes.test_jobs import assert_problem, post, wait_for
 from tests.service.conftest import FAST, auth, make_stack
 
 BUCKET = "meshtex-test"

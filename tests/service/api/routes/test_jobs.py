@@ -297,18 +297,6 @@ def test_webhook_urls_to_internal_addresses_are_refused(stack, glb):
         assert body["errors"][0]["field"] == "webhook_url"
 
 
-def test_health_readiness_and_openapi_in_sync(stack):
-    from pathlib import Path
-
-    from service.api.openapi import openapi_yaml
-
-    assert stack.client.get("/healthz").json()["status"] == "ok"
-    ready = stack.client.get("/readyz")
-    assert ready.status_code == 503 and "0 live" in ready.json()["checks"]["workers"]  # no worker yet
-    on_disk = (Path(__file__).resolve().parents[3] / "openapi.yaml").read_text()
-    assert on_disk == openapi_yaml(), "openapi.yaml is stale: run `meshtex openapi > openapi.yaml`"
-
-
 def test_a_body_that_is_not_multipart_is_400(stack):
     resp = stack.client.post(
         "/v1/jobs", content=b'{"prompt": "x"}', headers={**auth("alice"), "Content-Type": "application/json"}

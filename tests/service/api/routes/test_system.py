@@ -1,0 +1,15 @@
+"""The service's own routes: health, readiness, and the published spec in step with the app."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def test_health_readiness_and_openapi_in_sync(stack):
+    from service.api.openapi import openapi_yaml
+
+    assert stack.client.get("/healthz").json()["status"] == "ok"
+    ready = stack.client.get("/readyz")
+    assert ready.status_code == 503 and "0 live" in ready.json()["checks"]["workers"]  # no worker yet
+    on_disk = (Path(__file__).resolve().parents[4] / "openapi.yaml").read_text()
+    assert on_disk == openapi_yaml(), "openapi.yaml is stale: run `meshtex openapi > openapi.yaml`"
