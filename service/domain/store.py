@@ -64,6 +64,12 @@ return {rec, pos}
 """
 
 
+def webhook_keys(prefix: str) -> tuple[str, str]:
+    """The webhook deliveries waiting to be sent (a list) and those waiting to be retried (a sorted set
+    by due time); shared by every API and worker process with the same key prefix."""
+    return f"{prefix}:webhooks", f"{prefix}:webhooks:retry"
+
+
 def now() -> float:
     return time.time()
 

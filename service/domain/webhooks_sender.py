@@ -9,14 +9,11 @@ import time
 
 from service.domain.jobview import job_public
 from service.domain.settings import Settings
+from service.domain.store import webhook_keys
 from service.domain.webhooks import Target, WebhookURLError, build_delivery, resolve_webhook
 
 log = logging.getLogger("meshtex.webhooks")
 BACKOFF_S = (1, 5, 30, 120, 600, 1800)
-
-
-def _keys(prefix: str) -> tuple[str, str]:
-    return f"{prefix}:webhooks", f"{prefix}:webhooks:retry"
 
 
 def queue_delivery(redis, prefix: str, rec: dict, event: str) -> None:
@@ -29,7 +26,7 @@ def queue_delivery(redis, prefix: str, rec: dict, event: str) -> None:
         "attempt": 0,
         "owner": rec.get("owner"),
     }
-    redis.rpush(_keys(prefix)[0], json.dumps(item))
+    redis.rpush(webhook_keys(prefix)[0], json.dumps(item))
 
 
 class WebhookSender:
@@ -48,7 +45,7 @@ class WebhookSender:
         self._thread.join(timeout=5)
 
     def _run(self) -> None:
-        pending, retry = _keys(self.settings.key_prefix)
+        pending, retry = webhook_keys(self.settings.key_prefix)
         while not self._stop.is_set():
             try:
                 for raw in self.redis.zrangebyscore(retry, "-inf", time.time(), start=0, num=50):
@@ -67,7 +64,7 @@ class WebhookSender:
         """POST one delivery, signed with its job owner's secret, to the addresses its host resolves to
         now (checked, then connected to: a DNS answer that changes between the check and the connection
         cannot redirect it); the response is read up to a byte cap within one total deadline."""
-        _, retry = _keys(self.settings.key_prefix)
+        _, retry = webhook_keys(self.settings.key_prefix)
         try:
             target = resolve_webhook(item["url"], self.settings.webhook_hosts)
         except WebhookURLError as exc:
