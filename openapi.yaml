@@ -1161,7 +1161,7 @@ components:
           title: Center Crop
         model:
           default: auto
-          description: the backend
+          description: the backend (the oracle needs a mesh)
           enum:
           - auto
           - sd2-depth

@@ -16,6 +16,7 @@ EVENTS = ("status", "stage", "progress", "log", "terminal")
 
 
 ModelName = Literal[("auto", *MODELS)]  # type: ignore[valid-type]  # one home: engine.params.MODELS
+ImagesModelName = Literal[("auto", *(m for m in MODELS if m != "oracle"))]  # type: ignore[valid-type]
 
 
 class TextureJobParams(TextureFields):
@@ -28,7 +29,7 @@ class ImagesJobParams(ImagesFields):
     """Consistent 2D diffusion (Alg. 1): N prompts, a centred shared square (half the resolution when
     ``center_crop`` is unset) or an uploaded mask."""
 
-    model: Literal["auto", "sd2-depth", "tiny"] = Field(default="auto", description="the backend")
+    model: ImagesModelName = Field(default="auto", description="the backend (the oracle needs a mesh)")
 
 
 class Progress(BaseModel):
