@@ -121,10 +121,19 @@ def param_errors(exc: ValidationError) -> list[dict[str, str]]:
 
 
 class Params(BaseModel):
-    """Frozen, no unknown fields, no inf or NaN; constructing one with a bad value raises
-    :class:`ParamError` (``invalid_params``) naming each field and the value."""
+    """Frozen, no unknown fields, no inf or NaN."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+    def check(self) -> None:
+        """Validate again (for an instance built without validation, e.g. ``model_construct``)."""
+        type(self)(**self.model_dump())
+
+
+class RaisesParamError:
+    """Constructing one with a bad value raises :class:`ParamError` (``invalid_params``) naming each
+    field and the value, for the engine's callers. (The API's job models, which extend the same fields,
+    keep pydantic's ``ValidationError``, whose locations its problem+json lists.)"""
 
     def __init__(self, **data: Any) -> None:
         try:
@@ -136,10 +145,6 @@ class Params(BaseModel):
                 for e, i in zip(errors, exc.errors())
             )
             raise ParamError(f"invalid {type(self).__name__}: {detail}", errors=errors) from None
-
-    def check(self) -> None:
-        """Validate again (for an instance built without validation, e.g. ``model_construct``)."""
-        type(self)(**self.model_dump())
 
 
 class TextureFields(Params):
@@ -234,7 +239,7 @@ class TextureFields(Params):
         return self
 
 
-class TextureParams(TextureFields):
+class TextureParams(RaisesParamError, TextureFields):
     """Every parameter of a texturing run, presets filled.
 
     ``quality`` fills the preset fields (steps, views, resolution, invert_steps, texture_size,
@@ -287,7 +292,7 @@ class ImagesFields(Params):
     )
 
 
-class ImagesParams(ImagesFields):
+class ImagesParams(RaisesParamError, ImagesFields):
     """The parameters of a consistent-images run."""
 
     def crop(self) -> int:

@@ -199,8 +199,9 @@ def test_delete_removes_record_and_artifacts(stack, glb):
 )
 def test_bad_input_is_a_4xx_problem(stack, glb, data, params, status, code):
     body = assert_problem(post(stack.client, glb if data == "glb" else data, params), status, code)
-    if code == "invalid_params":
-        assert body["errors"] and all(e["field"].startswith("params") for e in body["errors"])
+    if code == "invalid_params":  # each error names the parameter, as the dashboard shows it
+        named = (set(params) - {"prompt"}) or {"prompt"}
+        assert body["errors"] and {e["field"] for e in body["errors"]} == {f"params.{n}" for n in named}
     assert stack.client.get("/healthz").status_code == 200
 
 
