@@ -12,6 +12,7 @@ import torch.nn.functional as F
 
 from engine.backends.base import DiffusionBackend
 from engine.chunks import Chunker, resolve_chunk
+from engine.errors import ParamError
 from engine.params import ImagesParams
 from engine.texture import CancelCheck, Progress, _check_cancel, decode_views
 
@@ -39,7 +40,7 @@ def consistent_images(
     (and the final latents when ``return_latents``)."""
     params.check()
     if params.resolution % backend.resolution_multiple:
-        raise ValueError(
+        raise ParamError(
             f"resolution must be a multiple of {backend.resolution_multiple}, got {params.resolution}"
         )
     if mask.shape != (params.resolution, params.resolution):

@@ -18,7 +18,7 @@ from engine.backends.base import DiffusionBackend, ViewSet, depth_condition
 from engine.bake import fit_texture
 from engine.cameras import Camera, make_cameras
 from engine.chunks import FREE_SHARE, Chunker, auto_chunk, free_bytes, resolve_chunk, slices
-from engine.errors import CanceledError
+from engine.errors import CanceledError, ParamError
 from engine.mesh import Mesh
 from engine.params import JOB_STAGES, OUTPUT_ARTIFACTS, OUTPUT_FORMATS, TextureParams
 from engine.project import SHProjector, SHTexture, psnr, sample_texture, taps, view_weights
@@ -97,12 +97,12 @@ def texture_mesh(
     progress: Progress | None = None,
     should_cancel: CancelCheck | None = None,
 ) -> TextureResult:
-    """Texture a loaded mesh from a prompt (Alg. 3). Raises ``ValueError`` for bad parameters,
+    """Texture a loaded mesh from a prompt (Alg. 3). Raises :class:`ParamError` for bad parameters,
     :class:`engine.errors.EngineError` subclasses for unusable input, :class:`CanceledError` when
     ``should_cancel`` turns true (checked at every diffusion and inversion step)."""
     params.check()
     if params.resolution % backend.resolution_multiple:
-        raise ValueError(
+        raise ParamError(
             f"resolution must be a multiple of {backend.resolution_multiple} for {backend.name}, "
             f"got {params.resolution}"
         )

@@ -42,19 +42,17 @@ def run_job(job_id: str) -> str:
     if rec is None or rec["status"] != "queued":
         return "skipped"
     attempts = rec["attempts"] + 1
-    if not store.transition(
-        job_id,
-        ["queued"],
-        "running",
-        worker=ctx.name,
-        started_at=now(),
-        attempts=attempts,
-        progress={"stage": "load", "step": 0, "total": 0, "fraction": 0.0},
-    ):
+    claim = {
+        "worker": ctx.name,
+        "started_at": now(),
+        "attempts": attempts,
+        "progress": {"stage": "load", "step": 0, "total": 0, "fraction": 0.0},
+    }
+    if not store.transition(job_id, ["queued"], "running", **claim):
         return "skipped"
     ctx.current_job = job_id
     store.add_event(job_id, "status", {"status": "running", "worker": ctx.name, "attempt": attempts})
-    view = {**rec, "status": "running", "worker": ctx.name, "attempts": attempts, "started_at": now()}
+    view = {**rec, **claim, "status": "running"}  # the record as the claim left it
     _notify(ctx, view, "status")
     started = time.monotonic()
     deadline = started + ctx.settings.job_timeout_s

@@ -91,6 +91,7 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
             )
         # what start-up made (modules, routes, schemas) lives as long as the process: out of the
         # collector's sight, so that a full collection under load does not walk it and stall the loop
+        gc.collect()  # nothing cyclic that is already garbage gets frozen with them
         gc.freeze()
         stop = asyncio.Event()
         task = asyncio.create_task(_reaper(app, stop))

@@ -99,10 +99,12 @@ class Settings(BaseSettings):
     def _split(cls, value: object) -> object:
         if isinstance(value, str):
             text = value.strip()
-            if text.startswith("["):
-                return json.loads(text)
-            return [item.strip() for item in text.split(",") if item.strip()]
-        return value
+            items = json.loads(text) if text.startswith("[") else text.split(",")
+        elif isinstance(value, list | tuple):
+            items = list(value)
+        else:
+            return value
+        return [str(item).strip() for item in items if str(item).strip()]
 
     @field_validator("api_keys", "admin_keys")
     @classmethod

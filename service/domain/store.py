@@ -365,6 +365,13 @@ class JobStore:
         value = json.dumps({"fingerprint": fingerprint, "job_id": job_id})
         return bool(self.r.set(f"{self.p}:idem:{owner}:{key}", value, nx=True, ex=24 * 3600))
 
+    def forget_idempotency(self, owner: str, key: str, job_id: str) -> None:
+        """Drop key -> job when it still names ``job_id`` (a job that was not accepted after all)."""
+        name = f"{self.p}:idem:{owner}:{key}"
+        seen = self.idempotency(owner, key)
+        if seen is not None and seen.get("job_id") == job_id:
+            self.r.delete(name)
+
     # workers
     def live_workers(self) -> list[dict]:
         out = []

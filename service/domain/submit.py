@@ -4,6 +4,7 @@ module decides, and raises its own small exceptions that the route turns into pr
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 from dataclasses import dataclass
@@ -101,6 +102,20 @@ def submit(
     if idempotency_key and not store.remember_idempotency(owner, idempotency_key, fingerprint, job_id):
         return _replay(store, store.idempotency(owner, idempotency_key), fingerprint)  # lost a race
 
+    try:
+        return Accepted(_create(store, queue_name, owner, job_id, submission, fingerprint))
+    except BaseException:
+        # not accepted after all (the queue refused, or Redis failed half-way): the key must not name
+        # this job, so that a retry with it makes a new one instead of replaying a failure
+        if idempotency_key:
+            with contextlib.suppress(Exception):
+                store.forget_idempotency(owner, idempotency_key, job_id)
+        raise
+
+
+def _create(
+    store: JobStore, queue_name: str, owner: str, job_id: str, submission: Submission, fingerprint: str
+) -> dict:
     source = submission.input
     rec = {
         "id": job_id,
@@ -121,7 +136,7 @@ def submit(
     store.add_event(job_id, "status", {"status": "queued"})
     if not enqueue_or_fail(store, queue_name, job_id):
         raise QueueUnavailable("the job could not be queued; it is marked failed")
-    return Accepted(store.get(job_id) or rec)
+    return store.get(job_id) or rec
 
 
 def _replay(store: JobStore, seen: dict, fingerprint: str) -> Accepted:

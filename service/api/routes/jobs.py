@@ -215,18 +215,18 @@ async def create_job(
             accepted = await run_in_threadpool(
                 _submit, store, settings, who.owner, job_id, submission, idempotency_key
             )
-            headers = {"Location": f"/v1/jobs/{accepted.record['id']}"}
-            if accepted.replayed:  # the first request's job owns its own upload
-                await run_in_threadpool(storage.delete_prefix, f"jobs/{job_id}")
-                headers["Idempotent-Replayed"] = "true"
-            else:
-                prom.JOBS_SUBMITTED.labels(submission.kind).inc()
-            body = await run_in_threadpool(to_public, accepted.record, request)
-            return JSONResponse(body.model_dump(mode="json"), status_code=202, headers=headers)
-        except BaseException:
+        except BaseException:  # not accepted: its upload goes (an accepted job keeps it, come what may)
             with suppress(StorageError):
                 await run_in_threadpool(storage.delete_prefix, f"jobs/{job_id}")
             raise
+        headers = {"Location": f"/v1/jobs/{accepted.record['id']}"}
+        if accepted.replayed:  # the first request's job owns its own upload
+            await run_in_threadpool(storage.delete_prefix, f"jobs/{job_id}")
+            headers["Idempotent-Replayed"] = "true"
+        else:
+            prom.JOBS_SUBMITTED.labels(submission.kind).inc()
+        body = await run_in_threadpool(to_public, accepted.record, request)
+        return JSONResponse(body.model_dump(mode="json"), status_code=202, headers=headers)
     finally:
         for spool in spools:  # the local copies for validation go on every path
             spool.unlink(missing_ok=True)

@@ -11,7 +11,7 @@ from service.domain.settings import Settings, hash_key
 
 def test_list_settings_read_comma_lists_and_json_arrays(monkeypatch):
     monkeypatch.setenv("MESHTEX_CORS_ORIGINS", "https://a.example, https://b.example,")
-    monkeypatch.setenv("MESHTEX_WEBHOOK_ALLOW_HOSTS", '["Hooks.Internal", "10.0.0.5"]')
+    monkeypatch.setenv("MESHTEX_WEBHOOK_ALLOW_HOSTS", '[" Hooks.Internal", "10.0.0.5 "]')
     monkeypatch.setenv("MESHTEX_API_KEYS", f"alice={hash_key('a')},bob={hash_key('b')}")
     s = Settings()
     assert s.cors_origins == ["https://a.example", "https://b.example"]

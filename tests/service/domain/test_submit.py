@@ -79,15 +79,19 @@ def test_the_active_job_cap_counts_queued_and_running_jobs(store):
         _submit(store, _texture(), max_active=2)
 
 
-def test_a_queue_that_refuses_fails_the_record_instead_of_leaving_it_queued(store, monkeypatch):
+def test_a_queue_that_refuses_fails_the_record_and_a_retry_with_the_key_makes_a_new_job(store, monkeypatch):
     import service.domain.queue as queue
 
+    real = queue.enqueue
     monkeypatch.setattr(queue, "enqueue", lambda *a, **k: (_ for _ in ()).throw(ConnectionError("down")))
     with pytest.raises(QueueUnavailable):
-        _submit(store, _texture())
+        _submit(store, _texture(), key="k1")
     (job_id,) = [j.decode() for j in store.r.zrange(store.k_all, 0, -1)]
     rec = store.get(job_id)
     assert rec["status"] == "failed" and rec["error"]["code"] == "enqueue_failed"
+    monkeypatch.setattr(queue, "enqueue", real)  # the queue is back: the same key is a new try
+    again = _submit(store, _texture(), key="k1")
+    assert not again.replayed and again.record["id"] != job_id and again.record["status"] == "queued"
 
 
 def test_a_job_ends_once_with_one_terminal_event_and_one_terminal_webhook(store):

@@ -541,3 +541,30 @@ def test_outputs_choose_the_formats_and_the_job_lists_only_what_was_written(live
     for bad in (["glb", "glb"], [], ["fbx"]):
         resp = post(live.client, data, {"prompt": "x", **FAST, "outputs": bad}, name="scene.glb")
         assert_problem(resp, 422, "invalid_params")
+
+
+def test_an_accepted_job_keeps_its_upload_when_its_answer_fails(stack, glb, monkeypatch):
+    from redis.exceptions import ConnectionError as RedisConnectionError
+
+    import service.api.routes.jobs as jobs
+
+    def down(*a, **k):
+        raise RedisConnectionError("blip")
+
+    monkeypatch.setattr(jobs, "to_public", down)
+    key = {"Idempotency-Key": "blip-1"}
+    assert_problem(post(stack.client, glb, {"prompt": "x", **FAST}, headers=key), 503, "redis_unavailable")
+    monkeypatch.undo()
+    again = post(stack.client, glb, {"prompt": "x", **FAST}, headers=key)
+    assert again.status_code == 202 and again.headers["idempotent-replayed"] == "true"
+    job = again.json()
+    assert stack.app.state.storage.exists(
+        f"jobs/{job['id']}/input/{job['input_name']}"
+    )  # the worker finds it
+
+
+def test_a_resolution_the_model_cannot_take_fails_the_job_as_invalid_params(live, glb):
+    job = post(live.client, glb, {"prompt": "x", **FAST, "resolution": 100}).json()
+    failed = wait_for(live.client, job["id"])
+    assert failed["status"] == "failed" and failed["error"]["code"] == "invalid_params"
+    assert "multiple of" in failed["error"]["message"]
