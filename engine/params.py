@@ -86,17 +86,13 @@ BOUNDS: dict[str, tuple[float, float]] = {  # name: (low, high), inclusive
 MAX_PROMPT = 1000
 
 
-def preset_value(quality: str, name: str) -> int | str:
-    """The value ``quality``'s preset gives ``name``."""
-    if quality not in PRESETS:
-        raise ValueError(f"quality must be one of {QUALITIES}, got {quality!r}")
-    return PRESETS[quality][name]
-
-
-Quality = Literal["draft", "standard", "high"]
-Scheduler = Literal["ddim", "euler", "dpmsolver++", "unipc"]
-Layout = Literal["sphere", "hemisphere", "ring", "list"]
-OutputFormat = Literal["glb", "zip", "png", "usdz"]
+# the choices as types, from the tuples above (one spelling of each)
+Quality = Literal[QUALITIES]  # type: ignore[valid-type]
+Scheduler = Literal[SCHEDULERS]  # type: ignore[valid-type]
+Layout = Literal[LAYOUTS]  # type: ignore[valid-type]
+UvMode = Literal[UV_MODES]  # type: ignore[valid-type]
+Background = Literal[BACKGROUNDS]  # type: ignore[valid-type]
+OutputFormat = Literal[OUTPUT_FORMATS]  # type: ignore[valid-type]
 NOT_BLANK = r"\S"  # a prompt has a character other than white space
 Prompt = Annotated[str, Field(min_length=1, max_length=MAX_PROMPT, pattern=NOT_BLANK)]
 NegativePrompt = Annotated[str, Field(max_length=MAX_PROMPT, description="what the result should not show")]
@@ -200,12 +196,10 @@ class TextureFields(Params):
     texture_size: Annotated[int, _b("texture_size")] | None = Field(
         default=None, description=_preset("texture_size", "side of the baked texture in pixels")
     )
-    uv: Literal["auto", "keep", "unwrap"] = Field(
+    uv: UvMode = Field(
         default="auto", description="keep the mesh's UVs, unwrap new ones, or auto (keep when usable)"
     )
-    background: Literal["noise", "fixed"] = Field(
-        default="noise", description="the background behind the mesh"
-    )
+    background: Background = Field(default="noise", description="the background behind the mesh")
     invert: bool = Field(default=True, description="GAN inversion of the views into the latent texture")
     invert_steps: Annotated[int, _b("invert_steps")] | None = Field(
         default=None, description=_preset("invert_steps", "steps of the inversion")
