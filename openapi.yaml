@@ -954,7 +954,7 @@ components:
           - type: 'null'
           default: null
           description: 'side of the latent texture, or auto; unset: from the quality
-            preset (draft 96, standard auto, high 196), and a value given here wins'
+            preset (draft 128, standard auto, high 196), and a value given here wins'
           title: Latent Texture Size
         weight_power:
           default: 1.0
@@ -1044,9 +1044,9 @@ components:
             minimum: 1
             type: integer
           default: auto
-          description: 'views per batched GPU op (UNet, decode, inversion backward):
-            auto sizes it from free device memory; it changes memory and speed, not
-            the result'
+          description: 'views per batched op (UNet, decode, inversion backward, spread):
+            auto sizes it from the worker''s memory budget and one view''s cost, measured
+            on the first chunk; it changes memory and speed, not the result'
           title: View Chunk
         outputs:
           default:

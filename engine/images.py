@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 
 from engine.backends.base import DiffusionBackend
-from engine.chunks import Chunker, resolve_chunk
+from engine.chunks import Chunker, MemoryBudget
 from engine.errors import ParamError
 from engine.params import ImagesParams
 from engine.texture import CancelCheck, Progress, _check_cancel, decode_views
@@ -35,9 +35,11 @@ def consistent_images(
     progress: Progress | None = None,
     should_cancel: CancelCheck | None = None,
     return_latents: bool = False,
+    memory: MemoryBudget | None = None,
 ):
     """Run Alg. 1. ``mask`` is (H, W) bool at image resolution. Returns (N, 3, H, W) images in [0, 1]
-    (and the final latents when ``return_latents``)."""
+    (and the final latents when ``return_latents``). The UNet and the decoder run in chunks of images
+    sized from ``memory`` (default: the device's "auto" budget)."""
     params.check()
     if params.resolution % backend.resolution_multiple:
         raise ParamError(
@@ -49,6 +51,8 @@ def consistent_images(
     n, c = len(params.prompts), backend.latent_channels
     h = params.resolution // backend.vae_scale_factor
     device = backend.device
+    memory = memory or MemoryBudget.for_device(device)
+    memory.start()
     m = F.interpolate(mask[None, None].float(), size=(h, h), mode="nearest")[0, 0].bool().to(device)
 
     # 1. shared noise in the mask, independent noise outside (on the backend's device, float32)
@@ -63,7 +67,8 @@ def consistent_images(
     #    a text-to-image model ignores it)
     embeds = backend.encode_prompts(list(params.prompts), [params.negative_prompt] * n)
     depth = torch.zeros(n, 1, h, h, device=device)
-    unet = Chunker(n, resolve_chunk("auto", n, backend.unet_bytes(h), device), device)
+    unet = Chunker(n, "auto", device, budget=memory, stage="unet")
+    on_device = scheduler.timesteps.to(device)  # the UNet's timesteps, copied to the device once
 
     # 3. the denoising loop with the joint update
     timesteps = list(scheduler.timesteps)
@@ -72,8 +77,8 @@ def consistent_images(
         report("diffuse", i, len(timesteps))
         model_in = scheduler.scale_model_input(u, t)
         out = unet.map(
-            lambda s, model_in=model_in, t=t: backend.predict_noise(
-                model_in[s], t, embeds, depth[s], params.guidance_scale, views=s
+            lambda s, model_in=model_in, t_dev=on_device[i]: backend.predict_noise(
+                model_in[s], t_dev, embeds, depth[s], params.guidance_scale, views=s
             )
         )
         stepped = scheduler.step(out, t, u).prev_sample
@@ -82,9 +87,7 @@ def consistent_images(
     report("diffuse", len(timesteps), len(timesteps))
 
     # 4. decode
-    decoder = Chunker(
-        n, resolve_chunk("auto", n, backend.decode_bytes(params.resolution, grad=False), device), device
-    )
+    decoder = Chunker(n, "auto", device, budget=memory, stage="decode")
     images = decode_views(backend, u, decoder).cpu()
     return (images, u.cpu()) if return_latents else images
 

@@ -4,6 +4,7 @@ descriptions. No torch, so the service validates and publishes requests with the
 
 from __future__ import annotations
 
+import math
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -44,7 +45,7 @@ PRESETS: dict[str, dict[str, int | str]] = {
         "resolution": 256,
         "invert_steps": 10,
         "texture_size": 512,
-        "latent_texture_size": 96,
+        "latent_texture_size": 128,
     },
     "standard": {
         "steps": 50,
@@ -84,6 +85,45 @@ BOUNDS: dict[str, tuple[float, float]] = {  # name: (low, high), inclusive
     "view_chunk": (1, 32),
 }
 MAX_PROMPT = 1000
+
+# A job's memory budget: the peak that the worker process's memory on its device may reach during a job,
+# the resident model included (a worker setting, MESHTEX_MEMORY_BUDGET; "auto" = these). CUDA: standard
+# at 8 or 16 views peaks under 12 GiB with it; the CPU: a 16-view job peaks within 1.3x of a 4-view one.
+DEFAULT_MEMORY_BUDGET = {"cuda": 11 * 2**30, "cpu": 3 * 2**30}
+_UNITS = {"": 1, "b": 1, "k": 1e3, "kb": 1e3, "m": 1e6, "mb": 1e6, "g": 1e9, "gb": 1e9, "t": 1e12, "tb": 1e12}
+_UNITS.update({"kib": 2**10, "mib": 2**20, "gib": 2**30, "tib": 2**40})
+
+
+def parse_memory(value: str | int | float, name: str = "memory_budget") -> int | None:
+    """Bytes of a memory size: an int, or a string such as "12GiB", "11.5 GiB", "8G" (powers of 10 for
+    G/GB, of 2 for GiB), "auto" (None: the device's default). Raises ``ValueError`` naming ``name``."""
+    if isinstance(value, bool):
+        raise ValueError(f"{name} must be bytes, a size such as '12GiB', or 'auto', got {value!r}")
+    if isinstance(value, int | float):
+        number, unit = float(value), ""
+    else:
+        text = str(value).strip().lower().replace(" ", "")
+        if text == "auto":
+            return None
+        digits = text.rstrip("abcdefghijklmnopqrstuvwxyz")
+        number_text, unit = digits, text[len(digits) :]
+        try:
+            number = float(number_text)
+        except ValueError:
+            number = float("nan")
+        if unit not in _UNITS:
+            number = float("nan")
+    if not math.isfinite(number) or number <= 0:
+        raise ValueError(f"{name} must be bytes, a size such as '12GiB', or 'auto', got {value!r}")
+    size = int(number * _UNITS[unit])
+    if size < 64 * 2**20:
+        raise ValueError(f"{name} must be at least 64 MiB, got {value!r} ({size} bytes)")
+    return size
+
+
+def default_memory_budget(device_type: str) -> int:
+    """The budget "auto" gives on a device type ("cuda" or "cpu")."""
+    return DEFAULT_MEMORY_BUDGET["cuda" if device_type == "cuda" else "cpu"]
 
 
 # the choices as types, from the tuples above (one spelling of each)
@@ -211,8 +251,9 @@ class TextureFields(Params):
     invert_texture_size: int = _b("invert_texture_size", "side of the texture the inversion fits", 512)
     view_chunk: Literal["auto"] | Annotated[int, _b("view_chunk")] = Field(
         default="auto",
-        description="views per batched GPU op (UNet, decode, inversion backward): auto sizes it from "
-        "free device memory; it changes memory and speed, not the result",
+        description="views per batched op (UNet, decode, inversion backward, spread): auto sizes it "
+        "from the worker's memory budget and one view's cost, measured on the first chunk; it changes "
+        "memory and speed, not the result",
     )
     outputs: tuple[OutputFormat, ...] = Field(
         default=DEFAULT_OUTPUTS,

@@ -17,7 +17,7 @@ import torch
 from engine.backends.base import DiffusionBackend, ViewSet, depth_condition
 from engine.bake import fit_texture
 from engine.cameras import Camera, make_cameras
-from engine.chunks import FREE_SHARE, Chunker, auto_chunk, free_bytes, resolve_chunk, slices
+from engine.chunks import Chunker, MemoryBudget, slices
 from engine.errors import CanceledError, ParamError
 from engine.mesh import Mesh
 from engine.params import JOB_STAGES, OUTPUT_ARTIFACTS, OUTPUT_FORMATS, TextureParams
@@ -30,6 +30,7 @@ Progress = Callable[[str, int, int], None]
 CancelCheck = Callable[[], bool]
 MAX_SHARED_OVERLAP = 0.02  # share of texels two materials' own UVs may both cover and still share a texture
 STAGES = JOB_STAGES[1:-1]  # the stages texture_mesh reports; the job adds load and export
+MIN_AUTO_LATENT = 128  # the paper's smallest latent texture
 
 
 @dataclass(frozen=True)
@@ -65,7 +66,8 @@ def auto_latent_size(gbuf: GBuffers, mesh: Mesh, utilization: float, texels_per_
     """A latent texture size from the UV layout's texel usage: ``texels_per_pixel`` chart texels per
     on-mesh latent pixel over the surface one view sees (too few texels blur, too many let every view
     go its own way):  T^2 * utilization * (surface share one view sees) = texels_per_pixel * pixels.
-    For SD2 (64^2 latents) on a typical atlas this lands between the paper's 128 and 196.
+    For SD2 (64^2 latents) on a typical atlas this lands between the paper's 128 and 196; it is never
+    below 128, under which the paper reports degenerate textures.
     """
     areas = mesh.face_areas()
     total = float(areas.sum()) or 1.0
@@ -76,7 +78,7 @@ def auto_latent_size(gbuf: GBuffers, mesh: Mesh, utilization: float, texels_per_
     pixels = float(gbuf.mask.flatten(1).sum(1).float().mean())
     share = max(float(np.mean(seen_share)), 1e-3)
     size = math.sqrt(texels_per_pixel * pixels / max(utilization * share, 1e-3))
-    return int(min(2048, max(32, 4 * round(size / 4))))
+    return int(min(2048, max(MIN_AUTO_LATENT, 4 * round(size / 4))))
 
 
 def _check_cancel(should_cancel: CancelCheck | None) -> None:
@@ -96,10 +98,14 @@ def texture_mesh(
     glctx: GLContext,
     progress: Progress | None = None,
     should_cancel: CancelCheck | None = None,
+    memory: MemoryBudget | None = None,
 ) -> TextureResult:
     """Texture a loaded mesh from a prompt (Alg. 3). Raises :class:`ParamError` for bad parameters,
     :class:`engine.errors.EngineError` subclasses for unusable input, :class:`CanceledError` when
-    ``should_cancel`` turns true (checked at every diffusion and inversion step)."""
+    ``should_cancel`` turns true (checked at every diffusion and inversion step).
+
+    ``memory`` is the job's memory budget on the backend's device (default: the device's "auto"
+    budget): with ``view_chunk`` "auto" every batched op over views is chunked to stay within it."""
     params.check()
     if params.resolution % backend.resolution_multiple:
         raise ParamError(
@@ -109,8 +115,8 @@ def texture_mesh(
     report = progress or (lambda stage, step, total: None)
     timings: dict[str, float] = {}
     device = backend.device
-    if device.type == "cuda":  # the manifest's peak is this job's, not the resident worker's
-        torch.cuda.reset_peak_memory_stats(device)
+    memory = memory or MemoryBudget.for_device(device)
+    memory.start()  # the manifest's peak is this job's, not the resident worker's
 
     # 1. UVs
     t0 = time.perf_counter()
@@ -166,7 +172,7 @@ def texture_mesh(
     # 4. diffuse: MultiDiffusion on the SH latent texture
     t0 = time.perf_counter()
     latents = multiview_diffusion(
-        backend, glctx, params, cameras, lat_buf, lat_w, depth, latent_size, report, should_cancel
+        backend, glctx, params, cameras, lat_buf, lat_w, depth, latent_size, report, should_cancel, memory
     )
     timings["diffuse"] = time.perf_counter() - t0
 
@@ -174,22 +180,19 @@ def texture_mesh(
     t0 = time.perf_counter()
     n = len(cameras)
     texels = ViewTexels(img_buf.uv, img_w, params.invert_texture_size, device)
-    decoder = Chunker(
-        n,
-        resolve_chunk(params.view_chunk, n, backend.decode_bytes(params.resolution, grad=False), device),
-        device,
-    )
+    decoder = Chunker(n, params.view_chunk, device, budget=memory, stage="decode")
+    spreader = Chunker(n, params.view_chunk, device, budget=memory, stage="spread")
     decoded_before = decode_views(backend, latents, decoder)
-    spread_before = cross_view_spread(decoded_before, texels)
+    spread_before = cross_view_spread(decoded_before, texels, spreader)
     inversion: dict = {"steps_run": 0}
     if params.invert and params.invert_steps > 0:
         latents, inversion = gan_inversion(
-            backend, latents, texels, params, report, should_cancel, initial=decoded_before
+            backend, latents, texels, params, report, should_cancel, initial=decoded_before, memory=memory
         )
         views = decode_views(backend, latents, decoder)
     else:
         views = decoded_before
-    spread = cross_view_spread(views, texels)
+    spread = cross_view_spread(views, texels, spreader)
     timings["invert"] = time.perf_counter() - t0
 
     # 6. bake the decoded views into the output texture (on the backend's device)
@@ -218,6 +221,7 @@ def texture_mesh(
         "reprojection_psnr_db": psnr(reproj, views, img_w > 0),
         "latent_texture_size": latent_size,
         "inversion": inversion,
+        "memory": memory.report(),
         "uv": {
             "mode": uv_report.mode,
             "method": uv_report.method,
@@ -377,10 +381,12 @@ def multiview_diffusion(
     latent_size: int,
     report: Progress,
     should_cancel: CancelCheck | None,
+    memory: MemoryBudget | None = None,
 ) -> torch.Tensor:
-    """Alg. 3's loop: render U per view, one guided UNet call over the views (in chunks of views when
-    they do not fit), a scheduler step per view, back-project and solve the SH least squares. Everything
-    stays on the backend's device, in float32 (the UNet runs in the model's dtype inside the backend).
+    """Alg. 3's loop: render U per view, one guided UNet call over the views (in chunks of views that
+    fit ``memory``), a scheduler step per view, back-project and solve the SH least squares. Everything
+    stays on the backend's device, in float32 (the UNet runs in the model's dtype inside the backend);
+    the timesteps go to the device once, so the loop makes no host-to-device copy per UNet call.
     Returns the views' final latents (N, C, h, w) on that device."""
     n, c = len(cameras), backend.latent_channels
     h = lat_buf.resolution
@@ -391,7 +397,7 @@ def multiview_diffusion(
     backend.prepare(ViewSet(cameras, h, glctx))
     prompts = [view_prompt(params.prompt, cam.label, params.view_prompts) for cam in cameras]
     embeds = backend.encode_prompts(prompts, [params.negative_prompt] * n)
-    unet = Chunker(n, resolve_chunk(params.view_chunk, n, backend.unet_bytes(h), device), device)
+    unet = Chunker(n, params.view_chunk, device, budget=memory, stage="unet")
 
     scheduler = backend.scheduler
     scheduler.set_timesteps(params.steps)
@@ -422,19 +428,22 @@ def multiview_diffusion(
         fixed_bg = backend.encode(grey).to(device)
         bg_noise = randn(n, c, h, h)
 
+    # the scheduler's own arithmetic stays on host scalars; the UNet gets the device copies
     timesteps = list(scheduler.timesteps)
+    on_device = scheduler.timesteps.to(device)
     for i, t in enumerate(timesteps):
         _check_cancel(should_cancel)
         report("diffuse", i, len(timesteps))
+        t_dev = on_device[i]
         # a. every view's latent from the shared texture; off-mesh pixels keep their own
         if fixed_bg is not None:
-            background = scheduler.add_noise(fixed_bg.expand(n, -1, -1, -1), bg_noise, t.reshape(1))
+            background = scheduler.add_noise(fixed_bg.expand(n, -1, -1, -1), bg_noise, t_dev.reshape(1))
         x = torch.where(mask, render(u), background)
         # b. the guided UNet over all views (2 x views with CFG), chunked by views
         model_in = scheduler.scale_model_input(x, t)
         out = unet.map(
-            lambda s, model_in=model_in, t=t: backend.predict_noise(
-                model_in[s], t, embeds, depth[s], params.guidance_scale, views=s
+            lambda s, model_in=model_in, t_dev=t_dev: backend.predict_noise(
+                model_in[s], t_dev, embeds, depth[s], params.guidance_scale, views=s
             )
         )
         # c. the scheduler step per view (its noise, if any, drawn in texture space too)
@@ -500,24 +509,21 @@ class ViewTexels:
         weight = torch.zeros(cells, device=images.device).index_add_(0, dest, w)
         return value.view(b - a, -1, c), weight.view(b - a, -1)
 
-    def chunk(self, channels: int, setting: int | str = "auto") -> int:
-        """Views per chunk for the dense per-view sums (value, weight and their products)."""
-        per_view = 4.0 * 4 * self.size * self.size * (channels + 1)
-        return resolve_chunk(setting, self.n, per_view, self.texel.device)
 
-
-def cross_view_spread(images: torch.Tensor, texels: ViewTexels) -> float:
+def cross_view_spread(images: torch.Tensor, texels: ViewTexels, chunker: Chunker | None = None) -> float:
     """Weighted per-texel standard deviation of the views' colours, averaged over texels that two or
-    more views see (0 = the views agree everywhere). Accumulated over chunks of views:
+    more views see (0 = the views agree everywhere). Accumulated over the chunks of views of
+    ``chunker`` (all views at once without one):
     ``var = (sum_v value_v^2 / w_v - (sum_v value_v)^2 / W) / W`` per texel and channel."""
     n, c = images.shape[:2]
     device = texels.texel.device
+    chunker = chunker or Chunker(n, n, device)
     cells = texels.size * texels.size
     sq = torch.zeros(cells, c, dtype=torch.float64, device=device)
     total_value = torch.zeros(cells, c, dtype=torch.float64, device=device)
     seen_count = torch.zeros(cells, dtype=torch.int32, device=device)
     with torch.no_grad():
-        for s in slices(n, texels.chunk(c)):
+        for s in chunker.slices():
             value, weight = texels.sums(images[s].to(device), s)
             value, weight = value.double(), weight.double()
             seen = weight > 1e-8
@@ -532,37 +538,29 @@ def cross_view_spread(images: torch.Tensor, texels: ViewTexels) -> float:
         return float(var.sum(1).sqrt()[multi].mean())
 
 
-def inversion_plan(backend: DiffusionBackend, views: int, params: TextureParams) -> tuple[int, bool]:
-    """(views per chunk, decoder checkpointing) for the inversion's decode-and-backward passes.
-
-    ``view_chunk`` "auto": all views at once when they fit in free device memory, else checkpoint the
-    decoder's blocks (if that fits more views per chunk) and take as many views as then fit. An explicit
-    chunk size is kept; checkpointing is then turned on only when that chunk would not fit without."""
-    device = backend.device
-    backend.set_checkpointing(False)
-    plain = backend.decode_bytes(params.resolution, grad=True)
-    fit_plain = auto_chunk(views, plain, device)
-    if params.view_chunk != "auto":
-        chunk = min(int(params.view_chunk), views)
-        need_ckpt = chunk * plain > FREE_SHARE * free_bytes(device)
-        return chunk, need_ckpt and _checkpointing_saves(backend, params.resolution, plain)
-    if fit_plain >= views:
-        return views, False
-    if _checkpointing_saves(backend, params.resolution, plain):
-        backend.set_checkpointing(True)
-        fit_ckpt = auto_chunk(views, backend.decode_bytes(params.resolution, grad=True), device)
-        backend.set_checkpointing(False)
-        if fit_ckpt > fit_plain:
-            return fit_ckpt, True
-    return fit_plain, False
-
-
-def _checkpointing_saves(backend: DiffusionBackend, resolution: int, plain: float) -> bool:
-    backend.set_checkpointing(True)
-    try:
-        return backend.checkpointing and backend.decode_bytes(resolution, grad=True) < plain
-    finally:
-        backend.set_checkpointing(False)
+def inversion_pass(
+    backend: DiffusionBackend,
+    param: torch.Tensor,
+    texels: ViewTexels,
+    average: torch.Tensor,
+    chunker: Chunker,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One pass of Alg. 2's loss over the views, chunk by chunk: decode, back-project, l1 to the fixed
+    ``average`` (S*S, 3), backward. Adds the gradient to ``param.grad`` (the sum over chunks equals
+    the whole batch's); returns the loss sum and the decodes' summed texture values (S*S, 3)."""
+    device = param.device
+    shared = texels.shared[None, :, None]
+    loss = torch.zeros((), device=device)
+    value_sum = torch.zeros(texels.size * texels.size, 3, device=device)
+    for s in chunker.slices():
+        value, weight = texels.sums(backend.decode(param[s], views=s), s)
+        # sum_t w_v |avg_v - average| without dividing by w_v: |value_v - w_v * average|, over the
+        # texels other views see too (elsewhere it is 0, and its subgradient rounding noise)
+        part = ((value - weight[..., None] * average[None]).abs() * shared).sum()
+        part.backward()  # Adam is scale-free: the unnormalized sum keeps fp16 gradients in range
+        loss += part.detach()
+        value_sum += value.detach().sum(0)
+    return loss, value_sum
 
 
 def gan_inversion(
@@ -575,14 +573,19 @@ def gan_inversion(
     *,
     initial: torch.Tensor | None = None,
     fresh_average: bool = False,
+    memory: MemoryBudget | None = None,
 ) -> tuple[torch.Tensor, dict]:
     """Alg. 2: per iteration, the weighted average texture of all decoded views (held fixed), then each
     view's l1 difference to it back-propagated through its own decode and back-projection; Adam.
 
-    The views are decoded and back-propagated in chunks (:func:`inversion_plan`), the gradient summed
-    over chunks, so the result does not depend on the chunk size. The average comes from the previous
-    iteration's decodes (the first from ``initial``, the views decoded before inversion), which saves a
-    decode of every view per iteration; ``fresh_average`` decodes them again first, as Alg. 2 is written.
+    The views are decoded and back-propagated in chunks of views, the gradient summed over chunks, so
+    the result does not depend on the chunk size. With ``view_chunk`` "auto" the chunk is sized from
+    ``memory`` and one view's decode-and-backward cost, measured on the first chunk; when that fits
+    fewer than all views, decoder checkpointing is measured on the next view and kept if it fits more
+    (without ``memory``, all views at once). An explicit ``view_chunk`` runs as given. The average
+    comes from the previous iteration's decodes (the first from ``initial``, the views decoded before
+    inversion), which saves a decode of every view per iteration; ``fresh_average`` decodes them again
+    first, as Alg. 2 is written.
     Stops early when the loss improves by less than ``invert_tol`` (relative) over 5 iterations (checked
     every 5 iterations: the only host read of the loop). Latents and Adam run in float32 on the
     backend's device, the decoder in the model's dtype.
@@ -591,14 +594,18 @@ def gan_inversion(
     device = backend.device
     param = latents.detach().to(device, torch.float32).clone().requires_grad_(True)
     opt = torch.optim.Adam([param], lr=params.invert_lr)
-    chunk, checkpoint = inversion_plan(backend, n, params)
-    chunker = Chunker(n, chunk, device)
+    backend.set_checkpointing(False)
+
+    def checkpoint(on: bool) -> bool:
+        backend.set_checkpointing(on)
+        return backend.checkpointing == on
+
+    chunker = Chunker(n, params.view_chunk, device, budget=memory, stage="invert", fallback=checkpoint)
     total = texels.total.clamp_min(1e-8)[:, None]  # (S*S, 1)
-    shared = texels.shared[None, :, None]
 
     def average_of(images_of: Callable[[slice], torch.Tensor]) -> torch.Tensor:
         value = torch.zeros(texels.size * texels.size, c, device=device)
-        for s in slices(n, chunker.chunk):
+        for s in slices(n, chunker.chunk or 1):
             value += texels.sums(images_of(s), s)[0].sum(0)
         return value / total
 
@@ -606,20 +613,9 @@ def gan_inversion(
         with torch.no_grad():
             return backend.decode(param[s], views=s)
 
-    def one_pass(chunk: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """Decode, loss and backward per chunk; returns the loss sum and the decodes' texture sums."""
+    def one_pass() -> tuple[torch.Tensor, torch.Tensor]:
         opt.zero_grad(set_to_none=True)
-        loss = torch.zeros((), device=device)
-        value_sum = torch.zeros(texels.size * texels.size, c, device=device)
-        for s in slices(n, chunk):
-            value, weight = texels.sums(backend.decode(param[s], views=s), s)
-            # sum_t w_v |avg_v - average| without dividing by w_v: |value_v - w_v * average|, over the
-            # texels other views see too (elsewhere it is 0, and its subgradient rounding noise)
-            part = ((value - weight[..., None] * average[None]).abs() * shared).sum()
-            part.backward()  # Adam is scale-free: the unnormalized sum keeps fp16 gradients in range
-            loss += part.detach()
-            value_sum += value.detach().sum(0)
-        return loss, value_sum
+        return inversion_pass(backend, param, texels, average, chunker)
 
     average = average_of(lambda s: initial[s].to(device)) if initial is not None else average_of(fresh)
     losses: list[torch.Tensor] = []
@@ -627,7 +623,6 @@ def gan_inversion(
     steps = params.invert_steps
     good = param.detach().clone()  # the latents at the last check with finite losses
     nonfinite = False
-    backend.set_checkpointing(checkpoint)
     try:
         for it in range(steps):
             _check_cancel(should_cancel)
@@ -658,7 +653,7 @@ def gan_inversion(
         "loss_first": history[0] if history else None,
         "loss_last": history[-1] if history else None,
         "view_chunk": chunker.chunk,
-        "checkpointing": checkpoint,
+        "checkpointing": chunker.fallback_on,
         "average": "fresh" if fresh_average else "previous_iteration",
         "stopped_nonfinite": nonfinite,
     }
@@ -723,14 +718,22 @@ def manifest(result: TextureResult, mesh_name: str, glctx: GLContext, peak_memor
         "versions": versions,
         "seconds": result.timings,
         "peak_memory": peak_memory,
+        "memory": result.metrics.get("memory"),
     }
 
 
-def peak_memory(device: torch.device) -> dict:
+def peak_memory(device: torch.device, memory: dict | None = None) -> dict:
+    """The job's peaks: the budget's own record of its device (``memory``, from
+    :meth:`MemoryBudget.report`), and the process's RSS high-water mark."""
     import resource
 
     out = {"host_max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
-    if device.type == "cuda":
+    if memory:
+        key = (
+            "gpu_max_allocated_mb" if str(memory.get("device", "")).startswith("cuda") else "host_max_rss_mb"
+        )
+        out[key] = max(out.get(key, 0.0), memory["peak_bytes"] / 2**20)
+    elif device.type == "cuda":
         out["gpu_max_allocated_mb"] = torch.cuda.max_memory_allocated(device) / 2**20
     return out
 
@@ -786,7 +789,8 @@ def write_outputs(
     timings = {**result.timings, "export": time.perf_counter() - t0}
     metrics = {**result.metrics, "seconds": timings}
     atomic_write(out / "metrics.json", (json.dumps(_jsonable(metrics), indent=2) + "\n").encode())
-    man = manifest(result, mesh_name, glctx, peak_memory(torch.device(result.backend.get("device", "cpu"))))
+    device = torch.device(result.backend.get("device", "cpu"))
+    man = manifest(result, mesh_name, glctx, peak_memory(device, result.metrics.get("memory")))
     man["seconds"] = timings
     man["artifacts"] = written + ["preview.png", "views.png", "metrics.json", "manifest.json"]
     atomic_write(out / "manifest.json", (json.dumps(_jsonable(man), indent=2, default=str) + "\n").encode())

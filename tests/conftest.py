@@ -32,3 +32,16 @@ def shared_meshes() -> Path:
 def artifacts() -> Path:
     ARTIFACTS.mkdir(exist_ok=True)
     return ARTIFACTS
+
+
+def pytest_collection_modifyitems(config, items):
+    """``gpu`` tests need a CUDA device (``bench/gpu_first_run.sh`` runs them); elsewhere they skip."""
+    gpu = [item for item in items if item.get_closest_marker("gpu")]
+    if not gpu:
+        return
+    import torch
+
+    if not torch.cuda.is_available():
+        skip = pytest.mark.skip(reason="needs a CUDA device (bench/gpu_first_run.sh runs the gpu tests)")
+        for item in gpu:
+            item.add_marker(skip)

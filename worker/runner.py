@@ -189,6 +189,13 @@ class WorkerContext:
                 )
             return self.backends[name]
 
+    def memory_budget(self, device):
+        """A fresh budget for one job on ``device`` (``MESHTEX_MEMORY_BUDGET``; auto: the device's
+        default), measured with that device's probe."""
+        from engine.chunks import MemoryBudget
+
+        return MemoryBudget.for_device(device, self.settings.memory_budget)
+
     def images_backend(self, name: str):
         """The resident backend for Alg. 1 and its warnings: a text-to-image SD 2.x model when there is
         one (else sd2-depth, warned), the tiny text-to-image model for ``tiny``."""

@@ -300,7 +300,13 @@ def _texture(ctx, rec, params, mesh, tmp: Path, report, should_cancel):
         # each job gets its own scheduler of the kind it asked for (the model stays resident)
         backend.scheduler = make_scheduler(tp.scheduler, backend.scheduler.config)
     result = texture_mesh(
-        mesh, tp, backend=backend, glctx=ctx.gl(), progress=report, should_cancel=should_cancel
+        mesh,
+        tp,
+        backend=backend,
+        glctx=ctx.gl(),
+        progress=report,
+        should_cancel=should_cancel,
+        memory=ctx.memory_budget(backend.device),
     )
     report("export", 0, 1)
     written = write_outputs(ctx.gl(), result, tmp, mesh_name=rec.get("input_name") or "mesh")["artifacts"]
@@ -336,10 +342,17 @@ def _images(ctx, rec, params, tmp: Path, report, should_cancel):
         mask = torch.from_numpy(np.asarray(gray) > 127)
     else:
         mask = center_crop_mask(ip.resolution, ip.crop())
-    images = consistent_images(backend, ip, mask, progress=report, should_cancel=should_cancel)
+    memory = ctx.memory_budget(backend.device)
+    images = consistent_images(backend, ip, mask, progress=report, should_cancel=should_cancel, memory=memory)
     report("export", 0, 1)
     (tmp / "grid.png").write_bytes(png_bytes(grid(images, columns=len(images))))
-    manifest = {"kind": "images", "model": backend.describe(), "params": rec["params"], "warnings": warnings}
+    manifest = {
+        "kind": "images",
+        "model": backend.describe(),
+        "params": rec["params"],
+        "warnings": warnings,
+        "memory": memory.report(),
+    }
     (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2, default=str) + "\n")
     report("export", 1, 1)
     return ("grid.png", "manifest.json"), {"images": len(images), "warnings": warnings}

@@ -72,15 +72,6 @@ class DiffusionBackend(ABC):
     def prepare(self, views: ViewSet) -> None:  # noqa: B027 - optional hook
         """Called once before denoising a set of views; most backends need nothing."""
 
-    def decode_bytes(self, resolution: int, *, grad: bool) -> float:
-        """Estimated peak bytes of decoding one view at ``resolution`` (with ``grad``: the activations
-        kept for the backward), for sizing chunks of views."""
-        return (64.0 if grad else 16.0) * resolution * resolution
-
-    def unet_bytes(self, latent_resolution: int) -> float:
-        """Estimated peak bytes of one view's guided noise prediction (both CFG halves)."""
-        return 64.0 * latent_resolution * latent_resolution
-
     def set_checkpointing(self, enabled: bool) -> None:  # noqa: B027 - optional hook
         """Gradient checkpointing of the decoder (less memory per view for some recomputation)."""
 

@@ -18,7 +18,7 @@ import torch
 
 from engine.backends.base import DiffusionBackend
 from engine.errors import EngineError
-from engine.params import SCHEDULERS
+from engine.params import BOUNDS, SCHEDULERS
 
 SD2_DEPTH_REPO = "stabilityai/stable-diffusion-2-depth"
 SD2_T2I_REPO = "stabilityai/stable-diffusion-2-1-base"
@@ -47,7 +47,12 @@ def sd2_ddim(prediction_type: str = "epsilon"):
 
 
 def make_scheduler(name: str, config):
-    """A diffusers scheduler by name, built from a model's scheduler config."""
+    """A diffusers scheduler by name, built from a model's scheduler config, set up so that its
+    ``step()`` advances the sample it is given: the pipeline passes the rendered, fused latents there,
+    and a sampler that rebuilds its state from its own history would undo the fusion. So DDIM never
+    clips (whatever the snapshot's file says), and UniPC runs its predictor only: its corrector
+    recomputes the sample from its own ``last_sample``. Euler and DPM-Solver++ step from the sample
+    given (``tests/engine/test_backends.py`` checks each)."""
     from diffusers import (
         DDIMScheduler,
         DPMSolverMultistepScheduler,
@@ -63,7 +68,12 @@ def make_scheduler(name: str, config):
     }
     if name not in classes:
         raise ValueError(f"scheduler must be one of {SCHEDULERS}, got {name!r}")
-    return classes[name].from_config(config)
+    overrides: dict = {}
+    if name == "ddim":
+        overrides = {"clip_sample": False, "thresholding": False}
+    elif name == "unipc":
+        overrides = {"disable_corrector": list(range(int(BOUNDS["steps"][1]) + 1))}
+    return classes[name].from_config(config, **overrides)
 
 
 def _placed(module, device: torch.device, dtype: torch.dtype):
@@ -158,33 +168,6 @@ class DepthUNetBackend(DiffusionBackend):
     def decode(self, latents: torch.Tensor, views: slice | None = None) -> torch.Tensor:
         images = self.vae.decode(latents.to(self.device, self.dtype) / self.scaling_factor).sample
         return ((images.to(torch.float32) + 1.0) / 2.0).clamp(0.0, 1.0)
-
-    def _level_elements(self, resolution: int) -> list[int]:
-        """Channels x pixels of one view at each decoder level (lowest resolution first)."""
-        chans = list(reversed(self.vae.config.block_out_channels))
-        levels = len(chans)
-        return [c * (resolution >> (levels - 1 - i)) ** 2 for i, c in enumerate(chans)]
-
-    def decode_bytes(self, resolution: int, *, grad: bool) -> float:
-        # a resnet keeps about 6 tensors of its level's size for the backward (2 norms, 2 activations,
-        # 2 convs), layers_per_block + 1 resnets and an upsampler per level; without grad about 4 live
-        # tensors of the largest level; the float32 output and a 1.5x margin on top
-        elem = torch.finfo(self.dtype).bits // 8
-        levels = self._level_elements(resolution)
-        per_block = (int(self.vae.config.layers_per_block) + 1) * 6 + 2
-        if not grad:
-            core = 4 * max(levels) * elem
-        elif self.checkpointing:
-            core = (max(levels) * per_block + sum(levels)) * elem  # one block's activations at a time
-        else:
-            core = sum(levels) * per_block * elem
-        return 1.5 * (core + 2 * 3 * resolution * resolution * 4)
-
-    def unet_bytes(self, latent_resolution: int) -> float:
-        # two CFG samples; about 16 live tensors of the first level's width at full latent resolution
-        elem = torch.finfo(self.dtype).bits // 8
-        width = int(self.unet.config.block_out_channels[0])
-        return 2.0 * 16 * width * latent_resolution * latent_resolution * elem
 
     def describe(self) -> dict:
         attention = sorted({type(p).__name__ for p in self.unet.attn_processors.values()})
@@ -511,3 +494,115 @@ def load_tiny(
         dtype=dtype or torch.float32,
         depth=depth,
     )
+
+
+# --------------------------------------------------------------------------------------------------
+# the real architecture with random weights: the same shapes, FLOPs and memory as SD2-depth, no download
+
+# per scale: UNet block widths and attention head dims, VAE widths, text encoder (width, MLP, heads, layers)
+ARCHITECTURES = {
+    "full": {
+        "unet": {"block_out_channels": (320, 640, 1280, 1280), "attention_head_dim": (5, 10, 20, 20)},
+        "vae": {"block_out_channels": (128, 256, 512, 512)},
+        "text": {
+            "hidden_size": 1024,
+            "intermediate_size": 4096,
+            "num_attention_heads": 16,
+            "num_hidden_layers": 23,
+        },
+    },
+    "smoke": {  # the same layout, scaled down: a code-path check in seconds
+        "unet": {
+            "block_out_channels": (32, 64, 64, 64),
+            "attention_head_dim": (2, 4, 4, 4),
+            "norm_num_groups": 8,
+        },
+        "vae": {"block_out_channels": (16, 32, 32, 32), "norm_num_groups": 8},
+        "text": {
+            "hidden_size": 32,
+            "intermediate_size": 64,
+            "num_attention_heads": 4,
+            "num_hidden_layers": 2,
+        },
+    },
+}
+
+
+def sd2_depth_architecture(
+    scale: str = "full",
+    *,
+    seed: int = 0,
+    device: str | torch.device = "cpu",
+    dtype: torch.dtype = torch.float32,
+) -> tuple[DepthUNetBackend, dict[str, int]]:
+    """A :class:`DepthUNetBackend` with Stable Diffusion 2 depth's architecture and random weights
+    (``scale`` "full": UNet 865.9M with 5 input channels, VAE 83.7M, the 23-layer 1024-wide text
+    encoder 340.4M; "smoke": the same layout scaled down), DDIM with epsilon prediction as SD2-depth.
+    The parameters are created on ``device`` from ``seed`` in float32, then cast once to ``dtype``.
+    Returns the backend and the parameter count of each module. The output is noise: this is for
+    timing, memory and dtype checks of the real shapes."""
+    from diffusers import AutoencoderKL, UNet2DConditionModel
+    from transformers import CLIPTextConfig, CLIPTextModel
+
+    if scale not in ARCHITECTURES:
+        raise ValueError(f"scale must be one of {tuple(ARCHITECTURES)}, got {scale!r}")
+    arch = ARCHITECTURES[scale]
+    device = torch.device(device)
+    tokenizer = tiny_tokenizer()  # character-level, 514 ids (< the vocabulary); its cost is negligible
+    with torch.random.fork_rng(devices=[]), torch.device(device):
+        torch.manual_seed(seed)
+        unet = UNet2DConditionModel(
+            sample_size=96,
+            in_channels=5,
+            out_channels=4,
+            layers_per_block=2,
+            down_block_types=(
+                "CrossAttnDownBlock2D",
+                "CrossAttnDownBlock2D",
+                "CrossAttnDownBlock2D",
+                "DownBlock2D",
+            ),
+            up_block_types=("UpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D", "CrossAttnUpBlock2D"),
+            cross_attention_dim=arch["text"]["hidden_size"],
+            use_linear_projection=True,
+            **arch["unet"],
+        )
+        vae = AutoencoderKL(
+            in_channels=3,
+            out_channels=3,
+            down_block_types=("DownEncoderBlock2D",) * 4,
+            up_block_types=("UpDecoderBlock2D",) * 4,
+            latent_channels=4,
+            layers_per_block=2,
+            sample_size=768,
+            **arch["vae"],
+        )
+        text_encoder = CLIPTextModel(
+            CLIPTextConfig(
+                vocab_size=49408,
+                max_position_embeddings=77,
+                hidden_act="gelu",
+                projection_dim=512,
+                bos_token_id=tokenizer.bos_token_id,
+                eos_token_id=tokenizer.eos_token_id,
+                pad_token_id=tokenizer.pad_token_id,
+                **arch["text"],
+            )
+        )
+    counts = {
+        name: sum(p.numel() for p in m.parameters())
+        for name, m in (("unet", unet), ("vae", vae), ("text_encoder", text_encoder))
+    }
+    backend = DepthUNetBackend(
+        unet=unet,
+        vae=vae,
+        text_encoder=text_encoder,
+        tokenizer=tokenizer,
+        scheduler=make_scheduler("ddim", sd2_ddim("epsilon").config),
+        name="sd2-depth-random" + ("" if scale == "full" else f"-{scale}"),
+        model_id=f"random-init-{scale}-seed{seed}",
+        device=device,
+        dtype=dtype,
+        weights_hash="random",
+    )
+    return backend, counts

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -79,6 +80,7 @@ def _backend(args: argparse.Namespace, scheduler: str):
 
 
 def cmd_texture(args: argparse.Namespace) -> int:
+    from engine.chunks import MemoryBudget
     from engine.mesh import MeshLimits, load_mesh
     from engine.raster import GLContext
     from engine.texture import texture_mesh, write_outputs
@@ -93,10 +95,11 @@ def cmd_texture(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
     backend = _backend(args, params.scheduler)
+    memory = MemoryBudget.for_device(backend.device, args.memory_budget)
     bar = ProgressBar()
     start = time.perf_counter()
     try:
-        result = texture_mesh(mesh, params, backend=backend, glctx=glctx, progress=bar)
+        result = texture_mesh(mesh, params, backend=backend, glctx=glctx, progress=bar, memory=memory)
         bar("export", 0, 1)
         write_outputs(glctx, result, args.out, mesh_name=Path(args.mesh).name)
         bar("export", 1, 1)
@@ -147,9 +150,12 @@ def cmd_images(args: argparse.Namespace) -> int:
     )
     for warning in warnings:
         print(f"warning: {warning}", file=sys.stderr)
+    from engine.chunks import MemoryBudget
+
+    memory = MemoryBudget.for_device(backend.device, args.memory_budget)
     bar = ProgressBar()
     try:
-        images = consistent_images(backend, params, mask, progress=bar)
+        images = consistent_images(backend, params, mask, progress=bar, memory=memory)
     finally:
         bar.close()
     out = Path(args.out)
@@ -157,7 +163,13 @@ def cmd_images(args: argparse.Namespace) -> int:
     for i, image in enumerate(images):
         atomic_write(out / f"image_{i:02d}.png", png_bytes(tensor_to_image(image)))
     atomic_write(out / "grid.png", png_bytes(grid(images, columns=len(images))))
-    manifest = {"kind": "images", "model": backend.describe(), "params": vars(params), "warnings": warnings}
+    manifest = {
+        "kind": "images",
+        "model": backend.describe(),
+        "params": params.model_dump(mode="json"),
+        "warnings": warnings,
+        "memory": memory.report(),
+    }
     atomic_write(out / "manifest.json", (json.dumps(manifest, indent=2, default=str) + "\n").encode())
     print(json.dumps({"out": str(out), "images": len(images), "model": backend.name, "warnings": warnings}))
     return 0
@@ -176,6 +188,14 @@ def _add_model_options(p: argparse.ArgumentParser, *, scheduler: bool = True) ->
         help="images: local SD 2.1 base directory (else MESHTEX_T2I_MODEL_PATH or the HF cache)",
     )
     p.add_argument("--device", default="cuda" if _has_cuda() else "cpu")
+    p.add_argument(
+        "--memory-budget",
+        type=_memory_arg,
+        default=os.environ.get("MESHTEX_MEMORY_BUDGET", "auto"),
+        help="the peak the job may take this process's memory on --device to, the model included: "
+        "bytes or a size (12GiB, 8G); auto (default, or MESHTEX_MEMORY_BUDGET): 11 GiB on CUDA, 3 GiB "
+        "on the CPU",
+    )
     if scheduler:  # texture takes it from its parameters
         p.add_argument("--scheduler", default="ddim", choices=list(SCHEDULERS))
     p.add_argument("--oracle-shift", type=float, default=0.0, help="oracle: per-view colour shift (std)")
@@ -183,6 +203,16 @@ def _add_model_options(p: argparse.ArgumentParser, *, scheduler: bool = True) ->
     p.add_argument("--oracle-scale", type=int, default=1, choices=[1, 2], help="oracle: VAE scale factor")
     p.add_argument("--oracle-texture", default=None, help="oracle: attach this image to the reference mesh")
     p.add_argument("--oracle-perturb", default="targets", choices=["targets", "decoder"])
+
+
+def _memory_arg(text: str) -> str:
+    from engine.params import parse_memory
+
+    try:
+        parse_memory(text, "--memory-budget")
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
 
 
 def _has_cuda() -> bool:

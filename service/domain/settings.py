@@ -63,6 +63,10 @@ class Settings(BaseSettings):
     model_path: str | None = None
     t2i_model_path: str | None = None
     device: str = "auto"
+    # the peak a job may take the worker's memory on its device to, the resident model included: bytes
+    # or a size ("12GiB", "8G"); auto: 11 GiB on CUDA (standard at 8 or 16 views stays under 12 GiB),
+    # 3 GiB on the CPU. Batched work over views is chunked to fit it (view_chunk auto)
+    memory_budget: str = "auto"
     # CUDA workers use deterministic kernels (same inputs and seed, same texture); off trades that for speed
     deterministic: bool = True
     job_ttl_s: int = Field(7 * 24 * 3600, ge=60)
@@ -122,6 +126,15 @@ class Settings(BaseSettings):
             if "=" not in item:
                 raise ValueError(f"webhook_secrets entries look like name=whsec_..., got {item[:12]!r}")
         return entries
+
+    @field_validator("memory_budget", mode="before")
+    @classmethod
+    def _memory(cls, value: object) -> str:
+        from engine.params import parse_memory
+
+        text = str(value).strip()
+        parse_memory(text, "MESHTEX_MEMORY_BUDGET")  # refuses a bad size when the process starts
+        return text
 
     @field_validator("redis_url")
     @classmethod

@@ -218,7 +218,7 @@ def test_the_quality_preset_is_a_choice_and_preset_fields_start_empty(page, serv
     assert options == ["", "draft", "standard", "high"]  # "" = the server's default
     assert page.input_value("#f-latent_texture_size") == ""
     assert page.get_attribute("#f-latent_texture_size", "placeholder") == "preset"
-    assert "draft 96" in page.inner_text("label[for=f-latent_texture_size] ~ small")
+    assert "draft 128" in page.inner_text("label[for=f-latent_texture_size] ~ small")
     fill_fast(page, mesh_file, "a preset donut")
     page.select_option("#f-quality", "high")
     page.click("#submit-button")

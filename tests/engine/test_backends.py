@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 
@@ -11,6 +12,7 @@ import torch
 from engine.backends import depth_condition, load_backend
 from engine.backends.oracle import OracleBackend
 from engine.backends.sd2 import ModelNotFoundError, load_sd2_depth, load_tiny, save_tiny_pipeline
+from engine.params import SCHEDULERS
 from engine.samples import torus
 
 
@@ -231,3 +233,37 @@ def test_cuda_processes_ask_for_deterministic_kernels(monkeypatch):
         assert os.environ["CUBLAS_WORKSPACE_CONFIG"] == ":4096:8"
     finally:
         torch.use_deterministic_algorithms(False)
+
+
+@pytest.mark.parametrize("name", SCHEDULERS)
+def test_every_scheduler_steps_from_the_sample_it_is_given(name):
+    """The pipeline hands ``step()`` the fused latents rendered from the texture, not what the
+    scheduler returned last time. A sampler that rebuilds the sample from its own history (UniPC's
+    corrector, from ``last_sample``) would discard the fusion: its output would not follow the input."""
+    from engine.backends.sd2 import make_scheduler, sd2_ddim
+
+    scheduler = make_scheduler(name, sd2_ddim().config)
+    scheduler.set_timesteps(10)
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(1, 4, 8, 8, generator=gen) * float(scheduler.init_noise_sigma)
+    for i, t in enumerate(scheduler.timesteps[:6]):
+        eps = torch.randn(1, 4, 8, 8, generator=gen)
+        if i >= 2:  # the history (model outputs, last sample) is there from step 1 on
+            fused = x + 0.1 * torch.randn(1, 4, 8, 8, generator=gen)  # as the fusion moves it
+            twin = copy.deepcopy(scheduler)
+            out_fused = twin.step(eps, t, fused).prev_sample
+            out = copy.deepcopy(scheduler).step(eps, t, x).prev_sample
+            # a step scales its sample by sigma_prev / sigma_t in the data-preserving form (DDIM:
+            # sqrt(a_prev / a_t) >= 1; Euler: 1), so the output moves at least as much as the input;
+            # UniPC with its corrector moves 0.63-0.92 of it here
+            moved = float((out_fused - out).norm() / (fused - x).norm())
+            assert moved > 0.97, f"{name} at step {i}: output moved {moved:.3f} of its input's change"
+        x = scheduler.step(eps, t, x).prev_sample
+
+
+def test_ddim_never_clips_whatever_the_snapshot_says():
+    from engine.backends.sd2 import make_scheduler, sd2_ddim
+
+    config = {**sd2_ddim().config, "clip_sample": True, "thresholding": True}
+    scheduler = make_scheduler("ddim", config)
+    assert scheduler.config.clip_sample is False and scheduler.config.thresholding is False

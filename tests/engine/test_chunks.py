@@ -1,17 +1,19 @@
-"""View chunks: batched work over views in chunks gives the unchunked result, never takes more views at
-once than its chunk, halves on CUDA out-of-memory, and plans decoder checkpointing when memory is short."""
+"""View chunks and the memory budget: batched work over views in chunks gives the unchunked result, never
+takes more views at once than its chunk, is sized from the budget and one view's measured cost (a fake
+CUDA probe, and the real host probe), halves on CUDA out-of-memory, and checkpoints the decoder when
+that fits more views."""
 
 from __future__ import annotations
 
 import pytest
 import torch
 
-from engine import chunks
 from engine.backends.oracle import OracleBackend
 from engine.backends.sd2 import load_tiny
-from engine.chunks import Chunker, auto_chunk, resolve_chunk, slices
+from engine.chunks import Chunker, HostProbe, MemoryBudget, MemoryProbe, slices
+from engine.params import parse_memory
 from engine.samples import torus
-from engine.texture import TextureParams, inversion_plan, texture_mesh
+from engine.texture import TextureParams, texture_mesh
 
 FAST = {
     "steps": 3,
@@ -54,8 +56,9 @@ def donut():
     return torus(segments=24, rings=12, texture_size=64)
 
 
-def _run(glctx, backend, mesh, **extra):
-    return texture_mesh(mesh, TextureParams(prompt="a donut", **FAST, **extra), backend=backend, glctx=glctx)
+def _run(glctx, backend, mesh, memory=None, **extra):
+    params = TextureParams(prompt="a donut", **{**FAST, **extra})
+    return texture_mesh(mesh, params, backend=backend, glctx=glctx, memory=memory)
 
 
 def test_one_view_at_a_time_gives_the_all_views_result_with_tiny(glctx, donut):
@@ -90,7 +93,35 @@ def _inversion_inputs(glctx, donut):
     return tiny, texels, latents, decode_views(tiny, latents, Chunker(4, 4, torch.device("cpu")))
 
 
-def test_inversion_in_chunks_of_one_view_equals_all_views_at_once(glctx, donut):
+def test_one_pass_gradient_in_chunks_equals_the_whole_batch(glctx, donut):
+    """The inversion's gradient is a sum over views: chunking changes only the float rounding."""
+    from engine.texture import decode_views, inversion_pass
+
+    tiny, texels, latents, initial = _inversion_inputs(glctx, donut)
+    cpu = torch.device("cpu")
+    average = texels.sums(initial, slice(0, 4))[0].sum(0) / texels.total.clamp_min(1e-8)[:, None]
+    grads, losses = {}, {}
+    for chunk in (4, 3, 1):
+        param = latents.clone().requires_grad_(True)
+        loss, value_sum = inversion_pass(tiny, param, texels, average, Chunker(4, chunk, cpu))
+        grads[chunk], losses[chunk] = param.grad.clone(), float(loss)
+        assert value_sum.shape == (64 * 64, 3)
+    assert float(grads[4].abs().max()) > 0
+    # float32: a few ulps of the largest gradient entry per summed chunk
+    tol = 8 * torch.finfo(torch.float32).eps * float(grads[4].abs().max())
+    for chunk in (3, 1):
+        torch.testing.assert_close(grads[chunk], grads[4], atol=tol, rtol=1e-5)
+        assert losses[chunk] == pytest.approx(losses[4], rel=1e-5)
+    with torch.no_grad():
+        again = decode_views(tiny, latents, Chunker(4, 2, cpu))
+    torch.testing.assert_close(again, initial, atol=1e-6, rtol=0)
+
+
+def test_inversion_in_chunks_of_one_view_follows_all_views_at_once(glctx, donut):
+    """20 Adam steps chunked and not. Adam's first steps are sign-like where a residual is near 0, so
+    float32 rounding (~1e-7 relative) can flip single entries by a step of ``lr``: the latents agree
+    far closer than lr on average and within a few steps at the worst entry. (In fp16 on CUDA the
+    same holds with fp16's rounding; the exact check is one pass's gradient, above.)"""
     from engine.texture import gan_inversion
 
     tiny, texels, latents, initial = _inversion_inputs(glctx, donut)
@@ -99,11 +130,153 @@ def test_inversion_in_chunks_of_one_view_equals_all_views_at_once(glctx, donut):
         params = TextureParams(prompt="x", **{**FAST, "invert_steps": 20}, view_chunk=chunk)
         out[chunk] = gan_inversion(tiny, latents, texels, params, lambda *a: None, None, initial=initial)
         assert out[chunk][1]["view_chunk"] == chunk
-    torch.testing.assert_close(out[2][0], out[4][0], atol=1e-5, rtol=0)
-    diff = (out[1][0] - out[4][0]).abs()
-    assert float(diff.mean()) < 1e-3 and float(diff.max()) < 1e-2  # float noise, see above
-    assert out[1][1]["loss_last"] == pytest.approx(out[4][1]["loss_last"], rel=1e-3)
+    lr = TextureParams(prompt="x").invert_lr
+    for chunk in (2, 1):
+        diff = (out[chunk][0] - out[4][0]).abs()
+        assert float(diff.mean()) < 0.05 * lr and float(diff.max()) < 20 * lr
+        assert out[chunk][1]["loss_last"] == pytest.approx(out[4][1]["loss_last"], rel=1e-3)
     assert out[4][1]["loss_last"] < 0.8 * out[4][1]["loss_first"]
+
+
+class FakeCudaProbe(MemoryProbe):
+    """A CUDA allocator's counters without a GPU: ``resident`` bytes always live, and each costed
+    call raises the high-water mark by its views' cost."""
+
+    device = torch.device("cuda")
+
+    def __init__(self, resident: int) -> None:
+        self.live = self.mark = resident
+
+    def current(self) -> int:
+        return self.live
+
+    def peak(self) -> int:
+        return self.mark
+
+    def reset_peak(self) -> None:
+        self.mark = self.live
+
+    def spend(self, nbytes: int) -> None:
+        self.mark = max(self.mark, self.live + nbytes)
+
+
+MiB = 2**20
+COSTS = {"unet": 100 * MiB, "decode": 50 * MiB, "grad": 400 * MiB, "grad_ckpt": 200 * MiB}
+
+
+def costed(backend, probe: FakeCudaProbe) -> Spy:
+    """Spy on ``backend`` and make each call cost COSTS per view in ``probe``."""
+    spy = Spy(backend)
+    decode, predict = backend.decode, backend.predict_noise
+
+    def decode_costed(latents, views=None):
+        if torch.is_grad_enabled():
+            per = COSTS["grad_ckpt"] if backend.checkpointing else COSTS["grad"]
+        else:
+            per = COSTS["decode"]
+        probe.spend(per * latents.shape[0])
+        return decode(latents, views=views)
+
+    def predict_costed(latents, *args, **kwargs):
+        probe.spend(COSTS["unet"] * latents.shape[0])
+        return predict(latents, *args, **kwargs)
+
+    backend.decode, backend.predict_noise = decode_costed, predict_costed
+    return spy
+
+
+def test_auto_chunks_follow_the_budget_from_each_stages_measured_cost(glctx, donut):
+    """A 6-view job whose budget leaves 1 GiB above the resident model: 0.9 GiB of room holds 9 UNet
+    views, 18 decodes, 2 plain decode-and-backward views, or 4 checkpointed ones."""
+    probe = FakeCudaProbe(resident=3 * 2**30)
+    budget = MemoryBudget(probe.live + 2**30, probe)
+    backend = load_tiny(seed=0)
+    spy = costed(backend, probe)
+    result = _run(glctx, backend, donut, views=6, memory=budget)
+    stages = result.metrics["memory"]["stages"]
+    assert stages["unet"]["per_view_bytes"] == COSTS["unet"] and stages["unet"]["chunk"] == 6
+    assert stages["decode"]["per_view_bytes"] == COSTS["decode"] and stages["decode"]["chunk"] == 6
+    inv = stages["invert"]
+    assert inv["per_view_bytes"] == COSTS["grad"]
+    assert inv["per_view_bytes_checkpointed"] == COSTS["grad_ckpt"]
+    assert inv["checkpointing"] and inv["chunk"] == 4
+    assert result.metrics["inversion"]["view_chunk"] == 4 and result.metrics["inversion"]["checkpointing"]
+    # the first chunk of each stage measured one view; nothing larger than its chunk ran
+    assert spy.unet_sizes[:2] == [1, 5] and max(spy.unet_sizes) == 6
+    assert spy.grad_decode_sizes[:4] == [1, 1, 4, 4] and max(spy.grad_decode_sizes) == 4
+    assert not backend.checkpointing  # the job leaves the model as it was
+    report = result.metrics["memory"]
+    assert report["budget_bytes"] == budget.limit and report["device"] == "cuda"
+    assert report["peak_bytes"] <= budget.limit and report["within_budget"]
+
+
+def test_a_tighter_budget_gives_smaller_chunks_and_the_same_texture(glctx, donut):
+    probe = FakeCudaProbe(resident=3 * 2**30)
+    roomy = load_tiny(seed=0)
+    costed(roomy, probe)
+    wide = _run(glctx, roomy, donut, memory=MemoryBudget(probe.live + 8 * 2**30, probe))
+    assert wide.metrics["memory"]["stages"]["invert"]["chunk"] == 4
+    assert not wide.metrics["memory"]["stages"]["invert"]["checkpointing"]
+
+    probe = FakeCudaProbe(resident=3 * 2**30)
+    tight = load_tiny(seed=0)
+    spy = costed(tight, probe)
+    # 0.9 x 300 MiB of room: 2 UNet views, 5 decodes, no plain decode-and-backward view (so 1, the
+    # least) and 1 checkpointed one: checkpointing fits no more, so it is not kept
+    narrow = _run(glctx, tight, donut, memory=MemoryBudget(probe.live + 300 * MiB, probe))
+    stages = narrow.metrics["memory"]["stages"]
+    assert stages["unet"]["chunk"] == 2 and max(spy.unet_sizes) == 2
+    assert stages["decode"]["chunk"] == 4  # 5 fit; there are 4 views
+    assert stages["invert"]["chunk"] == 1 and not stages["invert"]["checkpointing"]
+    assert max(spy.grad_decode_sizes) == 1
+    assert not narrow.metrics["memory"]["within_budget"]  # one view costs more than the budget holds
+    torch.testing.assert_close(narrow.texture, wide.texture, atol=2e-4, rtol=0)
+
+
+def test_the_budgets_job_peak_survives_the_probes_resets():
+    probe = FakeCudaProbe(resident=100)
+    budget = MemoryBudget(10_000, probe)
+    budget.start()
+    probe.spend(5_000)
+    base = budget.begin_measure()  # resets the probe's mark, not the job's
+    assert probe.peak() == 100 and base == 100
+    probe.spend(300)
+    assert budget.end_measure(base) == 300
+    assert budget.job_peak() == 5_100 and budget.report()["within_budget"]
+    assert budget.fit(32, 900, base) == 9  # 0.9 * (10000 - 100) // 900
+    assert budget.fit(4, 900, base) == 4 and budget.fit(32, 10**9, base) == 1  # never zero
+
+
+def test_the_host_probe_sees_an_allocation_after_a_reset():
+    probe = HostProbe()
+    probe.reset_peak()
+    before = probe.current()
+    block = torch.ones(64 * MiB // 4)  # 64 MiB, touched
+    assert probe.peak() - before > 48 * MiB
+    del block
+    probe.reset_peak()
+    assert probe.peak() - probe.current() < 48 * MiB  # the mark restarts at what is in use
+
+
+def test_a_real_cpu_budget_chunks_a_job_and_holds_its_peak(glctx, donut):
+    """The host probe on whole tiny jobs at 256²: the first, with room to spare, measures one view's
+    decode-and-backward cost; a budget of the resident process plus 2.6 such views then makes the
+    inversion run 2 views a chunk, and the process stays under the budget."""
+    backend = load_tiny(seed=0)
+    params = TextureParams(prompt="a donut", **{**FAST, "resolution": 256, "steps": 2, "invert_steps": 2})
+    roomy = texture_mesh(donut, params, backend=backend, glctx=glctx, memory=MemoryBudget(2**40, HostProbe()))
+    per_view = roomy.metrics["memory"]["stages"]["invert"]["per_view_bytes"]
+    assert per_view > 16 * MiB  # a 256² decode-and-backward of tiny is over a hundred MiB
+    assert roomy.metrics["memory"]["stages"]["invert"]["chunk"] == 4
+    probe = HostProbe()
+    probe.reset_peak()
+    limit = probe.current() + int(2.6 * per_view)
+    result = texture_mesh(
+        donut, params, backend=backend, glctx=glctx, memory=MemoryBudget(limit, HostProbe())
+    )
+    report = result.metrics["memory"]
+    assert 1 <= report["stages"]["invert"]["chunk"] < 4
+    assert report["peak_bytes"] <= limit, report
 
 
 def test_chunks_keep_each_views_identity_with_the_oracle(glctx, donut):
@@ -120,29 +293,6 @@ def test_chunks_keep_each_views_identity_with_the_oracle(glctx, donut):
     # and the inversion still pulls the views together
     m = runs[1].metrics
     assert m["cross_view_spread"] < m["cross_view_spread_before_inversion"]
-
-
-def test_short_memory_plans_checkpointed_chunks_and_gives_the_same_result(glctx, donut, monkeypatch):
-    plain_backend = load_tiny(seed=0)
-    plain = _run(glctx, plain_backend, donut)
-    assert plain.metrics["inversion"]["view_chunk"] == 4 and not plain.metrics["inversion"]["checkpointing"]
-
-    short = load_tiny(seed=0)
-    per_view = short.decode_bytes(FAST["resolution"], grad=True)
-    # room for about 1.5 views without checkpointing: checkpointing then fits more per chunk
-    monkeypatch.setattr(chunks, "free_bytes", lambda device: int(1.5 * per_view / chunks.FREE_SHARE))
-    monkeypatch.setattr("engine.texture.free_bytes", chunks.free_bytes)
-    params = TextureParams(prompt="a donut", **FAST)
-    chunk, checkpoint = inversion_plan(short, 4, params)
-    assert checkpoint and 1 < chunk < 4
-    assert not short.checkpointing  # planning leaves the model as it was
-    spy = Spy(short)
-    result = _run(glctx, short, donut)
-    info = result.metrics["inversion"]
-    assert info["checkpointing"] and info["view_chunk"] == chunk
-    assert any(spy.checkpointed) and not short.checkpointing
-    assert max(spy.grad_decode_sizes) == chunk
-    torch.testing.assert_close(result.texture, plain.texture, atol=2e-4, rtol=0)
 
 
 def test_fresh_and_previous_iteration_averages_both_reduce_the_spread(glctx, donut):
@@ -191,33 +341,28 @@ def test_chunker_halves_on_cuda_out_of_memory_and_keeps_the_smaller_size():
         Chunker(7, 8, torch.device("cpu")).map(fn)
 
 
-def test_chunk_sizes_from_free_memory(monkeypatch):
-    monkeypatch.setattr(chunks, "free_bytes", lambda device: 10 * 2**30)
+def test_chunk_settings_and_slices():
     cpu = torch.device("cpu")
-    assert auto_chunk(32, 1 * 2**30, cpu) == 6  # 60 % of 10 GiB
-    assert auto_chunk(4, 1 * 2**30, cpu) == 4
-    assert auto_chunk(32, 100 * 2**30, cpu) == 1  # never zero
-    assert resolve_chunk(3, 8, 1e12, cpu) == 3 and resolve_chunk(16, 8, 1.0, cpu) == 8
+    assert Chunker(8, 3, cpu).chunk == 3 and Chunker(8, 16, cpu).chunk == 8
+    assert Chunker(8, "auto", cpu).chunk == 8  # no budget: all views at once
     assert [(s.start, s.stop) for s in slices(7, 3)] == [(0, 3), (3, 6), (6, 7)]
-    with pytest.raises(ValueError, match="view_chunk"):
-        resolve_chunk(0, 8, 1.0, cpu)
+    for bad in (0, -1, "big", True):
+        with pytest.raises(ValueError, match="view_chunk"):
+            Chunker(8, bad, cpu)
     with pytest.raises(ValueError, match="view_chunk"):
         TextureParams(prompt="x", view_chunk=0).check()
 
 
-def test_free_bytes_reads_the_host_on_cpu():
-    assert chunks.free_bytes(torch.device("cpu")) > 2**26
-
-
-def test_decoder_estimates_grow_with_resolution_and_shrink_with_checkpointing():
-    tiny = load_tiny(seed=0)
-    small, big = tiny.decode_bytes(128, grad=True), tiny.decode_bytes(512, grad=True)
-    assert big == pytest.approx(16 * small, rel=0.05)
-    assert tiny.decode_bytes(512, grad=False) < big
-    tiny.set_checkpointing(True)
-    assert tiny.checkpointing and tiny.decode_bytes(512, grad=True) < big
-    tiny.set_checkpointing(False)
-    assert not tiny.checkpointing
+def test_memory_sizes_parse_with_units_and_refuse_nonsense():
+    assert parse_memory("12GiB") == 12 * 2**30 and parse_memory("11.5 GiB") == int(11.5 * 2**30)
+    assert parse_memory("8G") == 8 * 10**9 and parse_memory("512MiB") == 512 * MiB
+    assert parse_memory(2**31) == 2**31 and parse_memory("auto") is None
+    for bad in ("", "twelve", "12XB", "-1GiB", "0", "nan", "inf", "1MiB", True):
+        with pytest.raises(ValueError, match="memory_budget"):
+            parse_memory(bad)
+    budget = MemoryBudget.for_device("cpu", "2GiB")
+    assert budget.limit == 2 * 2**30 and isinstance(budget.probe, HostProbe)
+    assert MemoryBudget.for_device("cpu").limit == MemoryBudget.for_device("cpu", "auto").limit
 
 
 def test_an_inversion_that_overflows_keeps_its_last_finite_latents(glctx, donut):

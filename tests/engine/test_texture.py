@@ -141,6 +141,10 @@ def test_outputs_and_manifest(glctx, tiny, donut, tmp_path):
     assert saved["versions"]["torch"] and saved["versions"]["diffusers"]
     assert {"diffuse", "invert", "bake", "export"} <= set(saved["seconds"])
     assert saved["peak_memory"]["host_max_rss_mb"] > 0
+    memory = saved["memory"]  # the budget, each stage's chunk and measured cost, the job's peak
+    assert memory["budget_bytes"] > 0 and memory["peak_bytes"] > 0
+    assert {"unet", "decode", "invert", "spread"} <= set(memory["stages"])
+    assert all(stage["chunk"] >= 1 for stage in memory["stages"].values())
     assert manifest["latent_texture_size"] == result.latent_texture_size
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert {"coverage", "cross_view_spread", "seam", "reprojection_psnr_db"} <= set(metrics)
@@ -225,3 +229,17 @@ def test_seam_figure_matches_the_plain_loop(split_uv):
     sample = torus(segments=12, rings=6, texture_size=16)  # periodic UVs: seams where the UVs wrap
     tex = torch.from_numpy(rng.random((3, 16, 16))).float()
     assert seam_figure(sample, tex) == pytest.approx(seam_figure_loop(sample, tex), rel=1e-9)
+
+
+def test_an_auto_latent_texture_is_never_below_the_papers_128(glctx, donut):
+    """The paper reports degenerate textures under 128; a small mask or a dense atlas would go lower."""
+    from engine.cameras import make_cameras
+    from engine.params import PRESETS
+    from engine.raster import rasterize
+    from engine.texture import auto_latent_size
+
+    buf = rasterize(glctx, donut.normalized_vertices(), donut.faces, make_cameras(2), 32, uv=donut.uv)
+    assert auto_latent_size(buf, donut, utilization=0.95) == 128  # the formula alone gives less
+    big = rasterize(glctx, donut.normalized_vertices(), donut.faces, make_cameras(2), 256, uv=donut.uv)
+    assert auto_latent_size(big, donut, utilization=0.5) > 128
+    assert PRESETS["draft"]["latent_texture_size"] >= 128

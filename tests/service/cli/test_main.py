@@ -126,7 +126,7 @@ def test_texture_with_tiny_writes_every_artifact(tmp_path):
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["params"]["steps"] == 3 and manifest["model"]["backend"] == "tiny"
     # the preset fills what was not given; what was given wins
-    assert manifest["params"]["quality"] == "draft" and manifest["params"]["latent_texture_size"] == 96
+    assert manifest["params"]["quality"] == "draft" and manifest["params"]["latent_texture_size"] == 128
 
 
 def test_texture_with_oracle_reference(tmp_path):
@@ -228,3 +228,13 @@ def test_render_grid_and_turntable(tmp_path):
     assert grid.size == (2 * 64 + 3 * 4, 2 * 64 + 3 * 4)  # 2 x 2 tiles with 4 px padding
     assert strip.size == (6 * 64 + 7 * 4, 64 + 2 * 4)
     assert len(set(strip.convert("RGB").getdata())) > 50  # the mesh is drawn, textured
+
+
+def test_a_bad_memory_budget_is_a_usage_error_naming_the_option():
+    import argparse
+
+    from service.cli.main import _memory_arg
+
+    assert _memory_arg("11.5GiB") == "11.5GiB" and _memory_arg("auto") == "auto"
+    with pytest.raises(argparse.ArgumentTypeError, match="--memory-budget"):
+        _memory_arg("lots")

@@ -26,6 +26,8 @@ def test_list_settings_read_comma_lists_and_json_arrays(monkeypatch):
         ("MESHTEX_ADMIN_KEYS", "=" + "0" * 64, "name=<sha256 hex>"),
         ("MESHTEX_WEBHOOK_SECRETS", "alice", "name=whsec_"),
         ("MESHTEX_WEBHOOK_SECRET", "not-a-secret", "MESHTEX_WEBHOOK_SECRET"),
+        ("MESHTEX_MEMORY_BUDGET", "twelve", "MESHTEX_MEMORY_BUDGET"),
+        ("MESHTEX_MEMORY_BUDGET", "1MiB", "at least 64 MiB"),
     ],
 )
 def test_a_bad_entry_is_refused_when_the_settings_are_made(monkeypatch, name, value, says):
@@ -39,3 +41,14 @@ def test_an_open_server_on_a_real_redis_is_the_apis_refusal_not_the_workers():
     with pytest.raises(ValueError, match="MESHTEX_ALLOW_INSECURE"):
         settings.check_safety()
     Settings(redis_url="redis://127.0.0.1:6379/0", allow_insecure=True).check_safety()
+
+
+def test_the_memory_budget_reads_bytes_sizes_and_auto(monkeypatch):
+    from engine.chunks import MemoryBudget
+
+    assert Settings().memory_budget == "auto"
+    monkeypatch.setenv("MESHTEX_MEMORY_BUDGET", "12GiB")
+    settings = Settings()
+    assert MemoryBudget.for_device("cpu", settings.memory_budget).limit == 12 * 2**30
+    monkeypatch.setenv("MESHTEX_MEMORY_BUDGET", str(8 * 2**30))
+    assert MemoryBudget.for_device("cpu", Settings().memory_budget).limit == 8 * 2**30

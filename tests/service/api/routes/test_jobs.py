@@ -121,7 +121,7 @@ def test_a_job_runs_to_success_with_events_and_artifacts(live, glb):
     assert manifest["params"]["steps"] == 3
     # no quality named, the tiny model: the server's default is draft; given values win over it
     assert manifest["params"]["quality"] == "draft" and done["metrics"]["quality"] == "draft"
-    assert manifest["params"]["latent_texture_size"] == 96 and done["params"]["latent_texture_size"] is None
+    assert manifest["params"]["latent_texture_size"] == 128 and done["params"]["latent_texture_size"] is None
     # the event stream, whole, then resumed after an event: no gaps, no duplicates
     events = read_sse(client, done["links"]["events"])
     kinds = [e["event"] for e in events]

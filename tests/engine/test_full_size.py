@@ -1,0 +1,98 @@
+"""The full-size SD2-depth architecture (random weights) through whole jobs on the CPU, in half precision.
+
+No GPU has run the real model's shapes; this is where fp16/fp32 mismatches and shape mistakes that only
+the real widths expose show up first. A CUDA worker runs fp16; this CPU runs bfloat16, the other 16-bit
+float with fast CPU kernels here (fp16 runs 3-8x slower on this CPU, and its inversion backward did not
+end in 10 minutes): the same half-precision boundaries, another exponent range.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from engine.backends.sd2 import sd2_depth_architecture
+from engine.images import center_crop_mask, consistent_images
+from engine.params import ImagesParams
+from engine.samples import torus
+from engine.texture import TextureParams, texture_mesh
+
+pytestmark = pytest.mark.slow
+HALF = torch.bfloat16
+
+
+class Boundaries:
+    """The dtypes of the tensors that enter and leave the UNet, the VAE decoder and the text encoder."""
+
+    def __init__(self, backend) -> None:
+        self.seen: dict[str, set[tuple[str, str]]] = {}
+        for name, module in (
+            ("unet", backend.unet),
+            ("decoder", backend.vae.decoder),
+            ("text_encoder", backend.text_encoder),
+        ):
+            module.register_forward_hook(self._hook(name), with_kwargs=True)
+
+    def _hook(self, name: str):
+        def hook(module, args, kwargs, output):
+            tensors = [a for a in (*args, *kwargs.values()) if torch.is_tensor(a) and a.is_floating_point()]
+            out = output[0] if isinstance(output, tuple) else getattr(output, "sample", None)
+            if out is None:
+                out = getattr(output, "last_hidden_state", output)
+            self.seen.setdefault(name, set()).update(
+                {("in", str(t.dtype)) for t in tensors} | {("out", str(out.dtype))}
+            )
+
+        return hook
+
+
+@pytest.fixture(scope="module")
+def full():
+    backend, counts = sd2_depth_architecture("full", seed=0, dtype=HALF)
+    return backend, counts
+
+
+def test_the_architecture_is_sd2_depths(full):
+    backend, counts = full
+    assert counts["unet"] == 865_913_604 and backend.unet.config.in_channels == 5
+    assert counts["vae"] == 83_653_863 and backend.latent_channels == 4 and backend.vae_scale_factor == 8
+    text = backend.text_encoder.config
+    assert text.num_hidden_layers == 23 and text.hidden_size == 1024
+    assert backend.resolution_multiple == 64 and backend.prediction_type == "epsilon"
+    assert all(p.dtype == HALF for p in backend.unet.parameters())
+
+
+def test_a_whole_texture_job_runs_in_half_precision(full, glctx):
+    backend, _ = full
+    seen = Boundaries(backend)
+    mesh = torus(segments=24, rings=12, texture_size=64)
+    params = TextureParams(
+        prompt="a glazed ceramic donut",
+        resolution=64,
+        views=2,
+        steps=1,
+        invert_steps=1,
+        invert_tol=0.0,
+        texture_size=512,
+        invert_texture_size=64,
+        latent_texture_size=32,
+    )
+    result = texture_mesh(mesh, params, backend=backend, glctx=glctx)
+    assert result.texture.dtype == torch.float32 and bool(torch.isfinite(result.texture).all())
+    assert result.views.shape == (2, 3, 64, 64) and bool(torch.isfinite(result.views).all())
+    assert result.metrics["inversion"]["steps_run"] == 1
+    assert all(torch.isfinite(torch.tensor(float(result.metrics[k]))) for k in ("cross_view_spread", "seam"))
+    # every module took and gave half precision (the backend casts at its boundary, returns float32)
+    for name in ("unet", "decoder"):
+        assert seen.seen[name] == {("in", str(HALF)), ("out", str(HALF))}, (name, seen.seen[name])
+    assert seen.seen["text_encoder"] == {("out", str(HALF))}  # it takes token ids
+    assert result.backend["dtype"] == "bfloat16"
+    assert result.metrics["memory"]["stages"]["invert"]["chunk"] >= 1
+
+
+def test_a_whole_images_job_runs_in_half_precision(full):
+    backend, _ = full
+    params = ImagesParams(prompts=("a red brick wall", "a mossy brick wall"), steps=1, resolution=64)
+    images = consistent_images(backend, params, center_crop_mask(64, 32))
+    assert images.shape == (2, 3, 64, 64) and images.dtype == torch.float32
+    assert bool(torch.isfinite(images).all()) and 0.0 <= float(images.min()) <= float(images.max()) <= 1.0
