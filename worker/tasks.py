@@ -311,6 +311,16 @@ def _texture(ctx, rec, params, mesh, tmp: Path, report, should_cancel):
     report("export", 0, 1)
     written = write_outputs(ctx.gl(), result, tmp, mesh_name=rec.get("input_name") or "mesh")["artifacts"]
     report("export", 1, 1)
+    memory = result.metrics["memory"]
+    if not memory["within_budget"]:
+        log.warning(
+            "job %s peaked at %.2f GiB on %s, over its memory budget of %.2f GiB (MESHTEX_MEMORY_BUDGET): "
+            "one view's work, or what is resident, takes more than the budget leaves",
+            rec.get("id"),
+            memory["peak_gib"],
+            memory["device"],
+            memory["budget_gib"],
+        )
     metrics = {k: v for k, v in result.metrics.items() if k != "views"}
     metrics["seconds"] = dict(result.timings)
     metrics["quality"] = tp.quality
