@@ -110,47 +110,131 @@ def _glb_parts(data: bytes) -> tuple[bytes, bytes]:
     return json_chunk, bin_chunk
 
 
+MAX_STRIDE = 252  # glTF 2.0: a bufferView's byteStride is a multiple of 4 in [4, 252]
+
+
+def _int_field(value, what: str, *, low: int = 0) -> int:
+    """A count, offset or length from the JSON: an integer >= ``low``, else a parse error naming it."""
+    if value is None:
+        return low
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        raise MeshError(f"{what} must be an integer >= {low}, got {value!r:.40}", code="parse_error")
+    return value
+
+
 def _buffer_view(doc, blob: bytes, index: int) -> tuple[bytes, int | None]:
+    """The bytes of bufferView ``index`` and its stride, checked against the glTF rules first: the
+    view lies inside the binary chunk, and a stride is a multiple of 4 in [4, 252]."""
+    if isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < len(doc.bufferViews or []):
+        raise MeshError(f"bufferView {index!r:.20} does not exist", code="parse_error")
     view = doc.bufferViews[index]
     if view.buffer != 0 or (doc.buffers[0].uri or None) is not None:
         raise MeshError(
             "the glTF refers to an external buffer; upload a .glb or a .zip bundle", code="parse_error"
         )
-    start = view.byteOffset or 0
-    return blob[start : start + view.byteLength], view.byteStride
+    start = _int_field(view.byteOffset, f"bufferView {index} byteOffset")
+    length = _int_field(view.byteLength, f"bufferView {index} byteLength", low=1)
+    if start + length > len(blob):
+        raise MeshError(
+            f"bufferView {index} ends at byte {start + length}, past the {len(blob)}-byte buffer",
+            code="parse_error",
+        )
+    stride = view.byteStride
+    if stride is not None:
+        stride = _int_field(stride, f"bufferView {index} byteStride", low=4)
+        if stride > MAX_STRIDE or stride % 4:
+            raise MeshError(
+                f"bufferView {index} byteStride must be a multiple of 4 in [4, {MAX_STRIDE}], got {stride}",
+                code="parse_error",
+            )
+    return blob[start : start + length], stride
 
 
 def read_accessor(doc, blob: bytes, index: int, *, raw: bool = False) -> np.ndarray:
     """An accessor's elements as a (count, width) array: normalized integers scaled to [0, 1] / [-1, 1],
-    or with ``raw`` in the accessor's own component type."""
+    or with ``raw`` in the accessor's own component type. Its count, offset and stride are checked
+    against the glTF rules (and its last element against the end of its view) before a byte is read."""
+    if isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < len(doc.accessors or []):
+        raise MeshError(f"accessor {index!r:.20} does not exist", code="parse_error")
     acc = doc.accessors[index]
     if acc.sparse is not None:
         raise MeshError("sparse glTF accessors are not supported", code="unsupported_extension")
+    if acc.componentType not in COMPONENTS or acc.type not in WIDTHS:
+        raise MeshError(f"accessor {index} has an unknown component type or type", code="parse_error")
     dtype = np.dtype(COMPONENTS[acc.componentType]).newbyteorder("<")
     width = WIDTHS[acc.type]
+    count = _int_field(acc.count, f"accessor {index} count", low=1)
     if acc.bufferView is None:
-        return np.zeros((acc.count, width), dtype=dtype if raw else np.float64)
+        if count * width > 2**28:
+            raise MeshError(f"accessor {index} declares {count} zero elements", code="parse_error")
+        return np.zeros((count, width), dtype=dtype if raw else np.float64)
     data, stride = _buffer_view(doc, blob, acc.bufferView)
     item = dtype.itemsize * width
+    if stride is not None and stride < item:
+        raise MeshError(
+            f"accessor {index}: its view's byteStride {stride} is less than its {item}-byte element",
+            code="parse_error",
+        )
     stride = stride or item
-    start = acc.byteOffset or 0
-    need = start + stride * (acc.count - 1) + item if acc.count else 0
-    if need > len(data):
-        raise MeshError(f"accessor {index} reads past its buffer view", code="parse_error")
-    octets = (
-        np.frombuffer(data, dtype=np.uint8, count=need - start, offset=start)
-        if acc.count
-        else np.zeros(0, np.uint8)
-    )
-    rows = (
-        np.lib.stride_tricks.as_strided(octets, shape=(acc.count, item), strides=(stride, 1))
-        if acc.count
-        else octets.reshape(0, item)
-    )
-    out = np.ascontiguousarray(rows).view(dtype).reshape(acc.count, width)
+    start = _int_field(acc.byteOffset, f"accessor {index} byteOffset")
+    if start % dtype.itemsize:
+        raise MeshError(
+            f"accessor {index} byteOffset {start} is not a multiple of its component size", code="parse_error"
+        )
+    end = start + stride * (count - 1) + item  # the last element's end
+    if end > len(data):
+        raise MeshError(
+            f"accessor {index} reads to byte {end} of its {len(data)}-byte buffer view", code="parse_error"
+        )
+    octets = np.frombuffer(data, dtype=np.uint8, count=end - start, offset=start)
+    if stride == item:
+        rows = octets.reshape(count, item)
+    else:  # pad the last element's stride, then every element is one row of ``stride`` bytes
+        padded = np.concatenate([octets, np.zeros(stride - item, np.uint8)])
+        rows = padded.reshape(count, stride)[:, :item]
+    out = np.ascontiguousarray(rows).view(dtype).reshape(count, width)
     if acc.normalized and dtype.kind in "iu" and not raw:
         out = np.maximum(out / float(np.iinfo(dtype).max), -1.0)
     return out
+
+
+def check_node_forest(doc, roots) -> None:
+    """glTF requires the node hierarchy to be disjoint trees: every child index in range, no node with
+    two parents, no cycle, and the scene's roots are nodes that no node has as a child. Checked before
+    the walk, so a walk visits each node at most once (a node graph that reuses nodes would otherwise
+    cost 2^depth visits)."""
+    nodes = doc.nodes or []
+    parent: dict[int, int] = {}
+    for i, node in enumerate(nodes):
+        for c in node.children or []:
+            if isinstance(c, bool) or not isinstance(c, int) or not 0 <= c < len(nodes):
+                raise MeshError(f"node {i} has a child {c!r:.20} that is not a node", code="parse_error")
+            if c == i:
+                raise MeshError(f"node {i} is its own child", code="parse_error")
+            if c in parent:
+                raise MeshError(
+                    f"node {c} has two parents (nodes {parent[c]} and {i}); glTF nodes form trees",
+                    code="parse_error",
+                )
+            parent[c] = i
+    seen_roots: set[int] = set()
+    for r in roots:
+        if isinstance(r, bool) or not isinstance(r, int) or not 0 <= r < len(nodes):
+            raise MeshError(f"the scene names node {r!r:.20}, which does not exist", code="parse_error")
+        if r in parent or r in seen_roots:
+            raise MeshError(f"the scene's root node {r} is also a child or listed twice", code="parse_error")
+        seen_roots.add(r)
+    # with one parent each, the nodes that no walk down from a parentless node reaches lie on a cycle
+    reached = [i for i in range(len(nodes)) if i not in parent]
+    seen = set(reached)
+    while reached:
+        for c in nodes[reached.pop()].children or []:
+            if c not in seen:
+                seen.add(c)
+                reached.append(c)
+    if len(seen) < len(nodes):
+        cyclic = min(set(range(len(nodes))) - seen)
+        raise MeshError(f"the glTF node hierarchy has a cycle through node {cyclic}", code="parse_error")
 
 
 def _local_matrix(node) -> np.ndarray:
@@ -301,8 +385,14 @@ def _flatten_doc(doc, blob: bytes, data: bytes, name: str, mesh_cls, limits):
     ]
     placed_faces = placements = 0
     instances: list[tuple[int, np.ndarray]] = []  # (node, world matrix)
-    stack = [(int(n), np.eye(4), 0) for n in reversed(list(roots))]
+    roots = list(roots)
+    check_node_forest(doc, roots)
+    stack = [(int(n), np.eye(4), 0) for n in reversed(roots)]
+    visits = 0
     while stack:
+        visits += 1
+        if visits > len(doc.nodes):  # trees visit each node once; a guard all the same
+            raise MeshError("the glTF node walk visits more nodes than the file has", code="parse_error")
         node_index, parent, depth = stack.pop()
         if depth > 64:
             raise MeshError("the glTF node hierarchy is deeper than 64 levels (a cycle?)", code="parse_error")

@@ -305,3 +305,102 @@ def test_a_gltf_whose_files_are_not_in_the_upload_is_refused(scene_glb, tmp_path
     with pytest.raises(MeshError) as err:
         load_mesh(alone / "scene.gltf")
     assert err.value.code == "parse_error" and "not in the upload" in str(err.value)
+
+
+def _bad_glb(
+    tmp_path: Path, name: str, view: dict | None = None, accessor: dict | None = None, **extra
+) -> Path:
+    """The corpus's one-triangle GLB with its position view or accessor changed."""
+    from tests.hostile_corpus import _glb, _triangle_doc
+
+    doc, blob = _triangle_doc(**extra)
+    doc["bufferViews"][0].update(view or {})
+    doc["accessors"][0].update(accessor or {})
+    path = tmp_path / f"{name}.glb"
+    path.write_bytes(_glb(doc, blob))
+    return path
+
+
+@pytest.mark.parametrize(
+    ("view", "accessor", "says"),
+    [
+        ({"byteStride": -65}, {"count": 2}, "byteStride"),
+        ({"byteStride": 0}, {}, "byteStride"),
+        ({"byteStride": 2}, {}, "byteStride"),
+        ({"byteStride": 253}, {}, "byteStride"),
+        ({"byteStride": 2**31}, {}, "byteStride"),
+        ({"byteStride": 8}, {}, "less than its 12-byte element"),
+        ({}, {"count": -3}, "count"),
+        ({}, {"count": 0}, "count"),
+        ({}, {"byteOffset": -12}, "byteOffset"),
+        ({}, {"byteOffset": 2}, "multiple of its component size"),
+        ({"byteOffset": -4}, {}, "byteOffset"),
+        ({"byteLength": 10**9}, {}, "past the"),
+        ({}, {"count": 4}, "reads to byte 48"),
+        ({"byteStride": 252}, {"count": 3}, "reads to byte"),
+    ],
+)
+def test_accessors_and_views_are_checked_against_the_gltf_rules_before_a_byte_is_read(
+    tmp_path, view, accessor, says
+):
+    """A negative or out-of-range stride, count or offset, or a view past the buffer, is a parse error
+    with its name (a negative stride once read memory before the buffer and killed the process)."""
+    from engine.errors import MeshError
+
+    path = _bad_glb(tmp_path, "bad", view, accessor)
+    with pytest.raises(MeshError, match=says) as err:
+        load_mesh(path)
+    assert err.value.code == "parse_error"
+
+
+def test_a_strided_view_reads_the_right_elements(tmp_path):
+    """Interleaved positions (stride 16: 12 bytes of position, 4 of padding) read as the plain ones."""
+    from tests.hostile_corpus import _glb, _triangle_doc
+
+    doc, blob = _triangle_doc()
+    pos = np.frombuffer(blob[:36], np.float32).reshape(3, 3)
+    padded = np.concatenate([pos, np.full((3, 1), 7.0, np.float32)], 1).tobytes()
+    doc["bufferViews"][0].update(byteLength=len(padded), byteStride=16)
+    doc["bufferViews"][1]["byteOffset"] = len(padded)
+    doc["buffers"][0]["byteLength"] = len(padded) + len(blob) - 36
+    path = tmp_path / "strided.glb"
+    path.write_bytes(_glb(doc, padded + blob[36:]))
+    mesh = load_mesh(path)
+    np.testing.assert_array_equal(np.sort(mesh.vertices, 0), np.sort(pos.astype(np.float64), 0))
+
+
+@pytest.mark.parametrize(
+    ("nodes", "roots", "says"),
+    [
+        ([{"mesh": 0, "children": [1, 1]}, {"mesh": 0}], [0], "two parents"),
+        ([{"mesh": 0, "children": [1]}, {"children": [0]}], [0], "also a child"),
+        ([{"mesh": 0}, {"children": [2]}, {"children": [1]}], [0], "cycle"),
+        ([{"mesh": 0, "children": [5]}], [0], "not a node"),
+        ([{"mesh": 0, "children": [0]}], [0], "its own child"),
+        ([{"mesh": 0}], [3], "does not exist"),
+    ],
+)
+def test_a_node_graph_that_is_not_a_forest_is_refused_before_the_walk(tmp_path, nodes, roots, says):
+    from engine.errors import MeshError
+    from tests.hostile_corpus import _glb, _triangle_doc
+
+    doc, blob = _triangle_doc(nodes=nodes, scenes=[{"nodes": roots}])
+    path = tmp_path / "graph.glb"
+    path.write_bytes(_glb(doc, blob))
+    with pytest.raises(MeshError, match=says) as err:
+        load_mesh(path)
+    assert err.value.code == "parse_error"
+
+
+def test_a_node_graph_that_reuses_nodes_is_refused_at_once(tmp_path):
+    """Node i has children [i+1, i+1]: 2^depth visits if walked. 912 bytes once took 99 s at depth 20."""
+    from engine.errors import MeshError
+    from tests.hostile_corpus import _glb, _triangle_doc
+
+    depth = 40
+    nodes = [{"children": [i + 1, i + 1]} for i in range(depth)] + [{"mesh": 0}]
+    doc, blob = _triangle_doc(nodes=nodes, scenes=[{"nodes": [0]}])
+    path = tmp_path / "reuse.glb"
+    path.write_bytes(_glb(doc, blob))
+    with pytest.raises(MeshError, match="two parents"):  # found before a node is visited
+        load_mesh(path)
