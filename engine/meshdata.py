@@ -19,6 +19,9 @@ class MeshLimits:
     max_bundle_members: int = 256
     max_image_pixels: int = 64 * 1024 * 1024  # one decoded texture (8192 x 8192)
     max_placements: int = 20_000  # glTF primitives placed by all nodes together (each costs a copy)
+    # entries of each glTF top-level array (nodes, meshes, accessors, ...), checked on the plain JSON
+    # before the document model is built (pygltflib takes about 0.75 ms an entry here)
+    max_gltf_entries: int = 10_000
     textures: bool = True  # False: geometry only (the API's validation decodes no image)
 
 

@@ -7,6 +7,7 @@ the export can hand back the input document with only the base colour textures r
 from __future__ import annotations
 
 import io
+import json
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -198,6 +199,54 @@ def read_accessor(doc, blob: bytes, index: int, *, raw: bool = False) -> np.ndar
     return out
 
 
+GLTF_ARRAYS = (
+    "nodes",
+    "meshes",
+    "accessors",
+    "bufferViews",
+    "buffers",
+    "materials",
+    "textures",
+    "images",
+    "samplers",
+    "scenes",
+    "skins",
+    "animations",
+    "cameras",
+)
+
+
+def check_gltf_sizes(json_chunk: bytes, max_entries: int) -> None:
+    """Count each top-level array of the glTF JSON (and each mesh's primitives) on the plain
+    ``json.loads`` result, before the document model is built: building it costs time per entry."""
+    try:
+        raw = json.loads(json_chunk)
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise MeshError(f"the glb file cannot be parsed: {exc}", code="parse_error") from exc
+    if not isinstance(raw, dict):
+        raise MeshError("the glTF JSON is not an object", code="parse_error")
+    for key in GLTF_ARRAYS:
+        value = raw.get(key)
+        if value is not None and not isinstance(value, list):
+            raise MeshError(f"the glTF's {key} is not an array", code="parse_error")
+        if value is not None and len(value) > max_entries:
+            raise MeshError(
+                f"the glTF has {len(value)} {key}, more than the {max_entries} allowed "
+                "(MESHTEX_MAX_GLTF_ENTRIES)",
+                code="too_many_parts",
+            )
+    primitives = sum(
+        len(m.get("primitives") or []) if isinstance(m, dict) and isinstance(m.get("primitives"), list) else 0
+        for m in raw.get("meshes") or []
+    )
+    if primitives > max_entries:
+        raise MeshError(
+            f"the glTF has {primitives} mesh primitives, more than the {max_entries} allowed "
+            "(MESHTEX_MAX_GLTF_ENTRIES)",
+            code="too_many_parts",
+        )
+
+
 def check_node_forest(doc, roots) -> None:
     """glTF requires the node hierarchy to be disjoint trees: every child index in range, no node with
     two parents, no cycle, and the scene's roots are nodes that no node has as a child. Checked before
@@ -329,6 +378,7 @@ def load_glb_scene(path: str | Path, name: str | None = None, *, data: bytes | N
     data = path.read_bytes() if data is None else data
     limits = limits or MeshLimits()
     json_chunk, blob = _glb_parts(data)
+    check_gltf_sizes(json_chunk, limits.max_gltf_entries)
     try:
         doc = GLTF2.from_json(json_chunk.decode("utf-8"))
     except Exception as exc:

@@ -1,4 +1,4 @@
-"""A corpus of hostile and broken uploads, generated: 21 categories, 15 variants each (315 files).
+"""A corpus of hostile and broken uploads, generated: 24 categories, 15 variants each (360 files).
 
 python -m tests.hostile_corpus OUT_DIR      # writes the files and prints a line per category
 """
@@ -150,6 +150,29 @@ def categories(rng: random.Random) -> dict[str, list[tuple[str, bytes]]]:
         return f"uri{i}.gltf", json.dumps(doc).encode()
 
     add("gltf_bad_uri", gltf_uri)
+
+    def bad_stride(i: int) -> tuple[str, bytes]:
+        # a negative or out-of-range stride once read before the buffer (SIGSEGV in the API)
+        doc, blob = _triangle_doc(count=2)
+        doc["bufferViews"][0]["byteStride"] = [-65, -13, 0, 2, 253, 2**31, 6][i % 7] - 4 * (i // 7)
+        return f"stride{i}.glb", _glb(doc, blob)
+
+    add("glb_bad_stride", bad_stride)
+
+    def node_reuse(i: int) -> tuple[str, bytes]:
+        # node k has children [k+1, k+1]: 2^depth visits if walked
+        depth = 20 + i
+        doc, blob = _triangle_doc(nodes=[{"children": [k + 1, k + 1]} for k in range(depth)] + [{"mesh": 0}])
+        return f"reuse{i}.glb", _glb(doc, blob)
+
+    add("glb_node_reuse", node_reuse)
+
+    def many_nodes(i: int) -> tuple[str, bytes]:
+        # pygltflib takes about 0.75 ms per node to build its model: counted on the plain JSON first
+        doc, blob = _triangle_doc(nodes=[{"mesh": 0}] + [{}] * (20_000 + 1000 * i))
+        return f"nodes{i}.glb", _glb(doc, blob)
+
+    add("glb_many_nodes", many_nodes)
     return out
 
 

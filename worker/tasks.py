@@ -265,6 +265,7 @@ def _execute(ctx: WorkerContext, rec: dict, report: _Reporter, should_cancel) ->
                     max_faces=ctx.settings.max_faces,
                     max_image_pixels=ctx.settings.max_image_pixels,
                     max_placements=ctx.settings.max_placements,
+                    max_gltf_entries=ctx.settings.max_gltf_entries,
                 ),
             )
             names, metrics = _texture(ctx, rec, params, mesh, Path(tmp), report, should_cancel)

@@ -54,6 +54,9 @@ class Settings(BaseSettings):
     max_image_pixels: int = Field(64 * 1024 * 1024, ge=64 * 64)
     # glTF primitives placed by all nodes together: each placement is a copy in the flattened mesh
     max_placements: int = Field(20_000, ge=1)
+    # entries of each top-level glTF array (nodes, meshes, accessors, bufferViews, materials, images,
+    # ...), counted on the plain JSON before the document is built
+    max_gltf_entries: int = Field(10_000, ge=1)
     max_active_jobs_per_key: int = Field(4, ge=1)
     rate_limit_per_minute: int = Field(60, ge=1)
     default_model: str = "auto"

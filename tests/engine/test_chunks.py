@@ -259,11 +259,12 @@ def test_the_host_probe_sees_an_allocation_after_a_reset():
 
 
 def test_a_real_cpu_budget_chunks_a_job_and_holds_its_peak(glctx, donut):
-    """The host probe on whole tiny jobs at 256²: the first, with room to spare, measures one view's
-    decode-and-backward cost; a budget of the resident process plus 2.6 such views then makes the
+    """The host probe on whole tiny jobs at 256²: after a warm-up, one with room to spare measures one
+    view's decode-and-backward cost; a budget of the resident process plus 2.6 such views then makes the
     inversion run 2 views a chunk, and the process stays under the budget."""
     backend = load_tiny(seed=0)
     params = TextureParams(prompt="a donut", **{**FAST, "resolution": 256, "steps": 2, "invert_steps": 2})
+    texture_mesh(donut, params, backend=backend, glctx=glctx)  # warm: first-call kernels and caches
     roomy = texture_mesh(donut, params, backend=backend, glctx=glctx, memory=MemoryBudget(2**40, HostProbe()))
     per_view = roomy.metrics["memory"]["stages"]["invert"]["per_view_bytes"]
     assert per_view > 16 * MiB  # a 256² decode-and-backward of tiny is over a hundred MiB

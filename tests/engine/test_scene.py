@@ -404,3 +404,23 @@ def test_a_node_graph_that_reuses_nodes_is_refused_at_once(tmp_path):
     path.write_bytes(_glb(doc, blob))
     with pytest.raises(MeshError, match="two parents"):  # found before a node is visited
         load_mesh(path)
+
+
+def test_the_gltf_arrays_are_counted_before_the_document_is_built(tmp_path):
+    """20k empty nodes took pygltflib 15 s to build; the plain JSON's counts are checked first."""
+    from engine.errors import MeshError
+    from engine.mesh import MeshLimits
+    from tests.hostile_corpus import _glb, _triangle_doc
+
+    doc, blob = _triangle_doc(nodes=[{"mesh": 0}] + [{}] * 200_000)
+    path = tmp_path / "many_nodes.glb"
+    path.write_bytes(_glb(doc, blob))
+    with pytest.raises(MeshError, match="200001 nodes, more than the 10000") as err:
+        load_mesh(path)
+    assert err.value.code == "too_many_parts"
+    doc, blob = _triangle_doc()
+    doc["meshes"][0]["primitives"] = doc["meshes"][0]["primitives"] * 50
+    path.write_bytes(_glb(doc, blob))
+    with pytest.raises(MeshError, match="50 mesh primitives"):
+        load_mesh(path, limits=MeshLimits(max_gltf_entries=40))
+    assert load_mesh(path, limits=MeshLimits(max_gltf_entries=50)).faces.shape[0] >= 1

@@ -426,6 +426,7 @@ async def _validate_mesh(path, settings: Settings, job_id: str) -> None:
         max_faces=settings.max_faces,
         max_image_pixels=settings.max_image_pixels,
         max_placements=settings.max_placements,
+        max_gltf_entries=settings.max_gltf_entries,
         textures=False,
     )
     try:

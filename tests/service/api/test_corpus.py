@@ -1,4 +1,4 @@
-"""The hostile-upload corpus (tests/hostile_corpus.py: 315 files in 21 categories) posted to the API:
+"""The hostile-upload corpus (tests/hostile_corpus.py: 360 files in 24 categories) posted to the API:
 no 5xx, every refusal a problem+json with a code, no accepted job ending in internal_error, the worker
 alive after, and the API process's memory growth bounded."""
 
@@ -51,6 +51,13 @@ def test_the_hostile_corpus_gets_no_5xx_and_leaves_the_service_healthy(tmp_path)
                 )
                 codes[category][body["code"]] += 1
         growth = _rss_mb() - before
+        # what once crashed or pinned the API is refused at upload, with its code
+        for category, code in (
+            ("glb_bad_stride", "parse_error"),
+            ("glb_node_reuse", "parse_error"),
+            ("glb_many_nodes", "too_many_parts"),
+        ):
+            assert codes[category] == {code: 15}, (category, codes[category])
         stack.start_worker()
         deadline = time.time() + 600
         finals = {}
