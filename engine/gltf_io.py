@@ -44,14 +44,20 @@ def _fetch(uri: str, resolver, what: str) -> tuple[bytes, str | None]:
         ) from exc
 
 
-def gltf_as_glb(text: bytes, resolver) -> bytes:
-    """The binary glTF equivalent of a .gltf document (its files read through ``resolver``)."""
+def json_object(text: bytes, what: str) -> dict:
+    """The JSON object in ``text``, or a ``parse_error`` naming ``what`` ("gltf file", "glb file")."""
     try:
         doc = json.loads(text)
     except (ValueError, UnicodeDecodeError) as exc:
-        raise MeshError(f"the gltf file cannot be parsed: {exc}", code="parse_error") from exc
+        raise MeshError(f"the {what} cannot be parsed: {exc}", code="parse_error") from exc
     if not isinstance(doc, dict):
-        raise MeshError("the gltf file is not a JSON object", code="parse_error")
+        raise MeshError(f"the {what} is not a JSON object", code="parse_error")
+    return doc
+
+
+def gltf_as_glb(text: bytes, resolver) -> bytes:
+    """The binary glTF equivalent of a .gltf document (its files read through ``resolver``)."""
+    doc = json_object(text, "gltf file")
     blob = bytearray()
     base = []
     for i, buffer in enumerate(doc.get("buffers") or []):

@@ -7,7 +7,6 @@ the export can hand back the input document with only the base colour textures r
 from __future__ import annotations
 
 import io
-import json
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -219,12 +218,9 @@ GLTF_ARRAYS = (
 def check_gltf_sizes(json_chunk: bytes, max_entries: int) -> None:
     """Count each top-level array of the glTF JSON (and each mesh's primitives) on the plain
     ``json.loads`` result, before the document model is built: building it costs time per entry."""
-    try:
-        raw = json.loads(json_chunk)
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise MeshError(f"the glb file cannot be parsed: {exc}", code="parse_error") from exc
-    if not isinstance(raw, dict):
-        raise MeshError("the glTF JSON is not an object", code="parse_error")
+    from engine.gltf_io import json_object
+
+    raw = json_object(json_chunk, "glb file")
     for key in GLTF_ARRAYS:
         value = raw.get(key)
         if value is not None and not isinstance(value, list):
