@@ -42,6 +42,10 @@ class MemoryProbe(ABC):
     def reset_peak(self) -> None:
         """Start a new high-water mark at the current use."""
 
+    def settle(self) -> None:
+        """Hand memory that is freed but still counted as in use back, before a chunk runs."""
+        return None  # CUDA's counters see live tensors only
+
 
 class CudaProbe(MemoryProbe):
     """torch's allocator on a CUDA device: ``memory_allocated`` and ``max_memory_allocated``."""
@@ -96,6 +100,11 @@ class HostProbe(MemoryProbe):
 
     def peak(self) -> int:
         return self._status("VmHWM")
+
+    def settle(self) -> None:
+        # glibc keeps freed heap resident; a chunk of another size often cannot reuse it, so without
+        # this the resident set grows by the last chunk's size on every change of chunk size
+        self._trim()
 
     def reset_peak(self) -> None:
         self._trim()
@@ -169,6 +178,11 @@ class MemoryBudget:
             return count
         room = ROOM_SHARE * (self.limit - base)
         return max(1, min(count, int(room // per_view)))
+
+    def settle(self) -> None:
+        """Before a chunk: fold the mark into the job's peak, then let the probe settle."""
+        self.observe()
+        self.probe.settle()
 
     def record(self, stage: str, **info) -> None:
         self.stages[stage] = {**self.stages.get(stage, {}), **info}
@@ -245,7 +259,7 @@ class Chunker:
     def slices(self) -> Iterator[slice]:
         """One pass over the views, chunk by chunk (the first pass of "auto" measures as it goes)."""
         if self.chunk is not None:
-            yield from slices(self.count, self.chunk)
+            yield from self._settled(slices(self.count, self.chunk))
             return
         budget = self.budget
         base = budget.begin_measure()
@@ -270,7 +284,13 @@ class Chunker:
                 self.fallback(False)
         self.chunk = fit
         budget.record(self.stage, **info)
-        yield from slices(self.count, fit, start)
+        yield from self._settled(slices(self.count, fit, start))
+
+    def _settled(self, parts: Iterator[slice]) -> Iterator[slice]:
+        for part in parts:
+            if self.budget is not None:
+                self.budget.settle()
+            yield part
 
     def _retryable(self, exc: BaseException) -> bool:
         return self.device.type == "cuda" and (self.chunk or 1) > 1 and _is_oom(exc)

@@ -385,3 +385,31 @@ def test_an_inversion_that_overflows_keeps_its_last_finite_latents(glctx, donut)
     out, info = gan_inversion(tiny, latents, texels, params, lambda *a: None, None, initial=initial)
     assert info["stopped_nonfinite"] and info["steps_run"] == 10
     assert bool(torch.isfinite(out).all()) and not torch.equal(out, latents)  # the 5 good steps stay
+
+
+def test_the_host_probe_settles_before_every_chunk():
+    """Freed heap handed back before each chunk: a chunk of another size cannot reuse the last one's
+    pages, so without it the resident set grows by a chunk at each change of chunk size."""
+    probe = HostProbe()
+    settled = []
+    probe.settle = lambda: settled.append(probe.current())  # type: ignore[method-assign]
+    budget = MemoryBudget(probe.current() + 10 * 2**30, probe)
+    budget.start()
+    chunker = Chunker(5, "auto", torch.device("cpu"), budget=budget, stage="decode")
+    parts = list(chunker.slices())
+    assert parts == [slice(0, 1), slice(1, 5)]
+    assert len(settled) == 1  # the measured view starts from a reset, which settles itself
+    fixed = Chunker(5, 2, torch.device("cpu"), budget=budget)
+    assert [*fixed.slices()] == [slice(0, 2), slice(2, 4), slice(4, 5)]
+    assert len(settled) == 4
+
+
+def test_settling_hands_freed_heap_back():
+    probe = HostProbe()
+    probe.settle()
+    before = probe.current()
+    blocks = [torch.ones(16 * 2**10) for _ in range(1536)]  # 64 KiB blocks: heap, not mmap
+    del blocks[::2]  # freed in the middle of the heap: glibc keeps them resident
+    filled = probe.current()
+    probe.settle()
+    assert filled - probe.current() > 24 * MiB, (before, filled, probe.current())
