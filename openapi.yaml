@@ -83,21 +83,23 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '413':
-          description: the upload is over the size limit
+          description: 'the upload is over a limit: bytes, faces, placed parts or
+            image pixels'
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
         '415':
-          description: the file is not a mesh this service reads
+          description: the file is not a mesh this service reads, or the mask not
+            a PNG or JPEG
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
         '429':
-          description: rate limit or active-job cap; see Retry-After
+          description: rate limit, active-job cap or uploads in validation; see Retry-After
           content:
-            application/json:
+            application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
       requestBody:
@@ -106,6 +108,8 @@ paths:
           multipart/form-data:
             schema:
               type: object
+              description: Other text parts are ignored; one file part only, `file`
+                or `mask` (400 bad_upload otherwise).
               required:
               - params
               properties:
@@ -730,47 +734,6 @@ components:
       required:
       - items
       title: ModelList
-    Problem:
-      description: RFC 9457 problem details; ``code`` is stable and names the problem.
-      properties:
-        type:
-          title: Type
-          type: string
-        title:
-          title: Title
-          type: string
-        status:
-          title: Status
-          type: integer
-        detail:
-          title: Detail
-          type: string
-        code:
-          title: Code
-          type: string
-        instance:
-          anyOf:
-          - type: string
-          - type: 'null'
-          default: null
-          title: Instance
-        errors:
-          anyOf:
-          - items:
-              additionalProperties: true
-              type: object
-            type: array
-          - type: 'null'
-          default: null
-          title: Errors
-      required:
-      - type
-      - title
-      - status
-      - detail
-      - code
-      title: Problem
-      type: object
     Progress:
       properties:
         stage:
@@ -1171,6 +1134,47 @@ components:
       required:
       - prompts
       title: ImagesJobParams
+      type: object
+    Problem:
+      description: RFC 9457 problem details; ``code`` is stable and names the problem.
+      properties:
+        type:
+          title: Type
+          type: string
+        title:
+          title: Title
+          type: string
+        status:
+          title: Status
+          type: integer
+        detail:
+          title: Detail
+          type: string
+        code:
+          title: Code
+          type: string
+        instance:
+          anyOf:
+          - type: string
+          - type: 'null'
+          default: null
+          title: Instance
+        errors:
+          anyOf:
+          - items:
+              additionalProperties: true
+              type: object
+            type: array
+          - type: 'null'
+          default: null
+          title: Errors
+      required:
+      - type
+      - title
+      - status
+      - detail
+      - code
+      title: Problem
       type: object
   securitySchemes:
     bearer:

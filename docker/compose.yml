@@ -14,7 +14,9 @@ x-meshtex-env: &meshtex-env
 services:
   redis:
     image: redis:7.4-alpine
-    command: ["redis-server", "--appendonly", "yes", "--appendfsync", "everysec", "--save", ""]
+    # noeviction: a full Redis refuses writes (the API answers 503) instead of evicting job records
+    command: ["redis-server", "--appendonly", "yes", "--appendfsync", "everysec", "--save", "",
+              "--maxmemory-policy", "noeviction"]
     volumes:
       - redis-data:/data
     healthcheck:

@@ -22,7 +22,9 @@ from engine.meshdata import Material, Mesh, MeshLimits, _material_of, _rgba  # n
 MESH_EXTENSIONS = {".obj": "obj", ".glb": "glb", ".gltf": "gltf", ".ply": "ply", ".stl": "stl", ".off": "off"}
 FORMATS = ("obj", "glb", "gltf", "ply", "stl", "off", "zip")
 
-_OBJ_LINE = re.compile(rb"^\s*v\s+[-+0-9.eE]", re.MULTILINE)
+_OBJ_LINE = re.compile(rb"^\s*(v|vt|vn|f|o|g|usemtl|mtllib)[ \t]", re.MULTILINE)
+# a glTF document's own top-level keys, in any order and spacing
+_GLTF_KEY = re.compile(rb'"(asset|accessors|bufferViews|buffers|meshes|nodes|scenes|materials)"\s*:')
 
 
 def sniff_format(head: bytes, size: int) -> str | None:
@@ -35,12 +37,12 @@ def sniff_format(head: bytes, size: int) -> str | None:
         return "ply"
     if len(head) >= 84:
         count = int.from_bytes(head[80:84], "little")
-        if count > 0 and 84 + 50 * count == size:
+        if 84 + 50 * count == size:  # a binary STL (with no triangles at all, when count is 0)
             return "stl"
     text = head.lstrip()
-    if text.startswith(b"solid") and b"facet" in head:
+    if text.startswith(b"solid") and (b"facet" in head or b"endsolid" in head):
         return "stl"
-    if text.startswith(b"{") and b'"asset"' in head:
+    if text.startswith(b"{") and _GLTF_KEY.search(head):
         return "gltf"
     if re.match(rb"^(#[^\n]*\n\s*)*[0-9]*OFF", text):
         return "off"
@@ -114,6 +116,12 @@ def _extract_bundle(path: Path, dest: Path, limits: MeshLimits) -> Path:
                 f"the bundle has {len(members)} files; at most {limits.max_bundle_members} are allowed",
                 code="bundle_too_large",
             )
+        declared = sum(max(0, m.file_size) for m in members)
+        if declared > limits.bundle_bytes:  # the central directory's word, before anything is inflated
+            raise MeshError(
+                f"the bundle declares {declared} bytes unpacked; the limit is {limits.bundle_bytes}",
+                code="file_too_large",
+            )
         for info in members:
             rel = check_relative_name(info.filename)
             if stat.S_ISLNK(info.external_attr >> 16):
@@ -142,9 +150,9 @@ def _extract_bundle(path: Path, dest: Path, limits: MeshLimits) -> Path:
                 with archive.open(info) as src, out:
                     while chunk := src.read(1 << 20):
                         total += len(chunk)
-                        if total > limits.max_bundle_bytes:
+                        if total > limits.bundle_bytes:  # a member that lied about its size
                             raise MeshError(
-                                f"the bundle unpacks to more than {limits.max_bundle_bytes} bytes",
+                                f"the bundle unpacks to more than {limits.bundle_bytes} bytes",
                                 code="file_too_large",
                             )
                         out.write(chunk)
@@ -175,8 +183,8 @@ def load_mesh(path: str | os.PathLike[str], *, limits: MeshLimits | None = None)
         size = path.stat().st_size
     except OSError as exc:
         raise MeshError(f"cannot read {path.name!r}: {exc.strerror}", code="unreadable") from exc
-    if size == 0:
-        raise MeshError("the file is empty", code="empty_file")
+    if size == 0 or (size <= 4096 and not path.read_bytes().strip()):
+        raise MeshError("the file is empty: it has no faces", code="no_faces")
     if size > limits.max_bytes:
         raise MeshError(f"the file has {size} bytes; the limit is {limits.max_bytes}", code="file_too_large")
     with open(path, "rb") as fh:

@@ -15,14 +15,21 @@ class MeshLimits:
 
     max_bytes: int = 256 * 1024 * 1024
     max_faces: int = 500_000
-    max_bundle_bytes: int = 512 * 1024 * 1024
+    # what a .zip bundle may unpack to (None: max_bytes, so that what is parsed is never larger than a
+    # plain upload could be); its members' declared sizes are checked before any is inflated
+    max_bundle_bytes: int | None = None
     max_bundle_members: int = 256
     max_image_pixels: int = 64 * 1024 * 1024  # one decoded texture (8192 x 8192)
+    max_total_image_pixels: int = 256 * 1024 * 1024  # all of a mesh's decoded textures (1 GiB of RGBA)
     max_placements: int = 20_000  # glTF primitives placed by all nodes together (each costs a copy)
     # entries of each glTF top-level array (nodes, meshes, accessors, ...), checked on the plain JSON
     # before the document model is built (pygltflib takes about 0.75 ms an entry here)
     max_gltf_entries: int = 10_000
     textures: bool = True  # False: geometry only (the API's validation decodes no image)
+
+    @property
+    def bundle_bytes(self) -> int:
+        return self.max_bytes if self.max_bundle_bytes is None else self.max_bundle_bytes
 
 
 @dataclass(frozen=True)

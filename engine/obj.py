@@ -8,6 +8,7 @@ Materials' base colours (``Kd`` times ``map_Kd``) are read through trimesh's MTL
 from __future__ import annotations
 
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 
@@ -24,6 +25,46 @@ def check_pixels(size: tuple[int, int], cap: int, what: str) -> None:
             f"{what} is {width} x {height} pixels; the limit is {cap} pixels (MESHTEX_MAX_IMAGE_PIXELS)",
             code="image_too_large",
         )
+
+
+class DecodedImages:
+    """A mesh's decoded textures: each source (a key naming the bytes: their hash, or a resolved
+    path) decoded once however many materials name it, and all of them under a total pixel cap."""
+
+    def __init__(self, per_image: int, total: int) -> None:
+        self.per_image, self.total = per_image, total
+        self.pixels = 0
+        self._cache: dict = {}
+
+    def decode(self, key, size: tuple[int, int], what: str, decode: Callable[[], np.ndarray]) -> np.ndarray:
+        """The cached image of ``key``, or ``decode()`` once its ``size`` passed both caps."""
+        if key in self._cache:
+            return self._cache[key]
+        check_pixels(size, self.per_image, what)
+        if self.pixels + size[0] * size[1] > self.total:
+            raise MeshError(
+                f"the textures decode to more than {self.total} pixels together (at {what}); "
+                "(MESHTEX_MAX_TOTAL_IMAGE_PIXELS)",
+                code="image_too_large",
+            )
+        self.pixels += size[0] * size[1]
+        self._cache[key] = image = decode()
+        return image
+
+
+class _ReadOnce:
+    """A resolver that reads each name once (trimesh asks again for every material naming a file)."""
+
+    def __init__(self, resolver) -> None:
+        self.resolver, self.read = resolver, {}
+
+    def get(self, name: str) -> bytes:
+        if name not in self.read:
+            self.read[name] = self.resolver.get(name)
+        return self.read[name]
+
+    def __getattr__(self, attr):
+        return getattr(self.resolver, attr)
 
 
 # MTL statements whose last argument names a file (the other maps travel with the output)
@@ -46,6 +87,7 @@ class ObjLayout:
     face_group: np.ndarray
     mtl: dict = field(default_factory=dict)
     files: dict = field(default_factory=dict, repr=False)
+    notes: tuple[str, ...] = ()  # what the reader tolerated (the manifest lists them)
 
 
 def _index(token: str, count: int, what: str) -> int:
@@ -69,6 +111,10 @@ def parse_mtl_blocks(text: str) -> dict[str, list[str]]:
         elif current is not None:
             current.append(line)
     return blocks
+
+
+def _is_map_kd(line: str) -> bool:
+    return line.split(maxsplit=1)[0].lower() == "map_kd" if line.strip() else False
 
 
 def map_file(line: str) -> str | None:
@@ -121,7 +167,7 @@ def parse_obj_plain(text: str) -> _Parsed:
                 ids = [
                     (
                         _index(r[0], len(pos), "vertex"),
-                        _index(r[1], len(tex), "texture vertex") if len(r) > 1 and r[1] else -1,
+                        _index(r[1], len(tex), "texture vertex") if len(r) > 1 and r[1] and tex else -1,
                     )
                     for r in refs
                 ]
@@ -266,14 +312,49 @@ def parse_obj(text: str) -> _Parsed:
     )
 
 
+INDENTED_FACE = re.compile(rb"\n[ \t]+f[ \t]")
+
+
+def count_face_statements(path: Path, stop_after: int | None = None, block: int = 1 << 20) -> int:
+    """The ``f`` statements of an OBJ file (each one face or more once fanned), counted in its bytes a
+    block at a time, so that the face limit applies before anything is parsed; the count stops once
+    it passes ``stop_after``."""
+    count, carry = 0, b"\n"  # every line start follows a newline, the first one included
+    with open(path, "rb") as fh:
+        while data := fh.read(block):
+            data = carry + data
+            cut = data.rfind(b"\n")  # the last line may go on in the next block: it starts the carry
+            whole = data[:cut] if cut > 0 else b""
+            count += whole.count(b"\nf ") + whole.count(b"\nf\t") + len(INDENTED_FACE.findall(whole))
+            carry = data[cut:] if cut >= 0 else data[-block:]  # no newline in 1 MiB: no statement
+            if stop_after is not None and count > stop_after:
+                return count
+    carry += b"\n"
+    return count + carry.count(b"\nf ") + carry.count(b"\nf\t") + len(INDENTED_FACE.findall(carry))
+
+
+def join_continued_lines(text: str) -> str:
+    """An OBJ line that ends in a backslash goes on in the next line (the format allows it)."""
+    return re.sub(r"\\[ \t]*\r?\n", " ", text) if "\\" in text else text
+
+
 def load_obj(path: Path, resolver, name: str, *, limits=None):
     """Read an OBJ (with its MTL and images through ``resolver``) into a Mesh with ``obj`` layout.
-    ``limits`` (:class:`engine.mesh.MeshLimits`): the decoded-pixel cap, or no images at all."""
+    ``limits`` (:class:`engine.mesh.MeshLimits`): the face limit (checked on the bytes before parsing),
+    the decoded-pixel cap, or no images at all."""
     import trimesh.exchange.obj as tobj
 
-    from engine.meshdata import Material, Mesh, _material_of
+    from engine.meshdata import Material, Mesh, _material_of, _rgba
 
-    parsed = parse_obj(path.read_bytes().decode("utf-8", errors="replace"))
+    if limits is not None:
+        statements = count_face_statements(path, stop_after=limits.max_faces)
+        if statements > limits.max_faces:
+            raise MeshError(
+                f"the mesh has more than {limits.max_faces} faces (the limit)",
+                code="too_many_faces",
+            )
+    text = join_continued_lines(path.read_bytes().decode("utf-8", errors="replace"))
+    parsed = parse_obj(text)
     if not len(parsed.corners):
         raise MeshError("the file has no triangle faces (a point cloud or lines?)", code="no_faces")
     pairs = parsed.corners
@@ -290,6 +371,11 @@ def load_obj(path: Path, resolver, name: str, *, limits=None):
     blocks: dict[str, list[str]] = {}
     files: dict[str, bytes] = {}
     mtl_materials: dict = {}
+    once = _ReadOnce(resolver)
+    decoded = DecodedImages(
+        limits.max_image_pixels if limits is not None else 2**62,
+        limits.max_total_image_pixels if limits is not None else 2**62,
+    )
     for lib in mtllibs:
         try:
             data = resolver.get(lib)
@@ -299,7 +385,12 @@ def load_obj(path: Path, resolver, name: str, *, limits=None):
         blocks.update(parse_mtl_blocks(mtl_text))
         # images are read only when textures are wanted (the API's validation checks geometry alone)
         textures = limits is None or limits.textures
-        mtl_materials.update(tobj.parse_mtl(mtl_text, resolver=resolver if textures else None))
+        from PIL import Image
+
+        try:
+            mtl_materials.update(tobj.parse_mtl(mtl_text, resolver=once if textures else None))
+        except Image.DecompressionBombError as exc:  # Pillow's own cap, twice the pixel limit
+            raise MeshError(f"a texture of {lib!r} is too large: {exc}", code="image_too_large") from exc
     for lines in blocks.values():
         for line in lines:
             ref = map_file(line)
@@ -321,10 +412,19 @@ def load_obj(path: Path, resolver, name: str, *, limits=None):
             continue
         kwargs.pop("name", None)
         image = kwargs.get("image")
-        if image is not None and limits is not None:
-            check_pixels(image.size, limits.max_image_pixels, f"the texture of material {slot_name!r}")
+        if image is not None:
+            ref = next((map_file(line) for line in blocks.get(slot_name, []) if _is_map_kd(line)), None)
+            kwargs["image"] = decoded.decode(
+                ("file", ref) if ref else ("material", slot_name),
+                image.size,
+                f"the texture of material {slot_name!r}",
+                lambda image=image: _rgba(image),
+            )
         simple = trimesh.visual.material.SimpleMaterial(name=slot_name, **kwargs)
         materials.append(_material_of(trimesh.visual.TextureVisuals(material=simple), slot_name))
+    notes = ()
+    if not len(parsed.texcoords) and re.search(r"(?m)^[ \t]*f[ \t]+-?\d+/-?\d", text):
+        notes = ("the faces name texture vertices but the file has none (no vt lines): read without UVs",)
     layout = ObjLayout(
         tuple(objects),
         tuple(groups),
@@ -332,6 +432,7 @@ def load_obj(path: Path, resolver, name: str, *, limits=None):
         np.asarray(face_grp, dtype=np.int64),
         blocks,
         files,
+        notes,
     )
     return Mesh(
         vertices=vertices,

@@ -6,6 +6,7 @@ the export can hand back the input document with only the base colour textures r
 
 from __future__ import annotations
 
+import hashlib
 import io
 import struct
 from dataclasses import dataclass, field
@@ -14,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from engine.errors import MeshError
+from engine.obj import DecodedImages
 
 COMPONENTS = {
     5120: np.int8,
@@ -321,13 +323,13 @@ def _texcoord_set(doc, material: int | None) -> int:
     return int(info.texCoord or 0) if info is not None else 0
 
 
-def _base_color(doc, blob: bytes, material: int | None, name: str, images: dict, limits):
-    """The material's base colour; ``images`` caches decoded images (each is decoded once however many
-    materials share it); ``limits`` caps decoded pixels, or asks for no image at all."""
+def _base_color(doc, blob: bytes, material: int | None, name: str, images: DecodedImages, limits):
+    """The material's base colour; ``images`` (:class:`engine.obj.DecodedImages`) decodes each image's
+    bytes once however many materials, textures or image entries name them, under the pixel caps;
+    ``limits`` asks for no image at all."""
     from PIL import Image
 
     from engine.meshdata import Material, _rgba
-    from engine.obj import check_pixels
 
     if material is None:
         return Material(name="default")
@@ -339,22 +341,19 @@ def _base_color(doc, blob: bytes, material: int | None, name: str, images: dict,
     if info is not None and info.index is not None and limits.textures:
         source = doc.textures[info.index].source
         img = doc.images[source] if source is not None else None
-        if source in images:
-            image = images[source]
-        elif img is not None and img.bufferView is not None:
+        if img is not None and img.bufferView is not None:
             data, _ = _buffer_view(doc, blob, img.bufferView)
+            what = f"image {source} of material {mat.name!r}"
             try:
                 with Image.open(io.BytesIO(data)) as im:
-                    check_pixels(im.size, limits.max_image_pixels, f"image {source} of material {mat.name!r}")
-                    image = _rgba(im)
+                    key = hashlib.blake2b(data, digest_size=16).digest()  # the bytes, wherever they sit
+                    image = images.decode(key, im.size, what, lambda im=im: _rgba(im))
             except MeshError:
                 raise
+            except Image.DecompressionBombError as exc:  # Pillow's own cap, twice the pixel limit
+                raise MeshError(f"{what} is too large: {exc}", code="image_too_large") from exc
             except Exception as exc:
-                raise MeshError(
-                    f"image {source} of material {mat.name!r} cannot be read: {type(exc).__name__}",
-                    code="parse_error",
-                ) from exc
-            images[source] = image
+                raise MeshError(f"{what} cannot be read: {type(exc).__name__}", code="parse_error") from exc
         elif img is not None and img.uri:
             raise MeshError(
                 "the glTF refers to an external image; upload a .glb or a .zip bundle", code="parse_error"
@@ -464,7 +463,7 @@ def _flatten_doc(doc, blob: bytes, data: bytes, name: str, mesh_cls, limits):
             raise MeshError("the glTF node graph places over a million nodes", code="parse_error")
         stack.extend((int(c), world, depth + 1) for c in reversed(node.children or []))
 
-    decoded: dict = {}
+    decoded = DecodedImages(limits.max_image_pixels, limits.max_total_image_pixels)
     verts, faces, uvs, face_prim, face_node, face_mat = [], [], [], [], [], []
     material_slot: dict[int | None, int] = {}
     materials = []

@@ -719,6 +719,8 @@ def manifest(result: TextureResult, mesh_name: str, glctx: GLContext, peak_memor
         "seconds": result.timings,
         "peak_memory": peak_memory,
         "memory": result.metrics.get("memory"),
+        # what the reader tolerated in the input (e.g. an OBJ's faces naming texture vertices it lacks)
+        "input_notes": list(getattr(getattr(result.source, "obj", None), "notes", ())),
     }
 
 

@@ -1,4 +1,4 @@
-"""A corpus of hostile and broken uploads, generated: 24 categories, 15 variants each (360 files).
+"""A corpus of hostile and broken uploads, generated: 26 categories, 15 variants each (390 files).
 
 python -m tests.hostile_corpus OUT_DIR      # writes the files and prints a line per category
 """
@@ -173,6 +173,18 @@ def categories(rng: random.Random) -> dict[str, list[tuple[str, bytes]]]:
         return f"nodes{i}.glb", _glb(doc, blob)
 
     add("glb_many_nodes", many_nodes)
+    # 510k one-line faces deflate to a few KB: counted in the bytes before any parse
+    flood = TRI.encode() + b"f 1 2 3\n" * 510_000
+    add("obj_face_flood", lambda i: (f"flood{i}.zip", _zip({"m.obj": flood + b"#" * i})))
+
+    def declared_bomb(i: int) -> tuple[str, bytes]:
+        # a member whose central-directory entry declares 2^31 + i bytes unpacked: refused unread
+        data = bytearray(_zip({"m.obj": TRI.encode()}))
+        central = data.rindex(b"PK\x01\x02")
+        struct.pack_into("<I", data, central + 24, 2**31 + i)
+        return f"declared{i}.zip", bytes(data)
+
+    add("zip_declared_bomb", declared_bomb)
     return out
 
 

@@ -77,3 +77,9 @@ def test_the_compose_services_make_a_deployment():
     assert devices["driver"] == "nvidia" and "graphics" in devices["capabilities"]
     assert any(v.endswith(":ro") and "huggingface" in v for v in worker["volumes"])
     assert services["worker-cpu"]["profiles"] == ["cpu"]
+
+
+def test_the_job_redis_never_evicts():
+    command = yaml.safe_load(COMPOSE.read_text())["services"]["redis"]["command"]
+    assert command[command.index("--maxmemory-policy") + 1] == "noeviction"
+    assert "maxmemory-policy noeviction" in (ROOT / "docker" / "README.md").read_text()

@@ -4,7 +4,6 @@ thread. Runs in the main thread (``meshtex worker``) or as a thread (embedded ``
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import socket
@@ -262,7 +261,8 @@ def describe_devices(ctx: WorkerContext) -> str:
     return line
 
 
-def heartbeat(ctx: WorkerContext, model_loaded: bool) -> None:
+def heartbeat(ctx: WorkerContext, model_loaded: bool, store: JobStore | None = None) -> None:
+    """Say this worker is alive (and refresh its current job's heartbeat_at) for worker_ttl_s."""
     info = {
         "name": ctx.name,
         "pid": os.getpid(),
@@ -279,7 +279,7 @@ def heartbeat(ctx: WorkerContext, model_loaded: bool) -> None:
         "jobs_done": ctx.jobs_done,
         "at": time.time(),
     }
-    ctx.redis.set(ctx.store.k_worker(ctx.name), json.dumps(info), ex=max(1, int(ctx.settings.worker_ttl_s)))
+    (store or ctx.store).beat(ctx.name, info, ctx.settings.worker_ttl_s, ctx.current_job)
 
 
 def run_worker(
@@ -317,11 +317,14 @@ def run_worker(
     Image.MAX_IMAGE_PIXELS = settings.max_image_pixels  # Pillow's own bomb check, at the same cap
     loaded = threading.Event()
     beat_stop = threading.Event()
+    # the beat thread's own store on the plain client: a Redis outage fails one beat, and the next beat
+    # (worker_heartbeat_s later) tries again, rather than waiting in the patient client's backoff
+    beat_store = JobStore(redis, prefix=settings.key_prefix, ttl_s=settings.job_ttl_s)
 
     def beat() -> None:
         while not beat_stop.is_set():
             try:
-                heartbeat(ctx, loaded.is_set())
+                heartbeat(ctx, loaded.is_set(), beat_store)
             except Exception:  # pragma: no cover - Redis hiccup; the next beat retries
                 log.exception("heartbeat failed")
             beat_stop.wait(settings.worker_heartbeat_s)
@@ -358,7 +361,9 @@ def run_worker(
         while not ctx.stop.is_set():
             before = ctx.jobs_done
             try:
-                reap_lost_jobs(store, settings.queue_name, settings.max_attempts)
+                reap_lost_jobs(
+                    store, settings.queue_name, settings.max_attempts, stale_s=settings.reap_stale_s
+                )
                 worker.work(burst=True, max_jobs=1, logging_level="WARNING")
                 failures = 0
             except _redis_errors() as exc:  # Redis is down or restarting: wait, then go on
@@ -376,5 +381,5 @@ def run_worker(
     finally:
         beat_stop.set()
         sender.stop()
-        redis.delete(store.k_worker(ctx.name))
+        beat_store.drop_worker(ctx.name)
         _CONTEXTS.pop(threading.get_ident(), None)

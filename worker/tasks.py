@@ -45,6 +45,7 @@ def run_job(job_id: str) -> str:
     claim = {
         "worker": ctx.name,
         "started_at": now(),
+        "heartbeat_at": now(),
         "attempts": attempts,
         "progress": {"stage": "load", "step": 0, "total": 0, "fraction": 0.0},
     }
@@ -245,7 +246,7 @@ class _Reporter:
 
 
 def _execute(ctx: WorkerContext, rec: dict, report: _Reporter, should_cancel) -> tuple[list[str], dict]:
-    from engine.mesh import MeshLimits, load_mesh
+    from engine.mesh import load_mesh
 
     job_id, params = rec["id"], dict(rec["params"])
     report("load", 0, 1)
@@ -260,13 +261,7 @@ def _execute(ctx: WorkerContext, rec: dict, report: _Reporter, should_cancel) ->
             ctx.storage.get_file(rec["input_key"], mesh_path)
             mesh = load_mesh(
                 mesh_path,
-                limits=MeshLimits(
-                    max_bytes=ctx.settings.max_upload_bytes,
-                    max_faces=ctx.settings.max_faces,
-                    max_image_pixels=ctx.settings.max_image_pixels,
-                    max_placements=ctx.settings.max_placements,
-                    max_gltf_entries=ctx.settings.max_gltf_entries,
-                ),
+                limits=ctx.settings.mesh_limits(),
             )
             names, metrics = _texture(ctx, rec, params, mesh, Path(tmp), report, should_cancel)
         try:

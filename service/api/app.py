@@ -13,13 +13,16 @@ import hashlib
 import logging
 import time
 from contextlib import asynccontextmanager, suppress
+from urllib.parse import urlsplit
 
-from fastapi import FastAPI
+from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
+from fastapi.responses import FileResponse, Response
 from fastapi.routing import APIRoute
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match, Mount
 from starlette.staticfiles import StaticFiles
 
 from service.api import metrics as prom
@@ -28,6 +31,7 @@ from service.api.problems import (
     PROBLEM,
     ProblemError,
     http_handler,
+    install_redis_refusals,
     problem_handler,
     redis_handler,
     storage_handler,
@@ -35,8 +39,9 @@ from service.api.problems import (
     validation_handler,
 )
 from service.api.routes import artifacts, events, jobs, system
-from service.api.routes.events import StreamSlots
 from service.api.routes.system import STATIC_DIR
+from service.api.slots import Slots
+from service.api.validation import MeshParser, ParseLimits
 from service.domain.queue import (
     reap_lost_jobs,
     rq_queue,
@@ -89,6 +94,7 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
                 settings.storage_url,
                 exc,
             )
+        await run_in_threadpool(app.state.parser.start)  # the uploads' fork server imports its readers
         # what start-up made (modules, routes, schemas) lives as long as the process: out of the
         # collector's sight, so that a full collection under load does not walk it and stall the loop
         gc.collect()  # nothing cyclic that is already garbage gets frozen with them
@@ -107,6 +113,8 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
         summary="Text-to-texture for existing 3D meshes",
         description=_limits_text(settings),
         lifespan=lifespan,
+        docs_url=None,  # /docs is served below from the vendored Swagger UI; the CDN pages are off
+        redoc_url=None,
         responses={
             "4XX": {
                 "description": "problem+json with a stable code",
@@ -123,7 +131,13 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
     app.state.aredis = aredis
     app.state.stream_redis = stream_redis
     app.state.queue_key = rq_queue(redis, settings.queue_name).key  # RQ's own name for it, asked once
-    app.state.streams = StreamSlots(settings.max_event_streams, settings.max_event_streams_per_key)
+    app.state.streams = Slots(settings.max_event_streams, settings.max_event_streams_per_key)
+    app.state.validations = Slots(settings.max_validations, settings.max_validations_per_key)
+    app.state.parser = MeshParser(
+        ParseLimits(
+            settings.validation_memory_bytes, settings.validation_cpu_s, settings.validation_timeout_s
+        )
+    )
     app.state.store = JobStore(
         redis, prefix=settings.key_prefix, ttl_s=settings.job_ttl_s, events_max_len=settings.events_max_len
     )
@@ -137,8 +151,10 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
 
     app.add_exception_handler(RedisConnectionError, redis_handler)
     app.add_exception_handler(RedisTimeoutError, redis_handler)
+    install_redis_refusals(app)  # OOM, READONLY and other transient Redis replies: 503
     app.add_exception_handler(RequestValidationError, validation_handler)
     app.add_exception_handler(StarletteHTTPException, http_handler)
+    app.add_exception_handler(405, method_not_allowed)
     app.add_exception_handler(Exception, unhandled_handler)
     if settings.cors_list:
         app.add_middleware(
@@ -151,9 +167,14 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
     prom.install(app)
     for routes in ROUTERS:
         app.include_router(routes)
-    app.add_middleware(SecurityHeaders, csp=_dashboard_csp())
+    app.add_middleware(SecurityHeaders, csp=_dashboard_csp(_redirect_origins(settings, app.state.storage)))
 
     app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+
+    @app.get("/docs", include_in_schema=False)
+    async def docs() -> FileResponse:
+        """Swagger UI over /openapi.json, every asset from /static (the CSP allows no other origin)."""
+        return FileResponse(STATIC_DIR / "docs.html", media_type="text/html")
 
     def openapi_with_params() -> dict:
         # the params part of POST /v1/jobs is JSON inside multipart: publish its schemas too
@@ -191,6 +212,31 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
     return app
 
 
+async def method_not_allowed(request: Request, exc: StarletteHTTPException) -> Response:
+    """405 with an ``Allow`` that lists every method of the path: Starlette's lists only those of the
+    one route it tried, and a path such as /v1/jobs has a route per method."""
+    routes = [r for r in request.app.router.routes if not isinstance(r, Mount)]  # a mount takes any
+    methods = []
+    for method in HTTP_METHODS:  # the router's own matching (included routers too), method by method
+        scope = {**_bare_scope(request.scope), "method": method}
+        if any(route.matches(scope)[0] == Match.FULL for route in routes):
+            methods.append(method)
+    if methods:
+        exc = StarletteHTTPException(
+            405, exc.detail, headers={**(exc.headers or {}), "Allow": ", ".join(methods)}
+        )
+    return await http_handler(request, exc)
+
+
+HTTP_METHODS = ("DELETE", "GET", "HEAD", "OPTIONS", "PATCH", "POST", "PUT", "TRACE")
+
+
+def _bare_scope(scope) -> dict:
+    """The request's scope as the router first saw it: none of what a partial match added to it."""
+    keep = ("type", "asgi", "http_version", "scheme", "server", "client", "root_path", "path", "raw_path")
+    return {k: scope[k] for k in (*keep, "query_string", "headers", "app") if k in scope}
+
+
 def _with_security(op: dict, requirement: list[dict]) -> dict:
     """``op`` with its security requirement where FastAPI puts it: before the parameters, if any."""
     security = [{name: list(scopes) for name, scopes in r.items()} for r in requirement]
@@ -226,8 +272,22 @@ def _limits_text(settings: Settings) -> str:
     )
 
 
-def _dashboard_csp() -> str:
-    """Self only; the page's one inline script (its import map) is allowed by its hash."""
+def _redirect_origins(settings: Settings, storage) -> list[str]:
+    """The object store's origin when artifacts are redirects to presigned URLs: the dashboard's
+    fetches follow them there (signing is local; nothing is sent)."""
+    if not settings.artifact_redirect:
+        return []
+    try:
+        url = storage.presigned_url("jobs/csp/out/probe", 60, "probe")
+    except StorageError:
+        return []
+    parts = urlsplit(url or "")
+    return [f"{parts.scheme}://{parts.netloc}"] if parts.scheme in ("http", "https") and parts.netloc else []
+
+
+def _dashboard_csp(origins: list[str] | None = None) -> str:
+    """Self only (and the object store's origin, for redirected artifacts); the page's one inline
+    script (its import map) is allowed by its hash."""
     import base64
     import re as _re
 
@@ -237,10 +297,11 @@ def _dashboard_csp() -> str:
         for body in _re.findall(r"<script[^>]*>(.*?)</script>", html, flags=_re.S)
         if body.strip()
     ]
+    extra = "".join(f" {origin}" for origin in origins or [])
     return (
         f"default-src 'self'; script-src 'self' {' '.join(hashes)}; style-src 'self'; "
-        "img-src 'self' blob: data:; connect-src 'self' blob:; object-src 'none'; base-uri 'none'; "
-        "frame-ancestors 'none'; form-action 'self'"
+        f"img-src 'self' blob: data:{extra}; connect-src 'self' blob:{extra}; object-src 'none'; "
+        "base-uri 'none'; frame-ancestors 'none'; form-action 'self'"
     )
 
 
@@ -284,14 +345,20 @@ async def _reaper(app: FastAPI, stop: asyncio.Event) -> None:
     while not stop.is_set():
         try:
             await run_in_threadpool(
-                reap_lost_jobs, app.state.store, settings.queue_name, settings.max_attempts
+                reap_lost_jobs,
+                app.state.store,
+                settings.queue_name,
+                settings.max_attempts,
+                stale_s=settings.reap_stale_s,
             )
         except Exception:  # pragma: no cover - logged, the loop goes on
             log.exception("reaper pass failed")
         if time.monotonic() >= next_sweep:
             next_sweep = time.monotonic() + settings.sweep_interval_s
             try:
-                removed = await run_in_threadpool(sweep_orphans, app.state.store, app.state.storage)
+                removed = await run_in_threadpool(
+                    sweep_orphans, app.state.store, app.state.storage, min_age_s=settings.sweep_min_age_s
+                )
                 if removed:
                     log.info("sweeper removed the stored objects of %d jobs without a record", removed)
             except Exception:  # pragma: no cover - logged, the loop goes on

@@ -118,3 +118,43 @@ def unavailable_handler(code: str, what: str, retry_after_s: int):
 
 storage_handler = unavailable_handler("storage_unavailable", "the object store", 10)
 redis_handler = unavailable_handler("redis_unavailable", "the job store", 5)
+
+
+# Redis answers these while it cannot take writes for a while (out of memory under noeviction, a replica
+# during a failover, a failed snapshot, a dataset loading, a cluster resharding): a 503 to retry, as when
+# it is down. Any other error reply (a wrong type, a script bug) stays a 500.
+REDIS_TRANSIENT = (
+    "OOM",
+    "READONLY",
+    "MISCONF",
+    "LOADING",
+    "TRYAGAIN",
+    "CLUSTERDOWN",
+    "MASTERDOWN",
+    "NOREPLICAS",
+)
+
+
+def redis_transient(exc: Exception) -> bool:
+    """Whether a Redis error reply says "not now" rather than "never"."""
+    from redis.exceptions import ClusterDownError, OutOfMemoryError, ReadOnlyError, TryAgainError
+
+    if isinstance(exc, OutOfMemoryError | ReadOnlyError | TryAgainError | ClusterDownError):
+        return True
+    return str(exc).lstrip().upper().startswith(REDIS_TRANSIENT)
+
+
+async def redis_refused_handler(request: Request, exc: Exception) -> JSONResponse:
+    """Redis error replies: the transient ones (``REDIS_TRANSIENT``) are a 503 with ``Retry-After`` and
+    the code of a Redis that is down; the rest are internal errors."""
+    if redis_transient(exc):
+        return await redis_handler(request, exc)
+    return await unhandled_handler(request, exc)
+
+
+def install_redis_refusals(app) -> None:
+    """Register :func:`redis_refused_handler` for Redis error replies (``ResponseError`` and its
+    subclasses: ``OutOfMemoryError``, ``ReadOnlyError``, ...) on ``app``."""
+    from redis.exceptions import ResponseError
+
+    app.add_exception_handler(ResponseError, redis_refused_handler)

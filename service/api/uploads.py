@@ -6,6 +6,7 @@ API's synchronous validation, which the caller removes on every path (:func:`dis
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import os
 import re
@@ -18,7 +19,7 @@ from python_multipart.multipart import MultipartParser, parse_options_header
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import Request
 
-from service.domain.storage import Storage
+from service.domain.storage import Storage, StorageUnavailable
 
 MAX_FIELD_BYTES = 1 << 20
 MAX_PARTS = 16
@@ -187,6 +188,9 @@ async def parse_upload(
         await run_in_threadpool(_abort, writers, state)
         if type(exc).__module__.startswith("service.domain.storage"):
             raise
+        if isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            # a full disk (the spool's or the file store's) is the server's trouble, not the upload's
+            raise StorageUnavailable(f"no space left to store the upload ({exc.strerror})") from exc
         raise BadUpload(f"the multipart body cannot be parsed: {exc}") from exc
     if state["writer"] is not None:
         await run_in_threadpool(_abort, writers, state)

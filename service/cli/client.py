@@ -131,7 +131,9 @@ def submit(args, *, transport=None, sleep=None) -> int:
 
 
 def _download(client, url: str, target: Path) -> None:
-    with client.stream("GET", url) as r:
+    # with MESHTEX_ARTIFACT_REDIRECT the API answers 307 to a presigned URL (httpx drops the API key
+    # on a redirect to another origin)
+    with client.stream("GET", url, follow_redirects=True) as r:
         _check(r).raise_for_status()
         with open(target, "wb") as fh:
             for chunk in r.iter_bytes():

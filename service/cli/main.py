@@ -331,6 +331,13 @@ def cmd_openapi(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_webhook_secret(args: argparse.Namespace) -> int:
+    from service.domain.webhooks import new_secret
+
+    print(new_secret())
+    return 0
+
+
 def cmd_hash_key(args: argparse.Namespace) -> int:
     from service.domain.settings import hash_key
 
@@ -429,6 +436,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("hash-key", help="print the sha256 of an API key, for MESHTEX_API_KEYS")
     p.add_argument("key")
     p.set_defaults(func=cmd_hash_key)
+
+    p = sub.add_parser("webhook-secret", help="print a new whsec_ signing secret, for MESHTEX_WEBHOOK_SECRET")
+    p.set_defaults(func=cmd_webhook_secret)
 
     p = sub.add_parser("sample", help="write the generated sample mesh as a textured GLB")
     p.add_argument("out", type=Path)

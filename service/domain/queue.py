@@ -11,11 +11,20 @@ from rq.exceptions import NoSuchJobError
 from rq.job import Job, JobStatus
 from rq.serializers import JSONSerializer
 
+from service.domain.settings import Settings, get_settings
 from service.domain.store import JobStore, now
 from service.domain.webhooks_sender import queue_delivery
 
 JOB_FUNCTION = "worker.tasks.run_job"
 FAILURE_CALLBACK = "worker.tasks.on_rq_failure"
+
+
+def _setting(name: str) -> float:
+    """A margin for a caller that passes none: this process's ``MESHTEX_*`` setting, else its default."""
+    try:
+        return getattr(get_settings(), name)
+    except Exception:  # settings that do not validate stop the process elsewhere; keep the default here
+        return Settings.model_fields[name].default
 
 
 def rq_queue(redis, name: str):
@@ -105,9 +114,16 @@ def requeue_orphans(store: JobStore, queue_name: str, grace_s: float = 30.0) -> 
     return fixed
 
 
-def reap_lost_jobs(store: JobStore, queue_name: str, max_attempts: int) -> list[str]:
+def reap_lost_jobs(
+    store: JobStore, queue_name: str, max_attempts: int, *, stale_s: float | None = None
+) -> list[str]:
     """Running jobs whose worker stopped sending heartbeats: requeue them a bounded number of times,
-    then fail them with ``worker_lost``. Safe to run from several processes at once."""
+    then fail them with ``worker_lost``. Safe to run from several processes at once. A job counts as
+    lost only when its worker's key is gone and its own ``heartbeat_at`` (else ``started_at``) is older
+    than ``stale_s`` (``MESHTEX_REAP_STALE_S``): a Redis outage expires every worker key at once, and
+    the job's beat, which its worker refreshes as soon as Redis is back, tells a live one apart."""
+    if stale_s is None:
+        stale_s = _setting("reap_stale_s")
     handled = requeue_orphans(store, queue_name)
     for job_id in store.running_ids():
         rec = store.get(job_id)
@@ -116,6 +132,9 @@ def reap_lost_jobs(store: JobStore, queue_name: str, max_attempts: int) -> list[
             continue
         worker = rec.get("worker")
         if rec["status"] != "running" or (worker and store.r.exists(store.k_worker(worker))):
+            continue
+        last_beat = rec.get("heartbeat_at") or rec.get("started_at") or 0.0
+        if now() - float(last_beat) < stale_s:
             continue
         if not store.claim_once(f"reap:{job_id}:{rec['attempts']}"):
             continue
@@ -172,13 +191,23 @@ def enqueue_or_fail(store: JobStore, queue_name: str, job_id: str) -> bool:
         return False
 
 
-def sweep_orphans(store: JobStore, storage) -> int:
+def sweep_orphans(store: JobStore, storage, min_age_s: float | None = None) -> int:
     """Delete the stored objects of jobs that no record owns any more (deleted, or expired with their
-    record's TTL) and that no upload is writing. Returns how many jobs' objects went."""
+    record's TTL) and that no upload is writing, once their newest object is ``min_age_s`` old
+    (``MESHTEX_SWEEP_MIN_AGE_S``): a Redis that lost its data owns nothing, and the margin keeps the
+    objects while it is restored. Returns how many jobs' objects went."""
+    if min_age_s is None:
+        min_age_s = _setting("sweep_min_age_s")
     removed = 0
     for prefix in storage.children("jobs"):
         job_id = prefix.rsplit("/", 1)[-1]
-        if not store.owns_objects(job_id):
-            storage.delete_prefix(prefix)
-            removed += 1
+        if store.owns_objects(job_id):
+            continue
+        newest = storage.newest_mtime(prefix)
+        if newest is not None and now() - newest < min_age_s:
+            continue
+        if store.owns_objects(job_id):  # an upload that began while the listing ran
+            continue
+        storage.delete_prefix(prefix)
+        removed += 1
     return removed

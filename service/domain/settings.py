@@ -7,10 +7,13 @@ import json
 import logging
 from functools import lru_cache
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Literal
 
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+if TYPE_CHECKING:
+    from engine.meshdata import MeshLimits
 
 log = logging.getLogger("meshtex")
 
@@ -40,6 +43,10 @@ class Settings(BaseSettings):
     presign_expiry_s: int = Field(300, ge=1, le=7 * 24 * 3600)
     # how often the API removes stored objects of jobs whose record is gone (deleted or expired)
     sweep_interval_s: float = Field(600.0, gt=0)
+    # the sweeper removes only objects whose newest file is older than this: a Redis that lost its data
+    # (a FLUSHALL, a restart without persistence) makes every job look unowned, and the margin leaves
+    # time to notice and restore it before any object goes (the records expire after job_ttl_s anyway)
+    sweep_min_age_s: float = Field(3 * 24 * 3600.0, ge=0)
     # a job that meets an unavailable store goes back to the queue after this many seconds x attempt
     storage_retry_s: float = Field(10.0, ge=0)
     # "name=sha256hex" entries (``meshtex hash-key KEY`` prints the hash); admin keys see every job
@@ -52,11 +59,21 @@ class Settings(BaseSettings):
     uv_budget_s: float = Field(60.0, gt=0)
     # one decoded texture or mask at most (8192 x 8192); Pillow's own bomb limit is set to the same
     max_image_pixels: int = Field(64 * 1024 * 1024, ge=64 * 64)
+    # all the decoded textures of one mesh together (each distinct image counts once)
+    max_total_image_pixels: int = Field(256 * 1024 * 1024, ge=64 * 64)
     # glTF primitives placed by all nodes together: each placement is a copy in the flattened mesh
     max_placements: int = Field(20_000, ge=1)
     # entries of each top-level glTF array (nodes, meshes, accessors, bufferViews, materials, images,
     # ...), counted on the plain JSON before the document is built
     max_gltf_entries: int = Field(10_000, ge=1)
+    # the API reads each upload in full in a child process with these limits: memory (a size) above
+    # the child's start, CPU seconds and wall-clock seconds; a file past them is refused with a code
+    validation_memory: str = "2GiB"
+    validation_cpu_s: int = Field(60, ge=1)
+    validation_timeout_s: float = Field(90.0, gt=0)
+    # uploads read at once by one API process, in all and per key (past them: 503 / 429, Retry-After)
+    max_validations: int = Field(4, ge=1)
+    max_validations_per_key: int = Field(2, ge=1)
     max_active_jobs_per_key: int = Field(4, ge=1)
     rate_limit_per_minute: int = Field(60, ge=1)
     default_model: str = "auto"
@@ -77,6 +94,10 @@ class Settings(BaseSettings):
     max_attempts: int = Field(3, ge=1, le=10)
     worker_heartbeat_s: float = Field(5.0, gt=0)
     worker_ttl_s: float = Field(20.0, gt=0)
+    # the reaper requeues a running job only when its worker's key is gone AND the job's own heartbeat_at
+    # is older than this: a Redis outage longer than worker_ttl_s (which expires every worker key) but
+    # shorter than this never sends a job that is still running back to the queue
+    reap_stale_s: float = Field(120.0, gt=0)
     shutdown_grace_s: float = Field(30.0, ge=0)
     events_max_len: int = Field(2000, ge=10)
     sse_ping_s: float = Field(15.0, gt=0)
@@ -93,9 +114,16 @@ class Settings(BaseSettings):
     webhook_deadline_s: float = Field(10.0, gt=0)
     webhook_allow_hosts: CommaList = []
     webhook_max_attempts: int = Field(6, ge=1)
+    # deliveries in flight at once to one destination host (host:port), per worker: a slow receiver
+    # holds at most this many of the sender's threads, and other hosts' deliveries go on meanwhile
+    webhook_host_concurrency: int = Field(2, ge=1, le=64)
     cors_origins: CommaList = []
-    # /metrics answers only requests with a valid API key
+    # /metrics answers only requests with a valid API key (off by default: it shows aggregate counts
+    # only, costs a fixed few Redis reads, and Prometheus scrapers seldom carry a bearer key)
     metrics_require_key: bool = False
+    # /readyz answers from its last result for this long: its checks (a storage probe object on S3)
+    # run at most once per window, however often it is asked
+    ready_cache_s: float = Field(5.0, ge=0)
     queue_name: str = "meshtex"
     key_prefix: str = "meshtex"
 
@@ -130,14 +158,38 @@ class Settings(BaseSettings):
                 raise ValueError(f"webhook_secrets entries look like name=whsec_..., got {item[:12]!r}")
         return entries
 
-    @field_validator("memory_budget", mode="before")
+    @field_validator("memory_budget", "validation_memory", mode="before")
     @classmethod
-    def _memory(cls, value: object) -> str:
+    def _memory(cls, value: object, info) -> str:
         from engine.params import parse_memory
 
         text = str(value).strip()
-        parse_memory(text, "MESHTEX_MEMORY_BUDGET")  # refuses a bad size when the process starts
+        parsed = parse_memory(text, f"MESHTEX_{info.field_name.upper()}")  # a bad size stops the start
+        if info.field_name == "validation_memory" and parsed is None:
+            raise ValueError("MESHTEX_VALIDATION_MEMORY must be a size such as 2GiB, not auto")
         return text
+
+    def mesh_limits(self, *, textures: bool = True) -> MeshLimits:
+        """The input limits of a mesh upload. A bundle unpacks to at most the upload limit: what is
+        parsed is never larger than a plain upload could be, and a zip bomb stops there."""
+        from engine.meshdata import MeshLimits
+
+        return MeshLimits(
+            max_bytes=self.max_upload_bytes,
+            max_faces=self.max_faces,
+            max_bundle_bytes=self.max_upload_bytes,
+            max_image_pixels=self.max_image_pixels,
+            max_total_image_pixels=self.max_total_image_pixels,
+            max_placements=self.max_placements,
+            max_gltf_entries=self.max_gltf_entries,
+            textures=textures,
+        )
+
+    @property
+    def validation_memory_bytes(self) -> int:
+        from engine.params import parse_memory
+
+        return int(parse_memory(self.validation_memory, "MESHTEX_VALIDATION_MEMORY") or 0)
 
     @field_validator("redis_url")
     @classmethod

@@ -52,6 +52,7 @@ class Storage(Protocol):
     def info(self, key: str) -> ObjectInfo: ...
     def delete_prefix(self, prefix: str) -> None: ...
     def children(self, prefix: str) -> list[str]: ...
+    def newest_mtime(self, prefix: str) -> float | None: ...
     def presigned_url(self, key: str, expires_s: int, filename: str) -> str | None: ...
     def check(self) -> None: ...
 
@@ -140,6 +141,18 @@ class LocalStorage(_Objects):
     def children(self, prefix: str) -> list[str]:
         path = self._path(prefix)
         return sorted(f"{prefix}/{p.name}" for p in path.iterdir()) if path.is_dir() else []
+
+    def newest_mtime(self, prefix: str) -> float | None:
+        """The last-modified time (epoch seconds) of the newest object under ``prefix``; None for none."""
+        path = self._path(prefix)
+        if path.is_file():
+            return path.stat().st_mtime
+        times = []
+        for sub in path.rglob("*") if path.is_dir() else ():
+            with contextlib.suppress(FileNotFoundError):  # a writer renaming or a delete under way
+                if sub.is_file():
+                    times.append(sub.stat().st_mtime)
+        return max(times, default=None)
 
     def presigned_url(self, key: str, expires_s: int, filename: str) -> str | None:
         return None  # a directory has no URLs of its own; the API streams the file
@@ -257,6 +270,22 @@ class S3Storage(_Objects):
         except Exception as exc:
             raise self._fail(exc, prefix) from exc
         return sorted(f"{prefix}/{PurePosixPath(e).name}" for e in entries)
+
+    def newest_mtime(self, prefix: str) -> float | None:
+        """The newest ``LastModified`` (epoch seconds) of the objects under ``prefix`` (one listing);
+        None for none."""
+        try:
+            found = self.fs.find(self._path(prefix), detail=True)
+        except FileNotFoundError:
+            return None
+        except Exception as exc:
+            raise self._fail(exc, prefix) from exc
+        times = []
+        for meta in found.values():
+            modified = meta.get("LastModified") or meta.get("last_modified")
+            if modified is not None and meta.get("type", "file") != "directory":
+                times.append(modified.timestamp() if hasattr(modified, "timestamp") else float(modified))
+        return max(times, default=None)
 
     def presigned_url(self, key: str, expires_s: int, filename: str) -> str | None:
         try:

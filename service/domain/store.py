@@ -53,6 +53,48 @@ for i = 1, #ARGV, 2 do redis.call('HSET', KEYS[1], ARGV[i], ARGV[i + 1]) end
 return 1
 """
 
+_DELETE = """
+-- KEYS: job, events, owner index, all index, counts, active set, running set, queued set.
+-- ARGV: job id, the by-status index prefix, owner. The status is read and its count and index entries
+-- removed in the same script as the record, so a job that finishes as it is deleted cannot skew them.
+local cur = redis.call('HGET', KEYS[1], 'status')
+if cur then
+  redis.call('HINCRBY', KEYS[5], cur, -1)
+  redis.call('ZREM', ARGV[2] .. ARGV[3] .. ':' .. cur, ARGV[1])
+  redis.call('ZREM', ARGV[2] .. '*all*:' .. cur, ARGV[1])
+end
+redis.call('DEL', KEYS[1], KEYS[2])
+redis.call('ZREM', KEYS[3], ARGV[1])
+redis.call('ZREM', KEYS[4], ARGV[1])
+redis.call('SREM', KEYS[6], ARGV[1])
+redis.call('SREM', KEYS[7], ARGV[1])
+redis.call('SREM', KEYS[8], ARGV[1])
+if cur then return 1 end
+return 0
+"""
+
+_ADD_EVENT = """
+-- KEYS: job, events. ARGV: max length, ttl, type, data. Appends only while the record exists, so an
+-- event written after a delete never recreates the stream.
+if redis.call('EXISTS', KEYS[1]) == 0 then return false end
+local id = redis.call('XADD', KEYS[2], 'MAXLEN', ARGV[1], '*', 'type', ARGV[3], 'data', ARGV[4])
+redis.call('EXPIRE', KEYS[2], ARGV[2])
+return id
+"""
+
+_BEAT = """
+-- KEYS: worker key, live-worker sorted set, the current job's record (or none). ARGV: worker name,
+-- info JSON, ttl seconds, now. The worker's key, its place in the set (score: this beat) and its
+-- job's heartbeat_at (only while the job is still this worker's and running) change together.
+redis.call('SET', KEYS[1], ARGV[2], 'EX', ARGV[3])
+redis.call('ZADD', KEYS[2], ARGV[4], ARGV[1])
+if KEYS[3] and redis.call('HGET', KEYS[3], 'worker') == ARGV[1]
+   and redis.call('HGET', KEYS[3], 'status') == 'running' then
+  redis.call('HSET', KEYS[3], 'heartbeat_at', ARGV[4])
+end
+return 1
+"""
+
 _READ_WITH_POSITION = """
 local rec = redis.call('HGETALL', KEYS[1])
 local pos = false
@@ -68,6 +110,13 @@ def webhook_keys(prefix: str) -> tuple[str, str]:
     """The webhook deliveries waiting to be sent (a list) and those waiting to be retried (a sorted set
     by due time); shared by every API and worker process with the same key prefix."""
     return f"{prefix}:webhooks", f"{prefix}:webhooks:retry"
+
+
+def webhook_route_keys(prefix: str) -> tuple[str, str, str]:
+    """The senders' routing keys: the set of destination hosts with deliveries waiting, the prefix of
+    each host's own list (``<prefix><host:port>``), and the hash of each job's latest progress
+    delivery (job id -> delivery: a newer one replaces the one waiting)."""
+    return f"{prefix}:webhooks:hosts", f"{prefix}:webhooks:host:", f"{prefix}:webhooks:progress"
 
 
 def now() -> float:
@@ -91,6 +140,9 @@ class JobStore:
         self._transition = redis.register_script(_TRANSITION)
         self._aread = None
         self._update = redis.register_script(_UPDATE)
+        self._delete = redis.register_script(_DELETE)
+        self._add_event = redis.register_script(_ADD_EVENT)
+        self._beat = redis.register_script(_BEAT)
 
     # keys
     def k_job(self, job_id: str) -> str:
@@ -128,6 +180,11 @@ class JobStore:
 
     def k_worker(self, name: str) -> str:
         return f"{self.p}:worker:{name}"
+
+    @property
+    def k_workers(self) -> str:
+        """Sorted set: worker name -> time of its last beat (what live_workers reads; no SCAN)."""
+        return f"{self.p}:workers"
 
     def k_upload(self, job_id: str) -> str:
         return f"{self.p}:upload:{job_id}"
@@ -235,20 +292,20 @@ class JobStore:
         return self._transition(keys=keys, args=args) == 1
 
     def delete(self, job_id: str, owner: str) -> None:
-        status = self.r.hget(self.k_job(job_id), "status")
-        pipe = self.r.pipeline()
-        if status:
-            pipe.hincrby(self.k_counts, _s(status), -1)
-        pipe.delete(self.k_job(job_id), self.k_events(job_id))
-        pipe.zrem(self.k_owner(owner), job_id)
-        pipe.zrem(self.k_all, job_id)
-        if status:
-            pipe.zrem(self.k_by_status(owner, _s(status)), job_id)
-            pipe.zrem(self.k_by_status(None, _s(status)), job_id)
-        pipe.srem(self.k_active(owner), job_id)
-        pipe.srem(self.k_running, job_id)
-        pipe.srem(self.k_queued, job_id)
-        pipe.execute()
+        """Remove the record, its events and its index entries in one script (the status it had is
+        read there too, so the counts never drift)."""
+        by_status = self.k_by_status("", "")[:-1]
+        keys = [
+            self.k_job(job_id),
+            self.k_events(job_id),
+            self.k_owner(owner),
+            self.k_all,
+            self.k_counts,
+            self.k_active(owner),
+            self.k_running,
+            self.k_queued,
+        ]
+        self._delete(keys=keys, args=[job_id, by_status, owner])
 
     def list(
         self, owner: str | None, *, status: str | None = None, cursor: str | None = None, limit: int = 20
@@ -326,13 +383,12 @@ class JobStore:
         return [_s(x) for x in self.r.smembers(self.k_queued)]
 
     # events
-    def add_event(self, job_id: str, kind: str, data: dict) -> str:
-        key = self.k_events(job_id)
-        event_id = self.r.xadd(
-            key, {"type": kind, "data": json.dumps(data)}, maxlen=self.max_events, approximate=False
-        )
-        self.r.expire(key, self.ttl)
-        return _s(event_id)
+    def add_event(self, job_id: str, kind: str, data: dict) -> str | None:
+        """Append to the job's stream (capped, with the record's TTL); None when the record is gone,
+        so a late writer never recreates a deleted job's stream."""
+        keys = [self.k_job(job_id), self.k_events(job_id)]
+        event_id = self._add_event(keys=keys, args=[self.max_events, self.ttl, kind, json.dumps(data)])
+        return None if event_id is None else _s(event_id)
 
     def read_events(self, job_id: str, after: str = "0-0", block_ms: int | None = None, count: int = 100):
         """[(event id, type, data)] after ``after``; blocks up to ``block_ms`` when there are none."""
@@ -373,13 +429,31 @@ class JobStore:
             self.r.delete(name)
 
     # workers
+    def beat(self, name: str, info: dict, ttl_s: float, job_id: str | None = None) -> None:
+        """One worker heartbeat: its info key (expiring after ``ttl_s``), its score in the live-worker
+        set, and the heartbeat_at of the job it runs (the reaper requeues only jobs whose beat is stale)."""
+        keys = [self.k_worker(name), self.k_workers] + ([self.k_job(job_id)] if job_id else [])
+        self._beat(keys=keys, args=[name, json.dumps(info), max(1, int(ttl_s)), repr(now())])
+
+    def drop_worker(self, name: str) -> None:
+        """A worker stopping says goodbye: it is no longer live."""
+        pipe = self.r.pipeline()
+        pipe.delete(self.k_worker(name))
+        pipe.zrem(self.k_workers, name)
+        pipe.execute()
+
     def live_workers(self) -> list[dict]:
-        out = []
-        for key in self.r.scan_iter(match=f"{self.p}:worker:*", count=100):
-            raw = self.r.get(key)
-            if raw:
-                out.append(json.loads(raw))
-        return out
+        """The workers whose heartbeat key is still there: reads the live-worker set and its members'
+        keys (a fixed number of round trips, however many other keys Redis holds). Members whose key
+        expired are removed as they are met."""
+        names = [_s(n) for n in self.r.zrange(self.k_workers, 0, -1)]
+        if not names:
+            return []
+        raws = self.r.mget([self.k_worker(n) for n in names])
+        gone = [n for n, raw in zip(names, raws) if raw is None]
+        if gone:
+            self.r.zrem(self.k_workers, *gone)
+        return [json.loads(raw) for raw in raws if raw is not None]
 
 
 def _s(value) -> str:

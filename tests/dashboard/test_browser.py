@@ -278,3 +278,28 @@ def test_phone_width_and_keyboard(browser, server, artifacts):
     assert reached, "the submit button is not reachable with the keyboard"
     pg.screenshot(path=str(artifacts / "dashboard_phone.png"), full_page=True)
     context.close()
+
+
+def test_docs_renders_every_operation_from_this_origin(browser, server, artifacts):
+    """/docs is Swagger UI from the package: under the self-only CSP it renders the spec's operations,
+    with no request to another origin and no CSP refusal in the console."""
+    context = browser.new_context(viewport={"width": 1280, "height": 900})
+    pg = context.new_page()
+    errors: list[str] = []
+    elsewhere: list[str] = []
+    pg.on("console", lambda m: errors.append(m.text) if m.type == "error" else None)
+    pg.on("pageerror", lambda e: errors.append(str(e)))
+    pg.on("response", lambda r: errors.append(f"{r.status} {r.url}") if r.status >= 400 else None)
+    pg.on(
+        "request",
+        lambda r: None if r.url.startswith((server + "/", "data:", "blob:")) else elsewhere.append(r.url),
+    )
+    pg.goto(server + "/docs")
+    pg.wait_for_selector('.opblock-post .opblock-summary-path[data-path="/v1/jobs"]')
+    spec = httpx.get(f"{server}/openapi.json").json()
+    wanted = sum(len(ops) for ops in spec["paths"].values())
+    assert pg.locator(".opblock").count() == wanted
+    assert "POST" in pg.inner_text(".opblock-post .opblock-summary")
+    pg.screenshot(path=str(artifacts / "docs.png"))
+    assert elsewhere == [] and errors == [], (elsewhere, errors)
+    context.close()

@@ -106,7 +106,7 @@ TRI = "v 0 0 0\nv 1 0 0\nv 0 1 0\n"
 @pytest.mark.parametrize(
     ("content", "code"),
     [
-        (b"", "empty_file"),
+        (b"", "no_faces"),
         (b"\x00\x01\x02 definitely not a mesh" * 10, "unknown_format"),
         (
             b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\nproperty float z\n"
@@ -293,3 +293,48 @@ def test_required_material_extensions_and_used_unknown_ones_still_load(tmp_path,
     ext["extensionsRequired"] = ["KHR_materials_unlit"]
     path.write_bytes(_glb_with(ext, small_torus))
     assert load_mesh(path).num_faces == small_torus.num_faces
+
+
+def test_a_zip_that_declares_more_than_the_limit_is_refused_before_inflating(tmp_path, monkeypatch):
+    import zipfile
+
+    from engine.errors import MeshError
+    from engine.meshdata import MeshLimits
+
+    path = tmp_path / "bomb.zip"
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as zf:
+        zf.writestr("a.obj", b"v 0 0 0\n" * 200_000)  # 1.6 MB that deflates to a few KB
+    assert path.stat().st_size < 64_000
+    monkeypatch.setattr(zipfile.ZipFile, "open", lambda *a, **k: pytest.fail("a member was inflated"))
+    with pytest.raises(MeshError) as exc:
+        load_mesh(path, limits=MeshLimits(max_bytes=1_000_000))  # a bundle unpacks to the upload limit
+    assert exc.value.code == "file_too_large" and "declares" in exc.value.message
+
+
+@pytest.mark.parametrize(
+    "content",
+    [
+        b"",
+        b"  \n\t\n",
+        b"# exported by a tool\no empty\ng nothing\n",  # an OBJ with no geometry
+        b"solid empty\nendsolid empty\n",  # an ASCII STL with no facets
+        b"\x00" * 80 + (0).to_bytes(4, "little"),  # a binary STL of 0 triangles
+        b"ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\nproperty float z\n"
+        b"end_header\n",
+    ],
+)
+def test_every_empty_or_faceless_file_gets_the_same_code(tmp_path, content):
+    path = tmp_path / "upload.bin"
+    path.write_bytes(content)
+    with pytest.raises(MeshError) as err:
+        load_mesh(path)
+    assert err.value.code == "no_faces", err.value.message
+
+
+def test_a_gltf_is_sniffed_whatever_its_key_order_and_spacing():
+    from engine.mesh import sniff_format
+
+    late_asset = b'{\n  "accessors" : [' + b" " * 5000 + b'],\n  "asset" : {"version": "2.0"}}'
+    assert sniff_format(late_asset[:4096], len(late_asset)) == "gltf"
+    assert sniff_format(b'{"scenes":[],"asset":{"version":"2.0"}}', 40) == "gltf"
+    assert sniff_format(b'{"name": "not a gltf"}', 22) is None

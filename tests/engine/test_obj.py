@@ -170,3 +170,78 @@ def test_the_fast_obj_reader_matches_the_reference_on_the_shared_meshes(shared_m
     for path in sorted(shared_meshes.rglob("*.obj")):
         text = path.read_text(errors="replace")
         assert _same(parse_obj(text), parse_obj_plain(text)), path.name
+
+
+def _count_by_lines(data: bytes) -> int:
+    return sum(1 for line in data.splitlines() if line.lstrip(b" \t")[:2] in (b"f ", b"f\t"))
+
+
+@pytest.mark.parametrize("block", [3, 7, 64, 1 << 20])
+def test_face_statements_are_counted_in_the_bytes_as_a_line_reader_counts_them(tmp_path, block):
+    from engine.obj import count_face_statements
+
+    data = (
+        b"f 1 2 3\nv 0 0 0\r\nf 1 2 3 4\r\n  f 1 2 3\n\tf\t1 2 3\n# f 1 2 3\nusemtl f \nfoo\nvf 1\n"
+        + b"f 3 2 1\n" * 50
+        + b"g x\nf 1 2 3"  # the last line without its newline
+    )
+    path = tmp_path / "m.obj"
+    path.write_bytes(data)
+    assert count_face_statements(path, block=block) == _count_by_lines(data) == 55
+
+
+def test_an_obj_over_the_face_limit_is_refused_before_it_is_parsed(tmp_path, monkeypatch):
+    import engine.obj as obj
+    from engine.meshdata import MeshLimits
+
+    path = tmp_path / "flood.obj"
+    path.write_bytes(b"v 0 0 0\nv 1 0 0\nv 0 1 0\n" + b"f 1 2 3\n" * 2_000)
+    monkeypatch.setattr(obj, "parse_obj", lambda text: pytest.fail("parsed before the face count"))
+    with pytest.raises(MeshError) as exc:
+        load_mesh(path, limits=MeshLimits(max_faces=1_000))
+    assert exc.value.code == "too_many_faces" and "1000" in exc.value.message
+
+
+def test_a_backslash_continues_an_obj_line(tmp_path):
+    path = tmp_path / "cont.obj"
+    path.write_bytes(b"v 0 0 \\\n 0\nv 1 0 0\nv 0 1 0\r\nv 1 1 0\nf 1 2 \\\r\n3\nf 2 4 3\n")
+    mesh = load_mesh(path)
+    assert mesh.num_faces == 2 and len(mesh.vertices) == 4
+
+
+def test_slots_naming_one_map_kd_decode_it_once(tmp_path, monkeypatch):
+    import engine.meshdata as md
+    from engine.meshdata import MeshLimits
+
+    calls = []
+    real = md._rgba
+    monkeypatch.setattr(md, "_rgba", lambda im: calls.append(type(im).__name__) or real(im))
+    rng = np.random.default_rng(0)
+    Image.fromarray(rng.integers(0, 255, (64, 64, 3), dtype=np.uint8)).save(tmp_path / "tex.png")
+    mtl = "".join(f"newmtl m{i}\nKd 1 1 1\nmap_Kd tex.png\n" for i in range(24))
+    (tmp_path / "m.mtl").write_text(mtl)
+    lines = ["mtllib m.mtl", "v 0 0 0", "v 1 0 0", "v 0 1 0", "vt 0 0", "vt 1 0", "vt 0 1"]
+    lines += [f"usemtl m{i}\nf 1/1 2/2 3/3" for i in range(24)]
+    (tmp_path / "m.obj").write_text("\n".join(lines) + "\n")
+    mesh = load_mesh(tmp_path / "m.obj", limits=MeshLimits(max_total_image_pixels=64 * 64))
+    assert sum(m.image is not None for m in mesh.materials) == 24
+    assert sum(name != "ndarray" for name in calls) == 1  # one decode, and 24 slots within one image's cap
+
+
+def test_faces_naming_texture_vertices_the_file_lacks_read_without_uvs(glctx, tmp_path):
+    """A tolerant reader: no vt lines at all, yet f 1/1/1 ... -> the geometry without UVs, and a note
+    in the manifest; an index past vt lines that do exist stays a parse_error."""
+    path = tmp_path / "novt.obj"
+    path.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nvn 0 0 1\nf 1/1/1 2/2/1 3/3/1\n")
+    mesh = load_mesh(path)
+    assert mesh.num_faces == 1 and mesh.uv is None
+    assert "no vt lines" in mesh.obj.notes[0]
+    bad = tmp_path / "badvt.obj"
+    bad.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nf 1/1 2/2 3/3\n")
+    with pytest.raises(MeshError) as exc:
+        load_mesh(bad)
+    assert exc.value.code == "parse_error"
+    params = TextureParams(prompt="x", steps=1, resolution=64, texture_size=512, views=2, invert_steps=1)
+    result = texture_mesh(mesh, params, backend=load_tiny(seed=0), glctx=glctx)
+    out = write_outputs(glctx, result, tmp_path / "out", mesh_name="novt")
+    assert out["input_notes"] == list(mesh.obj.notes)

@@ -13,7 +13,9 @@ from pygltflib import GLTF2
 
 from engine.backends.oracle import OracleBackend
 from engine.backends.sd2 import load_tiny
+from engine.errors import MeshError
 from engine.mesh import load_mesh
+from engine.meshdata import MeshLimits
 from engine.project import backproject, psnr
 from engine.raster import rasterize
 from engine.scene import _glb_parts, read_accessor
@@ -424,3 +426,77 @@ def test_the_gltf_arrays_are_counted_before_the_document_is_built(tmp_path):
     with pytest.raises(MeshError, match="50 mesh primitives"):
         load_mesh(path, limits=MeshLimits(max_gltf_entries=40))
     assert load_mesh(path, limits=MeshLimits(max_gltf_entries=50)).faces.shape[0] >= 1
+
+
+def _textured_glb(images: list[bytes], materials: int, image_entries_per_view: int = 1) -> bytes:
+    """One triangle per material; ``image_entries_per_view`` image entries name each image's view."""
+    from tests.hostile_corpus import _glb, _triangle_doc
+
+    doc, blob = _triangle_doc()
+    views = []
+    for data in images:
+        blob += b"\x00" * (-len(blob) % 4)
+        views.append(len(doc["bufferViews"]))
+        doc["bufferViews"].append({"buffer": 0, "byteOffset": len(blob), "byteLength": len(data)})
+        blob += data
+    doc["buffers"][0]["byteLength"] = len(blob)
+    doc["images"] = [
+        {"bufferView": v, "mimeType": "image/png"} for v in views for _ in range(image_entries_per_view)
+    ]
+    doc["textures"] = [{"source": i} for i in range(len(doc["images"]))]
+    doc["materials"] = [
+        {"name": f"m{i}", "pbrMetallicRoughness": {"baseColorTexture": {"index": i % len(doc["textures"])}}}
+        for i in range(materials)
+    ]
+    doc["meshes"] = [
+        {"primitives": [{"attributes": {"POSITION": 0}, "indices": 1, "material": i}]}
+        for i in range(materials)
+    ]
+    doc["nodes"] = [{"mesh": i} for i in range(materials)]
+    doc["scenes"] = [{"nodes": list(range(materials))}]
+    return _glb(doc, blob)
+
+
+def _png_bytes(size: int, seed: int = 0) -> bytes:
+    import io
+
+    from PIL import Image
+
+    rng = np.random.default_rng(seed)
+    buf = io.BytesIO()
+    Image.fromarray(rng.integers(0, 255, (size, size, 3), dtype=np.uint8)).save(buf, "PNG")
+    return buf.getvalue()
+
+
+def test_image_entries_sharing_one_view_decode_once(tmp_path, monkeypatch):
+    import engine.meshdata as md
+
+    calls = []
+    real = md._rgba
+    monkeypatch.setattr(md, "_rgba", lambda im: calls.append(1) or real(im))
+    path = tmp_path / "shared.glb"
+    path.write_bytes(_textured_glb([_png_bytes(64)], materials=24, image_entries_per_view=24))
+    mesh = load_mesh(path)
+    assert sum(m.image is not None for m in mesh.materials) == 24
+    assert len(calls) == 1  # 24 image entries, one view: decoded once
+
+
+def test_a_meshs_textures_together_are_capped(tmp_path):
+    path = tmp_path / "many.glb"
+    path.write_bytes(_textured_glb([_png_bytes(64, seed) for seed in range(3)], materials=3))
+    limits = MeshLimits(max_image_pixels=64 * 64, max_total_image_pixels=2 * 64 * 64)
+    with pytest.raises(MeshError) as exc:
+        load_mesh(path, limits=limits)
+    assert exc.value.code == "image_too_large" and "MESHTEX_MAX_TOTAL_IMAGE_PIXELS" in exc.value.message
+    assert load_mesh(path, limits=MeshLimits(max_total_image_pixels=3 * 64 * 64)).num_faces == 3
+
+
+def test_a_glb_texture_past_pillows_own_cap_is_image_too_large(tmp_path, monkeypatch):
+    from PIL import Image
+
+    monkeypatch.setattr(Image, "MAX_IMAGE_PIXELS", 32 * 32)  # the API sets it to the pixel limit
+    path = tmp_path / "bomb.glb"
+    path.write_bytes(_textured_glb([_png_bytes(64)], materials=1))  # 4x the cap: Pillow's bomb error
+    with pytest.raises(MeshError) as exc:
+        load_mesh(path, limits=MeshLimits(max_image_pixels=32 * 32))
+    assert exc.value.code == "image_too_large"

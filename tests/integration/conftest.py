@@ -72,6 +72,7 @@ def env(redis_url, tmp_path_factory):
         "MESHTEX_API_KEYS": ",".join(f"{n}={hash_key(k)}" for n, k in KEYS.items()),
         "MESHTEX_WORKER_HEARTBEAT_S": "0.5",
         "MESHTEX_WORKER_TTL_S": "3",
+        "MESHTEX_REAP_STALE_S": "3",  # a killed worker's job is requeued soon
         "MESHTEX_SSE_PING_S": "1",
         "MESHTEX_DEFAULT_MODEL": "tiny",
         "MESHTEX_DEVICE": "cpu",

@@ -119,6 +119,7 @@ def run_reliability(
         "MESHTEX_RATE_LIMIT_PER_MINUTE": "100000",
         "MESHTEX_WORKER_HEARTBEAT_S": "0.5",
         "MESHTEX_WORKER_TTL_S": "3",
+        "MESHTEX_REAP_STALE_S": "3",  # a killed worker's job is requeued soon
         "MESHTEX_MAX_ATTEMPTS": "10",
         "MESHTEX_DEFAULT_MODEL": "tiny",
         "MESHTEX_DEVICE": "cpu",

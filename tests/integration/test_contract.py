@@ -1,10 +1,11 @@
-"""openapi.yaml is the contract: schemathesis, run against it and a live API on a real redis-server,
-finds no 5xx, no request the spec allows that the server refuses, no request the spec forbids that it
-accepts, and no response the spec does not describe, over at least 1,000 generated cases with its
-stateful phase (the links from POST /v1/jobs to the job's operations)."""
+"""openapi.yaml is the contract: schemathesis, run with every check against it and a live API on a real
+redis-server, finds no 5xx, no request the spec allows that the server refuses, no request the spec
+forbids that it accepts, and no response the spec does not describe, over at least 1,000 generated
+cases with its stateful phase (the links from POST /v1/jobs to the job's operations)."""
 
 from __future__ import annotations
 
+import base64
 import json
 import os
 import subprocess
@@ -19,14 +20,11 @@ from tests.integration.conftest import ROOT, Proc, _wait, free_port
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
 KEY = "contract-key"
-CHECKS = (
-    "not_a_server_error",
-    "spec_allowed_is_accepted",  # tests/contract/hooks.py: positive data acceptance, with the spec's refusals
-    "negative_data_rejection",
-    "status_code_conformance",
-    "response_schema_conformance",
-    "content_type_conformance",
-)
+# every check schemathesis has (the status, content type, schema and headers of each response, positive
+# and negative data, missing headers, ignored auth, undeclared methods and Allow, use after delete,
+# resources that links promise, response time), and tests/contract/hooks.py's spec_allowed_is_accepted:
+# positive data acceptance with the spec's documented refusals (tests/contract/schemathesis.toml)
+CHECKS = "all"
 
 
 @pytest.fixture(scope="module")
@@ -38,6 +36,8 @@ def contract_api(redis_url, tmp_path_factory):
         "MESHTEX_REDIS_URL": redis_url,
         "MESHTEX_STORAGE_URL": f"file://{data}",
         "MESHTEX_API_KEYS": f"contract={hash_key(KEY)}",
+        # a webhook_url is refused where no secret signs the deliveries
+        "MESHTEX_WEBHOOK_SECRET": "whsec_" + base64.b64encode(b"contract-webhook-secret-32-bytes").decode(),
         # the run submits hundreds of jobs; nothing runs them (no worker), so caps would answer 429
         "MESHTEX_MAX_ACTIVE_JOBS_PER_KEY": "1000000",
         "MESHTEX_RATE_LIMIT_PER_MINUTE": "1000000",
@@ -63,9 +63,9 @@ def test_the_spec_is_the_contract(contract_api, tmp_path):
         str(ROOT / "openapi.yaml"),
         *("--url", base),
         *("-H", f"Authorization: Bearer {KEY}"),
-        *("--checks", ",".join(CHECKS)),
+        *("--checks", CHECKS),
         *("--phases", "examples,coverage,fuzzing,stateful"),
-        *("--max-examples", "80"),
+        *("--max-examples", "100"),
         *("--seed", "3"),
         *("--workers", "1"),
         *("--report", "json", "--report-json-path", str(report)),

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 from fastapi import APIRouter, Request
 from fastapi.responses import Response, StreamingResponse
 
@@ -59,11 +61,13 @@ def get_artifact(
         "Accept-Ranges": "bytes",
         "Content-Disposition": f'attachment; filename="{name}"',
     }
-    if request.headers.get("if-none-match") == etag:
+    if _none_match(request.headers.get("if-none-match"), info.etag):
         return Response(status_code=304, headers={"ETag": etag})
     start, end = 0, info.size - 1
     status = 200
     wanted = request.headers.get("range")
+    if wanted and wanted.partition("=")[0].strip().lower() != "bytes":
+        wanted = None  # RFC 9110 14.2: a range unit the server does not know is ignored (a 200, whole)
     if wanted and request.headers.get("if-range", etag) == etag:
         span = _byte_range(wanted, info.size)
         if span is None:
@@ -92,11 +96,21 @@ def get_artifact(
     return StreamingResponse(body(), status_code=status, media_type=ARTIFACTS[name], headers=headers)
 
 
+def _none_match(header: str | None, opaque: str) -> bool:
+    """Whether ``If-None-Match`` matches the entity tag ``"opaque"``: ``*``, or any tag of its list by
+    the weak comparison (RFC 9110 13.1.2: ``W/"x"`` matches ``"x"``)."""
+    if not header:
+        return False
+    if header.strip() == "*":
+        return True
+    return opaque in re.findall(r'(?:W/)?"([^"]*)"', header)
+
+
 def _byte_range(header: str, size: int) -> tuple[int, int] | None:
     """(first, last) byte of a single ``bytes=a-b`` / ``a-`` / ``-n`` range, or None if unsatisfiable;
     several ranges are answered with the first (a client may always get less than it asked)."""
     unit, _, spec = header.partition("=")
-    if unit.strip() != "bytes" or not spec:
+    if unit.strip().lower() != "bytes" or not spec:
         return None
     first, _, last = spec.split(",")[0].strip().partition("-")
     try:

@@ -10,7 +10,7 @@ import asyncio
 import json
 import re
 import time
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from typing import Annotated
 
@@ -46,34 +46,6 @@ _EVENT_SCHEMA = {
         "retry": {"type": "integer", "minimum": 0},
     },
 }
-
-
-class StreamSlots:
-    """Open event streams, counted in all and per key. ``acquire`` checks and counts in one step; the
-    event loop runs it without an await in between, so concurrent opens cannot all pass the check."""
-
-    def __init__(self, total: int, per_key: int) -> None:
-        self.total, self.per_key = total, per_key
-        self.open = 0
-        self.by_key: dict[str, int] = {}
-
-    def acquire(self, owner: str) -> Callable[[], None] | None:
-        if self.open >= self.total or self.by_key.get(owner, 0) >= self.per_key:
-            return None
-        self.open += 1
-        self.by_key[owner] = self.by_key.get(owner, 0) + 1
-        released = False
-
-        def release() -> None:
-            nonlocal released
-            if not released:
-                released = True
-                self.open -= 1
-                self.by_key[owner] -= 1
-                if not self.by_key[owner]:
-                    del self.by_key[owner]
-
-        return release
 
 
 @dataclass(frozen=True)

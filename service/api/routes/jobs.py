@@ -5,7 +5,8 @@ from __future__ import annotations
 import json
 import logging
 import re
-from contextlib import suppress
+from collections.abc import Iterator
+from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Annotated
 
@@ -31,6 +32,7 @@ from service.api.problems import (
     ProblemError,
 )
 from service.api.uploads import BadUpload, ParsedUpload, UploadTooLarge, parse_upload
+from service.api.validation import MeshParser
 from service.domain.jobview import public_dict
 from service.domain.queue import (
     end_job,
@@ -99,6 +101,10 @@ def _create_job_body() -> dict:
             "multipart/form-data": {
                 "schema": {
                     "type": "object",
+                    # open on purpose: the server ignores text parts it does not name (as form posts
+                    # that carry a client's own fields expect); only a second file part is refused
+                    "description": "Other text parts are ignored; one file part only, `file` or `mask` "
+                    "(400 bad_upload otherwise).",
                     "required": ["params"],
                     "properties": {
                         "kind": {"type": "string", "enum": ["texture", "images"], "default": "texture"},
@@ -172,9 +178,22 @@ def _create_job_body() -> dict:
     summary="Submit a job (multipart: file + params JSON)",
     responses={
         202: {"links": _job_links(), "headers": {"Location": {"schema": {"type": "string"}}}},
-        413: {"description": "the upload is over the size limit", "model": Problem},
-        415: {"description": "the file is not a mesh this service reads", "model": Problem},
-        429: {"description": "rate limit or active-job cap; see Retry-After", "model": Problem},
+        # problem+json, as the server sends them (a "model" here would document application/json)
+        **{
+            status: {
+                "description": text,
+                "content": {
+                    "application/problem+json": {
+                        "schema": {"$ref": f"#/components/schemas/{Problem.__name__}"}
+                    }
+                },
+            }
+            for status, text in (
+                (413, "the upload is over a limit: bytes, faces, placed parts or image pixels"),
+                (415, "the file is not a mesh this service reads, or the mask not a PNG or JPEG"),
+                (429, "rate limit, active-job cap or uploads in validation; see Retry-After"),
+            )
+        },
     },
     openapi_extra={"requestBody": _create_job_body()},
 )
@@ -211,7 +230,7 @@ async def create_job(
             await run_in_threadpool(storage.delete_prefix, f"jobs/{job_id}")
             raise ProblemError(400, "bad_upload", str(exc)) from None
         try:
-            submission = await _read_submission(settings, form, job_id)
+            submission = await _read_submission(request, settings, form, job_id, who.owner)
             accepted = await run_in_threadpool(
                 _submit, store, settings, who.owner, job_id, submission, idempotency_key
             )
@@ -271,7 +290,9 @@ def _submit(
         raise ProblemError(503, exc.code, exc.message, headers={"Retry-After": "5"}) from None
 
 
-async def _read_submission(settings: Settings, form: ParsedUpload, job_id: str) -> Submission:
+async def _read_submission(
+    request: Request, settings: Settings, form: ParsedUpload, job_id: str, owner: str
+) -> Submission:
     """The job the form asks for, checked: its params, webhook, and the file or mask it carries."""
     from engine.mesh import sniff_format
 
@@ -326,6 +347,15 @@ async def _read_submission(settings: Settings, form: ParsedUpload, job_id: str) 
             raise ProblemError(
                 422, "webhook_url_forbidden", str(exc), errors=[{"field": "webhook_url", "message": str(exc)}]
             ) from None
+        if settings.secret_for(owner) is None:  # deliveries are never sent unsigned
+            raise ProblemError(
+                422,
+                "webhook_unsigned",
+                "this server has no webhook signing secret for your key, and it sends no unsigned "
+                "deliveries: its operator sets MESHTEX_WEBHOOK_SECRET (or MESHTEX_WEBHOOK_SECRETS per key; "
+                "`meshtex webhook-secret` prints a new one)",
+                errors=[{"field": "webhook_url", "message": "no signing secret on the server"}],
+            )
 
     upload = form.files[0] if form.files else None
     if kind == "texture":
@@ -336,11 +366,11 @@ async def _read_submission(settings: Settings, form: ParsedUpload, job_id: str) 
                 "a mesh file part named 'file' is required",
                 errors=[{"field": "file", "message": "required"}],
             )
-        if upload.size == 0:
-            raise ProblemError(
-                400,
-                "empty_file",
-                "the uploaded file is empty",
+        if upload.size == 0 or (upload.size <= len(upload.head) and not upload.head.strip()):
+            raise ProblemError(  # the same answer as any other file without faces
+                422,
+                "no_faces",
+                "the uploaded file is empty: it has no faces",
                 errors=[{"field": "file", "message": "empty"}],
             )
         if sniff_format(upload.head, upload.size) is None:
@@ -350,7 +380,8 @@ async def _read_submission(settings: Settings, form: ParsedUpload, job_id: str) 
                 "the file is not a mesh this service reads (OBJ, zip bundle, GLB/glTF, PLY, STL, OFF)",
                 errors=[{"field": "file", "message": "unknown format"}],
             )
-        await _validate_mesh(upload.spool, settings, job_id)
+        with _validation_slot(request, settings, owner):
+            await _validate_mesh(upload.spool, settings, request.app.state.parser, job_id)
     elif upload is not None:
         if upload.field != "mask":
             raise ProblemError(
@@ -359,7 +390,8 @@ async def _read_submission(settings: Settings, form: ParsedUpload, job_id: str) 
                 "an images job takes no mesh; its optional mask goes in a part named 'mask'",
                 errors=[{"field": upload.field, "message": "not for images jobs"}],
             )
-        await _validate_mask(upload.spool, model.resolution, settings.max_image_pixels)
+        with _validation_slot(request, settings, owner):
+            await _validate_mask(upload.spool, model.resolution, settings.max_image_pixels)
 
     return Submission(
         kind=kind,
@@ -368,6 +400,33 @@ async def _read_submission(settings: Settings, form: ParsedUpload, job_id: str) 
         webhook_url=webhook_url,
         webhook_events=tuple(events),
     )
+
+
+@contextmanager
+def _validation_slot(request: Request, settings: Settings, owner: str) -> Iterator[None]:
+    """One of the API's validation slots for ``owner`` while an upload is read, or a refusal: 429 when
+    the key has its share running, 503 when the process has all of its own running."""
+    slots = request.app.state.validations
+    release = slots.acquire(owner)
+    if release is None:
+        if slots.full():
+            raise ProblemError(
+                503,
+                "validation_busy",
+                f"the server is reading {settings.max_validations} uploads already (MESHTEX_MAX_VALIDATIONS)",
+                headers={"Retry-After": "5"},
+            )
+        raise ProblemError(
+            429,
+            "too_many_validations",
+            f"at most {settings.max_validations_per_key} uploads of a key are read at once "
+            "(MESHTEX_MAX_VALIDATIONS_PER_KEY)",
+            headers={"Retry-After": "5"},
+        )
+    try:
+        yield
+    finally:
+        release()
 
 
 async def _validate_mask(path, resolution: int, max_pixels: int) -> None:
@@ -416,56 +475,48 @@ async def _validate_mask(path, resolution: int, max_pixels: int) -> None:
     await run_in_threadpool(check)
 
 
-async def _validate_mesh(path, settings: Settings, job_id: str) -> None:
-    """Load the geometry (no texture is decoded here) under the limits; every failure is a 4xx."""
-    from engine.errors import MeshError
-    from engine.mesh import MeshLimits, load_mesh
-
-    limits = MeshLimits(
-        max_bytes=settings.max_upload_bytes,
-        max_faces=settings.max_faces,
-        max_image_pixels=settings.max_image_pixels,
-        max_placements=settings.max_placements,
-        max_gltf_entries=settings.max_gltf_entries,
-        textures=False,
-    )
-    try:
-        await run_in_threadpool(load_mesh, path, limits=limits)
-    except MemoryError:
+async def _validate_mesh(path, settings: Settings, parser: MeshParser, job_id: str) -> None:
+    """Load the geometry (no texture is decoded here) under the limits, in a child process with its own
+    memory and time limits (:mod:`service.api.validation`); every failure is a 4xx."""
+    limits = settings.mesh_limits(textures=False)
+    outcome = await run_in_threadpool(parser.parse, path, limits)
+    if outcome.status == "ok":
+        return
+    if outcome.status == "memory":
         raise ProblemError(
             413,
             "file_too_large",
-            "the mesh is too large to load",
+            f"reading the mesh needs more than {settings.validation_memory} of memory (the server's "
+            "MESHTEX_VALIDATION_MEMORY); simplify the asset or ask for a higher limit",
             errors=[{"field": "file", "message": "too large"}],
-        ) from None
-    except Exception as exc:
-        if not isinstance(exc, MeshError):  # a reader's own failure: logged with the job, not shown
-            log.warning("job %s: the upload could not be read", job_id, exc_info=True)
-            raise ProblemError(
-                422,
-                "parse_error",
-                "the mesh file cannot be read",
-                errors=[{"field": "file", "message": "unreadable"}],
-            ) from None
-        too_big = (
-            "too_many_faces",
-            "too_many_parts",
-            "file_too_large",
-            "bundle_too_large",
-            "image_too_large",
         )
-        status = 413 if exc.code in too_big else 422
-        raise_with = {  # the setting that sets each limit, for whoever runs the server
-            "too_many_faces": "MESHTEX_MAX_FACES",
-            "too_many_parts": "MESHTEX_MAX_PLACEMENTS",
-            "image_too_large": "MESHTEX_MAX_IMAGE_PIXELS",
-        }
-        detail = exc.message
-        if exc.code in raise_with and raise_with[exc.code] not in detail:
-            detail += f" (the server's {raise_with[exc.code]}; simplify the asset or ask for a higher limit)"
+    if outcome.status == "timeout":
         raise ProblemError(
-            status, exc.code, detail, errors=[{"field": "file", "message": exc.message}]
-        ) from None
+            422,
+            "parse_timeout",
+            f"reading the mesh takes longer than the server allows ({settings.validation_timeout_s:g} s, "
+            "MESHTEX_VALIDATION_TIMEOUT_S)",
+            errors=[{"field": "file", "message": "too slow to read"}],
+        )
+    if outcome.status == "crashed":  # logged with the job, not shown
+        log.warning("job %s: the upload could not be read: %s", job_id, outcome.message)
+        raise ProblemError(
+            422,
+            "parse_error",
+            "the mesh file cannot be read",
+            errors=[{"field": "file", "message": "unreadable"}],
+        )
+    too_big = ("too_many_faces", "too_many_parts", "file_too_large", "bundle_too_large", "image_too_large")
+    status = 413 if outcome.code in too_big else 422
+    raise_with = {  # the setting that sets each limit, for whoever runs the server
+        "too_many_faces": "MESHTEX_MAX_FACES",
+        "too_many_parts": "MESHTEX_MAX_PLACEMENTS",
+        "image_too_large": "MESHTEX_MAX_IMAGE_PIXELS",
+    }
+    detail = outcome.message
+    if outcome.code in raise_with and raise_with[outcome.code] not in detail:
+        detail += f" (the server's {raise_with[outcome.code]}; simplify the asset or ask for a higher limit)"
+    raise ProblemError(status, outcome.code, detail, errors=[{"field": "file", "message": outcome.message}])
 
 
 @router.get("/jobs", response_model=JobList, summary="The caller's jobs, newest first")

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import logging
+import threading
+import time
 from pathlib import Path
 
 from fastapi import APIRouter, Request
@@ -50,6 +52,34 @@ async def healthz() -> Health:
 )
 def readyz(request: Request) -> JSONResponse:
     state = request.app.state
+    cached = getattr(state, "ready_cache", None)
+    if cached is not None and time.monotonic() < cached[0]:
+        return JSONResponse(cached[1], status_code=cached[2])
+    # one probe at a time: while one runs, callers that have an older answer get it rather than wait
+    if not _READY_LOCK.acquire(blocking=cached is None):
+        return JSONResponse(cached[1], status_code=cached[2])
+    try:
+        cached = getattr(state, "ready_cache", None)
+        if cached is not None and time.monotonic() < cached[0]:  # another caller just probed
+            return JSONResponse(cached[1], status_code=cached[2])
+        body, code = _readiness(state)
+        # a "not ready" is kept for a second at most: a service coming up is seen ready promptly
+        window = state.settings.ready_cache_s
+        keep = window if code == 200 else min(window, NOT_READY_CACHE_S)
+        state.ready_cache = (time.monotonic() + keep, body, code)
+    finally:
+        _READY_LOCK.release()
+    return JSONResponse(body, status_code=code)
+
+
+_READY_LOCK = threading.Lock()
+NOT_READY_CACHE_S = 1.0
+# maxmemory policies that never evict a key: job records, queues and streams must not vanish
+NO_EVICTION = ("noeviction",)
+_WARNED: set[str] = set()
+
+
+def _readiness(state) -> tuple[dict, int]:
     checks: dict[str, str] = {}
     ok = True
     try:
@@ -58,6 +88,10 @@ def readyz(request: Request) -> JSONResponse:
     except Exception as exc:  # the detail goes to the log, not to whoever asks
         log.warning("readyz: redis: %s", exc)
         ok, checks["redis"] = False, "unavailable"
+    if ok:
+        warning = eviction_warning(state.redis)
+        if warning:
+            checks["redis_eviction"] = warning
     try:
         state.storage.check()
         checks["storage"] = "ok"
@@ -71,7 +105,27 @@ def readyz(request: Request) -> JSONResponse:
         workers, checks["workers"] = [], "unknown"
     ok = ok and bool(workers)
     body = Health(status="ready" if ok else "not ready", checks=checks)
-    return JSONResponse(body.model_dump(), status_code=200 if ok else 503)
+    return body.model_dump(), 200 if ok else 503
+
+
+def eviction_warning(redis) -> str | None:
+    """A warning when the job Redis may evict keys (maxmemory-policy other than noeviction): under
+    memory pressure it would drop job records and queue entries. None when the policy is noeviction
+    or cannot be read (managed Redis often refuses CONFIG)."""
+    try:
+        found = redis.config_get("maxmemory-policy") or {}
+    except Exception:
+        return None
+    found = {(k.decode() if isinstance(k, bytes) else k): v for k, v in found.items()}
+    policy = found.get("maxmemory-policy")
+    if isinstance(policy, bytes):
+        policy = policy.decode()
+    if not policy or policy in NO_EVICTION:
+        return None
+    if policy not in _WARNED:  # once per process and policy, not on every probe
+        _WARNED.add(policy)
+        log.warning("readyz: the job Redis has maxmemory-policy %s; set noeviction", policy)
+    return f"warning: maxmemory-policy is {policy}; set noeviction (evictions lose job records)"
 
 
 @root.get("/metrics", summary="Prometheus metrics", response_class=Response)

@@ -1,4 +1,4 @@
-"""The hostile-upload corpus (tests/hostile_corpus.py: 360 files in 24 categories) posted to the API:
+"""The hostile-upload corpus (tests/hostile_corpus.py: 390 files in 26 categories) posted to the API:
 no 5xx, every refusal a problem+json with a code, no accepted job ending in internal_error, the worker
 alive after, and the API process's memory growth bounded."""
 
@@ -32,7 +32,9 @@ def test_the_hostile_corpus_gets_no_5xx_and_leaves_the_service_healthy(tmp_path)
         before = _rss_mb()  # the API alone (the worker thread, and its model, start after the uploads)
         codes: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
         accepted = []
+        slowest: dict[str, float] = collections.defaultdict(float)
         for category, path in files:
+            start = time.perf_counter()
             resp = post(
                 stack.client,
                 path.read_bytes(),
@@ -40,6 +42,7 @@ def test_the_hostile_corpus_gets_no_5xx_and_leaves_the_service_healthy(tmp_path)
                 name=path.name.split("__")[1],
             )
             assert resp.status_code < 500, (category, path.name, resp.text)
+            slowest[category] = max(slowest[category], time.perf_counter() - start)
             if resp.status_code == 202:
                 accepted.append(resp.json()["id"])
                 codes[category]["accepted"] += 1
@@ -56,8 +59,12 @@ def test_the_hostile_corpus_gets_no_5xx_and_leaves_the_service_healthy(tmp_path)
             ("glb_bad_stride", "parse_error"),
             ("glb_node_reuse", "parse_error"),
             ("glb_many_nodes", "too_many_parts"),
+            ("obj_face_flood", "too_many_faces"),
+            ("zip_declared_bomb", "file_too_large"),
+            ("empty", "no_faces"),
         ):
             assert codes[category] == {code: 15}, (category, codes[category])
+            assert slowest[category] < 2.0, (category, slowest[category])  # each refusal, upload included
         stack.start_worker()
         deadline = time.time() + 600
         finals = {}

@@ -283,3 +283,29 @@ def test_redis_down_is_a_503_with_retry_after_on_every_route_and_comes_back(api)
     finally:
         server.connected = True
     assert api.client.get("/v1/jobs", headers=auth("alice")).status_code == 200
+
+
+def test_a_full_disk_during_an_upload_is_503_storage_unavailable(tmp_path):
+    import contextlib
+    import errno
+
+    stack = make_stack(tmp_path)
+    storage = stack.app.state.storage
+
+    class Full(io.BytesIO):
+        def write(self, data):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+    @contextlib.contextmanager
+    def full_writer(key):
+        yield Full()
+
+    try:
+        storage.writer = full_writer
+        resp = post(
+            stack.client, b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", {"prompt": "x", **FAST}, name="m.obj"
+        )
+        assert resp.status_code == 503 and resp.json()["code"] == "storage_unavailable", resp.text
+        assert int(resp.headers["Retry-After"]) > 0
+    finally:
+        stack.close()

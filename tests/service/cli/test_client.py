@@ -77,3 +77,29 @@ def test_a_bad_option_is_refused_by_the_parser_before_any_request():
         build_parser().parse_args(["submit", "m.obj", "--prompt", "x", "--scheduler", "bogus"])
     with pytest.raises(SystemExit):
         build_parser().parse_args(["texture", "m.obj", "--out", "o", "--prompt", "x", "--view-chunk", "many"])
+
+
+def test_downloads_follow_a_redirect_to_a_presigned_url_without_the_api_key(tmp_path):
+    """MESHTEX_ARTIFACT_REDIRECT: the artifact is a 307 to the object store; the download follows it,
+    and the API key does not travel to the store's origin."""
+    from service.cli.client import _download
+
+    seen: list[httpx.Request] = []
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        seen.append(request)
+        if request.url.host == "meshtex.test":
+            return httpx.Response(
+                307, headers={"Location": "http://store.test/b/texture.png?X-Amz-Signature=s"}
+            )
+        return httpx.Response(200, content=b"\x89PNG\r\n\x1a\nbytes")
+
+    client = httpx.Client(
+        base_url="http://meshtex.test",
+        headers={"Authorization": "Bearer secret"},
+        transport=httpx.MockTransport(handler),
+    )
+    _download(client, "/v1/jobs/j/artifacts/texture.png", tmp_path / "texture.png")
+    assert (tmp_path / "texture.png").read_bytes() == b"\x89PNG\r\n\x1a\nbytes"
+    assert [r.url.host for r in seen] == ["meshtex.test", "store.test"]
+    assert "authorization" not in seen[1].headers

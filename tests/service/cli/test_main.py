@@ -53,7 +53,7 @@ def test_demo_is_the_main_job(tmp_path):
 @pytest.mark.parametrize(
     ("content", "code"),
     [
-        (b"", "empty_file"),
+        (b"", "no_faces"),
         (b"\x00garbage" * 40, "unknown_format"),
         (b"v 0 0 0\nv 1 1 1\nv 2 2 2\nf 1 2 3\n", "zero_area"),
     ],

@@ -139,7 +139,7 @@ def test_orphaned_objects_are_swept_and_live_ones_kept(s3_stack):
     storage.put_bytes("jobs/gone-job/input/mesh.glb", b"x")  # a record that expired
     store.mark_upload("in-flight")
     storage.put_bytes("jobs/in-flight/input/mesh.glb", b"x")
-    assert sweep_orphans(store, storage) == 1
+    assert sweep_orphans(store, storage, min_age_s=0) == 1  # fresh objects: no margin here
     assert storage.children("jobs") == sorted([f"jobs/{job['id']}", "jobs/in-flight"])
 
 
@@ -190,3 +190,20 @@ def test_an_api_on_a_missing_bucket_starts_but_is_not_ready_and_says_why(s3, tmp
         assert any("MESHTEX_STORAGE_URL" in r.getMessage() for r in caplog.records)
     finally:
         stack.close()
+
+
+def test_with_redirects_the_dashboards_csp_allows_the_stores_origin(s3, tmp_path):
+    stack = make_stack(tmp_path, storage_url=f"s3://{BUCKET}/csp", artifact_redirect=True)
+    try:
+        csp = stack.client.get("/").headers["content-security-policy"]
+        origin = s3.endpoint.rstrip("/")
+        connect = next(d for d in csp.split(";") if d.strip().startswith("connect-src"))
+        img = next(d for d in csp.split(";") if d.strip().startswith("img-src"))
+        assert origin in connect.split() and origin in img.split(), csp
+    finally:
+        stack.close()
+    plain = make_stack(tmp_path / "plain", storage_url=f"s3://{BUCKET}/csp")
+    try:
+        assert s3.endpoint.rstrip("/") not in plain.client.get("/").headers["content-security-policy"]
+    finally:
+        plain.close()

@@ -30,7 +30,7 @@ def test_event_streams_are_capped_per_key_and_a_closed_stream_frees_its_slot(tmp
 
 
 def test_concurrent_opens_cannot_all_pass_the_check():
-    from service.api.routes.events import StreamSlots
+    from service.api.slots import Slots as StreamSlots
 
     slots = StreamSlots(total=3, per_key=2)
     got = [slots.acquire("alice") for _ in range(5)]

@@ -184,7 +184,7 @@ def test_delete_removes_record_and_artifacts(stack, glb):
 @pytest.mark.parametrize(
     ("data", "params", "status", "code"),
     [
-        (b"", {"prompt": "x"}, 400, "empty_file"),
+        (b"", {"prompt": "x"}, 422, "no_faces"),
         (b"\x00\x01garbage" * 50, {"prompt": "x"}, 415, "unsupported_media_type"),
         (b"glTF\x02\x00\x00\x00\xff\xff\x00\x00truncated", {"prompt": "x"}, 422, "parse_error"),
         (b"v 0 0 0\nv 1 1 1\nv 2 2 2\nf 1 2 3\n", {"prompt": "x"}, 422, "zero_area"),
@@ -568,3 +568,19 @@ def test_a_resolution_the_model_cannot_take_fails_the_job_as_invalid_params(live
     failed = wait_for(live.client, job["id"])
     assert failed["status"] == "failed" and failed["error"]["code"] == "invalid_params"
     assert "multiple of" in failed["error"]["message"]
+
+
+def test_a_webhook_without_a_signing_secret_is_refused(stack, glb):
+    """No unsigned deliveries: without MESHTEX_WEBHOOK_SECRET(S) a webhook_url is a 422 that says how."""
+    resp = post(stack.client, glb, {"prompt": "x", **FAST}, webhook_url="https://93.184.215.14/hook")
+    body = assert_problem(resp, 422, "webhook_unsigned")
+    assert "MESHTEX_WEBHOOK_SECRET" in body["detail"] and body["errors"][0]["field"] == "webhook_url"
+
+
+def test_the_cli_prints_a_new_webhook_secret(capsys):
+    from service.cli.main import main
+    from service.domain.webhooks import check_secret
+
+    assert main(["webhook-secret"]) == 0
+    secret = capsys.readouterr().out.strip()
+    check_secret(secret, "printed")  # a valid whsec_ secret, accepted by the settings

@@ -1,0 +1,139 @@
+"""An upload's full parse, away from the API process: each mesh is read in a child process with memory,
+CPU-time and wall-clock limits, so that a file that crashes a reader, or needs more than the limits,
+is refused with a code while the API keeps serving.
+
+Children are forked from a ``forkserver`` (a clean single-threaded process started once, with the
+readers imported), not from the API process with its threads. The cheap checks (sniffing, sizes,
+declared counts) stay in the API; the full parse runs here. The number of parses running at once is
+bounded in all and per key (:class:`service.api.slots.Slots`): a parse's wait holds one thread of the
+event loop's pool, so one caller can never fill it.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import multiprocessing
+import signal
+import traceback
+from dataclasses import dataclass
+
+from engine.meshdata import MeshLimits
+
+log = logging.getLogger("meshtex.api")
+
+# what a child imports once, in the fork server, rather than on every upload
+PRELOAD = ("engine.mesh", "engine.obj", "engine.scene", "engine.gltf_io", "trimesh", "pygltflib")
+TARGET = "engine.mesh:load_mesh"
+MAX_MESSAGE = 2000
+
+
+@dataclass(frozen=True)
+class ParseLimits:
+    """What one child may use: ``memory_bytes`` of address space above its start, ``cpu_s`` seconds of
+    CPU time and ``wall_s`` seconds in all (0: no limit)."""
+
+    memory_bytes: int
+    cpu_s: int
+    wall_s: float
+
+
+@dataclass(frozen=True)
+class ParseOutcome:
+    """How a child's parse ended. ``status`` is "ok", "refused" (the reader's own ``code`` and
+    ``message``), "memory", "timeout" or "crashed" (``message`` says how)."""
+
+    status: str
+    code: str = ""
+    message: str = ""
+
+
+def _resolve(target: str):
+    module, _, name = target.partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def _vm_size() -> int:
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith("VmSize:"):
+                return int(line.split()[1]) * 1024
+    return 0  # pragma: no cover - not Linux
+
+
+def _child(conn, target: str, path: str, mesh_limits: MeshLimits, limits: ParseLimits) -> None:
+    import resource
+
+    from engine.errors import MeshError
+
+    try:
+        resource.setrlimit(resource.RLIMIT_CORE, (0, 0))  # a crash leaves no core file behind
+        if limits.memory_bytes:
+            cap = _vm_size() + limits.memory_bytes
+            resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
+        if limits.cpu_s:
+            resource.setrlimit(resource.RLIMIT_CPU, (limits.cpu_s, limits.cpu_s + 1))
+        _resolve(target)(path, limits=mesh_limits)
+        conn.send(("ok", "", ""))
+    except MeshError as exc:
+        if exc.code == "file_too_large" and "too large to load" in exc.message:
+            conn.send(("memory", "", ""))  # a reader's own MemoryError, as the loader words it
+        else:
+            conn.send(("refused", exc.code, exc.message[:MAX_MESSAGE]))
+    except MemoryError:
+        conn.send(("memory", "", ""))
+    except BaseException as exc:  # the reader's own failure: told to the log
+        detail = "".join(traceback.format_exception(exc))[-MAX_MESSAGE:]
+        conn.send(("error", type(exc).__name__, detail))
+    finally:
+        conn.close()
+
+
+class MeshParser:
+    """Runs ``target`` (a dotted ``module:function`` taking ``(path, limits=MeshLimits)``; the loader
+    by default) on an upload in a child process under ``limits``."""
+
+    def __init__(self, limits: ParseLimits, target: str = TARGET) -> None:
+        self.limits, self.target = limits, target
+        self._ctx = multiprocessing.get_context("forkserver")
+
+    def start(self) -> None:
+        """Start the fork server now (it imports the readers once), not on the first upload."""
+        self._ctx.set_forkserver_preload(list(PRELOAD))
+        from multiprocessing import forkserver
+
+        forkserver.ensure_running()
+
+    def parse(self, path: str, mesh_limits: MeshLimits) -> ParseOutcome:
+        """Blocking: the child's outcome (run it in a worker thread)."""
+        receive, send = self._ctx.Pipe(duplex=False)
+        proc = self._ctx.Process(
+            target=_child, args=(send, self.target, str(path), mesh_limits, self.limits), daemon=True
+        )
+        proc.start()
+        send.close()
+        try:
+            ready = receive.poll(self.limits.wall_s or None)
+            message = receive.recv() if ready else None
+        except EOFError:  # the child died before it answered
+            message = None
+        finally:
+            receive.close()
+        proc.join(1.0 if message is not None else 0.1)
+        if proc.is_alive():
+            proc.kill()
+            proc.join()
+        if message is None:
+            return self._died(proc.exitcode)
+        status, code, text = message
+        if status == "error":
+            log.warning("an upload's reader failed in its child process: %s", text)
+            return ParseOutcome("crashed", code, f"the reader raised {code}")
+        return ParseOutcome(status, code, text)
+
+    def _died(self, exitcode: int | None) -> ParseOutcome:
+        if exitcode in (-signal.SIGXCPU, -signal.SIGKILL, None):
+            return ParseOutcome("timeout", message=f"the parse ran past its limits (exit {exitcode})")
+        name = signal.Signals(-exitcode).name if exitcode < 0 else f"status {exitcode}"
+        log.warning("an upload's reader died in its child process (%s)", name)
+        return ParseOutcome("crashed", message=f"the reader died ({name})")
