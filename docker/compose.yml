@@ -53,7 +53,11 @@ services:
     entrypoint:
       - /bin/sh
       - -c
-      - mc alias set local http://minio:9000 "$$MINIO_ROOT_USER" "$$MINIO_ROOT_PASSWORD" && mc mb --ignore-existing local/meshtex
+      # the bucket, and unfinished multipart uploads (a process killed mid-upload) aborted after a day
+      - >-
+        mc alias set local http://minio:9000 "$$MINIO_ROOT_USER" "$$MINIO_ROOT_PASSWORD" &&
+        mc mb --ignore-existing local/meshtex &&
+        mc admin config set local api stale_uploads_expiry=24h stale_uploads_cleanup_interval=6h
     restart: "no"
 
   api:

@@ -83,3 +83,10 @@ def test_the_job_redis_never_evicts():
     command = yaml.safe_load(COMPOSE.read_text())["services"]["redis"]["command"]
     assert command[command.index("--maxmemory-policy") + 1] == "noeviction"
     assert "maxmemory-policy noeviction" in (ROOT / "docker" / "README.md").read_text()
+
+
+def test_minio_aborts_unfinished_multipart_uploads():
+    init = " ".join(yaml.safe_load(COMPOSE.read_text())["services"]["minio-init"]["entrypoint"])
+    assert "mc mb --ignore-existing local/meshtex" in init
+    assert "stale_uploads_expiry=24h" in init
+    assert "AbortIncompleteMultipartUpload" in (ROOT / "docker" / "README.md").read_text()

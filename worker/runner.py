@@ -4,6 +4,7 @@ thread. Runs in the main thread (``meshtex worker``) or as a thread (embedded ``
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import socket
@@ -17,6 +18,7 @@ from rq.timeouts import BaseDeathPenalty
 from rq.worker import SimpleWorker
 
 from service.domain.queue import reap_lost_jobs, rq_queue
+from service.domain.scratch import sweep_leftovers
 from service.domain.settings import Settings
 from service.domain.storage import open_storage
 from service.domain.store import JobStore
@@ -312,6 +314,10 @@ def run_worker(
         stop=stop,
     )
     _CONTEXTS[threading.get_ident()] = ctx
+    with contextlib.suppress(Exception):  # what killed workers left on this host goes first
+        left = sweep_leftovers(ctx.storage)
+        if any(left.values()):
+            log.info("removed what killed processes left: %s", left)
     from PIL import Image
 
     Image.MAX_IMAGE_PIXELS = settings.max_image_pixels  # Pillow's own bomb check, at the same cap

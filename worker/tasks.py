@@ -251,7 +251,9 @@ def _execute(ctx: WorkerContext, rec: dict, report: _Reporter, should_cancel) ->
     job_id, params = rec["id"], dict(rec["params"])
     report("load", 0, 1)
     out_prefix = f"jobs/{job_id}/out"
-    with tempfile.TemporaryDirectory(prefix=f"meshtex-{job_id[:8]}-") as tmp:
+    from service.domain.scratch import scratch_prefix
+
+    with tempfile.TemporaryDirectory(prefix=scratch_prefix("job")) as tmp:
         if rec["kind"] == "images":
             names, metrics = _images(ctx, rec, params, Path(tmp), report, should_cancel)
         else:

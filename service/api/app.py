@@ -52,6 +52,7 @@ from service.domain.schemas import (
     Problem,
     TextureJobParams,
 )
+from service.domain.scratch import sweep_leftovers
 from service.domain.settings import Settings
 from service.domain.storage import StorageError, StorageUnavailable, open_storage
 from service.domain.store import JobStore
@@ -95,6 +96,8 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
                 exc,
             )
         await run_in_threadpool(app.state.parser.start)  # the uploads' fork server imports its readers
+        with suppress(Exception):  # what killed processes left (spools, scratch, .part files) goes first
+            await run_in_threadpool(sweep_leftovers, app.state.storage)
         # what start-up made (modules, routes, schemas) lives as long as the process: out of the
         # collector's sight, so that a full collection under load does not walk it and stall the loop
         gc.collect()  # nothing cyclic that is already garbage gets frozen with them
@@ -361,6 +364,7 @@ async def _reaper(app: FastAPI, stop: asyncio.Event) -> None:
                 )
                 if removed:
                     log.info("sweeper removed the stored objects of %d jobs without a record", removed)
+                await run_in_threadpool(sweep_leftovers, app.state.storage)
             except Exception:  # pragma: no cover - logged, the loop goes on
                 log.exception("sweeper pass failed")
         with suppress(TimeoutError):

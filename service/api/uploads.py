@@ -19,6 +19,7 @@ from python_multipart.multipart import MultipartParser, parse_options_header
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import Request
 
+from service.domain.scratch import scratch_prefix
 from service.domain.storage import Storage, StorageUnavailable
 
 MAX_FIELD_BYTES = 1 << 20
@@ -113,7 +114,8 @@ async def parse_upload(
             writers.append(state["writer"])
 
             def enter(w=state["writer"], up=up) -> None:  # in the thread pool, as every file operation
-                fd, spool = tempfile.mkstemp(prefix="meshtex-upload-", suffix=Path(up.filename).suffix[:16])
+                suffix = Path(up.filename).suffix[:16]
+                fd, spool = tempfile.mkstemp(prefix=scratch_prefix("upload"), suffix=suffix)
                 up.spool = Path(spool)
                 spools.append(up.spool)
                 w[3] = os.fdopen(fd, "wb")

@@ -14,6 +14,7 @@ import contextlib
 import hashlib
 import os
 import shutil
+import time
 import uuid
 from collections.abc import Iterator
 from contextlib import AbstractContextManager, contextmanager
@@ -53,6 +54,7 @@ class Storage(Protocol):
     def delete_prefix(self, prefix: str) -> None: ...
     def children(self, prefix: str) -> list[str]: ...
     def newest_mtime(self, prefix: str) -> float | None: ...
+    def sweep_partials(self, max_age_s: float) -> int: ...
     def presigned_url(self, key: str, expires_s: int, filename: str) -> str | None: ...
     def check(self) -> None: ...
 
@@ -156,6 +158,17 @@ class LocalStorage(_Objects):
 
     def presigned_url(self, key: str, expires_s: int, filename: str) -> str | None:
         return None  # a directory has no URLs of its own; the API streams the file
+
+    def sweep_partials(self, max_age_s: float) -> int:
+        """Remove the writers' ``.part`` files that nothing wrote to for ``max_age_s`` (a process
+        killed mid-write leaves its file behind); returns how many went."""
+        removed, cutoff = 0, time.time() - max_age_s
+        for part in self.root.rglob(".*.part"):
+            with contextlib.suppress(FileNotFoundError):  # its writer finished or gave up meanwhile
+                if part.is_file() and part.stat().st_mtime < cutoff:
+                    part.unlink()
+                    removed += 1
+        return removed
 
     def check(self) -> None:
         probe = self.root / f".probe-{uuid.uuid4().hex}"
@@ -286,6 +299,11 @@ class S3Storage(_Objects):
             if modified is not None and meta.get("type", "file") != "directory":
                 times.append(modified.timestamp() if hasattr(modified, "timestamp") else float(modified))
         return max(times, default=None)
+
+    def sweep_partials(self, max_age_s: float) -> int:
+        """Nothing to do here: an unfinished multipart upload is the bucket's to abort, by its lifecycle
+        rule (docker/README.md; MinIO aborts them itself after a day)."""
+        return 0
 
     def presigned_url(self, key: str, expires_s: int, filename: str) -> str | None:
         try:
