@@ -41,7 +41,8 @@ class ParseLimits:
 @dataclass(frozen=True)
 class ParseOutcome:
     """How a child's parse ended. ``status`` is "ok", "refused" (the reader's own ``code`` and
-    ``message``), "memory", "timeout" or "crashed" (``message`` says how)."""
+    ``message``), "memory", "timeout", "crashed" (``message`` says how) or "unavailable" (no child
+    could be started)."""
 
     status: str
     code: str = ""
@@ -110,19 +111,31 @@ class MeshParser:
         proc = self._ctx.Process(
             target=_child, args=(send, self.target, str(path), mesh_limits, self.limits), daemon=True
         )
-        proc.start()
-        send.close()
         try:
-            ready = receive.poll(self.limits.wall_s or None)
-            message = receive.recv() if ready else None
+            proc.start()
+        except OSError as exc:  # no process to be had (the host's process or memory limits)
+            log.error("no child process for an upload's read: %s", exc)
+            receive.close()
+            send.close()
+            return ParseOutcome("unavailable", message=str(exc))
+        send.close()
+        message, timed_out = None, False
+        try:
+            if receive.poll(self.limits.wall_s or None):
+                message = receive.recv()
+            else:
+                timed_out = True
         except EOFError:  # the child died before it answered
-            message = None
+            pass
         finally:
             receive.close()
-        proc.join(1.0 if message is not None else 0.1)
+        if not timed_out:
+            proc.join(10.0)  # it answered or died: its exit status is on its way
         if proc.is_alive():
             proc.kill()
             proc.join()
+        if timed_out:
+            return ParseOutcome("timeout", message=f"the parse ran past {self.limits.wall_s:g} s")
         if message is None:
             return self._died(proc.exitcode)
         status, code, text = message
@@ -132,8 +145,10 @@ class MeshParser:
         return ParseOutcome(status, code, text)
 
     def _died(self, exitcode: int | None) -> ParseOutcome:
-        if exitcode in (-signal.SIGXCPU, -signal.SIGKILL, None):
-            return ParseOutcome("timeout", message=f"the parse ran past its limits (exit {exitcode})")
+        if exitcode in (-signal.SIGXCPU, -signal.SIGKILL):  # the CPU limit's signals
+            return ParseOutcome("timeout", message=f"the parse ran past its CPU limit (exit {exitcode})")
+        if exitcode is None:  # pragma: no cover - joined above
+            return ParseOutcome("crashed", message="the reader's process did not end")
         name = signal.Signals(-exitcode).name if exitcode < 0 else f"status {exitcode}"
         log.warning("an upload's reader died in its child process (%s)", name)
         return ParseOutcome("crashed", message=f"the reader died ({name})")

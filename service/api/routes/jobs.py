@@ -482,6 +482,13 @@ async def _validate_mesh(path, settings: Settings, parser: MeshParser, job_id: s
     outcome = await run_in_threadpool(parser.parse, path, limits)
     if outcome.status == "ok":
         return
+    if outcome.status == "unavailable":
+        raise ProblemError(
+            503,
+            "validation_busy",
+            "the server cannot start the reader of uploads now; try again",
+            headers={"Retry-After": "5"},
+        )
     if outcome.status == "memory":
         raise ProblemError(
             413,

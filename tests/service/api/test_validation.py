@@ -70,14 +70,20 @@ def test_a_parse_past_the_memory_limit_is_413_naming_the_setting(faulty):
     assert resp.status_code == 413, resp.text
     body = resp.json()
     assert body["code"] == "file_too_large" and "MESHTEX_VALIDATION_MEMORY" in body["detail"]
-    assert time.perf_counter() - start < 3.0
+    assert time.perf_counter() - start < 10.0  # the hog stops at the limit, long before the wall
 
 
-def test_a_parse_past_the_cpu_limit_is_refused(faulty):
-    start = time.perf_counter()
-    resp = _post(faulty, obj("spin"))
-    assert resp.status_code == 422 and resp.json()["code"] == "parse_timeout", resp.text
-    assert time.perf_counter() - start < 3.9  # the CPU limit (2 s), before the wall-clock one (4 s)
+def test_a_parse_past_the_cpu_limit_is_refused(tmp_path):
+    # a wall limit far off: only the CPU limit can end the spin (however busy the machine is)
+    stack = make_stack(tmp_path, validation_cpu_s=1, validation_timeout_s=120)
+    stack.app.state.parser.target = FAULTY
+    try:
+        start = time.perf_counter()
+        resp = _post(stack, obj("spin"))
+        assert resp.status_code == 422 and resp.json()["code"] == "parse_timeout", resp.text
+        assert time.perf_counter() - start < 60
+    finally:
+        stack.close()
 
 
 def test_a_parse_past_the_wall_clock_limit_is_refused(faulty):
@@ -85,7 +91,7 @@ def test_a_parse_past_the_wall_clock_limit_is_refused(faulty):
     resp = _post(faulty, obj("sleep 30"))
     assert resp.status_code == 422 and resp.json()["code"] == "parse_timeout"
     assert "MESHTEX_VALIDATION_TIMEOUT_S" in resp.json()["detail"]
-    assert time.perf_counter() - start < 6.0
+    assert time.perf_counter() - start < 20  # the 4 s wall limit cut the 30 s sleep
 
 
 def test_a_real_mesh_past_a_low_memory_limit_is_refused(tmp_path):
@@ -118,12 +124,14 @@ def test_a_key_reads_at_most_its_share_of_uploads_at_once(tmp_path):
     stack = make_stack(tmp_path, max_validations=4, max_validations_per_key=1)
     stack.app.state.parser.target = FAULTY
     try:
-        slow, quick = obj("sleep 2.5"), obj()
-        first, again, other = _concurrently(stack, [(slow, "alice"), (quick, "alice"), (quick, "bob")])
-        assert first.status_code == 202 and other.status_code == 202, (first.text, other.text)
-        assert again.status_code == 429 and again.json()["code"] == "too_many_validations"
-        assert int(again.headers["Retry-After"]) > 0
-        assert _post(stack, quick).status_code == 202  # the slot is free again
+        slow = obj("sleep 4")  # both of alice's reads overlap, whichever arrives first
+        first, again, other = _concurrently(stack, [(slow, "alice"), (slow, "alice"), (obj(), "bob")])
+        assert other.status_code == 202, other.text
+        refused = [r for r in (first, again) if r.status_code != 202]
+        assert len(refused) == 1 and refused[0].status_code == 429, (first.text, again.text)
+        assert refused[0].json()["code"] == "too_many_validations"
+        assert int(refused[0].headers["Retry-After"]) > 0
+        assert _post(stack, obj()).status_code == 202  # the slot is free again
     finally:
         stack.close()
 
@@ -132,9 +140,10 @@ def test_a_busy_process_answers_503_with_retry_after(tmp_path):
     stack = make_stack(tmp_path, max_validations=1, max_validations_per_key=1)
     stack.app.state.parser.target = FAULTY
     try:
-        first, other = _concurrently(stack, [(obj("sleep 2.5"), "alice"), (obj(), "bob")])
-        assert first.status_code == 202
-        assert other.status_code == 503 and other.json()["code"] == "validation_busy"
-        assert int(other.headers["Retry-After"]) > 0
+        slow = obj("sleep 4")
+        answers = _concurrently(stack, [(slow, "alice"), (slow, "bob")])
+        assert sorted(r.status_code for r in answers) == [202, 503], [r.text for r in answers]
+        busy = next(r for r in answers if r.status_code == 503)
+        assert busy.json()["code"] == "validation_busy" and int(busy.headers["Retry-After"]) > 0
     finally:
         stack.close()
