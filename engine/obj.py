@@ -313,24 +313,40 @@ def parse_obj(text: str) -> _Parsed:
 
 
 INDENTED_FACE = re.compile(rb"\n[ \t]+f[ \t]")
+# what str.splitlines() breaks lines at, and str.strip() strips before a statement, as same-length
+# bytes: the reader splits the decoded text so, and the count must see the lines it sees
+_LINE_BREAKS = bytes.maketrans(b"\r\x0b\x0c\x1c\x1d\x1e", b"\n\n\n\n\n\n")
+_WIDE = ((b"\xc2\x85", b" \n"), (b"\xe2\x80\xa8", b"  \n"), (b"\xe2\x80\xa9", b"  \n"), (b"\xc2\xa0", b"  "))
+
+
+def _as_lines(data: bytes) -> bytes:
+    data = data.translate(_LINE_BREAKS)
+    for wide, narrow in _WIDE:
+        if wide in data:
+            data = data.replace(wide, narrow)
+    return data
+
+
+def _faces_in(lines: bytes) -> int:
+    return lines.count(b"\nf ") + lines.count(b"\nf\t") + len(INDENTED_FACE.findall(lines))
 
 
 def count_face_statements(path: Path, stop_after: int | None = None, block: int = 1 << 20) -> int:
     """The ``f`` statements of an OBJ file (each one face or more once fanned), counted in its bytes a
     block at a time, so that the face limit applies before anything is parsed; the count stops once
-    it passes ``stop_after``."""
+    it passes ``stop_after``. Lines break where the reader's ``splitlines`` breaks them."""
     count, carry = 0, b"\n"  # every line start follows a newline, the first one included
     with open(path, "rb") as fh:
         while data := fh.read(block):
-            data = carry + data
+            data = _as_lines(carry + data)  # same length: a sequence cut at the block's end is kept whole
             cut = data.rfind(b"\n")  # the last line may go on in the next block: it starts the carry
-            whole = data[:cut] if cut > 0 else b""
-            count += whole.count(b"\nf ") + whole.count(b"\nf\t") + len(INDENTED_FACE.findall(whole))
-            carry = data[cut:] if cut >= 0 else data[-block:]  # no newline in 1 MiB: no statement
+            count += _faces_in(data[:cut])
+            carry = data[cut:]
+            if len(carry) > block:  # one long line: only its start says whether it is a face
+                carry = carry[:64]
             if stop_after is not None and count > stop_after:
                 return count
-    carry += b"\n"
-    return count + carry.count(b"\nf ") + carry.count(b"\nf\t") + len(INDENTED_FACE.findall(carry))
+    return count + _faces_in(carry + b"\n")
 
 
 def join_continued_lines(text: str) -> str:

@@ -2,8 +2,9 @@
 CPU-time and wall-clock limits, so that a file that crashes a reader, or needs more than the limits,
 is refused with a code while the API keeps serving.
 
-Children are forked from a ``forkserver`` (a clean single-threaded process started once, with the
-readers imported), not from the API process with its threads. The cheap checks (sniffing, sizes,
+Children are forked from a ``forkserver`` (a clean process started once, with the readers imported,
+and one BLAS thread, so that a child's threads do not eat its address-space limit), not from the API
+process with its threads. The cheap checks (sniffing, sizes,
 declared counts) stay in the API; the full parse runs here. The number of parses running at once is
 bounded in all and per key (:class:`service.api.slots.Slots`): a parse's wait holds one thread of the
 event loop's pool, so one caller can never fill it.
@@ -11,9 +12,11 @@ event loop's pool, so one caller can never fill it.
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import logging
 import multiprocessing
+import os
 import signal
 import traceback
 from dataclasses import dataclass
@@ -47,6 +50,12 @@ class ParseOutcome:
     status: str
     code: str = ""
     message: str = ""
+
+
+def _one_thread_env() -> None:
+    # the fork server inherits these when it starts: one BLAS/OpenMP thread and two malloc arenas
+    for name, value in (("OPENBLAS_NUM_THREADS", "1"), ("OMP_NUM_THREADS", "1"), ("MALLOC_ARENA_MAX", "2")):
+        os.environ.setdefault(name, value)
 
 
 def _resolve(target: str):
@@ -100,6 +109,7 @@ class MeshParser:
 
     def start(self) -> None:
         """Start the fork server now (it imports the readers once), not on the first upload."""
+        _one_thread_env()
         self._ctx.set_forkserver_preload(list(PRELOAD))
         from multiprocessing import forkserver
 
@@ -111,9 +121,10 @@ class MeshParser:
         proc = self._ctx.Process(
             target=_child, args=(send, self.target, str(path), mesh_limits, self.limits), daemon=True
         )
+        _one_thread_env()  # for a fork server started (again) here
         try:
             proc.start()
-        except OSError as exc:  # no process to be had (the host's process or memory limits)
+        except (OSError, EOFError, RuntimeError) as exc:  # no process (limits of the host, no fork server)
             log.error("no child process for an upload's read: %s", exc)
             receive.close()
             send.close()
@@ -136,6 +147,10 @@ class MeshParser:
             proc.join()
         if timed_out:
             return ParseOutcome("timeout", message=f"the parse ran past {self.limits.wall_s:g} s")
+        if message is None and proc.exitcode == 255:  # the fork server itself died: not the file's fault
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(proc.pid, signal.SIGKILL)  # its child may live on, orphaned
+            return ParseOutcome("unavailable", message="the fork server ended during the read")
         if message is None:
             return self._died(proc.exitcode)
         status, code, text = message
@@ -145,8 +160,10 @@ class MeshParser:
         return ParseOutcome(status, code, text)
 
     def _died(self, exitcode: int | None) -> ParseOutcome:
-        if exitcode in (-signal.SIGXCPU, -signal.SIGKILL):  # the CPU limit's signals
-            return ParseOutcome("timeout", message=f"the parse ran past its CPU limit (exit {exitcode})")
+        if exitcode == -signal.SIGXCPU:  # the CPU limit
+            return ParseOutcome("timeout", message="the parse ran past its CPU limit")
+        if exitcode == -signal.SIGKILL:  # the kernel's (or a cgroup's) out-of-memory killer
+            return ParseOutcome("memory", message="the reader was killed, out of memory")
         if exitcode is None:  # pragma: no cover - joined above
             return ParseOutcome("crashed", message="the reader's process did not end")
         name = signal.Signals(-exitcode).name if exitcode < 0 else f"status {exitcode}"

@@ -78,6 +78,13 @@ class _Objects:
             out.write(data)
 
 
+def _files_under(root: Path) -> Iterator[Path]:
+    """Every file under ``root``; a folder deleted during the walk (a job's delete) is skipped."""
+    for folder, _dirs, files in os.walk(root, onerror=lambda _exc: None):
+        for name in files:
+            yield Path(folder) / name
+
+
 class LocalStorage(_Objects):
     """Objects are files under ``root``."""
 
@@ -150,10 +157,9 @@ class LocalStorage(_Objects):
         if path.is_file():
             return path.stat().st_mtime
         times = []
-        for sub in path.rglob("*") if path.is_dir() else ():
+        for sub in _files_under(path):
             with contextlib.suppress(FileNotFoundError):  # a writer renaming or a delete under way
-                if sub.is_file():
-                    times.append(sub.stat().st_mtime)
+                times.append(sub.stat().st_mtime)
         return max(times, default=None)
 
     def presigned_url(self, key: str, expires_s: int, filename: str) -> str | None:
@@ -163,9 +169,11 @@ class LocalStorage(_Objects):
         """Remove the writers' ``.part`` files that nothing wrote to for ``max_age_s`` (a process
         killed mid-write leaves its file behind); returns how many went."""
         removed, cutoff = 0, time.time() - max_age_s
-        for part in self.root.rglob(".*.part"):
+        for part in _files_under(self.root):
+            if not (part.name.startswith(".") and part.name.endswith(".part")):
+                continue
             with contextlib.suppress(FileNotFoundError):  # its writer finished or gave up meanwhile
-                if part.is_file() and part.stat().st_mtime < cutoff:
+                if part.stat().st_mtime < cutoff:
                     part.unlink()
                     removed += 1
         return removed

@@ -173,21 +173,26 @@ def test_the_fast_obj_reader_matches_the_reference_on_the_shared_meshes(shared_m
 
 
 def _count_by_lines(data: bytes) -> int:
-    return sum(1 for line in data.splitlines() if line.lstrip(b" \t")[:2] in (b"f ", b"f\t"))
+    """As the reader sees them: the decoded text's splitlines(), each line stripped."""
+    text = data.decode("utf-8", errors="replace")
+    return sum(1 for line in text.splitlines() if line.strip()[:2] in ("f ", "f\t"))
 
 
-@pytest.mark.parametrize("block", [3, 7, 64, 1 << 20])
+@pytest.mark.parametrize("block", [1, 2, 3, 7, 64, 1 << 20])
 def test_face_statements_are_counted_in_the_bytes_as_a_line_reader_counts_them(tmp_path, block):
     from engine.obj import count_face_statements
 
     data = (
         b"f 1 2 3\nv 0 0 0\r\nf 1 2 3 4\r\n  f 1 2 3\n\tf\t1 2 3\n# f 1 2 3\nusemtl f \nfoo\nvf 1\n"
         + b"f 3 2 1\n" * 50
+        + b"f 1 2 3\rf 1 2 3\rv 1 1 1\r"  # old Mac line ends
+        + b"f 1 2 3\x0cf 1 2 3\x0bf 1 2 3\x1cf 1 2 3\n"
+        + "f 1 2 3\u2028f 1 2 3\x85f 1 2 3\u2029\u00a0f 1 2 3\n".encode()
         + b"g x\nf 1 2 3"  # the last line without its newline
     )
     path = tmp_path / "m.obj"
     path.write_bytes(data)
-    assert count_face_statements(path, block=block) == _count_by_lines(data) == 55
+    assert count_face_statements(path, block=block) == _count_by_lines(data) == 65
 
 
 def test_an_obj_over_the_face_limit_is_refused_before_it_is_parsed(tmp_path, monkeypatch):
@@ -200,6 +205,18 @@ def test_an_obj_over_the_face_limit_is_refused_before_it_is_parsed(tmp_path, mon
     with pytest.raises(MeshError) as exc:
         load_mesh(path, limits=MeshLimits(max_faces=1_000))
     assert exc.value.code == "too_many_faces" and "1000" in exc.value.message
+
+
+def test_a_line_without_an_end_costs_one_pass(tmp_path):
+    import time
+
+    from engine.obj import count_face_statements
+
+    path = tmp_path / "long.obj"
+    path.write_bytes(b"f 1 2 3\n" + b"x" * (16 << 20) + b"\nf 1 2 3\n")
+    start = time.perf_counter()
+    assert count_face_statements(path) == 2
+    assert time.perf_counter() - start < 5  # not quadratic in the line: 16 blocks of one line
 
 
 def test_a_backslash_continues_an_obj_line(tmp_path):

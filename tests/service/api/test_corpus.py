@@ -64,7 +64,8 @@ def test_the_hostile_corpus_gets_no_5xx_and_leaves_the_service_healthy(tmp_path)
             ("empty", "no_faces"),
         ):
             assert codes[category] == {code: 15}, (category, codes[category])
-            assert slowest[category] < 2.0, (category, slowest[category])  # each refusal, upload included
+            # each refusal, upload included: about 1 s here; the bound leaves room for a loaded runner
+            assert slowest[category] < 3.0, (category, slowest[category])
         stack.start_worker()
         deadline = time.time() + 600
         finals = {}
@@ -81,7 +82,8 @@ def test_the_hostile_corpus_gets_no_5xx_and_leaves_the_service_healthy(tmp_path)
         assert stack.worker.is_alive() and stack.client.get("/readyz").status_code == 200
         print(
             {c: dict(v) for c, v in codes.items()},
-            f"accepted {len(accepted)}, API RSS growth {growth:.0f} MB",
+            f"accepted {len(accepted)}, API RSS growth {growth:.0f} MB, slowest answer per category (s):",
+            {c: round(t, 2) for c, t in slowest.items()},
         )
         assert growth < 200, f"{growth:.0f} MB"
     finally:

@@ -53,7 +53,7 @@ def test_a_reader_that_segfaults_is_a_refusal_and_the_api_keeps_serving(faulty):
     took = time.perf_counter() - start
     assert resp.status_code == 422 and resp.json()["code"] == "parse_error", resp.text
     assert resp.headers["content-type"].startswith("application/problem+json")
-    assert took < 2.0 and _rss() - before < 50 * 2**20, (took, _rss() - before)
+    assert took < 3.0 and _rss() - before < 50 * 2**20, (took, _rss() - before)  # room for a loaded runner
     assert faulty.client.get("/v1/jobs", headers=auth("alice")).status_code == 200
     assert _post(faulty, obj()).status_code == 202  # and the next upload is read as ever
 

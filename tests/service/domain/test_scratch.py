@@ -4,8 +4,6 @@ and storage writers' stale .part files; what a live process or a running write h
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
 import time
 
 from service.domain.scratch import scratch_prefix, sweep_leftovers, sweep_scratch
@@ -13,9 +11,9 @@ from service.domain.storage import LocalStorage
 
 
 def _dead_pid() -> int:
-    proc = subprocess.Popen([sys.executable, "-c", "pass"])
-    proc.wait()
-    return proc.pid
+    """A pid no process can have (past the kernel's pid_max), so never reused under the test."""
+    with open("/proc/sys/kernel/pid_max") as fh:
+        return int(fh.read()) + 1
 
 
 def _age(path, seconds: float) -> None:

@@ -84,21 +84,21 @@ def _wait(predicate, timeout: float) -> bool:
 
 
 def test_a_slow_receiver_does_not_delay_another_hosts_deliveries(receivers):
-    slow, fast = receivers(delay_s=2.0), receivers()
+    slow, fast = receivers(delay_s=3.0), receivers()
     r = fakeredis.FakeStrictRedis()
     sender = WebhookSender(r, _settings(webhook_host_concurrency=1))
-    for i in range(4):  # the tarpit's deliveries come first in the queue: 8 s of its time in all
+    for i in range(4):  # the tarpit's deliveries come first in the queue: 12 s of its time in all
         enqueue_delivery(r, "meshtex", _item(slow.url, "terminal", i, job=f"s{i}"))
     for i in range(3):
         enqueue_delivery(r, "meshtex", _item(fast.url, "terminal", i, job=f"f{i}"))
     start = time.monotonic()
     sender.start()
     try:
-        assert _wait(lambda: len(fast.received) == 3, 4.0), fast.received
+        assert _wait(lambda: len(fast.received) == 3, 6.0), fast.received
         fast_done = max(t for t, _ in fast.received) - start
-        # all three went while the tarpit held its first delivery (a FIFO sender needs 8 s first)
-        assert len(slow.received) <= 1 and fast_done < 2.0, (fast_done, len(slow.received))
-        assert _wait(lambda: len(slow.received) == 4, 12.0)
+        # all three went while the tarpit held its first delivery (a FIFO sender needs 12 s first)
+        assert len(slow.received) <= 1 and fast_done < 3.0, (fast_done, len(slow.received))
+        assert _wait(lambda: len(slow.received) == 4, 20.0)
         assert slow.most_open == 1  # the slow host got one delivery at a time (its concurrency)
         assert sorted(b["data"]["n"] for _, b in fast.received) == [0, 1, 2]
     finally:
@@ -106,14 +106,14 @@ def test_a_slow_receiver_does_not_delay_another_hosts_deliveries(receivers):
 
 
 def test_a_hosts_concurrency_is_bounded(receivers):
-    slow = receivers(delay_s=0.6)
+    slow = receivers(delay_s=1.0)
     r = fakeredis.FakeStrictRedis()
     sender = WebhookSender(r, _settings(webhook_host_concurrency=2))
     for i in range(4):
         enqueue_delivery(r, "meshtex", _item(slow.url, "terminal", i, job=f"s{i}"))
     sender.start()
     try:
-        assert _wait(lambda: len(slow.received) == 4, 8.0)
+        assert _wait(lambda: len(slow.received) == 4, 12.0)
         assert slow.most_open == 2  # two at a time, never more
     finally:
         sender.stop()

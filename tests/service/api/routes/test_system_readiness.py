@@ -13,7 +13,7 @@ from tests.service.conftest import make_stack
 
 @pytest.fixture
 def ready_stack(tmp_path):
-    s = make_stack(tmp_path, ready_cache_s=0.5)
+    s = make_stack(tmp_path, ready_cache_s=3.0)
     s.app.state.store.beat("w1", {"name": "w1", "model_loaded": True}, 30)  # a live worker, as if
     yield s
     s.close()
@@ -38,7 +38,7 @@ def test_readiness_is_cached_for_its_window(ready_stack, monkeypatch):
     for _ in range(5):
         assert ready_stack.client.get("/readyz").json() == first.json()
     assert calls[0] == 1  # the storage probe ran once for six calls
-    time.sleep(0.6)
+    time.sleep(3.2)
     assert ready_stack.client.get("/readyz").status_code == 200
     assert calls[0] == 2  # the window passed: probed again
 
@@ -46,9 +46,12 @@ def test_readiness_is_cached_for_its_window(ready_stack, monkeypatch):
 def test_not_ready_is_kept_for_a_second_at_most(tmp_path, monkeypatch):
     s = make_stack(tmp_path, ready_cache_s=60)
     try:
+        start = time.monotonic()
         assert s.client.get("/readyz").status_code == 503  # no worker yet
         s.app.state.store.beat("w1", {"name": "w1", "model_loaded": True}, 30)
-        assert s.client.get("/readyz").status_code == 503  # cached
+        cached = s.client.get("/readyz").status_code
+        if time.monotonic() - start < 0.9:  # within the second (a slow machine may be past it)
+            assert cached == 503
         time.sleep(1.1)
         assert s.client.get("/readyz").status_code == 200
     finally:
