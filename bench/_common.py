@@ -9,7 +9,8 @@ import statistics
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -97,3 +98,37 @@ def report(name: str, rows: list[dict[str, Any]], extra: dict[str, Any] | None =
         target = "-" if r.get("target_s") is None else f"{r['target_s']:.2f}"
         print(f"{r['case']:<44} {r['median_s']:>9.4f} {r['min_s']:>9.4f} {target:>9}  {r['verdict']}")
     print(json.dumps({"benchmark": name, "machine": machine(), **(extra or {}), "results": rows}, indent=2))
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextmanager
+def redis_server() -> Iterator[int]:
+    """A throwaway ``redis-server`` (no persistence) on a free port, answering; yields the port."""
+    import shutil
+
+    import redis
+
+    binary = shutil.which("redis-server") or sys.exit("redis-server is not installed")
+    port = free_port()
+    proc = subprocess.Popen(
+        [binary, "--port", str(port), "--save", "", "--appendonly", "no"], stdout=subprocess.DEVNULL
+    )
+    try:
+        client = redis.Redis(port=port)
+        for _ in range(100):
+            try:
+                client.ping()
+                break
+            except redis.ConnectionError:
+                time.sleep(0.1)
+        yield port
+    finally:
+        proc.kill()
+        proc.wait(timeout=10)

@@ -7,9 +7,6 @@ live-worker set that the heartbeats keep. Starts its own redis-server on a free 
 from __future__ import annotations
 
 import json
-import shutil
-import socket
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -17,14 +14,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import redis
+from _common import redis_server
 
 from service.domain.store import JobStore
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _best_ms(fn, runs: int = 5) -> float:
@@ -37,19 +29,8 @@ def _best_ms(fn, runs: int = 5) -> float:
 
 
 def main() -> None:
-    port = _free_port()
-    binary = shutil.which("redis-server") or sys.exit("redis-server is not installed")
-    proc = subprocess.Popen(
-        [binary, "--port", str(port), "--save", "", "--appendonly", "no"], stdout=subprocess.DEVNULL
-    )
-    try:
+    with redis_server() as port:
         r = redis.Redis(port=port)
-        for _ in range(100):
-            try:
-                r.ping()
-                break
-            except redis.ConnectionError:
-                time.sleep(0.1)
         store = JobStore(r)
 
         def scan() -> list[dict]:  # what live_workers did before
@@ -70,9 +51,6 @@ def main() -> None:
             assert len(scan()) == len(store.live_workers()) == 4
             old_ms, new_ms = _best_ms(scan), _best_ms(store.live_workers)
             print(f"{size:>7} keys: scan {old_ms:8.2f} ms, set {new_ms:6.2f} ms")
-    finally:
-        proc.kill()
-        proc.wait(timeout=10)
 
 
 if __name__ == "__main__":

@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
-import subprocess
 import sys
 import tempfile
 import time
@@ -21,7 +19,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from tests.integration.conftest import free_port  # noqa: E402
+from _common import redis_server  # noqa: E402
 
 
 def one_real_job() -> tuple[dict, list[tuple[str, dict]]]:
@@ -58,26 +56,12 @@ def main() -> int:
     ap.add_argument("--jobs", type=int, default=1000)
     args = ap.parse_args()
     record, events = one_real_job()
-    binary = shutil.which("redis-server")
-    if binary is None:
-        print("redis-server is not installed")
-        return 1
     import redis
 
     from service.domain.store import JobStore
 
-    port = free_port()
-    proc = subprocess.Popen(
-        [binary, "--port", str(port), "--save", "", "--appendonly", "no"], stdout=subprocess.DEVNULL
-    )
-    try:
+    with redis_server() as port:
         r = redis.Redis(port=port)
-        for _ in range(100):
-            try:
-                r.ping()
-                break
-            except redis.ConnectionError:
-                time.sleep(0.1)
         store = JobStore(r)
         base = r.info("memory")["used_memory"]
         for _ in range(args.jobs):
@@ -86,9 +70,6 @@ def main() -> int:
             for kind, data in events:
                 store.add_event(job["id"], kind, data)
         used = r.info("memory")["used_memory"] - base
-    finally:
-        proc.kill()
-        proc.wait()
     print(
         json.dumps(
             {

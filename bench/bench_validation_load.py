@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import statistics
 import subprocess
 import sys
@@ -26,6 +25,9 @@ import time
 from pathlib import Path
 
 import httpx
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import free_port, redis_server
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -37,12 +39,6 @@ def grid_obj(n: int) -> bytes:
             a = y * (n + 1) + x + 1
             lines += [f"f {a} {a + 1} {a + n + 2}", f"f {a} {a + n + 2} {a + n + 1}"]
     return ("\n".join(lines) + "\n").encode()
-
-
-def _port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _latencies(base: str, seconds: float) -> list[float]:
@@ -75,14 +71,9 @@ def main() -> None:
     args = ap.parse_args()
     n = int((args.faces / 2) ** 0.5)
     body = grid_obj(n)
-    port = _port()
+    port = free_port()
     base = f"http://127.0.0.1:{port}"
-    redis_port = _port()
-    redis = subprocess.Popen(
-        ["redis-server", "--port", str(redis_port), "--save", "", "--appendonly", "no"],
-        stdout=subprocess.DEVNULL,
-    )
-    with tempfile.TemporaryDirectory(prefix="meshtex-bench-") as tmp:
+    with redis_server() as redis_port, tempfile.TemporaryDirectory(prefix="meshtex-bench-") as tmp:
         env = {
             **os.environ,
             "PYTHONPATH": str(args.tree),
@@ -132,8 +123,6 @@ def main() -> None:
         finally:
             server.terminate()
             server.wait(30)
-            redis.terminate()
-            redis.wait(30)
     report = {
         "tree": str(args.tree),
         "uploads": args.uploads,
