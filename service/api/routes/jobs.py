@@ -489,30 +489,28 @@ async def _validate_mesh(path, settings: Settings, parser: MeshParser, job_id: s
             "the server cannot start the reader of uploads now; try again",
             headers={"Retry-After": "5"},
         )
-    if outcome.status == "memory":
-        raise ProblemError(
+    ended = {  # a read that ended other than in the reader's own refusal: (status, code, detail, short)
+        "memory": (
             413,
             "file_too_large",
             f"reading the mesh needs more than {settings.validation_memory} of memory (the server's "
             "MESHTEX_VALIDATION_MEMORY); simplify the asset or ask for a higher limit",
-            errors=[{"field": "file", "message": "too large"}],
-        )
-    if outcome.status == "timeout":
-        raise ProblemError(
+            "too large",
+        ),
+        "timeout": (
             422,
             "parse_timeout",
             f"reading the mesh takes longer than the server allows ({settings.validation_timeout_s:g} s, "
             "MESHTEX_VALIDATION_TIMEOUT_S)",
-            errors=[{"field": "file", "message": "too slow to read"}],
-        )
-    if outcome.status == "crashed":  # logged with the job, not shown
-        log.warning("job %s: the upload could not be read: %s", job_id, outcome.message)
-        raise ProblemError(
-            422,
-            "parse_error",
-            "the mesh file cannot be read",
-            errors=[{"field": "file", "message": "unreadable"}],
-        )
+            "too slow to read",
+        ),
+        "crashed": (422, "parse_error", "the mesh file cannot be read", "unreadable"),
+    }
+    if outcome.status in ended:
+        if outcome.status == "crashed":  # logged with the job, not shown
+            log.warning("job %s: the upload could not be read: %s", job_id, outcome.message)
+        status, code, detail, short = ended[outcome.status]
+        raise ProblemError(status, code, detail, errors=[{"field": "file", "message": short}])
     too_big = ("too_many_faces", "too_many_parts", "file_too_large", "bundle_too_large", "image_too_large")
     status = 413 if outcome.code in too_big else 422
     raise_with = {  # the setting that sets each limit, for whoever runs the server
