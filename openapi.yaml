@@ -793,9 +793,9 @@ components:
             type: string
           - type: 'null'
           default: null
-          description: 'preset for steps, views, resolution, invert_steps, texture_size
-            and latent_texture_size; unset: standard (a server: its default, draft
-            where it runs the tiny model)'
+          description: 'preset for steps, views, resolution, invert_steps, texture_size,
+            latent_texture_size and fill_views; unset: standard (a server: its default,
+            draft where it runs the tiny model)'
           title: Quality
         seed:
           default: 0
@@ -998,6 +998,45 @@ components:
           maximum: 2048
           minimum: 64
           title: Invert Texture Size
+          type: integer
+        fill_views:
+          anyOf:
+          - const: auto
+            type: string
+          - maximum: 32
+            minimum: 0
+            type: integer
+          - type: 'null'
+          default: null
+          description: 'the most extra views that paint what the job''s views missed
+            but some exterior camera sees (0: none; auto: as many as the job has views),
+            picked greedily after the main pass; unset: from the quality preset (draft
+            0, standard auto, high auto), and a value given here wins'
+          title: Fill Views
+        fill_target:
+          default: 0.99
+          description: fill views are added until this share of the exterior-visible
+            texels is seen (or fill_views)
+          maximum: 1.0
+          minimum: 0.5
+          title: Fill Target
+          type: number
+        fill_mode:
+          default: joint
+          description: 'joint: one MultiDiffusion over all fill views; sequential:
+            one fill view at a time, each seeing what the previous ones painted'
+          enum:
+          - joint
+          - sequential
+          title: Fill Mode
+          type: string
+        fill_candidates:
+          default: 64
+          description: candidate directions over the whole sphere for visibility and
+            fill views
+          maximum: 256
+          minimum: 8
+          title: Fill Candidates
           type: integer
         view_chunk:
           anyOf:

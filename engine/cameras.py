@@ -24,6 +24,8 @@ class Camera:
 
     direction: unit vector from the origin to the camera. right, up: unit image axes in world space.
     half_extent: half the side of the square view volume (the normalized mesh has radius 1).
+    center: the point the view is centred on, in the image plane through the origin (a framed fill view
+    looks at part of the mesh; (0, 0, 0) for the layout's views). framing: "full" or "zoom".
     """
 
     direction: tuple[float, float, float]
@@ -34,11 +36,13 @@ class Camera:
     weight: float = 1.0
     azimuth: float = 0.0
     elevation: float = 0.0
+    center: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    framing: str = "full"
 
     def view_matrix(self) -> np.ndarray:
         """(4, 4) world to view (camera looks along -z), column-vector convention."""
         d, r, u = (np.asarray(a, dtype=np.float64) for a in (self.direction, self.right, self.up))
-        eye = d * CAMERA_DISTANCE
+        eye = np.asarray(self.center, dtype=np.float64) + d * CAMERA_DISTANCE
         m = np.eye(4)
         m[0, :3], m[1, :3], m[2, :3] = r, u, d
         m[:3, 3] = -m[:3, :3] @ eye

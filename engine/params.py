@@ -16,6 +16,7 @@ LAYOUTS = ("sphere", "hemisphere", "ring", "list")
 UV_MODES = ("auto", "keep", "unwrap")
 SCHEDULERS = ("ddim", "euler", "dpmsolver++", "unipc")
 BACKGROUNDS = ("noise", "fixed")
+FILL_MODES = ("joint", "sequential")
 QUALITIES = ("draft", "standard", "high")
 # the formats a job can write: model.glb, model.zip (OBJ + MTL + PNGs), texture.png, model.usdz
 OUTPUT_FORMATS = ("glb", "zip", "png", "usdz")
@@ -34,7 +35,7 @@ ARTIFACTS: dict[str, str] = {
     "manifest.json": "application/json",
 }
 # the stages of a texturing job in order, as its progress names them (texture_mesh reports the middle ones)
-JOB_STAGES = ("load", "uv", "cameras", "rasterize", "diffuse", "invert", "bake", "export")
+JOB_STAGES = ("load", "uv", "cameras", "rasterize", "diffuse", "invert", "fill", "bake", "export")
 
 # Each quality preset sets these together; a parameter given explicitly wins over its preset.
 # standard is the paper's defaults; draft is for previews and CPU hosts; high for final assets.
@@ -46,6 +47,7 @@ PRESETS: dict[str, dict[str, int | str]] = {
         "invert_steps": 10,
         "texture_size": 512,
         "latent_texture_size": 128,
+        "fill_views": 0,
     },
     "standard": {
         "steps": 50,
@@ -54,6 +56,7 @@ PRESETS: dict[str, dict[str, int | str]] = {
         "invert_steps": 40,
         "texture_size": 1024,
         "latent_texture_size": "auto",
+        "fill_views": "auto",
     },
     "high": {
         "steps": 75,
@@ -62,6 +65,7 @@ PRESETS: dict[str, dict[str, int | str]] = {
         "invert_steps": 80,
         "texture_size": 2048,
         "latent_texture_size": 196,
+        "fill_views": "auto",
     },
 }
 PRESET_FIELDS = tuple(PRESETS["standard"])
@@ -83,6 +87,9 @@ BOUNDS: dict[str, tuple[float, float]] = {  # name: (low, high), inclusive
     "invert_texture_size": (64, 2048),
     "latent_texture_size": (16, 2048),
     "view_chunk": (1, 32),
+    "fill_views": (0, 32),
+    "fill_target": (0.5, 1.0),
+    "fill_candidates": (8, 256),
 }
 MAX_PROMPT = 1000
 
@@ -132,6 +139,7 @@ Scheduler = Literal[SCHEDULERS]  # type: ignore[valid-type]
 Layout = Literal[LAYOUTS]  # type: ignore[valid-type]
 UvMode = Literal[UV_MODES]  # type: ignore[valid-type]
 Background = Literal[BACKGROUNDS]  # type: ignore[valid-type]
+FillMode = Literal[FILL_MODES]  # type: ignore[valid-type]
 OutputFormat = Literal[OUTPUT_FORMATS]  # type: ignore[valid-type]
 NOT_BLANK = r"\S"  # a prompt has a character other than white space
 Prompt = Annotated[str, Field(min_length=1, max_length=MAX_PROMPT, pattern=NOT_BLANK)]
@@ -198,8 +206,9 @@ class TextureFields(Params):
     negative_prompt: NegativePrompt = ""
     quality: Quality | None = Field(
         default=None,
-        description="preset for steps, views, resolution, invert_steps, texture_size and "
-        "latent_texture_size; unset: standard (a server: its default, draft where it runs the tiny model)",
+        description="preset for steps, views, resolution, invert_steps, texture_size, "
+        "latent_texture_size and fill_views; unset: standard (a server: its default, draft where it "
+        "runs the tiny model)",
     )
     seed: int = _b("seed", "the seed of every random draw: the same inputs and seed give the same texture", 0)
     steps: Annotated[int, _b("steps")] | None = Field(
@@ -249,6 +258,27 @@ class TextureFields(Params):
         "invert_tol", "the inversion stops when its loss improves by less than this", 0.001
     )
     invert_texture_size: int = _b("invert_texture_size", "side of the texture the inversion fits", 512)
+    fill_views: Literal["auto"] | Annotated[int, _b("fill_views")] | None = Field(
+        default=None,
+        description=_preset(
+            "fill_views",
+            "the most extra views that paint what the job's views missed but some exterior camera "
+            "sees (0: none; auto: as many as the job has views), picked greedily after the main pass",
+        ),
+    )
+    fill_target: float = _b(
+        "fill_target",
+        "fill views are added until this share of the exterior-visible texels is seen (or fill_views)",
+        0.99,
+    )
+    fill_mode: FillMode = Field(
+        default="joint",
+        description="joint: one MultiDiffusion over all fill views; sequential: one fill view at a "
+        "time, each seeing what the previous ones painted",
+    )
+    fill_candidates: int = _b(
+        "fill_candidates", "candidate directions over the whole sphere for visibility and fill views", 64
+    )
     view_chunk: Literal["auto"] | Annotated[int, _b("view_chunk")] = Field(
         default="auto",
         description="views per batched op (UNet, decode, inversion backward, spread): auto sizes it "
@@ -278,7 +308,7 @@ class TextureParams(RaisesParamError, TextureFields):
     """Every parameter of a texturing run, presets filled.
 
     ``quality`` fills the preset fields (steps, views, resolution, invert_steps, texture_size,
-    latent_texture_size) left unset; explicit values win. ``view_chunk`` bounds how many views one
+    latent_texture_size, fill_views) left unset; explicit values win. ``view_chunk`` bounds how many views one
     batched op takes at once; it changes memory and speed, not the result.
     """
 
@@ -335,6 +365,24 @@ class ImagesParams(RaisesParamError, ImagesFields):
         return min(self.center_crop or self.resolution // 2, self.resolution)
 
 
+def fill_cap(p: TextureParams) -> int:
+    """The most fill views a job may add: ``fill_views``, or "auto": as many as the job's views (the
+    UNet work of at most one diffusion pass; the picking stops earlier at ``fill_target``)."""
+    if p.fill_views == "auto":
+        return int(p.views)
+    return int(p.fill_views or 0)
+
+
+def fill_work(p: TextureParams) -> float:
+    """The fill stage's units: the visibility rasterization of the candidates, then at most
+    :func:`fill_cap` views through every step and two decodes (0 when the fill is off)."""
+    cap = fill_cap(p)
+    if cap == 0:
+        return 0.0
+    mp = p.resolution * p.resolution / 1e6
+    return 0.1 * (p.fill_candidates + p.views) * mp + cap * (p.steps + 2) * mp
+
+
 def stage_work(p: TextureParams) -> dict[str, float]:
     """Units of work of each stage of a texturing job, in pipeline order, for a whole-job progress
     fraction and ETA: megapixels each stage pushes through its model or kernels (a worker learns each
@@ -349,6 +397,7 @@ def stage_work(p: TextureParams) -> dict[str, float]:
         "rasterize": p.views * mp,
         "diffuse": p.steps * p.views * mp,
         "invert": inversion + 2 * p.views * mp,  # the decodes before and after
+        "fill": fill_work(p),
         "bake": p.views * mp + texture,
         "export": 1.0 + texture,
     }

@@ -348,7 +348,8 @@ def _unproject(cameras: Sequence[Camera], depth: np.ndarray, resolution: int) ->
         d, r, u = (np.asarray(a, np.float32) for a in (cam.direction, cam.right, cam.up))
         x = centers[None, :, None] * cam.half_extent * r
         y = -centers[:, None, None] * cam.half_extent * u
-        out[i] = d * CAMERA_DISTANCE + x + y - depth[i][..., None] * d
+        c = np.asarray(cam.center, np.float32)
+        out[i] = c + d * CAMERA_DISTANCE + x + y - depth[i][..., None] * d
     return out
 
 

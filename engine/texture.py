@@ -13,15 +13,25 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from engine.backends.base import DiffusionBackend, ViewSet, depth_condition
 from engine.bake import fit_texture
 from engine.cameras import Camera, make_cameras
 from engine.chunks import Chunker, MemoryBudget, slices
 from engine.errors import CanceledError, ParamError
+from engine.fill import (
+    candidate_cameras,
+    grid_size,
+    measure_visibility,
+    plan_fill,
+    seen_by,
+    soft_mask,
+    texel_weights,
+)
 from engine.mesh import Mesh
-from engine.params import JOB_STAGES, OUTPUT_ARTIFACTS, OUTPUT_FORMATS, TextureParams
-from engine.project import SHProjector, SHTexture, psnr, sample_texture, taps, view_weights
+from engine.params import JOB_STAGES, OUTPUT_ARTIFACTS, OUTPUT_FORMATS, TextureParams, fill_cap
+from engine.project import SHProjector, SHTexture, psnr, sample_texture, splat, taps, view_weights
 from engine.raster import GBuffers, GLContext, rasterize, rasterize_uv
 from engine.scene_uv import ATLAS, UNTEXTURED, SceneUV, obj_material_uv, plan_scene_uv
 from engine.uv import UVReport, prepare_uv
@@ -43,7 +53,8 @@ class TextureResult:
     glTF scene, {glTF material index: (3, T, T) texture in its primitives' own UVs} (else empty).
     atlas_texture: (3, T, T), the scene's shared atlas of unwrapped primitives, or None. scene_uv: the
     scene's output UVs per primitive, or a multi-material OBJ's own UVs (None otherwise). source: the
-    mesh as loaded (its own UVs). The export writes them into the input document.
+    mesh as loaded (its own UVs). The export writes them into the input document. fill_cameras,
+    fill_views: (F, 3, H, W) the fill views that were baked too (none: an empty list and None).
     """
 
     mesh: Mesh
@@ -60,6 +71,8 @@ class TextureResult:
     atlas_texture: torch.Tensor | None = None
     scene_uv: SceneUV | None = None
     source: Mesh | None = None
+    fill_cameras: list[Camera] = field(default_factory=list)
+    fill_views: torch.Tensor | None = None
 
 
 def auto_latent_size(gbuf: GBuffers, mesh: Mesh, utilization: float, texels_per_pixel: float = 2.0) -> int:
@@ -195,26 +208,57 @@ def texture_mesh(
     spread = cross_view_spread(views, texels, spreader)
     timings["invert"] = time.perf_counter() - t0
 
-    # 6. bake the decoded views into the output texture (on the backend's device)
+    # 6. fill: extra views paint what the job's views missed but some exterior camera sees
+    t0 = time.perf_counter()
+    fill = FillOutcome.none(params)
+    if fill_cap(params) > 0:
+        fill = fill_unseen(
+            backend,
+            glctx,
+            params,
+            target,
+            cameras,
+            img_buf,
+            img_w,
+            views,
+            charts,
+            latent_size,
+            report,
+            should_cancel,
+            memory,
+        )
+        timings["fill"] = time.perf_counter() - t0
+    all_cameras = list(cameras) + fill.cameras
+    all_views, all_uv, all_w = views, img_buf.uv, img_w
+    if fill.cameras:
+        all_views = torch.cat([views, fill.views.to(views.device)])
+        all_uv, all_w = torch.cat([img_buf.uv, fill.uv]), torch.cat([img_w, fill.weights])
+
+    # 7. bake the decoded views (and the fill views) into the output texture (on the backend's device)
     t0 = time.perf_counter()
     report("bake", 0, 1)
     baked = fit_texture(
-        views, img_buf.uv.to(device), img_w.to(device), params.texture_size, chart_mask=charts.to(device)
+        all_views, all_uv.to(device), all_w.to(device), params.texture_size, chart_mask=charts.to(device)
     )
     texture, observed = baked.texture.cpu(), baked.observed.cpu()
     # a glTF scene also gets its textures in its output UVs: per material, and the shared atlas
     material_textures, atlas_texture, material_report = {}, None, []
     if scene_uv is not None:
         material_textures, atlas_texture, material_report = bake_scene(
-            glctx, mesh, scene_uv, cameras, views, img_w, params.texture_size, fallback=texture
+            glctx, mesh, scene_uv, all_cameras, all_views, all_w, params.texture_size, fallback=texture
         )
     views = views.cpu()
     timings["bake"] = time.perf_counter() - t0
 
     reproj = sample_texture(texture, img_buf.uv)
     chart_texels = int(charts.sum())
+    fill_metrics = fill.metrics(target, material_report)
     metrics = {
         "coverage": float((observed & charts).sum()) / chart_texels if chart_texels else 0.0,
+        "coverage_before_fill": fill.coverage_before,
+        "visible_coverage": fill_metrics.pop("visible_coverage"),
+        "visible_coverage_after_fill": fill_metrics.pop("visible_coverage_after_fill"),
+        "fill": fill_metrics,
         "cross_view_spread": spread,
         "cross_view_spread_before_inversion": spread_before,
         "seam": seam_figure(target, texture),
@@ -252,6 +296,244 @@ def texture_mesh(
         atlas_texture,
         scene_uv,
         mesh,
+        fill.cameras,
+        fill.views.cpu() if fill.views is not None else None,
+    )
+
+
+@dataclass(frozen=True)
+class FillOutcome:
+    """What the fill stage did (:func:`fill_unseen`).
+
+    cameras: the F fill views. views: (F, 3, H, W) their decoded images, or None. uv, weights: (F, H, W,
+    2) and (F, H, W) their uv buffers and bake weights (0 where the main pass's texture is kept).
+    visible, seen_before, seen_after: (G*G,) bool cells of the visibility grid (None when the fill is
+    off). cell_face: (G*G,) int64 face under each cell, -1 outside the charts. info: the plan's report.
+    coverage_before: the chart coverage of the main views' own bake.
+    """
+
+    cameras: list[Camera]
+    views: torch.Tensor | None
+    uv: torch.Tensor | None
+    weights: torch.Tensor | None
+    visible: torch.Tensor | None
+    seen_before: torch.Tensor | None
+    seen_after: torch.Tensor | None
+    cell_face: torch.Tensor | None
+    info: dict
+    coverage_before: float | None
+
+    @classmethod
+    def none(cls, params: TextureParams) -> FillOutcome:
+        return cls([], None, None, None, None, None, None, None, {"mode": params.fill_mode, "cap": 0}, None)
+
+    def metrics(self, mesh: Mesh, material_report: list[dict]) -> dict:
+        """metrics.json's visibility figures and ``fill`` section; adds each material's own visible
+        coverage to its entry of ``material_report``."""
+        if self.visible is None:
+            return {"visible_coverage": None, "visible_coverage_after_fill": None, **self.info, "views": []}
+        total = max(1, int(self.visible.sum()))
+        before = int(self.seen_before.sum()) / total
+        after = int(self.seen_after.sum()) / total
+        cell_mat = torch.full_like(self.cell_face, -1)
+        inside = self.cell_face >= 0
+        cell_mat[inside] = torch.from_numpy(np.asarray(mesh.face_material, np.int64))[self.cell_face[inside]]
+        for entry in material_report:
+            cells = self.visible & (cell_mat == int(entry["material"]))
+            n = int(cells.sum())
+            entry["visible_texels"] = n
+            entry["visible_coverage"] = int((self.seen_before & cells).sum()) / n if n else None
+            entry["visible_coverage_after_fill"] = int((self.seen_after & cells).sum()) / n if n else None
+        return {"visible_coverage": before, "visible_coverage_after_fill": after, **self.info}
+
+
+def _known_pixels(
+    backend: DiffusionBackend,
+    gbuf: GBuffers,
+    texture: torch.Tensor,
+    observed: torch.Tensor,
+    params: TextureParams,
+    memory: MemoryBudget | None,
+    gen: torch.Generator,
+) -> tuple[KnownPixels, torch.Tensor]:
+    """The fill views' known pixels: the main pass's texture where it was observed, encoded, with a
+    mask softened by a Gaussian of one latent pixel. Returns them and the soft mask at image
+    resolution (F, 1, H, W) on the CPU."""
+    device = backend.device
+    n = gbuf.num_views
+    uv = gbuf.uv.to(device)
+    rgb = sample_texture(texture.to(device), uv)
+    seen = sample_texture(observed.to(device, torch.float32)[None], uv)[:, 0] > 0.5
+    hard = gbuf.mask.to(device) & seen
+    scale = backend.vae_scale_factor
+    soft = soft_mask(hard, radius=float(max(1, scale)))
+    images = torch.where(gbuf.mask.to(device)[:, None], rgb, 0.5)
+    encoder = Chunker(n, params.view_chunk, device, budget=memory, stage="fill_encode")
+    with torch.no_grad():
+        latents = encoder.map(lambda s: backend.encode(images[s]).float())
+    lat_mask = F.avg_pool2d(soft, scale) if scale > 1 else soft
+    noise = torch.randn(latents.shape, generator=gen, device=device)
+    return KnownPixels(latents, lat_mask.to(device), noise), soft.cpu()
+
+
+def fill_unseen(
+    backend: DiffusionBackend,
+    glctx: GLContext,
+    params: TextureParams,
+    target: Mesh,
+    cameras: list[Camera],
+    img_buf: GBuffers,
+    img_w: torch.Tensor,
+    views: torch.Tensor,
+    charts: torch.Tensor,
+    latent_size: int,
+    report: Progress,
+    should_cancel: CancelCheck | None,
+    memory: MemoryBudget | None,
+) -> FillOutcome:
+    """Stage 6: the texels some exterior camera sees but no view of the job did, painted by the model.
+
+    a. visibility from ``fill_candidates`` directions over the sphere (and the job's views);
+    b. fill views picked greedily until ``fill_target`` or ``fill_views``, each zoomed on its hole;
+    c. the main views' own bake (the known texture);
+    d. MultiDiffusion over the fill views (``joint``; ``sequential``: one at a time, the texture
+       re-baked after each) with the known pixels blended in at every step (:class:`KnownPixels`);
+    e. their bake weights: 0 on the known texture, ramping up across its soft edge."""
+    device = backend.device
+    res, power = params.resolution, params.weight_power
+    size = grid_size(params.texture_size, params.resolution)
+    latent_res = res // backend.vae_scale_factor
+    verts, valid = target.normalized_vertices(), target.valid_faces()
+    report("fill", 0, 1)
+    seconds: dict[str, float] = {}
+    clock = time.perf_counter()
+
+    def lap(name: str) -> None:
+        nonlocal clock
+        now = time.perf_counter()
+        seconds[name] = seconds.get(name, 0.0) + now - clock
+        clock = now
+
+    # a. visibility
+    vis = measure_visibility(
+        glctx, target, candidate_cameras(params.fill_candidates, cameras), res, size, power
+    )
+    seen = seen_by(texel_weights(img_buf, size, power)) & vis.visible
+    cell_face = rasterize_uv(glctx, target.uv, target.faces[valid], size).face_id.reshape(-1)
+    cell_face = torch.where(
+        cell_face >= 0, torch.from_numpy(np.flatnonzero(valid))[cell_face.clamp_min(0)], -1
+    )
+    lap("visibility")
+    # b. the fill views
+    plan = plan_fill(
+        glctx, target, vis, seen, cap=fill_cap(params), target=params.fill_target, resolution=res, power=power
+    )
+    info = {
+        "mode": params.fill_mode,
+        "cap": fill_cap(params),
+        "target": params.fill_target,
+        "candidates": len(vis.candidates),
+        "grid": size,
+        "visible_texels": vis.count,
+        "stopped": plan.reason,
+    }
+    lap("pick")
+    # c. the known texture: the main views' own bake (only when there is something to paint)
+    charts_d = charts.to(device)
+    coverage_before = None
+    if plan.cameras:
+        baked = fit_texture(
+            views, img_buf.uv.to(device), img_w.to(device), params.texture_size, chart_mask=charts_d
+        )
+        texture, observed = baked.texture, baked.observed
+        coverage_before = float((observed.cpu() & charts).sum()) / max(1, int(charts.sum()))
+    lap("known_bake")
+    # d. paint them
+    groups = [plan.cameras] if params.fill_mode == "joint" else [[c] for c in plan.cameras]
+    groups = [g for g in groups if g]
+    gen = torch.Generator(device=device).manual_seed(params.seed + 1)
+    total = max(1, len(groups) * params.steps)
+    done_views, done_uv, done_w = [], [], []
+    for g, cams in enumerate(groups):
+        _check_cancel(should_cancel)
+        fb = rasterize(glctx, verts, target.faces, cams, res, uv=target.uv, face_mask=valid)
+        known, soft = _known_pixels(backend, fb, texture, observed, params, memory, gen)
+        lap("encode")
+        lat_buf = rasterize(glctx, verts, target.faces, cams, latent_res, uv=target.uv, face_mask=valid)
+        lat_w = view_weights(lat_buf.normal, lat_buf.mask, lat_buf.view_dirs, power=power)
+        depth = depth_condition(fb.depth, fb.mask, latent_res).to(device)
+        offset = g * params.steps
+        latents = multiview_diffusion(
+            backend,
+            glctx,
+            params,
+            cams,
+            lat_buf,
+            lat_w,
+            depth,
+            latent_size,
+            lambda _s, i, _n, offset=offset: report("fill", offset + i, total),
+            should_cancel,
+            memory,
+            known=known,
+            seed=params.seed + 1 + g,
+            stage="fill",
+        )
+        decoder = Chunker(len(cams), params.view_chunk, device, budget=memory, stage="fill_decode")
+        done_views.append(decode_views(backend, latents, decoder))
+        done_uv.append(fb.uv)
+        # e. the fill view's own weight only where the main pass's texture was not kept
+        w = view_weights(fb.normal, fb.mask, fb.view_dirs, power=power) * (1.0 - soft[:, 0])
+        done_w.append(w)
+        if params.fill_mode == "sequential" and g < len(groups) - 1:
+            baked = fit_texture(
+                torch.cat([views, *[v.to(views.device) for v in done_views]]),
+                torch.cat([img_buf.uv, *done_uv]).to(device),
+                torch.cat([img_w, *done_w]).to(device),
+                params.texture_size,
+                chart_mask=charts_d,
+            )
+            texture, observed = baked.texture, baked.observed
+            lap("known_bake")
+    report("fill", total, total)
+    fill_views = torch.cat(done_views) if done_views else None
+    fill_uv = torch.cat(done_uv) if done_uv else None
+    fill_w = torch.cat(done_w) if done_w else None
+    after = seen.clone()
+    if fill_w is not None:
+        painted = torch.zeros(len(plan.cameras), size * size)
+        for i in range(len(plan.cameras)):
+            sel = fill_w[i] > 0
+            if bool(sel.any()):
+                painted[i] = splat(fill_w[i][sel][None], taps(fill_uv[i][sel], size, "bilinear"))[0]
+        after |= seen_by(painted) & vis.visible
+    info["views"] = [
+        {
+            "label": c.label,
+            "azimuth": c.azimuth,
+            "elevation": c.elevation,
+            "direction": list(c.direction),
+            "framing": c.framing,
+            "half_extent": c.half_extent,
+            "center": list(c.center),
+            "texels_added": added,
+        }
+        for c, added in zip(plan.cameras, plan.added, strict=True)
+    ]
+    lap("report")
+    info["seconds"] = seconds
+    info["unet_calls"] = len(plan.cameras) * params.steps  # view-steps, each 2 batch rows with CFG
+    return FillOutcome(
+        list(plan.cameras),
+        fill_views,
+        fill_uv,
+        fill_w,
+        vis.visible,
+        seen,
+        after,
+        cell_face,
+        info,
+        coverage_before,
     )
 
 
@@ -382,22 +664,32 @@ def multiview_diffusion(
     report: Progress,
     should_cancel: CancelCheck | None,
     memory: MemoryBudget | None = None,
+    *,
+    known: KnownPixels | None = None,
+    seed: int | None = None,
+    stage: str = "diffuse",
 ) -> torch.Tensor:
     """Alg. 3's loop: render U per view, one guided UNet call over the views (in chunks of views that
     fit ``memory``), a scheduler step per view, back-project and solve the SH least squares. Everything
     stays on the backend's device, in float32 (the UNet runs in the model's dtype inside the backend);
     the timesteps go to the device once, so the loop makes no host-to-device copy per UNet call.
-    Returns the views' final latents (N, C, h, w) on that device."""
+
+    ``known`` (the fill pass): before every UNet call the known pixels' latents are replaced by the
+    known rendering's latents noised to that step, and the result ends on them (blended latent
+    diffusion), so only the unknown pixels are generated, to match. ``seed`` (default: the job's) seeds
+    the draws; ``stage`` names the progress reports. Returns the views' final latents (N, C, h, w)."""
     n, c = len(cameras), backend.latent_channels
     h = lat_buf.resolution
     device = backend.device
     mask = lat_buf.mask[:, None].to(device)
     depth = depth.to(device)
-    gen = torch.Generator(device=device).manual_seed(params.seed)
+    gen = torch.Generator(device=device).manual_seed(params.seed if seed is None else seed)
     backend.prepare(ViewSet(cameras, h, glctx))
     prompts = [view_prompt(params.prompt, cam.label, params.view_prompts) for cam in cameras]
     embeds = backend.encode_prompts(prompts, [params.negative_prompt] * n)
-    unet = Chunker(n, params.view_chunk, device, budget=memory, stage="unet")
+    unet = Chunker(
+        n, params.view_chunk, device, budget=memory, stage="unet" if stage == "diffuse" else f"{stage}_unet"
+    )
 
     scheduler = backend.scheduler
     scheduler.set_timesteps(params.steps)
@@ -433,12 +725,14 @@ def multiview_diffusion(
     on_device = scheduler.timesteps.to(device)
     for i, t in enumerate(timesteps):
         _check_cancel(should_cancel)
-        report("diffuse", i, len(timesteps))
+        report(stage, i, len(timesteps))
         t_dev = on_device[i]
         # a. every view's latent from the shared texture; off-mesh pixels keep their own
         if fixed_bg is not None:
             background = scheduler.add_noise(fixed_bg.expand(n, -1, -1, -1), bg_noise, t_dev.reshape(1))
         x = torch.where(mask, render(u), background)
+        if known is not None:  # the known pixels, noised to this step
+            x = known.blend(x, scheduler, t_dev)
         # b. the guided UNet over all views (2 x views with CFG), chunked by views
         model_in = scheduler.scale_model_input(x, t)
         out = unet.map(
@@ -455,8 +749,28 @@ def multiview_diffusion(
         # d. back-project and solve U = (1 - alpha) LSQ_N + alpha LSQ_0
         u = projector.fuse(x_prev)
         background = x_prev
-    report("diffuse", len(timesteps), len(timesteps))
-    return torch.where(mask, render(u), background)
+    report(stage, len(timesteps), len(timesteps))
+    final = torch.where(mask, render(u), background)
+    return final if known is None else known.blend(final, None, None)
+
+
+@dataclass(frozen=True)
+class KnownPixels:
+    """Pixels of the views being denoised that must come out as they are (the fill pass).
+
+    latents: (N, C, h, w) the known rendering's clean latents. mask: (N, 1, h, w) float in [0, 1]: 1
+    known, 0 generated, soft across the edge. noise: (N, C, h, w) the fixed noise that takes the known
+    latents to each step (with DDIM's deterministic steps, one draw keeps them on one trajectory).
+    """
+
+    latents: torch.Tensor
+    mask: torch.Tensor
+    noise: torch.Tensor
+
+    def blend(self, x: torch.Tensor, scheduler, t: torch.Tensor | None) -> torch.Tensor:
+        """``x`` with the known pixels replaced by their latents noised to step ``t`` (clean: None)."""
+        z = self.latents if t is None else scheduler.add_noise(self.latents, self.noise, t.reshape(1))
+        return self.mask * z + (1.0 - self.mask) * x
 
 
 def decode_views(backend: DiffusionBackend, latents: torch.Tensor, chunker: Chunker) -> torch.Tensor:
@@ -719,6 +1033,10 @@ def manifest(result: TextureResult, mesh_name: str, glctx: GLContext, peak_memor
         "seconds": result.timings,
         "peak_memory": peak_memory,
         "memory": result.metrics.get("memory"),
+        # the fill views: directions, framing, the texels each added (metrics.json has the same)
+        "fill": result.metrics.get("fill"),
+        "visible_coverage": result.metrics.get("visible_coverage"),
+        "visible_coverage_after_fill": result.metrics.get("visible_coverage_after_fill"),
         # what the reader tolerated in the input (e.g. an OBJ's faces naming texture vertices it lacks)
         "input_notes": list(getattr(getattr(result.source, "obj", None), "notes", ())),
     }
@@ -737,6 +1055,24 @@ def peak_memory(device: torch.device, memory: dict | None = None) -> dict:
         out[key] = max(out.get(key, 0.0), memory["peak_bytes"] / 2**20)
     elif device.type == "cuda":
         out["gpu_max_allocated_mb"] = torch.cuda.max_memory_allocated(device) / 2**20
+    return out
+
+
+FILL_MARK = (1.0, 0.55, 0.0)  # the orange frame of a fill view in preview.png and views.png
+
+
+def mark_fill(images: torch.Tensor, width: int | None = None) -> torch.Tensor:
+    """(N, 3, H, W) images with an orange frame (``width`` pixels, default 1/32 of the side): the fill
+    views as the previews show them."""
+    out = images.clone()
+    if not len(out):
+        return out
+    w = width or max(2, out.shape[-1] // 32)
+    color = torch.tensor(FILL_MARK, dtype=out.dtype, device=out.device)[:, None, None]
+    out[..., :w, :] = color
+    out[..., -w:, :] = color
+    out[..., :, :w] = color
+    out[..., :, -w:] = color
     return out
 
 
@@ -784,10 +1120,16 @@ def write_outputs(
 
         atomic_write(out / "model.usdz", usdz_bytes(result))
     written += [OUTPUT_ARTIFACTS[f] for f in OUTPUT_FORMATS if f in formats]
-    cams = list(result.cameras) + preview_cameras(4)
+    # the job's views, then its fill views (framed in orange), then four previews
+    nv, nf = len(result.cameras), len(result.fill_cameras)
+    cams = list(result.cameras) + list(result.fill_cameras) + preview_cameras(4)
     renders = render_textured(glctx, result.mesh, cams, preview_res, texture=result.texture)
-    atomic_write(out / "preview.png", png_bytes(grid(renders, columns=max(4, len(result.cameras)))))
-    atomic_write(out / "views.png", png_bytes(grid(result.views, columns=min(8, len(result.cameras)))))
+    renders[nv : nv + nf] = mark_fill(renders[nv : nv + nf])
+    atomic_write(out / "preview.png", png_bytes(grid(renders, columns=max(4, nv + nf))))
+    shown = result.views
+    if result.fill_views is not None and nf:
+        shown = torch.cat([result.views, mark_fill(result.fill_views.to(result.views.dtype))])
+    atomic_write(out / "views.png", png_bytes(grid(shown, columns=min(8, len(shown)))))
     timings = {**result.timings, "export": time.perf_counter() - t0}
     metrics = {**result.metrics, "seconds": timings}
     atomic_write(out / "metrics.json", (json.dumps(_jsonable(metrics), indent=2) + "\n").encode())

@@ -23,6 +23,7 @@ FAST = {
     "invert_steps": 6,
     "invert_texture_size": 64,
     "latent_texture_size": 32,
+    "fill_views": 0,  # the fill has its own tests (test_fill.py)
 }
 
 

@@ -17,7 +17,7 @@ from engine.obj import parse_mtl_blocks
 from engine.samples import torus
 from engine.texture import TextureParams, texture_mesh, write_outputs
 
-FAST = {"steps": 3, "resolution": 128, "texture_size": 512, "views": 6, "invert_steps": 2}
+FAST = {"steps": 3, "resolution": 128, "texture_size": 512, "views": 6, "invert_steps": 2, "fill_views": 0}
 FAST["invert_texture_size"] = 128
 
 

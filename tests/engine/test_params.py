@@ -38,7 +38,7 @@ def test_an_unknown_quality_names_itself():
 
 def test_stage_work_follows_the_parameters():
     base = stage_work(TextureParams(prompt="x"))
-    assert list(base) == ["load", "uv", "cameras", "rasterize", "diffuse", "invert", "bake", "export"]
+    assert list(base) == ["load", "uv", "cameras", "rasterize", "diffuse", "invert", "fill", "bake", "export"]
     twice = stage_work(TextureParams(prompt="x", steps=100))
     assert twice["diffuse"] == pytest.approx(2 * base["diffuse"]) and twice["invert"] == base["invert"]
     off = stage_work(TextureParams(prompt="x", invert=False))

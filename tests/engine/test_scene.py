@@ -31,6 +31,7 @@ FAST = {
     "invert_steps": 2,
     "invert_texture_size": 128,
     "uv": "keep",
+    "fill_views": 0,  # the fill has its own tests (test_fill.py)
 }
 
 

@@ -27,6 +27,7 @@ FAST = {
     "views": 4,
     "invert_steps": 3,
     "invert_texture_size": 128,
+    "fill_views": 0,  # the fill has its own tests (test_fill.py)
 }
 
 
@@ -155,7 +156,14 @@ def test_outputs_and_manifest(glctx, tiny, donut, tmp_path):
 def _oracle_psnr(glctx, mesh, backend, **overrides):
     params = TextureParams(
         prompt="oracle",
-        **{"steps": 10, "resolution": 256, "texture_size": 512, "invert_texture_size": 256, **overrides},
+        **{
+            "steps": 10,
+            "resolution": 256,
+            "texture_size": 512,
+            "invert_texture_size": 256,
+            "fill_views": 0,
+            **overrides,
+        },
     )
     result = texture_mesh(mesh, params, backend=backend, glctx=glctx)
     res = params.resolution

@@ -16,7 +16,7 @@ from tests.engine.scenes import write_scene_glb
 pxr = pytest.importorskip("pxr")
 from pxr import Usd, UsdGeom, UsdShade, UsdValidation  # noqa: E402
 
-FAST = {"steps": 2, "resolution": 128, "texture_size": 512, "views": 4, "invert_steps": 1}
+FAST = {"steps": 2, "resolution": 128, "texture_size": 512, "views": 4, "invert_steps": 1, "fill_views": 0}
 FAST["invert_texture_size"] = 128
 
 

@@ -1,6 +1,6 @@
 // meshtex dashboard: uses only the public /v1 API (and /openapi.json for the parameter bounds).
-const STAGES = ["load", "uv", "cameras", "rasterize", "diffuse", "invert", "bake", "export"];
-const FORM_PARAMS = ["model", "quality", "seed", "views", "camera_layout", "guidance_scale", "steps", "sh_order", "alpha",
+const STAGES = ["load", "uv", "cameras", "rasterize", "diffuse", "invert", "fill", "bake", "export"];
+const FORM_PARAMS = ["model", "quality", "seed", "views", "fill_views", "camera_layout", "guidance_scale", "steps", "sh_order", "alpha",
   "resolution", "invert_steps",
   "latent_texture_size", "texture_size", "uv", "outputs"];
 const TERMINAL = ["succeeded", "failed", "canceled"];
@@ -391,7 +391,12 @@ async function loadResults(job) {
   };
   await Promise.all([set("#preview", "preview.png"), set("#views", "views.png")]);
   const metrics = job.metrics || {};
-  const rows = [["coverage", metrics.coverage, (v) => `${(v * 100).toFixed(1)} %`],
+  const pct = (v) => `${(v * 100).toFixed(1)} %`;
+  const fillViews = (metrics.fill && metrics.fill.views) || [];
+  const rows = [["coverage", metrics.coverage, pct],
+    ["visible surface seen", metrics.visible_coverage, pct],
+    ["… after the fill views", metrics.visible_coverage_after_fill, pct],
+    ["fill views", metrics.fill && metrics.fill.cap ? fillViews.length : undefined, (v) => String(v)],
     ["cross-view spread", metrics.cross_view_spread, (v) => v.toFixed(4)],
     ["spread before inversion", metrics.cross_view_spread_before_inversion, (v) => v.toFixed(4)],
     ["seam", metrics.seam, (v) => v.toFixed(4)],
