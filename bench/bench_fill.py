@@ -22,7 +22,7 @@ import sys
 import time
 from pathlib import Path
 
-import _common  # noqa: F401  (puts the repository root on sys.path)
+import _common
 import numpy as np
 
 SHARED = Path(__file__).resolve().parent.parent.parent / "shared" / "meshes"
@@ -101,8 +101,12 @@ def agreement(glctx) -> list[dict]:
     from engine.texture import TextureParams, texture_mesh
 
     base = {"prompt": "oracle", "steps": 10, "resolution": 512, "texture_size": 1024, "invert_steps": 5}
-    runs = (("4 views", 4, 0, "joint"), ("16 views", 16, 0, "joint"), ("4 + fill (joint)", 4, "auto", "joint"),
-            ("4 + fill (sequential)", 4, "auto", "sequential"))
+    runs = (
+        ("4 views", 4, 0, "joint"),
+        ("16 views", 16, 0, "joint"),
+        ("4 + fill (joint)", 4, "auto", "joint"),
+        ("4 + fill (sequential)", 4, "auto", "sequential"),
+    )
     rows = []
     for name in ("spot", "truck", "torus", "teapot_textured"):
         mesh = _mesh(name)

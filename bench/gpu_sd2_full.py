@@ -173,6 +173,13 @@ def main() -> None:
                     "seconds": {s: round(result.timings.get(s, 0.0), 3) for s in STAGES},
                     "wall_s": round(wall_s, 3),
                     "diffusion_ms_per_step": round(1000 * result.timings["diffuse"] / params.steps, 1),
+                    # the fill stage (standard: on by default): its views, coverage and seconds by part
+                    "fill": {
+                        "views": len(result.fill_cameras),
+                        "visible_coverage": result.metrics["visible_coverage"],
+                        "visible_coverage_after_fill": result.metrics["visible_coverage_after_fill"],
+                        "seconds": result.metrics["fill"].get("seconds", {}),
+                    },
                     "peak_gpu_gib": None if peak is None else round(peak, 3),
                     "verdict": verdict,
                 }

@@ -32,3 +32,7 @@ def test_the_gpu_benchmark_smoke_run_writes_its_report(tmp_path):
         }
         assert run["wall_s"] > 0 and run["seconds"]["diffuse"] > 0
     assert report["runs"][0]["params"]["views"] == 8 and report["runs"][1]["params"]["quality"] == "draft"
+    # standard runs the fill stage (its visibility at least); draft turns it off
+    standard = report["runs"][0]
+    assert standard["fill"]["visible_coverage"] is not None and standard["seconds"]["fill"] > 0
+    assert report["runs"][1]["fill"]["views"] == 0 and report["runs"][1]["seconds"]["fill"] == 0

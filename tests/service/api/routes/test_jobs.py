@@ -138,6 +138,29 @@ def test_a_job_runs_to_success_with_events_and_artifacts(live, glb):
     assert models["tiny"] is True
 
 
+def test_a_job_with_fill_views_shows_the_fill_stage_in_events_eta_metrics_and_manifest(live, glb):
+    client = live.client
+    params = {"prompt": "a donut", **FAST, "views": 2, "fill_views": 2, "fill_candidates": 16}
+    done = wait_for(client, post(client, glb, params).json()["id"])
+    assert done["status"] == "succeeded", done
+    events = read_sse(client, done["links"]["events"])
+    stages = [e["data"]["stage"] for e in events if e["event"] == "stage"]
+    assert (
+        stages.index("fill") == stages.index("invert") + 1
+        and stages.index("bake") == stages.index("fill") + 1
+    )
+    fill = [e["data"] for e in events if e["event"] == "progress" and e["data"]["stage"] == "fill"]
+    assert fill and all(p["eta_s"] is not None for p in fill) and fill[-1]["step"] == fill[-1]["total"]
+    before_fill = [e["data"] for e in events if e["event"] == "progress" and e["data"]["stage"] == "invert"]
+    assert before_fill[-1]["fraction"] < fill[-1]["fraction"] < 1.0
+    metrics = done["metrics"]
+    assert metrics["visible_coverage_after_fill"] > metrics["visible_coverage"]
+    assert "fill" in metrics["seconds"] and metrics["fill"]["cap"] == 2
+    manifest = client.get(done["artifacts"]["manifest.json"], headers=auth("alice")).json()
+    views = manifest["fill"]["views"]
+    assert 1 <= len(views) <= 2 and all(v["texels_added"] > 0 and len(v["direction"]) == 3 for v in views)
+
+
 def read_sse(client, url: str, last_event_id: str | None = None) -> list[dict]:
     headers = {**auth("alice"), **({"Last-Event-ID": last_event_id} if last_event_id else {})}
     with client.stream("GET", url, headers=headers) as resp:
