@@ -6,7 +6,8 @@
   by part, and the extra UNet work against the main pass.
 - ``agreement``: with ``oracle:REFERENCE``, the share of exterior-visible surface (64 cameras over the
   whole sphere) within 0.1 of the reference: 4 views, 16 views, 4 views + fill (joint and sequential),
-  on Spot, the milk truck, the generated torus and a teapot given a procedural texture.
+  on Spot, the milk truck, the generated torus and a teapot given a procedural texture under a fine
+  checker (a blur is visibly wrong on it).
 - ``flops``: FLOPs of one UNet call (CFG batch of 2) and one VAE decode and encode of the full-size SD2
   depth architecture at 512², counted with ``torch.utils.flop_counter`` on the meta device (no weights,
   no compute), and the extra work of the fill stage at ``standard`` per fill view against the main pass.
@@ -28,11 +29,23 @@ import numpy as np
 SHARED = Path(__file__).resolve().parent.parent.parent / "shared" / "meshes"
 
 
+def detailed_texture(size: int = 1024, cells: int = 24):
+    """(size, size, 4) uint8: the procedural test texture under a fine checker, so that a blur over an
+    unseen patch is visibly wrong (a smooth texture hides it)."""
+    from engine.samples import procedural_texture
+
+    img = procedural_texture(size).astype(np.float32)
+    y, x = np.mgrid[0:size, 0:size] * cells // size
+    checker = ((x + y) % 2).astype(np.float32)[..., None]
+    img[..., :3] *= 0.45 + 0.55 * checker
+    return np.clip(img + 0.5, 0, 255).astype(np.uint8)
+
+
 def _mesh(name: str):
     from PIL import Image
 
     from engine.mesh import load_mesh
-    from engine.samples import procedural_texture, torus
+    from engine.samples import torus
 
     if name == "torus":
         return torus(segments=64, rings=32, texture_size=512)
@@ -51,7 +64,7 @@ def _mesh(name: str):
         from engine.uv import prepare_uv
 
         unwrapped, _ = prepare_uv(mesh, "unwrap", GLContext.create(), texture_size=1024)
-        return unwrapped.with_texture(procedural_texture(1024))
+        return unwrapped.with_texture(detailed_texture(1024))
     raise ValueError(f"unknown mesh {name!r}")
 
 
@@ -95,7 +108,7 @@ def coverage(glctx) -> list[dict]:
     return rows
 
 
-def agreement(glctx) -> list[dict]:
+def agreement(glctx, meshes: list[str]) -> list[dict]:
     from engine.backends.oracle import OracleBackend
     from engine.fill import surface_agreement
     from engine.texture import TextureParams, texture_mesh
@@ -108,7 +121,7 @@ def agreement(glctx) -> list[dict]:
         ("4 + fill (sequential)", 4, "auto", "sequential"),
     )
     rows = []
-    for name in ("spot", "truck", "torus", "teapot_textured"):
+    for name in meshes:
         mesh = _mesh(name)
         for label, views, fill, mode in runs:
             params = TextureParams(views=views, fill_views=fill, fill_mode=mode, **base)
@@ -172,6 +185,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("what", choices=("coverage", "agreement", "flops", "all"))
     ap.add_argument("--out", type=Path)
+    ap.add_argument("--meshes", default="spot,truck,torus,teapot_textured", help="for agreement")
     args = ap.parse_args()
     report: dict = {"machine": _common.machine()}
     if args.what in ("flops", "all"):
@@ -183,7 +197,7 @@ def main() -> int:
         if args.what in ("coverage", "all"):
             report["coverage"] = coverage(glctx)
         if args.what in ("agreement", "all"):
-            report["agreement"] = agreement(glctx)
+            report["agreement"] = agreement(glctx, args.meshes.split(","))
     if args.out:
         args.out.write_text(json.dumps(report, indent=2) + "\n")
     return 0

@@ -126,7 +126,7 @@ def measure_visibility(
         gbuf = rasterize(glctx, verts, mesh.faces, chunk, resolution, uv=mesh.uv, face_mask=valid)
         w = texel_weights(gbuf, size, power, min_weight=floor) * charts
         # a weight under fp16's range still marks the texel seen
-        weight[a : a + len(chunk)] = torch.where(w > 1e-6, w.clamp_min(1e-4), 0.0).half()
+        weight[a : a + len(chunk)] = torch.where(w > 1e-6, w.clamp(1e-4, 6e4), 0.0).half()
     return Visibility(size, candidates, weight, (weight > 0).any(0))
 
 
@@ -195,31 +195,26 @@ def plan_fill(
     if cap > 0 and int(seen.sum()) / total >= target:
         reason = "target"
     used = torch.zeros(len(visibility.candidates), dtype=torch.bool)
+    verts, valid = mesh.normalized_vertices(), mesh.valid_faces()
     while cap > 0 and len(cams) < cap and reason == "cap":
         unseen = visible & ~seen
-        gain = (visibility.weight.float() * unseen[None].float()).sum(1)
+        gain = visibility.weight[:, unseen].float().sum(1)
         gain[used] = -1.0
         best = int(gain.argmax())
         counts = int(((visibility.weight[best] > 0) & unseen).sum())
-        if counts / total < MIN_GAIN:
+        if gain[best] < 0 or counts / total < MIN_GAIN:
             reason = "no_gain"
             break
         used[best] = True
-        cam = visibility.candidates[best]
-        cam = replace(cam, weight=1.0, framing="full", center=(0.0, 0.0, 0.0))
+        cam = replace(visibility.candidates[best], weight=1.0, framing="full", center=(0.0, 0.0, 0.0))
         if zoom:
             cam = frame_view(glctx, mesh, cam, unseen, resolution, size)
-        gbuf = rasterize(
-            glctx,
-            mesh.normalized_vertices(),
-            mesh.faces,
-            [cam],
-            resolution,
-            uv=mesh.uv,
-            face_mask=mesh.valid_faces(),
-        )
+        gbuf = rasterize(glctx, verts, mesh.faces, [cam], resolution, uv=mesh.uv, face_mask=valid)
         now = seen_by(texel_weights(gbuf, size, power)) & visible
-        added.append(int((now & ~seen).sum()))
+        new = int((now & ~seen).sum())
+        if new == 0:  # framed, it sees nothing new after all: not worth a diffusion
+            continue
+        added.append(new)
         seen = seen | now
         cams.append(cam)
         if int(seen.sum()) / total >= target:
@@ -227,20 +222,28 @@ def plan_fill(
     return FillPlan(cams, added, start, seen, reason)
 
 
-def soft_mask(known: torch.Tensor, radius: float) -> torch.Tensor:
+def soft_mask(known: torch.Tensor, radius: float, within: torch.Tensor | None = None) -> torch.Tensor:
     """(N, 1, H, W) float in [0, 1]: a hard (N, H, W) bool mask blurred by a Gaussian of ``radius`` pixels
-    (sigma), exactly 1 well inside and 0 well outside, so a blend across its edge shows no seam."""
+    (sigma), exactly 1 well inside and 0 well outside, so a blend across its edge shows no seam. With
+    ``within`` (N, H, W) bool (the mesh's pixels), the blur is normalized over it and 0 outside it, so
+    the mask does not fade at the silhouette."""
+
+    def blur(x: torch.Tensor) -> torch.Tensor:
+        k = max(1, int(math.ceil(3 * radius)))
+        t = torch.arange(-k, k + 1, dtype=torch.float32, device=x.device)
+        g = torch.exp(-0.5 * (t / float(radius)) ** 2)
+        g = g / g.sum()
+        x = F.conv2d(F.pad(x, (k, k, 0, 0), mode="replicate"), g.view(1, 1, 1, -1))
+        return F.conv2d(F.pad(x, (0, 0, k, k), mode="replicate"), g.view(1, 1, -1, 1))
+
     x = known[:, None].float()
     if radius <= 0:
-        return x
-    sigma = float(radius)
-    k = max(1, int(math.ceil(3 * sigma)))
-    t = torch.arange(-k, k + 1, dtype=torch.float32)
-    g = torch.exp(-0.5 * (t / sigma) ** 2)
-    g = g / g.sum()
-    x = F.conv2d(F.pad(x, (k, k, 0, 0), mode="replicate"), g.view(1, 1, 1, -1))
-    x = F.conv2d(F.pad(x, (0, 0, k, k), mode="replicate"), g.view(1, 1, -1, 1))
-    x = x.clamp(0.0, 1.0)
+        return x if within is None else x * within[:, None]
+    if within is None:
+        x = blur(x).clamp(0.0, 1.0)
+    else:
+        inside = within[:, None].float()
+        x = torch.where(inside > 0, blur(x * inside) / blur(inside).clamp_min(1e-6), 0.0).clamp(0.0, 1.0)
     return torch.where(x > 0.999, 1.0, torch.where(x < 1e-3, 0.0, x))
 
 

@@ -369,7 +369,8 @@ def fill_cap(p: TextureParams) -> int:
     """The most fill views a job may add: ``fill_views``, or "auto": as many as the job's views (the
     UNet work of at most one diffusion pass; the picking stops earlier at ``fill_target``)."""
     if p.fill_views == "auto":
-        return int(p.views)
+        views = len(p.angles) if p.camera_layout == "list" and p.angles else int(p.views)
+        return min(views, int(BOUNDS["fill_views"][1]))
     return int(p.fill_views or 0)
 
 

@@ -337,7 +337,7 @@ class FillOutcome:
         after = int(self.seen_after.sum()) / total
         cell_mat = torch.full_like(self.cell_face, -1)
         inside = self.cell_face >= 0
-        cell_mat[inside] = torch.from_numpy(np.asarray(mesh.face_material, np.int64))[self.cell_face[inside]]
+        cell_mat[inside] = torch.from_numpy(face_materials(mesh))[self.cell_face[inside]]
         for entry in material_report:
             cells = self.visible & (cell_mat == int(entry["material"]))
             n = int(cells.sum())
@@ -345,6 +345,17 @@ class FillOutcome:
             entry["visible_coverage"] = int((self.seen_before & cells).sum()) / n if n else None
             entry["visible_coverage_after_fill"] = int((self.seen_after & cells).sum()) / n if n else None
         return {"visible_coverage": before, "visible_coverage_after_fill": after, **self.info}
+
+
+def face_materials(mesh: Mesh) -> np.ndarray:
+    """(F,) int64: each face's material as the materials report numbers them: a glTF scene's material
+    index (-1: none), else the mesh's own slot (an OBJ's ``usemtl`` order)."""
+    if mesh.scene is None:
+        return np.asarray(mesh.face_material, np.int64)
+    out = np.full(mesh.num_faces, -1, np.int64)
+    for m in mesh.scene.materials:
+        out[mesh.scene.material_faces(m)] = m
+    return out
 
 
 def _known_pixels(
@@ -360,20 +371,26 @@ def _known_pixels(
     mask softened by a Gaussian of one latent pixel. Returns them and the soft mask at image
     resolution (F, 1, H, W) on the CPU."""
     device = backend.device
-    n = gbuf.num_views
-    uv = gbuf.uv.to(device)
-    rgb = sample_texture(texture.to(device), uv)
-    seen = sample_texture(observed.to(device, torch.float32)[None], uv)[:, 0] > 0.5
-    hard = gbuf.mask.to(device) & seen
+    n, h = gbuf.num_views, gbuf.resolution
     scale = backend.vae_scale_factor
-    soft = soft_mask(hard, radius=float(max(1, scale)))
-    images = torch.where(gbuf.mask.to(device)[:, None], rgb, 0.5)
+    texture, seen_map = texture.to(device), observed.to(device, torch.float32)[None]
+    soft = torch.zeros(n, 1, h, h)
+
+    def encode(s: slice) -> torch.Tensor:
+        # per chunk of views, so the taps and images stay within the job's memory budget
+        uv, on = gbuf.uv[s].to(device), gbuf.mask[s].to(device)
+        hard = on & (sample_texture(seen_map, uv)[:, 0] > 0.5)
+        part = soft_mask(hard, radius=float(max(1, scale)), within=on)
+        soft[s] = part.cpu()  # by slice: a chunk retried after an out-of-memory writes the same rows
+        images = torch.where(on[:, None], sample_texture(texture, uv), 0.5)
+        return backend.encode(images).float()
+
     encoder = Chunker(n, params.view_chunk, device, budget=memory, stage="fill_encode")
     with torch.no_grad():
-        latents = encoder.map(lambda s: backend.encode(images[s]).float())
+        latents = encoder.map(encode)
     lat_mask = F.avg_pool2d(soft, scale) if scale > 1 else soft
     noise = torch.randn(latents.shape, generator=gen, device=device)
-    return KnownPixels(latents, lat_mask.to(device), noise), soft.cpu()
+    return KnownPixels(latents, lat_mask.to(device), noise), soft
 
 
 def fill_unseen(
@@ -436,6 +453,7 @@ def fill_unseen(
         "grid": size,
         "visible_texels": vis.count,
         "stopped": plan.reason,
+        "latent_texture_sizes": [],
     }
     lap("pick")
     # c. the known texture: the main views' own bake (only when there is something to paint)
@@ -462,6 +480,9 @@ def fill_unseen(
         lat_buf = rasterize(glctx, verts, target.faces, cams, latent_res, uv=target.uv, face_mask=valid)
         lat_w = view_weights(lat_buf.normal, lat_buf.mask, lat_buf.view_dirs, power=power)
         depth = depth_condition(fb.depth, fb.mask, latent_res).to(device)
+        # a zoomed view puts more pixels on each texel: its latent texture is finer by the zoom
+        zoom = max(cameras[0].half_extent / c.half_extent for c in cams) if cameras else 1.0
+        fill_latent = int(min(2048, max(latent_size, 4 * round(latent_size * zoom / 4))))
         offset = g * params.steps
         latents = multiview_diffusion(
             backend,
@@ -471,16 +492,19 @@ def fill_unseen(
             lat_buf,
             lat_w,
             depth,
-            latent_size,
+            fill_latent,
             lambda _s, i, _n, offset=offset: report("fill", offset + i, total),
             should_cancel,
             memory,
             known=known,
-            seed=params.seed + 1 + g,
+            seed=params.seed + 2 + g,  # the known noise draws from seed + 1
             stage="fill",
         )
+        lap("diffuse")
+        info["latent_texture_sizes"].append(fill_latent)
         decoder = Chunker(len(cams), params.view_chunk, device, budget=memory, stage="fill_decode")
         done_views.append(decode_views(backend, latents, decoder))
+        lap("decode")
         done_uv.append(fb.uv)
         # e. the fill view's own weight only where the main pass's texture was not kept
         w = view_weights(fb.normal, fb.mask, fb.view_dirs, power=power) * (1.0 - soft[:, 0])

@@ -89,7 +89,11 @@ def test_greedy_fill_views_see_what_one_front_view_missed(glctx, donut):
     after = int(plan.seen_after.sum()) / vis.count
     assert before < 0.6 and after >= 0.97 and plan.reason == "target"
     assert len(plan.cameras) <= 6 and all(n > 0 for n in plan.added)
-    assert plan.added == sorted(plan.added, reverse=True) or plan.added[0] == max(plan.added)
+    # the first pick is the candidate whose weight on the unseen texels is the largest
+    unseen = vis.visible & ~seen
+    gains = vis.weight[:, unseen].float().sum(1)
+    best = vis.candidates[int(gains.argmax())]
+    assert np.allclose(plan.cameras[0].direction, best.direction)
     # the first pick looks at the back, away from what the front saw
     assert plan.cameras[0].direction[2] < 0
     # nothing picked is wasted and the target stops it: a lower target takes fewer views
@@ -127,6 +131,17 @@ def test_a_zoomed_view_frames_the_hole_and_rasterizes_true_positions(glctx, donu
     assert hole_pixels(gbuf) > 1.5 * hole_pixels(full)
 
 
+def test_the_soft_mask_stays_on_its_device_and_does_not_fade_at_the_silhouette():
+    meta = soft_mask(torch.zeros(2, 16, 16, dtype=torch.bool, device="meta"), radius=8.0)
+    assert meta.device.type == "meta" and meta.shape == (2, 1, 16, 16)
+    # a mesh covering the left half, all of it known: known right up to its silhouette, 0 off it
+    on = torch.zeros(1, 64, 64, dtype=torch.bool)
+    on[:, :, :32] = True
+    soft = soft_mask(on, radius=4.0, within=on)[0, 0]
+    assert bool((soft[:, :32] == 1.0).all()) and bool((soft[:, 32:] == 0.0).all())
+    assert float(soft_mask(on, radius=4.0)[0, 0, 10, 31]) < 0.9  # unnormalized, it would fade
+
+
 def test_the_soft_mask_is_exact_inside_and_outside_and_ramps_across_the_edge():
     hard = torch.zeros(1, 64, 64, dtype=torch.bool)
     hard[:, :, :32] = True
@@ -139,6 +154,8 @@ def test_the_soft_mask_is_exact_inside_and_outside_and_ramps_across_the_edge():
 
 def test_fill_views_auto_is_the_view_count_and_draft_turns_it_off():
     assert fill_cap(TextureParams(prompt="x")) == 8  # standard: 8 views
+    listed = TextureParams(prompt="x", camera_layout="list", angles=[(0, 0), (180, 0), (90, 30)])
+    assert fill_cap(listed) == 3  # the views the layout makes
     assert fill_cap(TextureParams(prompt="x", quality="draft")) == 0
     assert fill_cap(TextureParams(prompt="x", quality="draft", fill_views=3)) == 3
     on = stage_work(TextureParams(prompt="x"))
@@ -163,6 +180,8 @@ def test_a_fill_job_reports_its_stage_views_and_is_deterministic(glctx, tiny, do
     assert len(m["fill"]["views"]) == len(a.fill_cameras) and all(
         v["texels_added"] > 0 for v in m["fill"]["views"]
     )
+    # the fill's batched ops run under the job's memory budget, chunked like the main pass's
+    assert {"fill_unet", "fill_decode", "fill_encode"} <= set(m["memory"]["stages"])
     b = texture_mesh(donut, params, backend=tiny, glctx=glctx)
     assert torch.equal(a.texture, b.texture) and torch.equal(a.fill_views, b.fill_views)
     other = texture_mesh(donut, TextureParams(prompt="a donut", seed=4, **FAST), backend=tiny, glctx=glctx)
@@ -184,6 +203,30 @@ def test_a_fill_job_reports_its_stage_views_and_is_deterministic(glctx, tiny, do
         & (views_png[..., 2] < 15)
     )
     assert orange.sum() >= len(a.fill_cameras) * 4 * 128  # a frame around every fill view
+
+
+@pytest.mark.parametrize(("mode", "scheduler"), [("sequential", "ddim"), ("joint", "euler")])
+def test_the_fill_runs_sequentially_and_with_other_schedulers(glctx, donut, mode, scheduler):
+    params = TextureParams(prompt="a donut", fill_mode=mode, scheduler=scheduler, **FAST)
+    backend = load_tiny(seed=0, scheduler=scheduler)
+    a = texture_mesh(donut, params, backend=backend, glctx=glctx)
+    assert len(a.fill_cameras) >= 2 and bool(torch.isfinite(a.fill_views).all())
+    assert a.metrics["fill"]["mode"] == mode and len(a.metrics["fill"]["latent_texture_sizes"]) == (
+        len(a.fill_cameras) if mode == "sequential" else 1
+    )
+    assert a.metrics["visible_coverage_after_fill"] > a.metrics["visible_coverage"]
+    b = texture_mesh(donut, params, backend=load_tiny(seed=0, scheduler=scheduler), glctx=glctx)
+    assert torch.equal(a.texture, b.texture)
+
+
+def test_scene_materials_are_numbered_as_the_materials_report_numbers_them(shared_meshes):
+    from engine.texture import face_materials
+
+    mesh = load_mesh(shared_meshes / "milk_truck" / "CesiumMilkTruck.glb")
+    mats = face_materials(mesh)
+    for m in mesh.scene.materials:
+        assert bool((mats[mesh.scene.material_faces(m)] == m).all())
+    assert set(np.unique(mats)) <= set(mesh.scene.materials) | {-1}
 
 
 def test_without_fill_views_the_texture_is_the_bake_of_the_jobs_views_alone(glctx, tiny, donut):
@@ -233,15 +276,20 @@ def test_the_oracle_fill_reproduces_the_reference_where_four_views_cannot(glctx)
             glctx, result.mesh, result.texture, mesh, directions=32, resolution=192
         )
         if fill:
-            # in the pixels it generated, a fill view shows the reference
+            # in the pixels it generated (texels the 4 views never saw), a fill view shows the reference
+            from engine.project import taps
             from engine.render import render_textured
 
+            target = result.mesh
+            verts = target.normalized_vertices()
+            main = rasterize(glctx, verts, target.faces, result.cameras, 192, uv=target.uv)
+            seen = seen_by(texel_weights(main, 192, 1.0))
+            fb = rasterize(glctx, verts, target.faces, result.fill_cameras, 192, uv=target.uv)
+            new = torch.zeros_like(fb.mask)
+            new[fb.mask] = ~seen[taps(fb.uv[fb.mask], 192, "nearest").index[:, 0]]
             ref = render_textured(glctx, mesh, result.fill_cameras, 192, lit=False)
-            fb = rasterize(
-                glctx, result.mesh.normalized_vertices(), result.mesh.faces, result.fill_cameras, 192
-            )
-            close = ((result.fill_views - ref).abs().amax(1) <= 0.1) & fb.mask
-            assert float(close.sum()) / float(fb.mask.sum()) > 0.9
+            close = ((result.fill_views - ref).abs().amax(1) <= 0.1) & new
+            assert int(new.sum()) > 500 and float(close.sum()) / float(new.sum()) > 0.9
     assert figures["4+fill"] >= figures["16"] - 0.02, figures
     assert figures["4"] < figures["16"] - 0.02, figures
 
