@@ -35,6 +35,12 @@ def main() -> None:
     ap.add_argument("--invert-steps", type=int, default=None, help="default 20 (or the preset's)")
     ap.add_argument("--invert-texture-size", type=int, default=256)
     ap.add_argument("--sh-order", type=int, default=1)
+    ap.add_argument(
+        "--fill-views",
+        default=None,
+        type=lambda t: t if t == "auto" else int(t),
+        help="fill views (default: the preset's; 0 for the figures from before the fill stage)",
+    )
     ap.add_argument("--no-write", action="store_true", help="skip timing write_outputs")
     args = ap.parse_args()
 
@@ -59,6 +65,7 @@ def main() -> None:
             quality=args.quality or "standard",
             sh_order=args.sh_order,
             invert_texture_size=args.invert_texture_size,
+            **({"fill_views": args.fill_views} if args.fill_views is not None else {}),
             **chosen,
         )
         t0 = time.perf_counter()
