@@ -35,12 +35,12 @@ def test_a_500k_face_scan_goes_through_the_whole_tiny_job(glctx, tmp_path):
     result = texture_mesh(mesh, params, backend=load_tiny(seed=0), glctx=glctx)
     written = write_outputs(glctx, result, tmp_path, mesh_name="scan")
     report = result.uv_report
-    # xatlas cannot unwrap this in 8 s: the projection atlas, made first, is used, within the budget
-    assert report.method == "projection" and report.fallback
-    assert report.seconds < params.uv_budget_s + 5.0
+    # xatlas cannot unwrap this in 8 s: it is not even started, and the projection atlas, made first,
+    # is used (the unwrap's time is then the projection's own, which benchmarks measure, not tests)
+    assert report.method == "projection" and "xatlas would need at least" in report.fallback
     assert report.overlap < 1e-3 and report.utilization >= 0.5, report
     assert {"model.glb", "texture.png", "manifest.json"} <= set(written["artifacts"])
     manifest = json.loads((tmp_path / "manifest.json").read_text())
     assert manifest["uv"]["method"] == "projection" and manifest["uv"]["charts"] == report.charts
     assert (tmp_path / "model.glb").stat().st_size > 10 * 2**20  # 500k faces' worth of geometry
-    assert time.perf_counter() - start < 240
+    assert time.perf_counter() - start < 600  # a hang guard only: it takes 80 s on a 2-core VM

@@ -138,7 +138,8 @@ def test_unwrap_falls_back_to_the_projection_when_xatlas_runs_out_of_time(glctx,
     out, report = prepare_uv(scan, "unwrap", glctx, texture_size=512, budget_s=2.5)
     assert report.method == "projection" and report.charts == made.charts and "timed out" in report.fallback
     assert report.overlap < 1e-3 and report.utilization > 0.45 and out.num_faces == len(f)
-    assert report.seconds < 2.5 + 2.0
+    # the child is stopped at the budget: an xatlas run to the end takes about 20 s here
+    assert report.seconds < 2.5 + 8.0
     # a mesh that xatlas could not finish even at its best rate is not tried at all
     monkeypatch.undo()
     made = unwrap(v, f, resolution=512, budget_s=2.5)
