@@ -96,6 +96,17 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '422':
+          description: 'the params, file or webhook cannot be used; among the codes
+            that depend on the file or the server rather than on this schema: unknown_material
+            and empty_selection (materials names what the file lacks; the problem''s
+            materials member lists what it has), too_many_variants (more looks than
+            the server''s MESHTEX_MAX_VARIANTS), duplicate_variant_names (two looks''
+            names equal regardless of case), idempotency_key_reused'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '429':
           description: rate limit, active-job cap or uploads in validation; see Retry-After
           content:
@@ -362,19 +373,14 @@ paths:
         required: true
         schema:
           type: string
-          description: an artifact's name
-          enum:
-          - grid.png
-          - manifest.json
-          - metrics.json
-          - model.glb
-          - model.usdz
-          - model.zip
-          - preview.png
-          - texture.png
-          - views.png
+          description: 'an artifact''s name: grid.png, manifest.json, metrics.json,
+            model.glb, model.usdz, model.zip, preview.png, texture.png, views.png,
+            or texture_<variant>.png'
+          pattern: ^(model\.glb|model\.zip|model\.usdz|texture\.png|preview\.png|views\.png|grid\.png|metrics\.json|manifest\.json|texture_[A-Za-z0-9][A-Za-z0-9_-]{0,63}\.png)$
           title: Name
-        description: an artifact's name
+        description: 'an artifact''s name: grid.png, manifest.json, metrics.json,
+          model.glb, model.usdz, model.zip, preview.png, texture.png, views.png, or
+          texture_<variant>.png'
       responses:
         '200':
           description: Successful Response
@@ -760,8 +766,61 @@ components:
           title: Eta S
       type: object
       title: Progress
+    Variant:
+      additionalProperties: false
+      description: 'One look of a job with variants: its name (the glTF variant, the
+        USD variant, the file names),
+
+        prompt, and optionally its own negative prompt and seed (unset: the job''s).'
+      properties:
+        name:
+          description: the look's name (letters, digits, '_' and '-', 1-64, starting
+            with a letter or digit), distinct in the job regardless of case
+          pattern: ^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$
+          title: Name
+          type: string
+        prompt:
+          description: what this look's texture should show
+          maxLength: 1000
+          minLength: 1
+          pattern: \S
+          title: Prompt
+          type: string
+        negative_prompt:
+          anyOf:
+          - maxLength: 1000
+            type: string
+          - type: 'null'
+          default: null
+          description: 'unset: the job''s negative prompt'
+          title: Negative Prompt
+        seed:
+          anyOf:
+          - maximum: 9223372036854775807
+            minimum: 0
+            type: integer
+          - type: 'null'
+          default: null
+          description: 'unset: the job''s seed'
+          title: Seed
+      required:
+      - name
+      - prompt
+      title: Variant
+      type: object
     TextureJobParams:
       additionalProperties: false
+      anyOf:
+      - properties:
+          prompt:
+            type: string
+        required:
+        - prompt
+      - properties:
+          variants:
+            type: array
+        required:
+        - variants
       description: The engine's texturing parameters (declared once, in engine.params)
         and the model to run.
       if:
@@ -772,18 +831,66 @@ components:
         - camera_layout
       properties:
         prompt:
-          description: what the texture should show
-          maxLength: 1000
-          minLength: 1
-          pattern: \S
+          anyOf:
+          - maxLength: 1000
+            minLength: 1
+            pattern: \S
+            type: string
+          - type: 'null'
+          default: null
+          description: what the texture should show (needed unless variants are given;
+            beside variants it is the first look, named 'default')
           title: Prompt
-          type: string
         negative_prompt:
           default: ''
           description: what the result should not show
           maxLength: 1000
           title: Negative Prompt
           type: string
+        variants:
+          anyOf:
+          - items:
+              $ref: '#/components/schemas/Variant'
+            maxItems: 16
+            minItems: 1
+            type: array
+          - type: 'null'
+          default: null
+          description: 'several looks in one job: the geometry work runs once, the
+            glb holds them as KHR_materials_variants (the first is the default), the
+            usdz as a variant set ''texture'', the zip one MTL and the png one texture
+            per look'
+          title: Variants
+        variant_alpha:
+          default: 0.0
+          description: 'how strongly the looks share their layout: at each denoising
+            step every look''s latent texture moves this share of the way to the looks''
+            mean (Alg. 1''s joint update; 0: independent looks, the same as separate
+            jobs with their seeds; 0.03 is Alg. 1''s alpha 0.97); a value over 0 also
+            starts every look from the first look''s noise'
+          maximum: 0.97
+          minimum: 0.0
+          title: Variant Alpha
+          type: number
+        materials:
+          anyOf:
+          - items:
+              anyOf:
+              - maxLength: 256
+                minLength: 1
+                type: string
+              - minimum: 0
+                type: integer
+            maxItems: 256
+            minItems: 1
+            type: array
+          - type: 'null'
+          default: null
+          description: texture only these materials (glTF material names or indices,
+            OBJ usemtl names); the others come back as they went in and are shown
+            to the model as known pixels
+          title: Materials
+          uniqueItems: true
         quality:
           anyOf:
           - enum:
@@ -1081,8 +1188,6 @@ components:
           - oracle
           title: Model
           type: string
-      required:
-      - prompt
       then:
         properties:
           angles:
@@ -1207,6 +1312,17 @@ components:
           - type: 'null'
           default: null
           title: Errors
+        materials:
+          anyOf:
+          - items:
+              additionalProperties: true
+              type: object
+            type: array
+          - type: 'null'
+          default: null
+          description: 'unknown_material and empty_selection: the materials the file
+            has, {index, name}'
+          title: Materials
       required:
       - type
       - title

@@ -40,6 +40,17 @@ class UnsafePathError(MeshError):
     code = "unsafe_path"
 
 
+class MaterialSelectionError(EngineError):
+    """A ``materials`` selection names a material the mesh does not have, or selects no face.
+    ``choices`` lists the (index, name) pairs the mesh has."""
+
+    code = "unknown_material"
+
+    def __init__(self, message: str, *, code: str | None = None, choices: list | None = None) -> None:
+        super().__init__(message, code=code)
+        self.choices = list(choices or [])
+
+
 class UVError(EngineError):
     """UVs are missing, unusable, or the unwrapper failed."""
 

@@ -74,6 +74,8 @@ def obj_zip_bytes(
     layout=None,
     textures: dict | None = None,
     geometry: Mesh | None = None,
+    variants: list | None = None,
+    keep: frozenset[int] | None = None,
 ) -> bytes:
     """A zip of ``stem``.obj, ``stem``.mtl and texture.png (1-based OBJ indices, v up UVs).
 
@@ -81,39 +83,69 @@ def obj_zip_bytes(
     and material slots, and the MTL each slot's other maps (copied into the zip) and values. With
     ``textures`` ({slot: (3, T, T)}), each slot's ``map_Kd`` names its own texture, baked in the UVs of
     ``geometry`` (the mesh as loaded); otherwise every slot's names texture.png on ``mesh``'s UVs.
+
+    ``variants`` ([(name, texture, textures)], the first being ``texture`` and ``textures``): one
+    more MTL per look, ``stem``_<name>.mtl, naming that look's own PNGs (the OBJ's ``mtllib`` names
+    the first look's; a viewer switches looks by loading another MTL). ``keep``: slots that keep their
+    own MTL block and maps (a ``materials`` selection's others).
     """
+    if not textures and (mesh.uv is None or not np.isfinite(mesh.uv).all()):
+        raise ValueError("mesh must have complete UVs to export a textured OBJ")
+    geo = geometry if textures and geometry is not None else mesh
+
+    def look_files(texture, textures, prefix: str) -> tuple[str, dict]:
+        """One look's MTL text and {file name: image}."""
+        if layout is None:
+            name = f"{prefix}texture.png"
+            mtl = f"newmtl meshtex\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nd 1\nillum 1\nmap_Kd {name}\n"
+            return mtl, {name: texture}
+        from engine.obj import mtl_text
+
+        if textures:
+            first = {}  # slots that share a texture share its file
+            for slot in sorted(textures):
+                first.setdefault(id(textures[slot]), slot)
+            names = {slot: f"{prefix}texture_{first[id(textures[slot])]}.png" for slot in sorted(textures)}
+            images = {names[slot]: textures[slot] for slot in names}
+        else:
+            slots = [i for i in range(len(mesh.materials)) if i not in (keep or ())]
+            names = dict.fromkeys(slots, f"{prefix}texture.png")
+            images = {f"{prefix}texture.png": texture}
+        return mtl_text(geo, layout, names), images
+
     if layout is None:
-        if mesh.uv is None or not np.isfinite(mesh.uv).all():
-            raise ValueError("mesh must have complete UVs to export a textured OBJ")
         lines = [f"mtllib {stem}.mtl", "o meshtex"]
         lines += [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in mesh.vertices]
         lines += [f"vt {u:.9g} {v:.9g}" for u, v in mesh.uv]
         lines.append("usemtl meshtex")
         lines += [f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in (mesh.faces + 1)]
-        mtl = "newmtl meshtex\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nd 1\nillum 1\nmap_Kd texture.png\n"
-        images = {"texture.png": texture}
         obj, files = "\n".join(lines) + "\n", {}
     else:
-        from engine.obj import mtl_text, obj_text
+        from engine.obj import obj_text
 
-        geo = geometry if textures and geometry is not None else mesh
-        if not textures and (mesh.uv is None or not np.isfinite(mesh.uv).all()):
-            raise ValueError("mesh must have complete UVs to export a textured OBJ")
-        if textures:
-            first = {}  # slots that share a texture share its file
-            for slot in sorted(textures):
-                first.setdefault(id(textures[slot]), slot)
-            names = {slot: f"texture_{first[id(textures[slot])]}.png" for slot in sorted(textures)}
-            images = {names[slot]: textures[slot] for slot in names}
-        else:
-            names = dict.fromkeys(range(len(mesh.materials)), "texture.png")
-            images = {"texture.png": texture}
-        obj, mtl = obj_text(geo, layout, mtllib=f"{stem}.mtl"), mtl_text(geo, layout, names)
-        files = {name: data for name, data in layout.files.items() if name not in images}
+        obj = obj_text(geo, layout, mtllib=f"{stem}.mtl")
+    mtl, images = look_files(texture, textures, "")
+    mtls = {f"{stem}.mtl": mtl}
+    for name, look_texture, look_textures in (variants or [])[:]:
+        text, more = look_files(look_texture, look_textures, f"{name}_")
+        mtls[f"{stem}_{name}.mtl"] = text
+        images.update(more)
+    files = {} if layout is None else {n: d for n, d in layout.files.items() if n not in images}
+    if layout is not None:  # a kept slot's own map_Kd goes with it
+        from engine.obj import map_file
+
+        for slot in range(len(mesh.materials)):
+            if slot in (textures or {}) or (not textures and slot not in (keep or ())):
+                continue
+            for line in layout.mtl.get(mesh.materials[slot].name, []):
+                ref = map_file(line)
+                if ref in layout.kd_files and ref not in images:
+                    files[ref] = layout.kd_files[ref]
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
         zf.writestr(f"{stem}.obj", obj)
-        zf.writestr(f"{stem}.mtl", mtl)
+        for name, text in mtls.items():
+            zf.writestr(name, text)
         for name, image in images.items():
             zf.writestr(name, png_bytes(texture_image(image)))
         for name, data in files.items():
@@ -128,6 +160,9 @@ def obj_structure(result) -> dict:
         return {}
     if mesh.scene is None and result.material_textures and result.source is not None:
         return {"layout": mesh.obj, "textures": result.material_textures, "geometry": result.source}
+    chosen = getattr(result, "chosen_materials", None)
+    if chosen is not None:
+        return {"layout": mesh.obj, "keep": frozenset(range(len(mesh.materials))) - chosen}
     return {"layout": mesh.obj}
 
 
@@ -137,6 +172,7 @@ def scene_glb_bytes(
     *,
     plan=None,
     atlas: torch.Tensor | np.ndarray | None = None,
+    variants: list | None = None,
 ) -> bytes:
     """The input binary glTF of ``scene`` (:class:`engine.scene.SceneMap`) as an edit.
 
@@ -147,10 +183,10 @@ def scene_glb_bytes(
     kept), and its material pointed at the atlas (a copy of the material when other primitives still
     use it with their own UVs). Every other node, mesh, primitive, material property, extension,
     animation and skin is the input's; the input's binary buffer is kept byte for byte, new data is
-    appended after it."""
+    appended after it. ``variants`` ([(name, {material: texture, "atlas": atlas})], the first being
+    ``textures`` and ``atlas``) adds every look as a ``KHR_materials_variants`` variant."""
     import copy
     import json
-    import struct
 
     from pygltflib import GLTF2
 
@@ -160,33 +196,12 @@ def scene_glb_bytes(
     doc = json.loads(json_chunk)  # edited as JSON, so every value and default stays as it was written
     reader = GLTF2.from_json(json_chunk.decode("utf-8"))  # only to read accessors
     out = bytearray(blob)
-    buffers = doc.setdefault("buffers", [])
-    if not buffers:
-        buffers.append({"byteLength": 0})
+    append, add_texture = _appenders(doc, out)
 
     def listed(key: str) -> list:
         return doc.setdefault(key, [])
 
-    def append(data: bytes, *, stride: int | None = None, target: int | None = None) -> int:
-        out.extend(b"\x00" * (-len(out) % 4))
-        view = {"buffer": 0, "byteOffset": len(out), "byteLength": len(data)}
-        if stride is not None:
-            view["byteStride"] = stride
-        if target is not None:
-            view["target"] = target
-        listed("bufferViews").append(view)
-        out.extend(data)
-        return len(doc["bufferViews"]) - 1
-
-    samplers = listed("samplers")
-    samplers.append({"magFilter": 9729, "minFilter": 9987, "wrapS": 10497, "wrapT": 10497})
-    sampler = len(samplers) - 1
-
-    def add_texture(texture, name: str) -> int:
-        view = append(png_bytes(texture_image(texture)))
-        listed("images").append({"bufferView": view, "mimeType": "image/png", "name": name})
-        listed("textures").append({"sampler": sampler, "source": len(doc["images"]) - 1})
-        return len(doc["textures"]) - 1
+    pointed: dict[int, object] = {}  # material -> the key of its generated texture in a look
 
     def point(mat: dict, texture: int, texcoord: int) -> None:
         pbr = mat.setdefault("pbrMetallicRoughness", {})
@@ -202,6 +217,7 @@ def scene_glb_bytes(
         if id(texture) not in added:
             added[id(texture)] = add_texture(texture, f"meshtex {mat.get('name') or material}")
         point(mat, added[id(texture)], int(old.get("texCoord", 0)))
+        pointed[material] = material
 
     unwrapped = [k for k, p in enumerate(plan.primitives) if p.mode == "unwrap"] if plan else []
     if unwrapped and atlas is not None:
@@ -272,11 +288,22 @@ def scene_glb_bytes(
                 else:
                     mat_index = info.material
                 point(materials[mat_index], atlas_index, p.texcoord)
+                pointed[mat_index] = "atlas"
                 atlas_material[key] = mat_index
             prim["material"] = atlas_material[key]
 
+    if variants:
+        add_variants(doc, append, add_texture, pointed, variants)
+    return pack_glb(doc, out)
+
+
+def pack_glb(doc: dict, out: bytearray) -> bytes:
+    """A binary glTF of the JSON ``doc`` and the one buffer ``out`` (padded, its length set)."""
+    import json
+    import struct
+
     out.extend(b"\x00" * (-len(out) % 4))
-    buffers[0]["byteLength"] = len(out)
+    doc["buffers"][0]["byteLength"] = len(out)
     body = json.dumps(doc, separators=(",", ":")).encode("utf-8")
     body += b" " * (-len(body) % 4)
     total = 12 + 8 + len(body) + 8 + len(out)
@@ -289,3 +316,100 @@ def scene_glb_bytes(
             bytes(out),
         ]
     )
+
+
+VARIANTS_EXT = "KHR_materials_variants"
+
+
+def add_variants(doc: dict, append, add_texture, pointed: dict[int, object], variants: list) -> None:
+    """``KHR_materials_variants`` in a glTF document being written: one named variant per look of
+    ``variants`` ([(name, {key: (3, T, T) texture})], the first being the document's own materials).
+    ``pointed`` maps each material that got a generated base colour to its texture's key. Every other
+    look gets a copy of each such material with its own image; every primitive using one is mapped,
+    variant by variant. Geometry, and the materials no look textures, are stored once."""
+    import copy
+
+    materials = doc["materials"]
+    # an input's own variants would map primitives to looks this job does not have: they go
+    for mesh in doc.get("meshes") or []:
+        for prim in mesh.get("primitives") or []:
+            (prim.get("extensions") or {}).pop(VARIANTS_EXT, None)
+            if prim.get("extensions") == {}:
+                del prim["extensions"]
+    per_look: dict[int, list[int]] = {m: [m] for m in pointed}
+    for name, textures in variants[1:]:
+        made: dict[int, int] = {}  # one image per texture of the look
+        for m, key in sorted(pointed.items(), key=lambda kv: kv[0]):
+            texture = textures[key]
+            if id(texture) not in made:
+                made[id(texture)] = add_texture(texture, f"meshtex {name} {materials[m].get('name') or m}")
+            mat = copy.deepcopy(materials[m])
+            mat["name"] = f"{materials[m].get('name') or f'material_{m}'} ({name})"
+            mat["pbrMetallicRoughness"]["baseColorTexture"]["index"] = made[id(texture)]
+            materials.append(mat)
+            per_look[m].append(len(materials) - 1)
+    for mesh in doc.get("meshes") or []:
+        for prim in mesh.get("primitives") or []:
+            m = prim.get("material")
+            if m in per_look:
+                mappings = [{"material": mat, "variants": [v]} for v, mat in enumerate(per_look[m])]
+                prim.setdefault("extensions", {})[VARIANTS_EXT] = {"mappings": mappings}
+    doc.setdefault("extensions", {})[VARIANTS_EXT] = {"variants": [{"name": n} for n, _ in variants]}
+    used = doc.setdefault("extensionsUsed", [])
+    if VARIANTS_EXT not in used:
+        used.append(VARIANTS_EXT)
+
+
+def variants_glb_bytes(mesh: Mesh, looks: list, *, name: str = "meshtex") -> bytes:
+    """:func:`glb_bytes` of the first look with every look of ``looks`` ([(name, (3, T, T) texture)])
+    as a ``KHR_materials_variants`` variant."""
+    import json
+
+    from engine.scene import _glb_parts
+
+    json_chunk, blob = _glb_parts(glb_bytes(mesh, looks[0][1], name=f"{name} ({looks[0][0]})"))
+    doc = json.loads(json_chunk)
+    out = bytearray(blob)
+    append, add_texture = _appenders(doc, out)
+    pointed = {m: "texture" for m, mat in enumerate(doc.get("materials") or []) if _base_texture(mat)}
+    pack = [(look, {"texture": texture}) for look, texture in looks]
+    add_variants(doc, append, add_texture, pointed, pack)
+    return pack_glb(doc, out)
+
+
+def _base_texture(mat: dict) -> dict | None:
+    return (mat.get("pbrMetallicRoughness") or {}).get("baseColorTexture")
+
+
+def _appenders(doc: dict, out: bytearray):
+    """(append(data, stride, target) -> bufferView, add_texture(texture, name) -> texture index) that
+    write into ``doc`` and its buffer ``out``."""
+
+    def listed(key: str) -> list:
+        return doc.setdefault(key, [])
+
+    if not doc.get("buffers"):
+        doc["buffers"] = [{"byteLength": 0}]
+
+    def append(data: bytes, *, stride: int | None = None, target: int | None = None) -> int:
+        out.extend(b"\x00" * (-len(out) % 4))
+        view = {"buffer": 0, "byteOffset": len(out), "byteLength": len(data)}
+        if stride is not None:
+            view["byteStride"] = stride
+        if target is not None:
+            view["target"] = target
+        listed("bufferViews").append(view)
+        out.extend(data)
+        return len(doc["bufferViews"]) - 1
+
+    samplers = listed("samplers")
+    samplers.append({"magFilter": 9729, "minFilter": 9987, "wrapS": 10497, "wrapT": 10497})
+    sampler = len(samplers) - 1
+
+    def add_texture(texture, name: str) -> int:
+        view = append(png_bytes(texture_image(texture)))
+        listed("images").append({"bufferView": view, "mimeType": "image/png", "name": name})
+        listed("textures").append({"sampler": sampler, "source": len(doc["images"]) - 1})
+        return len(doc["textures"]) - 1
+
+    return append, add_texture

@@ -370,3 +370,37 @@ def validate_mesh(mesh: Mesh, limits: MeshLimits) -> None:
         raise MeshError("the mesh has non-finite (NaN or infinite) coordinates", code="non_finite")
     if not mesh.valid_faces().any():
         raise MeshError("every face of the mesh has zero area", code="zero_area")
+
+
+def material_choices(mesh: Mesh) -> list[tuple[int, str]]:
+    """What a ``materials`` selection may name, as (index, name): a glTF scene's materials that its
+    primitives use (glTF material indices), else the mesh's slots (an OBJ's ``usemtl`` order)."""
+    if mesh.scene is not None:
+        return [(m, str(mesh.scene.material_names.get(m, ""))) for m in mesh.scene.materials]
+    return [(i, m.name) for i, m in enumerate(mesh.materials)]
+
+
+def select_materials(choices: list[tuple[int, str]], selection) -> set[int]:
+    """The material indices a ``materials`` selection (names or indices) picks from ``choices``.
+    Raises :class:`MaterialSelectionError`: ``unknown_material`` naming what the mesh has."""
+    from engine.errors import MaterialSelectionError
+
+    by_name: dict[str, set[int]] = {}
+    for index, name in choices:
+        by_name.setdefault(name, set()).add(index)  # a name several materials share picks them all
+    indices = {index for index, _ in choices}
+    picked, unknown = set(), []
+    for item in selection:
+        if isinstance(item, int) and not isinstance(item, bool) and item in indices:
+            picked.add(item)
+        elif isinstance(item, str) and item in by_name:
+            picked |= by_name[item]
+        else:
+            unknown.append(item)
+    if unknown:
+        listed = ", ".join(f"{i}: {n!r}" for i, n in choices) or "none"
+        raise MaterialSelectionError(
+            f"materials names {unknown!r}, which the mesh does not have; it has {listed}",
+            choices=choices,
+        )
+    return picked

@@ -7,6 +7,7 @@ Materials' base colours (``Kd`` times ``map_Kd``) are read through trimesh's MTL
 
 from __future__ import annotations
 
+import contextlib
 import re
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -79,6 +80,8 @@ class ObjLayout:
     objects, groups: the ``o`` and ``g`` names in order of first use ("" before any). face_object,
     face_group: (F,) int64 indices into them. mtl: {material name: the MTL block's lines after
     ``newmtl``}. files: {relative name: bytes} of the maps those blocks name besides ``map_Kd``.
+    kd_files: the same for their ``map_Kd`` files (read only when textures are; a ``materials``
+    selection's other slots keep them).
     """
 
     objects: tuple[str, ...]
@@ -88,6 +91,7 @@ class ObjLayout:
     mtl: dict = field(default_factory=dict)
     files: dict = field(default_factory=dict, repr=False)
     notes: tuple[str, ...] = ()  # what the reader tolerated (the manifest lists them)
+    kd_files: dict = field(default_factory=dict, repr=False)
 
 
 def _index(token: str, count: int, what: str) -> int:
@@ -407,10 +411,19 @@ def load_obj(path: Path, resolver, name: str, *, limits=None):
             mtl_materials.update(tobj.parse_mtl(mtl_text, resolver=once if textures else None))
         except Image.DecompressionBombError as exc:  # Pillow's own cap, twice the pixel limit
             raise MeshError(f"a texture of {lib!r} is too large: {exc}", code="image_too_large") from exc
+    kd_files: dict[str, bytes] = {}
+    wanted = limits is None or limits.textures
     for lines in blocks.values():
         for line in lines:
             ref = map_file(line)
-            if ref and line.split()[0].lower() != "map_kd" and ref not in files:
+            kd = bool(ref) and line.split()[0].lower() == "map_kd"
+            inside = (
+                bool(ref) and not re.search(r"(^|/)\.\.(/|$)", ref) and not PurePosixPath(ref).is_absolute()
+            )
+            if kd and wanted and inside and ref not in kd_files:
+                with contextlib.suppress(Exception):  # a missing map: the slot keeps its line, as before
+                    kd_files[ref] = resolver.get(ref)
+            if ref and not kd and ref not in files:
                 if re.search(r"(^|/)\.\.(/|$)", ref) or PurePosixPath(ref).is_absolute():
                     continue
                 try:
@@ -449,6 +462,7 @@ def load_obj(path: Path, resolver, name: str, *, limits=None):
         blocks,
         files,
         notes,
+        kd_files,
     )
     return Mesh(
         vertices=vertices,

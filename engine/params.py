@@ -5,9 +5,12 @@ descriptions. No torch, so the service validates and publishes requests with the
 from __future__ import annotations
 
 import math
+import re
+from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic_core import PydanticCustomError
 
 from engine.errors import ParamError
 
@@ -34,6 +37,22 @@ ARTIFACTS: dict[str, str] = {
     "metrics.json": "application/json",
     "manifest.json": "application/json",
 }
+# a job with variants also writes each look's texture as texture_<name>.png
+VARIANT_TEXTURE = r"texture_[A-Za-z0-9][A-Za-z0-9_-]{0,63}\.png"
+ARTIFACT_NAME = "^(" + "|".join(re.escape(n) for n in ARTIFACTS) + "|" + VARIANT_TEXTURE + ")$"
+
+
+def artifact_media_type(name: str) -> str | None:
+    """The media type of an artifact name a job may write, or None for a name no job writes."""
+    if name in ARTIFACTS:
+        return ARTIFACTS[name]
+    return "image/png" if re.fullmatch(VARIANT_TEXTURE, name) else None
+
+
+def variant_texture_name(look: str) -> str:
+    return f"texture_{look}.png"
+
+
 # the stages of a texturing job in order, as its progress names them (texture_mesh reports the middle ones)
 JOB_STAGES = ("load", "uv", "cameras", "rasterize", "diffuse", "invert", "fill", "bake", "export")
 
@@ -90,8 +109,12 @@ BOUNDS: dict[str, tuple[float, float]] = {  # name: (low, high), inclusive
     "fill_views": (0, 32),
     "fill_target": (0.5, 1.0),
     "fill_candidates": (8, 256),
+    "variant_alpha": (0.0, 0.97),
 }
 MAX_PROMPT = 1000
+MAX_VARIANTS = 16  # the engine's bound; a server's MESHTEX_MAX_VARIANTS (default 8) may be lower
+MAX_MATERIALS = 256
+VARIANT_NAME = r"^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$"  # a file name part, a USD variant name too
 
 # A job's memory budget: the peak that the worker process's memory on its device may reach during a job,
 # the resident model included (a worker setting, MESHTEX_MEMORY_BUDGET; "auto" = these). CUDA: standard
@@ -143,6 +166,8 @@ FillMode = Literal[FILL_MODES]  # type: ignore[valid-type]
 OutputFormat = Literal[OUTPUT_FORMATS]  # type: ignore[valid-type]
 NOT_BLANK = r"\S"  # a prompt has a character other than white space
 Prompt = Annotated[str, Field(min_length=1, max_length=MAX_PROMPT, pattern=NOT_BLANK)]
+MaterialName = Annotated[str, Field(min_length=1, max_length=256)]
+MaterialIndex = Annotated[int, Field(ge=0, strict=True)]  # strict: true is not material 1
 NegativePrompt = Annotated[str, Field(max_length=MAX_PROMPT, description="what the result should not show")]
 
 
@@ -191,6 +216,43 @@ class RaisesParamError:
             raise ParamError(f"invalid {type(self).__name__}: {detail}", errors=errors) from None
 
 
+@dataclass(frozen=True)
+class LookSpec:
+    """One look to texture: name, prompt, negative prompt and seed (the job's where the variant has none)."""
+
+    name: str
+    prompt: str
+    negative_prompt: str
+    seed: int
+
+
+class Variant(Params):
+    """One look of a job with variants: its name (the glTF variant, the USD variant, the file names),
+    prompt, and optionally its own negative prompt and seed (unset: the job's)."""
+
+    name: str = Field(
+        pattern=VARIANT_NAME,
+        description="the look's name (letters, digits, '_' and '-', 1-64, starting with a letter or "
+        "digit), distinct in the job regardless of case",
+    )
+    prompt: Prompt = Field(description="what this look's texture should show")
+    negative_prompt: str | None = Field(
+        default=None, max_length=MAX_PROMPT, description="unset: the job's negative prompt"
+    )
+    seed: int | None = Field(default=None, ge=0, le=2**63 - 1, description="unset: the job's seed")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _from_text(cls, data: Any) -> Any:
+        """``"NAME=PROMPT"`` (the CLI's ``--variant``) is ``{"name": NAME, "prompt": PROMPT}``."""
+        if isinstance(data, str):
+            name, sep, prompt = data.partition("=")
+            if not sep:
+                raise ValueError(f"a variant is NAME=PROMPT, got {data[:80]!r}")
+            return {"name": name.strip(), "prompt": prompt.strip()}
+        return data
+
+
 class TextureFields(Params):
     """The texturing parameters a job may set, as the caller gives them (preset fields may be unset)."""
 
@@ -199,11 +261,43 @@ class TextureFields(Params):
         json_schema_extra={
             "if": {"properties": {"camera_layout": {"const": "list"}}, "required": ["camera_layout"]},
             "then": {"properties": {"angles": {"type": "array", "minItems": 1}}, "required": ["angles"]},
+            "anyOf": [
+                {"required": ["prompt"], "properties": {"prompt": {"type": "string"}}},
+                {"required": ["variants"], "properties": {"variants": {"type": "array"}}},
+            ],
         },
     )
 
-    prompt: Prompt = Field(description="what the texture should show")
+    prompt: Prompt | None = Field(
+        default=None,
+        description="what the texture should show (needed unless variants are given; beside variants "
+        "it is the first look, named 'default')",
+    )
     negative_prompt: NegativePrompt = ""
+    variants: tuple[Variant, ...] | None = Field(
+        default=None,
+        min_length=1,
+        max_length=MAX_VARIANTS,
+        description="several looks in one job: the geometry work runs once, the glb holds them as "
+        "KHR_materials_variants (the first is the default), the usdz as a variant set 'texture', the "
+        "zip one MTL and the png one texture per look",
+    )
+    variant_alpha: float = _b(
+        "variant_alpha",
+        "how strongly the looks share their layout: at each denoising step every look's latent "
+        "texture moves this share of the way to the looks' mean (Alg. 1's joint update; 0: "
+        "independent looks, the same as separate jobs with their seeds; 0.03 is Alg. 1's alpha 0.97); "
+        "a value over 0 also starts every look from the first look's noise",
+        0.0,
+    )
+    materials: tuple[MaterialName | MaterialIndex, ...] | None = Field(
+        default=None,
+        min_length=1,
+        max_length=MAX_MATERIALS,
+        json_schema_extra={"uniqueItems": True},
+        description="texture only these materials (glTF material names or indices, OBJ usemtl "
+        "names); the others come back as they went in and are shown to the model as known pixels",
+    )
     quality: Quality | None = Field(
         default=None,
         description="preset for steps, views, resolution, invert_steps, texture_size, "
@@ -295,8 +389,32 @@ class TextureFields(Params):
         "always written, and the job lists only what was written",
     )
 
+    def look_specs(self) -> list[LookSpec]:
+        """The job's looks in order: the prompt (named 'default' when variants are given too), then
+        each variant. One look without variants."""
+        looks = []
+        if self.prompt is not None:
+            looks.append(LookSpec("default", self.prompt, self.negative_prompt, self.seed))
+        for v in self.variants or ():
+            neg = self.negative_prompt if v.negative_prompt is None else v.negative_prompt
+            looks.append(LookSpec(v.name, v.prompt, neg, self.seed if v.seed is None else v.seed))
+        return looks
+
     @model_validator(mode="after")
     def _consistent(self) -> TextureFields:
+        if self.prompt is None and not self.variants:
+            raise ValueError("a prompt or variants are needed")
+        if self.variants:
+            names = [v.name.casefold() for v in self.look_specs()]
+            if len(set(names)) != len(names):  # a type of its own: a JSON schema cannot say it
+                raise PydanticCustomError(
+                    "duplicate_variant_names",
+                    "variant names must be distinct regardless of case (a prompt beside them is "
+                    "'default'), got {names}",
+                    {"names": [v.name for v in self.look_specs()]},
+                )
+        if self.materials is not None and len(set(self.materials)) != len(self.materials):
+            raise ValueError(f"materials must not repeat, got {list(self.materials)}")
         if len(set(self.outputs)) != len(self.outputs):
             raise ValueError(f"outputs must not repeat a format, got {list(self.outputs)}")
         if self.camera_layout == "list" and not self.angles:
@@ -374,14 +492,15 @@ def fill_cap(p: TextureParams) -> int:
     return int(p.fill_views or 0)
 
 
-def fill_work(p: TextureParams) -> float:
-    """The fill stage's units: the visibility rasterization of the candidates, then at most
-    :func:`fill_cap` views through every step and two decodes (0 when the fill is off)."""
+def fill_work(p: TextureParams, looks: int = 1) -> float:
+    """The fill stage's units: the visibility rasterization of the candidates (once: geometry), then,
+    for each of ``looks``, at most :func:`fill_cap` views through every step and two decodes (0 when
+    the fill is off)."""
     cap = fill_cap(p)
     if cap == 0:
         return 0.0
     mp = p.resolution * p.resolution / 1e6
-    return 0.1 * (p.fill_candidates + p.views) * mp + cap * (p.steps + 2) * mp
+    return 0.1 * (p.fill_candidates + p.views) * mp + looks * cap * (p.steps + 2) * mp
 
 
 def stage_work(p: TextureParams) -> dict[str, float]:
@@ -390,17 +509,19 @@ def stage_work(p: TextureParams) -> dict[str, float]:
     stage's seconds per unit for its model)."""
     mp = p.resolution * p.resolution / 1e6
     texture = (p.texture_size / 1024) ** 2
+    looks = len(p.look_specs())  # the geometry stages run once, the model's stages once per look
     inversion = (p.invert_steps if p.invert else 0) * p.views * mp
     work = {
         "load": 1.0,
         "uv": 1.0,
         "cameras": 0.0,
-        "rasterize": p.views * mp,
-        "diffuse": p.steps * p.views * mp,
-        "invert": inversion + 2 * p.views * mp,  # the decodes before and after
-        "fill": fill_work(p),
-        "bake": p.views * mp + texture,
-        "export": 1.0 + texture,
+        # with materials, the kept parts' views are encoded here too
+        "rasterize": p.views * mp * (2 if p.materials is not None else 1),
+        "diffuse": looks * p.steps * p.views * mp,
+        "invert": looks * (inversion + 2 * p.views * mp),  # the decodes before and after
+        "fill": fill_work(p, looks),
+        "bake": looks * (p.views * mp + texture),
+        "export": 1.0 + looks * texture,
     }
     assert tuple(work) == JOB_STAGES
     return work

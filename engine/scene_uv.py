@@ -114,11 +114,13 @@ def plan_scene_uv(
     *,
     texture_size: int = 1024,
     budget_s: float = UNWRAP_BUDGET_S,
+    only: set[int] | None = None,
 ) -> SceneUV:
     """Decide and build the output UVs of ``mesh`` (a flattened glTF scene, ``mesh.scene`` set).
 
     An unwrapped primitive's atlas UVs become its next TEXCOORD set; the atlas is xatlas's when it
-    finishes within ``budget_s``, else a projection atlas (:func:`engine.uv.unwrap`).
+    finishes within ``budget_s``, else a projection atlas (:func:`engine.uv.unwrap`). With ``only``
+    (glTF material indices) every primitive of another material is left as it was ("none").
     """
     if mode not in UV_MODES:
         raise ValueError(f"uv mode must be one of {UV_MODES}, got {mode!r}")
@@ -126,7 +128,11 @@ def plan_scene_uv(
     if scene is None:
         raise ValueError("mesh must be a glTF scene (mesh.scene is None)")
     decisions = [
-        _decide(mesh, k, mode, glctx) if scene.first_instance(k) is not None else ("none", "no node uses it")
+        ("none", "its material is not among the materials asked for")
+        if only is not None and scene.primitives[k].material not in only
+        else _decide(mesh, k, mode, glctx)
+        if scene.first_instance(k) is not None
+        else ("none", "no node uses it")
         for k in range(len(scene.primitives))
     ]
     unwrap = [k for k, (m, _) in enumerate(decisions) if m == "unwrap"]
@@ -192,10 +198,12 @@ def plan_scene_uv(
     return SceneUV(tuple(plans), atlas_report, corner, target)
 
 
-def obj_material_uv(mesh: Mesh) -> SceneUV:
+def obj_material_uv(mesh: Mesh, only: set[int] | None = None) -> SceneUV:
     """The output UVs of a multi-material OBJ: each slot bakes its own texture in the file's own UVs
-    (faces without UVs stay untextured)."""
+    (faces without UVs, and with ``only`` the slots not in it, stay untextured)."""
     uv = np.nan_to_num(mesh.uv, nan=0.0)[mesh.faces].astype(np.float32)
     has = np.isfinite(mesh.uv[mesh.faces]).all(axis=(1, 2))
+    if only is not None:
+        has &= np.isin(mesh.face_material, sorted(only))
     target = np.where(has, mesh.face_material, UNTEXTURED).astype(np.int64)
     return SceneUV((), None, uv, target)

@@ -6,6 +6,7 @@ It reads top to bottom: check inputs, then the numbered stages, the denoising lo
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable
@@ -19,7 +20,7 @@ from engine.backends.base import DiffusionBackend, ViewSet, depth_condition
 from engine.bake import fit_texture
 from engine.cameras import Camera, make_cameras
 from engine.chunks import Chunker, MemoryBudget, slices
-from engine.errors import CanceledError, ParamError
+from engine.errors import CanceledError, MaterialSelectionError, ParamError
 from engine.fill import (
     candidate_cameras,
     grid_size,
@@ -29,10 +30,19 @@ from engine.fill import (
     soft_mask,
     texel_weights,
 )
-from engine.mesh import Mesh
-from engine.params import JOB_STAGES, OUTPUT_ARTIFACTS, OUTPUT_FORMATS, TextureParams, fill_cap
+from engine.mesh import Mesh, material_choices, select_materials
+from engine.params import (
+    JOB_STAGES,
+    OUTPUT_ARTIFACTS,
+    OUTPUT_FORMATS,
+    LookSpec,
+    TextureParams,
+    fill_cap,
+    variant_texture_name,
+)
 from engine.project import SHProjector, SHTexture, psnr, sample_texture, splat, taps, view_weights
 from engine.raster import GBuffers, GLContext, rasterize, rasterize_uv
+from engine.render import material_colors
 from engine.scene_uv import ATLAS, UNTEXTURED, SceneUV, obj_material_uv, plan_scene_uv
 from engine.uv import UVReport, prepare_uv
 
@@ -41,6 +51,7 @@ CancelCheck = Callable[[], bool]
 MAX_SHARED_OVERLAP = 0.02  # share of texels two materials' own UVs may both cover and still share a texture
 STAGES = JOB_STAGES[1:-1]  # the stages texture_mesh reports; the job adds load and export
 MIN_AUTO_LATENT = 128  # the paper's smallest latent texture
+KEPT_SEED = 0x6B657074  # XORed into a look's seed for its kept pixels' noise
 
 
 @dataclass(frozen=True)
@@ -55,6 +66,9 @@ class TextureResult:
     scene's output UVs per primitive, or a multi-material OBJ's own UVs (None otherwise). source: the
     mesh as loaded (its own UVs). The export writes them into the input document. fill_cameras,
     fill_views: (F, 3, H, W) the fill views that were baked too (none: an empty list and None).
+    variants: a job with variants: every look (:class:`Look`), the first being the one in the fields
+    above; empty otherwise. chosen_materials: the materials a ``materials`` selection textured (the
+    others keep their own), or None (all).
     """
 
     mesh: Mesh
@@ -73,6 +87,8 @@ class TextureResult:
     source: Mesh | None = None
     fill_cameras: list[Camera] = field(default_factory=list)
     fill_views: torch.Tensor | None = None
+    variants: list[Look] = field(default_factory=list)
+    chosen_materials: frozenset[int] | None = None
 
 
 def auto_latent_size(gbuf: GBuffers, mesh: Mesh, utilization: float, texels_per_pixel: float = 2.0) -> int:
@@ -131,6 +147,26 @@ def texture_mesh(
     memory = memory or MemoryBudget.for_device(device)
     memory.start()  # the manifest's peak is this job's, not the resident worker's
 
+    # the materials to texture (None: all); the others are kept, and shown to the model as they are
+    chosen = None
+    if params.materials is not None:
+        chosen = select_materials(material_choices(mesh), params.materials)
+        if not np.isin(face_materials(mesh), sorted(chosen)).any():
+            raise MaterialSelectionError(
+                f"materials {list(params.materials)!r} select no face of the mesh",
+                code="empty_selection",
+                choices=material_choices(mesh),
+            )
+        per_slot = mesh.obj is not None and params.uv != "unwrap" and mesh.uv is not None
+        partial = len(chosen) < len(material_choices(mesh))
+        if mesh.scene is None and partial and not per_slot:
+            raise MaterialSelectionError(
+                "materials keeps the other parts of a mesh that is not a glTF scene only as an OBJ's "
+                "slots in their own UVs: this one has no UVs, or uv=unwrap was asked for",
+                code="materials_need_uvs",
+                choices=material_choices(mesh),
+            )
+
     # 1. UVs
     t0 = time.perf_counter()
     report("uv", 0, 1)
@@ -145,10 +181,15 @@ def texture_mesh(
     scene_uv = None
     if mesh.scene is not None:
         scene_uv = plan_scene_uv(
-            mesh, params.uv, glctx, texture_size=params.texture_size, budget_s=params.uv_budget_s
+            mesh,
+            params.uv,
+            glctx,
+            texture_size=params.texture_size,
+            budget_s=params.uv_budget_s,
+            only=chosen,
         )
     elif mesh.obj is not None and params.uv != "unwrap" and len(mesh.materials) > 1 and mesh.uv is not None:
-        scene_uv = obj_material_uv(mesh)  # an OBJ's slots keep their own UVs, one texture each
+        scene_uv = obj_material_uv(mesh, chosen)  # an OBJ's slots keep their own UVs, one texture each
     timings["uv"] = time.perf_counter() - t0
 
     # 2. cameras
@@ -180,17 +221,235 @@ def texture_mesh(
         if params.latent_texture_size == "auto"
         else int(params.latent_texture_size)
     )
+    known = None
+    if chosen is not None:
+        kept = ~np.isin(face_materials(mesh), sorted(chosen))
+        if kept.any():
+            known = _kept_pixels(backend, glctx, mesh, kept, cameras, params, memory, latent_res)
     timings["rasterize"] = time.perf_counter() - t0
 
-    # 4. diffuse: MultiDiffusion on the SH latent texture
+    # 4. diffuse: MultiDiffusion on the SH latent texture, every look together
     t0 = time.perf_counter()
-    latents = multiview_diffusion(
-        backend, glctx, params, cameras, lat_buf, lat_w, depth, latent_size, report, should_cancel, memory
+    looks = params.look_specs()
+    latents_all = multiview_diffusion(
+        backend,
+        glctx,
+        params,
+        cameras,
+        lat_buf,
+        lat_w,
+        depth,
+        latent_size,
+        report,
+        should_cancel,
+        memory,
+        looks=looks,
+        variant_alpha=params.variant_alpha,
+        known=known,
     )
     timings["diffuse"] = time.perf_counter() - t0
 
-    # 5. invert (Alg. 2): make the decoded views agree in texture space
+    del known
+    chosen_faces = np.isin(face_materials(mesh), sorted(chosen)) if chosen is not None else None
+    geometry = _Geometry(target, cameras, img_buf, img_w, charts, latent_size, chosen_faces)
+    n, nl = len(cameras), len(looks)
+    own = [
+        params.model_copy(update={"prompt": x.prompt, "negative_prompt": x.negative_prompt, "seed": x.seed})
+        for x in looks
+    ]
+
+    def of_look(j: int) -> Progress:
+        """The progress of look ``j`` of ``nl`` as one stage's progress over every look."""
+        return lambda stage, i, total: report(stage, j * total + i, nl * total)
+
+    # 5. invert (Alg. 2), each look: make its decoded views agree in texture space
     t0 = time.perf_counter()
+    inverted = []
+    for j in range(nl):
+        x = _invert_look(
+            backend, own[j], geometry, latents_all[j * n : (j + 1) * n], of_look(j), should_cancel, memory
+        )
+        # several looks wait on the host, so the device holds one look's views at a time
+        inverted.append(dataclasses.replace(x, views=x.views.cpu()) if nl > 1 else x)
+    del latents_all
+    timings["invert"] = time.perf_counter() - t0
+
+    # 6. fill, each look: extra views paint what the job's views missed but some exterior camera sees
+    t0 = time.perf_counter()
+    fill_cache: dict = {}
+    fills = []
+    for j in range(nl):
+        f = _fill_look(
+            backend,
+            glctx,
+            own[j],
+            geometry,
+            inverted[j].views.to(backend.device),
+            of_look(j),
+            should_cancel,
+            memory,
+            fill_cache,
+        )
+        if nl > 1 and f.views is not None:
+            f = dataclasses.replace(f, views=f.views.cpu())
+        fills.append(f)
+    if fill_cap(params) > 0:
+        timings["fill"] = time.perf_counter() - t0
+
+    # 7. bake, each look: its decoded views (and fill views) into its textures (on the backend's device)
+    t0 = time.perf_counter()
+    done = [
+        _bake_look(
+            backend,
+            glctx,
+            own[j],
+            mesh,
+            scene_uv,
+            uv_report,
+            geometry,
+            inverted[j],
+            fills[j],
+            of_look(j),
+            memory,
+        )
+        for j in range(nl)
+    ]
+    timings["bake"] = time.perf_counter() - t0
+    first = done[0]
+    metrics = {**first.metrics, "memory": memory.report()}  # the job's peak, every look's work in it
+    if params.variants:
+        metrics = {
+            **metrics,
+            "variant_alpha": params.variant_alpha,
+            "variants": [
+                {"name": look.name, "prompt": look.prompt, "seed": look.seed, **_look_figures(d.metrics)}
+                for look, d in zip(looks, done, strict=True)
+            ],
+        }
+    variants = (
+        [
+            Look(
+                look.name,
+                look.prompt,
+                look.seed,
+                d.texture,
+                d.views,
+                d.material_textures,
+                d.atlas_texture,
+                d.fill_views,
+            )
+            for look, d in zip(looks, done, strict=True)
+        ]
+        if params.variants
+        else []
+    )
+    return TextureResult(
+        target,
+        first.texture,
+        first.views,
+        cameras,
+        metrics,
+        timings,
+        uv_report,
+        latent_size,
+        params,
+        backend.describe(),
+        first.material_textures,
+        first.atlas_texture,
+        scene_uv,
+        mesh,
+        first.fill_cameras,
+        first.fill_views,
+        variants,
+        frozenset(chosen) if chosen is not None else None,
+    )
+
+
+LOOK_FIGURES = (
+    "coverage",
+    "visible_coverage",
+    "visible_coverage_after_fill",
+    "cross_view_spread",
+    "cross_view_spread_before_inversion",
+    "seam",
+    "reprojection_psnr_db",
+)
+
+
+def _look_figures(metrics: dict) -> dict:
+    """A look's own entry in metrics.json's ``variants``: its quality figures and material report."""
+    out = {k: metrics.get(k) for k in LOOK_FIGURES}
+    out["inversion"] = metrics.get("inversion")
+    out["materials"] = metrics.get("materials")
+    out["fill_views"] = len((metrics.get("fill") or {}).get("views") or [])
+    return out
+
+
+@dataclass(frozen=True)
+class Look:
+    """One look of a job with variants. texture: (3, T, T); views: (N, 3, H, W) the decoded views;
+    material_textures, atlas_texture: as :class:`TextureResult`'s, for this look; fill_views:
+    (F, 3, H, W) or None."""
+
+    name: str
+    prompt: str
+    seed: int
+    texture: torch.Tensor
+    views: torch.Tensor
+    material_textures: dict
+    atlas_texture: torch.Tensor | None
+    fill_views: torch.Tensor | None
+
+
+@dataclass(frozen=True)
+class _Geometry:
+    """What every look shares: the target mesh with the diffusion's UVs, the N cameras, the image
+    G-buffers (N views at H x W) and their bake weights (N, H, W), the (T, T) chart mask, the latent
+    texture size, and with a ``materials`` selection its faces."""
+
+    target: Mesh
+    cameras: list[Camera]
+    img_buf: GBuffers
+    img_w: torch.Tensor
+    charts: torch.Tensor
+    latent_size: int
+    chosen_faces: np.ndarray | None = None  # (F,) bool: a materials selection's faces
+
+
+@dataclass(frozen=True)
+class _LookOutcome:
+    texture: torch.Tensor
+    views: torch.Tensor
+    material_textures: dict
+    atlas_texture: torch.Tensor | None
+    fill_cameras: list[Camera]
+    fill_views: torch.Tensor | None
+    metrics: dict
+
+
+@dataclass(frozen=True)
+class _Inverted:
+    """A look after stage 5: its decoded views (N, 3, H, W) on the device, the spreads, the report."""
+
+    views: torch.Tensor
+    spread: float
+    spread_before: float
+    inversion: dict
+
+
+def _invert_look(
+    backend: DiffusionBackend,
+    params: TextureParams,
+    geo: _Geometry,
+    latents: torch.Tensor,
+    report: Progress,
+    should_cancel: CancelCheck | None,
+    memory: MemoryBudget,
+) -> _Inverted:
+    """Stage 5 for one look's final latents (N, C, h, w): decode, GAN inversion (Alg. 2), decode."""
+    device = backend.device
+    img_buf, img_w, cameras = geo.img_buf, geo.img_w, geo.cameras
+    # 5. invert (Alg. 2): make the decoded views agree in texture space
     n = len(cameras)
     texels = ViewTexels(img_buf.uv, img_w, params.invert_texture_size, device)
     decoder = Chunker(n, params.view_chunk, device, budget=memory, stage="decode")
@@ -206,28 +465,66 @@ def texture_mesh(
     else:
         views = decoded_before
     spread = cross_view_spread(views, texels, spreader)
-    timings["invert"] = time.perf_counter() - t0
+    return _Inverted(views, spread, spread_before, inversion)
 
-    # 6. fill: extra views paint what the job's views missed but some exterior camera sees
-    t0 = time.perf_counter()
-    fill = FillOutcome.none(params)
-    if fill_cap(params) > 0:
-        fill = fill_unseen(
-            backend,
-            glctx,
-            params,
-            target,
-            cameras,
-            img_buf,
-            img_w,
-            views,
-            charts,
-            latent_size,
-            report,
-            should_cancel,
-            memory,
-        )
-        timings["fill"] = time.perf_counter() - t0
+
+def _fill_look(
+    backend: DiffusionBackend,
+    glctx: GLContext,
+    params: TextureParams,
+    geo: _Geometry,
+    views: torch.Tensor,
+    report: Progress,
+    should_cancel: CancelCheck | None,
+    memory: MemoryBudget,
+    fill_cache: dict,
+) -> FillOutcome:
+    """Stage 6 for one look's decoded views; ``fill_cache`` keeps the visibility and the plan, which
+    are geometry, from the first look for the others."""
+    if fill_cap(params) == 0:
+        return FillOutcome.none(params)
+    return fill_unseen(
+        backend,
+        glctx,
+        params,
+        geo.target,
+        geo.cameras,
+        geo.img_buf,
+        geo.img_w,
+        views,
+        geo.charts,
+        geo.latent_size,
+        report,
+        should_cancel,
+        memory,
+        cache=fill_cache,
+        only_faces=geo.chosen_faces,
+    )
+
+
+def _bake_look(
+    backend: DiffusionBackend,
+    glctx: GLContext,
+    params: TextureParams,
+    mesh: Mesh,
+    scene_uv: SceneUV | None,
+    uv_report: UVReport,
+    geo: _Geometry,
+    inverted: _Inverted,
+    fill: FillOutcome,
+    report: Progress,
+    memory: MemoryBudget,
+) -> _LookOutcome:
+    """Stage 7 for one look: the bake of its views and fill views; its metrics."""
+    device = backend.device
+    target, cameras, img_buf, img_w, charts = geo.target, geo.cameras, geo.img_buf, geo.img_w, geo.charts
+    latent_size = geo.latent_size
+    views, spread, spread_before, inversion = (
+        inverted.views.to(device),
+        inverted.spread,
+        inverted.spread_before,
+        inverted.inversion,
+    )
     all_cameras = list(cameras) + fill.cameras
     all_views, all_uv, all_w = views, img_buf.uv, img_w
     if fill.cameras:
@@ -235,7 +532,6 @@ def texture_mesh(
         all_uv, all_w = torch.cat([img_buf.uv, fill.uv]), torch.cat([img_w, fill.weights])
 
     # 7. bake the decoded views (and the fill views) into the output texture (on the backend's device)
-    t0 = time.perf_counter()
     report("bake", 0, 1)
     baked = fit_texture(
         all_views, all_uv.to(device), all_w.to(device), params.texture_size, chart_mask=charts.to(device)
@@ -245,10 +541,19 @@ def texture_mesh(
     material_textures, atlas_texture, material_report = {}, None, []
     if scene_uv is not None:
         material_textures, atlas_texture, material_report = bake_scene(
-            glctx, mesh, scene_uv, all_cameras, all_views, all_w, params.texture_size, fallback=texture
+            glctx,
+            mesh,
+            scene_uv,
+            all_cameras,
+            all_views,
+            all_w,
+            params.texture_size,
+            fallback=texture,
+            chosen=None
+            if geo.chosen_faces is None
+            else set(np.unique(face_materials(mesh)[geo.chosen_faces]).tolist()),
         )
     views = views.cpu()
-    timings["bake"] = time.perf_counter() - t0
 
     reproj = sample_texture(texture, img_buf.uv)
     chart_texels = int(charts.sum())
@@ -281,23 +586,14 @@ def texture_mesh(
             for c in cameras
         ],
     }
-    return TextureResult(
-        target,
+    return _LookOutcome(
         texture,
         views,
-        cameras,
-        metrics,
-        timings,
-        uv_report,
-        latent_size,
-        params,
-        backend.describe(),
         material_textures,
         atlas_texture,
-        scene_uv,
-        mesh,
         fill.cameras,
         fill.views.cpu() if fill.views is not None else None,
+        metrics,
     )
 
 
@@ -358,6 +654,48 @@ def face_materials(mesh: Mesh) -> np.ndarray:
     return out
 
 
+def _kept_pixels(
+    backend: DiffusionBackend,
+    glctx: GLContext,
+    mesh: Mesh,
+    kept: np.ndarray,
+    cameras: list[Camera],
+    params: TextureParams,
+    memory: MemoryBudget | None,
+    latent_res: int,
+) -> KnownPixels:
+    """The main views' known pixels for a ``materials`` selection: the ``kept`` faces (F,) bool with
+    their own materials (the input's textures and factors, in its own UVs), encoded, with a mask
+    softened by a Gaussian of one latent pixel. Every look draws its own noise for them."""
+    device = backend.device
+    res, scale = params.resolution, backend.vae_scale_factor
+    n = len(cameras)
+    buf = rasterize(
+        glctx, mesh.normalized_vertices(), mesh.faces, cameras, res, uv=mesh.uv, face_mask=mesh.valid_faces()
+    )
+    colors = material_colors(mesh, buf)
+    kept_t = torch.from_numpy(kept)
+    hard_all = buf.mask & kept_t[buf.face_id.clamp_min(0)]
+    soft = torch.zeros(n, 1, res, res)
+
+    def encode(s: slice) -> torch.Tensor:
+        on, hard = buf.mask[s].to(device), hard_all[s].to(device)
+        soft[s] = soft_mask(hard, radius=float(max(1, scale)), within=on).cpu()
+        images = torch.where(hard[:, None], colors[s].to(device), 0.5)
+        return backend.encode(images).float()
+
+    encoder = Chunker(n, params.view_chunk, device, budget=memory, stage="known_encode")
+    with torch.no_grad():
+        latents = encoder.map(encode)
+    lat_mask = F.avg_pool2d(soft, scale) if scale > 1 else soft
+    noise = []
+    for look in params.look_specs():
+        # its own stream: seed + 1 and seed + 2 + g are the fill's
+        gen = torch.Generator(device=device).manual_seed(look.seed ^ KEPT_SEED)
+        noise.append(torch.randn(latents.shape, generator=gen, device=device))
+    return KnownPixels(latents, lat_mask.to(device), torch.cat(noise))
+
+
 def _known_pixels(
     backend: DiffusionBackend,
     gbuf: GBuffers,
@@ -407,6 +745,9 @@ def fill_unseen(
     report: Progress,
     should_cancel: CancelCheck | None,
     memory: MemoryBudget | None,
+    *,
+    cache: dict | None = None,
+    only_faces: np.ndarray | None = None,
 ) -> FillOutcome:
     """Stage 6: the texels some exterior camera sees but no view of the job did, painted by the model.
 
@@ -415,7 +756,10 @@ def fill_unseen(
     c. the main views' own bake (the known texture);
     d. MultiDiffusion over the fill views (``joint``; ``sequential``: one at a time, the texture
        re-baked after each) with the known pixels blended in at every step (:class:`KnownPixels`);
-    e. their bake weights: 0 on the known texture, ramping up across its soft edge."""
+    e. their bake weights: 0 on the known texture, ramping up across its soft edge.
+
+    a and b are geometry: ``cache`` (a dict) keeps them for the next look of a job with variants.
+    ``only_faces`` ((F,) bool, a ``materials`` selection): only their texels are painted."""
     device = backend.device
     res, power = params.resolution, params.weight_power
     size = grid_size(params.texture_size, params.resolution)
@@ -431,20 +775,35 @@ def fill_unseen(
         seconds[name] = seconds.get(name, 0.0) + now - clock
         clock = now
 
-    # a. visibility
-    vis = measure_visibility(
-        glctx, target, candidate_cameras(params.fill_candidates, cameras), res, size, power
-    )
-    seen = seen_by(texel_weights(img_buf, size, power)) & vis.visible
-    cell_face = rasterize_uv(glctx, target.uv, target.faces[valid], size).face_id.reshape(-1)
-    cell_face = torch.where(
-        cell_face >= 0, torch.from_numpy(np.flatnonzero(valid))[cell_face.clamp_min(0)], -1
-    )
-    lap("visibility")
-    # b. the fill views
-    plan = plan_fill(
-        glctx, target, vis, seen, cap=fill_cap(params), target=params.fill_target, resolution=res, power=power
-    )
+    cache = {} if cache is None else cache
+    if "plan" not in cache:
+        # a. visibility
+        vis = measure_visibility(
+            glctx, target, candidate_cameras(params.fill_candidates, cameras), res, size, power
+        )
+        seen = seen_by(texel_weights(img_buf, size, power)) & vis.visible
+        cell_face = rasterize_uv(glctx, target.uv, target.faces[valid], size).face_id.reshape(-1)
+        cell_face = torch.where(
+            cell_face >= 0, torch.from_numpy(np.flatnonzero(valid))[cell_face.clamp_min(0)], -1
+        )
+        if only_faces is not None:  # the kept materials are not written out: no fill view for them
+            inside = (cell_face >= 0) & torch.from_numpy(only_faces)[cell_face.clamp_min(0)]
+            vis = dataclasses.replace(vis, visible=vis.visible & inside)
+            seen = seen & inside
+        lap("visibility")
+        # b. the fill views
+        plan = plan_fill(
+            glctx,
+            target,
+            vis,
+            seen,
+            cap=fill_cap(params),
+            target=params.fill_target,
+            resolution=res,
+            power=power,
+        )
+        cache.update(vis=vis, seen=seen, cell_face=cell_face, plan=plan)
+    vis, seen, cell_face, plan = cache["vis"], cache["seen"], cache["cell_face"], cache["plan"]
     info = {
         "mode": params.fill_mode,
         "cap": fill_cap(params),
@@ -571,6 +930,7 @@ def bake_scene(
     size: int,
     *,
     fallback: torch.Tensor,
+    chosen: frozenset[int] | set[int] | None = None,
 ) -> tuple[dict[int, torch.Tensor], torch.Tensor | None, list[dict]]:
     """The textures of a glTF scene or a multi-material OBJ, baked from the decoded views (N, 3, H, W)
     in its output UVs (``plan``): one per material (glTF material, or OBJ slot) for the faces that keep
@@ -595,6 +955,8 @@ def bake_scene(
             return mesh.face_material == m
 
         def why(m: int) -> str:
+            if chosen is not None and m not in chosen:
+                return "its material is not among the materials asked for"
             return "its faces have no texture coordinates"
 
     device = views.device
@@ -692,28 +1054,57 @@ def multiview_diffusion(
     known: KnownPixels | None = None,
     seed: int | None = None,
     stage: str = "diffuse",
+    looks: list[LookSpec] | None = None,
+    variant_alpha: float = 0.0,
 ) -> torch.Tensor:
     """Alg. 3's loop: render U per view, one guided UNet call over the views (in chunks of views that
     fit ``memory``), a scheduler step per view, back-project and solve the SH least squares. Everything
     stays on the backend's device, in float32 (the UNet runs in the model's dtype inside the backend);
     the timesteps go to the device once, so the loop makes no host-to-device copy per UNet call.
 
+    ``looks`` (a job with variants): L looks denoised together, one SH latent texture each, their
+    L x N views through the same chunked UNet calls; each look draws from its own seed, so with
+    ``variant_alpha`` 0 a look is what a job of its own would make. ``variant_alpha`` > 0 is Alg. 1's
+    joint update: every look starts from the first look's noise, and after every step each look's
+    texture moves that share of the way to the looks' mean.
+
     ``known`` (the fill pass): before every UNet call the known pixels' latents are replaced by the
     known rendering's latents noised to that step, and the result ends on them (blended latent
     diffusion), so only the unknown pixels are generated, to match. ``seed`` (default: the job's) seeds
-    the draws; ``stage`` names the progress reports. Returns the views' final latents (N, C, h, w)."""
-    n, c = len(cameras), backend.latent_channels
+    the draws of a single look; ``stage`` names the progress reports. Returns the views' final latents
+    (L x N, C, h, w), look by look."""
+    if looks is None:
+        looks = [
+            LookSpec("", params.prompt or "", params.negative_prompt, params.seed if seed is None else seed)
+        ]
+    n, c, nl = len(cameras), backend.latent_channels, len(looks)
     h = lat_buf.resolution
     device = backend.device
     mask = lat_buf.mask[:, None].to(device)
     depth = depth.to(device)
-    gen = torch.Generator(device=device).manual_seed(params.seed if seed is None else seed)
-    backend.prepare(ViewSet(cameras, h, glctx))
-    prompts = [view_prompt(params.prompt, cam.label, params.view_prompts) for cam in cameras]
-    embeds = backend.encode_prompts(prompts, [params.negative_prompt] * n)
-    unet = Chunker(
-        n, params.view_chunk, device, budget=memory, stage="unet" if stage == "diffuse" else f"{stage}_unet"
+    rows_depth = depth.repeat(nl, 1, 1, 1) if nl > 1 else depth
+    gens = [torch.Generator(device=device).manual_seed(look.seed) for look in looks]
+    shared = variant_alpha > 0 and nl > 1
+    backend.prepare(
+        ViewSet(list(cameras) * nl, h, glctx, tuple(look.prompt for look in looks for _ in cameras))
     )
+    # each look's prompts encoded on their own (a batch's size changes a CPU matmul's last bits), laid
+    # out as the backends index them: every row's negative, then every row's prompt
+    parts = [
+        backend.encode_prompts(
+            [view_prompt(look.prompt, cam.label, params.view_prompts) for cam in cameras],
+            [look.negative_prompt] * n,
+        )
+        for look in looks
+    ]
+    embeds = parts[0] if nl == 1 else torch.cat([p[:n] for p in parts] + [p[n:] for p in parts])
+    # coupled looks share UNet calls; independent ones keep their own, so each is its own job's result
+    unet_stage = "unet" if stage == "diffuse" else f"{stage}_unet"
+    unet = Chunker(n * nl if shared else n, params.view_chunk, device, budget=memory, stage=unet_stage)
+    # (a chunker measures on its first call: each independent look gets its own, as in its own job)
+    own_unet = [unet] + [
+        Chunker(n, params.view_chunk, device, budget=memory, stage=unet_stage) for _ in range(nl - 1)
+    ]
 
     scheduler = backend.scheduler
     scheduler.set_timesteps(params.steps)
@@ -721,13 +1112,13 @@ def multiview_diffusion(
     order = params.sh_order
     k = (order + 1) ** 2
 
-    def randn(*shape: int) -> torch.Tensor:
+    def randn(gen: torch.Generator, *shape: int) -> torch.Tensor:
         return torch.randn(*shape, generator=gen, device=device)
 
-    def texture_noise() -> SHTexture:
+    def texture_noise(gen: torch.Generator) -> SHTexture:
         """Gaussian noise in texture space as order-0 SH, so every view sees the same noise."""
         coeffs = torch.zeros(k, c, latent_size, latent_size, device=device)
-        coeffs[0] = randn(c, latent_size, latent_size) * (2.0 * math.sqrt(math.pi))
+        coeffs[0] = randn(gen, c, latent_size, latent_size) * (2.0 * math.sqrt(math.pi))
         return SHTexture(coeffs, torch.ones(latent_size, latent_size, device=device))
 
     projector = SHProjector(
@@ -735,14 +1126,24 @@ def multiview_diffusion(
     )
     render = projector.render
 
-    u = texture_noise()
-    u = SHTexture(u.coeffs * sigma0, u.weight)
-    background = randn(n, c, h, h) * sigma0
+    us, backgrounds = [], []
+    for gen in gens:
+        u = texture_noise(gen)
+        us.append(SHTexture(u.coeffs * sigma0, u.weight))
+        backgrounds.append(randn(gen, n, c, h, h) * sigma0)
     fixed_bg = None
     if params.background == "fixed":
         grey = torch.full((1, 3, h * backend.vae_scale_factor, h * backend.vae_scale_factor), 0.5)
         fixed_bg = backend.encode(grey).to(device)
-        bg_noise = randn(n, c, h, h)
+        bg_noises = [randn(gen, n, c, h, h) for gen in gens]
+    if shared:  # Alg. 1: one initial latent for every look
+        us, backgrounds = [us[0]] * nl, [backgrounds[0]] * nl
+        if fixed_bg is not None:
+            bg_noises = [bg_noises[0]] * nl
+
+    def views_of(us: list[SHTexture], backgrounds: list[torch.Tensor]) -> torch.Tensor:
+        x = [torch.where(mask, render(u), bg) for u, bg in zip(us, backgrounds, strict=True)]
+        return x[0] if nl == 1 else torch.cat(x)
 
     # the scheduler's own arithmetic stays on host scalars; the UNet gets the device copies
     timesteps = list(scheduler.timesteps)
@@ -751,30 +1152,43 @@ def multiview_diffusion(
         _check_cancel(should_cancel)
         report(stage, i, len(timesteps))
         t_dev = on_device[i]
-        # a. every view's latent from the shared texture; off-mesh pixels keep their own
+        # a. every view's latent from its look's shared texture; off-mesh pixels keep their own
         if fixed_bg is not None:
-            background = scheduler.add_noise(fixed_bg.expand(n, -1, -1, -1), bg_noise, t_dev.reshape(1))
-        x = torch.where(mask, render(u), background)
+            backgrounds = [
+                scheduler.add_noise(fixed_bg.expand(n, -1, -1, -1), noise, t_dev.reshape(1))
+                for noise in bg_noises
+            ]
+        x = views_of(us, backgrounds)
         if known is not None:  # the known pixels, noised to this step
             x = known.blend(x, scheduler, t_dev)
-        # b. the guided UNet over all views (2 x views with CFG), chunked by views
+        # b. the guided UNet over all views of all looks (2 x rows with CFG), chunked by rows
         model_in = scheduler.scale_model_input(x, t)
-        out = unet.map(
-            lambda s, model_in=model_in, t_dev=t_dev: backend.predict_noise(
-                model_in[s], t_dev, embeds, depth[s], params.guidance_scale, views=s
+
+        def predict(s: slice, at: int = 0, model_in=model_in, t_dev=t_dev) -> torch.Tensor:
+            rows = slice(at + s.start, at + s.stop)
+            return backend.predict_noise(
+                model_in[rows], t_dev, embeds, rows_depth[rows], params.guidance_scale, views=rows
             )
-        )
+
+        if shared or nl == 1:
+            out = unet.map(predict)
+        else:
+            out = torch.cat([own_unet[j].map(lambda s, at=j * n: predict(s, at)) for j in range(nl)])
         # c. the scheduler step per view (its noise, if any, drawn in texture space too)
         extra = {}
         if params.scheduler == "ddim" and params.eta > 0:
-            noise_views = torch.where(mask, render(texture_noise()), randn(n, c, h, h))
-            extra = {"eta": params.eta, "variance_noise": noise_views}
+            noise = [torch.where(mask, render(texture_noise(gen)), randn(gen, n, c, h, h)) for gen in gens]
+            extra = {"eta": params.eta, "variance_noise": noise[0] if nl == 1 else torch.cat(noise)}
         x_prev = scheduler.step(out, t, x, **extra).prev_sample
-        # d. back-project and solve U = (1 - alpha) LSQ_N + alpha LSQ_0
-        u = projector.fuse(x_prev)
-        background = x_prev
+        # d. back-project and solve U = (1 - alpha) LSQ_N + alpha LSQ_0, per look
+        blocks = list(x_prev.split(n)) if nl > 1 else [x_prev]
+        us = [projector.fuse(b) for b in blocks]
+        if shared:  # Alg. 1's joint update, in texture space
+            mean = torch.stack([u.coeffs for u in us]).mean(0)
+            us = [SHTexture((1.0 - variant_alpha) * u.coeffs + variant_alpha * mean, u.weight) for u in us]
+        backgrounds = blocks
     report(stage, len(timesteps), len(timesteps))
-    final = torch.where(mask, render(u), background)
+    final = views_of(us, backgrounds)
     return final if known is None else known.blend(final, None, None)
 
 
@@ -783,7 +1197,8 @@ class KnownPixels:
     """Pixels of the views being denoised that must come out as they are (the fill pass).
 
     latents: (N, C, h, w) the known rendering's clean latents. mask: (N, 1, h, w) float in [0, 1]: 1
-    known, 0 generated, soft across the edge. noise: (N, C, h, w) the fixed noise that takes the known
+    known, 0 generated, soft across the edge (both repeated for L looks' L x N rows). noise: (N, C, h,
+    w), or (L x N, ...) one per look, the fixed noise that takes the known
     latents to each step (with DDIM's deterministic steps, one draw keeps them on one trajectory).
     """
 
@@ -793,8 +1208,11 @@ class KnownPixels:
 
     def blend(self, x: torch.Tensor, scheduler, t: torch.Tensor | None) -> torch.Tensor:
         """``x`` with the known pixels replaced by their latents noised to step ``t`` (clean: None)."""
-        z = self.latents if t is None else scheduler.add_noise(self.latents, self.noise, t.reshape(1))
-        return self.mask * z + (1.0 - self.mask) * x
+        reps = x.shape[0] // self.latents.shape[0]  # several looks: the same known pixels for each
+        latents = self.latents.repeat(reps, 1, 1, 1) if reps > 1 else self.latents
+        mask = self.mask.repeat(reps, 1, 1, 1) if reps > 1 else self.mask
+        z = latents if t is None else scheduler.add_noise(latents, self.noise, t.reshape(1))
+        return mask * z + (1.0 - mask) * x
 
 
 def decode_views(backend: DiffusionBackend, latents: torch.Tensor, chunker: Chunker) -> torch.Tensor:
@@ -1118,6 +1536,7 @@ def write_outputs(
         png_bytes,
         scene_glb_bytes,
         texture_image,
+        variants_glb_bytes,
     )
     from engine.rebake import _jsonable, preview_cameras
     from engine.render import grid, render_textured
@@ -1127,23 +1546,41 @@ def write_outputs(
     t0 = time.perf_counter()
     formats = result.params.outputs
     written = []
+    looks = result.variants
     if "glb" in formats:
         if result.mesh.scene is not None and result.scene_uv is not None:  # an edit of the input document
             glb = scene_glb_bytes(
-                result.mesh.scene, result.material_textures, plan=result.scene_uv, atlas=result.atlas_texture
+                result.mesh.scene,
+                result.material_textures,
+                plan=result.scene_uv,
+                atlas=result.atlas_texture,
+                variants=[(v.name, {**v.material_textures, "atlas": v.atlas_texture}) for v in looks] or None,
             )
+        elif looks:
+            glb = variants_glb_bytes(result.mesh, [(v.name, v.texture) for v in looks])
         else:
             glb = glb_bytes(result.mesh, result.texture)
         atomic_write(out / "model.glb", glb)
     if "zip" in formats:
-        atomic_write(out / "model.zip", obj_zip_bytes(result.mesh, result.texture, **obj_structure(result)))
+        structure = obj_structure(result)
+        per_look = None
+        if looks:
+            own = "textures" in structure  # an OBJ's slots with their own textures
+            per_look = [(v.name, v.texture, v.material_textures if own else None) for v in looks]
+        atomic_write(
+            out / "model.zip", obj_zip_bytes(result.mesh, result.texture, **structure, variants=per_look)
+        )
+    written += [OUTPUT_ARTIFACTS[f] for f in OUTPUT_FORMATS if f in formats and f != "usdz"]
     if "png" in formats:
         atomic_write(out / "texture.png", png_bytes(texture_image(result.texture)))
+        for v in looks:  # each look's own texture, named by the look
+            atomic_write(out / variant_texture_name(v.name), png_bytes(texture_image(v.texture)))
+            written.append(variant_texture_name(v.name))
     if "usdz" in formats:
         from engine.usdz import usdz_bytes
 
         atomic_write(out / "model.usdz", usdz_bytes(result))
-    written += [OUTPUT_ARTIFACTS[f] for f in OUTPUT_FORMATS if f in formats]
+        written.append(OUTPUT_ARTIFACTS["usdz"])
     # the job's views, then its fill views (framed in orange), then four previews
     nv, nf = len(result.cameras), len(result.fill_cameras)
     cams = list(result.cameras) + list(result.fill_cameras) + preview_cameras(4)

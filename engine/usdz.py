@@ -4,7 +4,9 @@ A glTF scene keeps its node hierarchy (names, transforms) and its materials: eac
 one prototype that every node using it references as an instance (stored once), each primitive a
 ``UsdGeom.Mesh`` bound to a ``UsdPreviewSurface`` material (the generated base colour texture, the
 material's metallic and roughness factors). Other inputs give one mesh (an OBJ with one texture per
-slot gets a ``GeomSubset`` per slot). Y is up, one unit is one metre, as in glTF.
+slot gets a ``GeomSubset`` per slot). Y is up, one unit is one metre, as in glTF. A job with
+variants gets a variant set ``texture`` on the root prim, one variant per look, each binding that
+look's materials (the geometry is written once; the first look is selected).
 """
 
 from __future__ import annotations
@@ -36,7 +38,15 @@ class _Writer:
         self.images: list[str] = []
         self.written: dict[int, str] = {}
         self.material_names: set[str] = set()
+        self.look = ""  # the look being written, in its materials' names
+        self.deferred: list | None = None  # a job with variants: (prim path, material) to bind in a variant
         UsdGeom.Scope.Define(stage, "/Root/Materials")
+
+    def bind(self, prim, mat) -> None:
+        if self.deferred is None:
+            _bind(prim, mat)
+        else:
+            self.deferred.append((prim.GetPath(), mat))
 
     def texture_file(self, texture) -> str:
         from engine.export import png_bytes, texture_image
@@ -54,6 +64,7 @@ class _Writer:
     ):
         from pxr import Sdf, UsdShade
 
+        name = f"{name}_{self.look}" if self.look else name
         path = f"/Root/Materials/{_identifier(name, self.material_names, 'material')}"
         mat = UsdShade.Material.Define(self.stage, path)
         surface = UsdShade.Shader.Define(self.stage, f"{path}/PreviewSurface")
@@ -119,15 +130,46 @@ def usdz_bytes(result) -> bytes:
         root = UsdGeom.Xform.Define(stage, "/Root")
         stage.SetDefaultPrim(root.GetPrim())
         writer = _Writer(stage, tmp)
-        if result.mesh.scene is not None and result.scene_uv is not None:
-            _scene(writer, result)
+        write = _scene if result.mesh.scene is not None and result.scene_uv is not None else _single
+        if not result.variants:
+            write(writer, result)
         else:
-            _single(writer, result)
+            # every look written over the same prims (the geometry once), its bindings kept, then bound
+            # inside its variant of the root's variant set "texture"
+            bindings = []
+            for look in result.variants:
+                writer.deferred, writer.look = [], look.name
+                write(writer, _look_result(result, look))
+                bindings.append(writer.deferred)
+            writer.deferred, writer.look = None, ""
+            vset = root.GetPrim().GetVariantSets().AddVariantSet(VARIANT_SET)
+            for look, bound in zip(result.variants, bindings, strict=True):
+                vset.AddVariant(look.name)
+                vset.SetVariantSelection(look.name)
+                with vset.GetVariantEditContext():
+                    for path, mat in bound:
+                        _bind(stage.GetPrimAtPath(path), mat)
+            vset.SetVariantSelection(result.variants[0].name)
         stage.GetRootLayer().Save()
         out = tmp / "model.usdz"
         if not UsdUtils.CreateNewUsdzPackage(str(tmp / "model.usdc"), str(out)):
             raise RuntimeError("usd-core could not package model.usdz")
         return out.read_bytes()
+
+
+VARIANT_SET = "texture"
+
+
+def _look_result(result, look):
+    """``result`` with one look's textures in its fields."""
+    import dataclasses
+
+    return dataclasses.replace(
+        result,
+        texture=look.texture,
+        material_textures=look.material_textures,
+        atlas_texture=look.atlas_texture,
+    )
 
 
 def _single(writer: _Writer, result) -> None:
@@ -138,7 +180,7 @@ def _single(writer: _Writer, result) -> None:
     name = _identifier(geo.name, {"Materials"}, "mesh")
     m = writer.mesh(f"/Root/{name}", geo.vertices, geo.faces, geo.uv)
     if not textures:
-        _bind(m.GetPrim(), writer.material("meshtex", texture_file=writer.texture_file(result.texture)))
+        writer.bind(m.GetPrim(), writer.material("meshtex", texture_file=writer.texture_file(result.texture)))
         return
     used: set[str] = set()
     for slot, material in enumerate(geo.materials):
@@ -152,7 +194,9 @@ def _single(writer: _Writer, result) -> None:
         subset.CreateFamilyNameAttr(UsdShade.Tokens.materialBind)
         subset.CreateIndicesAttr(Vt.IntArray.FromNumpy(faces))
         file = writer.texture_file(textures[slot]) if slot in textures else None
-        _bind(subset.GetPrim(), writer.material(material.name, texture_file=file, color=material.base_color))
+        writer.bind(
+            subset.GetPrim(), writer.material(material.name, texture_file=file, color=material.base_color)
+        )
 
 
 def _scene(writer: _Writer, result) -> None:
@@ -196,8 +240,10 @@ def _scene(writer: _Writer, result) -> None:
             materials[key] = writer.material(name, texture_file=file, **factors(info.material))
         return materials[key]
 
-    # one prototype per glTF mesh, outside the default prim so that only its instances are drawn
-    stage.CreateClassPrim("/Prototypes")
+    # one prototype per glTF mesh, a class prim so that only its instances are drawn (under the root
+    # when a variant set there must switch its bindings)
+    top = "/Root/Prototypes" if result.variants else "/Prototypes"
+    stage.CreateClassPrim(top)
     prototypes: dict[int, str] = {}
     proto_names: set[str] = set()
     for k, info in enumerate(scene.primitives):
@@ -205,7 +251,7 @@ def _scene(writer: _Writer, result) -> None:
             continue
         if info.mesh not in prototypes:
             name = _identifier(doc.meshes[info.mesh].name or "", proto_names, f"mesh_{info.mesh}")
-            prototypes[info.mesh] = f"/Prototypes/{name}"
+            prototypes[info.mesh] = f"{top}/{name}"
             UsdGeom.Xform.Define(stage, prototypes[info.mesh])
         prim = doc.meshes[info.mesh].primitives[info.index]
         p = plan.primitives[k]
@@ -223,16 +269,17 @@ def _scene(writer: _Writer, result) -> None:
                 ].copy()
                 uv[:, 1] = 1.0 - uv[:, 1]
         mesh = writer.mesh(f"{prototypes[info.mesh]}/primitive_{info.index}", points, faces, uv)
-        _bind(mesh.GetPrim(), material_for(k))
+        writer.bind(mesh.GetPrim(), material_for(k))
 
     node_names: dict[str, set[str]] = {}
 
     def add_node(index: int, parent: str, depth: int) -> None:
         node = doc.nodes[index]
-        used = node_names.setdefault(parent, {"Materials"} if parent == "/Root" else set())
+        used = node_names.setdefault(parent, {"Materials", "Prototypes"} if parent == "/Root" else set())
         path = f"{parent}/{_identifier(node.name or '', used, f'node_{index}')}"
         xform = UsdGeom.Xform.Define(stage, path)
-        xform.AddTransformOp().Set(Gf.Matrix4d(_local_matrix(node).T.tolist()))
+        ops = xform.GetOrderedXformOps()  # a later look writes the same node again
+        (ops[0] if ops else xform.AddTransformOp()).Set(Gf.Matrix4d(_local_matrix(node).T.tolist()))
         if node.mesh is not None and node.mesh in prototypes:
             inst = stage.DefinePrim(Sdf.Path(path).AppendChild("geometry"), "Xform")
             inst.GetReferences().AddInternalReference(prototypes[node.mesh])

@@ -72,3 +72,16 @@ if [ "$want_dev" = 1 ] && command -v npm >/dev/null 2>&1 && [ ! -f tools/node/no
     mkdir -p tools/node
     npm install --silent --no-audit --no-fund --prefix tools/node gltf-validator@2.0.0-dev.3.10 >/dev/null
 fi
+
+# Blender as a Python module, for the test that imports a variants GLB in Blender (tests/engine/test_variants_blender.py).
+# Its own virtual environment: the bpy wheel (about 370 MB, 950 MB installed) pins Python 3.11 and numpy<2.
+BPY_VERSION=4.5.17
+if [ "$want_dev" = 1 ] && [ ! -f "tools/bpy-venv/.meshtex-bpy-$BPY_VERSION" ]; then
+    rm -rf tools/bpy-venv
+    mkdir -p tools
+    "$PY" -m venv tools/bpy-venv
+    printf '*\n' > tools/bpy-venv/.gitignore   # keep git from listing the venv
+    tools/bpy-venv/bin/python -m pip install -q --upgrade pip
+    tools/bpy-venv/bin/python -m pip install -q "bpy==$BPY_VERSION"
+    touch "tools/bpy-venv/.meshtex-bpy-$BPY_VERSION"
+fi

@@ -15,11 +15,13 @@ class ViewSet:
     """What a backend may know of the views being denoised (the oracle renders its reference there).
 
     cameras: the N cameras. latent_resolution: h = w of the latents. glctx: the caller's GL context.
+    prompts: the N rows' prompts (a job with several looks denoises each camera once per look), or ()
     """
 
     cameras: Sequence
     latent_resolution: int
     glctx: object
+    prompts: tuple[str, ...] = ()
 
 
 class DiffusionBackend(ABC):

@@ -38,6 +38,7 @@ class OracleBackend(DiffusionBackend):
         seed: int = 0,
         perturb: str = "targets",
         device: str | torch.device = "cpu",
+        looks: dict[str, Mesh] | None = None,
     ) -> None:
         from engine.backends.sd2 import sd2_ddim
 
@@ -50,6 +51,7 @@ class OracleBackend(DiffusionBackend):
         if perturb not in ("targets", "decoder"):
             raise ValueError(f"perturb must be 'targets' or 'decoder', got {perturb!r}")
         self.reference = reference
+        self.looks = dict(looks or {})  # prompt -> its own reference, for jobs with several looks
         self.perturb = perturb
         self.vae_scale_factor = scale_factor
         self.resolution_multiple = 8
@@ -67,24 +69,30 @@ class OracleBackend(DiffusionBackend):
         from engine.raster import rasterize
         from engine.render import material_colors
 
-        ref = self.reference
-        gbuf = rasterize(
-            views.glctx,
-            ref.normalized_vertices(),
-            ref.faces,
-            views.cameras,
-            views.latent_resolution * self.vae_scale_factor,
-            uv=ref.uv,
-            face_mask=ref.valid_faces(),
-        )
-        colors = material_colors(ref, gbuf)
+        res = views.latent_resolution * self.vae_scale_factor
+        prompts = list(views.prompts) or [""] * len(views.cameras)
+        refs = [self.looks.get(p, self.reference) for p in prompts]
+        colors = torch.zeros(len(refs), 3, res, res)
+        masks = torch.zeros(len(refs), res, res, dtype=torch.bool)
+        for ref in {id(r): r for r in refs}.values():  # each reference rendered once, at its rows
+            rows = [i for i, r in enumerate(refs) if r is ref]
+            gbuf = rasterize(
+                views.glctx,
+                ref.normalized_vertices(),
+                ref.faces,
+                [views.cameras[i] for i in rows],
+                res,
+                uv=ref.uv,
+                face_mask=ref.valid_faces(),
+            )
+            colors[rows], masks[rows] = material_colors(ref, gbuf), gbuf.mask
         gen = torch.Generator().manual_seed(self.seed)
         n = colors.shape[0]
         self._shift = torch.randn(n, 3, 1, 1, generator=gen) * self.color_shift
         self._offsets = torch.randint(-self.offset_px, self.offset_px + 1, (n, 2), generator=gen)
         if self.perturb == "targets":
             colors = self._perturbed(colors)
-        img = torch.where(gbuf.mask[:, None], colors, BACKGROUND)
+        img = torch.where(masks[:, None], colors, BACKGROUND)
         self._targets = self.encode(img).to(self.device)
 
     def _perturbed(self, images: torch.Tensor, views: slice | None = None) -> torch.Tensor:

@@ -194,7 +194,10 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
             components = schema.setdefault("components", {}).setdefault("schemas", {})
             for model in (TextureJobParams, ImagesJobParams, Problem):
                 ref = "#/components/schemas/{model}"
-                components[model.__name__] = model.model_json_schema(ref_template=ref)
+                published = model.model_json_schema(ref_template=ref)
+                for name, nested in published.pop("$defs", {}).items():  # e.g. Variant, referenced above
+                    components.setdefault(name, nested)
+                components[model.__name__] = published
             schemes, requirement = security_schemes()  # declared here, not solved per request
             schema["components"]["securitySchemes"] = schemes
             for route in (r for routes in ROUTERS for r in routes.routes):

@@ -18,6 +18,7 @@ from service.domain.queue import (
     queue_position,
 )
 from service.domain.schemas import (
+    ARTIFACT_NAME,
     ARTIFACTS,
     JobPublic,
 )
@@ -126,7 +127,11 @@ JobIdPath = Annotated[
     str, PathParam(description="the job's id (a UUID)", json_schema_extra={"format": "uuid"})
 ]
 ArtifactName = Annotated[
-    str, PathParam(description="an artifact's name", json_schema_extra={"enum": sorted(ARTIFACTS)})
+    str,
+    PathParam(
+        description="an artifact's name: " + ", ".join(sorted(ARTIFACTS)) + ", or texture_<variant>.png",
+        json_schema_extra={"pattern": ARTIFACT_NAME},
+    ),
 ]
 
 

@@ -22,16 +22,26 @@ class ProblemError(Exception):
         title: str | None = None,
         headers: dict[str, str] | None = None,
         errors: list[dict] | None = None,
+        materials: list[dict] | None = None,
     ) -> None:
         super().__init__(detail)
         self.status, self.code, self.detail = status, code, detail
         self.title = title or code.replace("_", " ")
         self.headers = headers or {}
         self.errors = errors
+        self.materials = materials
 
 
 def problem_response(
-    status: int, code: str, detail: str, *, title=None, headers=None, errors=None, instance: str | None = None
+    status: int,
+    code: str,
+    detail: str,
+    *,
+    title=None,
+    headers=None,
+    errors=None,
+    instance: str | None = None,
+    materials: list[dict] | None = None,
 ) -> JSONResponse:
     body = {
         "type": f"https://meshtex.dev/problems/{code}",
@@ -44,6 +54,8 @@ def problem_response(
         body["instance"] = instance
     if errors:
         body["errors"] = errors
+    if materials is not None:
+        body["materials"] = materials
     return JSONResponse(body, status_code=status, headers=headers, media_type=PROBLEM)
 
 
@@ -56,6 +68,7 @@ async def problem_handler(request: Request, exc: ProblemError) -> JSONResponse:
         headers=exc.headers,
         errors=exc.errors,
         instance=request.url.path,
+        materials=exc.materials,
     )
 
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import importlib
+import json
 import logging
 import multiprocessing
 import os
@@ -29,6 +30,7 @@ log = logging.getLogger("meshtex.api")
 PRELOAD = ("engine.mesh", "engine.obj", "engine.scene", "engine.gltf_io", "trimesh", "pygltflib")
 TARGET = "engine.mesh:load_mesh"
 MAX_MESSAGE = 2000
+MAX_CHOICES = 1 << 20  # the materials' (index, name) pairs an ok answer carries, as JSON
 
 
 @dataclass(frozen=True)
@@ -50,6 +52,16 @@ class ParseOutcome:
     status: str
     code: str = ""
     message: str = ""
+
+    def material_choices(self) -> list[tuple[int, str]] | None:
+        """An ok parse's materials, (index, name), as ``engine.mesh.material_choices`` gives them; None
+        when the reader did not say (a list cut at MAX_CHOICES: the worker checks the selection)."""
+        if self.status != "ok" or not self.message:
+            return None
+        try:
+            return [(int(i), str(n)) for i, n in json.loads(self.message)]
+        except ValueError:
+            return None
 
 
 def _one_thread_env() -> None:
@@ -75,6 +87,7 @@ def _child(conn, target: str, path: str, mesh_limits: MeshLimits, limits: ParseL
     import resource
 
     from engine.errors import MeshError
+    from engine.mesh import Mesh, material_choices
 
     try:
         resource.setrlimit(resource.RLIMIT_CORE, (0, 0))  # a crash leaves no core file behind
@@ -83,8 +96,9 @@ def _child(conn, target: str, path: str, mesh_limits: MeshLimits, limits: ParseL
             resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
         if limits.cpu_s:
             resource.setrlimit(resource.RLIMIT_CPU, (limits.cpu_s, limits.cpu_s + 1))
-        _resolve(target)(path, limits=mesh_limits)
-        conn.send(("ok", "", ""))
+        mesh = _resolve(target)(path, limits=mesh_limits)
+        choices = material_choices(mesh) if isinstance(mesh, Mesh) else []
+        conn.send(("ok", "", json.dumps(choices)[:MAX_CHOICES]))
     except MeshError as exc:
         if exc.code == "file_too_large" and "too large to load" in exc.message:
             conn.send(("memory", "", ""))  # a reader's own MemoryError, as the loader words it

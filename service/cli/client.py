@@ -143,12 +143,12 @@ def _download(client, url: str, target: Path) -> None:
 def safe_artifacts(artifacts: dict[str, str], out: Path) -> dict[str, str]:
     """The artifacts to download: only names this service writes, only into ``out`` itself, only
     from the same server (a hostile or broken server cannot make ``submit`` write elsewhere)."""
-    from service.domain.schemas import ARTIFACTS
+    from service.domain.schemas import artifact_media_type
 
     keep = {}
     for name, url in artifacts.items():
         target = (out / name).resolve()
-        if name in ARTIFACTS and target.parent == out.resolve() and str(url).startswith("/v1/jobs/"):
+        if artifact_media_type(name) and target.parent == out.resolve() and str(url).startswith("/v1/jobs/"):
             keep[name] = url
         else:
             print(f"warning: skipping unexpected artifact {name[:80]!r}", file=sys.stderr)

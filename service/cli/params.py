@@ -66,6 +66,19 @@ def _words(choices: list[Any]):
     return parse
 
 
+def names_or_indices(text: str) -> tuple[str | int, ...]:
+    """ "body,2,glass" -> ("body", 2, "glass"): a ``materials`` selection (digits are indices)."""
+    items = tuple(t.strip() for t in text.split(",") if t.strip())
+    if not items:
+        raise argparse.ArgumentTypeError(f"expected NAME[,NAME...] (names or indices), got {text!r}")
+    return tuple(int(t) if t.isdigit() else t for t in items)
+
+
+# options named other than their field, and their metavars
+FLAGS = {"variants": "--variant"}
+METAVARS = {"variants": "NAME=PROMPT", "materials": "NAME[,NAME...]"}
+
+
 def _help(field: FieldInfo) -> str:
     text = field.description or ""
     if field.default not in (None, PydanticUndefined, ""):
@@ -86,8 +99,10 @@ def add_param_options(
     for name, field in model.model_fields.items():
         if name in skip:
             continue
-        flag = (flags or {}).get(name, "--" + name.replace("_", "-"))
+        flag = {**FLAGS, **(flags or {})}.get(name, "--" + name.replace("_", "-"))
         kw: dict[str, Any] = {"dest": name, "default": None, "help": _help(field)}
+        if name in METAVARS:
+            kw["metavar"] = METAVARS[name]
         members = _strip(field.annotation)
         literals = _literals(members)
         others = [m for m in members if typing.get_origin(m) is not Literal]
@@ -100,6 +115,8 @@ def add_param_options(
                 kw["type"] = pairs
             elif _literals(item):
                 kw["type"] = _words(_literals(item))
+            elif set(item) == {str, int}:
+                kw["type"] = names_or_indices
             else:  # one value a use: --prompt a --prompt b
                 kw["action"] = "append"
         elif literals and others:

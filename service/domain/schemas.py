@@ -7,8 +7,10 @@ from typing import Literal
 
 from pydantic import BaseModel, Field
 
-from engine.params import ARTIFACTS as ARTIFACTS  # re-exported: the API serves these names
+from engine.params import ARTIFACT_NAME as ARTIFACT_NAME  # re-exported: the API serves these names
+from engine.params import ARTIFACTS as ARTIFACTS
 from engine.params import MODELS, ImagesFields, TextureFields
+from engine.params import artifact_media_type as artifact_media_type
 
 STATUSES = ("queued", "running", "succeeded", "failed", "canceled")
 Status = Literal["queued", "running", "succeeded", "failed", "canceled"]
@@ -100,6 +102,10 @@ class Problem(BaseModel):
     code: str
     instance: str | None = None
     errors: list[dict] | None = None
+    materials: list[dict] | None = Field(
+        default=None,
+        description="unknown_material and empty_selection: the materials the file has, {index, name}",
+    )
 
 
 class Health(BaseModel):

@@ -12,6 +12,8 @@ from typing import TYPE_CHECKING, Annotated, Literal
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
+from engine.params import MAX_VARIANTS
+
 if TYPE_CHECKING:
     from engine.meshdata import MeshLimits
 
@@ -75,6 +77,8 @@ class Settings(BaseSettings):
     max_validations: int = Field(4, ge=1)
     max_validations_per_key: int = Field(2, ge=1)
     max_active_jobs_per_key: int = Field(4, ge=1)
+    # looks (the prompt and its variants) one texture job may ask for
+    max_variants: int = Field(8, ge=1, le=MAX_VARIANTS)
     rate_limit_per_minute: int = Field(60, ge=1)
     default_model: str = "auto"
     # the quality preset of jobs that name none: auto = draft where the worker runs ``tiny`` (a CPU

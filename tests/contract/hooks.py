@@ -100,7 +100,16 @@ schemathesis.openapi.format("uri", webhook_urls)
 # Answers the spec documents for a request it allows: 413 and 415 for file parts that are not a mesh or
 # too big (schemathesis also draws arbitrary bytes for them), and 422 idempotency_key_reused when a
 # drawn Idempotency-Key comes back with another payload (the IETF draft's answer).
-DOCUMENTED = {("POST", "/v1/jobs"): {413: None, 415: None, 422: "idempotency_key_reused"}}
+# A materials selection can only be checked against the file, MESHTEX_MAX_VARIANTS may be below the
+# schema's bound, and variant names are distinct regardless of case: their 422s are documented too.
+FILE_DEPENDENT = {
+    "idempotency_key_reused",
+    "unknown_material",
+    "empty_selection",
+    "too_many_variants",
+    "duplicate_variant_names",  # case-insensitive: no JSON schema keyword says it
+}
+DOCUMENTED = {("POST", "/v1/jobs"): {413: None, 415: None, 422: FILE_DEPENDENT}}
 ACCEPTED = {200, 201, 202, 204, 206, 304, 307, 401, 403, 404, 409, 429}
 
 
@@ -118,7 +127,7 @@ def spec_allowed_is_accepted(ctx, response, case) -> bool | None:
     allowed = DOCUMENTED.get((case.method.upper(), case.operation.path), {})
     if response.status_code in allowed:
         code = allowed[response.status_code]
-        if code is None or _code(response) == code:
+        if code is None or _code(response) in code:
             return None
     raise AssertionError(
         f"{case.method} {case.formatted_path}: a request the spec allows was refused with "

@@ -3,6 +3,7 @@ embedded mode with the ``tiny`` model, started by the fixture."""
 
 from __future__ import annotations
 
+import base64
 import io
 import json
 import os
@@ -196,6 +197,63 @@ def test_submit_watch_and_inspect_a_job(page, server, mesh_file, artifacts):
     manifest = json.loads(page.inner_text("#manifest"))
     assert manifest["params"]["prompt"] == "a glazed donut"
     page.screenshot(path=str(artifacts / "dashboard_job.png"), full_page=True)
+    assert page.errors == []
+
+
+def canvas_pixels(page) -> np.ndarray:
+    """The viewer's canvas as it is drawn (the renderer keeps its drawing buffer), as float RGB."""
+    url = page.evaluate("document.querySelector('#viewer canvas').toDataURL('image/png')")
+    png = base64.b64decode(url.split(",", 1)[1])
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"), np.float32)
+
+
+def test_a_job_with_looks_switches_its_materials_in_the_viewer(page, server, mesh_file, artifacts):
+    """Looks typed as NAME=PROMPT lines (no prompt) become params.variants; the job page's viewer lists
+    them and, choosing one, draws the model with that look's material (KHR_materials_variants)."""
+    fill_fast(page, mesh_file, "")
+    page.fill("#f-variants", "wood=a carved oak donut\nWood=a pine donut")  # names are distinct ignoring case
+    page.click("#submit-button")
+    assert "Line 2" in page.inner_text("[data-error-for=variants]")
+    page.fill("#f-variants", "wood=a carved oak donut\n\ngold=a polished gold donut\n")
+    page.click("#submit-button")
+    row = page.locator("li.job", has_text="wood: a carved oak donut").first
+    row.wait_for()
+    job_id = row.get_attribute("data-job-id")
+    headers = {"Authorization": f"Bearer {KEY}"}
+    deadline = time.time() + 240
+    while row.get_attribute("data-status") not in ("succeeded", "failed") and time.time() < deadline:
+        time.sleep(0.2)
+    job = httpx.get(f"{server}/v1/jobs/{job_id}", headers=headers).json()
+    assert job["status"] == "succeeded", job.get("error")
+    assert job["params"].get("prompt") is None
+    assert [(v["name"], v["prompt"]) for v in job["params"]["variants"]] == [
+        ("wood", "a carved oak donut"),
+        ("gold", "a polished gold donut"),
+    ]
+    assert [v["name"] for v in job["metrics"]["variants"]] == ["wood", "gold"]
+
+    row.locator("a.prompt").click()
+    page.wait_for_selector("#viewer[data-ready=true]", timeout=60000)
+    assert page.is_visible("#variant-select")
+    options = page.eval_on_selector_all("#variant-select option", "els => els.map(e => e.textContent)")
+    assert options == ["wood", "gold"]
+    assert page.get_attribute("#viewer", "data-variant") == "wood"
+    wood = canvas_pixels(page)
+    assert wood.std() > 5.0, "the 3D viewer drew a blank canvas"
+    page.locator("#viewer canvas").screenshot(path=str(artifacts / "dashboard_variant_wood.png"))
+
+    page.select_option("#variant-select", label="gold")
+    page.wait_for_selector("#viewer[data-variant=gold]", timeout=30000)
+    gold = canvas_pixels(page)
+    page.locator("#viewer canvas").screenshot(path=str(artifacts / "dashboard_variant_gold.png"))
+    changed = np.abs(gold - wood).max(axis=2) > 8  # pixels whose colour moved visibly
+    assert gold.shape == wood.shape and changed.mean() > 0.01, f"{changed.mean():.4f} of the pixels changed"
+
+    page.select_option("#variant-select", label="wood")
+    page.wait_for_selector("#viewer[data-variant=wood]", timeout=30000)
+    back = canvas_pixels(page)
+    assert np.abs(back - wood).mean() < 0.5, "switching back did not draw the first look again"
+    page.screenshot(path=str(artifacts / "dashboard_variants.png"), full_page=True)
     assert page.errors == []
 
 

@@ -63,3 +63,33 @@ def png(image: np.ndarray) -> bytes:
     buf = io.BytesIO()
     Image.fromarray(image).save(buf, format="PNG")
     return buf.getvalue()
+
+
+def _ramp_png(color, path: Path) -> None:
+    ramp = np.linspace(0.5, 1.0, 8)[None, :, None] * np.asarray(color)[None, None, :]
+    Image.fromarray(np.repeat(ramp, 8, axis=0).astype(np.uint8)).save(path)
+
+
+def write_two_slot_obj(folder: Path) -> Path:
+    """Two tori, each its own object, group and material, each with its own 0..1 UV layout; the MTL
+    has a normal map and specular values besides map_Kd. Returns the OBJ's path in ``folder``."""
+    from engine.samples import torus
+
+    lines, offset = ["# two slots", "mtllib parts.mtl"], 0
+    for name, group, material, shift in (("body", "shell", "paint", 0.0), ("wheel", "rim", "rubber", 2.5)):
+        t = torus(major=1.0, minor=0.3, segments=12, rings=6, texture_size=8)
+        lines += [f"o {name}", f"g {group}"]
+        lines += [f"v {x + shift} {y} {z}" for x, y, z in t.vertices]
+        lines += [f"vt {u} {v}" for u, v in t.uv]
+        lines.append(f"usemtl {material}")
+        lines += [f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in t.faces + 1 + offset]
+        offset += len(t.vertices)
+    (folder / "parts.obj").write_text("\n".join(lines) + "\n")
+    (folder / "parts.mtl").write_text(
+        "newmtl paint\nKd 0.8 0.1 0.1\nKs 0.5 0.5 0.5\nNs 40\nmap_Kd paint.png\n"
+        "map_Bump -bm 0.7 normal.png\n\n"
+        "newmtl rubber\nKd 0.1 0.1 0.1\nd 0.9\nillum 2\n"
+    )
+    _ramp_png((200, 30, 30), folder / "paint.png")
+    _ramp_png((128, 128, 255), folder / "normal.png")
+    return folder / "parts.obj"

@@ -91,3 +91,22 @@ def test_the_unet_gets_its_timesteps_on_the_device(gpu_gl, donut):
     backend.predict_noise = spy
     texture_mesh(donut, TextureParams(prompt="a donut", **SMALL), backend=backend, glctx=gpu_gl)
     assert seen and all(torch.is_tensor(t) and t.is_cuda for t in seen)
+
+
+def test_looks_on_the_gpu_are_their_own_jobs_and_coupled_looks_share_unet_calls(gpu_gl, donut):
+    assert deterministic_cuda("cuda")
+    looks = [{"name": "wood", "prompt": "wood", "seed": 1}, {"name": "jade", "prompt": "jade", "seed": 2}]
+    fill = {"fill_views": 2, "fill_candidates": 16}
+    backend = load_tiny(seed=0, device="cuda")
+    params = TextureParams(variants=looks, **SMALL, **fill)
+    result = texture_mesh(donut, params, backend=backend, glctx=gpu_gl)
+    alone = texture_mesh(
+        donut, TextureParams(prompt="jade", seed=2, **SMALL, **fill), backend=backend, glctx=gpu_gl
+    )
+    coupled = texture_mesh(
+        donut, params.model_copy(update={"variant_alpha": 0.3}), backend=backend, glctx=gpu_gl
+    )
+    # the budget may size a look's chunks other than its own job's on a GPU: equal up to rounding
+    assert float((result.variants[1].texture - alone.texture).abs().max()) < 1e-3
+    assert all(bool(torch.isfinite(v.texture).all()) for v in coupled.variants)
+    assert float((coupled.variants[1].texture - alone.texture).abs().max()) > 1e-3

@@ -14,40 +14,16 @@ from engine.backends.sd2 import load_tiny
 from engine.errors import MeshError
 from engine.mesh import load_mesh
 from engine.obj import parse_mtl_blocks
-from engine.samples import torus
 from engine.texture import TextureParams, texture_mesh, write_outputs
+from tests.engine.meshfiles import write_two_slot_obj
 
 FAST = {"steps": 3, "resolution": 128, "texture_size": 512, "views": 6, "invert_steps": 2, "fill_views": 0}
 FAST["invert_texture_size"] = 128
 
 
-def _png(color, path):
-    ramp = np.linspace(0.5, 1.0, 8)[None, :, None] * np.asarray(color)[None, None, :]
-    Image.fromarray(np.repeat(ramp, 8, axis=0).astype(np.uint8)).save(path)
-
-
 @pytest.fixture
 def two_slot_obj(tmp_path):
-    """Two tori, each its own object, group and material, each with its own 0..1 UV layout; the MTL
-    has a normal map and specular values besides map_Kd."""
-    lines, offset = ["# two slots", "mtllib parts.mtl"], 0
-    for name, group, material, shift in (("body", "shell", "paint", 0.0), ("wheel", "rim", "rubber", 2.5)):
-        t = torus(major=1.0, minor=0.3, segments=12, rings=6, texture_size=8)
-        lines += [f"o {name}", f"g {group}"]
-        lines += [f"v {x + shift} {y} {z}" for x, y, z in t.vertices]
-        lines += [f"vt {u} {v}" for u, v in t.uv]
-        lines.append(f"usemtl {material}")
-        lines += [f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in t.faces + 1 + offset]
-        offset += len(t.vertices)
-    (tmp_path / "parts.obj").write_text("\n".join(lines) + "\n")
-    (tmp_path / "parts.mtl").write_text(
-        "newmtl paint\nKd 0.8 0.1 0.1\nKs 0.5 0.5 0.5\nNs 40\nmap_Kd paint.png\n"
-        "map_Bump -bm 0.7 normal.png\n\n"
-        "newmtl rubber\nKd 0.1 0.1 0.1\nd 0.9\nillum 2\n"
-    )
-    _png((200, 30, 30), tmp_path / "paint.png")
-    _png((128, 128, 255), tmp_path / "normal.png")
-    return tmp_path / "parts.obj"
+    return write_two_slot_obj(tmp_path)
 
 
 def test_an_obj_loads_with_its_objects_groups_and_slots_in_file_order(two_slot_obj):

@@ -125,6 +125,8 @@ def test_submit_command_follows_and_downloads(api, workers, glb, tmp_path):
             str(mesh),
             "--prompt",
             "a donut",
+            "--variant",
+            "wood=a wooden donut",
             "--server",
             api,
             "--api-key",
@@ -144,6 +146,11 @@ def test_submit_command_follows_and_downloads(api, workers, glb, tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout.strip().splitlines()[-1])["status"] == "succeeded"
     assert (out / "model.glb").read_bytes()[:4] == b"glTF"
+    from engine.scene import _glb_parts
+
+    doc = json.loads(_glb_parts((out / "model.glb").read_bytes())[0])  # the prompt and a variant
+    assert [v["name"] for v in doc["extensions"]["KHR_materials_variants"]["variants"]] == ["default", "wood"]
+    assert (out / "texture_wood.png").read_bytes()[:4] == b"\x89PNG"
     assert "diffuse:" in proc.stderr and "|" in proc.stderr  # the tqdm bar from the event stream
 
 

@@ -21,6 +21,7 @@ from service.api.problems import (
 )
 from service.domain.schemas import (
     ARTIFACTS,
+    artifact_media_type,
 )
 from service.domain.storage import StorageError, StorageUnavailable
 
@@ -37,7 +38,8 @@ def get_artifact(
     storage: StorageDep,
     who: PrincipalDep,
 ) -> Response:
-    if name not in ARTIFACTS:
+    media_type = artifact_media_type(name)
+    if media_type is None:
         raise ProblemError(
             404, "artifact_not_found", f"no artifact named {name[:80]!r}; known: {sorted(ARTIFACTS)}"
         )
@@ -93,7 +95,7 @@ def get_artifact(
                 left -= len(chunk)
                 yield chunk
 
-    return StreamingResponse(body(), status_code=status, media_type=ARTIFACTS[name], headers=headers)
+    return StreamingResponse(body(), status_code=status, media_type=media_type, headers=headers)
 
 
 def _none_match(header: str | None, opaque: str) -> bool:

@@ -15,6 +15,7 @@ from fastapi.responses import JSONResponse, Response
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
+from engine.errors import MaterialSelectionError
 from service.api import metrics as prom
 from service.api.deps import (
     CURSOR_PATTERN,
@@ -191,6 +192,15 @@ def _create_job_body() -> dict:
             for status, text in (
                 (413, "the upload is over a limit: bytes, faces, placed parts or image pixels"),
                 (415, "the file is not a mesh this service reads, or the mask not a PNG or JPEG"),
+                (
+                    422,
+                    "the params, file or webhook cannot be used; among the codes that depend on the file or "
+                    "the server rather than on this schema: unknown_material and empty_selection (materials "
+                    "names what the file lacks; the problem's materials member lists what it has), "
+                    "too_many_variants (more looks than the server's MESHTEX_MAX_VARIANTS), "
+                    "duplicate_variant_names (two looks' names equal regardless of case), "
+                    "idempotency_key_reused",
+                ),
                 (429, "rate limit, active-job cap or uploads in validation; see Retry-After"),
             )
         },
@@ -323,7 +333,19 @@ async def _read_submission(
             }
             for e in exc.errors()
         ]
-        raise ProblemError(422, "invalid_params", "the params are not valid", errors=errors) from None
+        code = "invalid_params"
+        if any(e["type"] == "duplicate_variant_names" for e in errors):
+            code = "duplicate_variant_names"  # a rule the schema cannot state: a code of its own
+        raise ProblemError(422, code, "the params are not valid", errors=errors) from None
+    if kind == "texture" and len(model.look_specs()) > settings.max_variants:
+        looks = len(model.look_specs())
+        raise ProblemError(
+            422,
+            "too_many_variants",
+            f"the job has {looks} looks (its prompt and variants); this server takes at most "
+            f"{settings.max_variants} in one job (MESHTEX_MAX_VARIANTS)",
+            errors=[{"field": "params.variants", "message": f"at most {settings.max_variants} looks"}],
+        )
     webhook_url = form.fields.get("webhook_url") or None
     if webhook_url and len(webhook_url) > MAX_WEBHOOK_URL:
         raise ProblemError(
@@ -381,7 +403,9 @@ async def _read_submission(
                 errors=[{"field": "file", "message": "unknown format"}],
             )
         with _validation_slot(request, settings, owner):
-            await _validate_mesh(upload.spool, settings, request.app.state.parser, job_id)
+            choices = await _validate_mesh(upload.spool, settings, request.app.state.parser, job_id)
+        if model.materials is not None and choices is not None:
+            _check_materials(model.materials, choices)
     elif upload is not None:
         if upload.field != "mask":
             raise ProblemError(
@@ -475,13 +499,40 @@ async def _validate_mask(path, resolution: int, max_pixels: int) -> None:
     await run_in_threadpool(check)
 
 
-async def _validate_mesh(path, settings: Settings, parser: MeshParser, job_id: str) -> None:
+def _check_materials(selection, choices: list[tuple[int, str]]) -> None:
+    """422 ``unknown_material`` (listing the file's materials) or ``empty_selection``."""
+    from engine.mesh import select_materials
+
+    try:
+        picked = select_materials(choices, selection)
+    except MaterialSelectionError as exc:
+        raise ProblemError(
+            422,
+            exc.code,
+            exc.message,
+            errors=[{"field": "params.materials", "message": "not in the file"}],
+            materials=[{"index": i, "name": n} for i, n in choices],
+        ) from None
+    if not picked:
+        raise ProblemError(
+            422,
+            "empty_selection",
+            "materials selects no material of the file",
+            errors=[{"field": "params.materials", "message": "selects nothing"}],
+            materials=[{"index": i, "name": n} for i, n in choices],
+        )
+
+
+async def _validate_mesh(
+    path, settings: Settings, parser: MeshParser, job_id: str
+) -> list[tuple[int, str]] | None:
     """Load the geometry (no texture is decoded here) under the limits, in a child process with its own
-    memory and time limits (:mod:`service.api.validation`); every failure is a 4xx."""
+    memory and time limits (:mod:`service.api.validation`); every failure is a 4xx. Returns the mesh's
+    materials, (index, name), for a ``materials`` selection (None: not known here)."""
     limits = settings.mesh_limits(textures=False)
     outcome = await run_in_threadpool(parser.parse, path, limits)
     if outcome.status == "ok":
-        return
+        return outcome.material_choices()
     if outcome.status == "unavailable":
         raise ProblemError(
             503,

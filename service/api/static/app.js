@@ -2,7 +2,8 @@
 const STAGES = ["load", "uv", "cameras", "rasterize", "diffuse", "invert", "fill", "bake", "export"];
 const FORM_PARAMS = ["model", "quality", "seed", "views", "fill_views", "camera_layout", "guidance_scale", "steps", "sh_order", "alpha",
   "resolution", "invert_steps",
-  "latent_texture_size", "texture_size", "uv", "outputs"];
+  "latent_texture_size", "texture_size", "uv", "outputs", "variant_alpha"];
+const VARIANT_NAME = /^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$/;
 const TERMINAL = ["succeeded", "failed", "canceled"];
 const state = { key: localStorage.getItem("meshtex.apiKey") || "", schema: null, stop: [], blobs: new Map() };
 
@@ -217,8 +218,32 @@ function showProblem(form, err) {
   }
 }
 
-function collectParams(form) {
-  const params = { prompt: form.prompt.value.trim() };
+// the looks textarea: one NAME=PROMPT a line (blank lines skipped); throws an Error that says which line is wrong
+function parseVariants(text, withPrompt) {
+  const variants = [];
+  const seen = new Set(withPrompt ? ["default"] : []);
+  for (const [i, line] of text.split("\n").entries()) {
+    if (!line.trim()) continue;
+    const cut = line.indexOf("=");
+    const name = cut >= 0 ? line.slice(0, cut).trim() : "";
+    const prompt = cut >= 0 ? line.slice(cut + 1).trim() : "";
+    if (!prompt) throw new Error(`Line ${i + 1}: write NAME=PROMPT.`);
+    if (!VARIANT_NAME.test(name)) {
+      throw new Error(`Line ${i + 1}: a look's name is 1–64 letters, digits, _ or - (starting with a letter or digit).`);
+    }
+    if (seen.has(name.toLowerCase())) {
+      throw new Error(`Line ${i + 1}: the name ${name} is taken${withPrompt ? " (the prompt is the look \"default\")" : ""}.`);
+    }
+    seen.add(name.toLowerCase());
+    variants.push({ name, prompt });
+  }
+  return variants;
+}
+
+function collectParams(form, variants = []) {
+  const params = {};
+  if (form.prompt.value.trim()) params.prompt = form.prompt.value.trim();
+  if (variants.length) params.variants = variants;
   if (form.negative_prompt.value.trim()) params.negative_prompt = form.negative_prompt.value.trim();
   for (const name of FORM_PARAMS) {
     const input = form.querySelector(`[name="${name}"]`);
@@ -262,9 +287,15 @@ async function renderHome(view) {
     e.preventDefault();
     clearErrors(form);
     if (!file.files[0]) { $("[data-error-for=file]", form).textContent = "Choose a mesh file."; return; }
-    if (!form.prompt.value.trim()) { $("[data-error-for=prompt]", form).textContent = "Write a prompt."; return; }
+    let variants;
+    try { variants = parseVariants(form.variants.value, !!form.prompt.value.trim()); }
+    catch (err) { $("[data-error-for=variants]", form).textContent = err.message; return; }
+    if (!form.prompt.value.trim() && !variants.length) {
+      $("[data-error-for=prompt]", form).textContent = "Write a prompt, or some looks below.";
+      return;
+    }
     const body = new FormData();
-    body.append("params", JSON.stringify(collectParams(form)));
+    body.append("params", JSON.stringify(collectParams(form, variants)));
     body.append("file", file.files[0]);
     const button = $("#submit-button");
     button.disabled = true;
@@ -307,10 +338,17 @@ async function refreshJobs(reset, more = false) {
   if (!rows.length) list.append(el("li", { class: "empty" }, "No jobs yet."));
 }
 
+// what a job shows as its name: the prompt, each look as NAME: PROMPT, or an images job's prompts
+function jobLabel(params) {
+  const parts = params.prompt ? [params.prompt] : [];
+  for (const v of params.variants || []) parts.push(`${v.name}: ${v.prompt}`);
+  return parts.concat(params.prompts || []).join(" | ");
+}
+
 function jobRow(job) {
   const thumb = el("img", { class: "thumb", alt: "", width: "64", height: "64" });
   if (job.artifacts["preview.png"]) blobUrl(job.artifacts["preview.png"]).then((u) => { thumb.src = u; }).catch(() => {});
-  const prompt = job.params.prompt || (job.params.prompts || []).join(" | ");
+  const prompt = jobLabel(job.params);
   return el("li", { class: "job", "data-job-id": job.id, "data-status": job.status },
     thumb,
     el("div", { class: "meta" },
@@ -359,7 +397,7 @@ async function renderJob(view, jobId) {
 
 function paintJob(job) {
   if (!$("#job-title")) return;
-  $("#job-title").textContent = job.params.prompt || `Job ${job.id.slice(0, 8)}`;
+  $("#job-title").textContent = jobLabel(job.params) || `Job ${job.id.slice(0, 8)}`;
   const badge = $("#job-status");
   badge.textContent = job.status;
   badge.className = `badge ${job.status}`;
@@ -402,6 +440,11 @@ async function loadResults(job) {
     ["seam", metrics.seam, (v) => v.toFixed(4)],
     ["reprojection PSNR", metrics.reprojection_psnr_db, (v) => `${v.toFixed(2)} dB`],
     ["latent texture", metrics.latent_texture_size, (v) => `${v}²`]];
+  const looks = metrics.variants || [];
+  if (looks.length) {
+    rows.push(["looks", looks.map((v) => v.name).join(", "), (v) => v],
+      ["looks' coupling (variant alpha)", metrics.variant_alpha, (v) => String(v)]);
+  }
   $("#metrics").replaceChildren(...rows.filter(([, v]) => v !== undefined && v !== null)
     .flatMap(([k, v, f]) => [el("dt", {}, k), el("dd", {}, f(v))]));
   const seconds = metrics.seconds || {};
@@ -418,6 +461,67 @@ async function loadResults(job) {
     $("#manifest").textContent = JSON.stringify(job.params, null, 2);
   }
   if (job.artifacts["model.glb"]) await showModel(job.artifacts["model.glb"]);
+}
+
+// KHR_materials_variants for the GLTFLoader, which has no plugin for it (after three.js's example
+// webgl_loader_gltf_variants): the root lists the looks, each primitive maps looks to materials. After
+// loading, gltf.userData.variants holds the names and gltf.userData.selectVariant(i) switches the materials.
+class MaterialsVariantsPlugin {
+  constructor(parser) { this.parser = parser; this.name = "KHR_materials_variants"; this.ticket = 0; }
+
+  afterRoot(gltf) {
+    const parser = this.parser;
+    const ext = (parser.json.extensions || {})[this.name];
+    if (!ext || !Array.isArray(ext.variants)) return null;
+    const meshes = [];
+    gltf.scene.traverse((mesh) => {
+      const ref = mesh.isMesh ? parser.associations.get(mesh) : null;
+      if (!ref || ref.meshes === undefined || ref.primitives === undefined) return;
+      const primitive = parser.json.meshes[ref.meshes].primitives[ref.primitives];
+      const mappings = ((primitive.extensions || {})[this.name] || {}).mappings || [];
+      mesh.userData.variantMaterials = new Map(mappings.flatMap((m) => (m.variants || []).map((v) => [v, m.material])));
+      mesh.userData.originalMaterial = mesh.material;
+      meshes.push(mesh);
+    });
+    gltf.userData.variants = ext.variants.map((v, i) => v.name || `look ${i + 1}`);
+    // resolves true once every mesh wears look `index`, false if another call came after this one
+    gltf.userData.selectVariant = async (index) => {
+      const ticket = ++this.ticket;
+      const materials = await Promise.all(meshes.map((mesh) => {
+        const m = mesh.userData.variantMaterials.get(index);
+        return m === undefined ? null : parser.getDependency("material", m);
+      }));
+      if (ticket !== this.ticket) return false;
+      meshes.forEach((mesh, i) => {
+        if (materials[i]) { mesh.material = materials[i]; parser.assignFinalMaterial(mesh); }
+        else mesh.material = mesh.userData.originalMaterial;
+      });
+      return true;
+    };
+    return null;
+  }
+}
+
+// the look selector over the viewer, for a model with variants; the first look (the default materials) is shown
+async function showVariants(box, gltf, draw) {
+  const bar = $("#variant-bar");
+  const select = $("#variant-select");
+  const names = gltf.userData.variants || [];
+  if (!bar || !select || !names.length) return;
+  await gltf.userData.selectVariant(0);
+  select.replaceChildren(...names.map((name, i) => el("option", { value: String(i) }, name)));
+  select.value = "0";
+  box.dataset.variant = names[0];
+  bar.hidden = false;
+  select.addEventListener("change", async () => {
+    const index = Number(select.value);
+    delete box.dataset.variant;
+    try {
+      if (!(await gltf.userData.selectVariant(index))) return;
+      draw();
+      box.dataset.variant = names[index];
+    } catch (err) { notice(`The look ${names[index]} cannot be shown (${err.message}).`); }
+  });
 }
 
 async function showModel(url) {
@@ -445,7 +549,8 @@ async function showModel(url) {
   const sun = new THREE.DirectionalLight(0xffffff, 1.5);
   sun.position.set(2, 3, 4);
   scene.add(sun);
-  const gltf = await new Promise((resolve, reject) => new GLTFLoader().parse(data, "", resolve, reject));
+  const loader = new GLTFLoader().register((parser) => new MaterialsVariantsPlugin(parser));
+  const gltf = await new Promise((resolve, reject) => loader.parse(data, "", resolve, reject));
   scene.add(gltf.scene);
   const bounds = new THREE.Box3().setFromObject(gltf.scene);
   const center = bounds.getCenter(new THREE.Vector3());
@@ -457,6 +562,7 @@ async function showModel(url) {
   controls.update();
   const draw = () => renderer.render(scene, camera);
   controls.addEventListener("change", draw);
+  await showVariants(box, gltf, draw);
   draw();
   box.dataset.ready = "true";
   state.stop.push(() => { controls.dispose(); renderer.dispose(); });

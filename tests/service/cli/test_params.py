@@ -56,3 +56,23 @@ def test_a_value_outside_the_declaration_is_refused_by_the_parser(argv):
         build_parser().parse_args(["texture", "m.obj", "--out", "o", "--prompt", "x", *argv])
     with pytest.raises(Exception, match="azimuth"):
         pairs("0,0;90")
+
+
+def test_variants_and_materials_options_parse_to_the_jobs_looks_and_parts():
+    argv = ["--variant", "wood=a wooden crate", "--variant", "metal=brushed steel", "--materials", "body,2"]
+    for command in ("texture", "submit"):
+        extra = ["--out", "o"] if command == "texture" else []
+        args = build_parser().parse_args([command, "m.obj", *extra, *argv])
+        model = TextureParams if command == "texture" else TextureJobParams
+        params = model(**param_values(args, model))
+        assert [(v.name, v.prompt) for v in params.look_specs()] == [
+            ("wood", "a wooden crate"),
+            ("metal", "brushed steel"),
+        ]
+        assert params.materials == ("body", 2) and params.prompt is None
+    with pytest.raises(Exception, match="NAME=PROMPT"):
+        TextureParams(
+            **param_values(
+                build_parser().parse_args(["texture", "m", "--out", "o", "--variant", "x"]), TextureParams
+            )
+        )

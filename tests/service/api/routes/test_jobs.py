@@ -607,3 +607,69 @@ def test_the_cli_prints_a_new_webhook_secret(capsys):
     assert main(["webhook-secret"]) == 0
     secret = capsys.readouterr().out.strip()
     check_secret(secret, "printed")  # a valid whsec_ secret, accepted by the settings
+
+
+def test_a_job_with_variants_returns_every_look_and_an_eta_for_them_all(live, tmp_path):
+    from engine.scene import _glb_parts
+    from tests.engine.scenes import write_scene_glb
+
+    data = write_scene_glb(tmp_path / "scene.glb").read_bytes()
+    looks = [{"name": "red", "prompt": "a red toy"}, {"name": "chrome", "prompt": "a chrome toy", "seed": 7}]
+    params = {**FAST, "variants": looks, "materials": ["paint"], "outputs": ["glb", "png"]}
+    job = post(live.client, data, params, name="scene.glb").json()
+    assert job["params"]["variants"][1] == {**looks[1], "negative_prompt": None}
+    done = wait_for(live.client, job["id"])
+    assert done["status"] == "succeeded", done
+    assert [v["name"] for v in done["metrics"]["variants"]] == ["red", "chrome"]
+    assert {"texture_red.png", "texture_chrome.png"} <= set(done["artifacts"])
+    png = live.client.get(done["artifacts"]["texture_chrome.png"], headers=auth("alice"))
+    assert png.status_code == 200 and png.headers["content-type"] == "image/png"
+    out = live.client.get(done["artifacts"]["model.glb"], headers=auth("alice")).content
+    doc_in, doc_out = json.loads(_glb_parts(data)[0]), json.loads(_glb_parts(out)[0])
+    assert [v["name"] for v in doc_out["extensions"]["KHR_materials_variants"]["variants"]] == [
+        "red",
+        "chrome",
+    ]
+    assert doc_out["materials"][1] == doc_in["materials"][1]  # rubber was not chosen: kept as it was
+    assert "texture_gold.png" not in done["artifacts"]
+    missing = live.client.get(done["links"]["self"] + "/artifacts/texture_gold.png", headers=auth("alice"))
+    assert_problem(missing, 404, "artifact_not_found")
+
+
+def test_bad_variants_and_materials_are_422_with_what_the_file_has(tmp_path):
+    from tests.engine.scenes import write_scene_glb
+    from tests.service.conftest import make_stack
+
+    data = write_scene_glb(tmp_path / "scene.glb").read_bytes()
+    stack = make_stack(tmp_path, max_variants=3)
+    try:
+        client = stack.client
+        resp = post(client, data, {"prompt": "x", "materials": ["chrome", 0]}, name="scene.glb")
+        body = assert_problem(resp, 422, "unknown_material")
+        assert body["materials"] == [{"index": 0, "name": "paint"}, {"index": 1, "name": "rubber"}]
+        assert "'chrome'" in body["detail"] and "rubber" in body["detail"]
+        assert_problem(
+            post(client, data, {"prompt": "x", "materials": [5]}, name="scene.glb"), 422, "unknown_material"
+        )
+        body = assert_problem(
+            post(client, data, {"prompt": "x", "materials": []}, name="scene.glb"), 422, "invalid_params"
+        )
+        assert body["errors"][0]["field"] == "params.materials"
+        looks = [{"name": f"v{i}", "prompt": "x"} for i in range(3)]
+        body = assert_problem(
+            post(client, data, {"prompt": "x", "variants": looks}, name="scene.glb"), 422, "too_many_variants"
+        )
+        assert "MESHTEX_MAX_VARIANTS" in body["detail"]
+        twice = [{"name": "wood", "prompt": "x"}, {"name": "Wood", "prompt": "y"}]
+        body = assert_problem(
+            post(client, data, {"variants": twice}, name="scene.glb"), 422, "duplicate_variant_names"
+        )
+        assert "distinct" in body["errors"][0]["message"]
+        assert_problem(
+            post(client, data, {"variants": [{"name": "a/b", "prompt": "x"}]}, name="scene.glb"),
+            422,
+            "invalid_params",
+        )
+        assert client.get("/v1/jobs", headers=auth("alice")).json()["items"] == []  # nothing was queued
+    finally:
+        stack.close()
