@@ -693,6 +693,23 @@ components:
           type: integer
           title: Attempts
           default: 0
+        step:
+          anyOf:
+          - type: string
+            enum:
+            - prep
+            - gpu
+          - type: 'null'
+          title: Step
+          description: 'With a preparation queue (MESHTEX_PREP_QUEUE): the texture
+            job''s step, ''prep'' (load, validate, UVs, on a CPU host) or ''gpu''
+            (the model work and the bake); null when it runs in one go'
+        prep_attempts:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Prep Attempts
+          description: Claims of the preparation step (after it handed on)
         webhook_url:
           anyOf:
           - type: string

@@ -10,6 +10,7 @@ follows world size), so a mesh used by several nodes keeps one layout that all i
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -115,6 +116,7 @@ def plan_scene_uv(
     texture_size: int = 1024,
     budget_s: float = UNWRAP_BUDGET_S,
     only: set[int] | None = None,
+    should_cancel: Callable[[], bool] | None = None,
 ) -> SceneUV:
     """Decide and build the output UVs of ``mesh`` (a flattened glTF scene, ``mesh.scene`` set).
 
@@ -153,7 +155,9 @@ def plan_scene_uv(
         v, f = np.concatenate(verts), np.concatenate(faces)
         center = 0.5 * (v.min(0) + v.max(0))
         scale = 1.0 / max(float(np.linalg.norm(v - center, axis=1).max()), 1e-12)
-        made = make_atlas((v - center) * scale, f, resolution=texture_size, budget_s=budget_s)
+        made = make_atlas(
+            (v - center) * scale, f, resolution=texture_size, budget_s=budget_s, should_cancel=should_cancel
+        )
         vmapping, new_faces, uvs = made.vmapping, made.faces, made.uvs
         row = 0
         for k, (v0, count) in zip(unwrap, spans):
@@ -172,6 +176,7 @@ def plan_scene_uv(
             method=made.method,
             charts=made.charts,
             fallback=made.fallback,
+            estimate=None if made.estimate is None else made.estimate.as_dict(),
         )
 
     corner = np.zeros((mesh.num_faces, 3, 2), np.float32)

@@ -20,7 +20,7 @@ from engine.backends.base import DiffusionBackend, ViewSet, depth_condition
 from engine.bake import fit_texture
 from engine.cameras import Camera, make_cameras
 from engine.chunks import Chunker, MemoryBudget, slices
-from engine.errors import CanceledError, MaterialSelectionError, ParamError
+from engine.errors import CanceledError, ParamError
 from engine.fill import (
     candidate_cameras,
     grid_size,
@@ -30,7 +30,7 @@ from engine.fill import (
     soft_mask,
     texel_weights,
 )
-from engine.mesh import Mesh, material_choices, select_materials
+from engine.mesh import Mesh
 from engine.params import (
     JOB_STAGES,
     OUTPUT_ARTIFACTS,
@@ -40,11 +40,12 @@ from engine.params import (
     fill_cap,
     variant_texture_name,
 )
+from engine.prepare import Prepared, PreparedMismatch, face_materials, prep_key, prepare
 from engine.project import SHProjector, SHTexture, psnr, sample_texture, splat, taps, view_weights
 from engine.raster import GBuffers, GLContext, rasterize, rasterize_uv
 from engine.render import material_colors
-from engine.scene_uv import ATLAS, UNTEXTURED, SceneUV, obj_material_uv, plan_scene_uv
-from engine.uv import UVReport, prepare_uv
+from engine.scene_uv import ATLAS, UNTEXTURED, SceneUV
+from engine.uv import UVReport
 
 Progress = Callable[[str, int, int], None]
 CancelCheck = Callable[[], bool]
@@ -128,13 +129,16 @@ def texture_mesh(
     progress: Progress | None = None,
     should_cancel: CancelCheck | None = None,
     memory: MemoryBudget | None = None,
+    prepared: Prepared | None = None,
 ) -> TextureResult:
     """Texture a loaded mesh from a prompt (Alg. 3). Raises :class:`ParamError` for bad parameters,
     :class:`engine.errors.EngineError` subclasses for unusable input, :class:`CanceledError` when
     ``should_cancel`` turns true (checked at every diffusion and inversion step).
 
     ``memory`` is the job's memory budget on the backend's device (default: the device's "auto"
-    budget): with ``view_chunk`` "auto" every batched op over views is chunked to stay within it."""
+    budget): with ``view_chunk`` "auto" every batched op over views is chunked to stay within it.
+    ``prepared``: stage 1 as :func:`engine.prepare.prepare` made it for this mesh and these parameters
+    (maybe on another host); without it, stage 1 runs here."""
     params.check()
     if params.resolution % backend.resolution_multiple:
         raise ParamError(
@@ -147,50 +151,15 @@ def texture_mesh(
     memory = memory or MemoryBudget.for_device(device)
     memory.start()  # the manifest's peak is this job's, not the resident worker's
 
-    # the materials to texture (None: all); the others are kept, and shown to the model as they are
-    chosen = None
-    if params.materials is not None:
-        chosen = select_materials(material_choices(mesh), params.materials)
-        if not np.isin(face_materials(mesh), sorted(chosen)).any():
-            raise MaterialSelectionError(
-                f"materials {list(params.materials)!r} select no face of the mesh",
-                code="empty_selection",
-                choices=material_choices(mesh),
-            )
-        per_slot = mesh.obj is not None and params.uv != "unwrap" and mesh.uv is not None
-        partial = len(chosen) < len(material_choices(mesh))
-        if mesh.scene is None and partial and not per_slot:
-            raise MaterialSelectionError(
-                "materials keeps the other parts of a mesh that is not a glTF scene only as an OBJ's "
-                "slots in their own UVs: this one has no UVs, or uv=unwrap was asked for",
-                code="materials_need_uvs",
-                choices=material_choices(mesh),
-            )
-
-    # 1. UVs
-    t0 = time.perf_counter()
-    report("uv", 0, 1)
-    # a glTF scene keeps its UVs in the output (each material baked in its primitives' own UVs); the
-    # diffusion's latent texture needs one non-overlapping layout, so there "keep" means "auto"
-    diffusion_uv = "auto" if mesh.scene is not None and params.uv == "keep" else params.uv
-    target, uv_report = prepare_uv(
-        mesh, diffusion_uv, glctx, texture_size=params.texture_size, budget_s=params.uv_budget_s
-    )
+    # 1. UVs: the materials check and both layouts (done by the preparation step when it ran apart)
+    if prepared is None:
+        prepared = prepare(mesh, params, glctx=glctx, progress=report, should_cancel=should_cancel)
+    elif prepared.key != prep_key(params):
+        raise PreparedMismatch("prepared was made for other UV or material parameters")
+    target, uv_report, scene_uv = prepared.target(mesh), prepared.uv_report, prepared.scene_uv
+    chosen = None if prepared.chosen is None else set(prepared.chosen)
     valid = target.valid_faces()
-    # and the output's UVs, decided per primitive (its own TEXCOORD set or the scene's shared atlas)
-    scene_uv = None
-    if mesh.scene is not None:
-        scene_uv = plan_scene_uv(
-            mesh,
-            params.uv,
-            glctx,
-            texture_size=params.texture_size,
-            budget_s=params.uv_budget_s,
-            only=chosen,
-        )
-    elif mesh.obj is not None and params.uv != "unwrap" and len(mesh.materials) > 1 and mesh.uv is not None:
-        scene_uv = obj_material_uv(mesh, chosen)  # an OBJ's slots keep their own UVs, one texture each
-    timings["uv"] = time.perf_counter() - t0
+    timings["uv"] = prepared.seconds  # where it ran, here or on a preparation host
 
     # 2. cameras
     t0 = time.perf_counter()
@@ -641,17 +610,6 @@ class FillOutcome:
             entry["visible_coverage"] = int((self.seen_before & cells).sum()) / n if n else None
             entry["visible_coverage_after_fill"] = int((self.seen_after & cells).sum()) / n if n else None
         return {"visible_coverage": before, "visible_coverage_after_fill": after, **self.info}
-
-
-def face_materials(mesh: Mesh) -> np.ndarray:
-    """(F,) int64: each face's material as the materials report numbers them: a glTF scene's material
-    index (-1: none), else the mesh's own slot (an OBJ's ``usemtl`` order)."""
-    if mesh.scene is None:
-        return np.asarray(mesh.face_material, np.int64)
-    out = np.full(mesh.num_faces, -1, np.int64)
-    for m in mesh.scene.materials:
-        out[mesh.scene.material_faces(m)] = m
-    return out
 
 
 def _kept_pixels(

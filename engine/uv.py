@@ -13,25 +13,25 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from engine.errors import UVError
+from engine.errors import CanceledError, UVError
 from engine.mesh import Mesh
 from engine.params import UV_MODES
 from engine.raster import GLContext, rasterize_uv
+from engine.uv_estimate import XatlasEstimate, estimate_xatlas
 from engine.uv_project import project_unwrap
 
 MAX_AUTO_OVERLAP = 0.05
 UNWRAP_BUDGET_S = 60.0
 # above this many faces the projection atlas is made before xatlas starts (a few seconds at 500k)
 PROJECT_FIRST_FACES = 20_000
-# xatlas's fastest rate seen on this 2-core CPU (0.15 ms a face on 44 smooth parts; 0.3-0.4 on one
-# noisy surface): a mesh whose faces would take longer than the time left even at this rate is not
-# tried (the budget stays a time budget; this only skips attempts that cannot finish)
-XATLAS_MIN_S_PER_FACE = 1.5e-4
+# how often a running xatlas child is checked for a cancel
+POLL_S = 0.25
 
 
 @dataclass(frozen=True)
@@ -42,7 +42,8 @@ class UVReport:
     chart. overlap: share of covered texels that more than one triangle covers. seconds: wall time.
     attempts: xatlas runs (0 when kept). reason: why ``auto`` chose what it chose. method: "xatlas" or
     "projection" for an unwrap, "" when kept. charts: charts of the unwrap (0 when kept). fallback: why
-    xatlas was not used, when it was not.
+    xatlas was not used, when it was not. estimate: the xatlas estimate made before deciding
+    (:class:`engine.uv_estimate.XatlasEstimate` as a dict), or None when none was needed.
     """
 
     mode: str
@@ -54,6 +55,7 @@ class UVReport:
     method: str = ""
     charts: int = 0
     fallback: str = ""
+    estimate: dict | None = None
 
 
 @dataclass(frozen=True)
@@ -61,7 +63,7 @@ class Unwrapped:
     """A fresh atlas: vmapping (V',) input vertex of each output vertex, faces (F, 3) into the output
     vertices (the input's face order), uvs (V', 2) in [0, 1], method "xatlas" or "projection", attempts
     (xatlas runs), charts, fallback (why xatlas was not used, else ""), chart (F,) chart of each face
-    (projection atlases; None from xatlas)."""
+    (projection atlases; None from xatlas), estimate (the xatlas estimate, when one was made)."""
 
     vmapping: np.ndarray
     faces: np.ndarray
@@ -71,6 +73,7 @@ class Unwrapped:
     charts: int
     fallback: str = ""
     chart: np.ndarray | None = None
+    estimate: XatlasEstimate | None = None
 
 
 def uv_quality(glctx: GLContext, uv: np.ndarray, faces: np.ndarray, size: int = 512) -> tuple[float, float]:
@@ -82,8 +85,42 @@ def uv_quality(glctx: GLContext, uv: np.ndarray, faces: np.ndarray, size: int = 
     return covered / float(size * size), int((cov.count > 1.5).sum()) / float(covered)
 
 
+def _run_child(
+    args: list[str], timeout_s: float, should_cancel: Callable[[], bool] | None
+) -> tuple[int, bytes]:
+    """Run a child to its end: (exit code, stderr); :class:`subprocess.TimeoutExpired` past
+    ``timeout_s``, :class:`CanceledError` when ``should_cancel`` turns true. The child is killed on
+    every way out but its own end (an exception from ``should_cancel`` included)."""
+    deadline = time.perf_counter() + timeout_s
+    with tempfile.TemporaryFile() as err:
+        proc = subprocess.Popen(
+            args, stdout=subprocess.DEVNULL, stderr=err, cwd=str(Path(__file__).resolve().parent.parent)
+        )
+        try:
+            while True:
+                try:
+                    code = proc.wait(timeout=max(1e-3, min(POLL_S, deadline - time.perf_counter())))
+                    break
+                except subprocess.TimeoutExpired:
+                    if time.perf_counter() >= deadline:
+                        raise subprocess.TimeoutExpired(args, timeout_s) from None
+                    if should_cancel is not None and should_cancel():
+                        raise CanceledError("the job was canceled") from None
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        err.seek(0)
+        return code, err.read()
+
+
 def _xatlas(
-    vertices: np.ndarray, faces: np.ndarray, resolution: int, timeout_s: float, jitter_seed: int
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    resolution: int,
+    timeout_s: float,
+    jitter_seed: int,
+    should_cancel: Callable[[], bool] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, int]:
     """xatlas in child processes: (vmapping, faces, uvs, attempts, charts) or :class:`UVError`. The two
     attempts share ``timeout_s``; the second runs only with time left."""
@@ -106,18 +143,17 @@ def _xatlas(
                 resolution=resolution,
             )
             try:
-                proc = subprocess.run(
+                code, stderr = _run_child(
                     [sys.executable, "-m", "engine._xatlas_child", str(src), str(dst)],
-                    capture_output=True,
-                    timeout=max(left, 1e-3),
-                    cwd=str(Path(__file__).resolve().parent.parent),
+                    max(left, 1e-3),
+                    should_cancel,
                 )
             except subprocess.TimeoutExpired:
                 failures.append(f"attempt {attempt + 1}: timed out after {max(left, 0):.0f} s")
                 continue
-            if proc.returncode != 0 or not dst.exists():
-                tail = proc.stderr.decode(errors="replace").strip().splitlines()[-1:] or [""]
-                failures.append(f"attempt {attempt + 1}: exit code {proc.returncode} {tail[0]}".strip())
+            if code != 0 or not dst.exists():
+                tail = stderr.decode(errors="replace").strip().splitlines()[-1:] or [""]
+                failures.append(f"attempt {attempt + 1}: exit code {code} {tail[0]}".strip())
                 continue
             out = np.load(dst)
             vmapping, indices, uvs, charts = out["vmapping"], out["indices"], out["uvs"], int(out["charts"])
@@ -159,9 +195,12 @@ def unwrap(
     resolution: int = 1024,
     budget_s: float = UNWRAP_BUDGET_S,
     jitter_seed: int = 0,
+    should_cancel: Callable[[], bool] | None = None,
 ) -> Unwrapped:
     """A fresh atlas within ``budget_s``: xatlas's when it finishes in time, else the projection atlas
-    (made first on meshes over :data:`PROJECT_FIRST_FACES` faces, so that xatlas gets what is left)."""
+    (made first on meshes over :data:`PROJECT_FIRST_FACES` faces, so that xatlas gets what is left).
+    xatlas is not started when :func:`engine.uv_estimate.estimate_xatlas` says it cannot finish in the
+    time left: a noisy scan goes to the projection at once."""
     if budget_s <= 0:
         raise ValueError(f"budget_s must be > 0, got {budget_s}")
     start = time.perf_counter()
@@ -170,17 +209,20 @@ def unwrap(
         projected = project_unwrap(vertices, faces, resolution=resolution)
     # without a projection ready, keep a share of the budget for making it after a failure
     # what is left, less a margin for measuring the atlas after (and for the projection if not made)
+    est = estimate_xatlas(vertices, faces)
     left = (budget_s - (time.perf_counter() - start)) * (1.0 if projected is not None else 0.9) - 1.0
-    hopeless = len(faces) * XATLAS_MIN_S_PER_FACE
-    if hopeless > left:
+    if not est.fits(left):
         why = (
-            f"xatlas would need at least {hopeless:.0f} s for {len(faces)} faces, more than the "
+            f"xatlas would need at least {est.predicted_s:.0f} s for {len(faces)} faces "
+            f"({est.parts} parts, the largest {est.largest}; surface noise {est.noise:.2f}), more than the "
             f"{max(left, 0):.0f} s left of the {budget_s:g} s budget"
         )
     else:
         try:
-            vm, f, uv, attempts, charts = _xatlas(vertices, faces, resolution, left, jitter_seed)
-            return Unwrapped(vm, f, uv, "xatlas", attempts, charts)
+            vm, f, uv, attempts, charts = _xatlas(
+                vertices, faces, resolution, left, jitter_seed, should_cancel
+            )
+            return Unwrapped(vm, f, uv, "xatlas", attempts, charts, estimate=est)
         except UVError as exc:
             why = exc.message
     if projected is None:
@@ -194,18 +236,20 @@ def unwrap(
         projected.charts,
         fallback=why,
         chart=projected.chart,
+        estimate=est,
     )
 
 
-def prepare_uv(
+def decide_uv(
     mesh: Mesh,
     mode: str,
     glctx: GLContext,
     *,
     texture_size: int = 1024,
     budget_s: float = UNWRAP_BUDGET_S,
-) -> tuple[Mesh, UVReport]:
-    """Return the mesh with the UVs to texture into and a :class:`UVReport`.
+    should_cancel: Callable[[], bool] | None = None,
+) -> tuple[Unwrapped | None, UVReport]:
+    """The atlas to texture into (None: keep the mesh's own UVs) and a :class:`UVReport`.
 
     ``keep`` needs complete UVs (code ``no_uv``); ``auto`` keeps complete, non-degenerate UVs whose
     overlap is under 5 % and unwraps otherwise; ``unwrap`` always makes a fresh atlas (:func:`unwrap`).
@@ -224,17 +268,22 @@ def prepare_uv(
             if mode == "keep":
                 if util == 0.0:
                     raise UVError("uv=keep was asked for but the UVs cover no area", code="degenerate_uv")
-                return mesh, UVReport("keep", util, overlap, time.perf_counter() - start)
+                return None, UVReport("keep", util, overlap, time.perf_counter() - start)
             if util == 0.0:
                 reason = "the UVs cover no area"
             elif overlap > MAX_AUTO_OVERLAP:
                 reason = f"the UVs overlap ({overlap:.1%} of covered texels)"
             else:
-                return mesh, UVReport("keep", util, overlap, time.perf_counter() - start, reason="usable UVs")
-    atlas = unwrap(mesh.normalized_vertices(), mesh.faces, resolution=texture_size, budget_s=budget_s)
-    unwrapped = mesh.with_uv(atlas.uvs, atlas.vmapping, atlas.faces)
-    util, overlap = uv_quality(glctx, unwrapped.uv, unwrapped.faces)
-    return unwrapped, UVReport(
+                return None, UVReport("keep", util, overlap, time.perf_counter() - start, reason="usable UVs")
+    atlas = unwrap(
+        mesh.normalized_vertices(),
+        mesh.faces,
+        resolution=texture_size,
+        budget_s=budget_s,
+        should_cancel=should_cancel,
+    )
+    util, overlap = uv_quality(glctx, atlas.uvs, atlas.faces)
+    return atlas, UVReport(
         "unwrap",
         util,
         overlap,
@@ -244,4 +293,23 @@ def prepare_uv(
         method=atlas.method,
         charts=atlas.charts,
         fallback=atlas.fallback,
+        estimate=None if atlas.estimate is None else atlas.estimate.as_dict(),
     )
+
+
+def prepare_uv(
+    mesh: Mesh,
+    mode: str,
+    glctx: GLContext,
+    *,
+    texture_size: int = 1024,
+    budget_s: float = UNWRAP_BUDGET_S,
+    should_cancel: Callable[[], bool] | None = None,
+) -> tuple[Mesh, UVReport]:
+    """Return the mesh with the UVs to texture into and a :class:`UVReport` (see :func:`decide_uv`)."""
+    atlas, report = decide_uv(
+        mesh, mode, glctx, texture_size=texture_size, budget_s=budget_s, should_cancel=should_cancel
+    )
+    if atlas is None:
+        return mesh, report
+    return mesh.with_uv(atlas.uvs, atlas.vmapping, atlas.faces), report

@@ -142,6 +142,10 @@ class WorkerContext:
     stop: threading.Event = field(default_factory=threading.Event)
     shutdown_deadline: float | None = None
     lock: threading.Lock = field(default_factory=threading.Lock)
+    # the RQ queues it serves, in the order it takes from them; "gpu" (model work, maybe preparation
+    # too when idle) or "prep" (preparation only: no model is loaded)
+    queues: tuple[str, ...] = ()
+    role: str = "gpu"
 
     def gl(self):
         """The worker's GL context, opened on the EGL device of its torch device's GPU."""
@@ -158,13 +162,21 @@ class WorkerContext:
             return configured
         return "draft" if model == "tiny" else "standard"
 
-    def resolve_model(self, name: str) -> str:
+    def resolve_model(self, name: str, *, for_fleet: bool = False) -> str:
+        """The model ``auto`` means: ``MESHTEX_DEFAULT_MODEL``, else sd2-depth where its weights are.
+        ``for_fleet`` (a preparation step, which runs no model): where a live model worker has them."""
         if name != "auto":
             return name
         configured = self.settings.default_model
         if configured != "auto":
             return configured
-        return "sd2-depth" if self.sd2_available() else "tiny"
+        if self.sd2_available():
+            return "sd2-depth"
+        if for_fleet:
+            workers = self.store.live_workers()
+            if any((w.get("models") or {}).get("sd2-depth") for w in workers if w.get("role") != "prep"):
+                return "sd2-depth"
+        return "tiny"
 
     def sd2_available(self) -> bool:
         from engine.backends.sd2 import ModelNotFoundError, find_sd2_depth
@@ -264,24 +276,35 @@ def describe_devices(ctx: WorkerContext) -> str:
 
 
 def heartbeat(ctx: WorkerContext, model_loaded: bool, store: JobStore | None = None) -> None:
-    """Say this worker is alive (and refresh its current job's heartbeat_at) for worker_ttl_s."""
+    """Say this worker is alive (and refresh its current job's heartbeat_at) for worker_ttl_s. A
+    preparation-only worker runs no model: it offers none."""
+    prep_only = ctx.role == "prep"
     info = {
         "name": ctx.name,
         "pid": os.getpid(),
         "host": socket.gethostname(),
         "device": ctx.device,
         "gl_renderer": ctx.glctx.renderer if ctx.glctx is not None else None,
-        "model_loaded": model_loaded,
+        "model_loaded": model_loaded and not prep_only,
+        "role": ctx.role,
+        "queues": list(ctx.queues),
         "models": {
-            "sd2-depth": "sd2-depth" in ctx.backends or ctx.sd2_available(),
-            "tiny": True,
-            "oracle": True,
+            "sd2-depth": not prep_only and ("sd2-depth" in ctx.backends or ctx.sd2_available()),
+            "tiny": not prep_only,
+            "oracle": not prep_only,
         },
         "current_job": ctx.current_job,
         "jobs_done": ctx.jobs_done,
         "at": time.time(),
     }
     (store or ctx.store).beat(ctx.name, info, ctx.settings.worker_ttl_s, ctx.current_job)
+
+
+def default_queues(settings: Settings) -> tuple[str, ...]:
+    """The model queue, then the preparation queue when ``MESHTEX_GPU_PREPARES_WHEN_IDLE`` is set."""
+    if settings.prep_queue_name and settings.gpu_prepares_when_idle:
+        return (settings.queue_name, settings.prep_queue_name)
+    return (settings.queue_name,)
 
 
 def run_worker(
@@ -293,8 +316,12 @@ def run_worker(
     device: str | None = None,
     preload: bool = True,
     name: str | None = None,
+    queues: tuple[str, ...] | None = None,
 ) -> int:
-    """Work until ``stop`` is set or ``max_jobs`` jobs ran (then the process recycles). Returns jobs run."""
+    """Work until ``stop`` is set or ``max_jobs`` jobs ran (then the process recycles). Returns jobs run.
+
+    ``queues``: the RQ queues to serve, taken from in that order (default :func:`default_queues`). A
+    worker that serves only the preparation queue loads no model."""
     from service.domain.webhooks_sender import WebhookSender
 
     stop = stop or threading.Event()
@@ -312,7 +339,14 @@ def run_worker(
         name=name or f"{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}",
         device=device or _pick_device(settings.device),
         stop=stop,
+        queues=tuple(queues or default_queues(settings)),
     )
+    ctx.role = "prep" if settings.prep_queue_name and ctx.queues == (settings.prep_queue_name,) else "gpu"
+    if not ctx.queues or any(q not in (settings.queue_name, settings.prep_queue_name) for q in ctx.queues):
+        raise ValueError(
+            f"queues must name {settings.queue_name!r} or the preparation queue "
+            f"{settings.prep_queue_name!r} (MESHTEX_PREP_QUEUE), got {list(ctx.queues)}"
+        )
     _CONTEXTS[threading.get_ident()] = ctx
     with contextlib.suppress(Exception):  # what killed workers left on this host goes first
         left = sweep_leftovers(ctx.storage)
@@ -346,22 +380,25 @@ def run_worker(
             deterministic_cuda(ctx.device)
         describe_devices(ctx)
         model = ctx.resolve_model("auto")
-        if preload:
+        if preload and ctx.role != "prep":
             ctx.backend(model)
         quality = ctx.default_quality(model)
-        log.warning(
-            "worker %s: model %s; texture jobs that name no quality run the %r preset%s",
-            ctx.name,
-            model,
-            quality,
-            " (the tiny model makes noise, not textures: draft keeps a first job to seconds)"
-            if model == "tiny" and quality == "draft"
-            else "",
-        )
+        if ctx.role == "prep":
+            log.warning("worker %s: preparation only (queue %s), no model", ctx.name, ctx.queues[0])
+        else:
+            log.warning(
+                "worker %s: model %s; texture jobs that name no quality run the %r preset%s",
+                ctx.name,
+                model,
+                quality,
+                " (the tiny model makes noise, not textures: draft keeps a first job to seconds)"
+                if model == "tiny" and quality == "draft"
+                else "",
+            )
         loaded.set()
         heartbeat(ctx, True)
-        queue = rq_queue(redis, settings.queue_name)
-        worker = ThreadSafeWorker([queue], connection=redis, serializer=JSONSerializer, name=ctx.name)
+        rq_queues = [rq_queue(redis, q) for q in ctx.queues]  # RQ takes from the first with work
+        worker = ThreadSafeWorker(rq_queues, connection=redis, serializer=JSONSerializer, name=ctx.name)
         done = 0
         failures = 0
         while not ctx.stop.is_set():

@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 from engine.params import JOB_STAGES
-from service.domain.queue import end_job, enqueue_or_fail
+from service.domain.queue import end_job, enqueue_or_fail, queue_of
 from service.domain.storage import StorageError, StorageUnavailable
 from service.domain.store import now
 from service.domain.webhooks_sender import queue_delivery
@@ -34,6 +34,26 @@ class _Lost(Exception):
     """The job is no longer this worker's (deleted, or requeued by the reaper): stop quietly."""
 
 
+class _Prepared(Exception):
+    """The preparation step is done and stored: hand the job to the model queue."""
+
+    def __init__(self, model: str, quality: str) -> None:
+        super().__init__(model)
+        self.model, self.quality = model, quality
+
+
+def prepared_key(job_id: str) -> str:
+    """Where a job's prepared result lives (under the job's prefix, so it goes with the job)."""
+    return f"jobs/{job_id}/prep/prepared.npz"
+
+
+def _current_rq_id() -> str | None:
+    from rq import get_current_job
+
+    job = get_current_job()
+    return None if job is None else job.id
+
+
 def run_job(job_id: str) -> str:
     """Run one job to a terminal status (or back to the queue on shutdown). Never raises for bad input."""
     ctx = current_context()
@@ -41,23 +61,36 @@ def run_job(job_id: str) -> str:
     rec = store.get(job_id)
     if rec is None or rec["status"] != "queued":
         return "skipped"
+    # "prep": the preparation step (then handed to the model queue); "gpu": the model step of a
+    # prepared job; "all": both in one go (no preparation queue)
+    step = rec.get("step") or "all"
     attempts = rec["attempts"] + 1
+    prep_s = float(rec.get("prep_seconds") or 0.0) if step == "gpu" else 0.0
     claim = {
         "worker": ctx.name,
-        "started_at": now(),
         "heartbeat_at": now(),
         "attempts": attempts,
         "progress": {"stage": "load", "step": 0, "total": 0, "fraction": 0.0},
     }
-    if not store.transition(job_id, ["queued"], "running", **claim):
+    claim["gpu_started_at" if step == "gpu" else "started_at"] = now()
+    # only the record's current RQ entry runs it: a stale entry (one the reaper or a handoff replaced)
+    # is skipped, so no step runs twice
+    rid = _current_rq_id()
+    guard = ("rq_id", rid) if rid is not None else None
+    if not store.transition(job_id, ["queued"], "running", guard=guard, **claim):
         return "skipped"
     ctx.current_job = job_id
-    store.add_event(job_id, "status", {"status": "running", "worker": ctx.name, "attempt": attempts})
+    store.add_event(
+        job_id, "status", {"status": "running", "worker": ctx.name, "attempt": attempts, "step": step}
+    )
     view = {**rec, **claim, "status": "running"}  # the record as the claim left it
     _notify(ctx, view, "status")
     started = time.monotonic()
-    deadline = started + ctx.settings.job_timeout_s
-    reporter = _Reporter(ctx, view, started)
+    # the time limit covers both steps (the queue wait between them aside)
+    deadline = started + ctx.settings.job_timeout_s - prep_s
+    reporter = _Reporter(ctx, view, started - prep_s)
+    if step == "gpu":  # the whole job's fraction goes on from where the preparation left it
+        reporter.floor = float((rec.get("progress") or {}).get("fraction") or 0.0)
 
     def should_cancel() -> bool:
         status, worker, cancel = store.r.hmget(store.k_job(job_id), "status", "worker", "cancel_requested")
@@ -68,7 +101,7 @@ def run_job(job_id: str) -> str:
         return cancel is not None or time.monotonic() > deadline
 
     try:
-        outputs, metrics = _execute(ctx, rec, reporter, should_cancel)
+        outputs, metrics = _execute(ctx, rec, reporter, should_cancel, step)
         done = end_job(
             store,
             job_id,
@@ -81,7 +114,10 @@ def run_job(job_id: str) -> str:
         )
         if not done:
             raise _Lost()
+        _drop_prepared(ctx, job_id)
         return "succeeded"
+    except _Prepared as handed:
+        return _hand_off(ctx, rec, attempts, time.monotonic() - started, handed, reporter.floor)
     except _Lost:
         if store.get(job_id) is None:  # deleted while it ran: leave nothing behind
             ctx.storage.delete_prefix(f"jobs/{job_id}")
@@ -97,8 +133,8 @@ def run_job(job_id: str) -> str:
             progress={"stage": "queued"},
         ):
             store.add_event(job_id, "log", {"message": "worker shutting down; requeued"})
-            store.add_event(job_id, "status", {"status": "queued"})
-            enqueue_or_fail(store, ctx.settings.queue_name, job_id)
+            store.add_event(job_id, "status", {"status": "queued", "step": step})
+            enqueue_or_fail(store, queue_of(rec, ctx.settings.queue_name), job_id)
         return "requeued"
     except StorageUnavailable as exc:  # the store is down: the job waits and runs again, not lost
         if attempts < ctx.settings.max_attempts and store.transition(
@@ -106,12 +142,13 @@ def run_job(job_id: str) -> str:
         ):
             log.warning("job %s: object store unavailable (attempt %d); retrying: %s", job_id, attempts, exc)
             store.add_event(job_id, "log", {"message": "the object store is unavailable; the job will retry"})
-            store.add_event(job_id, "status", {"status": "queued"})
+            store.add_event(job_id, "status", {"status": "queued", "step": step})
             ctx.stop.wait(ctx.settings.storage_retry_s * attempts)
-            enqueue_or_fail(store, ctx.settings.queue_name, job_id)
+            enqueue_or_fail(store, queue_of(rec, ctx.settings.queue_name), job_id)
             return "requeued"
         error = {"code": "storage_error", "message": f"the object store failed {attempts} times: {exc}"[:500]}
-        end_job(store, job_id, ["running"], "failed", error, owner_worker=ctx.name)
+        if end_job(store, job_id, ["running"], "failed", error, owner_worker=ctx.name):
+            _drop_prepared(ctx, job_id)
         return "failed"
     except Exception as exc:  # every failure ends in a terminal status with a code
         status, error = _classify(
@@ -121,14 +158,54 @@ def run_job(job_id: str) -> str:
         )
         if status == "failed" and error["code"] == "internal_error":
             log.exception("job %s failed", job_id)
-        if not end_job(store, job_id, ["running"], status, error, owner_worker=ctx.name) and (
-            store.get(job_id) is None
-        ):
+        if end_job(store, job_id, ["running"], status, error, owner_worker=ctx.name):
+            _drop_prepared(ctx, job_id)
+        elif store.get(job_id) is None:
             ctx.storage.delete_prefix(f"jobs/{job_id}")
         return status
     finally:
         ctx.current_job = None
         ctx.jobs_done += 1
+
+
+def _drop_prepared(ctx: WorkerContext, job_id: str) -> None:
+    """A finished job keeps no prepared files (only its inputs and outputs)."""
+    with contextlib.suppress(Exception):
+        ctx.storage.delete_prefix(f"jobs/{job_id}/prep")
+
+
+def _hand_off(
+    ctx: WorkerContext, rec: dict, attempts: int, seconds: float, handed: _Prepared, fraction: float
+) -> str:
+    """The preparation is stored: queue the job's model step (one transition, then the RQ entry)."""
+    store, job_id = ctx.store, rec["id"]
+    if store.r.hget(store.k_job(job_id), "cancel_requested") is not None:
+        error = {"code": "canceled", "message": "canceled while it was prepared"}
+        if end_job(store, job_id, ["running"], "canceled", error, owner_worker=ctx.name):
+            _drop_prepared(ctx, job_id)
+        return "canceled"
+    queue = ctx.settings.queue_name
+    if not store.transition(
+        job_id,
+        ["running"],
+        "queued",
+        owner_worker=ctx.name,
+        step="gpu",
+        worker="",
+        attempts=0,
+        prep_attempts=attempts,
+        prep_seconds=round(seconds, 3),
+        prep_worker=ctx.name,
+        prepared_key=prepared_key(job_id),
+        resolved_model=handed.model,
+        resolved_quality=handed.quality,
+        queue=queue,
+        progress={"stage": "queued", "fraction": round(fraction, 4)},
+    ):
+        return "lost"
+    store.add_event(job_id, "status", {"status": "queued", "step": "gpu", "prepared_by": ctx.name})
+    enqueue_or_fail(store, queue, job_id)
+    return "prepared"
 
 
 def on_rq_failure(job, connection, type, value, traceback) -> None:
@@ -178,6 +255,7 @@ class _Reporter:
         self.work: dict[str, float] = {}
         self.rates: dict[str, float] = dict(DEFAULT_STAGE_RATES)
         self.model: str | None = None
+        self.floor = 0.0  # the fraction shown so far: it never goes back
 
     def plan(self, model: str, work: dict[str, float]) -> None:
         """The job's stages in order with their units of work, and the model that runs them."""
@@ -224,6 +302,7 @@ class _Reporter:
         elapsed = t - self.started
         eta = self.eta(stage, step, total, t)
         fraction = 0.0 if eta is None else min(0.999, elapsed / max(elapsed + eta, 1e-9))
+        fraction = self.floor = max(self.floor, fraction)
         snapshot = {
             "stage": stage,
             "step": step,
@@ -244,8 +323,16 @@ class _Reporter:
         if self.stage is not None:
             self("done", 1, 1)
 
+    def end_stage(self) -> None:
+        """Record the running stage's time (the step ends here; another worker goes on)."""
+        if self.stage is not None:
+            self._finish_stage(time.monotonic())
+            self.stage = None
 
-def _execute(ctx: WorkerContext, rec: dict, report: _Reporter, should_cancel) -> tuple[list[str], dict]:
+
+def _execute(
+    ctx: WorkerContext, rec: dict, report: _Reporter, should_cancel, step: str = "all"
+) -> tuple[list[str], dict]:
     from engine.mesh import load_mesh
 
     job_id, params = rec["id"], dict(rec["params"])
@@ -265,7 +352,7 @@ def _execute(ctx: WorkerContext, rec: dict, report: _Reporter, should_cancel) ->
                 mesh_path,
                 limits=ctx.settings.mesh_limits(),
             )
-            names, metrics = _texture(ctx, rec, params, mesh, Path(tmp), report, should_cancel)
+            names, metrics = _texture(ctx, rec, params, mesh, Path(tmp), report, should_cancel, step)
         try:
             for name in names:
                 ctx.storage.put_file(f"{out_prefix}/{name}", Path(tmp) / name)
@@ -277,16 +364,39 @@ def _execute(ctx: WorkerContext, rec: dict, report: _Reporter, should_cancel) ->
     return list(names), metrics
 
 
-def _texture(ctx, rec, params, mesh, tmp: Path, report, should_cancel):
+def _texture(ctx, rec, params, mesh, tmp: Path, report, should_cancel, step: str = "all"):
     from engine.backends.oracle import OracleBackend
     from engine.errors import ParamError
     from engine.params import TextureParams, stage_work
+    from engine.prepare import prepare, save_prepared
     from engine.texture import texture_mesh, write_outputs
 
-    model = ctx.resolve_model(params.pop("model", "auto"))
-    params["quality"] = params.get("quality") or ctx.default_quality(model)
+    asked = params.pop("model", "auto")
+    if step == "gpu" and rec.get("resolved_model"):  # what the preparation decided, kept
+        model, params["quality"] = rec["resolved_model"], rec.get("resolved_quality") or params.get("quality")
+    else:
+        model = ctx.resolve_model(asked, for_fleet=step == "prep")
+        params["quality"] = params.get("quality") or ctx.default_quality(model)
     tp = TextureParams(**params, uv_budget_s=ctx.settings.uv_budget_s)
-    report.plan(model, stage_work(tp))
+    work = stage_work(tp)
+    if step == "gpu":
+        work["uv"] = 0.0  # done by the preparation
+    report.plan(model, work)
+    key, path = prepared_key(rec["id"]), tmp / "prepared.npz"
+    if step == "prep":
+        if model == "oracle" and tp.scheduler != "ddim":
+            raise ParamError(f"the oracle runs with the ddim scheduler, got {tp.scheduler!r}")
+        # a worker killed after storing it, before the handoff, left it: hand that one off
+        if _stored_prepared(ctx, rec, key, path, tp, mesh) is None:
+            prepared = prepare(mesh, tp, glctx=ctx.gl(), progress=report, should_cancel=should_cancel)
+            save_prepared(prepared, path)
+            report("uv", 1, 1)
+            ctx.storage.put_file(key, path)
+        report.end_stage()
+        raise _Prepared(model, tp.quality)
+    prepared = _stored_prepared(ctx, rec, key, path, tp, mesh) if step == "gpu" else None
+    if step == "gpu" and prepared is None:
+        log.warning("job %s: its prepared result is gone or does not fit; preparing here", rec["id"])
     if model == "oracle":
         if tp.scheduler != "ddim":
             raise ParamError(f"the oracle runs with the ddim scheduler, got {tp.scheduler!r}")
@@ -305,6 +415,7 @@ def _texture(ctx, rec, params, mesh, tmp: Path, report, should_cancel):
         progress=report,
         should_cancel=should_cancel,
         memory=ctx.memory_budget(backend.device),
+        prepared=prepared,
     )
     report("export", 0, 1)
     written = write_outputs(ctx.gl(), result, tmp, mesh_name=rec.get("input_name") or "mesh")["artifacts"]
@@ -322,7 +433,31 @@ def _texture(ctx, rec, params, mesh, tmp: Path, report, should_cancel):
     metrics = {k: v for k, v in result.metrics.items() if k != "views"}
     metrics["seconds"] = dict(result.timings)
     metrics["quality"] = tp.quality
+    if step == "gpu":
+        metrics["prepared"] = {
+            "by": rec.get("prep_worker"),
+            "seconds": rec.get("prep_seconds"),
+            "reused": prepared is not None,
+        }
     return tuple(written), metrics
+
+
+def _stored_prepared(ctx, rec: dict, key: str, path: Path, tp, mesh):
+    """The job's stored preparation when there is one that fits this input and these parameters."""
+    from engine.prepare import PreparedMismatch, load_prepared
+
+    try:
+        if not ctx.storage.exists(key):
+            return None
+        ctx.storage.get_file(key, path)
+        prepared = load_prepared(path, tp)
+        prepared.target(mesh)  # the counts match this input
+        return prepared
+    except StorageUnavailable:
+        raise
+    except (PreparedMismatch, StorageError) as exc:
+        log.warning("job %s: the stored preparation is not usable: %s", rec["id"], exc)
+        return None
 
 
 def _images(ctx, rec, params, tmp: Path, report, should_cancel):

@@ -134,6 +134,11 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
     app.state.aredis = aredis
     app.state.stream_redis = stream_redis
     app.state.queue_key = rq_queue(redis, settings.queue_name).key  # RQ's own name for it, asked once
+    app.state.prep_queue = (
+        (settings.prep_queue_name, rq_queue(redis, settings.prep_queue_name).key)
+        if settings.prep_queue_name
+        else None
+    )
     app.state.streams = Slots(settings.max_event_streams, settings.max_event_streams_per_key)
     app.state.validations = Slots(settings.max_validations, settings.max_validations_per_key)
     app.state.parser = MeshParser(

@@ -15,6 +15,7 @@ from service.api.problems import (
 )
 from service.domain.jobview import job_public
 from service.domain.queue import (
+    queue_of,
     queue_position,
 )
 from service.domain.schemas import (
@@ -108,7 +109,8 @@ PrincipalDep = Annotated[Principal, Depends(get_principal)]
 def _position(request: Request | None, rec: dict) -> int | None:
     if request is None or rec["status"] != "queued" or not rec.get("rq_id"):
         return None
-    return queue_position(request.app.state.redis, request.app.state.settings.queue_name, rec["rq_id"])
+    queue = queue_of(rec, request.app.state.settings.queue_name)
+    return queue_position(request.app.state.redis, queue, rec["rq_id"])
 
 
 def to_public(rec: dict, request: Request | None = None, *, position: int | None = None) -> JobPublic:

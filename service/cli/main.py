@@ -284,6 +284,18 @@ def cmd_serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def worker_queues(settings, spec: str | None) -> tuple[str, ...] | None:
+    """``--queues gpu,prep`` as RQ queue names (None: the worker's default)."""
+    if spec is None:
+        return None
+    names = [s.strip() for s in spec.split(",") if s.strip()]
+    if not names or any(n not in ("gpu", "prep") for n in names) or len(set(names)) != len(names):
+        raise ValueError(f"--queues takes gpu, prep or gpu,prep, got {spec!r}")
+    if "prep" in names and not settings.prep_queue_name:
+        raise ValueError("--queues prep needs MESHTEX_PREP_QUEUE (the preparation queue's name)")
+    return tuple(settings.queue_name if n == "gpu" else settings.prep_queue_name for n in names)
+
+
 def cmd_worker(args: argparse.Namespace) -> int:
     import logging
     import signal
@@ -310,6 +322,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
         for ctx in runner.contexts():
             ctx.shutdown_deadline = _t.time() + settings.shutdown_grace_s
 
+    queues = worker_queues(settings, args.queues)
     signal.signal(signal.SIGTERM, on_term)
     signal.signal(signal.SIGINT, on_term)
     done = runner.run_worker(
@@ -319,6 +332,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
         max_jobs=args.max_jobs,
         device=args.device,
         name=args.name,
+        queues=queues,
     )
     print(json.dumps({"jobs": done}))
     return 0
@@ -405,7 +419,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_model_options(p)
     p.set_defaults(func=cmd_images)
 
-    p = sub.add_parser("serve", help="run the HTTP API (embedded: with one worker thread, no Redis needed)")
+    p = sub.add_parser(
+        "serve", help="run the HTTP API (embedded: with a preparation and a model thread, no Redis needed)"
+    )
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--device", default=None, help="embedded worker device (default: MESHTEX_DEVICE or auto)")
@@ -414,8 +430,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=cmd_serve)
 
-    p = sub.add_parser("worker", help="run a GPU worker on MESHTEX_REDIS_URL's queue")
+    p = sub.add_parser("worker", help="run a worker on MESHTEX_REDIS_URL's queues")
     p.add_argument("--device", default=None, help="cuda, cuda:1, cpu (default: MESHTEX_DEVICE or auto)")
+    p.add_argument(
+        "--queues",
+        default=None,
+        help="the queues to serve, in the order taken: gpu (model work), prep (a texture job's CPU "
+        "preparation, with MESHTEX_PREP_QUEUE set; no model is loaded when it is the only one) or "
+        "gpu,prep (default: gpu, plus prep with MESHTEX_GPU_PREPARES_WHEN_IDLE=1)",
+    )
     p.add_argument("--max-jobs", type=int, default=None, help="exit after this many jobs (recycle)")
     p.add_argument("--name", default=None)
     p.set_defaults(func=cmd_worker)

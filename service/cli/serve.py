@@ -1,5 +1,6 @@
-"""``meshtex serve``: the API under uvicorn; embedded (no Redis URL) it also runs one worker thread over
-an in-process fake Redis, so one command on a fresh machine takes a mesh in and gives a GLB back."""
+"""``meshtex serve``: the API under uvicorn; embedded (no Redis URL) it also runs two worker threads over
+an in-process fake Redis, so one command on a fresh machine takes a mesh in and gives a GLB back: one
+prepares texture jobs (load, validate, UVs) while the other runs the model on the job before."""
 
 from __future__ import annotations
 
@@ -23,12 +24,36 @@ def embedded_clients():
     return make(), fakeredis.FakeAsyncRedis(server=server), make
 
 
+class Threads:
+    """The embedded worker threads: ``join`` waits for all of them."""
+
+    def __init__(self, threads: list[threading.Thread]) -> None:
+        self.threads = threads
+
+    def join(self, timeout: float | None = None) -> None:
+        for t in self.threads:
+            t.join(timeout)
+
+    def is_alive(self) -> bool:
+        return any(t.is_alive() for t in self.threads)
+
+
+def embedded_settings(settings: Settings) -> Settings:
+    """Embedded, texture jobs prepare on their own thread and queue (``<queue>-prep``) unless
+    ``MESHTEX_PREP_QUEUE`` names another."""
+    return settings.model_copy(
+        update={"prep_queue_name": settings.prep_queue_name or f"{settings.queue_name}-prep"}
+    )
+
+
 def build(settings: Settings, *, start_worker: bool = True, device: str | None = None):
-    """The app and, embedded, the worker thread and its stop event."""
+    """The app and, embedded, the worker threads (one preparing, one running the model) and their stop
+    event."""
     from service.api.app import create_app
 
     if not settings.embedded:
         return create_app(settings), None, None
+    settings = embedded_settings(settings)
     sync, aio, make = embedded_clients()
     app = create_app(settings, redis=sync, aredis=aio)
     if not start_worker:
@@ -36,15 +61,21 @@ def build(settings: Settings, *, start_worker: bool = True, device: str | None =
     from worker.runner import run_worker
 
     stop = threading.Event()
-    thread = threading.Thread(
-        target=run_worker,
-        args=(settings, make()),
-        kwargs={"stop": stop, "device": device},
-        name="meshtex-worker",
-        daemon=True,
-    )
-    thread.start()
-    return app, thread, stop
+    threads = []
+    for name, queue, preload in (
+        ("meshtex-prep", settings.prep_queue_name, False),
+        ("meshtex-worker", settings.queue_name, True),
+    ):
+        thread = threading.Thread(
+            target=run_worker,
+            args=(settings, make()),
+            kwargs={"stop": stop, "device": device, "queues": (queue,), "preload": preload},
+            name=name,
+            daemon=True,
+        )
+        thread.start()
+        threads.append(thread)
+    return app, Threads(threads), stop
 
 
 def serve(

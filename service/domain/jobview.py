@@ -39,6 +39,8 @@ def public_dict(rec: dict, position: int | None) -> dict:
         "artifacts": {name: f"{base}/artifacts/{name}" for name in rec.get("artifacts") or []},
         "metrics": rec.get("metrics"),
         "attempts": rec.get("attempts", 0),
+        "step": rec.get("step") or None,
+        "prep_attempts": rec.get("prep_attempts"),
         "webhook_url": rec.get("webhook_url") or None,
         "links": {"self": base, "events": f"{base}/events", "cancel": f"{base}/cancel"},
     }

@@ -41,9 +41,14 @@ def rq_job_id(job_id: str) -> str:
 RQ_TIMEOUT_S = 7 * 24 * 3600
 
 
-def enqueue(redis, queue_name: str, job_id: str) -> str:
+def queue_of(rec: dict, default: str) -> str:
+    """The RQ queue a record's current step waits in (its ``queue`` field; older records: ``default``)."""
+    return rec.get("queue") or default
+
+
+def enqueue(redis, queue_name: str, job_id: str, rid: str | None = None) -> str:
     """Put the job on the RQ queue; RQ's own result expires quickly, the record is ours."""
-    rid = rq_job_id(job_id)
+    rid = rid or rq_job_id(job_id)
     rq_queue(redis, queue_name).enqueue_call(
         JOB_FUNCTION,
         args=(job_id,),
@@ -77,7 +82,7 @@ def requeue_orphans(store: JobStore, queue_name: str, grace_s: float = 30.0) -> 
     """Queued records whose RQ job is gone (never enqueued, expired or evicted): enqueue them again.
     ``grace_s`` after the last enqueue keeps a job that a worker is just picking up out of it."""
     fixed = []
-    waiting: set[str] | None = None  # read once a pass, and only when a record needs it
+    waiting: dict[str, set[str]] = {}  # per queue, read once a pass, and only when a record needs it
     for job_id in store.queued_ids():
         rec = store.get(job_id)
         if rec is None:
@@ -95,8 +100,10 @@ def requeue_orphans(store: JobStore, queue_name: str, grace_s: float = 30.0) -> 
             if state in (JobStatus.DEFERRED, JobStatus.SCHEDULED):
                 continue
             if state == JobStatus.QUEUED:
-                waiting = _waiting(store.r, queue_name) if waiting is None else waiting
-                if rid in waiting:
+                name = queue_of(rec, queue_name)
+                if name not in waiting:
+                    waiting[name] = _waiting(store.r, name)
+                if rid in waiting[name]:
                     continue
             # started by a worker that still beats: it is claiming the record right now. A worker killed
             # between taking the RQ job and claiming the record leaves it STARTED for good.
@@ -109,7 +116,7 @@ def requeue_orphans(store: JobStore, queue_name: str, grace_s: float = 30.0) -> 
         if not store.claim_once(f"orphan:{job_id}:{rid}"):
             continue
         store.add_event(job_id, "log", {"message": "its queue entry was lost; queued again"})
-        if enqueue_or_fail(store, queue_name, job_id):
+        if enqueue_or_fail(store, queue_of(rec, queue_name), job_id):
             fixed.append(job_id)
     return fixed
 
@@ -145,8 +152,8 @@ def reap_lost_jobs(
         elif rec["attempts"] < max_attempts:
             if store.transition(job_id, ["running"], "queued", worker="", progress={"stage": "queued"}):
                 store.add_event(job_id, "log", {"message": f"worker {worker} was lost; requeued"})
-                store.add_event(job_id, "status", {"status": "queued"})
-                enqueue_or_fail(store, queue_name, job_id)
+                store.add_event(job_id, "status", {"status": "queued", "step": rec.get("step")})
+                enqueue_or_fail(store, queue_of(rec, queue_name), job_id)
                 handled.append(job_id)
         else:
             lost = f"the worker running this job was lost {rec['attempts']} times"
@@ -181,9 +188,13 @@ def end_job(
 
 
 def enqueue_or_fail(store: JobStore, queue_name: str, job_id: str) -> bool:
-    """Enqueue a queued record; if Redis refuses, fail it rather than leave it queued forever."""
+    """Enqueue a queued record on ``queue_name``; if Redis refuses, fail it rather than leave it queued
+    forever. The record names its RQ entry before the entry exists, so a worker that takes the entry at
+    once finds it the record's current one (a claim runs only the current entry)."""
     try:
-        store.update(job_id, rq_id=enqueue(store.r, queue_name, job_id), enqueued_at=now())
+        rid = rq_job_id(job_id)
+        store.update(job_id, rq_id=rid, queue=queue_name, enqueued_at=now())
+        enqueue(store.r, queue_name, job_id, rid)
         return True
     except Exception as exc:
         error = {"code": "enqueue_failed", "message": f"the job could not be queued: {exc}"[:300]}

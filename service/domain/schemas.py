@@ -48,6 +48,7 @@ class JobErrorInfo(BaseModel):
 
 
 JobKind = Literal["texture", "images"]
+JobStep = Literal["prep", "gpu"]
 UUID_FORMAT = {"format": "uuid"}
 PARAMS_SCHEMA = {
     "description": "the job's parameters as accepted: TextureJobParams (kind texture) or ImagesJobParams",
@@ -73,6 +74,12 @@ class JobPublic(BaseModel):
     artifacts: dict[str, str] = {}
     metrics: dict | None = None
     attempts: int = 0
+    step: JobStep | None = Field(
+        None,
+        description="With a preparation queue (MESHTEX_PREP_QUEUE): the texture job's step, 'prep' (load, "
+        "validate, UVs, on a CPU host) or 'gpu' (the model work and the bake); null when it runs in one go",
+    )
+    prep_attempts: int | None = Field(None, description="Claims of the preparation step (after it handed on)")
     webhook_url: str | None = None
     links: dict[str, str] = {}
 

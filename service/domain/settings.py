@@ -129,6 +129,13 @@ class Settings(BaseSettings):
     # run at most once per window, however often it is asked
     ready_cache_s: float = Field(5.0, ge=0)
     queue_name: str = "meshtex"
+    # the preparation queue (MESHTEX_PREP_QUEUE): a texture job's CPU step (load, validate, UVs) runs
+    # there, on `meshtex worker --queues prep` hosts, and hands the job on to queue_name for the model
+    # step. Unset: one step on queue_name, as a single host runs it. Set it on the API and every
+    # worker together. The embedded `meshtex serve` sets it for its own two threads.
+    prep_queue_name: str | None = Field(None, min_length=1, pattern=r"^[A-Za-z0-9_.:-]+$")
+    # a model worker whose own queue is empty takes preparation work (so one host alone loses nothing)
+    gpu_prepares_when_idle: bool = False
     key_prefix: str = "meshtex"
 
     @field_validator(
@@ -290,7 +297,8 @@ class Settings(BaseSettings):
             log.warning("!!! meshtex runs WITHOUT API keys: anyone who reaches this port can submit jobs !!!")
         if self.embedded:
             log.warning(
-                "!!! meshtex runs EMBEDDED (in-process fake Redis, one worker thread): dev mode only !!!"
+                "!!! meshtex runs EMBEDDED (in-process fake Redis, a preparation and a model thread): "
+                "dev mode only !!!"
             )
 
 

@@ -16,9 +16,9 @@ JSON_FIELDS = ("params", "progress", "error", "artifacts", "metrics", "webhook_e
 
 _TRANSITION = """
 -- KEYS: job, counts, running set, queued set. ARGV: allowed statuses (JSON), new status, the worker that
--- must own the job ('' for none), the active-set key prefix, the by-status index prefix, then
--- field/value pairs. The status, its
--- counts and every index set change together, or nothing does.
+-- must own the job ('' for none), the active-set key prefix, the by-status index prefix, a guard field
+-- and the value it must hold ('' for none), then field/value pairs. The status, its counts and every
+-- index set change together, or nothing does.
 local cur = redis.call('HGET', KEYS[1], 'status')
 if not cur then return -1 end
 local allowed = cjson.decode(ARGV[1])
@@ -26,7 +26,8 @@ local ok = false
 for _, s in ipairs(allowed) do if s == cur then ok = true end end
 if not ok then return 0 end
 if ARGV[3] ~= '' and redis.call('HGET', KEYS[1], 'worker') ~= ARGV[3] then return -2 end
-for i = 6, #ARGV, 2 do redis.call('HSET', KEYS[1], ARGV[i], ARGV[i + 1]) end
+if ARGV[6] ~= '' and redis.call('HGET', KEYS[1], ARGV[6]) ~= ARGV[7] then return -3 end
+for i = 8, #ARGV, 2 do redis.call('HSET', KEYS[1], ARGV[i], ARGV[i + 1]) end
 local status = ARGV[2]
 local id = string.match(KEYS[1], '[^:]+$')
 local owner = redis.call('HGET', KEYS[1], 'owner') or ''
@@ -97,10 +98,14 @@ return 1
 
 _READ_WITH_POSITION = """
 local rec = redis.call('HGETALL', KEYS[1])
+-- KEYS: job, the main queue's list, the preparation queue's list (or the main one again). ARGV: the
+-- preparation queue's name. A record waits in the queue its 'queue' field names.
 local pos = false
 if redis.call('HGET', KEYS[1], 'status') == 'queued' then
   local rid = redis.call('HGET', KEYS[1], 'rq_id')
-  if rid then pos = redis.call('LPOS', KEYS[2], rid) end
+  local key = KEYS[2]
+  if ARGV[1] ~= '' and redis.call('HGET', KEYS[1], 'queue') == ARGV[1] then key = KEYS[3] end
+  if rid then pos = redis.call('LPOS', key, rid) end
 end
 return {rec, pos}
 """
@@ -248,11 +253,16 @@ class JobStore:
         """The same read through an asyncio Redis client."""
         return self.decode(await aredis.hgetall(self.k_job(job_id)))
 
-    async def aget_with_position(self, aredis, job_id: str, queue_key: str) -> tuple[dict | None, int | None]:
-        """The record and, while queued, its queue position: one round trip (a Lua script)."""
+    async def aget_with_position(
+        self, aredis, job_id: str, queue_key: str, prep: tuple[str, str] | None = None
+    ) -> tuple[dict | None, int | None]:
+        """The record and, while queued, its position in the queue it waits in: one round trip (a Lua
+        script). ``queue_key``: the main queue's RQ list; ``prep``: (name, RQ list) of the preparation
+        queue, when there is one."""
         if self._aread is None:
             self._aread = aredis.register_script(_READ_WITH_POSITION)
-        flat, pos = await self._aread(keys=[self.k_job(job_id), queue_key])
+        name, key = prep or ("", queue_key)
+        flat, pos = await self._aread(keys=[self.k_job(job_id), queue_key, key], args=[name])
         raw = dict(zip(flat[::2], flat[1::2]))
         return self.decode(raw), (None if pos is None or pos is False else int(pos))
 
@@ -264,10 +274,12 @@ class JobStore:
         for key in JSON_FIELDS:
             if key in rec:
                 rec[key] = json.loads(rec[key])
-        for key in ("created_at", "started_at", "finished_at", "heartbeat_at"):
+        for key in ("created_at", "started_at", "finished_at", "heartbeat_at", "prep_seconds"):
             if key in rec:
                 rec[key] = float(rec[key])
         rec["attempts"] = int(rec.get("attempts", 0))
+        if "prep_attempts" in rec:
+            rec["prep_attempts"] = int(rec["prep_attempts"])
         return rec
 
     def update(self, job_id: str, **fields) -> bool:
@@ -279,12 +291,21 @@ class JobStore:
         return bool(args) and self._update(keys=[self.k_job(job_id)], args=args) == 1
 
     def transition(
-        self, job_id: str, allowed: Iterable[str], status: str, *, owner_worker: str | None = None, **fields
+        self,
+        job_id: str,
+        allowed: Iterable[str],
+        status: str,
+        *,
+        owner_worker: str | None = None,
+        guard: tuple[str, str] | None = None,
+        **fields,
     ) -> bool:
-        """Set ``status`` (and fields) only if the current status is in ``allowed`` and, with
-        ``owner_worker``, the job is that worker's; the counts and index sets change in the same script."""
+        """Set ``status`` (and fields) only if the current status is in ``allowed``, with
+        ``owner_worker`` only while the job is that worker's, and with ``guard`` (field, value) only while
+        that field holds that value; the counts and index sets change in the same script."""
         by_status = self.k_by_status("", "")[:-1]  # "<prefix>:jobs-by-status:" + owner + ":" + status
         args = [json.dumps(list(allowed)), status, owner_worker or "", self.k_active(""), by_status]
+        args += list(guard) if guard else ["", ""]
         for k, v in fields.items():
             if v is not None:
                 args += [k, json.dumps(v) if k in JSON_FIELDS else str(v)]

@@ -89,8 +89,10 @@ def submit(
     submission: Submission,
     max_active: int,
     idempotency_key: str | None = None,
+    prep_queue_name: str | None = None,
 ) -> Accepted:
-    """Create the record of ``job_id`` and enqueue it. Raises :class:`TooManyActiveJobs`,
+    """Create the record of ``job_id`` and enqueue it (a texture job on ``prep_queue_name`` when there is
+    one: its preparation step runs first, then hands it to ``queue_name``). Raises :class:`TooManyActiveJobs`,
     :class:`IdempotencyKeyReused`, :class:`IdempotentJobGone` or :class:`QueueUnavailable`."""
     fingerprint = submission.fingerprint()
     if idempotency_key:
@@ -103,7 +105,7 @@ def submit(
         return _replay(store, store.idempotency(owner, idempotency_key), fingerprint)  # lost a race
 
     try:
-        return Accepted(_create(store, queue_name, owner, job_id, submission, fingerprint))
+        return Accepted(_create(store, queue_name, owner, job_id, submission, fingerprint, prep_queue_name))
     except BaseException:
         # not accepted after all (the queue refused, or Redis failed half-way): the key must not name
         # this job, so that a retry with it makes a new one instead of replaying a failure
@@ -114,9 +116,16 @@ def submit(
 
 
 def _create(
-    store: JobStore, queue_name: str, owner: str, job_id: str, submission: Submission, fingerprint: str
+    store: JobStore,
+    queue_name: str,
+    owner: str,
+    job_id: str,
+    submission: Submission,
+    fingerprint: str,
+    prep_queue_name: str | None = None,
 ) -> dict:
     source = submission.input
+    prep = prep_queue_name if submission.kind == "texture" else None
     rec = {
         "id": job_id,
         "kind": submission.kind,
@@ -131,10 +140,11 @@ def _create(
         "webhook_url": submission.webhook_url,
         "webhook_events": list(submission.webhook_events),
         "fingerprint": fingerprint,
+        "step": "prep" if prep else None,
     }
     store.create(rec)
-    store.add_event(job_id, "status", {"status": "queued"})
-    if not enqueue_or_fail(store, queue_name, job_id):
+    store.add_event(job_id, "status", {"status": "queued", **({"step": "prep"} if prep else {})})
+    if not enqueue_or_fail(store, prep or queue_name, job_id):
         raise QueueUnavailable("the job could not be queued; it is marked failed")
     return store.get(job_id) or rec
 

@@ -129,8 +129,11 @@ def test_unwrap_falls_back_to_the_projection_when_xatlas_runs_out_of_time(glctx,
 
     scan = rough_torus(60_000)
     v, f = scan.normalized_vertices(), scan.faces
-    # xatlas is tried whatever the size, and its child process is given under a second: it times out
-    monkeypatch.setattr("engine.uv.XATLAS_MIN_S_PER_FACE", 0.0)
+    # xatlas is tried whatever the estimate says, and its child process is given under a second: it
+    # times out
+    from engine.uv_estimate import XatlasEstimate
+
+    monkeypatch.setattr("engine.uv.estimate_xatlas", lambda v, f: XatlasEstimate(0.1, 0.5, 1, len(f), len(f)))
     made = unwrap(v, f, resolution=512, budget_s=2.5)
     assert made.method == "projection" and "timed out" in made.fallback
     _check_atlas(v, f, made, glctx)
@@ -140,10 +143,11 @@ def test_unwrap_falls_back_to_the_projection_when_xatlas_runs_out_of_time(glctx,
     assert report.overlap < 1e-3 and report.utilization > 0.45 and out.num_faces == len(f)
     # the child is stopped at the budget: an xatlas run to the end takes about 20 s here
     assert report.seconds < 2.5 + 8.0
-    # a mesh that xatlas could not finish even at its best rate is not tried at all
+    # a mesh that the estimate says xatlas cannot finish is not tried at all
     monkeypatch.undo()
     made = unwrap(v, f, resolution=512, budget_s=2.5)
     assert made.method == "projection" and "would need at least" in made.fallback
+    assert made.attempts == 2 and made.estimate is not None and made.estimate.noise > 0.4
     # with time enough, xatlas's atlas as before
     small = _jittered_sphere(3, 0.002)
     made = unwrap(small.vertices, small.faces, resolution=512, budget_s=120)

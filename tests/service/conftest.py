@@ -31,18 +31,24 @@ class Stack:
     make_redis: object
     worker: threading.Thread | None = None
     stop: threading.Event | None = None
+    workers: list = None
 
-    def start_worker(self, wait: bool = True) -> None:
+    def start_worker(
+        self, wait: bool = True, queues: tuple[str, ...] | None = None, name: str | None = None
+    ) -> None:
+        """A worker thread (several may run; ``queues``: the RQ queues it serves, default the main one)."""
         from worker.runner import run_worker
 
-        self.stop = threading.Event()
+        self.stop = self.stop or threading.Event()
+        self.workers = self.workers or []
         self.worker = threading.Thread(
             target=run_worker,
             args=(self.settings, self.make_redis()),
-            kwargs={"stop": self.stop, "device": "cpu"},
+            kwargs={"stop": self.stop, "device": "cpu", "queues": queues, "name": name},
             daemon=True,
         )
         self.worker.start()
+        self.workers.append(self.worker)
         if not wait:
             return
         deadline = time.time() + 60
@@ -55,7 +61,8 @@ class Stack:
     def close(self) -> None:
         if self.stop is not None:
             self.stop.set()
-            self.worker.join(timeout=60)
+            for w in self.workers or [self.worker]:
+                w.join(timeout=60)
         self.client.__exit__(None, None, None)
 
 

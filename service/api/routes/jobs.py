@@ -37,6 +37,7 @@ from service.api.validation import MeshParser
 from service.domain.jobview import public_dict
 from service.domain.queue import (
     end_job,
+    queue_of,
     remove_from_queue,
 )
 from service.domain.schemas import (
@@ -284,6 +285,7 @@ def _submit(
         return submit(
             store,
             queue_name=settings.queue_name,
+            prep_queue_name=settings.prep_queue_name,
             owner=owner,
             job_id=job_id,
             submission=submission,
@@ -611,7 +613,9 @@ async def get_job(job_id: JobIdPath, request: Request, who: PrincipalDep) -> Res
     aredis = request.app.state.aredis
     if aredis is None:
         return to_public(job_or_404(store, job_id, who), request)
-    rec, position = await store.aget_with_position(aredis, job_id, request.app.state.queue_key)
+    rec, position = await store.aget_with_position(
+        aredis, job_id, request.app.state.queue_key, request.app.state.prep_queue
+    )
     rec = visible(rec, job_id, who)
     return Response(json.dumps(public_dict(rec, position)), media_type="application/json")
 
@@ -626,7 +630,9 @@ def cancel_job(
             store, job_id, ["queued"], "canceled", {"code": "canceled", "message": "canceled before it ran"}
         ):
             if rec.get("rq_id"):
-                remove_from_queue(request.app.state.redis, settings.queue_name, rec["rq_id"])
+                remove_from_queue(request.app.state.redis, queue_of(rec, settings.queue_name), rec["rq_id"])
+            with suppress(Exception):  # a job canceled between its steps keeps no prepared files
+                request.app.state.storage.delete_prefix(f"jobs/{job_id}/prep")
         else:
             store.update(job_id, cancel_requested="1")
     elif rec["status"] == "running":

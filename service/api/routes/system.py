@@ -98,9 +98,15 @@ def _readiness(state) -> tuple[dict, int]:
     except Exception as exc:
         log.warning("readyz: storage: %s", exc)
         ok, checks["storage"] = False, "unavailable"
+    prep = state.settings.prep_queue_name
     try:
-        workers = [w for w in state.store.live_workers() if w.get("model_loaded")]
+        live = state.store.live_workers()
+        workers = [w for w in live if w.get("model_loaded")]
         checks["workers"] = f"{len(workers)} live with a model loaded"
+        if prep:  # texture jobs start on the preparation queue: someone must serve it
+            preparing = [w for w in live if prep in (w.get("queues") or [])]
+            checks["prep_workers"] = f"{len(preparing)} live serving {prep}"
+            workers = workers if preparing else []
     except Exception:  # Redis is down: already said above
         workers, checks["workers"] = [], "unknown"
     ok = ok and bool(workers)
