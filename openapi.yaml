@@ -701,7 +701,7 @@ components:
             - gpu
           - type: 'null'
           title: Step
-          description: 'With a preparation queue (MESHTEX_PREP_QUEUE): the texture
+          description: 'With a preparation queue (MESHTEX_PREP_QUEUE_NAME): the texture
             job''s step, ''prep'' (load, validate, UVs, on a CPU host) or ''gpu''
             (the model work and the bake); null when it runs in one go'
         prep_attempts:

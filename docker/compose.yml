@@ -1,6 +1,8 @@
 # meshtex on one host: `docker compose -f docker/compose.yml up` (from the repository root) gives the
-# API on port 8000 with Redis, MinIO and one GPU worker. Secrets come from docker/.env (see
-# docker/README.md): MINIO_ROOT_PASSWORD and MESHTEX_API_KEYS at least.
+# API on port 8000 with Redis, MinIO, one preparation worker (CPU: load, validate, UVs) and one GPU
+# worker (the model and the bake). Secrets come from docker/.env (see docker/README.md):
+# MINIO_ROOT_PASSWORD and MESHTEX_API_KEYS at least. More preparation workers (cheap CPU hosts):
+# `docker compose up --scale prep=4`.
 name: meshtex
 
 x-meshtex-env: &meshtex-env
@@ -10,6 +12,8 @@ x-meshtex-env: &meshtex-env
   AWS_ACCESS_KEY_ID: ${MINIO_ROOT_USER:-meshtex}
   AWS_SECRET_ACCESS_KEY: ${MINIO_ROOT_PASSWORD:?set MINIO_ROOT_PASSWORD in docker/.env}
   AWS_REGION: us-east-1
+  # texture jobs prepare on this queue (the `prep` service) and go on to the GPU queue (`worker`)
+  MESHTEX_PREP_QUEUE_NAME: meshtex-prep
 
 services:
   redis:
@@ -87,7 +91,7 @@ services:
       args:
         TORCH_INDEX: https://pypi.org/simple
     image: meshtex:cuda
-    command: ["worker", "--device", "cuda:0"]
+    command: ["worker", "--queues", "gpu", "--device", "cuda:0"]
     env_file:
       - path: .env
         required: false
@@ -115,11 +119,30 @@ services:
               capabilities: [gpu, compute, utility, graphics]
     restart: unless-stopped
 
+  # preparation: no GPU, no model; it unwraps the next jobs while the GPU runs the current one
+  prep:
+    image: meshtex:cpu
+    command: ["worker", "--queues", "prep", "--device", "cpu"]
+    env_file:
+      - path: .env
+        required: false
+    environment:
+      <<: *meshtex-env
+    healthcheck:
+      disable: true
+    depends_on:
+      redis:
+        condition: service_healthy
+      minio-init:
+        condition: service_completed_successfully
+    stop_grace_period: 90s
+    restart: unless-stopped
+
   # a worker for machines without a GPU (the tiny model): docker compose --profile cpu up
   worker-cpu:
     profiles: ["cpu"]
     image: meshtex:cpu
-    command: ["worker", "--device", "cpu"]
+    command: ["worker", "--queues", "gpu,prep", "--device", "cpu"]
     env_file:
       - path: .env
         required: false

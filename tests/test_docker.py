@@ -77,6 +77,11 @@ def test_the_compose_services_make_a_deployment():
     assert devices["driver"] == "nvidia" and "graphics" in devices["capabilities"]
     assert any(v.endswith(":ro") and "huggingface" in v for v in worker["volumes"])
     assert services["worker-cpu"]["profiles"] == ["cpu"]
+    # texture jobs prepare on the CPU service's queue and go on to the GPU worker's
+    assert env["MESHTEX_PREP_QUEUE_NAME"]
+    assert services["prep"]["command"][:3] == ["worker", "--queues", "prep"]
+    assert services["prep"]["image"] == "meshtex:cpu" and "deploy" not in services["prep"]
+    assert worker["command"][:3] == ["worker", "--queues", "gpu"]
 
 
 def test_the_job_redis_never_evicts():

@@ -345,7 +345,7 @@ def run_worker(
     if not ctx.queues or any(q not in (settings.queue_name, settings.prep_queue_name) for q in ctx.queues):
         raise ValueError(
             f"queues must name {settings.queue_name!r} or the preparation queue "
-            f"{settings.prep_queue_name!r} (MESHTEX_PREP_QUEUE), got {list(ctx.queues)}"
+            f"{settings.prep_queue_name!r} (MESHTEX_PREP_QUEUE_NAME), got {list(ctx.queues)}"
         )
     _CONTEXTS[threading.get_ident()] = ctx
     with contextlib.suppress(Exception):  # what killed workers left on this host goes first

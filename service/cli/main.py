@@ -292,7 +292,7 @@ def worker_queues(settings, spec: str | None) -> tuple[str, ...] | None:
     if not names or any(n not in ("gpu", "prep") for n in names) or len(set(names)) != len(names):
         raise ValueError(f"--queues takes gpu, prep or gpu,prep, got {spec!r}")
     if "prep" in names and not settings.prep_queue_name:
-        raise ValueError("--queues prep needs MESHTEX_PREP_QUEUE (the preparation queue's name)")
+        raise ValueError("--queues prep needs MESHTEX_PREP_QUEUE_NAME (the preparation queue's name)")
     return tuple(settings.queue_name if n == "gpu" else settings.prep_queue_name for n in names)
 
 
@@ -436,7 +436,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--queues",
         default=None,
         help="the queues to serve, in the order taken: gpu (model work), prep (a texture job's CPU "
-        "preparation, with MESHTEX_PREP_QUEUE set; no model is loaded when it is the only one) or "
+        "preparation, with MESHTEX_PREP_QUEUE_NAME set; no model is loaded when it is the only one) or "
         "gpu,prep (default: gpu, plus prep with MESHTEX_GPU_PREPARES_WHEN_IDLE=1)",
     )
     p.add_argument("--max-jobs", type=int, default=None, help="exit after this many jobs (recycle)")

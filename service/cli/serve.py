@@ -40,7 +40,7 @@ class Threads:
 
 def embedded_settings(settings: Settings) -> Settings:
     """Embedded, texture jobs prepare on their own thread and queue (``<queue>-prep``) unless
-    ``MESHTEX_PREP_QUEUE`` names another."""
+    ``MESHTEX_PREP_QUEUE_NAME`` names another."""
     return settings.model_copy(
         update={"prep_queue_name": settings.prep_queue_name or f"{settings.queue_name}-prep"}
     )

@@ -76,8 +76,9 @@ class JobPublic(BaseModel):
     attempts: int = 0
     step: JobStep | None = Field(
         None,
-        description="With a preparation queue (MESHTEX_PREP_QUEUE): the texture job's step, 'prep' (load, "
-        "validate, UVs, on a CPU host) or 'gpu' (the model work and the bake); null when it runs in one go",
+        description="With a preparation queue (MESHTEX_PREP_QUEUE_NAME): the texture job's step, 'prep' "
+        "(load, validate, UVs, on a CPU host) or 'gpu' (the model work and the bake); null when it runs in "
+        "one go",
     )
     prep_attempts: int | None = Field(None, description="Claims of the preparation step (after it handed on)")
     webhook_url: str | None = None

@@ -129,7 +129,7 @@ class Settings(BaseSettings):
     # run at most once per window, however often it is asked
     ready_cache_s: float = Field(5.0, ge=0)
     queue_name: str = "meshtex"
-    # the preparation queue (MESHTEX_PREP_QUEUE): a texture job's CPU step (load, validate, UVs) runs
+    # the preparation queue (MESHTEX_PREP_QUEUE_NAME): a texture job's CPU step (load, validate, UVs) runs
     # there, on `meshtex worker --queues prep` hosts, and hands the job on to queue_name for the model
     # step. Unset: one step on queue_name, as a single host runs it. Set it on the API and every
     # worker together. The embedded `meshtex serve` sets it for its own two threads.

@@ -62,10 +62,20 @@ class ReliabilityResult:
     jobs_retried: int
     max_attempts_seen: int
     failures: dict[str, int]
+    prep_workers: int = 0
+    # texture jobs whose preparation was not handed on exactly once (two-queue layout)
+    bad_handoffs: int = 0
+    prep_retried: int = 0
 
     @property
     def ok(self) -> bool:
-        return not self.lost and not self.duplicates and not self.incomplete_artifacts and not self.failed
+        return (
+            not self.lost
+            and not self.duplicates
+            and not self.incomplete_artifacts
+            and not self.failed
+            and not self.bad_handoffs
+        )
 
     def as_dict(self) -> dict:
         return {**asdict(self), "ok": self.ok}
@@ -92,6 +102,7 @@ def run_reliability(
     *,
     jobs: int = 200,
     workers: int = 4,
+    prep_workers: int = 0,
     kill_every: float = 4.0,
     texture_every: int = 10,
     timeout: float = 900.0,
@@ -127,6 +138,8 @@ def run_reliability(
         "OMP_NUM_THREADS": "1",
         "MKL_NUM_THREADS": "1",
     }
+    if prep_workers:  # the two-queue layout: texture jobs prepare on their own workers first
+        env["MESHTEX_PREP_QUEUE_NAME"] = "meshtex-prep"
 
     def spawn(*cmd: str, log_name: str) -> subprocess.Popen:
         with open(tmp / log_name, "ab") as fh:
@@ -142,7 +155,11 @@ def run_reliability(
 
     try:
         spawn("serve", "--host", "127.0.0.1", "--port", str(port), log_name="api.log")
-        pool = {f"w{i}": spawn("worker", "--name", f"w{i}-0", log_name=f"w{i}.log") for i in range(workers)}
+        role = {f"w{i}": ("--queues", "gpu") for i in range(workers)}
+        role.update({f"p{i}": ("--queues", "prep", "--device", "cpu") for i in range(prep_workers)})
+        pool = {
+            slot: spawn("worker", *role[slot], "--name", f"{slot}-0", log_name=f"{slot}.log") for slot in role
+        }
         c = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60)
         deadline = time.time() + 120
         while True:
@@ -179,7 +196,9 @@ def run_reliability(
                 pool[slot].send_signal(signal.SIGKILL)
                 pool[slot].wait()
                 generation += 1
-                pool[slot] = spawn("worker", "--name", f"{slot}-{generation}", log_name=f"{slot}.log")
+                pool[slot] = spawn(
+                    "worker", *role[slot], "--name", f"{slot}-{generation}", log_name=f"{slot}.log"
+                )
                 kills += 1
                 next_kill = time.time() + kill_every
             cursor = None
@@ -202,12 +221,15 @@ def run_reliability(
         from service.domain.store import JobStore
 
         store = JobStore(redis_lib.Redis(port=rport))
-        duplicates = 0
+        duplicates = bad_handoffs = prep_retried = 0
         for job_id in kinds:
-            terminal_events = sum(
-                1 for _, kind, _ in store.read_events(job_id, count=10_000) if kind == "terminal"
-            )
+            events = store.read_events(job_id, count=10_000)
+            terminal_events = sum(1 for _, kind, _ in events if kind == "terminal")
             duplicates += terminal_events > 1
+            if prep_workers and kinds[job_id] == "texture":
+                handoffs = sum(1 for _, kind, d in events if kind == "status" and d.get("prepared_by"))
+                bad_handoffs += handoffs != 1
+                prep_retried += ((finals.get(job_id) or {}).get("prep_attempts") or 1) > 1
         incomplete = 0
         for job_id, rec in finals.items():
             if rec["status"] != "succeeded":
@@ -245,6 +267,9 @@ def run_reliability(
             jobs_retried=sum(1 for a in attempts if a > 1),
             max_attempts_seen=max(attempts or [0]),
             failures=failures,
+            prep_workers=prep_workers,
+            bad_handoffs=bad_handoffs,
+            prep_retried=prep_retried,
         )
     finally:
         for p in procs:

@@ -1,9 +1,12 @@
-"""Many hosts: the API and two workers as separate processes, each in its own working directory and
-with its own temporary directory, sharing nothing but a redis-server and an S3 server. Jobs spread over
-both workers; one worker is killed with SIGKILL mid-job and its job finishes on the other.
+"""Many hosts, shaped as a farm: the API, one preparation worker and two "GPU" workers (CPU, ``tiny``) as
+separate processes, each in its own working directory and with its own temporary directory, sharing
+nothing but a redis-server and an S3 server. Texture jobs prepare on the preparation host and go on to
+either GPU host. The preparation worker is killed with SIGKILL while it unwraps (a second one takes
+over), then a GPU worker in the middle of its diffusion; every job finishes, none is prepared twice.
 
-The processes run the commands and the environment that docker/compose.yml gives its ``api`` and
-``worker-cpu`` services (with the test's Redis and S3 endpoint in place of the containers')."""
+The processes run the commands and the environment that docker/compose.yml gives its ``api``, ``prep``
+and ``worker`` services (with the test's Redis and S3 endpoint in place of the containers', and
+``--device cpu``)."""
 
 from __future__ import annotations
 
@@ -16,7 +19,7 @@ import pytest
 import yaml
 
 from engine.export import glb_bytes
-from engine.samples import torus
+from engine.samples import rough_torus
 from service.domain.settings import hash_key
 from tests.integration.conftest import KEYS, ROOT, Proc, _wait, client, free_port
 from tests.s3server import s3_server
@@ -40,7 +43,7 @@ def compose_command(service: str, **replace: str) -> list[str]:
 def farm(redis_url, tmp_path_factory):
     with s3_server(BUCKET) as s3:
         hosts = {}
-        for name in ("api", "gpu-a", "gpu-b"):
+        for name in ("api", "prep", "prep-2", "gpu-a", "gpu-b"):
             root = tmp_path_factory.mktemp(name)
             (root / "work").mkdir()
             (root / "tmp").mkdir()
@@ -60,6 +63,7 @@ def farm(redis_url, tmp_path_factory):
             "MESHTEX_KEY_PREFIX": "farm",
             "MESHTEX_QUEUE_NAME": "farm",
             "MESHTEX_MAX_ACTIVE_JOBS_PER_KEY": "16",
+            "MESHTEX_PREP_QUEUE_NAME": "farm-" + COMPOSE["x-meshtex-env"]["MESHTEX_PREP_QUEUE_NAME"],
         }
 
         def env_of(host: str) -> dict:
@@ -71,22 +75,24 @@ def farm(redis_url, tmp_path_factory):
         api = Proc(api_args, env_of("api"), logs / "api.log", hosts["api"] / "work").start()
         base = f"http://127.0.0.1:{port}"
         _wait(lambda: httpx.get(f"{base}/healthz").status_code == 200, 60, "the API")
-        workers = {
-            host: Proc(
-                [*compose_command("worker-cpu"), "--name", host],
+
+        def start(host: str) -> Proc:
+            service = "prep" if host.startswith("prep") else "worker"
+            return Proc(
+                [*compose_command(service, device="cpu"), "--name", host],
                 env_of(host),
                 logs / f"{host}.log",
                 hosts[host] / "work",
             ).start()
-            for host in ("gpu-a", "gpu-b")
-        }
+
+        workers = {host: start(host) for host in ("prep", "gpu-a", "gpu-b")}
         try:
             import redis
 
             from service.domain.store import JobStore
 
             store = JobStore(redis.Redis.from_url(redis_url), prefix="farm")
-            yield base, store, workers, hosts
+            yield base, store, workers, hosts, start
         finally:
             for p in (api, *workers.values()):
                 p.stop()
@@ -96,18 +102,34 @@ def _leftovers(root) -> list[str]:
     return sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file())
 
 
-def test_jobs_spread_over_two_hosts_survive_a_killed_worker(farm):
-    base, store, workers, hosts = farm
+def test_jobs_flow_through_both_queues_and_survive_a_killed_worker_of_each_kind(farm):
+    base, store, workers, hosts, start = farm
     c = client(base)
-    mesh = torus(segments=16, rings=8, texture_size=32)
+    mesh = rough_torus(8_000)  # xatlas takes seconds: the preparation can be caught in its unwrap
     glb = glb_bytes(mesh, mesh.materials[0].image[..., :3])
     _wait(lambda: httpx.get(f"{base}/readyz").status_code == 200, 120, "a worker with its model")
     ids = []
     for i in range(8):
-        params = {"prompt": f"job {i}", **FAST, "steps": 12}
+        params = {"prompt": f"job {i}", **FAST, "steps": 12, "uv": "unwrap"}
         resp = c.post("/v1/jobs", files={"file": ("m.glb", glb), "params": (None, json.dumps(params))})
         assert resp.status_code == 202, resp.text
+        assert resp.json()["step"] == "prep"
         ids.append(resp.json()["id"])
+
+    # kill the preparation worker while it unwraps; a second one takes over its queue
+    prep_victim = None
+    deadline = time.time() + 120
+    while prep_victim is None and time.time() < deadline:
+        for job_id in ids:
+            rec = store.get(job_id) or {}
+            running = rec.get("status") == "running" and rec.get("step") == "prep"
+            if running and rec.get("worker") == "prep" and rec["progress"].get("stage") == "uv":
+                prep_victim = job_id
+                break
+        time.sleep(0.05)
+    assert prep_victim is not None, "the preparation worker never unwrapped"
+    workers["prep"].kill9()
+    workers["prep-2"] = start("prep-2")
 
     # kill gpu-a in the middle of one of its jobs
     victim_job = None
@@ -116,7 +138,7 @@ def test_jobs_spread_over_two_hosts_survive_a_killed_worker(farm):
         for job_id in ids:
             rec = c.get(f"/v1/jobs/{job_id}").json()
             running = rec["status"] == "running" and rec["progress"].get("stage") == "diffuse"
-            if running and (store.get(job_id) or {}).get("worker") == "gpu-a":
+            if running and (store.get(job_id) or {}).get("worker") == "gpu-a" and job_id != prep_victim:
                 victim_job = job_id
                 break
         time.sleep(0.1)
@@ -134,8 +156,20 @@ def test_jobs_spread_over_two_hosts_survive_a_killed_worker(farm):
         time.sleep(0.2)
     assert {r["status"] for r in finals.values()} == {"succeeded"}, finals
     assert len(finals) == len(ids)
-    assert finals[victim_job]["attempts"] == 2 and _attempts(store, victim_job) == ["gpu-a", "gpu-b"]
-    finished_on = {_attempts(store, job_id)[-1] for job_id in ids}
+    assert finals[victim_job]["attempts"] == 2 and _attempts(store, victim_job, "gpu") == ["gpu-a", "gpu-b"]
+    assert _attempts(store, victim_job, "prep") == [finals[victim_job]["metrics"]["prepared"]["by"]]
+    assert finals[prep_victim]["prep_attempts"] == 2 and _attempts(store, prep_victim, "prep") == [
+        "prep",
+        "prep-2",
+    ]
+    for job_id in ids:  # every job went through both steps, one handoff each
+        handoffs = [
+            d for _, k, d in store.read_events(job_id, count=10_000) if k == "status" and d.get("prepared_by")
+        ]
+        assert len(handoffs) == 1 and finals[job_id]["metrics"]["prepared"]["reused"] is True
+        assert set(_attempts(store, job_id, "prep")) <= {"prep", "prep-2"}
+        assert set(_attempts(store, job_id, "gpu")) <= {"gpu-a", "gpu-b"}
+    finished_on = {_attempts(store, job_id, "gpu")[-1] for job_id in ids}
     assert "gpu-b" in finished_on and len(finished_on | {"gpu-a"}) == 2  # both hosts took jobs
     for job_id in ids:  # artifacts come through the API from the shared store
         art = c.get(finals[job_id]["artifacts"]["model.glb"])
@@ -144,9 +178,21 @@ def test_jobs_spread_over_two_hosts_survive_a_killed_worker(farm):
     # directory is what SIGKILL leaves; its host's tmp is wiped on reboot)
     assert _leftovers(hosts["api"]) == []
     assert _leftovers(hosts["gpu-b"]) == []
+    assert _leftovers(hosts["prep-2"]) == []
+    # and no prepared file stays in the object store once its job is done
+    from service.domain.storage import open_storage
+
+    storage = open_storage(STORAGE_URL)
+    for job_id in ids:
+        assert not storage.exists(f"jobs/{job_id}/prep/prepared.npz")
+        assert storage.exists(f"jobs/{job_id}/out/model.glb")
 
 
-def _attempts(store, job_id: str) -> list[str]:
-    """The workers that ran the job, in order (from its status events)."""
+def _attempts(store, job_id: str, step: str) -> list[str]:
+    """The workers that ran a step of the job, in order (from its status events)."""
     events = store.read_events(job_id, count=10_000)
-    return [data["worker"] for _, kind, data in events if kind == "status" and data.get("worker")]
+    return [
+        data["worker"]
+        for _, kind, data in events
+        if kind == "status" and data.get("worker") and data.get("step") == step
+    ]

@@ -1,5 +1,5 @@
-"""A texture job in two steps (MESHTEX_PREP_QUEUE): a preparation worker loads, validates and unwraps,
-stores the result and hands the job to the model queue, where a model worker takes it as it is."""
+"""A texture job in two steps (MESHTEX_PREP_QUEUE_NAME): a preparation worker loads, validates and
+unwraps, stores the result and hands the job to the model queue, where a model worker takes it as is."""
 
 from __future__ import annotations
 
@@ -155,7 +155,7 @@ def test_worker_queue_options():
 
     plain = Settings()
     assert worker_queues(plain, None) is None and default_queues(plain) == ("meshtex",)
-    with pytest.raises(ValueError, match="MESHTEX_PREP_QUEUE"):
+    with pytest.raises(ValueError, match="MESHTEX_PREP_QUEUE_NAME"):
         worker_queues(plain, "prep")
     farm = Settings(prep_queue_name=PREP)
     assert worker_queues(farm, "prep") == (PREP,)
