@@ -69,6 +69,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=12)
     ap.add_argument("--views", type=int, default=4)
     ap.add_argument("--port", type=int, default=18791)
+    ap.add_argument("--device", default="cpu", help="the embedded worker threads' device (cpu, cuda:0)")
     ap.add_argument("--json", type=Path, help="write the figures here")
     args = ap.parse_args()
     params = {
@@ -133,6 +134,7 @@ def main() -> None:
     uv = [j["metrics"]["seconds"]["uv"] for j in [one, *jobs]]
     out = {
         "machine": machine(),
+        "device": args.device,
         "faces": args.faces,
         "params": params,
         "t1_s": round(t1, 2),

@@ -1,11 +1,13 @@
 """The xatlas estimator's calls (``engine.uv_estimate``): predicted seconds, the noise statistic, the
-call (go / skip against the default 60 s budget) and xatlas's actual wall time, with true and false
-calls counted. xatlas runs in its child process with ``--cap`` seconds (default 90); a run past the
+call (go / skip against the default 60 s budget) and xatlas's actual wall time as ``engine.uv.unwrap``
+runs it (meshes over 20k faces: their parts, big parts cut along the projection's charts, as xatlas
+meshes of their own), with true and false calls counted; ``--serial`` also times the whole mesh as one
+xatlas mesh. xatlas runs in its child process with ``--cap`` seconds (default 90); a run past the
 budget counts as "would not finish".
 
 Meshes: jittered rough tori 10k-280k (scanner noise), a smooth torus, icospheres 5 and 6 and, when
 ../shared/meshes is there, the ogre, the bunny (a real scan), Spot subdivided (midpoint and loop, x2)
-and the bunny subdivided twice with scanner jitter (278k faces, the noisy scan).
+and the bunny subdivided once with scanner jitter (278k faces, the noisy scan).
 
     .venv/bin/python bench/bench_xatlas_estimate.py [--cap 90] [--only NAME ...] [--json out.json]
 """
@@ -46,7 +48,7 @@ def cases(names: set[str] | None) -> Iterator[tuple[str, np.ndarray, np.ndarray]
     from engine.samples import rough_torus, torus
 
     out: list[tuple[str, object]] = []
-    for n in (10_000, 20_000, 40_000, 80_000, 160_000, 280_000):
+    for n in (10_000, 20_000, 40_000, 80_000, 160_000, 280_000, 500_000):
         out.append((f"rough_torus({n // 1000}k)", lambda n=n: _mesh(rough_torus(n))))
     out.append(("smooth torus 40k", lambda: _mesh(torus(segments=283, rings=71))))
     for level in (5, 6):
@@ -74,7 +76,7 @@ def cases(names: set[str] | None) -> Iterator[tuple[str, np.ndarray, np.ndarray]
     shared("spot midpoint x2", "spot/spot_triangulated.obj", "mid", 2)
     shared("spot loop x2", "spot/spot_triangulated.obj", "loop", 2)
     shared("face", "face/face.obj")
-    shared("bunny x2 + scanner noise", "bunny/stanford-bunny.obj", "mid", 2, 0.3)
+    shared("bunny x1 + scanner noise", "bunny/stanford-bunny.obj", "mid", 1, 0.3)
     for name, make in out:
         if names and not any(s in name for s in names):
             continue
@@ -96,29 +98,52 @@ def main() -> None:
     ap.add_argument("--cap", type=float, default=90.0, help="xatlas's child timeout, seconds")
     ap.add_argument("--only", nargs="*", help="cases whose name contains one of these")
     ap.add_argument("--no-run", action="store_true", help="estimate only; do not run xatlas")
+    ap.add_argument("--serial", action="store_true", help="also time xatlas on the whole mesh at once")
+    ap.add_argument("--unwrap", action="store_true", help="also time engine.uv.unwrap (default budget)")
     ap.add_argument("--json", type=Path, help="write the rows here")
     args = ap.parse_args()
 
     from engine.errors import UVError
-    from engine.uv import _xatlas
+    from engine.uv import PROJECT_FIRST_FACES, _xatlas, split_parts
     from engine.uv_estimate import estimate_xatlas
+    from engine.uv_project import project_unwrap
+
+    def timed(v, f, parts) -> float:
+        t0 = time.perf_counter()
+        try:
+            _xatlas(v, f, 1024, args.cap, 0, parts=parts)
+            return time.perf_counter() - t0
+        except UVError:
+            return float("inf")
+
+    def shown(t: float | None):
+        return None if t is None else (round(t, 1) if t != float("inf") else f">{args.cap:g}")
 
     rows = []
     for name, v, f in cases(set(args.only) if args.only else None):
         t0 = time.perf_counter()
-        est = estimate_xatlas(v, f)
+        # what engine.uv.unwrap does: big meshes get the projection first, and xatlas their parts
+        parts = None
+        if len(f) > PROJECT_FIRST_FACES:
+            parts = split_parts(f, project_unwrap(v, f, resolution=1024).chart)
+            parts = parts if len(parts) > 1 else None
+        est = estimate_xatlas(v, f, parts=None if parts is None else [len(p) for p in parts])
         est_s = time.perf_counter() - t0
         left = BUDGET_S - 1.0
         call = "go" if est.fits(left) else "skip"
-        actual = None
+        actual = serial = None
         if not args.no_run:
-            t0 = time.perf_counter()
-            try:
-                _xatlas(v, f, 1024, args.cap, 0)
-                actual = time.perf_counter() - t0
-            except UVError:
-                actual = float("inf")
+            actual = timed(v, f, parts)
+            if args.serial and parts is not None:
+                serial = timed(v, f, None)
         right = None if actual is None else ((actual <= left) == (call == "go"))
+        made = None
+        if args.unwrap:
+            from engine.uv import unwrap
+
+            t0 = time.perf_counter()
+            atlas = unwrap(v, f, resolution=1024)
+            made = {"unwrap_s": round(time.perf_counter() - t0, 2), "method": atlas.method}
         row = {
             "mesh": name,
             "faces": len(f),
@@ -128,10 +153,10 @@ def main() -> None:
             "estimate_s": round(est_s, 3),
             "predicted_s": round(est.predicted_s, 1),
             "call": call,
-            "xatlas_s": None
-            if actual is None
-            else (round(actual, 1) if actual != float("inf") else f">{args.cap:g}"),
+            "xatlas_s": shown(actual),
+            "one_mesh_s": shown(serial),
             "right": right,
+            **(made or {}),
         }
         rows.append(row)
         print(json.dumps(row), flush=True)

@@ -56,6 +56,10 @@ say "benchmark"
 timeout 420 "$PY" bench/gpu_sd2_full.py --out "$OUT_DIR/gpu_sd2_full.json" 2>&1 | tee -a "$LOG"
 bench_rc=${PIPESTATUS[0]}
 
+# 4b. throughput of the embedded serve (a preparation and a model thread) on this host: T1 and T4
+say "throughput"
+timeout 150 "$PY" bench/bench_throughput.py --device cuda:0 --json "$OUT_DIR/throughput.json" 2>&1 | tee -a "$LOG"
+
 # 5. one report
 "$PY" - "$OUT_DIR" "$tests_rc" "$bench_rc" <<'EOF' 2>&1 | tee -a "$LOG"
 import json, subprocess, sys, xml.etree.ElementTree as ET
@@ -82,6 +86,8 @@ if xml.is_file():
     ]
 bench = out / "gpu_sd2_full.json"
 report["benchmark"] = json.loads(bench.read_text()) if bench.is_file() else None
+thr = out / "throughput.json"
+report["throughput"] = json.loads(thr.read_text()) if thr.is_file() else None
 (out / "gpu_first_run.json").write_text(json.dumps(report, indent=2) + "\n")
 runs = (report["benchmark"] or {}).get("runs", [])
 print(json.dumps({"tests": report.get("tests"), "verdicts": {r["run"]: r["verdict"] for r in runs}}, indent=2))

@@ -1,7 +1,11 @@
 """Child process for xatlas (it can segfault on some inputs): ``python -m engine._xatlas_child IN OUT``.
 
 IN is an .npz with ``vertices`` (V, 3) float32, ``faces`` (F, 3) uint32 and ``resolution`` (); OUT gets
-``vmapping`` (V',), ``indices`` (F, 3), ``uvs`` (V', 2) and ``charts`` (). Imports only numpy and xatlas.
+``vmapping`` (V',), ``indices`` (F, 3), ``uvs`` (V', 2) and ``charts`` (). With ``part_faces`` (P + 1,)
+and ``part_vertices`` (P + 1,) offsets in IN, each part (its faces index its own vertices) is added as
+its own mesh: xatlas charts the parts on its worker threads at once and packs them into one atlas; OUT
+then holds the parts' results one after another, with ``out_vertices`` (P + 1,) offsets. Imports only
+numpy and xatlas.
 """
 
 from __future__ import annotations
@@ -17,7 +21,13 @@ def main(argv: list[str]) -> int:
     src, dst = argv
     data = np.load(src)
     atlas = xatlas.Atlas()
-    atlas.add_mesh(data["vertices"], data["faces"])
+    if "part_faces" in data:
+        pf, pv = data["part_faces"], data["part_vertices"]
+        for i in range(len(pf) - 1):
+            atlas.add_mesh(data["vertices"][pv[i] : pv[i + 1]], data["faces"][pf[i] : pf[i + 1]])
+    else:
+        pf = None
+        atlas.add_mesh(data["vertices"], data["faces"])
     pack = xatlas.PackOptions()
     resolution = int(data["resolution"])
     if resolution > 0:
@@ -25,8 +35,23 @@ def main(argv: list[str]) -> int:
         pack.padding = max(2, resolution // 256)
         pack.bilinear = True
     atlas.generate(xatlas.ChartOptions(), pack)
-    vmapping, indices, uvs = atlas[0]
-    np.savez(dst, vmapping=vmapping, indices=indices, uvs=uvs, charts=atlas.chart_count)
+    if pf is None:
+        vmapping, indices, uvs = atlas[0]
+        np.savez(dst, vmapping=vmapping, indices=indices, uvs=uvs, charts=atlas.chart_count)
+        return 0
+    if atlas.atlas_count != 1:
+        print(f"xatlas packed the parts into {atlas.atlas_count} atlases", file=sys.stderr)
+        return 3
+    out = [atlas[i] for i in range(len(pf) - 1)]
+    offsets = np.concatenate([[0], np.cumsum([len(vm) for vm, _, _ in out])])
+    np.savez(
+        dst,
+        vmapping=np.concatenate([vm for vm, _, _ in out]),
+        indices=np.concatenate([ix for _, ix, _ in out]),
+        uvs=np.concatenate([uv for _, _, uv in out]),
+        out_vertices=offsets,
+        charts=atlas.chart_count,
+    )
     return 0
 
 

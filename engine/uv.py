@@ -32,6 +32,9 @@ UNWRAP_BUDGET_S = 60.0
 PROJECT_FIRST_FACES = 20_000
 # how often a running xatlas child is checked for a cancel
 POLL_S = 0.25
+# a connected part over twice this many faces is cut along the projection atlas's charts for xatlas,
+# so that its threads chart the pieces at once (xatlas charts one part on one thread)
+CLUSTER_FACES = 12_000
 
 
 @dataclass(frozen=True)
@@ -114,6 +117,21 @@ def _run_child(
         return code, err.read()
 
 
+def _part_arrays(faces: np.ndarray, parts: list[np.ndarray]) -> tuple[list[np.ndarray], dict]:
+    """Each part's own vertices (``used``, indices into the mesh's) and the child's part arrays."""
+    used, local = [], []
+    for fi in parts:
+        u, inv = np.unique(faces[fi], return_inverse=True)
+        used.append(u)
+        local.append(inv.reshape(-1, 3))
+    arrays = {
+        "faces": np.concatenate(local).astype(np.uint32),
+        "part_faces": np.concatenate([[0], np.cumsum([len(fi) for fi in parts])]),
+        "part_vertices": np.concatenate([[0], np.cumsum([len(u) for u in used])]),
+    }
+    return used, arrays
+
+
 def _xatlas(
     vertices: np.ndarray,
     faces: np.ndarray,
@@ -121,10 +139,19 @@ def _xatlas(
     timeout_s: float,
     jitter_seed: int,
     should_cancel: Callable[[], bool] | None = None,
+    parts: list[np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, int]:
     """xatlas in child processes: (vmapping, faces, uvs, attempts, charts) or :class:`UVError`. The two
-    attempts share ``timeout_s``; the second runs only with time left."""
+    attempts share ``timeout_s``; the second runs only with time left. ``parts`` (face indices of each
+    independent part, covering every face once): each goes to xatlas as its own mesh, so that its
+    threads chart them at once; the parts are packed into one atlas and the result is in the input's
+    face order as without them."""
     v = np.asarray(vertices, np.float64)
+    faces = np.asarray(faces, np.int64)
+    used: list[np.ndarray] = []
+    arrays = {"faces": np.asarray(faces, np.uint32)}
+    if parts is not None:
+        used, arrays = _part_arrays(faces, parts)
     diag = float(np.linalg.norm(v.max(0) - v.min(0))) or 1.0
     failures: list[str] = []
     deadline = time.perf_counter() + timeout_s
@@ -138,9 +165,9 @@ def _xatlas(
             src, dst = Path(tmp) / "in.npz", Path(tmp) / "out.npz"
             np.savez(
                 src,
-                vertices=pts.astype(np.float32),
-                faces=np.asarray(faces, np.uint32),
+                vertices=(pts if parts is None else pts[np.concatenate(used)]).astype(np.float32),
                 resolution=resolution,
+                **arrays,
             )
             try:
                 code, stderr = _run_child(
@@ -157,6 +184,10 @@ def _xatlas(
                 continue
             out = np.load(dst)
             vmapping, indices, uvs, charts = out["vmapping"], out["indices"], out["uvs"], int(out["charts"])
+            if parts is not None:
+                vmapping, indices = _from_parts(
+                    parts, used, out["out_vertices"], vmapping, indices, len(faces)
+                )
         if len(indices) != len(faces):
             failures.append(f"attempt {attempt + 1}: xatlas returned {len(indices)} faces for {len(faces)}")
             continue
@@ -168,6 +199,50 @@ def _xatlas(
             charts,
         )
     raise UVError("xatlas could not unwrap the mesh (" + "; ".join(failures) + ")", code="uv_unwrap_failed")
+
+
+def _from_parts(
+    parts: list[np.ndarray],
+    used: list[np.ndarray],
+    out_vertices: np.ndarray,
+    vmapping: np.ndarray,
+    indices: np.ndarray,
+    n_faces: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The parts' results (one after another) as one mesh's: vmapping into the input's vertices, faces
+    in the input's order."""
+    vm = np.empty(len(vmapping), np.int64)
+    out = np.empty((n_faces, 3), np.int64)
+    row = 0
+    for k, fi in enumerate(parts):
+        a, b = int(out_vertices[k]), int(out_vertices[k + 1])
+        vm[a:b] = used[k][vmapping[a:b]]
+        out[fi] = indices[row : row + len(fi)].astype(np.int64) + a
+        row += len(fi)
+    return vm, out
+
+
+def split_parts(
+    faces: np.ndarray, chart: np.ndarray | None, cluster_faces: int | None = None
+) -> list[np.ndarray]:
+    """Face indices of the mesh's independent parts: its connected components, each one over
+    ``2 * cluster_faces`` faces cut further along ``chart`` (the projection atlas's charts, which follow
+    the surface's main directions), so that xatlas can chart a big single part on several threads."""
+    from engine.uv_project import connected_labels, face_adjacency
+
+    cluster_faces = cluster_faces or CLUSTER_FACES
+    labels = connected_labels(len(faces), face_adjacency(faces))
+    order = np.argsort(labels, kind="stable")
+    cuts = np.flatnonzero(np.diff(labels[order])) + 1
+    parts = []
+    for comp in np.split(order, cuts):
+        if chart is None or len(comp) <= 2 * cluster_faces:
+            parts.append(comp)
+            continue
+        sub = chart[comp]
+        o = np.argsort(sub, kind="stable")
+        parts.extend(comp[g] for g in np.split(o, np.flatnonzero(np.diff(sub[o])) + 1))
+    return parts
 
 
 def run_xatlas(
@@ -209,7 +284,10 @@ def unwrap(
         projected = project_unwrap(vertices, faces, resolution=resolution)
     # without a projection ready, keep a share of the budget for making it after a failure
     # what is left, less a margin for measuring the atlas after (and for the projection if not made)
-    est = estimate_xatlas(vertices, faces)
+    # a big single part is cut along the projection's charts so that xatlas charts it on every core
+    parts = split_parts(np.asarray(faces, np.int64), projected.chart) if projected is not None else None
+    parts = parts if parts is not None and len(parts) > 1 else None
+    est = estimate_xatlas(vertices, faces, parts=None if parts is None else [len(p) for p in parts])
     left = (budget_s - (time.perf_counter() - start)) * (1.0 if projected is not None else 0.9) - 1.0
     if not est.fits(left):
         why = (
@@ -220,7 +298,7 @@ def unwrap(
     else:
         try:
             vm, f, uv, attempts, charts = _xatlas(
-                vertices, faces, resolution, left, jitter_seed, should_cancel
+                vertices, faces, resolution, left, jitter_seed, should_cancel, parts=parts
             )
             return Unwrapped(vm, f, uv, "xatlas", attempts, charts, estimate=est)
         except UVError as exc:

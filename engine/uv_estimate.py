@@ -8,24 +8,28 @@ The statistic is the share of *concave* edges among the edges that bend at all: 
 scan, 0.2-0.35 on modelled meshes (even detailed ones such as the ogre). The spread of dihedral angles
 does not separate them: the ogre's is a rough torus's.
 
-The model is ``t = T0 + sum over parts of rate(q) * n * (n / 1e4) ** growth(q)`` with wall-clock
-constants fitted on a 2-core host (``bench/bench_xatlas.py --calibrate``); between the smooth and the
-noisy class both are interpolated linearly in the statistic ``q``.
+The model: a part of ``n`` faces takes ``rate(q) * n * (n / 1e4) ** growth(q)`` seconds on one thread;
+xatlas charts its parts on all the cores at once, so ``t = T0 + max(the largest part's, the sum over
+the threads)``. The constants are fitted on a 2-core host (``bench/bench_xatlas_estimate.py``);
+between the smooth and the noisy class they are interpolated linearly in the statistic ``q``. A faster
+host makes the estimate cautious, never hopeful.
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
 from engine.uv_project import connected_labels, face_adjacency
 
-# fitted by bench/bench_xatlas.py --calibrate (docs/benchmarks.md, section 20)
-T0_S = 0.6
-SMOOTH_Q, NOISY_Q = 0.36, 0.45
-SMOOTH_RATE, SMOOTH_GROWTH = 1.6e-4, 0.0  # seconds a face at 10k faces a part; exponent above that
-NOISY_RATE, NOISY_GROWTH = 2.4e-4, 0.3
+# fitted to bench/bench_xatlas_estimate.py's runs on a 2-core AMD EPYC VM (docs/benchmarks.md, section
+# 20): seconds a face on one thread at 10k faces a part, and how that grows with the part's faces
+T0_S = 0.6  # the child's start and the .npz round trip
+SMOOTH_Q, NOISY_Q = 0.30, 0.44
+SMOOTH_RATE, SMOOTH_GROWTH = 2.7e-4, 0.0
+NOISY_RATE, NOISY_GROWTH = 7.0e-4, 0.25
 # an edge "bends" when its faces' normals differ by more than this (flat regions carry no signal)
 BEND_COS = float(np.cos(np.radians(1.0)))
 # how much longer than predicted xatlas may take and still be started (the budget stays a hard limit)
@@ -73,18 +77,34 @@ def concave_share(vertices: np.ndarray, faces: np.ndarray, pairs: np.ndarray | N
     return float(above.mean())
 
 
-def estimate_xatlas(vertices: np.ndarray, faces: np.ndarray) -> XatlasEstimate:
-    """Predict xatlas's wall time on this mesh from its parts and its noise (see the module doc)."""
+def cores() -> int:
+    """The CPUs this process may run on (xatlas's threads use them all)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def estimate_xatlas(
+    vertices: np.ndarray, faces: np.ndarray, *, parts: list[int] | None = None, threads: int | None = None
+) -> XatlasEstimate:
+    """Predict xatlas's wall time on this mesh from its parts and its noise (see the module doc).
+    ``parts``: the face counts of the parts xatlas is given (default: the connected components);
+    xatlas charts them on ``threads`` threads (default: :func:`cores`) at once, so the time is the
+    larger of the biggest part's and the parts' total over the threads."""
     f = np.asarray(faces, np.int64)
     if not len(f):
         return XatlasEstimate(T0_S, 0.0, 0, 0, 0)
     pairs = face_adjacency(f)
-    labels = connected_labels(len(f), pairs)
-    sizes = np.bincount(labels)
-    sizes = sizes[sizes > 0].astype(np.float64)
+    if parts is None:
+        sizes = np.bincount(connected_labels(len(f), pairs))
+        sizes = sizes[sizes > 0].astype(np.float64)
+    else:
+        sizes = np.asarray(parts, np.float64)
     q = concave_share(vertices, f, pairs)
     w = float(np.clip((q - SMOOTH_Q) / (NOISY_Q - SMOOTH_Q), 0.0, 1.0))
     rate = SMOOTH_RATE + w * (NOISY_RATE - SMOOTH_RATE)
     growth = SMOOTH_GROWTH + w * (NOISY_GROWTH - SMOOTH_GROWTH)
-    t = T0_S + float((rate * sizes * np.maximum(sizes / 1e4, 1.0) ** growth).sum())
+    each = rate * sizes * np.maximum(sizes / 1e4, 1.0) ** growth
+    t = T0_S + max(float(each.max()), float(each.sum()) / (threads or cores()))
     return XatlasEstimate(t, q, len(sizes), int(sizes.max()), len(f))

@@ -133,7 +133,9 @@ def test_unwrap_falls_back_to_the_projection_when_xatlas_runs_out_of_time(glctx,
     # times out
     from engine.uv_estimate import XatlasEstimate
 
-    monkeypatch.setattr("engine.uv.estimate_xatlas", lambda v, f: XatlasEstimate(0.1, 0.5, 1, len(f), len(f)))
+    monkeypatch.setattr(
+        "engine.uv.estimate_xatlas", lambda v, f, **kw: XatlasEstimate(0.1, 0.5, 1, len(f), len(f))
+    )
     made = unwrap(v, f, resolution=512, budget_s=2.5)
     assert made.method == "projection" and "timed out" in made.fallback
     _check_atlas(v, f, made, glctx)
