@@ -23,8 +23,9 @@ def main(argv: list[str]) -> int:
     atlas = xatlas.Atlas()
     if "part_faces" in data:
         pf, pv = data["part_faces"], data["part_vertices"]
+        vertices, faces = data["vertices"], data["faces"]  # an npz member decodes on every access
         for i in range(len(pf) - 1):
-            atlas.add_mesh(data["vertices"][pv[i] : pv[i + 1]], data["faces"][pf[i] : pf[i + 1]])
+            atlas.add_mesh(vertices[pv[i] : pv[i + 1]], faces[pf[i] : pf[i + 1]])
     else:
         pf = None
         atlas.add_mesh(data["vertices"], data["faces"])
@@ -46,6 +47,7 @@ def main(argv: list[str]) -> int:
     offsets = np.concatenate([[0], np.cumsum([len(vm) for vm, _, _ in out])])
     np.savez(
         dst,
+        out_faces=np.concatenate([[0], np.cumsum([len(ix) for _, ix, _ in out])]),
         vmapping=np.concatenate([vm for vm, _, _ in out]),
         indices=np.concatenate([ix for _, ix, _ in out]),
         uvs=np.concatenate([uv for _, _, uv in out]),

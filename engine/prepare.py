@@ -13,6 +13,7 @@ from __future__ import annotations
 import io
 import json
 import time
+import zipfile
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -68,16 +69,26 @@ class Prepared:
         if self.unwrap is None:
             return mesh
         vmapping, faces, uvs = self.unwrap
+        n = len(vmapping)
+        ok = (
+            vmapping.ndim == 1
+            and faces.shape == (self.faces, 3)
+            and uvs.shape == (n, 2)
+            and (n == 0 or (int(vmapping.min()) >= 0 and int(vmapping.max()) < self.vertices))
+            and (faces.size == 0 or (int(faces.min()) >= 0 and int(faces.max()) < n))
+            and bool(np.isfinite(uvs).all())
+        )
+        if not ok:
+            raise PreparedMismatch("the prepared UV arrays do not fit the mesh (shapes or index ranges)")
         return mesh.with_uv(uvs, vmapping, faces)
 
 
 def prep_key(params: TextureParams) -> str:
     """The parameters preparation depends on, as a string: a prepared file made under other ones is
-    not used."""
+    not used. (The unwrap budget is not among them: it decides how the UVs were made, not whether they
+    fit.)"""
     materials = None if params.materials is None else list(params.materials)
-    return json.dumps(
-        [params.uv, params.texture_size, params.uv_budget_s, materials], separators=(",", ":"), default=str
-    )
+    return json.dumps([params.uv, params.texture_size, materials], separators=(",", ":"), default=str)
 
 
 def face_materials(mesh: Mesh) -> np.ndarray:
@@ -207,12 +218,27 @@ def load_prepared(path: Path, params: TextureParams | None = None) -> Prepared:
     path = Path(path)
     if path.stat().st_size > MAX_PREPARED_BYTES:
         raise PreparedMismatch(f"the prepared file is {path.stat().st_size} bytes, over {MAX_PREPARED_BYTES}")
+    raw = path.read_bytes()
     try:
-        with np.load(io.BytesIO(path.read_bytes()), allow_pickle=False) as z:
+        # np.savez stores its members uncompressed: anything else (a deflated member that would inflate
+        # past the cap) is not ours, and is refused before a byte of it is inflated
+        with zipfile.ZipFile(io.BytesIO(raw)) as zf:
+            members = zf.infolist()
+        if any(m.compress_type != zipfile.ZIP_STORED for m in members) or (
+            sum(m.file_size for m in members) > MAX_PREPARED_BYTES
+        ):
+            raise PreparedMismatch("the prepared file has compressed or oversized members")
+        with np.load(io.BytesIO(raw), allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
         header = json.loads(bytes(data.pop("header")).decode())
-    except (ValueError, KeyError, OSError, json.JSONDecodeError) as exc:
+        return _from_arrays(header, data, params)
+    except PreparedMismatch:
+        raise
+    except (ValueError, KeyError, TypeError, OSError, zipfile.BadZipFile, json.JSONDecodeError) as exc:
         raise PreparedMismatch(f"the prepared file does not read: {exc}") from exc
+
+
+def _from_arrays(header: dict, data: dict, params: TextureParams | None) -> Prepared:
     if header.get("format") != PREP_FORMAT:
         raise PreparedMismatch(
             f"prepared file format {header.get('format')!r}, this engine reads {PREP_FORMAT}"

@@ -185,9 +185,12 @@ def _xatlas(
             out = np.load(dst)
             vmapping, indices, uvs, charts = out["vmapping"], out["indices"], out["uvs"], int(out["charts"])
             if parts is not None:
-                vmapping, indices = _from_parts(
-                    parts, used, out["out_vertices"], vmapping, indices, len(faces)
-                )
+                counts = np.diff(out["out_faces"])
+                if len(counts) != len(parts) or any(int(c) != len(p) for c, p in zip(counts, parts)):
+                    failures.append(f"attempt {attempt + 1}: xatlas returned other face counts for the parts")
+                    continue
+                offsets = out["out_vertices"]
+                vmapping, indices = _from_parts(parts, used, offsets, vmapping, indices, len(faces))
         if len(indices) != len(faces):
             failures.append(f"attempt {attempt + 1}: xatlas returned {len(indices)} faces for {len(faces)}")
             continue

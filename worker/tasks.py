@@ -64,13 +64,21 @@ def run_job(job_id: str) -> str:
     # "prep": the preparation step (then handed to the model queue); "gpu": the model step of a
     # prepared job; "all": both in one go (no preparation queue)
     step = rec.get("step") or "all"
+    if ctx.role == "prep" and step != "prep":  # a model step is never a preparation worker's
+        return "skipped"
     attempts = rec["attempts"] + 1
     prep_s = float(rec.get("prep_seconds") or 0.0) if step == "gpu" else 0.0
     claim = {
         "worker": ctx.name,
         "heartbeat_at": now(),
         "attempts": attempts,
-        "progress": {"stage": "load", "step": 0, "total": 0, "fraction": 0.0},
+        # the whole job's fraction goes on from where an earlier step or attempt left it
+        "progress": {
+            "stage": "load",
+            "step": 0,
+            "total": 0,
+            "fraction": float((rec.get("progress") or {}).get("fraction") or 0.0) if step == "gpu" else 0.0,
+        },
     }
     claim["gpu_started_at" if step == "gpu" else "started_at"] = now()
     # only the record's current RQ entry runs it: a stale entry (one the reaper or a handoff replaced)
@@ -80,8 +88,9 @@ def run_job(job_id: str) -> str:
     if not store.transition(job_id, ["queued"], "running", guard=guard, **claim):
         return "skipped"
     ctx.current_job = job_id
+    in_step = {} if step == "all" else {"step": step}  # events name the step where there are two
     store.add_event(
-        job_id, "status", {"status": "running", "worker": ctx.name, "attempt": attempts, "step": step}
+        job_id, "status", {"status": "running", "worker": ctx.name, "attempt": attempts, **in_step}
     )
     view = {**rec, **claim, "status": "running"}  # the record as the claim left it
     _notify(ctx, view, "status")
@@ -133,7 +142,7 @@ def run_job(job_id: str) -> str:
             progress={"stage": "queued"},
         ):
             store.add_event(job_id, "log", {"message": "worker shutting down; requeued"})
-            store.add_event(job_id, "status", {"status": "queued", "step": step})
+            store.add_event(job_id, "status", {"status": "queued", **in_step})
             enqueue_or_fail(store, queue_of(rec, ctx.settings.queue_name), job_id)
         return "requeued"
     except StorageUnavailable as exc:  # the store is down: the job waits and runs again, not lost
@@ -142,7 +151,7 @@ def run_job(job_id: str) -> str:
         ):
             log.warning("job %s: object store unavailable (attempt %d); retrying: %s", job_id, attempts, exc)
             store.add_event(job_id, "log", {"message": "the object store is unavailable; the job will retry"})
-            store.add_event(job_id, "status", {"status": "queued", "step": step})
+            store.add_event(job_id, "status", {"status": "queued", **in_step})
             ctx.stop.wait(ctx.settings.storage_retry_s * attempts)
             enqueue_or_fail(store, queue_of(rec, ctx.settings.queue_name), job_id)
             return "requeued"
@@ -371,12 +380,10 @@ def _texture(ctx, rec, params, mesh, tmp: Path, report, should_cancel, step: str
     from engine.prepare import prepare, save_prepared
     from engine.texture import texture_mesh, write_outputs
 
-    asked = params.pop("model", "auto")
-    if step == "gpu" and rec.get("resolved_model"):  # what the preparation decided, kept
-        model, params["quality"] = rec["resolved_model"], rec.get("resolved_quality") or params.get("quality")
-    else:
-        model = ctx.resolve_model(asked, for_fleet=step == "prep")
-        params["quality"] = params.get("quality") or ctx.default_quality(model)
+    # the model step decides "auto" itself (the preparation's guess from the live workers may be stale;
+    # a preset that then differs in what the preparation used makes the model step prepare again)
+    model = ctx.resolve_model(params.pop("model", "auto"), for_fleet=step == "prep")
+    params["quality"] = params.get("quality") or ctx.default_quality(model)
     tp = TextureParams(**params, uv_budget_s=ctx.settings.uv_budget_s)
     work = stage_work(tp)
     if step == "gpu":

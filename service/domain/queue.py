@@ -143,7 +143,7 @@ def reap_lost_jobs(
         last_beat = rec.get("heartbeat_at") or rec.get("started_at") or 0.0
         if now() - float(last_beat) < stale_s:
             continue
-        if not store.claim_once(f"reap:{job_id}:{rec['attempts']}"):
+        if not store.claim_once(f"reap:{job_id}:{rec.get('step') or ''}:{rec['attempts']}"):
             continue
         if rec.get("cancel_requested"):
             error = {"code": "canceled", "message": "canceled while running (its worker was lost)"}
@@ -152,7 +152,8 @@ def reap_lost_jobs(
         elif rec["attempts"] < max_attempts:
             if store.transition(job_id, ["running"], "queued", worker="", progress={"stage": "queued"}):
                 store.add_event(job_id, "log", {"message": f"worker {worker} was lost; requeued"})
-                store.add_event(job_id, "status", {"status": "queued", "step": rec.get("step")})
+                step = {"step": rec["step"]} if rec.get("step") else {}
+                store.add_event(job_id, "status", {"status": "queued", **step})
                 enqueue_or_fail(store, queue_of(rec, queue_name), job_id)
                 handled.append(job_id)
         else:

@@ -271,6 +271,15 @@ class Settings(BaseSettings):
         return self.webhook_secret_table.get(owner or "", self.webhook_secret)
 
     @model_validator(mode="after")
+    def _queues(self) -> Settings:
+        if self.prep_queue_name is not None and self.prep_queue_name == self.queue_name:
+            raise ValueError(
+                f"MESHTEX_PREP_QUEUE_NAME must differ from MESHTEX_QUEUE_NAME ({self.queue_name!r}): the "
+                "preparation queue is a queue of its own"
+            )
+        return self
+
+    @model_validator(mode="after")
     def _secrets(self) -> Settings:
         from service.domain.webhooks import check_secret
 

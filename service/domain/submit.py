@@ -141,6 +141,7 @@ def _create(
         "webhook_events": list(submission.webhook_events),
         "fingerprint": fingerprint,
         "step": "prep" if prep else None,
+        "queue": prep or queue_name,
     }
     store.create(rec)
     store.add_event(job_id, "status", {"status": "queued", **({"step": "prep"} if prep else {})})

@@ -3,6 +3,7 @@ the job run in one go."""
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 
@@ -98,6 +99,16 @@ def test_a_preparation_is_refused_for_other_parameters_another_mesh_or_a_pickle(
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
     with pytest.raises(PreparedMismatch):
         load_prepared(tmp_path / "junk.npz")
+    # a deflated member (it could inflate past the cap) is refused before it is read
+    z = np.load(tmp_path / "p.npz")
+    np.savez_compressed(tmp_path / "deflated.npz", **{k: z[k] for k in z.files})
+    with pytest.raises(PreparedMismatch, match="compressed"):
+        load_prepared(tmp_path / "deflated.npz")
+    # indices out of range fail as a mismatch, not as an IndexError deep in the job
+    vmapping, faces, uvs = prep.unwrap
+    bad = dataclasses.replace(prep, unwrap=(vmapping + 10_000, faces, uvs))
+    with pytest.raises(PreparedMismatch, match="index ranges"):
+        bad.target(mesh)
 
 
 def _xatlas_children() -> list[int]:

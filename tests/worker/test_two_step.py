@@ -92,9 +92,10 @@ def test_a_job_stays_prepared_until_a_model_worker_takes_it_and_is_not_prepared_
     farm.start_worker(queues=(PREP,), name="prep-1", wait=False)
     store, storage = farm.app.state.store, farm.app.state.storage
     job = post(farm.client, glb, PARAMS).json()
-    _wait(lambda: (store.get(job["id"]) or {}).get("step") == "gpu")
+    _wait(lambda: rq_queue(farm.app.state.redis, "meshtex").count == 1)
     rec = store.get(job["id"])
     assert rec["status"] == "queued" and rec["queue"] == "meshtex" and rec["attempts"] == 0
+    assert rec["step"] == "gpu"
     assert storage.exists(tasks.prepared_key(job["id"]))
     queued = farm.client.get(f"/v1/jobs/{job['id']}", headers=auth("alice")).json()
     assert queued["queue_position"] == 0 and queued["step"] == "gpu"
@@ -111,8 +112,9 @@ def test_a_cancel_between_the_steps_removes_the_queue_entry_and_the_prepared_fil
     farm.start_worker(queues=(PREP,), name="prep-1", wait=False)
     store, storage = farm.app.state.store, farm.app.state.storage
     job = post(farm.client, glb, PARAMS).json()
-    _wait(lambda: (store.get(job["id"]) or {}).get("step") == "gpu")
-    assert rq_queue(farm.app.state.redis, "meshtex").count == 1
+    # the handoff's transition, then its queue entry
+    _wait(lambda: rq_queue(farm.app.state.redis, "meshtex").count == 1)
+    assert (store.get(job["id"]) or {}).get("step") == "gpu"
     resp = farm.client.post(f"/v1/jobs/{job['id']}/cancel", headers=auth("alice"))
     assert resp.json()["status"] == "canceled"
     assert rq_queue(farm.app.state.redis, "meshtex").count == 0
@@ -163,6 +165,8 @@ def test_worker_queue_options():
     with pytest.raises(ValueError, match="gpu, prep or gpu,prep"):
         worker_queues(farm, "cpu")
     assert default_queues(farm) == ("meshtex",)
+    with pytest.raises(ValueError, match="must differ"):
+        Settings(prep_queue_name="meshtex")
     assert default_queues(Settings(prep_queue_name=PREP, gpu_prepares_when_idle=True)) == ("meshtex", PREP)
 
 
