@@ -20,6 +20,8 @@ ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:  # let `python bench/NAME.py` import the engine without an install
     sys.path.insert(0, str(ROOT))
 
+from service.testing.harness import free_port, wait_until  # noqa: E402, F401 - the benchmarks' harness
+
 
 def time_calls(fn: Callable[[], Any], repeat: int) -> dict[str, Any]:
     """Call ``fn`` ``repeat`` times; wall-clock seconds as median, min and the raw list."""
@@ -100,35 +102,13 @@ def report(name: str, rows: list[dict[str, Any]], extra: dict[str, Any] | None =
     print(json.dumps({"benchmark": name, "machine": machine(), **(extra or {}), "results": rows}, indent=2))
 
 
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @contextmanager
 def redis_server() -> Iterator[int]:
     """A throwaway ``redis-server`` (no persistence) on a free port, answering; yields the port."""
-    import shutil
+    from service.testing.harness import redis_binary
+    from service.testing.harness import redis_server as started
 
-    import redis
-
-    binary = shutil.which("redis-server") or sys.exit("redis-server is not installed")
-    port = free_port()
-    proc = subprocess.Popen(
-        [binary, "--port", str(port), "--save", "", "--appendonly", "no"], stdout=subprocess.DEVNULL
-    )
-    try:
-        client = redis.Redis(port=port)
-        for _ in range(100):
-            try:
-                client.ping()
-                break
-            except redis.ConnectionError:
-                time.sleep(0.1)
-        yield port
-    finally:
-        proc.kill()
-        proc.wait(timeout=10)
+    if redis_binary() is None:
+        sys.exit("redis-server is not installed")
+    with started() as server:
+        yield server.port

@@ -36,11 +36,9 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import json
 import os
 import shutil
-import socket
 import statistics
 import subprocess
 import sys
@@ -51,7 +49,7 @@ from collections import Counter
 from pathlib import Path
 from typing import Annotated, Any
 
-from _common import ROOT, machine
+from _common import ROOT, free_port, machine, wait_until
 from fastapi import Depends, Header, Request  # module level: FastAPI resolves the string annotations here
 
 PY = sys.executable
@@ -65,22 +63,6 @@ LOGS: dict[str, Any] = {"dir": None, "bench": ""}  # set from --logs
 
 # --------------------------------------------------------------------------------------------------
 # processes and /proc
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_until(predicate, timeout: float, what: str) -> None:
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        with contextlib.suppress(Exception):
-            if predicate():
-                return
-        time.sleep(0.1)
-    raise RuntimeError(f"timed out waiting for {what}")
 
 
 def proc_status_kb(pid: int, field: str) -> int:

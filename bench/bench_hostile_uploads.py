@@ -28,7 +28,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tests.hostile_corpus import _glb, _triangle_doc  # noqa: E402
+from service.testing.hostile_corpus import glb_of, triangle_doc  # noqa: E402
 
 LOAD = """
 import sys, json
@@ -72,15 +72,15 @@ def files(folder: Path) -> list[tuple[str, Path, dict]]:
 
     # 1,000 positions at a stride of -13 (-(item + 1) for VEC3 float) from a 36-byte view: 13 kB read
     # from before the buffer when unchecked (stray memory as vertices; the issue's SIGSEGV at other sizes)
-    doc, blob = _triangle_doc(count=1000)
+    doc, blob = triangle_doc(count=1000)
     doc["bufferViews"][0]["byteStride"] = -13
     blob += b"\x00" * (1 << 20)
     doc["buffers"][0]["byteLength"] = len(blob)
-    put("glb_negative_stride.glb", _glb(doc, blob), geometry)
-    doc, blob = _triangle_doc(nodes=[{"children": [k + 1, k + 1]} for k in range(20)] + [{"mesh": 0}])
-    put("glb_node_reuse_depth20.glb", _glb(doc, blob), geometry)
-    doc, blob = _triangle_doc(nodes=[{"mesh": 0}] + [{}] * 20_000)
-    put("glb_20k_nodes.glb", _glb(doc, blob), geometry)
+    put("glb_negative_stride.glb", glb_of(doc, blob), geometry)
+    doc, blob = triangle_doc(nodes=[{"children": [k + 1, k + 1]} for k in range(20)] + [{"mesh": 0}])
+    put("glb_node_reuse_depth20.glb", glb_of(doc, blob), geometry)
+    doc, blob = triangle_doc(nodes=[{"mesh": 0}] + [{}] * 20_000)
+    put("glb_20k_nodes.glb", glb_of(doc, blob), geometry)
     flood = b"v 0 0 0\nv 1 0 0\nv 0 1 0\n" + b"f 1 2 3\n" * 10_000_000
     put("obj_10M_lines.obj", flood, geometry)
     zbuf = io.BytesIO()
@@ -89,7 +89,7 @@ def files(folder: Path) -> list[tuple[str, Path, dict]]:
     put("zip_99MB_of_faces.zip", zbuf.getvalue(), geometry)
     # 24 image entries naming one bufferView of an 8192^2 PNG (a worker's full load, textures on)
     png = _png(8192)
-    doc, blob = _triangle_doc()
+    doc, blob = triangle_doc()
     blob += b"\x00" * (-len(blob) % 4)
     doc["bufferViews"].append({"buffer": 0, "byteOffset": len(blob), "byteLength": len(png)})
     blob += png
@@ -102,7 +102,7 @@ def files(folder: Path) -> list[tuple[str, Path, dict]]:
     ]
     doc["nodes"] = [{"mesh": i} for i in range(24)]
     doc["scenes"] = [{"nodes": list(range(24))}]
-    put("glb_shared_8192_texture_x24.glb", _glb(doc, blob), {})
+    put("glb_shared_8192_texture_x24.glb", glb_of(doc, blob), {})
     return out
 
 

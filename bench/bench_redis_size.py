@@ -27,7 +27,7 @@ def one_real_job() -> tuple[dict, list[tuple[str, dict]]]:
 
     from engine.export import glb_bytes
     from engine.samples import torus
-    from tests.service.conftest import FAST, auth, make_stack
+    from service.testing.stack import FAST, auth, make_stack
 
     with tempfile.TemporaryDirectory() as tmp:
         stack = make_stack(Path(tmp))

@@ -1,6 +1,6 @@
 """The reliability run: N jobs over W worker processes on a real redis-server, one worker SIGKILLed
 every few seconds and restarted; every job must end in a terminal state, none twice, and every
-succeeded job's artifacts must be complete (the code is ``tests/integration/reliability.py``, which
+succeeded job's artifacts must be complete (the code is ``service/testing/reliability.py``, which
 the integration test runs with the defaults below).
 
     .venv/bin/python bench/bench_reliability.py --jobs 200 --workers 4 --kill-every 5
@@ -18,7 +18,7 @@ sys.path.insert(0, str(ROOT))
 
 from _common import machine  # noqa: E402
 
-from tests.integration.reliability import run_reliability  # noqa: E402
+from service.testing.reliability import run_reliability  # noqa: E402
 
 
 def main() -> int:

@@ -24,6 +24,8 @@ from pathlib import Path
 import httpx
 from _common import ROOT, machine
 
+from service.testing.harness import wait_http
+
 TARGET = 0.8
 
 
@@ -109,16 +111,7 @@ def main() -> None:
         )
         try:
             client = httpx.Client(base_url=f"http://127.0.0.1:{args.port}", timeout=60)
-            deadline = time.monotonic() + 120
-            while True:
-                try:
-                    if client.get("/readyz").status_code == 200:
-                        break
-                except httpx.TransportError:
-                    pass
-                if time.monotonic() > deadline:
-                    raise TimeoutError("meshtex serve did not become ready")
-                time.sleep(0.2)
+            wait_http(f"http://127.0.0.1:{args.port}", "/readyz", 120)
             wait(client, [post(client, meshes[0], params)])  # warm-up: the model loads, caches fill
             t0 = time.monotonic()
             one = wait(client, [post(client, meshes[1], params)])[0]

@@ -26,8 +26,8 @@ import httpx
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from tests.integration.conftest import free_port  # noqa: E402
-from tests.s3server import s3_server  # noqa: E402
+from service.testing.harness import free_port, wait_http  # noqa: E402
+from service.testing.s3server import s3_server  # noqa: E402
 
 
 def _status(pid: int) -> dict[str, float]:
@@ -73,14 +73,7 @@ def run(store: str, url: str, env: dict, payload: Path, repeat: int) -> dict:
     )
     base = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.time() + 120
-        while time.time() < deadline:
-            try:
-                if httpx.get(f"{base}/readyz").status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.2)
+        wait_http(base, "/readyz", 120)
         time.sleep(2.0)  # let the worker thread settle after loading its model
         before = _status(proc.pid)
         seconds = []

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -34,8 +36,47 @@ def artifacts() -> Path:
     return ARTIFACTS
 
 
+def pytest_configure(config):
+    """Under pytest-xdist each worker gets a temporary directory of its own (the scratch sweeps of the
+    processes it starts see only theirs) and one thread for torch, so that parallel workers share the
+    cores instead of thrashing them; the processes it starts inherit both."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
+    if not worker:
+        return
+    root = Path(tempfile.gettempdir())
+    for old in root.glob("pytest-meshtex-*-gw*"):  # a finished run's (its controller is gone)
+        pid = old.name.split("-")[2]
+        if pid.isdigit() and not Path(f"/proc/{pid}").exists():
+            shutil.rmtree(old, ignore_errors=True)
+    tmp = root / f"pytest-meshtex-{os.getppid()}-{worker}"  # the parent: the xdist controller
+    tmp.mkdir(parents=True, exist_ok=True)
+    os.environ["TMPDIR"] = str(tmp)
+    tempfile.tempdir = None  # gettempdir() reads TMPDIR again
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = os.environ.get("MESHTEX_TEST_THREADS", "1")
+    import torch
+
+    torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
+
+
+def _shares_module_state(item) -> bool:
+    """Whether the test uses a module-scoped fixture (a server, a browser, a model): such modules run
+    on one xdist worker, which starts them once."""
+    info = getattr(item, "_fixtureinfo", None)
+    if info is None:
+        return False
+    return any(defs[-1].scope == "module" for defs in info.name2fixturedefs.values() if defs)
+
+
+@pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config, items):
-    """``gpu`` tests need a CUDA device (``bench/gpu_first_run.sh`` runs them); elsewhere they skip."""
+    """Tests that share a module's fixtures are one xdist group (``--dist loadgroup``); the slowest
+    groups are sent first, so that none is the last one left running. ``gpu`` tests need a CUDA device
+    (``bench/gpu_first_run.sh`` runs them); elsewhere they skip."""
+    for item in items:
+        if _shares_module_state(item) and not item.get_closest_marker("xdist_group"):
+            item.add_marker(pytest.mark.xdist_group(item.module.__name__))
+    items.sort(key=lambda item: 0 if item.get_closest_marker("slow") else 1)  # stable: the rest keep order
     gpu = [item for item in items if item.get_closest_marker("gpu")]
     if not gpu:
         return

@@ -102,12 +102,19 @@ def run_job(job_id: str) -> str:
         reporter.floor = float((rec.get("progress") or {}).get("fraction") or 0.0)
 
     def should_cancel() -> bool:
-        status, worker, cancel = store.r.hmget(store.k_job(job_id), "status", "worker", "cancel_requested")
-        if status is None or status != b"running" or (worker or b"").decode() != ctx.name:
-            raise _Lost()
-        if ctx.shutdown_deadline is not None and time.time() > ctx.shutdown_deadline:
-            raise _Requeue()
-        return cancel is not None or time.monotonic() > deadline
+        while True:
+            status, worker, cancel = store.r.hmget(
+                store.k_job(job_id), "status", "worker", "cancel_requested"
+            )
+            if status is None or status != b"running" or (worker or b"").decode() != ctx.name:
+                raise _Lost()
+            if ctx.shutdown_deadline is not None and time.time() > ctx.shutdown_deadline:
+                raise _Requeue()
+            if cancel is not None or time.monotonic() > deadline:
+                return True
+            if not held(ctx.settings.hold_file, reporter.stage):
+                return False
+            time.sleep(0.05)
 
     try:
         outputs, metrics = _execute(ctx, rec, reporter, should_cancel, step)
@@ -248,6 +255,17 @@ def _classify(exc: Exception, cancel_requested: bool, timed_out: bool) -> tuple[
     return "failed", {"code": "internal_error", "message": f"{type(exc).__name__}: {exc}"[:500]}
 
 
+def held(hold_file: str, stage: str | None) -> bool:
+    """Whether the testing hook ``MESHTEX_HOLD_FILE`` holds a job in ``stage`` now (see Settings)."""
+    if not hold_file:
+        return False
+    try:
+        wanted = Path(hold_file).read_text().strip()
+    except OSError:  # no file: no hold
+        return False
+    return not wanted or wanted == stage
+
+
 class _Reporter:
     """Progress into the record (snapshot) and the stream (throttled), with a whole-job fraction and
     ETA: the running stage's remaining time from its own pace, plus every later stage's expected
@@ -302,7 +320,8 @@ class _Reporter:
     def __call__(self, stage: str, step: int, total: int) -> None:
         store = self.ctx.store
         t = time.monotonic()
-        if stage != self.stage:
+        new_stage = stage != self.stage
+        if new_stage:
             if self.stage is not None:
                 self._finish_stage(t)
             self.stage, self.stage_started = stage, t
@@ -319,7 +338,8 @@ class _Reporter:
             "fraction": round(fraction, 4),
             "eta_s": None if eta is None else round(eta, 1),
         }
-        if t - self.last_emit >= PROGRESS_EVERY_S or step == total:
+        # a new stage is written at once: the record never names a stage the job has left
+        if new_stage or t - self.last_emit >= PROGRESS_EVERY_S or step == total:
             self.last_emit = t
             store.update(self.job_id, progress=snapshot, heartbeat_at=time.time())
             store.add_event(self.job_id, "progress", snapshot)

@@ -7,8 +7,6 @@ import base64
 import io
 import json
 import os
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -20,10 +18,9 @@ from PIL import Image
 from engine.export import glb_bytes
 from engine.samples import torus
 from service.domain.settings import hash_key
-from tests.integration.conftest import free_port
+from service.testing.harness import service_env, start_api
 
 pytestmark = pytest.mark.slow
-ROOT = Path(__file__).resolve().parents[2]
 CHROMIUM = "/usr/bin/chromium"
 KEY = "dashboard-key-1"
 ARGS = [
@@ -46,39 +43,15 @@ IGNORED = ("GPU stall", "Failed to load resource")  # driver chatter; failed req
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    port = free_port()
-    env = {
-        **os.environ,
-        "PYTHONPATH": str(ROOT),
-        "MESHTEX_STORAGE_URL": f"file://{tmp_path_factory.mktemp('d')}",
-        "MESHTEX_API_KEYS": f"ui={hash_key(KEY)}",
-        "MESHTEX_DEFAULT_MODEL": "tiny",
-        "MESHTEX_DEVICE": "cpu",
-        "MESHTEX_WORKER_HEARTBEAT_S": "0.5",
-    }
-    log = open(tmp_path_factory.mktemp("log") / "serve.log", "wb")  # noqa: SIM115 - the child writes it
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "service.cli.main", "serve", "--port", str(port)],
-        env=env,
-        cwd=ROOT,
-        stdout=log,
-        stderr=subprocess.STDOUT,
+    env = service_env(
+        None,  # embedded mode: the API and both workers in one process
+        f"file://{tmp_path_factory.mktemp('d')}",
+        MESHTEX_API_KEYS=f"ui={hash_key(KEY)}",
+        MESHTEX_WORKER_HEARTBEAT_S="0.5",
     )
-    base = f"http://127.0.0.1:{port}"
-    deadline = time.time() + 90
-    while time.time() < deadline:
-        try:
-            if httpx.get(f"{base}/readyz").status_code == 200:
-                break
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
-    else:
-        proc.kill()
-        raise RuntimeError("the embedded server did not become ready")
+    proc, base = start_api(env, tmp_path_factory.mktemp("log") / "serve.log", ready_path="/readyz")
     yield base
-    proc.terminate()
-    proc.wait(timeout=30)
+    proc.stop()
 
 
 @pytest.fixture(scope="module")

@@ -314,13 +314,13 @@ def _bad_glb(
     tmp_path: Path, name: str, view: dict | None = None, accessor: dict | None = None, **extra
 ) -> Path:
     """The corpus's one-triangle GLB with its position view or accessor changed."""
-    from tests.hostile_corpus import _glb, _triangle_doc
+    from service.testing.hostile_corpus import glb_of, triangle_doc
 
-    doc, blob = _triangle_doc(**extra)
+    doc, blob = triangle_doc(**extra)
     doc["bufferViews"][0].update(view or {})
     doc["accessors"][0].update(accessor or {})
     path = tmp_path / f"{name}.glb"
-    path.write_bytes(_glb(doc, blob))
+    path.write_bytes(glb_of(doc, blob))
     return path
 
 
@@ -358,16 +358,16 @@ def test_accessors_and_views_are_checked_against_the_gltf_rules_before_a_byte_is
 
 def test_a_strided_view_reads_the_right_elements(tmp_path):
     """Interleaved positions (stride 16: 12 bytes of position, 4 of padding) read as the plain ones."""
-    from tests.hostile_corpus import _glb, _triangle_doc
+    from service.testing.hostile_corpus import glb_of, triangle_doc
 
-    doc, blob = _triangle_doc()
+    doc, blob = triangle_doc()
     pos = np.frombuffer(blob[:36], np.float32).reshape(3, 3)
     padded = np.concatenate([pos, np.full((3, 1), 7.0, np.float32)], 1).tobytes()
     doc["bufferViews"][0].update(byteLength=len(padded), byteStride=16)
     doc["bufferViews"][1]["byteOffset"] = len(padded)
     doc["buffers"][0]["byteLength"] = len(padded) + len(blob) - 36
     path = tmp_path / "strided.glb"
-    path.write_bytes(_glb(doc, padded + blob[36:]))
+    path.write_bytes(glb_of(doc, padded + blob[36:]))
     mesh = load_mesh(path)
     np.testing.assert_array_equal(np.sort(mesh.vertices, 0), np.sort(pos.astype(np.float64), 0))
 
@@ -385,11 +385,11 @@ def test_a_strided_view_reads_the_right_elements(tmp_path):
 )
 def test_a_node_graph_that_is_not_a_forest_is_refused_before_the_walk(tmp_path, nodes, roots, says):
     from engine.errors import MeshError
-    from tests.hostile_corpus import _glb, _triangle_doc
+    from service.testing.hostile_corpus import glb_of, triangle_doc
 
-    doc, blob = _triangle_doc(nodes=nodes, scenes=[{"nodes": roots}])
+    doc, blob = triangle_doc(nodes=nodes, scenes=[{"nodes": roots}])
     path = tmp_path / "graph.glb"
-    path.write_bytes(_glb(doc, blob))
+    path.write_bytes(glb_of(doc, blob))
     with pytest.raises(MeshError, match=says) as err:
         load_mesh(path)
     assert err.value.code == "parse_error"
@@ -398,13 +398,13 @@ def test_a_node_graph_that_is_not_a_forest_is_refused_before_the_walk(tmp_path, 
 def test_a_node_graph_that_reuses_nodes_is_refused_at_once(tmp_path):
     """Node i has children [i+1, i+1]: 2^depth visits if walked. 912 bytes once took 99 s at depth 20."""
     from engine.errors import MeshError
-    from tests.hostile_corpus import _glb, _triangle_doc
+    from service.testing.hostile_corpus import glb_of, triangle_doc
 
     depth = 40
     nodes = [{"children": [i + 1, i + 1]} for i in range(depth)] + [{"mesh": 0}]
-    doc, blob = _triangle_doc(nodes=nodes, scenes=[{"nodes": [0]}])
+    doc, blob = triangle_doc(nodes=nodes, scenes=[{"nodes": [0]}])
     path = tmp_path / "reuse.glb"
-    path.write_bytes(_glb(doc, blob))
+    path.write_bytes(glb_of(doc, blob))
     with pytest.raises(MeshError, match="two parents"):  # found before a node is visited
         load_mesh(path)
 
@@ -413,17 +413,17 @@ def test_the_gltf_arrays_are_counted_before_the_document_is_built(tmp_path):
     """20k empty nodes took pygltflib 15 s to build; the plain JSON's counts are checked first."""
     from engine.errors import MeshError
     from engine.mesh import MeshLimits
-    from tests.hostile_corpus import _glb, _triangle_doc
+    from service.testing.hostile_corpus import glb_of, triangle_doc
 
-    doc, blob = _triangle_doc(nodes=[{"mesh": 0}] + [{}] * 200_000)
+    doc, blob = triangle_doc(nodes=[{"mesh": 0}] + [{}] * 200_000)
     path = tmp_path / "many_nodes.glb"
-    path.write_bytes(_glb(doc, blob))
+    path.write_bytes(glb_of(doc, blob))
     with pytest.raises(MeshError, match="200001 nodes, more than the 10000") as err:
         load_mesh(path)
     assert err.value.code == "too_many_parts"
-    doc, blob = _triangle_doc()
+    doc, blob = triangle_doc()
     doc["meshes"][0]["primitives"] = doc["meshes"][0]["primitives"] * 50
-    path.write_bytes(_glb(doc, blob))
+    path.write_bytes(glb_of(doc, blob))
     with pytest.raises(MeshError, match="50 mesh primitives"):
         load_mesh(path, limits=MeshLimits(max_gltf_entries=40))
     assert load_mesh(path, limits=MeshLimits(max_gltf_entries=50)).faces.shape[0] >= 1
@@ -431,9 +431,9 @@ def test_the_gltf_arrays_are_counted_before_the_document_is_built(tmp_path):
 
 def _textured_glb(images: list[bytes], materials: int, image_entries_per_view: int = 1) -> bytes:
     """One triangle per material; ``image_entries_per_view`` image entries name each image's view."""
-    from tests.hostile_corpus import _glb, _triangle_doc
+    from service.testing.hostile_corpus import glb_of, triangle_doc
 
-    doc, blob = _triangle_doc()
+    doc, blob = triangle_doc()
     views = []
     for data in images:
         blob += b"\x00" * (-len(blob) % 4)
@@ -455,7 +455,7 @@ def _textured_glb(images: list[bytes], materials: int, image_entries_per_view: i
     ]
     doc["nodes"] = [{"mesh": i} for i in range(materials)]
     doc["scenes"] = [{"nodes": list(range(materials))}]
-    return _glb(doc, blob)
+    return glb_of(doc, blob)
 
 
 def _png_bytes(size: int, seed: int = 0) -> bytes:

@@ -11,11 +11,10 @@ import os
 import subprocess
 import sys
 
-import httpx
 import pytest
 
 from service.domain.settings import hash_key
-from tests.integration.conftest import ROOT, Proc, _wait, free_port
+from service.testing.harness import ROOT, start_api
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
@@ -44,11 +43,8 @@ def contract_api(redis_url, tmp_path_factory):
         "MESHTEX_SSE_MAX_S": "0.5",
         "MESHTEX_SSE_PING_S": "0.2",
     }
-    port = free_port()
     log = tmp_path_factory.mktemp("logs") / "api.log"
-    proc = Proc(["serve", "--host", "127.0.0.1", "--port", str(port)], env, log).start()
-    base = f"http://127.0.0.1:{port}"
-    _wait(lambda: httpx.get(f"{base}/healthz").status_code == 200, 60, "the API")
+    proc, base = start_api(env, log)
     yield base, log
     proc.stop()
 

@@ -3,6 +3,8 @@ separate processes, each in its own working directory and with its own temporary
 nothing but a redis-server and an S3 server. Texture jobs prepare on the preparation host and go on to
 either GPU host. The preparation worker is killed with SIGKILL while it unwraps (a second one takes
 over), then a GPU worker in the middle of its diffusion; every job finishes, none is prepared twice.
+The kills land at known points: a hold file (``MESHTEX_HOLD_FILE``) keeps the jobs in the unwrap, then
+in the diffusion, until the victim is killed.
 
 The processes run the commands and the environment that docker/compose.yml gives its ``api``, ``prep``
 and ``worker`` services (with the test's Redis and S3 endpoint in place of the containers', and
@@ -14,16 +16,16 @@ import json
 import os
 import time
 
-import httpx
 import pytest
 import yaml
 
 from engine.export import glb_bytes
 from engine.samples import rough_torus
 from service.domain.settings import hash_key
-from tests.integration.conftest import KEYS, ROOT, Proc, _wait, client, free_port
-from tests.s3server import s3_server
-from tests.service.conftest import FAST
+from service.testing.harness import ROOT, Hold, Proc, free_port, wait_http
+from service.testing.s3server import s3_server
+from service.testing.stack import FAST
+from tests.integration.conftest import KEYS, client
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 COMPOSE = yaml.safe_load((ROOT / "docker" / "compose.yml").read_text())
@@ -64,6 +66,8 @@ def farm(redis_url, tmp_path_factory):
             "MESHTEX_QUEUE_NAME": "farm",
             "MESHTEX_MAX_ACTIVE_JOBS_PER_KEY": "16",
             "MESHTEX_PREP_QUEUE_NAME": "farm-" + COMPOSE["x-meshtex-env"]["MESHTEX_PREP_QUEUE_NAME"],
+            # the test's hook, seen by every host: jobs wait at a known point for the kills
+            "MESHTEX_HOLD_FILE": str(tmp_path_factory.mktemp("hold") / "hold"),
         }
 
         def env_of(host: str) -> dict:
@@ -74,7 +78,7 @@ def farm(redis_url, tmp_path_factory):
         api_args = compose_command("api", host="127.0.0.1", port=str(port))
         api = Proc(api_args, env_of("api"), logs / "api.log", hosts["api"] / "work").start()
         base = f"http://127.0.0.1:{port}"
-        _wait(lambda: httpx.get(f"{base}/healthz").status_code == 200, 60, "the API")
+        wait_http(base, "/healthz", 60)
 
         def start(host: str) -> Proc:
             service = "prep" if host.startswith("prep") else "worker"
@@ -92,7 +96,7 @@ def farm(redis_url, tmp_path_factory):
             from service.domain.store import JobStore
 
             store = JobStore(redis.Redis.from_url(redis_url), prefix="farm")
-            yield base, store, workers, hosts, start
+            yield base, store, workers, hosts, start, Hold(base_env["MESHTEX_HOLD_FILE"])
         finally:
             for p in (api, *workers.values()):
                 p.stop()
@@ -103,14 +107,15 @@ def _leftovers(root) -> list[str]:
 
 
 def test_jobs_flow_through_both_queues_and_survive_a_killed_worker_of_each_kind(farm):
-    base, store, workers, hosts, start = farm
+    base, store, workers, hosts, start, hold = farm
     c = client(base)
-    mesh = rough_torus(8_000)  # xatlas takes seconds: the preparation can be caught in its unwrap
+    mesh = rough_torus(8_000)  # xatlas takes seconds: its child is polled, so the hold reaches the unwrap
     glb = glb_bytes(mesh, mesh.materials[0].image[..., :3])
-    _wait(lambda: httpx.get(f"{base}/readyz").status_code == 200, 120, "a worker with its model")
+    wait_http(base, "/readyz", 120)
+    hold.on("uv")  # the preparation waits in its unwrap
     ids = []
-    for i in range(8):
-        params = {"prompt": f"job {i}", **FAST, "steps": 12, "uv": "unwrap"}
+    for i in range(4):
+        params = {"prompt": f"job {i}", **FAST, "uv": "unwrap"}
         resp = c.post("/v1/jobs", files={"file": ("m.glb", glb), "params": (None, json.dumps(params))})
         assert resp.status_code == 202, resp.text
         assert resp.json()["step"] == "prep"
@@ -129,21 +134,25 @@ def test_jobs_flow_through_both_queues_and_survive_a_killed_worker_of_each_kind(
         time.sleep(0.05)
     assert prep_victim is not None, "the preparation worker never unwrapped"
     workers["prep"].kill9()
+    hold.on("diffuse")  # now the GPU workers wait in their diffusion
     workers["prep-2"] = start("prep-2")
 
-    # kill gpu-a in the middle of one of its jobs
-    victim_job = None
+    # kill a GPU worker in the middle of one of its jobs (not the one prepared twice)
+    victim_job = victim = None
     deadline = time.time() + 120
     while victim_job is None and time.time() < deadline:
         for job_id in ids:
             rec = c.get(f"/v1/jobs/{job_id}").json()
             running = rec["status"] == "running" and rec["progress"].get("stage") == "diffuse"
-            if running and (store.get(job_id) or {}).get("worker") == "gpu-a" and job_id != prep_victim:
-                victim_job = job_id
+            host = (store.get(job_id) or {}).get("worker")
+            if running and host in ("gpu-a", "gpu-b") and job_id != prep_victim:
+                victim_job, victim = job_id, host
                 break
         time.sleep(0.1)
-    assert victim_job is not None, "gpu-a never ran a job"
-    workers["gpu-a"].kill9()
+    assert victim_job is not None, "no GPU worker ran a job"
+    survivor = "gpu-b" if victim == "gpu-a" else "gpu-a"
+    workers[victim].kill9()
+    hold.off()
 
     finals = {}
     deadline = time.time() + 600
@@ -156,7 +165,7 @@ def test_jobs_flow_through_both_queues_and_survive_a_killed_worker_of_each_kind(
         time.sleep(0.2)
     assert {r["status"] for r in finals.values()} == {"succeeded"}, finals
     assert len(finals) == len(ids)
-    assert finals[victim_job]["attempts"] == 2 and _attempts(store, victim_job, "gpu") == ["gpu-a", "gpu-b"]
+    assert finals[victim_job]["attempts"] == 2 and _attempts(store, victim_job, "gpu") == [victim, survivor]
     assert _attempts(store, victim_job, "prep") == [finals[victim_job]["metrics"]["prepared"]["by"]]
     assert finals[prep_victim]["prep_attempts"] == 2 and _attempts(store, prep_victim, "prep") == [
         "prep",
@@ -170,14 +179,14 @@ def test_jobs_flow_through_both_queues_and_survive_a_killed_worker_of_each_kind(
         assert set(_attempts(store, job_id, "prep")) <= {"prep", "prep-2"}
         assert set(_attempts(store, job_id, "gpu")) <= {"gpu-a", "gpu-b"}
     finished_on = {_attempts(store, job_id, "gpu")[-1] for job_id in ids}
-    assert "gpu-b" in finished_on and len(finished_on | {"gpu-a"}) == 2  # both hosts took jobs
+    assert survivor in finished_on and len(finished_on | {victim}) == 2  # both hosts took jobs
     for job_id in ids:  # artifacts come through the API from the shared store
         art = c.get(finals[job_id]["artifacts"]["model.glb"])
         assert art.status_code == 200 and art.content[:4] == b"glTF"
     # nothing of a job stays on the API's disk or the surviving worker's (the killed one's scratch
     # directory is what SIGKILL leaves; its host's tmp is wiped on reboot)
     assert _leftovers(hosts["api"]) == []
-    assert _leftovers(hosts["gpu-b"]) == []
+    assert _leftovers(hosts[survivor]) == []
     assert _leftovers(hosts["prep-2"]) == []
     # and no prepared file stays in the object store once its job is done
     from service.domain.storage import open_storage

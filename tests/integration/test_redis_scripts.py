@@ -8,7 +8,7 @@ import pytest
 from service.api.routes.system import eviction_warning
 from service.domain.store import JobStore, new_job_id, now
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.slow]  # a real redis-server: not in the quick tier
 
 
 @pytest.fixture

@@ -11,8 +11,8 @@ import pytest
 
 from engine.export import glb_bytes
 from engine.samples import torus
+from service.testing.stack import FAST
 from tests.integration.conftest import client
-from tests.service.conftest import FAST
 from tests.sse import parse_sse
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
@@ -33,13 +33,19 @@ def submit(c: httpx.Client, glb: bytes, **params) -> dict:
     return resp.json()
 
 
-def wait(c: httpx.Client, job_id: str, statuses=("succeeded", "failed", "canceled"), timeout=240) -> dict:
+def wait(
+    c: httpx.Client,
+    job_id: str,
+    statuses=("succeeded", "failed", "canceled"),
+    timeout=240,
+    stage: str | None = None,
+) -> dict:
     deadline = time.time() + timeout
     while time.time() < deadline:
         job = c.get(f"/v1/jobs/{job_id}").json()
-        if job["status"] in statuses:
+        if job["status"] in statuses and (stage is None or job["progress"].get("stage") == stage):
             return job
-        time.sleep(0.2)
+        time.sleep(0.1)
     raise AssertionError(f"job stuck in {job['status']}: {job}")
 
 
@@ -72,11 +78,12 @@ def test_job_over_http_end_to_end_and_sse_resume(api, workers, glb):
     assert ready["status"] == "ready"
 
 
-def test_cancel_while_queued_and_while_running(api, workers, glb):
+def test_cancel_while_queued_and_while_running(api, workers, glb, hold):
     c = client(api)
-    running = submit(c, glb, steps=200)
+    hold.on("diffuse")  # the running job waits in its diffusion until it is canceled
+    running = submit(c, glb)
     queued = submit(c, glb)
-    wait(c, running["id"], statuses=("running",))
+    wait(c, running["id"], statuses=("running",), stage="diffuse")
     assert c.post(f"/v1/jobs/{queued['id']}/cancel").json()["status"] == "canceled"
     c.post(f"/v1/jobs/{running['id']}/cancel")
     assert wait(c, running["id"])["status"] == "canceled"
@@ -84,14 +91,16 @@ def test_cancel_while_queued_and_while_running(api, workers, glb):
     assert c.get(f"/v1/jobs/{queued['id']}").json()["started_at"] is None
 
 
-def test_a_worker_killed_mid_job_is_recovered(api, workers, glb):
+def test_a_worker_killed_mid_job_is_recovered(api, workers, glb, hold):
     c = client(api)
     workers.stop_all()
     victim = workers.start("w-victim")
-    job = submit(c, glb, steps=200)
-    running = wait(c, job["id"], statuses=("running",), timeout=120)
+    hold.on("diffuse")
+    job = submit(c, glb)
+    running = wait(c, job["id"], statuses=("running",), timeout=120, stage="diffuse")
     assert running["attempts"] == 1
     victim.kill9()  # no goodbye: its heartbeat just stops
+    hold.off()
     workers.start("w-rescue")
     final = wait(c, job["id"], timeout=600)
     assert final["status"] == "succeeded" and final["attempts"] == 2, final
@@ -111,7 +120,8 @@ def test_submit_command_follows_and_downloads(api, workers, glb, tmp_path):
     import subprocess
     import sys
 
-    from tests.integration.conftest import KEYS, ROOT
+    from service.testing.harness import ROOT
+    from tests.integration.conftest import KEYS
 
     mesh = tmp_path / "m.glb"
     mesh.write_bytes(glb)
@@ -154,15 +164,17 @@ def test_submit_command_follows_and_downloads(api, workers, glb, tmp_path):
     assert "diffuse:" in proc.stderr and "|" in proc.stderr  # the tqdm bar from the event stream
 
 
-def test_sigterm_requeues_a_long_job_after_the_grace_period(api, workers, glb):
+def test_sigterm_requeues_a_long_job_after_the_grace_period(api, workers, glb, hold):
     c = client(api)
     workers.stop_all()
     leaving = workers.start("w-leaving", MESHTEX_SHUTDOWN_GRACE_S="0.5")
-    job = submit(c, glb, steps=200)
-    wait(c, job["id"], statuses=("running",), timeout=120)
+    hold.on("diffuse")  # the job cannot finish within the grace period
+    job = submit(c, glb)
+    wait(c, job["id"], statuses=("running",), timeout=120, stage="diffuse")
     leaving.proc.terminate()  # SIGTERM: finish within the grace period, else put the job back
     leaving.proc.wait(timeout=60)
-    assert c.get(f"/v1/jobs/{job['id']}").json()["status"] in ("queued", "succeeded")
+    assert c.get(f"/v1/jobs/{job['id']}").json()["status"] == "queued"
+    hold.off()
     workers.start("w-after")
     final = wait(c, job["id"], timeout=600)
     assert final["status"] == "succeeded"

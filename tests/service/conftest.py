@@ -1,90 +1,11 @@
-"""Service fixtures: the app over fakeredis, optionally with a real worker thread running ``tiny``."""
+"""Service fixtures: the app over fakeredis, optionally with a real worker thread running ``tiny``
+(``service/testing/stack.py``)."""
 
 from __future__ import annotations
 
-import threading
-import time
-from dataclasses import dataclass
-
 import pytest
-from fastapi.testclient import TestClient
 
-from service.domain.settings import Settings, hash_key
-
-KEYS = {"alice": "alice-key-123", "bob": "bob-key-456", "root": "root-key-789"}
-FAST = {
-    "model": "tiny",
-    "steps": 3,
-    "resolution": 128,
-    "texture_size": 512,
-    "views": 4,
-    "invert_steps": 2,
-    "invert_texture_size": 128,
-}
-
-
-@dataclass
-class Stack:
-    client: TestClient
-    app: object
-    settings: Settings
-    make_redis: object
-    worker: threading.Thread | None = None
-    stop: threading.Event | None = None
-    workers: list = None
-
-    def start_worker(
-        self, wait: bool = True, queues: tuple[str, ...] | None = None, name: str | None = None
-    ) -> None:
-        """A worker thread (several may run; ``queues``: the RQ queues it serves, default the main one)."""
-        from worker.runner import run_worker
-
-        self.stop = self.stop or threading.Event()
-        self.workers = self.workers or []
-        self.worker = threading.Thread(
-            target=run_worker,
-            args=(self.settings, self.make_redis()),
-            kwargs={"stop": self.stop, "device": "cpu", "queues": queues, "name": name},
-            daemon=True,
-        )
-        self.worker.start()
-        self.workers.append(self.worker)
-        if not wait:
-            return
-        deadline = time.time() + 60
-        while time.time() < deadline:
-            if self.client.get("/readyz").status_code == 200:
-                return
-            time.sleep(0.1)
-        raise RuntimeError("the worker did not become ready")
-
-    def close(self) -> None:
-        if self.stop is not None:
-            self.stop.set()
-            for w in self.workers or [self.worker]:
-                w.join(timeout=60)
-        self.client.__exit__(None, None, None)
-
-
-def make_stack(tmp_path, **overrides) -> Stack:
-    from service.api.app import create_app
-    from service.cli.serve import embedded_clients
-
-    values = {
-        "storage_url": f"file://{tmp_path / 'data'}",
-        "api_keys": f"alice={hash_key(KEYS['alice'])},bob={hash_key(KEYS['bob'])}",
-        "admin_keys": f"root={hash_key(KEYS['root'])}",
-        "worker_heartbeat_s": 0.2,
-        "worker_ttl_s": 2.0,
-        "sse_ping_s": 0.5,
-        **overrides,
-    }
-    settings = Settings(**values)
-    sync, aio, make = embedded_clients()
-    app = create_app(settings, redis=sync, aredis=aio)
-    client = TestClient(app)
-    client.__enter__()
-    return Stack(client, app, settings, make)
+from service.testing.stack import make_stack
 
 
 @pytest.fixture
@@ -101,7 +22,3 @@ def live(tmp_path_factory):
     s.start_worker()
     yield s
     s.close()
-
-
-def auth(name: str) -> dict[str, str]:
-    return {"Authorization": f"Bearer {KEYS[name]}"}

@@ -3,8 +3,6 @@ unwraps, stores the result and hands the job to the model queue, where a model w
 
 from __future__ import annotations
 
-import time
-
 import fakeredis
 import pytest
 
@@ -13,8 +11,9 @@ from engine.samples import torus
 from service.domain.queue import enqueue_or_fail, reap_lost_jobs, rq_queue
 from service.domain.settings import Settings
 from service.domain.store import JobStore, now
+from service.testing.harness import wait_until
+from service.testing.stack import FAST, auth, make_stack
 from tests.service.api.routes.test_jobs import post, wait_for
-from tests.service.conftest import FAST, auth, make_stack
 from worker import tasks
 
 PREP = "meshtex-prep"
@@ -42,12 +41,7 @@ def _events(client, job_id: str) -> list[tuple[str, dict]]:
 
 
 def _wait(pred, timeout: float = 60.0) -> None:
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        if pred():
-            return
-        time.sleep(0.05)
-    raise AssertionError("timed out")
+    wait_until(pred, timeout, "the condition")
 
 
 def test_a_texture_job_is_prepared_on_one_worker_and_textured_on_another(farm, glb):

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import re
 
-from tests.service.conftest import auth
+from service.testing.stack import auth
 
 
 def test_docs_is_swagger_ui_from_this_origin(stack):

@@ -1,18 +1,20 @@
-"""The hostile-upload corpus (tests/hostile_corpus.py: 390 files in 26 categories) posted to the API:
-no 5xx, every refusal a problem+json with a code, no accepted job ending in internal_error, the worker
-alive after, and the API process's memory growth bounded."""
+"""The hostile-upload corpus (``service/testing/hostile_corpus.py``: 26 categories) posted to the API: no
+5xx, every refusal a problem+json with a code, no accepted job ending in internal_error, the worker alive
+after, and the API process's memory growth bounded. The suite posts 5 of each category's 15 variants
+(the first, the last and three between); ``CORPUS_VARIANTS=15`` posts all 390 files."""
 
 from __future__ import annotations
 
 import collections
+import os
 import time
 from pathlib import Path
 
 import pytest
 
-from tests.hostile_corpus import write
+from service.testing.hostile_corpus import write
+from service.testing.stack import FAST, auth, make_stack
 from tests.service.api.routes.test_jobs import post
-from tests.service.conftest import FAST, auth, make_stack
 
 pytestmark = pytest.mark.slow
 
@@ -25,8 +27,9 @@ def _rss_mb() -> float:
 
 
 def test_the_hostile_corpus_gets_no_5xx_and_leaves_the_service_healthy(tmp_path):
-    files = write(tmp_path / "corpus")
-    assert len(files) >= 300 and len({c for c, _ in files}) >= 20
+    per_category = int(os.environ.get("CORPUS_VARIANTS", "5"))
+    files = write(tmp_path / "corpus", per_category=per_category)
+    assert len(files) == 26 * per_category and len({c for c, _ in files}) == 26
     stack = make_stack(tmp_path, max_active_jobs_per_key=1000, rate_limit_per_minute=100_000)
     try:
         before = _rss_mb()  # the API alone (the worker thread, and its model, start after the uploads)
@@ -63,7 +66,7 @@ def test_the_hostile_corpus_gets_no_5xx_and_leaves_the_service_healthy(tmp_path)
             ("zip_declared_bomb", "file_too_large"),
             ("empty", "no_faces"),
         ):
-            assert codes[category] == {code: 15}, (category, codes[category])
+            assert codes[category] == {code: per_category}, (category, codes[category])
             # each refusal, upload included: about 1 s here; the bound leaves room for a loaded runner
             assert slowest[category] < 3.0, (category, slowest[category])
         stack.start_worker()

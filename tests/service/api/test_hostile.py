@@ -15,8 +15,8 @@ from PIL import Image
 from engine.errors import MeshError
 from engine.mesh import load_mesh
 from engine.samples import torus
+from service.testing.stack import FAST, auth, make_stack
 from tests.service.api.routes.test_jobs import assert_problem, post
-from tests.service.conftest import FAST, auth, make_stack
 
 
 def _glb(nodes: int, materials: int = 1, image: bytes | None = None) -> bytes:

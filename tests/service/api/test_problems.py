@@ -7,8 +7,8 @@ import pytest
 from redis.exceptions import OutOfMemoryError, ReadOnlyError, ResponseError
 
 from service.api.problems import install_redis_refusals, redis_transient
+from service.testing.stack import FAST, auth, make_stack
 from tests.service.api.routes.test_jobs import assert_problem, glb, post  # noqa: F401 - glb: a fixture
-from tests.service.conftest import FAST, auth, make_stack
 
 WRITES = {"INCR", "HSET", "EVALSHA", "EVAL", "RPUSH", "SET", "XADD", "SADD", "ZADD", "MULTI", "EXEC"}
 

@@ -19,7 +19,7 @@ BUCKET = "meshtex-mtime"
 
 @pytest.fixture(scope="module")
 def s3():
-    from tests.s3server import s3_server
+    from service.testing.s3server import s3_server
 
     with s3_server(BUCKET) as server:
         yield server

@@ -11,9 +11,9 @@ import httpx
 import pytest
 
 from service.domain.storage import StorageError, StorageUnavailable, open_storage
-from tests.s3server import s3_server
+from service.testing.s3server import s3_server
+from service.testing.stack import FAST, auth, make_stack
 from tests.service.api.routes.test_jobs import assert_problem, post, wait_for
-from tests.service.conftest import FAST, auth, make_stack
 
 BUCKET = "meshtex-test"
 
@@ -169,7 +169,7 @@ def test_a_store_that_goes_down_gives_503_and_loses_no_job(s3, s3_stack):
 
 
 def test_a_store_that_cannot_be_reached_is_a_clear_error(monkeypatch):
-    from tests.s3server import free_port
+    from service.testing.harness import free_port
 
     monkeypatch.setenv("AWS_ENDPOINT_URL", f"http://127.0.0.1:{free_port()}")  # nothing listens there
     monkeypatch.setenv("AWS_ACCESS_KEY_ID", "k")

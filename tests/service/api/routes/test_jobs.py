@@ -10,7 +10,7 @@ import pytest
 
 from engine.export import glb_bytes
 from engine.samples import torus
-from tests.service.conftest import FAST, auth
+from service.testing.stack import FAST, auth
 from tests.sse import parse_sse
 
 
@@ -42,15 +42,21 @@ def post(
 
 
 def wait_for(
-    client, job_id: str, statuses=("succeeded", "failed", "canceled"), who="alice", timeout=120
+    client,
+    job_id: str,
+    statuses=("succeeded", "failed", "canceled"),
+    who="alice",
+    timeout=120,
+    stage: str | None = None,
 ) -> dict:
+    """The job's record once its status is one of ``statuses`` (and, with ``stage``, its stage that one)."""
     deadline = time.time() + timeout
     while time.time() < deadline:
         job = client.get(f"/v1/jobs/{job_id}", headers=auth(who)).json()
-        if job["status"] in statuses:
+        if job["status"] in statuses and (stage is None or job["progress"].get("stage") == stage):
             return job
-        time.sleep(0.1)
-    raise AssertionError(f"job {job_id} stuck in {job['status']}")
+        time.sleep(0.05)
+    raise AssertionError(f"job {job_id} stuck in {job['status']} ({job['progress'].get('stage')})")
 
 
 def assert_problem(resp, status: int, code: str) -> dict:
@@ -170,13 +176,14 @@ def read_sse(client, url: str, last_event_id: str | None = None) -> list[dict]:
 
 def test_cancel_queued_never_runs_and_cancel_running_stops(live, glb):
     client = live.client
-    running = post(client, glb, {"prompt": "slow", **FAST, "steps": 200}).json()
-    queued = post(client, glb, {"prompt": "waiting", **FAST}).json()
-    wait_for(client, running["id"], statuses=("running",))
-    stopped_queued = client.post(f"/v1/jobs/{queued['id']}/cancel", headers=auth("alice")).json()
-    assert stopped_queued["status"] == "canceled"
-    client.post(f"/v1/jobs/{running['id']}/cancel", headers=auth("alice"))
-    final = wait_for(client, running["id"])
+    with live.hold.holding("diffuse"):  # the running job waits in its diffusion until it is canceled
+        running = post(client, glb, {"prompt": "slow", **FAST}).json()
+        queued = post(client, glb, {"prompt": "waiting", **FAST}).json()
+        wait_for(client, running["id"], statuses=("running",), stage="diffuse")
+        stopped_queued = client.post(f"/v1/jobs/{queued['id']}/cancel", headers=auth("alice")).json()
+        assert stopped_queued["status"] == "canceled"
+        client.post(f"/v1/jobs/{running['id']}/cancel", headers=auth("alice"))
+        final = wait_for(client, running["id"])
     assert final["status"] == "canceled" and final["error"]["code"] == "canceled"
     time.sleep(0.5)
     after = client.get(f"/v1/jobs/{queued['id']}", headers=auth("alice")).json()
@@ -238,7 +245,7 @@ def test_a_draco_compressed_glb_is_refused_with_its_extension_named(stack):
 
 
 def test_oversized_upload_is_413_and_nothing_is_kept(tmp_path, glb):
-    from tests.service.conftest import make_stack
+    from service.testing.stack import make_stack
 
     s = make_stack(tmp_path, max_upload_bytes=2048)
     try:
@@ -292,7 +299,7 @@ def test_keys_own_their_jobs(stack, glb):
 
 
 def test_active_job_cap_and_rate_limit(tmp_path, glb):
-    from tests.service.conftest import make_stack
+    from service.testing.stack import make_stack
 
     s = make_stack(tmp_path, max_active_jobs_per_key=2, rate_limit_per_minute=4)
     try:
@@ -329,14 +336,15 @@ def test_a_body_that_is_not_multipart_is_400(stack):
 
 
 def test_shutdown_requeues_the_running_job_and_a_new_worker_finishes_it(tmp_path, glb):
-    from tests.service.conftest import make_stack
+    from service.testing.stack import make_stack
     from worker import runner
 
     s = make_stack(tmp_path)
     try:
         s.start_worker()
-        job = post(s.client, glb, {"prompt": "slow", **FAST, "steps": 200}).json()
-        wait_for(s.client, job["id"], statuses=("running",))
+        s.hold.on("diffuse")
+        job = post(s.client, glb, {"prompt": "slow", **FAST}).json()
+        wait_for(s.client, job["id"], statuses=("running",), stage="diffuse")
         (ctx,) = [
             c
             for c in runner.contexts()
@@ -348,6 +356,7 @@ def test_shutdown_requeues_the_running_job_and_a_new_worker_finishes_it(tmp_path
         s.worker.join(timeout=60)
         requeued = s.client.get(f"/v1/jobs/{job['id']}", headers=auth("alice")).json()
         assert requeued["status"] == "queued" and requeued["attempts"] == 0
+        s.hold.off()
         s.stop = None
         s.start_worker()
         final = wait_for(s.client, job["id"], timeout=300)
@@ -357,12 +366,13 @@ def test_shutdown_requeues_the_running_job_and_a_new_worker_finishes_it(tmp_path
 
 
 def test_job_timeout_fails_the_job_with_a_code(tmp_path, glb):
-    from tests.service.conftest import make_stack
+    from service.testing.stack import make_stack
 
     s = make_stack(tmp_path, job_timeout_s=1)
     try:
         s.start_worker()
-        job = post(s.client, glb, {"prompt": "slow", **FAST, "steps": 200}).json()
+        s.hold.on("diffuse")  # held past its time limit
+        job = post(s.client, glb, {"prompt": "slow", **FAST}).json()
         final = wait_for(s.client, job["id"], timeout=120)
         assert final["status"] == "failed" and final["error"]["code"] == "job_timeout"
     finally:
@@ -374,7 +384,7 @@ def test_webhook_arrives_signed_when_the_job_ends(tmp_path, glb):
     from http.server import BaseHTTPRequestHandler, HTTPServer
 
     from service.domain.webhooks import verify
-    from tests.service.conftest import make_stack
+    from service.testing.stack import make_stack
 
     received = []
 
@@ -502,10 +512,11 @@ def test_idempotent_replay_keeps_no_second_upload(stack, glb):
 
 def test_deleting_a_running_job_stops_it_and_leaves_nothing(live, glb):
     client = live.client
-    job = post(client, glb, {"prompt": "slow", **FAST, "steps": 200}).json()
-    wait_for(client, job["id"], statuses=("running",))
-    assert client.delete(f"/v1/jobs/{job['id']}", headers=auth("alice")).status_code == 204
-    time.sleep(2.0)
+    with live.hold.holding("diffuse"):
+        job = post(client, glb, {"prompt": "slow", **FAST}).json()
+        wait_for(client, job["id"], statuses=("running",), stage="diffuse")
+        assert client.delete(f"/v1/jobs/{job['id']}", headers=auth("alice")).status_code == 204
+        time.sleep(1.0)
     store = live.app.state.store
     assert not store.r.exists(store.k_job(job["id"]))  # no record brought back by a progress write
     assert not (live.settings.storage_root / "jobs" / job["id"]).exists()
@@ -637,8 +648,8 @@ def test_a_job_with_variants_returns_every_look_and_an_eta_for_them_all(live, tm
 
 
 def test_bad_variants_and_materials_are_422_with_what_the_file_has(tmp_path):
+    from service.testing.stack import make_stack
     from tests.engine.scenes import write_scene_glb
-    from tests.service.conftest import make_stack
 
     data = write_scene_glb(tmp_path / "scene.glb").read_bytes()
     stack = make_stack(tmp_path, max_variants=3)

@@ -8,7 +8,7 @@ import time
 import pytest
 
 from service.api.routes.system import eviction_warning
-from tests.service.conftest import make_stack
+from service.testing.stack import make_stack
 
 
 @pytest.fixture

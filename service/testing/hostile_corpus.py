@@ -1,6 +1,7 @@
-"""A corpus of hostile and broken uploads, generated: 26 categories, 15 variants each (390 files).
+"""A corpus of hostile and broken uploads, generated: 26 categories, 15 variants each (390 files), or
+a spread of fewer variants per category (the first, the last and evenly between).
 
-python -m tests.hostile_corpus OUT_DIR      # writes the files and prints a line per category
+python -m service.testing.hostile_corpus OUT_DIR [PER_CATEGORY]   # writes them, prints a line per category
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import numpy as np
 TRI = "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"
 
 
-def _glb(doc: dict, blob: bytes = b"", *, json_bytes: bytes | None = None) -> bytes:
+def glb_of(doc: dict, blob: bytes = b"", *, json_bytes: bytes | None = None) -> bytes:
     body = json_bytes if json_bytes is not None else json.dumps(doc).encode()
     body += b" " * (-len(body) % 4)
     blob += b"\x00" * (-len(blob) % 4)
@@ -28,7 +29,7 @@ def _glb(doc: dict, blob: bytes = b"", *, json_bytes: bytes | None = None) -> by
     return struct.pack("<4sII", b"glTF", 2, 12 + len(chunks)) + chunks
 
 
-def _triangle_doc(count: int = 3, index_count: int = 3, **extra) -> tuple[dict, bytes]:
+def triangle_doc(count: int = 3, index_count: int = 3, **extra) -> tuple[dict, bytes]:
     pos = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32).tobytes()
     idx = np.array([0, 1, 2], np.uint16).tobytes() + b"\x00\x00"
     doc = {
@@ -70,17 +71,30 @@ def _zip(members: dict[str, bytes], *, symlink: str | None = None) -> bytes:
     return buf.getvalue()
 
 
-def categories(rng: random.Random) -> dict[str, list[tuple[str, bytes]]]:
-    """{category: [(file name, bytes)] * 15}."""
+VARIANTS = 15
+
+
+def spread(per_category: int) -> list[int]:
+    """``per_category`` of the variant numbers 0..14: the first, the last and evenly between."""
+    if not 1 <= per_category <= VARIANTS:
+        raise ValueError(f"per_category must be 1..{VARIANTS}, got {per_category}")
+    if per_category == 1:
+        return [0]
+    return sorted({round(k * (VARIANTS - 1) / (per_category - 1)) for k in range(per_category)})
+
+
+def categories(rng: random.Random, per_category: int = VARIANTS) -> dict[str, list[tuple[str, bytes]]]:
+    """{category: [(file name, bytes)] * per_category}."""
     out: dict[str, list[tuple[str, bytes]]] = {}
+    variants = spread(per_category)
 
     def add(name: str, make) -> None:
-        out[name] = [make(i) for i in range(15)]
+        out[name] = [make(i) for i in variants]
 
     add("empty", lambda i: (f"empty{i}.obj", b""))
     add("noise", lambda i: (f"noise{i}.glb", rng.randbytes(64 + 97 * i)))
-    add("glb_truncated", lambda i: (f"cut{i}.glb", _glb(*_triangle_doc())[: 12 + 3 * i]))
-    add("glb_bad_json", lambda i: (f"json{i}.glb", _glb({}, json_bytes=b"{" + rng.randbytes(10 + i))))
+    add("glb_truncated", lambda i: (f"cut{i}.glb", glb_of(*triangle_doc())[: 12 + 3 * i]))
+    add("glb_bad_json", lambda i: (f"json{i}.glb", glb_of({}, json_bytes=b"{" + rng.randbytes(10 + i))))
     add(
         "glb_chunk_overflow",
         lambda i: (
@@ -88,17 +102,17 @@ def categories(rng: random.Random) -> dict[str, list[tuple[str, bytes]]]:
             struct.pack("<4sII", b"glTF", 2, 40) + struct.pack("<II", 2**31 - i, 0x4E4F534A) + b"{}  ",
         ),
     )
-    add("glb_index_past_vertices", lambda i: (f"idx{i}.glb", _glb(*_triangle_doc(count=1 + i % 2))))
+    add("glb_index_past_vertices", lambda i: (f"idx{i}.glb", glb_of(*triangle_doc(count=1 + i % 2))))
     add(
         "glb_accessor_count_huge",
-        lambda i: (f"huge{i}.glb", _glb(*_triangle_doc(count=10**9 + i, index_count=3))),
+        lambda i: (f"huge{i}.glb", glb_of(*triangle_doc(count=10**9 + i, index_count=3))),
     )
     add(
         "glb_required_draco",
         lambda i: (
             f"draco{i}.glb",
-            _glb(
-                *_triangle_doc(
+            glb_of(
+                *triangle_doc(
                     extensionsUsed=["KHR_draco_mesh_compression"],
                     extensionsRequired=["KHR_draco_mesh_compression"],
                 )
@@ -107,24 +121,24 @@ def categories(rng: random.Random) -> dict[str, list[tuple[str, bytes]]]:
     )
 
     def bomb(i: int) -> tuple[str, bytes]:
-        doc, blob = _triangle_doc()
+        doc, blob = triangle_doc()
         doc["nodes"] = [{"children": list(range(1, 2001))}] + [{"mesh": 0}] * 2000
         doc["meshes"][0]["primitives"] = doc["meshes"][0]["primitives"] * (100 + i)
-        return f"bomb{i}.glb", _glb(doc, blob)
+        return f"bomb{i}.glb", glb_of(doc, blob)
 
     add("glb_instancing_bomb", bomb)
 
     def cycle(i: int) -> tuple[str, bytes]:
-        doc, blob = _triangle_doc()
+        doc, blob = triangle_doc()
         doc["nodes"] = [{"children": [1]}, {"children": [0], "mesh": 0}]
-        return f"cycle{i}.glb", _glb(doc, blob)
+        return f"cycle{i}.glb", glb_of(doc, blob)
 
     add("glb_node_cycle", cycle)
 
     def bad_refs(i: int) -> tuple[str, bytes]:
-        doc, blob = _triangle_doc()
+        doc, blob = triangle_doc()
         doc["meshes"][0]["primitives"][0]["attributes"]["POSITION"] = 5 + i
-        return f"ref{i}.glb", _glb(doc, blob)
+        return f"ref{i}.glb", glb_of(doc, blob)
 
     add("glb_dangling_reference", bad_refs)
     add("obj_two_coordinates", lambda i: (f"flat{i}.obj", ("v 0 0\n" * (3 + i) + "f 1 2 3\n").encode()))
@@ -141,7 +155,7 @@ def categories(rng: random.Random) -> dict[str, list[tuple[str, bytes]]]:
     add("zip_symlink", lambda i: (f"link{i}.zip", _zip({"m.obj": TRI.encode()}, symlink=f"tex{i}.png")))
 
     def gltf_uri(i: int) -> tuple[str, bytes]:
-        doc, _ = _triangle_doc()
+        doc, _ = triangle_doc()
         doc["buffers"][0]["uri"] = [
             "http://169.254.169.254/x.bin",
             "file:///etc/passwd",
@@ -153,24 +167,24 @@ def categories(rng: random.Random) -> dict[str, list[tuple[str, bytes]]]:
 
     def bad_stride(i: int) -> tuple[str, bytes]:
         # a negative or out-of-range stride once read before the buffer (SIGSEGV in the API)
-        doc, blob = _triangle_doc(count=2)
+        doc, blob = triangle_doc(count=2)
         doc["bufferViews"][0]["byteStride"] = [-65, -13, 0, 2, 253, 2**31, 6][i % 7] - 4 * (i // 7)
-        return f"stride{i}.glb", _glb(doc, blob)
+        return f"stride{i}.glb", glb_of(doc, blob)
 
     add("glb_bad_stride", bad_stride)
 
     def node_reuse(i: int) -> tuple[str, bytes]:
         # node k has children [k+1, k+1]: 2^depth visits if walked
         depth = 20 + i
-        doc, blob = _triangle_doc(nodes=[{"children": [k + 1, k + 1]} for k in range(depth)] + [{"mesh": 0}])
-        return f"reuse{i}.glb", _glb(doc, blob)
+        doc, blob = triangle_doc(nodes=[{"children": [k + 1, k + 1]} for k in range(depth)] + [{"mesh": 0}])
+        return f"reuse{i}.glb", glb_of(doc, blob)
 
     add("glb_node_reuse", node_reuse)
 
     def many_nodes(i: int) -> tuple[str, bytes]:
         # pygltflib takes about 0.75 ms per node to build its model: counted on the plain JSON first
-        doc, blob = _triangle_doc(nodes=[{"mesh": 0}] + [{}] * (20_000 + 1000 * i))
-        return f"nodes{i}.glb", _glb(doc, blob)
+        doc, blob = triangle_doc(nodes=[{"mesh": 0}] + [{}] * (20_000 + 1000 * i))
+        return f"nodes{i}.glb", glb_of(doc, blob)
 
     add("glb_many_nodes", many_nodes)
     # 510k one-line faces deflate to a few KB: counted in the bytes before any parse
@@ -188,11 +202,12 @@ def categories(rng: random.Random) -> dict[str, list[tuple[str, bytes]]]:
     return out
 
 
-def write(folder: Path, seed: int = 0) -> list[tuple[str, Path]]:
+def write(folder: Path, seed: int = 0, per_category: int = VARIANTS) -> list[tuple[str, Path]]:
+    """Write the corpus into ``folder``: [(category, path)]."""
     folder.mkdir(parents=True, exist_ok=True)
     rng = random.Random(seed)
     files = []
-    for category, items in categories(rng).items():
+    for category, items in categories(rng, per_category).items():
         for name, data in items:
             path = folder / f"{category}__{name}"
             path.write_bytes(data)
@@ -201,7 +216,7 @@ def write(folder: Path, seed: int = 0) -> list[tuple[str, Path]]:
 
 
 if __name__ == "__main__":
-    files = write(Path(sys.argv[1]))
+    files = write(Path(sys.argv[1]), per_category=int(sys.argv[2]) if len(sys.argv) > 2 else VARIANTS)
     counts: dict[str, int] = {}
     for category, _ in files:
         counts[category] = counts.get(category, 0) + 1

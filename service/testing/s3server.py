@@ -4,15 +4,10 @@ variables pointing at it (what a deployment sets to reach MinIO)."""
 from __future__ import annotations
 
 import os
-import socket
 from collections.abc import Iterator
 from contextlib import contextmanager
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from service.testing.harness import free_port
 
 
 class S3Server:

@@ -1,6 +1,10 @@
 """The reliability run, shared by the integration test and ``bench/bench_reliability.py``: N jobs over W
 worker processes on a real redis-server, one worker SIGKILLed every few seconds and started again.
 
+Two kill policies: ``random`` (the benchmark: any worker, whatever it does) and ``running`` (the test:
+a worker caught in the middle of a job, taking turns over what it runs: a preparation, a texture job's
+model step, an images job), so that a short run still lands every kind of fault.
+
 Every job must end in a terminal state, none twice (one terminal event, one finishing attempt), and
 every succeeded job's artifacts must be listed in full and download whole. The jobs are the service's
 own cheapest real work: tiny images jobs, with every ``texture_every``-th one a draft-sized tiny
@@ -24,7 +28,7 @@ from pathlib import Path
 
 import httpx
 
-from tests.integration.conftest import free_port
+from service.testing.harness import free_port
 
 ROOT = Path(__file__).resolve().parents[2]
 TERMINAL = ("succeeded", "failed", "canceled")
@@ -66,6 +70,9 @@ class ReliabilityResult:
     # texture jobs whose preparation was not handed on exactly once (two-queue layout)
     bad_handoffs: int = 0
     prep_retried: int = 0
+    # kills of a worker caught mid-job, by what it ran: "prep" (a texture job's preparation), "texture"
+    # (a texture job's model step), "images"
+    mid_job_kills: dict[str, int] | None = None
 
     @property
     def ok(self) -> bool:
@@ -108,8 +115,11 @@ def run_reliability(
     timeout: float = 900.0,
     seed: int = 0,
     workdir: Path | None = None,
+    kill_policy: str = "random",
     log=print,
 ) -> ReliabilityResult:
+    if kill_policy not in ("random", "running"):
+        raise ValueError(f"kill_policy must be random or running, not {kill_policy!r}")
     redis_bin = shutil.which("redis-server")
     if redis_bin is None:
         raise RuntimeError("redis-server is not installed (scripts/bootstrap.sh --dev installs it)")
@@ -187,18 +197,41 @@ def run_reliability(
                 raise RuntimeError(f"submit {i}: {resp.status_code} {resp.text[:300]}")
             kinds[resp.json()["id"]] = kind
         log(f"{jobs} jobs submitted in {time.time() - t0:.1f} s")
+        import redis as redis_lib
+
+        from service.domain.store import JobStore
+
+        store = JobStore(redis_lib.Redis(port=rport))
         rng, kills, generation = random.Random(seed), 0, 0
+        names = {slot: f"{slot}-0" for slot in pool}
+        mid_job: dict[str, int] = {"prep": 0, "texture": 0, "images": 0}
         next_kill = time.time() + kill_every
         finals: dict[str, dict] = {}
         while len(finals) < len(kinds) and time.time() - t0 < timeout:
-            if time.time() >= next_kill:
+            busy = {}  # slot -> what its worker runs now
+            done_killing = kill_policy == "running" and min(mid_job.values()) >= 1  # each kind once
+            if time.time() >= next_kill and not done_killing:
+                for job_id in kinds.keys() - finals.keys():
+                    rec = store.get(job_id) or {}
+                    for slot, name in names.items():
+                        if rec.get("status") == "running" and rec.get("worker") == name:
+                            prep = kinds[job_id] == "texture" and rec.get("step") == "prep"
+                            busy[slot] = "prep" if prep else kinds[job_id]
+            slot = None
+            if time.time() >= next_kill and kill_policy == "random":
                 slot = rng.choice(sorted(pool))
+            elif busy:  # a kind of work not killed yet goes first, unless none comes for a while
+                pick = min(sorted(busy), key=lambda s: (mid_job[busy[s]], rng.random()))
+                if mid_job[busy[pick]] == min(mid_job.values()) or time.time() > next_kill + 2 * kill_every:
+                    slot = pick
+            if slot is not None:
+                if slot in busy:
+                    mid_job[busy[slot]] += 1
                 pool[slot].send_signal(signal.SIGKILL)
                 pool[slot].wait()
                 generation += 1
-                pool[slot] = spawn(
-                    "worker", *role[slot], "--name", f"{slot}-{generation}", log_name=f"{slot}.log"
-                )
+                names[slot] = f"{slot}-{generation}"
+                pool[slot] = spawn("worker", *role[slot], "--name", names[slot], log_name=f"{slot}.log")
                 kills += 1
                 next_kill = time.time() + kill_every
             cursor = None
@@ -212,15 +245,9 @@ def run_reliability(
                 cursor = page.get("next_cursor")
                 if not cursor:
                     break
-            time.sleep(0.5)
+            time.sleep(0.1 if time.time() >= next_kill else 0.5)
         seconds = time.time() - t0
-        log(f"{len(finals)} of {jobs} terminal after {seconds:.1f} s and {kills} kills")
-
-        import redis as redis_lib
-
-        from service.domain.store import JobStore
-
-        store = JobStore(redis_lib.Redis(port=rport))
+        log(f"{len(finals)} of {jobs} terminal after {seconds:.1f} s and {kills} kills ({mid_job} mid-job)")
         duplicates = bad_handoffs = prep_retried = 0
         for job_id in kinds:
             events = store.read_events(job_id, count=10_000)
@@ -270,6 +297,7 @@ def run_reliability(
             prep_workers=prep_workers,
             bad_handoffs=bad_handoffs,
             prep_retried=prep_retried,
+            mid_job_kills=mid_job,
         )
     finally:
         for p in procs:
