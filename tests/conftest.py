@@ -59,13 +59,9 @@ def pytest_configure(config):
     torch.set_num_threads(int(os.environ["OMP_NUM_THREADS"]))
 
 
-def _shares_module_state(item) -> bool:
-    """Whether the test uses a module-scoped fixture (a server, a browser, a model): such modules run
-    on one xdist worker, which starts them once."""
-    info = getattr(item, "_fixtureinfo", None)
-    if info is None:
-        return False
-    return any(defs[-1].scope == "module" for defs in info.name2fixturedefs.values() if defs)
+# module-scoped fixtures that take seconds to start (servers, a browser, worker processes, the full-size
+# model): the tests that use one run on one xdist worker, which starts it once
+SHARED_FIXTURES = {"redis_url", "api", "workers", "server", "browser", "live", "full", "farm", "contract_api"}
 
 
 @pytest.hookimpl(tryfirst=True)
@@ -74,7 +70,7 @@ def pytest_collection_modifyitems(config, items):
     groups are sent first, so that none is the last one left running. ``gpu`` tests need a CUDA device
     (``bench/gpu_first_run.sh`` runs them); elsewhere they skip."""
     for item in items:
-        if _shares_module_state(item) and not item.get_closest_marker("xdist_group"):
+        if SHARED_FIXTURES & set(item.fixturenames) and not item.get_closest_marker("xdist_group"):
             item.add_marker(pytest.mark.xdist_group(item.module.__name__))
     items.sort(key=lambda item: 0 if item.get_closest_marker("slow") else 1)  # stable: the rest keep order
     gpu = [item for item in items if item.get_closest_marker("gpu")]

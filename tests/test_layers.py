@@ -1,6 +1,7 @@
 """The layer contracts (``[tool.importlinter]`` in pyproject.toml, checked by import-linter): the CLI over
 the worker and the HTTP face, both over the job domain, over the engine; the job domain loads no web
-framework and no torch, the HTTP face no torch and no worker; no cycles inside a package."""
+framework and no torch, the HTTP face no torch and no worker; nothing in production imports the test
+harness; no cycles inside a package."""
 
 from __future__ import annotations
 
@@ -19,7 +20,7 @@ def test_the_import_contracts_hold():
     assert lint, "import-linter is missing: scripts/bootstrap.sh --dev installs it"
     proc = subprocess.run([lint], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-2000:]
-    assert "4 kept, 0 broken" in proc.stdout
+    assert "5 kept, 0 broken" in proc.stdout
 
 
 @pytest.mark.parametrize(

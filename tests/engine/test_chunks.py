@@ -259,6 +259,7 @@ def test_the_host_probe_sees_an_allocation_after_a_reset():
     assert probe.peak() - probe.current() < 48 * MiB  # the mark restarts at what is in use
 
 
+@pytest.mark.slow  # >= 10 s: the full tier
 def test_a_real_cpu_budget_chunks_a_job_and_holds_its_peak(glctx, donut):
     """The host probe on whole tiny jobs at 256²: after a warm-up, one with room to spare measures one
     view's decode-and-backward cost; a budget of the resident process plus 2.6 such views then makes the

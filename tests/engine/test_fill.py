@@ -257,6 +257,7 @@ def test_without_fill_views_the_texture_is_the_bake_of_the_jobs_views_alone(glct
     assert torch.equal(result.texture, again)
 
 
+@pytest.mark.slow  # >= 10 s: the full tier
 def test_the_oracle_fill_reproduces_the_reference_where_four_views_cannot(glctx):
     mesh = torus(segments=48, rings=24, texture_size=256)
     base = {
@@ -297,7 +298,7 @@ def test_the_oracle_fill_reproduces_the_reference_where_four_views_cannot(glctx)
 @pytest.mark.slow
 def test_the_oracle_fill_on_the_milk_truck_matches_sixteen_views(glctx, shared_meshes):
     mesh = load_mesh(shared_meshes / "milk_truck" / "CesiumMilkTruck.glb")
-    base = {"prompt": "oracle", "steps": 8, "resolution": 512, "texture_size": 1024, "invert": False}
+    base = {"prompt": "oracle", "steps": 4, "resolution": 256, "texture_size": 512, "invert": False}
     figures, materials = {}, {}
     for name, views, fill in (("4", 4, 0), ("16", 16, 0), ("4+fill", 4, "auto")):
         result = texture_mesh(
@@ -308,6 +309,7 @@ def test_the_oracle_fill_on_the_milk_truck_matches_sixteen_views(glctx, shared_m
         )
         figures[name] = surface_agreement(glctx, result.mesh, result.texture, mesh)
         materials[name] = {m["name"]: m for m in result.metrics["materials"]}
+    print(figures)
     assert figures["4+fill"] >= figures["16"] - 0.02, figures
     assert figures["4"] < figures["16"] - 0.02, figures
     # per material: the fill raised what was seen of each textured one

@@ -1,9 +1,12 @@
-"""The full-size SD2-depth architecture (random weights) through whole jobs on the CPU, in half precision.
+"""The SD2-depth architecture (random weights) through whole jobs on the CPU: at its full widths in
+float32, and scaled down ("smoke", the same layout and the same casts) in half precision.
 
-No GPU has run the real model's shapes; this is where fp16/fp32 mismatches and shape mistakes that only
-the real widths expose show up first. A CUDA worker runs fp16; this CPU runs bfloat16, the other 16-bit
-float with fast CPU kernels here (fp16 runs 3-8x slower on this CPU, and its inversion backward did not
-end in 10 minutes): the same half-precision boundaries, another exponent range.
+No GPU has run the real model's shapes; this is where shape mistakes that only the real widths expose,
+and 16-bit/32-bit mismatches at the modules' boundaries, show up first. A CUDA worker runs fp16; this CPU
+runs bfloat16, the same half-precision boundaries with another exponent range. The two are checked
+apart because a CPU without bfloat16 instructions (AVX2 only, as CI's) emulates them: the full widths in
+bfloat16 took 930 s for the texture job and 213 s for the images job there, against seconds in float32
+(docs/testing.md). The GPU tier (``tests/engine/test_cuda.py``) runs the full widths in fp16.
 """
 
 from __future__ import annotations
@@ -48,8 +51,21 @@ class Boundaries:
 
 @pytest.fixture(scope="module")
 def full():
-    backend, counts = sd2_depth_architecture("full", seed=0, dtype=HALF)
-    return backend, counts
+    """The full widths in float32."""
+    return sd2_depth_architecture("full", seed=0, dtype=torch.float32)
+
+
+@pytest.fixture(scope="module")
+def smoke_half():
+    """The same layout, scaled down, in half precision."""
+    return sd2_depth_architecture("smoke", seed=0, dtype=HALF)
+
+
+@pytest.fixture(params=["full", "smoke_half"])
+def model(request):
+    """Each of the two: (backend, its dtype)."""
+    backend, _ = request.getfixturevalue(request.param)
+    return backend, torch.float32 if request.param == "full" else HALF
 
 
 def test_the_architecture_is_sd2_depths(full):
@@ -59,11 +75,17 @@ def test_the_architecture_is_sd2_depths(full):
     text = backend.text_encoder.config
     assert text.num_hidden_layers == 23 and text.hidden_size == 1024
     assert backend.resolution_multiple == 64 and backend.prediction_type == "epsilon"
-    assert all(p.dtype == HALF for p in backend.unet.parameters())
+    assert all(p.dtype == torch.float32 for p in backend.unet.parameters())
 
 
-def test_a_whole_texture_job_runs_in_half_precision(full, glctx):
-    backend, _ = full
+def test_the_smoke_model_is_cast_whole_to_half_precision(smoke_half):
+    backend, _ = smoke_half
+    for module in (backend.unet, backend.vae, backend.text_encoder):
+        assert all(p.dtype == HALF for p in module.parameters())
+
+
+def test_a_whole_texture_job_runs(model, glctx):
+    backend, dtype = model
     seen = Boundaries(backend)
     mesh = torus(segments=24, rings=12, texture_size=64)
     params = TextureParams(
@@ -82,16 +104,16 @@ def test_a_whole_texture_job_runs_in_half_precision(full, glctx):
     assert result.views.shape == (2, 3, 64, 64) and bool(torch.isfinite(result.views).all())
     assert result.metrics["inversion"]["steps_run"] == 1
     assert all(torch.isfinite(torch.tensor(float(result.metrics[k]))) for k in ("cross_view_spread", "seam"))
-    # every module took and gave half precision (the backend casts at its boundary, returns float32)
+    # every module took and gave its dtype (the backend casts at its boundary, returns float32)
     for name in ("unet", "decoder"):
-        assert seen.seen[name] == {("in", str(HALF)), ("out", str(HALF))}, (name, seen.seen[name])
-    assert seen.seen["text_encoder"] == {("out", str(HALF))}  # it takes token ids
-    assert result.backend["dtype"] == "bfloat16"
+        assert seen.seen[name] == {("in", str(dtype)), ("out", str(dtype))}, (name, seen.seen[name])
+    assert seen.seen["text_encoder"] == {("out", str(dtype))}  # it takes token ids
+    assert result.backend["dtype"] == str(dtype).removeprefix("torch.")
     assert result.metrics["memory"]["stages"]["invert"]["chunk"] >= 1
 
 
-def test_a_whole_images_job_runs_in_half_precision(full):
-    backend, _ = full
+def test_a_whole_images_job_runs(model):
+    backend, _ = model
     params = ImagesParams(prompts=("a red brick wall", "a mossy brick wall"), steps=1, resolution=64)
     images = consistent_images(backend, params, center_crop_mask(64, 32))
     assert images.shape == (2, 3, 64, 64) and images.dtype == torch.float32

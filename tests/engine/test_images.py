@@ -49,6 +49,7 @@ def test_alpha_zero_makes_the_masked_region_identical(tiny):
     assert float(spread_in) < 0.5 * float(spread_out)
 
 
+@pytest.mark.slow  # >= 10 s: the full tier
 def test_intermediate_alpha_lies_between(tiny):
     mask = center_crop_mask(128, 64)
     m = center_crop_mask(16, 8)

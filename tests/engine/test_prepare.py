@@ -65,6 +65,7 @@ def test_a_job_from_a_stored_preparation_is_the_job_run_in_one_go(glctx, tiny, t
     assert apart.timings["uv"] == pytest.approx(prep.seconds)
 
 
+@pytest.mark.slow  # >= 10 s: the full tier
 def test_a_scene_and_a_materials_selection_keep_their_plan_through_the_file(glctx, tiny, tmp_path):
     mesh = load_mesh(write_scene_glb(tmp_path / "scene.glb"))
     params = TextureParams(prompt="a toy", uv="auto", materials=[0], **FAST)

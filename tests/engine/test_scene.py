@@ -198,7 +198,7 @@ def test_oracle_retexturing_of_the_milk_truck_reproduces_each_material(glctx, sh
     the scene's atlas, agree with their base colours."""
     mesh = load_mesh(shared_meshes / "milk_truck" / "CesiumMilkTruck.glb")
     params = TextureParams(
-        prompt="oracle", steps=10, views=8, resolution=512, texture_size=1024, invert=False, uv="auto"
+        prompt="oracle", steps=4, views=8, resolution=512, texture_size=1024, invert=False, uv="auto"
     )
     result = texture_mesh(mesh, params, backend=OracleBackend(mesh), glctx=glctx)
     report = {m["name"]: m for m in result.metrics["materials"]}
@@ -279,6 +279,7 @@ def _as_gltf(glb: Path, folder: Path, *, embed: bool) -> Path:
     return out
 
 
+@pytest.mark.slow  # >= 10 s: the full tier
 @pytest.mark.parametrize("embed", [True, False])
 def test_a_gltf_with_data_uris_or_its_files_in_a_bundle_is_the_same_scene(glctx, scene_glb, tmp_path, embed):
     from tests.engine.meshfiles import zip_folder

@@ -44,6 +44,7 @@ def _meshes(stage):
     return out
 
 
+@pytest.mark.slow  # >= 10 s: the full tier
 def test_a_scene_as_usdz_keeps_its_hierarchy_instances_and_materials(glctx, tmp_path):
     path = write_scene_glb(tmp_path / "scene.glb", wheel_uv=False)
     mesh = load_mesh(path)
@@ -95,6 +96,7 @@ def test_a_scene_as_usdz_keeps_its_hierarchy_instances_and_materials(glctx, tmp_
         assert UsdGeom.PrimvarsAPI(prim).GetPrimvar("st").IsDefined()
 
 
+@pytest.mark.slow  # >= 10 s: the full tier
 def test_an_untextured_input_as_usdz_is_one_textured_mesh(glctx, tmp_path):
     from engine.samples import torus
 

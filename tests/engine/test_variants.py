@@ -75,6 +75,7 @@ def _variant_materials(doc: dict) -> list[dict[int, int]]:
     return out
 
 
+@pytest.mark.slow  # >= 10 s: the full tier
 def test_independent_looks_are_their_own_jobs_bit_for_bit(glctx, tiny, ring):
     params = TextureParams(prompt="a glazed ring", seed=5, variants=LOOKS[:2], **FAST)
     assert [look.name for look in params.look_specs()] == ["default", "wood", "metal"]
@@ -94,6 +95,7 @@ def test_independent_looks_are_their_own_jobs_bit_for_bit(glctx, tiny, ring):
     assert all(0.0 < e["coverage"] <= 1.0 for e in entries)
 
 
+@pytest.mark.slow  # >= 10 s: the full tier
 def test_every_format_holds_every_look(glctx, tiny, ring, tmp_path):
     params = TextureParams(variants=LOOKS, outputs=("glb", "zip", "png", "usdz"), **FAST)
     result = texture_mesh(ring, params, backend=tiny, glctx=glctx)
@@ -146,6 +148,7 @@ def test_every_format_holds_every_look(glctx, tiny, ring, tmp_path):
     assert len(set(files)) == len(names)
 
 
+@pytest.mark.slow  # >= 10 s: the full tier
 def test_a_scene_with_variants_maps_each_primitive_and_keeps_the_rest(glctx, tiny, tmp_path):
     path = write_scene_glb(tmp_path / "scene.glb")
     params = TextureParams(prompt="a red toy", variants=LOOKS[:1], outputs=("glb", "usdz"), **FAST)
@@ -172,6 +175,7 @@ def test_a_scene_with_variants_maps_each_primitive_and_keeps_the_rest(glctx, tin
     assert len(doc["meshes"]) == len(source_doc["meshes"]) and len(doc["nodes"]) == len(source_doc["nodes"])
 
 
+@pytest.mark.slow  # >= 10 s: the full tier
 def test_materials_textures_only_the_chosen_parts(glctx, tiny, tmp_path):
     path = write_scene_glb(tmp_path / "scene.glb")
     mesh = load_mesh(path)
@@ -196,6 +200,7 @@ def test_materials_textures_only_the_chosen_parts(glctx, tiny, tmp_path):
     assert info.value.code == "unknown_material" and info.value.choices == [(0, "paint"), (1, "rubber")]
 
 
+@pytest.mark.slow  # >= 10 s: the full tier
 def test_materials_on_an_obj_keeps_the_other_slots_file_for_file(glctx, tiny, tmp_path):
     obj = write_two_slot_obj(tmp_path)
     mesh = load_mesh(obj)

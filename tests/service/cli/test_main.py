@@ -79,6 +79,7 @@ def test_bad_parameter_names_itself(tmp_path):
     assert proc.returncode == 2 and "--outputs" in proc.stderr and "fbx" in proc.stderr
 
 
+@pytest.mark.slow  # >= 10 s: the full tier
 def test_texture_with_tiny_writes_every_artifact(tmp_path):
     src = write_obj_bundle(torus(segments=24, rings=12, texture_size=64), tmp_path / "src")
     out = tmp_path / "tex"
@@ -129,6 +130,7 @@ def test_texture_with_tiny_writes_every_artifact(tmp_path):
     assert manifest["params"]["quality"] == "draft" and manifest["params"]["latent_texture_size"] == 128
 
 
+@pytest.mark.slow  # >= 10 s: the full tier
 def test_texture_with_oracle_reference(tmp_path):
     src = write_obj_bundle(torus(segments=24, rings=12, texture_size=64), tmp_path / "src")
     proc = meshtex(

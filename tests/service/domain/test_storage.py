@@ -143,6 +143,7 @@ def test_orphaned_objects_are_swept_and_live_ones_kept(s3_stack):
     assert storage.children("jobs") == sorted([f"jobs/{job['id']}", "jobs/in-flight"])
 
 
+@pytest.mark.slow  # >= 10 s: the full tier
 def test_a_store_that_goes_down_gives_503_and_loses_no_job(s3, s3_stack):
     stack, glb = s3_stack, _glb()
     job = post(stack.client, glb, {"prompt": "patient", **FAST}).json()

@@ -83,6 +83,7 @@ def _wait(predicate, timeout: float) -> bool:
     return predicate()
 
 
+@pytest.mark.slow  # >= 10 s: the full tier
 def test_a_slow_receiver_does_not_delay_another_hosts_deliveries(receivers):
     slow, fast = receivers(delay_s=3.0), receivers()
     r = fakeredis.FakeStrictRedis()

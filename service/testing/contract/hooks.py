@@ -1,4 +1,4 @@
-"""Schemathesis hooks for the contract run (``SCHEMATHESIS_HOOKS=tests.contract_hooks``).
+"""Schemathesis hooks for the contract run (``SCHEMATHESIS_HOOKS=service.testing.contract.hooks``).
 
 JSON Schema cannot say what a mesh file holds, so the spec names the media types of the ``file`` and
 ``mask`` parts and these strategies draw real files of each: small random meshes (a jittered grid,
