@@ -260,10 +260,10 @@ def held(hold_file: str, stage: str | None) -> bool:
     if not hold_file:
         return False
     try:
-        wanted = Path(hold_file).read_text().strip()
+        wanted = {s.strip() for s in Path(hold_file).read_text().split(",")} - {""}
     except OSError:  # no file: no hold
         return False
-    return not wanted or wanted == stage
+    return not wanted or stage in wanted
 
 
 class _Reporter:
@@ -418,6 +418,10 @@ def _texture(ctx, rec, params, mesh, tmp: Path, report, should_cancel, step: str
             prepared = prepare(mesh, tp, glctx=ctx.gl(), progress=report, should_cancel=should_cancel)
             save_prepared(prepared, path)
             report("uv", 1, 1)
+            if should_cancel():  # a cancel during a preparation too quick to poll: before it is stored
+                from engine.errors import CanceledError
+
+                raise CanceledError("the job was canceled")
             ctx.storage.put_file(key, path)
         report.end_stage()
         raise _Prepared(model, tp.quality)

@@ -103,9 +103,10 @@ class Settings(BaseSettings):
     # shorter than this never sends a job that is still running back to the queue
     reap_stale_s: float = Field(120.0, gt=0)
     shutdown_grace_s: float = Field(30.0, ge=0)
-    # a hook for tests: while this file exists, a running job waits at its next cancel check in the stage
-    # the file names (an empty file: any stage); a cancel, a delete, a shutdown and the time limit still
-    # act at once. Tests hold a job at a known point with it instead of giving it hundreds of steps.
+    # a hook for tests: while this file exists, a running job waits at its next cancel check in a stage
+    # the file names (comma-separated; an empty file: any stage); a cancel, a delete, a shutdown and the
+    # time limit still act at once. Tests hold a job at a known point with it instead of giving it
+    # hundreds of steps.
     hold_file: str = ""
     events_max_len: int = Field(2000, ge=10)
     sse_ping_s: float = Field(15.0, gt=0)

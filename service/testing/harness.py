@@ -193,14 +193,17 @@ def start_api(
 
 class Hold:
     """The workers' testing hook ``MESHTEX_HOLD_FILE``: while it is on, a running job waits at its next
-    cancel check in ``stage`` (any stage where empty), so that a test can act on a job at a known point;
+    cancel check in ``stage`` (several: comma-separated; any stage where empty), so that a test can act
+    on a job at a known point;
     cancel, delete, shutdown and the time limit still act at once."""
 
     def __init__(self, path: Path | str) -> None:
         self.path = Path(path)
 
     def on(self, stage: str = "") -> None:
-        self.path.write_text(stage)
+        part = self.path.with_name(self.path.name + ".part")
+        part.write_text(stage)
+        part.replace(self.path)  # whole: a worker never reads a half-written file
 
     def off(self) -> None:
         self.path.unlink(missing_ok=True)

@@ -2,8 +2,8 @@
 worker processes on a real redis-server, one worker SIGKILLed every few seconds and started again.
 
 Two kill policies: ``random`` (the benchmark: any worker, whatever it does) and ``running`` (the test:
-a worker caught in the middle of a job, taking turns over what it runs: a preparation, a texture job's
-model step, an images job), so that a short run still lands every kind of fault.
+workers held in the middle of a job by ``MESHTEX_HOLD_FILE``: one in an images job and one in a
+preparation, then one in a texture job's model step), so that a short run lands every kind of fault.
 
 Every job must end in a terminal state, none twice (one terminal event, one finishing attempt), and
 every succeeded job's artifacts must be listed in full and download whole. The jobs are the service's
@@ -28,7 +28,7 @@ from pathlib import Path
 
 import httpx
 
-from service.testing.harness import free_port
+from service.testing.harness import Hold, free_port
 
 ROOT = Path(__file__).resolve().parents[2]
 TERMINAL = ("succeeded", "failed", "canceled")
@@ -44,7 +44,9 @@ TEXTURE_PARAMS = {
     "views": 2,
     "resolution": 64,
     "texture_size": 512,
-    "invert": False,
+    "invert": True,  # one inversion step: a stage only texture jobs reach (the running policy's hold)
+    "invert_steps": 1,
+    "invert_texture_size": 64,
     "latent_texture_size": 64,
     "outputs": ["glb", "png"],
 }
@@ -105,6 +107,34 @@ def _mesh_bytes() -> bytes:
     return ("\n".join(lines) + "\n").encode()
 
 
+# the running policy's phases: hold these stages, then kill a worker held in each of these kinds of work
+# (an images job's diffusion is "diffuse"; a preparation ends in "uv"; only a texture job's model step
+# inverts)
+RUNNING_PHASES = [("diffuse,uv", ["images", "prep"]), ("invert", ["texture"])]
+
+
+def _running_kind(store, kinds: dict, finals: dict, worker: str) -> str | None:
+    """What the worker named ``worker`` runs now: "prep", "texture", "images" or None."""
+    for job_id in kinds.keys() - finals.keys():
+        rec = store.get(job_id) or {}
+        if rec.get("status") == "running" and rec.get("worker") == worker:
+            return "prep" if kinds[job_id] == "texture" and rec.get("step") == "prep" else kinds[job_id]
+    return None
+
+
+def _held_slot(store, kinds: dict, finals: dict, names: dict, kind: str, stages: list[str]) -> str | None:
+    """The slot whose worker holds a job of ``kind`` at one of ``stages`` now, if one does."""
+    for job_id in kinds.keys() - finals.keys():
+        rec = store.get(job_id) or {}
+        if rec.get("status") != "running" or (rec.get("progress") or {}).get("stage") not in stages:
+            continue
+        running = "prep" if kinds[job_id] == "texture" and rec.get("step") == "prep" else kinds[job_id]
+        for slot, name in names.items():
+            if running == kind and rec.get("worker") == name:
+                return slot
+    return None
+
+
 def run_reliability(
     *,
     jobs: int = 200,
@@ -150,6 +180,8 @@ def run_reliability(
     }
     if prep_workers:  # the two-queue layout: texture jobs prepare on their own workers first
         env["MESHTEX_PREP_QUEUE_NAME"] = "meshtex-prep"
+    hold = Hold(tmp / "hold")  # the running policy's known points
+    env["MESHTEX_HOLD_FILE"] = str(hold.path)
 
     def spawn(*cmd: str, log_name: str) -> subprocess.Popen:
         with open(tmp / log_name, "ab") as fh:
@@ -182,6 +214,8 @@ def run_reliability(
                 raise RuntimeError("the API did not start")
             time.sleep(0.2)
         mesh = _mesh_bytes()
+        if kill_policy == "running":  # the first phase's stages, held before the first job
+            hold.on(RUNNING_PHASES[0][0])
         kinds: dict[str, str] = {}
         t0 = time.time()
         for i in range(jobs):
@@ -205,28 +239,34 @@ def run_reliability(
         rng, kills, generation = random.Random(seed), 0, 0
         names = {slot: f"{slot}-0" for slot in pool}
         mid_job: dict[str, int] = {"prep": 0, "texture": 0, "images": 0}
+        two_queues = prep_workers and texture_every
+        phases = [
+            (stages, [k for k in wanted if k != "prep" or two_queues]) for stages, wanted in RUNNING_PHASES
+        ]
+        phase_since = time.time()
         next_kill = time.time() + kill_every
         finals: dict[str, dict] = {}
         while len(finals) < len(kinds) and time.time() - t0 < timeout:
-            busy = {}  # slot -> what its worker runs now
-            done_killing = kill_policy == "running" and min(mid_job.values()) >= 1  # each kind once
-            if time.time() >= next_kill and not done_killing:
-                for job_id in kinds.keys() - finals.keys():
-                    rec = store.get(job_id) or {}
-                    for slot, name in names.items():
-                        if rec.get("status") == "running" and rec.get("worker") == name:
-                            prep = kinds[job_id] == "texture" and rec.get("step") == "prep"
-                            busy[slot] = "prep" if prep else kinds[job_id]
-            slot = None
-            if time.time() >= next_kill and kill_policy == "random":
+            victims: dict[str, str | None] = {}  # slot -> what it runs
+            if kill_policy == "random" and time.time() >= next_kill:
                 slot = rng.choice(sorted(pool))
-            elif busy:  # a kind of work not killed yet goes first, unless none comes for a while
-                pick = min(sorted(busy), key=lambda s: (mid_job[busy[s]], rng.random()))
-                if mid_job[busy[pick]] == min(mid_job.values()) or time.time() > next_kill + 2 * kill_every:
-                    slot = pick
-            if slot is not None:
-                if slot in busy:
-                    mid_job[busy[slot]] += 1
+                victims[slot] = _running_kind(store, kinds, finals, names[slot])
+            elif kill_policy == "running" and phases:
+                stages, wanted = phases[0]
+                for kind in wanted:
+                    slot = _held_slot(store, kinds, finals, names, kind, stages.split(","))
+                    if slot is not None and slot not in victims:
+                        victims[slot] = kind
+                if len(victims) < len(wanted) and time.time() - phase_since < 120:
+                    victims = {}  # wait until every kind of the phase is held (never: the test says so)
+                else:
+                    phases.pop(0)
+                    hold.on(phases[0][0]) if phases else hold.off()
+                    phase_since = time.time()
+            for slot, running in victims.items():
+                if running is not None:
+                    mid_job[running] += 1
+                log(f"kill {names[slot]} ({running or 'idle'}) at {time.time() - t0:.1f} s")
                 pool[slot].send_signal(signal.SIGKILL)
                 pool[slot].wait()
                 generation += 1
@@ -245,7 +285,7 @@ def run_reliability(
                 cursor = page.get("next_cursor")
                 if not cursor:
                     break
-            time.sleep(0.1 if time.time() >= next_kill else 0.5)
+            time.sleep(0.1 if time.time() >= next_kill else 0.3)
         seconds = time.time() - t0
         log(f"{len(finals)} of {jobs} terminal after {seconds:.1f} s and {kills} kills ({mid_job} mid-job)")
         duplicates = bad_handoffs = prep_retried = 0

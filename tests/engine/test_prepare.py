@@ -113,6 +113,7 @@ def test_a_preparation_is_refused_for_other_parameters_another_mesh_or_a_pickle(
 
 
 def _xatlas_children() -> list[int]:
+    """This process's xatlas children (parallel test workers run their own)."""
     import os
     from pathlib import Path
 
@@ -121,9 +122,11 @@ def _xatlas_children() -> list[int]:
         if proc.name.isdigit():
             try:
                 cmd = (proc / "cmdline").read_bytes()
+                status = (proc / "status").read_text()
             except OSError:
                 continue
-            if b"engine._xatlas_child" in cmd and int(proc.name) != os.getpid():
+            ppid = next((int(line.split()[1]) for line in status.splitlines() if line.startswith("PPid:")), 0)
+            if b"engine._xatlas_child" in cmd and ppid == os.getpid():
                 found.append(int(proc.name))
     return found
 
