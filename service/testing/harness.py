@@ -71,6 +71,32 @@ def wait_http(base: str, path: str = "/healthz", timeout: float = 60.0, status: 
     wait_until(lambda: httpx.get(f"{base}{path}", timeout=5).status_code == status, timeout, f"{base}{path}")
 
 
+TERMINAL = ("succeeded", "failed", "canceled")
+
+
+def wait_job(
+    client,
+    job_id: str,
+    statuses: tuple[str, ...] = TERMINAL,
+    *,
+    stage: str | None = None,
+    timeout: float = 240.0,
+    headers: dict | None = None,
+) -> dict:
+    """The job's record once its status is one of ``statuses`` (and, with ``stage``, its progress is in
+    that stage); ``client`` is an httpx or a FastAPI test client. AssertionError after ``timeout``."""
+    deadline = time.monotonic() + timeout
+    while True:
+        job = client.get(f"/v1/jobs/{job_id}", headers=headers).json()
+        if job["status"] in statuses and (stage is None or job["progress"].get("stage") == stage):
+            return job
+        if time.monotonic() >= deadline:
+            raise AssertionError(
+                f"job {job_id} stuck in {job['status']} ({job['progress'].get('stage')}): {job}"
+            )
+        time.sleep(0.05)
+
+
 def redis_binary() -> str | None:
     return shutil.which("redis-server")
 

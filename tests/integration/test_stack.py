@@ -11,6 +11,7 @@ import pytest
 
 from engine.export import glb_bytes
 from engine.samples import torus
+from service.testing.harness import TERMINAL, wait_job
 from service.testing.stack import FAST
 from tests.integration.conftest import client
 from tests.sse import parse_sse
@@ -33,20 +34,8 @@ def submit(c: httpx.Client, glb: bytes, **params) -> dict:
     return resp.json()
 
 
-def wait(
-    c: httpx.Client,
-    job_id: str,
-    statuses=("succeeded", "failed", "canceled"),
-    timeout=240,
-    stage: str | None = None,
-) -> dict:
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        job = c.get(f"/v1/jobs/{job_id}").json()
-        if job["status"] in statuses and (stage is None or job["progress"].get("stage") == stage):
-            return job
-        time.sleep(0.1)
-    raise AssertionError(f"job stuck in {job['status']}: {job}")
+def wait(c: httpx.Client, job_id: str, statuses=TERMINAL, timeout=240, stage: str | None = None) -> dict:
+    return wait_job(c, job_id, tuple(statuses), stage=stage, timeout=timeout)
 
 
 def sse(

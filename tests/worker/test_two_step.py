@@ -40,10 +40,6 @@ def _events(client, job_id: str) -> list[tuple[str, dict]]:
         return [(e["event"], e["data"]) for e in parse_sse(resp.iter_lines())]
 
 
-def _wait(pred, timeout: float = 60.0) -> None:
-    wait_until(pred, timeout, "the condition")
-
-
 def test_a_texture_job_is_prepared_on_one_worker_and_textured_on_another(farm, glb):
     farm.start_worker(queues=(PREP,), name="prep-1", wait=False)
     farm.start_worker(queues=("meshtex",), name="gpu-1")
@@ -86,7 +82,7 @@ def test_a_job_stays_prepared_until_a_model_worker_takes_it_and_is_not_prepared_
     farm.start_worker(queues=(PREP,), name="prep-1", wait=False)
     store, storage = farm.app.state.store, farm.app.state.storage
     job = post(farm.client, glb, PARAMS).json()
-    _wait(lambda: rq_queue(farm.app.state.redis, "meshtex").count == 1)
+    wait_until(lambda: rq_queue(farm.app.state.redis, "meshtex").count == 1, 60, "the job on the model queue")
     rec = store.get(job["id"])
     assert rec["status"] == "queued" and rec["queue"] == "meshtex" and rec["attempts"] == 0
     assert rec["step"] == "gpu"
@@ -107,7 +103,7 @@ def test_a_cancel_between_the_steps_removes_the_queue_entry_and_the_prepared_fil
     store, storage = farm.app.state.store, farm.app.state.storage
     job = post(farm.client, glb, PARAMS).json()
     # the handoff's transition, then its queue entry
-    _wait(lambda: rq_queue(farm.app.state.redis, "meshtex").count == 1)
+    wait_until(lambda: rq_queue(farm.app.state.redis, "meshtex").count == 1, 60, "the job on the model queue")
     assert (store.get(job["id"]) or {}).get("step") == "gpu"
     resp = farm.client.post(f"/v1/jobs/{job['id']}/cancel", headers=auth("alice"))
     assert resp.json()["status"] == "canceled"
@@ -172,7 +168,7 @@ def test_embedded_serve_runs_a_preparation_and_a_model_thread(tmp_path):
     try:
         assert app.state.settings.prep_queue_name == "meshtex-prep"
         assert [t.name for t in threads.threads] == ["meshtex-prep", "meshtex-worker"]
-        _wait(lambda: len(app.state.store.live_workers()) == 2)
+        wait_until(lambda: len(app.state.store.live_workers()) == 2, 60, "both threads live")
         roles = sorted(w["role"] for w in app.state.store.live_workers())
         assert roles == ["gpu", "prep"]
     finally:

@@ -154,10 +154,11 @@ def test_a_texture_past_the_pixel_cap_is_refused_before_decoding(tmp_path):
 
 
 def _zip(members: dict[str, bytes]) -> bytes:
+    """The same bytes on every call (a fixed date): parallel workers must collect the same test ids."""
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w") as zf:
         for name, data in members.items():
-            zf.writestr(name, data)
+            zf.writestr(zipfile.ZipInfo(name, date_time=(2020, 1, 1, 0, 0, 0)), data)
     return buf.getvalue()
 
 
@@ -181,6 +182,7 @@ def test_nested_zips_are_one_level_only(api):
         ("clash.zip", _zip({"a": b"x", "a/m.obj": OBJ})),
         ("long.zip", _zip({"d" * 300 + ".obj": OBJ})),
     ],
+    ids=["flat", "clash", "long"],
 )
 def test_uploads_that_used_to_crash_are_a_4xx_with_a_code(api, name, data):
     body = assert_problem(post(api.client, data, {"prompt": "x", **FAST}, name=name), 422, "parse_error")

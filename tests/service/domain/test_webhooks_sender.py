@@ -14,6 +14,7 @@ import pytest
 from service.domain.settings import Settings
 from service.domain.store import webhook_keys, webhook_route_keys
 from service.domain.webhooks_sender import WebhookSender, enqueue_delivery, host_key
+from service.testing.harness import wait_until
 
 
 class _Receiver:
@@ -74,15 +75,6 @@ def _item(url: str, event: str, n: int, job: str = "j") -> dict:
     return {"url": url, "event": event, "payload": {"id": job, "n": n}, "attempt": 0, "owner": None}
 
 
-def _wait(predicate, timeout: float) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return predicate()
-
-
 @pytest.mark.slow  # >= 10 s: the full tier
 def test_a_slow_receiver_does_not_delay_another_hosts_deliveries(receivers):
     slow, fast = receivers(delay_s=3.0), receivers()
@@ -95,11 +87,11 @@ def test_a_slow_receiver_does_not_delay_another_hosts_deliveries(receivers):
     start = time.monotonic()
     sender.start()
     try:
-        assert _wait(lambda: len(fast.received) == 3, 6.0), fast.received
+        wait_until(lambda: len(fast.received) == 3, 6.0, "the deliveries", interval=0.02)
         fast_done = max(t for t, _ in fast.received) - start
         # all three went while the tarpit held its first delivery (a FIFO sender needs 12 s first)
         assert len(slow.received) <= 1 and fast_done < 3.0, (fast_done, len(slow.received))
-        assert _wait(lambda: len(slow.received) == 4, 20.0)
+        wait_until(lambda: len(slow.received) == 4, 20.0, "the deliveries", interval=0.02)
         assert slow.most_open == 1  # the slow host got one delivery at a time (its concurrency)
         assert sorted(b["data"]["n"] for _, b in fast.received) == [0, 1, 2]
     finally:
@@ -114,7 +106,7 @@ def test_a_hosts_concurrency_is_bounded(receivers):
         enqueue_delivery(r, "meshtex", _item(slow.url, "terminal", i, job=f"s{i}"))
     sender.start()
     try:
-        assert _wait(lambda: len(slow.received) == 4, 12.0)
+        wait_until(lambda: len(slow.received) == 4, 12.0, "the deliveries", interval=0.02)
         assert slow.most_open == 2  # two at a time, never more
     finally:
         sender.stop()
@@ -142,7 +134,7 @@ def test_a_newer_progress_replaces_the_one_waiting(receivers):
     sender = WebhookSender(r, _settings(webhook_host_concurrency=1))
     sender.start()
     try:
-        assert _wait(lambda: len(fast.received) == 3, 5.0)
+        wait_until(lambda: len(fast.received) == 3, 5.0, "the deliveries", interval=0.02)
         time.sleep(0.3)  # nothing more comes
         got = [(b["data"]["id"], b["type"], b["data"]["n"]) for _, b in fast.received]
         assert len(got) == 3, got
@@ -150,7 +142,7 @@ def test_a_newer_progress_replaces_the_one_waiting(receivers):
         assert ("j1", "job.terminal", 9) in got
         hosts, _, progress = webhook_route_keys("meshtex")
         assert r.hlen(progress) == 0 and r.llen(webhook_keys("meshtex")[0]) == 0
-        assert _wait(lambda: r.scard(hosts) == 0, 2.0)  # an emptied host leaves the set
+        wait_until(lambda: r.scard(hosts) == 0, 2.0, "an emptied host to leave the set", interval=0.02)
     finally:
         sender.stop()
 

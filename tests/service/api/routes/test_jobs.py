@@ -10,6 +10,7 @@ import pytest
 
 from engine.export import glb_bytes
 from engine.samples import torus
+from service.testing.harness import wait_job
 from service.testing.stack import FAST, auth
 from tests.sse import parse_sse
 
@@ -50,13 +51,7 @@ def wait_for(
     stage: str | None = None,
 ) -> dict:
     """The job's record once its status is one of ``statuses`` (and, with ``stage``, its stage that one)."""
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        job = client.get(f"/v1/jobs/{job_id}", headers=auth(who)).json()
-        if job["status"] in statuses and (stage is None or job["progress"].get("stage") == stage):
-            return job
-        time.sleep(0.05)
-    raise AssertionError(f"job {job_id} stuck in {job['status']} ({job['progress'].get('stage')})")
+    return wait_job(client, job_id, tuple(statuses), stage=stage, timeout=timeout, headers=auth(who))
 
 
 def assert_problem(resp, status: int, code: str) -> dict:
