@@ -61,6 +61,8 @@ def pytest_configure(config):
 
 # module-scoped fixtures that take seconds to start (servers, a browser, worker processes, the full-size
 # model): the tests that use one run on one xdist worker, which starts it once
+# what the quick tier (-m "not slow") runs without: a redis-server, a browser and its server
+QUICK_TIER_LACKS = {"redis_url", "browser", "server"}
 SHARED_FIXTURES = {"redis_url", "api", "workers", "server", "browser", "live", "full", "farm", "contract_api"}
 
 
@@ -70,6 +72,11 @@ def pytest_collection_modifyitems(config, items):
     groups are sent first, so that none is the last one left running. ``gpu`` tests need a CUDA device
     (``bench/gpu_first_run.sh`` runs them); elsewhere they skip."""
     for item in items:
+        needs = QUICK_TIER_LACKS & set(item.fixturenames)
+        if needs and not item.get_closest_marker("slow"):
+            raise pytest.UsageError(
+                f"{item.nodeid} uses {sorted(needs)}, which the quick tier lacks: mark it slow"
+            )
         if SHARED_FIXTURES & set(item.fixturenames) and not item.get_closest_marker("xdist_group"):
             item.add_marker(pytest.mark.xdist_group(item.module.__name__))
     items.sort(key=lambda item: 0 if item.get_closest_marker("slow") else 1)  # stable: the rest keep order

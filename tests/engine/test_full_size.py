@@ -20,7 +20,7 @@ from engine.params import ImagesParams
 from engine.samples import torus
 from engine.texture import TextureParams, texture_mesh
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("full_size")]  # one worker builds each model once
 HALF = torch.bfloat16
 
 
