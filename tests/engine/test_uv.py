@@ -129,22 +129,25 @@ def test_unwrap_falls_back_to_the_projection_when_xatlas_runs_out_of_time(glctx,
 
     scan = rough_torus(60_000)
     v, f = scan.normalized_vertices(), scan.faces
-    # xatlas is tried whatever the estimate says, and its child process is given under a second: it
-    # times out
+    # xatlas is tried whatever the estimate says, and its child process is given what is left of a 2.5 s
+    # budget: it times out. The projection is made after, not first, so that a loaded runner's slower
+    # projection cannot use up the budget before xatlas starts.
     from engine.uv_estimate import XatlasEstimate
 
     monkeypatch.setattr(
         "engine.uv.estimate_xatlas", lambda v, f, **kw: XatlasEstimate(0.1, 0.5, 1, len(f), len(f))
     )
-    made = unwrap(v, f, resolution=512, budget_s=2.5)
+    monkeypatch.setattr("engine.uv.PROJECT_FIRST_FACES", 10**9)
+    budget = 2.5
+    made = unwrap(v, f, resolution=512, budget_s=budget)
     assert made.method == "projection" and "timed out" in made.fallback
     _check_atlas(v, f, made, glctx)
     # through the stage: the report (and so the manifest) says which method and why
-    out, report = prepare_uv(scan, "unwrap", glctx, texture_size=512, budget_s=2.5)
+    out, report = prepare_uv(scan, "unwrap", glctx, texture_size=512, budget_s=budget)
     assert report.method == "projection" and report.charts == made.charts and "timed out" in report.fallback
     assert report.overlap < 1e-3 and report.utilization > 0.45 and out.num_faces == len(f)
-    # the child is stopped at the budget: an xatlas run to the end takes about 20 s here
-    assert report.seconds < 2.5 + 8.0
+    # the child is stopped at the budget: an xatlas run to the end takes about 7 s here
+    assert report.seconds < budget + 8.0
     # a mesh that the estimate says xatlas cannot finish is not tried at all
     monkeypatch.undo()
     made = unwrap(v, f, resolution=512, budget_s=2.5)
