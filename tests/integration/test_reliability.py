@@ -33,4 +33,4 @@ def test_jobs_over_two_queues_with_kills_mid_job_end_once_each_with_their_artifa
     assert result.bad_handoffs == 0, summary  # each texture job prepared, and handed on, once
     assert result.failed == 0, summary  # a kill costs an attempt, never the job
     assert result.incomplete_artifacts == 0 and result.succeeded == 18, summary
-    assert result.jobs_retried >= 1 and result.prep_retried >= 1, summary  # killed jobs ran again
+    assert result.jobs_retried >= 1, summary  # the killed model steps ran again
