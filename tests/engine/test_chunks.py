@@ -118,6 +118,7 @@ def test_one_pass_gradient_in_chunks_equals_the_whole_batch(glctx, donut):
     torch.testing.assert_close(again, initial, atol=1e-6, rtol=0)
 
 
+@pytest.mark.slow  # about 7 s or more alone: the full tier
 def test_inversion_in_chunks_of_one_view_follows_all_views_at_once(glctx, donut):
     """20 Adam steps chunked and not. Adam's first steps are sign-like where a residual is near 0, so
     float32 rounding (~1e-7 relative) can flip single entries by a step of ``lr``: the latents agree

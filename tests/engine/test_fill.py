@@ -163,6 +163,7 @@ def test_fill_views_auto_is_the_view_count_and_draft_turns_it_off():
     assert list(on).index("fill") == list(on).index("invert") + 1
 
 
+@pytest.mark.slow  # about 7 s or more alone: the full tier
 def test_a_fill_job_reports_its_stage_views_and_is_deterministic(glctx, tiny, donut, tmp_path):
     events = []
     params = TextureParams(prompt="a donut", seed=3, **FAST)
@@ -205,6 +206,7 @@ def test_a_fill_job_reports_its_stage_views_and_is_deterministic(glctx, tiny, do
     assert orange.sum() >= len(a.fill_cameras) * 4 * 128  # a frame around every fill view
 
 
+@pytest.mark.slow  # about 7 s or more alone: the full tier
 @pytest.mark.parametrize(("mode", "scheduler"), [("sequential", "ddim"), ("joint", "euler")])
 def test_the_fill_runs_sequentially_and_with_other_schedulers(glctx, donut, mode, scheduler):
     params = TextureParams(prompt="a donut", fill_mode=mode, scheduler=scheduler, **FAST)

@@ -59,6 +59,7 @@ def _reload(files, tmp_path):
     return load_mesh(out / "model.obj")
 
 
+@pytest.mark.slow  # about 7 s or more alone: the full tier
 @pytest.mark.parametrize("uv", ["keep", "unwrap"])
 def test_the_obj_zip_keeps_objects_groups_slots_and_the_mtls_other_maps(glctx, two_slot_obj, tmp_path, uv):
     mesh = load_mesh(two_slot_obj)

@@ -60,6 +60,7 @@ def test_a_scene_flattens_every_instance_and_remembers_its_primitives(scene_glb)
     assert mesh.materials[0].image is not None and mesh.materials[0].base_color[0] == pytest.approx(0.9)
 
 
+@pytest.mark.slow  # about 7 s or more alone: the full tier
 def test_a_textured_scene_comes_back_as_an_edit_of_its_document(glctx, scene_glb, tmp_path):
     mesh = load_mesh(scene_glb)
     result = texture_mesh(mesh, TextureParams(prompt="a toy truck", **FAST), backend=load_tiny(), glctx=glctx)
@@ -117,6 +118,7 @@ def _triangles(doc, blob, prim, attribute: str) -> np.ndarray:
     return values[read_accessor(doc, blob, prim.indices).reshape(-1, 3)]
 
 
+@pytest.mark.slow  # about 7 s or more alone: the full tier
 def test_uv_unwrap_packs_every_primitive_into_one_atlas_as_a_new_texcoord_set(glctx, scene_glb, tmp_path):
     mesh = load_mesh(scene_glb)
     params = TextureParams(prompt="a toy truck", **{**FAST, "uv": "unwrap"})
@@ -163,6 +165,7 @@ def test_uv_unwrap_packs_every_primitive_into_one_atlas_as_a_new_texcoord_set(gl
     np.testing.assert_allclose(again.vertices[again.faces], mesh.vertices[mesh.faces], atol=1e-6)
 
 
+@pytest.mark.slow  # about 7 s or more alone: the full tier
 def test_uv_auto_keeps_usable_uvs_and_unwraps_a_primitive_without_them(glctx, tmp_path):
     path = write_scene_glb(tmp_path / "no_wheel_uv.glb", wheel_uv=False)
     mesh = load_mesh(path)

@@ -61,6 +61,7 @@ def test_tiny_job_runs_every_stage_and_reports_progress(glctx, tiny, donut):
     assert 0 < result.metrics["coverage"] <= 1
 
 
+@pytest.mark.slow  # about 7 s or more alone: the full tier
 def test_same_seed_same_texture_other_seed_other_texture(glctx, tiny, donut):
     params = TextureParams(prompt="a glazed donut", seed=5, **FAST)
     a = texture_mesh(donut, params, backend=tiny, glctx=glctx).texture
@@ -173,6 +174,7 @@ def _oracle_psnr(glctx, mesh, backend, **overrides):
     return psnr(out, ref, seen), result
 
 
+@pytest.mark.slow  # about 7 s or more alone: the full tier
 @pytest.mark.parametrize("scale", [1, 2])
 def test_oracle_texture_reproduces_the_reference(glctx, scale):
     mesh = torus(segments=48, rings=24, texture_size=256)
@@ -181,6 +183,7 @@ def test_oracle_texture_reproduces_the_reference(glctx, scale):
     assert result.metrics["cross_view_spread"] < 0.02
 
 
+@pytest.mark.slow  # about 7 s or more alone: the full tier
 def test_gan_inversion_repairs_views_that_decode_differently(glctx):
     mesh = torus(segments=48, rings=24, texture_size=256)
     figures = {}

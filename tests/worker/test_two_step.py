@@ -40,6 +40,7 @@ def _events(client, job_id: str) -> list[tuple[str, dict]]:
         return [(e["event"], e["data"]) for e in parse_sse(resp.iter_lines())]
 
 
+@pytest.mark.slow  # about 7 s or more alone: the full tier
 def test_a_texture_job_is_prepared_on_one_worker_and_textured_on_another(farm, glb):
     farm.start_worker(queues=(PREP,), name="prep-1", wait=False)
     farm.start_worker(queues=("meshtex",), name="gpu-1")

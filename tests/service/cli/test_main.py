@@ -67,6 +67,7 @@ def test_bad_input_is_a_clear_error_without_traceback(tmp_path, content, code):
     assert "Traceback" not in proc.stderr
 
 
+@pytest.mark.slow  # about 7 s or more alone: the full tier
 def test_bad_parameter_names_itself(tmp_path):
     src = write_obj_bundle(torus(segments=8, rings=4, texture_size=16), tmp_path / "s")
     proc = meshtex("rebake", str(src), "--out", str(tmp_path / "o"), "--texture-size", "10")
@@ -176,6 +177,7 @@ def test_missing_model_weights_are_a_clear_error(tmp_path):
     assert "Traceback" not in proc.stderr
 
 
+@pytest.mark.slow  # about 7 s or more alone: the full tier
 def test_images_with_a_center_crop(tmp_path):
     out = tmp_path / "imgs"
     proc = meshtex(

@@ -139,6 +139,7 @@ def test_a_job_runs_to_success_with_events_and_artifacts(live, glb):
     assert models["tiny"] is True
 
 
+@pytest.mark.slow  # about 7 s or more alone: the full tier
 def test_a_job_with_fill_views_shows_the_fill_stage_in_events_eta_metrics_and_manifest(live, glb):
     client = live.client
     params = {"prompt": "a donut", **FAST, "views": 2, "fill_views": 2, "fill_candidates": 16}
@@ -374,6 +375,7 @@ def test_job_timeout_fails_the_job_with_a_code(tmp_path, glb):
         s.close()
 
 
+@pytest.mark.slow  # about 7 s or more alone: the full tier
 def test_webhook_arrives_signed_when_the_job_ends(tmp_path, glb):
     import threading
     from http.server import BaseHTTPRequestHandler, HTTPServer
@@ -533,6 +535,7 @@ def test_each_job_gets_the_scheduler_it_asked_for(live, glb):
     assert failed["status"] == "failed" and failed["error"]["code"] == "invalid_params"
 
 
+@pytest.mark.slow  # about 7 s or more alone: the full tier
 def test_a_glb_scene_job_returns_the_scene_with_new_base_colours(live, tmp_path):
     from engine.scene import _glb_parts
     from tests.engine.scenes import write_scene_glb
@@ -550,6 +553,7 @@ def test_a_glb_scene_job_returns_the_scene_with_new_base_colours(live, tmp_path)
     assert blob_out[: len(blob_in)] == blob_in and len(doc_out["images"]) == len(doc_in["images"]) + 2
 
 
+@pytest.mark.slow  # about 7 s or more alone: the full tier
 def test_outputs_choose_the_formats_and_the_job_lists_only_what_was_written(live, tmp_path):
     from tests.engine.scenes import write_scene_glb
 
@@ -615,6 +619,7 @@ def test_the_cli_prints_a_new_webhook_secret(capsys):
     check_secret(secret, "printed")  # a valid whsec_ secret, accepted by the settings
 
 
+@pytest.mark.slow  # about 7 s or more alone: the full tier
 def test_a_job_with_variants_returns_every_look_and_an_eta_for_them_all(live, tmp_path):
     from engine.scene import _glb_parts
     from tests.engine.scenes import write_scene_glb
