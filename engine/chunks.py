@@ -21,8 +21,9 @@ import torch
 from engine.params import default_memory_budget, parse_memory
 
 # of the room left under the budget that chunks may plan for: the rest absorbs allocator slack and the
-# small per-chunk costs the first chunk's measurement cannot separate from the per-view cost
-ROOM_SHARE = 0.9
+# small per-chunk costs the first chunk's measurement cannot separate from the per-view cost (at 0.9 a
+# loaded 2-core runner once ended a 2.6-view CPU budget 0.3 MB over; its margins ran 13-60 MB)
+ROOM_SHARE = 0.8
 
 
 class MemoryProbe(ABC):

@@ -245,7 +245,7 @@ def test_the_budgets_job_peak_survives_the_probes_resets():
     probe.spend(300)
     assert budget.end_measure(base) == 300
     assert budget.job_peak() == 5_100 and budget.report()["within_budget"]
-    assert budget.fit(32, 900, base) == 9  # 0.9 * (10000 - 100) // 900
+    assert budget.fit(32, 900, base) == 8  # 0.8 * (10000 - 100) // 900
     assert budget.fit(4, 900, base) == 4 and budget.fit(32, 10**9, base) == 1  # never zero
 
 
