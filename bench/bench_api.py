@@ -302,8 +302,8 @@ def ms(x: float) -> float:
 
 
 def torus_glb(segments: int, rings: int, texture_size: int) -> bytes:
-    from engine.export import glb_bytes
-    from engine.samples import torus
+    from engine.io.export import glb_bytes
+    from engine.io.samples import torus
 
     m = torus(segments=segments, rings=rings, texture_size=texture_size)
     return glb_bytes(m, m.materials[0].image[..., :3])

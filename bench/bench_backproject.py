@@ -28,10 +28,10 @@ def main() -> None:
 
     import torch
 
-    from engine.bake import fit_texture
-    from engine.cameras import make_cameras
-    from engine.project import backproject, view_weights
-    from engine.raster import GLContext, rasterize
+    from engine.geometry.bake import fit_texture
+    from engine.geometry.cameras import make_cameras
+    from engine.geometry.project import backproject, view_weights
+    from engine.geometry.raster import GLContext, rasterize
 
     vertices, faces = icosphere(6)
     glctx = GLContext.create()

@@ -32,7 +32,7 @@ SHARED = Path(__file__).resolve().parent.parent.parent / "shared" / "meshes"
 def detailed_texture(size: int = 1024, cells: int = 24):
     """(size, size, 4) uint8: the procedural test texture under a fine checker, so that a blur over an
     unseen patch is visibly wrong (a smooth texture hides it)."""
-    from engine.samples import procedural_texture
+    from engine.io.samples import procedural_texture
 
     img = procedural_texture(size).astype(np.float32)
     y, x = np.mgrid[0:size, 0:size] * cells // size
@@ -44,8 +44,8 @@ def detailed_texture(size: int = 1024, cells: int = 24):
 def _mesh(name: str):
     from PIL import Image
 
-    from engine.mesh import load_mesh
-    from engine.samples import torus
+    from engine.io.mesh import load_mesh
+    from engine.io.samples import torus
 
     if name == "torus":
         return torus(segments=64, rings=32, texture_size=512)
@@ -60,8 +60,8 @@ def _mesh(name: str):
         mesh = load_mesh(SHARED / "teapot" / "teapot.obj")
         if name == "teapot":
             return mesh
-        from engine.raster import GLContext
-        from engine.uv import prepare_uv
+        from engine.geometry.raster import GLContext
+        from engine.geometry.uv import prepare_uv
 
         unwrapped, _ = prepare_uv(mesh, "unwrap", GLContext.create(), texture_size=1024)
         return unwrapped.with_texture(detailed_texture(1024))
@@ -70,7 +70,8 @@ def _mesh(name: str):
 
 def coverage(glctx) -> list[dict]:
     from engine.backends.oracle import OracleBackend
-    from engine.texture import TextureParams, texture_mesh
+    from engine.params import TextureParams
+    from engine.pipeline.texture import texture_mesh
 
     rows = []
     for name in ("truck", "ogre", "teapot"):
@@ -110,8 +111,9 @@ def coverage(glctx) -> list[dict]:
 
 def agreement(glctx, meshes: list[str]) -> list[dict]:
     from engine.backends.oracle import OracleBackend
-    from engine.fill import surface_agreement
-    from engine.texture import TextureParams, texture_mesh
+    from engine.params import TextureParams
+    from engine.pipeline.fill_plan import surface_agreement
+    from engine.pipeline.texture import texture_mesh
 
     base = {"prompt": "oracle", "steps": 10, "resolution": 512, "texture_size": 1024, "invert_steps": 5}
     runs = (
@@ -147,7 +149,7 @@ def flops() -> dict:
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
-    from engine.backends.sd2 import sd2_depth_architecture
+    from engine.backends.tiny import sd2_depth_architecture
 
     backend, _ = sd2_depth_architecture("full", device="meta")
     unet, vae = backend.unet, backend.vae
@@ -191,7 +193,7 @@ def main() -> int:
     if args.what in ("flops", "all"):
         report["flops"] = flops()
     if args.what in ("coverage", "agreement", "all"):
-        from engine.raster import GLContext
+        from engine.geometry.raster import GLContext
 
         glctx = GLContext.create()
         if args.what in ("coverage", "all"):

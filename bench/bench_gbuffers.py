@@ -20,8 +20,8 @@ def main() -> None:
     ap.add_argument("--subdivisions", type=int, default=6, help="icosphere level (6 = 81,920 faces)")
     args = ap.parse_args()
 
-    from engine.cameras import make_cameras
-    from engine.raster import GLContext, rasterize
+    from engine.geometry.cameras import make_cameras
+    from engine.geometry.raster import GLContext, rasterize
 
     vertices, faces = icosphere(args.subdivisions)
     uv = spherical_uv(vertices)

@@ -1,5 +1,5 @@
 """The cost of reading the crafted uploads of the second hardening round, before and after: each file is
-loaded with ``engine.mesh.load_mesh`` under the service's default limits (the API's geometry-only check,
+loaded with ``engine.io.mesh.load_mesh`` under the service's default limits (the API's geometry-only check,
 or the worker's full load with textures for the shared-texture cases) in a fresh process, with a wall
 limit; the table gives the outcome (accepted, the refusal's code, a signal, or the wall limit), the
 seconds and the child's peak RSS.
@@ -32,7 +32,7 @@ from service.testing.hostile_corpus import glb_of, triangle_doc  # noqa: E402
 
 LOAD = """
 import sys, json
-from engine.mesh import load_mesh
+from engine.io.mesh import load_mesh
 from engine.meshdata import MeshLimits
 kw = json.loads(sys.argv[2])
 try:

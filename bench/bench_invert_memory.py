@@ -39,13 +39,15 @@ def measure(views: int, chunk: str, resolution: int, steps: int) -> dict:
 
     import torch
 
-    from engine.backends.sd2 import load_tiny
-    from engine.cameras import make_cameras
+    from engine.backends.tiny import load_tiny
     from engine.chunks import Chunker
-    from engine.project import view_weights
-    from engine.raster import GLContext, rasterize
-    from engine.samples import torus
-    from engine.texture import TextureParams, ViewTexels, decode_views, gan_inversion
+    from engine.geometry.cameras import make_cameras
+    from engine.geometry.project import view_weights
+    from engine.geometry.raster import GLContext, rasterize
+    from engine.io.samples import torus
+    from engine.params import TextureParams
+    from engine.pipeline.diffusion import decode_views
+    from engine.pipeline.inversion import ViewTexels, gan_inversion
 
     torch.set_num_threads(2)
     backend = load_tiny(seed=0)

@@ -25,8 +25,8 @@ from _common import redis_server  # noqa: E402
 def one_real_job() -> tuple[dict, list[tuple[str, dict]]]:
     import io
 
-    from engine.export import glb_bytes
-    from engine.samples import torus
+    from engine.io.export import glb_bytes
+    from engine.io.samples import torus
     from service.testing.stack import FAST, auth, make_stack
 
     with tempfile.TemporaryDirectory() as tmp:

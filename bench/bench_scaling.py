@@ -57,10 +57,10 @@ class PeakRSS:
 
 
 def run_one(glctx, mesh, name: str, peak: PeakRSS, budget_s: float) -> dict:
-    from engine.export import glb_bytes
-    from engine.mesh import load_mesh
-    from engine.rebake import RebakeOptions, rebake
-    from engine.render import image_to_tensor
+    from engine.geometry.render import image_to_tensor
+    from engine.io.export import glb_bytes
+    from engine.io.mesh import load_mesh
+    from engine.pipeline.rebake import RebakeOptions, rebake
 
     with tempfile.TemporaryDirectory() as tmp:
         if isinstance(mesh, Path):  # a file on disk
@@ -166,8 +166,8 @@ def main() -> None:
     ap.add_argument("--budget", type=float, default=60.0, help="the unwrap's time budget, seconds")
     ap.add_argument("--plot", type=Path, default=None)
     args = ap.parse_args()
-    from engine.raster import GLContext
-    from engine.samples import rough_torus
+    from engine.geometry.raster import GLContext
+    from engine.io.samples import rough_torus
 
     glctx = GLContext.create()
     peak = PeakRSS()

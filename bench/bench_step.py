@@ -35,9 +35,9 @@ def main() -> None:
 
     import torch
 
-    from engine.cameras import make_cameras
-    from engine.project import SHProjector, SHTexture, render_sh, sh_fuse, view_weights
-    from engine.raster import GLContext, rasterize
+    from engine.geometry.cameras import make_cameras
+    from engine.geometry.project import SHProjector, SHTexture, render_sh, sh_fuse, view_weights
+    from engine.geometry.raster import GLContext, rasterize
 
     vertices, faces = icosphere(5)
     glctx = GLContext.create()

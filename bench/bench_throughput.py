@@ -30,7 +30,7 @@ TARGET = 0.8
 
 
 def write_obj(path: Path, faces: int, seed: int) -> Path:
-    from engine.samples import rough_torus
+    from engine.io.samples import rough_torus
 
     mesh = rough_torus(faces, seed=seed)
     lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in mesh.vertices]

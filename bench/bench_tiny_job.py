@@ -44,11 +44,13 @@ def main() -> None:
     ap.add_argument("--no-write", action="store_true", help="skip timing write_outputs")
     args = ap.parse_args()
 
-    from engine.backends.sd2 import load_tiny
-    from engine.mesh import load_mesh
-    from engine.raster import GLContext
-    from engine.samples import torus
-    from engine.texture import STAGES, TextureParams, texture_mesh, write_outputs
+    from engine.backends.tiny import load_tiny
+    from engine.geometry.raster import GLContext
+    from engine.io.mesh import load_mesh
+    from engine.io.samples import torus
+    from engine.params import TextureParams
+    from engine.pipeline.outputs import write_outputs
+    from engine.pipeline.texture import STAGES, texture_mesh
 
     t0 = time.perf_counter()
     backend = load_tiny(seed=0)

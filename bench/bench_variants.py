@@ -68,8 +68,8 @@ THROUGHPUT_TFLOPS = (172.0, 310.0)
 
 
 def _mesh(name: str):
-    from engine.mesh import load_mesh
-    from engine.samples import torus
+    from engine.io.mesh import load_mesh
+    from engine.io.samples import torus
 
     if name == "torus":
         return torus(), "auto"
@@ -85,7 +85,7 @@ def _stage_seconds(timings: dict) -> dict:
 
 
 def _run(mesh, params, backend, glctx) -> tuple[object, float]:
-    from engine.texture import texture_mesh
+    from engine.pipeline.texture import texture_mesh
 
     t0 = time.perf_counter()
     result = texture_mesh(mesh, params, backend=backend, glctx=glctx)
@@ -94,7 +94,7 @@ def _run(mesh, params, backend, glctx) -> tuple[object, float]:
 
 def compare(name: str, mesh, uv: str, base: dict, backend, glctx, fill) -> dict:
     """4 single jobs against one job with the 4 looks as variants; per-stage seconds of each."""
-    from engine.texture import TextureParams
+    from engine.params import TextureParams
 
     noun = "donut" if name == "torus" else "statue"
     looks = [(label, f"{adj} {noun}", seed) for label, adj, seed in LOOKS]
@@ -161,7 +161,7 @@ def compare(name: str, mesh, uv: str, base: dict, backend, glctx, fill) -> dict:
 
 def alphas(mesh, uv: str, base: dict, backend, glctx, values: list[float]) -> list[dict]:
     """The variants job at each variant_alpha: > 0 batches the looks' rows into shared UNet calls."""
-    from engine.texture import TextureParams
+    from engine.params import TextureParams
 
     looks = [(label, f"{adj} donut", seed) for label, adj, seed in LOOKS]
     rows = []
@@ -216,9 +216,9 @@ def print_compare(row: dict) -> None:
 
 
 def time_mode(args) -> dict:
-    from engine.backends.sd2 import load_tiny
-    from engine.raster import GLContext
-    from engine.texture import TextureParams
+    from engine.backends.tiny import load_tiny
+    from engine.geometry.raster import GLContext
+    from engine.params import TextureParams
 
     base = {"quality": "draft", "steps": args.steps, "views": args.views, "resolution": args.resolution}
     if args.invert_steps is not None:
@@ -276,7 +276,7 @@ def text_encoder_tflops(sequences: int) -> float:
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
-    from engine.backends.sd2 import sd2_depth_architecture
+    from engine.backends.tiny import sd2_depth_architecture
 
     backend, _ = sd2_depth_architecture("full", device="meta")
     ids = torch.zeros(sequences, 77, dtype=torch.long, device="meta")
@@ -358,7 +358,7 @@ def alignment_mode(values: list[float]) -> list[dict]:
     checker on a torus in two colourings (red/white, blue/yellow), each view's target offset by up to 4
     pixels differently per look (so independent looks put their edges in different places). Edge
     agreement: the Pearson correlation of the two looks' edge maps (|d luminance| along u plus along v,
-    tests/engine/test_variants.py: edge_agreement); colour separation: the L1 distance of their mean
+    tests/engine/pipeline/test_variants.py: edge_agreement); colour separation: the L1 distance of their mean
     colours."""
     import dataclasses
 
@@ -366,10 +366,11 @@ def alignment_mode(values: list[float]) -> list[dict]:
     import torch
 
     from engine.backends.oracle import OracleBackend
+    from engine.geometry.raster import GLContext
+    from engine.io.samples import torus
     from engine.meshdata import Material
-    from engine.raster import GLContext
-    from engine.samples import torus
-    from engine.texture import TextureParams, texture_mesh
+    from engine.params import TextureParams
+    from engine.pipeline.texture import texture_mesh
 
     base = torus(segments=48, rings=24, texture_size=64)
     y, x = np.mgrid[0:256, 0:256]

@@ -1,4 +1,5 @@
-"""xatlas unwrap (``engine.uv.run_xatlas``, child process) of ~20k and ~80k faces; target <= 15 s for 80k.
+"""xatlas unwrap (``engine.geometry.uv.run_xatlas``, child process) of ~20k and ~80k faces; target <= 15
+s for 80k.
 
 Meshes: icosphere(5) (20,480 faces) and icosphere(6) (81,920 faces), normalized and given a deterministic
 1e-4 jitter, because an exact icosphere(6) makes xatlas segfault on its first attempt (the engine then
@@ -29,7 +30,7 @@ def main() -> None:
     ap.add_argument("--no-ogre", action="store_true", help=f"skip {OGRE}")
     args = ap.parse_args()
 
-    from engine.uv import run_xatlas
+    from engine.geometry.uv import run_xatlas
 
     cases: list[tuple[str, np.ndarray, np.ndarray, float | None]] = []
     for level, target in ((5, None), (6, TARGET_80K_S)):
@@ -37,7 +38,7 @@ def main() -> None:
         v = (v + np.random.default_rng(0).normal(size=v.shape) * 1e-4).astype(np.float32)
         cases.append((f"icosphere({level}) jittered", v, f, target))
     if OGRE.exists() and not args.no_ogre:
-        from engine.mesh import load_mesh
+        from engine.io.mesh import load_mesh
 
         mesh = load_mesh(OGRE)
         cases.append(("ogre.obj", mesh.normalized_vertices(), mesh.faces, None))

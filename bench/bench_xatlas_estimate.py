@@ -1,5 +1,6 @@
-"""The xatlas estimator's calls (``engine.uv_estimate``): predicted seconds, the noise statistic, the
-call (go / skip against the default 60 s budget) and xatlas's actual wall time as ``engine.uv.unwrap``
+"""The xatlas estimator's calls (``engine.geometry.uv_estimate``): predicted seconds, the noise statistic, the
+call (go / skip against the default 60 s budget) and xatlas's actual wall time as
+``engine.geometry.uv.unwrap``
 runs it (meshes over 20k faces: their parts, big parts cut along the projection's charts, as xatlas
 meshes of their own), with true and false calls counted; ``--serial`` also times the whole mesh as one
 xatlas mesh. xatlas runs in its child process with ``--cap`` seconds (default 90); a run past the
@@ -44,8 +45,8 @@ def jitter(v: np.ndarray, f: np.ndarray, share: float, seed: int) -> np.ndarray:
 def cases(names: set[str] | None) -> Iterator[tuple[str, np.ndarray, np.ndarray]]:
     import trimesh
 
-    from engine.mesh import load_mesh
-    from engine.samples import rough_torus, torus
+    from engine.io.mesh import load_mesh
+    from engine.io.samples import rough_torus, torus
 
     out: list[tuple[str, object]] = []
     for n in (10_000, 20_000, 40_000, 80_000, 160_000, 280_000, 500_000):
@@ -99,19 +100,21 @@ def main() -> None:
     ap.add_argument("--only", nargs="*", help="cases whose name contains one of these")
     ap.add_argument("--no-run", action="store_true", help="estimate only; do not run xatlas")
     ap.add_argument("--serial", action="store_true", help="also time xatlas on the whole mesh at once")
-    ap.add_argument("--unwrap", action="store_true", help="also time engine.uv.unwrap (default budget)")
+    ap.add_argument(
+        "--unwrap", action="store_true", help="also time engine.geometry.uv.unwrap (default budget)"
+    )
     ap.add_argument("--json", type=Path, help="write the rows here")
     args = ap.parse_args()
 
     from engine.errors import UVError
-    from engine.uv import PROJECT_FIRST_FACES, _xatlas, split_parts
-    from engine.uv_estimate import estimate_xatlas
-    from engine.uv_project import project_unwrap
+    from engine.geometry.uv import PROJECT_FIRST_FACES, split_parts, xatlas_atlas
+    from engine.geometry.uv_estimate import estimate_xatlas
+    from engine.geometry.uv_project import project_unwrap
 
     def timed(v, f, parts) -> float:
         t0 = time.perf_counter()
         try:
-            _xatlas(v, f, 1024, args.cap, 0, parts=parts)
+            xatlas_atlas(v, f, 1024, args.cap, 0, parts=parts)
             return time.perf_counter() - t0
         except UVError:
             return float("inf")
@@ -122,7 +125,7 @@ def main() -> None:
     rows = []
     for name, v, f in cases(set(args.only) if args.only else None):
         t0 = time.perf_counter()
-        # what engine.uv.unwrap does: big meshes get the projection first, and xatlas their parts
+        # what engine.geometry.uv.unwrap does: big meshes get the projection first, and xatlas their parts
         parts = None
         if len(f) > PROJECT_FIRST_FACES:
             parts = split_parts(f, project_unwrap(v, f, resolution=1024).chart)
@@ -139,7 +142,7 @@ def main() -> None:
         right = None if actual is None else ((actual <= left) == (call == "go"))
         made = None
         if args.unwrap:
-            from engine.uv import unwrap
+            from engine.geometry.uv import unwrap
 
             t0 = time.perf_counter()
             atlas = unwrap(v, f, resolution=1024)

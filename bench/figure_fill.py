@@ -32,14 +32,15 @@ def main() -> int:
     args = ap.parse_args()
 
     from engine.backends.oracle import OracleBackend
-    from engine.cameras import camera_from_direction
-    from engine.export import png_bytes
-    from engine.fill import surface_agreement
-    from engine.mesh import load_mesh
-    from engine.raster import GLContext
-    from engine.render import grid, render_textured
-    from engine.texture import TextureParams, texture_mesh
-    from engine.uv import prepare_uv
+    from engine.geometry.cameras import camera_from_direction
+    from engine.geometry.raster import GLContext
+    from engine.geometry.render import grid, render_textured
+    from engine.geometry.uv import prepare_uv
+    from engine.io.export import png_bytes
+    from engine.io.mesh import load_mesh
+    from engine.params import TextureParams
+    from engine.pipeline.fill_plan import surface_agreement
+    from engine.pipeline.texture import texture_mesh
 
     glctx = GLContext.create()
     truck = load_mesh(SHARED / "milk_truck" / "CesiumMilkTruck.glb")

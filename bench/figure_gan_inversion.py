@@ -32,13 +32,14 @@ def main() -> None:
 
     import functools
 
-    import engine.texture as texture_module
+    import engine.pipeline.inversion as texture_module
     from engine.backends.oracle import OracleBackend
-    from engine.project import psnr
-    from engine.raster import GLContext, rasterize
-    from engine.render import render_textured
-    from engine.samples import torus
-    from engine.texture import TextureParams, texture_mesh
+    from engine.geometry.project import psnr
+    from engine.geometry.raster import GLContext, rasterize
+    from engine.geometry.render import render_textured
+    from engine.io.samples import torus
+    from engine.params import TextureParams
+    from engine.pipeline.texture import texture_mesh
 
     mesh = torus(segments=48, rings=24, texture_size=256)
     res = args.resolution

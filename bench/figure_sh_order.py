@@ -30,11 +30,12 @@ def main() -> None:
     args = ap.parse_args()
 
     from engine.backends.oracle import OracleBackend
-    from engine.project import psnr
-    from engine.raster import GLContext, rasterize
-    from engine.render import render_textured
-    from engine.samples import torus
-    from engine.texture import TextureParams, texture_mesh
+    from engine.geometry.project import psnr
+    from engine.geometry.raster import GLContext, rasterize
+    from engine.geometry.render import render_textured
+    from engine.io.samples import torus
+    from engine.params import TextureParams
+    from engine.pipeline.texture import texture_mesh
 
     mesh = torus(segments=48, rings=24, texture_size=256)
     res = args.resolution

@@ -40,7 +40,7 @@ fi
 "$PY" -c "import sys, torch; assert torch.cuda.is_available(), 'torch sees no GPU'; print('torch', torch.__version__, torch.cuda.get_device_name(0))" 2>&1 | tee -a "$LOG" || exit 1
 
 # 2. the project (its pins; torch as found) and pytest
-if ! "$PY" -c "import diffusers, moderngl, engine.texture, service.domain.settings" >/dev/null 2>&1; then
+if ! "$PY" -c "import diffusers, moderngl, engine.pipeline.texture, service.domain.settings" >/dev/null 2>&1; then
     say "installing the project"
     pip_install -e . pytest 2>&1 | tee -a "$LOG"
 fi

@@ -43,7 +43,7 @@ TARGETS = {"standard:8": (30.0, 12.0), "standard:16": (None, 16.0), "draft": (3.
 
 def run_params(name: str, smoke: bool, args):
     """The TextureParams of a run named QUALITY[:VIEWS]."""
-    from engine.texture import TextureParams
+    from engine.params import TextureParams
 
     quality, _, views = name.partition(":")
     kw: dict = {"quality": quality, "view_chunk": args.view_chunk, "invert_tol": 0.0}
@@ -72,11 +72,12 @@ def main() -> None:
     import torch
 
     from engine.backends import deterministic_cuda
-    from engine.backends.sd2 import make_scheduler, sd2_depth_architecture
+    from engine.backends.sd2 import make_scheduler
+    from engine.backends.tiny import sd2_depth_architecture
     from engine.chunks import MemoryBudget
-    from engine.raster import GLContext
-    from engine.samples import torus
-    from engine.texture import STAGES, texture_mesh
+    from engine.geometry.raster import GLContext
+    from engine.io.samples import torus
+    from engine.pipeline.texture import STAGES, texture_mesh
     from service.domain.settings import Settings
 
     settings = Settings()  # the worker's own: MESHTEX_DETERMINISTIC, MESHTEX_MEMORY_BUDGET

@@ -50,9 +50,9 @@ class Mesh:
 
     vertices: (V, 3) float64. faces: (F, 3) int64. uv: (V, 2) float64 in the OpenGL convention (v up),
     NaN where a part has no UVs, or None when no part has any. face_material: (F,) int64 into
-    ``materials``. scene: for a binary glTF, the :class:`engine.scene.SceneMap` from each face back to
+    ``materials``. scene: for a binary glTF, the :class:`engine.io.scene.SceneMap` from each face back to
     its primitive (face order is kept by every copy below), else None. obj: for an OBJ, the
-    :class:`engine.obj.ObjLayout` of its objects, groups and MTL blocks by face, else None.
+    :class:`engine.io.obj.ObjLayout` of its objects, groups and MTL blocks by face, else None.
     """
 
     vertices: np.ndarray
@@ -123,7 +123,7 @@ class Mesh:
             faces=self.faces,
             uv=self.uv,
             face_material=np.zeros(self.num_faces, dtype=np.int64),
-            materials=(Material(name=name, image=_rgba(image)),),
+            materials=(Material(name=name, image=as_rgba(image)),),
             source_format=self.source_format,
             name=self.name,
             scene=self.scene,
@@ -135,7 +135,7 @@ class Mesh:
 # format sniffing
 
 
-def _rgba(image) -> np.ndarray:
+def as_rgba(image) -> np.ndarray:
     """Any PIL image or (H, W, C) array as (H, W, 4) uint8."""
     from PIL import Image
 
@@ -164,7 +164,7 @@ def _color(value, default=(1.0, 1.0, 1.0, 1.0)) -> tuple[float, float, float, fl
     return tuple(float(x) for x in np.clip(arr[:4], 0.0, 1.0))  # type: ignore[return-value]
 
 
-def _material_of(visual, fallback_name: str) -> Material:
+def material_of(visual, fallback_name: str) -> Material:
     material = getattr(visual, "material", None)
     name = getattr(material, "name", None) or fallback_name
     if material is None:
@@ -177,7 +177,7 @@ def _material_of(visual, fallback_name: str) -> Material:
     base = _color(factor)
     if image is None:
         return Material(name=name, base_color=base)
-    rgba = _rgba(image)
+    rgba = as_rgba(image)
     flat = rgba.reshape(-1, 4)
     if (flat == flat[0]).all():
         # a uniform image (trimesh's placeholder for UVs without a material, or a real flat colour)

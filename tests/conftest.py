@@ -16,7 +16,7 @@ ARTIFACTS = ROOT / "test-artifacts"
 
 @pytest.fixture(scope="session")
 def glctx():
-    from engine.raster import GLContext
+    from engine.geometry.raster import GLContext
 
     ctx = GLContext.create()
     yield ctx

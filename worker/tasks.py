@@ -14,7 +14,8 @@ from service.domain.queue import end_job, enqueue_or_fail, queue_of
 from service.domain.storage import StorageError, StorageUnavailable
 from service.domain.store import now
 from service.domain.webhooks_sender import queue_delivery
-from worker.runner import WorkerContext, current_context, wait_for_redis
+from worker.context import WorkerContext, current_context
+from worker.redis_retry import wait_for_redis
 
 log = logging.getLogger("meshtex.worker")
 
@@ -278,9 +279,11 @@ class _Reporter:
         self.stage: str | None = None
         self.stage_started = started
         self.last_emit = 0.0
-        self.stage_seconds: dict[str, float] = {}
+        self.stage_seconds: dict[str, float] = {}  # every stretch of a stage summed
+        self.share: dict[str, float] = {}  # each stage's share done: its last step / total
         self.work: dict[str, float] = {}
         self.rates: dict[str, float] = dict(DEFAULT_STAGE_RATES)
+        self.planned_rates: dict[str, float] = dict(self.rates)  # as the job started
         self.model: str | None = None
         self.floor = 0.0  # the fraction shown so far: it never goes back
 
@@ -290,32 +293,37 @@ class _Reporter:
         stored = self.ctx.store.r.hgetall(self.ctx.store.k_stage_rates(model))
         for key, value in stored.items():
             self.rates[key.decode() if isinstance(key, bytes) else key] = float(value)
+        self.planned_rates = dict(self.rates)
 
     def expected(self, stage: str) -> float:
         return self.work.get(stage, 0.0) * self.rates.get(stage, 1.0)
 
     def _finish_stage(self, t: float) -> None:
+        """End a stretch of the running stage. A job with variants runs the per-look stages (invert,
+        fill, bake) once per look, so a stage may come back: its stretches add up, and its rate is
+        learnt from their sum against the rate the job started with (the last stretch's is kept)."""
         store, stage = self.ctx.store, self.stage
         seconds = t - self.stage_started
-        self.stage_seconds[stage] = seconds
+        self.stage_seconds[stage] = spent = self.stage_seconds.get(stage, 0.0) + seconds
         store.record_stage(stage, seconds)
         units = self.work.get(stage, 0.0)
         if self.model and units > 0:
-            rate = RATE_MEMORY * self.rates.get(stage, seconds / units) + (1 - RATE_MEMORY) * seconds / units
+            before = self.planned_rates.get(stage, spent / units)
+            rate = RATE_MEMORY * before + (1 - RATE_MEMORY) * spent / units
             self.rates[stage] = rate
             store.r.hset(store.k_stage_rates(self.model), stage, rate)
 
     def eta(self, stage: str, step: int, total: int, t: float) -> float | None:
         if not self.work:
             return None
-        in_stage = t - self.stage_started
+        in_stage = self.stage_seconds.get(stage, 0.0) + t - self.stage_started
         if total > 1 and step > 0:
             current = in_stage * (total - step) / step
         else:
             current = max(0.0, self.expected(stage) - in_stage)
         names = list(self.work)
         later = names[names.index(stage) + 1 :] if stage in names else []
-        return current + sum(self.expected(s) for s in later)
+        return current + sum(self.expected(s) * (1.0 - self.share.get(s, 0.0)) for s in later)
 
     def __call__(self, stage: str, step: int, total: int) -> None:
         store = self.ctx.store
@@ -327,6 +335,7 @@ class _Reporter:
             self.stage, self.stage_started = stage, t
             store.add_event(self.job_id, "stage", {"stage": stage})
             _notify(self.ctx, {**self.view, "progress": {"stage": stage}}, "stage")
+        self.share[stage] = step / total if total > 0 else 1.0
         elapsed = t - self.started
         eta = self.eta(stage, step, total, t)
         fraction = 0.0 if eta is None else min(0.999, elapsed / max(elapsed + eta, 1e-9))
@@ -362,7 +371,7 @@ class _Reporter:
 def _execute(
     ctx: WorkerContext, rec: dict, report: _Reporter, should_cancel, step: str = "all"
 ) -> tuple[list[str], dict]:
-    from engine.mesh import load_mesh
+    from engine.io.mesh import load_mesh
 
     job_id, params = rec["id"], dict(rec["params"])
     report("load", 0, 1)
@@ -395,10 +404,9 @@ def _execute(
 
 def _texture(ctx, rec, params, mesh, tmp: Path, report, should_cancel, step: str = "all"):
     from engine.backends.oracle import OracleBackend
-    from engine.errors import ParamError
     from engine.params import TextureParams, stage_work
-    from engine.prepare import prepare, save_prepared
-    from engine.texture import texture_mesh, write_outputs
+    from engine.pipeline.job import check_scheduler, run_texture_job, with_scheduler
+    from engine.pipeline.prepare import prepare, save_prepared
 
     # the model step decides "auto" itself (the preparation's guess from the live workers may be stale;
     # a preset that then differs in what the preparation used makes the model step prepare again)
@@ -410,9 +418,8 @@ def _texture(ctx, rec, params, mesh, tmp: Path, report, should_cancel, step: str
         work["uv"] = 0.0  # done by the preparation
     report.plan(model, work)
     key, path = prepared_key(rec["id"]), tmp / "prepared.npz"
+    check_scheduler(model, tp.scheduler)
     if step == "prep":
-        if model == "oracle" and tp.scheduler != "ddim":
-            raise ParamError(f"the oracle runs with the ddim scheduler, got {tp.scheduler!r}")
         # a worker killed after storing it, before the handoff, left it: hand that one off
         if _stored_prepared(ctx, rec, key, path, tp, mesh) is None:
             prepared = prepare(mesh, tp, glctx=ctx.gl(), progress=report, should_cancel=should_cancel)
@@ -428,39 +435,25 @@ def _texture(ctx, rec, params, mesh, tmp: Path, report, should_cancel, step: str
     prepared = _stored_prepared(ctx, rec, key, path, tp, mesh) if step == "gpu" else None
     if step == "gpu" and prepared is None:
         log.warning("job %s: its prepared result is gone or does not fit; preparing here", rec["id"])
-    if model == "oracle":
-        if tp.scheduler != "ddim":
-            raise ParamError(f"the oracle runs with the ddim scheduler, got {tp.scheduler!r}")
-        backend = OracleBackend(mesh, device=ctx.device)
-    else:
-        backend = ctx.backend(model)
-        from engine.backends.sd2 import make_scheduler
-
-        # each job gets its own scheduler of the kind it asked for (the model stays resident)
-        backend.scheduler = make_scheduler(tp.scheduler, backend.scheduler.config)
-    result = texture_mesh(
+    # the oracle's reference is the job's own mesh; a resident model gets the job's own scheduler
+    backend = (
+        OracleBackend(mesh, device=ctx.device)
+        if model == "oracle"
+        else with_scheduler(ctx.backend(model), tp.scheduler)
+    )
+    result, manifest = run_texture_job(
         mesh,
         tp,
         backend=backend,
         glctx=ctx.gl(),
+        out_dir=tmp,
+        mesh_name=rec.get("input_name") or "mesh",
+        memory_budget=ctx.settings.memory_budget,
         progress=report,
         should_cancel=should_cancel,
-        memory=ctx.memory_budget(backend.device),
         prepared=prepared,
     )
-    report("export", 0, 1)
-    written = write_outputs(ctx.gl(), result, tmp, mesh_name=rec.get("input_name") or "mesh")["artifacts"]
-    report("export", 1, 1)
-    memory = result.metrics["memory"]
-    if not memory["within_budget"]:
-        log.warning(
-            "job %s peaked at %.2f GiB on %s, over its memory budget of %.2f GiB (MESHTEX_MEMORY_BUDGET): "
-            "one view's work, or what is resident, takes more than the budget leaves",
-            rec.get("id"),
-            memory["peak_gib"],
-            memory["device"],
-            memory["budget_gib"],
-        )
+    written = manifest["artifacts"]
     metrics = {k: v for k, v in result.metrics.items() if k != "views"}
     metrics["seconds"] = dict(result.timings)
     metrics["quality"] = tp.quality
@@ -475,7 +468,7 @@ def _texture(ctx, rec, params, mesh, tmp: Path, report, should_cancel, step: str
 
 def _stored_prepared(ctx, rec: dict, key: str, path: Path, tp, mesh):
     """The job's stored preparation when there is one that fits this input and these parameters."""
-    from engine.prepare import PreparedMismatch, load_prepared
+    from engine.pipeline.prepare import PreparedMismatch, load_prepared
 
     try:
         if not ctx.storage.exists(key):
@@ -494,10 +487,10 @@ def _stored_prepared(ctx, rec: dict, key: str, path: Path, tp, mesh):
 def _images(ctx, rec, params, tmp: Path, report, should_cancel):
     import json
 
-    from engine.export import png_bytes
-    from engine.images import center_crop_mask, consistent_images
+    from engine.geometry.render import grid
+    from engine.io.export import png_bytes
     from engine.params import ImagesParams
-    from engine.render import grid
+    from engine.pipeline.images import center_crop_mask, consistent_images
 
     model = ctx.resolve_model(params.pop("model", "auto"))
     ip = ImagesParams(**params)

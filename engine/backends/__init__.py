@@ -1,5 +1,7 @@
-"""Diffusion backends: ``sd2-depth`` (the real model), ``tiny`` (small random components) and
-``oracle:REFERENCE`` (a test instrument). Heavy imports happen inside :func:`load_backend`."""
+"""Diffusion backends: ``sd2-depth`` (the real model, :mod:`engine.backends.sd2`), ``tiny`` (small
+random components, :mod:`engine.backends.tiny`) and the oracle (a test instrument,
+:mod:`engine.backends.oracle`). A backend is chosen from its name by
+:func:`engine.pipeline.job.load_backend`."""
 
 from __future__ import annotations
 
@@ -7,53 +9,6 @@ import os
 
 from engine.backends.base import DiffusionBackend, ViewSet, depth_condition
 from engine.params import MODELS
-
-
-def load_backend(
-    spec: str,
-    *,
-    device: str = "cpu",
-    model_path: str | os.PathLike[str] | None = None,
-    scheduler: str = "ddim",
-    seed: int = 0,
-    oracle_shift: float = 0.0,
-    oracle_offset: int = 0,
-    oracle_scale: int = 1,
-    oracle_texture: str | None = None,
-    oracle_perturb: str = "targets",
-) -> DiffusionBackend:
-    """A backend from its spec: ``sd2-depth``, ``tiny`` or ``oracle:PATH`` (a textured reference mesh)."""
-    name, _, arg = spec.partition(":")
-    if name == "sd2-depth":
-        from engine.backends.sd2 import load_sd2_depth
-
-        return load_sd2_depth(model_path, device=device, scheduler=scheduler)
-    if name == "tiny":
-        from engine.backends.sd2 import load_tiny
-
-        return load_tiny(seed=seed, device=device, scheduler=scheduler)
-    if name == "oracle":
-        if not arg:
-            raise ValueError("model 'oracle' needs a reference mesh: oracle:PATH")
-        if scheduler != "ddim":
-            raise ValueError(f"the oracle runs with the ddim scheduler, got {scheduler!r}")
-        from engine.backends.oracle import OracleBackend
-        from engine.mesh import load_mesh
-
-        reference = load_mesh(arg)
-        if oracle_texture:
-            import numpy as np
-            from PIL import Image
-
-            reference = reference.with_texture(np.asarray(Image.open(oracle_texture).convert("RGBA")))
-        return OracleBackend(
-            reference,
-            scale_factor=oracle_scale,
-            color_shift=oracle_shift,
-            offset_px=oracle_offset,
-            device=device,
-        )
-    raise ValueError(f"model must be one of {MODELS} (oracle as oracle:PATH), got {spec!r}")
 
 
 def deterministic_cuda(device: str) -> bool:
@@ -71,44 +26,10 @@ def deterministic_cuda(device: str) -> bool:
     return True
 
 
-def load_images_backend(
-    spec: str,
-    *,
-    device: str = "cpu",
-    model_path: str | os.PathLike[str] | None = None,
-    t2i_model_path: str | os.PathLike[str] | None = None,
-    scheduler: str = "ddim",
-    seed: int = 0,
-) -> tuple[DiffusionBackend, list[str]]:
-    """The backend for Alg. 1 (consistent 2D diffusion) and its warnings. Alg. 1 has no geometry, so it
-    runs on a text-to-image SD 2.x model (SD 2.1 base, looked for in ``t2i_model_path``, then
-    MESHTEX_T2I_MODEL_PATH, then the Hugging Face cache); without one, ``sd2-depth`` with a flat depth map
-    (outside what it was trained on), and a warning saying so. ``tiny`` is the tiny text-to-image model."""
-    name = spec.partition(":")[0]
-    if name == "tiny":
-        from engine.backends.sd2 import load_tiny
-
-        return load_tiny(seed=seed, device=device, scheduler=scheduler, depth=False), []
-    if name != "sd2-depth":
-        raise ValueError(f"model must be sd2-depth or tiny for images (the oracle needs a mesh): {spec!r}")
-    from engine.backends.sd2 import ModelNotFoundError, load_sd2_depth, load_sd2_t2i
-
-    try:
-        return load_sd2_t2i(t2i_model_path, device=device, scheduler=scheduler), []
-    except ModelNotFoundError as exc:
-        backend = load_sd2_depth(model_path, device=device, scheduler=scheduler)
-        return backend, [
-            "no text-to-image SD 2.x model was found, so Alg. 1 ran on sd2-depth with a flat depth map, "
-            f"which it was not trained on: {exc.message}"
-        ]
-
-
 __all__ = [
     "MODELS",
     "DiffusionBackend",
     "ViewSet",
     "depth_condition",
     "deterministic_cuda",
-    "load_backend",
-    "load_images_backend",
 ]

@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 
 from engine.backends.base import DiffusionBackend, ViewSet
-from engine.mesh import Mesh
+from engine.meshdata import Mesh
 
 BACKGROUND = 0.5
 
@@ -66,8 +66,8 @@ class OracleBackend(DiffusionBackend):
 
     def prepare(self, views: ViewSet) -> None:
         """Render the reference at the views (image resolution) and keep the encoded x0 targets."""
-        from engine.raster import rasterize
-        from engine.render import material_colors
+        from engine.geometry.raster import rasterize
+        from engine.geometry.render import material_colors
 
         res = views.latent_resolution * self.vae_scale_factor
         prompts = list(views.prompts) or [""] * len(views.cameras)

@@ -27,8 +27,8 @@ from engine.meshdata import MeshLimits
 log = logging.getLogger("meshtex.api")
 
 # what a child imports once, in the fork server, rather than on every upload
-PRELOAD = ("engine.mesh", "engine.obj", "engine.scene", "engine.gltf_io", "trimesh", "pygltflib")
-TARGET = "engine.mesh:load_mesh"
+PRELOAD = ("engine.io.mesh", "engine.io.obj", "engine.io.scene", "engine.io.gltf_io", "trimesh", "pygltflib")
+TARGET = "engine.io.mesh:load_mesh"
 MAX_MESSAGE = 2000
 MAX_CHOICES = 1 << 20  # the materials' (index, name) pairs an ok answer carries, as JSON
 
@@ -54,7 +54,7 @@ class ParseOutcome:
     message: str = ""
 
     def material_choices(self) -> list[tuple[int, str]] | None:
-        """An ok parse's materials, (index, name), as ``engine.mesh.material_choices`` gives them; None
+        """An ok parse's materials, (index, name), as ``engine.io.mesh.material_choices`` gives them; None
         when the reader did not say (a list cut at MAX_CHOICES: the worker checks the selection)."""
         if self.status != "ok" or not self.message:
             return None
@@ -87,7 +87,8 @@ def _child(conn, target: str, path: str, mesh_limits: MeshLimits, limits: ParseL
     import resource
 
     from engine.errors import MeshError
-    from engine.mesh import Mesh, material_choices
+    from engine.io.mesh import material_choices
+    from engine.meshdata import Mesh
 
     try:
         resource.setrlimit(resource.RLIMIT_CORE, (0, 0))  # a crash leaves no core file behind

@@ -20,7 +20,8 @@ def _progress(stage: str, step: int, total: int) -> None:
 
 
 def cmd_rebake(args: argparse.Namespace) -> int:
-    from engine.mesh import MeshLimits, load_mesh
+    from engine.io.mesh import load_mesh
+    from engine.meshdata import MeshLimits
 
     source = load_mesh(args.source, limits=MeshLimits(max_faces=args.max_faces))
     if args.texture:
@@ -34,9 +35,9 @@ def cmd_rebake(args: argparse.Namespace) -> int:
 
 
 def _rebake_and_write(source, args: argparse.Namespace) -> int:
-    from engine.export import atomic_write, png_bytes
-    from engine.raster import GLContext
-    from engine.rebake import RebakeOptions, comparison_image, rebake, write_outputs
+    from engine.geometry.raster import GLContext
+    from engine.io.export import atomic_write, png_bytes
+    from engine.pipeline.rebake import RebakeOptions, comparison_image, rebake, write_outputs
 
     glctx = GLContext.create()
     opts = RebakeOptions(
@@ -63,7 +64,8 @@ def _rebake_and_write(source, args: argparse.Namespace) -> int:
 
 
 def _backend(args: argparse.Namespace, scheduler: str):
-    from engine.backends import deterministic_cuda, load_backend
+    from engine.backends import deterministic_cuda
+    from engine.pipeline.job import load_backend
 
     deterministic_cuda(args.device)
     return load_backend(
@@ -80,10 +82,10 @@ def _backend(args: argparse.Namespace, scheduler: str):
 
 
 def cmd_texture(args: argparse.Namespace) -> int:
-    from engine.chunks import MemoryBudget
-    from engine.mesh import MeshLimits, load_mesh
-    from engine.raster import GLContext
-    from engine.texture import texture_mesh, write_outputs
+    from engine.geometry.raster import GLContext
+    from engine.io.mesh import load_mesh
+    from engine.meshdata import MeshLimits
+    from engine.pipeline.job import run_texture_job
 
     params = TextureParams(**param_values(args, TextureParams))
     mesh = load_mesh(args.mesh, limits=MeshLimits(max_faces=args.max_faces))
@@ -95,14 +97,19 @@ def cmd_texture(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
     backend = _backend(args, params.scheduler)
-    memory = MemoryBudget.for_device(backend.device, args.memory_budget)
     bar = ProgressBar()
     start = time.perf_counter()
     try:
-        result = texture_mesh(mesh, params, backend=backend, glctx=glctx, progress=bar, memory=memory)
-        bar("export", 0, 1)
-        write_outputs(glctx, result, args.out, mesh_name=Path(args.mesh).name)
-        bar("export", 1, 1)
+        result, _ = run_texture_job(
+            mesh,
+            params,
+            backend=backend,
+            glctx=glctx,
+            out_dir=args.out,
+            mesh_name=Path(args.mesh).name,
+            memory_budget=args.memory_budget,
+            progress=bar,
+        )
     finally:
         bar.close()
     m = result.metrics
@@ -126,9 +133,9 @@ def cmd_images(args: argparse.Namespace) -> int:
     import torch
     from PIL import Image
 
-    from engine.export import atomic_write, png_bytes
-    from engine.images import center_crop_mask, consistent_images
-    from engine.render import grid, tensor_to_image
+    from engine.geometry.render import grid, tensor_to_image
+    from engine.io.export import atomic_write, png_bytes
+    from engine.pipeline.images import center_crop_mask, consistent_images
 
     params = ImagesParams(**param_values(args, ImagesParams))
     if args.mask is not None and args.center_crop is not None:
@@ -138,7 +145,8 @@ def cmd_images(args: argparse.Namespace) -> int:
         mask = torch.from_numpy(np.asarray(img) > 127)
     else:
         mask = center_crop_mask(params.resolution, params.crop())
-    from engine.backends import deterministic_cuda, load_images_backend
+    from engine.backends import deterministic_cuda
+    from engine.pipeline.job import load_images_backend
 
     deterministic_cuda(args.device)
     backend, warnings = load_images_backend(
@@ -229,11 +237,12 @@ def cmd_render(args: argparse.Namespace) -> int:
     import numpy as np
     from PIL import Image
 
-    from engine.cameras import make_cameras
-    from engine.export import atomic_write, png_bytes
-    from engine.mesh import MeshLimits, load_mesh
-    from engine.raster import GLContext
-    from engine.render import grid, render_textured
+    from engine.geometry.cameras import make_cameras
+    from engine.geometry.raster import GLContext
+    from engine.geometry.render import grid, render_textured
+    from engine.io.export import atomic_write, png_bytes
+    from engine.io.mesh import load_mesh
+    from engine.meshdata import MeshLimits
 
     mesh = load_mesh(args.mesh, limits=MeshLimits(max_faces=args.max_faces))
     if args.texture:
@@ -254,7 +263,7 @@ def cmd_render(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from engine.samples import torus
+    from engine.io.samples import torus
 
     return _rebake_and_write(torus(), args)
 
@@ -262,8 +271,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def cmd_sample(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from engine.export import atomic_write, glb_bytes
-    from engine.samples import torus
+    from engine.io.export import atomic_write, glb_bytes
+    from engine.io.samples import torus
 
     mesh = torus()
     image = mesh.materials[0].image
@@ -304,7 +313,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
     import redis as redis_lib
 
     from service.domain.settings import Settings
-    from worker import runner
+    from worker import context, runner
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     settings = Settings()
@@ -319,7 +328,7 @@ def cmd_worker(args: argparse.Namespace) -> int:
         stop.set()
         import time as _t
 
-        for ctx in runner.contexts():
+        for ctx in context.contexts():
             ctx.shutdown_deadline = _t.time() + settings.shutdown_grace_s
 
     queues = worker_queues(settings, args.queues)

@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from engine.export import glb_bytes
-from engine.samples import torus
+from engine.io.export import glb_bytes
+from engine.io.samples import torus
 from service.domain.settings import hash_key
 from service.testing.harness import service_env, start_api
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from engine.mesh import Mesh
+from engine.meshdata import Mesh
 
 
 def write_obj_bundle(mesh: Mesh, folder: Path, stem: str = "model", texture_name: str = "tex.png") -> Path:
@@ -73,7 +73,7 @@ def _ramp_png(color, path: Path) -> None:
 def write_two_slot_obj(folder: Path) -> Path:
     """Two tori, each its own object, group and material, each with its own 0..1 UV layout; the MTL
     has a normal map and specular values besides map_Kd. Returns the OBJ's path in ``folder``."""
-    from engine.samples import torus
+    from engine.io.samples import torus
 
     lines, offset = ["# two slots", "mtllib parts.mtl"], 0
     for name, group, material, shift in (("body", "shell", "paint", 0.0), ("wheel", "rim", "rubber", 2.5)):

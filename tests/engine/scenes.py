@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from engine.samples import torus
+from engine.io.samples import torus
 
 
 def _png(color: tuple[int, int, int], size: int = 16) -> bytes:

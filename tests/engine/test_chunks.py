@@ -9,11 +9,11 @@ import pytest
 import torch
 
 from engine.backends.oracle import OracleBackend
-from engine.backends.sd2 import load_tiny
+from engine.backends.tiny import load_tiny
 from engine.chunks import Chunker, HostProbe, MemoryBudget, MemoryProbe, slices
-from engine.params import parse_memory
-from engine.samples import torus
-from engine.texture import TextureParams, texture_mesh
+from engine.io.samples import torus
+from engine.params import TextureParams, parse_memory
+from engine.pipeline.texture import texture_mesh
 
 FAST = {
     "steps": 3,
@@ -82,10 +82,11 @@ def test_one_view_at_a_time_gives_the_all_views_result_with_tiny(glctx, donut):
 
 def _inversion_inputs(glctx, donut):
     """tiny, the texels of 4 views at 64², random latents and their decodes."""
-    from engine.cameras import make_cameras
-    from engine.project import view_weights
-    from engine.raster import rasterize
-    from engine.texture import ViewTexels, decode_views
+    from engine.geometry.cameras import make_cameras
+    from engine.geometry.project import view_weights
+    from engine.geometry.raster import rasterize
+    from engine.pipeline.diffusion import decode_views
+    from engine.pipeline.inversion import ViewTexels
 
     tiny = load_tiny(seed=0)
     buf = rasterize(glctx, donut.normalized_vertices(), donut.faces, make_cameras(4), 64, uv=donut.uv)
@@ -96,7 +97,8 @@ def _inversion_inputs(glctx, donut):
 
 def test_one_pass_gradient_in_chunks_equals_the_whole_batch(glctx, donut):
     """The inversion's gradient is a sum over views: chunking changes only the float rounding."""
-    from engine.texture import decode_views, inversion_pass
+    from engine.pipeline.diffusion import decode_views
+    from engine.pipeline.inversion import inversion_pass
 
     tiny, texels, latents, initial = _inversion_inputs(glctx, donut)
     cpu = torch.device("cpu")
@@ -124,7 +126,7 @@ def test_inversion_in_chunks_of_one_view_follows_all_views_at_once(glctx, donut)
     float32 rounding (~1e-7 relative) can flip single entries by a step of ``lr``: the latents agree
     far closer than lr on average and within a few steps at the worst entry. (In fp16 on CUDA the
     same holds with fp16's rounding; the exact check is one pass's gradient, above.)"""
-    from engine.texture import gan_inversion
+    from engine.pipeline.inversion import gan_inversion
 
     tiny, texels, latents, initial = _inversion_inputs(glctx, donut)
     out = {}
@@ -300,13 +302,14 @@ def test_chunks_keep_each_views_identity_with_the_oracle(glctx, donut):
 
 
 def test_fresh_and_previous_iteration_averages_both_reduce_the_spread(glctx, donut):
-    from engine.texture import ViewTexels, decode_views, gan_inversion
+    from engine.pipeline.diffusion import decode_views
+    from engine.pipeline.inversion import ViewTexels, gan_inversion
 
     backend = OracleBackend(donut, color_shift=0.08, perturb="decoder")
     result = _run(glctx, backend, donut, invert=False)
-    from engine.cameras import make_cameras
-    from engine.project import view_weights
-    from engine.raster import rasterize
+    from engine.geometry.cameras import make_cameras
+    from engine.geometry.project import view_weights
+    from engine.geometry.raster import rasterize
 
     cams = make_cameras(4)
     buf = rasterize(glctx, donut.normalized_vertices(), donut.faces, cams, 64, uv=donut.uv)
@@ -370,7 +373,7 @@ def test_memory_sizes_parse_with_units_and_refuse_nonsense():
 
 
 def test_an_inversion_that_overflows_keeps_its_last_finite_latents(glctx, donut):
-    from engine.texture import gan_inversion
+    from engine.pipeline.inversion import gan_inversion
 
     tiny, texels, latents, initial = _inversion_inputs(glctx, donut)
     decode, calls = tiny.decode, []

@@ -8,10 +8,12 @@ import pytest
 import torch
 
 from engine.backends import deterministic_cuda
-from engine.backends.sd2 import load_sd2_depth, load_tiny, save_tiny_pipeline
+from engine.backends.sd2 import load_sd2_depth
+from engine.backends.tiny import load_tiny, save_tiny_pipeline
 from engine.chunks import CudaProbe, MemoryBudget
-from engine.samples import torus
-from engine.texture import TextureParams, texture_mesh
+from engine.io.samples import torus
+from engine.params import TextureParams
+from engine.pipeline.texture import texture_mesh
 
 pytestmark = pytest.mark.gpu
 SMALL = {
@@ -27,7 +29,7 @@ SMALL = {
 
 @pytest.fixture(scope="module")
 def gpu_gl():
-    from engine.raster import GLContext
+    from engine.geometry.raster import GLContext
 
     ctx = GLContext.create(device="cuda")
     yield ctx

@@ -19,8 +19,8 @@ import time
 import pytest
 import yaml
 
-from engine.export import glb_bytes
-from engine.samples import rough_torus
+from engine.io.export import glb_bytes
+from engine.io.samples import rough_torus
 from service.domain.settings import hash_key
 from service.testing.harness import ROOT, Hold, Proc, free_port, wait_http
 from service.testing.s3server import s3_server

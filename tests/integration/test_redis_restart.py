@@ -8,8 +8,8 @@ import time
 
 import pytest
 
-from engine.export import glb_bytes
-from engine.samples import torus
+from engine.io.export import glb_bytes
+from engine.io.samples import torus
 from service.domain.settings import hash_key
 from service.testing.harness import Hold, Proc, RedisServer, free_port, service_env, wait_http, wait_until
 from service.testing.stack import FAST

@@ -9,8 +9,8 @@ import time
 import httpx
 import pytest
 
-from engine.export import glb_bytes
-from engine.samples import torus
+from engine.io.export import glb_bytes
+from engine.io.samples import torus
 from service.testing.harness import TERMINAL, wait_job
 from service.testing.stack import FAST
 from tests.integration.conftest import client
@@ -145,9 +145,9 @@ def test_submit_command_follows_and_downloads(api, workers, glb, tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout.strip().splitlines()[-1])["status"] == "succeeded"
     assert (out / "model.glb").read_bytes()[:4] == b"glTF"
-    from engine.scene import _glb_parts
+    from engine.io.scene import glb_parts
 
-    doc = json.loads(_glb_parts((out / "model.glb").read_bytes())[0])  # the prompt and a variant
+    doc = json.loads(glb_parts((out / "model.glb").read_bytes())[0])  # the prompt and a variant
     assert [v["name"] for v in doc["extensions"]["KHR_materials_variants"]["variants"]] == ["default", "wood"]
     assert (out / "texture_wood.png").read_bytes()[:4] == b"\x89PNG"
     assert "diffuse:" in proc.stderr and "|" in proc.stderr  # the tqdm bar from the event stream

@@ -12,7 +12,7 @@ from service.domain.settings import Settings
 from service.domain.store import JobStore
 from tests.service.domain.test_queue import _running_job
 from worker import tasks
-from worker.runner import WorkerContext
+from worker.context import WorkerContext
 
 
 class Clock:
@@ -78,6 +78,35 @@ def test_finished_stages_teach_their_model_its_seconds_per_unit(ctx, monkeypatch
     other = tasks._Reporter(ctx, ctx.store.get(job_id), clock())
     other.plan("sd2-depth", {"diffuse": 10.0})
     assert other.expected("diffuse") == pytest.approx(10 * old)
+
+
+def test_a_stage_that_comes_back_for_each_look_counts_its_whole_time(ctx, monkeypatch):
+    """A job with two looks runs invert then bake once per look: the second stretch of a stage goes on
+    from the first (its ETA, what is left of the later stages) and its rate is learnt from both."""
+    clock = Clock()
+    monkeypatch.setattr(tasks.time, "monotonic", clock)
+    job_id = _running_job(ctx.store, attempts=1, worker="w")
+    report = tasks._Reporter(ctx, ctx.store.get(job_id), clock())
+    report.plan("tiny", {"load": 1.0, "invert": 10.0, "bake": 2.0, "export": 1.0})
+    report("invert", 0, 20)
+    clock.t += 10.0
+    report("invert", 10, 20)
+    report("bake", 0, 2)
+    clock.t += 1.0
+    report("bake", 1, 2)
+    report("invert", 10, 20)  # the second look: 10 s spent on half the steps
+    later = report.expected("bake") * 0.5 + report.expected("export")
+    assert report.eta("invert", 10, 20, clock()) == pytest.approx(10.0 + later)
+    clock.t += 10.0
+    report("invert", 20, 20)
+    report("bake", 1, 2)
+    clock.t += 1.0
+    report("bake", 2, 2)
+    report("export", 0, 1)
+    assert report.stage_seconds["invert"] == pytest.approx(20.0)
+    stored = float(ctx.redis.hget(ctx.store.k_stage_rates("tiny"), "invert"))
+    old = tasks.DEFAULT_STAGE_RATES["invert"]
+    assert stored == pytest.approx(tasks.RATE_MEMORY * old + (1 - tasks.RATE_MEMORY) * 20.0 / 10.0)
 
 
 def test_default_quality_is_draft_for_tiny_unless_configured(ctx):

@@ -6,8 +6,8 @@ from __future__ import annotations
 import fakeredis
 import pytest
 
-from engine.export import glb_bytes
-from engine.samples import torus
+from engine.io.export import glb_bytes
+from engine.io.samples import torus
 from service.domain.queue import enqueue_or_fail, reap_lost_jobs, rq_queue
 from service.domain.settings import Settings
 from service.domain.store import JobStore, now

@@ -5,17 +5,14 @@ from __future__ import annotations
 import json
 import logging
 import re
-from collections.abc import Iterator
-from contextlib import contextmanager, suppress
+from contextlib import suppress
 from pathlib import Path
 from typing import Annotated
 
 from fastapi import APIRouter, Header, Query, Request
 from fastapi.responses import JSONResponse, Response
-from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
-from engine.errors import MaterialSelectionError
 from service.api import metrics as prom
 from service.api.deps import (
     CURSOR_PATTERN,
@@ -32,8 +29,8 @@ from service.api.deps import (
 from service.api.problems import (
     ProblemError,
 )
-from service.api.uploads import BadUpload, ParsedUpload, UploadTooLarge, parse_upload
-from service.api.validation import MeshParser
+from service.api.submission import create_job_body, read_submission, submit_job, too_many_active
+from service.api.uploads import BadUpload, UploadTooLarge, parse_upload
 from service.domain.jobview import public_dict
 from service.domain.queue import (
     end_job,
@@ -41,45 +38,18 @@ from service.domain.queue import (
     remove_from_queue,
 )
 from service.domain.schemas import (
-    EVENTS,
-    ImagesJobParams,
     JobList,
     JobPublic,
     Problem,
     Status,
-    TextureJobParams,
 )
-from service.domain.settings import Settings
 from service.domain.storage import StorageError
 from service.domain.store import JobStore, new_job_id, now
-from service.domain.submit import (
-    Accepted,
-    IdempotencyKeyReused,
-    IdempotentJobGone,
-    QueueUnavailable,
-    StoredInput,
-    Submission,
-    TooManyActiveJobs,
-    submit,
-)
-from service.domain.webhooks import WebhookURLError, check_webhook_url
 
 log = logging.getLogger("meshtex")
-MAX_WEBHOOK_URL = 2048
 
 
 router = APIRouter(prefix="/v1")
-
-MESH_MEDIA_TYPES = (
-    "model/gltf-binary",
-    "model/gltf+json",
-    "model/obj",
-    "model/stl",
-    "model/x-ply",
-    "model/x-off",
-    "application/zip",
-)
-MASK_MEDIA_TYPES = ("image/png", "image/jpeg")
 
 
 def _job_links() -> dict:
@@ -92,85 +62,6 @@ def _job_links() -> dict:
     }
     by_id = {"job_id": "$response.body#/id"}
     return {name: {"operationId": op, "parameters": by_id} for name, op in ops.items()}
-
-
-def _create_job_body() -> dict:
-    """The multipart body of POST /v1/jobs: ``params`` is a JSON part whose schema depends on ``kind``."""
-    events = "|".join(EVENTS)
-    return {
-        "required": True,
-        "content": {
-            "multipart/form-data": {
-                "schema": {
-                    "type": "object",
-                    # open on purpose: the server ignores text parts it does not name (as form posts
-                    # that carry a client's own fields expect); only a second file part is refused
-                    "description": "Other text parts are ignored; one file part only, `file` or `mask` "
-                    "(400 bad_upload otherwise).",
-                    "required": ["params"],
-                    "properties": {
-                        "kind": {"type": "string", "enum": ["texture", "images"], "default": "texture"},
-                        "params": {
-                            "description": "JSON: TextureJobParams (kind texture) or ImagesJobParams",
-                            "anyOf": [
-                                {"$ref": "#/components/schemas/TextureJobParams"},
-                                {"$ref": "#/components/schemas/ImagesJobParams"},
-                            ],
-                        },
-                        "file": {
-                            "type": "string",
-                            "format": "binary",
-                            "description": "texture: the mesh (OBJ, a .zip bundle, GLB or glTF, PLY, "
-                            "STL, OFF), within the server's limits on bytes, faces, parts and image pixels",
-                        },
-                        "mask": {
-                            "type": "string",
-                            "format": "binary",
-                            "description": "images: an optional PNG or JPEG mask of at least 8 x 8 pixels "
-                            "(white is the shared region), within the image pixel limit",
-                        },
-                        "webhook_url": {
-                            "type": "string",
-                            "format": "uri",
-                            "pattern": "^https?://",
-                            "maxLength": MAX_WEBHOOK_URL,
-                            "description": "an http(s) URL whose host resolves only to public addresses "
-                            "(or is on the server's allow list); 422 webhook_url_forbidden otherwise",
-                        },
-                        "webhook_events": {
-                            "type": "string",
-                            "pattern": f"^({events})(,({events}))*$",
-                            "default": "terminal",
-                            "description": "comma-separated: " + ",".join(EVENTS),
-                        },
-                    },
-                    "oneOf": [
-                        {
-                            "properties": {
-                                "kind": {"const": "texture"},
-                                "params": {"$ref": "#/components/schemas/TextureJobParams"},
-                                "mask": False,
-                            },
-                            "required": ["file"],
-                        },
-                        {
-                            "properties": {
-                                "kind": {"const": "images"},
-                                "params": {"$ref": "#/components/schemas/ImagesJobParams"},
-                                "file": False,
-                            },
-                            "required": ["kind"],
-                        },
-                    ],
-                },
-                "encoding": {
-                    "params": {"contentType": "application/json"},
-                    "file": {"contentType": ", ".join(MESH_MEDIA_TYPES)},
-                    "mask": {"contentType": ", ".join(MASK_MEDIA_TYPES)},
-                },
-            }
-        },
-    }
 
 
 @router.post(
@@ -206,7 +97,7 @@ def _create_job_body() -> dict:
             )
         },
     },
-    openapi_extra={"requestBody": _create_job_body()},
+    openapi_extra={"requestBody": create_job_body()},
 )
 async def create_job(
     request: Request,
@@ -225,7 +116,7 @@ async def create_job(
             headers={"Retry-After": str(retry)},
         )
     if await run_in_threadpool(store.active_count, who.owner) >= settings.max_active_jobs_per_key:
-        raise _too_many_active(settings)  # before a byte is read
+        raise too_many_active(settings)  # before a byte is read
     job_id = new_job_id()
     await run_in_threadpool(store.mark_upload, job_id)  # the sweeper leaves an upload in flight alone
     spools: list[Path] = []
@@ -241,9 +132,9 @@ async def create_job(
             await run_in_threadpool(storage.delete_prefix, f"jobs/{job_id}")
             raise ProblemError(400, "bad_upload", str(exc)) from None
         try:
-            submission = await _read_submission(request, settings, form, job_id, who.owner)
+            submission = await read_submission(request, settings, form, job_id, who.owner)
             accepted = await run_in_threadpool(
-                _submit, store, settings, who.owner, job_id, submission, idempotency_key
+                submit_job, store, settings, who.owner, job_id, submission, idempotency_key
             )
         except BaseException:  # not accepted: its upload goes (an accepted job keeps it, come what may)
             with suppress(StorageError):
@@ -261,320 +152,6 @@ async def create_job(
         for spool in spools:  # the local copies for validation go on every path
             spool.unlink(missing_ok=True)
         await run_in_threadpool(store.unmark_upload, job_id)
-
-
-def _too_many_active(settings: Settings) -> ProblemError:
-    return ProblemError(
-        429,
-        "too_many_active_jobs",
-        f"at most {settings.max_active_jobs_per_key} queued or running jobs per key",
-        headers={"Retry-After": "30"},
-    )
-
-
-def _submit(
-    store: JobStore,
-    settings: Settings,
-    owner: str,
-    job_id: str,
-    submission: Submission,
-    idempotency_key: str | None,
-) -> Accepted:
-    """The domain's :func:`submit`, its refusals as problems."""
-    try:
-        return submit(
-            store,
-            queue_name=settings.queue_name,
-            prep_queue_name=settings.prep_queue_name,
-            owner=owner,
-            job_id=job_id,
-            submission=submission,
-            max_active=settings.max_active_jobs_per_key,
-            idempotency_key=idempotency_key,
-        )
-    except TooManyActiveJobs:
-        raise _too_many_active(settings) from None
-    except IdempotencyKeyReused as exc:
-        raise ProblemError(422, exc.code, exc.message) from None
-    except IdempotentJobGone as exc:
-        raise ProblemError(409, exc.code, exc.message) from None
-    except QueueUnavailable as exc:
-        raise ProblemError(503, exc.code, exc.message, headers={"Retry-After": "5"}) from None
-
-
-async def _read_submission(
-    request: Request, settings: Settings, form: ParsedUpload, job_id: str, owner: str
-) -> Submission:
-    """The job the form asks for, checked: its params, webhook, and the file or mask it carries."""
-    from engine.mesh import sniff_format
-
-    kind = form.fields.get("kind", "texture")
-    if kind not in ("texture", "images"):
-        raise ProblemError(
-            422,
-            "invalid_request",
-            f"kind must be 'texture' or 'images', got {kind[:40]!r}",
-            errors=[{"field": "kind", "message": "texture or images"}],
-        )
-    raw = form.fields.get("params")
-    if raw is None:
-        raise ProblemError(
-            422,
-            "invalid_request",
-            "the params part is missing",
-            errors=[{"field": "params", "message": "required"}],
-        )
-    try:
-        model = (TextureJobParams if kind == "texture" else ImagesJobParams).model_validate_json(raw)
-    except ValidationError as exc:
-        errors = [
-            {
-                "field": "params." + ".".join(str(p) for p in e["loc"]) if e["loc"] else "params",
-                "message": e["msg"],
-                "type": e["type"],
-            }
-            for e in exc.errors()
-        ]
-        code = "invalid_params"
-        if any(e["type"] == "duplicate_variant_names" for e in errors):
-            code = "duplicate_variant_names"  # a rule the schema cannot state: a code of its own
-        raise ProblemError(422, code, "the params are not valid", errors=errors) from None
-    if kind == "texture" and len(model.look_specs()) > settings.max_variants:
-        looks = len(model.look_specs())
-        raise ProblemError(
-            422,
-            "too_many_variants",
-            f"the job has {looks} looks (its prompt and variants); this server takes at most "
-            f"{settings.max_variants} in one job (MESHTEX_MAX_VARIANTS)",
-            errors=[{"field": "params.variants", "message": f"at most {settings.max_variants} looks"}],
-        )
-    webhook_url = form.fields.get("webhook_url") or None
-    if webhook_url and len(webhook_url) > MAX_WEBHOOK_URL:
-        raise ProblemError(
-            422,
-            "invalid_request",
-            f"webhook_url is {len(webhook_url)} characters; at most {MAX_WEBHOOK_URL} are allowed",
-            errors=[{"field": "webhook_url", "message": "too long"}],
-        )
-    events = [e.strip() for e in (form.fields.get("webhook_events") or "terminal").split(",") if e.strip()]
-    if any(e not in EVENTS for e in events):
-        raise ProblemError(
-            422,
-            "invalid_request",
-            f"webhook_events must be among {EVENTS}",
-            errors=[{"field": "webhook_events", "message": "unknown event"}],
-        )
-    if webhook_url:
-        try:
-            await run_in_threadpool(check_webhook_url, webhook_url, settings.webhook_hosts)
-        except WebhookURLError as exc:
-            raise ProblemError(
-                422, "webhook_url_forbidden", str(exc), errors=[{"field": "webhook_url", "message": str(exc)}]
-            ) from None
-        if settings.secret_for(owner) is None:  # deliveries are never sent unsigned
-            raise ProblemError(
-                422,
-                "webhook_unsigned",
-                "this server has no webhook signing secret for your key, and it sends no unsigned "
-                "deliveries: its operator sets MESHTEX_WEBHOOK_SECRET (or MESHTEX_WEBHOOK_SECRETS per key; "
-                "`meshtex webhook-secret` prints a new one)",
-                errors=[{"field": "webhook_url", "message": "no signing secret on the server"}],
-            )
-
-    upload = form.files[0] if form.files else None
-    if kind == "texture":
-        if upload is None or upload.field != "file":
-            raise ProblemError(
-                422,
-                "invalid_request",
-                "a mesh file part named 'file' is required",
-                errors=[{"field": "file", "message": "required"}],
-            )
-        if upload.size == 0 or (upload.size <= len(upload.head) and not upload.head.strip()):
-            raise ProblemError(  # the same answer as any other file without faces
-                422,
-                "no_faces",
-                "the uploaded file is empty: it has no faces",
-                errors=[{"field": "file", "message": "empty"}],
-            )
-        if sniff_format(upload.head, upload.size) is None:
-            raise ProblemError(
-                415,
-                "unsupported_media_type",
-                "the file is not a mesh this service reads (OBJ, zip bundle, GLB/glTF, PLY, STL, OFF)",
-                errors=[{"field": "file", "message": "unknown format"}],
-            )
-        with _validation_slot(request, settings, owner):
-            choices = await _validate_mesh(upload.spool, settings, request.app.state.parser, job_id)
-        if model.materials is not None and choices is not None:
-            _check_materials(model.materials, choices)
-    elif upload is not None:
-        if upload.field != "mask":
-            raise ProblemError(
-                422,
-                "invalid_request",
-                "an images job takes no mesh; its optional mask goes in a part named 'mask'",
-                errors=[{"field": upload.field, "message": "not for images jobs"}],
-            )
-        with _validation_slot(request, settings, owner):
-            await _validate_mask(upload.spool, model.resolution, settings.max_image_pixels)
-
-    return Submission(
-        kind=kind,
-        params=model,
-        input=StoredInput(upload.filename, upload.key, upload.sha256) if upload else None,
-        webhook_url=webhook_url,
-        webhook_events=tuple(events),
-    )
-
-
-@contextmanager
-def _validation_slot(request: Request, settings: Settings, owner: str) -> Iterator[None]:
-    """One of the API's validation slots for ``owner`` while an upload is read, or a refusal: 429 when
-    the key has its share running, 503 when the process has all of its own running."""
-    slots = request.app.state.validations
-    release = slots.acquire(owner)
-    if release is None:
-        if slots.full():
-            raise ProblemError(
-                503,
-                "validation_busy",
-                f"the server is reading {settings.max_validations} uploads already (MESHTEX_MAX_VALIDATIONS)",
-                headers={"Retry-After": "5"},
-            )
-        raise ProblemError(
-            429,
-            "too_many_validations",
-            f"at most {settings.max_validations_per_key} uploads of a key are read at once "
-            "(MESHTEX_MAX_VALIDATIONS_PER_KEY)",
-            headers={"Retry-After": "5"},
-        )
-    try:
-        yield
-    finally:
-        release()
-
-
-async def _validate_mask(path, resolution: int, max_pixels: int) -> None:
-    """An images job's optional file part is its mask: a PNG or JPEG (white = the shared region),
-    decoded here under the pixel cap (a truncated or oversized image is refused before it is queued)."""
-
-    def check() -> None:
-        from PIL import Image, UnidentifiedImageError
-
-        try:
-            with Image.open(path) as im:
-                if im.format not in ("PNG", "JPEG") or min(im.size) < 8:
-                    raise ValueError(f"a {im.format} image of {im.size[0]} x {im.size[1]} pixels")
-                if im.size[0] * im.size[1] > max_pixels:
-                    raise ProblemError(
-                        413,
-                        "image_too_large",
-                        f"the mask is {im.size[0]} x {im.size[1]} pixels; the limit is {max_pixels} pixels",
-                        errors=[{"field": "file", "message": "too many pixels"}],
-                    )
-                im.load()
-        except ProblemError:
-            raise
-        except Image.DecompressionBombError:
-            raise ProblemError(
-                413,
-                "image_too_large",
-                f"the mask has more than {max_pixels} pixels",
-                errors=[{"field": "file", "message": "too many pixels"}],
-            ) from None
-        except ValueError as exc:
-            raise ProblemError(
-                415,
-                "unsupported_media_type",
-                f"the mask must be a PNG or JPEG of at least 8 x 8 pixels, not {exc}",
-                errors=[{"field": "file", "message": "not a PNG or JPEG"}],
-            ) from None
-        except (UnidentifiedImageError, OSError, SyntaxError) as exc:
-            raise ProblemError(
-                415,
-                "unsupported_media_type",
-                f"the mask must be a PNG or JPEG image; it cannot be decoded ({type(exc).__name__})",
-                errors=[{"field": "file", "message": "not an image"}],
-            ) from None
-
-    await run_in_threadpool(check)
-
-
-def _check_materials(selection, choices: list[tuple[int, str]]) -> None:
-    """422 ``unknown_material`` (listing the file's materials) or ``empty_selection``."""
-    from engine.mesh import select_materials
-
-    try:
-        picked = select_materials(choices, selection)
-    except MaterialSelectionError as exc:
-        raise ProblemError(
-            422,
-            exc.code,
-            exc.message,
-            errors=[{"field": "params.materials", "message": "not in the file"}],
-            materials=[{"index": i, "name": n} for i, n in choices],
-        ) from None
-    if not picked:
-        raise ProblemError(
-            422,
-            "empty_selection",
-            "materials selects no material of the file",
-            errors=[{"field": "params.materials", "message": "selects nothing"}],
-            materials=[{"index": i, "name": n} for i, n in choices],
-        )
-
-
-async def _validate_mesh(
-    path, settings: Settings, parser: MeshParser, job_id: str
-) -> list[tuple[int, str]] | None:
-    """Load the geometry (no texture is decoded here) under the limits, in a child process with its own
-    memory and time limits (:mod:`service.api.validation`); every failure is a 4xx. Returns the mesh's
-    materials, (index, name), for a ``materials`` selection (None: not known here)."""
-    limits = settings.mesh_limits(textures=False)
-    outcome = await run_in_threadpool(parser.parse, path, limits)
-    if outcome.status == "ok":
-        return outcome.material_choices()
-    if outcome.status == "unavailable":
-        raise ProblemError(
-            503,
-            "validation_busy",
-            "the server cannot start the reader of uploads now; try again",
-            headers={"Retry-After": "5"},
-        )
-    ended = {  # a read that ended other than in the reader's own refusal: (status, code, detail, short)
-        "memory": (
-            413,
-            "file_too_large",
-            f"reading the mesh needs more than {settings.validation_memory} of memory (the server's "
-            "MESHTEX_VALIDATION_MEMORY); simplify the asset or ask for a higher limit",
-            "too large",
-        ),
-        "timeout": (
-            422,
-            "parse_timeout",
-            f"reading the mesh takes longer than the server allows ({settings.validation_timeout_s:g} s, "
-            "MESHTEX_VALIDATION_TIMEOUT_S)",
-            "too slow to read",
-        ),
-        "crashed": (422, "parse_error", "the mesh file cannot be read", "unreadable"),
-    }
-    if outcome.status in ended:
-        if outcome.status == "crashed":  # logged with the job, not shown
-            log.warning("job %s: the upload could not be read: %s", job_id, outcome.message)
-        status, code, detail, short = ended[outcome.status]
-        raise ProblemError(status, code, detail, errors=[{"field": "file", "message": short}])
-    too_big = ("too_many_faces", "too_many_parts", "file_too_large", "bundle_too_large", "image_too_large")
-    status = 413 if outcome.code in too_big else 422
-    raise_with = {  # the setting that sets each limit, for whoever runs the server
-        "too_many_faces": "MESHTEX_MAX_FACES",
-        "too_many_parts": "MESHTEX_MAX_PLACEMENTS",
-        "image_too_large": "MESHTEX_MAX_IMAGE_PIXELS",
-    }
-    detail = outcome.message
-    if outcome.code in raise_with and raise_with[outcome.code] not in detail:
-        detail += f" (the server's {raise_with[outcome.code]}; simplify the asset or ask for a higher limit)"
-    raise ProblemError(status, outcome.code, detail, errors=[{"field": "file", "message": outcome.message}])
 
 
 @router.get("/jobs", response_model=JobList, summary="The caller's jobs, newest first")

@@ -7,7 +7,7 @@ import ctypes
 import time
 from pathlib import Path
 
-from engine.mesh import load_mesh
+from engine.io.mesh import load_mesh
 
 
 def faulty_load_mesh(path, *, limits=None):

@@ -13,8 +13,8 @@ import pytest
 from PIL import Image
 
 from engine.errors import MeshError
-from engine.mesh import load_mesh
-from engine.samples import torus
+from engine.io.mesh import load_mesh
+from engine.io.samples import torus
 from service.testing.stack import FAST, auth, make_stack
 from tests.service.api.routes.test_jobs import assert_problem, post
 
@@ -144,7 +144,7 @@ def test_materials_sharing_one_big_texture_decode_nothing_in_the_api_and_it_once
 
 
 def test_a_texture_past_the_pixel_cap_is_refused_before_decoding(tmp_path):
-    from engine.mesh import MeshLimits
+    from engine.meshdata import MeshLimits
 
     path = tmp_path / "big.glb"
     path.write_bytes(_glb(nodes=1, image=_png(1024)))

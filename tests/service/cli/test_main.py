@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from engine.samples import torus
+from engine.io.samples import torus
 from tests.engine.meshfiles import write_obj_bundle, zip_folder
 
 ROOT = Path(__file__).resolve().parents[3]

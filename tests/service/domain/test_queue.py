@@ -149,7 +149,7 @@ def test_webhook_delivery_is_signed_and_retried(hook_server):
 def test_rq_failure_of_an_old_attempt_leaves_the_record_alone():
     from types import SimpleNamespace
 
-    from worker import runner
+    from worker import context
     from worker.tasks import on_rq_failure
 
     r = fakeredis.FakeStrictRedis()
@@ -157,7 +157,7 @@ def test_rq_failure_of_an_old_attempt_leaves_the_record_alone():
     job_id = _running_job(store, attempts=1)
     store.update(job_id, rq_id="current-attempt")
     ctx = SimpleNamespace(store=store)
-    runner._CONTEXTS[threading.get_ident()] = ctx
+    context.register(ctx)
     try:
         on_rq_failure(
             SimpleNamespace(args=[job_id], id="old-attempt"), r, RuntimeError, RuntimeError("x"), None
@@ -168,7 +168,7 @@ def test_rq_failure_of_an_old_attempt_leaves_the_record_alone():
         )
         assert store.get(job_id)["status"] == "failed"
     finally:
-        runner._CONTEXTS.pop(threading.get_ident(), None)
+        context.unregister()
 
 
 def _queued_record(store: JobStore, job_id: str) -> str:

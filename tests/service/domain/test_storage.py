@@ -77,8 +77,8 @@ def s3_stack(s3, tmp_path):
 
 
 def _glb() -> bytes:
-    from engine.export import glb_bytes
-    from engine.samples import torus
+    from engine.io.export import glb_bytes
+    from engine.io.samples import torus
 
     mesh = torus(segments=16, rings=8, texture_size=32)
     return glb_bytes(mesh, mesh.materials[0].image[..., :3])

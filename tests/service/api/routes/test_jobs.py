@@ -8,8 +8,8 @@ import time
 
 import pytest
 
-from engine.export import glb_bytes
-from engine.samples import torus
+from engine.io.export import glb_bytes
+from engine.io.samples import torus
 from service.testing.harness import wait_job
 from service.testing.stack import FAST, auth
 from tests.sse import parse_sse
@@ -232,7 +232,7 @@ def test_bad_input_is_a_4xx_problem(stack, glb, data, params, status, code):
 
 
 def test_a_draco_compressed_glb_is_refused_with_its_extension_named(stack):
-    from tests.engine.test_mesh import _glb_with
+    from tests.engine.io.test_mesh import _glb_with
 
     ext = "KHR_draco_mesh_compression"
     data = _glb_with({"extensionsUsed": [ext], "extensionsRequired": [ext]}, torus(segments=8, rings=4))
@@ -333,7 +333,7 @@ def test_a_body_that_is_not_multipart_is_400(stack):
 
 def test_shutdown_requeues_the_running_job_and_a_new_worker_finishes_it(tmp_path, glb):
     from service.testing.stack import make_stack
-    from worker import runner
+    from worker import context
 
     s = make_stack(tmp_path)
     try:
@@ -343,7 +343,7 @@ def test_shutdown_requeues_the_running_job_and_a_new_worker_finishes_it(tmp_path
         wait_for(s.client, job["id"], statuses=("running",), stage="diffuse")
         (ctx,) = [
             c
-            for c in runner.contexts()
+            for c in context.contexts()
             if c.store.r.connection_pool is not None
             and c.name in {w["name"] for w in s.app.state.store.live_workers()}
         ]
@@ -537,7 +537,7 @@ def test_each_job_gets_the_scheduler_it_asked_for(live, glb):
 
 @pytest.mark.slow  # about 7 s or more alone: the full tier
 def test_a_glb_scene_job_returns_the_scene_with_new_base_colours(live, tmp_path):
-    from engine.scene import _glb_parts
+    from engine.io.scene import glb_parts
     from tests.engine.scenes import write_scene_glb
 
     data = write_scene_glb(tmp_path / "scene.glb").read_bytes()
@@ -547,7 +547,7 @@ def test_a_glb_scene_job_returns_the_scene_with_new_base_colours(live, tmp_path)
     assert [m["name"] for m in done["metrics"]["materials"]] == ["paint", "rubber"]
     assert all(m["textured"] for m in done["metrics"]["materials"])
     out = live.client.get(done["artifacts"]["model.glb"], headers=auth("alice")).content
-    (json_in, blob_in), (json_out, blob_out) = _glb_parts(data), _glb_parts(out)
+    (json_in, blob_in), (json_out, blob_out) = glb_parts(data), glb_parts(out)
     doc_in, doc_out = json.loads(json_in), json.loads(json_out)
     assert doc_out["nodes"] == doc_in["nodes"] and doc_out["meshes"] == doc_in["meshes"]
     assert blob_out[: len(blob_in)] == blob_in and len(doc_out["images"]) == len(doc_in["images"]) + 2
@@ -621,7 +621,7 @@ def test_the_cli_prints_a_new_webhook_secret(capsys):
 
 @pytest.mark.slow  # about 7 s or more alone: the full tier
 def test_a_job_with_variants_returns_every_look_and_an_eta_for_them_all(live, tmp_path):
-    from engine.scene import _glb_parts
+    from engine.io.scene import glb_parts
     from tests.engine.scenes import write_scene_glb
 
     data = write_scene_glb(tmp_path / "scene.glb").read_bytes()
@@ -636,7 +636,7 @@ def test_a_job_with_variants_returns_every_look_and_an_eta_for_them_all(live, tm
     png = live.client.get(done["artifacts"]["texture_chrome.png"], headers=auth("alice"))
     assert png.status_code == 200 and png.headers["content-type"] == "image/png"
     out = live.client.get(done["artifacts"]["model.glb"], headers=auth("alice")).content
-    doc_in, doc_out = json.loads(_glb_parts(data)[0]), json.loads(_glb_parts(out)[0])
+    doc_in, doc_out = json.loads(glb_parts(data)[0]), json.loads(glb_parts(out)[0])
     assert [v["name"] for v in doc_out["extensions"]["KHR_materials_variants"]["variants"]] == [
         "red",
         "chrome",

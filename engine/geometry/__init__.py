@@ -1,0 +1,1 @@
+"""Cameras, rasterization (moderngl EGL), projection to and from texture space, UVs, the bake and renders."""

@@ -1,0 +1,421 @@
+"""Stage 9, export: GLB (glTF 2.0, PBR baseColorTexture as an sRGB PNG), an OBJ+MTL+PNG zip, PNGs.
+
+Outputs keep the input's coordinates and face order; vertices are those of the UV layout (split at
+seams, as glTF needs one UV per vertex).
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from engine.geometry.render import tensor_to_image
+from engine.meshdata import Mesh
+
+
+def texture_image(texture: torch.Tensor | np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 from a (3, T, T) float tensor in [0, 1] (or pass an image through)."""
+    if isinstance(texture, torch.Tensor):
+        return tensor_to_image(texture)
+    return np.asarray(texture, np.uint8)[..., :3]
+
+
+def png_bytes(image: np.ndarray) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.asarray(image, np.uint8)).save(buf, format="PNG", optimize=False)
+    return buf.getvalue()
+
+
+def atomic_write(path: str | os.PathLike[str], data: bytes) -> None:
+    """Write then rename, so a reader never sees half a file."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def glb_bytes(mesh: Mesh, texture: torch.Tensor | np.ndarray, *, name: str = "meshtex") -> bytes:
+    """A binary glTF 2.0 of the mesh with ``texture`` as its PBR base colour (unlit-looking: metal 0)."""
+    import trimesh
+    from PIL import Image
+
+    if mesh.uv is None or not np.isfinite(mesh.uv).all():
+        raise ValueError("mesh must have complete UVs to export a textured GLB")
+    material = trimesh.visual.material.PBRMaterial(
+        name=name,
+        baseColorTexture=Image.fromarray(texture_image(texture)),
+        baseColorFactor=[255, 255, 255, 255],
+        metallicFactor=0.0,
+        roughnessFactor=1.0,
+        doubleSided=True,
+    )
+    tm = trimesh.Trimesh(
+        vertices=mesh.vertices,
+        faces=mesh.faces,
+        visual=trimesh.visual.TextureVisuals(uv=mesh.uv, material=material),
+        process=False,
+        validate=False,
+    )
+    return tm.export(file_type="glb")
+
+
+def obj_zip_bytes(
+    mesh: Mesh,
+    texture: torch.Tensor | np.ndarray,
+    *,
+    stem: str = "model",
+    layout=None,
+    textures: dict | None = None,
+    geometry: Mesh | None = None,
+    variants: list | None = None,
+    keep: frozenset[int] | None = None,
+) -> bytes:
+    """A zip of ``stem``.obj, ``stem``.mtl and texture.png (1-based OBJ indices, v up UVs).
+
+    With an OBJ input's ``layout`` (:class:`engine.io.obj.ObjLayout`) the OBJ keeps its objects, groups
+    and material slots, and the MTL each slot's other maps (copied into the zip) and values. With
+    ``textures`` ({slot: (3, T, T)}), each slot's ``map_Kd`` names its own texture, baked in the UVs of
+    ``geometry`` (the mesh as loaded); otherwise every slot's names texture.png on ``mesh``'s UVs.
+
+    ``variants`` ([(name, texture, textures)], the first being ``texture`` and ``textures``): one
+    more MTL per look, ``stem``_<name>.mtl, naming that look's own PNGs (the OBJ's ``mtllib`` names
+    the first look's; a viewer switches looks by loading another MTL). ``keep``: slots that keep their
+    own MTL block and maps (a ``materials`` selection's others).
+    """
+    if not textures and (mesh.uv is None or not np.isfinite(mesh.uv).all()):
+        raise ValueError("mesh must have complete UVs to export a textured OBJ")
+    geo = geometry if textures and geometry is not None else mesh
+
+    def look_files(texture, textures, prefix: str) -> tuple[str, dict]:
+        """One look's MTL text and {file name: image}."""
+        if layout is None:
+            name = f"{prefix}texture.png"
+            mtl = f"newmtl meshtex\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nd 1\nillum 1\nmap_Kd {name}\n"
+            return mtl, {name: texture}
+        from engine.io.obj import mtl_text
+
+        if textures:
+            first = {}  # slots that share a texture share its file
+            for slot in sorted(textures):
+                first.setdefault(id(textures[slot]), slot)
+            names = {slot: f"{prefix}texture_{first[id(textures[slot])]}.png" for slot in sorted(textures)}
+            images = {names[slot]: textures[slot] for slot in names}
+        else:
+            slots = [i for i in range(len(mesh.materials)) if i not in (keep or ())]
+            names = dict.fromkeys(slots, f"{prefix}texture.png")
+            images = {f"{prefix}texture.png": texture}
+        return mtl_text(geo, layout, names), images
+
+    if layout is None:
+        lines = [f"mtllib {stem}.mtl", "o meshtex"]
+        lines += [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in mesh.vertices]
+        lines += [f"vt {u:.9g} {v:.9g}" for u, v in mesh.uv]
+        lines.append("usemtl meshtex")
+        lines += [f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in (mesh.faces + 1)]
+        obj, files = "\n".join(lines) + "\n", {}
+    else:
+        from engine.io.obj import obj_text
+
+        obj = obj_text(geo, layout, mtllib=f"{stem}.mtl")
+    mtl, images = look_files(texture, textures, "")
+    mtls = {f"{stem}.mtl": mtl}
+    for name, look_texture, look_textures in (variants or [])[:]:
+        text, more = look_files(look_texture, look_textures, f"{name}_")
+        mtls[f"{stem}_{name}.mtl"] = text
+        images.update(more)
+    files = {} if layout is None else {n: d for n, d in layout.files.items() if n not in images}
+    if layout is not None:  # a kept slot's own map_Kd goes with it
+        from engine.io.obj import map_file
+
+        for slot in range(len(mesh.materials)):
+            if slot in (textures or {}) or (not textures and slot not in (keep or ())):
+                continue
+            for line in layout.mtl.get(mesh.materials[slot].name, []):
+                ref = map_file(line)
+                if ref in layout.kd_files and ref not in images:
+                    files[ref] = layout.kd_files[ref]
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+        zf.writestr(f"{stem}.obj", obj)
+        for name, text in mtls.items():
+            zf.writestr(name, text)
+        for name, image in images.items():
+            zf.writestr(name, png_bytes(texture_image(image)))
+        for name, data in files.items():
+            zf.writestr(name, data)
+    return buf.getvalue()
+
+
+def obj_structure(
+    mesh: Mesh,
+    *,
+    material_textures: dict | None = None,
+    source: Mesh | None = None,
+    chosen: frozenset[int] | None = None,
+) -> dict:
+    """:func:`obj_zip_bytes`' keyword arguments that keep an OBJ input's structure (none otherwise):
+    ``mesh`` as textured, its ``material_textures`` per slot over the ``source`` mesh as loaded, and the
+    slots a ``materials`` selection ``chosen`` (the others keep their own files)."""
+    if mesh.obj is None:
+        return {}
+    if mesh.scene is None and material_textures and source is not None:
+        return {"layout": mesh.obj, "textures": material_textures, "geometry": source}
+    if chosen is not None:
+        return {"layout": mesh.obj, "keep": frozenset(range(len(mesh.materials))) - chosen}
+    return {"layout": mesh.obj}
+
+
+def scene_glb_bytes(
+    scene,
+    textures: dict[int, torch.Tensor | np.ndarray],
+    *,
+    plan=None,
+    atlas: torch.Tensor | np.ndarray | None = None,
+    variants: list | None = None,
+) -> bytes:
+    """The input binary glTF of ``scene`` (:class:`engine.io.scene.SceneMap`) as an edit.
+
+    Each material in ``textures`` gets its generated image as ``baseColorTexture`` (on the TEXCOORD set
+    its base colour used) and a white ``baseColorFactor``. Each primitive that ``plan``
+    (:class:`engine.geometry.scene_uv.SceneUV`) unwrapped gets the ``atlas``: its vertex attributes (and morph
+    targets) are re-indexed at the atlas seams, the atlas UVs added as a new TEXCOORD set (the old ones
+    kept), and its material pointed at the atlas (a copy of the material when other primitives still
+    use it with their own UVs). Every other node, mesh, primitive, material property, extension,
+    animation and skin is the input's; the input's binary buffer is kept byte for byte, new data is
+    appended after it. ``variants`` ([(name, {material: texture, "atlas": atlas})], the first being
+    ``textures`` and ``atlas``) adds every look as a ``KHR_materials_variants`` variant."""
+    import copy
+    import json
+
+    from pygltflib import GLTF2
+
+    from engine.io.scene import glb_parts, read_accessor
+
+    json_chunk, blob = glb_parts(scene.source)
+    doc = json.loads(json_chunk)  # edited as JSON, so every value and default stays as it was written
+    reader = GLTF2.from_json(json_chunk.decode("utf-8"))  # only to read accessors
+    out = bytearray(blob)
+    append, add_texture = _appenders(doc, out)
+
+    def listed(key: str) -> list:
+        return doc.setdefault(key, [])
+
+    pointed: dict[int, object] = {}  # material -> the key of its generated texture in a look
+
+    def point(mat: dict, texture: int, texcoord: int) -> None:
+        pbr = mat.setdefault("pbrMetallicRoughness", {})
+        # the bake used the raw TEXCOORD set, so a KHR_texture_transform of the old texture does not apply
+        pbr["baseColorTexture"] = {"index": texture, **({"texCoord": texcoord} if texcoord else {})}
+        pbr["baseColorFactor"] = [1.0, 1.0, 1.0, 1.0]
+
+    materials = listed("materials")
+    added: dict[int, int] = {}  # one image for a texture that several materials share
+    for material, texture in sorted(textures.items()):
+        mat = materials[material]
+        old = mat.get("pbrMetallicRoughness", {}).get("baseColorTexture") or {}
+        if id(texture) not in added:
+            added[id(texture)] = add_texture(texture, f"meshtex {mat.get('name') or material}")
+        point(mat, added[id(texture)], int(old.get("texCoord", 0)))
+        pointed[material] = material
+
+    unwrapped = [k for k, p in enumerate(plan.primitives) if p.mode == "unwrap"] if plan else []
+    if unwrapped and atlas is not None:
+        atlas_index = add_texture(atlas, "meshtex atlas")
+        accessors = listed("accessors")
+
+        def gathered(accessor: int, vmap: np.ndarray, target: int | None) -> int:
+            acc = accessors[accessor]
+            data = read_accessor(reader, blob, accessor, raw=True)[vmap]
+            rows = data.astype(data.dtype.newbyteorder("<")).tobytes()
+            item = data.dtype.itemsize * data.shape[1]
+            stride = None
+            if target == 34962 and item % 4:  # vertex attributes are 4-byte aligned per element
+                stride = item + (-item % 4)
+                padded = np.zeros((len(data), stride), np.uint8)
+                padded[:, :item] = np.frombuffer(rows, np.uint8).reshape(len(data), item)
+                rows = padded.tobytes()
+            new = {
+                "bufferView": append(rows, stride=stride, target=target),
+                "componentType": acc["componentType"],
+                "count": len(data),
+                "type": acc["type"],
+            }
+            if acc.get("normalized"):
+                new["normalized"] = True
+            if "min" in acc and len(data):
+                new["min"], new["max"] = data.min(0).tolist(), data.max(0).tolist()
+            accessors.append(new)
+            return len(accessors) - 1
+
+        def new_accessor(array: np.ndarray, component: int, kind: str, target: int) -> int:
+            view = append(array.tobytes(), target=target)
+            accessors.append(
+                {"bufferView": view, "componentType": component, "count": len(array), "type": kind}
+            )
+            return len(accessors) - 1
+
+        kept_materials = {
+            scene.primitives[k].material for k, p in enumerate(plan.primitives) if p.mode != "unwrap"
+        }
+        atlas_material: dict[tuple[int | None, int], int] = {}
+        for k in unwrapped:
+            info, p = scene.primitives[k], plan.primitives[k]
+            prim = doc["meshes"][info.mesh]["primitives"][info.index]
+            attrs = prim["attributes"]
+            for name, accessor in list(attrs.items()):
+                attrs[name] = gathered(accessor, p.vertex_map, 34962)
+            for target in prim.get("targets") or []:
+                for name, accessor in list(target.items()):
+                    target[name] = gathered(accessor, p.vertex_map, 34962)
+            uv = p.uv.astype(np.float32).copy()
+            uv[:, 1] = 1.0 - uv[:, 1]  # glTF's v runs down the image
+            attrs[f"TEXCOORD_{p.texcoord}"] = new_accessor(uv, 5126, "VEC2", 34962)
+            big = len(p.vertex_map) > 65535
+            idx = p.faces.astype(np.uint32 if big else np.uint16).reshape(-1, 1)
+            prim["indices"] = new_accessor(idx, 5125 if big else 5123, "SCALAR", 34963)
+            prim["mode"] = 4
+            key = (info.material, p.texcoord)
+            if key not in atlas_material:
+                if info.material is None:
+                    materials.append({"name": "meshtex atlas", "doubleSided": True})
+                    mat_index = len(materials) - 1
+                elif info.material in kept_materials or any(m == info.material for m, _ in atlas_material):
+                    materials.append(copy.deepcopy(materials[info.material]))
+                    mat_index = len(materials) - 1
+                    base = materials[info.material].get("name") or f"material_{info.material}"
+                    materials[mat_index]["name"] = f"{base} (meshtex atlas)"
+                else:
+                    mat_index = info.material
+                point(materials[mat_index], atlas_index, p.texcoord)
+                pointed[mat_index] = "atlas"
+                atlas_material[key] = mat_index
+            prim["material"] = atlas_material[key]
+
+    if variants:
+        add_variants(doc, append, add_texture, pointed, variants)
+    return pack_glb(doc, out)
+
+
+def pack_glb(doc: dict, out: bytearray) -> bytes:
+    """A binary glTF of the JSON ``doc`` and the one buffer ``out`` (padded, its length set)."""
+    import json
+    import struct
+
+    out.extend(b"\x00" * (-len(out) % 4))
+    doc["buffers"][0]["byteLength"] = len(out)
+    body = json.dumps(doc, separators=(",", ":")).encode("utf-8")
+    body += b" " * (-len(body) % 4)
+    total = 12 + 8 + len(body) + 8 + len(out)
+    return b"".join(
+        [
+            struct.pack("<4sII", b"glTF", 2, total),
+            struct.pack("<II", len(body), 0x4E4F534A),
+            body,
+            struct.pack("<II", len(out), 0x004E4942),
+            bytes(out),
+        ]
+    )
+
+
+VARIANTS_EXT = "KHR_materials_variants"
+
+
+def add_variants(doc: dict, append, add_texture, pointed: dict[int, object], variants: list) -> None:
+    """``KHR_materials_variants`` in a glTF document being written: one named variant per look of
+    ``variants`` ([(name, {key: (3, T, T) texture})], the first being the document's own materials).
+    ``pointed`` maps each material that got a generated base colour to its texture's key. Every other
+    look gets a copy of each such material with its own image; every primitive using one is mapped,
+    variant by variant. Geometry, and the materials no look textures, are stored once."""
+    import copy
+
+    materials = doc["materials"]
+    # an input's own variants would map primitives to looks this job does not have: they go
+    for mesh in doc.get("meshes") or []:
+        for prim in mesh.get("primitives") or []:
+            (prim.get("extensions") or {}).pop(VARIANTS_EXT, None)
+            if prim.get("extensions") == {}:
+                del prim["extensions"]
+    per_look: dict[int, list[int]] = {m: [m] for m in pointed}
+    for name, textures in variants[1:]:
+        made: dict[int, int] = {}  # one image per texture of the look
+        for m, key in sorted(pointed.items(), key=lambda kv: kv[0]):
+            texture = textures[key]
+            if id(texture) not in made:
+                made[id(texture)] = add_texture(texture, f"meshtex {name} {materials[m].get('name') or m}")
+            mat = copy.deepcopy(materials[m])
+            mat["name"] = f"{materials[m].get('name') or f'material_{m}'} ({name})"
+            mat["pbrMetallicRoughness"]["baseColorTexture"]["index"] = made[id(texture)]
+            materials.append(mat)
+            per_look[m].append(len(materials) - 1)
+    for mesh in doc.get("meshes") or []:
+        for prim in mesh.get("primitives") or []:
+            m = prim.get("material")
+            if m in per_look:
+                mappings = [{"material": mat, "variants": [v]} for v, mat in enumerate(per_look[m])]
+                prim.setdefault("extensions", {})[VARIANTS_EXT] = {"mappings": mappings}
+    doc.setdefault("extensions", {})[VARIANTS_EXT] = {"variants": [{"name": n} for n, _ in variants]}
+    used = doc.setdefault("extensionsUsed", [])
+    if VARIANTS_EXT not in used:
+        used.append(VARIANTS_EXT)
+
+
+def variants_glb_bytes(mesh: Mesh, looks: list, *, name: str = "meshtex") -> bytes:
+    """:func:`glb_bytes` of the first look with every look of ``looks`` ([(name, (3, T, T) texture)])
+    as a ``KHR_materials_variants`` variant."""
+    import json
+
+    from engine.io.scene import glb_parts
+
+    json_chunk, blob = glb_parts(glb_bytes(mesh, looks[0][1], name=f"{name} ({looks[0][0]})"))
+    doc = json.loads(json_chunk)
+    out = bytearray(blob)
+    append, add_texture = _appenders(doc, out)
+    pointed = {m: "texture" for m, mat in enumerate(doc.get("materials") or []) if _base_texture(mat)}
+    pack = [(look, {"texture": texture}) for look, texture in looks]
+    add_variants(doc, append, add_texture, pointed, pack)
+    return pack_glb(doc, out)
+
+
+def _base_texture(mat: dict) -> dict | None:
+    return (mat.get("pbrMetallicRoughness") or {}).get("baseColorTexture")
+
+
+def _appenders(doc: dict, out: bytearray):
+    """(append(data, stride, target) -> bufferView, add_texture(texture, name) -> texture index) that
+    write into ``doc`` and its buffer ``out``."""
+
+    def listed(key: str) -> list:
+        return doc.setdefault(key, [])
+
+    if not doc.get("buffers"):
+        doc["buffers"] = [{"byteLength": 0}]
+
+    def append(data: bytes, *, stride: int | None = None, target: int | None = None) -> int:
+        out.extend(b"\x00" * (-len(out) % 4))
+        view = {"buffer": 0, "byteOffset": len(out), "byteLength": len(data)}
+        if stride is not None:
+            view["byteStride"] = stride
+        if target is not None:
+            view["target"] = target
+        listed("bufferViews").append(view)
+        out.extend(data)
+        return len(doc["bufferViews"]) - 1
+
+    samplers = listed("samplers")
+    samplers.append({"magFilter": 9729, "minFilter": 9987, "wrapS": 10497, "wrapT": 10497})
+    sampler = len(samplers) - 1
+
+    def add_texture(texture, name: str) -> int:
+        view = append(png_bytes(texture_image(texture)))
+        listed("images").append({"bufferView": view, "mimeType": "image/png", "name": name})
+        listed("textures").append({"sampler": sampler, "source": len(doc["images"]) - 1})
+        return len(doc["textures"]) - 1
+
+    return append, add_texture

@@ -1,0 +1,294 @@
+"""model.usdz (usd-core): the textured result as a USD package for AR and Apple pipelines.
+
+A glTF scene keeps its node hierarchy (names, transforms) and its materials: each glTF mesh becomes
+one prototype that every node using it references as an instance (stored once), each primitive a
+``UsdGeom.Mesh`` bound to a ``UsdPreviewSurface`` material (the generated base colour texture, the
+material's metallic and roughness factors). Other inputs give one mesh (an OBJ with one texture per
+slot gets a ``GeomSubset`` per slot). Y is up, one unit is one metre, as in glTF. A job with
+variants gets a variant set ``texture`` on the root prim, one variant per look, each binding that
+look's materials (the geometry is written once; the first look is selected).
+"""
+
+from __future__ import annotations
+
+import re
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+
+def _identifier(name: str, used: set[str], fallback: str) -> str:
+    base = re.sub(r"[^A-Za-z0-9_]", "_", name or "") or fallback
+    if base[0].isdigit():
+        base = "_" + base
+    out, i = base, 1
+    while out in used:
+        i += 1
+        out = f"{base}_{i}"
+    used.add(out)
+    return out
+
+
+class _Writer:
+    def __init__(self, stage, tmp: Path) -> None:
+        from pxr import UsdGeom
+
+        self.stage, self.tmp = stage, tmp
+        self.images: list[str] = []
+        self.written: dict[int, str] = {}
+        self.material_names: set[str] = set()
+        self.look = ""  # the look being written, in its materials' names
+        self.deferred: list | None = None  # a job with variants: (prim path, material) to bind in a variant
+        UsdGeom.Scope.Define(stage, "/Root/Materials")
+
+    def bind(self, prim, mat) -> None:
+        if self.deferred is None:
+            _bind(prim, mat)
+        else:
+            self.deferred.append((prim.GetPath(), mat))
+
+    def texture_file(self, texture) -> str:
+        from engine.io.export import png_bytes, texture_image
+
+        if id(texture) in self.written:  # a texture several materials share is packaged once
+            return self.written[id(texture)]
+        name = f"texture_{len(self.images)}.png"
+        (self.tmp / name).write_bytes(png_bytes(texture_image(texture)))
+        self.images.append(name)
+        self.written[id(texture)] = f"./{name}"  # anchored to the layer (a bare name is a search path)
+        return self.written[id(texture)]
+
+    def material(
+        self, name: str, *, texture_file: str | None, color=(1.0, 1.0, 1.0), metallic=0.0, rough=1.0
+    ):
+        from pxr import Sdf, UsdShade
+
+        name = f"{name}_{self.look}" if self.look else name
+        path = f"/Root/Materials/{_identifier(name, self.material_names, 'material')}"
+        mat = UsdShade.Material.Define(self.stage, path)
+        surface = UsdShade.Shader.Define(self.stage, f"{path}/PreviewSurface")
+        surface.CreateIdAttr("UsdPreviewSurface")
+        surface.CreateInput("metallic", Sdf.ValueTypeNames.Float).Set(float(metallic))
+        surface.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(float(rough))
+        mat.CreateSurfaceOutput().ConnectToSource(surface.ConnectableAPI(), "surface")
+        diffuse = surface.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f)
+        if texture_file is None:
+            diffuse.Set(tuple(float(c) for c in color[:3]))
+            return mat
+        reader = UsdShade.Shader.Define(self.stage, f"{path}/stReader")
+        reader.CreateIdAttr("UsdPrimvarReader_float2")
+        reader.CreateInput("varname", Sdf.ValueTypeNames.String).Set("st")
+        reader.CreateOutput("result", Sdf.ValueTypeNames.Float2)
+        tex = UsdShade.Shader.Define(self.stage, f"{path}/baseColor")
+        tex.CreateIdAttr("UsdUVTexture")
+        tex.CreateInput("file", Sdf.ValueTypeNames.Asset).Set(texture_file)
+        tex.CreateInput("sourceColorSpace", Sdf.ValueTypeNames.Token).Set("sRGB")
+        tex.CreateInput("wrapS", Sdf.ValueTypeNames.Token).Set("repeat")
+        tex.CreateInput("wrapT", Sdf.ValueTypeNames.Token).Set("repeat")
+        tex.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(reader.ConnectableAPI(), "result")
+        tex.CreateOutput("rgb", Sdf.ValueTypeNames.Float3)
+        diffuse.ConnectToSource(tex.ConnectableAPI(), "rgb")
+        return mat
+
+    def mesh(self, path: str, points: np.ndarray, faces: np.ndarray, uv: np.ndarray | None):
+        """A triangle mesh; ``uv`` (V, 2) per vertex, v up (USD's st convention)."""
+        from pxr import Sdf, UsdGeom, Vt
+
+        m = UsdGeom.Mesh.Define(self.stage, path)
+        pts = np.ascontiguousarray(points, dtype=np.float32)
+        m.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(pts))
+        m.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(faces), 3, np.int32)))
+        m.CreateFaceVertexIndicesAttr(
+            Vt.IntArray.FromNumpy(np.ascontiguousarray(faces, np.int32).reshape(-1))
+        )
+        m.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+        m.CreateExtentAttr(Vt.Vec3fArray.FromNumpy(np.stack([pts.min(0), pts.max(0)])))
+        if uv is not None:
+            st = UsdGeom.PrimvarsAPI(m).CreatePrimvar(
+                "st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.vertex
+            )
+            st.Set(Vt.Vec2fArray.FromNumpy(np.ascontiguousarray(np.nan_to_num(uv), dtype=np.float32)))
+        return m
+
+
+def _bind(prim, mat) -> None:
+    from pxr import UsdShade
+
+    UsdShade.MaterialBindingAPI.Apply(prim).Bind(mat)
+
+
+def usdz_bytes(result) -> bytes:
+    """model.usdz of a :class:`engine.pipeline.result.TextureResult`."""
+    from pxr import Usd, UsdGeom, UsdUtils
+
+    with tempfile.TemporaryDirectory(prefix="meshtex-usdz-") as tmp_name:
+        tmp = Path(tmp_name)
+        stage = Usd.Stage.CreateNew(str(tmp / "model.usdc"))
+        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+        UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+        root = UsdGeom.Xform.Define(stage, "/Root")
+        stage.SetDefaultPrim(root.GetPrim())
+        writer = _Writer(stage, tmp)
+        write = _scene if result.mesh.scene is not None and result.scene_uv is not None else _single
+        if not result.variants:
+            write(writer, result)
+        else:
+            # every look written over the same prims (the geometry once), its bindings kept, then bound
+            # inside its variant of the root's variant set "texture"
+            bindings = []
+            for look in result.variants:
+                writer.deferred, writer.look = [], look.name
+                write(writer, _look_result(result, look))
+                bindings.append(writer.deferred)
+            writer.deferred, writer.look = None, ""
+            vset = root.GetPrim().GetVariantSets().AddVariantSet(VARIANT_SET)
+            for look, bound in zip(result.variants, bindings, strict=True):
+                vset.AddVariant(look.name)
+                vset.SetVariantSelection(look.name)
+                with vset.GetVariantEditContext():
+                    for path, mat in bound:
+                        _bind(stage.GetPrimAtPath(path), mat)
+            vset.SetVariantSelection(result.variants[0].name)
+        stage.GetRootLayer().Save()
+        out = tmp / "model.usdz"
+        if not UsdUtils.CreateNewUsdzPackage(str(tmp / "model.usdc"), str(out)):
+            raise RuntimeError("usd-core could not package model.usdz")
+        return out.read_bytes()
+
+
+VARIANT_SET = "texture"
+
+
+def _look_result(result, look):
+    """``result`` with one look's textures in its fields."""
+    import dataclasses
+
+    return dataclasses.replace(
+        result,
+        texture=look.texture,
+        material_textures=look.material_textures,
+        atlas_texture=look.atlas_texture,
+    )
+
+
+def _single(writer: _Writer, result) -> None:
+    from pxr import UsdGeom, UsdShade, Vt
+
+    textures = result.material_textures if result.source is not None and result.mesh.obj else {}
+    geo = result.source if textures else result.mesh
+    name = _identifier(geo.name, {"Materials"}, "mesh")
+    m = writer.mesh(f"/Root/{name}", geo.vertices, geo.faces, geo.uv)
+    if not textures:
+        writer.bind(m.GetPrim(), writer.material("meshtex", texture_file=writer.texture_file(result.texture)))
+        return
+    used: set[str] = set()
+    for slot, material in enumerate(geo.materials):
+        faces = np.flatnonzero(geo.face_material == slot).astype(np.int32)
+        if not len(faces):
+            continue
+        subset = UsdGeom.Subset.Define(
+            writer.stage, f"{m.GetPath()}/{_identifier(material.name, used, 'slot')}"
+        )
+        subset.CreateElementTypeAttr(UsdGeom.Tokens.face)
+        subset.CreateFamilyNameAttr(UsdShade.Tokens.materialBind)
+        subset.CreateIndicesAttr(Vt.IntArray.FromNumpy(faces))
+        file = writer.texture_file(textures[slot]) if slot in textures else None
+        writer.bind(
+            subset.GetPrim(), writer.material(material.name, texture_file=file, color=material.base_color)
+        )
+
+
+def _scene(writer: _Writer, result) -> None:
+    from pxr import Gf, Sdf, UsdGeom
+    from pygltflib import GLTF2
+
+    from engine.io.scene import TRIANGLES, glb_parts, local_matrix, read_accessor, triangle_list
+
+    scene, plan = result.mesh.scene, result.scene_uv
+    json_chunk, blob = glb_parts(scene.source)
+    doc = GLTF2.from_json(json_chunk.decode("utf-8"))
+    stage = writer.stage
+
+    def factors(m: int | None):
+        pbr = doc.materials[m].pbrMetallicRoughness if m is not None else None
+        metallic = pbr.metallicFactor if pbr and pbr.metallicFactor is not None else 1.0
+        rough = pbr.roughnessFactor if pbr and pbr.roughnessFactor is not None else 1.0
+        color = pbr.baseColorFactor if pbr and pbr.baseColorFactor else (1.0, 1.0, 1.0, 1.0)
+        return {"metallic": metallic, "rough": rough, "color": color}
+
+    materials: dict[tuple, object] = {}
+
+    def material_for(k: int):
+        info, p = scene.primitives[k], plan.primitives[k]
+        key = (info.material, p.mode)
+        if key not in materials:
+            name = (
+                scene.material_names.get(info.material, "default") if info.material is not None else "default"
+            )
+            if p.mode == "keep" and info.material in result.material_textures:
+                file = writer.texture_file(result.material_textures[info.material])
+            elif p.mode == "unwrap" and result.atlas_texture is not None:
+                if "atlas" not in materials:
+                    materials["atlas"] = writer.texture_file(result.atlas_texture)
+                file, name = (
+                    materials["atlas"],
+                    name if info.material is not None else "meshtex_atlas",
+                )
+            else:
+                file = None
+            materials[key] = writer.material(name, texture_file=file, **factors(info.material))
+        return materials[key]
+
+    # one prototype per glTF mesh, a class prim so that only its instances are drawn (under the root
+    # when a variant set there must switch its bindings)
+    top = "/Root/Prototypes" if result.variants else "/Prototypes"
+    stage.CreateClassPrim(top)
+    prototypes: dict[int, str] = {}
+    proto_names: set[str] = set()
+    for k, info in enumerate(scene.primitives):
+        if scene.first_instance(k) is None:
+            continue
+        if info.mesh not in prototypes:
+            name = _identifier(doc.meshes[info.mesh].name or "", proto_names, f"mesh_{info.mesh}")
+            prototypes[info.mesh] = f"{top}/{name}"
+            UsdGeom.Xform.Define(stage, prototypes[info.mesh])
+        prim = doc.meshes[info.mesh].primitives[info.index]
+        p = plan.primitives[k]
+        pos = read_accessor(doc, blob, prim.attributes.POSITION)
+        if p.mode == "unwrap":
+            points, faces, uv = pos[p.vertex_map], p.faces, p.uv
+        else:
+            idx = read_accessor(doc, blob, prim.indices).reshape(-1) if prim.indices is not None else None
+            idx = np.arange(len(pos)) if idx is None else idx.astype(np.int64)
+            faces = triangle_list(idx, TRIANGLES if prim.mode is None else prim.mode)
+            points, uv = pos, None
+            if p.mode == "keep":
+                uv = read_accessor(doc, blob, getattr(prim.attributes, f"TEXCOORD_{p.texcoord}"))[
+                    :, :2
+                ].copy()
+                uv[:, 1] = 1.0 - uv[:, 1]
+        mesh = writer.mesh(f"{prototypes[info.mesh]}/primitive_{info.index}", points, faces, uv)
+        writer.bind(mesh.GetPrim(), material_for(k))
+
+    node_names: dict[str, set[str]] = {}
+
+    def add_node(index: int, parent: str, depth: int) -> None:
+        node = doc.nodes[index]
+        used = node_names.setdefault(parent, {"Materials", "Prototypes"} if parent == "/Root" else set())
+        path = f"{parent}/{_identifier(node.name or '', used, f'node_{index}')}"
+        xform = UsdGeom.Xform.Define(stage, path)
+        ops = xform.GetOrderedXformOps()  # a later look writes the same node again
+        (ops[0] if ops else xform.AddTransformOp()).Set(Gf.Matrix4d(local_matrix(node).T.tolist()))
+        if node.mesh is not None and node.mesh in prototypes:
+            inst = stage.DefinePrim(Sdf.Path(path).AppendChild("geometry"), "Xform")
+            inst.GetReferences().AddInternalReference(prototypes[node.mesh])
+            inst.SetInstanceable(True)
+        if depth < 64:
+            for child in node.children or []:
+                add_node(int(child), path, depth + 1)
+
+    scene_index = doc.scene if doc.scene is not None else 0
+    roots = doc.scenes[scene_index].nodes if doc.scenes else range(len(doc.nodes))
+    for n in roots:
+        add_node(int(n), "/Root", 0)

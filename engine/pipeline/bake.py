@@ -1,0 +1,287 @@
+"""Stage 7, the bake of a look: its decoded views and fill views fitted into the output texture (the
+fit itself is :func:`engine.geometry.bake.fit_texture`), a scene's textures per material in its own UVs,
+and the look's quality figures."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+
+from engine.backends.base import DiffusionBackend
+from engine.chunks import MemoryBudget
+from engine.geometry.bake import fit_texture
+from engine.geometry.cameras import Camera
+from engine.geometry.project import psnr, sample_texture
+from engine.geometry.raster import GLContext, rasterize, rasterize_uv
+from engine.geometry.scene_uv import ATLAS, UNTEXTURED, SceneUV
+from engine.geometry.uv import UVReport
+from engine.meshdata import Mesh
+from engine.params import (
+    TextureParams,
+)
+from engine.pipeline.diffusion import Progress
+from engine.pipeline.fill import FillOutcome
+from engine.pipeline.inversion import Inverted
+from engine.pipeline.result import JobGeometry
+
+MAX_SHARED_OVERLAP = 0.02  # share of texels two materials' own UVs may both cover and still share a texture
+
+
+@dataclass(frozen=True)
+class LookOutcome:
+    texture: torch.Tensor
+    views: torch.Tensor
+    material_textures: dict
+    atlas_texture: torch.Tensor | None
+    fill_cameras: list[Camera]
+    fill_views: torch.Tensor | None
+    metrics: dict
+
+
+def bake_look(
+    backend: DiffusionBackend,
+    glctx: GLContext,
+    params: TextureParams,
+    mesh: Mesh,
+    scene_uv: SceneUV | None,
+    uv_report: UVReport,
+    geo: JobGeometry,
+    inverted: Inverted,
+    fill: FillOutcome,
+    report: Progress,
+    memory: MemoryBudget,
+) -> LookOutcome:
+    """Stage 7 for one look: the bake of its views and fill views; its metrics."""
+    device = backend.device
+    target, cameras, img_buf, img_w, charts = geo.target, geo.cameras, geo.img_buf, geo.img_w, geo.charts
+    latent_size = geo.latent_size
+    views, spread, spread_before, inversion = (
+        inverted.views.to(device),
+        inverted.spread,
+        inverted.spread_before,
+        inverted.inversion,
+    )
+    all_cameras = list(cameras) + fill.cameras
+    all_views, all_uv, all_w = views, img_buf.uv, img_w
+    if fill.cameras:
+        all_views = torch.cat([views, fill.views.to(views.device)])
+        all_uv, all_w = torch.cat([img_buf.uv, fill.uv]), torch.cat([img_w, fill.weights])
+
+    # 7. bake the decoded views (and the fill views) into the output texture (on the backend's device)
+    report("bake", 0, 1)
+    baked = fit_texture(
+        all_views, all_uv.to(device), all_w.to(device), params.texture_size, chart_mask=charts.to(device)
+    )
+    texture, observed = baked.texture.cpu(), baked.observed.cpu()
+    # a glTF scene also gets its textures in its output UVs: per material, and the shared atlas
+    material_textures, atlas_texture, material_report = {}, None, []
+    if scene_uv is not None:
+        material_textures, atlas_texture, material_report = bake_scene(
+            glctx,
+            mesh,
+            scene_uv,
+            all_cameras,
+            all_views,
+            all_w,
+            params.texture_size,
+            fallback=texture,
+            chosen=geo.selection.chosen,
+        )
+    views = views.cpu()
+
+    reproj = sample_texture(texture, img_buf.uv)
+    chart_texels = int(charts.sum())
+    fill_metrics = fill.metrics(geo.selection.face_material, material_report)
+    metrics = {
+        "coverage": float((observed & charts).sum()) / chart_texels if chart_texels else 0.0,
+        "coverage_before_fill": fill.coverage_before,
+        "visible_coverage": fill_metrics.pop("visible_coverage"),
+        "visible_coverage_after_fill": fill_metrics.pop("visible_coverage_after_fill"),
+        "fill": fill_metrics,
+        "cross_view_spread": spread,
+        "cross_view_spread_before_inversion": spread_before,
+        "seam": seam_figure(target, texture),
+        "reprojection_psnr_db": psnr(reproj, views, img_w > 0),
+        "latent_texture_size": latent_size,
+        "inversion": inversion,
+        "memory": memory.report(),
+        "uv": {
+            "mode": uv_report.mode,
+            "method": uv_report.method,
+            "charts": uv_report.charts,
+            "utilization": uv_report.utilization,
+            "overlap": uv_report.overlap,
+        },
+        "materials": material_report,
+        "primitives": scene_uv.report(mesh.scene) if mesh.scene is not None else [],
+        "scene_atlas": asdict(scene_uv.atlas) if scene_uv is not None and scene_uv.atlas else None,
+        "views": [
+            {"label": c.label, "azimuth": c.azimuth, "elevation": c.elevation, "weight": c.weight}
+            for c in cameras
+        ],
+    }
+    report("bake", 1, 1)
+    return LookOutcome(
+        texture,
+        views,
+        material_textures,
+        atlas_texture,
+        fill.cameras,
+        fill.views.cpu() if fill.views is not None else None,
+        metrics,
+    )
+
+
+def bake_scene(
+    glctx: GLContext,
+    mesh: Mesh,
+    plan: SceneUV,
+    cameras: list[Camera],
+    views: torch.Tensor,
+    weights: torch.Tensor,
+    size: int,
+    *,
+    fallback: torch.Tensor,
+    chosen: frozenset[int] | set[int] | None = None,
+) -> tuple[dict[int, torch.Tensor], torch.Tensor | None, list[dict]]:
+    """The textures of a glTF scene or a multi-material OBJ, baked from the decoded views (N, 3, H, W)
+    in its output UVs (``plan``): one per material (glTF material, or OBJ slot) for the faces that keep
+    their own UVs, one shared atlas for a scene's unwrapped primitives. Instances of a mesh share its
+    texels, so every place a primitive is seen counts. A texture no view saw is filled with the mean
+    colour of ``fallback`` (the diffusion's atlas).
+
+    Returns ({material: (3, size, size) float32 CPU texture}, the atlas or None, a report per
+    material)."""
+    scene = mesh.scene
+    if scene is not None:
+        names = {m: scene.material_names.get(m, str(m)) for m in scene.materials}
+        faces_of = scene.material_faces
+
+        def why(m: int) -> str:
+            prims = (k for k, p in enumerate(scene.primitives) if p.material == m)
+            return "; ".join(sorted({plan.primitives[k].reason for k in prims}))
+    else:
+        names = {i: material.name for i, material in enumerate(mesh.materials)}
+
+        def faces_of(m: int) -> np.ndarray:
+            return mesh.face_material == m
+
+        def why(m: int) -> str:
+            if chosen is not None and m not in chosen:
+                return "its material is not among the materials asked for"
+            return "its faces have no texture coordinates"
+
+    device = views.device
+    valid = mesh.valid_faces()
+    f = mesh.num_faces
+    verts = mesh.normalized_vertices()[mesh.faces].reshape(-1, 3)
+    corners = np.arange(3 * f, dtype=np.int64).reshape(f, 3)
+    uv = plan.corner_uv.reshape(-1, 2)
+    drawn = valid & (plan.face_target != UNTEXTURED)
+    # every valid face is drawn, so untextured parts still hide what lies behind them
+    buf = rasterize(glctx, verts, corners, cameras, views.shape[-1], uv=uv, face_mask=valid)
+    face_id = buf.face_id
+
+    def bake(faces: np.ndarray) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        pick = torch.from_numpy(faces)[face_id.clamp_min(0)] & (face_id >= 0)
+        w = weights * pick.to(weights.dtype)
+        charts = rasterize_uv(glctx, uv, corners[faces], size).mask
+        baked = fit_texture(views, buf.uv.to(device), w.to(device), size, chart_mask=charts.to(device))
+        observed = baked.observed.cpu() & charts
+        tex = baked.texture.cpu()
+        if not observed.any():
+            tex = fallback.mean(dim=(1, 2), keepdim=True).expand(-1, size, size).contiguous()
+        return tex, observed, charts
+
+    textures: dict[int, torch.Tensor] = {}
+    atlas, atlas_seen = None, None
+    if (drawn & (plan.face_target == ATLAS)).any():
+        atlas, atlas_seen, _ = bake(drawn & (plan.face_target == ATLAS))
+    # materials whose own UV layouts do not overlap one another share one texture (as the input's
+    # materials often share one image); overlapping ones (each its own 0..1 square) get one each
+    kept_of = {m: faces_of(m) & valid & (plan.face_target == m) for m in names}
+    kept_of = {m: f for m, f in kept_of.items() if f.any()}
+    shared = None
+    if len(kept_of) > 1:
+        masks = torch.stack([rasterize_uv(glctx, uv, corners[f], 512).mask for f in kept_of.values()])
+        layers = masks.sum(0)
+        covered = int((layers > 0).sum())
+        if covered and int((layers > 1).sum()) / covered <= MAX_SHARED_OVERLAP:
+            shared = bake(np.logical_or.reduce(list(kept_of.values())))
+    report = []
+    for m, name in names.items():
+        faces = faces_of(m) & valid
+        entry = {"material": m, "name": name, "faces": int(faces.sum())}
+        if not faces.any():
+            report.append({**entry, "textured": False, "reason": "no node of the scene uses it"})
+            continue
+        kept, atlased = faces & (plan.face_target == m), faces & (plan.face_target == ATLAS)
+        if not (kept.any() or atlased.any()):
+            report.append({**entry, "textured": False, "reason": why(m)})
+            continue
+        seen, covered, modes = 0, 0, []
+        if kept.any():
+            if shared is not None:
+                textures[m] = shared[0]
+                charts = rasterize_uv(glctx, uv, corners[kept], size).mask
+                observed = shared[1] & charts
+            else:
+                textures[m], observed, charts = bake(kept)
+            seen, covered = seen + int(observed.sum()), covered + int(charts.sum())
+            modes.append("keep")
+        if atlased.any():
+            charts = rasterize_uv(glctx, uv, corners[atlased], size).mask
+            seen, covered = seen + int((atlas_seen & charts).sum()), covered + int(charts.sum())
+            modes.append("unwrap")
+        report.append(
+            {
+                **entry,
+                "textured": True,
+                "uv": "+".join(modes),
+                "texture": "+".join(
+                    ("atlas" if x == "unwrap" else "shared" if shared is not None else "own") for x in modes
+                ),
+                "texture_size": size,
+                "coverage": seen / max(1, covered),
+                "seen": seen > 0,
+                "filled": seen == 0,
+            }
+        )
+    return textures, atlas, report
+
+
+def seam_figure(mesh: Mesh, texture: torch.Tensor) -> float:
+    """Mean colour jump across UV seams: for mesh edges whose two faces map them to different UVs,
+    the mean |difference| of the texture sampled along the edge on each side (0 with no seams).
+
+    Edges are matched by position with one sort (O(F log F));
+    :func:`engine.geometry.reference.seam_figure_loop`
+    is the plain per-face loop it is tested against."""
+    pos = np.round(mesh.vertices / (np.abs(mesh.vertices).max() + 1e-12), 6)
+    _, pos_id = np.unique(pos, axis=0, return_inverse=True)
+    pos_id = pos_id.reshape(-1)
+    edges = np.asarray(mesh.faces, np.int64)[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)  # face order
+    pe = pos_id[edges]
+    ends = np.where((pe[:, 0] > pe[:, 1])[:, None], edges[:, ::-1], edges)  # lower position id first
+    key = np.sort(pe, axis=1)
+    order = np.lexsort((np.arange(len(key)), key[:, 1], key[:, 0]))
+    ks = key[order]
+    starts = np.r_[True, np.any(ks[1:] != ks[:-1], axis=1)] if len(ks) else np.zeros(0, bool)
+    rank = np.arange(len(ks)) - np.flatnonzero(starts)[np.cumsum(starts) - 1]
+    # the 2nd, 4th, ... edge at one position pairs with the one before it (a non-manifold edge's
+    # extra faces pair up in face order)
+    second = np.flatnonzero(rank % 2 == 1)
+    e1, e2 = ends[order[second - 1]], ends[order[second]]
+    uv = mesh.uv
+    same = np.isclose(uv[e1], uv[e2]).all(axis=(1, 2))
+    e1, e2 = e1[~same], e2[~same]
+    if not len(e1):
+        return 0.0
+    ts = np.array([0.25, 0.5, 0.75])
+    sides = np.stack([e1, e2], 1)  # (S, 2, 2): seam, side, end
+    a, b = uv[sides[..., 0]], uv[sides[..., 1]]  # (S, 2, 2)
+    pts = torch.from_numpy(a[:, :, None] + ts[None, None, :, None] * (b - a)[:, :, None])  # (S, 2, 3, 2)
+    vals = sample_texture(texture.double(), pts.reshape(1, -1, 1, 2)).reshape(3, len(e1), 2, len(ts))
+    return float((vals[:, :, 0] - vals[:, :, 1]).abs().mean())

@@ -1,0 +1,227 @@
+"""Alg. 3's denoising loop: MultiDiffusion of N views on a spherical-harmonic latent texture, with
+known pixels blended in (a ``materials`` selection's kept parts, the fill's painted texture), and the
+decode of the views. The cancel check every stage polls lives here too."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+from engine.backends.base import DiffusionBackend, ViewSet
+from engine.chunks import Chunker, MemoryBudget
+from engine.errors import CanceledError
+from engine.geometry.cameras import Camera
+from engine.geometry.project import SHProjector, SHTexture
+from engine.geometry.raster import GBuffers, GLContext
+from engine.params import (
+    LookSpec,
+    TextureParams,
+)
+
+Progress = Callable[[str, int, int], None]
+
+
+CancelCheck = Callable[[], bool]
+
+
+def check_cancel(should_cancel: CancelCheck | None) -> None:
+    if should_cancel is not None and should_cancel():
+        raise CanceledError("the job was canceled")
+
+
+def view_prompt(prompt: str, label: str, enabled: bool) -> str:
+    return f"{prompt}, {label} view" if enabled else prompt
+
+
+def multiview_diffusion(
+    backend: DiffusionBackend,
+    glctx: GLContext,
+    params: TextureParams,
+    cameras: list[Camera],
+    lat_buf: GBuffers,
+    lat_w: torch.Tensor,
+    depth: torch.Tensor,
+    latent_size: int,
+    report: Progress,
+    should_cancel: CancelCheck | None,
+    memory: MemoryBudget | None = None,
+    *,
+    known: KnownPixels | None = None,
+    seed: int | None = None,
+    stage: str = "diffuse",
+    looks: list[LookSpec] | None = None,
+    variant_alpha: float = 0.0,
+) -> torch.Tensor:
+    """Alg. 3's loop: render U per view, one guided UNet call over the views (in chunks of views that
+    fit ``memory``), a scheduler step per view, back-project and solve the SH least squares. Everything
+    stays on the backend's device, in float32 (the UNet runs in the model's dtype inside the backend);
+    the timesteps go to the device once, so the loop makes no host-to-device copy per UNet call.
+
+    ``looks`` (a job with variants): L looks denoised together, one SH latent texture each, their
+    L x N views through the same chunked UNet calls; each look draws from its own seed, so with
+    ``variant_alpha`` 0 a look is what a job of its own would make. ``variant_alpha`` > 0 is Alg. 1's
+    joint update: every look starts from the first look's noise, and after every step each look's
+    texture moves that share of the way to the looks' mean.
+
+    ``known`` (the fill pass): before every UNet call the known pixels' latents are replaced by the
+    known rendering's latents noised to that step, and the result ends on them (blended latent
+    diffusion), so only the unknown pixels are generated, to match. ``seed`` (default: the job's) seeds
+    the draws of a single look; ``stage`` names the progress reports. Returns the views' final latents
+    (L x N, C, h, w), look by look."""
+    if looks is None:
+        looks = [
+            LookSpec("", params.prompt or "", params.negative_prompt, params.seed if seed is None else seed)
+        ]
+    n, c, nl = len(cameras), backend.latent_channels, len(looks)
+    h = lat_buf.resolution
+    device = backend.device
+    mask = lat_buf.mask[:, None].to(device)
+    depth = depth.to(device)
+    rows_depth = depth.repeat(nl, 1, 1, 1) if nl > 1 else depth
+    gens = [torch.Generator(device=device).manual_seed(look.seed) for look in looks]
+    shared = variant_alpha > 0 and nl > 1
+    backend.prepare(
+        ViewSet(list(cameras) * nl, h, glctx, tuple(look.prompt for look in looks for _ in cameras))
+    )
+    embeds = encode_look_prompts(backend, params, cameras, looks)
+    # coupled looks share UNet calls; independent ones keep their own, so each is its own job's result
+    unet_stage = "unet" if stage == "diffuse" else f"{stage}_unet"
+    unet = Chunker(n * nl if shared else n, params.view_chunk, device, budget=memory, stage=unet_stage)
+    # (a chunker measures on its first call: each independent look gets its own, as in its own job)
+    own_unet = [unet] + [
+        Chunker(n, params.view_chunk, device, budget=memory, stage=unet_stage) for _ in range(nl - 1)
+    ]
+
+    scheduler = backend.scheduler
+    scheduler.set_timesteps(params.steps)
+    sigma0 = float(getattr(scheduler, "init_noise_sigma", 1.0))
+    order = params.sh_order
+    k = (order + 1) ** 2
+
+    def randn(gen: torch.Generator, *shape: int) -> torch.Tensor:
+        return torch.randn(*shape, generator=gen, device=device)
+
+    def texture_noise(gen: torch.Generator) -> SHTexture:
+        """Gaussian noise in texture space as order-0 SH, so every view sees the same noise."""
+        coeffs = torch.zeros(k, c, latent_size, latent_size, device=device)
+        coeffs[0] = randn(gen, c, latent_size, latent_size) * (2.0 * math.sqrt(math.pi))
+        return SHTexture(coeffs, torch.ones(latent_size, latent_size, device=device))
+
+    projector = SHProjector(
+        lat_buf.uv, lat_w, lat_buf.view_dirs, latent_size, order, params.alpha, device=device
+    )
+    render = projector.render
+
+    us, backgrounds = [], []
+    for gen in gens:
+        u = texture_noise(gen)
+        us.append(SHTexture(u.coeffs * sigma0, u.weight))
+        backgrounds.append(randn(gen, n, c, h, h) * sigma0)
+    fixed_bg = None
+    if params.background == "fixed":
+        grey = torch.full((1, 3, h * backend.vae_scale_factor, h * backend.vae_scale_factor), 0.5)
+        fixed_bg = backend.encode(grey).to(device)
+        bg_noises = [randn(gen, n, c, h, h) for gen in gens]
+    if shared:  # Alg. 1: one initial latent for every look
+        us, backgrounds = [us[0]] * nl, [backgrounds[0]] * nl
+        if fixed_bg is not None:
+            bg_noises = [bg_noises[0]] * nl
+
+    def views_of(us: list[SHTexture], backgrounds: list[torch.Tensor]) -> torch.Tensor:
+        x = [torch.where(mask, render(u), bg) for u, bg in zip(us, backgrounds, strict=True)]
+        return x[0] if nl == 1 else torch.cat(x)
+
+    # the scheduler's own arithmetic stays on host scalars; the UNet gets the device copies
+    timesteps = list(scheduler.timesteps)
+    on_device = scheduler.timesteps.to(device)
+    for i, t in enumerate(timesteps):
+        check_cancel(should_cancel)
+        report(stage, i, len(timesteps))
+        t_dev = on_device[i]
+        # a. every view's latent from its look's shared texture; off-mesh pixels keep their own
+        if fixed_bg is not None:
+            backgrounds = [
+                scheduler.add_noise(fixed_bg.expand(n, -1, -1, -1), noise, t_dev.reshape(1))
+                for noise in bg_noises
+            ]
+        x = views_of(us, backgrounds)
+        if known is not None:  # the known pixels, noised to this step
+            x = known.blend(x, scheduler, t_dev)
+        # b. the guided UNet over all views of all looks (2 x rows with CFG), chunked by rows
+        model_in = scheduler.scale_model_input(x, t)
+
+        def predict(s: slice, at: int = 0, model_in=model_in, t_dev=t_dev) -> torch.Tensor:
+            rows = slice(at + s.start, at + s.stop)
+            return backend.predict_noise(
+                model_in[rows], t_dev, embeds, rows_depth[rows], params.guidance_scale, views=rows
+            )
+
+        if shared or nl == 1:
+            out = unet.map(predict)
+        else:
+            out = torch.cat([own_unet[j].map(lambda s, at=j * n: predict(s, at)) for j in range(nl)])
+        # c. the scheduler step per view (its noise, if any, drawn in texture space too)
+        extra = {}
+        if params.scheduler == "ddim" and params.eta > 0:
+            noise = [torch.where(mask, render(texture_noise(gen)), randn(gen, n, c, h, h)) for gen in gens]
+            extra = {"eta": params.eta, "variance_noise": noise[0] if nl == 1 else torch.cat(noise)}
+        x_prev = scheduler.step(out, t, x, **extra).prev_sample
+        # d. back-project and solve U = (1 - alpha) LSQ_N + alpha LSQ_0, per look
+        blocks = list(x_prev.split(n)) if nl > 1 else [x_prev]
+        us = [projector.fuse(b) for b in blocks]
+        if shared:  # Alg. 1's joint update, in texture space
+            mean = torch.stack([u.coeffs for u in us]).mean(0)
+            us = [SHTexture((1.0 - variant_alpha) * u.coeffs + variant_alpha * mean, u.weight) for u in us]
+        backgrounds = blocks
+    report(stage, len(timesteps), len(timesteps))
+    final = views_of(us, backgrounds)
+    return final if known is None else known.blend(final, None, None)
+
+
+@dataclass(frozen=True)
+class KnownPixels:
+    """Pixels of the views being denoised that must come out as they are (the fill pass).
+
+    latents: (N, C, h, w) the known rendering's clean latents. mask: (N, 1, h, w) float in [0, 1]: 1
+    known, 0 generated, soft across the edge (both repeated for L looks' L x N rows). noise: (N, C, h,
+    w), or (L x N, ...) one per look, the fixed noise that takes the known
+    latents to each step (with DDIM's deterministic steps, one draw keeps them on one trajectory).
+    """
+
+    latents: torch.Tensor
+    mask: torch.Tensor
+    noise: torch.Tensor
+
+    def blend(self, x: torch.Tensor, scheduler, t: torch.Tensor | None) -> torch.Tensor:
+        """``x`` with the known pixels replaced by their latents noised to step ``t`` (clean: None)."""
+        reps = x.shape[0] // self.latents.shape[0]  # several looks: the same known pixels for each
+        latents = self.latents.repeat(reps, 1, 1, 1) if reps > 1 else self.latents
+        mask = self.mask.repeat(reps, 1, 1, 1) if reps > 1 else self.mask
+        z = latents if t is None else scheduler.add_noise(latents, self.noise, t.reshape(1))
+        return mask * z + (1.0 - mask) * x
+
+
+def decode_views(backend: DiffusionBackend, latents: torch.Tensor, chunker: Chunker) -> torch.Tensor:
+    """(N, 3, H, W) float32 images of (N, C, h, w) latents, decoded in chunks of views, no grad."""
+    with torch.no_grad():
+        return chunker.map(lambda s: backend.decode(latents[s], views=s).float())
+
+
+def encode_look_prompts(
+    backend: DiffusionBackend, params: TextureParams, cameras: list[Camera], looks: list[LookSpec]
+) -> torch.Tensor:
+    """The prompt embeddings of L looks' N views, laid out as the backends index them: every row's
+    negative, then every row's prompt (2 x L x N rows). Each look is encoded on its own: a batch's size
+    changes a CPU matmul's last bits, and a look must be what a job of its own would make."""
+    n = len(cameras)
+    parts = [
+        backend.encode_prompts(
+            [view_prompt(look.prompt, cam.label, params.view_prompts) for cam in cameras],
+            [look.negative_prompt] * n,
+        )
+        for look in looks
+    ]
+    return parts[0] if len(looks) == 1 else torch.cat([p[:n] for p in parts] + [p[n:] for p in parts])

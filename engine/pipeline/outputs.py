@@ -1,0 +1,186 @@
+"""The writers of a texture job: the formats asked for (GLB, OBJ zip, PNG, USDZ), the previews,
+metrics.json and manifest.json."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict
+
+import numpy as np
+import torch
+
+from engine.geometry.cameras import preview_cameras
+from engine.geometry.raster import GLContext
+from engine.params import (
+    OUTPUT_ARTIFACTS,
+    OUTPUT_FORMATS,
+    variant_texture_name,
+)
+from engine.pipeline.result import TextureResult
+
+
+def manifest(result: TextureResult, mesh_name: str, glctx: GLContext, peak_memory: dict) -> dict:
+    """Everything needed to reproduce and audit a result."""
+    import importlib.metadata as md
+
+    versions = {}
+    for pkg in ("meshtex", "torch", "diffusers", "transformers", "trimesh", "xatlas", "moderngl", "numpy"):
+        try:
+            versions[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            versions[pkg] = None
+    return {
+        "mesh": mesh_name,
+        "params": result.params.model_dump(mode="json"),
+        "seed": result.params.seed,
+        "model": result.backend,
+        "latent_texture_size": result.latent_texture_size,
+        "uv": asdict(result.uv_report),
+        # what the output did per material and (for a glTF scene) per primitive
+        "materials": result.metrics.get("materials", []),
+        "primitives": result.metrics.get("primitives", []),
+        "renderer": glctx.renderer,
+        "versions": versions,
+        "seconds": result.timings,
+        "peak_memory": peak_memory,
+        "memory": result.metrics.get("memory"),
+        # the fill views: directions, framing, the texels each added (metrics.json has the same)
+        "fill": result.metrics.get("fill"),
+        "visible_coverage": result.metrics.get("visible_coverage"),
+        "visible_coverage_after_fill": result.metrics.get("visible_coverage_after_fill"),
+        # what the reader tolerated in the input (e.g. an OBJ's faces naming texture vertices it lacks)
+        "input_notes": list(getattr(getattr(result.source, "obj", None), "notes", ())),
+    }
+
+
+def peak_memory(device: torch.device, memory: dict | None = None) -> dict:
+    """The job's peaks: the budget's own record of its device (``memory``, from
+    :meth:`MemoryBudget.report`), and the process's RSS high-water mark."""
+    import resource
+
+    out = {"host_max_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+    if memory:
+        key = (
+            "gpu_max_allocated_mb" if str(memory.get("device", "")).startswith("cuda") else "host_max_rss_mb"
+        )
+        out[key] = max(out.get(key, 0.0), memory["peak_bytes"] / 2**20)
+    elif device.type == "cuda":
+        out["gpu_max_allocated_mb"] = torch.cuda.max_memory_allocated(device) / 2**20
+    return out
+
+
+FILL_MARK = (1.0, 0.55, 0.0)  # the orange frame of a fill view in preview.png and views.png
+
+
+def mark_fill(images: torch.Tensor, width: int | None = None) -> torch.Tensor:
+    """(N, 3, H, W) images with an orange frame (``width`` pixels, default 1/32 of the side): the fill
+    views as the previews show them."""
+    out = images.clone()
+    if not len(out):
+        return out
+    w = width or max(2, out.shape[-1] // 32)
+    color = torch.tensor(FILL_MARK, dtype=out.dtype, device=out.device)[:, None, None]
+    out[..., :w, :] = color
+    out[..., -w:, :] = color
+    out[..., :, :w] = color
+    out[..., :, -w:] = color
+    return out
+
+
+def write_outputs(
+    glctx: GLContext, result: TextureResult, out_dir, *, mesh_name: str = "mesh", preview_res: int = 384
+) -> dict:
+    """Write the formats of ``params.outputs`` (model.glb, model.zip, texture.png, model.usdz), then
+    preview.png, views.png, metrics.json and manifest.json (each written then renamed). Returns the
+    manifest, whose ``artifacts`` lists what was written. For a glTF scene, model.glb is the input
+    document with its materials' base colours replaced; the others hold the flattened atlas result."""
+    import json
+    from pathlib import Path
+
+    from engine.geometry.render import grid, render_textured
+    from engine.io.export import (
+        atomic_write,
+        glb_bytes,
+        obj_structure,
+        obj_zip_bytes,
+        png_bytes,
+        scene_glb_bytes,
+        texture_image,
+        variants_glb_bytes,
+    )
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    formats = result.params.outputs
+    written = []
+    looks = result.variants
+    if "glb" in formats:
+        if result.mesh.scene is not None and result.scene_uv is not None:  # an edit of the input document
+            glb = scene_glb_bytes(
+                result.mesh.scene,
+                result.material_textures,
+                plan=result.scene_uv,
+                atlas=result.atlas_texture,
+                variants=[(v.name, {**v.material_textures, "atlas": v.atlas_texture}) for v in looks] or None,
+            )
+        elif looks:
+            glb = variants_glb_bytes(result.mesh, [(v.name, v.texture) for v in looks])
+        else:
+            glb = glb_bytes(result.mesh, result.texture)
+        atomic_write(out / "model.glb", glb)
+    if "zip" in formats:
+        structure = obj_structure(
+            result.mesh,
+            material_textures=result.material_textures,
+            source=result.source,
+            chosen=result.chosen_materials,
+        )
+        per_look = None
+        if looks:
+            own = "textures" in structure  # an OBJ's slots with their own textures
+            per_look = [(v.name, v.texture, v.material_textures if own else None) for v in looks]
+        atomic_write(
+            out / "model.zip", obj_zip_bytes(result.mesh, result.texture, **structure, variants=per_look)
+        )
+    written += [OUTPUT_ARTIFACTS[f] for f in OUTPUT_FORMATS if f in formats and f != "usdz"]
+    if "png" in formats:
+        atomic_write(out / "texture.png", png_bytes(texture_image(result.texture)))
+        for v in looks:  # each look's own texture, named by the look
+            atomic_write(out / variant_texture_name(v.name), png_bytes(texture_image(v.texture)))
+            written.append(variant_texture_name(v.name))
+    if "usdz" in formats:
+        from engine.io.usdz import usdz_bytes
+
+        atomic_write(out / "model.usdz", usdz_bytes(result))
+        written.append(OUTPUT_ARTIFACTS["usdz"])
+    # the job's views, then its fill views (framed in orange), then four previews
+    nv, nf = len(result.cameras), len(result.fill_cameras)
+    cams = list(result.cameras) + list(result.fill_cameras) + preview_cameras(4)
+    renders = render_textured(glctx, result.mesh, cams, preview_res, texture=result.texture)
+    renders[nv : nv + nf] = mark_fill(renders[nv : nv + nf])
+    atomic_write(out / "preview.png", png_bytes(grid(renders, columns=max(4, nv + nf))))
+    shown = result.views
+    if result.fill_views is not None and nf:
+        shown = torch.cat([result.views, mark_fill(result.fill_views.to(result.views.dtype))])
+    atomic_write(out / "views.png", png_bytes(grid(shown, columns=min(8, len(shown)))))
+    timings = {**result.timings, "export": time.perf_counter() - t0}
+    metrics = {**result.metrics, "seconds": timings}
+    atomic_write(out / "metrics.json", (json.dumps(jsonable(metrics), indent=2) + "\n").encode())
+    device = torch.device(result.backend.get("device", "cpu"))
+    man = manifest(result, mesh_name, glctx, peak_memory(device, result.metrics.get("memory")))
+    man["seconds"] = timings
+    man["artifacts"] = written + ["preview.png", "views.png", "metrics.json", "manifest.json"]
+    atomic_write(out / "manifest.json", (json.dumps(jsonable(man), indent=2, default=str) + "\n").encode())
+    return man
+
+
+def jsonable(value):
+    """``value`` with dicts and lists walked and non-finite floats as None (JSON has no NaN)."""
+    if isinstance(value, dict):
+        return {k: jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [jsonable(v) for v in value]
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value

@@ -1,0 +1,280 @@
+"""The paper's pipeline (Alg. 3 with Alg. 2 inside): multi-view MultiDiffusion on a spherical-harmonic
+latent texture, GAN inversion in latent space, and the bake. One entry point, :func:`texture_mesh`.
+
+It reads top to bottom: check inputs, then the numbered stages, the denoising loop written out.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import torch
+
+from engine.backends.base import DiffusionBackend, depth_condition
+from engine.chunks import MemoryBudget
+from engine.errors import ParamError
+from engine.geometry.cameras import Camera, make_cameras
+from engine.geometry.project import view_weights
+from engine.geometry.raster import GBuffers, GLContext, rasterize, rasterize_uv
+from engine.geometry.scene_uv import SceneUV
+from engine.geometry.uv import UVReport
+from engine.meshdata import Mesh
+from engine.params import (
+    JOB_STAGES,
+    LookSpec,
+    TextureParams,
+    fill_cap,
+)
+from engine.pipeline.bake import LookOutcome, bake_look
+from engine.pipeline.diffusion import CancelCheck, Progress, multiview_diffusion
+from engine.pipeline.fill import fill_look
+from engine.pipeline.inversion import invert_look
+from engine.pipeline.prepare import Prepared, PreparedMismatch, prep_key, prepare
+from engine.pipeline.result import JobGeometry, Look, TextureResult, look_figures
+from engine.pipeline.selection import MaterialSelection, kept_pixels
+
+STAGES = JOB_STAGES[1:-1]  # the stages texture_mesh reports; the job adds load and export
+
+
+MIN_AUTO_LATENT = 128  # the paper's smallest latent texture
+
+
+def auto_latent_size(gbuf: GBuffers, mesh: Mesh, utilization: float, texels_per_pixel: float = 2.0) -> int:
+    """A latent texture size from the UV layout's texel usage: ``texels_per_pixel`` chart texels per
+    on-mesh latent pixel over the surface one view sees (too few texels blur, too many let every view
+    go its own way):  T^2 * utilization * (surface share one view sees) = texels_per_pixel * pixels.
+    For SD2 (64^2 latents) on a typical atlas this lands between the paper's 128 and 196; it is never
+    below 128, under which the paper reports degenerate textures.
+    """
+    areas = mesh.face_areas()
+    total = float(areas.sum()) or 1.0
+    seen_share = []
+    for i in range(gbuf.num_views):
+        ids = torch.unique(gbuf.face_id[i][gbuf.mask[i]]).numpy()
+        seen_share.append(float(areas[ids].sum()) / total)
+    pixels = float(gbuf.mask.flatten(1).sum(1).float().mean())
+    share = max(float(np.mean(seen_share)), 1e-3)
+    size = math.sqrt(texels_per_pixel * pixels / max(utilization * share, 1e-3))
+    return int(min(2048, max(MIN_AUTO_LATENT, 4 * round(size / 4))))
+
+
+def texture_mesh(
+    mesh: Mesh,
+    params: TextureParams,
+    *,
+    backend: DiffusionBackend,
+    glctx: GLContext,
+    progress: Progress | None = None,
+    should_cancel: CancelCheck | None = None,
+    memory: MemoryBudget | None = None,
+    prepared: Prepared | None = None,
+) -> TextureResult:
+    """Texture a loaded mesh from a prompt (Alg. 3). Raises :class:`ParamError` for bad parameters,
+    :class:`engine.errors.EngineError` subclasses for unusable input, :class:`CanceledError` when
+    ``should_cancel`` turns true (checked at every diffusion and inversion step).
+
+    ``memory`` is the job's memory budget on the backend's device (default: the device's "auto"
+    budget): with ``view_chunk`` "auto" every batched op over views is chunked to stay within it.
+    ``prepared``: stage 1 as :func:`engine.pipeline.prepare.prepare` made it for this mesh and these
+    parameters
+    (maybe on another host); without it, stage 1 runs here."""
+    params.check()
+    if params.resolution % backend.resolution_multiple:
+        raise ParamError(
+            f"resolution must be a multiple of {backend.resolution_multiple} for {backend.name}, "
+            f"got {params.resolution}"
+        )
+    report = progress or (lambda stage, step, total: None)
+    timings: dict[str, float] = {}
+    device = backend.device
+    memory = memory or MemoryBudget.for_device(device)
+    memory.start()  # the manifest's peak is this job's, not the resident worker's
+
+    # 1. UVs: the materials check and both layouts (done by the preparation step when it ran apart)
+    if prepared is None:
+        prepared = prepare(mesh, params, glctx=glctx, progress=report, should_cancel=should_cancel)
+    elif prepared.key != prep_key(params):
+        raise PreparedMismatch("prepared was made for other UV or material parameters")
+    target, uv_report, scene_uv = prepared.target(mesh), prepared.uv_report, prepared.scene_uv
+    selection = MaterialSelection.of(mesh, prepared.chosen)
+    timings["uv"] = prepared.seconds  # where it ran, here or on a preparation host
+
+    # 2. cameras
+    t0 = time.perf_counter()
+    report("cameras", 0, 1)
+    cameras = make_cameras(
+        params.views, params.camera_layout, angles=params.angles, front_weight=params.front_weight
+    )
+    timings["cameras"] = time.perf_counter() - t0
+
+    # 3. rasterize at image and latent resolution; weights; a materials selection's known pixels
+    t0 = time.perf_counter()
+    report("rasterize", 0, 1)
+    geometry, lat_buf, lat_w, depth = rasterize_job(
+        glctx, target, cameras, params, backend, uv_report, selection
+    )
+    known = None
+    if selection.kept is not None:
+        known = kept_pixels(backend, glctx, mesh, selection, cameras, params, memory, lat_buf.resolution)
+    timings["rasterize"] = time.perf_counter() - t0
+
+    # 4. diffuse: MultiDiffusion on the SH latent texture, every look together
+    t0 = time.perf_counter()
+    looks = params.look_specs()
+    latents_all = multiview_diffusion(
+        backend,
+        glctx,
+        params,
+        cameras,
+        lat_buf,
+        lat_w,
+        depth,
+        geometry.latent_size,
+        report,
+        should_cancel,
+        memory,
+        looks=looks,
+        variant_alpha=params.variant_alpha,
+        known=known,
+    )
+    timings["diffuse"] = time.perf_counter() - t0
+    del known, lat_buf, lat_w, depth
+
+    # 5 to 7, look by look: its views stay on the device from the inversion to the bake
+    n, nl = len(cameras), len(looks)
+    fill_cache: dict = {}  # the fill's visibility and plan are geometry: made for the first look only
+    done: list[LookOutcome] = []
+    for stage in ("invert", "fill", "bake"):
+        timings[stage] = 0.0
+    for j, look in enumerate(looks):
+        own = params.model_copy(
+            update={"prompt": look.prompt, "negative_prompt": look.negative_prompt, "seed": look.seed}
+        )
+        look_report = of_look(report, j, nl)
+        # 5. invert (Alg. 2): make the look's decoded views agree in texture space
+        t0 = time.perf_counter()
+        latents = latents_all[j * n : (j + 1) * n]
+        inverted = invert_look(backend, own, geometry, latents, look_report, should_cancel, memory)
+        del latents
+        t1 = time.perf_counter()
+        timings["invert"] += t1 - t0
+        # 6. fill: extra views paint what the job's views missed but some exterior camera sees
+        fill = fill_look(
+            backend, glctx, own, geometry, inverted.views, look_report, should_cancel, memory, fill_cache
+        )
+        t2 = time.perf_counter()
+        timings["fill"] += t2 - t1
+        # 7. bake: its decoded views (and fill views) into its textures, on the backend's device
+        done.append(
+            bake_look(
+                backend, glctx, own, mesh, scene_uv, uv_report, geometry, inverted, fill, look_report, memory
+            )
+        )
+        timings["bake"] += time.perf_counter() - t2
+    del latents_all
+    if fill_cap(params) == 0:
+        del timings["fill"]
+    return assemble_result(params, backend, mesh, geometry, uv_report, scene_uv, looks, done, timings, memory)
+
+
+def of_look(report: Progress, j: int, looks: int) -> Progress:
+    """The progress of look ``j`` of ``looks`` as one stage's progress over every look."""
+    return lambda stage, i, total: report(stage, j * total + i, looks * total)
+
+
+def rasterize_job(
+    glctx: GLContext,
+    target: Mesh,
+    cameras: list[Camera],
+    params: TextureParams,
+    backend: DiffusionBackend,
+    uv_report: UVReport,
+    selection: MaterialSelection,
+) -> tuple[JobGeometry, GBuffers, torch.Tensor, torch.Tensor]:
+    """Stage 3: the views' G-buffers at image resolution (with their bake weights and the chart mask:
+    :class:`JobGeometry`), and at latent resolution with their weights (N, h, w) and the depth
+    condition (N, 1, h, w) on the backend's device, for the diffusion."""
+    device = backend.device
+    latent_res = params.resolution // backend.vae_scale_factor
+    verts, valid = target.normalized_vertices(), target.valid_faces()
+    img_buf = rasterize(glctx, verts, target.faces, cameras, params.resolution, uv=target.uv, face_mask=valid)
+    lat_buf = rasterize(glctx, verts, target.faces, cameras, latent_res, uv=target.uv, face_mask=valid)
+    view_w = [c.weight for c in cameras]
+    img_w = view_weights(
+        img_buf.normal, img_buf.mask, img_buf.view_dirs, power=params.weight_power, view_weight=view_w
+    )
+    lat_w = view_weights(
+        lat_buf.normal, lat_buf.mask, lat_buf.view_dirs, power=params.weight_power, view_weight=view_w
+    )
+    charts = rasterize_uv(glctx, target.uv, target.faces[valid], params.texture_size).mask
+    depth = depth_condition(img_buf.depth, img_buf.mask, latent_res).to(device)
+    latent_size = (
+        auto_latent_size(lat_buf, target, uv_report.utilization)
+        if params.latent_texture_size == "auto"
+        else int(params.latent_texture_size)
+    )
+    geometry = JobGeometry(target, cameras, img_buf, img_w, charts, latent_size, selection)
+    return geometry, lat_buf, lat_w, depth
+
+
+def assemble_result(
+    params: TextureParams,
+    backend: DiffusionBackend,
+    mesh: Mesh,
+    geometry: JobGeometry,
+    uv_report: UVReport,
+    scene_uv: SceneUV | None,
+    looks: list[LookSpec],
+    done: list[LookOutcome],
+    timings: dict[str, float],
+    memory: MemoryBudget,
+) -> TextureResult:
+    """The :class:`TextureResult` of the looks' outcomes: the first look in its fields, every look in
+    ``variants`` for a job with variants, the job's memory report in the metrics."""
+    first = done[0]
+    metrics = {**first.metrics, "memory": memory.report()}  # the job's peak, every look's work in it
+    variants = []
+    if params.variants:
+        metrics = {
+            **metrics,
+            "variant_alpha": params.variant_alpha,
+            "variants": [
+                {"name": look.name, "prompt": look.prompt, "seed": look.seed, **look_figures(d.metrics)}
+                for look, d in zip(looks, done, strict=True)
+            ],
+        }
+        variants = [
+            Look(
+                look.name,
+                look.prompt,
+                look.seed,
+                d.texture,
+                d.views,
+                d.material_textures,
+                d.atlas_texture,
+                d.fill_views,
+            )
+            for look, d in zip(looks, done, strict=True)
+        ]
+    return TextureResult(
+        geometry.target,
+        first.texture,
+        first.views,
+        geometry.cameras,
+        metrics,
+        timings,
+        uv_report,
+        geometry.latent_size,
+        params,
+        backend.describe(),
+        first.material_textures,
+        first.atlas_texture,
+        scene_uv,
+        mesh,
+        first.fill_cameras,
+        first.fill_views,
+        variants,
+        geometry.selection.chosen,
+    )

@@ -1,0 +1,173 @@
+"""What a job needs from its worker: the settings, Redis, storage, the GL context and the resident
+models (:class:`WorkerContext`, the model cache), and the registry of the workers in this process."""
+
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass, field
+
+from service.domain.settings import Settings
+from service.domain.store import JobStore
+
+log = logging.getLogger("meshtex.worker")
+
+
+@dataclass
+class WorkerContext:
+    """What a job needs from its worker: settings, Redis, storage, the GL context and loaded models."""
+
+    settings: Settings
+    redis: object
+    store: JobStore
+    storage: object
+    name: str
+    device: str
+    glctx: object = None
+    backends: dict = field(default_factory=dict)
+    current_job: str | None = None
+    jobs_done: int = 0
+    stop: threading.Event = field(default_factory=threading.Event)
+    shutdown_deadline: float | None = None
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    # the RQ queues it serves, in the order it takes from them; "gpu" (model work, maybe preparation
+    # too when idle) or "prep" (preparation only: no model is loaded)
+    queues: tuple[str, ...] = ()
+    role: str = "gpu"
+
+    def gl(self):
+        """The worker's GL context, opened on the EGL device of its torch device's GPU."""
+        if self.glctx is None:
+            from engine.geometry.raster import GLContext
+
+            self.glctx = GLContext.create(device=self.device)
+        return self.glctx
+
+    def default_quality(self, model: str) -> str:
+        """The preset of jobs that name none (``MESHTEX_DEFAULT_QUALITY``; auto: draft for tiny)."""
+        configured = self.settings.default_quality
+        if configured != "auto":
+            return configured
+        return "draft" if model == "tiny" else "standard"
+
+    def resolve_model(self, name: str, *, for_fleet: bool = False) -> str:
+        """The model ``auto`` means: ``MESHTEX_DEFAULT_MODEL``, else sd2-depth where its weights are.
+        ``for_fleet`` (a preparation step, which runs no model): where a live model worker has them."""
+        if name != "auto":
+            return name
+        configured = self.settings.default_model
+        if configured != "auto":
+            return configured
+        if self.sd2_available():
+            return "sd2-depth"
+        if for_fleet:
+            workers = self.store.live_workers()
+            if any((w.get("models") or {}).get("sd2-depth") for w in workers if w.get("role") != "prep"):
+                return "sd2-depth"
+        return "tiny"
+
+    def sd2_available(self) -> bool:
+        from engine.backends.sd2 import ModelNotFoundError, find_sd2_depth
+
+        try:
+            find_sd2_depth(self.settings.model_path)
+            return True
+        except ModelNotFoundError:
+            return False
+
+    def backend(self, name: str):
+        """A resident backend (loaded once per worker); the oracle is built per job by the task."""
+        with self.lock:
+            if name not in self.backends:
+                from engine.pipeline.job import load_backend
+
+                if name == "tiny":
+                    log.warning(
+                        "using the 'tiny' model: it makes noise, not textures (no SD2-depth weights here)"
+                    )
+                self.backends[name] = load_backend(
+                    name, device=self.device, model_path=self.settings.model_path
+                )
+            return self.backends[name]
+
+    def memory_budget(self, device):
+        """A fresh budget for one job on ``device`` (``MESHTEX_MEMORY_BUDGET``; auto: the device's
+        default), measured with that device's probe."""
+        from engine.chunks import MemoryBudget
+
+        return MemoryBudget.for_device(device, self.settings.memory_budget)
+
+    def images_backend(self, name: str):
+        """The resident backend for Alg. 1 and its warnings: a text-to-image SD 2.x model when there is
+        one (else sd2-depth, warned), the tiny text-to-image model for ``tiny``."""
+        key = f"images:{name}"
+        with self.lock:
+            if key not in self.backends:
+                from engine.pipeline.job import load_images_backend
+
+                self.backends[key] = load_images_backend(
+                    name,
+                    device=self.device,
+                    model_path=self.settings.model_path,
+                    t2i_model_path=self.settings.t2i_model_path,
+                )
+                for warning in self.backends[key][1]:
+                    log.warning("%s", warning)
+            return self.backends[key]
+
+
+# one context per worker thread: RQ's SimpleWorker runs each job in the thread that dequeued it
+_CONTEXTS: dict[int, WorkerContext] = {}
+
+
+def register(ctx: WorkerContext) -> None:
+    """Make ``ctx`` the worker of the calling thread (what :func:`current_context` returns there)."""
+    _CONTEXTS[threading.get_ident()] = ctx
+
+
+def unregister() -> None:
+    """The calling thread runs no worker any more."""
+    _CONTEXTS.pop(threading.get_ident(), None)
+
+
+def current_context() -> WorkerContext:
+    ctx = _CONTEXTS.get(threading.get_ident())
+    if ctx is None:
+        raise RuntimeError("worker.tasks.run_job runs inside a meshtex worker (no worker context is set)")
+    return ctx
+
+
+def contexts() -> list[WorkerContext]:
+    """The workers running in this process (the SIGTERM handler sets their shutdown deadline)."""
+    return list(_CONTEXTS.values())
+
+
+def pick_device(setting: str) -> str:
+    if setting != "auto":
+        return setting
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def describe_devices(ctx: WorkerContext) -> str:
+    """Log (and return) the torch device and the GL renderer; a GPU worker whose rendering fell back to
+    a CPU rasterizer says so loudly, because every job then renders on the CPU."""
+    glctx = ctx.gl()
+    torch_device = ctx.device
+    if ctx.device.startswith("cuda"):
+        import torch
+
+        torch_device = f"{ctx.device} ({torch.cuda.get_device_name(torch.device(ctx.device))})"
+    line = f"worker {ctx.name}: torch device {torch_device}; GL renderer {glctx.renderer} (EGL device "
+    line += f"{glctx.device_index})"
+    log.info("%s", line)
+    if not glctx.on_requested_gpu:
+        log.warning(
+            "!!! worker %s runs its model on %s but renders on a CPU rasterizer (%s): jobs will be slow. "
+            "Install the NVIDIA driver's EGL library (libnvidia-egl / libEGL_nvidia) on this host !!!",
+            ctx.name,
+            ctx.device,
+            glctx.renderer,
+        )
+    return line
