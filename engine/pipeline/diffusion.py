@@ -71,10 +71,8 @@ def multiview_diffusion(
     diffusion), so only the unknown pixels are generated, to match. ``seed`` (default: the job's) seeds
     the draws of a single look; ``stage`` names the progress reports. Returns the views' final latents
     (L x N, C, h, w), look by look."""
-    if looks is None:
-        looks = [
-            LookSpec("", params.prompt or "", params.negative_prompt, params.seed if seed is None else seed)
-        ]
+    seed = params.seed if seed is None else seed
+    looks = looks or [LookSpec("", params.prompt or "", params.negative_prompt, seed)]
     n, c, nl = len(cameras), backend.latent_channels, len(looks)
     h = lat_buf.resolution
     device = backend.device
@@ -87,48 +85,17 @@ def multiview_diffusion(
         ViewSet(list(cameras) * nl, h, glctx, tuple(look.prompt for look in looks for _ in cameras))
     )
     embeds = encode_look_prompts(backend, params, cameras, looks)
-    # coupled looks share UNet calls; independent ones keep their own, so each is its own job's result
-    unet_stage = "unet" if stage == "diffuse" else f"{stage}_unet"
-    unet = Chunker(n * nl if shared else n, params.view_chunk, device, budget=memory, stage=unet_stage)
-    # (a chunker measures on its first call: each independent look gets its own, as in its own job)
-    own_unet = [unet] + [
-        Chunker(n, params.view_chunk, device, budget=memory, stage=unet_stage) for _ in range(nl - 1)
-    ]
+    unets = unet_chunkers(n, nl, shared, params, device, memory, stage)
 
     scheduler = backend.scheduler
     scheduler.set_timesteps(params.steps)
-    sigma0 = float(getattr(scheduler, "init_noise_sigma", 1.0))
-    order = params.sh_order
-    k = (order + 1) ** 2
-
-    def randn(gen: torch.Generator, *shape: int) -> torch.Tensor:
-        return torch.randn(*shape, generator=gen, device=device)
-
-    def texture_noise(gen: torch.Generator) -> SHTexture:
-        """Gaussian noise in texture space as order-0 SH, so every view sees the same noise."""
-        coeffs = torch.zeros(k, c, latent_size, latent_size, device=device)
-        coeffs[0] = randn(gen, c, latent_size, latent_size) * (2.0 * math.sqrt(math.pi))
-        return SHTexture(coeffs, torch.ones(latent_size, latent_size, device=device))
-
+    draw = NoiseDraws(c, latent_size, params.sh_order, device)
+    randn, texture_noise = draw.randn, draw.texture_noise
     projector = SHProjector(
-        lat_buf.uv, lat_w, lat_buf.view_dirs, latent_size, order, params.alpha, device=device
+        lat_buf.uv, lat_w, lat_buf.view_dirs, latent_size, params.sh_order, params.alpha, device=device
     )
     render = projector.render
-
-    us, backgrounds = [], []
-    for gen in gens:
-        u = texture_noise(gen)
-        us.append(SHTexture(u.coeffs * sigma0, u.weight))
-        backgrounds.append(randn(gen, n, c, h, h) * sigma0)
-    fixed_bg = None
-    if params.background == "fixed":
-        grey = torch.full((1, 3, h * backend.vae_scale_factor, h * backend.vae_scale_factor), 0.5)
-        fixed_bg = backend.encode(grey).to(device)
-        bg_noises = [randn(gen, n, c, h, h) for gen in gens]
-    if shared:  # Alg. 1: one initial latent for every look
-        us, backgrounds = [us[0]] * nl, [backgrounds[0]] * nl
-        if fixed_bg is not None:
-            bg_noises = [bg_noises[0]] * nl
+    us, backgrounds, fixed_bg, bg_noises = draw.initial(backend, params, gens, n, h, shared)
 
     def views_of(us: list[SHTexture], backgrounds: list[torch.Tensor]) -> torch.Tensor:
         x = [torch.where(mask, render(u), bg) for u, bg in zip(us, backgrounds, strict=True)]
@@ -152,17 +119,7 @@ def multiview_diffusion(
             x = known.blend(x, scheduler, t_dev)
         # b. the guided UNet over all views of all looks (2 x rows with CFG), chunked by rows
         model_in = scheduler.scale_model_input(x, t)
-
-        def predict(s: slice, at: int = 0, model_in=model_in, t_dev=t_dev) -> torch.Tensor:
-            rows = slice(at + s.start, at + s.stop)
-            return backend.predict_noise(
-                model_in[rows], t_dev, embeds, rows_depth[rows], params.guidance_scale, views=rows
-            )
-
-        if shared or nl == 1:
-            out = unet.map(predict)
-        else:
-            out = torch.cat([own_unet[j].map(lambda s, at=j * n: predict(s, at)) for j in range(nl)])
+        out = guided_noise(backend, unets, model_in, t_dev, embeds, rows_depth, params.guidance_scale)
         # c. the scheduler step per view (its noise, if any, drawn in texture space too)
         extra = {}
         if params.scheduler == "ddim" and params.eta > 0:
@@ -179,6 +136,93 @@ def multiview_diffusion(
     report(stage, len(timesteps), len(timesteps))
     final = views_of(us, backgrounds)
     return final if known is None else known.blend(final, None, None)
+
+
+def unet_chunkers(
+    n: int,
+    looks: int,
+    shared: bool,
+    params: TextureParams,
+    device: torch.device,
+    memory: MemoryBudget | None,
+    stage: str,
+) -> list[Chunker]:
+    """The chunkers of the UNet calls over ``looks`` x ``n`` rows: one over every row when the looks are
+    coupled (``shared``), else one per look, so that an independent look is its own job's result (a
+    chunker measures on its first call, as in its own job)."""
+    name = "unet" if stage == "diffuse" else f"{stage}_unet"
+    if shared or looks == 1:
+        return [Chunker(n * looks, params.view_chunk, device, budget=memory, stage=name)]
+    return [Chunker(n, params.view_chunk, device, budget=memory, stage=name) for _ in range(looks)]
+
+
+def guided_noise(
+    backend: DiffusionBackend,
+    unets: list[Chunker],
+    model_in: torch.Tensor,
+    t: torch.Tensor,
+    embeds: torch.Tensor,
+    depth: torch.Tensor,
+    guidance_scale: float,
+) -> torch.Tensor:
+    """The guided noise prediction (rows, C, h, w) for every row of ``model_in``: each chunker of
+    :func:`unet_chunkers` runs over its own block of rows, in chunks that fit the budget."""
+    block = model_in.shape[0] // len(unets)
+
+    def predict(s: slice, at: int) -> torch.Tensor:
+        rows = slice(at + s.start, at + s.stop)
+        return backend.predict_noise(model_in[rows], t, embeds, depth[rows], guidance_scale, views=rows)
+
+    outs = [unet.map(lambda s, at=j * block: predict(s, at)) for j, unet in enumerate(unets)]
+    return outs[0] if len(outs) == 1 else torch.cat(outs)
+
+
+class NoiseDraws:
+    """The denoising loop's Gaussian draws on ``device``, each from a look's own generator: C-channel
+    noise in view space, and in texture space as order-0 SH (S x S, ``order``'s coefficients) so every
+    view sees the same noise."""
+
+    def __init__(self, channels: int, size: int, order: int, device: torch.device) -> None:
+        self.c, self.size, self.k, self.device = channels, size, (order + 1) ** 2, device
+
+    def randn(self, gen: torch.Generator, *shape: int) -> torch.Tensor:
+        return torch.randn(*shape, generator=gen, device=self.device)
+
+    def texture_noise(self, gen: torch.Generator) -> SHTexture:
+        s, device = self.size, self.device
+        coeffs = torch.zeros(self.k, self.c, s, s, device=device)
+        coeffs[0] = self.randn(gen, self.c, s, s) * (2.0 * math.sqrt(math.pi))
+        return SHTexture(coeffs, torch.ones(s, s, device=device))
+
+    def initial(
+        self,
+        backend: DiffusionBackend,
+        params: TextureParams,
+        gens: list[torch.Generator],
+        n: int,
+        h: int,
+        shared: bool,
+    ) -> tuple[list[SHTexture], list[torch.Tensor], torch.Tensor | None, list[torch.Tensor]]:
+        """Each look's starting SH latent texture and (N, C, h, h) off-mesh background, scaled by the
+        scheduler's initial sigma; with ``background`` "fixed", the grey background's latent (1, C, h, h)
+        and each look's noise for it. ``shared`` (Alg. 1): every look starts from the first's."""
+        sigma0 = float(getattr(backend.scheduler, "init_noise_sigma", 1.0))
+        us, backgrounds = [], []
+        for gen in gens:
+            u = self.texture_noise(gen)
+            us.append(SHTexture(u.coeffs * sigma0, u.weight))
+            backgrounds.append(self.randn(gen, n, self.c, h, h) * sigma0)
+        fixed_bg, bg_noises = None, []
+        if params.background == "fixed":
+            grey = torch.full((1, 3, h * backend.vae_scale_factor, h * backend.vae_scale_factor), 0.5)
+            fixed_bg = backend.encode(grey).to(self.device)
+            bg_noises = [self.randn(gen, n, self.c, h, h) for gen in gens]
+        if shared:
+            nl = len(gens)
+            us, backgrounds = [us[0]] * nl, [backgrounds[0]] * nl
+            if fixed_bg is not None:
+                bg_noises = [bg_noises[0]] * nl
+        return us, backgrounds, fixed_bg, bg_noises
 
 
 @dataclass(frozen=True)

@@ -190,34 +190,16 @@ def fill_unseen(
     a and b are geometry: ``cache`` (a dict) keeps them for the next look of a job with variants.
     ``only_faces`` ((F,) bool, a ``materials`` selection): only their texels are painted."""
     device = backend.device
-    res, power = params.resolution, params.weight_power
     size = grid_size(params.texture_size, params.resolution)
-    latent_res = res // backend.vae_scale_factor
-    verts, valid = target.normalized_vertices(), target.valid_faces()
     report("fill", 0, 1)
-    seconds: dict[str, float] = {}
-    clock = time.perf_counter()
-
-    def lap(name: str) -> None:
-        nonlocal clock
-        now = time.perf_counter()
-        seconds[name] = seconds.get(name, 0.0) + now - clock
-        clock = now
-
+    lap = Laps()
     cache = {} if cache is None else cache
     if "plan" not in cache:
         cache.update(plan_views(glctx, params, target, cameras, img_buf, size, only_faces, lap))
     vis, seen, cell_face, plan = cache["vis"], cache["seen"], cache["cell_face"], cache["plan"]
-    info = {
-        "mode": params.fill_mode,
-        "cap": fill_cap(params),
-        "target": params.fill_target,
-        "candidates": len(vis.candidates),
-        "grid": size,
-        "visible_texels": vis.count,
-        "stopped": plan.reason,
-        "latent_texture_sizes": [],
-    }
+    info = {"mode": params.fill_mode, "cap": fill_cap(params), "target": params.fill_target}
+    info.update(candidates=len(vis.candidates), grid=size, visible_texels=vis.count, stopped=plan.reason)
+    info["latent_texture_sizes"] = []
     lap("pick")
     # c. the known texture: the main views' own bake (only when there is something to paint)
     charts_d = charts.to(device)
@@ -237,41 +219,15 @@ def fill_unseen(
     done_views, done_uv, done_w = [], [], []
     for g, cams in enumerate(groups):
         check_cancel(should_cancel)
-        fb = rasterize(glctx, verts, target.faces, cams, res, uv=target.uv, face_mask=valid)
-        known, soft = known_pixels(backend, fb, texture, observed, params, memory, gen)
-        lap("encode")
-        lat_buf = rasterize(glctx, verts, target.faces, cams, latent_res, uv=target.uv, face_mask=valid)
-        lat_w = view_weights(lat_buf.normal, lat_buf.mask, lat_buf.view_dirs, power=power)
-        depth = depth_condition(fb.depth, fb.mask, latent_res).to(device)
-        # a zoomed view puts more pixels on each texel: its latent texture is finer by the zoom
-        zoom = max(cameras[0].half_extent / c.half_extent for c in cams) if cameras else 1.0
-        fill_latent = int(min(2048, max(latent_size, 4 * round(latent_size * zoom / 4))))
         offset = g * params.steps
-        latents = multiview_diffusion(
-            backend,
-            glctx,
-            params,
-            cams,
-            lat_buf,
-            lat_w,
-            depth,
-            fill_latent,
-            lambda _s, i, _n, offset=offset: report("fill", offset + i, total),
-            should_cancel,
-            memory,
-            known=known,
-            seed=params.seed + 2 + g,  # the known noise draws from seed + 1
-            stage="fill",
-        )
-        lap("diffuse")
+        views_g, uv_g, w_g, fill_latent = paint_group(
+            backend, glctx, params, target, cams, cameras, texture, observed, latent_size, gen, g,
+            lambda _s, i, _n, offset=offset: report("fill", offset + i, total), should_cancel, memory, lap,
+        )  # fmt: skip
         info["latent_texture_sizes"].append(fill_latent)
-        decoder = Chunker(len(cams), params.view_chunk, device, budget=memory, stage="fill_decode")
-        done_views.append(decode_views(backend, latents, decoder))
-        lap("decode")
-        done_uv.append(fb.uv)
-        # e. the fill view's own weight only where the main pass's texture was not kept
-        w = view_weights(fb.normal, fb.mask, fb.view_dirs, power=power) * (1.0 - soft[:, 0])
-        done_w.append(w)
+        done_views.append(views_g)
+        done_uv.append(uv_g)
+        done_w.append(w_g)
         if params.fill_mode == "sequential" and g < len(groups) - 1:
             baked = fit_texture(
                 torch.cat([views, *[v.to(views.device) for v in done_views]]),
@@ -288,28 +244,28 @@ def fill_unseen(
     fill_w = torch.cat(done_w) if done_w else None
     after = seen.clone()
     if fill_w is not None:
-        painted = torch.zeros(len(plan.cameras), size * size)
-        for i in range(len(plan.cameras)):
-            sel = fill_w[i] > 0
-            if bool(sel.any()):
-                painted[i] = splat(fill_w[i][sel][None], taps(fill_uv[i][sel], size, "bilinear"))[0]
-        after |= seen_by(painted) & vis.visible
+        after |= seen_by(grid_weights(fill_uv, fill_w, size)) & vis.visible
     info["views"] = views_report(plan)
     lap("report")
-    info["seconds"] = seconds
+    info["seconds"] = lap.seconds
     info["unet_calls"] = len(plan.cameras) * params.steps  # view-steps, each 2 batch rows with CFG
     return FillOutcome(
-        list(plan.cameras),
-        fill_views,
-        fill_uv,
-        fill_w,
-        vis.visible,
-        seen,
-        after,
-        cell_face,
-        info,
+        list(plan.cameras), fill_views, fill_uv, fill_w, vis.visible, seen, after, cell_face, info,
         coverage_before,
-    )
+    )  # fmt: skip
+
+
+class Laps:
+    """Seconds by part of the fill: each call adds the time since the last one to ``seconds[name]``."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+        self.clock = time.perf_counter()
+
+    def __call__(self, name: str) -> None:
+        now = time.perf_counter()
+        self.seconds[name] = self.seconds.get(name, 0.0) + now - self.clock
+        self.clock = now
 
 
 def plan_views(
@@ -370,3 +326,61 @@ def views_report(plan: FillPlan) -> list[dict]:
         }
         for c, added in zip(plan.cameras, plan.added, strict=True)
     ]
+
+
+def paint_group(
+    backend: DiffusionBackend,
+    glctx: GLContext,
+    params: TextureParams,
+    target: Mesh,
+    cams: list[Camera],
+    cameras: list[Camera],
+    texture: torch.Tensor,
+    observed: torch.Tensor,
+    latent_size: int,
+    gen: torch.Generator,
+    g: int,
+    report: Progress,
+    should_cancel: CancelCheck | None,
+    memory: MemoryBudget | None,
+    lap: Callable[[str], None],
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
+    """Stage 6d and 6e for one group ``g`` of fill views ``cams`` (all of them in ``joint`` mode): the
+    known pixels of the main pass's ``texture`` where ``observed``, a MultiDiffusion over the group with
+    them blended in (on a latent texture finer by the views' zoom over the job's ``cameras``), the
+    decode. Returns the views (F, 3, H, W), their uv (F, H, W, 2), their bake weights (F, H, W): 0 where
+    the main pass's texture is kept, and the latent texture size."""
+    device, res, power = backend.device, params.resolution, params.weight_power
+    latent_res = res // backend.vae_scale_factor
+    verts, valid = target.normalized_vertices(), target.valid_faces()
+    fb = rasterize(glctx, verts, target.faces, cams, res, uv=target.uv, face_mask=valid)
+    known, soft = known_pixels(backend, fb, texture, observed, params, memory, gen)
+    lap("encode")
+    lat_buf = rasterize(glctx, verts, target.faces, cams, latent_res, uv=target.uv, face_mask=valid)
+    lat_w = view_weights(lat_buf.normal, lat_buf.mask, lat_buf.view_dirs, power=power)
+    depth = depth_condition(fb.depth, fb.mask, latent_res).to(device)
+    # a zoomed view puts more pixels on each texel: its latent texture is finer by the zoom
+    zoom = max(cameras[0].half_extent / c.half_extent for c in cams) if cameras else 1.0
+    fill_latent = int(min(2048, max(latent_size, 4 * round(latent_size * zoom / 4))))
+    latents = multiview_diffusion(
+        backend, glctx, params, cams, lat_buf, lat_w, depth, fill_latent, report, should_cancel, memory,
+        known=known, seed=params.seed + 2 + g, stage="fill",  # the known noise draws from seed + 1
+    )  # fmt: skip
+    lap("diffuse")
+    decoder = Chunker(len(cams), params.view_chunk, device, budget=memory, stage="fill_decode")
+    views = decode_views(backend, latents, decoder)
+    lap("decode")
+    # e. the fill view's own weight only where the main pass's texture was not kept
+    w = view_weights(fb.normal, fb.mask, fb.view_dirs, power=power) * (1.0 - soft[:, 0])
+    return views, fb.uv, w, fill_latent
+
+
+def grid_weights(uv: torch.Tensor, weights: torch.Tensor, size: int) -> torch.Tensor:
+    """(F, G*G) each view's bake weight splatted onto the visibility grid, from its uv (F, H, W, 2)
+    and weights (F, H, W)."""
+    out = torch.zeros(len(weights), size * size)
+    for i in range(len(weights)):
+        sel = weights[i] > 0
+        if bool(sel.any()):
+            out[i] = splat(weights[i][sel][None], taps(uv[i][sel], size, "bilinear"))[0]
+    return out

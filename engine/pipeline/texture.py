@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import numpy as np
 import torch
@@ -78,18 +80,11 @@ def texture_mesh(
     ``memory`` is the job's memory budget on the backend's device (default: the device's "auto"
     budget): with ``view_chunk`` "auto" every batched op over views is chunked to stay within it.
     ``prepared``: stage 1 as :func:`engine.pipeline.prepare.prepare` made it for this mesh and these
-    parameters
-    (maybe on another host); without it, stage 1 runs here."""
-    params.check()
-    if params.resolution % backend.resolution_multiple:
-        raise ParamError(
-            f"resolution must be a multiple of {backend.resolution_multiple} for {backend.name}, "
-            f"got {params.resolution}"
-        )
+    parameters (maybe on another host); without it, stage 1 runs here."""
+    check_inputs(params, backend)
     report = progress or (lambda stage, step, total: None)
     timings: dict[str, float] = {}
-    device = backend.device
-    memory = memory or MemoryBudget.for_device(device)
+    memory = memory or MemoryBudget.for_device(backend.device)
     memory.start()  # the manifest's peak is this job's, not the resident worker's
 
     # 1. UVs: the materials check and both layouts (done by the preparation step when it ran apart)
@@ -102,81 +97,91 @@ def texture_mesh(
     timings["uv"] = prepared.seconds  # where it ran, here or on a preparation host
 
     # 2. cameras
-    t0 = time.perf_counter()
-    report("cameras", 0, 1)
-    cameras = make_cameras(
-        params.views, params.camera_layout, angles=params.angles, front_weight=params.front_weight
-    )
-    timings["cameras"] = time.perf_counter() - t0
+    with timed(timings, "cameras"):
+        report("cameras", 0, 1)
+        cameras = make_cameras(
+            params.views, params.camera_layout, angles=params.angles, front_weight=params.front_weight
+        )
 
     # 3. rasterize at image and latent resolution; weights; a materials selection's known pixels
-    t0 = time.perf_counter()
-    report("rasterize", 0, 1)
-    geometry, lat_buf, lat_w, depth = rasterize_job(
-        glctx, target, cameras, params, backend, uv_report, selection
-    )
-    known = None
-    if selection.kept is not None:
-        known = kept_pixels(backend, glctx, mesh, selection, cameras, params, memory, lat_buf.resolution)
-    timings["rasterize"] = time.perf_counter() - t0
+    with timed(timings, "rasterize"):
+        report("rasterize", 0, 1)
+        geometry, lat_buf, lat_w, depth = rasterize_job(
+            glctx, target, cameras, params, backend, uv_report, selection
+        )
+        known = None
+        if selection.kept is not None:
+            known = kept_pixels(backend, glctx, mesh, selection, cameras, params, memory, lat_buf.resolution)
 
     # 4. diffuse: MultiDiffusion on the SH latent texture, every look together
-    t0 = time.perf_counter()
     looks = params.look_specs()
-    latents_all = multiview_diffusion(
-        backend,
-        glctx,
-        params,
-        cameras,
-        lat_buf,
-        lat_w,
-        depth,
-        geometry.latent_size,
-        report,
-        should_cancel,
-        memory,
-        looks=looks,
-        variant_alpha=params.variant_alpha,
-        known=known,
-    )
-    timings["diffuse"] = time.perf_counter() - t0
+    with timed(timings, "diffuse"):
+        latents_all = multiview_diffusion(
+            backend, glctx, params, cameras, lat_buf, lat_w, depth, geometry.latent_size, report,
+            should_cancel, memory, looks=looks, variant_alpha=params.variant_alpha, known=known,
+        )  # fmt: skip
     del known, lat_buf, lat_w, depth
 
     # 5 to 7, look by look: its views stay on the device from the inversion to the bake
     n, nl = len(cameras), len(looks)
     fill_cache: dict = {}  # the fill's visibility and plan are geometry: made for the first look only
     done: list[LookOutcome] = []
-    for stage in ("invert", "fill", "bake"):
-        timings[stage] = 0.0
     for j, look in enumerate(looks):
         own = params.model_copy(
             update={"prompt": look.prompt, "negative_prompt": look.negative_prompt, "seed": look.seed}
         )
         look_report = of_look(report, j, nl)
         # 5. invert (Alg. 2): make the look's decoded views agree in texture space
-        t0 = time.perf_counter()
-        latents = latents_all[j * n : (j + 1) * n]
-        inverted = invert_look(backend, own, geometry, latents, look_report, should_cancel, memory)
-        del latents
-        t1 = time.perf_counter()
-        timings["invert"] += t1 - t0
+        with timed(timings, "invert"):
+            latents = latents_all[j * n : (j + 1) * n]
+            inverted = invert_look(backend, own, geometry, latents, look_report, should_cancel, memory)
+            del latents
         # 6. fill: extra views paint what the job's views missed but some exterior camera sees
-        fill = fill_look(
-            backend, glctx, own, geometry, inverted.views, look_report, should_cancel, memory, fill_cache
-        )
-        t2 = time.perf_counter()
-        timings["fill"] += t2 - t1
-        # 7. bake: its decoded views (and fill views) into its textures, on the backend's device
-        done.append(
-            bake_look(
-                backend, glctx, own, mesh, scene_uv, uv_report, geometry, inverted, fill, look_report, memory
+        with timed(timings, "fill"):
+            fill = fill_look(
+                backend, glctx, own, geometry, inverted.views, look_report, should_cancel, memory, fill_cache
             )
-        )
-        timings["bake"] += time.perf_counter() - t2
+        # 7. bake: its decoded views (and fill views) into its textures, on the backend's device
+        with timed(timings, "bake"):
+            done.append(
+                bake_look(
+                    backend,
+                    glctx,
+                    own,
+                    mesh,
+                    scene_uv,
+                    uv_report,
+                    geometry,
+                    inverted,
+                    fill,
+                    look_report,
+                    memory,
+                )
+            )
     del latents_all
     if fill_cap(params) == 0:
         del timings["fill"]
     return assemble_result(params, backend, mesh, geometry, uv_report, scene_uv, looks, done, timings, memory)
+
+
+@contextmanager
+def timed(timings: dict[str, float], stage: str) -> Iterator[None]:
+    """Add the seconds of the ``with`` block to ``timings[stage]`` (a stage may run once per look)."""
+    t0 = time.perf_counter()
+    try:
+        yield
+    finally:
+        timings[stage] = timings.get(stage, 0.0) + time.perf_counter() - t0
+
+
+def check_inputs(params: TextureParams, backend: DiffusionBackend) -> None:
+    """The parameters' own checks, and the resolution against the backend (:class:`ParamError`)."""
+    params.check()
+    if params.resolution % backend.resolution_multiple:
+        raise ParamError(
+            f"resolution must be a multiple of {backend.resolution_multiple} for {backend.name}, "
+            f"got {params.resolution}"
+        )
 
 
 def of_look(report: Progress, j: int, looks: int) -> Progress:

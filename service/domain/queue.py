@@ -8,6 +8,7 @@ import uuid
 # the same time can meet its modules half-initialized (rq's own import cycle)
 from rq import Callback, Queue
 from rq.exceptions import NoSuchJobError
+from rq.intermediate_queue import IntermediateQueue
 from rq.job import Job, JobStatus
 from rq.serializers import JSONSerializer
 
@@ -71,18 +72,37 @@ def remove_from_queue(redis, queue_name: str, rq_id: str) -> None:
     rq_queue(redis, queue_name).remove(rq_id)
 
 
-def _waiting(redis, queue_name: str) -> set[str]:
-    """RQ job ids in the queue or its intermediate list (taken by a worker, not yet started)."""
+def _waiting(redis, queue_name: str) -> tuple[set[str], set[str]]:
+    """RQ job ids in the queue, and in its intermediate list (taken by a worker, not yet started)."""
     q = rq_queue(redis, queue_name)
-    ids = redis.lrange(q.key, 0, -1) + redis.lrange(q.intermediate_queue_key, 0, -1)
-    return {i.decode() if isinstance(i, bytes) else i for i in ids}
+
+    def ids(key: str) -> set[str]:
+        return {i.decode() if isinstance(i, bytes) else i for i in redis.lrange(key, 0, -1)}
+
+    return ids(q.key), ids(q.intermediate_queue_key)
+
+
+def _stuck_in_intermediate(redis, queue_name: str, rq_id: str, grace_s: float) -> bool:
+    """Whether ``rq_id`` has sat in the queue's intermediate list for over ``grace_s``: a live worker
+    moves what it takes on to its started registry at once, so one that stays was taken by a worker that
+    died in between (RQ's own clean-up of the list runs only in a worker's maintenance, minutes apart).
+    The first sighting is kept in RQ's own first-seen key; a stuck entry is taken off the list."""
+    q = rq_queue(redis, queue_name)
+    intermediate = IntermediateQueue(q.key, connection=redis)
+    intermediate.set_first_seen(rq_id)
+    first = intermediate.get_first_seen(rq_id)
+    if first is None or now() - first.timestamp() <= grace_s:
+        return False
+    intermediate.remove(rq_id)
+    redis.delete(intermediate.get_first_seen_key(rq_id))
+    return True
 
 
 def requeue_orphans(store: JobStore, queue_name: str, grace_s: float = 30.0) -> list[str]:
     """Queued records whose RQ job is gone (never enqueued, expired or evicted): enqueue them again.
     ``grace_s`` after the last enqueue keeps a job that a worker is just picking up out of it."""
     fixed = []
-    waiting: dict[str, set[str]] = {}  # per queue, read once a pass, and only when a record needs it
+    waiting: dict[str, tuple[set[str], set[str]]] = {}  # per queue: read once a pass, when a record needs it
     for job_id in store.queued_ids():
         rec = store.get(job_id)
         if rec is None:
@@ -103,7 +123,10 @@ def requeue_orphans(store: JobStore, queue_name: str, grace_s: float = 30.0) -> 
                 name = queue_of(rec, queue_name)
                 if name not in waiting:
                     waiting[name] = _waiting(store.r, name)
-                if rid in waiting[name]:
+                queued, taken = waiting[name]
+                if rid in queued:
+                    continue
+                if rid in taken and not _stuck_in_intermediate(store.r, name, rid, grace_s):
                     continue
             # started by a worker that still beats: it is claiming the record right now. A worker killed
             # between taking the RQ job and claiming the record leaves it STARTED for good.

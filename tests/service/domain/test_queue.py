@@ -225,6 +225,7 @@ def test_a_job_taken_by_a_worker_that_died_before_claiming_it_is_queued_again():
     # taken into the intermediate list (RQ's LMOVE), not yet started: the taker may be alive
     r.lmove(q.key, q.intermediate_queue_key, "RIGHT", "LEFT")
     assert requeue_orphans(store, "meshtex") == []
+    assert requeue_orphans(store, "meshtex") == []  # seen there twice, within the grace
     # started by w1, which beats: it is claiming the record
     r.lrem(q.intermediate_queue_key, 0, rq_id)
     job = Job.fetch(rq_id, connection=r, serializer=JSONSerializer)
@@ -236,5 +237,30 @@ def test_a_job_taken_by_a_worker_that_died_before_claiming_it_is_queued_again():
     # w1 dies before claiming: its heartbeat lapses and the job goes back to the queue, once
     r.delete(store.k_worker("w1"))
     assert requeue_orphans(store, "meshtex") == [job_id]
+    assert store.get(job_id)["rq_id"] != rq_id and q.count == 1
+    assert requeue_orphans(store, "meshtex") == []
+
+
+def test_a_job_left_in_the_intermediate_list_by_a_dead_worker_is_queued_again():
+    """A worker killed right after RQ's LMOVE (before it started the job) leaves the RQ job in the
+    queue's intermediate list, which RQ cleans only in a worker's maintenance, minutes later: once it
+    has sat there past the grace, it is taken off the list and the record queued again, once."""
+    from rq.intermediate_queue import IntermediateQueue
+
+    from service.domain.queue import enqueue_or_fail, requeue_orphans
+
+    r = fakeredis.FakeStrictRedis()
+    store = JobStore(r)
+    job_id = _queued_record(store, "5b0f1c3e-0000-4000-8000-000000000004")
+    assert enqueue_or_fail(store, "meshtex", job_id)
+    store.update(job_id, enqueued_at=now() - 100)
+    q = rq_queue(r, "meshtex")
+    rq_id = store.get(job_id)["rq_id"]
+    r.lmove(q.key, q.intermediate_queue_key, "RIGHT", "LEFT")
+    assert requeue_orphans(store, "meshtex") == []  # first seen there now: its taker may be alive
+    first_seen = IntermediateQueue(q.key, connection=r).get_first_seen_key(rq_id)
+    r.set(first_seen, now() - 31)  # and then 31 s go by with no worker starting it
+    assert requeue_orphans(store, "meshtex") == [job_id]
+    assert r.lrange(q.intermediate_queue_key, 0, -1) == [] and not r.exists(first_seen)
     assert store.get(job_id)["rq_id"] != rq_id and q.count == 1
     assert requeue_orphans(store, "meshtex") == []
