@@ -58,24 +58,16 @@ def default_queues(settings: Settings) -> tuple[str, ...]:
     return (settings.queue_name,)
 
 
-def run_worker(
+def _make_context(
     settings: Settings,
     redis,
-    *,
-    stop: threading.Event | None = None,
-    max_jobs: int | None = None,
-    device: str | None = None,
-    preload: bool = True,
-    name: str | None = None,
-    queues: tuple[str, ...] | None = None,
-) -> int:
-    """Work until ``stop`` is set or ``max_jobs`` jobs ran (then the process recycles). Returns jobs run.
-
-    ``queues``: the RQ queues to serve, taken from in that order (default :func:`default_queues`). A
-    worker that serves only the preparation queue loads no model."""
-    from service.domain.webhooks_sender import WebhookSender
-
-    stop = stop or threading.Event()
+    stop: threading.Event,
+    device: str | None,
+    name: str | None,
+    queues: tuple[str, ...] | None,
+) -> WorkerContext:
+    """The worker's context (its patient store, storage, name, device, queues and role); raises
+    ValueError for a queue that is neither the model queue nor the preparation queue."""
     store = JobStore(
         PatientRedis(redis, stop),
         prefix=settings.key_prefix,
@@ -98,15 +90,13 @@ def run_worker(
             f"queues must name {settings.queue_name!r} or the preparation queue "
             f"{settings.prep_queue_name!r} (MESHTEX_PREP_QUEUE_NAME), got {list(ctx.queues)}"
         )
-    register(ctx)
-    with contextlib.suppress(Exception):  # what killed workers left on this host goes first
-        left = sweep_leftovers(ctx.storage)
-        if any(left.values()):
-            log.info("removed what killed processes left: %s", left)
-    from PIL import Image
+    return ctx
 
-    Image.MAX_IMAGE_PIXELS = settings.max_image_pixels  # Pillow's own bomb check, at the same cap
-    loaded = threading.Event()
+
+def _start_heartbeat(ctx: WorkerContext, redis, loaded: threading.Event) -> tuple[threading.Event, JobStore]:
+    """Start the heartbeat thread (every worker_heartbeat_s until the returned event is set); returns
+    that stop event and the beat thread's own store."""
+    settings = ctx.settings
     beat_stop = threading.Event()
     # the beat thread's own store on the plain client: a Redis outage fails one beat, and the next beat
     # (worker_heartbeat_s later) tries again, rather than waiting in the patient client's backoff
@@ -122,56 +112,98 @@ def run_worker(
 
     beater = threading.Thread(target=beat, name="meshtex-heartbeat", daemon=True)
     beater.start()
+    return beat_stop, beat_store
+
+
+def _load_model(ctx: WorkerContext, preload: bool) -> None:
+    """Set up the device, resolve (and with ``preload`` load) the default model, and say what runs."""
+    if ctx.settings.deterministic:
+        from engine.backends import deterministic_cuda
+
+        deterministic_cuda(ctx.device)
+    describe_devices(ctx)
+    model = ctx.resolve_model("auto")
+    if preload and ctx.role != "prep":
+        ctx.backend(model)
+    quality = ctx.default_quality(model)
+    if ctx.role == "prep":
+        log.warning("worker %s: preparation only (queue %s), no model", ctx.name, ctx.queues[0])
+    else:
+        log.warning(
+            "worker %s: model %s; texture jobs that name no quality run the %r preset%s",
+            ctx.name,
+            model,
+            quality,
+            " (the tiny model makes noise, not textures: draft keeps a first job to seconds)"
+            if model == "tiny" and quality == "draft"
+            else "",
+        )
+
+
+def _work_loop(ctx: WorkerContext, worker: ThreadSafeWorker, max_jobs: int | None) -> int:
+    """Reap lost jobs and run one job at a time until stopped or ``max_jobs`` ran, waiting out Redis
+    outages with a backoff. Returns the jobs run."""
+    settings, store = ctx.settings, ctx.store
+    done = 0
+    failures = 0
+    while not ctx.stop.is_set():
+        before = ctx.jobs_done
+        try:
+            reap_lost_jobs(store, settings.queue_name, settings.max_attempts, stale_s=settings.reap_stale_s)
+            worker.work(burst=True, max_jobs=1, logging_level="WARNING")
+            failures = 0
+        except redis_errors() as exc:  # Redis is down or restarting: wait, then go on
+            failures += 1
+            if failures in (1, 10) or failures % 60 == 0:
+                log.warning("worker %s: redis unavailable (%s); waiting", ctx.name, exc)
+            ctx.stop.wait(REDIS_BACKOFF_S[min(failures - 1, len(REDIS_BACKOFF_S) - 1)])
+            continue
+        done += ctx.jobs_done - before
+        if max_jobs is not None and done >= max_jobs:
+            break
+        if ctx.jobs_done == before:
+            ctx.stop.wait(0.25)
+    return done
+
+
+def run_worker(
+    settings: Settings,
+    redis,
+    *,
+    stop: threading.Event | None = None,
+    max_jobs: int | None = None,
+    device: str | None = None,
+    preload: bool = True,
+    name: str | None = None,
+    queues: tuple[str, ...] | None = None,
+) -> int:
+    """Work until ``stop`` is set or ``max_jobs`` jobs ran (then the process recycles). Returns jobs run.
+
+    ``queues``: the RQ queues to serve, taken from in that order (default :func:`default_queues`). A
+    worker that serves only the preparation queue loads no model."""
+    from service.domain.webhooks_sender import WebhookSender
+
+    stop = stop or threading.Event()
+    ctx = _make_context(settings, redis, stop, device, name, queues)
+    register(ctx)
+    with contextlib.suppress(Exception):  # what killed workers left on this host goes first
+        left = sweep_leftovers(ctx.storage)
+        if any(left.values()):
+            log.info("removed what killed processes left: %s", left)
+    from PIL import Image
+
+    Image.MAX_IMAGE_PIXELS = settings.max_image_pixels  # Pillow's own bomb check, at the same cap
+    loaded = threading.Event()
+    beat_stop, beat_store = _start_heartbeat(ctx, redis, loaded)
     sender = WebhookSender(redis, settings)
     sender.start()
     try:
-        if settings.deterministic:
-            from engine.backends import deterministic_cuda
-
-            deterministic_cuda(ctx.device)
-        describe_devices(ctx)
-        model = ctx.resolve_model("auto")
-        if preload and ctx.role != "prep":
-            ctx.backend(model)
-        quality = ctx.default_quality(model)
-        if ctx.role == "prep":
-            log.warning("worker %s: preparation only (queue %s), no model", ctx.name, ctx.queues[0])
-        else:
-            log.warning(
-                "worker %s: model %s; texture jobs that name no quality run the %r preset%s",
-                ctx.name,
-                model,
-                quality,
-                " (the tiny model makes noise, not textures: draft keeps a first job to seconds)"
-                if model == "tiny" and quality == "draft"
-                else "",
-            )
+        _load_model(ctx, preload)
         loaded.set()
         heartbeat(ctx, True)
         rq_queues = [rq_queue(redis, q) for q in ctx.queues]  # RQ takes from the first with work
         worker = ThreadSafeWorker(rq_queues, connection=redis, serializer=JSONSerializer, name=ctx.name)
-        done = 0
-        failures = 0
-        while not ctx.stop.is_set():
-            before = ctx.jobs_done
-            try:
-                reap_lost_jobs(
-                    store, settings.queue_name, settings.max_attempts, stale_s=settings.reap_stale_s
-                )
-                worker.work(burst=True, max_jobs=1, logging_level="WARNING")
-                failures = 0
-            except redis_errors() as exc:  # Redis is down or restarting: wait, then go on
-                failures += 1
-                if failures in (1, 10) or failures % 60 == 0:
-                    log.warning("worker %s: redis unavailable (%s); waiting", ctx.name, exc)
-                ctx.stop.wait(REDIS_BACKOFF_S[min(failures - 1, len(REDIS_BACKOFF_S) - 1)])
-                continue
-            done += ctx.jobs_done - before
-            if max_jobs is not None and done >= max_jobs:
-                break
-            if ctx.jobs_done == before:
-                ctx.stop.wait(0.25)
-        return done
+        return _work_loop(ctx, worker, max_jobs)
     finally:
         beat_stop.set()
         sender.stop()

@@ -7,6 +7,7 @@ import contextlib
 import logging
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from engine.params import JOB_STAGES
@@ -55,6 +56,131 @@ def _current_rq_id() -> str | None:
     return None if job is None else job.id
 
 
+def _claim(ctx: WorkerContext, rec: dict, step: str, attempts: int) -> dict:
+    """The fields a worker writes as it takes a queued job: itself, the attempt, the start time and the
+    progress it starts from."""
+    claim = {
+        "worker": ctx.name,
+        "heartbeat_at": now(),
+        "attempts": attempts,
+        # the whole job's fraction goes on from where an earlier step or attempt left it
+        "progress": {
+            "stage": "load",
+            "step": 0,
+            "total": 0,
+            "fraction": float((rec.get("progress") or {}).get("fraction") or 0.0) if step == "gpu" else 0.0,
+        },
+    }
+    claim["gpu_started_at" if step == "gpu" else "started_at"] = now()
+    return claim
+
+
+def _cancel_check(
+    ctx: WorkerContext, job_id: str, deadline: float, reporter: _Reporter
+) -> Callable[[], bool]:
+    """The engine's cancel check: True on a cancel request or past ``deadline``; raises _Lost when the
+    job is no longer this worker's and _Requeue past the shutdown deadline; waits while held."""
+    store = ctx.store
+
+    def should_cancel() -> bool:
+        while True:
+            status, worker, cancel = store.r.hmget(
+                store.k_job(job_id), "status", "worker", "cancel_requested"
+            )
+            if status is None or status != b"running" or (worker or b"").decode() != ctx.name:
+                raise _Lost()
+            if ctx.shutdown_deadline is not None and time.time() > ctx.shutdown_deadline:
+                raise _Requeue()
+            if cancel is not None or time.monotonic() > deadline:
+                return True
+            if not held(ctx.settings.hold_file, reporter.stage):
+                return False
+            time.sleep(0.05)
+
+    return should_cancel
+
+
+def _succeed(ctx: WorkerContext, job_id: str, outputs: list[str], metrics: dict) -> str:
+    """End the job as succeeded with its outputs; raises _Lost when it is no longer this worker's."""
+    done = end_job(
+        ctx.store,
+        job_id,
+        ["running"],
+        "succeeded",
+        owner_worker=ctx.name,
+        artifacts=outputs,
+        metrics=metrics,
+        progress={"stage": "done", "step": 1, "total": 1, "fraction": 1.0, "eta_s": 0.0},
+    )
+    if not done:
+        raise _Lost()
+    _drop_prepared(ctx, job_id)
+    return "succeeded"
+
+
+def _on_lost(ctx: WorkerContext, job_id: str) -> str:
+    """The job is no longer this worker's: when it was deleted while it ran, leave nothing behind."""
+    if ctx.store.get(job_id) is None:  # deleted while it ran: leave nothing behind
+        ctx.storage.delete_prefix(f"jobs/{job_id}")
+    return "lost"
+
+
+def _requeue_on_shutdown(ctx: WorkerContext, rec: dict, job_id: str, attempts: int, in_step: dict) -> str:
+    """The worker is shutting down: put the job back in its queue, this attempt not counted."""
+    store = ctx.store
+    if store.transition(
+        job_id,
+        ["running"],
+        "queued",
+        owner_worker=ctx.name,
+        worker="",
+        attempts=attempts - 1,
+        progress={"stage": "queued"},
+    ):
+        store.add_event(job_id, "log", {"message": "worker shutting down; requeued"})
+        store.add_event(job_id, "status", {"status": "queued", **in_step})
+        enqueue_or_fail(store, queue_of(rec, ctx.settings.queue_name), job_id)
+    return "requeued"
+
+
+def _on_storage_unavailable(
+    ctx: WorkerContext, rec: dict, job_id: str, attempts: int, in_step: dict, exc: StorageUnavailable
+) -> str:
+    """The object store is down: requeue the job after a backoff while attempts remain, else fail it."""
+    store = ctx.store
+    if attempts < ctx.settings.max_attempts and store.transition(
+        job_id, ["running"], "queued", owner_worker=ctx.name, worker="", progress={"stage": "queued"}
+    ):
+        log.warning("job %s: object store unavailable (attempt %d); retrying: %s", job_id, attempts, exc)
+        store.add_event(job_id, "log", {"message": "the object store is unavailable; the job will retry"})
+        store.add_event(job_id, "status", {"status": "queued", **in_step})
+        ctx.stop.wait(ctx.settings.storage_retry_s * attempts)
+        enqueue_or_fail(store, queue_of(rec, ctx.settings.queue_name), job_id)
+        return "requeued"
+    error = {"code": "storage_error", "message": f"the object store failed {attempts} times: {exc}"[:500]}
+    if end_job(store, job_id, ["running"], "failed", error, owner_worker=ctx.name):
+        _drop_prepared(ctx, job_id)
+    return "failed"
+
+
+def _on_failure(ctx: WorkerContext, job_id: str, exc: Exception, deadline: float) -> str:
+    """End the job in the terminal status ``exc`` stands for (canceled, timed out or failed, with a
+    code). Call it while ``exc`` is being handled (an internal error is logged with its traceback)."""
+    store = ctx.store
+    status, error = _classify(
+        exc,
+        store.r.hget(store.k_job(job_id), "cancel_requested") is not None,
+        time.monotonic() > deadline,
+    )
+    if status == "failed" and error["code"] == "internal_error":
+        log.exception("job %s failed", job_id)
+    if end_job(store, job_id, ["running"], status, error, owner_worker=ctx.name):
+        _drop_prepared(ctx, job_id)
+    elif store.get(job_id) is None:
+        ctx.storage.delete_prefix(f"jobs/{job_id}")
+    return status
+
+
 def run_job(job_id: str) -> str:
     """Run one job to a terminal status (or back to the queue on shutdown). Never raises for bad input."""
     ctx = current_context()
@@ -69,19 +195,7 @@ def run_job(job_id: str) -> str:
         return "skipped"
     attempts = rec["attempts"] + 1
     prep_s = float(rec.get("prep_seconds") or 0.0) if step == "gpu" else 0.0
-    claim = {
-        "worker": ctx.name,
-        "heartbeat_at": now(),
-        "attempts": attempts,
-        # the whole job's fraction goes on from where an earlier step or attempt left it
-        "progress": {
-            "stage": "load",
-            "step": 0,
-            "total": 0,
-            "fraction": float((rec.get("progress") or {}).get("fraction") or 0.0) if step == "gpu" else 0.0,
-        },
-    }
-    claim["gpu_started_at" if step == "gpu" else "started_at"] = now()
+    claim = _claim(ctx, rec, step, attempts)
     # only the record's current RQ entry runs it: a stale entry (one the reaper or a handoff replaced)
     # is skipped, so no step runs twice
     rid = _current_rq_id()
@@ -101,85 +215,20 @@ def run_job(job_id: str) -> str:
     reporter = _Reporter(ctx, view, started - prep_s)
     if step == "gpu":  # the whole job's fraction goes on from where the preparation left it
         reporter.floor = float((rec.get("progress") or {}).get("fraction") or 0.0)
-
-    def should_cancel() -> bool:
-        while True:
-            status, worker, cancel = store.r.hmget(
-                store.k_job(job_id), "status", "worker", "cancel_requested"
-            )
-            if status is None or status != b"running" or (worker or b"").decode() != ctx.name:
-                raise _Lost()
-            if ctx.shutdown_deadline is not None and time.time() > ctx.shutdown_deadline:
-                raise _Requeue()
-            if cancel is not None or time.monotonic() > deadline:
-                return True
-            if not held(ctx.settings.hold_file, reporter.stage):
-                return False
-            time.sleep(0.05)
-
+    should_cancel = _cancel_check(ctx, job_id, deadline, reporter)
     try:
         outputs, metrics = _execute(ctx, rec, reporter, should_cancel, step)
-        done = end_job(
-            store,
-            job_id,
-            ["running"],
-            "succeeded",
-            owner_worker=ctx.name,
-            artifacts=outputs,
-            metrics=metrics,
-            progress={"stage": "done", "step": 1, "total": 1, "fraction": 1.0, "eta_s": 0.0},
-        )
-        if not done:
-            raise _Lost()
-        _drop_prepared(ctx, job_id)
-        return "succeeded"
+        return _succeed(ctx, job_id, outputs, metrics)
     except _Prepared as handed:
         return _hand_off(ctx, rec, attempts, time.monotonic() - started, handed, reporter.floor)
     except _Lost:
-        if store.get(job_id) is None:  # deleted while it ran: leave nothing behind
-            ctx.storage.delete_prefix(f"jobs/{job_id}")
-        return "lost"
+        return _on_lost(ctx, job_id)
     except _Requeue:
-        if store.transition(
-            job_id,
-            ["running"],
-            "queued",
-            owner_worker=ctx.name,
-            worker="",
-            attempts=attempts - 1,
-            progress={"stage": "queued"},
-        ):
-            store.add_event(job_id, "log", {"message": "worker shutting down; requeued"})
-            store.add_event(job_id, "status", {"status": "queued", **in_step})
-            enqueue_or_fail(store, queue_of(rec, ctx.settings.queue_name), job_id)
-        return "requeued"
+        return _requeue_on_shutdown(ctx, rec, job_id, attempts, in_step)
     except StorageUnavailable as exc:  # the store is down: the job waits and runs again, not lost
-        if attempts < ctx.settings.max_attempts and store.transition(
-            job_id, ["running"], "queued", owner_worker=ctx.name, worker="", progress={"stage": "queued"}
-        ):
-            log.warning("job %s: object store unavailable (attempt %d); retrying: %s", job_id, attempts, exc)
-            store.add_event(job_id, "log", {"message": "the object store is unavailable; the job will retry"})
-            store.add_event(job_id, "status", {"status": "queued", **in_step})
-            ctx.stop.wait(ctx.settings.storage_retry_s * attempts)
-            enqueue_or_fail(store, queue_of(rec, ctx.settings.queue_name), job_id)
-            return "requeued"
-        error = {"code": "storage_error", "message": f"the object store failed {attempts} times: {exc}"[:500]}
-        if end_job(store, job_id, ["running"], "failed", error, owner_worker=ctx.name):
-            _drop_prepared(ctx, job_id)
-        return "failed"
+        return _on_storage_unavailable(ctx, rec, job_id, attempts, in_step, exc)
     except Exception as exc:  # every failure ends in a terminal status with a code
-        status, error = _classify(
-            exc,
-            store.r.hget(store.k_job(job_id), "cancel_requested") is not None,
-            time.monotonic() > deadline,
-        )
-        if status == "failed" and error["code"] == "internal_error":
-            log.exception("job %s failed", job_id)
-        if end_job(store, job_id, ["running"], status, error, owner_worker=ctx.name):
-            _drop_prepared(ctx, job_id)
-        elif store.get(job_id) is None:
-            ctx.storage.delete_prefix(f"jobs/{job_id}")
-        return status
+        return _on_failure(ctx, job_id, exc, deadline)
     finally:
         ctx.current_job = None
         ctx.jobs_done += 1

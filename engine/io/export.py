@@ -191,116 +191,149 @@ def scene_glb_bytes(
     animation and skin is the input's; the input's binary buffer is kept byte for byte, new data is
     appended after it. ``variants`` ([(name, {material: texture, "atlas": atlas})], the first being
     ``textures`` and ``atlas``) adds every look as a ``KHR_materials_variants`` variant."""
-    import copy
     import json
 
     from pygltflib import GLTF2
 
-    from engine.io.scene import glb_parts, read_accessor
+    from engine.io.scene import glb_parts
 
     json_chunk, blob = glb_parts(scene.source)
     doc = json.loads(json_chunk)  # edited as JSON, so every value and default stays as it was written
     reader = GLTF2.from_json(json_chunk.decode("utf-8"))  # only to read accessors
     out = bytearray(blob)
     append, add_texture = _appenders(doc, out)
-
-    def listed(key: str) -> list:
-        return doc.setdefault(key, [])
-
     pointed: dict[int, object] = {}  # material -> the key of its generated texture in a look
 
-    def point(mat: dict, texture: int, texcoord: int) -> None:
-        pbr = mat.setdefault("pbrMetallicRoughness", {})
-        # the bake used the raw TEXCOORD set, so a KHR_texture_transform of the old texture does not apply
-        pbr["baseColorTexture"] = {"index": texture, **({"texCoord": texcoord} if texcoord else {})}
-        pbr["baseColorFactor"] = [1.0, 1.0, 1.0, 1.0]
-
-    materials = listed("materials")
+    materials = doc.setdefault("materials", [])
     added: dict[int, int] = {}  # one image for a texture that several materials share
     for material, texture in sorted(textures.items()):
         mat = materials[material]
         old = mat.get("pbrMetallicRoughness", {}).get("baseColorTexture") or {}
         if id(texture) not in added:
             added[id(texture)] = add_texture(texture, f"meshtex {mat.get('name') or material}")
-        point(mat, added[id(texture)], int(old.get("texCoord", 0)))
+        _point_base_color(mat, added[id(texture)], int(old.get("texCoord", 0)))
         pointed[material] = material
 
     unwrapped = [k for k, p in enumerate(plan.primitives) if p.mode == "unwrap"] if plan else []
     if unwrapped and atlas is not None:
         atlas_index = add_texture(atlas, "meshtex atlas")
-        accessors = listed("accessors")
-
-        def gathered(accessor: int, vmap: np.ndarray, target: int | None) -> int:
-            acc = accessors[accessor]
-            data = read_accessor(reader, blob, accessor, raw=True)[vmap]
-            rows = data.astype(data.dtype.newbyteorder("<")).tobytes()
-            item = data.dtype.itemsize * data.shape[1]
-            stride = None
-            if target == 34962 and item % 4:  # vertex attributes are 4-byte aligned per element
-                stride = item + (-item % 4)
-                padded = np.zeros((len(data), stride), np.uint8)
-                padded[:, :item] = np.frombuffer(rows, np.uint8).reshape(len(data), item)
-                rows = padded.tobytes()
-            new = {
-                "bufferView": append(rows, stride=stride, target=target),
-                "componentType": acc["componentType"],
-                "count": len(data),
-                "type": acc["type"],
-            }
-            if acc.get("normalized"):
-                new["normalized"] = True
-            if "min" in acc and len(data):
-                new["min"], new["max"] = data.min(0).tolist(), data.max(0).tolist()
-            accessors.append(new)
-            return len(accessors) - 1
-
-        def new_accessor(array: np.ndarray, component: int, kind: str, target: int) -> int:
-            view = append(array.tobytes(), target=target)
-            accessors.append(
-                {"bufferView": view, "componentType": component, "count": len(array), "type": kind}
-            )
-            return len(accessors) - 1
-
-        kept_materials = {
-            scene.primitives[k].material for k, p in enumerate(plan.primitives) if p.mode != "unwrap"
-        }
-        atlas_material: dict[tuple[int | None, int], int] = {}
-        for k in unwrapped:
-            info, p = scene.primitives[k], plan.primitives[k]
-            prim = doc["meshes"][info.mesh]["primitives"][info.index]
-            attrs = prim["attributes"]
-            for name, accessor in list(attrs.items()):
-                attrs[name] = gathered(accessor, p.vertex_map, 34962)
-            for target in prim.get("targets") or []:
-                for name, accessor in list(target.items()):
-                    target[name] = gathered(accessor, p.vertex_map, 34962)
-            uv = p.uv.astype(np.float32).copy()
-            uv[:, 1] = 1.0 - uv[:, 1]  # glTF's v runs down the image
-            attrs[f"TEXCOORD_{p.texcoord}"] = new_accessor(uv, 5126, "VEC2", 34962)
-            big = len(p.vertex_map) > 65535
-            idx = p.faces.astype(np.uint32 if big else np.uint16).reshape(-1, 1)
-            prim["indices"] = new_accessor(idx, 5125 if big else 5123, "SCALAR", 34963)
-            prim["mode"] = 4
-            key = (info.material, p.texcoord)
-            if key not in atlas_material:
-                if info.material is None:
-                    materials.append({"name": "meshtex atlas", "doubleSided": True})
-                    mat_index = len(materials) - 1
-                elif info.material in kept_materials or any(m == info.material for m, _ in atlas_material):
-                    materials.append(copy.deepcopy(materials[info.material]))
-                    mat_index = len(materials) - 1
-                    base = materials[info.material].get("name") or f"material_{info.material}"
-                    materials[mat_index]["name"] = f"{base} (meshtex atlas)"
-                else:
-                    mat_index = info.material
-                point(materials[mat_index], atlas_index, p.texcoord)
-                pointed[mat_index] = "atlas"
-                atlas_material[key] = mat_index
-            prim["material"] = atlas_material[key]
+        _unwrap_into_atlas(doc, scene, plan, unwrapped, atlas_index, reader, blob, append, pointed)
 
     if variants:
         add_variants(doc, append, add_texture, pointed, variants)
     return pack_glb(doc, out)
+
+
+def _point_base_color(mat: dict, texture: int, texcoord: int) -> None:
+    """Point the glTF material ``mat`` (its JSON, edited in place) at ``texture`` on TEXCOORD set
+    ``texcoord``, with a white ``baseColorFactor``."""
+    pbr = mat.setdefault("pbrMetallicRoughness", {})
+    # the bake used the raw TEXCOORD set, so a KHR_texture_transform of the old texture does not apply
+    pbr["baseColorTexture"] = {"index": texture, **({"texCoord": texcoord} if texcoord else {})}
+    pbr["baseColorFactor"] = [1.0, 1.0, 1.0, 1.0]
+
+
+def _gathered_accessor(
+    accessors: list, append, reader, blob: bytes, accessor: int, vmap: np.ndarray, target: int | None
+) -> int:
+    """A new accessor (appended to ``accessors``; its index returned) holding the rows ``vmap`` (V',)
+    of accessor ``accessor`` (read through ``reader`` from ``blob``), in its component type, written
+    little-endian with ``append`` (4-byte aligned elements for vertex attributes)."""
+    from engine.io.scene import read_accessor
+
+    acc = accessors[accessor]
+    data = read_accessor(reader, blob, accessor, raw=True)[vmap]
+    rows = data.astype(data.dtype.newbyteorder("<")).tobytes()
+    item = data.dtype.itemsize * data.shape[1]
+    stride = None
+    if target == 34962 and item % 4:  # vertex attributes are 4-byte aligned per element
+        stride = item + (-item % 4)
+        padded = np.zeros((len(data), stride), np.uint8)
+        padded[:, :item] = np.frombuffer(rows, np.uint8).reshape(len(data), item)
+        rows = padded.tobytes()
+    new = {
+        "bufferView": append(rows, stride=stride, target=target),
+        "componentType": acc["componentType"],
+        "count": len(data),
+        "type": acc["type"],
+    }
+    if acc.get("normalized"):
+        new["normalized"] = True
+    if "min" in acc and len(data):
+        new["min"], new["max"] = data.min(0).tolist(), data.max(0).tolist()
+    accessors.append(new)
+    return len(accessors) - 1
+
+
+def _new_accessor(accessors: list, append, array: np.ndarray, component: int, kind: str, target: int) -> int:
+    """A new accessor of ``array`` (N rows, as its bytes are) appended to ``accessors``; its index."""
+    view = append(array.tobytes(), target=target)
+    accessors.append({"bufferView": view, "componentType": component, "count": len(array), "type": kind})
+    return len(accessors) - 1
+
+
+def _atlas_material(
+    materials: list,
+    material: int | None,
+    kept_materials: set,
+    atlas_material: dict[tuple[int | None, int], int],
+) -> int:
+    """The material an unwrapped primitive of glTF material ``material`` gets for the atlas: a new one
+    (no material), a renamed copy (the material is kept elsewhere, or already drawn from the atlas on
+    another TEXCOORD set), else the material itself. Copies are appended to ``materials``."""
+    import copy
+
+    if material is None:
+        materials.append({"name": "meshtex atlas", "doubleSided": True})
+        return len(materials) - 1
+    if material in kept_materials or any(m == material for m, _ in atlas_material):
+        materials.append(copy.deepcopy(materials[material]))
+        mat_index = len(materials) - 1
+        base = materials[material].get("name") or f"material_{material}"
+        materials[mat_index]["name"] = f"{base} (meshtex atlas)"
+        return mat_index
+    return material
+
+
+def _unwrap_into_atlas(
+    doc: dict, scene, plan, unwrapped: list[int], atlas_index: int, reader, blob: bytes, append, pointed: dict
+) -> None:
+    """Re-index each ``unwrapped`` primitive of ``doc`` (JSON, edited in place) at its atlas seams:
+    its vertex attributes and morph targets gathered by ``plan``'s vertex map, the atlas UVs added as
+    its new TEXCOORD set, new triangle indices, and its material pointed at texture ``atlas_index``
+    (see :func:`_atlas_material`); ``pointed`` records each atlas material."""
+    from functools import partial
+
+    materials = doc["materials"]
+    accessors = doc.setdefault("accessors", [])
+    gather = partial(_gathered_accessor, accessors, append, reader, blob)
+    kept_materials = {
+        scene.primitives[k].material for k, p in enumerate(plan.primitives) if p.mode != "unwrap"
+    }
+    atlas_material: dict[tuple[int | None, int], int] = {}
+    for k in unwrapped:
+        info, p = scene.primitives[k], plan.primitives[k]
+        prim = doc["meshes"][info.mesh]["primitives"][info.index]
+        attrs = prim["attributes"]
+        for name, accessor in list(attrs.items()):
+            attrs[name] = gather(accessor, p.vertex_map, 34962)
+        for target in prim.get("targets") or []:
+            for name, accessor in list(target.items()):
+                target[name] = gather(accessor, p.vertex_map, 34962)
+        uv = p.uv.astype(np.float32).copy()
+        uv[:, 1] = 1.0 - uv[:, 1]  # glTF's v runs down the image
+        attrs[f"TEXCOORD_{p.texcoord}"] = _new_accessor(accessors, append, uv, 5126, "VEC2", 34962)
+        big = len(p.vertex_map) > 65535
+        idx = p.faces.astype(np.uint32 if big else np.uint16).reshape(-1, 1)
+        prim["indices"] = _new_accessor(accessors, append, idx, 5125 if big else 5123, "SCALAR", 34963)
+        prim["mode"] = 4
+        key = (info.material, p.texcoord)
+        if key not in atlas_material:
+            mat_index = _atlas_material(materials, info.material, kept_materials, atlas_material)
+            _point_base_color(materials[mat_index], atlas_index, p.texcoord)
+            pointed[mat_index] = "atlas"
+            atlas_material[key] = mat_index
+        prim["material"] = atlas_material[key]
 
 
 def pack_glb(doc: dict, out: bytearray) -> bytes:

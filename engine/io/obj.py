@@ -358,13 +358,100 @@ def join_continued_lines(text: str) -> str:
     return re.sub(r"\\[ \t]*\r?\n", " ", text) if "\\" in text else text
 
 
+def _read_mtllibs(mtllibs: list[str], resolver, once: _ReadOnce, limits) -> tuple[dict[str, list[str]], dict]:
+    """The MTL files the OBJ names, in order (a missing one is skipped): (blocks, mtl_materials).
+
+    blocks: {material name: its MTL lines} (:func:`parse_mtl_blocks`); mtl_materials: trimesh's
+    {material name: SimpleMaterial keyword arguments}, its images read through ``once`` only when
+    ``limits`` wants textures. A later file's material replaces an earlier one of the same name."""
+    import trimesh.exchange.obj as tobj
+
+    blocks: dict[str, list[str]] = {}
+    mtl_materials: dict = {}
+    for lib in mtllibs:
+        try:
+            data = resolver.get(lib)
+        except Exception:  # a missing MTL leaves the default material, as other readers do
+            continue
+        mtl_text = data.decode("utf-8", errors="replace")
+        blocks.update(parse_mtl_blocks(mtl_text))
+        # images are read only when textures are wanted (the API's validation checks geometry alone)
+        textures = limits is None or limits.textures
+        from PIL import Image
+
+        try:
+            mtl_materials.update(tobj.parse_mtl(mtl_text, resolver=once if textures else None))
+        except Image.DecompressionBombError as exc:  # Pillow's own cap, twice the pixel limit
+            raise MeshError(f"a texture of {lib!r} is too large: {exc}", code="image_too_large") from exc
+    return blocks, mtl_materials
+
+
+def _read_map_files(
+    blocks: dict[str, list[str]], resolver, wanted: bool
+) -> tuple[dict[str, bytes], dict[str, bytes]]:
+    """The files the MTL blocks' map statements name, read through ``resolver``: (files, kd_files).
+
+    files: {relative name: bytes} of the maps besides ``map_Kd``; kd_files: the same for the
+    ``map_Kd`` files, read only when ``wanted`` (textures are). Names that leave the folder (``..``
+    or absolute) and files that cannot be read are left out."""
+    files: dict[str, bytes] = {}
+    kd_files: dict[str, bytes] = {}
+    for lines in blocks.values():
+        for line in lines:
+            ref = map_file(line)
+            kd = bool(ref) and line.split()[0].lower() == "map_kd"
+            inside = (
+                bool(ref) and not re.search(r"(^|/)\.\.(/|$)", ref) and not PurePosixPath(ref).is_absolute()
+            )
+            if kd and wanted and inside and ref not in kd_files:
+                with contextlib.suppress(Exception):  # a missing map: the slot keeps its line, as before
+                    kd_files[ref] = resolver.get(ref)
+            if ref and not kd and ref not in files:
+                if re.search(r"(^|/)\.\.(/|$)", ref) or PurePosixPath(ref).is_absolute():
+                    continue
+                try:
+                    files[ref] = resolver.get(ref)
+                except Exception:
+                    continue
+    return files, kd_files
+
+
+def _slot_materials(
+    slots: list[str], mtl_materials: dict, blocks: dict[str, list[str]], decoded: DecodedImages
+) -> list:
+    """One :class:`engine.meshdata.Material` per ``usemtl`` slot, in slot order: its MTL base colour
+    (``Kd`` times ``map_Kd``, the image decoded through ``decoded`` under its caps), or a default
+    white material named after the slot when no MTL defines it."""
+    import trimesh
+
+    from engine.meshdata import Material, as_rgba, material_of
+
+    materials = []
+    for slot_name in slots:
+        kwargs = dict(mtl_materials.get(slot_name, {}))
+        if not kwargs:
+            materials.append(Material(name=slot_name or "default"))
+            continue
+        kwargs.pop("name", None)
+        image = kwargs.get("image")
+        if image is not None:
+            ref = next((map_file(line) for line in blocks.get(slot_name, []) if _is_map_kd(line)), None)
+            kwargs["image"] = decoded.decode(
+                ("file", ref) if ref else ("material", slot_name),
+                image.size,
+                f"the texture of material {slot_name!r}",
+                lambda image=image: as_rgba(image),
+            )
+        simple = trimesh.visual.material.SimpleMaterial(name=slot_name, **kwargs)
+        materials.append(material_of(trimesh.visual.TextureVisuals(material=simple), slot_name))
+    return materials
+
+
 def load_obj(path: Path, resolver, name: str, *, limits=None):
     """Read an OBJ (with its MTL and images through ``resolver``) into a Mesh with ``obj`` layout.
     ``limits`` (:class:`engine.io.mesh.MeshLimits`): the face limit (checked on the bytes before parsing),
     the decoded-pixel cap, or no images at all."""
-    import trimesh.exchange.obj as tobj
-
-    from engine.meshdata import Material, Mesh, as_rgba, material_of
+    from engine.meshdata import Mesh
 
     if limits is not None:
         statements = count_face_statements(path, stop_after=limits.max_faces)
@@ -388,69 +475,14 @@ def load_obj(path: Path, resolver, name: str, *, limits=None):
     objects, groups, slots, mtllibs = parsed.objects, parsed.groups, parsed.slots, parsed.mtllibs
     face_obj, face_grp, face_mat = parsed.face_object, parsed.face_group, parsed.face_slot
 
-    blocks: dict[str, list[str]] = {}
-    files: dict[str, bytes] = {}
-    mtl_materials: dict = {}
     once = _ReadOnce(resolver)
     decoded = DecodedImages(
         limits.max_image_pixels if limits is not None else 2**62,
         limits.max_total_image_pixels if limits is not None else 2**62,
     )
-    for lib in mtllibs:
-        try:
-            data = resolver.get(lib)
-        except Exception:  # a missing MTL leaves the default material, as other readers do
-            continue
-        mtl_text = data.decode("utf-8", errors="replace")
-        blocks.update(parse_mtl_blocks(mtl_text))
-        # images are read only when textures are wanted (the API's validation checks geometry alone)
-        textures = limits is None or limits.textures
-        from PIL import Image
-
-        try:
-            mtl_materials.update(tobj.parse_mtl(mtl_text, resolver=once if textures else None))
-        except Image.DecompressionBombError as exc:  # Pillow's own cap, twice the pixel limit
-            raise MeshError(f"a texture of {lib!r} is too large: {exc}", code="image_too_large") from exc
-    kd_files: dict[str, bytes] = {}
-    wanted = limits is None or limits.textures
-    for lines in blocks.values():
-        for line in lines:
-            ref = map_file(line)
-            kd = bool(ref) and line.split()[0].lower() == "map_kd"
-            inside = (
-                bool(ref) and not re.search(r"(^|/)\.\.(/|$)", ref) and not PurePosixPath(ref).is_absolute()
-            )
-            if kd and wanted and inside and ref not in kd_files:
-                with contextlib.suppress(Exception):  # a missing map: the slot keeps its line, as before
-                    kd_files[ref] = resolver.get(ref)
-            if ref and not kd and ref not in files:
-                if re.search(r"(^|/)\.\.(/|$)", ref) or PurePosixPath(ref).is_absolute():
-                    continue
-                try:
-                    files[ref] = resolver.get(ref)
-                except Exception:
-                    continue
-
-    import trimesh
-
-    materials = []
-    for slot_name in slots:
-        kwargs = dict(mtl_materials.get(slot_name, {}))
-        if not kwargs:
-            materials.append(Material(name=slot_name or "default"))
-            continue
-        kwargs.pop("name", None)
-        image = kwargs.get("image")
-        if image is not None:
-            ref = next((map_file(line) for line in blocks.get(slot_name, []) if _is_map_kd(line)), None)
-            kwargs["image"] = decoded.decode(
-                ("file", ref) if ref else ("material", slot_name),
-                image.size,
-                f"the texture of material {slot_name!r}",
-                lambda image=image: as_rgba(image),
-            )
-        simple = trimesh.visual.material.SimpleMaterial(name=slot_name, **kwargs)
-        materials.append(material_of(trimesh.visual.TextureVisuals(material=simple), slot_name))
+    blocks, mtl_materials = _read_mtllibs(mtllibs, resolver, once, limits)
+    files, kd_files = _read_map_files(blocks, resolver, limits is None or limits.textures)
+    materials = _slot_materials(slots, mtl_materials, blocks, decoded)
     notes = ()
     if not len(parsed.texcoords) and re.search(r"(?m)^[ \t]*f[ \t]+-?\d+/-?\d", text):
         notes = ("the faces name texture vertices but the file has none (no vt lines): read without UVs",)

@@ -386,9 +386,18 @@ def load_glb_scene(path: str | Path, name: str | None = None, *, data: bytes | N
         raise MeshError(f"the glb file cannot be parsed: {exc}", code="parse_error") from exc
 
 
-def _flatten_doc(doc, blob: bytes, data: bytes, name: str, mesh_cls, limits):
+# one primitive's geometry: positions (V, 3) float64, triangles (F, 3) int64, uv (V, 2) float64 or None
+_Geometry = tuple[np.ndarray, np.ndarray, np.ndarray | None]
+
+
+def _read_primitives(doc, blob: bytes) -> tuple[list[Primitive], list[_Geometry], dict[tuple[int, int], int]]:
+    """Every triangle primitive of ``doc``'s meshes, read once: (primitives, geometry, prim_of).
+
+    geometry: one :data:`_Geometry` per primitive (its uv v up, None without its TEXCOORD set);
+    prim_of: {(glTF mesh, primitive index): index into both lists}. Primitives that are not triangles,
+    or have no POSITION or no triangle, are left out."""
     primitives: list[Primitive] = []
-    geometry: list[tuple[np.ndarray, np.ndarray, np.ndarray | None]] = []
+    geometry: list[_Geometry] = []
     prim_of: dict[tuple[int, int], int] = {}
     for mi, mesh in enumerate(doc.meshes):
         for pi, prim in enumerate(mesh.primitives):
@@ -419,7 +428,15 @@ def _flatten_doc(doc, blob: bytes, data: bytes, name: str, mesh_cls, limits):
                 Primitive(mi, pi, prim.material, tex if uv is not None else None, len(tri), sets)
             )
             geometry.append((pos, tri, uv))
+    return primitives, geometry, prim_of
 
+
+def _place_instances(
+    doc, geometry: list[_Geometry], prim_of: dict[tuple[int, int], int], limits
+) -> list[tuple[int, np.ndarray]]:
+    """The mesh instances of the default scene's node tree, in walk order: [(node, (4, 4) world
+    matrix)]. The placement and face limits are checked as each instance is placed, before any vertex
+    is copied; a node graph that is not a forest, too deep or too large is a ``parse_error``."""
     scene_index = doc.scene if doc.scene is not None else 0
     roots = doc.scenes[scene_index].nodes if doc.scenes else range(len(doc.nodes))
     # count what the instances add up to while placing them, before any vertex is copied: 500 nodes
@@ -462,6 +479,12 @@ def _flatten_doc(doc, blob: bytes, data: bytes, name: str, mesh_cls, limits):
         if len(stack) > 1_000_000:
             raise MeshError("the glTF node graph places over a million nodes", code="parse_error")
         stack.extend((int(c), world, depth + 1) for c in reversed(node.children or []))
+    return instances
+
+
+def _flatten_doc(doc, blob: bytes, data: bytes, name: str, mesh_cls, limits):
+    primitives, geometry, prim_of = _read_primitives(doc, blob)
+    instances = _place_instances(doc, geometry, prim_of, limits)
 
     decoded = DecodedImages(limits.max_image_pixels, limits.max_total_image_pixels)
     verts, faces, uvs, face_prim, face_node, face_mat = [], [], [], [], [], []

@@ -4,6 +4,7 @@ and the look's quality figures."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -154,25 +155,7 @@ def bake_scene(
 
     Returns ({material: (3, size, size) float32 CPU texture}, the atlas or None, a report per
     material)."""
-    scene = mesh.scene
-    if scene is not None:
-        names = {m: scene.material_names.get(m, str(m)) for m in scene.materials}
-        faces_of = scene.material_faces
-
-        def why(m: int) -> str:
-            prims = (k for k, p in enumerate(scene.primitives) if p.material == m)
-            return "; ".join(sorted({plan.primitives[k].reason for k in prims}))
-    else:
-        names = {i: material.name for i, material in enumerate(mesh.materials)}
-
-        def faces_of(m: int) -> np.ndarray:
-            return mesh.face_material == m
-
-        def why(m: int) -> str:
-            if chosen is not None and m not in chosen:
-                return "its material is not among the materials asked for"
-            return "its faces have no texture coordinates"
-
+    names, faces_of, why = material_sources(mesh, plan, chosen)
     device = views.device
     valid = mesh.valid_faces()
     f = mesh.num_faces
@@ -204,12 +187,8 @@ def bake_scene(
     kept_of = {m: faces_of(m) & valid & (plan.face_target == m) for m in names}
     kept_of = {m: f for m, f in kept_of.items() if f.any()}
     shared = None
-    if len(kept_of) > 1:
-        masks = torch.stack([rasterize_uv(glctx, uv, corners[f], 512).mask for f in kept_of.values()])
-        layers = masks.sum(0)
-        covered = int((layers > 0).sum())
-        if covered and int((layers > 1).sum()) / covered <= MAX_SHARED_OVERLAP:
-            shared = bake(np.logical_or.reduce(list(kept_of.values())))
+    if len(kept_of) > 1 and layouts_share(glctx, uv, corners, list(kept_of.values())):
+        shared = bake(np.logical_or.reduce(list(kept_of.values())))
     report = []
     for m, name in names.items():
         faces = faces_of(m) & valid
@@ -250,6 +229,44 @@ def bake_scene(
             }
         )
     return textures, atlas, report
+
+
+def material_sources(
+    mesh: Mesh, plan: SceneUV, chosen: frozenset[int] | set[int] | None
+) -> tuple[dict[int, str], Callable[[int], np.ndarray], Callable[[int], str]]:
+    """What :func:`bake_scene` bakes per material: {material: name}, each material's faces (F,) bool,
+    and why a material with faces got no texture (its primitives' UV reasons, or for an OBJ slot the
+    selection or its missing UVs)."""
+    scene = mesh.scene
+    if scene is not None:
+        names = {m: scene.material_names.get(m, str(m)) for m in scene.materials}
+        faces_of = scene.material_faces
+
+        def why(m: int) -> str:
+            prims = (k for k, p in enumerate(scene.primitives) if p.material == m)
+            return "; ".join(sorted({plan.primitives[k].reason for k in prims}))
+    else:
+        names = {i: material.name for i, material in enumerate(mesh.materials)}
+
+        def faces_of(m: int) -> np.ndarray:
+            return mesh.face_material == m
+
+        def why(m: int) -> str:
+            if chosen is not None and m not in chosen:
+                return "its material is not among the materials asked for"
+            return "its faces have no texture coordinates"
+
+    return names, faces_of, why
+
+
+def layouts_share(glctx: GLContext, uv: np.ndarray, corners: np.ndarray, faces: list[np.ndarray]) -> bool:
+    """Whether materials' own UV layouts (their ``faces`` (F,) bool each) overlap so little that they can
+    share one texture, as an input's materials often share one image (each in its own 0..1 square:
+    one texture each)."""
+    masks = torch.stack([rasterize_uv(glctx, uv, corners[f], 512).mask for f in faces])
+    layers = masks.sum(0)
+    covered = int((layers > 0).sum())
+    return bool(covered) and int((layers > 1).sum()) / covered <= MAX_SHARED_OVERLAP
 
 
 def seam_figure(mesh: Mesh, texture: torch.Tensor) -> float:

@@ -15,7 +15,7 @@ import json
 import time
 import zipfile
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +27,7 @@ from engine.geometry.uv import UVReport, decide_uv
 from engine.io.mesh import material_choices, select_materials
 from engine.meshdata import Mesh
 from engine.params import TextureParams
+from engine.pipeline.selection import MaterialSelection
 
 PREP_FORMAT = 1
 MAX_PREPARED_BYTES = 512 * 2**20  # a prepared file is read only up to this size (a 500k-face mesh: ~30 MB)
@@ -47,7 +48,8 @@ class Prepared:
     (V', 2) float64) of a fresh atlas, or None when the mesh's own UVs are kept. scene_uv: the output's
     UVs (a glTF scene or a multi-material OBJ), else None. chosen: the material indices a ``materials``
     selection textures (None: all). faces, vertices: the input's counts (checked when applied).
-    key: what the parameters that shaped it were (:func:`prep_key`). seconds: wall time.
+    key: what the parameters that shaped it were (:func:`prep_key`). seconds: wall time. selection:
+    the :class:`MaterialSelection` made here, or None when read from a prepared file.
     """
 
     uv_report: UVReport
@@ -58,6 +60,8 @@ class Prepared:
     vertices: int
     key: str
     seconds: float
+    # the selection as made here, for a model step in the same process (not in the prepared file)
+    selection: MaterialSelection | None = field(default=None, compare=False, repr=False)
 
     def target(self, mesh: Mesh) -> Mesh:
         """The mesh with the UVs the diffusion textures into. Raises :class:`PreparedMismatch` when
@@ -92,22 +96,12 @@ def prep_key(params: TextureParams) -> str:
     return json.dumps([params.uv, params.texture_size, materials], separators=(",", ":"), default=str)
 
 
-def face_materials(mesh: Mesh) -> np.ndarray:
-    """(F,) int64: each face's material as the materials report numbers them: a glTF scene's material
-    index (-1: none), else the mesh's own slot (an OBJ's ``usemtl`` order)."""
-    if mesh.scene is None:
-        return np.asarray(mesh.face_material, np.int64)
-    out = np.full(mesh.num_faces, -1, np.int64)
-    for m in mesh.scene.materials:
-        out[mesh.scene.material_faces(m)] = m
-    return out
-
-
-def _check_materials(mesh: Mesh, params: TextureParams) -> set[int] | None:
+def _check_materials(mesh: Mesh, params: TextureParams) -> MaterialSelection:
     if params.materials is None:
-        return None
+        return MaterialSelection.of(mesh, None)
     chosen = select_materials(material_choices(mesh), params.materials)
-    if not np.isin(face_materials(mesh), sorted(chosen)).any():
+    selection = MaterialSelection.of(mesh, chosen)
+    if not selection.faces.any():
         raise MaterialSelectionError(
             f"materials {list(params.materials)!r} select no face of the mesh",
             code="empty_selection",
@@ -122,7 +116,7 @@ def _check_materials(mesh: Mesh, params: TextureParams) -> set[int] | None:
             code="materials_need_uvs",
             choices=material_choices(mesh),
         )
-    return chosen
+    return selection
 
 
 def prepare(
@@ -139,7 +133,8 @@ def prepare(
     :class:`engine.errors.CanceledError` when ``should_cancel`` turns true (polled while xatlas runs)."""
     start = time.perf_counter()
     # the materials to texture (None: all); the others are kept, and shown to the model as they are
-    chosen = _check_materials(mesh, params)
+    selection = _check_materials(mesh, params)
+    chosen = None if selection.chosen is None else set(selection.chosen)
     if progress is not None:
         progress("uv", 0, 1)
     # a glTF scene keeps its UVs in the output (each material baked in its primitives' own UVs); the
@@ -177,6 +172,7 @@ def prepare(
         len(mesh.vertices),
         prep_key(params),
         time.perf_counter() - start,
+        selection,
     )
 
 

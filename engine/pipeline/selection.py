@@ -22,16 +22,26 @@ from engine.pipeline.diffusion import KnownPixels
 from engine.pipeline.fill_plan import (
     soft_mask,
 )
-from engine.pipeline.prepare import face_materials
 
 KEPT_SEED = 0x6B657074  # XORed into a look's seed for its kept pixels' noise
+
+
+def face_materials(mesh: Mesh) -> np.ndarray:
+    """(F,) int64: each face's material as the materials report numbers them: a glTF scene's material
+    index (-1: none), else the mesh's own slot (an OBJ's ``usemtl`` order)."""
+    if mesh.scene is None:
+        return np.asarray(mesh.face_material, np.int64)
+    out = np.full(mesh.num_faces, -1, np.int64)
+    for m in mesh.scene.materials:
+        out[mesh.scene.material_faces(m)] = m
+    return out
 
 
 @dataclass(frozen=True)
 class MaterialSelection:
     """A job's ``materials`` selection, made once from the mesh and carried through every stage.
 
-    face_material: (F,) int64, each face's material (:func:`engine.pipeline.prepare.face_materials`).
+    face_material: (F,) int64, each face's material (:func:`face_materials`).
     chosen: the material indices the job textures, or None (all of them). faces: (F,) bool, the chosen
     materials' faces, or None (all faces)."""
 

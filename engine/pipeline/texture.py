@@ -93,7 +93,7 @@ def texture_mesh(
     elif prepared.key != prep_key(params):
         raise PreparedMismatch("prepared was made for other UV or material parameters")
     target, uv_report, scene_uv = prepared.target(mesh), prepared.uv_report, prepared.scene_uv
-    selection = MaterialSelection.of(mesh, prepared.chosen)
+    selection = prepared.selection or MaterialSelection.of(mesh, prepared.chosen)
     timings["uv"] = prepared.seconds  # where it ran, here or on a preparation host
 
     # 2. cameras

@@ -12,7 +12,8 @@ import gc
 import hashlib
 import logging
 import time
-from contextlib import asynccontextmanager, suppress
+from collections.abc import Callable
+from contextlib import AbstractAsyncContextManager, asynccontextmanager, suppress
 from urllib.parse import urlsplit
 
 from fastapi import FastAPI, Request
@@ -70,6 +71,39 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
     """Build the app. ``redis``: a sync client (a fakeredis one in embedded mode); ``aredis``: an asyncio
     client for event streams, or None to poll with the sync one."""
     settings.check_safety()
+    redis, aredis, stream_redis = _redis_clients(settings, redis, aredis)
+    app = FastAPI(
+        title="meshtex",
+        version="0.1.0",
+        summary="Text-to-texture for existing 3D meshes",
+        description=_limits_text(settings),
+        lifespan=_lifespan(settings),
+        docs_url=None,  # /docs is served below from the vendored Swagger UI; the CDN pages are off
+        redoc_url=None,
+        responses={
+            "4XX": {
+                "description": "problem+json with a stable code",
+                "content": {PROBLEM: {"schema": {"$ref": "#/components/schemas/Problem"}}},
+            },
+            "503": {
+                "description": "Redis or the object store is unavailable; see Retry-After",
+                "content": {PROBLEM: {"schema": {"$ref": "#/components/schemas/Problem"}}},
+            },
+        },
+    )
+    _init_state(app, settings, redis, aredis, stream_redis)
+    _cap_pillow(settings.max_image_pixels)
+    app.state.keys = settings.key_table
+    _install_exception_handlers(app)
+    _install_middleware_and_routes(app, settings)
+    _install_openapi(app)
+
+    return app
+
+
+def _redis_clients(settings: Settings, redis, aredis) -> tuple:
+    """The sync client, the asyncio one and the event streams' asyncio one: those given (the streams
+    share ``aredis``), or, when ``redis`` is None, new ones for ``settings.redis_url``."""
     if redis is None:
         import redis as redis_lib
         import redis.asyncio as aredis_lib
@@ -83,6 +117,12 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
         )
     else:
         stream_redis = aredis
+    return redis, aredis, stream_redis
+
+
+def _lifespan(settings: Settings) -> Callable[[FastAPI], AbstractAsyncContextManager[None]]:
+    """The app's lifespan: check the storage, start the uploads' parser, sweep what killed processes
+    left, freeze the start-up objects out of the collector's sight, and run the reaper until shutdown."""
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -110,25 +150,12 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
             stop.set()
             task.cancel()
 
-    app = FastAPI(
-        title="meshtex",
-        version="0.1.0",
-        summary="Text-to-texture for existing 3D meshes",
-        description=_limits_text(settings),
-        lifespan=lifespan,
-        docs_url=None,  # /docs is served below from the vendored Swagger UI; the CDN pages are off
-        redoc_url=None,
-        responses={
-            "4XX": {
-                "description": "problem+json with a stable code",
-                "content": {PROBLEM: {"schema": {"$ref": "#/components/schemas/Problem"}}},
-            },
-            "503": {
-                "description": "Redis or the object store is unavailable; see Retry-After",
-                "content": {PROBLEM: {"schema": {"$ref": "#/components/schemas/Problem"}}},
-            },
-        },
-    )
+    return lifespan
+
+
+def _init_state(app: FastAPI, settings: Settings, redis, aredis, stream_redis) -> None:
+    """``app.state``: the settings, the Redis clients and queue keys, the slots, the mesh parser, the job
+    store and the object store."""
     app.state.settings = settings
     app.state.redis = redis
     app.state.aredis = aredis
@@ -150,8 +177,11 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
         redis, prefix=settings.key_prefix, ttl_s=settings.job_ttl_s, events_max_len=settings.events_max_len
     )
     app.state.storage = open_storage(settings.storage_url, block_size=settings.storage_part_bytes)
-    _cap_pillow(settings.max_image_pixels)
-    app.state.keys = settings.key_table
+
+
+def _install_exception_handlers(app: FastAPI) -> None:
+    """Every error as problem+json: ours, the object store's and Redis's (503), validation, HTTP, 405
+    (with a full ``Allow``) and, last, anything unhandled."""
     app.add_exception_handler(ProblemError, problem_handler)
     app.add_exception_handler(StorageUnavailable, storage_handler)
     from redis.exceptions import ConnectionError as RedisConnectionError
@@ -164,6 +194,11 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
     app.add_exception_handler(StarletteHTTPException, http_handler)
     app.add_exception_handler(405, method_not_allowed)
     app.add_exception_handler(Exception, unhandled_handler)
+
+
+def _install_middleware_and_routes(app: FastAPI, settings: Settings) -> None:
+    """CORS (when origins are set), the metrics, the routers, the security headers, the static files
+    and /docs, in that order."""
     if settings.cors_list:
         app.add_middleware(
             CORSMiddleware,
@@ -183,6 +218,11 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
     async def docs() -> FileResponse:
         """Swagger UI over /openapi.json, every asset from /static (the CSP allows no other origin)."""
         return FileResponse(STATIC_DIR / "docs.html", media_type="text/html")
+
+
+def _install_openapi(app: FastAPI) -> None:
+    """``app.openapi``: FastAPI's spec, built once, with the params' schemas, the security schemes and
+    each operation's requirement, and no ``itemSchema`` on event streams."""
 
     def openapi_with_params() -> dict:
         # the params part of POST /v1/jobs is JSON inside multipart: publish its schemas too
@@ -219,8 +259,6 @@ def create_app(settings: Settings, *, redis=None, aredis=None) -> FastAPI:
         return app.openapi_schema
 
     app.openapi = openapi_with_params
-
-    return app
 
 
 async def method_not_allowed(request: Request, exc: StarletteHTTPException) -> Response:

@@ -187,70 +187,8 @@ async def read_submission(
             f"kind must be 'texture' or 'images', got {kind[:40]!r}",
             errors=[{"field": "kind", "message": "texture or images"}],
         )
-    raw = form.fields.get("params")
-    if raw is None:
-        raise ProblemError(
-            422,
-            "invalid_request",
-            "the params part is missing",
-            errors=[{"field": "params", "message": "required"}],
-        )
-    try:
-        model = (TextureJobParams if kind == "texture" else ImagesJobParams).model_validate_json(raw)
-    except ValidationError as exc:
-        errors = [
-            {
-                "field": "params." + ".".join(str(p) for p in e["loc"]) if e["loc"] else "params",
-                "message": e["msg"],
-                "type": e["type"],
-            }
-            for e in exc.errors()
-        ]
-        code = "invalid_params"
-        if any(e["type"] == "duplicate_variant_names" for e in errors):
-            code = "duplicate_variant_names"  # a rule the schema cannot state: a code of its own
-        raise ProblemError(422, code, "the params are not valid", errors=errors) from None
-    if kind == "texture" and len(model.look_specs()) > settings.max_variants:
-        looks = len(model.look_specs())
-        raise ProblemError(
-            422,
-            "too_many_variants",
-            f"the job has {looks} looks (its prompt and variants); this server takes at most "
-            f"{settings.max_variants} in one job (MESHTEX_MAX_VARIANTS)",
-            errors=[{"field": "params.variants", "message": f"at most {settings.max_variants} looks"}],
-        )
-    webhook_url = form.fields.get("webhook_url") or None
-    if webhook_url and len(webhook_url) > MAX_WEBHOOK_URL:
-        raise ProblemError(
-            422,
-            "invalid_request",
-            f"webhook_url is {len(webhook_url)} characters; at most {MAX_WEBHOOK_URL} are allowed",
-            errors=[{"field": "webhook_url", "message": "too long"}],
-        )
-    events = [e.strip() for e in (form.fields.get("webhook_events") or "terminal").split(",") if e.strip()]
-    if any(e not in EVENTS for e in events):
-        raise ProblemError(
-            422,
-            "invalid_request",
-            f"webhook_events must be among {EVENTS}",
-            errors=[{"field": "webhook_events", "message": "unknown event"}],
-        )
-    if webhook_url:
-        try:
-            await run_in_threadpool(check_webhook_url, webhook_url, settings.webhook_hosts)
-        except WebhookURLError as exc:
-            raise ProblemError(
-                422, "webhook_url_forbidden", str(exc), errors=[{"field": "webhook_url", "message": str(exc)}]
-            ) from None
-        if settings.secret_for(owner) is None:  # deliveries are never sent unsigned
-            raise ProblemError(
-                422,
-                "webhook_unsigned",
-                "this server has no webhook signing secret for your key, and it sends no unsigned "
-                "deliveries: its operator sets MESHTEX_WEBHOOK_SECRET (or MESHTEX_WEBHOOK_SECRETS per key; "
-                "`meshtex webhook-secret` prints a new one)",
-                errors=[{"field": "webhook_url", "message": "no signing secret on the server"}],
-            )
+    model = _read_params(form, kind, settings)
+    webhook_url, events = await _read_webhook(form, settings, owner)
 
     upload = form.files[0] if form.files else None
     if kind == "texture":
@@ -297,6 +235,82 @@ async def read_submission(
         webhook_url=webhook_url,
         webhook_events=tuple(events),
     )
+
+
+def _read_params(form: ParsedUpload, kind: str, settings: Settings) -> TextureJobParams | ImagesJobParams:
+    """The params part, parsed as the model of ``kind``: 422 when it is missing or not valid, or when
+    a texture job asks for more looks than the server takes."""
+    raw = form.fields.get("params")
+    if raw is None:
+        raise ProblemError(
+            422,
+            "invalid_request",
+            "the params part is missing",
+            errors=[{"field": "params", "message": "required"}],
+        )
+    try:
+        model = (TextureJobParams if kind == "texture" else ImagesJobParams).model_validate_json(raw)
+    except ValidationError as exc:
+        errors = [
+            {
+                "field": "params." + ".".join(str(p) for p in e["loc"]) if e["loc"] else "params",
+                "message": e["msg"],
+                "type": e["type"],
+            }
+            for e in exc.errors()
+        ]
+        code = "invalid_params"
+        if any(e["type"] == "duplicate_variant_names" for e in errors):
+            code = "duplicate_variant_names"  # a rule the schema cannot state: a code of its own
+        raise ProblemError(422, code, "the params are not valid", errors=errors) from None
+    if kind == "texture" and len(model.look_specs()) > settings.max_variants:
+        looks = len(model.look_specs())
+        raise ProblemError(
+            422,
+            "too_many_variants",
+            f"the job has {looks} looks (its prompt and variants); this server takes at most "
+            f"{settings.max_variants} in one job (MESHTEX_MAX_VARIANTS)",
+            errors=[{"field": "params.variants", "message": f"at most {settings.max_variants} looks"}],
+        )
+    return model
+
+
+async def _read_webhook(form: ParsedUpload, settings: Settings, owner: str) -> tuple[str | None, list[str]]:
+    """The webhook URL (None: none) and its events, checked: 422 when the URL is too long, an event is
+    unknown, the URL's host is not allowed, or the server has no secret to sign the deliveries with."""
+    webhook_url = form.fields.get("webhook_url") or None
+    if webhook_url and len(webhook_url) > MAX_WEBHOOK_URL:
+        raise ProblemError(
+            422,
+            "invalid_request",
+            f"webhook_url is {len(webhook_url)} characters; at most {MAX_WEBHOOK_URL} are allowed",
+            errors=[{"field": "webhook_url", "message": "too long"}],
+        )
+    events = [e.strip() for e in (form.fields.get("webhook_events") or "terminal").split(",") if e.strip()]
+    if any(e not in EVENTS for e in events):
+        raise ProblemError(
+            422,
+            "invalid_request",
+            f"webhook_events must be among {EVENTS}",
+            errors=[{"field": "webhook_events", "message": "unknown event"}],
+        )
+    if webhook_url:
+        try:
+            await run_in_threadpool(check_webhook_url, webhook_url, settings.webhook_hosts)
+        except WebhookURLError as exc:
+            raise ProblemError(
+                422, "webhook_url_forbidden", str(exc), errors=[{"field": "webhook_url", "message": str(exc)}]
+            ) from None
+        if settings.secret_for(owner) is None:  # deliveries are never sent unsigned
+            raise ProblemError(
+                422,
+                "webhook_unsigned",
+                "this server has no webhook signing secret for your key, and it sends no unsigned "
+                "deliveries: its operator sets MESHTEX_WEBHOOK_SECRET (or MESHTEX_WEBHOOK_SECRETS per key; "
+                "`meshtex webhook-secret` prints a new one)",
+                errors=[{"field": "webhook_url", "message": "no signing secret on the server"}],
+            )
+    return webhook_url, events
 
 
 @contextmanager

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import functools
 import hashlib
 import os
 import re
@@ -72,12 +73,7 @@ async def parse_upload(
 ) -> ParsedUpload:
     """Parse ``multipart/form-data`` from the request stream; file parts land under ``key_prefix``.
     ``spools`` collects the local copies made (so the caller removes them even when parsing fails)."""
-    ctype, options = parse_options_header(request.headers.get("content-type", ""))
-    if ctype != b"multipart/form-data" or b"boundary" not in options:
-        raise BadUpload("the body must be multipart/form-data with a boundary")
-    declared = request.headers.get("content-length")
-    if declared and declared.isdigit() and int(declared) > max_bytes + MAX_FIELD_BYTES:
-        raise UploadTooLarge(f"the upload declares {declared} bytes; the limit is {max_bytes}")
+    boundary = _check_request(request, max_bytes)
 
     result = ParsedUpload()
     state: dict = {"headers": {}, "field": "", "value": b"", "name": b"", "writer": None, "file": None}
@@ -110,18 +106,7 @@ async def parse_upload(
                 raise BadUpload("send one file: a mesh in the part 'file', or an images job's mask in 'mask'")
             name = safe_filename(params[b"filename"].decode("utf-8", "replace"))
             up = UploadedFile(state["field"], name, f"{key_prefix}/{name}")
-            state.update(file=up, writer=[storage.writer(up.key), None, hashlib.sha256(), None])
-            writers.append(state["writer"])
-
-            def enter(w=state["writer"], up=up) -> None:  # in the thread pool, as every file operation
-                suffix = Path(up.filename).suffix[:16]
-                fd, spool = tempfile.mkstemp(prefix=scratch_prefix("upload"), suffix=suffix)
-                up.spool = Path(spool)
-                spools.append(up.spool)
-                w[3] = os.fdopen(fd, "wb")
-                w[1] = w[0].__enter__()
-
-            ops.append(enter)
+            _open_file_part(up, storage, state, writers, ops, spools)
 
     def on_part_data(data: bytes, start: int, end: int) -> None:
         chunk = data[start:end]
@@ -145,21 +130,14 @@ async def parse_upload(
     def on_part_end() -> None:
         if state["writer"] is not None:
             result.files.append(state["file"])
-
-            def commit(w=state["writer"], up=state["file"]) -> None:
-                w[3].close()
-                up.sha256 = w[2].hexdigest()
-                w[0].__exit__(None, None, None)
-                w[1] = None
-
+            commit = functools.partial(_commit, state["writer"], state["file"])
             state["writer"] = None
-
             ops.append(commit)
         else:
             result.fields[state["field"]] = state["value"].decode("utf-8", "replace")
 
     parser = MultipartParser(
-        options[b"boundary"],
+        boundary,
         {
             "on_part_begin": on_part_begin,
             "on_part_data": on_part_data,
@@ -171,18 +149,63 @@ async def parse_upload(
         },
     )
 
-    def run_ops() -> None:
-        while ops:
-            ops.pop(0)()
+    await _feed(request, parser, ops, writers, state)
+    if state["writer"] is not None:
+        await run_in_threadpool(_abort, writers, state)
+        raise BadUpload("the multipart body ended inside a file part (truncated upload)")
+    return result
 
+
+def _check_request(request: Request, max_bytes: int) -> bytes:
+    """The form's boundary, once the headers say multipart/form-data with one (400 otherwise) and
+    declare no more than the limit allows (413 otherwise); nothing of the body is read here."""
+    ctype, options = parse_options_header(request.headers.get("content-type", ""))
+    if ctype != b"multipart/form-data" or b"boundary" not in options:
+        raise BadUpload("the body must be multipart/form-data with a boundary")
+    declared = request.headers.get("content-length")
+    if declared and declared.isdigit() and int(declared) > max_bytes + MAX_FIELD_BYTES:
+        raise UploadTooLarge(f"the upload declares {declared} bytes; the limit is {max_bytes}")
+    return options[b"boundary"]
+
+
+def _open_file_part(
+    up: UploadedFile,
+    storage: Storage,
+    state: dict,
+    writers: list[list],
+    ops: list[Callable[[], None]],
+    spools: list[Path],
+) -> None:
+    """Make ``up`` the current part, with its writer ``[storage writer, its open file, sha256, spool
+    file]``; opening the storage write and the local spool is queued on ``ops``, for the thread pool."""
+    state.update(file=up, writer=[storage.writer(up.key), None, hashlib.sha256(), None])
+    writers.append(state["writer"])
+
+    def enter(w=state["writer"], up=up) -> None:  # in the thread pool, as every file operation
+        suffix = Path(up.filename).suffix[:16]
+        fd, spool = tempfile.mkstemp(prefix=scratch_prefix("upload"), suffix=suffix)
+        up.spool = Path(spool)
+        spools.append(up.spool)
+        w[3] = os.fdopen(fd, "wb")
+        w[1] = w[0].__enter__()
+
+    ops.append(enter)
+
+
+async def _feed(
+    request: Request, parser: MultipartParser, ops: list[Callable[[], None]], writers: list[list], state: dict
+) -> None:
+    """Stream the body through ``parser``, running the storage calls it queues on ``ops`` in the thread
+    pool after each chunk; on a failure every open write is aborted, and the parser's own errors (a
+    full disk aside: :class:`StorageUnavailable`) become :class:`BadUpload`."""
     try:
         async for chunk in request.stream():
             parser.write(chunk)
             if ops:
-                await run_in_threadpool(run_ops)
+                await run_in_threadpool(_run_ops, ops)
         parser.finalize()
         if ops:
-            await run_in_threadpool(run_ops)
+            await run_in_threadpool(_run_ops, ops)
     except (UploadTooLarge, BadUpload):
         await run_in_threadpool(_abort, writers, state)
         raise
@@ -194,10 +217,20 @@ async def parse_upload(
             # a full disk (the spool's or the file store's) is the server's trouble, not the upload's
             raise StorageUnavailable(f"no space left to store the upload ({exc.strerror})") from exc
         raise BadUpload(f"the multipart body cannot be parsed: {exc}") from exc
-    if state["writer"] is not None:
-        await run_in_threadpool(_abort, writers, state)
-        raise BadUpload("the multipart body ended inside a file part (truncated upload)")
-    return result
+
+
+def _run_ops(ops: list[Callable[[], None]]) -> None:
+    """Run the queued storage calls, in order, each removed before it runs."""
+    while ops:
+        ops.pop(0)()
+
+
+def _commit(writer: list, up: UploadedFile) -> None:
+    """The end of a file part: close its spool, record its hash, complete its storage write."""
+    writer[3].close()
+    up.sha256 = writer[2].hexdigest()
+    writer[0].__exit__(None, None, None)
+    writer[1] = None
 
 
 def _write(writer: list, chunk: bytes) -> None:

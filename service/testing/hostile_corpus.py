@@ -83,6 +83,71 @@ def spread(per_category: int) -> list[int]:
     return sorted({round(k * (VARIANTS - 1) / (per_category - 1)) for k in range(per_category)})
 
 
+def _glb_instancing_bomb(i: int) -> tuple[str, bytes]:
+    """A scene of 2000 instances of a mesh with ``100 + i`` primitives."""
+    doc, blob = triangle_doc()
+    doc["nodes"] = [{"children": list(range(1, 2001))}] + [{"mesh": 0}] * 2000
+    doc["meshes"][0]["primitives"] = doc["meshes"][0]["primitives"] * (100 + i)
+    return f"bomb{i}.glb", glb_of(doc, blob)
+
+
+def _glb_node_cycle(i: int) -> tuple[str, bytes]:
+    """Two nodes that are each other's child."""
+    doc, blob = triangle_doc()
+    doc["nodes"] = [{"children": [1]}, {"children": [0], "mesh": 0}]
+    return f"cycle{i}.glb", glb_of(doc, blob)
+
+
+def _glb_dangling_reference(i: int) -> tuple[str, bytes]:
+    """A primitive whose POSITION names an accessor that does not exist."""
+    doc, blob = triangle_doc()
+    doc["meshes"][0]["primitives"][0]["attributes"]["POSITION"] = 5 + i
+    return f"ref{i}.glb", glb_of(doc, blob)
+
+
+def _gltf_bad_uri(i: int) -> tuple[str, bytes]:
+    """A .gltf whose buffer points at a remote address, a local file or a broken data URI."""
+    doc, _ = triangle_doc()
+    doc["buffers"][0]["uri"] = [
+        "http://169.254.169.254/x.bin",
+        "file:///etc/passwd",
+        "data:application/octet-stream;base64,@@@",
+    ][i % 3]
+    return f"uri{i}.gltf", json.dumps(doc).encode()
+
+
+def _glb_bad_stride(i: int) -> tuple[str, bytes]:
+    """A buffer view with a negative, zero, too small or huge byteStride."""
+    # a negative or out-of-range stride once read before the buffer (SIGSEGV in the API)
+    doc, blob = triangle_doc(count=2)
+    doc["bufferViews"][0]["byteStride"] = [-65, -13, 0, 2, 253, 2**31, 6][i % 7] - 4 * (i // 7)
+    return f"stride{i}.glb", glb_of(doc, blob)
+
+
+def _glb_node_reuse(i: int) -> tuple[str, bytes]:
+    """A chain of nodes each naming the next one twice: exponential if walked naively."""
+    # node k has children [k+1, k+1]: 2^depth visits if walked
+    depth = 20 + i
+    doc, blob = triangle_doc(nodes=[{"children": [k + 1, k + 1]} for k in range(depth)] + [{"mesh": 0}])
+    return f"reuse{i}.glb", glb_of(doc, blob)
+
+
+def _glb_many_nodes(i: int) -> tuple[str, bytes]:
+    """Tens of thousands of empty nodes."""
+    # pygltflib takes about 0.75 ms per node to build its model: counted on the plain JSON first
+    doc, blob = triangle_doc(nodes=[{"mesh": 0}] + [{}] * (20_000 + 1000 * i))
+    return f"nodes{i}.glb", glb_of(doc, blob)
+
+
+def _zip_declared_bomb(i: int) -> tuple[str, bytes]:
+    """A zip whose central directory declares a 2 GiB member."""
+    # a member whose central-directory entry declares 2^31 + i bytes unpacked: refused unread
+    data = bytearray(_zip({"m.obj": TRI.encode()}))
+    central = data.rindex(b"PK\x01\x02")
+    struct.pack_into("<I", data, central + 24, 2**31 + i)
+    return f"declared{i}.zip", bytes(data)
+
+
 def categories(rng: random.Random, per_category: int = VARIANTS) -> dict[str, list[tuple[str, bytes]]]:
     """{category: [(file name, bytes)] * per_category}."""
     out: dict[str, list[tuple[str, bytes]]] = {}
@@ -119,28 +184,9 @@ def categories(rng: random.Random, per_category: int = VARIANTS) -> dict[str, li
             ),
         ),
     )
-
-    def bomb(i: int) -> tuple[str, bytes]:
-        doc, blob = triangle_doc()
-        doc["nodes"] = [{"children": list(range(1, 2001))}] + [{"mesh": 0}] * 2000
-        doc["meshes"][0]["primitives"] = doc["meshes"][0]["primitives"] * (100 + i)
-        return f"bomb{i}.glb", glb_of(doc, blob)
-
-    add("glb_instancing_bomb", bomb)
-
-    def cycle(i: int) -> tuple[str, bytes]:
-        doc, blob = triangle_doc()
-        doc["nodes"] = [{"children": [1]}, {"children": [0], "mesh": 0}]
-        return f"cycle{i}.glb", glb_of(doc, blob)
-
-    add("glb_node_cycle", cycle)
-
-    def bad_refs(i: int) -> tuple[str, bytes]:
-        doc, blob = triangle_doc()
-        doc["meshes"][0]["primitives"][0]["attributes"]["POSITION"] = 5 + i
-        return f"ref{i}.glb", glb_of(doc, blob)
-
-    add("glb_dangling_reference", bad_refs)
+    add("glb_instancing_bomb", _glb_instancing_bomb)
+    add("glb_node_cycle", _glb_node_cycle)
+    add("glb_dangling_reference", _glb_dangling_reference)
     add("obj_two_coordinates", lambda i: (f"flat{i}.obj", ("v 0 0\n" * (3 + i) + "f 1 2 3\n").encode()))
     add("obj_index_out_of_range", lambda i: (f"far{i}.obj", (TRI + f"f 1 2 {99 + i}\n").encode()))
     add(
@@ -153,52 +199,14 @@ def categories(rng: random.Random, per_category: int = VARIANTS) -> dict[str, li
     add("zip_nested", lambda i: (f"nested{i}.zip", _zip({"inner.zip": _zip({"m.obj": TRI.encode()})})))
     add("zip_traversal", lambda i: (f"trav{i}.zip", _zip({"../" * (i + 1) + "m.obj": TRI.encode()})))
     add("zip_symlink", lambda i: (f"link{i}.zip", _zip({"m.obj": TRI.encode()}, symlink=f"tex{i}.png")))
-
-    def gltf_uri(i: int) -> tuple[str, bytes]:
-        doc, _ = triangle_doc()
-        doc["buffers"][0]["uri"] = [
-            "http://169.254.169.254/x.bin",
-            "file:///etc/passwd",
-            "data:application/octet-stream;base64,@@@",
-        ][i % 3]
-        return f"uri{i}.gltf", json.dumps(doc).encode()
-
-    add("gltf_bad_uri", gltf_uri)
-
-    def bad_stride(i: int) -> tuple[str, bytes]:
-        # a negative or out-of-range stride once read before the buffer (SIGSEGV in the API)
-        doc, blob = triangle_doc(count=2)
-        doc["bufferViews"][0]["byteStride"] = [-65, -13, 0, 2, 253, 2**31, 6][i % 7] - 4 * (i // 7)
-        return f"stride{i}.glb", glb_of(doc, blob)
-
-    add("glb_bad_stride", bad_stride)
-
-    def node_reuse(i: int) -> tuple[str, bytes]:
-        # node k has children [k+1, k+1]: 2^depth visits if walked
-        depth = 20 + i
-        doc, blob = triangle_doc(nodes=[{"children": [k + 1, k + 1]} for k in range(depth)] + [{"mesh": 0}])
-        return f"reuse{i}.glb", glb_of(doc, blob)
-
-    add("glb_node_reuse", node_reuse)
-
-    def many_nodes(i: int) -> tuple[str, bytes]:
-        # pygltflib takes about 0.75 ms per node to build its model: counted on the plain JSON first
-        doc, blob = triangle_doc(nodes=[{"mesh": 0}] + [{}] * (20_000 + 1000 * i))
-        return f"nodes{i}.glb", glb_of(doc, blob)
-
-    add("glb_many_nodes", many_nodes)
+    add("gltf_bad_uri", _gltf_bad_uri)
+    add("glb_bad_stride", _glb_bad_stride)
+    add("glb_node_reuse", _glb_node_reuse)
+    add("glb_many_nodes", _glb_many_nodes)
     # 510k one-line faces deflate to a few KB: counted in the bytes before any parse
     flood = TRI.encode() + b"f 1 2 3\n" * 510_000
     add("obj_face_flood", lambda i: (f"flood{i}.zip", _zip({"m.obj": flood + b"#" * i})))
-
-    def declared_bomb(i: int) -> tuple[str, bytes]:
-        # a member whose central-directory entry declares 2^31 + i bytes unpacked: refused unread
-        data = bytearray(_zip({"m.obj": TRI.encode()}))
-        central = data.rindex(b"PK\x01\x02")
-        struct.pack_into("<I", data, central + 24, 2**31 + i)
-        return f"declared{i}.zip", bytes(data)
-
-    add("zip_declared_bomb", declared_bomb)
+    add("zip_declared_bomb", _zip_declared_bomb)
     return out
 
 

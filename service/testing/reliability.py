@@ -23,6 +23,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -135,6 +136,230 @@ def _held_slot(store, kinds: dict, finals: dict, names: dict, kind: str, stages:
     return None
 
 
+def _worker_env(tmp: Path, rport: int, jobs: int, prep_workers: int, hold: Hold) -> dict[str, str]:
+    """The environment of the API and worker processes: this run's Redis, storage and hold file, fast
+    heartbeats and reaping, and one thread per process."""
+    env = {
+        **os.environ,
+        "PYTHONPATH": str(ROOT),
+        "MESHTEX_REDIS_URL": f"redis://127.0.0.1:{rport}/0",
+        "MESHTEX_STORAGE_URL": f"file://{tmp / 'data'}",
+        "MESHTEX_ALLOW_INSECURE": "1",
+        "MESHTEX_MAX_ACTIVE_JOBS_PER_KEY": str(jobs + 10),
+        "MESHTEX_RATE_LIMIT_PER_MINUTE": "100000",
+        "MESHTEX_WORKER_HEARTBEAT_S": "0.5",
+        "MESHTEX_WORKER_TTL_S": "3",
+        "MESHTEX_REAP_STALE_S": "3",  # a killed worker's job is requeued soon
+        "MESHTEX_MAX_ATTEMPTS": "10",
+        "MESHTEX_DEFAULT_MODEL": "tiny",
+        "MESHTEX_DEVICE": "cpu",
+        # workers share two cores here: one thread each, so that four do not thrash
+        "OMP_NUM_THREADS": "1",
+        "MKL_NUM_THREADS": "1",
+    }
+    if prep_workers:  # the two-queue layout: texture jobs prepare on their own workers first
+        env["MESHTEX_PREP_QUEUE_NAME"] = "meshtex-prep"
+    env["MESHTEX_HOLD_FILE"] = str(hold.path)
+    return env
+
+
+def _start_redis(redis_bin: str, port: int) -> subprocess.Popen:
+    """A throwaway redis-server on 127.0.0.1:``port`` (no snapshots, no append-only file)."""
+    return subprocess.Popen(
+        [redis_bin, "--port", str(port), "--save", "", "--appendonly", "no", "--bind", "127.0.0.1"],
+        stdout=subprocess.DEVNULL,
+    )
+
+
+def _spawn(procs: list[subprocess.Popen], env: dict[str, str], log_path: Path, *cmd: str) -> subprocess.Popen:
+    """Start ``meshtex CMD...`` with ``env``, its output appended to ``log_path``; it joins ``procs``."""
+    with open(log_path, "ab") as fh:
+        p = subprocess.Popen(
+            [sys.executable, "-m", "service.cli.main", *cmd],
+            env=env,
+            cwd=ROOT,
+            stdout=fh,
+            stderr=subprocess.STDOUT,
+        )
+    procs.append(p)
+    return p
+
+
+def _wait_for_api(c: httpx.Client, limit_s: float = 120) -> None:
+    """Wait until the API answers /healthz; RuntimeError after ``limit_s``."""
+    deadline = time.time() + limit_s
+    while True:
+        try:
+            if c.get("/healthz").status_code == 200:
+                break
+        except httpx.HTTPError:
+            pass
+        if time.time() > deadline:
+            raise RuntimeError("the API did not start")
+        time.sleep(0.2)
+
+
+def _submit_jobs(c: httpx.Client, jobs: int, texture_every: int, mesh: bytes) -> dict[str, str]:
+    """Submit the run's jobs (every ``texture_every``-th a texture job, the rest images jobs): {id: kind}."""
+    kinds: dict[str, str] = {}
+    for i in range(jobs):
+        if texture_every and i % texture_every == 0:
+            files = {"file": ("torus.obj", mesh), "params": (None, json.dumps(TEXTURE_PARAMS))}
+            kind = "texture"
+        else:
+            params = {**IMAGES_PARAMS, "seed": i}
+            files = {"params": (None, json.dumps(params)), "kind": (None, "images")}
+            kind = "images"
+        resp = c.post("/v1/jobs", files=files)
+        if resp.status_code != 202:
+            raise RuntimeError(f"submit {i}: {resp.status_code} {resp.text[:300]}")
+        kinds[resp.json()["id"]] = kind
+    return kinds
+
+
+def _running_victims(
+    store, kinds: dict, finals: dict, names: dict, phases: list, phase_since: float, hold: Hold
+) -> tuple[dict[str, str | None], float]:
+    """The running policy's victims: the slots held in each kind of work of the current phase, once
+    every kind is (or the phase waited 120 s); then the next phase's stages are held (or none). Returns
+    the victims and when the phase now in force began."""
+    victims: dict[str, str | None] = {}
+    stages, wanted = phases[0]
+    for kind in wanted:
+        slot = _held_slot(store, kinds, finals, names, kind, stages.split(","))
+        if slot is not None and slot not in victims:
+            victims[slot] = kind
+    if len(victims) < len(wanted) and time.time() - phase_since < 120:
+        return {}, phase_since  # wait until every kind of the phase is held (never: the test says so)
+    phases.pop(0)
+    if phases:
+        hold.on(phases[0][0])
+    else:
+        hold.off()
+    return victims, time.time()
+
+
+def _kill_victims(
+    victims: dict[str, str | None],
+    pool: dict[str, subprocess.Popen],
+    names: dict[str, str],
+    mid_job: dict[str, int],
+    generation: int,
+    respawn: Callable[[str, str], subprocess.Popen],
+    log: Callable[[str], object],
+    t0: float,
+) -> int:
+    """SIGKILL each victim's worker and start its slot again under a new name (counting the kills of a
+    worker caught mid-job by what it ran). Returns the generation of the last name given."""
+    for slot, running in victims.items():
+        if running is not None:
+            mid_job[running] += 1
+        log(f"kill {names[slot]} ({running or 'idle'}) at {time.time() - t0:.1f} s")
+        pool[slot].send_signal(signal.SIGKILL)
+        pool[slot].wait()
+        generation += 1
+        names[slot] = f"{slot}-{generation}"
+        pool[slot] = respawn(slot, names[slot])
+    return generation
+
+
+def _collect_finals(c: httpx.Client, finals: dict[str, dict]) -> None:
+    """Page through the job list and put every job in a terminal state into ``finals``."""
+    cursor = None
+    while True:
+        page = c.get("/v1/jobs", params={"limit": 100, **({"cursor": cursor} if cursor else {})}).json()
+        for rec in page["items"]:
+            if rec["status"] in TERMINAL:
+                finals[rec["id"]] = rec
+        cursor = page.get("next_cursor")
+        if not cursor:
+            break
+
+
+def _event_faults(
+    store, kinds: dict[str, str], finals: dict[str, dict], prep_workers: int
+) -> tuple[int, int, int]:
+    """From the jobs' event streams: (jobs with more than one terminal event, texture jobs not handed
+    on exactly once, texture jobs whose preparation ran more than once); the last two only with
+    preparation workers."""
+    duplicates = bad_handoffs = prep_retried = 0
+    for job_id in kinds:
+        events = store.read_events(job_id, count=10_000)
+        terminal_events = sum(1 for _, kind, _ in events if kind == "terminal")
+        duplicates += terminal_events > 1
+        if prep_workers and kinds[job_id] == "texture":
+            handoffs = sum(1 for _, kind, d in events if kind == "status" and d.get("prepared_by"))
+            bad_handoffs += handoffs != 1
+            prep_retried += ((finals.get(job_id) or {}).get("prep_attempts") or 1) > 1
+    return duplicates, bad_handoffs, prep_retried
+
+
+def _incomplete_artifacts(c: httpx.Client, kinds: dict[str, str], finals: dict[str, dict]) -> int:
+    """Succeeded jobs whose artifacts are not the expected set or do not all download whole (a PNG
+    that does not verify raises)."""
+    incomplete = 0
+    for job_id, rec in finals.items():
+        if rec["status"] != "succeeded":
+            continue
+        want = EXPECTED[kinds[job_id]]
+        if set(rec["artifacts"]) != want:
+            incomplete += 1
+            continue
+        for name, href in rec["artifacts"].items():
+            got = c.get(href)
+            if got.status_code != 200 or not got.content:
+                incomplete += 1
+                break
+            if name.endswith(".png"):
+                from PIL import Image
+
+                Image.open(io.BytesIO(got.content)).verify()
+    return incomplete
+
+
+def _result(
+    c: httpx.Client,
+    store,
+    kinds: dict[str, str],
+    finals: dict[str, dict],
+    *,
+    jobs: int,
+    workers: int,
+    prep_workers: int,
+    kills: int,
+    seconds: float,
+    mid_job: dict[str, int],
+) -> ReliabilityResult:
+    """The final checks of a run (events, artifacts, attempts, failure codes) as its result."""
+    duplicates, bad_handoffs, prep_retried = _event_faults(store, kinds, finals, prep_workers)
+    incomplete = _incomplete_artifacts(c, kinds, finals)
+    attempts = [r["attempts"] for r in finals.values()]
+    failures: dict[str, int] = {}
+    for r in finals.values():
+        if r["status"] != "succeeded":
+            code = (r.get("error") or {}).get("code", r["status"])
+            failures[code] = failures.get(code, 0) + 1
+    return ReliabilityResult(
+        jobs=jobs,
+        workers=workers,
+        kills=kills,
+        seconds=round(seconds, 1),
+        terminal=len(finals),
+        lost=len(kinds) - len(finals),
+        duplicates=duplicates,
+        succeeded=sum(1 for r in finals.values() if r["status"] == "succeeded"),
+        failed=sum(1 for r in finals.values() if r["status"] != "succeeded"),
+        incomplete_artifacts=incomplete,
+        jobs_retried=sum(1 for a in attempts if a > 1),
+        max_attempts_seen=max(attempts or [0]),
+        failures=failures,
+        prep_workers=prep_workers,
+        bad_handoffs=bad_handoffs,
+        prep_retried=prep_retried,
+        mid_job_kills=mid_job,
+    )
+
+
 def run_reliability(
     *,
     jobs: int = 200,
@@ -156,80 +381,25 @@ def run_reliability(
     tmp = Path(workdir or tempfile.mkdtemp(prefix="meshtex-reliability-"))
     rport, port = free_port(), free_port()
     procs: list[subprocess.Popen] = []
-    redis = subprocess.Popen(
-        [redis_bin, "--port", str(rport), "--save", "", "--appendonly", "no", "--bind", "127.0.0.1"],
-        stdout=subprocess.DEVNULL,
-    )
-    env = {
-        **os.environ,
-        "PYTHONPATH": str(ROOT),
-        "MESHTEX_REDIS_URL": f"redis://127.0.0.1:{rport}/0",
-        "MESHTEX_STORAGE_URL": f"file://{tmp / 'data'}",
-        "MESHTEX_ALLOW_INSECURE": "1",
-        "MESHTEX_MAX_ACTIVE_JOBS_PER_KEY": str(jobs + 10),
-        "MESHTEX_RATE_LIMIT_PER_MINUTE": "100000",
-        "MESHTEX_WORKER_HEARTBEAT_S": "0.5",
-        "MESHTEX_WORKER_TTL_S": "3",
-        "MESHTEX_REAP_STALE_S": "3",  # a killed worker's job is requeued soon
-        "MESHTEX_MAX_ATTEMPTS": "10",
-        "MESHTEX_DEFAULT_MODEL": "tiny",
-        "MESHTEX_DEVICE": "cpu",
-        # workers share two cores here: one thread each, so that four do not thrash
-        "OMP_NUM_THREADS": "1",
-        "MKL_NUM_THREADS": "1",
-    }
-    if prep_workers:  # the two-queue layout: texture jobs prepare on their own workers first
-        env["MESHTEX_PREP_QUEUE_NAME"] = "meshtex-prep"
+    redis = _start_redis(redis_bin, rport)
     hold = Hold(tmp / "hold")  # the running policy's known points
-    env["MESHTEX_HOLD_FILE"] = str(hold.path)
-
-    def spawn(*cmd: str, log_name: str) -> subprocess.Popen:
-        with open(tmp / log_name, "ab") as fh:
-            p = subprocess.Popen(
-                [sys.executable, "-m", "service.cli.main", *cmd],
-                env=env,
-                cwd=ROOT,
-                stdout=fh,
-                stderr=subprocess.STDOUT,
-            )
-        procs.append(p)
-        return p
-
+    env = _worker_env(tmp, rport, jobs, prep_workers, hold)
     try:
-        spawn("serve", "--host", "127.0.0.1", "--port", str(port), log_name="api.log")
+        _spawn(procs, env, tmp / "api.log", "serve", "--host", "127.0.0.1", "--port", str(port))
         role = {f"w{i}": ("--queues", "gpu") for i in range(workers)}
         role.update({f"p{i}": ("--queues", "prep", "--device", "cpu") for i in range(prep_workers)})
-        pool = {
-            slot: spawn("worker", *role[slot], "--name", f"{slot}-0", log_name=f"{slot}.log") for slot in role
-        }
+
+        def spawn_worker(slot: str, name: str) -> subprocess.Popen:
+            return _spawn(procs, env, tmp / f"{slot}.log", "worker", *role[slot], "--name", name)
+
+        pool = {slot: spawn_worker(slot, f"{slot}-0") for slot in role}
         c = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60)
-        deadline = time.time() + 120
-        while True:
-            try:
-                if c.get("/healthz").status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            if time.time() > deadline:
-                raise RuntimeError("the API did not start")
-            time.sleep(0.2)
+        _wait_for_api(c)
         mesh = _mesh_bytes()
         if kill_policy == "running":  # the first phase's stages, held before the first job
             hold.on(RUNNING_PHASES[0][0])
-        kinds: dict[str, str] = {}
         t0 = time.time()
-        for i in range(jobs):
-            if texture_every and i % texture_every == 0:
-                files = {"file": ("torus.obj", mesh), "params": (None, json.dumps(TEXTURE_PARAMS))}
-                kind = "texture"
-            else:
-                params = {**IMAGES_PARAMS, "seed": i}
-                files = {"params": (None, json.dumps(params)), "kind": (None, "images")}
-                kind = "images"
-            resp = c.post("/v1/jobs", files=files)
-            if resp.status_code != 202:
-                raise RuntimeError(f"submit {i}: {resp.status_code} {resp.text[:300]}")
-            kinds[resp.json()["id"]] = kind
+        kinds = _submit_jobs(c, jobs, texture_every, mesh)
         log(f"{jobs} jobs submitted in {time.time() - t0:.1f} s")
         import redis as redis_lib
 
@@ -252,92 +422,28 @@ def run_reliability(
                 slot = rng.choice(sorted(pool))
                 victims[slot] = _running_kind(store, kinds, finals, names[slot])
             elif kill_policy == "running" and phases:
-                stages, wanted = phases[0]
-                for kind in wanted:
-                    slot = _held_slot(store, kinds, finals, names, kind, stages.split(","))
-                    if slot is not None and slot not in victims:
-                        victims[slot] = kind
-                if len(victims) < len(wanted) and time.time() - phase_since < 120:
-                    victims = {}  # wait until every kind of the phase is held (never: the test says so)
-                else:
-                    phases.pop(0)
-                    hold.on(phases[0][0]) if phases else hold.off()
-                    phase_since = time.time()
-            for slot, running in victims.items():
-                if running is not None:
-                    mid_job[running] += 1
-                log(f"kill {names[slot]} ({running or 'idle'}) at {time.time() - t0:.1f} s")
-                pool[slot].send_signal(signal.SIGKILL)
-                pool[slot].wait()
-                generation += 1
-                names[slot] = f"{slot}-{generation}"
-                pool[slot] = spawn("worker", *role[slot], "--name", names[slot], log_name=f"{slot}.log")
-                kills += 1
+                victims, phase_since = _running_victims(
+                    store, kinds, finals, names, phases, phase_since, hold
+                )
+            generation = _kill_victims(victims, pool, names, mid_job, generation, spawn_worker, log, t0)
+            kills += len(victims)
+            if victims:
                 next_kill = time.time() + kill_every
-            cursor = None
-            while True:
-                page = c.get(
-                    "/v1/jobs", params={"limit": 100, **({"cursor": cursor} if cursor else {})}
-                ).json()
-                for rec in page["items"]:
-                    if rec["status"] in TERMINAL:
-                        finals[rec["id"]] = rec
-                cursor = page.get("next_cursor")
-                if not cursor:
-                    break
+            _collect_finals(c, finals)
             time.sleep(0.1 if time.time() >= next_kill else 0.3)
         seconds = time.time() - t0
         log(f"{len(finals)} of {jobs} terminal after {seconds:.1f} s and {kills} kills ({mid_job} mid-job)")
-        duplicates = bad_handoffs = prep_retried = 0
-        for job_id in kinds:
-            events = store.read_events(job_id, count=10_000)
-            terminal_events = sum(1 for _, kind, _ in events if kind == "terminal")
-            duplicates += terminal_events > 1
-            if prep_workers and kinds[job_id] == "texture":
-                handoffs = sum(1 for _, kind, d in events if kind == "status" and d.get("prepared_by"))
-                bad_handoffs += handoffs != 1
-                prep_retried += ((finals.get(job_id) or {}).get("prep_attempts") or 1) > 1
-        incomplete = 0
-        for job_id, rec in finals.items():
-            if rec["status"] != "succeeded":
-                continue
-            want = EXPECTED[kinds[job_id]]
-            if set(rec["artifacts"]) != want:
-                incomplete += 1
-                continue
-            for name, href in rec["artifacts"].items():
-                got = c.get(href)
-                if got.status_code != 200 or not got.content:
-                    incomplete += 1
-                    break
-                if name.endswith(".png"):
-                    from PIL import Image
-
-                    Image.open(io.BytesIO(got.content)).verify()
-        attempts = [r["attempts"] for r in finals.values()]
-        failures: dict[str, int] = {}
-        for r in finals.values():
-            if r["status"] != "succeeded":
-                code = (r.get("error") or {}).get("code", r["status"])
-                failures[code] = failures.get(code, 0) + 1
-        return ReliabilityResult(
+        return _result(
+            c,
+            store,
+            kinds,
+            finals,
             jobs=jobs,
             workers=workers,
-            kills=kills,
-            seconds=round(seconds, 1),
-            terminal=len(finals),
-            lost=len(kinds) - len(finals),
-            duplicates=duplicates,
-            succeeded=sum(1 for r in finals.values() if r["status"] == "succeeded"),
-            failed=sum(1 for r in finals.values() if r["status"] != "succeeded"),
-            incomplete_artifacts=incomplete,
-            jobs_retried=sum(1 for a in attempts if a > 1),
-            max_attempts_seen=max(attempts or [0]),
-            failures=failures,
             prep_workers=prep_workers,
-            bad_handoffs=bad_handoffs,
-            prep_retried=prep_retried,
-            mid_job_kills=mid_job,
+            kills=kills,
+            seconds=seconds,
+            mid_job=mid_job,
         )
     finally:
         for p in procs:

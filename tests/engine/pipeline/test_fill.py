@@ -224,7 +224,7 @@ def test_the_fill_runs_sequentially_and_with_other_schedulers(glctx, donut, mode
 
 
 def test_scene_materials_are_numbered_as_the_materials_report_numbers_them(shared_meshes):
-    from engine.pipeline.prepare import face_materials
+    from engine.pipeline.selection import face_materials
 
     mesh = load_mesh(shared_meshes / "milk_truck" / "CesiumMilkTruck.glb")
     mats = face_materials(mesh)
