@@ -9,6 +9,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from engine.backends.base import DiffusionBackend
 from engine.chunks import MemoryBudget
@@ -23,7 +24,8 @@ from engine.params import (
     TextureParams,
 )
 from engine.pipeline.diffusion import Progress
-from engine.pipeline.fill import FillOutcome
+from engine.pipeline.fill import FillOutcome, grid_weights
+from engine.pipeline.fill_plan import grid_size, seen_by, soft_mask
 from engine.pipeline.inversion import Inverted
 from engine.pipeline.result import JobGeometry
 
@@ -72,10 +74,10 @@ def bake_look(
 
     # 7. bake the decoded views (and the fill views) into the output texture (on the backend's device)
     report("bake", 0, 1)
-    baked = fit_texture(
-        all_views, all_uv.to(device), all_w.to(device), params.texture_size, chart_mask=charts.to(device)
+    texture, observed = fit_keeping_main(
+        all_views, all_uv.to(device), all_w.to(device), params.texture_size, charts.to(device), len(cameras)
     )
-    texture, observed = baked.texture.cpu(), baked.observed.cpu()
+    texture, observed = texture.cpu(), observed.cpu()
     # a glTF scene also gets its textures in its output UVs: per material, and the shared atlas
     material_textures, atlas_texture, material_report = {}, None, []
     if scene_uv is not None:
@@ -89,6 +91,7 @@ def bake_look(
             params.texture_size,
             fallback=texture,
             chosen=geo.selection.chosen,
+            main=len(cameras),
         )
     views = views.cpu()
 
@@ -146,12 +149,14 @@ def bake_scene(
     *,
     fallback: torch.Tensor,
     chosen: frozenset[int] | set[int] | None = None,
+    main: int | None = None,
 ) -> tuple[dict[int, torch.Tensor], torch.Tensor | None, list[dict]]:
     """The textures of a glTF scene or a multi-material OBJ, baked from the decoded views (N, 3, H, W)
     in its output UVs (``plan``): one per material (glTF material, or OBJ slot) for the faces that keep
     their own UVs, one shared atlas for a scene's unwrapped primitives. Instances of a mesh share its
     texels, so every place a primitive is seen counts. A texture no view saw is filled with the mean
-    colour of ``fallback`` (the diffusion's atlas).
+    colour of ``fallback`` (the diffusion's atlas). ``main``: the count of the job's own views among
+    ``cameras`` (the rest are fill views: :func:`fit_keeping_main`; None: all are the job's).
 
     Returns ({material: (3, size, size) float32 CPU texture}, the atlas or None, a report per
     material)."""
@@ -171,9 +176,10 @@ def bake_scene(
         pick = torch.from_numpy(faces)[face_id.clamp_min(0)] & (face_id >= 0)
         w = weights * pick.to(weights.dtype)
         charts = rasterize_uv(glctx, uv, corners[faces], size).mask
-        baked = fit_texture(views, buf.uv.to(device), w.to(device), size, chart_mask=charts.to(device))
-        observed = baked.observed.cpu() & charts
-        tex = baked.texture.cpu()
+        tex, observed = fit_keeping_main(
+            views, buf.uv.to(device), w.to(device), size, charts.to(device), main
+        )
+        observed, tex = observed.cpu() & charts, tex.cpu()
         if not observed.any():
             tex = fallback.mean(dim=(1, 2), keepdim=True).expand(-1, size, size).contiguous()
         return tex, observed, charts
@@ -229,6 +235,37 @@ def bake_scene(
             }
         )
     return textures, atlas, report
+
+
+KEEP_MARGIN_CELLS = 2  # grid cells around a fill's paint that take the joint fit (docs/benchmarks.md §18)
+
+
+def fit_keeping_main(
+    views: torch.Tensor,
+    uv: torch.Tensor,
+    weights: torch.Tensor,
+    size: int,
+    charts: torch.Tensor,
+    main: int | None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The bake of N views (N, 3, H, W) at their uv (N, H, W, 2) and weights (N, H, W) into a (3, S, S)
+    texture, where the views from ``main`` on are fill views: the texels no fill view paints, beyond
+    ``KEEP_MARGIN_CELLS`` cells of the fill plan's grid, keep the bake of the first ``main`` views
+    alone; those nearer take the bake of all of them. A fill view's weights are 0 on what the main
+    views saw, but the fit couples texels (its smoothness, the push-pull of what no pixel lands on), so
+    without this the fill would still move texels far from any hole. Returns the texture and the (S, S)
+    bool observed texels."""
+    joint = fit_texture(views, uv, weights, size, chart_mask=charts)
+    if main is None or main >= len(views) or not bool((weights[main:] > 0).any()):
+        return joint.texture, joint.observed
+    alone = fit_texture(views[:main], uv[:main], weights[:main], size, chart_mask=charts)
+    grid = grid_size(size, views.shape[-1])
+    painted = seen_by(grid_weights(uv[main:].cpu(), weights[main:].cpu(), grid)).reshape(1, 1, grid, grid)
+    m = KEEP_MARGIN_CELLS  # the joint fit a little beyond what the fill paints, where it couples most
+    painted = F.max_pool2d(painted.float(), 2 * m + 1, 1, m)[0] > 0
+    keep = 1.0 - soft_mask(painted, radius=0.5)
+    keep = F.interpolate(keep, size=(size, size), mode="bilinear", align_corners=False)[0].to(joint.texture)
+    return keep * alone.texture + (1.0 - keep) * joint.texture, joint.observed
 
 
 def material_sources(

@@ -4,6 +4,7 @@ decode of the views. The cancel check every stage polls lives here too."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -90,7 +91,6 @@ def multiview_diffusion(
     scheduler = backend.scheduler
     scheduler.set_timesteps(params.steps)
     draw = NoiseDraws(c, latent_size, params.sh_order, device)
-    randn, texture_noise = draw.randn, draw.texture_noise
     projector = SHProjector(
         lat_buf.uv, lat_w, lat_buf.view_dirs, latent_size, params.sh_order, params.alpha, device=device
     )
@@ -100,6 +100,12 @@ def multiview_diffusion(
     def views_of(us: list[SHTexture], backgrounds: list[torch.Tensor]) -> torch.Tensor:
         x = [torch.where(mask, render(u), bg) for u, bg in zip(us, backgrounds, strict=True)]
         return x[0] if nl == 1 else torch.cat(x)
+
+    if known is not None and known.noise is None:
+        # the known pixels take the views' own starting noise to each step: a surface point then has
+        # one noise in both terms of the soft blend, whose variance stays 1 across the band
+        sigma0 = float(getattr(scheduler, "init_noise_sigma", 1.0))
+        known = dataclasses.replace(known, noise=views_of(us, backgrounds) / sigma0)
 
     # the scheduler's own arithmetic stays on host scalars; the UNet gets the device copies
     timesteps = list(scheduler.timesteps)
@@ -123,8 +129,8 @@ def multiview_diffusion(
         # c. the scheduler step per view (its noise, if any, drawn in texture space too)
         extra = {}
         if params.scheduler == "ddim" and params.eta > 0:
-            noise = [torch.where(mask, render(texture_noise(gen)), randn(gen, n, c, h, h)) for gen in gens]
-            extra = {"eta": params.eta, "variance_noise": noise[0] if nl == 1 else torch.cat(noise)}
+            noise = draw.variance(gens, mask, render, n, h, shared)
+            extra = {"eta": params.eta, "variance_noise": noise}
         x_prev = scheduler.step(out, t, x, **extra).prev_sample
         # d. back-project and solve U = (1 - alpha) LSQ_N + alpha LSQ_0, per look
         blocks = list(x_prev.split(n)) if nl > 1 else [x_prev]
@@ -194,6 +200,26 @@ class NoiseDraws:
         coeffs[0] = self.randn(gen, self.c, s, s) * (2.0 * math.sqrt(math.pi))
         return SHTexture(coeffs, torch.ones(s, s, device=device))
 
+    def variance(
+        self,
+        gens: list[torch.Generator],
+        mask: torch.Tensor,
+        render: Callable[[SHTexture], torch.Tensor],
+        n: int,
+        h: int,
+        shared: bool,
+    ) -> torch.Tensor:
+        """DDIM's step noise (L x N, C, h, h) for L looks: in texture space on the mesh (``mask``
+        (N, 1, h, h)), in view space off it. Coupled looks (``shared``) share one draw, which their
+        joint update would otherwise average away (Alg. 1)."""
+        own = gens[:1] if shared else gens
+        drawn = [
+            torch.where(mask, render(self.texture_noise(g)), self.randn(g, n, self.c, h, h)) for g in own
+        ]
+        if shared:
+            drawn = drawn * len(gens)
+        return drawn[0] if len(drawn) == 1 else torch.cat(drawn)
+
     def initial(
         self,
         backend: DiffusionBackend,
@@ -230,14 +256,15 @@ class KnownPixels:
     """Pixels of the views being denoised that must come out as they are (the fill pass).
 
     latents: (N, C, h, w) the known rendering's clean latents. mask: (N, 1, h, w) float in [0, 1]: 1
-    known, 0 generated, soft across the edge (both repeated for L looks' L x N rows). noise: (N, C, h,
-    w), or (L x N, ...) one per look, the fixed noise that takes the known
-    latents to each step (with DDIM's deterministic steps, one draw keeps them on one trajectory).
+    known, 0 generated, soft across the edge (both repeated for L looks' L x N rows). noise: (L x N, C,
+    h, w) the fixed noise that takes the known latents to each step (with DDIM's deterministic steps,
+    one draw keeps them on one trajectory); None (the default): the views' own starting noise, which
+    :func:`multiview_diffusion` fills in, so that the blend keeps the noise's variance across the band.
     """
 
     latents: torch.Tensor
     mask: torch.Tensor
-    noise: torch.Tensor
+    noise: torch.Tensor | None = None
 
     def blend(self, x: torch.Tensor, scheduler, t: torch.Tensor | None) -> torch.Tensor:
         """``x`` with the known pixels replaced by their latents noised to step ``t`` (clean: None)."""

@@ -5,6 +5,7 @@ and the choice of views are :mod:`engine.pipeline.fill_plan`."""
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -35,6 +36,7 @@ from engine.pipeline.diffusion import (
 from engine.pipeline.fill_plan import (
     FillPlan,
     candidate_cameras,
+    chart_cells,
     grid_size,
     measure_visibility,
     plan_fill,
@@ -129,24 +131,27 @@ def known_pixels(
     backend: DiffusionBackend,
     gbuf: GBuffers,
     texture: torch.Tensor,
-    observed: torch.Tensor,
+    known: torch.Tensor,
     params: TextureParams,
     memory: MemoryBudget | None,
-    gen: torch.Generator,
-) -> tuple[KnownPixels, torch.Tensor]:
-    """The fill views' known pixels: the main pass's texture where it was observed, encoded, with a
-    mask softened by a Gaussian of one latent pixel. Returns them and the soft mask at image
-    resolution (F, 1, H, W) on the CPU."""
+) -> KnownPixels:
+    """The fill views' known pixels: the main pass's texture where the views saw the surface, encoded,
+    with a mask softened by a Gaussian of one latent pixel. The known region is ``known``, (G*G,) bool
+    cells of the fill plan's gap-free grid, sampled nearest (the texture-resolution map of what the bake
+    observed has gaps between a view's pixels, and a fill view would repaint through them). Their noise
+    is the views' own (:class:`KnownPixels`)."""
     device = backend.device
     n, h = gbuf.num_views, gbuf.resolution
     scale = backend.vae_scale_factor
-    texture, seen_map = texture.to(device), observed.to(device, torch.float32)[None]
+    size = math.isqrt(known.numel())
+    texture, known = texture.to(device), known.to(device)
     soft = torch.zeros(n, 1, h, h)
 
     def encode(s: slice) -> torch.Tensor:
         # per chunk of views, so the taps and images stay within the job's memory budget
         uv, on = gbuf.uv[s].to(device), gbuf.mask[s].to(device)
-        hard = on & (sample_texture(seen_map, uv)[:, 0] > 0.5)
+        hard = torch.zeros_like(on)
+        hard[on] = known[taps(uv[on], size, "nearest").index[:, 0]]
         part = soft_mask(hard, radius=float(max(1, scale)), within=on)
         soft[s] = part.cpu()  # by slice: a chunk retried after an out-of-memory writes the same rows
         images = torch.where(on[:, None], sample_texture(texture, uv), 0.5)
@@ -156,8 +161,7 @@ def known_pixels(
     with torch.no_grad():
         latents = encoder.map(encode)
     lat_mask = F.avg_pool2d(soft, scale) if scale > 1 else soft
-    noise = torch.randn(latents.shape, generator=gen, device=device)
-    return KnownPixels(latents, lat_mask.to(device), noise), soft
+    return KnownPixels(latents, lat_mask.to(device))
 
 
 def fill_unseen(
@@ -210,18 +214,18 @@ def fill_unseen(
         )
         texture, observed = baked.texture, baked.observed
         coverage_before = float((observed.cpu() & charts).sum()) / max(1, int(charts.sum()))
+    known = cache["known"].clone()  # what the main views saw, on the plan's gap-free grid
     lap("known_bake")
     # d. paint them
     groups = [plan.cameras] if params.fill_mode == "joint" else [[c] for c in plan.cameras]
     groups = [g for g in groups if g]
-    gen = torch.Generator(device=device).manual_seed(params.seed + 1)
     total = max(1, len(groups) * params.steps)
     done_views, done_uv, done_w = [], [], []
     for g, cams in enumerate(groups):
         check_cancel(should_cancel)
         offset = g * params.steps
         views_g, uv_g, w_g, fill_latent = paint_group(
-            backend, glctx, params, target, cams, cameras, texture, observed, latent_size, gen, g,
+            backend, glctx, params, target, cams, cameras, texture, known, latent_size, g,
             lambda _s, i, _n, offset=offset: report("fill", offset + i, total), should_cancel, memory, lap,
         )  # fmt: skip
         info["latent_texture_sizes"].append(fill_latent)
@@ -236,7 +240,8 @@ def fill_unseen(
                 params.texture_size,
                 chart_mask=charts_d,
             )
-            texture, observed = baked.texture, baked.observed
+            texture = baked.texture
+            known |= seen_by(grid_weights(uv_g, w_g, size))  # and now what this group painted
             lap("known_bake")
     report("fill", total, total)
     fill_views = torch.cat(done_views) if done_views else None
@@ -280,14 +285,16 @@ def plan_views(
 ) -> dict:
     """Stages 6a and 6b, geometry only: the visibility grid (G*G cells) from ``fill_candidates``
     directions and the job's views, what the views saw, each cell's face, and the fill views picked
-    (:func:`engine.pipeline.fill_plan.plan_fill`). Returns {"vis", "seen", "cell_face", "plan"}."""
+    (:func:`engine.pipeline.fill_plan.plan_fill`). Returns {"vis", "seen", "known", "cell_face", "plan"}:
+    ``seen`` the visible cells the views saw, ``known`` every cell they saw (the known pixels' region)."""
     res, power = params.resolution, params.weight_power
     valid = target.valid_faces()
     # a. visibility
     vis = measure_visibility(
         glctx, target, candidate_cameras(params.fill_candidates, cameras), res, size, power
     )
-    seen = seen_by(texel_weights(img_buf, size, power)) & vis.visible
+    known = seen_by(texel_weights(img_buf, size, power))  # the fill's known pixels, over every material
+    seen = known & vis.visible
     cell_face = rasterize_uv(glctx, target.uv, target.faces[valid], size).face_id.reshape(-1)
     cell_face = torch.where(
         cell_face >= 0, torch.from_numpy(np.flatnonzero(valid))[cell_face.clamp_min(0)], -1
@@ -308,7 +315,7 @@ def plan_views(
         resolution=res,
         power=power,
     )
-    return {"vis": vis, "seen": seen, "cell_face": cell_face, "plan": plan}
+    return {"vis": vis, "seen": seen, "known": known, "cell_face": cell_face, "plan": plan}
 
 
 def views_report(plan: FillPlan) -> list[dict]:
@@ -336,9 +343,8 @@ def paint_group(
     cams: list[Camera],
     cameras: list[Camera],
     texture: torch.Tensor,
-    observed: torch.Tensor,
+    known: torch.Tensor,
     latent_size: int,
-    gen: torch.Generator,
     g: int,
     report: Progress,
     should_cancel: CancelCheck | None,
@@ -346,15 +352,16 @@ def paint_group(
     lap: Callable[[str], None],
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
     """Stage 6d and 6e for one group ``g`` of fill views ``cams`` (all of them in ``joint`` mode): the
-    known pixels of the main pass's ``texture`` where ``observed``, a MultiDiffusion over the group with
-    them blended in (on a latent texture finer by the views' zoom over the job's ``cameras``), the
-    decode. Returns the views (F, 3, H, W), their uv (F, H, W, 2), their bake weights (F, H, W): 0 where
-    the main pass's texture is kept, and the latent texture size."""
+    known pixels of the main pass's ``texture`` in the ``known`` grid cells, a MultiDiffusion over the
+    group with them blended in (on a latent texture finer by the views' zoom over the job's
+    ``cameras``), the decode. Returns the views (F, 3, H, W), their uv (F, H, W, 2), their bake weights
+    (F, H, W): 0 where the main pass's texture is kept (:func:`surface_keep`), and the latent texture
+    size."""
     device, res, power = backend.device, params.resolution, params.weight_power
     latent_res = res // backend.vae_scale_factor
     verts, valid = target.normalized_vertices(), target.valid_faces()
     fb = rasterize(glctx, verts, target.faces, cams, res, uv=target.uv, face_mask=valid)
-    known, soft = known_pixels(backend, fb, texture, observed, params, memory, gen)
+    known_px = known_pixels(backend, fb, texture, known, params, memory)
     lap("encode")
     lat_buf = rasterize(glctx, verts, target.faces, cams, latent_res, uv=target.uv, face_mask=valid)
     lat_w = view_weights(lat_buf.normal, lat_buf.mask, lat_buf.view_dirs, power=power)
@@ -364,15 +371,29 @@ def paint_group(
     fill_latent = int(min(2048, max(latent_size, 4 * round(latent_size * zoom / 4))))
     latents = multiview_diffusion(
         backend, glctx, params, cams, lat_buf, lat_w, depth, fill_latent, report, should_cancel, memory,
-        known=known, seed=params.seed + 2 + g, stage="fill",  # the known noise draws from seed + 1
+        known=known_px, seed=params.seed + 2 + g, stage="fill",
     )  # fmt: skip
     lap("diffuse")
     decoder = Chunker(len(cams), params.view_chunk, device, budget=memory, stage="fill_decode")
     views = decode_views(backend, latents, decoder)
     lap("decode")
-    # e. the fill view's own weight only where the main pass's texture was not kept
-    w = view_weights(fb.normal, fb.mask, fb.view_dirs, power=power) * (1.0 - soft[:, 0])
+    # e. the fill view's own weight: none on what the main views saw, ramping up across the known
+    #    region's edge on the surface (on the grid: the image's soft band would cross depth edges)
+    w = view_weights(fb.normal, fb.mask, fb.view_dirs, power=power)
+    keep = surface_keep(known, chart_cells(glctx, target, math.isqrt(known.numel())))
+    on = fb.mask
+    w[on] = w[on] * (1.0 - keep[taps(fb.uv[on], math.isqrt(known.numel()), "nearest").index[:, 0]])
     return views, fb.uv, w, fill_latent
+
+
+def surface_keep(known: torch.Tensor, charts: torch.Tensor, radius: float = 1.0) -> torch.Tensor:
+    """(G*G,) float in [0, 1]: how much of each grid cell the main pass keeps: 1 on the ``known`` (G*G,)
+    cells, 0 well outside them, a Gaussian ramp of ``radius`` cells into the holes, normalized over the
+    ``charts`` cells (so that it does not fade at a UV seam)."""
+    size = math.isqrt(known.numel())
+    grid = known.reshape(1, size, size)
+    soft = soft_mask(grid, radius, within=charts.reshape(1, size, size)).reshape(-1)
+    return torch.maximum(soft, known.float())  # all of a known cell: the ramp runs into the holes
 
 
 def grid_weights(uv: torch.Tensor, weights: torch.Tensor, size: int) -> torch.Tensor:

@@ -23,8 +23,6 @@ from engine.pipeline.fill_plan import (
     soft_mask,
 )
 
-KEPT_SEED = 0x6B657074  # XORed into a look's seed for its kept pixels' noise
-
 
 def face_materials(mesh: Mesh) -> np.ndarray:
     """(F,) int64: each face's material as the materials report numbers them: a glTF scene's material
@@ -77,7 +75,8 @@ def kept_pixels(
 ) -> KnownPixels:
     """The main views' known pixels for a ``materials`` selection: its kept faces with
     their own materials (the input's textures and factors, in its own UVs), encoded, with a mask
-    softened by a Gaussian of one latent pixel. Every look draws its own noise for them."""
+    softened by a Gaussian of one latent pixel; every look takes them to each step with its own views'
+    starting noise (:class:`KnownPixels`)."""
     device = backend.device
     res, scale = params.resolution, backend.vae_scale_factor
     n = len(cameras)
@@ -99,9 +98,4 @@ def kept_pixels(
     with torch.no_grad():
         latents = encoder.map(encode)
     lat_mask = F.avg_pool2d(soft, scale) if scale > 1 else soft
-    noise = []
-    for look in params.look_specs():
-        # its own stream: seed + 1 and seed + 2 + g are the fill's
-        gen = torch.Generator(device=device).manual_seed(look.seed ^ KEPT_SEED)
-        noise.append(torch.randn(latents.shape, generator=gen, device=device))
-    return KnownPixels(latents, lat_mask.to(device), torch.cat(noise))
+    return KnownPixels(latents, lat_mask.to(device))  # each look's noise: its views' own

@@ -14,7 +14,7 @@ from engine.backends.oracle import OracleBackend
 from engine.backends.tiny import load_tiny
 from engine.geometry.bake import fit_texture
 from engine.geometry.cameras import camera_from_direction, make_cameras
-from engine.geometry.raster import face_normals, rasterize
+from engine.geometry.raster import face_normals, rasterize, rasterize_uv
 from engine.io.mesh import load_mesh
 from engine.io.samples import box_with_marker_faces, procedural_texture, torus
 from engine.meshdata import Material, Mesh
@@ -320,3 +320,59 @@ def test_the_oracle_fill_on_the_milk_truck_matches_sixteen_views(glctx, shared_m
     for name, entry in materials["4+fill"].items():
         if entry.get("visible_texels"):
             assert entry["visible_coverage_after_fill"] >= entry["visible_coverage"], name
+
+
+class TwoPassOracle(OracleBackend):
+    """The oracle whose first diffusion (the job's views) paints reference ``a`` and whose later ones
+    (the fill views) paint ``b``: where the fill writes over the main pass, the texture shows it."""
+
+    def __init__(self, a: Mesh, b: Mesh, **kwargs) -> None:
+        super().__init__(a, **kwargs)
+        self.a, self.b, self.passes = a, b, 0
+
+    def prepare(self, views) -> None:
+        self.reference = self.a if self.passes == 0 else self.b
+        self.passes += 1
+        super().prepare(views)
+
+
+def _near(cells: torch.Tensor, size: int, radius: int) -> torch.Tensor:
+    """(G*G,) bool: the cells within ``radius`` cells (Chebyshev) of a True cell of ``cells``."""
+    grid = cells.reshape(1, 1, size, size).float()
+    return (torch.nn.functional.max_pool2d(grid, 2 * radius + 1, 1, radius) > 0).reshape(-1)
+
+
+def test_the_fill_paints_the_holes_and_leaves_what_the_main_views_painted(glctx):
+    """Main pass A, fill B: texels the main views painted, more than 4 grid cells from any hole, are
+    what the job without a fill gives (within 2/255), and the holes the fill views see are B."""
+    shape = torus(segments=48, rings=24, texture_size=256)
+    a = shape.with_texture(procedural_texture(256, seed=0), "a")
+    orange = np.zeros((256, 256, 4), np.uint8)
+    orange[..., :] = (230, 120, 20, 255)
+    b = shape.with_texture(orange, "b")
+    base = dict(prompt="oracle", views=4, steps=8, resolution=192, texture_size=512, invert_steps=2)
+    base.update(invert_texture_size=192, fill_candidates=32)
+    alone = texture_mesh(a, TextureParams(**base, fill_views=0), backend=TwoPassOracle(a, b), glctx=glctx)
+    filled = texture_mesh(
+        a, TextureParams(**base, fill_views="auto"), backend=TwoPassOracle(a, b), glctx=glctx
+    )
+    assert filled.fill_cameras, "the 4 views leave holes for the fill"
+    target, t = filled.mesh, 512
+    size = grid_size(512, 192)
+    main = rasterize(glctx, target.normalized_vertices(), target.faces, filled.cameras, 192, uv=target.uv)
+    seen = seen_by(texel_weights(main, size, 1.0))
+    visible = measure_visibility(glctx, target, candidate_cameras(32, filled.cameras), 192, size, 1.0).visible
+    holes = visible & ~seen
+    cells = torch.arange(t) * size // t
+    cell_of = (cells[:, None] * size + cells[None, :]).reshape(-1)  # each texel's grid cell
+    far = (seen & ~_near(holes, size, 4))[cell_of].reshape(t, t)
+    charts = rasterize_uv(glctx, target.uv, target.faces, t).mask
+    far &= charts
+    diff = (filled.texture - alone.texture).abs().amax(0)
+    assert int(far.sum()) > 10_000
+    assert float(diff[far].max()) <= 2 / 255, float(diff[far].max())
+    painted = (holes & ~_near(~holes & chart_cells(glctx, target, size), size, 1))[cell_of].reshape(t, t)
+    painted &= charts
+    want = torch.tensor((230, 120, 20), dtype=torch.float32)[:, None] / 255
+    assert int(painted.sum()) > 500
+    assert float((filled.texture[:, painted] - want).abs().amax(0).mean()) < 0.1
