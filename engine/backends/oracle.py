@@ -39,6 +39,7 @@ class OracleBackend(DiffusionBackend):
         perturb: str = "targets",
         device: str | torch.device = "cpu",
         looks: dict[str, Mesh] | None = None,
+        later_reference: Mesh | None = None,
     ) -> None:
         from engine.backends.sd2 import sd2_ddim
 
@@ -51,6 +52,9 @@ class OracleBackend(DiffusionBackend):
         if perturb not in ("targets", "decoder"):
             raise ValueError(f"perturb must be 'targets' or 'decoder', got {perturb!r}")
         self.reference = reference
+        # the reference of every diffusion after the first (the fill's), so that a test sees which
+        # pass painted what
+        self.first_reference, self.later_reference, self.passes = reference, later_reference, 0
         self.looks = dict(looks or {})  # prompt -> its own reference, for jobs with several looks
         self.perturb = perturb
         self.vae_scale_factor = scale_factor
@@ -66,6 +70,9 @@ class OracleBackend(DiffusionBackend):
 
     def prepare(self, views: ViewSet) -> None:
         """Render the reference at the views (image resolution) and keep the encoded x0 targets."""
+        if self.later_reference is not None:
+            self.reference = self.first_reference if self.passes == 0 else self.later_reference
+        self.passes += 1
         from engine.geometry.raster import rasterize
         from engine.geometry.render import material_colors
 

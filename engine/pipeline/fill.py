@@ -18,7 +18,7 @@ from engine.backends.base import DiffusionBackend, depth_condition
 from engine.chunks import Chunker, MemoryBudget
 from engine.geometry.bake import fit_texture
 from engine.geometry.cameras import Camera
-from engine.geometry.project import sample_texture, splat, taps, view_weights
+from engine.geometry.project import gather, sample_texture, splat, taps, view_weights
 from engine.geometry.raster import GBuffers, GLContext, rasterize, rasterize_uv
 from engine.meshdata import Mesh
 from engine.params import (
@@ -382,7 +382,8 @@ def paint_group(
     w = view_weights(fb.normal, fb.mask, fb.view_dirs, power=power)
     keep = surface_keep(known, chart_cells(glctx, target, math.isqrt(known.numel())))
     on = fb.mask
-    w[on] = w[on] * (1.0 - keep[taps(fb.uv[on], math.isqrt(known.numel()), "nearest").index[:, 0]])
+    # sampled bilinearly: a pixel at a hole's edge keeps some weight, and its taps reach the hole cells
+    w[on] = w[on] * (1.0 - gather(keep[None], taps(fb.uv[on], math.isqrt(known.numel()), "bilinear"))[0])
     return views, fb.uv, w, fill_latent
 
 

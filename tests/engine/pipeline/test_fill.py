@@ -322,20 +322,6 @@ def test_the_oracle_fill_on_the_milk_truck_matches_sixteen_views(glctx, shared_m
             assert entry["visible_coverage_after_fill"] >= entry["visible_coverage"], name
 
 
-class TwoPassOracle(OracleBackend):
-    """The oracle whose first diffusion (the job's views) paints reference ``a`` and whose later ones
-    (the fill views) paint ``b``: where the fill writes over the main pass, the texture shows it."""
-
-    def __init__(self, a: Mesh, b: Mesh, **kwargs) -> None:
-        super().__init__(a, **kwargs)
-        self.a, self.b, self.passes = a, b, 0
-
-    def prepare(self, views) -> None:
-        self.reference = self.a if self.passes == 0 else self.b
-        self.passes += 1
-        super().prepare(views)
-
-
 def _near(cells: torch.Tensor, size: int, radius: int) -> torch.Tensor:
     """(G*G,) bool: the cells within ``radius`` cells (Chebyshev) of a True cell of ``cells``."""
     grid = cells.reshape(1, 1, size, size).float()
@@ -343,8 +329,9 @@ def _near(cells: torch.Tensor, size: int, radius: int) -> torch.Tensor:
 
 
 def test_the_fill_paints_the_holes_and_leaves_what_the_main_views_painted(glctx):
-    """Main pass A, fill B: texels the main views painted, more than 4 grid cells from any hole, are
-    what the job without a fill gives (within 2/255), and the holes the fill views see are B."""
+    """Main pass A, fill B (the oracle's later reference): texels the main views painted, more than 4
+    grid cells from any hole, are what the job without a fill gives (within 2/255), and the holes the
+    fill views see are B."""
     shape = torus(segments=48, rings=24, texture_size=256)
     a = shape.with_texture(procedural_texture(256, seed=0), "a")
     orange = np.zeros((256, 256, 4), np.uint8)
@@ -352,9 +339,11 @@ def test_the_fill_paints_the_holes_and_leaves_what_the_main_views_painted(glctx)
     b = shape.with_texture(orange, "b")
     base = dict(prompt="oracle", views=4, steps=8, resolution=192, texture_size=512, invert_steps=2)
     base.update(invert_texture_size=192, fill_candidates=32)
-    alone = texture_mesh(a, TextureParams(**base, fill_views=0), backend=TwoPassOracle(a, b), glctx=glctx)
+    alone = texture_mesh(
+        a, TextureParams(**base, fill_views=0), backend=OracleBackend(a, later_reference=b), glctx=glctx
+    )
     filled = texture_mesh(
-        a, TextureParams(**base, fill_views="auto"), backend=TwoPassOracle(a, b), glctx=glctx
+        a, TextureParams(**base, fill_views="auto"), backend=OracleBackend(a, later_reference=b), glctx=glctx
     )
     assert filled.fill_cameras, "the 4 views leave holes for the fill"
     target, t = filled.mesh, 512
