@@ -1154,6 +1154,13 @@ components:
           - sequential
           title: Fill Mode
           type: string
+        fill_invert:
+          default: true
+          description: the fill views' latents pulled by the GAN inversion to agree
+            with the main views (held fixed) and with each other where they paint
+            (with invert)
+          title: Fill Invert
+          type: boolean
         fill_candidates:
           default: 64
           description: candidate directions over the whole sphere for visibility and

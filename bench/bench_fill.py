@@ -8,11 +8,15 @@
   whole sphere) within 0.1 of the reference: 4 views, 16 views, 4 views + fill (joint and sequential),
   on Spot, the milk truck, the generated torus and a teapot given a procedural texture under a fine
   checker (a blur is visibly wrong on it).
+- ``inversion``: the fill inside Alg. 2 (``fill_invert``) against the fill's separate bake, with an
+  oracle whose decoder shifts each view's colours (``perturb="decoder"``, what GAN inversion repairs):
+  surface agreement of 4 views + fill with and without it, 16 views beside them, and the fill's gap to
+  the main views where both paint, before and after its inversion.
 - ``flops``: FLOPs of one UNet call (CFG batch of 2) and one VAE decode and encode of the full-size SD2
   depth architecture at 512², counted with ``torch.utils.flop_counter`` on the meta device (no weights,
   no compute), and the extra work of the fill stage at ``standard`` per fill view against the main pass.
 
-``.venv/bin/python bench/bench_fill.py coverage|agreement|flops|all [--out FILE]``
+``.venv/bin/python bench/bench_fill.py coverage|agreement|inversion|flops|all [--out FILE]``
 """
 
 from __future__ import annotations
@@ -120,13 +124,16 @@ def agreement(glctx, meshes: list[str]) -> list[dict]:
         ("4 views", 4, 0, "joint"),
         ("16 views", 16, 0, "joint"),
         ("4 + fill (joint)", 4, "auto", "joint"),
+        ("4 + fill (joint, fill_invert off)", 4, "auto", "joint"),
         ("4 + fill (sequential)", 4, "auto", "sequential"),
     )
     rows = []
     for name in meshes:
         mesh = _mesh(name)
         for label, views, fill, mode in runs:
-            params = TextureParams(views=views, fill_views=fill, fill_mode=mode, **base)
+            params = TextureParams(
+                views=views, fill_views=fill, fill_mode=mode, fill_invert="off" not in label, **base
+            )
             t0 = time.perf_counter()
             result = texture_mesh(mesh, params, backend=OracleBackend(mesh), glctx=glctx)
             wall = time.perf_counter() - t0
@@ -137,6 +144,43 @@ def agreement(glctx, meshes: list[str]) -> list[dict]:
                 "visible_coverage": result.metrics["visible_coverage"],
                 "visible_coverage_after_fill": result.metrics["visible_coverage_after_fill"],
                 "fill_views": len(result.fill_cameras),
+                "fill_s": round(result.timings.get("fill", 0.0), 2),
+                "wall_s": round(wall, 1),
+            }
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    return rows
+
+
+def inversion(glctx, meshes: list[str], invert_steps: int) -> list[dict]:
+    from engine.backends.oracle import OracleBackend
+    from engine.params import TextureParams
+    from engine.pipeline.fill_plan import surface_agreement
+    from engine.pipeline.texture import texture_mesh
+
+    base = {"prompt": "oracle", "steps": 10, "resolution": 512, "texture_size": 1024}
+    runs = (("16 views", 16, 0, True), ("4 + fill, separate bake", 4, "auto", False))
+    runs += (("4 + fill, fill in the inversion", 4, "auto", True),)
+    rows = []
+    for name in meshes:
+        mesh = _mesh(name)
+        for label, views, fill, inside in runs:
+            params = TextureParams(
+                views=views, fill_views=fill, fill_invert=inside, invert_steps=invert_steps, **base
+            )
+            backend = OracleBackend(mesh, color_shift=0.08, offset_px=1, seed=3, perturb="decoder")
+            t0 = time.perf_counter()
+            result = texture_mesh(mesh, params, backend=backend, glctx=glctx)
+            wall = time.perf_counter() - t0
+            groups = result.metrics["fill"].get("inversion", {}).get("groups", [])
+            row = {
+                "mesh": name,
+                "run": label,
+                "agreement": round(surface_agreement(glctx, result.mesh, result.texture, mesh), 4),
+                "fill_views": len(result.fill_cameras),
+                "gap_before": groups and round(groups[0]["gap_before"], 4),
+                "gap_after": groups and round(groups[0]["gap_after"], 4),
+                "fill_invert_steps": groups and groups[0]["steps_run"],
                 "fill_s": round(result.timings.get("fill", 0.0), 2),
                 "wall_s": round(wall, 1),
             }
@@ -185,14 +229,15 @@ def flops() -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("what", choices=("coverage", "agreement", "flops", "all"))
+    ap.add_argument("what", choices=("coverage", "agreement", "inversion", "flops", "all"))
     ap.add_argument("--out", type=Path)
-    ap.add_argument("--meshes", default="spot,truck,torus,teapot_textured", help="for agreement")
+    ap.add_argument("--meshes", default="spot,truck,torus,teapot_textured", help="agreement, inversion")
+    ap.add_argument("--invert-steps", type=int, default=20, help="for inversion")
     args = ap.parse_args()
     report: dict = {"machine": _common.machine()}
     if args.what in ("flops", "all"):
         report["flops"] = flops()
-    if args.what in ("coverage", "agreement", "all"):
+    if args.what in ("coverage", "agreement", "inversion", "all"):
         from engine.geometry.raster import GLContext
 
         glctx = GLContext.create()
@@ -200,6 +245,8 @@ def main() -> int:
             report["coverage"] = coverage(glctx)
         if args.what in ("agreement", "all"):
             report["agreement"] = agreement(glctx, args.meshes.split(","))
+        if args.what in ("inversion", "all"):
+            report["inversion"] = inversion(glctx, args.meshes.split(","), args.invert_steps)
     if args.out:
         args.out.write_text(json.dumps(report, indent=2) + "\n")
     return 0

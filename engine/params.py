@@ -370,6 +370,11 @@ class TextureFields(Params):
         description="joint: one MultiDiffusion over all fill views; sequential: one fill view at a "
         "time, each seeing what the previous ones painted",
     )
+    fill_invert: bool = Field(
+        default=True,
+        description="the fill views' latents pulled by the GAN inversion to agree with the main views "
+        "(held fixed) and with each other where they paint (with invert)",
+    )
     fill_candidates: int = _b(
         "fill_candidates", "candidate directions over the whole sphere for visibility and fill views", 64
     )

@@ -255,8 +255,9 @@ class NoiseDraws:
 class KnownPixels:
     """Pixels of the views being denoised that must come out as they are (the fill pass).
 
-    latents: (N, C, h, w) the known rendering's clean latents. mask: (N, 1, h, w) float in [0, 1]: 1
-    known, 0 generated, soft across the edge (both repeated for L looks' L x N rows). noise: (L x N, C,
+    latents: (N, C, h, w) the known rendering's clean latents, or (L x N, C, h, w) each look's own.
+    mask: (N, 1, h, w) float in [0, 1]: 1 known, 0 generated, soft across the edge (both repeated for
+    L looks' L x N rows where they hold N). noise: (L x N, C,
     h, w) the fixed noise that takes the known latents to each step (with DDIM's deterministic steps,
     one draw keeps them on one trajectory); None (the default): the views' own starting noise, which
     :func:`multiview_diffusion` fills in, so that the blend keeps the noise's variance across the band.
@@ -268,9 +269,11 @@ class KnownPixels:
 
     def blend(self, x: torch.Tensor, scheduler, t: torch.Tensor | None) -> torch.Tensor:
         """``x`` with the known pixels replaced by their latents noised to step ``t`` (clean: None)."""
-        reps = x.shape[0] // self.latents.shape[0]  # several looks: the same known pixels for each
-        latents = self.latents.repeat(reps, 1, 1, 1) if reps > 1 else self.latents
-        mask = self.mask.repeat(reps, 1, 1, 1) if reps > 1 else self.mask
+        latents, mask = self.latents, self.mask
+        if x.shape[0] > latents.shape[0]:  # several looks: the same known pixels for each
+            latents = latents.repeat(x.shape[0] // latents.shape[0], 1, 1, 1)
+        if x.shape[0] > mask.shape[0]:  # one mask for every look's known pixels
+            mask = mask.repeat(x.shape[0] // mask.shape[0], 1, 1, 1)
         z = latents if t is None else scheduler.add_noise(latents, self.noise, t.reshape(1))
         return mask * z + (1.0 - mask) * x
 

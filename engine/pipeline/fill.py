@@ -22,6 +22,7 @@ from engine.geometry.project import gather, sample_texture, splat, taps, view_we
 from engine.geometry.raster import GBuffers, GLContext, rasterize, rasterize_uv
 from engine.meshdata import Mesh
 from engine.params import (
+    LookSpec,
     TextureParams,
     fill_cap,
 )
@@ -35,6 +36,7 @@ from engine.pipeline.diffusion import (
 )
 from engine.pipeline.fill_plan import (
     FillPlan,
+    Visibility,
     candidate_cameras,
     chart_cells,
     grid_size,
@@ -44,6 +46,7 @@ from engine.pipeline.fill_plan import (
     soft_mask,
     texel_weights,
 )
+from engine.pipeline.inversion import Anchor, ViewTexels, anchor_gap, gan_inversion
 from engine.pipeline.result import JobGeometry
 
 
@@ -109,22 +112,29 @@ def fill_look(
     if fill_cap(params) == 0:
         return FillOutcome.none(params)
     return fill_unseen(
-        backend,
-        glctx,
-        params,
-        geo.target,
-        geo.cameras,
-        geo.img_buf,
-        geo.img_w,
-        views,
-        geo.charts,
-        geo.latent_size,
-        report,
-        should_cancel,
-        memory,
-        cache=fill_cache,
-        only_faces=geo.selection.faces,
-    )
+        backend, glctx, params, geo, [views], report, should_cancel, memory, cache=fill_cache
+    )[0]  # fmt: skip
+
+
+def fill_looks(
+    backend: DiffusionBackend,
+    glctx: GLContext,
+    params: TextureParams,
+    geo: JobGeometry,
+    views: list[torch.Tensor],
+    looks: list[LookSpec],
+    report: Progress,
+    should_cancel: CancelCheck | None,
+    memory: MemoryBudget,
+) -> list[FillOutcome]:
+    """Stage 6 for L coupled looks (``variant_alpha`` > 0): one MultiDiffusion over every look's fill
+    views with Alg. 1's joint update, as their main pass ran; ``views``: each look's decoded views."""
+    if fill_cap(params) == 0:
+        return [FillOutcome.none(params) for _ in looks]
+    return fill_unseen(
+        backend, glctx, params, geo, views, report, should_cancel, memory, looks=looks,
+        variant_alpha=params.variant_alpha,
+    )  # fmt: skip
 
 
 def known_pixels(
@@ -168,20 +178,16 @@ def fill_unseen(
     backend: DiffusionBackend,
     glctx: GLContext,
     params: TextureParams,
-    target: Mesh,
-    cameras: list[Camera],
-    img_buf: GBuffers,
-    img_w: torch.Tensor,
-    views: torch.Tensor,
-    charts: torch.Tensor,
-    latent_size: int,
+    geo: JobGeometry,
+    views: list[torch.Tensor],
     report: Progress,
     should_cancel: CancelCheck | None,
     memory: MemoryBudget | None,
     *,
     cache: dict | None = None,
-    only_faces: np.ndarray | None = None,
-) -> FillOutcome:
+    looks: list[LookSpec] | None = None,
+    variant_alpha: float = 0.0,
+) -> list[FillOutcome]:
     """Stage 6: the texels some exterior camera sees but no view of the job did, painted by the model.
 
     a. visibility from ``fill_candidates`` directions over the sphere (and the job's views);
@@ -189,75 +195,152 @@ def fill_unseen(
     c. the main views' own bake (the known texture);
     d. MultiDiffusion over the fill views (``joint``; ``sequential``: one at a time, the texture
        re-baked after each) with the known pixels blended in at every step (:class:`KnownPixels`);
-    e. their bake weights: 0 on the known texture, ramping up across its soft edge.
+    e. their bake weights: 0 on the known texture, ramping up across its soft edge;
+    f. with ``invert`` and ``fill_invert``, Alg. 2 over the fill views' latents, the main views held
+       fixed: the fill fitted through the decoder against every view that painted where it paints.
 
-    a and b are geometry: ``cache`` (a dict) keeps them for the next look of a job with variants.
-    ``only_faces`` ((F,) bool, a ``materials`` selection): only their texels are painted."""
+    ``views``: each look's decoded views (N, 3, H, W); one look, or with ``looks`` L looks painted
+    together (``variant_alpha``: Alg. 1's coupling). a and b are geometry: ``cache`` (a dict) keeps
+    them for the next look of a job with variants. Only the ``geo.selection``'s faces are painted.
+    Returns each look's :class:`FillOutcome`."""
     device = backend.device
     size = grid_size(params.texture_size, params.resolution)
     report("fill", 0, 1)
     lap = Laps()
     cache = {} if cache is None else cache
     if "plan" not in cache:
-        cache.update(plan_views(glctx, params, target, cameras, img_buf, size, only_faces, lap))
+        faces = geo.selection.faces
+        cache.update(plan_views(glctx, params, geo.target, geo.cameras, geo.img_buf, size, faces, lap))
     vis, seen, cell_face, plan = cache["vis"], cache["seen"], cache["cell_face"], cache["plan"]
     info = {"mode": params.fill_mode, "cap": fill_cap(params), "target": params.fill_target}
     info.update(candidates=len(vis.candidates), grid=size, visible_texels=vis.count, stopped=plan.reason)
     info["latent_texture_sizes"] = []
     lap("pick")
-    # c. the known texture: the main views' own bake (only when there is something to paint)
-    charts_d = charts.to(device)
-    coverage_before = None
+    # c. the known texture: each look's main views' own bake (only when there is something to paint)
+    nl = len(views)
+    textures, coverage_before, anchors = [None] * nl, [None] * nl, [None] * nl
+    inverting = params.invert and params.fill_invert and (params.invert_steps or 0) > 0
     if plan.cameras:
-        baked = fit_texture(
-            views, img_buf.uv.to(device), img_w.to(device), params.texture_size, chart_mask=charts_d
-        )
-        texture, observed = baked.texture, baked.observed
-        coverage_before = float((observed.cpu() & charts).sum()) / max(1, int(charts.sum()))
+        for j in range(nl):
+            textures[j], coverage_before[j] = known_texture(params, geo, views[j], device)
+        if inverting:  # the main views, fixed in the fill's inversion
+            anchors = anchors_of(views, geo.img_buf.uv, geo.img_w, params, memory, device)
     known = cache["known"].clone()  # what the main views saw, on the plan's gap-free grid
     lap("known_bake")
-    # d. paint them
+    # d. to f. paint them
     groups = [plan.cameras] if params.fill_mode == "joint" else [[c] for c in plan.cameras]
     groups = [g for g in groups if g]
-    total = max(1, len(groups) * params.steps)
-    done_views, done_uv, done_w = [], [], []
+    per_group = params.steps + (nl * int(params.invert_steps or 0) if inverting else 0)
+    total = max(1, len(groups) * per_group)
+    done = Groups([[] for _ in range(nl)], [], [], [[] for _ in range(nl)])
     for g, cams in enumerate(groups):
         check_cancel(should_cancel)
-        offset = g * params.steps
-        views_g, uv_g, w_g, fill_latent = paint_group(
-            backend, glctx, params, target, cams, cameras, texture, known, latent_size, g,
+        offset = g * per_group
+        painted = paint_group(
+            backend, glctx, params, geo.target, cams, geo.cameras, textures, known, geo.latent_size, g,
             lambda _s, i, _n, offset=offset: report("fill", offset + i, total), should_cancel, memory, lap,
+            looks=looks, variant_alpha=variant_alpha, anchors=anchors if inverting else None,
         )  # fmt: skip
-        info["latent_texture_sizes"].append(fill_latent)
-        done_views.append(views_g)
-        done_uv.append(uv_g)
-        done_w.append(w_g)
+        info["latent_texture_sizes"].append(painted.latent_size)
+        done.add(painted)
         if params.fill_mode == "sequential" and g < len(groups) - 1:
-            baked = fit_texture(
-                torch.cat([views, *[v.to(views.device) for v in done_views]]),
-                torch.cat([img_buf.uv, *done_uv]).to(device),
-                torch.cat([img_w, *done_w]).to(device),
-                params.texture_size,
-                chart_mask=charts_d,
-            )
-            texture = baked.texture
-            known |= seen_by(grid_weights(uv_g, w_g, size))  # and now what this group painted
+            # the next group sees what this one painted: in the known texture, its grid and the anchor
+            uv_all, w_all = torch.cat([geo.img_buf.uv, *done.uv]), torch.cat([geo.img_w, *done.weights])
+            for j in range(nl):
+                all_views = torch.cat([views[j], *[v.to(views[j].device) for v in done.views[j]]])
+                textures[j] = fit_texture(
+                    all_views, uv_all.to(device), w_all.to(device), params.texture_size,
+                    chart_mask=geo.charts.to(device),
+                ).texture  # fmt: skip
+            if inverting:
+                more = anchors_of(painted.views, painted.uv, painted.weights, params, memory, device)
+                anchors = [a.plus(b) for a, b in zip(anchors, more, strict=True)]
+            known |= seen_by(grid_weights(painted.uv, painted.weights, size))
             lap("known_bake")
     report("fill", total, total)
-    fill_views = torch.cat(done_views) if done_views else None
-    fill_uv = torch.cat(done_uv) if done_uv else None
-    fill_w = torch.cat(done_w) if done_w else None
-    after = seen.clone()
-    if fill_w is not None:
-        after |= seen_by(grid_weights(fill_uv, fill_w, size)) & vis.visible
     info["views"] = views_report(plan)
-    lap("report")
-    info["seconds"] = lap.seconds
     info["unet_calls"] = len(plan.cameras) * params.steps  # view-steps, each 2 batch rows with CFG
-    return FillOutcome(
-        list(plan.cameras), fill_views, fill_uv, fill_w, vis.visible, seen, after, cell_face, info,
-        coverage_before,
-    )  # fmt: skip
+    info["coupled_looks"] = nl if looks else 1
+    return done.outcomes(plan, vis, seen, cell_face, {**info, "seconds": lap.seconds}, coverage_before)
+
+
+@dataclass
+class Groups:
+    """The fill's painted groups so far: each look's views (L lists), the uv and weights of each group,
+    each look's inversion reports."""
+
+    views: list[list[torch.Tensor]]
+    uv: list[torch.Tensor]
+    weights: list[torch.Tensor]
+    inversions: list[list[dict | None]]
+
+    def add(self, painted: Painted) -> None:
+        for j, v in enumerate(painted.views):
+            self.views[j].append(v)
+            self.inversions[j].append(painted.inversions[j])
+        self.uv.append(painted.uv)
+        self.weights.append(painted.weights)
+
+    def outcomes(
+        self,
+        plan: FillPlan,
+        vis: Visibility,
+        seen: torch.Tensor,
+        cell_face: torch.Tensor,
+        info: dict,
+        before: list[float | None],
+    ) -> list[FillOutcome]:
+        """Each look's :class:`FillOutcome`, with the cells seen after the fill."""
+        size = math.isqrt(seen.numel())
+        uv = torch.cat(self.uv) if self.uv else None
+        weights = torch.cat(self.weights) if self.weights else None
+        after = seen.clone()
+        if weights is not None:
+            after |= seen_by(grid_weights(uv, weights, size)) & vis.visible
+        grids = (vis.visible, seen, after, cell_face)
+        out = []
+        for j, (views, inversions) in enumerate(zip(self.views, self.inversions, strict=True)):
+            own = torch.cat(views) if views else None
+            look_info = {**info, "inversion": inversion_report(inversions)}
+            out.append(FillOutcome(list(plan.cameras), own, uv, weights, *grids, look_info, before[j]))
+        return out
+
+
+def anchors_of(
+    views: list[torch.Tensor],
+    uv: torch.Tensor,
+    weights: torch.Tensor,
+    params: TextureParams,
+    memory: MemoryBudget | None,
+    device: torch.device,
+) -> list[Anchor]:
+    """Each look's :class:`Anchor` of its ``views`` (N, 3, H, W) with their ``uv`` (N, H, W, 2) and
+    bake ``weights`` (N, H, W), on the inversion's texel grid."""
+    texels = ViewTexels(uv, weights, params.invert_texture_size, device)
+    chunker = Chunker(len(weights), params.view_chunk, device, budget=memory, stage="spread")
+    return [Anchor.of(v, texels, chunker) for v in views]
+
+
+def known_texture(
+    params: TextureParams, geo: JobGeometry, views: torch.Tensor, device: torch.device
+) -> tuple[torch.Tensor, float]:
+    """Stage 6c for one look: the bake of its main ``views`` (3, T, T), the fill's known texture, and
+    its chart coverage."""
+    charts = geo.charts.to(device)
+    uv, weights = geo.img_buf.uv.to(device), geo.img_w.to(device)
+    baked = fit_texture(views, uv, weights, params.texture_size, chart_mask=charts)
+    coverage = float((baked.observed.cpu() & geo.charts).sum()) / max(1, int(geo.charts.sum()))
+    return baked.texture, coverage
+
+
+def inversion_report(groups: list[dict | None]) -> dict:
+    """metrics.json's ``fill.inversion``: the fill's Alg. 2 over its groups (steps, losses, and the
+    gap to the main views where both paint, before and after)."""
+    ran = [g for g in groups if g]
+    if not ran:
+        return {"ran": False}
+    keys = ("steps_run", "loss_first", "loss_last", "gap_before", "gap_after", "stopped_nonfinite")
+    return {"ran": True, "groups": [{k: g.get(k) for k in keys} for g in ran]}
 
 
 class Laps:
@@ -335,6 +418,21 @@ def views_report(plan: FillPlan) -> list[dict]:
     ]
 
 
+@dataclass(frozen=True)
+class Painted:
+    """One group of F fill views painted (:func:`paint_group`) for L looks.
+
+    views: L tensors (F, 3, H, W), each look's decoded fill views. uv, weights: (F, H, W, 2) and (F, H,
+    W), their uv buffers and bake weights (geometry: one for every look). latent_size: the side of the
+    group's latent texture. inversions: each look's inversion report (None where it did not run)."""
+
+    views: list[torch.Tensor]
+    uv: torch.Tensor
+    weights: torch.Tensor
+    latent_size: int
+    inversions: list[dict | None]
+
+
 def paint_group(
     backend: DiffusionBackend,
     glctx: GLContext,
@@ -342,7 +440,7 @@ def paint_group(
     target: Mesh,
     cams: list[Camera],
     cameras: list[Camera],
-    texture: torch.Tensor,
+    textures: list[torch.Tensor],
     known: torch.Tensor,
     latent_size: int,
     g: int,
@@ -350,18 +448,27 @@ def paint_group(
     should_cancel: CancelCheck | None,
     memory: MemoryBudget | None,
     lap: Callable[[str], None],
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, int]:
-    """Stage 6d and 6e for one group ``g`` of fill views ``cams`` (all of them in ``joint`` mode): the
-    known pixels of the main pass's ``texture`` in the ``known`` grid cells, a MultiDiffusion over the
-    group with them blended in (on a latent texture finer by the views' zoom over the job's
-    ``cameras``), the decode. Returns the views (F, 3, H, W), their uv (F, H, W, 2), their bake weights
-    (F, H, W): 0 where the main pass's texture is kept (:func:`surface_keep`), and the latent texture
-    size."""
+    *,
+    looks: list[LookSpec] | None = None,
+    variant_alpha: float = 0.0,
+    anchors: list[Anchor] | None = None,
+) -> Painted:
+    """Stage 6d to 6f for one group ``g`` of fill views ``cams`` (all of them in ``joint`` mode): the
+    known pixels of each look's main-pass texture (``textures``) in the ``known`` grid cells, a
+    MultiDiffusion over the group with them blended in (on a latent texture finer by the views' zoom
+    over the job's ``cameras``; with ``looks``, every look's views together, coupled by
+    ``variant_alpha``), the bake weights: 0 where the main pass's texture is kept
+    (:func:`surface_keep`), and with ``anchors`` (each look's main views, held fixed) Alg. 2 over each
+    look's fill latents before the decode."""
     device, res, power = backend.device, params.resolution, params.weight_power
     latent_res = res // backend.vae_scale_factor
     verts, valid = target.normalized_vertices(), target.valid_faces()
     fb = rasterize(glctx, verts, target.faces, cams, res, uv=target.uv, face_mask=valid)
-    known_px = known_pixels(backend, fb, texture, known, params, memory)
+    parts = [known_pixels(backend, fb, texture, known, params, memory) for texture in textures]
+    known_px = parts[0]
+    if len(parts) > 1:  # each look's own known latents, one mask
+        known_px = KnownPixels(torch.cat([k.latents for k in parts]), parts[0].mask)
+    del parts
     lap("encode")
     lat_buf = rasterize(glctx, verts, target.faces, cams, latent_res, uv=target.uv, face_mask=valid)
     lat_w = view_weights(lat_buf.normal, lat_buf.mask, lat_buf.view_dirs, power=power)
@@ -369,14 +476,15 @@ def paint_group(
     # a zoomed view puts more pixels on each texel: its latent texture is finer by the zoom
     zoom = max(cameras[0].half_extent / c.half_extent for c in cams) if cameras else 1.0
     fill_latent = int(min(2048, max(latent_size, 4 * round(latent_size * zoom / 4))))
+    fill_specs = None
+    if looks:  # each look's own fill seed, as the single-look fill draws it
+        fill_specs = [LookSpec(k.name, k.prompt, k.negative_prompt, k.seed + 2 + g) for k in looks]
     latents = multiview_diffusion(
         backend, glctx, params, cams, lat_buf, lat_w, depth, fill_latent, report, should_cancel, memory,
-        known=known_px, seed=params.seed + 2 + g, stage="fill",
+        known=known_px, seed=params.seed + 2 + g, stage="fill", looks=fill_specs, variant_alpha=variant_alpha,
     )  # fmt: skip
+    del known_px, lat_buf, lat_w, depth
     lap("diffuse")
-    decoder = Chunker(len(cams), params.view_chunk, device, budget=memory, stage="fill_decode")
-    views = decode_views(backend, latents, decoder)
-    lap("decode")
     # e. the fill view's own weight: none on what the main views saw, ramping up across the known
     #    region's edge on the surface (on the grid: the image's soft band would cross depth edges)
     w = view_weights(fb.normal, fb.mask, fb.view_dirs, power=power)
@@ -384,7 +492,47 @@ def paint_group(
     on = fb.mask
     # sampled bilinearly: a pixel at a hole's edge keeps some weight, and its taps reach the hole cells
     w[on] = w[on] * (1.0 - gather(keep[None], taps(fb.uv[on], math.isqrt(known.numel()), "bilinear"))[0])
-    return views, fb.uv, w, fill_latent
+    # f. Alg. 2 over each look's fill latents, the main views fixed; then the decode
+    f = len(cams)
+    decoder = Chunker(f, params.view_chunk, device, budget=memory, stage="fill_decode")
+    texels = ViewTexels(fb.uv, w, params.invert_texture_size, device) if anchors else None
+    views, inversions = [], []
+    for j, block in enumerate(latents.split(f)):
+        info = None
+        if texels is not None and texels.weight_sum > 0:
+            at = params.steps + j * int(params.invert_steps or 0)  # the progress after the diffusion
+            look_report = lambda _s, i, n, at=at: report("fill", at + i, n)  # noqa: E731
+            block, info = invert_fill(
+                backend, params, block, texels, anchors[j], look_report, should_cancel, memory, decoder
+            )
+        views.append(decode_views(backend, block, decoder))
+        if info is not None:
+            info["gap_after"] = anchor_gap(views[-1], texels, anchors[j], decoder)
+        inversions.append(info)
+    lap("invert" if texels is not None else "decode")
+    return Painted(views, fb.uv, w, fill_latent, inversions)
+
+
+def invert_fill(
+    backend: DiffusionBackend,
+    params: TextureParams,
+    latents: torch.Tensor,
+    texels: ViewTexels,
+    anchor: Anchor,
+    report: Progress,
+    should_cancel: CancelCheck | None,
+    memory: MemoryBudget | None,
+    decoder: Chunker,
+) -> tuple[torch.Tensor, dict]:
+    """Stage 6f for one look: the fill views' latents (F, C, h, w) after Alg. 2 with the main views as
+    the fixed ``anchor``, and the report (with the gap to the anchor before it)."""
+    before = decode_views(backend, latents, decoder)
+    gap_before = anchor_gap(before, texels, anchor, decoder)
+    inverted, info = gan_inversion(
+        backend, latents, texels, params, report, should_cancel, initial=before, memory=memory,
+        anchor=anchor, stage="fill_invert",
+    )  # fmt: skip
+    return inverted, {**info, "gap_before": gap_before}
 
 
 def surface_keep(known: torch.Tensor, charts: torch.Tensor, radius: float = 1.0) -> torch.Tensor:

@@ -133,18 +133,57 @@ def cross_view_spread(images: torch.Tensor, texels: ViewTexels, chunker: Chunker
         return float(var.sum(1).sqrt()[multi].mean())
 
 
+@dataclass(frozen=True)
+class Anchor:
+    """Views an inversion holds fixed (the fill's: the main views, already inverted), as the texel
+    sums of :meth:`ViewTexels.sums` over all of them: value (S*S, 3) weighted colours, weight (S*S,)."""
+
+    value: torch.Tensor
+    weight: torch.Tensor
+
+    @classmethod
+    def of(cls, images: torch.Tensor, texels: ViewTexels, chunker: Chunker) -> Anchor:
+        """The anchor of ``images`` (N, 3, H, W), the views ``texels`` was made for."""
+        device = texels.texel.device
+        value = torch.zeros(texels.size * texels.size, 3, device=device)
+        weight = torch.zeros(texels.size * texels.size, device=device)
+        with torch.no_grad():
+            for s in chunker.slices():
+                v, w = texels.sums(images[s].to(device), s)
+                value += v.sum(0)
+                weight += w.sum(0)
+        return cls(value, weight)
+
+    def plus(self, other: Anchor) -> Anchor:
+        return Anchor(self.value + other.value, self.weight + other.weight)
+
+
+def anchor_gap(images: torch.Tensor, texels: ViewTexels, anchor: Anchor, chunker: Chunker) -> float:
+    """How far the views ``images`` (N, 3, H, W) are from the ``anchor`` where both paint: the mean
+    over those texels of the absolute difference of their weighted colours (mean over channels)."""
+    fixed = Anchor.of(images, texels, chunker)
+    both = (fixed.weight > 1e-8) & (anchor.weight > 1e-8)
+    if not bool(both.any()):
+        return 0.0
+    mine = fixed.value[both] / fixed.weight[both, None]
+    theirs = anchor.value[both] / anchor.weight[both, None]
+    return float((mine - theirs).abs().mean())
+
+
 def inversion_pass(
     backend: DiffusionBackend,
     param: torch.Tensor,
     texels: ViewTexels,
     average: torch.Tensor,
     chunker: Chunker,
+    shared: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """One pass of Alg. 2's loss over the views, chunk by chunk: decode, back-project, l1 to the fixed
-    ``average`` (S*S, 3), backward. Adds the gradient to ``param.grad`` (the sum over chunks equals
-    the whole batch's); returns the loss sum and the decodes' summed texture values (S*S, 3)."""
+    ``average`` (S*S, 3), backward, over the ``shared`` (S*S,) texels (default: those two of the views
+    see). Adds the gradient to ``param.grad`` (the sum over chunks equals the whole batch's); returns
+    the loss sum and the decodes' summed texture values (S*S, 3)."""
     device = param.device
-    shared = texels.shared[None, :, None]
+    shared = (texels.shared if shared is None else shared)[None, :, None]
     loss = torch.zeros((), device=device)
     value_sum = torch.zeros(texels.size * texels.size, 3, device=device)
     for s in chunker.slices():
@@ -169,6 +208,8 @@ def gan_inversion(
     initial: torch.Tensor | None = None,
     fresh_average: bool = False,
     memory: MemoryBudget | None = None,
+    anchor: Anchor | None = None,
+    stage: str = "invert",
 ) -> tuple[torch.Tensor, dict]:
     """Alg. 2: per iteration, the weighted average texture of all decoded views (held fixed), then each
     view's l1 difference to it back-propagated through its own decode and back-projection; Adam.
@@ -180,11 +221,11 @@ def gan_inversion(
     (without ``memory``, all views at once). An explicit ``view_chunk`` runs as given. The average
     comes from the previous iteration's decodes (the first from ``initial``, the views decoded before
     inversion), which saves a decode of every view per iteration; ``fresh_average`` decodes them again
-    first, as Alg. 2 is written.
+    first, as Alg. 2 is written. ``anchor``: views held fixed (the fill's: the main views), in the
+    average and as targets (a texel an anchor view sees is shared); ``stage`` names the chunker.
     Stops early when the loss improves by less than ``invert_tol`` (relative) over 5 iterations (checked
     every 5 iterations: the only host read of the loop). Latents and Adam run in float32 on the
-    backend's device, the decoder in the model's dtype.
-    """
+    backend's device, the decoder in the model's dtype."""
     n, c = latents.shape[0], 3
     device = backend.device
     param = latents.detach().to(device, torch.float32).clone().requires_grad_(True)
@@ -195,14 +236,16 @@ def gan_inversion(
         backend.set_checkpointing(on)
         return backend.checkpointing == on
 
-    chunker = Chunker(n, params.view_chunk, device, budget=memory, stage="invert", fallback=checkpoint)
-    total = texels.total.clamp_min(1e-8)[:, None]  # (S*S, 1)
+    chunker = Chunker(n, params.view_chunk, device, budget=memory, stage=stage, fallback=checkpoint)
+    fixed_value, fixed_weight = (anchor.value, anchor.weight) if anchor is not None else (0.0, 0.0)
+    total = (texels.total + fixed_weight).clamp_min(1e-8)[:, None]  # (S*S, 1)
+    shared = texels.shared if anchor is None else texels.shared | ((anchor.weight > 0) & (texels.total > 0))
 
     def average_of(images_of: Callable[[slice], torch.Tensor]) -> torch.Tensor:
         value = torch.zeros(texels.size * texels.size, c, device=device)
         for s in slices(n, chunker.chunk or 1):
             value += texels.sums(images_of(s), s)[0].sum(0)
-        return value / total
+        return (value + fixed_value) / total
 
     def fresh(s: slice) -> torch.Tensor:
         with torch.no_grad():
@@ -210,7 +253,7 @@ def gan_inversion(
 
     def one_pass() -> tuple[torch.Tensor, torch.Tensor]:
         opt.zero_grad(set_to_none=True)
-        return inversion_pass(backend, param, texels, average, chunker)
+        return inversion_pass(backend, param, texels, average, chunker, shared)
 
     average = average_of(lambda s: initial[s].to(device)) if initial is not None else average_of(fresh)
     losses: list[torch.Tensor] = []
@@ -227,7 +270,7 @@ def gan_inversion(
             loss, value_sum = chunker.run(one_pass)
             opt.step()
             losses.append(loss)
-            average = value_sum / total  # the next iteration's average, from these decodes
+            average = (value_sum + fixed_value) / total  # the next iteration's average, from these decodes
             if len(losses) % 5 == 0 or it == steps - 1:
                 history = (torch.stack(losses) / texels.weight_sum).tolist()
                 if not all(math.isfinite(v) for v in history[-5:]):

@@ -31,8 +31,8 @@ from engine.params import (
 )
 from engine.pipeline.bake import LookOutcome, bake_look
 from engine.pipeline.diffusion import CancelCheck, Progress, multiview_diffusion
-from engine.pipeline.fill import fill_look
-from engine.pipeline.inversion import invert_look
+from engine.pipeline.fill import FillOutcome, fill_look, fill_looks
+from engine.pipeline.inversion import Inverted, invert_look
 from engine.pipeline.prepare import Prepared, PreparedMismatch, prep_key, prepare
 from engine.pipeline.result import JobGeometry, Look, TextureResult, look_figures
 from engine.pipeline.selection import MaterialSelection, kept_pixels
@@ -122,46 +122,74 @@ def texture_mesh(
         )  # fmt: skip
     del known, lat_buf, lat_w, depth
 
-    # 5 to 7, look by look: its views stay on the device from the inversion to the bake
-    n, nl = len(cameras), len(looks)
-    fill_cache: dict = {}  # the fill's visibility and plan are geometry: made for the first look only
-    done: list[LookOutcome] = []
-    for j, look in enumerate(looks):
-        own = params.model_copy(
-            update={"prompt": look.prompt, "negative_prompt": look.negative_prompt, "seed": look.seed}
-        )
-        look_report = of_look(report, j, nl)
-        # 5. invert (Alg. 2): make the look's decoded views agree in texture space
-        with timed(timings, "invert"):
-            latents = latents_all[j * n : (j + 1) * n]
-            inverted = invert_look(backend, own, geometry, latents, look_report, should_cancel, memory)
-            del latents
-        # 6. fill: extra views paint what the job's views missed but some exterior camera sees
-        with timed(timings, "fill"):
-            fill = fill_look(
-                backend, glctx, own, geometry, inverted.views, look_report, should_cancel, memory, fill_cache
-            )
-        # 7. bake: its decoded views (and fill views) into its textures, on the backend's device
-        with timed(timings, "bake"):
-            done.append(
-                bake_look(
-                    backend,
-                    glctx,
-                    own,
-                    mesh,
-                    scene_uv,
-                    uv_report,
-                    geometry,
-                    inverted,
-                    fill,
-                    look_report,
-                    memory,
-                )
-            )
+    # 5 to 7, look by look: invert, fill, bake
+    done = invert_fill_bake(
+        backend, glctx, params, mesh, scene_uv, uv_report, geometry, looks, latents_all, report,
+        should_cancel, memory, timings,
+    )  # fmt: skip
     del latents_all
     if fill_cap(params) == 0:
         del timings["fill"]
     return assemble_result(params, backend, mesh, geometry, uv_report, scene_uv, looks, done, timings, memory)
+
+
+def invert_fill_bake(
+    backend: DiffusionBackend,
+    glctx: GLContext,
+    params: TextureParams,
+    mesh: Mesh,
+    scene_uv: SceneUV | None,
+    uv_report: UVReport,
+    geometry: JobGeometry,
+    looks: list[LookSpec],
+    latents_all: torch.Tensor,
+    report: Progress,
+    should_cancel: CancelCheck | None,
+    memory: MemoryBudget,
+    timings: dict[str, float],
+) -> list[LookOutcome]:
+    """Stages 5 to 7 for every look of ``latents_all`` (L x N, C, h, w): each look's views stay on the
+    device from its inversion to its bake; coupled looks (Alg. 1) paint their fill together, as their
+    main pass ran, so all of them are inverted first."""
+    n, nl = len(geometry.cameras), len(looks)
+    coupled = params.variant_alpha > 0 and nl > 1 and fill_cap(params) > 0
+    fill_cache: dict = {}  # the fill's visibility and plan are geometry: made for the first look only
+    owns = [
+        params.model_copy(update={"prompt": k.prompt, "negative_prompt": k.negative_prompt, "seed": k.seed})
+        for k in looks
+    ]
+
+    def invert(j: int) -> Inverted:
+        # 5. invert (Alg. 2): make the look's decoded views agree in texture space
+        with timed(timings, "invert"):
+            latents = latents_all[j * n : (j + 1) * n]
+            return invert_look(
+                backend, owns[j], geometry, latents, of_look(report, j, nl), should_cancel, memory
+            )
+
+    def fill_and_bake(j: int, inverted: Inverted, fill: FillOutcome | None) -> LookOutcome:
+        look_report = of_look(report, j, nl)
+        # 6. fill: extra views paint what the job's views missed but some exterior camera sees
+        if fill is None:
+            with timed(timings, "fill"):
+                fill = fill_look(
+                    backend, glctx, owns[j], geometry, inverted.views, look_report, should_cancel, memory,
+                    fill_cache,
+                )  # fmt: skip
+        # 7. bake: its decoded views (and fill views) into its textures, on the backend's device
+        with timed(timings, "bake"):
+            return bake_look(
+                backend, glctx, owns[j], mesh, scene_uv, uv_report, geometry, inverted, fill, look_report,
+                memory,
+            )  # fmt: skip
+
+    if not coupled:
+        return [fill_and_bake(j, invert(j), None) for j in range(nl)]
+    inverted_all = [invert(j) for j in range(nl)]
+    with timed(timings, "fill"):
+        views = [v.views for v in inverted_all]
+        fills = fill_looks(backend, glctx, params, geometry, views, looks, report, should_cancel, memory)
+    return [fill_and_bake(j, inverted_all[j], fills[j]) for j in range(nl)]
 
 
 @contextmanager

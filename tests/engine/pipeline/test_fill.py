@@ -328,6 +328,27 @@ def _near(cells: torch.Tensor, size: int, radius: int) -> torch.Tensor:
     return (torch.nn.functional.max_pool2d(grid, 2 * radius + 1, 1, radius) > 0).reshape(-1)
 
 
+def _hole_texels(glctx, result, resolution: int, radius: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(T, T) bool masks of a fill job's texture: the texels the main views painted more than
+    ``radius`` grid cells from any hole, and the hole texels (visible, unseen by the main views) more
+    than a cell from the edge of a hole."""
+    target, t = result.mesh, result.texture.shape[-1]
+    size = grid_size(t, resolution)
+    main = rasterize(
+        glctx, target.normalized_vertices(), target.faces, result.cameras, resolution, uv=target.uv
+    )
+    seen = seen_by(texel_weights(main, size, 1.0))
+    candidates = candidate_cameras(result.params.fill_candidates, result.cameras)
+    visible = measure_visibility(glctx, target, candidates, resolution, size, 1.0).visible
+    holes = visible & ~seen
+    cells = torch.arange(t) * size // t
+    cell_of = (cells[:, None] * size + cells[None, :]).reshape(-1)  # each texel's grid cell
+    charts = rasterize_uv(glctx, target.uv, target.faces, t).mask
+    far = (seen & ~_near(holes, size, radius))[cell_of].reshape(t, t) & charts
+    painted = (holes & ~_near(~holes & chart_cells(glctx, target, size), size, 1))[cell_of].reshape(t, t)
+    return far, painted & charts
+
+
 def test_the_fill_paints_the_holes_and_leaves_what_the_main_views_painted(glctx):
     """Main pass A, fill B (the oracle's later reference): texels the main views painted, more than 4
     grid cells from any hole, are what the job without a fill gives (within 2/255), and the holes the
@@ -346,22 +367,62 @@ def test_the_fill_paints_the_holes_and_leaves_what_the_main_views_painted(glctx)
         a, TextureParams(**base, fill_views="auto"), backend=OracleBackend(a, later_reference=b), glctx=glctx
     )
     assert filled.fill_cameras, "the 4 views leave holes for the fill"
-    target, t = filled.mesh, 512
-    size = grid_size(512, 192)
-    main = rasterize(glctx, target.normalized_vertices(), target.faces, filled.cameras, 192, uv=target.uv)
-    seen = seen_by(texel_weights(main, size, 1.0))
-    visible = measure_visibility(glctx, target, candidate_cameras(32, filled.cameras), 192, size, 1.0).visible
-    holes = visible & ~seen
-    cells = torch.arange(t) * size // t
-    cell_of = (cells[:, None] * size + cells[None, :]).reshape(-1)  # each texel's grid cell
-    far = (seen & ~_near(holes, size, 4))[cell_of].reshape(t, t)
-    charts = rasterize_uv(glctx, target.uv, target.faces, t).mask
-    far &= charts
+    assert filled.metrics["fill"]["inversion"]["ran"], "the fill ran inside the inversion (the default)"
+    far, painted = _hole_texels(glctx, filled, 192, 4)
     diff = (filled.texture - alone.texture).abs().amax(0)
     assert int(far.sum()) > 10_000
     assert float(diff[far].max()) <= 2 / 255, float(diff[far].max())
-    painted = (holes & ~_near(~holes & chart_cells(glctx, target, size), size, 1))[cell_of].reshape(t, t)
-    painted &= charts
     want = torch.tensor((230, 120, 20), dtype=torch.float32)[:, None] / 255
     assert int(painted.sum()) > 500
     assert float((filled.texture[:, painted] - want).abs().amax(0).mean()) < 0.1
+
+
+def test_the_fill_inside_the_inversion_closes_its_gap_to_the_main_views(glctx):
+    """An oracle whose decoder shifts each view's colours (what GAN inversion repairs): with
+    ``fill_invert`` the fill views' latents are fitted against the main views where both paint, and
+    the gap there shrinks; without it the fill is decoded as it came out of its diffusion."""
+    shape = torus(segments=48, rings=24, texture_size=256)
+    ref = shape.with_texture(procedural_texture(256, seed=0), "a")
+    base = dict(prompt="oracle", views=4, steps=3, resolution=96, texture_size=512, invert_steps=10)
+    base.update(invert_texture_size=96, fill_candidates=16, fill_views=1)
+    runs = {}
+    for inside in (True, False):
+        backend = OracleBackend(ref, color_shift=0.15, seed=3, perturb="decoder")
+        params = TextureParams(**base, fill_invert=inside)
+        runs[inside] = texture_mesh(ref, params, backend=backend, glctx=glctx).metrics["fill"]
+    assert runs[False]["inversion"] == {"ran": False}
+    group = runs[True]["inversion"]["groups"][0]
+    assert group["steps_run"] > 0
+    assert group["gap_after"] < 0.7 * group["gap_before"], group  # measured: 0.106 -> 0.048
+
+
+def _two_colour_rings():
+    shape = torus(segments=48, rings=24, texture_size=64)
+    rings = []
+    for colour in ((220, 40, 40), (40, 60, 220)):
+        image = np.zeros((64, 64, 4), np.uint8)
+        image[..., :] = (*colour, 255)
+        rings.append(shape.with_texture(image, "flat"))
+    return rings
+
+
+def test_coupled_looks_paint_their_fill_together(glctx):
+    """Two looks (a red and a blue oracle reference): with ``variant_alpha`` their fill is one coupled
+    MultiDiffusion, so the holes come out nearly alike, as their main pass does; at 0 each look paints
+    its holes in its own colour."""
+    red, blue = _two_colour_rings()
+    looks = [{"name": "red", "prompt": "red"}, {"name": "blue", "prompt": "blue", "seed": 1}]
+    base = dict(steps=4, resolution=96, texture_size=512, views=4, invert=False, fill_views=1)
+    base.update(fill_candidates=16, latent_texture_size=128, uv="keep")
+    gaps = {}
+    for alpha in (0.0, 0.97):
+        backend = OracleBackend(red, looks={"red": red, "blue": blue})
+        params = TextureParams(variants=looks, variant_alpha=alpha, **base)
+        result = texture_mesh(red, params, backend=backend, glctx=glctx)
+        assert result.fill_cameras
+        _, painted = _hole_texels(glctx, result, 96, 1)
+        a, b = result.variants[0].texture, result.variants[1].texture
+        gaps[alpha] = float((a - b).abs().amax(0)[painted].mean())
+        assert result.metrics["fill"]["coupled_looks"] == (2 if alpha else 1)
+    assert gaps[0.0] > 0.5, gaps  # red against blue
+    assert gaps[0.97] < 0.2 * gaps[0.0], gaps  # measured: 0.71 -> 0.007
