@@ -216,12 +216,17 @@ def flops() -> dict:
         "decode": views * (2 + 3 * invert_steps) * counts["vae_decode"],
     }
     per_fill_view = steps * counts["unet_call_cfg"] + counts["vae_decode"] + counts["vae_encode"]
+    # with fill_invert (the default): a decode before its inversion and three per step, at half the
+    # main inversion's steps (engine/pipeline/fill.py: fill_invert_steps)
+    inverted = per_fill_view + (1 + 3 * (invert_steps // 2)) * counts["vae_decode"]
     out = {
         "tflops": {k: round(v / 1e12, 3) for k, v in counts.items()},
         "main_pass_tflops": round(sum(main.values()) / 1e12, 1),
         "main_pass_parts_tflops": {k: round(v / 1e12, 1) for k, v in main.items()},
         "per_fill_view_tflops": round(per_fill_view / 1e12, 2),
         "fill_view_share_of_main": round(per_fill_view / sum(main.values()), 4),
+        "per_fill_view_inverted_tflops": round(inverted / 1e12, 2),
+        "fill_view_inverted_share_of_main": round(inverted / sum(main.values()), 4),
     }
     print(json.dumps(out), flush=True)
     return out

@@ -219,7 +219,7 @@ def fill_unseen(
     # c. the known texture: each look's main views' own bake (only when there is something to paint)
     nl = len(views)
     textures, coverage_before, anchors = [None] * nl, [None] * nl, [None] * nl
-    inverting = params.invert and params.fill_invert and (params.invert_steps or 0) > 0
+    inverting = params.invert and params.fill_invert and fill_invert_steps(params) > 0
     if plan.cameras:
         for j in range(nl):
             textures[j], coverage_before[j] = known_texture(params, geo, views[j], device)
@@ -230,7 +230,7 @@ def fill_unseen(
     # d. to f. paint them
     groups = [plan.cameras] if params.fill_mode == "joint" else [[c] for c in plan.cameras]
     groups = [g for g in groups if g]
-    per_group = params.steps + (nl * int(params.invert_steps or 0) if inverting else 0)
+    per_group = params.steps + (nl * fill_invert_steps(params) if inverting else 0)
     total = max(1, len(groups) * per_group)
     done = Groups([[] for _ in range(nl)], [], [], [[] for _ in range(nl)])
     for g, cams in enumerate(groups):
@@ -500,7 +500,7 @@ def paint_group(
     for j, block in enumerate(latents.split(f)):
         info = None
         if texels is not None and texels.weight_sum > 0:
-            at = params.steps + j * int(params.invert_steps or 0)  # the progress after the diffusion
+            at = params.steps + j * fill_invert_steps(params)  # the progress after the diffusion
             look_report = lambda _s, i, n, at=at: report("fill", at + i, n)  # noqa: E731
             block, info = invert_fill(
                 backend, params, block, texels, anchors[j], look_report, should_cancel, memory, decoder
@@ -511,6 +511,18 @@ def paint_group(
         inversions.append(info)
     lap("invert" if texels is not None else "decode")
     return Painted(views, fb.uv, w, fill_latent, inversions)
+
+
+FILL_INVERT_SHARE = 0.5
+
+
+def fill_invert_steps(params: TextureParams) -> int:
+    """The fill inversion's steps: ``FILL_INVERT_SHARE`` of the main one's. Its views start close to
+    the main views (they were painted around their texture) and only their edges have to meet; each
+    step is a decode and its backward per fill view, which would otherwise make the fill at its cap
+    cost as much again as the main pass (docs/benchmarks.md, section 18.5)."""
+    steps = int(params.invert_steps or 0)
+    return max(1, round(steps * FILL_INVERT_SHARE)) if steps > 0 else 0
 
 
 def invert_fill(
@@ -524,12 +536,13 @@ def invert_fill(
     memory: MemoryBudget | None,
     decoder: Chunker,
 ) -> tuple[torch.Tensor, dict]:
-    """Stage 6f for one look: the fill views' latents (F, C, h, w) after Alg. 2 with the main views as
-    the fixed ``anchor``, and the report (with the gap to the anchor before it)."""
+    """Stage 6f for one look: the fill views' latents (F, C, h, w) after :func:`fill_invert_steps` of
+    Alg. 2 with the main views as the fixed ``anchor``, and the report (with the gap before it)."""
     before = decode_views(backend, latents, decoder)
     gap_before = anchor_gap(before, texels, anchor, decoder)
+    own = params.model_copy(update={"invert_steps": fill_invert_steps(params)})
     inverted, info = gan_inversion(
-        backend, latents, texels, params, report, should_cancel, initial=before, memory=memory,
+        backend, latents, texels, own, report, should_cancel, initial=before, memory=memory,
         anchor=anchor, stage="fill_invert",
     )  # fmt: skip
     return inverted, {**info, "gap_before": gap_before}

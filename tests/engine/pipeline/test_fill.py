@@ -383,7 +383,7 @@ def test_the_fill_inside_the_inversion_closes_its_gap_to_the_main_views(glctx):
     the gap there shrinks; without it the fill is decoded as it came out of its diffusion."""
     shape = torus(segments=48, rings=24, texture_size=256)
     ref = shape.with_texture(procedural_texture(256, seed=0), "a")
-    base = dict(prompt="oracle", views=4, steps=3, resolution=96, texture_size=512, invert_steps=10)
+    base = dict(prompt="oracle", views=4, steps=3, resolution=96, texture_size=512, invert_steps=20)
     base.update(invert_texture_size=96, fill_candidates=16, fill_views=1)
     runs = {}
     for inside in (True, False):
@@ -392,7 +392,7 @@ def test_the_fill_inside_the_inversion_closes_its_gap_to_the_main_views(glctx):
         runs[inside] = texture_mesh(ref, params, backend=backend, glctx=glctx).metrics["fill"]
     assert runs[False]["inversion"] == {"ran": False}
     group = runs[True]["inversion"]["groups"][0]
-    assert group["steps_run"] > 0
+    assert group["steps_run"] == 10  # half the main inversion's 20
     assert group["gap_after"] < 0.7 * group["gap_before"], group  # measured: 0.106 -> 0.048
 
 
