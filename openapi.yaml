@@ -1,3 +1,5 @@
+!!! meshtex runs WITHOUT API keys: anyone who reaches this port can submit jobs !!!
+!!! meshtex runs EMBEDDED (in-process fake Redis, a preparation and a model thread): dev mode only !!!
 openapi: 3.1.0
 info:
   title: meshtex
@@ -120,7 +122,9 @@ paths:
             schema:
               type: object
               description: Other text parts are ignored; one file part only, `file`
-                or `mask` (400 bad_upload otherwise).
+                or `mask` (400 bad_upload otherwise). `params` may come as a text
+                part or as a file part of JSON (as Swagger UI and requests' files=
+                send it).
               required:
               - params
               properties:
@@ -334,7 +338,8 @@ paths:
         description: the job's id (a UUID)
       responses:
         '200':
-          description: Successful Response
+          description: 'the job has ended: canceled before it ran, or already finished
+            (a no-op)'
           content:
             application/json:
               schema:
@@ -351,7 +356,61 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '202':
+          description: 'the job is running: the cancel is requested (cancel_requested
+            true) and the job ends canceled at its next step'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/JobPublic'
   /v1/jobs/{job_id}/artifacts/{name}:
+    head:
+      summary: 'An artifact''s size, ETag and type: the headers of its GET, no body'
+      operationId: head_artifact_v1_jobs__job_id__artifacts__name__head
+      security:
+      - bearer: []
+      - apiKey: []
+      parameters:
+      - name: job_id
+        in: path
+        required: true
+        schema:
+          type: string
+          description: the job's id (a UUID)
+          format: uuid
+          title: Job Id
+        description: the job's id (a UUID)
+      - name: name
+        in: path
+        required: true
+        schema:
+          type: string
+          description: 'an artifact''s name: grid.png, manifest.json, metrics.json,
+            model.glb, model.usdz, model.zip, preview.png, texture.png, views.png,
+            or texture_<variant>.png'
+          pattern: ^(model\.glb|model\.zip|model\.usdz|texture\.png|preview\.png|views\.png|grid\.png|metrics\.json|manifest\.json|texture_[A-Za-z0-9][A-Za-z0-9_-]{0,63}\.png)$
+          title: Name
+        description: 'an artifact''s name: grid.png, manifest.json, metrics.json,
+          model.glb, model.usdz, model.zip, preview.png, texture.png, views.png, or
+          texture_<variant>.png'
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema: {}
+        4XX:
+          description: problem+json with a stable code
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: Redis or the object store is unavailable; see Retry-After
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
     get:
       summary: Download an artifact (ETag, Range, or a redirect)
       operationId: get_artifact_v1_jobs__job_id__artifacts__name__get
@@ -715,6 +774,12 @@ components:
           - type: string
           - type: 'null'
           title: Webhook Url
+        cancel_requested:
+          type: boolean
+          title: Cancel Requested
+          description: a cancel was asked for; a running job ends canceled at its
+            next step
+          default: false
         links:
           additionalProperties:
             type: string
@@ -740,6 +805,11 @@ components:
         detail:
           type: string
           title: Detail
+          default: ''
+        description:
+          type: string
+          title: Description
+          description: what the backend is, and what it is for
           default: ''
       type: object
       required:

@@ -210,28 +210,50 @@ def run_job(job_id: str) -> str:
     view = {**rec, **claim, "status": "running"}  # the record as the claim left it
     _notify(ctx, view, "status")
     started = time.monotonic()
+    log.info("job %s started: key %s, step %s, attempt %d", job_id, rec.get("owner"), step, attempts)
     # the time limit covers both steps (the queue wait between them aside)
     deadline = started + ctx.settings.job_timeout_s - prep_s
     reporter = _Reporter(ctx, view, started - prep_s)
     if step == "gpu":  # the whole job's fraction goes on from where the preparation left it
         reporter.floor = float((rec.get("progress") or {}).get("fraction") or 0.0)
     should_cancel = _cancel_check(ctx, job_id, deadline, reporter)
+    outcome = "failed"
     try:
         outputs, metrics = _execute(ctx, rec, reporter, should_cancel, step)
-        return _succeed(ctx, job_id, outputs, metrics)
+        outcome = _succeed(ctx, job_id, outputs, metrics)
     except _Prepared as handed:
-        return _hand_off(ctx, rec, attempts, time.monotonic() - started, handed, reporter.floor)
+        outcome = _hand_off(ctx, rec, attempts, time.monotonic() - started, handed, reporter.floor)
     except _Lost:
-        return _on_lost(ctx, job_id)
+        outcome = _on_lost(ctx, job_id)
     except _Requeue:
-        return _requeue_on_shutdown(ctx, rec, job_id, attempts, in_step)
+        outcome = _requeue_on_shutdown(ctx, rec, job_id, attempts, in_step)
     except StorageUnavailable as exc:  # the store is down: the job waits and runs again, not lost
-        return _on_storage_unavailable(ctx, rec, job_id, attempts, in_step, exc)
+        outcome = _on_storage_unavailable(ctx, rec, job_id, attempts, in_step, exc)
     except Exception as exc:  # every failure ends in a terminal status with a code
-        return _on_failure(ctx, job_id, exc, deadline)
+        outcome = _on_failure(ctx, job_id, exc, deadline)
     finally:
         ctx.current_job = None
         ctx.jobs_done += 1
+        log_end(ctx, job_id, rec.get("owner"), outcome, time.monotonic() - started)
+    return outcome
+
+
+def log_end(ctx: WorkerContext, job_id: str, owner: str | None, outcome: str, seconds: float) -> None:
+    """The service log's line for a job's step ending: its outcome, seconds and error code."""
+    code = None
+    if outcome in ("failed", "canceled"):
+        with contextlib.suppress(Exception):
+            code = ((ctx.store.get(job_id) or {}).get("error") or {}).get("code")
+    level = logging.WARNING if outcome == "failed" else logging.INFO
+    log.log(
+        level,
+        "job %s %s in %.1f s: key %s%s",
+        job_id,
+        outcome,
+        seconds,
+        owner,
+        f", code {code}" if code else "",
+    )
 
 
 def _drop_prepared(ctx: WorkerContext, job_id: str) -> None:
@@ -382,6 +404,7 @@ class _Reporter:
             if self.stage is not None:
                 self._finish_stage(t)
             self.stage, self.stage_started = stage, t
+            log.info("job %s: stage %s (%.1f s in)", self.job_id, stage, t - self.started)
             store.add_event(self.job_id, "stage", {"stage": stage})
             _notify(self.ctx, {**self.view, "progress": {"stage": stage}}, "stage")
         self.share[stage] = step / total if total > 0 else 1.0

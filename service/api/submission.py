@@ -67,7 +67,8 @@ def create_job_body() -> dict:
                     # open on purpose: the server ignores text parts it does not name (as form posts
                     # that carry a client's own fields expect); only a second file part is refused
                     "description": "Other text parts are ignored; one file part only, `file` or `mask` "
-                    "(400 bad_upload otherwise).",
+                    "(400 bad_upload otherwise). `params` may come as a text part or as a file part of "
+                    "JSON (as Swagger UI and requests' files= send it).",
                     "required": ["params"],
                     "properties": {
                         "kind": {"type": "string", "enum": ["texture", "images"], "default": "texture"},
@@ -188,6 +189,7 @@ async def read_submission(
             errors=[{"field": "kind", "message": "texture or images"}],
         )
     model = _read_params(form, kind, settings)
+    await run_in_threadpool(check_model_served, request.app.state.store, settings, model.model)
     webhook_url, events = await _read_webhook(form, settings, owner)
 
     upload = form.files[0] if form.files else None
@@ -235,6 +237,23 @@ async def read_submission(
         webhook_url=webhook_url,
         webhook_events=tuple(events),
     )
+
+
+def check_model_served(store, settings: Settings, model: str) -> None:
+    """422 ``model_unavailable`` when model workers are live and none of them runs ``model`` (the job
+    would fail there with ``model_not_found``); with no live model worker at all, or with
+    ``MESHTEX_ACCEPT_UNSERVED_MODELS``, the job waits in the queue for one."""
+    if model == "auto" or settings.accept_unserved_models:
+        return
+    workers = [w for w in store.live_workers() if w.get("role") != "prep"]
+    if workers and not any((w.get("models") or {}).get(model) for w in workers):
+        raise ProblemError(
+            422,
+            "model_unavailable",
+            f"no live worker runs the model {model!r} (GET /v1/models lists what the workers run); "
+            "a server with MESHTEX_ACCEPT_UNSERVED_MODELS=true queues such jobs for workers yet to come",
+            errors=[{"field": "params.model", "message": "not on any worker"}],
+        )
 
 
 def _read_params(form: ParsedUpload, kind: str, settings: Settings) -> TextureJobParams | ImagesJobParams:

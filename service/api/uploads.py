@@ -37,6 +37,9 @@ class BadUpload(Exception):
 
 
 FILE_PARTS = ("file", "mask")
+# text parts a client may send as a file part (Swagger UI sends the JSON params as one, named "blob";
+# so do Python requests' files=): read as text, within MAX_FIELD_BYTES
+TEXT_PARTS = ("params", "kind", "webhook_url", "webhook_events")
 
 
 @dataclass
@@ -101,7 +104,7 @@ async def parse_upload(
     def on_headers_finished() -> None:
         _disp, params = parse_options_header(state["headers"].get("content-disposition", b""))
         state["field"] = params.get(b"name", b"").decode("utf-8", "replace")
-        if b"filename" in params:
+        if b"filename" in params and state["field"] not in TEXT_PARTS:
             if result.files or state["field"] not in FILE_PARTS:
                 raise BadUpload("send one file: a mesh in the part 'file', or an images job's mask in 'mask'")
             name = safe_filename(params[b"filename"].decode("utf-8", "replace"))

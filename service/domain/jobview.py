@@ -42,6 +42,7 @@ def public_dict(rec: dict, position: int | None) -> dict:
         "step": rec.get("step") or None,
         "prep_attempts": rec.get("prep_attempts"),
         "webhook_url": rec.get("webhook_url") or None,
+        "cancel_requested": bool(rec.get("cancel_requested")),
         "links": {"self": base, "events": f"{base}/events", "cancel": f"{base}/cancel"},
     }
 

@@ -82,6 +82,9 @@ class JobPublic(BaseModel):
     )
     prep_attempts: int | None = Field(None, description="Claims of the preparation step (after it handed on)")
     webhook_url: str | None = None
+    cancel_requested: bool = Field(
+        False, description="a cancel was asked for; a running job ends canceled at its next step"
+    )
     links: dict[str, str] = {}
 
 
@@ -94,6 +97,7 @@ class ModelInfo(BaseModel):
     name: str
     available: bool
     detail: str = ""
+    description: str = Field("", description="what the backend is, and what it is for")
 
 
 class ModelList(BaseModel):

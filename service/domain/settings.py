@@ -81,6 +81,9 @@ class Settings(BaseSettings):
     max_variants: int = Field(8, ge=1, le=MAX_VARIANTS)
     rate_limit_per_minute: int = Field(60, ge=1)
     default_model: str = "auto"
+    # a job naming a model no live worker runs is refused at submit (422 model_unavailable) unless this
+    # is set: then it waits in the queue for a worker that has it
+    accept_unserved_models: bool = False
     # the quality preset of jobs that name none: auto = draft where the worker runs ``tiny`` (a CPU
     # host without the real weights, so that a first job ends in seconds), standard elsewhere
     default_quality: Literal["auto", "draft", "standard", "high"] = "auto"

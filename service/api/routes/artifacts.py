@@ -29,6 +29,11 @@ router = APIRouter(prefix="/v1")
 
 
 @router.get("/jobs/{job_id}/artifacts/{name}", summary="Download an artifact (ETag, Range, or a redirect)")
+@router.head(
+    "/jobs/{job_id}/artifacts/{name}",
+    summary="An artifact's size, ETag and type: the headers of its GET, no body",
+    operation_id="head_artifact_v1_jobs__job_id__artifacts__name__head",
+)
 def get_artifact(
     job_id: JobIdPath,
     name: ArtifactName,
@@ -83,6 +88,8 @@ def get_artifact(
         status = 206
         headers["Content-Range"] = f"bytes {start}-{end}/{info.size}"
     headers["Content-Length"] = str(end - start + 1)
+    if request.method == "HEAD":  # the headers a GET would send, no body
+        return Response(status_code=status, media_type=media_type, headers=headers)
 
     def body():
         with storage.reader(key) as fh:

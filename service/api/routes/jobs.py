@@ -146,6 +146,10 @@ async def create_job(
             headers["Idempotent-Replayed"] = "true"
         else:
             prom.JOBS_SUBMITTED.labels(submission.kind).inc()
+            log.info(
+                "job %s accepted: key %s, %s, input %s",
+                job_id, who.owner, submission.kind, submission.input.filename if submission.input else None,
+            )  # fmt: skip
         body = await run_in_threadpool(to_public, accepted.record, request)
         return JSONResponse(body.model_dump(mode="json"), status_code=202, headers=headers)
     finally:
@@ -197,10 +201,22 @@ async def get_job(job_id: JobIdPath, request: Request, who: PrincipalDep) -> Res
     return Response(json.dumps(public_dict(rec, position)), media_type="application/json")
 
 
-@router.post("/jobs/{job_id}/cancel", response_model=JobPublic, summary="Cancel a job")
+@router.post(
+    "/jobs/{job_id}/cancel",
+    response_model=JobPublic,
+    summary="Cancel a job",
+    responses={
+        200: {"description": "the job has ended: canceled before it ran, or already finished (a no-op)"},
+        202: {
+            "model": JobPublic,
+            "description": "the job is running: the cancel is requested (cancel_requested true) and "
+            "the job ends canceled at its next step",
+        },
+    },
+)
 def cancel_job(
     job_id: JobIdPath, request: Request, settings: SettingsDep, store: StoreDep, who: PrincipalDep
-) -> JobPublic:
+) -> JSONResponse:
     rec = job_or_404(store, job_id, who)
     if rec["status"] == "queued":
         if end_job(
@@ -215,7 +231,9 @@ def cancel_job(
     elif rec["status"] == "running":
         store.update(job_id, cancel_requested="1")
         store.add_event(job_id, "log", {"message": "cancel requested"})
-    return to_public(store.get(job_id), request)
+    body = to_public(store.get(job_id) or rec, request)
+    ended = body.status not in ("queued", "running")
+    return JSONResponse(body.model_dump(mode="json"), status_code=200 if ended else 202)
 
 
 @router.delete("/jobs/{job_id}", status_code=204, summary="Delete a job's record and artifacts")

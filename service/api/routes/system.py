@@ -21,6 +21,14 @@ log = logging.getLogger("meshtex")
 STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
 
 router = APIRouter(prefix="/v1")
+MODEL_TEXT = {
+    "sd2-depth": "Stable Diffusion 2 depth, the paper's model: real textures (its weights on the worker: "
+    "MESHTEX_MODEL_PATH or the Hugging Face cache)",
+    "tiny": "a small SD2-shaped network with random weights: a job ends in seconds and makes noise; for "
+    "tests and CPU hosts without the weights, not for textures",
+    "oracle": "a test instrument: it paints the uploaded mesh's own texture back (its answer is known), "
+    "to measure the pipeline; not for textures",
+}
 root = APIRouter()
 
 
@@ -35,7 +43,7 @@ def list_models(store: StoreDep, who: PrincipalDep) -> ModelList:
             if able
             else ("no live worker" if not workers else "not on any worker")
         )
-        out.append(ModelInfo(name=name, available=bool(able), detail=detail))
+        out.append(ModelInfo(name=name, available=bool(able), detail=detail, description=MODEL_TEXT[name]))
     return ModelList(items=out)
 
 

@@ -66,3 +66,15 @@ def test_byte_ranges_still_answer_206_or_416(stack, artifact):
     assert get(stack, url, Range="bytes=0-7", **{"If-Range": '"stale"'}).status_code == 200
     assert get(stack, url, Range="bytes=0-7", **{"If-Range": f"W/{etag}"}).status_code == 200
     assert get(stack, url, Range="bytes=0-7", **{"If-Range": etag}).status_code == 206
+
+
+def test_head_answers_the_size_etag_and_type_without_a_body(stack, artifact):
+    url, etag = artifact
+    resp = stack.client.head(url, headers=auth("alice"))
+    assert resp.status_code == 200 and resp.content == b""
+    assert resp.headers["content-length"] == str(len(BODY))
+    assert resp.headers["etag"] == etag and resp.headers["content-type"] == "image/png"
+    assert stack.client.head(url, headers={**auth("alice"), "If-None-Match": etag}).status_code == 304
+    assert (
+        stack.client.head(url.replace("texture.png", "model.glb"), headers=auth("alice")).status_code == 404
+    )

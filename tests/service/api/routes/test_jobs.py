@@ -178,16 +178,17 @@ def test_cancel_queued_never_runs_and_cancel_running_stops(live, glb):
         wait_for(client, running["id"], statuses=("running",), stage="diffuse")
         stopped_queued = client.post(f"/v1/jobs/{queued['id']}/cancel", headers=auth("alice")).json()
         assert stopped_queued["status"] == "canceled"
-        client.post(f"/v1/jobs/{running['id']}/cancel", headers=auth("alice"))
+        asked = client.post(f"/v1/jobs/{running['id']}/cancel", headers=auth("alice"))
+        assert asked.status_code == 202 and asked.json()["cancel_requested"] is True, asked.text
+        assert asked.json()["status"] == "running"  # it ends at its next step, held here
         final = wait_for(client, running["id"])
     assert final["status"] == "canceled" and final["error"]["code"] == "canceled"
     time.sleep(0.5)
     after = client.get(f"/v1/jobs/{queued['id']}", headers=auth("alice")).json()
     assert after["status"] == "canceled" and after["started_at"] is None and after["artifacts"] == {}
-    # cancelling a finished job is a no-op
-    assert (
-        client.post(f"/v1/jobs/{queued['id']}/cancel", headers=auth("alice")).json()["status"] == "canceled"
-    )
+    # cancelling a finished job is a no-op, and says so with a 200
+    again = client.post(f"/v1/jobs/{queued['id']}/cancel", headers=auth("alice"))
+    assert again.status_code == 200 and again.json()["status"] == "canceled"
 
 
 def test_a_failing_job_ends_failed_with_a_code(live):
@@ -684,3 +685,58 @@ def test_bad_variants_and_materials_are_422_with_what_the_file_has(tmp_path):
         assert client.get("/v1/jobs", headers=auth("alice")).json()["items"] == []  # nothing was queued
     finally:
         stack.close()
+
+
+def test_params_may_come_as_a_json_file_part(stack, glb):
+    """Swagger UI's "Try it out" and requests' files= send the params as a file part (Swagger names it
+    "blob"): it is read as the JSON text it is."""
+    params = json.dumps({"prompt": "a ring", **FAST}).encode()
+    for filename in ("blob", "params.json"):
+        parts = {"params": (filename, io.BytesIO(params), "application/json"), "file": ("m.glb", glb)}
+        resp = stack.client.post("/v1/jobs", files=parts, headers=auth("alice"))
+        assert resp.status_code == 202, resp.text
+        assert resp.json()["params"]["prompt"] == "a ring"
+    two_files = {"file": ("a.glb", glb), "mask": ("b.png", b"x")}
+    assert_problem(stack.client.post("/v1/jobs", files=two_files, headers=auth("alice")), 400, "bad_upload")
+
+
+def _beat(stack, name: str, models: dict[str, bool]) -> None:
+    info = {"name": name, "role": "model", "models": models, "model_loaded": True, "at": time.time()}
+    stack.app.state.store.beat(name, info, 30.0, None)
+
+
+def test_a_model_no_live_worker_runs_is_refused_at_submit(stack, glb, tmp_path):
+    job = {"prompt": "x", **FAST, "model": "sd2-depth"}
+    assert post(stack.client, glb, job).status_code == 202  # no live worker yet: it waits for one
+    _beat(stack, "cpu-1", {"sd2-depth": False, "tiny": True, "oracle": True})
+    problem = assert_problem(post(stack.client, glb, job), 422, "model_unavailable")
+    assert "sd2-depth" in problem["detail"] and problem["errors"][0]["field"] == "params.model"
+    assert post(stack.client, glb, {**job, "model": "tiny"}).status_code == 202
+    models = {m["name"]: m for m in stack.client.get("/v1/models", headers=auth("alice")).json()["items"]}
+    assert models["sd2-depth"]["detail"] == "not on any worker"
+    assert "random weights" in models["tiny"]["description"] and "test" in models["oracle"]["description"]
+    _beat(stack, "gpu-1", {"sd2-depth": True, "tiny": True, "oracle": True})
+    assert post(stack.client, glb, job).status_code == 202
+
+
+def test_a_server_may_queue_jobs_for_models_yet_to_come(tmp_path, glb):
+    from service.testing.stack import make_stack
+
+    s = make_stack(tmp_path, accept_unserved_models=True)
+    try:
+        _beat(s, "cpu-1", {"sd2-depth": False, "tiny": True, "oracle": True})
+        assert post(s.client, glb, {"prompt": "x", **FAST, "model": "sd2-depth"}).status_code == 202
+    finally:
+        s.close()
+
+
+def test_the_service_log_has_a_line_per_job_start_stage_and_end(live, caplog):
+    caplog.set_level("INFO", logger="meshtex")
+    obj = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\nf 1 2 4\nf 1 3 4\nf 2 3 4\n"
+    job = post(live.client, obj, {"prompt": "x", **FAST, "uv": "keep"}, name="t.obj").json()
+    assert wait_for(live.client, job["id"])["status"] == "failed"
+    lines = [r.getMessage() for r in caplog.records if job["id"] in r.getMessage()]
+    assert any("accepted: key alice, texture, input t.obj" in line for line in lines), lines
+    assert any("started: key alice" in line for line in lines), lines
+    assert any(f"job {job['id']}: stage " in line for line in lines), lines
+    assert any("failed in" in line and "code no_uv" in line for line in lines), lines
