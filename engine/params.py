@@ -181,10 +181,21 @@ def _preset(name: str, what: str) -> str:
     return f"{what}; unset: from the quality preset ({values}), and a value given here wins"
 
 
+def plain_message(msg: str) -> str:
+    """A validation message as a sentence: without pydantic's "Value error, " and the like."""
+    for prefix in ("Value error, ", "Assertion failed, "):
+        msg = msg.removeprefix(prefix)
+    return msg
+
+
 def param_errors(exc: ValidationError) -> list[dict[str, str]]:
     """Each problem of a validation as {"field", "message", "type"}."""
     return [
-        {"field": ".".join(str(p) for p in e["loc"]) or "params", "message": e["msg"], "type": e["type"]}
+        {
+            "field": ".".join(str(p) for p in e["loc"]) or "params",
+            "message": plain_message(e["msg"]),
+            "type": e["type"],
+        }
         for e in exc.errors()
     ]
 

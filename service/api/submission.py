@@ -13,6 +13,7 @@ from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from engine.errors import MaterialSelectionError
+from engine.params import plain_message
 from service.api.problems import (
     ProblemError,
 )
@@ -273,7 +274,7 @@ def _read_params(form: ParsedUpload, kind: str, settings: Settings) -> TextureJo
         errors = [
             {
                 "field": "params." + ".".join(str(p) for p in e["loc"]) if e["loc"] else "params",
-                "message": e["msg"],
+                "message": plain_message(e["msg"]),
                 "type": e["type"],
             }
             for e in exc.errors()

@@ -73,11 +73,94 @@ def job_params(args) -> dict:
     return {**json.loads(args.params), **param_values(args, TextureJobParams)}
 
 
+def connect(args, transport=None):
+    """An httpx client on ``--server`` with the API key, for every job command."""
+    import httpx
+
+    return httpx.Client(
+        base_url=args.server.rstrip("/"),
+        headers=_headers(args),
+        timeout=httpx.Timeout(60.0, read=None),
+        transport=transport,
+    )
+
+
+MARKER = ".meshtex-job"  # in an --out folder: the id of the job whose files it holds
+
+
+class OutInUse(Exception):
+    """``--out`` holds files that are not this job's."""
+
+
+def claim_out(out: Path, job_id: str | None) -> None:
+    """Make ``out`` the folder of job ``job_id`` (None: a job yet to be submitted). Refuses a folder
+    that holds anything but this job's own files: two jobs' artifacts are never mixed."""
+    if out.exists() and not out.is_dir():
+        raise OutInUse(f"{out} is a file, not a folder")
+    if out.is_dir() and any(out.iterdir()):
+        marker = out / MARKER
+        owner = marker.read_text().strip() if marker.is_file() else None
+        if owner is None or owner != job_id:
+            whose = f"job {owner}'s files" if owner else "other files"
+            raise OutInUse(f"{out} already holds {whose}: choose another --out (or empty it)")
+    if job_id is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / MARKER).write_text(job_id + "\n")
+
+
+def out_of(args, job_id: str) -> Path:
+    """The job's download folder: ``--out``, or ``out/<job id>``."""
+    return Path(args.out) if args.out is not None else Path("out") / job_id
+
+
+def fetch_artifacts(client, job: dict, out: Path, *, sleep=None) -> list[str]:
+    """Download a succeeded job's artifacts into ``out`` (claimed for it first); their names."""
+    claim_out(out, job["id"])
+    wanted = safe_artifacts(job["artifacts"], out)
+    for name, url in wanted.items():
+        retrying(attempts=DOWNLOAD_ATTEMPTS, sleep=sleep)(_download, client, url, out / name)
+    return sorted(wanted)
+
+
+def follow_to_the_end(client, job_id: str, args, *, sleep=None) -> dict | None:
+    """:func:`follow`, and on Ctrl-C a note that the job goes on and the command that gets back to
+    it (then None)."""
+    try:
+        return follow(client, job_id, sleep=sleep)
+    except KeyboardInterrupt:
+        back = f"meshtex wait {job_id} --server {args.server}"
+        if getattr(args, "out", None) is not None:
+            back += f" --out {args.out}"
+        print(
+            f"\ninterrupted: job {job_id} goes on on the server. Follow it again with `{back}`, "
+            f"or stop it with `meshtex cancel {job_id} --server {args.server}`.",
+            file=sys.stderr,
+        )
+        return None
+
+
+def finish(client, job: dict, args, *, sleep=None) -> int:
+    """A job that has ended: its error (exit 1), or its artifacts downloaded and a JSON line (exit 0)."""
+    if job["status"] != "succeeded":
+        err = job.get("error") or {}
+        print(f"error [{err.get('code', job['status'])}]: {err.get('message', '')}", file=sys.stderr)
+        return 1
+    out = out_of(args, job["id"])
+    names = fetch_artifacts(client, job, out, sleep=sleep)
+    print(json.dumps({"id": job["id"], "status": job["status"], "out": str(out), "artifacts": names}))
+    return 0
+
+
 def submit(args, *, transport=None, sleep=None) -> int:
     import httpx
 
     params = job_params(args)
-    base = args.server.rstrip("/")
+    if args.wait and args.out is not None:
+        try:
+            claim_out(Path(args.out), None)  # before the job exists: never submit what cannot land
+        except OutInUse as exc:
+            print(f"error [out_in_use]: {exc}", file=sys.stderr)
+            return 2
     # one key for every try of this POST: a retry after a lost answer cannot make a second job
     idempotency = {"Idempotency-Key": str(uuid.uuid4())}
 
@@ -92,42 +175,23 @@ def submit(args, *, transport=None, sleep=None) -> int:
                 )
             )
 
-    with httpx.Client(
-        base_url=base, headers=_headers(args), timeout=httpx.Timeout(60.0, read=None), transport=transport
-    ) as client:
+    with connect(args, transport) as client:
         try:
             resp = retrying(attempts=POST_ATTEMPTS, sleep=sleep)(post, client)
         except (httpx.TransportError, Unavailable) as exc:
-            print(f"error [unavailable]: {base} did not take the job ({exc})", file=sys.stderr)
+            print(f"error [unavailable]: {args.server} did not take the job ({exc})", file=sys.stderr)
             return 2
         if resp.status_code != 202:
-            _problem(resp)
+            print_problem(resp)
             return 2
         job = resp.json()
         print(json.dumps({"id": job["id"], "status": job["status"]}))
         if not args.wait:
             return 0
-        job = follow(client, job["id"], sleep=sleep)
-        if job["status"] != "succeeded":
-            err = job.get("error") or {}
-            print(f"error [{err.get('code', job['status'])}]: {err.get('message', '')}", file=sys.stderr)
-            return 1
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
-        wanted = safe_artifacts(job["artifacts"], out)
-        for name, url in wanted.items():
-            retrying(attempts=DOWNLOAD_ATTEMPTS, sleep=sleep)(_download, client, url, out / name)
-        print(
-            json.dumps(
-                {
-                    "id": job["id"],
-                    "status": job["status"],
-                    "out": str(out),
-                    "artifacts": sorted(wanted),
-                }
-            )
-        )
-        return 0
+        if args.out is not None:
+            claim_out(Path(args.out), job["id"])
+        ended = follow_to_the_end(client, job["id"], args, sleep=sleep)
+        return 130 if ended is None else finish(client, ended, args, sleep=sleep)
 
 
 def _download(client, url: str, target: Path) -> None:
@@ -199,9 +263,22 @@ def _read_events(client, job_id: str, seen: dict[str, str], bar) -> dict | None:
     return None
 
 
-def _problem(resp) -> None:
+def problem_text(resp) -> str:
+    """An error answer as plain sentences: ``error [code]: detail``, then each field's message."""
     try:
         body = resp.json()
-        print(f"error [{body.get('code')}]: {body.get('detail')} {body.get('errors') or ''}", file=sys.stderr)
     except ValueError:
-        print(f"error [http_{resp.status_code}]: {resp.text[:500]}", file=sys.stderr)
+        return f"error [http_{resp.status_code}]: {resp.text[:500]}"
+    if not isinstance(body, dict):
+        return f"error [http_{resp.status_code}]: {str(body)[:500]}"
+    lines = [
+        f"error [{body.get('code') or f'http_{resp.status_code}'}]: {body.get('detail') or body.get('title')}"
+    ]
+    for e in body.get("errors") or []:
+        if isinstance(e, dict):
+            lines.append(f"  {e.get('field', '?')}: {e.get('message', '')}")
+    return "\n".join(lines)
+
+
+def print_problem(resp) -> None:
+    print(problem_text(resp), file=sys.stderr)

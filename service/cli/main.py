@@ -10,9 +10,12 @@ import time
 from pathlib import Path
 
 from engine.params import SCHEDULERS, ImagesParams, TextureParams
+from service.cli.jobs import add_job_commands, add_server_options
 from service.cli.params import add_param_options, pairs, param_values
 from service.cli.progress import ProgressBar
 from service.domain.schemas import TextureJobParams
+
+MESH_FORMATS = "OBJ (+MTL), a .zip bundle, GLB/glTF, PLY, STL or OFF"
 
 
 def _progress(stage: str, step: int, total: int) -> None:
@@ -453,14 +456,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_worker)
 
     p = sub.add_parser("submit", help="post a job to a server, follow its progress, download the results")
-    p.add_argument("mesh", type=Path)
+    p.add_argument("mesh", type=Path, help="the mesh to texture: " + MESH_FORMATS)
     add_param_options(p, TextureJobParams)
-    p.add_argument("--server", default="http://127.0.0.1:8000")
-    p.add_argument("--api-key", default=None, help="or MESHTEX_API_KEY")
+    add_server_options(p)
     p.add_argument("--params", default="{}", help="job parameters as JSON (the options above win)")
     p.add_argument("--wait", action="store_true", help="follow the job and download its artifacts")
-    p.add_argument("--out", type=Path, default=Path("out/job"))
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="with --wait: the folder for the job's files (default: out/JOB_ID); one job's files a folder",
+    )
     p.set_defaults(func=cmd_submit)
+    add_job_commands(sub)
 
     p = sub.add_parser("openapi", help="print the API's OpenAPI document (YAML)")
     p.set_defaults(func=cmd_openapi)

@@ -740,3 +740,8 @@ def test_the_service_log_has_a_line_per_job_start_stage_and_end(live, caplog):
     assert any("started: key alice" in line for line in lines), lines
     assert any(f"job {job['id']}: stage " in line for line in lines), lines
     assert any("failed in" in line and "code no_uv" in line for line in lines), lines
+
+
+def test_a_params_error_reads_as_a_sentence(stack, glb):
+    problem = assert_problem(post(stack.client, glb, {"steps": 3}), 422, "invalid_params")
+    assert [e["message"] for e in problem["errors"]] == ["a prompt or variants are needed"]
