@@ -1,5 +1,3 @@
-!!! meshtex runs WITHOUT API keys: anyone who reaches this port can submit jobs !!!
-!!! meshtex runs EMBEDDED (in-process fake Redis, a preparation and a model thread): dev mode only !!!
 openapi: 3.1.0
 info:
   title: meshtex

@@ -50,7 +50,20 @@ def artifact_media_type(name: str) -> str | None:
 
 
 def variant_texture_name(look: str) -> str:
-    return f"texture_{look}.png"
+    """The artifact of a look's texture (every look of a job with variants has one)."""
+    return texture_name(look)
+
+
+def texture_name(look: str | None = None, material: str | None = None) -> str:
+    """The one naming scheme of a texture file in every output (artifacts, the zip, the USDZ, the
+    GLB's image names): ``texture[_LOOK][_MATERIAL].png``, the material's name reduced to letters,
+    digits, ``-`` and ``_``."""
+    parts = ["texture"]
+    if look:
+        parts.append(look)
+    if material is not None:
+        parts.append(re.sub(r"[^A-Za-z0-9_-]+", "-", material).strip("-") or "material")
+    return "_".join(parts) + ".png"
 
 
 # the stages of a texturing job in order, as its progress names them (texture_mesh reports the middle ones)

@@ -16,6 +16,7 @@ import torch
 
 from engine.geometry.render import tensor_to_image
 from engine.meshdata import Mesh
+from engine.params import texture_name
 
 
 def texture_image(texture: torch.Tensor | np.ndarray) -> np.ndarray:
@@ -41,29 +42,77 @@ def atomic_write(path: str | os.PathLike[str], data: bytes) -> None:
     os.replace(tmp, path)
 
 
-def glb_bytes(mesh: Mesh, texture: torch.Tensor | np.ndarray, *, name: str = "meshtex") -> bytes:
-    """A binary glTF 2.0 of the mesh with ``texture`` as its PBR base colour (unlit-looking: metal 0)."""
-    import trimesh
-    from PIL import Image
+def object_name(mesh: Mesh) -> str:
+    """The input's object name: an OBJ's first ``o`` name, else the mesh's own (its file's stem)."""
+    objects = [o for o in getattr(mesh.obj, "objects", ()) if o]
+    return objects[0] if objects else (mesh.name or "mesh")
 
+
+def glb_bytes(mesh: Mesh, texture: torch.Tensor | np.ndarray, *, look: str | None = None) -> bytes:
+    """A binary glTF 2.0 of the mesh with ``texture`` as its PBR base colour (metal 0, rough 1,
+    double-sided): one node and mesh named after the input's object (:func:`object_name`), one
+    primitive per material slot with faces, each material named after its slot (the OBJ's ``usemtl``,
+    the file's material names) and all sharing the one image. ``look``: a job's first look, whose name
+    follows each material's in parentheses."""
     if mesh.uv is None or not np.isfinite(mesh.uv).all():
         raise ValueError("mesh must have complete UVs to export a textured GLB")
-    material = trimesh.visual.material.PBRMaterial(
-        name=name,
-        baseColorTexture=Image.fromarray(texture_image(texture)),
-        baseColorFactor=[255, 255, 255, 255],
-        metallicFactor=0.0,
-        roughnessFactor=1.0,
-        doubleSided=True,
+    name = object_name(mesh)
+    doc: dict = {
+        "asset": {"version": "2.0", "generator": "meshtex"},
+        "scene": 0,
+        "scenes": [{"nodes": [0]}],
+        "nodes": [{"mesh": 0, "name": name}],
+        "meshes": [{"name": name, "primitives": []}],
+        "materials": [],
+        "accessors": [],
+    }
+    out = bytearray()
+    append, add_texture = _appenders(doc, out)
+    image = add_texture(texture, texture_name(look))
+    positions = np.ascontiguousarray(mesh.vertices, dtype=np.float32)
+    view = append(positions.tobytes(), target=34962)
+    doc["accessors"].append(
+        {
+            "bufferView": view,
+            "componentType": 5126,
+            "count": len(positions),
+            "type": "VEC3",
+            "min": positions.min(0).tolist(),
+            "max": positions.max(0).tolist(),
+        }
     )
-    tm = trimesh.Trimesh(
-        vertices=mesh.vertices,
-        faces=mesh.faces,
-        visual=trimesh.visual.TextureVisuals(uv=mesh.uv, material=material),
-        process=False,
-        validate=False,
-    )
-    return tm.export(file_type="glb")
+    uv = np.ascontiguousarray(np.stack([mesh.uv[:, 0], 1.0 - mesh.uv[:, 1]], 1), dtype=np.float32)
+    view = append(uv.tobytes(), target=34962)
+    doc["accessors"].append({"bufferView": view, "componentType": 5126, "count": len(uv), "type": "VEC2"})
+    slots = np.asarray(mesh.face_material) if len(mesh.materials) > 1 else np.zeros(mesh.num_faces, np.int64)
+    for slot in np.unique(slots):
+        faces = np.ascontiguousarray(mesh.faces[slots == slot], dtype=np.uint32).reshape(-1)
+        view = append(faces.tobytes(), target=34963)
+        doc["accessors"].append(
+            {"bufferView": view, "componentType": 5125, "count": len(faces), "type": "SCALAR"}
+        )
+        slot_name = mesh.materials[int(slot)].name if mesh.materials else name
+        doc["materials"].append(
+            {
+                "name": slot_name + (f" ({look})" if look else ""),
+                "pbrMetallicRoughness": {
+                    "baseColorTexture": {"index": image},
+                    "baseColorFactor": [1.0, 1.0, 1.0, 1.0],
+                    "metallicFactor": 0.0,
+                    "roughnessFactor": 1.0,
+                },
+                "doubleSided": True,
+            }
+        )
+        doc["meshes"][0]["primitives"].append(
+            {
+                "attributes": {"POSITION": 0, "TEXCOORD_0": 1},
+                "indices": len(doc["accessors"]) - 1,
+                "material": len(doc["materials"]) - 1,
+                "mode": 4,
+            }
+        )
+    return pack_glb(doc, out)
 
 
 def obj_zip_bytes(
@@ -93,11 +142,12 @@ def obj_zip_bytes(
         raise ValueError("mesh must have complete UVs to export a textured OBJ")
     geo = geometry if textures and geometry is not None else mesh
 
-    def look_files(texture, textures, prefix: str) -> tuple[str, dict]:
-        """One look's MTL text and {file name: image}."""
+    def look_files(texture, textures, look: str | None) -> tuple[str, dict]:
+        """One look's MTL text and {file name: image}, named by :func:`texture_name`."""
         if layout is None:
-            name = f"{prefix}texture.png"
-            mtl = f"newmtl meshtex\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nd 1\nillum 1\nmap_Kd {name}\n"
+            name = texture_name(look)
+            material = mesh.materials[0].name if len(mesh.materials) == 1 else object_name(mesh)
+            mtl = f"newmtl {material}\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nd 1\nillum 1\nmap_Kd {name}\n"
             return mtl, {name: texture}
         from engine.io.obj import mtl_text
 
@@ -105,31 +155,38 @@ def obj_zip_bytes(
             first = {}  # slots that share a texture share its file
             for slot in sorted(textures):
                 first.setdefault(id(textures[slot]), slot)
-            names = {slot: f"{prefix}texture_{first[id(textures[slot])]}.png" for slot in sorted(textures)}
+            names = {
+                slot: texture_name(look, geo.materials[first[id(textures[slot])]].name)
+                for slot in sorted(textures)
+            }
             images = {names[slot]: textures[slot] for slot in names}
         else:
             slots = [i for i in range(len(mesh.materials)) if i not in (keep or ())]
-            names = dict.fromkeys(slots, f"{prefix}texture.png")
-            images = {f"{prefix}texture.png": texture}
+            names = dict.fromkeys(slots, texture_name(look))
+            images = {texture_name(look): texture}
         return mtl_text(geo, layout, names), images
 
     if layout is None:
-        lines = [f"mtllib {stem}.mtl", "o meshtex"]
+        material = mesh.materials[0].name if len(mesh.materials) == 1 else object_name(mesh)
+        lines = [f"mtllib {stem}.mtl", f"o {object_name(mesh)}"]
         lines += [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in mesh.vertices]
         lines += [f"vt {u:.9g} {v:.9g}" for u, v in mesh.uv]
-        lines.append("usemtl meshtex")
+        lines.append(f"usemtl {material}")
         lines += [f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in (mesh.faces + 1)]
         obj, files = "\n".join(lines) + "\n", {}
     else:
         from engine.io.obj import obj_text
 
         obj = obj_text(geo, layout, mtllib=f"{stem}.mtl")
-    mtl, images = look_files(texture, textures, "")
+    first_look = variants[0][0] if variants else None
+    mtl, images = look_files(texture, textures, first_look)
     mtls = {f"{stem}.mtl": mtl}
-    for name, look_texture, look_textures in (variants or [])[:]:
-        text, more = look_files(look_texture, look_textures, f"{name}_")
+    for name, look_texture, look_textures in (variants or [])[1:]:
+        text, more = look_files(look_texture, look_textures, name)
         mtls[f"{stem}_{name}.mtl"] = text
         images.update(more)
+    if variants:  # the first look's MTL under its own name too, beside the others
+        mtls[f"{stem}_{first_look}.mtl"] = mtl
     files = {} if layout is None else {n: d for n, d in layout.files.items() if n not in images}
     if layout is not None:  # a kept slot's own map_Kd goes with it
         from engine.io.obj import map_file
@@ -380,10 +437,14 @@ def add_variants(doc: dict, append, add_texture, pointed: dict[int, object], var
         made: dict[int, int] = {}  # one image per texture of the look
         for m, key in sorted(pointed.items(), key=lambda kv: kv[0]):
             texture = textures[key]
+            base = materials[m].get("name") or f"material_{m}"
+            base = base.removesuffix(f" ({variants[0][0]})")  # the first look's own suffix, if it has one
             if id(texture) not in made:
-                made[id(texture)] = add_texture(texture, f"meshtex {name} {materials[m].get('name') or m}")
+                made[id(texture)] = add_texture(
+                    texture, texture_name(name, None if key == "texture" else base)
+                )
             mat = copy.deepcopy(materials[m])
-            mat["name"] = f"{materials[m].get('name') or f'material_{m}'} ({name})"
+            mat["name"] = f"{base} ({name})"
             mat["pbrMetallicRoughness"]["baseColorTexture"]["index"] = made[id(texture)]
             materials.append(mat)
             per_look[m].append(len(materials) - 1)
@@ -399,14 +460,14 @@ def add_variants(doc: dict, append, add_texture, pointed: dict[int, object], var
         used.append(VARIANTS_EXT)
 
 
-def variants_glb_bytes(mesh: Mesh, looks: list, *, name: str = "meshtex") -> bytes:
+def variants_glb_bytes(mesh: Mesh, looks: list) -> bytes:
     """:func:`glb_bytes` of the first look with every look of ``looks`` ([(name, (3, T, T) texture)])
     as a ``KHR_materials_variants`` variant."""
     import json
 
     from engine.io.scene import glb_parts
 
-    json_chunk, blob = glb_parts(glb_bytes(mesh, looks[0][1], name=f"{name} ({looks[0][0]})"))
+    json_chunk, blob = glb_parts(glb_bytes(mesh, looks[0][1], look=looks[0][0]))
     doc = json.loads(json_chunk)
     out = bytearray(blob)
     append, add_texture = _appenders(doc, out)

@@ -48,12 +48,17 @@ class _Writer:
         else:
             self.deferred.append((prim.GetPath(), mat))
 
-    def texture_file(self, texture) -> str:
+    def texture_file(self, texture, material: str | None = None) -> str:
+        """The packaged file of ``texture``, named by :func:`engine.params.texture_name` after the
+        look being written and ``material`` (None: the look's atlas)."""
         from engine.io.export import png_bytes, texture_image
+        from engine.params import texture_name
 
         if id(texture) in self.written:  # a texture several materials share is packaged once
             return self.written[id(texture)]
-        name = f"texture_{len(self.images)}.png"
+        name = texture_name(self.look or None, material)
+        if name in self.images:  # two materials whose names reduce alike
+            name = name.removesuffix(".png") + f"_{len(self.images)}.png"
         (self.tmp / name).write_bytes(png_bytes(texture_image(texture)))
         self.images.append(name)
         self.written[id(texture)] = f"./{name}"  # anchored to the layer (a bare name is a search path)
@@ -177,10 +182,13 @@ def _single(writer: _Writer, result) -> None:
 
     textures = result.material_textures if result.source is not None and result.mesh.obj else {}
     geo = result.source if textures else result.mesh
-    name = _identifier(geo.name, {"Materials"}, "mesh")
+    from engine.io.export import object_name
+
+    name = _identifier(object_name(geo), {"Materials"}, "mesh")
     m = writer.mesh(f"/Root/{name}", geo.vertices, geo.faces, geo.uv)
     if not textures:
-        writer.bind(m.GetPrim(), writer.material("meshtex", texture_file=writer.texture_file(result.texture)))
+        material = geo.materials[0].name if len(geo.materials) == 1 else object_name(geo)
+        writer.bind(m.GetPrim(), writer.material(material, texture_file=writer.texture_file(result.texture)))
         return
     used: set[str] = set()
     for slot, material in enumerate(geo.materials):
@@ -193,7 +201,7 @@ def _single(writer: _Writer, result) -> None:
         subset.CreateElementTypeAttr(UsdGeom.Tokens.face)
         subset.CreateFamilyNameAttr(UsdShade.Tokens.materialBind)
         subset.CreateIndicesAttr(Vt.IntArray.FromNumpy(faces))
-        file = writer.texture_file(textures[slot]) if slot in textures else None
+        file = writer.texture_file(textures[slot], material.name) if slot in textures else None
         writer.bind(
             subset.GetPrim(), writer.material(material.name, texture_file=file, color=material.base_color)
         )
@@ -227,7 +235,7 @@ def _scene(writer: _Writer, result) -> None:
                 scene.material_names.get(info.material, "default") if info.material is not None else "default"
             )
             if p.mode == "keep" and info.material in result.material_textures:
-                file = writer.texture_file(result.material_textures[info.material])
+                file = writer.texture_file(result.material_textures[info.material], name)
             elif p.mode == "unwrap" and result.atlas_texture is not None:
                 if "atlas" not in materials:
                     materials["atlas"] = writer.texture_file(result.atlas_texture)

@@ -143,10 +143,12 @@ def write_outputs(
         atomic_write(
             out / "model.zip", obj_zip_bytes(result.mesh, result.texture, **structure, variants=per_look)
         )
-    written += [OUTPUT_ARTIFACTS[f] for f in OUTPUT_FORMATS if f in formats and f != "usdz"]
-    if "png" in formats:
+    written += [OUTPUT_ARTIFACTS[f] for f in OUTPUT_FORMATS if f in formats and f not in ("png", "usdz")]
+    if "png" in formats and not looks:
         atomic_write(out / "texture.png", png_bytes(texture_image(result.texture)))
-        for v in looks:  # each look's own texture, named by the look
+        written.append(OUTPUT_ARTIFACTS["png"])
+    elif "png" in formats:  # a job with variants: each look's texture, named by the look (none twice)
+        for v in looks:
             atomic_write(out / variant_texture_name(v.name), png_bytes(texture_image(v.texture)))
             written.append(variant_texture_name(v.name))
     if "usdz" in formats:

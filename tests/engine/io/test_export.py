@@ -56,3 +56,47 @@ def test_png_is_lossless():
     _, image = _mesh_and_texture()
     back = np.asarray(Image.open(io.BytesIO(png_bytes(image))))
     np.testing.assert_array_equal(back, image)
+
+
+def test_the_glb_keeps_the_inputs_object_and_material_names(tmp_path):
+    """An OBJ's object and its material slots keep their names in the GLB: one primitive a slot, all
+    on the one texture; the zip's OBJ and MTL name them the same way."""
+    import json
+
+    from engine.io.scene import glb_parts
+    from tests.engine.meshfiles import write_two_slot_obj
+
+    mesh = load_mesh(write_two_slot_obj(tmp_path))
+    image = np.full((16, 16, 3), 200, np.uint8)
+    (tmp_path / "m.glb").write_bytes(glb_bytes(mesh, image))
+    validate_glb(tmp_path / "m.glb")
+    doc = json.loads(glb_parts((tmp_path / "m.glb").read_bytes())[0])
+    assert doc["nodes"][0]["name"] == "body" and doc["meshes"][0]["name"] == "body"
+    assert [m["name"] for m in doc["materials"]] == ["paint", "rubber"]
+    assert len(doc["meshes"][0]["primitives"]) == 2 and len(doc["images"]) == 1
+    back = load_mesh(tmp_path / "m.glb")
+    assert [m.name for m in back.materials] == ["paint", "rubber"]
+    np.testing.assert_array_equal(back.face_material, mesh.face_material)
+    single, _ = _mesh_and_texture()
+    single = type(single)(
+        single.vertices, single.faces, single.uv, single.face_material, single.materials, name="crate"
+    )
+    doc = json.loads(glb_parts(glb_bytes(single, image))[0])
+    assert doc["nodes"][0]["name"] == "crate" and doc["materials"][0]["name"] == single.materials[0].name
+    with zipfile.ZipFile(io.BytesIO(obj_zip_bytes(single, image))) as zf:
+        assert "o crate" in zf.read("model.obj").decode()
+        assert f"newmtl {single.materials[0].name}" in zf.read("model.mtl").decode()
+
+
+def test_variant_materials_name_each_look_once():
+    import json
+
+    from engine.io.export import variants_glb_bytes
+    from engine.io.scene import glb_parts
+
+    mesh, image = _mesh_and_texture()
+    looks = [("wood", image), ("metal", 255 - image), ("jade", image // 2)]
+    doc = json.loads(glb_parts(variants_glb_bytes(mesh, looks))[0])
+    base = mesh.materials[0].name
+    assert [m["name"] for m in doc["materials"]] == [f"{base} (wood)", f"{base} (metal)", f"{base} (jade)"]
+    assert [i["name"] for i in doc["images"]] == ["texture_wood.png", "texture_metal.png", "texture_jade.png"]

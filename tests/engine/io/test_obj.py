@@ -82,7 +82,7 @@ def test_the_obj_zip_keeps_objects_groups_slots_and_the_mtls_other_maps(glctx, t
     assert files["normal.png"] == (two_slot_obj.parent / "normal.png").read_bytes()
     maps = {name: [ln.split()[-1] for ln in b if ln.startswith("map_Kd")] for name, b in blocks.items()}
     if uv == "keep":  # each slot its own texture, in its own (overlapping) 0..1 layout
-        assert maps == {"paint": ["texture_0.png"], "rubber": ["texture_1.png"]}
+        assert maps == {"paint": ["texture_paint.png"], "rubber": ["texture_rubber.png"]}
         np.testing.assert_allclose(again.uv[again.faces], mesh.uv[mesh.faces], atol=1e-6)
         assert set(result.material_textures) == {0, 1}
         assert {m["name"]: m["texture"] for m in result.metrics["materials"]} == {

@@ -128,7 +128,7 @@ def test_every_format_holds_every_look(glctx, tiny, ring, tmp_path):
         files = set(zf.namelist())
         for name in names:
             mtl = zf.read(f"model_{name}.mtl").decode()
-            assert f"map_Kd {name}_texture.png" in mtl and f"{name}_texture.png" in files
+            assert f"map_Kd texture_{name}.png" in mtl and f"texture_{name}.png" in files
     # usdz: a variant set on the root switches the bindings, and USD's validators pass
     pxr = pytest.importorskip("pxr")
     from pxr import Usd, UsdShade, UsdValidation
