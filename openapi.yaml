@@ -151,6 +151,7 @@ paths:
                     limit'
                 webhook_url:
                   type: string
+                  default: ''
                   format: uri
                   pattern: ^https?://
                   maxLength: 2048

@@ -94,6 +94,7 @@ def create_job_body() -> dict:
                         },
                         "webhook_url": {
                             "type": "string",
+                            "default": "",  # none (a form's empty field): Swagger UI sends nothing
                             "format": "uri",
                             "pattern": "^https?://",
                             "maxLength": MAX_WEBHOOK_URL,

@@ -104,9 +104,10 @@ async def parse_upload(
     def on_headers_finished() -> None:
         _disp, params = parse_options_header(state["headers"].get("content-disposition", b""))
         state["field"] = params.get(b"name", b"").decode("utf-8", "replace")
-        if b"filename" in params and state["field"] not in TEXT_PARTS:
-            if result.files or state["field"] not in FILE_PARTS:
-                raise BadUpload("send one file: a mesh in the part 'file', or an images job's mask in 'mask'")
+        # an empty file input comes as filename="" with no bytes (browsers, Swagger UI): a text part
+        if params.get(b"filename") and state["field"] not in TEXT_PARTS:
+            if state["field"] not in FILE_PARTS:
+                raise BadUpload(ONE_FILE)
             name = safe_filename(params[b"filename"].decode("utf-8", "replace"))
             up = UploadedFile(state["field"], name, f"{key_prefix}/{name}")
             _open_file_part(up, storage, state, writers, ops, spools)
@@ -156,7 +157,27 @@ async def parse_upload(
     if state["writer"] is not None:
         await run_in_threadpool(_abort, writers, state)
         raise BadUpload("the multipart body ended inside a file part (truncated upload)")
+    result.files = one_file(result.files)
     return result
+
+
+ONE_FILE = "send one file: a mesh in the part 'file', or an images job's mask in 'mask'"
+
+
+def one_file(files: list[UploadedFile]) -> list[UploadedFile]:
+    """The form's one file part. Swagger UI sends every file field of the form, an unused one as an
+    empty part: empty parts beside a file are dropped (their spools removed); two files, or an empty
+    part stored under the file's own key, are a :class:`BadUpload`."""
+    if len(files) <= 1:
+        return files
+    kept = [f for f in files if f.size > 0]
+    dropped = [f for f in files if f.size == 0]
+    if len(kept) != 1 or any(f.key == kept[0].key for f in dropped):
+        raise BadUpload(ONE_FILE)
+    for f in dropped:
+        if f.spool is not None:
+            f.spool.unlink(missing_ok=True)
+    return kept
 
 
 def _check_request(request: Request, max_bytes: int) -> bytes:

@@ -334,3 +334,30 @@ def test_docs_renders_every_operation_from_this_origin(browser, server, artifact
     pg.screenshot(path=str(artifacts / "docs.png"))
     assert elsewhere == [] and errors == [], (elsewhere, errors)
     context.close()
+
+
+def test_swagger_ui_try_it_out_submits_a_job(browser, server, mesh_file, artifacts):
+    """/docs' "Try it out" on POST /v1/jobs sends params as a JSON file part (named blob): the server
+    takes it and answers 202."""
+    context = browser.new_context(viewport={"width": 1280, "height": 1600})
+    pg = context.new_page()
+    pg.goto(server + "/docs")
+    pg.click("button.authorize")
+    field = pg.locator(".auth-container").filter(has_text="bearer").locator("input").first
+    field.fill(KEY)
+    pg.locator(".auth-container").filter(has_text="bearer").locator("button.authorize").first.click()
+    pg.click("button.close-modal")
+    op = pg.locator(".opblock-post").filter(has=pg.locator('.opblock-summary-path[data-path="/v1/jobs"]'))
+    op.locator(".opblock-summary").click()
+    op.locator("button.try-out__btn").click()
+    params = {"prompt": "a donut from the docs", "model": "tiny", "steps": 2, "views": 2, "resolution": 128}
+    params.update(texture_size=512, invert_steps=1, fill_views=0)
+    op.locator('tr[data-property-name="params"] textarea').fill(json.dumps(params))
+    op.locator('tr[data-property-name="file"] input[type=file]').set_input_files(str(mesh_file))
+    with pg.expect_response(lambda r: r.url.endswith("/v1/jobs") and r.request.method == "POST") as sent:
+        op.locator("button.execute").click()
+    resp = sent.value
+    pg.screenshot(path=str(artifacts / "docs_try_it_out.png"), full_page=True)
+    assert resp.status == 202, resp.text()
+    assert resp.json()["params"]["prompt"] == "a donut from the docs"
+    context.close()

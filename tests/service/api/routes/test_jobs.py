@@ -696,6 +696,9 @@ def test_params_may_come_as_a_json_file_part(stack, glb):
         resp = stack.client.post("/v1/jobs", files=parts, headers=auth("alice"))
         assert resp.status_code == 202, resp.text
         assert resp.json()["params"]["prompt"] == "a ring"
+    # Swagger UI sends its unused file field as an empty part: dropped
+    with_empty = {"params": (None, params), "file": ("m.glb", glb), "mask": ("blob", b"", "image/png")}
+    assert stack.client.post("/v1/jobs", files=with_empty, headers=auth("alice")).status_code == 202
     two_files = {"file": ("a.glb", glb), "mask": ("b.png", b"x")}
     assert_problem(stack.client.post("/v1/jobs", files=two_files, headers=auth("alice")), 400, "bad_upload")
 
