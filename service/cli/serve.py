@@ -25,14 +25,17 @@ def embedded_clients():
 
 
 class Threads:
-    """The embedded worker threads: ``join`` waits for all of them."""
+    """The embedded worker threads: ``join`` waits for all of them, then saves the embedded state one
+    last time (``keeper``)."""
 
-    def __init__(self, threads: list[threading.Thread]) -> None:
-        self.threads = threads
+    def __init__(self, threads: list[threading.Thread], keeper=None) -> None:
+        self.threads, self.keeper = threads, keeper
 
     def join(self, timeout: float | None = None) -> None:
         for t in self.threads:
             t.join(timeout)
+        if self.keeper is not None:
+            self.keeper.stop()
 
     def is_alive(self) -> bool:
         return any(t.is_alive() for t in self.threads)
@@ -55,9 +58,10 @@ def build(settings: Settings, *, start_worker: bool = True, device: str | None =
         return create_app(settings), None, None
     settings = embedded_settings(settings)
     sync, aio, make = embedded_clients()
+    keeper = keep_state(settings, sync)
     app = create_app(settings, redis=sync, aredis=aio)
     if not start_worker:
-        return app, None, None
+        return app, Threads([], keeper), None
     from worker.runner import run_worker
 
     stop = threading.Event()
@@ -75,7 +79,20 @@ def build(settings: Settings, *, start_worker: bool = True, device: str | None =
         )
         thread.start()
         threads.append(thread)
-    return app, Threads(threads), stop
+    return app, Threads(threads, keeper), stop
+
+
+def keep_state(settings: Settings, redis):
+    """With ``MESHTEX_EMBEDDED_STATE`` (on by default) and a file:// store, the fake Redis is read
+    back from ``<data>/.embedded/redis.json`` and saved there every ``MESHTEX_EMBEDDED_STATE_S``
+    seconds and at shutdown, so the jobs outlive a restart. Returns the keeper, or None."""
+    if not settings.embedded_state or not settings.storage_url.startswith("file://"):
+        return None
+    from service.cli.embedded_state import Keeper, restore
+
+    path = settings.storage_root / ".embedded" / "redis.json"
+    restore(redis, path)
+    return Keeper(redis, path, settings.embedded_state_s).start()
 
 
 def serve(
@@ -108,4 +125,5 @@ def serve(
     finally:
         if stop is not None:
             stop.set()
+        if thread is not None:
             thread.join(timeout=30)

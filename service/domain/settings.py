@@ -81,6 +81,10 @@ class Settings(BaseSettings):
     max_variants: int = Field(8, ge=1, le=MAX_VARIANTS)
     rate_limit_per_minute: int = Field(60, ge=1)
     default_model: str = "auto"
+    # embedded mode: its in-process Redis saved under the file store (<data>/.embedded/redis.json)
+    # every this many seconds and at shutdown, and read back at start, so jobs outlive a restart
+    embedded_state: bool = True
+    embedded_state_s: float = Field(5.0, gt=0)
     # a job naming a model no live worker runs is refused at submit (422 model_unavailable) unless this
     # is set: then it waits in the queue for a worker that has it
     accept_unserved_models: bool = False
