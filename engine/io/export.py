@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from engine.geometry.render import tensor_to_image
+from engine.io.obj_flat import flat_mtl, flat_obj
 from engine.meshdata import Mesh
 from engine.params import texture_name
 
@@ -145,10 +146,8 @@ def obj_zip_bytes(
     def look_files(texture, textures, look: str | None) -> tuple[str, dict]:
         """One look's MTL text and {file name: image}, named by :func:`texture_name`."""
         if layout is None:
-            name = texture_name(look)
-            material = mesh.materials[0].name if len(mesh.materials) == 1 else object_name(mesh)
-            mtl = f"newmtl {material}\nKa 1 1 1\nKd 1 1 1\nKs 0 0 0\nd 1\nillum 1\nmap_Kd {name}\n"
-            return mtl, {name: texture}
+            mtl, named = flat_mtl(mesh, look, keep=keep or frozenset())
+            return mtl, {n: texture if image is None else image for n, image in named.items()}
         from engine.io.obj import mtl_text
 
         if textures:
@@ -167,13 +166,7 @@ def obj_zip_bytes(
         return mtl_text(geo, layout, names), images
 
     if layout is None:
-        material = mesh.materials[0].name if len(mesh.materials) == 1 else object_name(mesh)
-        lines = [f"mtllib {stem}.mtl", f"o {object_name(mesh)}"]
-        lines += [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in mesh.vertices]
-        lines += [f"vt {u:.9g} {v:.9g}" for u, v in mesh.uv]
-        lines.append(f"usemtl {material}")
-        lines += [f"f {a}/{a} {b}/{b} {c}/{c}" for a, b, c in (mesh.faces + 1)]
-        obj, files = "\n".join(lines) + "\n", {}
+        obj = flat_obj(mesh, stem, object_name(mesh), keep=keep or frozenset(), source=geometry)
     else:
         from engine.io.obj import obj_text
 
@@ -220,8 +213,10 @@ def obj_structure(
     """:func:`obj_zip_bytes`' keyword arguments that keep an OBJ input's structure (none otherwise):
     ``mesh`` as textured, its ``material_textures`` per slot over the ``source`` mesh as loaded, and the
     slots a ``materials`` selection ``chosen`` (the others keep their own files)."""
-    if mesh.obj is None:
-        return {}
+    if mesh.obj is None:  # flattened: a selection's other slots keep their own images and UVs
+        if chosen is None or source is None:
+            return {}
+        return {"keep": frozenset(range(len(mesh.materials))) - chosen, "geometry": source}
     if mesh.scene is None and material_textures and source is not None:
         return {"layout": mesh.obj, "textures": material_textures, "geometry": source}
     if chosen is not None:

@@ -207,6 +207,17 @@ def _single(writer: _Writer, result) -> None:
         )
 
 
+def kept_image(result, material: int | None):
+    """The image of a material a ``materials`` selection keeps (not chosen), from the mesh as loaded;
+    None for a chosen one or one without an image."""
+    chosen, source = result.chosen_materials, result.source
+    if chosen is None or material is None or material in chosen or source is None:
+        return None
+    if not 0 <= material < len(source.materials):
+        return None
+    return source.materials[material].image
+
+
 def _scene(writer: _Writer, result) -> None:
     from pxr import Gf, Sdf, UsdGeom
     from pygltflib import GLTF2
@@ -234,7 +245,10 @@ def _scene(writer: _Writer, result) -> None:
             name = (
                 scene.material_names.get(info.material, "default") if info.material is not None else "default"
             )
-            if p.mode == "keep" and info.material in result.material_textures:
+            own = kept_image(result, info.material)
+            if own is not None:  # a material the selection left as it came in: its own image
+                file = writer.texture_file(own, name)
+            elif p.mode == "keep" and info.material in result.material_textures:
                 file = writer.texture_file(result.material_textures[info.material], name)
             elif p.mode == "unwrap" and result.atlas_texture is not None:
                 if "atlas" not in materials:

@@ -97,7 +97,7 @@ def write_outputs(
     import json
     from pathlib import Path
 
-    from engine.geometry.render import grid, render_textured
+    from engine.geometry.render import grid
     from engine.io.export import (
         atomic_write,
         glb_bytes,
@@ -159,7 +159,7 @@ def write_outputs(
     # the job's views, then its fill views (framed in orange), then four previews
     nv, nf = len(result.cameras), len(result.fill_cameras)
     cams = list(result.cameras) + list(result.fill_cameras) + preview_cameras(4)
-    renders = render_textured(glctx, result.mesh, cams, preview_res, texture=result.texture)
+    renders = render_result(glctx, result, cams, preview_res)
     renders[nv : nv + nf] = mark_fill(renders[nv : nv + nf])
     atomic_write(out / "preview.png", png_bytes(grid(renders, columns=max(4, nv + nf))))
     shown = result.views
@@ -175,6 +175,24 @@ def write_outputs(
     man["artifacts"] = written + ["preview.png", "views.png", "metrics.json", "manifest.json"]
     atomic_write(out / "manifest.json", (json.dumps(jsonable(man), indent=2, default=str) + "\n").encode())
     return man
+
+
+def render_result(glctx: GLContext, result: TextureResult, cameras: list, resolution: int) -> torch.Tensor:
+    """(N, 3, H, W) renders of the result as every output shows it: the new texture on the parts the
+    job textured and, with a ``materials`` selection, the other parts in their own materials."""
+    from engine.geometry.raster import rasterize
+    from engine.geometry.render import render_textured
+
+    renders = render_textured(glctx, result.mesh, cameras, resolution, texture=result.texture)
+    chosen, source = result.chosen_materials, result.source
+    if chosen is None or source is None or len(source.materials) < 2:
+        return renders
+    own = render_textured(glctx, source, cameras, resolution)  # face i is the result's face i
+    mesh = result.mesh
+    faces = rasterize(glctx, mesh.normalized_vertices(), mesh.faces, cameras, resolution).face_id
+    kept = ~torch.from_numpy(np.isin(mesh.face_material, sorted(chosen)))
+    shown = (faces >= 0) & kept[faces.clamp_min(0)]
+    return torch.where(shown[:, None], own, renders)
 
 
 def jsonable(value):

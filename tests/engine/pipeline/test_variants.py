@@ -195,11 +195,52 @@ def test_materials_textures_only_the_chosen_parts(glctx, tiny, tmp_path):
     for prim in (p for m in doc["meshes"] for p in m["primitives"] if p.get("material") == 1):
         assert prim in [p for m in source_doc["meshes"] for p in m["primitives"]]
     # an index selects the same; a name the file lacks is refused with the file's names
+    _kept_parts_look_the_same_in_every_output(glctx, result, mesh, tmp_path / "all")
     by_index = TextureParams(prompt="a red toy", materials=[0], outputs=("glb",), **FAST)
     assert texture_mesh(mesh, by_index, backend=tiny, glctx=glctx).chosen_materials == {0}
     with pytest.raises(MaterialSelectionError, match=r"'paint'.*'rubber'") as info:
         texture_mesh(mesh, TextureParams(prompt="x", materials=["chrome"], **FAST), backend=tiny, glctx=glctx)
     assert info.value.code == "unknown_material" and info.value.choices == [(0, "paint"), (1, "rubber")]
+
+
+def _kept_parts_look_the_same_in_every_output(glctx, result, source, out):
+    """The zip, the USDZ and the previews of a ``materials`` job on a scene: the kept material (rubber)
+    with its own image, the chosen one (paint) with the new texture, each under its own name."""
+    from PIL import Image
+
+    from engine.geometry.cameras import make_cameras
+    from engine.geometry.raster import rasterize
+    from engine.geometry.render import render_textured
+    from engine.pipeline.outputs import render_result
+
+    result = dataclasses.replace(result, params=result.params.model_copy(update={"outputs": ("zip", "usdz")}))
+    write_outputs(glctx, result, out)
+    rubber = source.materials[1].image[..., :3]
+    with zipfile.ZipFile(out / "model.zip") as zf:
+        obj, mtl = zf.read("model.obj").decode(), zf.read("model.mtl").decode()
+        assert "usemtl paint" in obj and "usemtl rubber" in obj
+        blocks = {b.split("\n")[0]: b for b in mtl.split("\n\n")}
+        assert "map_Kd texture.png" in blocks["newmtl paint"]
+        assert "map_Kd texture_rubber.png" in blocks["newmtl rubber"]
+        kept = np.asarray(Image.open(io.BytesIO(zf.read("texture_rubber.png"))).convert("RGB"))
+        assert np.array_equal(kept, rubber)
+    with zipfile.ZipFile(out / "model.usdz") as zf:
+        assert "texture_rubber.png" in zf.namelist()
+        kept = np.asarray(Image.open(io.BytesIO(zf.read("texture_rubber.png"))).convert("RGB"))
+        assert np.array_equal(kept, rubber)
+    cams = make_cameras(4, "sphere")
+    shown = render_result(glctx, result, cams, 96)
+    own = render_textured(glctx, source, cams, 96)
+    new = render_textured(glctx, result.mesh, cams, 96, texture=result.texture)
+    mesh = result.mesh
+    faces = rasterize(glctx, mesh.normalized_vertices(), mesh.faces, cams, 96).face_id
+    on_rubber = (faces >= 0) & torch.from_numpy(mesh.face_material == 1)[faces.clamp_min(0)]
+    assert int(on_rubber.sum()) > 100
+    pick = on_rubber[:, None].expand_as(shown)
+    assert torch.equal(shown[pick], own[pick])  # the wheels in their own material, not the atlas
+    assert float((new[pick] - own[pick]).abs().mean()) > 0.02  # which would have looked different
+    on_paint = (faces >= 0) & ~on_rubber
+    assert torch.equal(shown[on_paint[:, None].expand_as(shown)], new[on_paint[:, None].expand_as(shown)])
 
 
 @pytest.mark.slow  # >= 10 s: the full tier
