@@ -46,7 +46,6 @@ class ProgressBar:
             self.bar = None
         elif self.stage is not None and self.stage != "done" and not self.tty:
             seconds = time.monotonic() - self.started
-            print(
-                f"{self.stage:>9}: {self.step}/{self.total} in {seconds:.1f} s", file=self.stream, flush=True
-            )
+            steps = f"{self.step}/{self.total} " if self.total > 1 else ""  # a one-step stage: its time
+            print(f"{self.stage:>9}: {steps}in {seconds:.1f} s", file=self.stream, flush=True)
         self.stage = None

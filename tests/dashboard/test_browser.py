@@ -123,7 +123,7 @@ def test_submit_watch_and_inspect_a_job(page, server, mesh_file, artifacts):
     page.click("#submit-button")
     row = page.locator("li.job").first
     row.wait_for()
-    assert "a glazed donut" in row.inner_text()
+    assert "a glazed donut" in row.inner_text() and "donut.glb" in row.inner_text()  # the input's name
     seen = set()
     deadline = time.time() + 180
     while time.time() < deadline:

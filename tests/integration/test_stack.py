@@ -150,7 +150,10 @@ def test_submit_command_follows_and_downloads(api, workers, glb, tmp_path):
     doc = json.loads(glb_parts((out / "model.glb").read_bytes())[0])  # the prompt and a variant
     assert [v["name"] for v in doc["extensions"]["KHR_materials_variants"]["variants"]] == ["default", "wood"]
     assert (out / "texture_wood.png").read_bytes()[:4] == b"\x89PNG"
-    assert "diffuse:" in proc.stderr and "|" in proc.stderr  # the tqdm bar from the event stream
+    # the event stream's progress, a line a stage (stderr is not a terminal here)
+    lines = [line.strip() for line in proc.stderr.splitlines() if " in " in line and line.endswith(" s")]
+    assert any(line.startswith("diffuse: 3/3 in ") for line in lines), proc.stderr
+    assert "it/s" not in proc.stderr
 
 
 def test_sigterm_requeues_a_long_job_after_the_grace_period(api, workers, glb, hold):

@@ -67,7 +67,7 @@ function fmtSeconds(s) {
 function age(iso) { return iso ? fmtSeconds((Date.now() - Date.parse(iso)) / 1000) + " ago" : ""; }
 
 function duration(job) {
-  if (!job.started_at) return "";
+  if (!job.started_at || job.status === "queued") return "";  // a requeued job has not run yet this time
   const end = job.finished_at ? Date.parse(job.finished_at) : Date.now();
   return fmtSeconds((end - Date.parse(job.started_at)) / 1000);
 }
@@ -354,7 +354,8 @@ function jobRow(job) {
     el("div", { class: "meta" },
       el("a", { href: `#/jobs/${job.id}`, class: "prompt" }, prompt || job.id),
       el("div", { class: "row small" }, el("span", { class: `badge ${job.status}` }, job.status),
-        el("span", {}, age(job.created_at)), el("span", {}, duration(job) ? `ran ${duration(job)}` : "")),
+        el("span", {}, age(job.created_at)), el("span", {}, duration(job) ? `ran ${duration(job)}` : ""),
+        el("span", { class: "input-name", title: "the uploaded file" }, job.input_name || "")),
       progressBar(job)));
 }
 
