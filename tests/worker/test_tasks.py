@@ -11,6 +11,7 @@ import pytest
 from service.domain.settings import Settings
 from service.domain.store import JobStore
 from tests.service.domain.test_queue import _running_job
+from worker import progress as reporting
 from worker import tasks
 from worker.context import WorkerContext
 
@@ -34,12 +35,12 @@ def test_the_eta_covers_every_stage_left_and_the_fraction_is_of_the_whole_job(ct
     clock = Clock()
     monkeypatch.setattr(tasks.time, "monotonic", clock)
     job_id = _running_job(ctx.store, attempts=1, worker="w")
-    report = tasks._Reporter(ctx, ctx.store.get(job_id), clock())
+    report = reporting.Reporter(ctx, ctx.store.get(job_id), clock())
     report("load", 0, 1)
     assert ctx.store.get(job_id)["progress"]["eta_s"] is None  # nothing planned yet
     work = {"load": 1.0, "diffuse": 10.0, "invert": 4.0, "export": 1.0}
     report.plan("tiny", work)
-    rates = tasks.DEFAULT_STAGE_RATES
+    rates = reporting.DEFAULT_STAGE_RATES
     clock.t += 2.0
     report("diffuse", 0, 10)
     expected_rest = 10 * rates["diffuse"] + 4 * rates["invert"] + 1 * rates["export"]
@@ -63,19 +64,19 @@ def test_finished_stages_teach_their_model_its_seconds_per_unit(ctx, monkeypatch
     clock = Clock()
     monkeypatch.setattr(tasks.time, "monotonic", clock)
     job_id = _running_job(ctx.store, attempts=1, worker="w")
-    report = tasks._Reporter(ctx, ctx.store.get(job_id), clock())
+    report = reporting.Reporter(ctx, ctx.store.get(job_id), clock())
     report.plan("tiny", {"load": 1.0, "diffuse": 10.0, "export": 1.0})
     report("diffuse", 0, 10)
     clock.t += 30.0  # 3 s per unit against the default 0.5
     report("export", 0, 1)
     stored = float(ctx.redis.hget(ctx.store.k_stage_rates("tiny"), "diffuse"))
-    old = tasks.DEFAULT_STAGE_RATES["diffuse"]
-    assert stored == pytest.approx(tasks.RATE_MEMORY * old + (1 - tasks.RATE_MEMORY) * 3.0)
+    old = reporting.DEFAULT_STAGE_RATES["diffuse"]
+    assert stored == pytest.approx(reporting.RATE_MEMORY * old + (1 - reporting.RATE_MEMORY) * 3.0)
     # the next job of that model plans with what was learned; another model does not
-    nxt = tasks._Reporter(ctx, ctx.store.get(job_id), clock())
+    nxt = reporting.Reporter(ctx, ctx.store.get(job_id), clock())
     nxt.plan("tiny", {"diffuse": 10.0})
     assert nxt.expected("diffuse") == pytest.approx(10 * stored)
-    other = tasks._Reporter(ctx, ctx.store.get(job_id), clock())
+    other = reporting.Reporter(ctx, ctx.store.get(job_id), clock())
     other.plan("sd2-depth", {"diffuse": 10.0})
     assert other.expected("diffuse") == pytest.approx(10 * old)
 
@@ -86,7 +87,7 @@ def test_a_stage_that_comes_back_for_each_look_counts_its_whole_time(ctx, monkey
     clock = Clock()
     monkeypatch.setattr(tasks.time, "monotonic", clock)
     job_id = _running_job(ctx.store, attempts=1, worker="w")
-    report = tasks._Reporter(ctx, ctx.store.get(job_id), clock())
+    report = reporting.Reporter(ctx, ctx.store.get(job_id), clock())
     report.plan("tiny", {"load": 1.0, "invert": 10.0, "bake": 2.0, "export": 1.0})
     report("invert", 0, 20)
     clock.t += 10.0
@@ -105,8 +106,8 @@ def test_a_stage_that_comes_back_for_each_look_counts_its_whole_time(ctx, monkey
     report("export", 0, 1)
     assert report.stage_seconds["invert"] == pytest.approx(20.0)
     stored = float(ctx.redis.hget(ctx.store.k_stage_rates("tiny"), "invert"))
-    old = tasks.DEFAULT_STAGE_RATES["invert"]
-    assert stored == pytest.approx(tasks.RATE_MEMORY * old + (1 - tasks.RATE_MEMORY) * 20.0 / 10.0)
+    old = reporting.DEFAULT_STAGE_RATES["invert"]
+    assert stored == pytest.approx(reporting.RATE_MEMORY * old + (1 - reporting.RATE_MEMORY) * 20.0 / 10.0)
 
 
 def test_default_quality_is_draft_for_tiny_unless_configured(ctx):
@@ -132,11 +133,10 @@ def test_progress_webhooks_are_sent_at_most_once_a_second_per_job(monkeypatch):
 
     import fakeredis
 
-    import worker.tasks as tasks
     from service.domain.store import JobStore, now
 
     sent = []
-    monkeypatch.setattr(tasks, "queue_delivery", lambda r, p, rec, event: sent.append((event, rec)))
+    monkeypatch.setattr(reporting, "queue_delivery", lambda r, p, rec, event: sent.append((event, rec)))
     store = JobStore(fakeredis.FakeRedis(), prefix="meshtex")
     rec = {
         "id": "job-1",
@@ -159,7 +159,7 @@ def test_progress_webhooks_are_sent_at_most_once_a_second_per_job(monkeypatch):
         settings = type("S", (), {"key_prefix": "meshtex"})()
 
     Ctx.store = store
-    report = tasks._Reporter(Ctx(), rec, time.monotonic())
+    report = reporting.Reporter(Ctx(), rec, time.monotonic())
     for step in range(1, 51):
         report("diffuse", step, step)  # a finished step is always written to the record and stream
     assert store.r.xlen(store.k_events("job-1")) == 51  # the stage and 50 progress events
