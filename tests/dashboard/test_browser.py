@@ -279,6 +279,15 @@ def test_cancel_a_running_job_from_its_page(page, mesh_file):
     page.click("#cancel")
     page.wait_for_selector("body[data-job-status=canceled]", timeout=60000)
     assert page.inner_text("#job-status") == "canceled"
+    # deleted from its page, the job's address says it is gone, with no live buttons
+    job_url = page.url
+    page.once("dialog", lambda d: d.accept())
+    page.click("#delete")
+    page.wait_for_selector("#jobs")
+    page.goto(job_url)
+    page.wait_for_selector("#job-gone")
+    assert "no longer exists" in page.inner_text("#job-gone")
+    assert page.locator("#cancel").count() == 0 and page.locator("#delete").count() == 0
     assert page.errors == []
 
 

@@ -365,7 +365,17 @@ function jobRow(job) {
 async function renderJob(view, jobId) {
   view.replaceChildren($("#tpl-job").content.cloneNode(true));
   let job;
-  try { job = await (await api(`/v1/jobs/${jobId}`)).json(); } catch (err) { notice(explain(err)); return; }
+  try { job = await (await api(`/v1/jobs/${jobId}`)).json(); } catch (err) {
+    if (err instanceof ApiError && err.status === 404) {  // deleted (or another key's): no live buttons
+      view.replaceChildren(el("section", { class: "panel", id: "job-gone" },
+        el("h2", {}, "No such job"),
+        el("p", {}, `Job ${jobId} no longer exists: it was deleted, or it belongs to another API key.`),
+        el("p", {}, el("a", { href: "#/" }, "\u2190 All jobs"))));
+      return;
+    }
+    notice(explain(err));
+    return;
+  }
   paintJob(job);
   $("#cancel").addEventListener("click", async () => {
     try { paintJob(await (await api(`/v1/jobs/${jobId}/cancel`, { method: "POST" })).json()); }
