@@ -18,7 +18,6 @@ import json
 from pathlib import Path
 
 import _common
-import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -39,7 +38,7 @@ def main() -> int:
     from engine.geometry.raster import GLContext, rasterize, rasterize_uv
     from engine.geometry.render import grid, render_textured
     from engine.io.export import png_bytes
-    from engine.io.samples import procedural_texture, torus
+    from engine.io.samples import two_reference_torus
     from engine.params import TextureParams
     from engine.pipeline.fill_plan import (
         candidate_cameras,
@@ -51,11 +50,7 @@ def main() -> int:
     from engine.pipeline.texture import texture_mesh
 
     glctx = GLContext.create()
-    shape = torus(segments=48, rings=24, texture_size=256)
-    a = shape.with_texture(procedural_texture(256, seed=0), "a")
-    orange = np.zeros((256, 256, 4), np.uint8)
-    orange[...] = (230, 120, 20, 255)
-    b = shape.with_texture(orange, "b")
+    a, b = two_reference_torus()
     base = dict(prompt="oracle", views=4, steps=8, resolution=192, texture_size=512, invert_steps=2)
     base.update(invert_texture_size=192, fill_candidates=32)
     alone = texture_mesh(

@@ -137,3 +137,16 @@ def rough_torus(faces: int, seed: int = 0, roughness: float = 0.005) -> Mesh:
     normal = v - ring_center
     normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-9)
     return replace(mesh, vertices=v + noise[:, None] * normal)
+
+
+FILL_ORANGE = (230, 120, 20)
+
+
+def two_reference_torus() -> tuple[Mesh, Mesh]:
+    """One torus with two references for the fill's oracle tests and figures: A the procedural texture
+    (what the main pass paints), B flat :data:`FILL_ORANGE` (what the fill paints)."""
+    shape = torus(segments=48, rings=24, texture_size=256)
+    a = shape.with_texture(procedural_texture(256, seed=0), "a")
+    orange = np.zeros((256, 256, 4), np.uint8)
+    orange[...] = (*FILL_ORANGE, 255)
+    return a, shape.with_texture(orange, "b")

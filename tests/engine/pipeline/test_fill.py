@@ -16,7 +16,13 @@ from engine.geometry.bake import fit_texture
 from engine.geometry.cameras import camera_from_direction, make_cameras
 from engine.geometry.raster import face_normals, rasterize, rasterize_uv
 from engine.io.mesh import load_mesh
-from engine.io.samples import box_with_marker_faces, procedural_texture, torus
+from engine.io.samples import (
+    FILL_ORANGE,
+    box_with_marker_faces,
+    procedural_texture,
+    torus,
+    two_reference_torus,
+)
 from engine.meshdata import Material, Mesh
 from engine.params import TextureParams, fill_cap, stage_work
 from engine.pipeline.fill_plan import (
@@ -353,11 +359,7 @@ def test_the_fill_paints_the_holes_and_leaves_what_the_main_views_painted(glctx)
     """Main pass A, fill B (the oracle's later reference): texels the main views painted, more than 4
     grid cells from any hole, are what the job without a fill gives (within 2/255), and the holes the
     fill views see are B."""
-    shape = torus(segments=48, rings=24, texture_size=256)
-    a = shape.with_texture(procedural_texture(256, seed=0), "a")
-    orange = np.zeros((256, 256, 4), np.uint8)
-    orange[..., :] = (230, 120, 20, 255)
-    b = shape.with_texture(orange, "b")
+    a, b = two_reference_torus()
     base = dict(prompt="oracle", views=4, steps=8, resolution=192, texture_size=512, invert_steps=2)
     base.update(invert_texture_size=192, fill_candidates=32)
     alone = texture_mesh(
@@ -372,7 +374,7 @@ def test_the_fill_paints_the_holes_and_leaves_what_the_main_views_painted(glctx)
     diff = (filled.texture - alone.texture).abs().amax(0)
     assert int(far.sum()) > 10_000
     assert float(diff[far].max()) <= 2 / 255, float(diff[far].max())
-    want = torch.tensor((230, 120, 20), dtype=torch.float32)[:, None] / 255
+    want = torch.tensor(FILL_ORANGE, dtype=torch.float32)[:, None] / 255
     assert int(painted.sum()) > 500
     assert float((filled.texture[:, painted] - want).abs().amax(0).mean()) < 0.1
 
