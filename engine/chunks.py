@@ -185,6 +185,10 @@ class MemoryBudget:
         self.observe()
         self.probe.settle()
 
+    def room(self) -> int:
+        """Bytes a stage without views to chunk may plan for now: a share of what is left under the limit."""
+        return max(0, int(ROOM_SHARE * (self.limit - self.probe.current())))
+
     def record(self, stage: str, **info) -> None:
         self.stages[stage] = {**self.stages.get(stage, {}), **info}
 

@@ -7,16 +7,13 @@ from __future__ import annotations
 import logging
 import time
 
-from engine.params import JOB_STAGES
+from engine.costs import DEFAULT_STAGE_RATES
 from service.domain.webhooks_sender import queue_delivery
 from worker.context import WorkerContext
 from worker.redis_retry import wait_for_redis
 
 log = logging.getLogger("meshtex.worker")
 
-# seconds per unit of engine.params.stage_work until a worker has measured its model (tiny on 2 CPU
-# cores); each finished stage updates its model's rates in Redis, shared by every worker
-DEFAULT_STAGE_RATES = dict(zip(JOB_STAGES, (0.5, 1.0, 0.0, 2.0, 0.5, 2.5, 0.5, 1.7, 1.0), strict=True))
 RATE_MEMORY = 0.5  # weight of the old rate in the moving average
 PROGRESS_WEBHOOK_EVERY_S = 1.0
 PROGRESS_EVERY_S = 0.25

@@ -363,7 +363,8 @@ def _execute(
 
 def _texture(ctx, rec, params, mesh, tmp: Path, report, should_cancel, step: str = "all"):
     from engine.backends.oracle import OracleBackend
-    from engine.params import TextureParams, stage_work
+    from engine.costs import stage_work
+    from engine.params import TextureParams
     from engine.pipeline.job import check_scheduler, run_texture_job, with_scheduler
     from engine.pipeline.prepare import prepare, save_prepared
 

@@ -169,6 +169,23 @@ def seam_figure_loop(mesh: Mesh, texture: torch.Tensor) -> float:
     return float((vals[:, :, 0] - vals[:, :, 1]).abs().mean())
 
 
+def laplacian_within(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """The graph Laplacian of a (C, T, T) texture over the 4-neighbour edges whose two texels are both
+    in ``mask`` (T, T), none across the texture's border: the fit's smoothness operator."""
+    import torch
+
+    out = torch.zeros_like(x)
+    edge = (mask[:-1] & mask[1:]).to(x.dtype)  # texel (r, c) and (r + 1, c)
+    d = (x[:, :-1] - x[:, 1:]) * edge
+    out[:, :-1] += d
+    out[:, 1:] -= d
+    edge = (mask[:, :-1] & mask[:, 1:]).to(x.dtype)  # texel (r, c) and (r, c + 1)
+    d = (x[:, :, :-1] - x[:, :, 1:]) * edge
+    out[:, :, :-1] += d
+    out[:, :, 1:] -= d
+    return out
+
+
 def fit_texture_cg(
     images: torch.Tensor,
     uv: torch.Tensor,
@@ -180,11 +197,12 @@ def fit_texture_cg(
     smoothness: float = 1e-3,
     dilate_px: int = 8,
 ) -> BakeResult:
-    """:func:`engine.geometry.bake.fit_texture` as plain conjugate gradients, gathering and splatting
-    every sample point in each iteration (the fit before its normal matrix and preconditioner)."""
+    """:func:`engine.geometry.bake.fit_texture` as plain conjugate gradients over the whole texture,
+    gathering and splatting every sample point in each iteration, with the smoothness term between
+    texels that some pixel's taps touch (the others are filled by push-pull afterwards)."""
     import torch
 
-    from engine.geometry.bake import BakeResult, dilate_gutters, laplacian, push_pull_fill
+    from engine.geometry.bake import BakeResult, dilate_gutters, push_pull_fill
     from engine.geometry.project import gather, splat, taps, weighted_pixels
 
     if not 1 <= size <= 8192:
@@ -197,6 +215,9 @@ def fit_texture_cg(
     pw = pw.float()
     wsum = splat(pw[None], t).reshape(size, size)
     observed = wsum > 1e-6
+    touched = torch.zeros(size * size, dtype=torch.bool)
+    touched[t.index.reshape(-1)] = True
+    touched = touched.reshape(size, size)
     rhs = splat(values * pw, t).reshape(c, size, size)
     # Start from the back-projected average, filled, so unobserved texels begin somewhere sensible.
     x = torch.where(observed, rhs / wsum.clamp_min(1e-6), 0.0)
@@ -205,7 +226,7 @@ def fit_texture_cg(
 
     def normal_op(z: torch.Tensor) -> torch.Tensor:
         sampled = gather(z, t) * pw
-        return splat(sampled, t).reshape(c, size, size) + lam * laplacian(z)
+        return splat(sampled, t).reshape(c, size, size) + lam * laplacian_within(z, touched)
 
     r = rhs - normal_op(x)
     p = r.clone()
@@ -227,3 +248,21 @@ def fit_texture_cg(
     if chart_mask is not None:
         x = dilate_gutters(x, chart_mask, dilate_px)
     return BakeResult(x.clamp(0.0, 1.0), observed, residual)
+
+
+def dilate_gutters_conv(texture: torch.Tensor, chart_mask: torch.Tensor, pixels: int = 8) -> torch.Tensor:
+    """:func:`engine.geometry.bake.dilate_gutters` as dense 3 x 3 convolutions over the whole texture,
+    ring by ring."""
+    import torch
+    import torch.nn.functional as F
+
+    filled = chart_mask.clone()
+    out = torch.where(filled[None], texture, 0.0)
+    kernel = torch.ones(1, 1, 3, 3, dtype=texture.dtype)
+    for _ in range(pixels):
+        count = F.conv2d(F.pad(filled.to(texture.dtype)[None, None], (1, 1, 1, 1)), kernel)[0, 0]
+        ring = (~filled) & (count > 0)
+        summed = F.conv2d(F.pad(out[:, None], (1, 1, 1, 1)), kernel)[:, 0]
+        out = torch.where(ring[None], summed / count.clamp_min(1), out)
+        filled = filled | ring
+    return torch.where(filled[None], out, texture)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import io
 import os
+import weakref
 import zipfile
 from pathlib import Path
 
@@ -27,12 +28,34 @@ def texture_image(texture: torch.Tensor | np.ndarray) -> np.ndarray:
     return np.asarray(texture, np.uint8)[..., :3]
 
 
+PNG_LEVEL = 3  # zlib level: 2.5x faster than PIL's 6 on a 4096² texture, 15 % larger (benchmarks §22)
+
+
 def png_bytes(image: np.ndarray) -> bytes:
     from PIL import Image
 
     buf = io.BytesIO()
-    Image.fromarray(np.asarray(image, np.uint8)).save(buf, format="PNG", optimize=False)
+    Image.fromarray(np.asarray(image, np.uint8)).save(buf, format="PNG", compress_level=PNG_LEVEL)
     return buf.getvalue()
+
+
+ENCODED: dict[int, tuple[int, bytes]] = {}  # id of a texture tensor -> (its version, its PNG)
+
+
+def texture_png(texture: torch.Tensor | np.ndarray) -> bytes:
+    """The PNG of a (3, T, T) texture, encoded once however many outputs (GLB, zip, PNG, USDZ) hold
+    the same tensor; the entry goes with the tensor."""
+    if not isinstance(texture, torch.Tensor):
+        return png_bytes(texture_image(texture))
+    key, version = id(texture), texture._version
+    hit = ENCODED.get(key)
+    if hit is not None and hit[0] == version:
+        return hit[1]
+    data = png_bytes(texture_image(texture))
+    if hit is None:
+        weakref.finalize(texture, ENCODED.pop, key, None)
+    ENCODED[key] = (version, data)
+    return data
 
 
 def atomic_write(path: str | os.PathLike[str], data: bytes) -> None:
@@ -196,8 +219,8 @@ def obj_zip_bytes(
         zf.writestr(f"{stem}.obj", obj)
         for name, text in mtls.items():
             zf.writestr(name, text)
-        for name, image in images.items():
-            zf.writestr(name, png_bytes(texture_image(image)))
+        for name, image in images.items():  # a PNG is compressed already
+            zf.writestr(name, texture_png(image), compress_type=zipfile.ZIP_STORED)
         for name, data in files.items():
             zf.writestr(name, data)
     return buf.getvalue()
@@ -502,7 +525,7 @@ def _appenders(doc: dict, out: bytearray):
     sampler = len(samplers) - 1
 
     def add_texture(texture, name: str) -> int:
-        view = append(png_bytes(texture_image(texture)))
+        view = append(texture_png(texture))
         listed("images").append({"bufferView": view, "mimeType": "image/png", "name": name})
         listed("textures").append({"sampler": sampler, "source": len(doc["images"]) - 1})
         return len(doc["textures"]) - 1

@@ -51,7 +51,7 @@ class _Writer:
     def texture_file(self, texture, material: str | None = None) -> str:
         """The packaged file of ``texture``, named by :func:`engine.params.texture_name` after the
         look being written and ``material`` (None: the look's atlas)."""
-        from engine.io.export import png_bytes, texture_image
+        from engine.io.export import texture_png
         from engine.params import texture_name
 
         if id(texture) in self.written:  # a texture several materials share is packaged once
@@ -59,7 +59,7 @@ class _Writer:
         name = texture_name(self.look or None, material)
         if name in self.images:  # two materials whose names reduce alike
             name = name.removesuffix(".png") + f"_{len(self.images)}.png"
-        (self.tmp / name).write_bytes(png_bytes(texture_image(texture)))
+        (self.tmp / name).write_bytes(texture_png(texture))
         self.images.append(name)
         self.written[id(texture)] = f"./{name}"  # anchored to the layer (a bare name is a search path)
         return self.written[id(texture)]

@@ -13,7 +13,7 @@ import torch.nn.functional as F
 
 from engine.backends.base import DiffusionBackend
 from engine.chunks import MemoryBudget
-from engine.geometry.bake import fit_texture
+from engine.geometry.bake import BakeResult, fit_texture
 from engine.geometry.cameras import Camera
 from engine.geometry.project import psnr, sample_texture
 from engine.geometry.raster import GLContext, rasterize, rasterize_uv
@@ -72,10 +72,19 @@ def bake_look(
         all_views = torch.cat([views, fill.views.to(views.device)])
         all_uv, all_w = torch.cat([img_buf.uv, fill.uv]), torch.cat([img_w, fill.weights])
 
-    # 7. bake the decoded views (and the fill views) into the output texture (on the backend's device)
-    report("bake", 0, 1)
+    # 7. bake the decoded views (and the fill views) into the output texture (on the backend's device),
+    # within the memory budget, with progress through each fit
+    base = memory.begin_measure()
+    steps = FitSteps(report, fits=(2 if fill.cameras else 1) + (scene_fits(scene_uv) if scene_uv else 0))
     texture, observed = fit_keeping_main(
-        all_views, all_uv.to(device), all_w.to(device), params.texture_size, charts.to(device), len(cameras)
+        all_views,
+        all_uv.to(device),
+        all_w.to(device),
+        params.texture_size,
+        charts.to(device),
+        len(cameras),
+        memory=memory,
+        steps=steps,
     )
     texture, observed = texture.cpu(), observed.cpu()
     # a glTF scene also gets its textures in its output UVs: per material, and the shared atlas
@@ -92,7 +101,10 @@ def bake_look(
             fallback=texture,
             chosen=geo.selection.chosen,
             main=len(cameras),
+            memory=memory,
+            steps=steps,
         )
+    memory.record("bake", peak_above_start_bytes=memory.end_measure(base))
     views = views.cpu()
 
     reproj = sample_texture(texture, img_buf.uv)
@@ -150,6 +162,8 @@ def bake_scene(
     fallback: torch.Tensor,
     chosen: frozenset[int] | set[int] | None = None,
     main: int | None = None,
+    memory: MemoryBudget | None = None,
+    steps: FitSteps | None = None,
 ) -> tuple[dict[int, torch.Tensor], torch.Tensor | None, list[dict]]:
     """The textures of a glTF scene or a multi-material OBJ, baked from the decoded views (N, 3, H, W)
     in its output UVs (``plan``): one per material (glTF material, or OBJ slot) for the faces that keep
@@ -177,7 +191,7 @@ def bake_scene(
         w = weights * pick.to(weights.dtype)
         charts = rasterize_uv(glctx, uv, corners[faces], size).mask
         tex, observed = fit_keeping_main(
-            views, buf.uv.to(device), w.to(device), size, charts.to(device), main
+            views, buf.uv.to(device), w.to(device), size, charts.to(device), main, memory=memory, steps=steps
         )
         observed, tex = observed.cpu() & charts, tex.cpu()
         if not observed.any():
@@ -247,6 +261,9 @@ def fit_keeping_main(
     size: int,
     charts: torch.Tensor,
     main: int | None,
+    *,
+    memory: MemoryBudget | None = None,
+    steps: FitSteps | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The bake of N views (N, 3, H, W) at their uv (N, H, W, 2) and weights (N, H, W) into a (3, S, S)
     texture, where the views from ``main`` on are fill views: the texels no fill view paints, beyond
@@ -254,18 +271,71 @@ def fit_keeping_main(
     alone; those nearer take the bake of all of them. A fill view's weights are 0 on what the main
     views saw, but the fit couples texels (its smoothness, the push-pull of what no pixel lands on), so
     without this the fill would still move texels far from any hole. Returns the texture and the (S, S)
-    bool observed texels."""
-    joint = fit_texture(views, uv, weights, size, chart_mask=charts)
+    bool observed texels. ``memory``: the budget each fit keeps to; ``steps``: their progress."""
+
+    def fit(n: int | None) -> BakeResult:
+        room = memory.room() if memory is not None else None
+        if memory is not None:
+            memory.settle()
+        result = fit_texture(
+            views[:n],
+            uv[:n],
+            weights[:n],
+            size,
+            chart_mask=charts,
+            room=room,
+            progress=steps.next_fit() if steps is not None else None,
+        )
+        if memory is not None:
+            memory.record(
+                "bake",
+                texture_size=size,
+                room_bytes=room,
+                view_chunk=result.view_chunk,
+                row_chunk=result.row_chunk,
+                touched_texels=max(result.touched, memory.stages.get("bake", {}).get("touched_texels", 0)),
+            )
+        return result
+
+    joint = fit(None)
     if main is None or main >= len(views) or not bool((weights[main:] > 0).any()):
         return joint.texture, joint.observed
-    alone = fit_texture(views[:main], uv[:main], weights[:main], size, chart_mask=charts)
+    alone = fit(main)
     grid = grid_size(size, views.shape[-1])
     painted = seen_by(grid_weights(uv[main:].cpu(), weights[main:].cpu(), grid)).reshape(1, 1, grid, grid)
     m = KEEP_MARGIN_CELLS  # the joint fit a little beyond what the fill paints, where it couples most
     painted = F.max_pool2d(painted.float(), 2 * m + 1, 1, m)[0] > 0
     keep = 1.0 - soft_mask(painted, radius=0.5)
     keep = F.interpolate(keep, size=(size, size), mode="bilinear", align_corners=False)[0].to(joint.texture)
-    return keep * alone.texture + (1.0 - keep) * joint.texture, joint.observed
+    # keep * alone + (1 - keep) * joint, in place: no more full-size textures than the two fits
+    blended = joint.texture.sub_(alone.texture).mul_(keep.neg_().add_(1.0)).add_(alone.texture)
+    return blended, joint.observed
+
+
+class FitSteps:
+    """The bake's progress over its fits (the look's texture, its main views alone, a scene's
+    materials): each fit reports its own (done, total), shown as a share of ``fits`` slots. A scene
+    may run more fits than planned; the slots then grow (the job's fraction never goes back)."""
+
+    def __init__(self, report: Progress, fits: int) -> None:
+        self.report, self.fits, self.started = report, max(1, fits), 0
+        report("bake", 0, 100 * self.fits)
+
+    def next_fit(self) -> Callable[[int, int], None]:
+        k = self.started
+        self.started += 1
+        self.fits = max(self.fits, self.started)
+
+        def progress(done: int, total: int) -> None:
+            self.report("bake", 100 * k + (100 * done) // max(1, total), 100 * self.fits)
+
+        return progress
+
+
+def scene_fits(plan: SceneUV) -> int:
+    """The fits a scene's bake plans: one for the atlas and about one a material that keeps its UVs."""
+    targets = set(np.unique(plan.face_target).tolist()) - {UNTEXTURED}
+    return max(1, len(targets))
 
 
 def material_sources(

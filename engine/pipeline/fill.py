@@ -16,16 +16,13 @@ import torch.nn.functional as F
 
 from engine.backends.base import DiffusionBackend, depth_condition
 from engine.chunks import Chunker, MemoryBudget
+from engine.costs import fill_cap
 from engine.geometry.bake import fit_texture
 from engine.geometry.cameras import Camera
 from engine.geometry.project import gather, sample_texture, splat, taps, view_weights
 from engine.geometry.raster import GBuffers, GLContext, rasterize, rasterize_uv
 from engine.meshdata import Mesh
-from engine.params import (
-    LookSpec,
-    TextureParams,
-    fill_cap,
-)
+from engine.params import LookSpec, TextureParams
 from engine.pipeline.diffusion import (
     CancelCheck,
     KnownPixels,

@@ -105,7 +105,7 @@ def write_outputs(
         obj_zip_bytes,
         png_bytes,
         scene_glb_bytes,
-        texture_image,
+        texture_png,
         variants_glb_bytes,
     )
 
@@ -145,11 +145,11 @@ def write_outputs(
         )
     written += [OUTPUT_ARTIFACTS[f] for f in OUTPUT_FORMATS if f in formats and f not in ("png", "usdz")]
     if "png" in formats and not looks:
-        atomic_write(out / "texture.png", png_bytes(texture_image(result.texture)))
+        atomic_write(out / "texture.png", texture_png(result.texture))
         written.append(OUTPUT_ARTIFACTS["png"])
     elif "png" in formats:  # a job with variants: each look's texture, named by the look (none twice)
         for v in looks:
-            atomic_write(out / variant_texture_name(v.name), png_bytes(texture_image(v.texture)))
+            atomic_write(out / variant_texture_name(v.name), texture_png(v.texture))
             written.append(variant_texture_name(v.name))
     if "usdz" in formats:
         from engine.io.usdz import usdz_bytes

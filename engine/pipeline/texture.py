@@ -16,6 +16,7 @@ import torch
 
 from engine.backends.base import DiffusionBackend, depth_condition
 from engine.chunks import MemoryBudget
+from engine.costs import fill_cap
 from engine.errors import ParamError
 from engine.geometry.cameras import Camera, make_cameras
 from engine.geometry.project import view_weights
@@ -23,12 +24,7 @@ from engine.geometry.raster import GBuffers, GLContext, rasterize, rasterize_uv
 from engine.geometry.scene_uv import SceneUV
 from engine.geometry.uv import UVReport
 from engine.meshdata import Mesh
-from engine.params import (
-    JOB_STAGES,
-    LookSpec,
-    TextureParams,
-    fill_cap,
-)
+from engine.params import JOB_STAGES, LookSpec, TextureParams
 from engine.pipeline.bake import LookOutcome, bake_look
 from engine.pipeline.diffusion import CancelCheck, Progress, multiview_diffusion
 from engine.pipeline.fill import FillOutcome, fill_look, fill_looks

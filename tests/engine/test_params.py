@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import pytest
 
+from engine.costs import stage_work
 from engine.errors import ParamError
-from engine.params import PRESET_FIELDS, PRESETS, TextureParams, stage_work
+from engine.params import PRESET_FIELDS, PRESETS, TextureParams
 
 
 def test_standard_is_the_papers_defaults():
@@ -56,3 +57,4 @@ def test_a_bad_value_is_a_param_error_naming_the_field_and_the_value():
         TextureParams(prompt="x", camera_layout="list")
     with pytest.raises(ParamError, match="colour"):
         TextureParams(prompt="x", colour="red")
+

@@ -64,19 +64,69 @@ def _case(glctx, size: int = 96):
     return views, gb, w, charts
 
 
-def test_the_normal_matrix_is_the_gather_splat_operator():
-    from engine.geometry.bake import laplacian, normal_matrix
+def test_the_seen_system_is_the_gather_splat_operator_over_the_touched_texels():
+    from engine.geometry.bake_system import seen_system
     from engine.geometry.project import gather, splat, taps
+    from engine.geometry.reference import laplacian_within
 
     rng = torch.Generator().manual_seed(0)
-    size, lam = 17, 0.3  # odd, so that wrapping at the borders shows
-    puv = torch.rand(500, 2, generator=rng) * 1.4 - 0.2  # some points outside [0, 1]: wrapped
-    pw = torch.rand(500, generator=rng)
+    size = 17  # odd, so that wrapping at the borders shows
+    puv = torch.rand(1, 1, 500, 2, generator=rng) * 1.4 - 0.2  # some points outside [0, 1]: wrapped
+    pw = torch.rand(1, 1, 500, generator=rng) + 0.01
+    image = torch.rand(1, 3, 1, 500, generator=rng)
     z = torch.rand(3, size, size, generator=rng)
-    t = taps(puv, size)
-    want = splat(gather(z, t) * pw, t).reshape(3, size, size) + lam * laplacian(z)
-    got = (normal_matrix(puv, pw, size, lam) @ z.reshape(3, -1).T.contiguous()).T.reshape(3, size, size)
-    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+    # two chunks of views: the moments of each are merged
+    system = seen_system(torch.cat([image, image]), torch.cat([puv, puv]), torch.cat([pw, pw]), size, 0.3, 1)
+    t = taps(puv.reshape(-1, 2), size)
+    touched = torch.zeros(size * size, dtype=torch.bool)
+    touched[t.index.reshape(-1)] = True
+    assert torch.equal(system.texels, torch.nonzero(touched)[:, 0])
+    assert len(system.texels) < size * size  # not every texel: the system is smaller than the texture
+    touched = touched.reshape(size, size)
+    p2 = torch.cat([pw.reshape(-1)] * 2)
+    t2 = taps(torch.cat([puv.reshape(-1, 2)] * 2), size)
+    want = splat(gather(z, t2) * p2, t2).reshape(3, size, size) + system.lam * laplacian_within(z, touched)
+    want = want.reshape(3, -1)[:, system.texels].T
+    zs = z.reshape(3, -1)[:, system.texels].T.contiguous()
+    torch.testing.assert_close(system.csr() @ zs, want, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(system.gather_product(zs), want, rtol=1e-5, atol=1e-5)
+    values = torch.cat([image.reshape(3, -1)] * 2, 1)
+    rhs = splat(values * p2, t2)[:, system.texels].T
+    torch.testing.assert_close(system.rhs, rhs, rtol=1e-5, atol=1e-5)
+
+
+def test_the_fill_and_the_dilation_in_bands_are_the_one_pass():
+    from engine.geometry.bake import dilate_in_place, fill_in_place
+    from engine.geometry.reference import dilate_gutters_conv
+
+    rng = torch.Generator().manual_seed(1)
+    for size in (37, 64):  # odd: the pyramid's padding; even
+        tex = torch.rand(3, size, size, generator=rng)
+        known = torch.rand(size, size, generator=rng) > 0.9
+        whole = fill_in_place(tex.clone(), known)
+        for rows in (2, 6, 16):
+            torch.testing.assert_close(fill_in_place(tex.clone(), known, rows), whole, rtol=0, atol=1e-6)
+        chart = torch.rand(size, size, generator=rng) > 0.7
+        chart[: size // 2] = False  # a wide gutter above: its rings are thin (the sparse path)
+        whole = dilate_in_place(tex.clone(), chart, 4)
+        torch.testing.assert_close(whole, dilate_gutters_conv(tex, chart, 4), rtol=0, atol=1e-6)
+        for rows in (2, 6, 16):
+            torch.testing.assert_close(dilate_in_place(tex.clone(), chart, 4, rows), whole, rtol=0, atol=1e-6)
+
+
+def test_a_bake_under_a_small_room_is_the_same_bake_in_chunks(glctx):
+    views, gb, w, charts = _case(glctx)
+    whole = fit_texture(views, gb.uv, w, 96, chart_mask=charts)
+    steps: list[tuple[int, int]] = []
+    small = fit_texture(
+        views, gb.uv, w, 96, chart_mask=charts, room=400_000, progress=lambda d, t: steps.append((d, t))
+    )
+    assert small.view_chunk < len(views) and small.row_chunk < 96  # it did split the work
+    torch.testing.assert_close(small.texture, whole.texture, rtol=0, atol=1e-4)
+    assert torch.equal(small.observed, whole.observed)
+    # progress within the stage: steps that only go forward, ending at the total
+    done = [d for d, _ in steps]
+    assert len(steps) > 10 and done == sorted(done) and steps[-1][0] == steps[-1][1]
 
 
 def test_the_preconditioned_fit_matches_plain_cg(glctx):

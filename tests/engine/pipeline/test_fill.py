@@ -12,6 +12,7 @@ from PIL import Image
 
 from engine.backends.oracle import OracleBackend
 from engine.backends.tiny import load_tiny
+from engine.costs import fill_cap, stage_work
 from engine.geometry.bake import fit_texture
 from engine.geometry.cameras import camera_from_direction, make_cameras
 from engine.geometry.raster import face_normals, rasterize, rasterize_uv
@@ -24,7 +25,7 @@ from engine.io.samples import (
     two_reference_torus,
 )
 from engine.meshdata import Material, Mesh
-from engine.params import TextureParams, fill_cap, stage_work
+from engine.params import TextureParams
 from engine.pipeline.fill_plan import (
     candidate_cameras,
     chart_cells,

@@ -148,7 +148,11 @@ def test_outputs_and_manifest(glctx, tiny, donut, tmp_path):
     memory = saved["memory"]  # the budget, each stage's chunk and measured cost, the job's peak
     assert memory["budget_bytes"] > 0 and memory["peak_bytes"] > 0
     assert {"unet", "decode", "invert", "spread"} <= set(memory["stages"])
-    assert all(stage["chunk"] >= 1 for stage in memory["stages"].values())
+    views = {name: stage for name, stage in memory["stages"].items() if name != "bake"}
+    assert all(stage["chunk"] >= 1 for stage in views.values())
+    bake = memory["stages"]["bake"]  # the bake follows the budget too: its chunks and what it took
+    assert bake["view_chunk"] >= 1 and bake["row_chunk"] >= 16 and bake["touched_texels"] > 0
+    assert 0 < bake["peak_above_start_bytes"] <= memory["budget_bytes"]
     assert manifest["latent_texture_size"] == result.latent_texture_size
     metrics = json.loads((tmp_path / "metrics.json").read_text())
     assert {"coverage", "cross_view_spread", "seam", "reprojection_psnr_db"} <= set(metrics)

@@ -295,7 +295,7 @@ def test_bad_variants_are_refused_with_the_field_named():
         TextureParams(prompt="x", materials=[])
     assert TextureParams(variants=["wood=a wooden crate"]).look_specs()[0].prompt == "a wooden crate"
     # the ETA plans every look's model work and the geometry once
-    from engine.params import stage_work
+    from engine.costs import stage_work
 
     one, three = stage_work(TextureParams(prompt="x")), stage_work(TextureParams(variants=LOOKS))
     assert three["diffuse"] == 3 * one["diffuse"] and three["uv"] == one["uv"]

@@ -1,0 +1,128 @@
+"""The cost model of a job, from its parameters alone (no torch: the API, the CLI and the worker
+share it): each stage's units of work for the progress fraction and ETA, the seconds a unit takes
+until a worker has measured its model, the bake's memory, and advice when a texture is finer than
+the job's views can resolve."""
+
+from __future__ import annotations
+
+import math
+
+from engine.params import BOUNDS, JOB_STAGES, TextureParams
+
+# seconds per unit of :func:`stage_work` until a worker has measured its model (tiny on 2 CPU cores);
+# each finished stage updates its model's rates in Redis, shared by every worker
+DEFAULT_STAGE_RATES = dict(zip(JOB_STAGES, (0.5, 1.0, 0.0, 2.0, 0.5, 2.5, 0.5, 0.6, 0.25), strict=True))
+
+# bytes the bake's assembly takes per sample point (its moments row and the per-point temporaries),
+# its system per touched texel (9 values and int32 columns, C = 3 right-hand side and 5 CG vectors,
+# ids), and a band of the texture-sized passes per texel and channel (engine.geometry.bake)
+BAKE_POINT_BYTES = 4 * (9 + 4 + 4 * 3) + 64
+BAKE_TEXEL_BYTES = 9 * (4 + 4) + 6 * 3 * 4 + 40
+BAKE_ROW_BYTES = 40
+
+SURFACE_SHARE = 0.35  # of a view's pixels that show the mesh, typically (measured: 0.2 to 0.4)
+UV_SHARE = 0.6  # of a texture's texels inside its UV charts, typically
+TEXELS_PER_PIXEL_WARN = 4.0  # a texture this much finer (in area) than the views: most texels unseen
+
+
+def fill_cap(p: TextureParams) -> int:
+    """The most fill views a job may add: ``fill_views``, or "auto": as many as the job's views (the
+    UNet work of at most one diffusion pass; the picking stops earlier at ``fill_target``)."""
+    if p.fill_views == "auto":
+        views = len(p.angles) if p.camera_layout == "list" and p.angles else int(p.views)
+        return min(views, int(BOUNDS["fill_views"][1]))
+    return int(p.fill_views or 0)
+
+
+def fill_work(p: TextureParams, looks: int = 1) -> float:
+    """The fill stage's units: the visibility rasterization of the candidates (once: geometry), then,
+    for each of ``looks``, at most :func:`fill_cap` views through every step and two decodes (0 when
+    the fill is off)."""
+    cap = fill_cap(p)
+    if cap == 0:
+        return 0.0
+    mp = p.resolution * p.resolution / 1e6
+    return 0.1 * (p.fill_candidates + p.views) * mp + looks * cap * (p.steps + 2) * mp
+
+
+def stage_work(p: TextureParams) -> dict[str, float]:
+    """Units of work of each stage of a texturing job, in pipeline order, for a whole-job progress
+    fraction and ETA: megapixels each stage pushes through its model or kernels (a worker learns each
+    stage's seconds per unit for its model)."""
+    mp = p.resolution * p.resolution / 1e6
+    texture = (p.texture_size / 1024) ** 2
+    looks = len(p.look_specs())  # the geometry stages run once, the model's stages once per look
+    inversion = (p.invert_steps if p.invert else 0) * p.views * mp
+    work = {
+        "load": 1.0,
+        "uv": 1.0,
+        "cameras": 0.0,
+        # with materials, the kept parts' views are encoded here too
+        "rasterize": p.views * mp * (2 if p.materials is not None else 1),
+        "diffuse": looks * p.steps * p.views * mp,
+        "invert": looks * (inversion + 2 * p.views * mp),  # the decodes before and after
+        "fill": fill_work(p, looks),
+        "bake": looks * (p.views * mp + texture),
+        "export": 1.0 + looks * texture,
+    }
+    assert tuple(work) == JOB_STAGES
+    return work
+
+
+def bake_bytes(views: int, pixels: int, size: int, channels: int = 3) -> int:
+    """An upper bound of one bake's memory with everything at once: every pixel a point touching 4
+    texels of its own (at most T*T), the texture with its masks, and one full band."""
+    points = views * pixels
+    touched = min(size * size, 4 * points)
+    return (
+        points * BAKE_POINT_BYTES
+        + touched * BAKE_TEXEL_BYTES
+        + size * size * (4 * channels * 2 + BAKE_ROW_BYTES * channels)
+    )
+
+
+def texels_per_pixel(p: TextureParams) -> float:
+    """Texels inside the charts per view pixel that shows the mesh, typically (1 or less: the views
+    resolve the texture; well above: most texels are filled between the pixels, not seen)."""
+    pixels = int(p.views) * p.resolution * p.resolution * SURFACE_SHARE
+    return p.texture_size**2 * UV_SHARE / max(1.0, pixels)
+
+
+def texture_size_advice(p: TextureParams, rates: dict[str, float] | None = None) -> dict | None:
+    """A warning when ``texture_size`` is far finer than the job's views can resolve (None when it
+    is not): the size that holds the same detail, and what the larger one costs in the bake and the
+    export (seconds at ``rates``, the model's measured seconds per unit, or the defaults; bytes)."""
+    ratio = texels_per_pixel(p)
+    if ratio <= TEXELS_PER_PIXEL_WARN:
+        return None
+    low = int(BOUNDS["texture_size"][0])
+    fits = math.sqrt(TEXELS_PER_PIXEL_WARN * p.texture_size**2 / ratio)
+    suggested = max(low, 2 ** int(math.floor(math.log2(max(1.0, fits)))))
+    rates = {**DEFAULT_STAGE_RATES, **(rates or {})}
+    looks = len(p.look_specs())
+
+    def cost(size: int) -> float:
+        work = stage_work(p.model_copy(update={"texture_size": size}))
+        return work["bake"] * rates["bake"] + work["export"] * rates["export"]
+
+    pixels = p.resolution * p.resolution
+    fill = fill_cap(p)
+    memory = bake_bytes(int(p.views) + fill, pixels, p.texture_size)
+    seconds, fewer = cost(p.texture_size), cost(suggested)
+    return {
+        "code": "texture_size_beyond_views",
+        "message": (
+            f"texture_size {p.texture_size} is about {math.sqrt(ratio):.1f} times finer (per side) than "
+            f"{p.views} views at {p.resolution} px resolve: most of its texels are filled between the "
+            f"pixels, not seen. {suggested} holds the same detail; {p.texture_size} adds about "
+            f"{max(0.0, seconds - fewer):.0f} s to the bake and export ({seconds:.0f} s against "
+            f"{fewer:.0f} s{' for ' + str(looks) + ' looks' if looks > 1 else ''}) and takes up to "
+            f"{memory / 2**30:.1f} GiB in the bake. Raise views or resolution for detail."
+        ),
+        "texture_size": p.texture_size,
+        "suggested_texture_size": suggested,
+        "texels_per_pixel": round(ratio, 2),
+        "bake_and_export_seconds": round(seconds, 1),
+        "suggested_bake_and_export_seconds": round(fewer, 1),
+        "bake_bytes": memory,
+    }
