@@ -362,6 +362,81 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/JobPublic'
+  /v1/inspect:
+    post:
+      summary: What a mesh file holds (its materials), read under the upload limits;
+        no job is made
+      operationId: inspect_mesh_v1_inspect_post
+      requestBody:
+        content:
+          multipart/form-data:
+            schema:
+              properties:
+                file:
+                  type: string
+                  format: binary
+                  description: a mesh, as POST /v1/jobs takes it, within the same
+                    limits
+              type: object
+              required:
+              - file
+            encoding:
+              file:
+                contentType: model/gltf-binary, model/gltf+json, model/obj, model/stl,
+                  model/x-ply, model/x-off, application/zip
+        required: true
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/MeshInspection'
+        4XX:
+          description: problem+json with a stable code
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: Redis or the object store is unavailable; see Retry-After
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '400':
+          description: not a multipart body, or a form this operation does not take
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '413':
+          description: 'the upload is over a limit: bytes, faces or placed parts'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '415':
+          description: the file is not a mesh this service reads
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '422':
+          description: the file cannot be read as a mesh
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '429':
+          description: rate limit or uploads in validation; see Retry-After
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+      security:
+      - bearer: []
+      - apiKey: []
   /v1/jobs/{job_id}/artifacts/{name}:
     head:
       summary: 'An artifact''s size, ETag and type: the headers of its GET, no body'
@@ -731,6 +806,13 @@ components:
           - type: string
           - type: 'null'
           title: Input Name
+        warnings:
+          items:
+            $ref: '#/components/schemas/JobWarning'
+          type: array
+          title: Warnings
+          description: what the owner should know about the request
+          default: []
         error:
           anyOf:
           - $ref: '#/components/schemas/JobErrorInfo'
@@ -793,6 +875,95 @@ components:
       - created_at
       - params
       title: JobPublic
+    JobWarning:
+      properties:
+        code:
+          type: string
+          title: Code
+          description: 'stable: texture_size_beyond_views'
+        message:
+          type: string
+          title: Message
+        texture_size:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Texture Size
+        suggested_texture_size:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Suggested Texture Size
+        texels_per_pixel:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Texels Per Pixel
+        bake_and_export_seconds:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Bake And Export Seconds
+          description: estimated, at the model's measured rates
+        suggested_bake_and_export_seconds:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Suggested Bake And Export Seconds
+        bake_bytes:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Bake Bytes
+          description: the bake's memory, typically (estimated)
+      type: object
+      required:
+      - code
+      - message
+      title: JobWarning
+      description: Something about an accepted job that its owner should know before
+        it runs (it still runs).
+    MaterialInfo:
+      properties:
+        index:
+          type: integer
+          title: Index
+          description: the material's place in the file (an OBJ's usemtl slot, a glTF
+            material)
+        name:
+          type: string
+          title: Name
+          description: its name in the file, as the materials parameter takes it
+      type: object
+      required:
+      - index
+      - name
+      title: MaterialInfo
+    MeshInspection:
+      properties:
+        input_name:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Input Name
+        size_bytes:
+          type: integer
+          title: Size Bytes
+        materials:
+          anyOf:
+          - items:
+              $ref: '#/components/schemas/MaterialInfo'
+            type: array
+          - type: 'null'
+          title: Materials
+          description: 'the file''s materials, in its order (null: the reader could
+            not list them)'
+      type: object
+      required:
+      - size_bytes
+      - materials
+      title: MeshInspection
+      description: What an uploaded mesh holds, for a form to offer before it submits.
     ModelInfo:
       properties:
         name:

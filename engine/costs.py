@@ -70,14 +70,14 @@ def stage_work(p: TextureParams) -> dict[str, float]:
 
 
 def bake_bytes(views: int, pixels: int, size: int, channels: int = 3) -> int:
-    """An upper bound of one bake's memory with everything at once: every pixel a point touching 4
-    texels of its own (at most T*T), the texture with its masks, and one full band."""
-    points = views * pixels
-    touched = min(size * size, 4 * points)
+    """One bake's memory, typically, with everything at once: the pixels that show the mesh as points
+    touching 4 texels each (at most the charts'), the texture with its masks, and one full band."""
+    points = int(views * pixels * SURFACE_SHARE)
+    touched = min(int(size * size * UV_SHARE), 4 * points)
     return (
         points * BAKE_POINT_BYTES
         + touched * BAKE_TEXEL_BYTES
-        + size * size * (4 * channels * 2 + BAKE_ROW_BYTES * channels)
+        + size * size * (4 * channels + 2 + BAKE_ROW_BYTES * channels)
     )
 
 
@@ -116,7 +116,7 @@ def texture_size_advice(p: TextureParams, rates: dict[str, float] | None = None)
             f"{p.views} views at {p.resolution} px resolve: most of its texels are filled between the "
             f"pixels, not seen. {suggested} holds the same detail; {p.texture_size} adds about "
             f"{max(0.0, seconds - fewer):.0f} s to the bake and export ({seconds:.0f} s against "
-            f"{fewer:.0f} s{' for ' + str(looks) + ' looks' if looks > 1 else ''}) and takes up to "
+            f"{fewer:.0f} s{' for ' + str(looks) + ' looks' if looks > 1 else ''}) and takes about "
             f"{memory / 2**30:.1f} GiB in the bake. Raise views or resolution for detail."
         ),
         "texture_size": p.texture_size,

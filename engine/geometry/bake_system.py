@@ -147,20 +147,20 @@ def seen_system(
             edge = (ok & found[:, OFFSETS.index(o)]).float() * lam
             values[:, OFFSETS.index(o)] -= edge
             values[:, CENTRE] += edge
-    return SeenSystem(size, texels, values, cols.to(torch.int32), rhs, weight, lam)
+    return SeenSystem(size, texels, values, cols, rhs, weight, lam)
 
 
 def neighbours(texels: torch.Tensor, size: int) -> tuple[torch.Tensor, torch.Tensor]:
     """For sorted flat texel ids (A,): each one's 9 neighbours at :data:`OFFSETS` (wrapping) as compact
-    indices (A, 9) int64, a texel's own index where the neighbour is not among them, and whether it is."""
+    indices (A, 9) int32, a texel's own index where the neighbour is not among them, and whether it is."""
     a = len(texels)
     r, c = texels // size, texels % size
-    cols = torch.empty(a, 9, dtype=torch.long, device=texels.device)
+    cols = torch.empty(a, 9, dtype=torch.int32, device=texels.device)
     found = torch.empty(a, 9, dtype=torch.bool, device=texels.device)
-    own = torch.arange(a, device=texels.device)
+    own = torch.arange(a, device=texels.device, dtype=torch.int32)
     for k, (dy, dx) in enumerate(OFFSETS):
         want = ((r + dy) % size) * size + (c + dx) % size
-        at = torch.searchsorted(texels, want).clamp_max(a - 1)
+        at = torch.searchsorted(texels, want, out_int32=True).clamp_max(a - 1)
         hit = texels[at] == want
         cols[:, k], found[:, k] = torch.where(hit, at, own), hit
     return cols, found

@@ -39,7 +39,7 @@ from service.api.problems import (
     unhandled_handler,
     validation_handler,
 )
-from service.api.routes import artifacts, events, jobs, system
+from service.api.routes import artifacts, events, inspect, jobs, system
 from service.api.routes.system import STATIC_DIR
 from service.api.slots import Slots
 from service.api.validation import MeshParser, ParseLimits
@@ -59,7 +59,7 @@ from service.domain.storage import StorageError, StorageUnavailable, open_storag
 from service.domain.store import JobStore
 
 log = logging.getLogger("meshtex")
-ROUTERS = (jobs.router, artifacts.router, events.router, system.router, system.root)
+ROUTERS = (jobs.router, inspect.router, artifacts.router, events.router, system.router, system.root)
 EVENT_STREAM = "text/event-stream"
 
 

@@ -180,8 +180,6 @@ async def read_submission(
     request: Request, settings: Settings, form: ParsedUpload, job_id: str, owner: str
 ) -> Submission:
     """The job the form asks for, checked: its params, webhook, and the file or mask it carries."""
-    from engine.io.mesh import sniff_format
-
     kind = form.fields.get("kind", "texture")
     if kind not in ("texture", "images"):
         raise ProblemError(
@@ -196,29 +194,7 @@ async def read_submission(
 
     upload = form.files[0] if form.files else None
     if kind == "texture":
-        if upload is None or upload.field != "file":
-            raise ProblemError(
-                422,
-                "invalid_request",
-                "a mesh file part named 'file' is required",
-                errors=[{"field": "file", "message": "required"}],
-            )
-        if upload.size == 0 or (upload.size <= len(upload.head) and not upload.head.strip()):
-            raise ProblemError(  # the same answer as any other file without faces
-                422,
-                "no_faces",
-                "the uploaded file is empty: it has no faces",
-                errors=[{"field": "file", "message": "empty"}],
-            )
-        if sniff_format(upload.head, upload.size) is None:
-            raise ProblemError(
-                415,
-                "unsupported_media_type",
-                "the file is not a mesh this service reads (OBJ, zip bundle, GLB/glTF, PLY, STL, OFF)",
-                errors=[{"field": "file", "message": "unknown format"}],
-            )
-        with _validation_slot(request, settings, owner):
-            choices = await _validate_mesh(upload.spool, settings, request.app.state.parser, job_id)
+        choices = await read_mesh(request, settings, form, job_id, owner)
         if model.materials is not None and choices is not None:
             _check_materials(model.materials, choices)
     elif upload is not None:
@@ -239,6 +215,39 @@ async def read_submission(
         webhook_url=webhook_url,
         webhook_events=tuple(events),
     )
+
+
+async def read_mesh(
+    request: Request, settings: Settings, form: ParsedUpload, job_id: str, owner: str
+) -> list[tuple[int, str]] | None:
+    """The form's mesh part, checked (present, not empty, a format this service reads) and read in a
+    validation child under the limits; its materials, (index, name) (None: not known here)."""
+    from engine.io.mesh import sniff_format
+
+    upload = form.files[0] if form.files else None
+    if upload is None or upload.field != "file":
+        raise ProblemError(
+            422,
+            "invalid_request",
+            "a mesh file part named 'file' is required",
+            errors=[{"field": "file", "message": "required"}],
+        )
+    if upload.size == 0 or (upload.size <= len(upload.head) and not upload.head.strip()):
+        raise ProblemError(  # the same answer as any other file without faces
+            422,
+            "no_faces",
+            "the uploaded file is empty: it has no faces",
+            errors=[{"field": "file", "message": "empty"}],
+        )
+    if sniff_format(upload.head, upload.size) is None:
+        raise ProblemError(
+            415,
+            "unsupported_media_type",
+            "the file is not a mesh this service reads (OBJ, zip bundle, GLB/glTF, PLY, STL, OFF)",
+            errors=[{"field": "file", "message": "unknown format"}],
+        )
+    with _validation_slot(request, settings, owner):
+        return await _validate_mesh(upload.spool, settings, request.app.state.parser, job_id)
 
 
 def check_model_served(store, settings: Settings, model: str) -> None:

@@ -185,6 +185,8 @@ def submit(args, *, transport=None, sleep=None) -> int:
             print_problem(resp)
             return 2
         job = resp.json()
+        for warning in job.get("warnings") or []:
+            print(f"warning [{warning['code']}]: {warning['message']}", file=sys.stderr)
         print(json.dumps({"id": job["id"], "status": job["status"]}))
         if not args.wait:
             return 0

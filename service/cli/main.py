@@ -85,12 +85,16 @@ def _backend(args: argparse.Namespace, scheduler: str):
 
 
 def cmd_texture(args: argparse.Namespace) -> int:
+    from engine.costs import texture_size_advice
     from engine.geometry.raster import GLContext
     from engine.io.mesh import load_mesh
     from engine.meshdata import MeshLimits
     from engine.pipeline.job import run_texture_job
 
     params = TextureParams(**param_values(args, TextureParams))
+    advice = texture_size_advice(params)
+    if advice is not None:
+        print(f"warning [{advice['code']}]: {advice['message']}", file=sys.stderr)
     mesh = load_mesh(args.mesh, limits=MeshLimits(max_faces=args.max_faces))
     glctx = GLContext.create(device=args.device)
     if not glctx.on_requested_gpu:

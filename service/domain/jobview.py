@@ -35,6 +35,7 @@ def public_dict(rec: dict, position: int | None) -> dict:
         "finished_at": _iso_text(rec.get("finished_at")),
         "params": rec.get("params") or {},
         "input_name": rec.get("input_name"),
+        "warnings": rec.get("warnings") or [],
         "error": rec.get("error") or None,
         "artifacts": {name: f"{base}/artifacts/{name}" for name in rec.get("artifacts") or []},
         "metrics": rec.get("metrics"),

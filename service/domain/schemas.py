@@ -47,6 +47,21 @@ class JobErrorInfo(BaseModel):
     message: str
 
 
+class JobWarning(BaseModel):
+    """Something about an accepted job that its owner should know before it runs (it still runs)."""
+
+    code: str = Field(description="stable: texture_size_beyond_views")
+    message: str
+    texture_size: int | None = None
+    suggested_texture_size: int | None = None
+    texels_per_pixel: float | None = None
+    bake_and_export_seconds: float | None = Field(
+        None, description="estimated, at the model's measured rates"
+    )
+    suggested_bake_and_export_seconds: float | None = None
+    bake_bytes: int | None = Field(None, description="the bake's memory, typically (estimated)")
+
+
 JobKind = Literal["texture", "images"]
 JobStep = Literal["prep", "gpu"]
 UUID_FORMAT = {"format": "uuid"}
@@ -70,6 +85,7 @@ class JobPublic(BaseModel):
     finished_at: datetime | None = None
     params: dict = Field(json_schema_extra=PARAMS_SCHEMA)
     input_name: str | None = None
+    warnings: list[JobWarning] = Field([], description="what the owner should know about the request")
     error: JobErrorInfo | None = None
     artifacts: dict[str, str] = {}
     metrics: dict | None = None
@@ -86,6 +102,21 @@ class JobPublic(BaseModel):
         False, description="a cancel was asked for; a running job ends canceled at its next step"
     )
     links: dict[str, str] = {}
+
+
+class MaterialInfo(BaseModel):
+    index: int = Field(description="the material's place in the file (an OBJ's usemtl slot, a glTF material)")
+    name: str = Field(description="its name in the file, as the materials parameter takes it")
+
+
+class MeshInspection(BaseModel):
+    """What an uploaded mesh holds, for a form to offer before it submits."""
+
+    input_name: str | None = None
+    size_bytes: int
+    materials: list[MaterialInfo] | None = Field(
+        description="the file's materials, in its order (null: the reader could not list them)"
+    )
 
 
 class JobList(BaseModel):

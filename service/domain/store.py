@@ -12,7 +12,7 @@ import uuid
 from collections.abc import Iterable
 
 TERMINAL = ("succeeded", "failed", "canceled")
-JSON_FIELDS = ("params", "progress", "error", "artifacts", "metrics", "webhook_events")
+JSON_FIELDS = ("params", "progress", "error", "artifacts", "metrics", "webhook_events", "warnings")
 
 _TRANSITION = """
 -- KEYS: job, counts, running set, queued set. ARGV: allowed statuses (JSON), new status, the worker that
@@ -224,6 +224,11 @@ class JobStore:
     def claim_once(self, what: str, ttl_s: int = 300) -> bool:
         """True for the first process to claim ``what`` (a reap or an orphan requeue) within ``ttl_s``."""
         return bool(self.r.set(f"{self.p}:once:{what}", "1", nx=True, ex=ttl_s))
+
+    def stage_rates(self, model: str) -> dict[str, float]:
+        """The seconds per unit of work that the workers measured for ``model`` (empty until then)."""
+        raw = self.r.hgetall(self.k_stage_rates(model))
+        return {(k.decode() if isinstance(k, bytes) else k): float(v) for k, v in raw.items()}
 
     def k_stage_rates(self, model: str) -> str:
         """Hash: stage -> measured seconds per unit of work for a model (for ETAs)."""

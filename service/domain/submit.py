@@ -10,6 +10,8 @@ import json
 from dataclasses import dataclass
 from typing import Literal
 
+from engine.costs import texture_size_advice
+from engine.params import TextureParams
 from service.domain.queue import enqueue_or_fail
 from service.domain.schemas import ImagesJobParams, TextureJobParams
 from service.domain.store import JobStore, now
@@ -134,6 +136,7 @@ def _create(
         "created_at": now(),
         "params": submission.params.model_dump(),
         "input_name": source.filename if source else None,
+        "warnings": job_warnings(store, submission),
         "input_key": source.key if source else None,
         "progress": {"stage": "queued"},
         "attempts": 0,
@@ -148,6 +151,21 @@ def _create(
     if not enqueue_or_fail(store, prep or queue_name, job_id):
         raise QueueUnavailable("the job could not be queued; it is marked failed")
     return store.get(job_id) or rec
+
+
+def job_warnings(store: JobStore, submission: Submission) -> list[dict]:
+    """What the owner of a texture job should know before it runs: a texture far finer than its views
+    resolve (:func:`engine.costs.texture_size_advice`, at the model's measured rates)."""
+    if submission.kind != "texture":
+        return []
+    fields = submission.params.model_dump()
+    model = fields.pop("model", "auto")
+    try:
+        params = TextureParams(**fields)
+    except ValueError:  # the worker refuses it with its code (a model's own checks)
+        return []
+    advice = texture_size_advice(params, store.stage_rates(model) if model != "auto" else None)
+    return [advice] if advice else []
 
 
 def _replay(store: JobStore, seen: dict, fingerprint: str) -> Accepted:

@@ -102,7 +102,7 @@ def wait_js(page, expression: str, timeout: float = 60.0) -> None:
         if page.evaluate(f"() => {{ try {{ return !!({expression}); }} catch (e) {{ return false; }} }}"):
             return
         time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {expression}")
+    raise AssertionError(f"timed out waiting for {expression}; page errors: {getattr(page, 'errors', [])}")
 
 
 def fill_fast(page, mesh_file: Path, prompt: str, **extra) -> None:
@@ -115,34 +115,41 @@ def fill_fast(page, mesh_file: Path, prompt: str, **extra) -> None:
             page.fill(sel, value)
 
 
+def submitted_job(page) -> str:
+    """Submit the form; the dashboard goes to the new job's page: its id."""
+    page.click("#submit-button")
+    wait_js(page, "location.hash.startsWith('#/jobs/') && location.hash.length === 43")
+    return page.evaluate("location.hash.slice(7)")
+
+
 def test_submit_watch_and_inspect_a_job(page, server, mesh_file, artifacts):
     fill_fast(page, mesh_file, "a glazed donut", **{"#f-steps": "120"})
     boxes = page.eval_on_selector_all("#f-outputs input", "els => els.map(e => [e.value, e.checked])")
     assert boxes == [["glb", True], ["zip", True], ["png", True], ["usdz", False]]
     page.check("#f-outputs input[value=usdz]")
-    page.click("#submit-button")
-    row = page.locator("li.job").first
-    row.wait_for()
-    assert "a glazed donut" in row.inner_text() and "donut.glb" in row.inner_text()  # the input's name
+    submitted_job(page)
+    # the job's page at once: its input and parameters, then its stages as they pass, no broken image
+    page.wait_for_selector("#job-input")
+    wait_js(page, "document.querySelector('#job-input').textContent.includes('donut.glb')")
+    assert json.loads(page.inner_text("#manifest"))["prompt"] == "a glazed donut"
+    page.wait_for_selector("body[data-job-status=running]", timeout=60000)
+    wait_js(page, "document.querySelector('#timeline li.running[data-stage=diffuse]')", timeout=120)
+    assert page.locator("#preview").is_hidden() and page.locator("#views").is_hidden()
+    assert "appears when" in page.inner_text("[data-pending-for='preview.png']")
+    page.screenshot(path=str(artifacts / "dashboard_job_running.png"), full_page=True)
     seen = set()
     deadline = time.time() + 180
     while time.time() < deadline:
-        bar = row.locator(".progress")
+        bar = page.locator("#job-progress .progress")
         seen.add((bar.get_attribute("data-stage"), int(bar.get_attribute("aria-valuenow"))))
-        if row.get_attribute("data-status") == "succeeded":
+        if page.evaluate("document.body.dataset.jobStatus") == "succeeded":
             break
         time.sleep(0.1)
-    assert row.get_attribute("data-status") == "succeeded"
-    wait_js(page, "document.querySelector('li.job .progress').getAttribute('aria-valuenow') === '100'")
-    bar = row.locator(".progress")
-    seen.add((bar.get_attribute("data-stage"), int(bar.get_attribute("aria-valuenow"))))
-    values = sorted(v for _, v in seen)
-    assert len(set(values)) >= 3 and values[-1] == 100  # the bar moved, then reached done
-    assert {"diffuse"} <= {s for s, _ in seen} or len(seen) > 3
-    wait_js(page, "document.querySelector('li.job img.thumb').naturalWidth > 0")
-    page.screenshot(path=str(artifacts / "dashboard_list.png"), full_page=True)
-
-    row.locator("a.prompt").click()
+    assert page.evaluate("document.body.dataset.jobStatus") == "succeeded"
+    wait_js(page, "document.querySelector('#job-progress .progress').getAttribute('aria-valuenow') === '100'")
+    values = sorted(v for _, v in seen) + [100]
+    assert len(set(values)) >= 3  # the bar moved, then reached done
+    assert "diffuse" in {s for s, _ in seen} or len(seen) > 3
     page.wait_for_selector("#viewer[data-ready=true]", timeout=60000)
     wait_js(page, "document.querySelector('#preview').naturalWidth > 0")
     shot = Image.open(io.BytesIO(page.locator("#viewer canvas").screenshot()))
@@ -170,6 +177,13 @@ def test_submit_watch_and_inspect_a_job(page, server, mesh_file, artifacts):
     manifest = json.loads(page.inner_text("#manifest"))
     assert manifest["params"]["prompt"] == "a glazed donut"
     page.screenshot(path=str(artifacts / "dashboard_job.png"), full_page=True)
+    # the list shows the job with its input's name and its preview
+    page.click("a[href='#/']")
+    row = page.locator("li.job", has_text="a glazed donut").first
+    row.wait_for()
+    assert "donut.glb" in row.inner_text() and row.get_attribute("data-status") == "succeeded"
+    wait_js(page, "document.querySelector('li.job img.thumb').naturalWidth > 0")
+    page.screenshot(path=str(artifacts / "dashboard_list.png"), full_page=True)
     assert page.errors == []
 
 
@@ -188,14 +202,9 @@ def test_a_job_with_looks_switches_its_materials_in_the_viewer(page, server, mes
     page.click("#submit-button")
     assert "Line 2" in page.inner_text("[data-error-for=variants]")
     page.fill("#f-variants", "wood=a carved oak donut\n\ngold=a polished gold donut\n")
-    page.click("#submit-button")
-    row = page.locator("li.job", has_text="wood: a carved oak donut").first
-    row.wait_for()
-    job_id = row.get_attribute("data-job-id")
+    job_id = submitted_job(page)
     headers = {"Authorization": f"Bearer {KEY}"}
-    deadline = time.time() + 240
-    while row.get_attribute("data-status") not in ("succeeded", "failed") and time.time() < deadline:
-        time.sleep(0.2)
+    page.wait_for_selector("body[data-job-status=succeeded], body[data-job-status=failed]", timeout=240000)
     job = httpx.get(f"{server}/v1/jobs/{job_id}", headers=headers).json()
     assert job["status"] == "succeeded", job.get("error")
     assert job["params"].get("prompt") is None
@@ -205,7 +214,6 @@ def test_a_job_with_looks_switches_its_materials_in_the_viewer(page, server, mes
     ]
     assert [v["name"] for v in job["metrics"]["variants"]] == ["wood", "gold"]
 
-    row.locator("a.prompt").click()
     page.wait_for_selector("#viewer[data-ready=true]", timeout=60000)
     assert page.is_visible("#variant-select")
     options = page.eval_on_selector_all("#variant-select option", "els => els.map(e => e.textContent)")
@@ -252,10 +260,9 @@ def test_the_quality_preset_is_a_choice_and_preset_fields_start_empty(page, serv
     assert "draft 128" in page.inner_text("label[for=f-latent_texture_size] ~ small")
     fill_fast(page, mesh_file, "a preset donut")
     page.select_option("#f-quality", "high")
-    page.click("#submit-button")
-    page.locator("li.job", has_text="a preset donut").first.wait_for()
-    jobs = httpx.get(f"{server}/v1/jobs", headers={"Authorization": f"Bearer {KEY}"}).json()["items"]
-    params = next(j["params"] for j in jobs if j["params"].get("prompt") == "a preset donut")
+    job_id = submitted_job(page)
+    headers = {"Authorization": f"Bearer {KEY}"}
+    params = httpx.get(f"{server}/v1/jobs/{job_id}", headers=headers).json()["params"]
     # the choice is sent; a field left empty is not, so the preset fills it
     assert params["quality"] == "high" and params["steps"] == 3 and params["latent_texture_size"] is None
     assert page.errors == []
@@ -271,10 +278,7 @@ def test_bad_parameter_error_lands_next_to_its_field(page, mesh_file):
 
 def test_cancel_a_running_job_from_its_page(page, mesh_file):
     fill_fast(page, mesh_file, "a slow donut", **{"#f-steps": "200"})
-    page.click("#submit-button")
-    row = page.locator("li.job", has_text="a slow donut").first
-    row.wait_for()
-    row.locator("a.prompt").click()
+    submitted_job(page)
     page.wait_for_selector("body[data-job-status=running]", timeout=60000)
     page.click("#cancel")
     page.wait_for_selector("body[data-job-status=canceled]", timeout=60000)
@@ -288,6 +292,32 @@ def test_cancel_a_running_job_from_its_page(page, mesh_file):
     page.wait_for_selector("#job-gone")
     assert "no longer exists" in page.inner_text("#job-gone")
     assert page.locator("#cancel").count() == 0 and page.locator("#delete").count() == 0
+    assert page.errors == []
+
+
+def test_materials_from_the_file_an_exact_seed_and_the_servers_warning(page, server, tmp_path, artifacts):
+    """The form lists the chosen file's own materials (POST /v1/inspect) and sends the ticked ones;
+    a seed beyond 2^53 goes exactly; a texture far finer than the views shows the server's warning."""
+    from tests.engine.scenes import write_scene_glb
+
+    scene = write_scene_glb(tmp_path / "car.glb")
+    hint = page.inner_text("label[for=f-seed] ~ small")
+    assert "9223372036854775807" in hint and "9223372036854776000" not in hint
+    assert "letters, digits, _ or -" in page.inner_text("#variants-hint")
+    fill_fast(page, scene, "a red car", **{"#f-texture_size": "4096", "#f-seed": "9223372036854775807"})
+    page.wait_for_selector("#materials-field:not([hidden])")
+    names = page.eval_on_selector_all("#materials-choices input", "els => els.map(e => e.value)")
+    assert names == ["paint", "rubber"]
+    page.check("#materials-choices input[value=paint]")
+    job_id = submitted_job(page)
+    page.wait_for_selector("#job-warnings li[data-code=texture_size_beyond_views]")
+    assert "texture_size 4096" in page.inner_text("#job-warnings")
+    page.screenshot(path=str(artifacts / "dashboard_job_warning.png"), full_page=True)
+    headers = {"Authorization": f"Bearer {KEY}"}
+    job = httpx.get(f"{server}/v1/jobs/{job_id}", headers=headers)
+    assert job.json()["params"]["materials"] == ["paint"]
+    assert '"seed":9223372036854775807' in job.text.replace(" ", "")  # exact, not rounded to a double
+    httpx.post(f"{server}/v1/jobs/{job_id}/cancel", headers=headers)  # its 4096 bake is not the point here
     assert page.errors == []
 
 

@@ -57,4 +57,3 @@ def test_a_bad_value_is_a_param_error_naming_the_field_and_the_value():
         TextureParams(prompt="x", camera_layout="list")
     with pytest.raises(ParamError, match="colour"):
         TextureParams(prompt="x", colour="red")
-

@@ -193,11 +193,26 @@ function paramField(name, prop) {
     const step = prop.type === "integer" ? "1" : "any";
     input = el("input", { id, name, type: "number", step, value: String(prop.default),
       min: prop.minimum, max: prop.maximum });
-    if (prop.minimum !== undefined) hint += `; ${prop.minimum}–${prop.maximum}`;
+    if (prop.minimum !== undefined) hint += `; ${prop.minimum}–${bound(prop.maximum)}`;
+    if (prop.maximum > Number.MAX_SAFE_INTEGER) {  // a number input would round such values: digits
+      input = el("input", { id, name, value: String(prop.default), inputmode: "numeric", pattern: "[0-9]*" });
+      input.dataset.kind = "bigint";
+    }
   }
   input.dataset.kind ||= prop.type || (prop.anyOf && num.type ? "mixed" : "string");
   return el("div", { class: "field" }, el("label", { for: id }, label), input,
     el("small", { class: "hint" }, hint), el("p", { class: "error", "data-error-for": name }));
+}
+
+// a bound as the schema means it: 2^63 - 1 arrives rounded to a double, so it is written out
+function bound(v) { return v > Number.MAX_SAFE_INTEGER ? "2⁶³ − 1 (9223372036854775807)" : String(v); }
+
+// the params as JSON, with the integers typed as digits kept exact (a double holds 53 bits)
+function paramsJson(params) {
+  const exact = [];
+  const text = JSON.stringify(params, (k, v) => (v && typeof v === "object" && v.digits !== undefined
+    ? `@@exact${exact.push(v.digits) - 1}@@` : v));
+  return text.replace(/"@@exact(\d+)@@"/g, (_, i) => exact[Number(i)]);
 }
 
 function clearErrors(form) { for (const p of form.querySelectorAll(".error")) p.textContent = ""; }
@@ -240,8 +255,12 @@ function parseVariants(text, withPrompt) {
   return variants;
 }
 
+class FieldError extends Error { constructor(field, message) { super(message); this.field = field; } }
+
 function collectParams(form, variants = []) {
   const params = {};
+  const picked = [...form.querySelectorAll('[name="materials"]:checked')].map((b) => b.value);
+  if (picked.length) params.materials = picked.map((v) => (/^#\d+$/.test(v) ? Number(v.slice(1)) : v));
   if (form.prompt.value.trim()) params.prompt = form.prompt.value.trim();
   if (variants.length) params.variants = variants;
   if (form.negative_prompt.value.trim()) params.negative_prompt = form.negative_prompt.value.trim();
@@ -253,7 +272,10 @@ function collectParams(form, variants = []) {
     }
     if (!input || input.value === "") continue;
     const raw = input.value.trim();
-    if (input.dataset.kind === "integer") params[name] = Number.parseInt(raw, 10);
+    if (input.dataset.kind === "bigint") {
+      if (!/^\d+$/.test(raw)) throw new FieldError(name, "Write a whole number of digits.");
+      params[name] = { digits: raw.replace(/^0+(?=\d)/, "") };
+    } else if (input.dataset.kind === "integer") params[name] = Number.parseInt(raw, 10);
     else if (input.dataset.kind === "number") params[name] = Number(raw);
     else if (input.dataset.kind === "mixed") params[name] = raw === "auto" ? "auto" : Number(raw);
     else params[name] = /^\d+$/.test(raw) && name === "sh_order" ? Number(raw) : raw;
@@ -273,7 +295,10 @@ async function renderHome(view) {
 
   const file = $("#f-file");
   const drop = $("#drop");
-  const showName = () => { $("#drop-name").textContent = file.files[0] ? file.files[0].name : "Drop a file here or choose one"; };
+  const showName = () => {
+    $("#drop-name").textContent = file.files[0] ? file.files[0].name : "Drop a file here or choose one";
+    inspectMaterials(file.files[0]);
+  };
   file.addEventListener("change", showName);
   drop.addEventListener("dragover", (e) => { e.preventDefault(); drop.classList.add("over"); });
   drop.addEventListener("dragleave", () => drop.classList.remove("over"));
@@ -294,16 +319,21 @@ async function renderHome(view) {
       $("[data-error-for=prompt]", form).textContent = "Write a prompt, or some looks below.";
       return;
     }
+    let params;
+    try { params = collectParams(form, variants); } catch (err) {
+      if (!(err instanceof FieldError)) throw err;
+      $(`[data-error-for="${err.field}"]`, form).textContent = err.message;
+      return;
+    }
     const body = new FormData();
-    body.append("params", JSON.stringify(collectParams(form, variants)));
+    body.append("params", paramsJson(params));
     body.append("file", file.files[0]);
     const button = $("#submit-button");
     button.disabled = true;
     try {
       const resp = await api("/v1/jobs", { method: "POST", body });
       const job = await resp.json();
-      notice(`Job ${job.id.slice(0, 8)} queued.`, "ok");
-      await refreshJobs(true);
+      location.hash = `#/jobs/${job.id}`;  // its page: parameters, stages and outputs as they come
     } catch (err) {
       showProblem(form, err);
     } finally {
@@ -316,6 +346,32 @@ async function renderHome(view) {
   await refreshJobs(true);
   const timer = setInterval(() => refreshJobs(false), 1000);
   state.stop.push(() => clearInterval(timer));
+}
+
+// the chosen file's materials, from POST /v1/inspect (read as an upload is, nothing kept): one box each
+let inspecting = 0;
+async function inspectMaterials(chosen) {
+  const field = $("#materials-field");
+  const box = $("#materials-choices");
+  if (!field) return;
+  const mine = ++inspecting;
+  box.replaceChildren();
+  field.hidden = true;
+  if (!chosen) return;
+  const body = new FormData();
+  body.append("file", chosen);
+  let found;
+  try { found = await (await api("/v1/inspect", { method: "POST", body })).json(); } catch (err) {
+    if (mine === inspecting) $("[data-error-for=file]").textContent = explain(err);
+    return;
+  }
+  if (mine !== inspecting || !found.materials || found.materials.length < 2) return;  // one: nothing to choose
+  const names = found.materials.map((m) => m.name);
+  box.replaceChildren(...found.materials.map((m) => el("label", { class: "choice" },
+    el("input", { type: "checkbox", name: "materials",
+      value: names.filter((n) => n === m.name).length > 1 || !m.name ? `#${m.index}` : m.name }),
+    ` ${m.name || `material ${m.index}`}`)));
+  field.hidden = false;
 }
 
 let listCursor = null;
@@ -364,6 +420,7 @@ function jobRow(job) {
 
 async function renderJob(view, jobId) {
   view.replaceChildren($("#tpl-job").content.cloneNode(true));
+  shownArtifacts = "";
   let job;
   try { job = await (await api(`/v1/jobs/${jobId}`)).json(); } catch (err) {
     if (err instanceof ApiError && err.status === 404) {  // deleted (or another key's): no live buttons
@@ -376,7 +433,9 @@ async function renderJob(view, jobId) {
     notice(explain(err));
     return;
   }
+  const stages = [];  // [stage, start ms] from the event stream (its ids are Redis stream ids: ms-seq)
   paintJob(job);
+  $("#manifest").textContent = JSON.stringify(job.params, null, 2);  // the manifest replaces it at the end
   $("#cancel").addEventListener("click", async () => {
     try { paintJob(await (await api(`/v1/jobs/${jobId}/cancel`, { method: "POST" })).json()); }
     catch (err) { notice(explain(err)); }
@@ -387,8 +446,14 @@ async function renderJob(view, jobId) {
     catch (err) { notice(explain(err)); }
   });
   if (!TERMINAL.includes(job.status)) {
+    const ticker = setInterval(() => { if (job.status === "running") paintStages(stages); }, 1000);
+    state.stop.push(() => clearInterval(ticker));
     const stop = followEvents(jobId, async (ev) => {
       try {
+        if (ev.type === "stage" && ev.data && ev.data.stage && ev.id) {
+          stages.push([ev.data.stage, Number(ev.id.split("-")[0])]);
+          paintStages(stages);
+        }
         if (["progress", "stage", "status", "poll"].includes(ev.type)) {
           job = await (await api(`/v1/jobs/${jobId}`)).json();
           paintJob(job);
@@ -415,10 +480,34 @@ function paintJob(job) {
   $("#job-progress").replaceChildren(progressBar(job));
   $("#job-error").textContent = job.error ? `${job.error.message} (${job.error.code})` : "";
   $("#cancel").disabled = TERMINAL.includes(job.status);
+  const p = job.params || {};
+  $("#job-input").textContent = [job.input_name, p.model && `model ${p.model}`, p.quality && `quality ${p.quality}`,
+    p.texture_size && `texture ${p.texture_size}²`, p.seed !== undefined && `seed ${p.seed}`].filter(Boolean).join(" · ");
+  $("#job-warnings").replaceChildren(...(job.warnings || []).map((w) =>
+    el("li", { "data-code": w.code }, `${w.message} (${w.code})`)));
   document.body.dataset.jobStatus = job.status;
+  paintArtifacts(job);
 }
 
-async function loadResults(job) {
+// the stages so far, from the event stream: each one's time to the next, the running one's to now
+function paintStages(stages) {
+  const list = $("#timeline");
+  if (!list || !stages.length) return;
+  const ends = stages.slice(1).map(([, t]) => t).concat([Date.now()]);
+  const spans = stages.map(([s, t], i) => [s, Math.max(0, (ends[i] - t) / 1000), i === stages.length - 1]);
+  const total = spans.reduce((a, [, d]) => a + d, 0) || 1;
+  list.replaceChildren(...spans.filter(([s]) => STAGES.includes(s)).map(([s, d, now]) =>
+    el("li", { class: now ? "running" : "", "data-stage": s }, el("span", { class: "stage" }, s),
+      el("span", { class: "dur" }, now ? `${fmtSeconds(d)} so far` : fmtSeconds(d)),
+      el("span", { class: "tbar", style: `width:${Math.max(2, (100 * d) / total).toFixed(1)}%` }))));
+}
+
+// each artifact once it exists: its download, and the two pictures (hidden until then: no broken images)
+let shownArtifacts = "";
+function paintArtifacts(job) {
+  const names = Object.keys(job.artifacts).sort().join("\n");
+  if (!$("#downloads") || names === shownArtifacts) return;
+  shownArtifacts = names;
   const downloads = $("#downloads");
   downloads.replaceChildren(...Object.entries(job.artifacts).map(([name, url]) => {
     const a = el("a", { href: url, download: name, class: "download", "data-artifact": name }, name);
@@ -433,12 +522,24 @@ async function loadResults(job) {
     }
     return el("li", {}, a);
   }));
-  const set = async (id, name) => {
-    if (job.artifacts[name]) {
-      try { $(id).src = await blobUrl(job.artifacts[name]); } catch (err) { notice(explain(err)); }
-    } else { $(id).alt = `no ${name}`; }
-  };
-  await Promise.all([set("#preview", "preview.png"), set("#views", "views.png")]);
+  if (!Object.keys(job.artifacts).length) downloads.append(el("li", { class: "pending" }, "The outputs appear here as the job makes them."));
+  for (const [id, name] of [["#preview", "preview.png"], ["#views", "views.png"]]) {
+    const img = $(id);
+    const pending = $(`[data-pending-for="${name}"]`);
+    if (!job.artifacts[name]) {
+      if (TERMINAL.includes(job.status)) pending.textContent = `This job made no ${name}.`;
+      continue;
+    }
+    blobUrl(job.artifacts[name]).then((u) => {
+      if (!img.isConnected) return;  // the page has moved on
+      img.src = u; img.hidden = false; pending.hidden = true;
+    }).catch((err) => notice(explain(err)));
+  }
+}
+
+async function loadResults(job) {
+  shownArtifacts = "";
+  paintArtifacts(job);
   const metrics = job.metrics || {};
   const pct = (v) => `${(v * 100).toFixed(1)} %`;
   const fillViews = (metrics.fill && metrics.fill.views) || [];

@@ -109,7 +109,10 @@ FILE_DEPENDENT = {
     "too_many_variants",
     "duplicate_variant_names",  # case-insensitive: no JSON schema keyword says it
 }
-DOCUMENTED = {("POST", "/v1/jobs"): {413: None, 415: None, 422: FILE_DEPENDENT}}
+DOCUMENTED = {
+    ("POST", "/v1/jobs"): {413: None, 415: None, 422: FILE_DEPENDENT},
+    ("POST", "/v1/inspect"): {413: None, 415: None},  # arbitrary bytes for the file part too
+}
 ACCEPTED = {200, 201, 202, 204, 206, 304, 307, 401, 403, 404, 409, 429}
 
 

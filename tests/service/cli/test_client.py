@@ -103,3 +103,23 @@ def test_downloads_follow_a_redirect_to_a_presigned_url_without_the_api_key(tmp_
     assert (tmp_path / "texture.png").read_bytes() == b"\x89PNG\r\n\x1a\nbytes"
     assert [r.url.host for r in seen] == ["meshtex.test", "store.test"]
     assert "authorization" not in seen[1].headers
+
+
+def test_submit_says_the_servers_warnings_before_the_job_runs(tmp_path, capsys):
+    from engine.costs import texture_size_advice
+    from engine.params import TextureParams
+    from service.cli.client import submit
+    from service.cli.main import build_parser
+
+    mesh = tmp_path / "m.obj"
+    mesh.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    advice = texture_size_advice(TextureParams(prompt="a box", texture_size=4096))
+
+    def handler(request: httpx.Request) -> httpx.Response:
+        return httpx.Response(202, json={"id": "j", "status": "queued", "warnings": [advice]})
+
+    args = build_parser().parse_args(["submit", str(mesh), "--prompt", "a box", "--texture-size", "4096"])
+    assert submit(args, transport=httpx.MockTransport(handler), sleep=lambda s: None) == 0
+    err = capsys.readouterr().err
+    assert "warning [texture_size_beyond_views]: texture_size 4096" in err
+    assert "2048 holds the same detail" in err

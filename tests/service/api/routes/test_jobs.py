@@ -77,6 +77,20 @@ def test_submit_queues_a_job_with_location(stack, glb):
     assert [j["id"] for j in listed["items"]] == [second["id"], job["id"]]  # newest first
 
 
+def test_a_texture_far_finer_than_its_views_is_accepted_with_a_warning(stack, glb):
+    plain = post(stack.client, glb, {"prompt": "a donut"}).json()
+    assert plain["warnings"] == []
+    resp = post(stack.client, glb, {"prompt": "a donut", "texture_size": 4096})
+    assert resp.status_code == 202, resp.text
+    (warning,) = resp.json()["warnings"]
+    assert warning["code"] == "texture_size_beyond_views" and warning["suggested_texture_size"] == 2048
+    assert warning["bake_and_export_seconds"] > warning["suggested_bake_and_export_seconds"]
+    assert warning["bake_bytes"] > 0 and "2048" in warning["message"]
+    # it stays on the job for every later reader (the dashboard, the CLI's status)
+    again = stack.client.get(resp.json()["links"]["self"], headers=auth("alice")).json()
+    assert again["warnings"] == resp.json()["warnings"]
+
+
 def test_list_filters_and_pages(stack, glb):
     ids = [post(stack.client, glb, {"prompt": f"p{i}", **FAST}).json()["id"] for i in range(3)]
     stack.client.post(f"/v1/jobs/{ids[0]}/cancel", headers=auth("alice"))

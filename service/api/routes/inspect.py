@@ -1,0 +1,100 @@
+"""Inspection: what a mesh file holds (its materials), read as an upload is but with no job made and
+nothing kept, so that a form can offer the file's own materials before it submits."""
+
+from __future__ import annotations
+
+import logging
+from contextlib import suppress
+from pathlib import Path
+
+from fastapi import APIRouter, Request
+from starlette.concurrency import run_in_threadpool
+
+from service.api.deps import PrincipalDep, SettingsDep, StorageDep, StoreDep
+from service.api.problems import ProblemError
+from service.api.submission import MESH_MEDIA_TYPES, read_mesh
+from service.api.uploads import BadUpload, UploadTooLarge, parse_upload
+from service.domain.schemas import MaterialInfo, MeshInspection, Problem
+from service.domain.storage import StorageError
+from service.domain.store import new_job_id
+
+log = logging.getLogger("meshtex")
+router = APIRouter(prefix="/v1")
+
+
+def inspect_body() -> dict:
+    return {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["file"],
+                    "properties": {
+                        "file": {
+                            "type": "string",
+                            "format": "binary",
+                            "description": "a mesh, as POST /v1/jobs takes it, within the same limits",
+                        }
+                    },
+                },
+                "encoding": {"file": {"contentType": ", ".join(MESH_MEDIA_TYPES)}},
+            }
+        },
+    }
+
+
+@router.post(
+    "/inspect",
+    response_model=MeshInspection,
+    summary="What a mesh file holds (its materials), read under the upload limits; no job is made",
+    responses={
+        status: {
+            "description": text,
+            "content": {
+                "application/problem+json": {"schema": {"$ref": f"#/components/schemas/{Problem.__name__}"}}
+            },
+        }
+        for status, text in (
+            (400, "not a multipart body, or a form this operation does not take"),
+            (413, "the upload is over a limit: bytes, faces or placed parts"),
+            (415, "the file is not a mesh this service reads"),
+            (422, "the file cannot be read as a mesh"),
+            (429, "rate limit or uploads in validation; see Retry-After"),
+        )
+    },
+    openapi_extra={"requestBody": inspect_body()},
+)
+async def inspect_mesh(
+    request: Request, settings: SettingsDep, store: StoreDep, storage: StorageDep, who: PrincipalDep
+) -> MeshInspection:
+    retry = await run_in_threadpool(store.hit_rate, who.owner, settings.rate_limit_per_minute)
+    if retry is not None:
+        raise ProblemError(
+            429,
+            "rate_limited",
+            f"more than {settings.rate_limit_per_minute} requests a minute",
+            headers={"Retry-After": str(retry)},
+        )
+    scratch = new_job_id()
+    prefix = f"inspect/{scratch}"
+    spools: list[Path] = []
+    try:
+        try:
+            form = await parse_upload(request, storage, prefix, settings.max_upload_bytes, spools=spools)
+        except UploadTooLarge as exc:
+            raise ProblemError(413, "file_too_large", str(exc)) from None
+        except BadUpload as exc:
+            raise ProblemError(400, "bad_upload", str(exc)) from None
+        choices = await read_mesh(request, settings, form, f"inspect {scratch}", who.owner)
+        upload = form.files[0]
+        return MeshInspection(
+            input_name=upload.filename,
+            size_bytes=upload.size,
+            materials=None if choices is None else [MaterialInfo(index=i, name=n) for i, n in choices],
+        )
+    finally:
+        for spool in spools:
+            spool.unlink(missing_ok=True)
+        with suppress(StorageError):
+            await run_in_threadpool(storage.delete_prefix, prefix)
