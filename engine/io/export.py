@@ -91,7 +91,7 @@ def glb_bytes(mesh: Mesh, texture: torch.Tensor | np.ndarray, *, look: str | Non
         "accessors": [],
     }
     out = bytearray()
-    append, add_texture = _appenders(doc, out)
+    append, add_texture = appenders(doc, out)
     image = add_texture(texture, texture_name(look))
     positions = np.ascontiguousarray(mesh.vertices, dtype=np.float32)
     view = append(positions.tobytes(), target=34962)
@@ -276,7 +276,7 @@ def scene_glb_bytes(
     doc = json.loads(json_chunk)  # edited as JSON, so every value and default stays as it was written
     reader = GLTF2.from_json(json_chunk.decode("utf-8"))  # only to read accessors
     out = bytearray(blob)
-    append, add_texture = _appenders(doc, out)
+    append, add_texture = appenders(doc, out)
     pointed: dict[int, object] = {}  # material -> the key of its generated texture in a look
 
     materials = doc.setdefault("materials", [])
@@ -488,7 +488,7 @@ def variants_glb_bytes(mesh: Mesh, looks: list) -> bytes:
     json_chunk, blob = glb_parts(glb_bytes(mesh, looks[0][1], look=looks[0][0]))
     doc = json.loads(json_chunk)
     out = bytearray(blob)
-    append, add_texture = _appenders(doc, out)
+    append, add_texture = appenders(doc, out)
     pointed = {m: "texture" for m, mat in enumerate(doc.get("materials") or []) if _base_texture(mat)}
     pack = [(look, {"texture": texture}) for look, texture in looks]
     add_variants(doc, append, add_texture, pointed, pack)
@@ -499,7 +499,7 @@ def _base_texture(mat: dict) -> dict | None:
     return (mat.get("pbrMetallicRoughness") or {}).get("baseColorTexture")
 
 
-def _appenders(doc: dict, out: bytearray):
+def appenders(doc: dict, out: bytearray):
     """(append(data, stride, target) -> bufferView, add_texture(texture, name) -> texture index) that
     write into ``doc`` and its buffer ``out``."""
 

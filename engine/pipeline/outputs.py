@@ -108,6 +108,7 @@ def write_outputs(
         texture_png,
         variants_glb_bytes,
     )
+    from engine.io.glb_slots import slots_glb_bytes
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -123,6 +124,16 @@ def write_outputs(
                 plan=result.scene_uv,
                 atlas=result.atlas_texture,
                 variants=[(v.name, {**v.material_textures, "atlas": v.atlas_texture}) for v in looks] or None,
+            )
+        elif result.mesh.obj is not None and result.source is not None and result.material_textures:
+            # an OBJ's slots as loaded, each its own texture at its own UVs (the zip's and USDZ's scene)
+            chosen = result.chosen_materials
+            keep = frozenset() if chosen is None else frozenset(range(len(result.source.materials))) - chosen
+            glb = slots_glb_bytes(
+                result.source,
+                result.material_textures,
+                keep=keep,
+                looks=[(v.name, v.material_textures) for v in looks] or None,
             )
         elif looks:
             glb = variants_glb_bytes(result.mesh, [(v.name, v.texture) for v in looks])

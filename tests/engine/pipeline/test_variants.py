@@ -12,10 +12,12 @@ import zipfile
 import numpy as np
 import pytest
 import torch
+from PIL import Image
 
 from engine.backends.oracle import OracleBackend
 from engine.backends.tiny import load_tiny
 from engine.errors import MaterialSelectionError, ParamError
+from engine.io.export import texture_image
 from engine.io.mesh import load_mesh
 from engine.io.samples import torus
 from engine.io.scene import glb_parts
@@ -251,7 +253,7 @@ def test_materials_on_an_obj_keeps_the_other_slots_file_for_file(glctx, tiny, tm
     paint_block = source[source.index("newmtl paint") : source.index("newmtl rubber")].strip().split("\n")
     for chosen, kept in ((["paint"], "rubber"), (["rubber"], "paint")):
         params = TextureParams(
-            prompt="red", materials=chosen, variants=LOOKS[:1], outputs=("zip",), uv="keep", **FAST
+            prompt="red", materials=chosen, variants=LOOKS[:1], outputs=("zip", "glb"), uv="keep", **FAST
         )
         result = texture_mesh(mesh, params, backend=tiny, glctx=glctx)
         assert sorted(result.material_textures) == [0 if chosen == ["paint"] else 1]
@@ -268,6 +270,26 @@ def test_materials_on_an_obj_keeps_the_other_slots_file_for_file(glctx, tiny, tm
             assert zf.read("normal.png") == (tmp_path / "normal.png").read_bytes()
             if kept == "paint":
                 assert zf.read("paint.png") == (tmp_path / "paint.png").read_bytes()
+        # the GLB shows the same scene: the chosen slot the job's texture, the kept one as it came in
+        glb = (out / "model.glb").read_bytes()
+        validate_glb(out / "model.glb")
+        doc = json.loads(glb_parts(glb)[0])
+        materials = {m["name"]: m["pbrMetallicRoughness"] for m in doc["materials"]}
+        textured = "paint" if kept == "rubber" else "rubber"
+        assert set(materials) == {kept, f"{textured} (default)", f"{textured} (wood)"}
+        assert doc["nodes"][0]["name"] == "body"
+        looks = [v["name"] for v in doc["extensions"]["KHR_materials_variants"]["variants"]]
+        assert looks == ["default", "wood"]
+        images = [_glb_image(glb, doc, i) for i in range(len(doc["images"]))]
+        new = images[materials[f"{textured} (default)"]["baseColorTexture"]["index"]]
+        slot = 0 if textured == "paint" else 1
+        assert np.array_equal(new, texture_image(result.material_textures[slot]))
+        if kept == "paint":  # its own image, at its own UVs
+            own = images[materials["paint"]["baseColorTexture"]["index"]]
+            assert np.array_equal(own, np.asarray(Image.open(tmp_path / "paint.png").convert("RGB")))
+        else:  # no image of its own: its colour
+            assert "baseColorTexture" not in materials["rubber"]
+            assert materials["rubber"]["baseColorFactor"][:3] == pytest.approx([0.1] * 3, abs=0.01)
     # without the slots' own UVs the other parts cannot be kept: a clear refusal, before any work
     with pytest.raises(MaterialSelectionError) as info:
         texture_mesh(
@@ -277,6 +299,12 @@ def test_materials_on_an_obj_keeps_the_other_slots_file_for_file(glctx, tiny, tm
             glctx=glctx,
         )
     assert info.value.code == "materials_need_uvs"
+
+
+def _glb_image(glb: bytes, doc: dict, i: int) -> np.ndarray:
+    view = doc["bufferViews"][doc["images"][i]["bufferView"]]
+    blob = glb_parts(glb)[1][view.get("byteOffset", 0) : view.get("byteOffset", 0) + view["byteLength"]]
+    return np.asarray(Image.open(io.BytesIO(blob)).convert("RGB"))
 
 
 def test_bad_variants_are_refused_with_the_field_named():
