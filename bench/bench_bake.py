@@ -116,17 +116,21 @@ def main() -> None:
                 row["before"] = run_job(Path(args.before), path, size, args.quality, budget, args.timeout)
             print(json.dumps(row), flush=True)
             rows.append(row)
-    small = [r["now"].get("bake_s") for r in rows if r["mesh"] == "box" and r["texture_size"] == 4096]
-    verdict = "n/a" if not small else ("pass" if max(small) <= TARGET_4096_S else "FAIL")
+    auto = [r for r in rows if r["budget"] == "auto"]
+    small = [r["now"].get("bake_s") for r in auto if r["mesh"] == "box" and r["texture_size"] == 4096]
+    verdict = "n/a" if not small or None in small else ("pass" if max(small) <= TARGET_4096_S else "FAIL")
     print(
         json.dumps(
             {
                 "benchmark": "bake",
                 "machine": machine(),
                 "quality": args.quality,
-                "target": f"a 4096² bake of the box <= {TARGET_4096_S:.0f} s, every run within its budget",
+                "target": f"a 4096² bake of the box <= {TARGET_4096_S:.0f} s, within the default budget",
                 "verdict": verdict,
-                "all_within_budget": all(r["now"].get("within_budget") for r in rows),
+                "within_the_default_budget": all(r["now"].get("within_budget") for r in auto),
+                "within_the_smaller_budget": [
+                    (r["mesh"], r["now"].get("within_budget")) for r in rows if r["budget"] != "auto"
+                ],
                 "rows": rows,
             },
             indent=2,

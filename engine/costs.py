@@ -98,6 +98,8 @@ def texture_size_advice(p: TextureParams, rates: dict[str, float] | None = None)
     low = int(BOUNDS["texture_size"][0])
     fits = math.sqrt(TEXELS_PER_PIXEL_WARN * p.texture_size**2 / ratio)
     suggested = max(low, 2 ** int(math.floor(math.log2(max(1.0, fits)))))
+    if suggested >= p.texture_size:  # already the smallest size the service takes
+        return None
     rates = {**DEFAULT_STAGE_RATES, **(rates or {})}
     looks = len(p.look_specs())
 

@@ -20,3 +20,10 @@ def test_a_texture_far_finer_than_the_views_gets_advice_with_its_cost():
     # a model's measured rates give the seconds
     slow = texture_size_advice(TextureParams(prompt="x", texture_size=4096), {"bake": 10.0, "export": 1.0})
     assert slow["bake_and_export_seconds"] > 5 * advice["bake_and_export_seconds"]
+
+
+def test_no_advice_when_the_texture_is_already_the_smallest_size():
+    # 4 views at 128 px resolve less than 512, but 512 is the least the service makes
+    assert texture_size_advice(TextureParams(prompt="x", views=4, resolution=128, texture_size=512)) is None
+    advice = texture_size_advice(TextureParams(prompt="x", views=4, resolution=128, texture_size=1024))
+    assert advice["suggested_texture_size"] == 512

@@ -494,7 +494,12 @@ function paintStages(stages) {
   const list = $("#timeline");
   if (!list || !stages.length) return;
   const ends = stages.slice(1).map(([, t]) => t).concat([Date.now()]);
-  const spans = stages.map(([s, t], i) => [s, Math.max(0, (ends[i] - t) / 1000), i === stages.length - 1]);
+  const summed = new Map();  // a stage that comes back (the model step's load, a look's bake): one row
+  stages.forEach(([s, t], i) => {
+    const [d] = summed.get(s) || [0];
+    summed.set(s, [d + Math.max(0, (ends[i] - t) / 1000), i === stages.length - 1]);
+  });
+  const spans = [...summed].map(([s, [d, now]]) => [s, d, now]);
   const total = spans.reduce((a, [, d]) => a + d, 0) || 1;
   list.replaceChildren(...spans.filter(([s]) => STAGES.includes(s)).map(([s, d, now]) =>
     el("li", { class: now ? "running" : "", "data-stage": s }, el("span", { class: "stage" }, s),
