@@ -26,6 +26,9 @@ class MeshLimits:
     # before the document model is built (pygltflib takes about 0.75 ms an entry here)
     max_gltf_entries: int = 10_000
     textures: bool = True  # False: geometry only (the API's validation decodes no image)
+    # whether a lone file may read the files beside it (a .gltf's buffers, an OBJ's MTL): yes on the
+    # command line; not for an upload, whose folder is not its own (only a bundle's members are read)
+    side_files: bool = True
 
     @property
     def bundle_bytes(self) -> int:

@@ -6,6 +6,8 @@ node transforms (instances become copies). Resource lookups never leave the file
 
 from __future__ import annotations
 
+import dataclasses
+import io
 import os
 import re
 import stat
@@ -99,6 +101,27 @@ class SafeResolver:
 
     def write(self, name: str, data: bytes) -> None:
         raise UnsafePathError("the loader never writes resources")
+
+
+class NoFiles(SafeResolver):
+    """The resolver of a lone uploaded file: it reads nothing (a glTF's ``data:`` URIs need none), so
+    a name in the file can never reach what lies beside the upload, nor say anything about it."""
+
+    def __init__(self) -> None:
+        self.root = Path("/nonexistent")
+        self.refused = []
+
+    def get(self, name: str) -> bytes:
+        check_relative_name(name)
+        raise FileNotFoundError(name)
+
+    __getitem__ = get
+
+    def keys(self):  # pragma: no cover - trimesh only calls this for some glTF fallbacks
+        return iter(())
+
+    def namespaced(self, namespace: str) -> SafeResolver:
+        return self
 
 
 def _extract_bundle(path: Path, dest: Path, limits: MeshLimits) -> Path:
@@ -204,7 +227,8 @@ def load_mesh(path: str | os.PathLike[str], *, limits: MeshLimits | None = None)
                         "the bundle's mesh file is itself a zip; send one level of bundle",
                         code="nested_archive",
                     )
-            mesh = load_mesh(inner, limits=limits)
+            # the bundle's folder is this call's own: its members may name one another
+            mesh = load_mesh(inner, limits=dataclasses.replace(limits, side_files=True))
         return Mesh(
             mesh.vertices,
             mesh.faces,
@@ -254,6 +278,46 @@ def check_gltf_extensions(doc: dict) -> None:
         )
 
 
+class PixelChecked:
+    """A resolver whose image files are refused above the pixel cap before anything decodes them
+    (trimesh decodes a PLY's ``comment TextureFile`` itself), and not read at all when ``limits``
+    wants geometry only."""
+
+    def __init__(self, resolver: SafeResolver, limits: MeshLimits) -> None:
+        self.resolver, self.limits = resolver, limits
+        self.refusal: MeshError | None = None  # trimesh swallows what a resolver raises: kept here
+
+    def get(self, name: str) -> bytes:
+        data = self.resolver.get(name)
+        from PIL import Image, UnidentifiedImageError
+
+        from engine.io.obj import check_pixels
+
+        try:
+            with Image.open(io.BytesIO(data)) as im:  # the header only
+                size = im.size
+        except (UnidentifiedImageError, OSError, ValueError):
+            return data  # not an image
+        if not self.limits.textures:
+            raise FileNotFoundError(name)  # geometry only: the texture is left unread
+        try:
+            check_pixels(size, self.limits.max_image_pixels, f"texture {name[:80]!r}")
+        except MeshError as exc:
+            self.refusal = self.refusal or exc
+            raise
+        return data
+
+    __getitem__ = get
+
+    def __getattr__(self, attr: str):
+        return getattr(self.resolver, attr)
+
+
+def side_files(path: Path, limits: MeshLimits) -> SafeResolver:
+    """What a file's relative names may read: the folder it lies in, or nothing for an upload."""
+    return SafeResolver(path.parent) if limits.side_files else NoFiles()
+
+
 def _load_single(path: Path, fmt: str, limits: MeshLimits) -> Mesh:
     import trimesh
 
@@ -264,13 +328,13 @@ def _load_single(path: Path, fmt: str, limits: MeshLimits) -> Mesh:
         from engine.io.scene import load_glb_scene
 
         try:
-            packed = gltf_as_glb(path.read_bytes(), SafeResolver(path.parent)) if fmt == "gltf" else None
+            packed = gltf_as_glb(path.read_bytes(), side_files(path, limits)) if fmt == "gltf" else None
             mesh = load_glb_scene(path, data=packed, limits=limits)
         except MemoryError as exc:
             raise MeshError("the mesh is too large to load", code="file_too_large") from exc
         validate_mesh(mesh, limits)
         return mesh
-    resolver = SafeResolver(path.parent)
+    resolver = side_files(path, limits)
     if fmt == "obj":  # read with its objects, groups and material slots in file order
         from engine.io.obj import load_obj
 
@@ -286,7 +350,8 @@ def _load_single(path: Path, fmt: str, limits: MeshLimits) -> Mesh:
         return mesh
     try:
         with open(path, "rb") as fh:
-            loaded = trimesh.load(fh, file_type=fmt, resolver=resolver, process=False, skip_materials=False)
+            checked = PixelChecked(resolver, limits)  # a PLY's TextureFile: its size checked first
+            loaded = trimesh.load(fh, file_type=fmt, resolver=checked, process=False, skip_materials=False)
     except UnsafePathError:
         raise
     except MemoryError as exc:
@@ -299,6 +364,8 @@ def _load_single(path: Path, fmt: str, limits: MeshLimits) -> Mesh:
         raise UnsafePathError(
             f"resource path {resolver.refused[0]!r} points outside the bundle; it was not read"
         )
+    if checked.refusal is not None:
+        raise checked.refusal
     mesh = _flatten(loaded, fmt, path.stem)
     validate_mesh(mesh, limits)
     return mesh

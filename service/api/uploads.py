@@ -65,10 +65,17 @@ def safe_filename(name: str | None, default: str = "upload.bin") -> str:
     return base[:120] or default
 
 
+def remove_spool(spool: Path) -> None:
+    """Remove a spooled upload and the private folder it lies in."""
+    spool.unlink(missing_ok=True)
+    with contextlib.suppress(OSError):
+        spool.parent.rmdir()
+
+
 def discard_spools(upload: ParsedUpload | None) -> None:
     for f in upload.files if upload else []:
         if f.spool is not None:
-            f.spool.unlink(missing_ok=True)
+            remove_spool(f.spool)
 
 
 async def parse_upload(
@@ -176,7 +183,7 @@ def one_file(files: list[UploadedFile]) -> list[UploadedFile]:
         raise BadUpload(ONE_FILE)
     for f in dropped:
         if f.spool is not None:
-            f.spool.unlink(missing_ok=True)
+            remove_spool(f.spool)
     return kept
 
 
@@ -207,8 +214,11 @@ def _open_file_part(
 
     def enter(w=state["writer"], up=up) -> None:  # in the thread pool, as every file operation
         suffix = Path(up.filename).suffix[:16]
-        fd, spool = tempfile.mkstemp(prefix=scratch_prefix("upload"), suffix=suffix)
-        up.spool = Path(spool)
+        # a folder of its own: nothing else lies beside the file a reader opens
+        folder = Path(tempfile.mkdtemp(prefix=scratch_prefix("upload")))
+        spool = folder / f"upload{suffix}"
+        fd = os.open(spool, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        up.spool = spool
         spools.append(up.spool)
         w[3] = os.fdopen(fd, "wb")
         w[1] = w[0].__enter__()

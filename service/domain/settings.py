@@ -206,6 +206,7 @@ class Settings(BaseSettings):
             max_placements=self.max_placements,
             max_gltf_entries=self.max_gltf_entries,
             textures=textures,
+            side_files=False,
         )
 
     @property

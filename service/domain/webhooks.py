@@ -38,10 +38,17 @@ class Target:
     addresses: tuple[str, ...] | None
 
 
+GLOBAL_UNICAST_V6 = ipaddress.ip_network("2000::/3")
+
+
 def _forbidden(addr: ipaddress.IPv4Address | ipaddress.IPv6Address) -> bool:
     if isinstance(addr, ipaddress.IPv6Address):
         if addr.ipv4_mapped is not None:
             return _forbidden(addr.ipv4_mapped)
+        # only global unicast (2000::/3): ::a.b.c.d (IPv4-compatible) and ::ffff:0:a.b.c.d
+        # (IPv4-translated) count as "global" to the ipaddress module, yet reach the IPv4 address
+        if addr not in GLOBAL_UNICAST_V6:
+            return True
         if any(addr in net for net in TRANSLATED + TUNNELED):
             return True
     return not addr.is_global or addr.is_multicast

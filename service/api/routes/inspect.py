@@ -13,7 +13,7 @@ from starlette.concurrency import run_in_threadpool
 from service.api.deps import PrincipalDep, SettingsDep, StorageDep, StoreDep
 from service.api.problems import ProblemError
 from service.api.submission import MESH_MEDIA_TYPES, read_mesh
-from service.api.uploads import BadUpload, UploadTooLarge, parse_upload
+from service.api.uploads import BadUpload, UploadTooLarge, parse_upload, remove_spool
 from service.domain.schemas import MaterialInfo, MeshInspection, Problem
 from service.domain.storage import StorageError
 from service.domain.store import new_job_id
@@ -95,6 +95,6 @@ async def inspect_mesh(
         )
     finally:
         for spool in spools:
-            spool.unlink(missing_ok=True)
+            remove_spool(spool)
         with suppress(StorageError):
             await run_in_threadpool(storage.delete_prefix, prefix)

@@ -30,7 +30,7 @@ from service.api.problems import (
     ProblemError,
 )
 from service.api.submission import create_job_body, read_submission, submit_job, too_many_active
-from service.api.uploads import BadUpload, UploadTooLarge, parse_upload
+from service.api.uploads import BadUpload, UploadTooLarge, parse_upload, remove_spool
 from service.domain.jobview import public_dict
 from service.domain.queue import (
     end_job,
@@ -154,7 +154,7 @@ async def create_job(
         return JSONResponse(body.model_dump(mode="json"), status_code=202, headers=headers)
     finally:
         for spool in spools:  # the local copies for validation go on every path
-            spool.unlink(missing_ok=True)
+            remove_spool(spool)
         await run_in_threadpool(store.unmark_upload, job_id)
 
 

@@ -63,6 +63,42 @@ def test_gltf_json_with_external_buffer(tmp_path, small_torus):
     assert mesh.num_faces == small_torus.num_faces and mesh.textured
 
 
+def test_a_lone_uploaded_file_reads_nothing_beside_it(tmp_path, small_torus):
+    """An upload's folder is not its own: a lone .gltf naming a file there (a secret, another
+    upload) must not read it, nor say anything about it; a bundle's members still name one another."""
+    from tests.engine.meshfiles import trimesh_of
+
+    files = trimesh_of(small_torus).export(file_type="gltf")
+    for name, data in files.items():
+        (tmp_path / name).write_bytes(data)
+    (tmp_path / "secret.bin").write_bytes(b"s3cr3t-key-0123456789abc")
+    upload = MeshLimits(side_files=False)
+    with pytest.raises(MeshError) as info:  # its own buffer beside it: not in the upload either
+        load_mesh(tmp_path / "model.gltf", limits=upload)
+    assert info.value.code == "parse_error" and "not in the upload" in str(info.value)
+    import json
+
+    doc = json.loads(files["model.gltf"])
+    doc["buffers"][0]["uri"] = "secret.bin"
+    (tmp_path / "probe.gltf").write_text(json.dumps(doc))
+    with pytest.raises(MeshError) as info:
+        load_mesh(tmp_path / "probe.gltf", limits=upload)
+    assert "24" not in str(info.value) and "holds" not in str(info.value)  # nothing of its size
+    # an OBJ's mtllib beside it is not read either: the default material, no error
+    (tmp_path / "m.obj").write_text("mtllib secret.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nusemtl x\nf 1 2 3\n")
+    (tmp_path / "secret.mtl").write_text("newmtl x\nKd 0.1 0.9 0.1\n")
+    assert load_mesh(tmp_path / "m.obj", limits=upload).materials[0].base_color[1] != pytest.approx(
+        0.9, abs=0.01
+    )
+    assert load_mesh(tmp_path / "m.obj").materials[0].base_color[1] == pytest.approx(0.9, abs=0.01)
+    # the same .gltf with its buffer in a bundle: read
+    bundle = tmp_path / "b.zip"
+    with zipfile.ZipFile(bundle, "w") as zf:
+        for name, data in files.items():
+            zf.writestr(name, data)
+    assert load_mesh(bundle, limits=upload).num_faces == small_torus.num_faces
+
+
 def test_scene_is_flattened_with_node_transforms_and_instances(tmp_path):
     wheel = trimesh.creation.cylinder(radius=0.3, height=0.1, sections=12)
     body = trimesh.creation.box((2.0, 0.5, 1.0))
@@ -339,3 +375,23 @@ def test_a_gltf_is_sniffed_whatever_its_key_order_and_spacing():
     assert sniff_format(late_asset[:4096], len(late_asset)) == "gltf"
     assert sniff_format(b'{"scenes":[],"asset":{"version":"2.0"}}', 40) == "gltf"
     assert sniff_format(b'{"name": "not a gltf"}', 22) is None
+
+
+def test_a_ply_texture_file_is_held_to_the_pixel_cap_before_it_is_decoded(tmp_path):
+    ply = (
+        "ply\nformat ascii 1.0\ncomment TextureFile tex.png\nelement vertex 3\nproperty float x\n"
+        "property float y\nproperty float z\nproperty float texture_u\nproperty float texture_v\n"
+        "element face 1\nproperty list uchar int vertex_indices\nend_header\n"
+        "0 0 0 0 0\n1 0 0 1 0\n0 1 0 0 1\n3 0 1 2\n"
+    )
+    png = io.BytesIO()
+    Image.new("RGB", (40, 40), (200, 10, 10)).save(png, format="PNG")
+    bundle = tmp_path / "p.zip"
+    with zipfile.ZipFile(bundle, "w") as zf:
+        zf.writestr("m.ply", ply)
+        zf.writestr("tex.png", png.getvalue())
+    with pytest.raises(MeshError) as info:
+        load_mesh(bundle, limits=MeshLimits(max_image_pixels=1000))
+    assert info.value.code == "image_too_large" and "40 x 40" in str(info.value)
+    assert load_mesh(bundle, limits=MeshLimits(max_image_pixels=1000, textures=False)).num_faces == 1
+    assert load_mesh(bundle).num_faces == 1

@@ -90,11 +90,18 @@ def test_the_pinned_connection_keeps_the_url_host(monkeypatch, hook):
         "http://[2002:7f00:1::1]/h",  # 6to4 of 127.0.0.1
         "http://[::ffff:169.254.169.254]/h",  # IPv4-mapped metadata service
         "http://169.254.169.254/latest/meta-data",
+        "http://[::127.0.0.1]/h",  # IPv4-compatible (::/96): "global" to the ipaddress module
+        "http://[::ffff:0:7f00:1]/h",  # IPv4-translated (::ffff:0:0:0/96): likewise
+        "http://[fec0::1]/h",  # site-local, outside global unicast
     ],
 )
 def test_translated_tunnelled_and_mapped_internal_addresses_are_refused(url):
     with pytest.raises(WebhookURLError):
         resolve_webhook(url, set())
+
+
+def test_a_global_unicast_ipv6_address_is_a_webhook_destination():
+    assert resolve_webhook("https://[2606:4700:4700::1111]/h", set()).addresses == ("2606:4700:4700::1111",)
 
 
 def test_a_receiver_that_never_stops_answering_meets_one_deadline(hook):
