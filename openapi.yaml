@@ -13,6 +13,8 @@ info:
 
     - placed primitives: at most 20000 (413 too_many_parts)
 
+    - materials of a mesh: at most 256 (413 too_many_materials)
+
     - decoded image pixels: at most 67108864 per texture or mask (413 image_too_large)
 
     - queued or running jobs per key: 4 (429 too_many_active_jobs)

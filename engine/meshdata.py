@@ -25,6 +25,9 @@ class MeshLimits:
     # entries of each glTF top-level array (nodes, meshes, accessors, ...), checked on the plain JSON
     # before the document model is built (pygltflib takes about 0.75 ms an entry here)
     max_gltf_entries: int = 10_000
+    # materials of a file (an OBJ's usemtl slots, a glTF's materials): each costs the bake a fit and a
+    # texture of its own
+    max_materials: int = 256
     textures: bool = True  # False: geometry only (the API's validation decodes no image)
     # whether a lone file may read the files beside it (a .gltf's buffers, an OBJ's MTL): yes on the
     # command line; not for an upload, whose folder is not its own (only a bundle's members are read)

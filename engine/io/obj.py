@@ -18,6 +18,15 @@ import numpy as np
 from engine.errors import MeshError
 
 
+def too_many_materials(count: int, cap: int) -> MeshError:
+    """The refusal of a file with more materials than the cap."""
+    return MeshError(
+        f"the file has {count} materials, more than the {cap} allowed (MESHTEX_MAX_MATERIALS): each is "
+        "baked into a texture of its own; merge materials that share a look",
+        code="too_many_materials",
+    )
+
+
 def check_pixels(size: tuple[int, int], cap: int, what: str) -> None:
     """Refuse an image whose decoded size passes the pixel cap (``image_too_large``), before decoding."""
     width, height = size
@@ -462,6 +471,8 @@ def load_obj(path: Path, resolver, name: str, *, limits=None):
             )
     text = join_continued_lines(path.read_bytes().decode("utf-8", errors="replace"))
     parsed = parse_obj(text)
+    if limits is not None and len(parsed.slots) > limits.max_materials:
+        raise too_many_materials(len(parsed.slots), limits.max_materials)
     if not len(parsed.corners):
         raise MeshError("the file has no triangle faces (a point cloud or lines?)", code="no_faces")
     pairs = parsed.corners

@@ -217,12 +217,17 @@ GLTF_ARRAYS = (
 )
 
 
-def check_gltf_sizes(json_chunk: bytes, max_entries: int) -> None:
+def check_gltf_sizes(json_chunk: bytes, max_entries: int, max_materials: int | None = None) -> None:
     """Count each top-level array of the glTF JSON (and each mesh's primitives) on the plain
-    ``json.loads`` result, before the document model is built: building it costs time per entry."""
+    ``json.loads`` result, before the document model is built: building it costs time per entry.
+    ``max_materials``: the materials a file may have (``too_many_materials``)."""
     from engine.io.gltf_io import json_object
+    from engine.io.obj import too_many_materials
 
     raw = json_object(json_chunk, "glb file")
+    materials = raw.get("materials")
+    if max_materials is not None and isinstance(materials, list) and len(materials) > max_materials:
+        raise too_many_materials(len(materials), max_materials)
     for key in GLTF_ARRAYS:
         value = raw.get(key)
         if value is not None and not isinstance(value, list):
@@ -373,7 +378,7 @@ def load_glb_scene(path: str | Path, name: str | None = None, *, data: bytes | N
     data = path.read_bytes() if data is None else data
     limits = limits or MeshLimits()
     json_chunk, blob = glb_parts(data)
-    check_gltf_sizes(json_chunk, limits.max_gltf_entries)
+    check_gltf_sizes(json_chunk, limits.max_gltf_entries, limits.max_materials)
     try:
         doc = GLTF2.from_json(json_chunk.decode("utf-8"))
     except Exception as exc:

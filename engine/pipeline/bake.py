@@ -370,8 +370,9 @@ def layouts_share(glctx: GLContext, uv: np.ndarray, corners: np.ndarray, faces: 
     """Whether materials' own UV layouts (their ``faces`` (F,) bool each) overlap so little that they can
     share one texture, as an input's materials often share one image (each in its own 0..1 square:
     one texture each)."""
-    masks = torch.stack([rasterize_uv(glctx, uv, corners[f], 512).mask for f in faces])
-    layers = masks.sum(0)
+    layers = torch.zeros(512, 512, dtype=torch.uint8)  # how many layouts cover each texel, up to 2
+    for f in faces:  # one mask at a time: a file's many materials never stack up
+        layers = torch.clamp_max(layers + rasterize_uv(glctx, uv, corners[f], 512).mask.to(torch.uint8), 2)
     covered = int((layers > 0).sum())
     return bool(covered) and int((layers > 1).sum()) / covered <= MAX_SHARED_OVERLAP
 

@@ -311,6 +311,7 @@ def _limits_text(settings: Settings) -> str:
         f"- upload: at most {settings.max_upload_bytes} bytes (413 file_too_large)\n"
         f"- faces: at most {settings.max_faces} after placing every node (413 too_many_faces)\n"
         f"- placed primitives: at most {settings.max_placements} (413 too_many_parts)\n"
+        f"- materials of a mesh: at most {settings.max_materials} (413 too_many_materials)\n"
         f"- decoded image pixels: at most {settings.max_image_pixels} per texture or mask "
         "(413 image_too_large)\n"
         f"- queued or running jobs per key: {settings.max_active_jobs_per_key} (429 too_many_active_jobs)\n"

@@ -479,11 +479,19 @@ async def _validate_mesh(
             log.warning("job %s: the upload could not be read: %s", job_id, outcome.message)
         status, code, detail, short = ended[outcome.status]
         raise ProblemError(status, code, detail, errors=[{"field": "file", "message": short}])
-    too_big = ("too_many_faces", "too_many_parts", "file_too_large", "bundle_too_large", "image_too_large")
+    too_big = (
+        "too_many_faces",
+        "too_many_parts",
+        "too_many_materials",
+        "file_too_large",
+        "bundle_too_large",
+        "image_too_large",
+    )
     status = 413 if outcome.code in too_big else 422
     raise_with = {  # the setting that sets each limit, for whoever runs the server
         "too_many_faces": "MESHTEX_MAX_FACES",
         "too_many_parts": "MESHTEX_MAX_PLACEMENTS",
+        "too_many_materials": "MESHTEX_MAX_MATERIALS",
         "image_too_large": "MESHTEX_MAX_IMAGE_PIXELS",
     }
     detail = outcome.message

@@ -68,6 +68,8 @@ class Settings(BaseSettings):
     # entries of each top-level glTF array (nodes, meshes, accessors, bufferViews, materials, images,
     # ...), counted on the plain JSON before the document is built
     max_gltf_entries: int = Field(10_000, ge=1)
+    # materials of a mesh (OBJ usemtl slots, glTF materials): each is baked into a texture of its own
+    max_materials: int = Field(256, ge=1)
     # the API reads each upload in full in a child process with these limits: memory (a size) above
     # the child's start, CPU seconds and wall-clock seconds; a file past them is refused with a code
     validation_memory: str = "2GiB"
@@ -205,6 +207,7 @@ class Settings(BaseSettings):
             max_total_image_pixels=self.max_total_image_pixels,
             max_placements=self.max_placements,
             max_gltf_entries=self.max_gltf_entries,
+            max_materials=self.max_materials,
             textures=textures,
             side_files=False,
         )

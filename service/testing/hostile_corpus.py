@@ -1,4 +1,4 @@
-"""A corpus of hostile and broken uploads, generated: 26 categories, 15 variants each (390 files), or
+"""A corpus of hostile and broken uploads, generated: 30 categories, 15 variants each (450 files), or
 a spread of fewer variants per category (the first, the last and evenly between).
 
 python -m service.testing.hostile_corpus OUT_DIR [PER_CATEGORY]   # writes them, prints a line per category
@@ -139,6 +139,46 @@ def _glb_many_nodes(i: int) -> tuple[str, bytes]:
     return f"nodes{i}.glb", glb_of(doc, blob)
 
 
+def _obj_many_slots(i: int) -> tuple[str, bytes]:
+    """Thousands of ``usemtl`` slots of one triangle each: each slot once cost the bake a fit."""
+    body = "".join(f"usemtl m{k}\nf 1 2 3\n" for k in range(4000 + 100 * i))
+    return f"slots{i}.obj", (TRI.replace("f 1 2 3\n", "") + body).encode()
+
+
+def _glb_many_materials(i: int) -> tuple[str, bytes]:
+    """Thousands of materials (within the entries cap), one of them used."""
+    doc, blob = triangle_doc(materials=[{"name": f"m{k}"} for k in range(2000 + 100 * i)])
+    doc["meshes"][0]["primitives"][0]["material"] = i
+    return f"materials{i}.glb", glb_of(doc, blob)
+
+
+def _gltf_side_file(i: int) -> tuple[str, bytes]:
+    """A lone .gltf naming a file that might lie beside the upload (another upload, a secret)."""
+    doc, _ = triangle_doc()
+    doc["buffers"][0]["uri"] = ["secret.bin", "upload.bin", "./meshtex-upload.obj", "data.bin"][i % 4]
+    return f"side{i}.gltf", json.dumps(doc).encode()
+
+
+PLY_TEXTURE_BOMB: list[bytes] = []  # one 9000² PNG (about 80 kB), made once
+
+
+def _ply_texture_bomb(i: int) -> tuple[str, bytes]:
+    """A zipped PLY whose ``comment TextureFile`` is a 9000² PNG, over the pixel cap."""
+    if not PLY_TEXTURE_BOMB:
+        from PIL import Image
+
+        buf = io.BytesIO()
+        Image.new("L", (9000, 9000)).save(buf, format="PNG", compress_level=9)
+        PLY_TEXTURE_BOMB.append(buf.getvalue())
+    ply = (
+        "ply\nformat ascii 1.0\ncomment TextureFile tex.png\nelement vertex 3\nproperty float x\n"
+        "property float y\nproperty float z\nproperty float texture_u\nproperty float texture_v\n"
+        "element face 1\nproperty list uchar int vertex_indices\nend_header\n"
+        f"0 0 0 0 0\n1 0 0 1 0\n0 1 0 0 {1 - i / 100}\n3 0 1 2\n"
+    )
+    return f"plytex{i}.zip", _zip({"m.ply": ply.encode(), "tex.png": PLY_TEXTURE_BOMB[0]})
+
+
 def _zip_declared_bomb(i: int) -> tuple[str, bytes]:
     """A zip whose central directory declares a 2 GiB member."""
     # a member whose central-directory entry declares 2^31 + i bytes unpacked: refused unread
@@ -207,6 +247,10 @@ def categories(rng: random.Random, per_category: int = VARIANTS) -> dict[str, li
     flood = TRI.encode() + b"f 1 2 3\n" * 510_000
     add("obj_face_flood", lambda i: (f"flood{i}.zip", _zip({"m.obj": flood + b"#" * i})))
     add("zip_declared_bomb", _zip_declared_bomb)
+    add("obj_many_slots", _obj_many_slots)
+    add("glb_many_materials", _glb_many_materials)
+    add("gltf_side_file", _gltf_side_file)
+    add("ply_texture_bomb", _ply_texture_bomb)
     return out
 
 

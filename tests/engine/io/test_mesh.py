@@ -395,3 +395,19 @@ def test_a_ply_texture_file_is_held_to_the_pixel_cap_before_it_is_decoded(tmp_pa
     assert info.value.code == "image_too_large" and "40 x 40" in str(info.value)
     assert load_mesh(bundle, limits=MeshLimits(max_image_pixels=1000, textures=False)).num_faces == 1
     assert load_mesh(bundle).num_faces == 1
+
+
+def test_a_file_with_more_materials_than_the_cap_is_refused_before_the_bake(tmp_path):
+    from tests.engine.scenes import write_scene_glb
+
+    lines = ["v 0 0 0", "v 1 0 0", "v 0 1 0"] + [f"usemtl m{i}\nf 1 2 3" for i in range(300)]
+    obj = tmp_path / "many.obj"
+    obj.write_text("\n".join(lines) + "\n")
+    with pytest.raises(MeshError) as info:
+        load_mesh(obj, limits=MeshLimits())
+    assert info.value.code == "too_many_materials" and "300" in str(info.value)
+    assert load_mesh(obj, limits=MeshLimits(max_materials=300)).num_faces == 300
+    scene = write_scene_glb(tmp_path / "scene.glb")  # two materials
+    with pytest.raises(MeshError) as info:
+        load_mesh(scene, limits=MeshLimits(max_materials=1))
+    assert info.value.code == "too_many_materials"

@@ -1,7 +1,7 @@
-"""The hostile-upload corpus (``service/testing/hostile_corpus.py``: 26 categories) posted to the API: no
+"""The hostile-upload corpus (``service/testing/hostile_corpus.py``: 30 categories) posted to the API: no
 5xx, every refusal a problem+json with a code, no accepted job ending in internal_error, the worker alive
 after, and the API process's memory growth bounded. The suite posts 5 of each category's 15 variants
-(the first, the last and three between); ``CORPUS_VARIANTS=15`` posts all 390 files."""
+(the first, the last and three between); ``CORPUS_VARIANTS=15`` posts all 450 files."""
 
 from __future__ import annotations
 
@@ -29,12 +29,13 @@ def _rss_mb() -> float:
 def test_the_hostile_corpus_gets_no_5xx_and_leaves_the_service_healthy(tmp_path):
     per_category = int(os.environ.get("CORPUS_VARIANTS", "5"))
     files = write(tmp_path / "corpus", per_category=per_category)
-    assert len(files) == 26 * per_category and len({c for c, _ in files}) == 26
+    assert len(files) == 30 * per_category and len({c for c, _ in files}) == 30
     stack = make_stack(tmp_path, max_active_jobs_per_key=1000, rate_limit_per_minute=100_000)
     try:
         before = _rss_mb()  # the API alone (the worker thread, and its model, start after the uploads)
         codes: dict[str, collections.Counter] = collections.defaultdict(collections.Counter)
         accepted = []
+        category_of: dict[str, str] = {}
         slowest: dict[str, float] = collections.defaultdict(float)
         for category, path in files:
             start = time.perf_counter()
@@ -48,6 +49,7 @@ def test_the_hostile_corpus_gets_no_5xx_and_leaves_the_service_healthy(tmp_path)
             slowest[category] = max(slowest[category], time.perf_counter() - start)
             if resp.status_code == 202:
                 accepted.append(resp.json()["id"])
+                category_of[resp.json()["id"]] = category
                 codes[category]["accepted"] += 1
             else:
                 body = resp.json()
@@ -65,6 +67,9 @@ def test_the_hostile_corpus_gets_no_5xx_and_leaves_the_service_healthy(tmp_path)
             ("obj_face_flood", "too_many_faces"),
             ("zip_declared_bomb", "file_too_large"),
             ("empty", "no_faces"),
+            ("obj_many_slots", "too_many_materials"),
+            ("glb_many_materials", "too_many_materials"),
+            ("gltf_side_file", "parse_error"),
         ):
             assert codes[category] == {code: per_category}, (category, codes[category])
             # each refusal, upload included: about 1 s here; the bound leaves room for a loaded runner
@@ -82,6 +87,9 @@ def test_the_hostile_corpus_gets_no_5xx_and_leaves_the_service_healthy(tmp_path)
         assert len(finals) == len(accepted)
         internal = [r for r in finals.values() if (r.get("error") or {}).get("code") == "internal_error"]
         assert internal == [], internal[:3]
+        # a PLY's texture passes the API's geometry-only read; the worker refuses it before decoding
+        bombs = [r for i, r in finals.items() if category_of[i] == "ply_texture_bomb"]
+        assert len(bombs) == per_category and {r["error"]["code"] for r in bombs} == {"image_too_large"}
         assert stack.worker.is_alive() and stack.client.get("/readyz").status_code == 200
         print(
             {c: dict(v) for c, v in codes.items()},
