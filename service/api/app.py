@@ -42,7 +42,7 @@ from service.api.problems import (
 from service.api.routes import artifacts, events, inspect, jobs, system
 from service.api.routes.system import STATIC_DIR
 from service.api.slots import Slots
-from service.api.validation import MeshParser, ParseLimits
+from service.api.validation import MASK_TARGET, MeshParser, ParseLimits
 from service.domain.queue import (
     reap_lost_jobs,
     rq_queue,
@@ -168,11 +168,11 @@ def _init_state(app: FastAPI, settings: Settings, redis, aredis, stream_redis) -
     )
     app.state.streams = Slots(settings.max_event_streams, settings.max_event_streams_per_key)
     app.state.validations = Slots(settings.max_validations, settings.max_validations_per_key)
-    app.state.parser = MeshParser(
-        ParseLimits(
-            settings.validation_memory_bytes, settings.validation_cpu_s, settings.validation_timeout_s
-        )
+    parse_limits = ParseLimits(
+        settings.validation_memory_bytes, settings.validation_cpu_s, settings.validation_timeout_s
     )
+    app.state.parser = MeshParser(parse_limits)
+    app.state.mask_parser = MeshParser(parse_limits, target=MASK_TARGET)
     app.state.store = JobStore(
         redis, prefix=settings.key_prefix, ttl_s=settings.job_ttl_s, events_max_len=settings.events_max_len
     )

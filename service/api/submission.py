@@ -206,7 +206,7 @@ async def read_submission(
                 errors=[{"field": upload.field, "message": "not for images jobs"}],
             )
         with _validation_slot(request, settings, owner):
-            await _validate_mask(upload.spool, model.resolution, settings.max_image_pixels)
+            await _validate_mask(upload.spool, settings, request.app.state.mask_parser, job_id)
 
     return Submission(
         kind=kind,
@@ -370,50 +370,37 @@ def _validation_slot(request: Request, settings: Settings, owner: str) -> Iterat
         release()
 
 
-async def _validate_mask(path, resolution: int, max_pixels: int) -> None:
+async def _validate_mask(path, settings: Settings, parser: MeshParser, job_id: str) -> None:
     """An images job's optional file part is its mask: a PNG or JPEG (white = the shared region),
-    decoded here under the pixel cap (a truncated or oversized image is refused before it is queued)."""
-
-    def check() -> None:
-        from PIL import Image, UnidentifiedImageError
-
-        try:
-            with Image.open(path) as im:
-                if im.format not in ("PNG", "JPEG") or min(im.size) < 8:
-                    raise ValueError(f"a {im.format} image of {im.size[0]} x {im.size[1]} pixels")
-                if im.size[0] * im.size[1] > max_pixels:
-                    raise ProblemError(
-                        413,
-                        "image_too_large",
-                        f"the mask is {im.size[0]} x {im.size[1]} pixels; the limit is {max_pixels} pixels",
-                        errors=[{"field": "file", "message": "too many pixels"}],
-                    )
-                im.load()
-        except ProblemError:
-            raise
-        except Image.DecompressionBombError:
-            raise ProblemError(
-                413,
-                "image_too_large",
-                f"the mask has more than {max_pixels} pixels",
-                errors=[{"field": "file", "message": "too many pixels"}],
-            ) from None
-        except ValueError as exc:
-            raise ProblemError(
-                415,
-                "unsupported_media_type",
-                f"the mask must be a PNG or JPEG of at least 8 x 8 pixels, not {exc}",
-                errors=[{"field": "file", "message": "not a PNG or JPEG"}],
-            ) from None
-        except (UnidentifiedImageError, OSError, SyntaxError) as exc:
-            raise ProblemError(
-                415,
-                "unsupported_media_type",
-                f"the mask must be a PNG or JPEG image; it cannot be decoded ({type(exc).__name__})",
-                errors=[{"field": "file", "message": "not an image"}],
-            ) from None
-
-    await run_in_threadpool(check)
+    read in full in a validation child under its limits and the pixel cap
+    (:func:`engine.io.mask.check_mask`); a truncated, oversized or costly image is refused before the
+    job is queued."""
+    outcome = await run_in_threadpool(parser.parse, path, settings.mesh_limits(textures=True))
+    if outcome.status == "ok":
+        return
+    if outcome.status == "unavailable":
+        raise ProblemError(
+            503,
+            "validation_busy",
+            "the server cannot start the reader of uploads now; try again",
+            headers={"Retry-After": "5"},
+        )
+    if outcome.status == "refused":
+        status = 413 if outcome.code == "image_too_large" else 415
+        short = "too many pixels" if status == 413 else "not a PNG or JPEG"
+        raise ProblemError(
+            status, outcome.code, outcome.message, errors=[{"field": "file", "message": short}]
+        )
+    if outcome.status == "crashed":
+        log.warning("job %s: the mask could not be read: %s", job_id, outcome.message)
+    detail = {
+        "memory": f"reading the mask needs more than {settings.validation_memory} of memory",
+        "timeout": "reading the mask takes longer than the server allows "
+        f"({settings.validation_timeout_s:g} s)",
+    }.get(outcome.status, "the mask cannot be read")
+    status = 413 if outcome.status in ("memory", "timeout") else 415
+    code = "image_too_large" if status == 413 else "unsupported_media_type"
+    raise ProblemError(status, code, detail, errors=[{"field": "file", "message": "cannot be read"}])
 
 
 def _check_materials(selection, choices: list[tuple[int, str]]) -> None:

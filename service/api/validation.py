@@ -27,8 +27,17 @@ from engine.meshdata import MeshLimits
 log = logging.getLogger("meshtex.api")
 
 # what a child imports once, in the fork server, rather than on every upload
-PRELOAD = ("engine.io.mesh", "engine.io.obj", "engine.io.scene", "engine.io.gltf_io", "trimesh", "pygltflib")
+PRELOAD = (
+    "engine.io.mesh",
+    "engine.io.mask",
+    "engine.io.obj",
+    "engine.io.scene",
+    "engine.io.gltf_io",
+    "trimesh",
+    "pygltflib",
+)
 TARGET = "engine.io.mesh:load_mesh"
+MASK_TARGET = "engine.io.mask:check_mask"  # an images job's mask, read in a child the same way
 MAX_MESSAGE = 2000
 MAX_CHOICES = 1 << 20  # the materials' (index, name) pairs an ok answer carries, as JSON
 

@@ -701,6 +701,22 @@ def test_bad_variants_and_materials_are_422_with_what_the_file_has(tmp_path):
         stack.close()
 
 
+def test_an_images_masks_cost_is_bounded_in_the_validation_child(stack):
+    """A progressive JPEG that repeats its last scan (a pass over every pixel each) is refused on
+    its bytes; the API process decodes no mask itself."""
+    from tests.engine.io.test_mask import scan_bomb
+
+    params = {"prompts": ["a", "b"], "model": "tiny", "steps": 2, "resolution": 128}
+    start = time.perf_counter()
+    body = assert_problem(
+        post(stack.client, scan_bomb(500, size=512), params, name="m.jpg", kind="images"),
+        413,
+        "image_too_large",
+    )
+    assert "scans" in body["detail"] and time.perf_counter() - start < 5.0
+    assert stack.client.get("/v1/jobs", headers=auth("alice")).json()["items"] == []
+
+
 def test_params_may_come_as_a_json_file_part(stack, glb):
     """Swagger UI's "Try it out" and requests' files= send the params as a file part (Swagger names it
     "blob"): it is read as the JSON text it is."""
