@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -31,6 +32,27 @@ CancelCheck = Callable[[], bool]
 def check_cancel(should_cancel: CancelCheck | None) -> None:
     if should_cancel is not None and should_cancel():
         raise CanceledError("the job was canceled")
+
+
+CANCEL_EVERY_S = 0.5  # a worker's cancel check reads Redis: at most this often from a stage's reports
+
+
+def cancel_checked(report: Progress, should_cancel: CancelCheck | None) -> Progress:
+    """``report`` that also checks ``should_cancel`` (at most every :data:`CANCEL_EVERY_S`),
+    for stages with no denoising steps of their own (the bake's fits, a scene's materials): they stop
+    at their next report after a cancel or the deadline."""
+    if should_cancel is None:
+        return report
+    last = [float("-inf")]
+
+    def checked(stage: str, step: int, total: int) -> None:
+        report(stage, step, total)
+        now = time.monotonic()
+        if now - last[0] >= CANCEL_EVERY_S:
+            last[0] = now
+            check_cancel(should_cancel)
+
+    return checked
 
 
 def view_prompt(prompt: str, label: str, enabled: bool) -> str:

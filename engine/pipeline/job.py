@@ -14,7 +14,7 @@ from engine.errors import ParamError
 from engine.geometry.raster import GLContext
 from engine.meshdata import Mesh
 from engine.params import MODELS, TextureParams
-from engine.pipeline.diffusion import CancelCheck, Progress
+from engine.pipeline.diffusion import CancelCheck, Progress, check_cancel
 from engine.pipeline.outputs import write_outputs
 from engine.pipeline.prepare import Prepared
 from engine.pipeline.result import TextureResult
@@ -144,6 +144,7 @@ def run_texture_job(
         memory=memory,
         prepared=prepared,
     )
+    check_cancel(should_cancel)  # nothing is written for a job canceled (or past its deadline) by now
     report("export", 0, 1)
     manifest = write_outputs(glctx, result, Path(out_dir), mesh_name=mesh_name)
     report("export", 1, 1)

@@ -26,7 +26,7 @@ from engine.geometry.uv import UVReport
 from engine.meshdata import Mesh
 from engine.params import JOB_STAGES, LookSpec, TextureParams
 from engine.pipeline.bake import LookOutcome, bake_look
-from engine.pipeline.diffusion import CancelCheck, Progress, multiview_diffusion
+from engine.pipeline.diffusion import CancelCheck, Progress, cancel_checked, multiview_diffusion
 from engine.pipeline.fill import FillOutcome, fill_look, fill_looks
 from engine.pipeline.inversion import Inverted, invert_look
 from engine.pipeline.prepare import Prepared, PreparedMismatch, prep_key, prepare
@@ -175,8 +175,8 @@ def invert_fill_bake(
         # 7. bake: its decoded views (and fill views) into its textures, on the backend's device
         with timed(timings, "bake"):
             return bake_look(
-                backend, glctx, owns[j], mesh, scene_uv, uv_report, geometry, inverted, fill, look_report,
-                memory,
+                backend, glctx, owns[j], mesh, scene_uv, uv_report, geometry, inverted, fill,
+                cancel_checked(look_report, should_cancel), memory,
             )  # fmt: skip
 
     if not coupled:

@@ -80,6 +80,20 @@ def test_cancel_while_queued_and_while_running(api, workers, glb, hold):
     assert c.get(f"/v1/jobs/{queued['id']}").json()["started_at"] is None
 
 
+def test_a_cancel_during_the_bake_ends_the_job_canceled(api, workers, glb, hold):
+    """The bake has no denoising steps: its fits' progress reports check the cancel (and the deadline)."""
+    c = client(api)
+    hold.on("bake")
+    job = submit(c, glb)
+    wait(c, job["id"], statuses=("running",), stage="bake")
+    asked = time.monotonic()
+    c.post(f"/v1/jobs/{job['id']}/cancel")
+    final = wait(c, job["id"])
+    hold.off()
+    assert final["status"] == "canceled" and time.monotonic() - asked < 10.0
+    assert final["artifacts"] == {}
+
+
 def test_a_worker_killed_mid_job_is_recovered(api, workers, glb, hold):
     c = client(api)
     workers.stop_all()

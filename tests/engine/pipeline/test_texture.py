@@ -82,8 +82,9 @@ def test_stochastic_ddim_draws_its_noise_in_texture_space_and_stays_deterministi
     assert torch.equal(a, b)
 
 
-@pytest.mark.parametrize("stage", ["diffuse", "invert"])
-def test_cancel_stops_at_the_next_step(glctx, tiny, donut, stage):
+@pytest.mark.parametrize("stage", ["diffuse", "invert", "bake"])
+def test_cancel_stops_at_the_next_step(glctx, tiny, donut, stage, monkeypatch):
+    monkeypatch.setattr("engine.pipeline.diffusion.CANCEL_EVERY_S", 0.0)  # every report checks
     seen = []
 
     def progress(s, i, n):
@@ -101,7 +102,10 @@ def test_cancel_stops_at_the_next_step(glctx, tiny, donut, stage):
             progress=progress,
             should_cancel=should_cancel,
         )
-    assert "bake" not in seen
+    if stage == "bake":  # a stage with no denoising steps stops within its fit, before its end
+        assert seen.count("bake") >= 2 and seen[-1] == "bake"
+    else:
+        assert "bake" not in seen
 
 
 @pytest.mark.parametrize(
