@@ -8,13 +8,14 @@ top-left of the view, image right is the camera's ``right`` and image up its ``u
 from __future__ import annotations
 
 import functools
+import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from engine.errors import RenderContextError
+from engine.errors import MeshError, RenderContextError
 from engine.geometry.cameras import CAMERA_DISTANCE, Camera
 
 EGL_PACKAGES = "libegl1 libegl-mesa0 libgl1-mesa-dri"
@@ -288,6 +289,11 @@ def rasterize(
     fk = f[keep]
     uvs = np.zeros((len(v), 2), np.float32) if uv is None else np.nan_to_num(np.asarray(uv, np.float32))
     soup = np.concatenate([v[fk].reshape(-1, 3), uvs[fk].reshape(-1, 2)], axis=1).astype(np.float32)
+    # a face of area a (the normalized mesh, in a view about 2 units wide) fills about a / 4 of the
+    # frame; counted at a whole frame per unit of area, to be safe
+    tri = v[fk].astype(np.float64)
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    batches = draw_batches(area * resolution * resolution + 1.0)
 
     ctx = glctx.ctx
     prog = glctx.program("view")
@@ -312,7 +318,9 @@ def rasterize(
             if vao is not None:
                 prog["mvp"].write((cam.projection_matrix() @ view).T.astype("f4").tobytes())
                 prog["view"].write(view.T.astype("f4").tobytes())
-                vao.render()
+                for first, count in batches:  # short draws: the GIL is free between them
+                    vao.render(first=3 * first, vertices=3 * count)
+                    ctx.finish()
             out_uvd[i] = np.frombuffer(uvd_tex.read(), np.float32).reshape(resolution, resolution, 4)
             out_face[i] = np.frombuffer(face_tex.read(), np.int32).reshape(resolution, resolution)
     finally:
@@ -375,12 +383,48 @@ def wrapped_face_uvs(uv: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return tri - np.floor(tri.mean(axis=1, keepdims=True))
 
 
+# a UV layout's triangles may cover its square this many times over (a sane one: about once; mirrored
+# halves: twice); beyond it the layout is refused before any pixel is drawn
+MAX_UV_OVERDRAW = 64.0
+DRAW_FRAGMENTS = 1 << 24  # pixels one draw call may fill: the GL call holds the GIL while it runs
+
+
+def uv_fragments(tri: np.ndarray, size: int) -> np.ndarray:
+    """(F,) the texels each UV triangle (F, 3, 2) covers at ``size``, from its area (at least 1)."""
+    d1, d2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    area = 0.5 * np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0])
+    return area * float(size) * float(size) + 1.0
+
+
+def draw_batches(fragments: np.ndarray, per_draw: int = DRAW_FRAGMENTS) -> list[tuple[int, int]]:
+    """(first triangle, count) runs whose fragments add up to about ``per_draw`` each, so that one
+    long draw (many triangles over the same pixels) becomes many short ones: between them the other
+    threads of the process (a worker's heartbeat, the API's event loop) get to run."""
+    if not len(fragments):
+        return []
+    marks = np.arange(1, int(fragments.sum() // per_draw) + 1) * per_draw
+    ends = np.searchsorted(np.cumsum(fragments), marks)
+    cuts = sorted({0, *(int(e) + 1 for e in ends if e + 1 < len(fragments)), len(fragments)})
+    return [(a, b - a) for a, b in itertools.pairwise(cuts)]
+
+
 @_made_current
 def rasterize_uv(glctx: GLContext, uv: np.ndarray, faces: np.ndarray, size: int) -> UVCoverage:
-    """Rasterize the UV layout (wrapping UVs outside [0, 1]) and count the triangles over each texel."""
+    """Rasterize the UV layout (wrapping UVs outside [0, 1]) and count the triangles over each texel.
+    The texels to fill are counted first: a layout that covers its square more than
+    :data:`MAX_UV_OVERDRAW` times is refused (``uv_overdraw``), and the draw runs in short batches."""
     if not 1 <= size <= 8192:
         raise ValueError(f"size must be in [1, 8192], got {size}")
-    tri = wrapped_face_uvs(np.nan_to_num(uv), faces).astype(np.float32).reshape(-1, 2)
+    tris = wrapped_face_uvs(np.nan_to_num(uv), faces).astype(np.float32)
+    fragments = uv_fragments(tris.astype(np.float64), size)
+    cover = float(fragments.sum()) / float(size * size)
+    if cover > MAX_UV_OVERDRAW:
+        raise MeshError(
+            f"the UV layout's {len(tris)} triangles cover its square {cover:.0f} times over (at most "
+            f"{MAX_UV_OVERDRAW:.0f}): stacked copies of the same UVs; use uv=unwrap",
+            code="uv_overdraw",
+        )
+    tri = tris.reshape(-1, 2)
     ctx = glctx.ctx
     prog = glctx.program("uv")
     count_tex = ctx.texture((size, size), 1, dtype="f4")
@@ -395,7 +439,9 @@ def rasterize_uv(glctx: GLContext, uv: np.ndarray, faces: np.ndarray, size: int)
         ctx.enable(ctx.BLEND)
         ctx.blend_func = ctx.ONE, ctx.ONE
         fbo.clear(0.0, 0.0, 0.0, 0.0)
-        vao.render()
+        for first, n in draw_batches(fragments):
+            vao.render(first=3 * first, vertices=3 * n)
+            ctx.finish()  # the batch's pixels are filled here, and the GIL is free before the next
         ctx.disable(ctx.BLEND)
         count = np.frombuffer(count_tex.read(), np.float32).reshape(size, size)[::-1]
         face = np.frombuffer(face_tex.read(), np.int32).reshape(size, size)[::-1].astype(np.int64) - 1

@@ -437,6 +437,26 @@ def validate_mesh(mesh: Mesh, limits: MeshLimits) -> None:
         raise MeshError("the mesh has non-finite (NaN or infinite) coordinates", code="non_finite")
     if not mesh.valid_faces().any():
         raise MeshError("every face of the mesh has zero area", code="zero_area")
+    layers = surface_layers(mesh)
+    if layers > MAX_SURFACE_LAYERS:
+        raise MeshError(
+            f"the mesh's surface is {layers:.0f} times the area of its bounding sphere (at most "
+            f"{MAX_SURFACE_LAYERS:.0f}): faces stacked over one another, which every view would draw "
+            "that many times over",
+            code="too_much_overdraw",
+        )
+
+
+# a normalized mesh's area over its bounding sphere's (4 pi): a sphere is 1, a rough scan 2 or 3, layered
+# hair cards tens; stacked copies of a face reach thousands (each view then draws every pixel that often)
+MAX_SURFACE_LAYERS = 64.0
+
+
+def surface_layers(mesh: Mesh) -> float:
+    """The area of the normalized mesh (the one the views draw) in units of its bounding sphere's."""
+    v = mesh.normalized_vertices().astype(np.float64)[mesh.faces]
+    area = 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)
+    return float(area.sum()) / (4.0 * np.pi)
 
 
 def material_choices(mesh: Mesh) -> list[tuple[int, str]]:

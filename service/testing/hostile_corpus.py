@@ -1,4 +1,4 @@
-"""A corpus of hostile and broken uploads, generated: 30 categories, 15 variants each (450 files), or
+"""A corpus of hostile and broken uploads, generated: 31 categories, 15 variants each (465 files), or
 a spread of fewer variants per category (the first, the last and evenly between).
 
 python -m service.testing.hostile_corpus OUT_DIR [PER_CATEGORY]   # writes them, prints a line per category
@@ -251,6 +251,16 @@ def categories(rng: random.Random, per_category: int = VARIANTS) -> dict[str, li
     add("glb_many_materials", _glb_many_materials)
     add("gltf_side_file", _gltf_side_file)
     add("ply_texture_bomb", _ply_texture_bomb)
+    # copies of one triangle whose UVs cover the whole square: 713 bytes once froze a dev API for
+    # minutes (every copy drawn over every texel and every view pixel)
+    stacked = "v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 0 1\n"
+    add(
+        "obj_stacked_faces",
+        lambda i: (
+            f"stack{i}.zip",
+            _zip({"m.obj": (stacked + "f 1/1 2/2 3/3\n" * (20_000 + 1000 * i)).encode()}),
+        ),
+    )
     return out
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 import torch
@@ -168,3 +170,23 @@ def test_a_context_asked_for_a_gpu_on_a_cpu_host_says_it_is_not_on_one(glctx):
         cpu.release()
     buf = rasterize(glctx, mesh.normalized_vertices(), mesh.faces, make_cameras(2), 32)
     assert int(buf.mask.sum()) > 100
+
+
+def test_stacked_faces_are_refused_before_a_pixel_is_drawn_and_draws_come_in_short_batches(glctx):
+    """A layout (or a surface) of stacked copies of one big triangle: its pixel work is counted on
+    the triangles first; what is drawn goes in batches, so a long draw never holds the GIL for long."""
+    import time
+
+    from engine.errors import MeshError
+    from engine.geometry.raster import DRAW_FRAGMENTS, draw_batches, rasterize_uv
+
+    uv = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    stacked = np.zeros((20_000, 3), np.int64) + np.array([0, 1, 2])
+    start = time.perf_counter()
+    with pytest.raises(MeshError) as info:
+        rasterize_uv(glctx, uv, stacked, 512)
+    assert info.value.code == "uv_overdraw" and time.perf_counter() - start < 1.0
+    assert float(rasterize_uv(glctx, uv, stacked[:40], 512).count.max()) == 40  # within the cap: drawn
+    runs = draw_batches(np.full(100, DRAW_FRAGMENTS / 10))
+    assert sum(n for _, n in runs) == 100 and len(runs) >= 9 and runs[0][0] == 0
+    assert all(a + n == b for (a, n), (b, _) in itertools.pairwise(runs))

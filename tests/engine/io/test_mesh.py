@@ -411,3 +411,18 @@ def test_a_file_with_more_materials_than_the_cap_is_refused_before_the_bake(tmp_
     with pytest.raises(MeshError) as info:
         load_mesh(scene, limits=MeshLimits(max_materials=1))
     assert info.value.code == "too_many_materials"
+
+
+def test_a_surface_of_stacked_faces_is_refused_at_load(tmp_path):
+    from engine.io.mesh import surface_layers
+
+    lines = ["v 0 0 0", "v 1 0 0", "v 0 1 0"] + ["f 1 2 3"] * 5000
+    path = tmp_path / "stack.obj"
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(MeshError) as info:
+        load_mesh(path)
+    assert info.value.code == "too_much_overdraw"
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    path = tmp_path / "sphere.stl"
+    path.write_bytes(sphere.export(file_type="stl"))
+    assert surface_layers(load_mesh(path)) == pytest.approx(1.0, abs=0.02)  # a sphere: once
