@@ -25,6 +25,7 @@ from engine.geometry.uv_estimate import XatlasEstimate, estimate_xatlas
 from engine.geometry.uv_project import project_unwrap
 from engine.meshdata import Mesh
 from engine.params import UV_MODES
+from engine.scratch import scratch_prefix
 
 MAX_AUTO_OVERLAP = 0.05
 UNWRAP_BUDGET_S = 60.0
@@ -161,7 +162,7 @@ def xatlas_atlas(
             failures.append(f"attempt {attempt + 1}: no time left in the {timeout_s:.0f} s budget")
             break
         pts = v if attempt == 0 else v + np.random.default_rng(jitter_seed).normal(size=v.shape) * 1e-4 * diag
-        with tempfile.TemporaryDirectory(prefix="meshtex-xatlas-") as tmp:
+        with tempfile.TemporaryDirectory(prefix=scratch_prefix("xatlas")) as tmp:
             src, dst = Path(tmp) / "in.npz", Path(tmp) / "out.npz"
             np.savez(
                 src,

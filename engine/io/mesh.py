@@ -20,6 +20,7 @@ import numpy as np
 
 from engine.errors import MeshError, UnsafePathError
 from engine.meshdata import Material, Mesh, MeshLimits, material_of
+from engine.scratch import scratch_prefix
 
 MESH_EXTENSIONS = {".obj": "obj", ".glb": "glb", ".gltf": "gltf", ".ply": "ply", ".stl": "stl", ".off": "off"}
 FORMATS = ("obj", "glb", "gltf", "ply", "stl", "off", "zip")
@@ -219,7 +220,7 @@ def load_mesh(path: str | os.PathLike[str], *, limits: MeshLimits | None = None)
             code="unknown_format",
         )
     if fmt == "zip":
-        with tempfile.TemporaryDirectory(prefix="meshtex-bundle-") as tmp:
+        with tempfile.TemporaryDirectory(prefix=scratch_prefix("bundle")) as tmp:
             inner = _extract_bundle(path, Path(tmp), limits)
             with open(inner, "rb") as fh:
                 if sniff_format(fh.read(4096), inner.stat().st_size) == "zip":

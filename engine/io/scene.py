@@ -217,6 +217,16 @@ GLTF_ARRAYS = (
 )
 
 
+# arrays inside the top-level entries that pygltflib builds and the readers walk: (outer, inner)
+NESTED_ARRAYS = (
+    ("animations", "channels"),
+    ("animations", "samplers"),
+    ("skins", "joints"),
+    ("nodes", "children"),
+    ("scenes", "nodes"),
+)
+
+
 def check_gltf_sizes(json_chunk: bytes, max_entries: int, max_materials: int | None = None) -> None:
     """Count each top-level array of the glTF JSON (and each mesh's primitives) on the plain
     ``json.loads`` result, before the document model is built: building it costs time per entry.
@@ -235,6 +245,17 @@ def check_gltf_sizes(json_chunk: bytes, max_entries: int, max_materials: int | N
         if value is not None and len(value) > max_entries:
             raise MeshError(
                 f"the glTF has {len(value)} {key}, more than the {max_entries} allowed "
+                "(MESHTEX_MAX_GLTF_ENTRIES)",
+                code="too_many_parts",
+            )
+    for outer, inner in NESTED_ARRAYS:  # what the readers walk inside the entries, counted too
+        count = sum(
+            len(e[inner]) if isinstance(e, dict) and isinstance(e.get(inner), list) else 0
+            for e in (raw.get(outer) if isinstance(raw.get(outer), list) else [])
+        )
+        if count > max_entries:
+            raise MeshError(
+                f"the glTF's {outer} hold {count} {inner} in all, more than the {max_entries} allowed "
                 "(MESHTEX_MAX_GLTF_ENTRIES)",
                 code="too_many_parts",
             )

@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from engine.scratch import scratch_prefix
+
 
 def _identifier(name: str, used: set[str], fallback: str) -> str:
     base = re.sub(r"[^A-Za-z0-9_]", "_", name or "") or fallback
@@ -127,7 +129,7 @@ def usdz_bytes(result) -> bytes:
     """model.usdz of a :class:`engine.pipeline.result.TextureResult`."""
     from pxr import Usd, UsdGeom, UsdUtils
 
-    with tempfile.TemporaryDirectory(prefix="meshtex-usdz-") as tmp_name:
+    with tempfile.TemporaryDirectory(prefix=scratch_prefix("usdz")) as tmp_name:
         tmp = Path(tmp_name)
         stage = Usd.Stage.CreateNew(str(tmp / "model.usdc"))
         UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)

@@ -23,6 +23,7 @@ import traceback
 from dataclasses import dataclass
 
 from engine.meshdata import MeshLimits
+from service.domain.scratch import remove_scratch_of
 
 log = logging.getLogger("meshtex.api")
 
@@ -169,6 +170,8 @@ class MeshParser:
         if proc.is_alive():
             proc.kill()
             proc.join()
+        if proc.pid is not None and proc.exitcode != 0:  # what a killed reader unpacked is ours to remove
+            remove_scratch_of(proc.pid)
         if timed_out:
             return ParseOutcome("timeout", message=f"the parse ran past {self.limits.wall_s:g} s")
         if message is None and proc.exitcode == 255:  # the fork server itself died: not the file's fault

@@ -11,16 +11,27 @@ import tempfile
 import time
 from pathlib import Path
 
-PREFIX = "meshtex-"
+from engine.scratch import PREFIX, scratch_prefix
+
+__all__ = ["PREFIX", "remove_scratch_of", "scratch_prefix", "sweep_leftovers", "sweep_scratch"]
 _PID = re.compile(r"^meshtex-[a-z]+-p(\d+)-")
 # a dead owner's scratch goes after this (a process of another PID namespace sharing /tmp may have
 # just made it); scratch without an owner's pid, after max_age_s
 MIN_AGE_S = 60.0
 
 
-def scratch_prefix(kind: str) -> str:
-    """``meshtex-<kind>-p<pid>-``: a name the sweep can trace to this process."""
-    return f"{PREFIX}{kind}-p{os.getpid()}-"
+def remove_scratch_of(pid: int, root: Path | None = None) -> int:
+    """Remove what the process ``pid`` (a child that was killed) left under ``root``: its scratch is
+    its parent's to remove, at once, not the sweep's hours later. Returns how many entries went."""
+    root = Path(root or tempfile.gettempdir())
+    removed = 0
+    for entry in root.glob(f"{PREFIX}*-p{int(pid)}-*"):
+        if entry.is_dir() and not entry.is_symlink():
+            shutil.rmtree(entry, ignore_errors=True)
+        else:
+            entry.unlink(missing_ok=True)
+        removed += 1
+    return removed
 
 
 def _alive(pid: int) -> bool:

@@ -426,3 +426,14 @@ def test_a_surface_of_stacked_faces_is_refused_at_load(tmp_path):
     path = tmp_path / "sphere.stl"
     path.write_bytes(sphere.export(file_type="stl"))
     assert surface_layers(load_mesh(path)) == pytest.approx(1.0, abs=0.02)  # a sphere: once
+
+
+def test_arrays_inside_a_gltfs_entries_are_counted_before_the_document_is_built(tmp_path):
+    from service.testing.hostile_corpus import glb_of, triangle_doc
+
+    doc, blob = triangle_doc(animations=[{"channels": [{"sampler": 0}] * 20_000, "samplers": []}])
+    path = tmp_path / "anim.glb"
+    path.write_bytes(glb_of(doc, blob))
+    with pytest.raises(MeshError) as info:
+        load_mesh(path)
+    assert info.value.code == "too_many_parts" and "channels" in str(info.value)

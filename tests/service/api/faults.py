@@ -22,6 +22,14 @@ def faulty_load_mesh(path, *, limits=None):
     if b"#FAULT:spin" in head:
         while True:
             pass
+    if b"#FAULT:unpack" in head:  # as a bundle's unpacking does, then killed at the wall-clock limit
+        import tempfile
+
+        from engine.scratch import scratch_prefix
+
+        folder = Path(tempfile.mkdtemp(prefix=scratch_prefix("bundle"), suffix="-faulty-unpack"))
+        (folder / "member.bin").write_bytes(b"\0" * (1 << 20))
+        time.sleep(30)
     if b"#FAULT:sleep" in head:
         time.sleep(float(head.split(b"#FAULT:sleep", 1)[1].split()[0]))
     if b"#FAULT:raise" in head:

@@ -94,6 +94,14 @@ def test_a_parse_past_the_wall_clock_limit_is_refused(faulty):
     assert time.perf_counter() - start < 20  # the 4 s wall limit cut the 30 s sleep
 
 
+def test_what_a_killed_reader_unpacked_is_removed_by_its_parent(faulty):
+    import tempfile
+
+    resp = _post(faulty, obj("unpack"))
+    assert resp.status_code == 422 and resp.json()["code"] == "parse_timeout"
+    assert list(Path(tempfile.gettempdir()).glob("meshtex-bundle-p*-faulty-unpack")) == []
+
+
 def test_a_real_mesh_past_a_low_memory_limit_is_refused(tmp_path):
     stack = make_stack(tmp_path, validation_memory="64MiB")
     try:
