@@ -6,10 +6,13 @@ two processes (a worker finishing, an API cancelling, a reaper requeueing) never
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import json
+import threading
 import time
 import uuid
-from collections.abc import Iterable
+from collections.abc import AsyncIterator, Iterable
 
 TERMINAL = ("succeeded", "failed", "canceled")
 JSON_FIELDS = ("params", "progress", "error", "artifacts", "metrics", "webhook_events", "warnings")
@@ -130,6 +133,48 @@ def now() -> float:
 
 def new_job_id() -> str:
     return str(uuid.uuid4())
+
+
+class Bell:
+    """Wakes the event streams of a job in this process when something is written to it: the embedded
+    mode's in-process Redis cannot block a reader, so its streams wait on this instead of polling
+    (a real Redis's streams block in XREAD and never wait here). Thread-safe: workers ring it."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._waiters: dict[str, set[tuple[asyncio.AbstractEventLoop, asyncio.Event]]] = {}
+
+    def waiting(self) -> int:
+        """How many streams wait now."""
+        with self._lock:
+            return sum(len(w) for w in self._waiters.values())
+
+    def ring(self, job_id: str) -> None:
+        with self._lock:
+            waiters = list(self._waiters.get(job_id, ()))
+        for loop, event in waiters:
+            with contextlib.suppress(RuntimeError):  # its loop has closed
+                loop.call_soon_threadsafe(event.set)
+
+    @contextlib.asynccontextmanager
+    async def listening(self, job_id: str) -> AsyncIterator[asyncio.Event]:
+        """An event set by the next :meth:`ring` of ``job_id`` after entering (register, then read:
+        nothing written in between is missed)."""
+        entry = (asyncio.get_running_loop(), asyncio.Event())
+        with self._lock:
+            self._waiters.setdefault(job_id, set()).add(entry)
+        try:
+            yield entry[1]
+        finally:
+            with self._lock:
+                left = self._waiters.get(job_id)
+                if left is not None:
+                    left.discard(entry)
+                    if not left:
+                        del self._waiters[job_id]
+
+
+BELL = Bell()
 
 
 class JobStore:
@@ -315,7 +360,9 @@ class JobStore:
             if v is not None:
                 args += [k, json.dumps(v) if k in JSON_FIELDS else str(v)]
         keys = [self.k_job(job_id), self.k_counts, self.k_running, self.k_queued]
-        return self._transition(keys=keys, args=args) == 1
+        changed = self._transition(keys=keys, args=args) == 1
+        BELL.ring(job_id)
+        return changed
 
     def delete(self, job_id: str, owner: str) -> None:
         """Remove the record, its events and its index entries in one script (the status it had is
@@ -332,6 +379,7 @@ class JobStore:
             self.k_queued,
         ]
         self._delete(keys=keys, args=[job_id, by_status, owner])
+        BELL.ring(job_id)
 
     def list(
         self, owner: str | None, *, status: str | None = None, cursor: str | None = None, limit: int = 20
@@ -414,6 +462,7 @@ class JobStore:
         so a late writer never recreates a deleted job's stream."""
         keys = [self.k_job(job_id), self.k_events(job_id)]
         event_id = self._add_event(keys=keys, args=[self.max_events, self.ttl, kind, json.dumps(data)])
+        BELL.ring(job_id)
         return None if event_id is None else _s(event_id)
 
     def read_events(self, job_id: str, after: str = "0-0", block_ms: int | None = None, count: int = 100):

@@ -7,6 +7,7 @@ answer with problem+json before any header of the stream is sent.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import re
 import time
@@ -31,7 +32,7 @@ from service.api.deps import (
 from service.api.problems import ProblemError
 from service.domain.schemas import EVENTS
 from service.domain.settings import Settings
-from service.domain.store import TERMINAL, JobStore
+from service.domain.store import BELL, TERMINAL, JobStore
 
 router = APIRouter(prefix="/v1")
 
@@ -161,10 +162,13 @@ async def _read_events(
         res = await areader.xread({key: after}, count=100, block=int(min(settings.sse_ping_s, 5.0) * 1000))
     elif areader is not None:
         res = await areader.xread({key: after}, count=100)
-    else:  # embedded (fakeredis): poll the sync client
-        res = store.r.xread({key: after}, count=100)
-        if not res and block:
-            await asyncio.sleep(0.2)
+    else:  # embedded (fakeredis cannot block a reader): wait for the store's bell, then read again
+        async with BELL.listening(job_id) as rung:
+            res = store.r.xread({key: after}, count=100)
+            if not res and block:
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(rung.wait(), min(settings.sse_ping_s, 5.0))
+                res = store.r.xread({key: after}, count=100)
     out = []
     for _stream, items in res or []:
         for eid, fields in items:

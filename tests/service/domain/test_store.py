@@ -113,3 +113,19 @@ def test_a_filtered_page_costs_o_page_round_trips_even_after_mass_expiry(store):
     assert counting.trips <= 3, counting.trips
     rest, _ = store.list("alice", status="queued", cursor=cursor, limit=10)
     assert len(rest) == 10 and not {r["id"] for r in rest} & {r["id"] for r in first_page}
+
+
+def test_the_bell_wakes_a_waiting_stream_from_another_thread_and_only_its_job():
+    import asyncio
+    import threading
+
+    from service.domain.store import BELL
+
+    async def main() -> tuple[bool, bool]:
+        async with BELL.listening("job-a") as a, BELL.listening("job-b") as b:
+            threading.Timer(0.05, BELL.ring, args=("job-a",)).start()  # a worker thread writes
+            await asyncio.wait_for(a.wait(), 2.0)
+            return a.is_set(), b.is_set()
+
+    assert asyncio.run(main()) == (True, False)
+    assert BELL.waiting() == 0  # nothing left registered
