@@ -165,6 +165,7 @@ def _on_failure(ctx: WorkerContext, job_id: str, exc: Exception, deadline: float
         log.exception("job %s failed", job_id)
     if end_job(store, job_id, ["running"], status, error, owner_worker=ctx.name):
         _drop_prepared(ctx, job_id)
+        _drop_input(ctx, job_id)
     elif store.get(job_id) is None:
         ctx.storage.delete_prefix(f"jobs/{job_id}")
     return status
@@ -249,6 +250,13 @@ def _drop_prepared(ctx: WorkerContext, job_id: str) -> None:
     """A finished job keeps no prepared files (only its inputs and outputs)."""
     with contextlib.suppress(Exception):
         ctx.storage.delete_prefix(f"jobs/{job_id}/prep")
+
+
+def _drop_input(ctx: WorkerContext, job_id: str) -> None:
+    """A job that failed or was canceled keeps no upload either: nothing will read it again, and it
+    would count against the store for the record's whole life."""
+    with contextlib.suppress(Exception):
+        ctx.storage.delete_prefix(f"jobs/{job_id}/input")
 
 
 def _hand_off(

@@ -224,8 +224,9 @@ def cancel_job(
         ):
             if rec.get("rq_id"):
                 remove_from_queue(request.app.state.redis, queue_of(rec, settings.queue_name), rec["rq_id"])
-            with suppress(Exception):  # a job canceled between its steps keeps no prepared files
+            with suppress(Exception):  # a job canceled before it ran keeps no upload nor prepared files
                 request.app.state.storage.delete_prefix(f"jobs/{job_id}/prep")
+                request.app.state.storage.delete_prefix(f"jobs/{job_id}/input")
         else:
             store.update(job_id, cancel_requested="1")
     elif rec["status"] == "running":

@@ -200,6 +200,8 @@ def test_cancel_queued_never_runs_and_cancel_running_stops(live, glb):
     time.sleep(0.5)
     after = client.get(f"/v1/jobs/{queued['id']}", headers=auth("alice")).json()
     assert after["status"] == "canceled" and after["started_at"] is None and after["artifacts"] == {}
+    for job in (queued, running):  # a canceled job keeps no upload: it would only fill the store
+        assert not (live.settings.storage_root / "jobs" / job["id"] / "input").exists()
     # cancelling a finished job is a no-op, and says so with a 200
     again = client.post(f"/v1/jobs/{queued['id']}/cancel", headers=auth("alice"))
     assert again.status_code == 200 and again.json()["status"] == "canceled"
@@ -211,6 +213,7 @@ def test_a_failing_job_ends_failed_with_a_code(live):
     job = post(live.client, obj, {"prompt": "x", **FAST, "uv": "keep"}, name="t.obj").json()
     final = wait_for(live.client, job["id"])
     assert final["status"] == "failed" and final["error"]["code"] == "no_uv"
+    assert not (live.settings.storage_root / "jobs" / job["id"] / "input").exists()  # its upload went
 
 
 def test_delete_removes_record_and_artifacts(stack, glb):
