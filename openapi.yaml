@@ -84,6 +84,13 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+        '408':
+          description: 'upload_stalled: no byte of the body came for MESHTEX_BODY_IDLE_S
+            seconds'
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
         '413':
           description: 'the upload is over a limit: bytes, faces, placed parts or
             image pixels'
@@ -408,6 +415,13 @@ paths:
                 $ref: '#/components/schemas/Problem'
         '400':
           description: not a multipart body, or a form this operation does not take
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '408':
+          description: 'upload_stalled: no byte of the body came for MESHTEX_BODY_IDLE_S
+            seconds'
           content:
             application/problem+json:
               schema:

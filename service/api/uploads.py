@@ -5,6 +5,7 @@ API's synchronous validation, which the caller removes on every path (:func:`dis
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import errno
 import functools
@@ -34,6 +35,10 @@ class UploadTooLarge(Exception):
 
 class BadUpload(Exception):
     """The body is not the multipart form we expect."""
+
+
+class UploadStalled(Exception):
+    """The body stopped moving: no byte came for the idle limit."""
 
 
 FILE_PARTS = ("file", "mask")
@@ -79,10 +84,17 @@ def discard_spools(upload: ParsedUpload | None) -> None:
 
 
 async def parse_upload(
-    request: Request, storage: Storage, key_prefix: str, max_bytes: int, *, spools: list[Path] | None = None
+    request: Request,
+    storage: Storage,
+    key_prefix: str,
+    max_bytes: int,
+    *,
+    spools: list[Path] | None = None,
+    idle_s: float | None = None,
 ) -> ParsedUpload:
     """Parse ``multipart/form-data`` from the request stream; file parts land under ``key_prefix``.
-    ``spools`` collects the local copies made (so the caller removes them even when parsing fails)."""
+    ``spools`` collects the local copies made (so the caller removes them even when parsing fails).
+    ``idle_s``: the most seconds the body may go without a byte (:class:`UploadStalled`)."""
     boundary = _check_request(request, max_bytes)
 
     result = ParsedUpload()
@@ -160,7 +172,7 @@ async def parse_upload(
         },
     )
 
-    await _feed(request, parser, ops, writers, state)
+    await _feed(request, parser, ops, writers, state, idle_s)
     if state["writer"] is not None:
         await run_in_threadpool(_abort, writers, state)
         raise BadUpload("the multipart body ended inside a file part (truncated upload)")
@@ -227,20 +239,32 @@ def _open_file_part(
 
 
 async def _feed(
-    request: Request, parser: MultipartParser, ops: list[Callable[[], None]], writers: list[list], state: dict
+    request: Request,
+    parser: MultipartParser,
+    ops: list[Callable[[], None]],
+    writers: list[list],
+    state: dict,
+    idle_s: float | None = None,
 ) -> None:
     """Stream the body through ``parser``, running the storage calls it queues on ``ops`` in the thread
     pool after each chunk; on a failure every open write is aborted, and the parser's own errors (a
     full disk aside: :class:`StorageUnavailable`) become :class:`BadUpload`."""
     try:
-        async for chunk in request.stream():
+        chunks = request.stream().__aiter__()
+        while True:
+            try:
+                chunk = await asyncio.wait_for(chunks.__anext__(), idle_s)
+            except StopAsyncIteration:
+                break
+            except TimeoutError:
+                raise UploadStalled(f"no byte of the body came for {idle_s:g} s") from None
             parser.write(chunk)
             if ops:
                 await run_in_threadpool(_run_ops, ops)
         parser.finalize()
         if ops:
             await run_in_threadpool(_run_ops, ops)
-    except (UploadTooLarge, BadUpload):
+    except (UploadTooLarge, BadUpload, UploadStalled):
         await run_in_threadpool(_abort, writers, state)
         raise
     except Exception as exc:  # the multipart parser's own errors; storage failures pass through

@@ -95,6 +95,39 @@ def keep_state(settings: Settings, redis):
     return Keeper(redis, path, settings.embedded_state_s).start()
 
 
+def header_deadline_protocol(timeout_s: float) -> type:
+    """uvicorn's h11 protocol with a deadline on each request's headers: a connection that has not
+    sent a whole request head ``timeout_s`` after it opened (or after its last response) is closed.
+    uvicorn's own keep-alive timer starts only after a response, so a client that sends half a head
+    and waits would otherwise hold its connection for ever."""
+    from uvicorn.protocols.http.h11_impl import H11Protocol
+
+    class HeaderDeadline(H11Protocol):
+        def connection_made(self, transport) -> None:  # type: ignore[override]
+            super().connection_made(transport)
+            self.head_deadline = self.loop.call_later(timeout_s, self.head_late)
+
+        def head_late(self) -> None:
+            if self.cycle is None or self.cycle.response_complete:  # no request being served
+                self.transport.close()
+
+        def handle_events(self) -> None:
+            super().handle_events()
+            if self.cycle is not None and not self.cycle.response_complete:
+                self.head_deadline.cancel()  # a whole head came: the request runs on its own time
+
+        def on_response_complete(self) -> None:
+            super().on_response_complete()
+            self.head_deadline.cancel()
+            self.head_deadline = self.loop.call_later(timeout_s, self.head_late)
+
+        def connection_lost(self, exc) -> None:
+            self.head_deadline.cancel()
+            super().connection_lost(exc)
+
+    return HeaderDeadline
+
+
 def serve(
     settings: Settings,
     host: str = "127.0.0.1",
@@ -121,7 +154,15 @@ def serve(
         "embedded" if settings.embedded else settings.redis_url,
     )
     try:
-        uvicorn.run(app, host=host, port=port, log_level="info", access_log=access_log)
+        uvicorn.run(
+            app,
+            host=host,
+            port=port,
+            log_level="info",
+            access_log=access_log,
+            http=header_deadline_protocol(settings.header_timeout_s),
+            timeout_keep_alive=int(round(settings.keep_alive_s)),
+        )
     finally:
         if stop is not None:
             stop.set()

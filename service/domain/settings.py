@@ -70,6 +70,11 @@ class Settings(BaseSettings):
     max_gltf_entries: int = Field(10_000, ge=1)
     # materials of a mesh (OBJ usemtl slots, glTF materials): each is baked into a texture of its own
     max_materials: int = Field(256, ge=1)
+    # seconds a connection may take to send its request's headers, and an upload may go without a
+    # byte, before it is closed (408 upload_stalled): a client that holds them open holds memory
+    header_timeout_s: float = Field(10.0, gt=0)
+    body_idle_s: float = Field(30.0, gt=0)
+    keep_alive_s: float = Field(5.0, gt=0)
     # the API reads each upload in full in a child process with these limits: memory (a size) above
     # the child's start, CPU seconds and wall-clock seconds; a file past them is refused with a code
     validation_memory: str = "2GiB"

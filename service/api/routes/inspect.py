@@ -13,7 +13,7 @@ from starlette.concurrency import run_in_threadpool
 from service.api.deps import PrincipalDep, SettingsDep, StorageDep, StoreDep
 from service.api.problems import ProblemError
 from service.api.submission import MESH_MEDIA_TYPES, read_mesh
-from service.api.uploads import BadUpload, UploadTooLarge, parse_upload, remove_spool
+from service.api.uploads import BadUpload, UploadStalled, UploadTooLarge, parse_upload, remove_spool
 from service.domain.schemas import MaterialInfo, MeshInspection, Problem
 from service.domain.storage import StorageError
 from service.domain.store import new_job_id
@@ -57,6 +57,7 @@ def inspect_body() -> dict:
         }
         for status, text in (
             (400, "not a multipart body, or a form this operation does not take"),
+            (408, "upload_stalled: no byte of the body came for MESHTEX_BODY_IDLE_S seconds"),
             (413, "the upload is over a limit: bytes, faces or placed parts"),
             (415, "the file is not a mesh this service reads"),
             (422, "the file cannot be read as a mesh"),
@@ -81,7 +82,16 @@ async def inspect_mesh(
     spools: list[Path] = []
     try:
         try:
-            form = await parse_upload(request, storage, prefix, settings.max_upload_bytes, spools=spools)
+            form = await parse_upload(
+                request,
+                storage,
+                prefix,
+                settings.max_upload_bytes,
+                spools=spools,
+                idle_s=settings.body_idle_s,
+            )
+        except UploadStalled as exc:
+            raise ProblemError(408, "upload_stalled", str(exc)) from None
         except UploadTooLarge as exc:
             raise ProblemError(413, "file_too_large", str(exc)) from None
         except BadUpload as exc:

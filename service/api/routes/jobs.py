@@ -30,7 +30,7 @@ from service.api.problems import (
     ProblemError,
 )
 from service.api.submission import create_job_body, read_submission, submit_job, too_many_active
-from service.api.uploads import BadUpload, UploadTooLarge, parse_upload, remove_spool
+from service.api.uploads import BadUpload, UploadStalled, UploadTooLarge, parse_upload, remove_spool
 from service.domain.jobview import public_dict
 from service.domain.queue import (
     end_job,
@@ -82,6 +82,7 @@ def _job_links() -> dict:
                 },
             }
             for status, text in (
+                (408, "upload_stalled: no byte of the body came for MESHTEX_BODY_IDLE_S seconds"),
                 (413, "the upload is over a limit: bytes, faces, placed parts or image pixels"),
                 (415, "the file is not a mesh this service reads, or the mask not a PNG or JPEG"),
                 (
@@ -123,8 +124,16 @@ async def create_job(
     try:
         try:
             form = await parse_upload(
-                request, storage, f"jobs/{job_id}/input", settings.max_upload_bytes, spools=spools
+                request,
+                storage,
+                f"jobs/{job_id}/input",
+                settings.max_upload_bytes,
+                spools=spools,
+                idle_s=settings.body_idle_s,
             )
+        except UploadStalled as exc:
+            await run_in_threadpool(storage.delete_prefix, f"jobs/{job_id}")
+            raise ProblemError(408, "upload_stalled", str(exc)) from None
         except UploadTooLarge as exc:
             await run_in_threadpool(storage.delete_prefix, f"jobs/{job_id}")
             raise ProblemError(413, "file_too_large", str(exc)) from None

@@ -242,3 +242,40 @@ def test_a_bad_memory_budget_is_a_usage_error_naming_the_option():
     assert _memory_arg("11.5GiB") == "11.5GiB" and _memory_arg("auto") == "auto"
     with pytest.raises(argparse.ArgumentTypeError, match="--memory-budget"):
         _memory_arg("lots")
+
+
+@pytest.mark.slow
+def test_a_half_sent_request_head_and_a_stalled_body_are_closed(tmp_path):
+    """A client that opens connections and sends half a request head, or a body that stops, holds
+    nothing for long: the head deadline closes the first, the idle limit answers the second 408."""
+    import socket
+    import time
+
+    from service.testing.harness import service_env, start_api
+
+    env = service_env(None, f"file://{tmp_path}/d", MESHTEX_HEADER_TIMEOUT_S="1", MESHTEX_BODY_IDLE_S="1")
+    proc, base = start_api(env, tmp_path / "serve.log")
+    try:
+        host, port = base.removeprefix("http://").split(":")
+        half = socket.create_connection((host, int(port)))
+        half.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")  # and no blank line
+        half.settimeout(5)
+        start = time.monotonic()
+        assert half.recv(100) == b""  # closed by the server
+        assert time.monotonic() - start < 4
+        body = socket.create_connection((host, int(port)))
+        head = (
+            "POST /v1/jobs HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/form-data; boundary=b\r\n"
+            "Content-Length: 100000\r\n\r\n--b\r\n"
+        )
+        body.sendall(head.encode())
+        body.settimeout(10)
+        answer = b""
+        while b"upload_stalled" not in answer and (part := body.recv(4096)):
+            answer += part
+        answer = answer.decode()
+        assert answer.startswith("HTTP/1.1 408") and "upload_stalled" in answer
+        half.close()
+        body.close()
+    finally:
+        proc.stop()
