@@ -46,11 +46,31 @@ class DecodedImages:
         self.pixels = 0
         self._cache: dict = {}
 
-    def decode(self, key, size: tuple[int, int], what: str, decode: Callable[[], np.ndarray]) -> np.ndarray:
-        """The cached image of ``key``, or ``decode()`` once its ``size`` passed both caps."""
+    def decode(
+        self,
+        key,
+        size: tuple[int, int],
+        what: str,
+        decode: Callable[[], np.ndarray],
+        data: bytes | None = None,
+    ) -> np.ndarray:
+        """The cached image of ``key``, or ``decode()`` once its ``size`` passed both caps (and, given
+        its bytes ``data``, a JPEG's scan count: each scan is a pass over every pixel)."""
         if key in self._cache:
             return self._cache[key]
         check_pixels(size, self.per_image, what)
+        if data is not None and data[:2] == b"\xff\xd8":
+            from engine.io.mask import MAX_JPEG_SCANS, jpeg_scans
+
+            try:
+                scans = jpeg_scans(data)
+            except (ValueError, IndexError):
+                scans = 0  # let the decoder say what is wrong with it
+            if scans > MAX_JPEG_SCANS:
+                raise MeshError(
+                    f"{what} is a JPEG of {scans} scans; at most {MAX_JPEG_SCANS} are read",
+                    code="image_too_large",
+                )
         if self.pixels + size[0] * size[1] > self.total:
             raise MeshError(
                 f"the textures decode to more than {self.total} pixels together (at {what}); "

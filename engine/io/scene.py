@@ -373,7 +373,7 @@ def _base_color(doc, blob: bytes, material: int | None, name: str, images: Decod
             try:
                 with Image.open(io.BytesIO(data)) as im:
                     key = hashlib.blake2b(data, digest_size=16).digest()  # the bytes, wherever they sit
-                    image = images.decode(key, im.size, what, lambda im=im: as_rgba(im))
+                    image = images.decode(key, im.size, what, lambda im=im: as_rgba(im), data=data)
             except MeshError:
                 raise
             except Image.DecompressionBombError as exc:  # Pillow's own cap, twice the pixel limit

@@ -507,3 +507,32 @@ def test_a_glb_texture_past_pillows_own_cap_is_image_too_large(tmp_path, monkeyp
     with pytest.raises(MeshError) as exc:
         load_mesh(path, limits=MeshLimits(max_image_pixels=32 * 32))
     assert exc.value.code == "image_too_large"
+
+
+def test_a_base_colour_jpeg_of_thousands_of_scans_is_refused_before_it_is_decoded(tmp_path):
+    """Each scan of a progressive JPEG is a pass over every pixel: counted on the bytes first."""
+    import time
+
+    from engine.errors import MeshError
+    from engine.io.mesh import load_mesh
+    from service.testing.hostile_corpus import glb_of, triangle_doc
+    from tests.engine.io.test_mask import scan_bomb
+
+    doc, blob = triangle_doc()
+    jpeg = scan_bomb(1000, size=256)
+    doc["buffers"][0]["byteLength"] = len(blob) + len(jpeg)
+    doc["bufferViews"].append({"buffer": 0, "byteOffset": len(blob), "byteLength": len(jpeg)})
+    doc["images"] = [{"bufferView": 2, "mimeType": "image/jpeg"}]
+    doc["textures"] = [{"source": 0}]
+    doc["materials"] = [{"pbrMetallicRoughness": {"baseColorTexture": {"index": 0}}}]
+    doc["meshes"][0]["primitives"][0]["material"] = 0
+    path = tmp_path / "bomb.glb"
+    path.write_bytes(glb_of(doc, blob + jpeg))
+    start = time.perf_counter()
+    try:
+        load_mesh(path)
+    except MeshError as exc:
+        assert exc.code == "image_too_large" and "scans" in str(exc)
+    else:
+        raise AssertionError("the scan bomb was decoded")
+    assert time.perf_counter() - start < 5.0
