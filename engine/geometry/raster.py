@@ -293,7 +293,7 @@ def rasterize(
     # frame; counted at a whole frame per unit of area, to be safe
     tri = v[fk].astype(np.float64)
     area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
-    batches = draw_batches(area * resolution * resolution + 1.0)
+    batches = draw_batches(np.minimum(area, 1.0) * resolution * resolution + 1.0)  # clipped to the frame
 
     ctx = glctx.ctx
     prog = glctx.program("view")
@@ -390,9 +390,10 @@ DRAW_FRAGMENTS = 1 << 24  # pixels one draw call may fill: the GL call holds the
 
 
 def uv_fragments(tri: np.ndarray, size: int) -> np.ndarray:
-    """(F,) the texels each UV triangle (F, 3, 2) covers at ``size``, from its area (at least 1)."""
+    """(F,) the texels each UV triangle (F, 3, 2) covers at ``size``, from its area (at least 1, at
+    most the square: the viewport clips a triangle of a tiling layout, 0..10 say, to one tile)."""
     d1, d2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-    area = 0.5 * np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0])
+    area = np.minimum(0.5 * np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]), 1.0)
     return area * float(size) * float(size) + 1.0
 
 

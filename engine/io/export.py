@@ -72,6 +72,19 @@ def object_name(mesh: Mesh) -> str:
     return objects[0] if objects else (mesh.name or "mesh")
 
 
+def one_mesh_document(name: str) -> dict:
+    """A glTF document of one node and one mesh named ``name``, with no primitive yet."""
+    return {
+        "asset": {"version": "2.0", "generator": "meshtex"},
+        "scene": 0,
+        "scenes": [{"nodes": [0]}],
+        "nodes": [{"mesh": 0, "name": name}],
+        "meshes": [{"name": name, "primitives": []}],
+        "materials": [],
+        "accessors": [],
+    }
+
+
 def glb_bytes(mesh: Mesh, texture: torch.Tensor | np.ndarray, *, look: str | None = None) -> bytes:
     """A binary glTF 2.0 of the mesh with ``texture`` as its PBR base colour (metal 0, rough 1,
     double-sided): one node and mesh named after the input's object (:func:`object_name`), one
@@ -81,15 +94,7 @@ def glb_bytes(mesh: Mesh, texture: torch.Tensor | np.ndarray, *, look: str | Non
     if mesh.uv is None or not np.isfinite(mesh.uv).all():
         raise ValueError("mesh must have complete UVs to export a textured GLB")
     name = object_name(mesh)
-    doc: dict = {
-        "asset": {"version": "2.0", "generator": "meshtex"},
-        "scene": 0,
-        "scenes": [{"nodes": [0]}],
-        "nodes": [{"mesh": 0, "name": name}],
-        "meshes": [{"name": name, "primitives": []}],
-        "materials": [],
-        "accessors": [],
-    }
+    doc = one_mesh_document(name)
     out = bytearray()
     append, add_texture = appenders(doc, out)
     image = add_texture(texture, texture_name(look))

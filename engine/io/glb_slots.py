@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from engine.io.export import add_variants, appenders, object_name, pack_glb
+from engine.io.export import add_variants, appenders, object_name, one_mesh_document, pack_glb
 from engine.meshdata import Mesh
 from engine.params import texture_name
 
@@ -27,15 +27,7 @@ def slots_glb_bytes(
     a slot in neither its colour only. ``looks`` ([(name, {slot: texture})], the first being
     ``textured``): every look as a ``KHR_materials_variants`` variant of the textured slots' materials."""
     name = object_name(geo)
-    doc: dict = {
-        "asset": {"version": "2.0", "generator": "meshtex"},
-        "scene": 0,
-        "scenes": [{"nodes": [0]}],
-        "nodes": [{"mesh": 0, "name": name}],
-        "meshes": [{"name": name, "primitives": []}],
-        "materials": [],
-        "accessors": [],
-    }
+    doc = one_mesh_document(name)
     out = bytearray()
     append, add_texture = appenders(doc, out)
     first = looks[0][0] if looks else None

@@ -17,7 +17,7 @@ from engine.params import plain_message
 from service.api.problems import (
     ProblemError,
 )
-from service.api.uploads import ParsedUpload
+from service.api.uploads import BadUpload, ParsedUpload, UploadStalled, UploadTooLarge, parse_upload
 from service.api.validation import MeshParser
 from service.domain.schemas import (
     EVENTS,
@@ -135,6 +135,33 @@ def create_job_body() -> dict:
             }
         },
     }
+
+
+async def read_form(request: Request, storage, settings: Settings, prefix: str, spools: list) -> ParsedUpload:
+    """The multipart form, its files streamed under ``prefix`` (their local copies in ``spools``), or
+    the problem: 408 ``upload_stalled``, 413 ``file_too_large``, 400 ``bad_upload``."""
+    try:
+        return await parse_upload(
+            request, storage, prefix, settings.max_upload_bytes, spools=spools, idle_s=settings.body_idle_s
+        )
+    except UploadStalled as exc:
+        raise ProblemError(408, "upload_stalled", str(exc)) from None
+    except UploadTooLarge as exc:
+        raise ProblemError(413, "file_too_large", str(exc)) from None
+    except BadUpload as exc:
+        raise ProblemError(400, "bad_upload", str(exc)) from None
+
+
+async def check_rate(store: JobStore, settings: Settings, owner: str) -> None:
+    """429 ``rate_limited`` (with Retry-After) past ``owner``'s requests a minute; counts this one."""
+    retry = await run_in_threadpool(store.hit_rate, owner, settings.rate_limit_per_minute)
+    if retry is not None:
+        raise ProblemError(
+            429,
+            "rate_limited",
+            f"more than {settings.rate_limit_per_minute} requests a minute",
+            headers={"Retry-After": str(retry)},
+        )
 
 
 def too_many_active(settings: Settings) -> ProblemError:
@@ -370,6 +397,15 @@ def _validation_slot(request: Request, settings: Settings, owner: str) -> Iterat
         release()
 
 
+def reader_unavailable() -> ProblemError:
+    return ProblemError(
+        503,
+        "validation_busy",
+        "the server cannot start the reader of uploads now; try again",
+        headers={"Retry-After": "5"},
+    )
+
+
 async def _validate_mask(path, settings: Settings, parser: MeshParser, job_id: str) -> None:
     """An images job's optional file part is its mask: a PNG or JPEG (white = the shared region),
     read in full in a validation child under its limits and the pixel cap
@@ -379,12 +415,7 @@ async def _validate_mask(path, settings: Settings, parser: MeshParser, job_id: s
     if outcome.status == "ok":
         return
     if outcome.status == "unavailable":
-        raise ProblemError(
-            503,
-            "validation_busy",
-            "the server cannot start the reader of uploads now; try again",
-            headers={"Retry-After": "5"},
-        )
+        raise reader_unavailable()
     if outcome.status == "refused":
         status = 413 if outcome.code == "image_too_large" else 415
         short = "too many pixels" if status == 413 else "not a PNG or JPEG"
@@ -438,12 +469,7 @@ async def _validate_mesh(
     if outcome.status == "ok":
         return outcome.material_choices()
     if outcome.status == "unavailable":
-        raise ProblemError(
-            503,
-            "validation_busy",
-            "the server cannot start the reader of uploads now; try again",
-            headers={"Retry-After": "5"},
-        )
+        raise reader_unavailable()
     ended = {  # a read that ended other than in the reader's own refusal: (status, code, detail, short)
         "memory": (
             413,

@@ -20,16 +20,21 @@ _PID = re.compile(r"^meshtex-[a-z]+-p(\d+)-")
 MIN_AGE_S = 60.0
 
 
+def remove_entry(entry: Path) -> None:
+    """Remove a scratch file or folder (a link itself, never what it points at)."""
+    if entry.is_dir() and not entry.is_symlink():
+        shutil.rmtree(entry, ignore_errors=True)
+    else:
+        entry.unlink(missing_ok=True)
+
+
 def remove_scratch_of(pid: int, root: Path | None = None) -> int:
     """Remove what the process ``pid`` (a child that was killed) left under ``root``: its scratch is
     its parent's to remove, at once, not the sweep's hours later. Returns how many entries went."""
     root = Path(root or tempfile.gettempdir())
     removed = 0
     for entry in root.glob(f"{PREFIX}*-p{int(pid)}-*"):
-        if entry.is_dir() and not entry.is_symlink():
-            shutil.rmtree(entry, ignore_errors=True)
-        else:
-            entry.unlink(missing_ok=True)
+        remove_entry(entry)
         removed += 1
     return removed
 
@@ -65,10 +70,7 @@ def sweep_scratch(root: Path | None = None, *, max_age_s: float = 6 * 3600, now:
                 continue
         elif age < max_age_s:
             continue
-        if entry.is_dir() and not entry.is_symlink():
-            shutil.rmtree(entry, ignore_errors=True)
-        else:
-            entry.unlink(missing_ok=True)
+        remove_entry(entry)
         removed += 1
     return removed
 

@@ -11,9 +11,8 @@ from fastapi import APIRouter, Request
 from starlette.concurrency import run_in_threadpool
 
 from service.api.deps import PrincipalDep, SettingsDep, StorageDep, StoreDep
-from service.api.problems import ProblemError
-from service.api.submission import MESH_MEDIA_TYPES, read_mesh
-from service.api.uploads import BadUpload, UploadStalled, UploadTooLarge, parse_upload, remove_spool
+from service.api.submission import MESH_MEDIA_TYPES, check_rate, read_form, read_mesh
+from service.api.uploads import remove_spool
 from service.domain.schemas import MaterialInfo, MeshInspection, Problem
 from service.domain.storage import StorageError
 from service.domain.store import new_job_id
@@ -69,33 +68,12 @@ def inspect_body() -> dict:
 async def inspect_mesh(
     request: Request, settings: SettingsDep, store: StoreDep, storage: StorageDep, who: PrincipalDep
 ) -> MeshInspection:
-    retry = await run_in_threadpool(store.hit_rate, who.owner, settings.rate_limit_per_minute)
-    if retry is not None:
-        raise ProblemError(
-            429,
-            "rate_limited",
-            f"more than {settings.rate_limit_per_minute} requests a minute",
-            headers={"Retry-After": str(retry)},
-        )
+    await check_rate(store, settings, who.owner)
     scratch = new_job_id()
     prefix = f"inspect/{scratch}"
     spools: list[Path] = []
     try:
-        try:
-            form = await parse_upload(
-                request,
-                storage,
-                prefix,
-                settings.max_upload_bytes,
-                spools=spools,
-                idle_s=settings.body_idle_s,
-            )
-        except UploadStalled as exc:
-            raise ProblemError(408, "upload_stalled", str(exc)) from None
-        except UploadTooLarge as exc:
-            raise ProblemError(413, "file_too_large", str(exc)) from None
-        except BadUpload as exc:
-            raise ProblemError(400, "bad_upload", str(exc)) from None
+        form = await read_form(request, storage, settings, prefix, spools)
         choices = await read_mesh(request, settings, form, f"inspect {scratch}", who.owner)
         upload = form.files[0]
         return MeshInspection(

@@ -29,8 +29,15 @@ from service.api.deps import (
 from service.api.problems import (
     ProblemError,
 )
-from service.api.submission import create_job_body, read_submission, submit_job, too_many_active
-from service.api.uploads import BadUpload, UploadStalled, UploadTooLarge, parse_upload, remove_spool
+from service.api.submission import (
+    check_rate,
+    create_job_body,
+    read_form,
+    read_submission,
+    submit_job,
+    too_many_active,
+)
+from service.api.uploads import remove_spool
 from service.domain.jobview import public_dict
 from service.domain.queue import (
     end_job,
@@ -108,14 +115,7 @@ async def create_job(
     who: PrincipalDep,
     idempotency_key: Annotated[str | None, Header(max_length=200)] = None,
 ) -> JSONResponse:
-    retry = await run_in_threadpool(store.hit_rate, who.owner, settings.rate_limit_per_minute)
-    if retry is not None:
-        raise ProblemError(
-            429,
-            "rate_limited",
-            f"more than {settings.rate_limit_per_minute} requests a minute",
-            headers={"Retry-After": str(retry)},
-        )
+    await check_rate(store, settings, who.owner)
     if await run_in_threadpool(store.active_count, who.owner) >= settings.max_active_jobs_per_key:
         raise too_many_active(settings)  # before a byte is read
     job_id = new_job_id()
@@ -123,23 +123,10 @@ async def create_job(
     spools: list[Path] = []
     try:
         try:
-            form = await parse_upload(
-                request,
-                storage,
-                f"jobs/{job_id}/input",
-                settings.max_upload_bytes,
-                spools=spools,
-                idle_s=settings.body_idle_s,
-            )
-        except UploadStalled as exc:
+            form = await read_form(request, storage, settings, f"jobs/{job_id}/input", spools)
+        except ProblemError:
             await run_in_threadpool(storage.delete_prefix, f"jobs/{job_id}")
-            raise ProblemError(408, "upload_stalled", str(exc)) from None
-        except UploadTooLarge as exc:
-            await run_in_threadpool(storage.delete_prefix, f"jobs/{job_id}")
-            raise ProblemError(413, "file_too_large", str(exc)) from None
-        except BadUpload as exc:
-            await run_in_threadpool(storage.delete_prefix, f"jobs/{job_id}")
-            raise ProblemError(400, "bad_upload", str(exc)) from None
+            raise
         try:
             submission = await read_submission(request, settings, form, job_id, who.owner)
             accepted = await run_in_threadpool(

@@ -190,3 +190,12 @@ def test_stacked_faces_are_refused_before_a_pixel_is_drawn_and_draws_come_in_sho
     runs = draw_batches(np.full(100, DRAW_FRAGMENTS / 10))
     assert sum(n for _, n in runs) == 100 and len(runs) >= 9 and runs[0][0] == 0
     assert all(a + n == b for (a, n), (b, _) in itertools.pairwise(runs))
+
+
+def test_a_tiling_layout_is_drawn_not_refused(glctx):
+    """UVs from 0 to 100 (a tiled texture): each big triangle is clipped to the square, once."""
+    from engine.geometry.raster import rasterize_uv
+
+    uv = np.array([[0.0, 0.0], [100.0, 0.0], [0.0, 100.0], [100.0, 100.0]])
+    cov = rasterize_uv(glctx, uv, np.array([[0, 1, 2], [1, 3, 2]]), 64)
+    assert float(cov.mask.float().mean()) > 0.9
