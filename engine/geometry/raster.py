@@ -418,7 +418,7 @@ def rasterize_uv(glctx: GLContext, uv: np.ndarray, faces: np.ndarray, size: int)
         raise ValueError(f"size must be in [1, 8192], got {size}")
     tris = wrapped_face_uvs(np.nan_to_num(uv), faces).astype(np.float32)
     fragments = uv_fragments(tris.astype(np.float64), size)
-    cover = float(fragments.sum()) / float(size * size)
+    cover = float((fragments - 1.0).sum()) / float(size * size)  # the triangles' areas, clipped
     if cover > MAX_UV_OVERDRAW:
         raise MeshError(
             f"the UV layout's {len(tris)} triangles cover its square {cover:.0f} times over (at most "

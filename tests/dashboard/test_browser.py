@@ -48,6 +48,9 @@ def server(tmp_path_factory):
         f"file://{tmp_path_factory.mktemp('d')}",
         MESHTEX_API_KEYS=f"ui={hash_key(KEY)}",
         MESHTEX_WORKER_HEARTBEAT_S="0.5",
+        # one read of a key's uploads at a time: the materials picker's read and the submit's overlap,
+        # and the form waits its turn (429 too_many_validations, retried)
+        MESHTEX_MAX_VALIDATIONS_PER_KEY="1",
     )
     proc, base = start_api(env, tmp_path_factory.mktemp("log") / "serve.log", ready_path="/readyz")
     yield base
@@ -118,7 +121,11 @@ def fill_fast(page, mesh_file: Path, prompt: str, **extra) -> None:
 def submitted_job(page) -> str:
     """Submit the form; the dashboard goes to the new job's page: its id."""
     page.click("#submit-button")
-    wait_js(page, "location.hash.startsWith('#/jobs/') && location.hash.length === 43")
+    try:
+        wait_js(page, "location.hash.startsWith('#/jobs/') && location.hash.length === 43", timeout=90)
+    except AssertionError:
+        shown = page.eval_on_selector_all(".error", "els => els.map(e => e.textContent).filter(Boolean)")
+        raise AssertionError(f"the form stayed, saying {shown}") from None
     return page.evaluate("location.hash.slice(7)")
 
 

@@ -36,6 +36,7 @@ async function api(path, opts = {}) {
   if (!resp.ok) {
     let problem;
     try { problem = await resp.json(); } catch { problem = { code: `http_${resp.status}`, detail: resp.statusText }; }
+    problem.retry_after = resp.headers.get("Retry-After");
     throw new ApiError(resp.status, problem);
   }
   return resp;
@@ -325,13 +326,14 @@ async function renderHome(view) {
       $(`[data-error-for="${err.field}"]`, form).textContent = err.message;
       return;
     }
+    await inspection;  // the server reads a key's uploads one or two at a time: let the picker's read end
     const body = new FormData();
     body.append("params", paramsJson(params));
     body.append("file", file.files[0]);
     const button = $("#submit-button");
     button.disabled = true;
     try {
-      const resp = await api("/v1/jobs", { method: "POST", body });
+      const resp = await postWhenRead("/v1/jobs", body);
       const job = await resp.json();
       location.hash = `#/jobs/${job.id}`;  // its page: parameters, stages and outputs as they come
     } catch (err) {
@@ -348,9 +350,28 @@ async function renderHome(view) {
   state.stop.push(() => clearInterval(timer));
 }
 
+// a POST of an upload that waits out the server's readers when they are all busy with this key's (or
+// everyone's) uploads (429 too_many_validations, 503 validation_busy: Retry-After), a few times
+async function postWhenRead(path, body, tries = 6) {
+  for (let i = 1; ; i++) {
+    try { return await api(path, { method: "POST", body }); } catch (err) {
+      const busy = err instanceof ApiError && ["too_many_validations", "validation_busy"].includes(err.problem.code);
+      if (!busy || i >= tries) throw err;
+      const wait = Number(err.problem.retry_after || 0) || 2;
+      await new Promise((r) => setTimeout(r, Math.min(wait, 5) * 1000));
+    }
+  }
+}
+
 // the chosen file's materials, from POST /v1/inspect (read as an upload is, nothing kept): one box each
 let inspecting = 0;
-async function inspectMaterials(chosen) {
+let inspection = Promise.resolve();  // the read in flight: a submit waits for it (one read a key at a time)
+function inspectMaterials(chosen) {
+  inspection = readMaterials(chosen).catch(() => {});
+  return inspection;
+}
+
+async function readMaterials(chosen) {
   const field = $("#materials-field");
   const box = $("#materials-choices");
   if (!field) return;
@@ -361,7 +382,7 @@ async function inspectMaterials(chosen) {
   const body = new FormData();
   body.append("file", chosen);
   let found;
-  try { found = await (await api("/v1/inspect", { method: "POST", body })).json(); } catch (err) {
+  try { found = await (await postWhenRead("/v1/inspect", body)).json(); } catch (err) {
     if (mine === inspecting) $("[data-error-for=file]").textContent = explain(err);
     return;
   }
