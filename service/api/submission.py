@@ -56,85 +56,85 @@ MESH_MEDIA_TYPES = (
 MASK_MEDIA_TYPES = ("image/png", "image/jpeg")
 
 
+def multipart_body(schema: dict, encoding: dict) -> dict:
+    """An OpenAPI request body of ``multipart/form-data`` with ``schema`` and its parts' ``encoding``."""
+    return {"required": True, "content": {"multipart/form-data": {"schema": schema, "encoding": encoding}}}
+
+
 def create_job_body() -> dict:
     """The multipart body of POST /v1/jobs: ``params`` is a JSON part whose schema depends on ``kind``."""
     events = "|".join(EVENTS)
-    return {
-        "required": True,
-        "content": {
-            "multipart/form-data": {
-                "schema": {
-                    "type": "object",
-                    # open on purpose: the server ignores text parts it does not name (as form posts
-                    # that carry a client's own fields expect); only a second file part is refused
-                    "description": "Other text parts are ignored; one file part only, `file` or `mask` "
-                    "(400 bad_upload otherwise). `params` may come as a text part or as a file part of "
-                    "JSON (as Swagger UI and requests' files= send it).",
-                    "required": ["params"],
-                    "properties": {
-                        "kind": {"type": "string", "enum": ["texture", "images"], "default": "texture"},
-                        "params": {
-                            "description": "JSON: TextureJobParams (kind texture) or ImagesJobParams",
-                            "anyOf": [
-                                {"$ref": "#/components/schemas/TextureJobParams"},
-                                {"$ref": "#/components/schemas/ImagesJobParams"},
-                            ],
-                        },
-                        "file": {
-                            "type": "string",
-                            "format": "binary",
-                            "description": "texture: the mesh (OBJ, a .zip bundle, GLB or glTF, PLY, "
-                            "STL, OFF), within the server's limits on bytes, faces, parts and image pixels",
-                        },
-                        "mask": {
-                            "type": "string",
-                            "format": "binary",
-                            "description": "images: an optional PNG or JPEG mask of at least 8 x 8 pixels "
-                            "(white is the shared region), within the image pixel limit",
-                        },
-                        "webhook_url": {
-                            "type": "string",
-                            "default": "",  # none (a form's empty field): Swagger UI sends nothing
-                            "format": "uri",
-                            "pattern": "^https?://",
-                            "maxLength": MAX_WEBHOOK_URL,
-                            "description": "an http(s) URL whose host resolves only to public addresses "
-                            "(or is on the server's allow list); 422 webhook_url_forbidden otherwise",
-                        },
-                        "webhook_events": {
-                            "type": "string",
-                            "pattern": f"^({events})(,({events}))*$",
-                            "default": "terminal",
-                            "description": "comma-separated: " + ",".join(EVENTS),
-                        },
-                    },
-                    "oneOf": [
-                        {
-                            "properties": {
-                                "kind": {"const": "texture"},
-                                "params": {"$ref": "#/components/schemas/TextureJobParams"},
-                                "mask": False,
-                            },
-                            "required": ["file"],
-                        },
-                        {
-                            "properties": {
-                                "kind": {"const": "images"},
-                                "params": {"$ref": "#/components/schemas/ImagesJobParams"},
-                                "file": False,
-                            },
-                            "required": ["kind"],
-                        },
+    return multipart_body(
+        {
+            "type": "object",
+            # open on purpose: the server ignores text parts it does not name (as form posts
+            # that carry a client's own fields expect); only a second file part is refused
+            "description": "Other text parts are ignored; one file part only, `file` or `mask` "
+            "(400 bad_upload otherwise). `params` may come as a text part or as a file part of "
+            "JSON (as Swagger UI and requests' files= send it).",
+            "required": ["params"],
+            "properties": {
+                "kind": {"type": "string", "enum": ["texture", "images"], "default": "texture"},
+                "params": {
+                    "description": "JSON: TextureJobParams (kind texture) or ImagesJobParams",
+                    "anyOf": [
+                        {"$ref": "#/components/schemas/TextureJobParams"},
+                        {"$ref": "#/components/schemas/ImagesJobParams"},
                     ],
                 },
-                "encoding": {
-                    "params": {"contentType": "application/json"},
-                    "file": {"contentType": ", ".join(MESH_MEDIA_TYPES)},
-                    "mask": {"contentType": ", ".join(MASK_MEDIA_TYPES)},
+                "file": {
+                    "type": "string",
+                    "format": "binary",
+                    "description": "texture: the mesh (OBJ, a .zip bundle, GLB or glTF, PLY, "
+                    "STL, OFF), within the server's limits on bytes, faces, parts and image pixels",
                 },
-            }
+                "mask": {
+                    "type": "string",
+                    "format": "binary",
+                    "description": "images: an optional PNG or JPEG mask of at least 8 x 8 pixels "
+                    "(white is the shared region), within the image pixel limit",
+                },
+                "webhook_url": {
+                    "type": "string",
+                    "default": "",  # none (a form's empty field): Swagger UI sends nothing
+                    "format": "uri",
+                    "pattern": "^https?://",
+                    "maxLength": MAX_WEBHOOK_URL,
+                    "description": "an http(s) URL whose host resolves only to public addresses "
+                    "(or is on the server's allow list); 422 webhook_url_forbidden otherwise",
+                },
+                "webhook_events": {
+                    "type": "string",
+                    "pattern": f"^({events})(,({events}))*$",
+                    "default": "terminal",
+                    "description": "comma-separated: " + ",".join(EVENTS),
+                },
+            },
+            "oneOf": [
+                {
+                    "properties": {
+                        "kind": {"const": "texture"},
+                        "params": {"$ref": "#/components/schemas/TextureJobParams"},
+                        "mask": False,
+                    },
+                    "required": ["file"],
+                },
+                {
+                    "properties": {
+                        "kind": {"const": "images"},
+                        "params": {"$ref": "#/components/schemas/ImagesJobParams"},
+                        "file": False,
+                    },
+                    "required": ["kind"],
+                },
+            ],
         },
-    }
+        {
+            "params": {"contentType": "application/json"},
+            "file": {"contentType": ", ".join(MESH_MEDIA_TYPES)},
+            "mask": {"contentType": ", ".join(MASK_MEDIA_TYPES)},
+        },
+    )
 
 
 async def read_form(request: Request, storage, settings: Settings, prefix: str, spools: list) -> ParsedUpload:

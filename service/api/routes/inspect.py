@@ -11,7 +11,7 @@ from fastapi import APIRouter, Request
 from starlette.concurrency import run_in_threadpool
 
 from service.api.deps import PrincipalDep, SettingsDep, StorageDep, StoreDep
-from service.api.submission import MESH_MEDIA_TYPES, check_rate, read_form, read_mesh
+from service.api.submission import MESH_MEDIA_TYPES, check_rate, multipart_body, read_form, read_mesh
 from service.api.uploads import remove_spool
 from service.domain.schemas import MaterialInfo, MeshInspection, Problem
 from service.domain.storage import StorageError
@@ -22,25 +22,13 @@ router = APIRouter(prefix="/v1")
 
 
 def inspect_body() -> dict:
-    return {
-        "required": True,
-        "content": {
-            "multipart/form-data": {
-                "schema": {
-                    "type": "object",
-                    "required": ["file"],
-                    "properties": {
-                        "file": {
-                            "type": "string",
-                            "format": "binary",
-                            "description": "a mesh, as POST /v1/jobs takes it, within the same limits",
-                        }
-                    },
-                },
-                "encoding": {"file": {"contentType": ", ".join(MESH_MEDIA_TYPES)}},
-            }
-        },
+    file = {
+        "type": "string",
+        "format": "binary",
+        "description": "a mesh, as POST /v1/jobs takes it, within the same limits",
     }
+    schema = {"type": "object", "required": ["file"], "properties": {"file": file}}
+    return multipart_body(schema, {"file": {"contentType": ", ".join(MESH_MEDIA_TYPES)}})
 
 
 @router.post(
