@@ -455,9 +455,8 @@ MAX_SURFACE_LAYERS = 64.0
 
 def surface_layers(mesh: Mesh) -> float:
     """The area of the normalized mesh (the one the views draw) in units of its bounding sphere's."""
-    v = mesh.normalized_vertices().astype(np.float64)[mesh.faces]
-    area = 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)
-    return float(area.sum()) / (4.0 * np.pi)
+    _, scale = mesh.normalization()
+    return float(mesh.face_areas().sum()) * scale * scale / (4.0 * np.pi)
 
 
 def material_choices(mesh: Mesh) -> list[tuple[int, str]]:

@@ -10,6 +10,15 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 PROBLEM = "application/problem+json"
 
 
+def problem_responses(*documented: tuple[int, str]) -> dict:
+    """An operation's OpenAPI responses for its refusals, (status, description) each, as the server
+    sends them: problem+json (a response ``model`` would document application/json)."""
+    schema = {"$ref": "#/components/schemas/Problem"}
+    return {
+        status: {"description": text, "content": {PROBLEM: {"schema": schema}}} for status, text in documented
+    }
+
+
 class ProblemError(Exception):
     """Raised in routes: becomes a problem+json response."""
 

@@ -11,9 +11,10 @@ from fastapi import APIRouter, Request
 from starlette.concurrency import run_in_threadpool
 
 from service.api.deps import PrincipalDep, SettingsDep, StorageDep, StoreDep
+from service.api.problems import problem_responses
 from service.api.submission import MESH_MEDIA_TYPES, check_rate, multipart_body, read_form, read_mesh
 from service.api.uploads import remove_spool
-from service.domain.schemas import MaterialInfo, MeshInspection, Problem
+from service.domain.schemas import MaterialInfo, MeshInspection
 from service.domain.storage import StorageError
 from service.domain.store import new_job_id
 
@@ -35,22 +36,14 @@ def inspect_body() -> dict:
     "/inspect",
     response_model=MeshInspection,
     summary="What a mesh file holds (its materials), read under the upload limits; no job is made",
-    responses={
-        status: {
-            "description": text,
-            "content": {
-                "application/problem+json": {"schema": {"$ref": f"#/components/schemas/{Problem.__name__}"}}
-            },
-        }
-        for status, text in (
-            (400, "not a multipart body, or a form this operation does not take"),
-            (408, "upload_stalled: no byte of the body came for MESHTEX_BODY_IDLE_S seconds"),
-            (413, "the upload is over a limit: bytes, faces or placed parts"),
-            (415, "the file is not a mesh this service reads"),
-            (422, "the file cannot be read as a mesh"),
-            (429, "rate limit or uploads in validation; see Retry-After"),
-        )
-    },
+    responses=problem_responses(
+        (400, "not a multipart body, or a form this operation does not take"),
+        (408, "upload_stalled: no byte of the body came for MESHTEX_BODY_IDLE_S seconds"),
+        (413, "the upload is over a limit: bytes, faces or placed parts"),
+        (415, "the file is not a mesh this service reads"),
+        (422, "the file cannot be read as a mesh"),
+        (429, "rate limit or uploads in validation; see Retry-After"),
+    ),
     openapi_extra={"requestBody": inspect_body()},
 )
 async def inspect_mesh(

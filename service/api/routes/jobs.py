@@ -26,9 +26,7 @@ from service.api.deps import (
     to_public,
     visible,
 )
-from service.api.problems import (
-    ProblemError,
-)
+from service.api.problems import ProblemError, problem_responses
 from service.api.submission import (
     check_rate,
     create_job_body,
@@ -47,7 +45,6 @@ from service.domain.queue import (
 from service.domain.schemas import (
     JobList,
     JobPublic,
-    Problem,
     Status,
 )
 from service.domain.storage import StorageError
@@ -78,32 +75,21 @@ def _job_links() -> dict:
     summary="Submit a job (multipart: file + params JSON)",
     responses={
         202: {"links": _job_links(), "headers": {"Location": {"schema": {"type": "string"}}}},
-        # problem+json, as the server sends them (a "model" here would document application/json)
-        **{
-            status: {
-                "description": text,
-                "content": {
-                    "application/problem+json": {
-                        "schema": {"$ref": f"#/components/schemas/{Problem.__name__}"}
-                    }
-                },
-            }
-            for status, text in (
-                (408, "upload_stalled: no byte of the body came for MESHTEX_BODY_IDLE_S seconds"),
-                (413, "the upload is over a limit: bytes, faces, placed parts or image pixels"),
-                (415, "the file is not a mesh this service reads, or the mask not a PNG or JPEG"),
-                (
-                    422,
-                    "the params, file or webhook cannot be used; among the codes that depend on the file or "
-                    "the server rather than on this schema: unknown_material and empty_selection (materials "
-                    "names what the file lacks; the problem's materials member lists what it has), "
-                    "too_many_variants (more looks than the server's MESHTEX_MAX_VARIANTS), "
-                    "duplicate_variant_names (two looks' names equal regardless of case), "
-                    "idempotency_key_reused",
-                ),
-                (429, "rate limit, active-job cap or uploads in validation; see Retry-After"),
-            )
-        },
+        **problem_responses(
+            (408, "upload_stalled: no byte of the body came for MESHTEX_BODY_IDLE_S seconds"),
+            (413, "the upload is over a limit: bytes, faces, placed parts or image pixels"),
+            (415, "the file is not a mesh this service reads, or the mask not a PNG or JPEG"),
+            (
+                422,
+                "the params, file or webhook cannot be used; among the codes that depend on the file or "
+                "the server rather than on this schema: unknown_material and empty_selection (materials "
+                "names what the file lacks; the problem's materials member lists what it has), "
+                "too_many_variants (more looks than the server's MESHTEX_MAX_VARIANTS), "
+                "duplicate_variant_names (two looks' names equal regardless of case), "
+                "idempotency_key_reused",
+            ),
+            (429, "rate limit, active-job cap or uploads in validation; see Retry-After"),
+        ),
     },
     openapi_extra={"requestBody": create_job_body()},
 )
