@@ -19,6 +19,13 @@ info:
 
     - queued or running jobs per key: 4 (429 too_many_active_jobs)
 
+    - uploads read at once: 4 per key, 8 per client address (429 too_many_uploads)
+
+    - kept per key: 10000 job records, 21474836480 bytes in the store (429 quota_exceeded)
+
+    - a job''s memory, estimated from its params and its mesh''s materials, must fit
+    a worker''s budget (422 over_memory_budget)
+
     - requests a minute per key on POST /v1/jobs: 60 (429 rate_limited)
 
     - a job runs at most 3600 s and its record is kept 604800 s
@@ -111,13 +118,17 @@ paths:
             and empty_selection (materials names what the file lacks; the problem''s
             materials member lists what it has), too_many_variants (more looks than
             the server''s MESHTEX_MAX_VARIANTS), duplicate_variant_names (two looks''
-            names equal regardless of case), idempotency_key_reused'
+            names equal regardless of case), over_memory_budget (the job''s memory,
+            estimated from its params and the mesh''s materials, fits no worker''s
+            MESHTEX_MEMORY_BUDGET; the detail gives the estimate), idempotency_key_reused'
           content:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
         '429':
-          description: rate limit, active-job cap or uploads in validation; see Retry-After
+          description: rate limit, active-job cap, uploads in flight or in validation
+            (see Retry-After), or quota_exceeded (the key keeps all the job records
+            or stored bytes it may)
           content:
             application/problem+json:
               schema:
@@ -445,7 +456,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
         '429':
-          description: rate limit or uploads in validation; see Retry-After
+          description: rate limit, uploads in flight or in validation; see Retry-After
           content:
             application/problem+json:
               schema:

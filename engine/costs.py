@@ -6,6 +6,7 @@ the job's views can resolve."""
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 from engine.params import BOUNDS, JOB_STAGES, TextureParams
 
@@ -23,6 +24,14 @@ BAKE_ROW_BYTES = 40
 SURFACE_SHARE = 0.35  # of a view's pixels that show the mesh, typically (measured: 0.2 to 0.4)
 UV_SHARE = 0.6  # of a texture's texels inside its UV charts, typically
 TEXELS_PER_PIXEL_WARN = 4.0  # a texture this much finer (in area) than the views: most texels unseen
+
+LATENT_CHANNELS = 4  # SD2's latent channels
+LATENT_DOWNSCALE = 8  # view pixels per latent pixel, a side
+# dense (K, C, L, L) arrays of the SH latent texture alive at once within a denoising step, a look:
+# the fuse's solve, its float32 result and the texture-space noise (the issue's measurement of 1.6 GB
+# a look at L = 2048, order 2 is 2.7 of them)
+LATENT_COPIES = 3
+AUTO_LATENT_ESTIMATE = 196  # the paper's larger size, what "auto" gives on a typical atlas at most
 
 
 def fill_cap(p: TextureParams) -> int:
@@ -78,6 +87,71 @@ def bake_bytes(views: int, pixels: int, size: int, channels: int = 3) -> int:
         points * BAKE_POINT_BYTES
         + touched * BAKE_TEXEL_BYTES
         + size * size * (4 * channels + 2 + BAKE_ROW_BYTES * channels)
+    )
+
+
+@dataclass(frozen=True)
+class MemoryEstimate:
+    """The bytes of a job that no chunking can shrink, by stage: ``diffuse``, every look's SH latent
+    texture (the looks run in one loop); ``bake``, the solve over the texels the pixels touch, one
+    texture with its masks and the finished textures kept until the export (each look's float32
+    texture, each material's uint8 one). The budget must also hold what is resident (the model)."""
+
+    diffuse: int
+    bake: int
+
+    @property
+    def peak(self) -> int:
+        return max(self.diffuse, self.bake)
+
+    def stage(self) -> str:
+        return "diffuse" if self.diffuse >= self.bake else "bake"
+
+
+def memory_floor(p: TextureParams, materials: int = 1) -> MemoryEstimate:
+    """What a job takes at the least, whatever its budget chunks (:class:`MemoryEstimate`), from its
+    parameters and its mesh's material count (textures per look)."""
+    looks = len(p.look_specs())
+    k = (p.sh_order + 1) ** 2
+    side = AUTO_LATENT_ESTIMATE if p.latent_texture_size in (None, "auto") else int(p.latent_texture_size)
+    diffuse = looks * LATENT_COPIES * k * LATENT_CHANNELS * side * side * 4
+    views = int(p.views) + fill_cap(p)
+    points = int(views * p.resolution * p.resolution * SURFACE_SHARE)
+    size = p.texture_size
+    touched = min(int(size * size * UV_SHARE), 4 * points)
+    one = size * size * (4 * 3 + 2)  # a texture in fit with its masks
+    kept = looks * size * size * 3 * (4 + max(0, materials))  # float32 look textures, uint8 materials
+    return MemoryEstimate(diffuse=diffuse, bake=touched * BAKE_TEXEL_BYTES + one + kept)
+
+
+def textured_materials(p: TextureParams, materials: int) -> int:
+    """How many of a mesh's ``materials`` get a texture of their own: a ``materials`` selection's."""
+    return max(1, min(len(p.materials), materials) if p.materials is not None else materials)
+
+
+def check_memory_fits(p: TextureParams, materials: int, room: int) -> None:
+    """Raise :class:`engine.errors.OverMemoryBudget` when the job's :func:`memory_floor` cannot fit
+    ``room`` bytes (its budget less what is resident)."""
+    from engine.errors import OverMemoryBudget
+
+    count = textured_materials(p, materials)
+    estimate = memory_floor(p, count)
+    if estimate.peak > room:
+        raise OverMemoryBudget(over_budget_message(estimate, room, p, count))
+
+
+def over_budget_message(estimate: MemoryEstimate, room: int, p: TextureParams, materials: int = 1) -> str:
+    """Why a job cannot fit ``room`` bytes, and what to lower."""
+    gib = 2**30
+    if estimate.stage() == "diffuse":
+        lower = "latent_texture_size, sh_order or the number of variants"
+    else:
+        each = f" (the mesh has {materials} materials, a texture each)" if materials > 1 else ""
+        lower = "texture_size" + each
+    return (
+        f"this job needs at least {estimate.peak / gib:.1f} GiB in its {estimate.stage()} stage, more "
+        f"than the {room / gib:.1f} GiB its worker's memory budget leaves (MESHTEX_MEMORY_BUDGET, less "
+        f"what is resident); lower {lower}"
     )
 
 

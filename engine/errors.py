@@ -67,3 +67,9 @@ class CanceledError(EngineError):
     """The caller's cancel check asked the engine to stop."""
 
     code = "canceled"
+
+
+class OverMemoryBudget(EngineError):
+    """A job whose memory, estimated from its parameters, cannot fit the budget at any chunk size."""
+
+    code = "over_memory_budget"

@@ -34,6 +34,7 @@ class WorkerContext:
     # too when idle) or "prep" (preparation only: no model is loaded)
     queues: tuple[str, ...] = ()
     role: str = "gpu"
+    resident_bytes: int = 0  # in use on the device between jobs, last measured (memory_room)
 
     def gl(self):
         """The worker's GL context, opened on the EGL device of its torch device's GPU."""
@@ -96,6 +97,33 @@ class WorkerContext:
         from engine.chunks import MemoryBudget
 
         return MemoryBudget.for_device(device, self.settings.memory_budget)
+
+    def memory_room(self) -> dict | None:
+        """This worker's job memory budget and what is resident on its device between jobs (the
+        models; on a CPU host the process), bytes, for the heartbeat: the API refuses at submit a job
+        whose estimate cannot fit (``over_memory_budget``). None for a preparation worker."""
+        if self.role == "prep":
+            return None
+        budget = self.memory_budget(self.device)
+        if self.current_job is None:
+            self.resident_bytes = budget.probe.current()
+        return {"budget_bytes": budget.limit, "resident_bytes": self.resident_bytes}
+
+    def release_memory(self) -> None:
+        """After a job: collect its garbage and hand freed memory back (glibc's heap on the CPU,
+        torch's cache on CUDA), so that what the next job finds resident is the models, not the last
+        job's peak."""
+        if self.role == "prep":
+            return
+        import gc
+
+        gc.collect()
+        budget = self.memory_budget(self.device)
+        budget.probe.settle()
+        if budget.device.type == "cuda":
+            import torch
+
+            torch.cuda.empty_cache()
 
     def images_backend(self, name: str):
         """The resident backend for Alg. 1 and its warnings: a text-to-image SD 2.x model when there is

@@ -45,6 +45,7 @@ def heartbeat(ctx: WorkerContext, model_loaded: bool, store: JobStore | None = N
             "oracle": not prep_only,
         },
         "current_job": ctx.current_job,
+        "memory": ctx.memory_room(),
         "jobs_done": ctx.jobs_done,
         "at": time.time(),
     }

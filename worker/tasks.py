@@ -166,6 +166,9 @@ def _on_failure(ctx: WorkerContext, job_id: str, exc: Exception, deadline: float
     if end_job(store, job_id, ["running"], status, error, owner_worker=ctx.name):
         _drop_prepared(ctx, job_id)
         _drop_input(ctx, job_id)
+        with contextlib.suppress(Exception):
+            rec = store.get(job_id) or {}
+            store.drop_usage(rec.get("owner", ""), job_id, int(rec.get("input_bytes") or 0))
     elif store.get(job_id) is None:
         ctx.storage.delete_prefix(f"jobs/{job_id}")
     return status
@@ -225,6 +228,8 @@ def run_job(job_id: str) -> str:
         ctx.current_job = None
         ctx.jobs_done += 1
         log_end(ctx, job_id, rec.get("owner"), outcome, time.monotonic() - started)
+        with contextlib.suppress(Exception):  # best effort: the job's outcome is already decided
+            ctx.release_memory()
     return outcome
 
 
@@ -353,14 +358,20 @@ def _execute(
             mesh_path = Path(tmp) / "input" / (rec.get("input_name") or "mesh.bin")
             mesh_path.parent.mkdir()
             ctx.storage.get_file(rec["input_key"], mesh_path)
-            mesh = load_mesh(
-                mesh_path,
-                limits=ctx.settings.mesh_limits(),
-            )
+            # the preparation reads the geometry alone, as the API's validation does: a job's images are
+            # decoded once, by the step that uses them, each under the pixel caps and (a JPEG) its
+            # scan count checked on its bytes before the decode
+            mesh = load_mesh(mesh_path, limits=ctx.settings.mesh_limits(textures=step != "prep"))
+            if should_cancel():  # the load is bounded by those limits; the deadline is checked after it
+                from engine.errors import CanceledError
+
+                raise CanceledError("the job was canceled")
             names, metrics = _texture(ctx, rec, params, mesh, Path(tmp), report, should_cancel, step)
         try:
             for name in names:
                 ctx.storage.put_file(f"{out_prefix}/{name}", Path(tmp) / name)
+            stored = sum((Path(tmp) / name).stat().st_size for name in names)
+            ctx.store.add_usage(rec["owner"], job_id, float(rec["created_at"]), stored)
         except BaseException:
             with contextlib.suppress(Exception):  # nothing of a failed attempt stays in the store
                 ctx.storage.delete_prefix(out_prefix)

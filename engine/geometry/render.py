@@ -21,8 +21,16 @@ def image_to_tensor(image: np.ndarray) -> torch.Tensor:
 
 
 def tensor_to_image(t: torch.Tensor) -> np.ndarray:
-    """(3, H, W) float in [0, 1] -> (H, W, 3) uint8."""
+    """(3, H, W) float in [0, 1] (or uint8, as :func:`as_stored` keeps a texture) -> (H, W, 3) uint8."""
+    if t.dtype == torch.uint8:
+        return t.detach().permute(1, 2, 0).contiguous().numpy()
     return (t.detach().clamp(0, 1).permute(1, 2, 0).numpy() * 255.0 + 0.5).astype(np.uint8)
+
+
+def as_stored(t: torch.Tensor) -> torch.Tensor:
+    """(3, H, W) float in [0, 1] -> (3, H, W) uint8 on the CPU, as every output writes it: a finished
+    texture kept until the export takes a quarter of its float32 bytes."""
+    return (t.detach().cpu().clamp(0, 1) * 255.0 + 0.5).to(torch.uint8)
 
 
 def material_colors(mesh: Mesh, gbuf: GBuffers, mode: str = "bilinear") -> torch.Tensor:

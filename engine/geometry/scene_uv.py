@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from engine.errors import CanceledError
 from engine.geometry.raster import GLContext
 from engine.geometry.uv import MAX_AUTO_OVERLAP, UNWRAP_BUDGET_S, UVReport, uv_quality
 from engine.geometry.uv import unwrap as make_atlas
@@ -70,7 +71,7 @@ class SceneUV:
                     "primitive": prim.index,
                     "material": prim.material,
                     "faces": prim.faces,
-                    "instances": sum(1 for i in scene.instances if i.primitive == k),
+                    "instances": len(scene.instances_of(k)),
                     "uv": plan.mode,
                     "texcoord": plan.texcoord,
                     "reason": plan.reason,
@@ -129,14 +130,16 @@ def plan_scene_uv(
     scene = mesh.scene
     if scene is None:
         raise ValueError("mesh must be a glTF scene (mesh.scene is None)")
-    decisions = [
-        ("none", "its material is not among the materials asked for")
-        if only is not None and scene.primitives[k].material not in only
-        else _decide(mesh, k, mode, glctx)
-        if scene.first_instance(k) is not None
-        else ("none", "no node uses it")
-        for k in range(len(scene.primitives))
-    ]
+    decisions = []
+    for k, prim in enumerate(scene.primitives):  # one UV raster a primitive: each polls cancel
+        if should_cancel is not None and should_cancel():
+            raise CanceledError("canceled while deciding the scene's UVs")
+        if only is not None and prim.material not in only:
+            decisions.append(("none", "its material is not among the materials asked for"))
+        elif scene.first_instance(k) is None:
+            decisions.append(("none", "no node uses it"))
+        else:
+            decisions.append(_decide(mesh, k, mode, glctx))
     unwrap = [k for k, (m, _) in enumerate(decisions) if m == "unwrap"]
 
     atlas_report, atlas = None, {}
@@ -191,7 +194,7 @@ def plan_scene_uv(
             plans.append(PrimitiveUV("unwrap", reason, prim.texcoord_sets, vmap, tri, uv))
         else:
             plans.append(PrimitiveUV(m, reason, prim.texcoord if m == "keep" else None))
-        for inst in (i for i in scene.instances if i.primitive == k):
+        for inst in scene.instances_of(k):
             rows = slice(inst.face_start, inst.face_start + inst.face_count)
             if m == "unwrap":
                 c = atlas[k][2][atlas[k][1]]

@@ -84,9 +84,22 @@ class SceneMap:
         uses = np.array([p.material == material for p in self.primitives], dtype=bool)
         return uses[self.face_primitive]
 
+    def instances_of(self, primitive: int) -> tuple[Instance, ...]:
+        """The placements of ``primitive`` in face order (an index built once: a scene of many
+        primitives and instances is not scanned once a primitive)."""
+        index = self.__dict__.get("_by_primitive")
+        if index is None:
+            grouped: dict[int, list[Instance]] = {}
+            for inst in self.instances:
+                grouped.setdefault(inst.primitive, []).append(inst)
+            index = {k: tuple(v) for k, v in grouped.items()}
+            object.__setattr__(self, "_by_primitive", index)  # a cache: the map itself stays frozen
+        return index.get(primitive, ())
+
     def first_instance(self, primitive: int) -> Instance | None:
         """The first placement of ``primitive`` in face order (None: no node uses it)."""
-        return next((i for i in self.instances if i.primitive == primitive), None)
+        found = self.instances_of(primitive)
+        return found[0] if found else None
 
     @property
     def materials(self) -> list[int]:

@@ -17,6 +17,7 @@ from engine.geometry.bake import BakeResult, fit_texture
 from engine.geometry.cameras import Camera
 from engine.geometry.project import psnr, sample_texture
 from engine.geometry.raster import GLContext, rasterize, rasterize_uv
+from engine.geometry.render import as_stored
 from engine.geometry.scene_uv import ATLAS, UNTEXTURED, SceneUV
 from engine.geometry.uv import UVReport
 from engine.meshdata import Mesh
@@ -172,8 +173,9 @@ def bake_scene(
     colour of ``fallback`` (the diffusion's atlas). ``main``: the count of the job's own views among
     ``cameras`` (the rest are fill views: :func:`fit_keeping_main`; None: all are the job's).
 
-    Returns ({material: (3, size, size) float32 CPU texture}, the atlas or None, a report per
-    material)."""
+    Returns ({material: (3, size, size) uint8 CPU texture}, the atlas (the same) or None, a report per
+    material). Each finished texture is kept as the outputs write it (uint8), so a scene of many
+    materials holds a quarter of their float32 bytes until the export."""
     names, faces_of, why = material_sources(mesh, plan, chosen)
     device = views.device
     valid = mesh.valid_faces()
@@ -196,7 +198,7 @@ def bake_scene(
         observed, tex = observed.cpu() & charts, tex.cpu()
         if not observed.any():
             tex = fallback.mean(dim=(1, 2), keepdim=True).expand(-1, size, size).contiguous()
-        return tex, observed, charts
+        return as_stored(tex), observed, charts
 
     textures: dict[int, torch.Tensor] = {}
     atlas, atlas_seen = None, None

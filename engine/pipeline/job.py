@@ -10,6 +10,7 @@ from pathlib import Path
 
 from engine.backends.base import DiffusionBackend
 from engine.chunks import MemoryBudget
+from engine.costs import check_memory_fits
 from engine.errors import ParamError
 from engine.geometry.raster import GLContext
 from engine.meshdata import Mesh
@@ -134,6 +135,8 @@ def run_texture_job(
     for auto). Returns the result and the manifest (its ``artifacts``: what was written)."""
     report = progress or (lambda stage, step, total: None)
     memory = MemoryBudget.for_device(backend.device, memory_budget)
+    # what no chunking can shrink must fit what the budget leaves (the API checks it at submit too)
+    check_memory_fits(params, len(mesh.materials), memory.limit - memory.probe.current())
     result = texture_mesh(
         mesh,
         params,

@@ -25,8 +25,8 @@ class TextureResult:
     mesh: the mesh with the UVs of ``texture`` (input coordinates and face order). texture: (3, T, T)
     float32 in [0, 1]. views: (N, 3, H, W) decoded view images that were baked. cameras: the N views.
     metrics, timings (seconds per stage), uv_report, latent_texture_size. material_textures: for a
-    glTF scene, {glTF material index: (3, T, T) texture in its primitives' own UVs} (else empty).
-    atlas_texture: (3, T, T), the scene's shared atlas of unwrapped primitives, or None. scene_uv: the
+    glTF scene, {glTF material index: (3, T, T) uint8 texture in its primitives' own UVs} (else empty).
+    atlas_texture: (3, T, T) uint8, the scene's shared atlas of unwrapped primitives, or None. scene_uv: the
     scene's output UVs per primitive, or a multi-material OBJ's own UVs (None otherwise). source: the
     mesh as loaded (its own UVs). The export writes them into the input document. fill_cameras,
     fill_views: (F, 3, H, W) the fill views that were baked too (none: an empty list and None).

@@ -168,6 +168,10 @@ def _init_state(app: FastAPI, settings: Settings, redis, aredis, stream_redis) -
     )
     app.state.streams = Slots(settings.max_event_streams, settings.max_event_streams_per_key)
     app.state.validations = Slots(settings.max_validations, settings.max_validations_per_key)
+    # uploads in flight: one count per key and one per client address (a Slots keyed by address)
+    unbounded = 1 << 30
+    app.state.uploads_by_key = Slots(unbounded, settings.max_uploads_per_key)
+    app.state.uploads_by_address = Slots(unbounded, settings.max_uploads_per_address)
     parse_limits = ParseLimits(
         settings.validation_memory_bytes, settings.validation_cpu_s, settings.validation_timeout_s
     )
@@ -315,6 +319,12 @@ def _limits_text(settings: Settings) -> str:
         f"- decoded image pixels: at most {settings.max_image_pixels} per texture or mask "
         "(413 image_too_large)\n"
         f"- queued or running jobs per key: {settings.max_active_jobs_per_key} (429 too_many_active_jobs)\n"
+        f"- uploads read at once: {settings.max_uploads_per_key} per key, {settings.max_uploads_per_address} "
+        "per client address (429 too_many_uploads)\n"
+        f"- kept per key: {settings.max_records_per_key} job records, {settings.max_stored_bytes_per_key} "
+        "bytes in the store (429 quota_exceeded)\n"
+        "- a job's memory, estimated from its params and its mesh's materials, must fit a worker's "
+        "budget (422 over_memory_budget)\n"
         f"- requests a minute per key on POST /v1/jobs: {settings.rate_limit_per_minute} (429 rate_limited)\n"
         f"- a job runs at most {settings.job_timeout_s} s and its record is kept {settings.job_ttl_s} s\n"
         f"- event streams: {settings.max_event_streams} open, {settings.max_event_streams_per_key} per key "

@@ -12,7 +12,8 @@ from fastapi import Request
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
-from engine.errors import MaterialSelectionError
+from engine.costs import check_memory_fits
+from engine.errors import MaterialSelectionError, OverMemoryBudget
 from engine.params import plain_message
 from service.api.problems import (
     ProblemError,
@@ -31,9 +32,13 @@ from service.domain.submit import (
     IdempotencyKeyReused,
     IdempotentJobGone,
     QueueUnavailable,
+    QuotaExceeded,
     StoredInput,
     Submission,
     TooManyActiveJobs,
+    check_quota,
+    engine_params,
+    memory_room,
     submit,
 )
 from service.domain.webhooks import WebhookURLError, check_webhook_url
@@ -164,6 +169,44 @@ async def check_rate(store: JobStore, settings: Settings, owner: str) -> None:
         )
 
 
+def quota_exceeded(detail: str) -> ProblemError:
+    return ProblemError(429, "quota_exceeded", detail)
+
+
+def check_quota_now(store: JobStore, settings: Settings, owner: str) -> None:
+    """429 ``quota_exceeded`` before a byte is read when the key keeps all it may already."""
+    try:
+        check_quota(store, owner, settings.max_records_per_key, settings.max_stored_bytes_per_key)
+    except QuotaExceeded as exc:
+        raise quota_exceeded(str(exc)) from None
+
+
+@contextmanager
+def upload_slot(request: Request, settings: Settings, owner: str) -> Iterator[None]:
+    """One of the uploads this process reads at once for ``owner`` and for the client's address
+    (``MESHTEX_MAX_UPLOADS_PER_KEY``, ``_PER_ADDRESS``), held while the body is read and checked;
+    429 ``too_many_uploads`` when either is taken."""
+    address = request.client.host if request.client else "-"
+    by_key = request.app.state.uploads_by_key.acquire(owner)
+    by_address = request.app.state.uploads_by_address.acquire(address) if by_key else None
+    if by_key is None or by_address is None:
+        if by_key is not None:
+            by_key()
+        which = "this key" if by_key is None else "this address"
+        limit = settings.max_uploads_per_key if by_key is None else settings.max_uploads_per_address
+        raise ProblemError(
+            429,
+            "too_many_uploads",
+            f"{which} has {limit} uploads in flight already, as many as this server reads at once",
+            headers={"Retry-After": "5"},
+        )
+    try:
+        yield
+    finally:
+        by_address()
+        by_key()
+
+
 def too_many_active(settings: Settings) -> ProblemError:
     return ProblemError(
         429,
@@ -192,9 +235,12 @@ def submit_job(
             submission=submission,
             max_active=settings.max_active_jobs_per_key,
             idempotency_key=idempotency_key,
+            quota=(settings.max_records_per_key, settings.max_stored_bytes_per_key),
         )
     except TooManyActiveJobs:
         raise too_many_active(settings) from None
+    except QuotaExceeded as exc:
+        raise quota_exceeded(str(exc)) from None
     except IdempotencyKeyReused as exc:
         raise ProblemError(422, exc.code, exc.message) from None
     except IdempotentJobGone as exc:
@@ -224,6 +270,7 @@ async def read_submission(
         choices = await read_mesh(request, settings, form, job_id, owner)
         if model.materials is not None and choices is not None:
             _check_materials(model.materials, choices)
+        await run_in_threadpool(check_memory, request.app.state.store, settings, model, choices)
     elif upload is not None:
         if upload.field != "mask":
             raise ProblemError(
@@ -238,7 +285,7 @@ async def read_submission(
     return Submission(
         kind=kind,
         params=model,
-        input=StoredInput(upload.filename, upload.key, upload.sha256) if upload else None,
+        input=StoredInput(upload.filename, upload.key, upload.sha256, upload.size) if upload else None,
         webhook_url=webhook_url,
         webhook_events=tuple(events),
     )
@@ -292,6 +339,25 @@ def check_model_served(store, settings: Settings, model: str) -> None:
             "a server with MESHTEX_ACCEPT_UNSERVED_MODELS=true queues such jobs for workers yet to come",
             errors=[{"field": "params.model", "message": "not on any worker"}],
         )
+
+
+def check_memory(store, settings: Settings, params: TextureJobParams, choices: list | None) -> None:
+    """422 ``over_memory_budget`` when what the job needs whatever its chunks (its latent texture, its
+    bake's solve and its textures: :func:`engine.costs.memory_floor`) fits no live worker's memory
+    budget (:func:`service.domain.submit.memory_room`). Nothing is queued that would fail there."""
+    model, engine = engine_params(params)
+    room = memory_room(store, settings.memory_budget, model)
+    if engine is None or room is None:
+        return
+    try:
+        check_memory_fits(engine, len(choices) if choices else 1, room)
+    except OverMemoryBudget as exc:
+        raise ProblemError(
+            422,
+            "over_memory_budget",
+            exc.message,
+            errors=[{"field": "params", "message": "needs more memory than a worker's budget"}],
+        ) from None
 
 
 def _read_params(form: ParsedUpload, kind: str, settings: Settings) -> TextureJobParams | ImagesJobParams:

@@ -84,6 +84,14 @@ class Settings(BaseSettings):
     max_validations: int = Field(4, ge=1)
     max_validations_per_key: int = Field(2, ge=1)
     max_active_jobs_per_key: int = Field(4, ge=1)
+    # uploads whose bodies one API process reads at once, per key and per client address (429
+    # too_many_uploads): a client cannot hold the spool and the store open with many slow bodies
+    max_uploads_per_key: int = Field(4, ge=1)
+    max_uploads_per_address: int = Field(8, ge=1)
+    # what one key may keep: job records (within job_ttl_s) and bytes in the store (inputs and
+    # outputs of its jobs still kept); past either, 429 quota_exceeded until jobs are deleted or expire
+    max_records_per_key: int = Field(10_000, ge=1)
+    max_stored_bytes_per_key: int = Field(20 * 2**30, ge=1)
     # looks (the prompt and its variants) one texture job may ask for
     max_variants: int = Field(8, ge=1, le=MAX_VARIANTS)
     rate_limit_per_minute: int = Field(60, ge=1)

@@ -364,6 +364,44 @@ class JobStore:
         BELL.ring(job_id)
         return changed
 
+    def k_usage(self, owner: str) -> str:
+        """Hash: job id -> "created_at bytes", what each kept job of ``owner`` holds in the store."""
+        return f"{self.p}:usage:{owner}"
+
+    def add_usage(self, owner: str, job_id: str, created_at: float, nbytes: int) -> None:
+        """Count ``nbytes`` more in the store for ``owner``'s job (its input, then its outputs)."""
+        key = self.k_usage(owner)
+        held = _s(self.r.hget(key, job_id) or f"{created_at!r} 0").split()
+        self.r.hset(key, job_id, f"{held[0]} {int(held[1]) + int(nbytes)}")
+        self.r.expire(key, self.ttl)
+
+    def drop_usage(self, owner: str, job_id: str, nbytes: int | None = None) -> None:
+        """The job holds ``nbytes`` fewer bytes (None: all of them; its objects were deleted)."""
+        key = self.k_usage(owner)
+        if nbytes is None:
+            self.r.hdel(key, job_id)
+            return
+        held = _s(self.r.hget(key, job_id) or "")
+        if held:
+            created, count = held.split()
+            self.r.hset(key, job_id, f"{created} {max(0, int(count) - int(nbytes))}")
+
+    def usage(self, owner: str) -> tuple[int, int]:
+        """(records, bytes in the store) that ``owner``'s kept jobs hold: records created within the
+        record lifetime; entries of expired jobs are dropped as they are met."""
+        horizon = now() - self.ttl
+        records = int(self.r.zcount(self.k_owner(owner), horizon, "+inf"))
+        key, total, gone = self.k_usage(owner), 0, []
+        for job_id, value in self.r.hgetall(key).items():
+            created, count = _s(value).split()
+            if float(created) < horizon:
+                gone.append(job_id)
+            else:
+                total += int(count)
+        if gone:
+            self.r.hdel(key, *gone)
+        return records, total
+
     def delete(self, job_id: str, owner: str) -> None:
         """Remove the record, its events and its index entries in one script (the status it had is
         read there too, so the counts never drift)."""

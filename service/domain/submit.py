@@ -50,6 +50,7 @@ class StoredInput:
     filename: str | None
     key: str
     sha256: str
+    size: int = 0
 
 
 @dataclass(frozen=True)
@@ -82,6 +83,26 @@ class Accepted:
     replayed: bool = False
 
 
+class QuotaExceeded(Exception):
+    """The key keeps as many job records, or as many bytes in the store, as it may."""
+
+
+def check_quota(store: JobStore, owner: str, max_records: int, max_bytes: int, adding: int = 0) -> None:
+    """Raise :class:`QuotaExceeded` when ``owner`` keeps ``max_records`` jobs already, or when its
+    kept jobs' bytes plus ``adding`` would pass ``max_bytes``."""
+    records, stored = store.usage(owner)
+    if records >= max_records:
+        raise QuotaExceeded(
+            f"this key keeps {records} job records, its quota (MESHTEX_MAX_RECORDS_PER_KEY); delete "
+            "jobs it no longer needs, or wait for them to expire"
+        )
+    if stored + adding > max_bytes:
+        raise QuotaExceeded(
+            f"this key's jobs keep {stored} bytes in the store and this upload adds {adding}: past its "
+            f"quota of {max_bytes} bytes (MESHTEX_MAX_STORED_BYTES_PER_KEY); delete jobs it no longer needs"
+        )
+
+
 def submit(
     store: JobStore,
     *,
@@ -92,9 +113,12 @@ def submit(
     max_active: int,
     idempotency_key: str | None = None,
     prep_queue_name: str | None = None,
+    quota: tuple[int, int] | None = None,
 ) -> Accepted:
     """Create the record of ``job_id`` and enqueue it (a texture job on ``prep_queue_name`` when there is
-    one: its preparation step runs first, then hands it to ``queue_name``). Raises :class:`TooManyActiveJobs`,
+    one: its preparation step runs first, then hands it to ``queue_name``). ``quota``: the most records
+    and stored bytes the key may keep (:func:`check_quota`). Raises :class:`TooManyActiveJobs`,
+    :class:`QuotaExceeded`,
     :class:`IdempotencyKeyReused`, :class:`IdempotentJobGone` or :class:`QueueUnavailable`."""
     fingerprint = submission.fingerprint()
     if idempotency_key:
@@ -103,6 +127,8 @@ def submit(
             return _replay(store, seen, fingerprint)
     if store.active_count(owner) >= max_active:
         raise TooManyActiveJobs(f"at most {max_active} queued or running jobs per key")
+    if quota is not None:
+        check_quota(store, owner, *quota, adding=submission.input.size if submission.input else 0)
     if idempotency_key and not store.remember_idempotency(owner, idempotency_key, fingerprint, job_id):
         return _replay(store, store.idempotency(owner, idempotency_key), fingerprint)  # lost a race
 
@@ -138,6 +164,7 @@ def _create(
         "input_name": source.filename if source else None,
         "warnings": job_warnings(store, submission),
         "input_key": source.key if source else None,
+        "input_bytes": source.size if source else 0,
         "progress": {"stage": "queued"},
         "attempts": 0,
         "webhook_url": submission.webhook_url,
@@ -147,10 +174,22 @@ def _create(
         "queue": prep or queue_name,
     }
     store.create(rec)
+    store.add_usage(owner, job_id, rec["created_at"], rec["input_bytes"])
     store.add_event(job_id, "status", {"status": "queued", **({"step": "prep"} if prep else {})})
     if not enqueue_or_fail(store, prep or queue_name, job_id):
         raise QueueUnavailable("the job could not be queued; it is marked failed")
     return store.get(job_id) or rec
+
+
+def engine_params(params) -> tuple[str, TextureParams | None]:
+    """(the model named, the engine's parameters) of a texture job's params; None where the engine
+    would refuse them (the worker then fails the job with its own code)."""
+    fields = params.model_dump()
+    model = fields.pop("model", "auto")
+    try:
+        return model, TextureParams(**fields)
+    except ValueError:
+        return model, None
 
 
 def job_warnings(store: JobStore, submission: Submission) -> list[dict]:
@@ -158,14 +197,30 @@ def job_warnings(store: JobStore, submission: Submission) -> list[dict]:
     resolve (:func:`engine.costs.texture_size_advice`, at the model's measured rates)."""
     if submission.kind != "texture":
         return []
-    fields = submission.params.model_dump()
-    model = fields.pop("model", "auto")
-    try:
-        params = TextureParams(**fields)
-    except ValueError:  # the worker refuses it with its code (a model's own checks)
+    model, params = engine_params(submission.params)
+    if params is None:
         return []
     advice = texture_size_advice(params, store.stage_rates(model) if model != "auto" else None)
     return [advice] if advice else []
+
+
+def memory_room(store: JobStore, budget_setting: str, model: str) -> int | None:
+    """The most bytes a job of ``model`` may take on a live model worker that runs it: its budget less
+    what it holds between jobs, as its heartbeat says. With no such worker, this server's own
+    ``MESHTEX_MEMORY_BUDGET`` when it names a size; None (not known: the worker checks) for auto."""
+    from engine.params import parse_memory
+
+    rooms = [
+        int(w["memory"]["budget_bytes"]) - int(w["memory"]["resident_bytes"])
+        for w in store.live_workers()
+        if w.get("role") != "prep"
+        and isinstance(w.get("memory"), dict)
+        and (model == "auto" or (w.get("models") or {}).get(model))
+    ]
+    if rooms:
+        return max(rooms)
+    value = parse_memory(budget_setting, "MESHTEX_MEMORY_BUDGET")
+    return None if value is None else int(value)
 
 
 def _replay(store: JobStore, seen: dict, fingerprint: str) -> Accepted:

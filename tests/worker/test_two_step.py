@@ -41,7 +41,13 @@ def _events(client, job_id: str) -> list[tuple[str, dict]]:
 
 
 @pytest.mark.slow  # about 7 s or more alone: the full tier
-def test_a_texture_job_is_prepared_on_one_worker_and_textured_on_another(farm, glb):
+def test_a_texture_job_is_prepared_on_one_worker_and_textured_on_another(farm, glb, monkeypatch):
+    from engine.io.obj import DecodedImages
+
+    decoded, decode = [], DecodedImages.decode
+    monkeypatch.setattr(
+        DecodedImages, "decode", lambda self, *a, **k: (decoded.append(1), decode(self, *a, **k))[1]
+    )
     farm.start_worker(queues=(PREP,), name="prep-1", wait=False)
     farm.start_worker(queues=("meshtex",), name="gpu-1")
     store = farm.app.state.store
@@ -50,6 +56,7 @@ def test_a_texture_job_is_prepared_on_one_worker_and_textured_on_another(farm, g
     done = wait_for(farm.client, job["id"])
     assert done["status"] == "succeeded", done
     assert done["step"] == "gpu" and done["prep_attempts"] == 1 and done["attempts"] == 1
+    assert len(decoded) == 1  # its base colour image was decoded once, by the model step
     prepared = done["metrics"]["prepared"]
     assert prepared["by"] == "prep-1" and prepared["reused"] is True and prepared["seconds"] > 0
     rec = store.get(job["id"])

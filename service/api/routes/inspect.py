@@ -12,7 +12,14 @@ from starlette.concurrency import run_in_threadpool
 
 from service.api.deps import PrincipalDep, SettingsDep, StorageDep, StoreDep
 from service.api.problems import problem_responses
-from service.api.submission import MESH_MEDIA_TYPES, check_rate, multipart_body, read_form, read_mesh
+from service.api.submission import (
+    MESH_MEDIA_TYPES,
+    check_rate,
+    multipart_body,
+    read_form,
+    read_mesh,
+    upload_slot,
+)
 from service.api.uploads import remove_spool
 from service.domain.schemas import MaterialInfo, MeshInspection
 from service.domain.storage import StorageError
@@ -42,7 +49,7 @@ def inspect_body() -> dict:
         (413, "the upload is over a limit: bytes, faces or placed parts"),
         (415, "the file is not a mesh this service reads"),
         (422, "the file cannot be read as a mesh"),
-        (429, "rate limit or uploads in validation; see Retry-After"),
+        (429, "rate limit, uploads in flight or in validation; see Retry-After"),
     ),
     openapi_extra={"requestBody": inspect_body()},
 )
@@ -50,12 +57,17 @@ async def inspect_mesh(
     request: Request, settings: SettingsDep, store: StoreDep, storage: StorageDep, who: PrincipalDep
 ) -> MeshInspection:
     await check_rate(store, settings, who.owner)
+    with upload_slot(request, settings, who.owner):
+        return await _inspect(request, settings, storage, who.owner)
+
+
+async def _inspect(request: Request, settings, storage, owner: str) -> MeshInspection:
     scratch = new_job_id()
     prefix = f"inspect/{scratch}"
     spools: list[Path] = []
     try:
         form = await read_form(request, storage, settings, prefix, spools)
-        choices = await read_mesh(request, settings, form, f"inspect {scratch}", who.owner)
+        choices = await read_mesh(request, settings, form, f"inspect {scratch}", owner)
         upload = form.files[0]
         return MeshInspection(
             input_name=upload.filename,

@@ -28,12 +28,14 @@ from service.api.deps import (
 )
 from service.api.problems import ProblemError, problem_responses
 from service.api.submission import (
+    check_quota_now,
     check_rate,
     create_job_body,
     read_form,
     read_submission,
     submit_job,
     too_many_active,
+    upload_slot,
 )
 from service.api.uploads import remove_spool
 from service.domain.jobview import public_dict
@@ -86,9 +88,15 @@ def _job_links() -> dict:
                 "names what the file lacks; the problem's materials member lists what it has), "
                 "too_many_variants (more looks than the server's MESHTEX_MAX_VARIANTS), "
                 "duplicate_variant_names (two looks' names equal regardless of case), "
+                "over_memory_budget (the job's memory, estimated from its params and the mesh's "
+                "materials, fits no worker's MESHTEX_MEMORY_BUDGET; the detail gives the estimate), "
                 "idempotency_key_reused",
             ),
-            (429, "rate limit, active-job cap or uploads in validation; see Retry-After"),
+            (
+                429,
+                "rate limit, active-job cap, uploads in flight or in validation (see Retry-After), or "
+                "quota_exceeded (the key keeps all the job records or stored bytes it may)",
+            ),
         ),
     },
     openapi_extra={"requestBody": create_job_body()},
@@ -104,6 +112,15 @@ async def create_job(
     await check_rate(store, settings, who.owner)
     if await run_in_threadpool(store.active_count, who.owner) >= settings.max_active_jobs_per_key:
         raise too_many_active(settings)  # before a byte is read
+    await run_in_threadpool(check_quota_now, store, settings, who.owner)
+    with upload_slot(request, settings, who.owner):
+        return await _accept_upload(request, settings, store, storage, who.owner, idempotency_key)
+
+
+async def _accept_upload(
+    request: Request, settings, store, storage, owner: str, idempotency_key: str | None
+) -> JSONResponse:
+    """Read, check and submit one upload; its objects go unless a job was accepted with them."""
     job_id = new_job_id()
     await run_in_threadpool(store.mark_upload, job_id)  # the sweeper leaves an upload in flight alone
     spools: list[Path] = []
@@ -114,9 +131,9 @@ async def create_job(
             await run_in_threadpool(storage.delete_prefix, f"jobs/{job_id}")
             raise
         try:
-            submission = await read_submission(request, settings, form, job_id, who.owner)
+            submission = await read_submission(request, settings, form, job_id, owner)
             accepted = await run_in_threadpool(
-                submit_job, store, settings, who.owner, job_id, submission, idempotency_key
+                submit_job, store, settings, owner, job_id, submission, idempotency_key
             )
         except BaseException:  # not accepted: its upload goes (an accepted job keeps it, come what may)
             with suppress(StorageError):
@@ -130,7 +147,7 @@ async def create_job(
             prom.JOBS_SUBMITTED.labels(submission.kind).inc()
             log.info(
                 "job %s accepted: key %s, %s, input %s",
-                job_id, who.owner, submission.kind, submission.input.filename if submission.input else None,
+                job_id, owner, submission.kind, submission.input.filename if submission.input else None,
             )  # fmt: skip
         body = await run_in_threadpool(to_public, accepted.record, request)
         return JSONResponse(body.model_dump(mode="json"), status_code=202, headers=headers)
@@ -209,6 +226,7 @@ def cancel_job(
             with suppress(Exception):  # a job canceled before it ran keeps no upload nor prepared files
                 request.app.state.storage.delete_prefix(f"jobs/{job_id}/prep")
                 request.app.state.storage.delete_prefix(f"jobs/{job_id}/input")
+                store.drop_usage(rec["owner"], job_id, int(rec.get("input_bytes") or 0))
         else:
             store.update(job_id, cancel_requested="1")
     elif rec["status"] == "running":
@@ -227,6 +245,7 @@ def delete_job(job_id: JobIdPath, store: StoreDep, storage: StorageDep, who: Pri
         store.transition(job_id, ["queued"], "canceled", finished_at=now())
     store.delete(job_id, rec["owner"])
     storage.delete_prefix(f"jobs/{job_id}")
+    store.drop_usage(rec["owner"], job_id)
     return Response(status_code=204)
 
 

@@ -239,7 +239,7 @@ def test_oracle_retexturing_of_the_milk_truck_reproduces_each_material(glctx, sh
         faces = torch.from_numpy(scene.material_faces(material))
         pick = faces[buf.face_id.clamp_min(0)] & (buf.face_id >= 0)
         seen = backproject(torch.zeros(len(cams), 1, 512, 512), buf.uv, pick.float(), 1024, "nearest").seen
-        figure = psnr(result.material_textures[material], reference, seen)
+        figure = psnr(result.material_textures[material].float() / 255.0, reference, seen)
         print(f"{name}: {figure:.2f} dB over {int(seen.sum())} seen texels")
         assert figure >= 24.0, name
     # glass and trim: the atlas agrees with their base colour over their seen texels
@@ -253,7 +253,7 @@ def test_oracle_retexturing_of_the_milk_truck_reproduces_each_material(glctx, sh
         faces = torch.from_numpy(scene.material_faces(material))
         pick = faces[buf.face_id.clamp_min(0)] & (buf.face_id >= 0)
         seen = backproject(torch.zeros(len(cams), 1, 512, 512), buf.uv, pick.float(), 1024, "nearest").seen
-        figure = psnr(result.atlas_texture, colour, seen)
+        figure = psnr(result.atlas_texture.float() / 255.0, colour, seen)
         print(f"{name} (atlas): {figure:.2f} dB over {int(seen.sum())} seen texels")
         assert figure >= 24.0, name
 

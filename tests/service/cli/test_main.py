@@ -247,13 +247,22 @@ def test_a_bad_memory_budget_is_a_usage_error_naming_the_option():
 @pytest.mark.slow
 def test_a_half_sent_request_head_and_a_stalled_body_are_closed(tmp_path):
     """A client that opens connections and sends half a request head, or a body that stops, holds
-    nothing for long: the head deadline closes the first, the idle limit answers the second 408."""
+    nothing for long: the head deadline closes the first, the idle limit answers the second 408.
+    While a body is in flight, the key's (and the address's) uploads in flight are capped."""
     import socket
     import time
 
+    import httpx
+
     from service.testing.harness import service_env, start_api
 
-    env = service_env(None, f"file://{tmp_path}/d", MESHTEX_HEADER_TIMEOUT_S="1", MESHTEX_BODY_IDLE_S="1")
+    env = service_env(
+        None,
+        f"file://{tmp_path}/d",
+        MESHTEX_HEADER_TIMEOUT_S="1",
+        MESHTEX_BODY_IDLE_S="3",
+        MESHTEX_MAX_UPLOADS_PER_KEY="1",
+    )
     proc, base = start_api(env, tmp_path / "serve.log")
     try:
         host, port = base.removeprefix("http://").split(":")
@@ -269,12 +278,18 @@ def test_a_half_sent_request_head_and_a_stalled_body_are_closed(tmp_path):
             "Content-Length: 100000\r\n\r\n--b\r\n"
         )
         body.sendall(head.encode())
+        time.sleep(0.5)  # the server is reading that body now: the key's one upload in flight
+        second = httpx.post(f"{base}/v1/jobs", files={"params": (None, "{}")}, timeout=10)
+        assert second.status_code == 429 and second.json()["code"] == "too_many_uploads"
         body.settimeout(10)
         answer = b""
         while b"upload_stalled" not in answer and (part := body.recv(4096)):
             answer += part
         answer = answer.decode()
         assert answer.startswith("HTTP/1.1 408") and "upload_stalled" in answer
+        # the stalled upload's slot is free again: the next one is read (and refused for its content)
+        after = httpx.post(f"{base}/v1/jobs", files={"params": (None, "{}")}, timeout=10)
+        assert after.status_code == 422
         half.close()
         body.close()
     finally:

@@ -1,0 +1,121 @@
+"""What a key may ask of the service at submit: a job's memory must fit a worker's budget, and a
+key's kept records and stored bytes stay within its quotas (POST /v1/jobs)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import pytest
+
+from engine.io.export import glb_bytes
+from engine.io.samples import torus
+from service.testing.stack import FAST, auth, make_stack
+from tests.service.api.routes.test_jobs import assert_problem, post
+
+GIB = 2**30
+
+
+@pytest.fixture(scope="module")
+def glb() -> bytes:
+    mesh = torus(segments=16, rings=8, texture_size=32)
+    return glb_bytes(mesh, mesh.materials[0].image[..., :3])
+
+
+# 8 looks of an order-2 SH latent texture at 2048: about 13 GiB before any chunk is planned
+HUGE_LATENT = {
+    "latent_texture_size": 2048,
+    "sh_order": 2,
+    "variants": [{"name": f"look{i}", "prompt": "x"} for i in range(8)],
+}
+
+
+def _beat(stack, name: str, budget: int, resident: int) -> None:
+    info = {
+        "name": name,
+        "role": "gpu",
+        "models": {"sd2-depth": True, "tiny": True, "oracle": True},
+        "memory": {"budget_bytes": budget, "resident_bytes": resident},
+        "at": time.time(),
+    }
+    stack.app.state.store.beat(name, info, 30.0, None)
+
+
+def _stored(stack) -> list:
+    root = stack.settings.storage_url.removeprefix("file://")
+    return [p for p in Path(root).rglob("*") if p.is_file() and "jobs" in p.parts]
+
+
+def test_a_job_whose_memory_fits_no_worker_is_refused_at_submit_with_the_estimate(stack, glb):
+    _beat(stack, "gpu-1", 11 * GIB, 3 * GIB)
+    problem = assert_problem(post(stack.client, glb, {**FAST, **HUGE_LATENT}), 422, "over_memory_budget")
+    assert "GiB" in problem["detail"] and "latent_texture_size" in problem["detail"]
+    assert "8.0 GiB" in problem["detail"]  # what the worker's budget leaves: 11 less 3 resident
+    assert _stored(stack) == []  # nothing kept of the refused upload
+    # the same job at the default latent size fits
+    fits = {k: v for k, v in HUGE_LATENT.items() if k != "latent_texture_size"}
+    assert post(stack.client, glb, {**FAST, **fits}).status_code == 202
+    # a worker with room enough (40 GiB) takes it: the check is against the roomiest live worker
+    _beat(stack, "gpu-2", 40 * GIB, 3 * GIB)
+    assert post(stack.client, glb, {**FAST, **HUGE_LATENT}).status_code == 202
+
+
+def test_with_no_live_worker_the_servers_own_budget_counts(tmp_path, glb):
+    s = make_stack(tmp_path, memory_budget="300MiB")  # no live worker: the server's own budget counts
+    try:
+        problem = assert_problem(
+            post(s.client, glb, {**FAST, "prompt": "x", "texture_size": 4096}), 422, "over_memory_budget"
+        )
+        assert "texture_size" in problem["detail"]
+        assert post(s.client, glb, {**FAST, "prompt": "x", "texture_size": 1024}).status_code == 202
+    finally:
+        s.close()
+
+
+def test_a_key_keeps_at_most_its_quota_of_records(tmp_path, glb):
+    s = make_stack(tmp_path, max_records_per_key=2)
+    try:
+        first = post(s.client, glb, {**FAST, "prompt": "a"}).json()
+        assert post(s.client, glb, {**FAST, "prompt": "b"}).status_code == 202
+        problem = assert_problem(post(s.client, glb, {**FAST, "prompt": "c"}), 429, "quota_exceeded")
+        assert "MESHTEX_MAX_RECORDS_PER_KEY" in problem["detail"]
+        assert (
+            post(s.client, glb, {**FAST, "prompt": "x"}, who="bob").status_code == 202
+        )  # a quota is per key
+        assert s.client.delete(f"/v1/jobs/{first['id']}", headers=auth("alice")).status_code == 204
+        assert post(s.client, glb, {**FAST, "prompt": "c"}).status_code == 202
+    finally:
+        s.close()
+
+
+def test_a_key_keeps_at_most_its_quota_of_stored_bytes(tmp_path, glb):
+    s = make_stack(tmp_path, max_stored_bytes_per_key=2 * len(glb) + 100)
+    try:
+        first = post(s.client, glb, {**FAST, "prompt": "a"}).json()
+        assert post(s.client, glb, {**FAST, "prompt": "b"}).status_code == 202
+        problem = assert_problem(post(s.client, glb, {**FAST, "prompt": "c"}), 429, "quota_exceeded")
+        assert (
+            f"{2 * len(glb)} bytes" in problem["detail"]
+            and "MESHTEX_MAX_STORED_BYTES_PER_KEY" in problem["detail"]
+        )
+        # a canceled job keeps no upload, so its bytes no longer count
+        assert s.client.post(f"/v1/jobs/{first['id']}/cancel", headers=auth("alice")).status_code == 200
+        assert post(s.client, glb, {**FAST, "prompt": "c"}).status_code == 202
+    finally:
+        s.close()
+
+
+def test_a_finished_jobs_outputs_count_in_its_keys_stored_bytes(live, glb):
+    from service.testing.harness import wait_job
+
+    job = post(live.client, glb, {**FAST, "prompt": "x", "outputs": ["glb"]}).json()
+    done = wait_job(live.client, job["id"], ("succeeded", "failed"), headers=auth("alice"), timeout=120)
+    assert done["status"] == "succeeded"
+    store = live.app.state.store
+    held = int(store.r.hget(store.k_usage("alice"), job["id"]).split()[1])
+    out = Path(live.settings.storage_url.removeprefix("file://")) / "jobs" / job["id"] / "out"
+    written = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
+    assert written > 0 and held == len(glb) + written  # the upload and every output
+    # the worker's heartbeat says what its jobs may take: the budget and what is resident
+    worker = next(w for w in store.live_workers() if w.get("role") != "prep")
+    assert worker["memory"]["budget_bytes"] == 3 * GIB and 0 < worker["memory"]["resident_bytes"] < 3 * GIB
