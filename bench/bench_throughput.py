@@ -93,6 +93,7 @@ def main() -> None:
             "MESHTEX_STORAGE_URL": f"file://{tmp}/data",
             "MESHTEX_DEFAULT_MODEL": "tiny",
             "MESHTEX_MAX_ACTIVE_JOBS_PER_KEY": "16",
+            "MESHTEX_DEVICE": args.device,
         }
         env.pop("MESHTEX_REDIS_URL", None)
         server = subprocess.Popen(
@@ -102,7 +103,7 @@ def main() -> None:
                 "--port",
                 str(args.port),
                 "--device",
-                "cpu",
+                args.device,
             ],
             cwd=ROOT,
             env=env,
@@ -128,6 +129,10 @@ def main() -> None:
     out = {
         "machine": machine(),
         "device": args.device,
+        # where the jobs ran, as their manifests say (not the flag echoed)
+        "devices_used": sorted(
+            {(j["metrics"].get("memory") or {}).get("device") for j in [one, *jobs]} - {None}
+        ),
         "faces": args.faces,
         "params": params,
         "t1_s": round(t1, 2),

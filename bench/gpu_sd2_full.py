@@ -9,13 +9,19 @@ It runs what a worker runs: the worker's settings (``MESHTEX_*``) give the deter
 is given. The inversion's early stop is off (``invert_tol`` 0), so every run does its preset's full
 step count (``inversion.steps_run`` is reported and checked).
 
-Runs (``--runs``, default ``standard:8,standard:16,draft``), each on the generated torus after one warm-up
-job:
+Runs (``--runs``, default ``standard:8,standard:16,draft,standard:8@40GiB``: QUALITY[:VIEWS][@BUDGET]),
+each after one warm-up job, on a mesh that needs fill views (``--mesh``; auto: the milk truck from
+``../shared/meshes`` when it is there, else the generated cup, whose inside the sphere of views sees
+little), so that ``standard``'s figure includes the fill's extra diffusion pass:
 - ``standard:8``, the paper's defaults (8 views, 50 DDIM steps, 512, texture 1024, SH order 1, alpha 0.9,
   GAN inversion 40 steps at a 512 texture). Target on one H100: <= 30 s end to end (aim: 15 s) and
   <= 12 GiB peak (``max_memory_allocated``). The paper reports about 5 minutes on an RTX 3090.
 - ``standard:16``, 16 views: must fit in 16 GiB.
 - ``draft``: the draft preset, <= 3 s.
+- ``standard:8@40GiB``: the paper's defaults under a 40 GiB budget instead of the worker's (auto: 11
+  GiB, which makes the inversion checkpoint its decoder): what a larger budget buys on a large card.
+
+The JSON report (``--out``) is written again after every run, so a run cut short keeps what ended.
 
 The GPU is synchronized before and after each run only (``--sync-progress`` also syncs at every
 progress report, which costs the CPU/GPU overlap a production job has). A CUDA run whose rendering
@@ -39,13 +45,14 @@ from _common import machine
 
 # run name -> (seconds, GiB) targets on one H100
 TARGETS = {"standard:8": (30.0, 12.0), "standard:16": (None, 16.0), "draft": (3.0, None)}
+TRUCK = "../shared/meshes/milk_truck/CesiumMilkTruck.glb"  # beside the checkout, where it is
 
 
 def run_params(name: str, smoke: bool, args):
-    """The TextureParams of a run named QUALITY[:VIEWS]."""
+    """The TextureParams of a run named QUALITY[:VIEWS][@BUDGET]."""
     from engine.params import TextureParams
 
-    quality, _, views = name.partition(":")
+    quality, _, views = name.partition("@")[0].partition(":")
     kw: dict = {"quality": quality, "view_chunk": args.view_chunk, "invert_tol": 0.0}
     if views:
         kw["views"] = int(views)
@@ -59,7 +66,12 @@ def main() -> None:
     ap.add_argument("--smoke", action="store_true", help="tiny sizes on the CPU: exercise the code path only")
     ap.add_argument("--device", default=None, help="default cuda (cpu with --smoke)")
     ap.add_argument("--dtype", choices=("float16", "bfloat16", "float32"), default=None)
-    ap.add_argument("--runs", default="standard:8,standard:16,draft", help="QUALITY[:VIEWS],...")
+    ap.add_argument(
+        "--runs", default="standard:8,standard:16,draft,standard:8@40GiB", help="QUALITY[:VIEWS][@BUDGET],..."
+    )
+    ap.add_argument(
+        "--mesh", default="auto", help="a mesh file; auto: the milk truck when present, else a cup"
+    )
     ap.add_argument("--view-chunk", default="auto", type=lambda t: t if t == "auto" else int(t))
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-warmup", action="store_true")
@@ -76,7 +88,8 @@ def main() -> None:
     from engine.backends.tiny import sd2_depth_architecture
     from engine.chunks import MemoryBudget
     from engine.geometry.raster import GLContext
-    from engine.io.samples import torus
+    from engine.io.mesh import load_mesh
+    from engine.io.samples import cup
     from engine.pipeline.texture import STAGES, texture_mesh
     from service.domain.settings import Settings
 
@@ -109,7 +122,11 @@ def main() -> None:
     build_s = time.perf_counter() - t0
     weights_gib = torch.cuda.memory_allocated(device) / 2**30 if cuda else None
 
-    mesh = torus()
+    from pathlib import Path
+
+    truck = Path(__file__).resolve().parents[1] / TRUCK
+    mesh_path = {"auto": str(truck) if truck.is_file() else None, "cup": None}.get(args.mesh, args.mesh)
+    mesh = load_mesh(mesh_path) if mesh_path else cup()
     gpu = torch.cuda.get_device_name(device) if cuda else None
     dtype_name = str(dtype).replace("torch.", "")
     budget_setting = settings.memory_budget
@@ -121,13 +138,41 @@ def main() -> None:
     print(f"memory budget: {budget_setting}")
     progress = (lambda *_: sync()) if args.sync_progress else None
 
-    def job(params):
+    def job(params, budget: str | None = None):
         backend.scheduler = make_scheduler(params.scheduler, backend.scheduler.config)  # as the worker
-        memory = MemoryBudget.for_device(device, budget_setting)
+        memory = MemoryBudget.for_device(device, budget or budget_setting)
         return texture_mesh(mesh, params, backend=backend, glctx=glctx, progress=progress, memory=memory)
 
-    runs = []
-    failures = []
+    runs: list[dict] = []
+    failures: list[str] = []
+
+    def write_report() -> str:
+        """The report as it stands (written to ``--out`` after every run: a cut run keeps the rest)."""
+        report = {
+            "benchmark": "gpu_sd2_full",
+            "smoke": smoke,
+            "machine": machine(),
+            "gpu": gpu,
+            "gl_renderer": glctx.renderer,
+            "device": str(device),
+            "dtype": dtype_name,
+            "deterministic": deterministic,
+            "memory_budget": budget_setting,
+            "mesh": {"name": mesh.name, "file": mesh_path, "faces": int(mesh.num_faces)},
+            "sync_progress": args.sync_progress,
+            "parameters": n_params,
+            "build_s": round(build_s, 3),
+            "weights_gib": weights_gib,
+            "runs": runs,
+            "failures": failures,
+        }
+        text = json.dumps(report, indent=2, default=str)
+        if args.out:
+            with open(args.out, "w") as fh:
+                fh.write(text + "\n")
+        return text
+
+    write_report()
     try:
         if not args.no_warmup:
             warm = run_params(args.runs.split(",")[0], smoke, args)
@@ -143,7 +188,8 @@ def main() -> None:
                 torch.cuda.empty_cache()
             sync()
             t0 = time.perf_counter()
-            result = job(params)
+            budget = name.partition("@")[2] or None
+            result = job(params, budget)
             sync()
             wall_s = time.perf_counter() - t0
             memory = result.metrics["memory"]
@@ -151,7 +197,7 @@ def main() -> None:
             steps_run = result.metrics["inversion"]["steps_run"]
             if params.invert and steps_run != params.invert_steps:
                 failures.append(f"{name}: the inversion ran {steps_run} of {params.invert_steps} steps")
-            target_s, target_gib = TARGETS.get(name, (None, None))
+            target_s, target_gib = TARGETS.get(name, (None, None))  # a run under its own budget: none
             checks = []
             if not smoke and cuda:
                 if target_s is not None:
@@ -182,9 +228,11 @@ def main() -> None:
                         "seconds": result.metrics["fill"].get("seconds", {}),
                     },
                     "peak_gpu_gib": None if peak is None else round(peak, 3),
+                    "memory_budget": budget or budget_setting,
                     "verdict": verdict,
                 }
             )
+            write_report()
     finally:
         glctx.release()
 
@@ -193,28 +241,7 @@ def main() -> None:
         peak = "-" if r["peak_gpu_gib"] is None else f"{r['peak_gpu_gib']:.2f}"
         row = "".join(f"{r['seconds'][s]:>10.2f}" for s in STAGES)
         print(f"{r['run']:<13}{row}{r['wall_s']:>9.2f}{peak:>10}  {r['verdict']}")
-    report = {
-        "benchmark": "gpu_sd2_full",
-        "smoke": smoke,
-        "machine": machine(),
-        "gpu": gpu,
-        "gl_renderer": glctx.renderer,
-        "device": str(device),
-        "dtype": dtype_name,
-        "deterministic": deterministic,
-        "memory_budget": budget_setting,
-        "sync_progress": args.sync_progress,
-        "parameters": n_params,
-        "build_s": round(build_s, 3),
-        "weights_gib": weights_gib,
-        "runs": runs,
-        "failures": failures,
-    }
-    text = json.dumps(report, indent=2, default=str)
-    print(text)
-    if args.out:
-        with open(args.out, "w") as fh:
-            fh.write(text + "\n")
+    print(write_report())
     if failures:
         print("\n".join(failures), file=sys.stderr)
         raise SystemExit(1)

@@ -58,6 +58,38 @@ def torus(
     )
 
 
+def cup(segments: int = 48, texture_size: int = 256) -> Mesh:
+    """A deep cup around +Y (outer wall, rim, inner wall, inner floor): a mesh with a concavity that the
+    sphere of views sees little of, so that the fill adds views; UVs run around and along its profile."""
+    # (radius, height) along the profile, from the outer floor's centre over the rim to the inner one's
+    profile = np.array(
+        [[1e-3, -1.0], [0.6, -1.0], [0.6, 1.0], [0.5, 1.0], [0.5, -0.8], [1e-3, -0.8]], dtype=np.float64
+    )
+    steps = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(profile, axis=0), axis=1))]
+    v = steps / steps[-1]
+    u = np.linspace(0.0, 1.0, segments + 1)
+    uu, vv = np.meshgrid(u, v, indexing="ij")
+    theta = 2 * np.pi * uu
+    r = np.broadcast_to(profile[:, 0], uu.shape)
+    y = np.broadcast_to(profile[:, 1], uu.shape)
+    verts = np.stack([r * np.sin(theta), y, r * np.cos(theta)], axis=-1).reshape(-1, 3)
+    uvs = np.stack([uu, vv], axis=-1).reshape(-1, 2)
+    n = len(profile)
+    idx = np.arange((segments + 1) * n).reshape(segments + 1, n)
+    a, b = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel()
+    c, d = idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    faces = np.concatenate([np.stack([a, c, b], 1), np.stack([a, d, c], 1)])
+    return Mesh(
+        vertices=verts,
+        faces=faces.astype(np.int64),
+        uv=uvs,
+        face_material=np.zeros(len(faces), np.int64),
+        materials=(Material("cup", image=procedural_texture(texture_size)),),
+        source_format="generated",
+        name="cup",
+    )
+
+
 def quad(texture: np.ndarray | None = None, size: float = 1.0) -> Mesh:
     """A square in the z = 0 plane facing +Z, uv (0, 0) at (-size, -size) and (1, 1) at (size, size)."""
     verts = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], np.float64) * size
