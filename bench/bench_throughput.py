@@ -7,7 +7,7 @@ The meshes are OBJs without UVs (rough tori of ``--faces`` faces, each with its 
 unwraps (xatlas, seconds here); the job's model work is set with ``--steps`` and ``--views`` so that the
 two steps take comparable time.
 
-    .venv/bin/python bench/bench_throughput.py [--faces 12000] [--steps 12] [--views 4] [--port 18791]
+    .venv/bin/python bench/bench_throughput.py [--faces 12000] [--steps 12] [--views 4] [--port PORT]
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from pathlib import Path
 import httpx
 from _common import ROOT, machine
 
-from service.testing.harness import wait_http
+from service.testing.harness import free_port, wait_http
 
 TARGET = 0.8
 
@@ -70,10 +70,11 @@ def main() -> None:
     ap.add_argument("--faces", type=int, default=12_000)
     ap.add_argument("--steps", type=int, default=12)
     ap.add_argument("--views", type=int, default=4)
-    ap.add_argument("--port", type=int, default=18791)
+    ap.add_argument("--port", type=int, default=0, help="default: a free one")
     ap.add_argument("--device", default="cpu", help="the embedded worker threads' device (cpu, cuda:0)")
     ap.add_argument("--json", type=Path, help="write the figures here")
     args = ap.parse_args()
+    args.port = args.port or free_port()
     params = {
         "prompt": "a stone ring",
         "model": "tiny",
