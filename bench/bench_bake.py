@@ -11,7 +11,7 @@ earlier commit right after each one (paired, so that the ratio comes from one ru
 Meshes come from ``../shared/meshes`` (the box is the 12-triangle cube); the ones missing are skipped.
 
 Usage: .venv/bin/python bench/bench_bake.py [--sizes 1024,2048,4096] [--budget 1.5GiB]
-       [--before /tmp/old-checkout] [--quality standard]
+       [--before /tmp/old-checkout [--before-budget]] [--quality standard] [--meshes box,spot,milk_truck]
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ def run_job(code: Path, mesh: Path, size: int, quality: str, budget: str | None,
             sys.executable,
             "-S",
             "-c",
-            "from service.cli.main import main; main()",
+            "from service.cli.main import main; raise SystemExit(main())",
             "texture",
             str(mesh),
             "--prompt",
@@ -71,7 +71,8 @@ def run_job(code: Path, mesh: Path, size: int, quality: str, budget: str | None,
             return {"error": f"over {timeout:.0f} s"}
         wall = time.perf_counter() - t0
         if proc.returncode != 0:
-            return {"error": proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else "failed"}
+            lines = (proc.stderr.strip() or proc.stdout.strip() or "failed").splitlines()
+            return {"error": lines[-1][:300], "wall_s": round(wall, 1)}
         metrics = json.loads((Path(out) / "metrics.json").read_text())
     memory = metrics["memory"]
     bake = memory["stages"].get("bake", {})
@@ -99,11 +100,15 @@ def main() -> None:
     ap.add_argument("--before-sizes", default=None, help="the sizes to run --before at (default: all)")
     ap.add_argument("--before-4096", default="box", help="the meshes to run --before at 4096² (minutes each)")
     ap.add_argument("--timeout", type=float, default=900.0)
+    ap.add_argument("--meshes", default=",".join(MESHES), help="which of " + ", ".join(MESHES))
+    ap.add_argument("--before-budget", action="store_true", help="run --before under --budget too")
     args = ap.parse_args()
     sizes = [int(s) for s in args.sizes.split(",")]
     before_sizes = [int(s) for s in args.before_sizes.split(",")] if args.before_sizes else sizes
     rows = []
     for name, path in MESHES.items():
+        if name not in args.meshes.split(","):
+            continue
         if not path.exists():
             print(f"# {name}: {path} missing, skipped")
             continue
@@ -112,7 +117,7 @@ def main() -> None:
             row = {"mesh": name, "texture_size": size, "budget": budget or "auto"}
             row["now"] = run_job(ROOT, path, size, args.quality, budget, args.timeout)
             slow = size == 4096 and name not in args.before_4096.split(",")
-            if args.before and size in before_sizes and budget is None and not slow:
+            if args.before and size in before_sizes and (budget is None or args.before_budget) and not slow:
                 row["before"] = run_job(Path(args.before), path, size, args.quality, budget, args.timeout)
             print(json.dumps(row), flush=True)
             rows.append(row)

@@ -150,8 +150,8 @@ def over_budget_message(estimate: MemoryEstimate, room: int, p: TextureParams, m
         lower = "texture_size" + each
     return (
         f"this job needs at least {estimate.peak / gib:.1f} GiB in its {estimate.stage()} stage, more "
-        f"than the {room / gib:.1f} GiB its worker's memory budget leaves (MESHTEX_MEMORY_BUDGET, less "
-        f"what is resident); lower {lower}"
+        f"than the {room / gib:.1f} GiB the memory budget leaves (MESHTEX_MEMORY_BUDGET or "
+        f"--memory-budget, less what is resident: the model); lower {lower}"
     )
 
 

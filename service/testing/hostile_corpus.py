@@ -179,6 +179,16 @@ def _ply_texture_bomb(i: int) -> tuple[str, bytes]:
     return f"plytex{i}.zip", _zip({"m.ply": ply.encode(), "tex.png": PLY_TEXTURE_BOMB[0]})
 
 
+def _glb_stacked_primitives(i: int) -> tuple[str, bytes]:
+    """One mesh of ``2000 + i`` primitives over the same triangle, placed twice: the per-primitive
+    scene passes once ran for minutes; now its layers are counted at upload."""
+    doc, blob = triangle_doc()
+    doc["meshes"][0]["primitives"] = doc["meshes"][0]["primitives"] * (2000 + i)
+    doc["nodes"] = [{"mesh": 0}, {"mesh": 0, "translation": [0.0, 0.0, 1.0]}]
+    doc["scenes"] = [{"nodes": [0, 1]}]
+    return f"prims{i}.glb", glb_of(doc, blob)
+
+
 def _zip_declared_bomb(i: int) -> tuple[str, bytes]:
     """A zip whose central directory declares a 2 GiB member."""
     # a member whose central-directory entry declares 2^31 + i bytes unpacked: refused unread
@@ -251,6 +261,7 @@ def categories(rng: random.Random, per_category: int = VARIANTS) -> dict[str, li
     add("glb_many_materials", _glb_many_materials)
     add("gltf_side_file", _gltf_side_file)
     add("ply_texture_bomb", _ply_texture_bomb)
+    add("glb_stacked_primitives", _glb_stacked_primitives)
     # copies of one triangle whose UVs cover the whole square: 713 bytes once froze a dev API for
     # minutes (every copy drawn over every texel and every view pixel)
     stacked = "v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 0 1\n"

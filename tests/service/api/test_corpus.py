@@ -71,6 +71,7 @@ def test_the_hostile_corpus_gets_no_5xx_and_leaves_the_service_healthy(tmp_path)
             ("glb_many_materials", "too_many_materials"),
             ("gltf_side_file", "parse_error"),
             ("obj_stacked_faces", "too_much_overdraw"),
+            ("glb_stacked_primitives", "too_much_overdraw"),
         ):
             assert codes[category] == {code: per_category}, (category, codes[category])
             # each refusal, upload included: about 1 s here; the bound leaves room for a loaded runner
