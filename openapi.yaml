@@ -1050,6 +1050,40 @@ components:
           title: Eta S
       type: object
       title: Progress
+    Reference:
+      additionalProperties: false
+      description: 'One concept-art image tied to a view: ``view`` (front, back, left,
+        right, top, bottom, or
+
+        "az,el" in degrees), ``image`` (the file: the name of the upload''s ``reference``
+        part, or a path for
+
+        the CLI), and the look it belongs to (unset: every look).'
+      properties:
+        view:
+          description: front, back, left, right, top, bottom, or 'az,el' degrees
+          maxLength: 40
+          title: View
+          type: string
+        image:
+          description: 'the image: its upload part''s file name'
+          maxLength: 255
+          minLength: 1
+          title: Image
+          type: string
+        look:
+          anyOf:
+          - pattern: ^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$
+            type: string
+          - type: 'null'
+          default: null
+          description: 'the look it is for; unset: all'
+          title: Look
+      required:
+      - view
+      - image
+      title: Reference
+      type: object
     Variant:
       additionalProperties: false
       description: 'One look of a job with variants: its name (the glTF variant, the
@@ -1155,6 +1189,29 @@ components:
           maximum: 0.97
           minimum: 0.0
           title: Variant Alpha
+          type: number
+        references:
+          anyOf:
+          - items:
+              $ref: '#/components/schemas/Reference'
+            maxItems: 6
+            minItems: 1
+            type: array
+          - type: 'null'
+          default: null
+          description: 'concept art for named views: each image is aligned to the
+            mesh''s silhouette from its view, held in the denoising loop so that the
+            other views agree with it, and baked where it sees the surface; the prompt
+            paints the rest'
+          title: References
+        reference_min_iou:
+          default: 0.85
+          description: the least overlap (IoU) of a reference's subject with the mesh's
+            silhouette after alignment; below it the job fails reference_misaligned
+            instead of painting the image onto the wrong place
+          maximum: 1.0
+          minimum: 0.0
+          title: Reference Min Iou
           type: number
         materials:
           anyOf:

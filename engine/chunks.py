@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator
 
@@ -64,6 +65,7 @@ class CudaProbe(MemoryProbe):
         torch.cuda.reset_peak_memory_stats(self.device)
 
 
+@functools.cache  # find_library runs ldconfig in a subprocess: once a process, not once a probe
 def _libc_trim() -> Callable[[], None]:
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")

@@ -123,11 +123,23 @@ BOUNDS: dict[str, tuple[float, float]] = {  # name: (low, high), inclusive
     "fill_target": (0.5, 1.0),
     "fill_candidates": (8, 256),
     "variant_alpha": (0.0, 0.97),
+    "reference_min_iou": (0.0, 1.0),
 }
 MAX_PROMPT = 1000
 MAX_VARIANTS = 16  # the engine's bound; a server's MESHTEX_MAX_VARIANTS (default 8) may be lower
 MAX_MATERIALS = 256
 VARIANT_NAME = r"^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$"  # a file name part, a USD variant name too
+MAX_REFERENCES = 6
+# a reference's named views, as (azimuth, elevation) degrees in the frame of ``angles``: the front
+# looks along +Z, ``right`` is the camera on +X
+REFERENCE_VIEWS = {
+    "front": (0.0, 0.0),
+    "back": (180.0, 0.0),
+    "right": (90.0, 0.0),
+    "left": (-90.0, 0.0),
+    "top": (0.0, 90.0),
+    "bottom": (0.0, -90.0),
+}
 
 # A job's memory budget: the peak that the worker process's memory on its device may reach during a job,
 # the resident model included (a worker setting, MESHTEX_MEMORY_BUDGET; "auto" = these). CUDA: standard
@@ -277,6 +289,51 @@ class Variant(Params):
         return data
 
 
+class Reference(Params):
+    """One concept-art image tied to a view: ``view`` (front, back, left, right, top, bottom, or
+    "az,el" in degrees), ``image`` (the file: the name of the upload's ``reference`` part, or a path for
+    the CLI), and the look it belongs to (unset: every look)."""
+
+    view: str = Field(max_length=40, description="front, back, left, right, top, bottom, or 'az,el' degrees")
+    image: str = Field(min_length=1, max_length=255, description="the image: its upload part's file name")
+    look: str | None = Field(default=None, pattern=VARIANT_NAME, description="the look it is for; unset: all")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _from_text(cls, data: Any) -> Any:
+        """``"[LOOK:]VIEW=IMAGE"`` (the CLI's ``--reference``) is ``{"look", "view", "image"}``."""
+        if isinstance(data, str):
+            head, sep, image = data.partition("=")
+            if not sep:
+                raise ValueError(f"a reference is [LOOK:]VIEW=IMAGE, got {data[:80]!r}")
+            look, colon, view = head.rpartition(":") if ":" in head else ("", "", head)
+            return {"view": view.strip(), "image": image.strip(), **({"look": look.strip()} if colon else {})}
+        return data
+
+    @model_validator(mode="after")
+    def _known_view(self) -> Reference:
+        self.angles()
+        return self
+
+    def angles(self) -> tuple[float, float]:
+        """(azimuth, elevation) degrees of the view."""
+        name = self.view.strip().lower()
+        if name in REFERENCE_VIEWS:
+            return REFERENCE_VIEWS[name]
+        try:
+            az, el = (float(x) for x in name.split(","))
+        except ValueError:
+            raise ValueError(
+                f"a reference's view is one of {', '.join(REFERENCE_VIEWS)} or 'az,el' degrees, "
+                f"got {self.view!r}"
+            ) from None
+        if not (-360.0 <= az <= 360.0 and -90.0 <= el <= 90.0):
+            raise ValueError(
+                f"a reference's view 'az,el' has az in [-360, 360], el in [-90, 90], got {self.view!r}"
+            )
+        return az, el
+
+
 class TextureFields(Params):
     """The texturing parameters a job may set, as the caller gives them (preset fields may be unset)."""
 
@@ -313,6 +370,20 @@ class TextureFields(Params):
         "independent looks, the same as separate jobs with their seeds; 0.03 is Alg. 1's alpha 0.97); "
         "a value over 0 also starts every look from the first look's noise",
         0.0,
+    )
+    references: tuple[Reference, ...] | None = Field(
+        default=None,
+        min_length=1,
+        max_length=MAX_REFERENCES,
+        description="concept art for named views: each image is aligned to the mesh's silhouette "
+        "from its view, held in the denoising loop so that the other views agree with it, and baked "
+        "where it sees the surface; the prompt paints the rest",
+    )
+    reference_min_iou: float = _b(
+        "reference_min_iou",
+        "the least overlap (IoU) of a reference's subject with the mesh's silhouette after alignment; "
+        "below it the job fails reference_misaligned instead of painting the image onto the wrong place",
+        0.85,
     )
     materials: tuple[MaterialName | MaterialIndex, ...] | None = Field(
         default=None,
@@ -442,6 +513,20 @@ class TextureFields(Params):
                     "'default'), got {names}",
                     {"names": [v.name for v in self.look_specs()]},
                 )
+        if self.references:
+            names = {k.name for k in self.look_specs()}
+            seen = set()
+            for ref in self.references:
+                if ref.look is not None and ref.look not in names:
+                    raise ValueError(
+                        f"reference {ref.view!r} is for look {ref.look!r}, not one of {sorted(names)}"
+                    )
+                key = (ref.look, ref.angles())
+                if key in seen:
+                    raise ValueError(
+                        f"two references for the view {ref.view!r}" + (f" of {ref.look}" if ref.look else "")
+                    )
+                seen.add(key)
         if self.materials is not None and len(set(self.materials)) != len(self.materials):
             raise ValueError(f"materials must not repeat, got {list(self.materials)}")
         if len(set(self.outputs)) != len(self.outputs):

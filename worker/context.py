@@ -35,6 +35,7 @@ class WorkerContext:
     queues: tuple[str, ...] = ()
     role: str = "gpu"
     resident_bytes: int = 0  # in use on the device between jobs, last measured (memory_room)
+    _room_budget: object = None  # one budget (its probe) for the heartbeat's and release_memory's reads
 
     def gl(self):
         """The worker's GL context, opened on the EGL device of its torch device's GPU."""
@@ -104,10 +105,16 @@ class WorkerContext:
         whose estimate cannot fit (``over_memory_budget``). None for a preparation worker."""
         if self.role == "prep":
             return None
-        budget = self.memory_budget(self.device)
+        budget = self._standing_budget()
         if self.current_job is None:
             self.resident_bytes = budget.probe.current()
         return {"budget_bytes": budget.limit, "resident_bytes": self.resident_bytes}
+
+    def _standing_budget(self):
+        """The budget of this worker's device, made once (a heartbeat reads it twice a second)."""
+        if self._room_budget is None:
+            self._room_budget = self.memory_budget(self.device)
+        return self._room_budget
 
     def release_memory(self) -> None:
         """After a job: collect its garbage and hand freed memory back (glibc's heap on the CPU,
@@ -118,7 +125,7 @@ class WorkerContext:
         import gc
 
         gc.collect()
-        budget = self.memory_budget(self.device)
+        budget = self._standing_budget()
         budget.probe.settle()
         if budget.device.type == "cuda":
             import torch

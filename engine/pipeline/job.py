@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import logging
 import os
+from collections.abc import Mapping
 from pathlib import Path
 
 from engine.backends.base import DiffusionBackend
@@ -18,9 +19,11 @@ from engine.params import MODELS, TextureParams
 from engine.pipeline.diffusion import CancelCheck, Progress, check_cancel
 from engine.pipeline.outputs import write_outputs
 from engine.pipeline.prepare import Prepared
+from engine.pipeline.references import ReferenceMisaligned, read_references
 from engine.pipeline.result import TextureResult
 from engine.pipeline.texture import texture_mesh
 
+MAX_REFERENCE_PIXELS = 4096 * 4096  # a reference image's pixels, unless the caller's caps say less
 log = logging.getLogger("meshtex.engine")
 ORACLE_SCHEDULER = "ddim"  # the oracle's answer is DDIM's deterministic trajectory to its reference
 
@@ -129,24 +132,37 @@ def run_texture_job(
     progress: Progress | None = None,
     should_cancel: CancelCheck | None = None,
     prepared: Prepared | None = None,
+    references: Mapping[str, bytes] | None = None,
+    max_image_pixels: int = MAX_REFERENCE_PIXELS,
 ) -> tuple[TextureResult, dict]:
     """Texture ``mesh`` and write the outputs ``params`` asks for into ``out_dir``, under a fresh
     memory budget on the backend's device (``memory_budget``: "auto", a size such as "6GiB", or None
-    for auto). Returns the result and the manifest (its ``artifacts``: what was written)."""
+    for auto). ``references``: the images ``params.references`` names, by name (read under
+    ``max_image_pixels``); a reference that does not fit the mesh leaves ``reference_overlap.png`` in
+    ``out_dir``. Returns the result and the manifest (its ``artifacts``: what was written)."""
     report = progress or (lambda stage, step, total: None)
     memory = MemoryBudget.for_device(backend.device, memory_budget)
     # what no chunking can shrink must fit what the budget leaves (the API checks it at submit too)
     check_memory_fits(params, len(mesh.materials), memory.limit - memory.probe.current())
-    result = texture_mesh(
-        mesh,
-        params,
-        backend=backend,
-        glctx=glctx,
-        progress=report,
-        should_cancel=should_cancel,
-        memory=memory,
-        prepared=prepared,
-    )
+    refs = read_references(params.references, references or {}, max_image_pixels) if params.references else []
+    try:
+        result = texture_mesh(
+            mesh,
+            params,
+            backend=backend,
+            glctx=glctx,
+            progress=report,
+            should_cancel=should_cancel,
+            memory=memory,
+            prepared=prepared,
+            references=refs,
+        )
+    except ReferenceMisaligned as exc:  # the overlap, drawn, for whoever sent the art
+        from engine.io.export import atomic_write, png_bytes
+
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        atomic_write(Path(out_dir) / "reference_overlap.png", png_bytes(exc.overlap))
+        raise
     check_cancel(should_cancel)  # nothing is written for a job canceled (or past its deadline) by now
     report("export", 0, 1)
     manifest = write_outputs(glctx, result, Path(out_dir), mesh_name=mesh_name)

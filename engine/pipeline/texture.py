@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -30,6 +31,16 @@ from engine.pipeline.diffusion import CancelCheck, Progress, cancel_checked, mul
 from engine.pipeline.fill import FillOutcome, fill_look, fill_looks
 from engine.pipeline.inversion import Inverted, invert_look
 from engine.pipeline.prepare import Prepared, PreparedMismatch, prep_key, prepare
+from engine.pipeline.references import (
+    AlignedReference,
+    ReferenceImage,
+    merge_known,
+    overlay_references,
+    place_references,
+    reference_cameras,
+    reference_known,
+    with_references,
+)
 from engine.pipeline.result import JobGeometry, Look, TextureResult, look_figures
 from engine.pipeline.selection import MaterialSelection, kept_pixels
 
@@ -68,6 +79,7 @@ def texture_mesh(
     should_cancel: CancelCheck | None = None,
     memory: MemoryBudget | None = None,
     prepared: Prepared | None = None,
+    references: Sequence[ReferenceImage] = (),
 ) -> TextureResult:
     """Texture a loaded mesh from a prompt (Alg. 3). Raises :class:`ParamError` for bad parameters,
     :class:`engine.errors.EngineError` subclasses for unusable input, :class:`CanceledError` when
@@ -76,7 +88,8 @@ def texture_mesh(
     ``memory`` is the job's memory budget on the backend's device (default: the device's "auto"
     budget): with ``view_chunk`` "auto" every batched op over views is chunked to stay within it.
     ``prepared``: stage 1 as :func:`engine.pipeline.prepare.prepare` made it for this mesh and these
-    parameters (maybe on another host); without it, stage 1 runs here."""
+    parameters (maybe on another host); without it, stage 1 runs here. ``references``: the images of
+    ``params.references``, read (:func:`engine.pipeline.references.read_references`)."""
     check_inputs(params, backend)
     report = progress or (lambda stage, step, total: None)
     timings: dict[str, float] = {}
@@ -98,6 +111,8 @@ def texture_mesh(
         cameras = make_cameras(
             params.views, params.camera_layout, angles=params.angles, front_weight=params.front_weight
         )
+        n_main = len(cameras)
+        cameras = cameras + reference_cameras(list(references))  # each reference's exact view
 
     # 3. rasterize at image and latent resolution; weights; a materials selection's known pixels
     with timed(timings, "rasterize"):
@@ -108,9 +123,15 @@ def texture_mesh(
         known = None
         if selection.kept is not None:
             known = kept_pixels(backend, glctx, mesh, selection, cameras, params, memory, lat_buf.resolution)
+        # the references aligned in their views, and held as known pixels of their looks
+        looks = params.look_specs()
+        aligned = place_references(geometry, list(references), n_main, params.reference_min_iou)
+        if aligned:
+            known = merge_known(
+                known, reference_known(backend, aligned, looks, len(cameras), lat_buf.resolution)
+            )
 
     # 4. diffuse: MultiDiffusion on the SH latent texture, every look together
-    looks = params.look_specs()
     with timed(timings, "diffuse"):
         latents_all = multiview_diffusion(
             backend, glctx, params, cameras, lat_buf, lat_w, depth, geometry.latent_size, report,
@@ -121,12 +142,19 @@ def texture_mesh(
     # 5 to 7, look by look: invert, fill, bake
     done = invert_fill_bake(
         backend, glctx, params, mesh, scene_uv, uv_report, geometry, looks, latents_all, report,
-        should_cancel, memory, timings,
+        should_cancel, memory, timings, aligned,
     )  # fmt: skip
     del latents_all
     if fill_cap(params) == 0:
         del timings["fill"]
-    return assemble_result(params, backend, mesh, geometry, uv_report, scene_uv, looks, done, timings, memory)
+    result = assemble_result(
+        params, backend, mesh, geometry, uv_report, scene_uv, looks, done, timings, memory
+    )
+    result.metrics["references"] = [
+        {"view": r.spec.view, "look": r.spec.look, "image": r.spec.image, **r.alignment.as_dict()}
+        for r in aligned
+    ]
+    return result
 
 
 def invert_fill_bake(
@@ -143,6 +171,7 @@ def invert_fill_bake(
     should_cancel: CancelCheck | None,
     memory: MemoryBudget,
     timings: dict[str, float],
+    aligned: list[AlignedReference] = (),
 ) -> list[LookOutcome]:
     """Stages 5 to 7 for every look of ``latents_all`` (L x N, C, h, w): each look's views stay on the
     device from its inversion to its bake; coupled looks (Alg. 1) paint their fill together, as their
@@ -172,12 +201,22 @@ def invert_fill_bake(
                     backend, glctx, owns[j], geometry, inverted.views, look_report, should_cancel, memory,
                     fill_cache,
                 )  # fmt: skip
-        # 7. bake: its decoded views (and fill views) into its textures, on the backend's device
+        # 7. bake: its decoded views (and fill views) into its textures, on the backend's device; its
+        # references' own pixels ahead of the generated views
+        geo = geometry
+        if any(ref.applies_to(looks[j].name) for ref in aligned):
+            views, weights = with_references(inverted.views, geometry.img_w, aligned, looks[j].name)
+            inverted, geo = replace(inverted, views=views), replace(geometry, img_w=weights)
         with timed(timings, "bake"):
-            return bake_look(
-                backend, glctx, owns[j], mesh, scene_uv, uv_report, geometry, inverted, fill,
+            baked = bake_look(
+                backend, glctx, owns[j], mesh, scene_uv, uv_report, geo, inverted, fill,
                 cancel_checked(look_report, should_cancel), memory,
             )  # fmt: skip
+            if geo is geometry:
+                return baked
+            texture, share = overlay_references(baked.texture, aligned, geometry, looks[j].name)
+            figures = {"texels_from_references": round(float(share.mean()), 4)}
+            return replace(baked, texture=texture, metrics={**baked.metrics, **figures})
 
     if not coupled:
         return [fill_and_bake(j, invert(j), None) for j in range(nl)]

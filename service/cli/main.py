@@ -84,6 +84,26 @@ def _backend(args: argparse.Namespace, scheduler: str):
     )
 
 
+MAX_REFERENCE_FILE = 64 * 2**20  # bytes of one reference image file the CLI reads
+
+
+def read_reference_files(params: TextureParams) -> dict[str, bytes]:
+    """The files ``--reference`` names, by the name each was given (checked for size before reading)."""
+    from engine.errors import EngineError
+
+    files = {}
+    for ref in params.references or ():
+        path = Path(ref.image)
+        if not path.is_file():
+            raise EngineError(f"reference image {ref.image!r} is not a file", code="reference_missing")
+        if path.stat().st_size > MAX_REFERENCE_FILE:
+            raise EngineError(
+                f"reference image {ref.image!r} is over {MAX_REFERENCE_FILE} bytes", code="image_too_large"
+            )
+        files[ref.image] = path.read_bytes()
+    return files
+
+
 def cmd_texture(args: argparse.Namespace) -> int:
     from engine.costs import texture_size_advice
     from engine.geometry.raster import GLContext
@@ -96,6 +116,7 @@ def cmd_texture(args: argparse.Namespace) -> int:
     if advice is not None:
         print(f"warning [{advice['code']}]: {advice['message']}", file=sys.stderr)
     mesh = load_mesh(args.mesh, limits=MeshLimits(max_faces=args.max_faces))
+    references = read_reference_files(params)
     glctx = GLContext.create(device=args.device)
     if not glctx.on_requested_gpu:
         print(
@@ -116,6 +137,7 @@ def cmd_texture(args: argparse.Namespace) -> int:
             mesh_name=Path(args.mesh).name,
             memory_budget=args.memory_budget,
             progress=bar,
+            references=references,
         )
     finally:
         bar.close()

@@ -75,8 +75,8 @@ def names_or_indices(text: str) -> tuple[str | int, ...]:
 
 
 # options named other than their field, and their metavars
-FLAGS = {"variants": "--variant"}
-METAVARS = {"variants": "NAME=PROMPT", "materials": "NAME[,NAME...]"}
+FLAGS = {"variants": "--variant", "references": "--reference"}
+METAVARS = {"variants": "NAME=PROMPT", "materials": "NAME[,NAME...]", "references": "[LOOK:]VIEW=IMAGE"}
 
 
 def _help(field: FieldInfo) -> str:

@@ -1,4 +1,4 @@
-"""The hostile-upload corpus (``service/testing/hostile_corpus.py``: 31 categories) posted to the API: no
+"""The hostile-upload corpus (``service/testing/hostile_corpus.py``: 32 categories) posted to the API: no
 5xx, every refusal a problem+json with a code, no accepted job ending in internal_error, the worker alive
 after, and the API process's memory growth bounded. The suite posts 5 of each category's 15 variants
 (the first, the last and three between); ``CORPUS_VARIANTS=15`` posts all 465 files."""
@@ -29,7 +29,7 @@ def _rss_mb() -> float:
 def test_the_hostile_corpus_gets_no_5xx_and_leaves_the_service_healthy(tmp_path):
     per_category = int(os.environ.get("CORPUS_VARIANTS", "5"))
     files = write(tmp_path / "corpus", per_category=per_category)
-    assert len(files) == 31 * per_category and len({c for c, _ in files}) == 31
+    assert len(files) == 32 * per_category and len({c for c, _ in files}) == 32
     stack = make_stack(tmp_path, max_active_jobs_per_key=1000, rate_limit_per_minute=100_000)
     try:
         before = _rss_mb()  # the API alone (the worker thread, and its model, start after the uploads)

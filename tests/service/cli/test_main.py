@@ -294,3 +294,36 @@ def test_a_half_sent_request_head_and_a_stalled_body_are_closed(tmp_path):
         body.close()
     finally:
         proc.stop()
+
+
+def test_texture_takes_concept_art_for_named_views_and_refuses_art_of_another_object(tmp_path, glctx):
+    from engine.io.export import glb_bytes
+    from engine.io.samples import cup
+    from tests.engine.pipeline.test_references import render
+
+    shape = cup(segments=24)
+    (tmp_path / "cup.glb").write_bytes(glb_bytes(shape, shape.materials[0].image[..., :3]))
+    (tmp_path / "front.png").write_bytes(render(glctx, shape, (0, 0)))
+    (tmp_path / "donut.png").write_bytes(render(glctx, torus(segments=24, rings=12), (-90, 0)))
+    job = ["texture", str(tmp_path / "cup.glb"), "--prompt", "a cup", "--model", "tiny", "--steps", "1"]
+    job += [
+        "--views",
+        "2",
+        "--resolution",
+        "128",
+        "--texture-size",
+        "512",
+        "--no-invert",
+        "--fill-views",
+        "0",
+    ]
+    proc = meshtex(*job, "--reference", f"front={tmp_path / 'front.png'}", "--out", str(tmp_path / "o"))
+    assert proc.returncode == 0, proc.stderr
+    [ref] = json.loads((tmp_path / "o" / "metrics.json").read_text())["references"]
+    assert ref["view"] == "front" and ref["iou"] > 0.95
+    wrong = meshtex(*job, "--reference", f"left={tmp_path / 'donut.png'}", "--out", str(tmp_path / "w"))
+    assert wrong.returncode == 2 and "error [reference_misaligned]" in wrong.stderr
+    assert (tmp_path / "w" / "reference_overlap.png").is_file()
+    # a view that is not one is a usage error naming the views
+    bad = meshtex(*job, "--reference", f"side={tmp_path / 'front.png'}", "--out", str(tmp_path / "b"))
+    assert bad.returncode == 2 and "front, back" in bad.stderr

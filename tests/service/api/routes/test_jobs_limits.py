@@ -3,6 +3,7 @@ key's kept records and stored bytes stay within its quotas (POST /v1/jobs)."""
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
@@ -119,3 +120,9 @@ def test_a_finished_jobs_outputs_count_in_its_keys_stored_bytes(live, glb):
     # the worker's heartbeat says what its jobs may take: the budget and what is resident
     worker = next(w for w in store.live_workers() if w.get("role") != "prep")
     assert worker["memory"]["budget_bytes"] == 3 * GIB and 0 < worker["memory"]["resident_bytes"] < 3 * GIB
+
+
+def test_reference_images_are_refused_by_the_api_until_it_takes_their_files(stack, glb):
+    params = {**FAST, "prompt": "x", "references": [{"view": "front", "image": "front.png"}]}
+    problem = assert_problem(post(stack.client, glb, params), 422, "invalid_params")
+    assert "meshtex texture --reference" in json.dumps(problem)
