@@ -23,25 +23,14 @@ import zipfile
 from pathlib import Path
 
 import httpx
-import numpy as np
 from _common import ROOT  # noqa: F401 (puts the checkout on the path)
 
 from service.testing.harness import Proc, RedisServer, service_env, start_api, wait_until
-from service.testing.hostile_corpus import glb_of, triangle_doc
+from service.testing.hostile_corpus import jpeg_base_colour_glb, scan_bomb
+from service.testing.hostile_corpus import textured_scene_glb as scene_glb
 
 WINDOW_S = 3.0  # each case's reads last at least this long
 FAST = {"model": "tiny", "steps": 3, "views": 4, "resolution": 128, "invert_steps": 2, "fill_views": 0}
-
-
-def scan_bomb(repeats: int, size: int) -> bytes:
-    """A progressive JPEG whose last scan is repeated ``repeats`` times."""
-    from PIL import Image
-
-    buf = io.BytesIO()
-    Image.new("RGB", (size, size), (90, 90, 90)).save(buf, format="JPEG", progressive=True)
-    data = buf.getvalue()
-    last = data.rfind(b"\xff\xda")
-    return data[:last] + data[last:-2] * repeats + b"\xff\xd9"
 
 
 def _zip(name: str, data: bytes) -> bytes:
@@ -49,42 +38,6 @@ def _zip(name: str, data: bytes) -> bytes:
     with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
         zf.writestr(name, data)
     return buf.getvalue()
-
-
-def scene_glb(primitives: int, nodes: int, materials: int) -> bytes:
-    """One mesh of ``primitives`` triangles (TEXCOORD_0, materials in turn) placed by ``nodes`` nodes
-    on a grid (so that no more than ``primitives`` layers cover a place)."""
-    doc, blob = triangle_doc()
-    uv = np.array([[0, 0], [1, 0], [0, 1]], np.float32).tobytes()
-    doc["bufferViews"].append({"buffer": 0, "byteOffset": len(blob), "byteLength": len(uv)})
-    doc["accessors"].append({"bufferView": 2, "componentType": 5126, "count": 3, "type": "VEC2"})
-    blob += uv
-    doc["buffers"][0]["byteLength"] = len(blob)
-    doc["materials"] = [
-        {"name": f"m{i}", "pbrMetallicRoughness": {"baseColorFactor": [i / materials, 0.5, 0.5, 1]}}
-        for i in range(materials)
-    ]
-    doc["meshes"][0]["primitives"] = [
-        {"attributes": {"POSITION": 0, "TEXCOORD_0": 2}, "indices": 1, "material": k % materials}
-        for k in range(primitives)
-    ]
-    side = max(1, int(np.ceil(np.sqrt(nodes))))
-    doc["nodes"] = [
-        {"mesh": 0, "translation": [float(i % side), float(i // side), 0.0]} for i in range(nodes)
-    ]
-    doc["scenes"] = [{"nodes": list(range(nodes))}]
-    return glb_of(doc, blob)
-
-
-def jpeg_base_colour_glb(jpeg: bytes) -> bytes:
-    doc, blob = triangle_doc()
-    doc["buffers"][0]["byteLength"] = len(blob) + len(jpeg)
-    doc["bufferViews"].append({"buffer": 0, "byteOffset": len(blob), "byteLength": len(jpeg)})
-    doc["images"] = [{"bufferView": 2, "mimeType": "image/jpeg"}]
-    doc["textures"] = [{"source": 0}]
-    doc["materials"] = [{"pbrMetallicRoughness": {"baseColorTexture": {"index": 0}}}]
-    doc["meshes"][0]["primitives"][0]["material"] = 0
-    return glb_of(doc, blob + jpeg)
 
 
 def cases() -> list[dict]:

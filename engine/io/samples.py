@@ -41,20 +41,30 @@ def torus(
     x = (major + minor * np.cos(phi)) * np.sin(theta)
     z = (major + minor * np.cos(phi)) * np.cos(theta)
     y = minor * np.sin(phi)
-    verts = np.stack([x, y, z], axis=-1).reshape(-1, 3)
-    uvs = np.stack([uu, vv], axis=-1).reshape(-1, 2)
-    idx = np.arange((segments + 1) * (rings + 1)).reshape(segments + 1, rings + 1)
+    return grid_mesh(np.stack([x, y, z], axis=-1), np.stack([uu, vv], axis=-1), "torus", texture_size)
+
+
+def grid_mesh(points: np.ndarray, uvs: np.ndarray, name: str, texture_size: int, flip: bool = False) -> Mesh:
+    """A textured mesh of a (U, V, 3) grid of points with (U, V, 2) UVs, two triangles a cell (wound
+    the other way with ``flip``), the procedural texture as its one material."""
+    rows, cols = points.shape[:2]
+    idx = np.arange(rows * cols).reshape(rows, cols)
     a, b = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel()
     c, d = idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
-    faces = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    tris = (
+        (np.stack([a, c, b], 1), np.stack([a, d, c], 1))
+        if flip
+        else (np.stack([a, b, c], 1), np.stack([a, c, d], 1))
+    )
+    faces = np.concatenate(tris)
     return Mesh(
-        vertices=verts,
+        vertices=points.reshape(-1, 3),
         faces=faces.astype(np.int64),
-        uv=uvs,
+        uv=uvs.reshape(-1, 2),
         face_material=np.zeros(len(faces), np.int64),
-        materials=(Material("torus", image=procedural_texture(texture_size)),),
+        materials=(Material(name, image=procedural_texture(texture_size)),),
         source_format="generated",
-        name="torus",
+        name=name,
     )
 
 
@@ -72,22 +82,8 @@ def cup(segments: int = 48, texture_size: int = 256) -> Mesh:
     theta = 2 * np.pi * uu
     r = np.broadcast_to(profile[:, 0], uu.shape)
     y = np.broadcast_to(profile[:, 1], uu.shape)
-    verts = np.stack([r * np.sin(theta), y, r * np.cos(theta)], axis=-1).reshape(-1, 3)
-    uvs = np.stack([uu, vv], axis=-1).reshape(-1, 2)
-    n = len(profile)
-    idx = np.arange((segments + 1) * n).reshape(segments + 1, n)
-    a, b = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel()
-    c, d = idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
-    faces = np.concatenate([np.stack([a, c, b], 1), np.stack([a, d, c], 1)])
-    return Mesh(
-        vertices=verts,
-        faces=faces.astype(np.int64),
-        uv=uvs,
-        face_material=np.zeros(len(faces), np.int64),
-        materials=(Material("cup", image=procedural_texture(texture_size)),),
-        source_format="generated",
-        name="cup",
-    )
+    points = np.stack([r * np.sin(theta), y, r * np.cos(theta)], axis=-1)
+    return grid_mesh(points, np.stack([uu, vv], axis=-1), "cup", texture_size, flip=True)
 
 
 def quad(texture: np.ndarray | None = None, size: float = 1.0) -> Mesh:

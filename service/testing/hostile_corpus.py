@@ -59,6 +59,55 @@ def triangle_doc(count: int = 3, index_count: int = 3, **extra) -> tuple[dict, b
     return doc, pos + idx
 
 
+def scan_bomb(repeats: int, size: int = 64) -> bytes:
+    """A progressive JPEG whose last scan is repeated ``repeats`` times: each copy is a pass over every
+    pixel of the decode."""
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.new("RGB", (size, size), (90, 90, 90)).save(buf, format="JPEG", progressive=True)
+    data = buf.getvalue()
+    last = data.rfind(b"\xff\xda")
+    return data[:last] + data[last:-2] * repeats + b"\xff\xd9"
+
+
+def jpeg_base_colour_glb(jpeg: bytes) -> bytes:
+    """A one-triangle GLB whose material's base colour is the image ``jpeg``."""
+    doc, blob = triangle_doc()
+    doc["buffers"][0]["byteLength"] = len(blob) + len(jpeg)
+    doc["bufferViews"].append({"buffer": 0, "byteOffset": len(blob), "byteLength": len(jpeg)})
+    doc["images"] = [{"bufferView": 2, "mimeType": "image/jpeg"}]
+    doc["textures"] = [{"source": 0}]
+    doc["materials"] = [{"pbrMetallicRoughness": {"baseColorTexture": {"index": 0}}}]
+    doc["meshes"][0]["primitives"][0]["material"] = 0
+    return glb_of(doc, blob + jpeg)
+
+
+def textured_scene_glb(primitives: int, nodes: int, materials: int = 1) -> bytes:
+    """One mesh of ``primitives`` triangles with TEXCOORD_0 (``materials`` base colours, in turn),
+    placed by ``nodes`` nodes on a grid, so that no more than ``primitives`` layers cover a place."""
+    doc, blob = triangle_doc()
+    uv = np.array([[0, 0], [1, 0], [0, 1]], np.float32).tobytes()
+    doc["bufferViews"].append({"buffer": 0, "byteOffset": len(blob), "byteLength": len(uv)})
+    doc["accessors"].append({"bufferView": 2, "componentType": 5126, "count": 3, "type": "VEC2"})
+    blob += uv
+    doc["buffers"][0]["byteLength"] = len(blob)
+    doc["materials"] = [
+        {"name": f"m{i}", "pbrMetallicRoughness": {"baseColorFactor": [i / materials, 0.5, 0.5, 1]}}
+        for i in range(materials)
+    ]
+    doc["meshes"][0]["primitives"] = [
+        {"attributes": {"POSITION": 0, "TEXCOORD_0": 2}, "indices": 1, "material": k % materials}
+        for k in range(primitives)
+    ]
+    side = max(1, int(np.ceil(np.sqrt(nodes))))
+    doc["nodes"] = [
+        {"mesh": 0, "translation": [float(i % side), float(i // side), 0.0]} for i in range(nodes)
+    ]
+    doc["scenes"] = [{"nodes": list(range(nodes))}]
+    return glb_of(doc, blob)
+
+
 def _zip(members: dict[str, bytes], *, symlink: str | None = None) -> bytes:
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED) as zf:

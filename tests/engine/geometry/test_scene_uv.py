@@ -3,36 +3,18 @@ found through one index, not a scan a primitive."""
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 
 from engine.errors import CanceledError
 from engine.geometry.scene_uv import plan_scene_uv
 from engine.io.mesh import load_mesh
-from service.testing.hostile_corpus import glb_of, triangle_doc
-
-
-def many_primitives_glb(primitives: int, nodes: int) -> bytes:
-    """One mesh of ``primitives`` textured triangles (a material and TEXCOORD_0 each), placed by
-    ``nodes`` nodes."""
-    doc, blob = triangle_doc()
-    uv = np.array([[0, 0], [1, 0], [0, 1]], np.float32).tobytes()
-    doc["bufferViews"].append({"buffer": 0, "byteOffset": len(blob), "byteLength": len(uv)})
-    doc["accessors"].append({"bufferView": 2, "componentType": 5126, "count": 3, "type": "VEC2"})
-    blob += uv
-    doc["buffers"][0]["byteLength"] = len(blob)
-    doc["materials"] = [{"pbrMetallicRoughness": {"baseColorFactor": [1, 0, 0, 1]}}]
-    prim = {"attributes": {"POSITION": 0, "TEXCOORD_0": 2}, "indices": 1, "material": 0}
-    doc["meshes"][0]["primitives"] = [prim] * primitives
-    doc["nodes"] = [{"mesh": 0, "translation": [float(i), 0.0, 0.0]} for i in range(nodes)]
-    doc["scenes"] = [{"nodes": list(range(nodes))}]
-    return glb_of(doc, blob)
+from service.testing.hostile_corpus import textured_scene_glb
 
 
 @pytest.fixture(scope="module")
 def scene_mesh(tmp_path_factory):
     path = tmp_path_factory.mktemp("scene") / "many.glb"
-    path.write_bytes(many_primitives_glb(primitives=40, nodes=3))
+    path.write_bytes(textured_scene_glb(primitives=40, nodes=3))
     return load_mesh(path)
 
 

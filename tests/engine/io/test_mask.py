@@ -10,15 +10,7 @@ from PIL import Image
 from engine.errors import MeshError
 from engine.io.mask import MAX_JPEG_SCANS, check_mask, jpeg_scans
 from engine.meshdata import MeshLimits
-
-
-def scan_bomb(repeats: int, size: int = 64) -> bytes:
-    """A progressive JPEG whose last scan is repeated: each copy is a pass over every pixel."""
-    buf = io.BytesIO()
-    Image.new("RGB", (size, size), (90, 90, 90)).save(buf, format="JPEG", progressive=True)
-    data = buf.getvalue()
-    last = data.rfind(b"\xff\xda")
-    return data[:last] + data[last:-2] * repeats + b"\xff\xd9"
+from service.testing.hostile_corpus import scan_bomb
 
 
 def test_a_jpegs_scans_are_counted_on_its_bytes():

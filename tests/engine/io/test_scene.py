@@ -515,19 +515,10 @@ def test_a_base_colour_jpeg_of_thousands_of_scans_is_refused_before_it_is_decode
 
     from engine.errors import MeshError
     from engine.io.mesh import load_mesh
-    from service.testing.hostile_corpus import glb_of, triangle_doc
-    from tests.engine.io.test_mask import scan_bomb
+    from service.testing.hostile_corpus import jpeg_base_colour_glb, scan_bomb
 
-    doc, blob = triangle_doc()
-    jpeg = scan_bomb(1000, size=256)
-    doc["buffers"][0]["byteLength"] = len(blob) + len(jpeg)
-    doc["bufferViews"].append({"buffer": 0, "byteOffset": len(blob), "byteLength": len(jpeg)})
-    doc["images"] = [{"bufferView": 2, "mimeType": "image/jpeg"}]
-    doc["textures"] = [{"source": 0}]
-    doc["materials"] = [{"pbrMetallicRoughness": {"baseColorTexture": {"index": 0}}}]
-    doc["meshes"][0]["primitives"][0]["material"] = 0
     path = tmp_path / "bomb.glb"
-    path.write_bytes(glb_of(doc, blob + jpeg))
+    path.write_bytes(jpeg_base_colour_glb(scan_bomb(1000, size=256)))
     start = time.perf_counter()
     try:
         load_mesh(path)

@@ -707,7 +707,7 @@ def test_bad_variants_and_materials_are_422_with_what_the_file_has(tmp_path):
 def test_an_images_masks_cost_is_bounded_in_the_validation_child(stack):
     """A progressive JPEG that repeats its last scan (a pass over every pixel each) is refused on
     its bytes; the API process decodes no mask itself."""
-    from tests.engine.io.test_mask import scan_bomb
+    from service.testing.hostile_corpus import scan_bomb
 
     params = {"prompts": ["a", "b"], "model": "tiny", "steps": 2, "resolution": 128}
     start = time.perf_counter()
