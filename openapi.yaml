@@ -140,9 +140,10 @@ paths:
             schema:
               type: object
               description: Other text parts are ignored; one file part only, `file`
-                or `mask` (400 bad_upload otherwise). `params` may come as a text
-                part or as a file part of JSON (as Swagger UI and requests' files=
-                send it).
+                or `mask` (400 bad_upload otherwise), and for a texture job up to
+                6 `reference` parts, each the image of one entry of `params.references`
+                by its file name. `params` may come as a text part or as a file part
+                of JSON (as Swagger UI and requests' files= send it).
               required:
               - params
               properties:
@@ -169,6 +170,17 @@ paths:
                   description: 'images: an optional PNG or JPEG mask of at least 8
                     x 8 pixels (white is the shared region), within the image pixel
                     limit'
+                reference:
+                  type: array
+                  maxItems: 6
+                  items:
+                    type: string
+                    format: binary
+                  description: 'texture: concept art, a PNG, JPEG or WebP of at most
+                    4096 px a side each, with or without alpha, on a plain or transparent
+                    background; its file name is the `image` of its entry in `params.references`
+                    (422 reference_missing for an entry without one, reference_empty
+                    for an image without a subject)'
                 webhook_url:
                   type: string
                   default: ''
@@ -198,6 +210,7 @@ paths:
                   params:
                     $ref: '#/components/schemas/ImagesJobParams'
                   file: false
+                  reference: false
                 required:
                 - kind
             encoding:
@@ -487,13 +500,13 @@ paths:
         schema:
           type: string
           description: 'an artifact''s name: grid.png, manifest.json, metrics.json,
-            model.glb, model.usdz, model.zip, preview.png, texture.png, views.png,
-            or texture_<variant>.png'
-          pattern: ^(model\.glb|model\.zip|model\.usdz|texture\.png|preview\.png|views\.png|grid\.png|metrics\.json|manifest\.json|texture_[A-Za-z0-9][A-Za-z0-9_-]{0,63}\.png)$
+            model.glb, model.usdz, model.zip, preview.png, references.png, texture.png,
+            views.png, or texture_<variant>.png'
+          pattern: ^(model\.glb|model\.zip|model\.usdz|texture\.png|preview\.png|views\.png|references\.png|grid\.png|metrics\.json|manifest\.json|texture_[A-Za-z0-9][A-Za-z0-9_-]{0,63}\.png)$
           title: Name
         description: 'an artifact''s name: grid.png, manifest.json, metrics.json,
-          model.glb, model.usdz, model.zip, preview.png, texture.png, views.png, or
-          texture_<variant>.png'
+          model.glb, model.usdz, model.zip, preview.png, references.png, texture.png,
+          views.png, or texture_<variant>.png'
       responses:
         '200':
           description: Successful Response
@@ -534,13 +547,13 @@ paths:
         schema:
           type: string
           description: 'an artifact''s name: grid.png, manifest.json, metrics.json,
-            model.glb, model.usdz, model.zip, preview.png, texture.png, views.png,
-            or texture_<variant>.png'
-          pattern: ^(model\.glb|model\.zip|model\.usdz|texture\.png|preview\.png|views\.png|grid\.png|metrics\.json|manifest\.json|texture_[A-Za-z0-9][A-Za-z0-9_-]{0,63}\.png)$
+            model.glb, model.usdz, model.zip, preview.png, references.png, texture.png,
+            views.png, or texture_<variant>.png'
+          pattern: ^(model\.glb|model\.zip|model\.usdz|texture\.png|preview\.png|views\.png|references\.png|grid\.png|metrics\.json|manifest\.json|texture_[A-Za-z0-9][A-Za-z0-9_-]{0,63}\.png)$
           title: Name
         description: 'an artifact''s name: grid.png, manifest.json, metrics.json,
-          model.glb, model.usdz, model.zip, preview.png, texture.png, views.png, or
-          texture_<variant>.png'
+          model.glb, model.usdz, model.zip, preview.png, references.png, texture.png,
+          views.png, or texture_<variant>.png'
       responses:
         '200':
           description: Successful Response

@@ -33,6 +33,7 @@ ARTIFACTS: dict[str, str] = {
     "texture.png": "image/png",
     "preview.png": "image/png",
     "views.png": "image/png",
+    "references.png": "image/png",  # each concept-art reference beside the result from its view
     "grid.png": "image/png",
     "metrics.json": "application/json",
     "manifest.json": "application/json",

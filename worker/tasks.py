@@ -380,6 +380,19 @@ def _execute(
     return list(names), metrics
 
 
+def _references(ctx: WorkerContext, rec: dict, tmp: Path) -> dict[str, bytes]:
+    """The job's concept art from the store, by the name params.references gives each (checked at
+    upload; each within the upload limit here too)."""
+    out = {}
+    for i, (name, key) in enumerate(sorted((rec.get("reference_keys") or {}).items())):
+        path = tmp / f"reference-{i}"
+        ctx.storage.get_file(key, path)
+        if path.stat().st_size > ctx.settings.max_upload_bytes:
+            raise ValueError(f"reference {name!r} is over the upload limit")
+        out[name] = path.read_bytes()
+    return out
+
+
 def _texture(ctx, rec, params, mesh, tmp: Path, report, should_cancel, step: str = "all"):
     from engine.backends.oracle import OracleBackend
     from engine.costs import stage_work
@@ -431,6 +444,8 @@ def _texture(ctx, rec, params, mesh, tmp: Path, report, should_cancel, step: str
         progress=report,
         should_cancel=should_cancel,
         prepared=prepared,
+        references=_references(ctx, rec, tmp),
+        max_image_pixels=ctx.settings.max_image_pixels,
     )
     written = manifest["artifacts"]
     metrics = {k: v for k, v in result.metrics.items() if k != "views"}

@@ -8,6 +8,7 @@ from dataclasses import asdict
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from engine.geometry.cameras import preview_cameras
 from engine.geometry.raster import GLContext
@@ -177,6 +178,13 @@ def write_outputs(
     if result.fill_views is not None and nf:
         shown = torch.cat([result.views, mark_fill(result.fill_views.to(result.views.dtype))])
     atomic_write(out / "views.png", png_bytes(grid(shown, columns=min(8, len(shown)))))
+    if result.reference_art is not None:  # each reference beside the result seen from its view
+        art = result.reference_art
+        seen = render_result(glctx, result, result.cameras[-len(art) :], preview_res)
+        art = F.interpolate(art.float(), size=seen.shape[-2:], mode="bilinear", align_corners=False)
+        pairs = torch.stack([art, seen.to(art.dtype)], dim=1).reshape(-1, *art.shape[1:])
+        atomic_write(out / "references.png", png_bytes(grid(pairs, columns=2)))
+        written.append("references.png")
     timings = {**result.timings, "export": time.perf_counter() - t0}
     metrics = {**result.metrics, "seconds": timings}
     atomic_write(out / "metrics.json", (json.dumps(jsonable(metrics), indent=2) + "\n").encode())

@@ -7,7 +7,6 @@ generated views where its view sees the surface, blending into them across a sea
 
 from __future__ import annotations
 
-import io
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -17,29 +16,19 @@ import torch
 import torch.nn.functional as F
 
 from engine.backends.base import DiffusionBackend
-from engine.errors import EngineError
 from engine.geometry.cameras import Camera, camera_from_direction, direction_from_angles
-from engine.io.mask import MAX_JPEG_SCANS, jpeg_scans
+from engine.io.reference_image import ReferenceError, read_reference_bytes, subject_mask
 from engine.params import LookSpec, Reference
 from engine.pipeline.diffusion import KnownPixels
 from engine.pipeline.result import JobGeometry
 
-MAX_SIDE = 4096  # pixels a side of a reference image
-FORMATS = ("PNG", "JPEG", "WEBP")
 REFERENCE_WEIGHT = 20.0  # a reference pixel's bake weight against a generated view's at the same angle
 SEAM_PX = 6  # the band (pixels at the view's resolution) across which the art blends into the views
 SEAM_TEXELS = 6  # the band (texels) across which the references' bake blends into the look's
 # a texel whose reference weight (its view's angle weight on the subject) reaches this takes the
 # references' bake; grazing ones keep the generated views'
 KEEP_WEIGHT = 0.25
-KEY_TOLERANCE = 0.08  # a pixel this far (max over channels) from the border's colour is the subject
 ALIGN_SIDE = 128  # the resolution the alignment searches at; the IoU reported is at the view's own
-
-
-class ReferenceError(EngineError):
-    """A reference image that cannot be used: unreadable, too large, no subject, or not aligned."""
-
-    code = "reference_unreadable"
 
 
 class ReferenceMisaligned(ReferenceError):
@@ -99,27 +88,7 @@ class AlignedReference:
 
 def read_reference(spec: Reference, data: bytes, max_pixels: int) -> ReferenceImage:
     """Check (format, sides, pixels, a JPEG's scans: all before the decode) and decode one reference."""
-    from PIL import Image, UnidentifiedImageError
-
-    what = f"reference {spec.image!r}"
-    try:
-        with Image.open(io.BytesIO(data)) as im:
-            if im.format not in FORMATS:
-                raise ReferenceError(f"{what} is a {im.format} image; references are PNG, JPEG or WebP")
-            w, h = im.size
-            if max(w, h) > MAX_SIDE or w * h > max_pixels or min(w, h) < 16:
-                raise ReferenceError(
-                    f"{what} is {w} x {h} pixels; a reference has 16 to {MAX_SIDE} pixels a side",
-                    code="image_too_large" if min(w, h) >= 16 else "reference_unreadable",
-                )
-            if im.format == "JPEG" and jpeg_scans(data) > MAX_JPEG_SCANS:
-                raise ReferenceError(
-                    f"{what} is a JPEG of more than {MAX_JPEG_SCANS} scans", code="image_too_large"
-                )
-            rgba = np.asarray(im.convert("RGBA"), dtype=np.uint8)
-    except (UnidentifiedImageError, OSError, ValueError, Image.DecompressionBombError) as exc:
-        raise ReferenceError(f"{what} cannot be read as an image: {exc}") from None
-    return ReferenceImage(spec, rgba)
+    return ReferenceImage(spec, read_reference_bytes(data, max_pixels, f"reference {spec.image!r}"))
 
 
 def read_references(
@@ -133,22 +102,6 @@ def read_references(
             raise ReferenceError(message, code="reference_missing")
         out.append(read_reference(spec, images[spec.image], max_pixels))
     return out
-
-
-def subject_mask(rgba: np.ndarray) -> np.ndarray:
-    """(H, W) bool: the image's subject, its alpha where it has one, else what differs from the colour
-    of its border (a plain background). ``reference_empty`` when nothing is left."""
-    alpha = rgba[..., 3]
-    if (alpha < 250).mean() > 0.01:
-        mask = alpha >= 128
-    else:
-        rgb = rgba[..., :3].astype(np.float32) / 255.0
-        border = np.concatenate([rgb[0], rgb[-1], rgb[:, 0], rgb[:, -1]])
-        key = np.median(border, axis=0)
-        mask = np.abs(rgb - key).max(axis=-1) > KEY_TOLERANCE
-    if mask.mean() < 0.005:
-        raise ReferenceError("a reference shows no subject (its mask is empty)", code="reference_empty")
-    return mask
 
 
 def reference_cameras(refs: list[ReferenceImage]) -> list[Camera]:

@@ -53,6 +53,8 @@ class TextureResult:
     fill_views: torch.Tensor | None = None
     variants: list[Look] = field(default_factory=list)
     chosen_materials: frozenset[int] | None = None
+    # (R, 3, H, W) each reference's art as aligned in its view: the last R of ``cameras`` (None: none)
+    reference_art: torch.Tensor | None = None
 
 
 LOOK_FIGURES = (

@@ -154,6 +154,9 @@ def texture_mesh(
         {"view": r.spec.view, "look": r.spec.look, "image": r.spec.image, **r.alignment.as_dict()}
         for r in aligned
     ]
+    if aligned:  # the art as it lies in each view, for the outputs' references.png
+        art = torch.stack([torch.where(r.mask > 0, r.rgb, torch.ones_like(r.rgb)) for r in aligned])
+        result = replace(result, reference_art=art)
     return result
 
 

@@ -42,7 +42,7 @@ from service.api.problems import (
 from service.api.routes import artifacts, events, inspect, jobs, system
 from service.api.routes.system import STATIC_DIR
 from service.api.slots import Slots
-from service.api.validation import MASK_TARGET, MeshParser, ParseLimits
+from service.api.validation import MASK_TARGET, REFERENCE_TARGET, MeshParser, ParseLimits
 from service.domain.queue import (
     reap_lost_jobs,
     rq_queue,
@@ -177,6 +177,7 @@ def _init_state(app: FastAPI, settings: Settings, redis, aredis, stream_redis) -
     )
     app.state.parser = MeshParser(parse_limits)
     app.state.mask_parser = MeshParser(parse_limits, target=MASK_TARGET)
+    app.state.reference_parser = MeshParser(parse_limits, target=REFERENCE_TARGET)
     app.state.store = JobStore(
         redis, prefix=settings.key_prefix, ttl_s=settings.job_ttl_s, events_max_len=settings.events_max_len
     )

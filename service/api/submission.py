@@ -75,8 +75,9 @@ def create_job_body() -> dict:
             # open on purpose: the server ignores text parts it does not name (as form posts
             # that carry a client's own fields expect); only a second file part is refused
             "description": "Other text parts are ignored; one file part only, `file` or `mask` "
-            "(400 bad_upload otherwise). `params` may come as a text part or as a file part of "
-            "JSON (as Swagger UI and requests' files= send it).",
+            "(400 bad_upload otherwise), and for a texture job up to 6 `reference` parts, each the "
+            "image of one entry of `params.references` by its file name. `params` may come as a text "
+            "part or as a file part of JSON (as Swagger UI and requests' files= send it).",
             "required": ["params"],
             "properties": {
                 "kind": {"type": "string", "enum": ["texture", "images"], "default": "texture"},
@@ -98,6 +99,15 @@ def create_job_body() -> dict:
                     "format": "binary",
                     "description": "images: an optional PNG or JPEG mask of at least 8 x 8 pixels "
                     "(white is the shared region), within the image pixel limit",
+                },
+                "reference": {
+                    "type": "array",
+                    "maxItems": 6,
+                    "items": {"type": "string", "format": "binary"},
+                    "description": "texture: concept art, a PNG, JPEG or WebP of at most 4096 px a "
+                    "side each, with or without alpha, on a plain or transparent background; its file "
+                    "name is the `image` of its entry in `params.references` (422 reference_missing "
+                    "for an entry without one, reference_empty for an image without a subject)",
                 },
                 "webhook_url": {
                     "type": "string",
@@ -129,6 +139,7 @@ def create_job_body() -> dict:
                         "kind": {"const": "images"},
                         "params": {"$ref": "#/components/schemas/ImagesJobParams"},
                         "file": False,
+                        "reference": False,
                     },
                     "required": ["kind"],
                 },
@@ -281,6 +292,7 @@ async def read_submission(
             )
         with _validation_slot(request, settings, owner):
             await _validate_mask(upload.spool, settings, request.app.state.mask_parser, job_id)
+    references = await read_references(request, settings, form, model, job_id, owner)
 
     return Submission(
         kind=kind,
@@ -288,7 +300,62 @@ async def read_submission(
         input=StoredInput(upload.filename, upload.key, upload.sha256, upload.size) if upload else None,
         webhook_url=webhook_url,
         webhook_events=tuple(events),
+        references=references,
     )
+
+
+async def read_references(
+    request: Request, settings: Settings, form: ParsedUpload, params, job_id: str, owner: str
+) -> dict[str, StoredInput]:
+    """The form's ``reference`` parts, each the image of one entry of ``params.references`` (matched
+    by file name) and read in a validation child (readable under the pixel cap, with a subject): 422
+    ``reference_missing`` for an entry without its part, a part no entry names, or a job kind that
+    takes none; the image's own code (413 ``image_too_large``, 422 ``reference_unreadable`` or
+    ``reference_empty``)."""
+    from service.api.uploads import safe_filename
+
+    wanted = {safe_filename(ref.image): ref.image for ref in getattr(params, "references", None) or ()}
+    sent = {f.filename: f for f in form.references}
+    missing = sorted(name for part, name in wanted.items() if part not in sent)
+    if missing:
+        raise ProblemError(
+            422,
+            "reference_missing",
+            f"params.references names {', '.join(map(repr, missing))}, but no part 'reference' carries "
+            "that file",
+            errors=[{"field": "params.references", "message": "image not sent"}],
+        )
+    extra = sorted(set(sent) - set(wanted))
+    if extra:
+        raise ProblemError(
+            422,
+            "invalid_request",
+            f"the reference part {extra[0]!r} is the image of no entry of params.references",
+            errors=[{"field": "reference", "message": "not named by params.references"}],
+        )
+    for part in sent.values():
+        with _validation_slot(request, settings, owner):
+            await _validate_reference(part, settings, request.app.state.reference_parser, job_id)
+    return {wanted[name]: StoredInput(f.filename, f.key, f.sha256, f.size) for name, f in sent.items()}
+
+
+async def _validate_reference(part, settings: Settings, parser: MeshParser, job_id: str) -> None:
+    outcome = await run_in_threadpool(parser.parse, part.spool, settings.mesh_limits(textures=True))
+    if outcome.status == "ok":
+        return
+    if outcome.status == "unavailable":
+        raise reader_unavailable()
+    field = [{"field": "reference", "message": part.filename}]
+    if outcome.status == "refused":
+        status = 413 if outcome.code == "image_too_large" else 422
+        raise ProblemError(status, outcome.code, outcome.message, errors=field)
+    if outcome.status == "crashed":
+        log.warning("job %s: a reference could not be read: %s", job_id, outcome.message)
+    if outcome.status in ("memory", "timeout"):
+        detail = f"reading {part.filename!r} costs more than the server allows"
+        raise ProblemError(413, "image_too_large", detail, errors=field)
+    detail = f"{part.filename!r} cannot be read as an image"
+    raise ProblemError(422, "reference_unreadable", detail, errors=field)
 
 
 async def read_mesh(

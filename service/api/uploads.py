@@ -41,7 +41,8 @@ class UploadStalled(Exception):
     """The body stopped moving: no byte came for the idle limit."""
 
 
-FILE_PARTS = ("file", "mask")
+FILE_PARTS = ("file", "mask", "reference")
+MAX_REFERENCE_PARTS = 6  # a texture job's concept-art images (engine.params.MAX_REFERENCES)
 # text parts a client may send as a file part (Swagger UI sends the JSON params as one, named "blob";
 # so do Python requests' files=): read as text, within MAX_FIELD_BYTES
 TEXT_PARTS = ("params", "kind", "webhook_url", "webhook_events")
@@ -60,8 +61,11 @@ class UploadedFile:
 
 @dataclass
 class ParsedUpload:
+    """The form's text fields, its one mesh or mask (``files``) and its reference images."""
+
     fields: dict[str, str] = field(default_factory=dict)
     files: list[UploadedFile] = field(default_factory=list)
+    references: list[UploadedFile] = field(default_factory=list)
 
 
 def safe_filename(name: str | None, default: str = "upload.bin") -> str:
@@ -78,7 +82,7 @@ def remove_spool(spool: Path) -> None:
 
 
 def discard_spools(upload: ParsedUpload | None) -> None:
-    for f in upload.files if upload else []:
+    for f in [*upload.files, *upload.references] if upload else []:
         if f.spool is not None:
             remove_spool(f.spool)
 
@@ -128,7 +132,13 @@ async def parse_upload(
             if state["field"] not in FILE_PARTS:
                 raise BadUpload(ONE_FILE)
             name = safe_filename(params[b"filename"].decode("utf-8", "replace"))
-            up = UploadedFile(state["field"], name, f"{key_prefix}/{name}")
+            key = f"{key_prefix}/{name}"
+            if state["field"] == "reference":  # beside the mesh, under a name of their own
+                key = f"{key_prefix}/references/{name}"
+                taken = [f for f in result.files if f.field == "reference"]
+                if len(taken) >= MAX_REFERENCE_PARTS or any(f.filename == name for f in taken):
+                    raise BadUpload(f"at most {MAX_REFERENCE_PARTS} reference parts, each its own file name")
+            up = UploadedFile(state["field"], name, key)
             _open_file_part(up, storage, state, writers, ops, spools)
 
     def on_part_data(data: bytes, start: int, end: int) -> None:
@@ -176,11 +186,15 @@ async def parse_upload(
     if state["writer"] is not None:
         await run_in_threadpool(_abort, writers, state)
         raise BadUpload("the multipart body ended inside a file part (truncated upload)")
-    result.files = one_file(result.files)
+    result.references = [f for f in result.files if f.field == "reference"]
+    result.files = one_file([f for f in result.files if f.field != "reference"])
     return result
 
 
-ONE_FILE = "send one file: a mesh in the part 'file', or an images job's mask in 'mask'"
+ONE_FILE = (
+    "send one file: a mesh in the part 'file' (a texture job's concept art beside it, in parts "
+    "'reference'), or an images job's mask in 'mask'"
+)
 
 
 def one_file(files: list[UploadedFile]) -> list[UploadedFile]:

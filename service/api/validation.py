@@ -31,6 +31,7 @@ log = logging.getLogger("meshtex.api")
 PRELOAD = (
     "engine.io.mesh",
     "engine.io.mask",
+    "engine.io.reference_image",
     "engine.io.obj",
     "engine.io.scene",
     "engine.io.gltf_io",
@@ -39,6 +40,7 @@ PRELOAD = (
 )
 TARGET = "engine.io.mesh:load_mesh"
 MASK_TARGET = "engine.io.mask:check_mask"  # an images job's mask, read in a child the same way
+REFERENCE_TARGET = "engine.io.reference_image:check_reference"  # a texture job's concept art, too
 MAX_MESSAGE = 2000
 MAX_CHOICES = 1 << 20  # the materials' (index, name) pairs an ok answer carries, as JSON
 

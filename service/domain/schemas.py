@@ -5,7 +5,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Literal
 
-from pydantic import BaseModel, Field, model_validator
+from pydantic import BaseModel, Field
 
 from engine.params import ARTIFACT_NAME as ARTIFACT_NAME  # re-exported: the API serves these names
 from engine.params import ARTIFACTS as ARTIFACTS
@@ -25,16 +25,6 @@ class TextureJobParams(TextureFields):
     """The engine's texturing parameters (declared once, in engine.params) and the model to run."""
 
     model: ModelName = Field(default="auto", description="the backend; auto: sd2-depth where it is loaded")
-
-    @model_validator(mode="after")
-    def _no_reference_files_yet(self) -> TextureJobParams:
-        # the images travel as file parts, which this API does not read yet: refused, not dropped
-        if self.references:
-            raise ValueError(
-                "references: the HTTP API does not take reference images yet; "
-                "meshtex texture --reference VIEW=IMAGE does"
-            )
-        return self
 
 
 class ImagesJobParams(ImagesFields):

@@ -15,7 +15,16 @@ import uuid
 from collections.abc import AsyncIterator, Iterable
 
 TERMINAL = ("succeeded", "failed", "canceled")
-JSON_FIELDS = ("params", "progress", "error", "artifacts", "metrics", "webhook_events", "warnings")
+JSON_FIELDS = (
+    "params",
+    "progress",
+    "error",
+    "artifacts",
+    "metrics",
+    "webhook_events",
+    "warnings",
+    "reference_keys",
+)
 
 _TRANSITION = """
 -- KEYS: job, counts, running set, queued set. ARGV: allowed statuses (JSON), new status, the worker that

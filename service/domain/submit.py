@@ -7,7 +7,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
 
 from engine.costs import texture_size_advice
@@ -62,6 +62,8 @@ class Submission:
     input: StoredInput | None = None
     webhook_url: str | None = None
     webhook_events: tuple[str, ...] = ("terminal",)
+    # a texture job's concept art: {the image's name in params.references: where it is stored}
+    references: dict[str, StoredInput] = field(default_factory=dict)
 
     def fingerprint(self) -> str:
         """What makes two requests the same one, for Idempotency-Key."""
@@ -69,6 +71,7 @@ class Submission:
             "kind": self.kind,
             "params": self.params.model_dump(),
             "file": self.input.sha256 if self.input else None,
+            "references": {name: ref.sha256 for name, ref in sorted(self.references.items())},
             "webhook": self.webhook_url,
         }
         return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
@@ -128,7 +131,10 @@ def submit(
     if store.active_count(owner) >= max_active:
         raise TooManyActiveJobs(f"at most {max_active} queued or running jobs per key")
     if quota is not None:
-        check_quota(store, owner, *quota, adding=submission.input.size if submission.input else 0)
+        adding = (submission.input.size if submission.input else 0) + sum(
+            r.size for r in submission.references.values()
+        )
+        check_quota(store, owner, *quota, adding=adding)
     if idempotency_key and not store.remember_idempotency(owner, idempotency_key, fingerprint, job_id):
         return _replay(store, store.idempotency(owner, idempotency_key), fingerprint)  # lost a race
 
@@ -164,7 +170,8 @@ def _create(
         "input_name": source.filename if source else None,
         "warnings": job_warnings(store, submission),
         "input_key": source.key if source else None,
-        "input_bytes": source.size if source else 0,
+        "input_bytes": (source.size if source else 0) + sum(r.size for r in submission.references.values()),
+        "reference_keys": {name: ref.key for name, ref in submission.references.items()} or None,
         "progress": {"stage": "queued"},
         "attempts": 0,
         "webhook_url": submission.webhook_url,

@@ -328,6 +328,33 @@ def test_materials_from_the_file_an_exact_seed_and_the_servers_warning(page, ser
     assert page.errors == []
 
 
+def test_concept_art_for_a_view_goes_with_the_job_and_comes_back_beside_the_result(
+    page, server, tmp_path, glctx, artifacts
+):
+    """An image chosen for the front view is sent as a reference part; the job's page shows it beside
+    the result seen from the front, with its fitted overlap."""
+    from engine.io.samples import cup
+    from tests.engine.pipeline.test_references import render
+
+    shape = cup(segments=24)
+    mesh = tmp_path / "cup.glb"
+    mesh.write_bytes(glb_bytes(shape, shape.materials[0].image[..., :3]))
+    (tmp_path / "front.png").write_bytes(render(glctx, shape, (0, 0)))
+    fill_fast(page, mesh, "a glazed cup")
+    page.set_input_files("#reference-inputs input[data-view=front]", str(tmp_path / "front.png"))
+    job_id = submitted_job(page)
+    page.wait_for_selector("#references-panel:not([hidden])")
+    wait_js(page, "document.body.dataset.jobStatus === 'succeeded'", timeout=180)
+    page.wait_for_selector("#references:not([hidden])", timeout=60000)
+    wait_js(page, "document.querySelector('#reference-fit').textContent.includes('overlap')")
+    assert page.inner_text("#reference-fit").startswith("front")
+    page.screenshot(path=str(artifacts / "dashboard_references.png"), full_page=True)
+    job = httpx.get(f"{server}/v1/jobs/{job_id}", headers={"Authorization": f"Bearer {KEY}"}).json()
+    assert job["params"]["references"] == [{"view": "front", "image": "front-front.png", "look": None}]
+    assert "references.png" in job["artifacts"] and job["metrics"]["references"][0]["iou"] > 0.95
+    assert page.errors == []
+
+
 def test_without_a_key_the_page_says_so(browser, server):
     context = browser.new_context()
     pg = context.new_page()

@@ -191,10 +191,16 @@ async function renderHome(view) {
       $(`[data-error-for="${err.field}"]`, form).textContent = err.message;
       return;
     }
+    // concept art: one image a view, each sent as a part named by its entry of params.references
+    const art = [...form.querySelectorAll("#reference-inputs input[type=file]")].filter((i) => i.files[0]);
+    if (art.length) {
+      params.references = art.map((i) => ({ view: i.dataset.view, image: `${i.dataset.view}-${i.files[0].name}` }));
+    }
     await inspection;  // the server reads a key's uploads one or two at a time: let the picker's read end
     const body = new FormData();
     body.append("params", paramsJson(params));
     body.append("file", file.files[0]);
+    for (const i of art) body.append("reference", i.files[0], `${i.dataset.view}-${i.files[0].name}`);
     const button = $("#submit-button");
     button.disabled = true;
     try {

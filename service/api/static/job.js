@@ -112,7 +112,11 @@ function paintArtifacts(job) {
     return el("li", {}, a);
   }));
   if (!Object.keys(job.artifacts).length) downloads.append(el("li", { class: "pending" }, "The outputs appear here as the job makes them."));
-  for (const [id, name] of [["#preview", "preview.png"], ["#views", "views.png"]]) {
+  const refs = (job.params && job.params.references) || [];
+  $("#references-panel").hidden = !refs.length;
+  const shots = [["#preview", "preview.png"], ["#views", "views.png"]];
+  if (refs.length) shots.push(["#references", "references.png"]);
+  for (const [id, name] of shots) {
     const img = $(id);
     const pending = $(`[data-pending-for="${name}"]`);
     if (!job.artifacts[name]) {
@@ -148,6 +152,9 @@ async function loadResults(job) {
   }
   $("#metrics").replaceChildren(...rows.filter(([, v]) => v !== undefined && v !== null)
     .flatMap(([k, v, f]) => [el("dt", {}, k), el("dd", {}, f(v))]));
+  $("#reference-fit").replaceChildren(...(metrics.references || []).flatMap((r) => [
+    el("dt", {}, `${r.view}${r.look ? ` (${r.look})` : ""}`),
+    el("dd", {}, `overlap ${r.iou.toFixed(3)}, scale ${r.scale.toFixed(3)}, rotation ${r.rotation_deg.toFixed(1)}°`)]));
   const seconds = metrics.seconds || {};
   const total = Object.values(seconds).reduce((a, b) => a + b, 0) || 1;
   $("#timeline").replaceChildren(...STAGES.filter((s) => seconds[s] !== undefined).map((s) =>

@@ -321,6 +321,8 @@ def test_texture_takes_concept_art_for_named_views_and_refuses_art_of_another_ob
     assert proc.returncode == 0, proc.stderr
     [ref] = json.loads((tmp_path / "o" / "metrics.json").read_text())["references"]
     assert ref["view"] == "front" and ref["iou"] > 0.95
+    manifest = json.loads((tmp_path / "o" / "manifest.json").read_text())
+    assert "references.png" in manifest["artifacts"] and (tmp_path / "o" / "references.png").is_file()
     wrong = meshtex(*job, "--reference", f"left={tmp_path / 'donut.png'}", "--out", str(tmp_path / "w"))
     assert wrong.returncode == 2 and "error [reference_misaligned]" in wrong.stderr
     assert (tmp_path / "w" / "reference_overlap.png").is_file()

@@ -1,13 +1,16 @@
-"""What a key may ask of the service at submit: a job's memory must fit a worker's budget, and a
-key's kept records and stored bytes stay within its quotas (POST /v1/jobs)."""
+"""What a key may ask of the service at submit: a job's memory must fit a worker's budget, a key's
+kept records and stored bytes stay within its quotas, and a job's concept art comes as parts beside
+its mesh, checked before it is queued (POST /v1/jobs)."""
 
 from __future__ import annotations
 
+import io
 import json
 import time
 from pathlib import Path
 
 import pytest
+from PIL import Image
 
 from engine.io.export import glb_bytes
 from engine.io.samples import torus
@@ -122,7 +125,57 @@ def test_a_finished_jobs_outputs_count_in_its_keys_stored_bytes(live, glb):
     assert worker["memory"]["budget_bytes"] == 3 * GIB and 0 < worker["memory"]["resident_bytes"] < 3 * GIB
 
 
-def test_reference_images_are_refused_by_the_api_until_it_takes_their_files(stack, glb):
-    params = {**FAST, "prompt": "x", "references": [{"view": "front", "image": "front.png"}]}
-    problem = assert_problem(post(stack.client, glb, params), 422, "invalid_params")
-    assert "meshtex texture --reference" in json.dumps(problem)
+def _cup_and_front(glctx):
+    from engine.io.samples import cup
+    from tests.engine.pipeline.test_references import render
+
+    shape = cup(segments=24)
+    return glb_bytes(shape, shape.materials[0].image[..., :3]), render(glctx, shape, (0, 0))
+
+
+def post_with_references(client, mesh: bytes, params: dict, parts: list[tuple[str, bytes]]):
+    files = [
+        ("params", (None, json.dumps(params))),
+        ("file", ("cup.glb", io.BytesIO(mesh), "model/gltf-binary")),
+    ]
+    files += [("reference", (name, io.BytesIO(data), "image/png")) for name, data in parts]
+    return client.post("/v1/jobs", files=files, headers=auth("alice"))
+
+
+def test_a_job_with_concept_art_posts_its_images_beside_the_mesh(live, glctx):
+    from service.testing.harness import wait_job
+
+    mesh, front = _cup_and_front(glctx)
+    params = {
+        **FAST,
+        "prompt": "a cup",
+        "fill_views": 0,
+        "references": [{"view": "front", "image": "front.png"}],
+    }
+    resp = post_with_references(live.client, mesh, params, [("front.png", front)])
+    assert resp.status_code == 202, resp.text
+    done = wait_job(
+        live.client, resp.json()["id"], ("succeeded", "failed"), headers=auth("alice"), timeout=120
+    )
+    assert done["status"] == "succeeded", done.get("error")
+    [ref] = done["metrics"]["references"]
+    assert ref["view"] == "front" and ref["image"] == "front.png" and ref["iou"] > 0.95
+    assert "references.png" in done["artifacts"], sorted(done["artifacts"])
+
+
+def test_reference_parts_are_checked_before_the_job_is_queued(stack, glctx):
+    mesh, front = _cup_and_front(glctx)
+    one = {**FAST, "prompt": "a cup", "references": [{"view": "front", "image": "front.png"}]}
+    plain = io.BytesIO()
+    Image.new("RGB", (64, 64), (200, 40, 40)).save(plain, "PNG")
+    huge = io.BytesIO()
+    Image.new("RGB", (5000, 16), (200, 40, 40)).save(huge, "PNG")
+    for params, parts, status, code in (
+        (one, [], 422, "reference_missing"),
+        ({**FAST, "prompt": "x"}, [("front.png", front)], 422, "invalid_request"),
+        (one, [("front.png", b"not an image")], 422, "reference_unreadable"),
+        (one, [("front.png", plain.getvalue())], 422, "reference_empty"),
+        (one, [("front.png", huge.getvalue())], 413, "image_too_large"),
+    ):
+        assert_problem(post_with_references(stack.client, mesh, params, parts), status, code)
+    assert _stored(stack) == []  # nothing kept of a refused upload
