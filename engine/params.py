@@ -34,6 +34,7 @@ ARTIFACTS: dict[str, str] = {
     "preview.png": "image/png",
     "views.png": "image/png",
     "references.png": "image/png",  # each concept-art reference beside the result from its view
+    "reference_overlap.png": "image/png",  # a reference that does not fit the mesh: both drawn
     "grid.png": "image/png",
     "metrics.json": "application/json",
     "manifest.json": "application/json",

@@ -344,6 +344,7 @@ def _execute(
     ctx: WorkerContext, rec: dict, report: Reporter, should_cancel, step: str = "all"
 ) -> tuple[list[str], dict]:
     from engine.io.mesh import load_mesh
+    from engine.pipeline.references import ReferenceMisaligned
 
     job_id, params = rec["id"], dict(rec["params"])
     report("load", 0, 1)
@@ -366,7 +367,14 @@ def _execute(
                 from engine.errors import CanceledError
 
                 raise CanceledError("the job was canceled")
-            names, metrics = _texture(ctx, rec, params, mesh, Path(tmp), report, should_cancel, step)
+            try:
+                names, metrics = _texture(ctx, rec, params, mesh, Path(tmp), report, should_cancel, step)
+            except ReferenceMisaligned:  # the failed job keeps the picture of what did not fit
+                overlap = Path(tmp) / "reference_overlap.png"
+                if overlap.is_file():
+                    ctx.storage.put_file(f"{out_prefix}/{overlap.name}", overlap)
+                    ctx.store.update(job_id, artifacts=[overlap.name])
+                raise
         try:
             for name in names:
                 ctx.storage.put_file(f"{out_prefix}/{name}", Path(tmp) / name)

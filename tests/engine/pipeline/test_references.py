@@ -189,3 +189,17 @@ def test_bad_reference_parameters_name_what_is_wrong():
     ):
         with pytest.raises(ParamError, match=words):
             TextureParams(prompt="x", references=refs)
+
+
+def test_a_reference_given_to_one_look_paints_that_look_only(glctx, shapes, art):
+    base, a, b = shapes
+    looks = [{"name": "red", "prompt": "a red cup"}, {"name": "blue", "prompt": "a blue cup"}]
+    params = TextureParams(variants=looks, **JOB, references=["red:front=front.png"])
+    refs = read_references(params.references, art, 2**26)
+    result = texture_mesh(base, params, backend=OracleBackend(b), glctx=glctx, references=refs)
+    seen, _ = seen_and_ceiling(glctx, a, result)
+    reference = truth(a, 512)
+    red, blue = (look.texture for look in result.variants)
+    assert float((red - reference).abs().mean(0)[seen].mean()) < 0.02
+    assert float((blue - reference).abs().mean(0)[seen].mean()) > 0.1  # the oracle's own texture there
+    assert result.metrics["references"][0]["look"] == "red"

@@ -179,3 +179,24 @@ def test_reference_parts_are_checked_before_the_job_is_queued(stack, glctx):
     ):
         assert_problem(post_with_references(stack.client, mesh, params, parts), status, code)
     assert _stored(stack) == []  # nothing kept of a refused upload
+
+
+def test_art_of_another_object_fails_the_job_with_the_overlap_to_look_at(live, glctx):
+    from engine.io.samples import torus
+    from service.testing.harness import wait_job
+    from tests.engine.pipeline.test_references import render
+
+    mesh, _ = _cup_and_front(glctx)
+    donut = render(glctx, torus(segments=24, rings=12), (0, 0))
+    params = {
+        **FAST,
+        "prompt": "a cup",
+        "fill_views": 0,
+        "references": [{"view": "front", "image": "donut.png"}],
+    }
+    job = post_with_references(live.client, mesh, params, [("donut.png", donut)]).json()
+    done = wait_job(live.client, job["id"], ("succeeded", "failed"), headers=auth("alice"), timeout=120)
+    assert done["status"] == "failed" and done["error"]["code"] == "reference_misaligned"
+    assert "reference_min_iou" in done["error"]["message"]
+    picture = live.client.get(done["artifacts"]["reference_overlap.png"], headers=auth("alice"))
+    assert picture.status_code == 200 and picture.content[:8] == b"\x89PNG\r\n\x1a\n"
