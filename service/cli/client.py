@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import sys
@@ -71,6 +72,21 @@ def job_params(args) -> dict:
     from service.domain.schemas import TextureJobParams
 
     return {**json.loads(args.params), **param_values(args, TextureJobParams)}
+
+
+def reference_files(params: dict) -> list[Path]:
+    """The local images ``--reference [LOOK:]VIEW=PATH`` names, in order; ``params`` then names each by
+    its file name alone, the name of the part that carries it (no local path goes to the server)."""
+    from engine.params import Reference
+
+    files, named = [], []
+    for item in params.get("references") or []:
+        ref = Reference.model_validate(item)
+        files.append(Path(ref.image))
+        named.append({**ref.model_dump(exclude_none=True), "image": Path(ref.image).name})
+    if named:
+        params["references"] = named
+    return files
 
 
 def connect(args, transport=None):
@@ -155,6 +171,11 @@ def submit(args, *, transport=None, sleep=None) -> int:
     import httpx
 
     params = job_params(args)
+    references = reference_files(params)
+    missing = [str(p) for p in references if not p.is_file()]
+    if missing:
+        print(f"error [reference_missing]: no such image: {', '.join(missing)}", file=sys.stderr)
+        return 2
     if args.wait and args.out is not None:
         try:
             claim_out(Path(args.out), None)  # before the job exists: never submit what cannot land
@@ -165,14 +186,11 @@ def submit(args, *, transport=None, sleep=None) -> int:
     idempotency = {"Idempotency-Key": str(uuid.uuid4())}
 
     def post(client):
-        with open(args.mesh, "rb") as fh:
+        with contextlib.ExitStack() as stack:
+            files = [("file", (Path(args.mesh).name, stack.enter_context(open(args.mesh, "rb"))))]
+            files += [("reference", (p.name, stack.enter_context(open(p, "rb")))) for p in references]
             return _check(
-                client.post(
-                    "/v1/jobs",
-                    files={"file": (Path(args.mesh).name, fh)},
-                    data={"params": json.dumps(params)},
-                    headers=idempotency,
-                )
+                client.post("/v1/jobs", files=files, data={"params": json.dumps(params)}, headers=idempotency)
             )
 
     with connect(args, transport) as client:

@@ -123,3 +123,40 @@ def test_submit_says_the_servers_warnings_before_the_job_runs(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "warning [texture_size_beyond_views]: texture_size 4096" in err
     assert "2048 holds the same detail" in err
+
+
+def test_submit_sends_concept_art_as_parts_named_by_file_name_alone(tmp_path, stack, glctx, capsys):
+    """``--reference front=PATH`` sends the image as a part beside the mesh; the server keeps the file
+    name, never the local path, and checks the image before it queues the job."""
+    import json
+
+    from engine.io.export import glb_bytes
+    from engine.io.samples import cup
+    from service.cli.client import submit
+    from service.cli.main import build_parser
+    from service.testing.stack import KEYS
+    from tests.engine.pipeline.test_references import render
+
+    shape = cup(segments=24)
+    mesh = tmp_path / "cup.glb"
+    mesh.write_bytes(glb_bytes(shape, shape.materials[0].image[..., :3]))
+    art = tmp_path / "art" / "front.png"
+    art.parent.mkdir()
+    art.write_bytes(render(glctx, shape, (0, 0)))
+
+    def forward(request: httpx.Request) -> httpx.Response:  # the client's requests, to the real app
+        resp = stack.client.request(
+            request.method, request.url.path, headers=request.headers, content=request.read()
+        )
+        return httpx.Response(resp.status_code, headers=resp.headers, content=resp.content)
+
+    base = ["submit", str(mesh), "--prompt", "a cup", "--model", "tiny", "--api-key", KEYS["alice"]]
+    args = build_parser().parse_args([*base, "--reference", f"front={art}"])
+    assert submit(args, transport=httpx.MockTransport(forward)) == 0
+    job_id = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["id"]
+    rec = stack.app.state.store.get(job_id)
+    assert rec["params"]["references"] == [{"view": "front", "image": "front.png", "look": None}]
+    assert list(rec["reference_keys"]) == ["front.png"] and str(tmp_path) not in json.dumps(rec["params"])
+    missing = build_parser().parse_args([*base, "--reference", f"front={tmp_path / 'none.png'}"])
+    assert submit(missing, transport=httpx.MockTransport(forward)) == 2
+    assert "error [reference_missing]" in capsys.readouterr().err
