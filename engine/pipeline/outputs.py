@@ -49,6 +49,8 @@ def manifest(result: TextureResult, mesh_name: str, glctx: GLContext, peak_memor
         "fill": result.metrics.get("fill"),
         "visible_coverage": result.metrics.get("visible_coverage"),
         "visible_coverage_after_fill": result.metrics.get("visible_coverage_after_fill"),
+        # each concept-art reference: its view, look, image and fitted scale, offset, rotation, IoU
+        "references": result.metrics.get("references", []),
         # what the reader tolerated in the input (e.g. an OBJ's faces naming texture vertices it lacks)
         "input_notes": list(getattr(getattr(result.source, "obj", None), "notes", ())),
     }

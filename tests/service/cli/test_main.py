@@ -323,6 +323,7 @@ def test_texture_takes_concept_art_for_named_views_and_refuses_art_of_another_ob
     assert ref["view"] == "front" and ref["iou"] > 0.95
     manifest = json.loads((tmp_path / "o" / "manifest.json").read_text())
     assert "references.png" in manifest["artifacts"] and (tmp_path / "o" / "references.png").is_file()
+    assert manifest["references"] == [ref]  # the fit in the manifest too
     wrong = meshtex(*job, "--reference", f"left={tmp_path / 'donut.png'}", "--out", str(tmp_path / "w"))
     assert wrong.returncode == 2 and "error [reference_misaligned]" in wrong.stderr
     assert (tmp_path / "w" / "reference_overlap.png").is_file()
