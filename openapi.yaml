@@ -500,13 +500,13 @@ paths:
         schema:
           type: string
           description: 'an artifact''s name: grid.png, manifest.json, metrics.json,
-            model.glb, model.usdz, model.zip, preview.png, references.png, texture.png,
-            views.png, or texture_<variant>.png'
-          pattern: ^(model\.glb|model\.zip|model\.usdz|texture\.png|preview\.png|views\.png|references\.png|grid\.png|metrics\.json|manifest\.json|texture_[A-Za-z0-9][A-Za-z0-9_-]{0,63}\.png)$
+            model.glb, model.usdz, model.zip, preview.png, reference_overlap.png,
+            references.png, texture.png, views.png, or texture_<variant>.png'
+          pattern: ^(model\.glb|model\.zip|model\.usdz|texture\.png|preview\.png|views\.png|references\.png|reference_overlap\.png|grid\.png|metrics\.json|manifest\.json|texture_[A-Za-z0-9][A-Za-z0-9_-]{0,63}\.png)$
           title: Name
         description: 'an artifact''s name: grid.png, manifest.json, metrics.json,
-          model.glb, model.usdz, model.zip, preview.png, references.png, texture.png,
-          views.png, or texture_<variant>.png'
+          model.glb, model.usdz, model.zip, preview.png, reference_overlap.png, references.png,
+          texture.png, views.png, or texture_<variant>.png'
       responses:
         '200':
           description: Successful Response
@@ -547,13 +547,13 @@ paths:
         schema:
           type: string
           description: 'an artifact''s name: grid.png, manifest.json, metrics.json,
-            model.glb, model.usdz, model.zip, preview.png, references.png, texture.png,
-            views.png, or texture_<variant>.png'
-          pattern: ^(model\.glb|model\.zip|model\.usdz|texture\.png|preview\.png|views\.png|references\.png|grid\.png|metrics\.json|manifest\.json|texture_[A-Za-z0-9][A-Za-z0-9_-]{0,63}\.png)$
+            model.glb, model.usdz, model.zip, preview.png, reference_overlap.png,
+            references.png, texture.png, views.png, or texture_<variant>.png'
+          pattern: ^(model\.glb|model\.zip|model\.usdz|texture\.png|preview\.png|views\.png|references\.png|reference_overlap\.png|grid\.png|metrics\.json|manifest\.json|texture_[A-Za-z0-9][A-Za-z0-9_-]{0,63}\.png)$
           title: Name
         description: 'an artifact''s name: grid.png, manifest.json, metrics.json,
-          model.glb, model.usdz, model.zip, preview.png, references.png, texture.png,
-          views.png, or texture_<variant>.png'
+          model.glb, model.usdz, model.zip, preview.png, reference_overlap.png, references.png,
+          texture.png, views.png, or texture_<variant>.png'
       responses:
         '200':
           description: Successful Response

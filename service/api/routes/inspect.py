@@ -10,16 +10,10 @@ from pathlib import Path
 from fastapi import APIRouter, Request
 from starlette.concurrency import run_in_threadpool
 
+from service.api.admission import check_rate, upload_slot
 from service.api.deps import PrincipalDep, SettingsDep, StorageDep, StoreDep
 from service.api.problems import problem_responses
-from service.api.submission import (
-    MESH_MEDIA_TYPES,
-    check_rate,
-    multipart_body,
-    read_form,
-    read_mesh,
-    upload_slot,
-)
+from service.api.submission import MESH_MEDIA_TYPES, multipart_body, read_form, read_mesh
 from service.api.uploads import remove_spool
 from service.domain.schemas import MaterialInfo, MeshInspection
 from service.domain.storage import StorageError

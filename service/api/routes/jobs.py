@@ -14,6 +14,7 @@ from fastapi.responses import JSONResponse, Response
 from starlette.concurrency import run_in_threadpool
 
 from service.api import metrics as prom
+from service.api.admission import check_quota_now, check_rate, too_many_active, upload_slot
 from service.api.deps import (
     CURSOR_PATTERN,
     JobIdPath,
@@ -27,16 +28,7 @@ from service.api.deps import (
     visible,
 )
 from service.api.problems import ProblemError, problem_responses
-from service.api.submission import (
-    check_quota_now,
-    check_rate,
-    create_job_body,
-    read_form,
-    read_submission,
-    submit_job,
-    too_many_active,
-    upload_slot,
-)
+from service.api.submission import create_job_body, read_form, read_submission, submit_job
 from service.api.uploads import remove_spool
 from service.domain.jobview import public_dict
 from service.domain.queue import (
