@@ -120,7 +120,10 @@ paths:
             the server''s MESHTEX_MAX_VARIANTS), duplicate_variant_names (two looks''
             names equal regardless of case), over_memory_budget (the job''s memory,
             estimated from its params and the mesh''s materials, fits no worker''s
-            MESHTEX_MEMORY_BUDGET; the detail gives the estimate), idempotency_key_reused'
+            MESHTEX_MEMORY_BUDGET; the detail gives the estimate), reference_missing,
+            reference_unnamed and reference_duplicate (the reference parts and params.references
+            do not match by file name), reference_unreadable and reference_empty (an
+            image that cannot be read, or shows no subject), idempotency_key_reused'
           content:
             application/problem+json:
               schema:

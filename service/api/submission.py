@@ -256,6 +256,15 @@ async def read_references(
     from service.api.uploads import safe_filename
 
     wanted = {safe_filename(ref.image): ref.image for ref in getattr(params, "references", None) or ()}
+    names = [f.filename for f in form.references]
+    if len(set(names)) != len(names):
+        twice = sorted({n for n in names if names.count(n) > 1})
+        raise ProblemError(
+            422,
+            "reference_duplicate",
+            f"two reference parts are named {twice[0]!r}: each image needs a file name of its own",
+            errors=[{"field": "reference", "message": "file names repeat"}],
+        )
     sent = {f.filename: f for f in form.references}
     missing = sorted(name for part, name in wanted.items() if part not in sent)
     if missing:
@@ -270,7 +279,7 @@ async def read_references(
     if extra:
         raise ProblemError(
             422,
-            "invalid_request",
+            "reference_unnamed",
             f"the reference part {extra[0]!r} is the image of no entry of params.references",
             errors=[{"field": "reference", "message": "not named by params.references"}],
         )

@@ -134,10 +134,11 @@ async def parse_upload(
             name = safe_filename(params[b"filename"].decode("utf-8", "replace"))
             key = f"{key_prefix}/{name}"
             if state["field"] == "reference":  # beside the mesh, under a name of their own
-                key = f"{key_prefix}/references/{name}"
                 taken = [f for f in result.files if f.field == "reference"]
-                if len(taken) >= MAX_REFERENCE_PARTS or any(f.filename == name for f in taken):
-                    raise BadUpload(f"at most {MAX_REFERENCE_PARTS} reference parts, each its own file name")
+                if len(taken) >= MAX_REFERENCE_PARTS:
+                    raise BadUpload(f"at most {MAX_REFERENCE_PARTS} reference parts")
+                # a second part of one name is stored apart (the submission refuses it, 422)
+                key = f"{key_prefix}/references/{len(taken)}-{name}"
             up = UploadedFile(state["field"], name, key)
             _open_file_part(up, storage, state, writers, ops, spools)
 

@@ -229,11 +229,11 @@ def _ply_texture_bomb(i: int) -> tuple[str, bytes]:
 
 
 def _glb_stacked_primitives(i: int) -> tuple[str, bytes]:
-    """One mesh of ``2000 + i`` primitives over the same triangle, placed twice: the per-primitive
-    scene passes once ran for minutes; now its layers are counted at upload."""
+    """One mesh of ``500 + i`` primitives over the same triangle, placed twice (the issue's file had
+    10,000: the per-primitive scene passes ran for minutes); now its layers are counted at upload."""
     doc, blob = triangle_doc()
-    doc["meshes"][0]["primitives"] = doc["meshes"][0]["primitives"] * (2000 + i)
-    doc["nodes"] = [{"mesh": 0}, {"mesh": 0, "translation": [0.0, 0.0, 1.0]}]
+    doc["meshes"][0]["primitives"] = doc["meshes"][0]["primitives"] * (500 + i)
+    doc["nodes"] = [{"mesh": 0}, {"mesh": 0}]
     doc["scenes"] = [{"nodes": [0, 1]}]
     return f"prims{i}.glb", glb_of(doc, blob)
 

@@ -108,6 +108,12 @@ FILE_DEPENDENT = {
     "empty_selection",
     "too_many_variants",
     "duplicate_variant_names",  # case-insensitive: no JSON schema keyword says it
+    # reference parts are matched to params.references by their file names, and read as images
+    "reference_missing",
+    "reference_unnamed",
+    "reference_duplicate",
+    "reference_unreadable",
+    "reference_empty",
 }
 DOCUMENTED = {
     ("POST", "/v1/jobs"): {413: None, 415: None, 422: FILE_DEPENDENT},

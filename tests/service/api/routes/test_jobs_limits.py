@@ -172,7 +172,8 @@ def test_reference_parts_are_checked_before_the_job_is_queued(stack, glctx):
     Image.new("RGB", (5000, 16), (200, 40, 40)).save(huge, "PNG")
     for params, parts, status, code in (
         (one, [], 422, "reference_missing"),
-        ({**FAST, "prompt": "x"}, [("front.png", front)], 422, "invalid_request"),
+        ({**FAST, "prompt": "x"}, [("front.png", front)], 422, "reference_unnamed"),
+        (one, [("front.png", front), ("front.png", front)], 422, "reference_duplicate"),
         (one, [("front.png", b"not an image")], 422, "reference_unreadable"),
         (one, [("front.png", plain.getvalue())], 422, "reference_empty"),
         (one, [("front.png", huge.getvalue())], 413, "image_too_large"),
