@@ -122,6 +122,14 @@ def probe_for(device: torch.device) -> MemoryProbe:
     return CudaProbe(device) if device.type == "cuda" else HostProbe()
 
 
+def resident_bytes(budget: MemoryBudget) -> int:
+    """What a job cannot have of its budget: on CUDA the bytes torch holds now (between jobs, the
+    models). A CPU process's resident set is not counted: it holds the interpreter, the API in dev mode
+    and freed heap that the allocator keeps for reuse; counting it, a long-lived process would end up
+    refusing every job."""
+    return budget.probe.current() if budget.device.type == "cuda" else 0
+
+
 class MemoryBudget:
     """A job's memory budget on one device: ``limit`` bytes that the process's memory there may reach
     during the job, the resident model included. It keeps the job's own peak across the probe's resets

@@ -100,14 +100,16 @@ class WorkerContext:
         return MemoryBudget.for_device(device, self.settings.memory_budget)
 
     def memory_room(self) -> dict | None:
-        """This worker's job memory budget and what is resident on its device between jobs (the
-        models; on a CPU host the process), bytes, for the heartbeat: the API refuses at submit a job
+        """This worker's job memory budget and what is resident on its device between jobs (bytes,
+        :func:`engine.chunks.resident_bytes`), for the heartbeat: the API refuses at submit a job
         whose estimate cannot fit (``over_memory_budget``). None for a preparation worker."""
         if self.role == "prep":
             return None
+        from engine.chunks import resident_bytes
+
         budget = self._standing_budget()
         if self.current_job is None:
-            self.resident_bytes = budget.probe.current()
+            self.resident_bytes = resident_bytes(budget)
         return {"budget_bytes": budget.limit, "resident_bytes": self.resident_bytes}
 
     def _standing_budget(self):

@@ -10,7 +10,7 @@ from collections.abc import Mapping
 from pathlib import Path
 
 from engine.backends.base import DiffusionBackend
-from engine.chunks import MemoryBudget
+from engine.chunks import MemoryBudget, resident_bytes
 from engine.costs import check_memory_fits
 from engine.errors import ParamError
 from engine.geometry.raster import GLContext
@@ -143,7 +143,7 @@ def run_texture_job(
     report = progress or (lambda stage, step, total: None)
     memory = MemoryBudget.for_device(backend.device, memory_budget)
     # what no chunking can shrink must fit what the budget leaves (the API checks it at submit too)
-    check_memory_fits(params, len(mesh.materials), memory.limit - memory.probe.current())
+    check_memory_fits(params, len(mesh.materials), memory.limit - resident_bytes(memory))
     refs = read_references(params.references, references or {}, max_image_pixels) if params.references else []
     try:
         result = texture_mesh(

@@ -23,7 +23,7 @@ def test_a_job_over_its_budget_stops_before_any_stage_and_writes_nothing(glctx, 
             glctx=glctx,
             out_dir=tmp_path,
             mesh_name="donut",
-            memory_budget="64MiB",  # less than this process holds already
+            memory_budget="64MiB",  # less than a 2048² texture's bake needs at the least
             progress=lambda stage, step, total: stages.append(stage),
         )
     assert stages == [] and list(tmp_path.iterdir()) == []

@@ -122,7 +122,8 @@ def test_a_finished_jobs_outputs_count_in_its_keys_stored_bytes(live, glb):
     assert written > 0 and held == len(glb) + written  # the upload and every output
     # the worker's heartbeat says what its jobs may take: the budget and what is resident
     worker = next(w for w in store.live_workers() if w.get("role") != "prep")
-    assert worker["memory"]["budget_bytes"] == 3 * GIB and 0 < worker["memory"]["resident_bytes"] < 3 * GIB
+    # (a CPU worker counts nothing resident: only CUDA's held bytes are the model's alone)
+    assert worker["memory"] == {"budget_bytes": 3 * GIB, "resident_bytes": 0}
 
 
 def _cup_and_front(glctx):
