@@ -101,6 +101,17 @@ def redis_binary() -> str | None:
     return shutil.which("redis-server")
 
 
+def proc_state(pid: int) -> str:
+    """The kernel's state and wait channel of ``pid`` (Linux), for a message about a stuck process."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text().splitlines()
+        wchan = Path(f"/proc/{pid}/wchan").read_text()
+    except OSError as exc:
+        return f"no /proc entry ({exc})"
+    keep = [line for line in status if line.split(":")[0] in ("State", "VmRSS", "Threads")]
+    return "; ".join(keep + [f"wchan: {wchan}"])
+
+
 class Proc:
     """``python -m service.cli.main ARGS`` with its output in ``log``."""
 
@@ -122,9 +133,15 @@ class Proc:
     def alive(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
 
-    def kill9(self) -> None:
+    def kill9(self, timeout: float = 90) -> None:
+        """SIGKILL, then reap. A killed process runs no more of its code, but on a loaded machine the
+        kernel can take tens of seconds to tear down a large one (a model worker maps GBs)."""
         self.proc.send_signal(signal.SIGKILL)
-        self.proc.wait(timeout=10)
+        try:
+            self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            state = proc_state(self.proc.pid)
+            raise AssertionError(f"pid {self.proc.pid} outlived SIGKILL by {timeout} s: {state}") from None
 
     def stop(self, timeout: float = 30) -> None:
         if self.alive():
