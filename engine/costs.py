@@ -8,7 +8,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from engine.params import BOUNDS, JOB_STAGES, TextureParams
+from engine.params import BOUNDS, JOB_STAGES, REFERENCE_WORK_SIDE, TextureParams
 
 # seconds per unit of :func:`stage_work` until a worker has measured its model (tiny on 2 CPU cores);
 # each finished stage updates its model's rates in Redis, shared by every worker
@@ -95,7 +95,8 @@ class MemoryEstimate:
     """The bytes of a job that no chunking can shrink, by stage: ``diffuse``, every look's SH latent
     texture (the looks run in one loop); ``bake``, the solve over the texels the pixels touch, one
     texture with its masks and the finished textures kept until the export (each look's float32
-    texture, each material's uint8 one). The budget must also hold what is resident (the model)."""
+    texture, each material's uint8 one); in both, the references' images. The budget must also hold what is
+    resident (the model)."""
 
     diffuse: int
     bake: int
@@ -114,14 +115,17 @@ def memory_floor(p: TextureParams, materials: int = 1) -> MemoryEstimate:
     looks = len(p.look_specs())
     k = (p.sh_order + 1) ** 2
     side = AUTO_LATENT_ESTIMATE if p.latent_texture_size in (None, "auto") else int(p.latent_texture_size)
-    diffuse = looks * LATENT_COPIES * k * LATENT_CHANNELS * side * side * 4
-    views = int(p.views) + fill_cap(p)
+    refs = len(p.references or ())
+    # the references as read (RGBA) and as aligned in their views (RGB and a mask, float32)
+    held = refs * (REFERENCE_WORK_SIDE**2 * 4 + p.resolution**2 * 16)
+    diffuse = looks * LATENT_COPIES * k * LATENT_CHANNELS * side * side * 4 + held
+    views = int(p.views) + fill_cap(p) + refs  # each reference adds its exact view
     points = int(views * p.resolution * p.resolution * SURFACE_SHARE)
     size = p.texture_size
     touched = min(int(size * size * UV_SHARE), 4 * points)
     one = size * size * (4 * 3 + 2)  # a texture in fit with its masks
     kept = looks * size * size * 3 * (4 + max(0, materials))  # float32 look textures, uint8 materials
-    return MemoryEstimate(diffuse=diffuse, bake=touched * BAKE_TEXEL_BYTES + one + kept)
+    return MemoryEstimate(diffuse=diffuse, bake=touched * BAKE_TEXEL_BYTES + one + kept + held)
 
 
 def textured_materials(p: TextureParams, materials: int) -> int:

@@ -132,6 +132,7 @@ MAX_VARIANTS = 16  # the engine's bound; a server's MESHTEX_MAX_VARIANTS (defaul
 MAX_MATERIALS = 256
 VARIANT_NAME = r"^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$"  # a file name part, a USD variant name too
 MAX_REFERENCES = 6
+REFERENCE_WORK_SIDE = 2048  # a reference is kept at most this many pixels a side once read
 # a reference's named views, as (azimuth, elevation) degrees in the frame of ``angles``: the front
 # looks along +Z, ``right`` is the camera on +X
 REFERENCE_VIEWS = {

@@ -12,6 +12,7 @@ import numpy as np
 from engine.errors import MeshError
 from engine.io.mask import MAX_JPEG_SCANS, jpeg_scans
 from engine.meshdata import MeshLimits
+from engine.params import REFERENCE_WORK_SIDE
 
 MAX_SIDE = 4096  # pixels a side of a reference image
 MIN_SIDE = 16
@@ -27,7 +28,9 @@ class ReferenceError(MeshError):
 
 def read_reference_bytes(data: bytes, max_pixels: int, what: str = "the reference") -> np.ndarray:
     """(H, W, 4) uint8 RGBA of a PNG, JPEG or WebP, or :class:`ReferenceError` with its code
-    (``reference_unreadable``, ``image_too_large``) before anything large is decoded."""
+    (``reference_unreadable``, ``image_too_large``) before anything large is decoded. An image past
+    :data:`engine.params.REFERENCE_WORK_SIDE` a side is reduced to it (its aspect kept): the views it
+    is painted into are smaller, and six references at the 4096 px limit would otherwise hold 400 MB."""
     from PIL import Image, UnidentifiedImageError
 
     try:
@@ -49,7 +52,10 @@ def read_reference_bytes(data: bytes, max_pixels: int, what: str = "the referenc
                 raise ReferenceError(
                     f"{what} is a JPEG of more than {MAX_JPEG_SCANS} scans", code="image_too_large"
                 )
-            return np.asarray(im.convert("RGBA"), dtype=np.uint8)
+            rgba = im.convert("RGBA")
+            if max(w, h) > REFERENCE_WORK_SIDE:
+                rgba.thumbnail((REFERENCE_WORK_SIDE, REFERENCE_WORK_SIDE), Image.Resampling.BOX)
+            return np.asarray(rgba, dtype=np.uint8)
     except (UnidentifiedImageError, OSError, ValueError, Image.DecompressionBombError) as exc:
         raise ReferenceError(f"{what} cannot be read as an image: {exc}") from None
 
@@ -61,10 +67,12 @@ def subject_mask(rgba: np.ndarray) -> np.ndarray:
     if (alpha < 250).mean() > 0.01:
         mask = alpha >= 128
     else:
-        rgb = rgba[..., :3].astype(np.float32) / 255.0
+        rgb = rgba[..., :3]
         border = np.concatenate([rgb[0], rgb[-1], rgb[:, 0], rgb[:, -1]])
-        key = np.median(border, axis=0)
-        mask = np.abs(rgb - key).max(axis=-1) > KEY_TOLERANCE
+        key = np.median(border.astype(np.float32), axis=0)
+        mask = np.zeros(rgb.shape[:2], dtype=bool)
+        for c in range(3):  # a channel at a time: no float copy of the whole image
+            mask |= np.abs(rgb[..., c].astype(np.int16) - int(round(key[c]))) > KEY_TOLERANCE * 255
     if mask.mean() < 0.005:
         raise ReferenceError("a reference shows no subject (its mask is empty)", code="reference_empty")
     return mask

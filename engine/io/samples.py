@@ -4,10 +4,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from engine.meshdata import Material, Mesh
+
+if TYPE_CHECKING:
+    from engine.geometry.raster import GLContext
 
 
 def procedural_texture(size: int = 512, seed: int = 0) -> np.ndarray:
@@ -178,3 +182,42 @@ def two_reference_torus() -> tuple[Mesh, Mesh]:
     orange = np.zeros((256, 256, 4), np.uint8)
     orange[...] = (*FILL_ORANGE, 255)
     return a, shape.with_texture(orange, "b")
+
+
+def concept_art(
+    glctx: GLContext,
+    mesh: Mesh,
+    angles: tuple[float, float],
+    size: int = 256,
+    scale: float = 1.0,
+    shift: tuple[float, float] = (0.0, 0.0),
+) -> bytes:
+    """A PNG of ``mesh``'s own colours from the view at ``angles`` (azimuth, elevation in degrees) on a
+    transparent background, drawn ``scale`` times as large and moved by ``shift`` (shares of the
+    image), as concept art of the mesh would be: the ``references`` tests' and benchmarks' art."""
+    import io
+
+    from PIL import Image
+
+    from engine.geometry.cameras import camera_from_direction, direction_from_angles
+    from engine.geometry.raster import rasterize
+    from engine.geometry.render import material_colors
+
+    cam = camera_from_direction(direction_from_angles(*angles))
+    g = rasterize(
+        glctx, mesh.normalized_vertices(), mesh.faces, [cam], size, uv=mesh.uv, face_mask=mesh.valid_faces()
+    )
+    rgb = (material_colors(mesh, g)[0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+    im = Image.fromarray(np.dstack([rgb, g.mask[0].numpy().astype(np.uint8) * 255]), "RGBA")
+    if scale != 1.0 or shift != (0, 0):
+        small = im.resize((int(size * scale), int(size * scale)), Image.BILINEAR)
+        canvas = Image.new("RGBA", (size, size), (0, 0, 0, 0))
+        at = (
+            (size - small.size[0]) // 2 + int(shift[0] * size),
+            (size - small.size[1]) // 2 + int(shift[1] * size),
+        )
+        canvas.paste(small, at, small)
+        im = canvas
+    buf = io.BytesIO()
+    im.save(buf, "PNG")
+    return buf.getvalue()

@@ -17,7 +17,11 @@ import torch.nn.functional as F
 
 from engine.backends.base import DiffusionBackend
 from engine.geometry.cameras import Camera, camera_from_direction, direction_from_angles
+from engine.geometry.raster import GLContext, rasterize, rasterize_uv
+from engine.geometry.render import as_stored
+from engine.geometry.scene_uv import ATLAS, SceneUV
 from engine.io.reference_image import ReferenceError, read_reference_bytes, subject_mask
+from engine.meshdata import Mesh
 from engine.params import LookSpec, Reference
 from engine.pipeline.diffusion import KnownPixels
 from engine.pipeline.result import JobGeometry
@@ -316,22 +320,84 @@ def overlay_references(
     """The look's (3, T, T) texture with its references' own bake wherever their views see the surface
     at a good angle (:data:`KEEP_WEIGHT`), blended into the generated bake across :data:`SEAM_TEXELS`
     beyond it; and the (T, T) float share each texel took from the references."""
-    from engine.geometry.bake import fit_texture
-    from engine.geometry.project import backproject
-
     mine = [ref for ref in aligned if ref.applies_to(look)]
     if not mine:
         return texture, torch.zeros(texture.shape[-2:])
     rows = [ref.row for ref in mine]
-    size = texture.shape[-1]
-    uv = geometry.img_buf.uv[rows]
     weights = geometry.img_w[rows].cpu() * torch.stack([(ref.mask > 0).float() for ref in mine])
     images = torch.stack([ref.rgb for ref in mine])
-    own = fit_texture(images, uv, weights, size, chart_mask=geometry.charts).texture.to(texture)
-    total = backproject(torch.zeros(len(rows), 1, *uv.shape[1:3]), uv, weights, size, "nearest").weight
+    return blend_own_bake(texture, images, geometry.img_buf.uv[rows], weights, geometry.charts)
+
+
+def overlay_scene_references(
+    glctx: GLContext,
+    mesh: Mesh,
+    plan: SceneUV,
+    textures: dict[int, torch.Tensor],
+    atlas: torch.Tensor | None,
+    aligned: list[AlignedReference],
+    geometry: JobGeometry,
+    look: str,
+) -> tuple[dict[int, torch.Tensor], torch.Tensor | None]:
+    """A scene's (or a multi-material OBJ's) finished textures (3, T, T) uint8, per material and its
+    atlas (:func:`engine.pipeline.bake.bake_scene`), with the look's references' own bake in their own
+    UVs, as :func:`overlay_references` does for the job's texture. Materials sharing one texture are
+    overlaid once, over all their faces."""
+    from engine.pipeline.bake import material_sources
+
+    mine = [ref for ref in aligned if ref.applies_to(look)]
+    if not mine or (not textures and atlas is None):
+        return textures, atlas
+    rows = [ref.row for ref in mine]
+    f = mesh.num_faces
+    valid = mesh.valid_faces()
+    corners = np.arange(3 * f, dtype=np.int64).reshape(f, 3)
+    uv = plan.corner_uv.reshape(-1, 2)
+    verts = mesh.normalized_vertices()[mesh.faces].reshape(-1, 3)
+    cams = [geometry.cameras[r] for r in rows]
+    buf = rasterize(glctx, verts, corners, cams, mine[0].rgb.shape[-1], uv=uv, face_mask=valid)
+    seen = geometry.img_w[rows].cpu() * torch.stack([(ref.mask > 0).float() for ref in mine])
+    images = torch.stack([ref.rgb for ref in mine])
+
+    def overlaid(tex: torch.Tensor, faces: np.ndarray) -> torch.Tensor:
+        pick = torch.from_numpy(faces)[buf.face_id.clamp_min(0)] & (buf.face_id >= 0)
+        w = seen * pick.float()
+        if not bool((w > 0).any()):
+            return tex
+        charts = rasterize_uv(glctx, uv, corners[faces], tex.shape[-1]).mask
+        blended, _ = blend_own_bake(tex.float() / 255.0, images, buf.uv, w, charts)
+        return as_stored(blended)
+
+    _, faces_of, _ = material_sources(mesh, plan, None)
+    groups: dict[int, list[int]] = {}  # one entry per texture object: a shared one once
+    for m, tex in textures.items():
+        groups.setdefault(id(tex), []).append(m)
+    out = dict(textures)
+    for members in groups.values():
+        faces = np.logical_or.reduce([faces_of(m) & valid & (plan.face_target == m) for m in members])
+        new = overlaid(textures[members[0]], faces)
+        out.update({m: new for m in members})
+    if atlas is not None:
+        atlas = overlaid(atlas, valid & (plan.face_target == ATLAS))
+    return out, atlas
+
+
+def blend_own_bake(
+    texture: torch.Tensor, images: torch.Tensor, uv: torch.Tensor, weights: torch.Tensor, charts: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``texture`` (3, T, T) float with the plain bake of ``images`` (R, 3, H, W) through their ``uv``
+    (R, H, W, 2) and ``weights`` (R, H, W) wherever their total weight reaches :data:`KEEP_WEIGHT`,
+    ramping into ``texture`` across :data:`SEAM_TEXELS` beyond; ``charts`` (T, T) bool. Also the
+    (T, T) float share each texel took from the images."""
+    from engine.geometry.bake import fit_texture
+    from engine.geometry.project import backproject
+
+    size = texture.shape[-1]
+    own = fit_texture(images, uv, weights, size, chart_mask=charts).texture.to(texture)
+    total = backproject(torch.zeros(len(images), 1, *uv.shape[1:3]), uv, weights, size, "nearest").weight
     hard = (total >= KEEP_WEIGHT).float()[None, None]
     gap = math.ceil(size / uv.shape[1])  # texels between two pixels' taps: closed over
-    hard = F.max_pool2d(hard, 2 * gap + 1, stride=1, padding=gap) * geometry.charts.float()[None, None]
+    hard = F.max_pool2d(hard, 2 * gap + 1, stride=1, padding=gap) * charts.float()[None, None]
     k = 2 * SEAM_TEXELS + 1
     # 1 on what the references see well, ramping to 0 over the band outside it: the art comes back
     # exactly where it showed the surface, and the blend is taken from the generated side

@@ -36,6 +36,7 @@ from engine.pipeline.references import (
     ReferenceImage,
     merge_known,
     overlay_references,
+    overlay_scene_references,
     place_references,
     reference_cameras,
     reference_known,
@@ -219,7 +220,15 @@ def invert_fill_bake(
                 return baked
             texture, share = overlay_references(baked.texture, aligned, geometry, looks[j].name)
             figures = {"texels_from_references": round(float(share.mean()), 4)}
-            return replace(baked, texture=texture, metrics={**baked.metrics, **figures})
+            materials, atlas = baked.material_textures, baked.atlas_texture
+            if scene_uv is not None:  # a scene's (or a multi-material OBJ's) textures in their own UVs
+                materials, atlas = overlay_scene_references(
+                    glctx, mesh, scene_uv, materials, atlas, aligned, geometry, looks[j].name
+                )
+            return replace(
+                baked, texture=texture, material_textures=materials, atlas_texture=atlas,
+                metrics={**baked.metrics, **figures},
+            )  # fmt: skip
 
     if not coupled:
         return [fill_and_bake(j, invert(j), None) for j in range(nl)]

@@ -137,8 +137,9 @@ async def parse_upload(
                 taken = [f for f in result.files if f.field == "reference"]
                 if len(taken) >= MAX_REFERENCE_PARTS:
                     raise BadUpload(f"at most {MAX_REFERENCE_PARTS} reference parts")
-                # a second part of one name is stored apart (the submission refuses it, 422)
-                key = f"{key_prefix}/references/{len(taken)}-{name}"
+                # a second part of one name is stored apart (the submission refuses it, 422); the
+                # folder's leading dot keeps it from any file part's name (safe_filename strips dots)
+                key = f"{key_prefix}/.references/{len(taken)}-{name}"
             up = UploadedFile(state["field"], name, key)
             _open_file_part(up, storage, state, writers, ops, spools)
 

@@ -333,8 +333,8 @@ def test_concept_art_for_a_view_goes_with_the_job_and_comes_back_beside_the_resu
 ):
     """An image chosen for the front view is sent as a reference part; the job's page shows it beside
     the result seen from the front, with its fitted overlap."""
+    from engine.io.samples import concept_art as render
     from engine.io.samples import cup
-    from tests.engine.pipeline.test_references import render
 
     shape = cup(segments=24)
     mesh = tmp_path / "cup.glb"

@@ -47,6 +47,11 @@ def test_the_memory_floor_counts_looks_latent_texels_and_material_textures():
     # each material keeps its finished texture (uint8) until the export
     few, many = (memory_floor(TextureParams(prompt="x", texture_size=4096), m) for m in (2, 256))
     assert many.stage() == "bake" and many.bake - few.bake == 254 * 3 * 4096 * 4096
+    # six references are held through the job (at most 2048 px a side once read), each with its view
+    refs = [f"{a},0=r{a}.png" for a in range(0, 60, 10)]
+    art = memory_floor(TextureParams(prompt="x", references=refs))
+    assert 6 * 2048 * 2048 * 4 <= art.diffuse - base.diffuse < 6 * 2048 * 2048 * 4 + 6 * 2**20 * 16
+    assert art.bake - base.bake > 6 * 2048 * 2048 * 4
 
 
 def test_a_job_that_cannot_fit_its_room_is_refused_with_what_to_lower():

@@ -7,7 +7,6 @@ from __future__ import annotations
 import io
 from dataclasses import replace
 
-import numpy as np
 import pytest
 import torch
 from PIL import Image
@@ -15,11 +14,10 @@ from PIL import Image
 from engine.backends.oracle import OracleBackend
 from engine.errors import ParamError
 from engine.geometry.bake import fit_texture
-from engine.geometry.cameras import camera_from_direction, direction_from_angles
 from engine.geometry.project import backproject, view_weights
 from engine.geometry.raster import rasterize
 from engine.geometry.render import material_colors
-from engine.io.samples import cup, procedural_texture, torus
+from engine.io.samples import concept_art, cup, procedural_texture, torus
 from engine.meshdata import Material
 from engine.params import TextureParams
 from engine.pipeline.references import KEEP_WEIGHT, ReferenceError, ReferenceMisaligned, read_references
@@ -34,29 +32,8 @@ def textured(mesh, seed: int):
     return replace(mesh, materials=(Material("paint", image=procedural_texture(256, seed=seed)),))
 
 
-def render(
-    glctx, mesh, angles, size: int = 256, scale: float = 1.0, shift: tuple[float, float] = (0, 0)
-) -> bytes:
-    """A PNG of ``mesh``'s own colours from the view at ``angles`` on a transparent background, drawn
-    ``scale`` times as large and moved by ``shift`` (shares of the image) as concept art would be."""
-    cam = camera_from_direction(direction_from_angles(*angles))
-    g = rasterize(
-        glctx, mesh.normalized_vertices(), mesh.faces, [cam], size, uv=mesh.uv, face_mask=mesh.valid_faces()
-    )
-    rgb = (material_colors(mesh, g)[0].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
-    im = Image.fromarray(np.dstack([rgb, g.mask[0].numpy().astype(np.uint8) * 255]), "RGBA")
-    if scale != 1.0 or shift != (0, 0):
-        small = im.resize((int(size * scale), int(size * scale)), Image.BILINEAR)
-        canvas = Image.new("RGBA", (size, size), (0, 0, 0, 0))
-        at = (
-            (size - small.size[0]) // 2 + int(shift[0] * size),
-            (size - small.size[1]) // 2 + int(shift[1] * size),
-        )
-        canvas.paste(small, at, small)
-        im = canvas
-    buf = io.BytesIO()
-    im.save(buf, "PNG")
-    return buf.getvalue()
+def render(glctx, mesh, angles, size: int = 256, scale: float = 1.0, shift=(0.0, 0.0)) -> bytes:
+    return concept_art(glctx, mesh, angles, size, scale, shift)
 
 
 @pytest.fixture(scope="module")
@@ -67,7 +44,7 @@ def shapes():
 
 def job(glctx, shapes, images: dict | None, **extra):
     base, _, b = shapes
-    params = TextureParams(prompt="a cup", **JOB, **({"references": REFS} if images else {}), **extra)
+    params = TextureParams(prompt="a cup", **{**JOB, **extra}, **({"references": REFS} if images else {}))
     refs = read_references(params.references, images, 2**26) if images else []
     return texture_mesh(base, params, backend=OracleBackend(b), glctx=glctx, references=refs)
 
@@ -126,6 +103,16 @@ def test_references_come_back_where_they_showed_the_surface_and_the_prompt_paint
     assert [c.label for c in with_art.cameras][-2:] == ["reference front", "reference left"]
 
 
+def test_the_fill_paints_around_the_art_and_leaves_it(glctx, shapes, art):
+    _, a, _ = shapes
+    result = job(glctx, shapes, art, fill_views="auto")
+    assert result.fill_cameras  # the cup's inside and rim: what the four views and the art miss
+    seen, ceiling = seen_and_ceiling(glctx, a, result)
+    reference = truth(a, 512)
+    best = float((ceiling - reference).abs().mean(0)[seen].mean())
+    assert float((result.texture - reference).abs().mean(0)[seen].mean()) <= best + 0.01
+
+
 def test_alignment_recovers_a_reference_drawn_smaller_and_off_centre(glctx, shapes, with_art):
     _, a, _ = shapes
     moved = {
@@ -177,6 +164,18 @@ def test_a_bad_reference_image_is_refused_with_its_code(data, code):
     assert info.value.code == code
 
 
+def test_a_large_reference_is_kept_reduced_with_its_aspect_and_subject():
+    from engine.io.reference_image import read_reference_bytes, subject_mask
+
+    im = Image.new("RGB", (3000, 1500), (250, 250, 250))  # a plain background, the subject in its middle
+    im.paste((30, 90, 200), (1000, 500, 2000, 1000))
+    buf = io.BytesIO()
+    im.save(buf, "PNG")
+    rgba = read_reference_bytes(buf.getvalue(), 2**26)
+    assert rgba.shape == (1024, 2048, 4)
+    assert abs(float(subject_mask(rgba).mean()) - 1 / 9) < 0.005  # the same share of the image
+
+
 def test_bad_reference_parameters_name_what_is_wrong():
     with pytest.raises(ReferenceError, match="not sent") as info:
         read_references(TextureParams(prompt="x", references=["front=a.png"]).references, {}, 2**26)
@@ -203,3 +202,41 @@ def test_a_reference_given_to_one_look_paints_that_look_only(glctx, shapes, art)
     assert float((red - reference).abs().mean(0)[seen].mean()) < 0.02
     assert float((blue - reference).abs().mean(0)[seen].mean()) > 0.1  # the oracle's own texture there
     assert result.metrics["references"][0]["look"] == "red"
+
+
+@pytest.mark.slow  # about 17 s: the scene's unwrap and bake
+def test_a_scenes_chosen_material_takes_the_art_in_its_own_uvs_and_the_others_keep_theirs(glctx, tmp_path):
+    """A glTF scene (a body, a wheel instanced three times, one material each) with ``materials`` set
+    to the body's: its texture, in its own UVs, agrees with the art where the references see it as well
+    as a bake of those views alone; the wheels keep their own texture and hold no art."""
+    from engine.io.mesh import load_mesh
+    from tests.engine.scenes import write_scene_glb
+
+    scene = load_mesh(write_scene_glb(tmp_path / "scene.glb"))
+
+    def painted(seed: int):
+        looks = tuple(
+            replace(m, base_color=(1.0, 1.0, 1.0, 1.0), image=procedural_texture(256, seed=seed + k))
+            for k, m in enumerate(scene.materials)
+        )
+        return replace(scene, materials=looks)
+
+    a, b = painted(0), painted(7)  # the art's textures, the input's (which the oracle paints)
+    images = {"front.png": render(glctx, a, (0, 0)), "left.png": render(glctx, a, (-90, 0))}
+    params = TextureParams(prompt="a toy truck", **JOB, references=REFS, materials=["paint"])
+    refs = read_references(params.references, images, 2**26)
+    result = texture_mesh(b, params, backend=OracleBackend(b), glctx=glctx, references=refs)
+    assert set(result.material_textures) == {0}  # the rubber keeps its own texture
+
+    cams = [c for c in result.cameras if c.label.startswith("reference")]
+    g = rasterize(glctx, a.normalized_vertices(), a.faces, cams, 128, uv=a.uv, face_mask=a.valid_faces())
+    body = torch.from_numpy(a.scene.material_faces(0))
+    w = view_weights(g.normal, g.mask, g.view_dirs) * (body[g.face_id.clamp_min(0)] & (g.face_id >= 0))
+    seen = backproject(torch.zeros(len(cams), 1, 128, 128), g.uv, w, 512, "nearest").weight >= KEEP_WEIGHT
+    ceiling = fit_texture(material_colors(a, g), g.uv, w, 512).texture
+    reference = truth(a, 512)
+    error = (result.material_textures[0].float() / 255.0 - reference).abs().mean(0)
+    best = float((ceiling - reference).abs().mean(0)[seen].mean())
+    assert int(seen.sum()) > 1500
+    assert float(error[seen].mean()) <= best + 0.01  # 0.006 against 0.0015; 0.047 without the overlay
+    assert all(r["iou"] > 0.95 for r in result.metrics["references"])

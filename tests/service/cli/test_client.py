@@ -131,11 +131,11 @@ def test_submit_sends_concept_art_as_parts_named_by_file_name_alone(tmp_path, st
     import json
 
     from engine.io.export import glb_bytes
+    from engine.io.samples import concept_art as render
     from engine.io.samples import cup
     from service.cli.client import submit
     from service.cli.main import build_parser
     from service.testing.stack import KEYS
-    from tests.engine.pipeline.test_references import render
 
     shape = cup(segments=24)
     mesh = tmp_path / "cup.glb"

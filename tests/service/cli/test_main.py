@@ -298,8 +298,8 @@ def test_a_half_sent_request_head_and_a_stalled_body_are_closed(tmp_path):
 
 def test_texture_takes_concept_art_for_named_views_and_refuses_art_of_another_object(tmp_path, glctx):
     from engine.io.export import glb_bytes
+    from engine.io.samples import concept_art as render
     from engine.io.samples import cup
-    from tests.engine.pipeline.test_references import render
 
     shape = cup(segments=24)
     (tmp_path / "cup.glb").write_bytes(glb_bytes(shape, shape.materials[0].image[..., :3]))

@@ -127,17 +127,19 @@ def test_a_finished_jobs_outputs_count_in_its_keys_stored_bytes(live, glb):
 
 
 def _cup_and_front(glctx):
+    from engine.io.samples import concept_art as render
     from engine.io.samples import cup
-    from tests.engine.pipeline.test_references import render
 
     shape = cup(segments=24)
     return glb_bytes(shape, shape.materials[0].image[..., :3]), render(glctx, shape, (0, 0))
 
 
-def post_with_references(client, mesh: bytes, params: dict, parts: list[tuple[str, bytes]]):
+def post_with_references(
+    client, mesh: bytes, params: dict, parts: list[tuple[str, bytes]], mesh_name: str = "cup.glb"
+):
     files = [
         ("params", (None, json.dumps(params))),
-        ("file", ("cup.glb", io.BytesIO(mesh), "model/gltf-binary")),
+        ("file", (mesh_name, io.BytesIO(mesh), "model/gltf-binary")),
     ]
     files += [("reference", (name, io.BytesIO(data), "image/png")) for name, data in parts]
     return client.post("/v1/jobs", files=files, headers=auth("alice"))
@@ -153,7 +155,8 @@ def test_a_job_with_concept_art_posts_its_images_beside_the_mesh(live, glctx):
         "fill_views": 0,
         "references": [{"view": "front", "image": "front.png"}],
     }
-    resp = post_with_references(live.client, mesh, params, [("front.png", front)])
+    # a mesh named as the references' folder would be (its format is sniffed): stored apart from them
+    resp = post_with_references(live.client, mesh, params, [("front.png", front)], mesh_name="references")
     assert resp.status_code == 202, resp.text
     done = wait_job(
         live.client, resp.json()["id"], ("succeeded", "failed"), headers=auth("alice"), timeout=120
@@ -184,9 +187,9 @@ def test_reference_parts_are_checked_before_the_job_is_queued(stack, glctx):
 
 
 def test_art_of_another_object_fails_the_job_with_the_overlap_to_look_at(live, glctx):
+    from engine.io.samples import concept_art as render
     from engine.io.samples import torus
     from service.testing.harness import wait_job
-    from tests.engine.pipeline.test_references import render
 
     mesh, _ = _cup_and_front(glctx)
     donut = render(glctx, torus(segments=24, rings=12), (0, 0))
