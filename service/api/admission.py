@@ -70,5 +70,5 @@ def too_many_active(settings: Settings) -> ProblemError:
         429,
         "too_many_active_jobs",
         f"at most {settings.max_active_jobs_per_key} queued or running jobs per key",
-        headers={"Retry-After": "30"},
+        headers={"Retry-After": str(settings.active_jobs_retry_after_s)},
     )

@@ -168,8 +168,14 @@ def finish(client, job: dict, args, *, sleep=None) -> int:
 
 
 def submit(args, *, transport=None, sleep=None) -> int:
+    """One mesh (``args.mesh``, or the one path of the command's list): post, and with ``--wait``
+    follow and download."""
     import httpx
 
+    mesh = Path(args.mesh[0] if isinstance(args.mesh, list) else args.mesh)
+    if not mesh.is_file():
+        print(f"error [mesh_missing]: no such mesh: {mesh}", file=sys.stderr)
+        return 2
     params = job_params(args)
     references = reference_files(params)
     missing = [str(p) for p in references if not p.is_file()]
@@ -187,7 +193,7 @@ def submit(args, *, transport=None, sleep=None) -> int:
 
     def post(client):
         with contextlib.ExitStack() as stack:
-            files = [("file", (Path(args.mesh).name, stack.enter_context(open(args.mesh, "rb"))))]
+            files = [("file", (mesh.name, stack.enter_context(open(mesh, "rb"))))]
             files += [("reference", (p.name, stack.enter_context(open(p, "rb")))) for p in references]
             return _check(
                 client.post("/v1/jobs", files=files, data={"params": json.dumps(params)}, headers=idempotency)

@@ -398,9 +398,13 @@ def cmd_hash_key(args: argparse.Namespace) -> int:
 
 
 def cmd_submit(args: argparse.Namespace) -> int:
+    from service.cli.batch import expand, run_batch
     from service.cli.client import submit
 
-    return submit(args)
+    one = args.mesh[0] if len(args.mesh) == 1 else None
+    if one is not None and not Path(one).is_dir() and not any(c in one for c in "*?["):
+        return submit(args)
+    return run_batch(args, expand(args.mesh))
 
 
 def _add_rebake_options(p: argparse.ArgumentParser, default_uv: str = "keep") -> None:
@@ -482,7 +486,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_worker)
 
     p = sub.add_parser("submit", help="post a job to a server, follow its progress, download the results")
-    p.add_argument("mesh", type=Path, help="the mesh to texture: " + MESH_FORMATS)
+    p.add_argument(
+        "mesh",
+        nargs="+",
+        help=f"the mesh to texture ({MESH_FORMATS}); several paths, a folder or a glob make a batch",
+    )
     add_param_options(p, TextureJobParams)
     add_server_options(p)
     p.add_argument("--params", default="{}", help="job parameters as JSON (the options above win)")
@@ -491,7 +499,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--out",
         type=Path,
         default=None,
-        help="with --wait: the folder for the job's files (default: out/JOB_ID); one job's files a folder",
+        help="with --wait: the folder for the job's files (default: out/JOB_ID); one job's files a folder."
+        " A batch: the folder of a folder per mesh and batch.json (default: out)",
+    )
+    p.add_argument("--concurrency", type=int, default=2, help="a batch's jobs in flight at once")
+    p.add_argument("--manifest", type=Path, default=None, help="a batch's manifest (default: OUT/batch.json)")
+    p.add_argument(
+        "--retry-failed", action="store_true", help="a re-run batch submits its failed meshes again"
     )
     p.set_defaults(func=cmd_submit)
     add_job_commands(sub)

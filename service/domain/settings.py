@@ -84,6 +84,7 @@ class Settings(BaseSettings):
     max_validations: int = Field(4, ge=1)
     max_validations_per_key: int = Field(2, ge=1)
     max_active_jobs_per_key: int = Field(4, ge=1)
+    active_jobs_retry_after_s: int = Field(30, ge=1)  # the Retry-After past it: about a job's length
     # uploads whose bodies one API process reads at once, per key and per client address (429
     # too_many_uploads): a client cannot hold the spool and the store open with many slow bodies
     max_uploads_per_key: int = Field(4, ge=1)

@@ -32,7 +32,11 @@ def redis_url():
 
 @pytest.fixture(scope="module")
 def env(redis_url, tmp_path_factory):
-    data = tmp_path_factory.mktemp("data")
+    return integration_env(redis_url, tmp_path_factory.mktemp("data"))
+
+
+def integration_env(redis_url: str, data, **extra: str) -> dict[str, str]:
+    """The tier's service environment (a module may add settings: ``extra``)."""
     return service_env(
         redis_url,
         f"file://{data}",
@@ -42,6 +46,7 @@ def env(redis_url, tmp_path_factory):
         MESHTEX_REAP_STALE_S="3",  # a killed worker's job is requeued soon
         MESHTEX_SSE_PING_S="1",
         MESHTEX_HOLD_FILE=str(data.parent / "hold"),
+        **extra,
     )
 
 
