@@ -94,3 +94,8 @@ def test_texture_selected_cancel_and_a_refusal_in_blender(tmp_path):
     refused = report["refused"]
     assert refused["status"] == "failed" and refused["error_code"] == "invalid_params"
     assert "steps" in refused["error_message"] and "Traceback" not in proc.stderr
+    # or the result as a new collection, the object left alone
+    beside = report["collection"]
+    assert beside["status"] == "succeeded" and beside["slots"] == after["slots"]
+    [(name, objects)] = [(n, o) for n, o in report["collections"].items() if n.startswith("meshtex ")]
+    assert name == f"meshtex {beside['job_id'][:8]}" and objects == ["Donut.001"]

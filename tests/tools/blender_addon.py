@@ -137,6 +137,13 @@ def main() -> int:
     assert "FINISHED" in bpy.ops.meshtex.texture_selected()
     run_jobs(addon.ops.tick, settings)
     report["refused"] = state(obj, settings)
+
+    # 4. the result as a new collection beside the object, which stays as it was
+    settings.extra_params, settings.as_collection = extra, True
+    assert "FINISHED" in bpy.ops.meshtex.texture_selected()
+    run_jobs(addon.ops.tick, settings)
+    report["collection"] = state(obj, settings)
+    report["collections"] = {c.name: sorted(o.name for o in c.objects) for c in bpy.data.collections}
     print(MARKER + json.dumps(report), flush=True)
     return 0
 
