@@ -73,9 +73,10 @@ if [ "$want_dev" = 1 ] && command -v npm >/dev/null 2>&1 && [ ! -f tools/node/no
     npm install --silent --no-audit --no-fund --prefix tools/node gltf-validator@2.0.0-dev.3.10 >/dev/null
 fi
 
-# Blender as a Python module, for the test that imports a variants GLB in Blender (tests/engine/pipeline/test_variants_blender.py).
+# Blender as a Python module (the current release), for the tests that import a variants GLB in Blender
+# (tests/engine/pipeline/test_variants_blender.py) and drive the add-on (tests/clients/test_blender_addon.py).
 # Its own virtual environment: the bpy wheel (about 370 MB, 950 MB installed) pins Python 3.11 and numpy<2.
-BPY_VERSION=4.5.17
+BPY_VERSION=5.0.1
 if [ "$want_dev" = 1 ] && [ ! -f "tools/bpy-venv/.meshtex-bpy-$BPY_VERSION" ]; then
     rm -rf tools/bpy-venv
     mkdir -p tools

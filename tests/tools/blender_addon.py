@@ -95,7 +95,7 @@ def main() -> int:
     settings.prompt, settings.quality, settings.seed, settings.extra_params = "a red donut", "draft", 7, extra
     bpy.ops.meshtex.variant_add()
     settings.variants[0].name, settings.variants[0].prompt = "blue", "a blue donut"
-    report = {"before": state(obj, settings)}
+    report = {"blender": bpy.app.version_string, "before": state(obj, settings)}
 
     # 1. a job: the paint comes back textured, the rest of the object as it was
     assert "FINISHED" in bpy.ops.meshtex.texture_selected()
