@@ -63,7 +63,18 @@ def pytest_configure(config):
 # model): the tests that use one run on one xdist worker, which starts it once
 # what the quick tier (-m "not slow") runs without: a redis-server, a browser and its server
 QUICK_TIER_LACKS = {"redis_url", "browser", "server"}
-SHARED_FIXTURES = {"redis_url", "api", "workers", "server", "browser", "live", "full", "farm", "contract_api"}
+SHARED_FIXTURES = {
+    "redis_url",
+    "api",
+    "workers",
+    "server",
+    "browser",
+    "live",
+    "full",
+    "farm",
+    "contract_api",
+    "gpu_host",
+}
 
 
 @pytest.hookimpl(tryfirst=True)

@@ -37,7 +37,7 @@ def host_env(tmp: Path, wheels: Path, *, host_packages: bool = True) -> dict:
 
 
 @pytest.fixture(scope="module")
-def host(tmp_path_factory):
+def gpu_host(tmp_path_factory):
     """A wheels folder with the project's wheel (built offline) and one pinned dependency the host
     has, and a venv the script made and installed into."""
     tmp = tmp_path_factory.mktemp("host")
@@ -53,8 +53,8 @@ def host(tmp_path_factory):
     return tmp, env, proc.stdout
 
 
-def test_the_offline_install_puts_the_project_in_a_clean_venv_and_keeps_the_hosts_torch(host):
-    tmp, env, said = host
+def test_the_offline_install_puts_the_project_in_a_clean_venv_and_keeps_the_hosts_torch(gpu_host):
+    tmp, env, said = gpu_host
     assert "installing 1 wheels and the project" in said and "installed:" in said
     show = "import engine, torch; print(engine.__file__, torch.__file__)"
     python = str(tmp / "venv" / "bin" / "python")
@@ -82,8 +82,8 @@ def test_what_the_host_lacks_is_named_and_nothing_is_fetched(tmp_path):
     assert lacking.returncode == 2 and f"the wheels in {wheels} do not install here" in lacking.stdout
 
 
-def test_the_dry_run_runs_every_step_and_reports_each_as_it_ends(host):
-    tmp, env, _ = host
+def test_the_dry_run_runs_every_step_and_reports_each_as_it_ends(gpu_host):
+    tmp, env, _ = gpu_host
     out = tmp / "dry"
     proc = run_script("--dry-run", str(out), env=env, timeout=900)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
