@@ -261,19 +261,18 @@ def post_mesh(client, mesh: Path, params, references, attempt: int, manifest, ke
         try:
             resp = post()
         except httpx.TransportError as exc:
-            resp, failures = exc, failures + 1
-        if not isinstance(resp, Exception) and resp.status_code == 429:
+            resp = exc
+        if isinstance(resp, httpx.Response) and resp.status_code == 429:
             sleep(wait_asked(resp))  # the key's cap: as long as it takes, as the server asks
             continue
-        if isinstance(resp, Exception) or resp.status_code >= 500:
-            failures += 0 if isinstance(resp, Exception) else 1
-            if failures >= POST_ATTEMPTS:
-                why = str(resp) if isinstance(resp, Exception) else f"HTTP {resp.status_code}"
-                manifest.update(key, status="rejected", error_code="unavailable", error=why)
-                return None
-            sleep(min(30.0, 0.5 * 2 ** (failures - 1)))
-            continue
-        break
+        if isinstance(resp, httpx.Response) and resp.status_code < 500:
+            break
+        failures += 1  # no answer, or a 5xx: a few times, backing off
+        if failures >= POST_ATTEMPTS:
+            why = str(resp) if isinstance(resp, Exception) else f"HTTP {resp.status_code}"
+            manifest.update(key, status="rejected", error_code="unavailable", error=why)
+            return None
+        sleep(min(30.0, 0.5 * 2 ** (failures - 1)))
     if resp.status_code != 202:
         body = {}
         with contextlib.suppress(ValueError):

@@ -38,7 +38,7 @@ def test_two_meshes_of_one_stem_get_folders_of_their_own(tmp_path):
     assert all(n.startswith("chair-") for k, n in names.items() if "chair" in k)
 
 
-def test_a_batch_waits_out_the_servers_429s_and_counts_what_failed(tmp_path, capsys):
+def test_a_batch_backs_off_a_5xx_waits_out_429s_and_counts_what_failed(tmp_path, capsys):
     for name in ("a.obj", "b.obj"):
         (tmp_path / name).write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
     refused = {"n": 0}
@@ -47,8 +47,10 @@ def test_a_batch_waits_out_the_servers_429s_and_counts_what_failed(tmp_path, cap
         if request.method == "POST":
             body = request.read()
             if b'filename="a.obj"' in body:
-                if refused["n"] < 2:  # the key's cap: twice, asking for 3 s
-                    refused["n"] += 1
+                refused["n"] += 1
+                if refused["n"] == 1:  # a server in trouble: backed off, a few times at most
+                    return httpx.Response(503, json={"code": "queue_unavailable"})
+                if refused["n"] <= 3:  # the key's cap: twice, asking for 3 s
                     return httpx.Response(
                         429, json={"code": "too_many_active_jobs"}, headers={"Retry-After": "3"}
                     )
@@ -62,7 +64,7 @@ def test_a_batch_waits_out_the_servers_429s_and_counts_what_failed(tmp_path, cap
     )
     waits: list[float] = []
     code = run_batch(args, expand(args.mesh), transport=httpx.MockTransport(handler), sleep=waits.append)
-    assert code == 1 and waits[:2] == [3.0, 3.0]
+    assert code == 1 and waits[:3] == [0.5, 3.0, 3.0]
     manifest = {
         e["mesh"].rsplit("/", 1)[-1]: e for e in json.loads((out / "batch.json").read_text())["meshes"]
     }
