@@ -74,7 +74,11 @@ def tick() -> float | None:
     run, scene = _current["run"], _current["scene"]
     if run is None or scene is None:
         return None
-    settings = scene.meshtex
+    try:
+        settings = scene.meshtex
+    except ReferenceError:  # the scene was deleted meanwhile: the job goes on on the server
+        _current["run"] = None
+        return None
     snap = run.snapshot()
     if not snap.ended:
         show(settings, snap)
@@ -88,6 +92,9 @@ def tick() -> float | None:
                 apply.onto_originals(snap.result, _current["objects"], snap.job_id)
         except apply.ApplyError as exc:
             snap = Snapshot(status="failed", job_id=snap.job_id, code="import_failed", message=str(exc))
+        except Exception as exc:  # a timer that raises is dropped by Blender: the panel shows it instead
+            why = f"{type(exc).__name__}: {exc}"
+            snap = Snapshot(status="failed", job_id=snap.job_id, code="import_failed", message=why)
     show(settings, snap)
     return None
 
