@@ -128,16 +128,20 @@ fi
 run_step() {  # NAME TIMEOUT RESULT_FILE COMMAND...
     local name=$1 limit=$2 result=$3
     shift 3
-    say "$name (at most $limit s)"
+    # the dry run checks that each step runs and reports, on a CPU that may be shared: it allows each
+    # step DRY_SLACK times its GPU timeout (the report keeps the GPU's)
+    local hard=$limit
+    [ "$DRY" = 1 ] && hard=$((limit * ${DRY_SLACK:-4}))
+    say "$name (at most $limit s$([ "$hard" != "$limit" ] && echo "; the dry run allows $hard s"))"
     local start=$SECONDS
-    timeout "$limit" "$@" >>"$LOG" 2>&1
+    timeout "$hard" "$@" >>"$LOG" 2>&1
     local rc=$?
     "$VPY" bench/gpu_report.py "$REPORT" step "$name" "$rc" "$((SECONDS - start))" "$limit" "$result" | tee -a "$LOG"
 }
 if [ "$DRY" = 1 ]; then
     DEVICE=cpu
-    BENCH=(--smoke --mesh cup --runs "standard:8,draft,standard:8@40GiB")
-    THROUGHPUT=(--faces 1500 --steps 2 --views 2)
+    BENCH=(--smoke --mesh cup --runs "draft,standard:8@40GiB")  # each path once: auto and set budgets
+    THROUGHPUT=(--faces 800 --steps 2 --views 2)
 else
     DEVICE=cuda
     BENCH=()

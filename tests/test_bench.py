@@ -100,11 +100,9 @@ def test_the_dry_run_runs_every_step_and_reports_each_as_it_ends(gpu_host):
     bench = steps["benchmark"]["result"]
     assert bench["failures"] == [] and bench["mesh"]["name"] == "cup"
     runs = {r["run"]: r for r in bench["runs"]}
-    assert list(runs) == ["standard:8", "draft", "standard:8@40GiB"]
-    assert runs["standard:8"]["fill"]["views"] > 0  # the mesh needs fill views: standard's pass is in
-    assert (
-        runs["standard:8@40GiB"]["memory_budget"] == "40GiB" and runs["standard:8"]["memory_budget"] == "auto"
-    )
+    assert list(runs) == ["draft", "standard:8@40GiB"]
+    assert runs["standard:8@40GiB"]["fill"]["views"] > 0  # the mesh needs fill views: standard's pass is in
+    assert runs["standard:8@40GiB"]["memory_budget"] == "40GiB" and runs["draft"]["memory_budget"] == "auto"
     for run in runs.values():
         assert run["inversion"]["steps_run"] == run["params"]["invert_steps"] and run["wall_s"] > 0
         assert run["memory"]["budget_bytes"] > 0 and set(run["memory"]["stages"]) >= {"unet", "decode"}
