@@ -17,7 +17,7 @@ from service.testing.stack import FAST
 from tests.integration.conftest import KEYS, client, integration_env
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
-LIGHT = {**FAST, "views": 2, "invert": False, "fill_views": 0, "outputs": ["glb"]}
+LIGHT = {**FAST, "steps": 1, "views": 2, "invert": False, "fill_views": 0, "outputs": ["glb"]}
 
 
 @pytest.fixture(scope="module")

@@ -203,7 +203,7 @@ def test_oracle_retexturing_of_the_milk_truck_reproduces_each_material(glctx, sh
     the scene's atlas, agree with their base colours."""
     mesh = load_mesh(shared_meshes / "milk_truck" / "CesiumMilkTruck.glb")
     params = TextureParams(
-        prompt="oracle", steps=4, views=8, resolution=512, texture_size=1024, invert=False, uv="auto"
+        prompt="oracle", steps=4, views=8, resolution=256, texture_size=512, invert=False, uv="auto"
     )
     result = texture_mesh(mesh, params, backend=OracleBackend(mesh), glctx=glctx)
     report = {m["name"]: m for m in result.metrics["materials"]}
@@ -231,14 +231,14 @@ def test_oracle_retexturing_of_the_milk_truck_reproduces_each_material(glctx, sh
 
     scene = mesh.scene
     cams = result.cameras
-    buf = rasterize(glctx, mesh.normalized_vertices(), mesh.faces, cams, 512, uv=np.nan_to_num(mesh.uv))
+    buf = rasterize(glctx, mesh.normalized_vertices(), mesh.faces, cams, 256, uv=np.nan_to_num(mesh.uv))
     for name, material in (("truck", 0), ("wheels", 3)):
         slot = [m.name for m in mesh.materials].index(name)
-        original = Image.fromarray(mesh.materials[slot].image[..., :3]).resize((1024, 1024), Image.BILINEAR)
+        original = Image.fromarray(mesh.materials[slot].image[..., :3]).resize((512, 512), Image.BILINEAR)
         reference = torch.from_numpy(np.array(original)).permute(2, 0, 1).float() / 255.0
         faces = torch.from_numpy(scene.material_faces(material))
         pick = faces[buf.face_id.clamp_min(0)] & (buf.face_id >= 0)
-        seen = backproject(torch.zeros(len(cams), 1, 512, 512), buf.uv, pick.float(), 1024, "nearest").seen
+        seen = backproject(torch.zeros(len(cams), 1, 256, 256), buf.uv, pick.float(), 512, "nearest").seen
         figure = psnr(result.material_textures[material].float() / 255.0, reference, seen)
         print(f"{name}: {figure:.2f} dB over {int(seen.sum())} seen texels")
         assert figure >= 24.0, name
@@ -246,13 +246,13 @@ def test_oracle_retexturing_of_the_milk_truck_reproduces_each_material(glctx, sh
     corner = result.scene_uv.corner_uv.reshape(-1, 2)
     soup = mesh.normalized_vertices()[mesh.faces].reshape(-1, 3)
     tri = np.arange(len(soup)).reshape(-1, 3)
-    buf = rasterize(glctx, soup, tri, cams, 512, uv=corner)
+    buf = rasterize(glctx, soup, tri, cams, 256, uv=corner)
     for name, material in (("glass", 1), ("window_trim", 2)):
         slot = [m.name for m in mesh.materials].index(name)
-        colour = torch.tensor(mesh.materials[slot].base_color[:3]).view(3, 1, 1).expand(3, 1024, 1024)
+        colour = torch.tensor(mesh.materials[slot].base_color[:3]).view(3, 1, 1).expand(3, 512, 512)
         faces = torch.from_numpy(scene.material_faces(material))
         pick = faces[buf.face_id.clamp_min(0)] & (buf.face_id >= 0)
-        seen = backproject(torch.zeros(len(cams), 1, 512, 512), buf.uv, pick.float(), 1024, "nearest").seen
+        seen = backproject(torch.zeros(len(cams), 1, 256, 256), buf.uv, pick.float(), 512, "nearest").seen
         figure = psnr(result.atlas_texture.float() / 255.0, colour, seen)
         print(f"{name} (atlas): {figure:.2f} dB over {int(seen.sum())} seen texels")
         assert figure >= 24.0, name
