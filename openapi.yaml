@@ -1024,6 +1024,14 @@ components:
           title: Description
           description: what the backend is, and what it is for
           default: ''
+        capabilities:
+          items:
+            type: string
+          type: array
+          title: Capabilities
+          description: 'the jobs it runs: texture (a mesh, Alg. 3), images (Alg. 1,
+            no mesh)'
+          default: []
       type: object
       required:
       - name
@@ -1155,8 +1163,11 @@ components:
             type: array
         required:
         - variants
-      description: The engine's texturing parameters (declared once, in engine.params)
-        and the model to run.
+      description: 'The engine''s texturing parameters (declared once, in engine.params)
+        and the model to run, checked
+
+        as the engine checks them, presets filled and the backend''s rules kept, before
+        a job is queued.'
       if:
         properties:
           camera_layout:
@@ -1544,7 +1555,8 @@ components:
           uniqueItems: true
         model:
           default: auto
-          description: 'the backend; auto: sd2-depth where it is loaded'
+          description: 'the backend (GET /v1/models); auto: the server''s MESHTEX_DEFAULT_MODEL,
+            else the first that its workers run of sd2-depth, tiny'
           enum:
           - auto
           - sd2-depth
@@ -1566,7 +1578,8 @@ components:
       description: 'Consistent 2D diffusion (Alg. 1): N prompts, a centred shared
         square (half the resolution when
 
-        ``center_crop`` is unset) or an uploaded mask.'
+        ``center_crop`` is unset) or an uploaded mask; checked as the engine checks
+        them.'
       properties:
         prompts:
           description: one prompt per image
@@ -1632,7 +1645,9 @@ components:
           title: Center Crop
         model:
           default: auto
-          description: the backend (the oracle needs a mesh)
+          description: 'the backend, one with the images capability; auto: the server''s
+            MESHTEX_DEFAULT_MODEL, else the first that its workers run of sd2-depth,
+            tiny'
           enum:
           - auto
           - sd2-depth

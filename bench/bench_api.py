@@ -7,7 +7,7 @@ and stops them, by pid, when it is done; ``--logs DIR`` keeps the servers' logs)
   ``--duration`` seconds per server (``--rounds`` interleaved rounds), against a bare FastAPI app whose
   one endpoint does one ``HGETALL meshtex:job:{id}`` on the same redis-server (``redis.asyncio`` in an
   ``async def``, and a second variant with the sync client in a ``def``). meshtex runs twice: under
-  uvicorn at log level warning (as the bare app; ``service.cli.serve.build``, no worker) and as shipped
+  uvicorn at log level warning (as the bare app; ``cli.serve.build``, no worker) and as shipped
   (``meshtex serve``: log level info, access log on). Requests/s, p50, p99 and the throughput ratio
   (target: meshtex >= 0.7 of the bare endpoint). The load generator is a raw-asyncio HTTP/1.1 client in
   this process and shares the machine's cores with the server.
@@ -165,7 +165,7 @@ class Stack:
         ``bare-async`` or ``bare-sync``; waits until it answers."""
         port = free_port()
         if kind == "cli":
-            args = [PY, "-m", "service.cli.main", "serve", "--host", "127.0.0.1", "--port", str(port)]
+            args = [PY, "-m", "cli.main", "serve", "--host", "127.0.0.1", "--port", str(port)]
         elif kind == "warning":
             args = [PY, str(SCRIPT), "_serve-meshtex", "--port", str(port)]
         elif kind in ("bare-async", "bare-sync"):
@@ -208,7 +208,7 @@ def serve_meshtex(port: int) -> None:
 
     import uvicorn
 
-    from service.cli.serve import build
+    from cli.serve import build
     from service.domain.settings import Settings
 
     logging.basicConfig(level=logging.WARNING)
@@ -302,11 +302,11 @@ def ms(x: float) -> float:
 
 
 def torus_glb(segments: int, rings: int, texture_size: int) -> bytes:
-    from engine.io.export import glb_bytes
+    from engine.io.glb import mesh_glb_bytes
     from engine.io.samples import torus
 
     m = torus(segments=segments, rings=rings, texture_size=texture_size)
-    return glb_bytes(m, m.materials[0].image[..., :3])
+    return mesh_glb_bytes(m, m.materials[0].image[..., :3])
 
 
 def submit(base: str, data: bytes, name: str = "torus.glb") -> dict:

@@ -44,7 +44,7 @@ def run(mesh: Path, views: int, budget: str, quick: bool, extra: list[str]) -> d
         cmd = [
             sys.executable,
             "-m",
-            "service.cli.main",
+            "cli.main",
             "texture",
             str(mesh),
             "--out",
@@ -109,7 +109,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="meshtex-mem-mesh-") as tmp:
         mesh = Path(args.mesh) if args.mesh else Path(tmp) / "torus.glb"
         if not args.mesh:
-            from service.cli.main import main as meshtex
+            from cli.main import main as meshtex
 
             meshtex(["sample", str(mesh)])
         runs = [run(mesh, int(v), args.budget, args.quick, extra) for v in args.views.split(",")]

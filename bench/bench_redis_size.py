@@ -25,7 +25,7 @@ from _common import redis_server  # noqa: E402
 def one_real_job() -> tuple[dict, list[tuple[str, dict]]]:
     import io
 
-    from engine.io.export import glb_bytes
+    from engine.io.glb import mesh_glb_bytes
     from engine.io.samples import torus
     from service.testing.stack import FAST, auth, make_stack
 
@@ -34,7 +34,7 @@ def one_real_job() -> tuple[dict, list[tuple[str, dict]]]:
         try:
             stack.start_worker()
             mesh = torus(segments=16, rings=8, texture_size=32)
-            data = glb_bytes(mesh, mesh.materials[0].image[..., :3])
+            data = mesh_glb_bytes(mesh, mesh.materials[0].image[..., :3])
             files = {
                 "file": ("m.glb", io.BytesIO(data), "application/octet-stream"),
                 "params": (None, json.dumps({"prompt": "a donut", **FAST, "quality": "draft"})),

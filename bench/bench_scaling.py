@@ -58,7 +58,7 @@ class PeakRSS:
 
 def run_one(glctx, mesh, name: str, peak: PeakRSS, budget_s: float) -> dict:
     from engine.geometry.render import image_to_tensor
-    from engine.io.export import glb_bytes
+    from engine.io.glb import mesh_glb_bytes
     from engine.io.mesh import load_mesh
     from engine.pipeline.rebake import RebakeOptions, rebake
 
@@ -67,7 +67,7 @@ def run_one(glctx, mesh, name: str, peak: PeakRSS, budget_s: float) -> dict:
             path = mesh
         else:
             path = Path(tmp) / f"{name}.glb"
-            path.write_bytes(glb_bytes(mesh, image_to_tensor(mesh.materials[0].image)))
+            path.write_bytes(mesh_glb_bytes(mesh, image_to_tensor(mesh.materials[0].image)))
         peak.peak.clear()
         base = peak.rss_mb()
         peak.stage = "load"
@@ -87,7 +87,7 @@ def run_one(glctx, mesh, name: str, peak: PeakRSS, budget_s: float) -> dict:
         seconds.update({k: timings[k] for k in ("render", "uv", "rasterize", "bake")})
         peak.stage = "export"
         t = time.perf_counter()
-        glb = glb_bytes(result.mesh, result.texture)
+        glb = mesh_glb_bytes(result.mesh, result.texture)
         seconds["export"] = time.perf_counter() - t
         peak.stage = "idle"
     uv = result.uv_report

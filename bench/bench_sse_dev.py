@@ -18,7 +18,7 @@ from pathlib import Path
 import httpx
 from _common import machine
 
-from engine.io.export import glb_bytes
+from engine.io.glb import mesh_glb_bytes
 from engine.io.samples import torus
 from service.testing.harness import service_env, start_api
 
@@ -48,7 +48,7 @@ def main() -> None:
     try:
         mesh = torus(segments=8, rings=4, texture_size=16)
         files = {
-            "file": ("m.glb", glb_bytes(mesh, mesh.materials[0].image[..., :3])),
+            "file": ("m.glb", mesh_glb_bytes(mesh, mesh.materials[0].image[..., :3])),
             "params": (None, json.dumps({"prompt": "x", "model": "tiny", "steps": 200})),
         }
         job = httpx.post(base + "/v1/jobs", files=files).json()

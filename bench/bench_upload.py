@@ -65,7 +65,7 @@ def run(store: str, url: str, env: dict, payload: Path, repeat: int) -> dict:
         "MESHTEX_DEVICE": "cpu",
     }
     proc = subprocess.Popen(
-        [sys.executable, "-m", "service.cli.main", "serve", "--port", str(port)],
+        [sys.executable, "-m", "cli.main", "serve", "--port", str(port)],
         env=proc_env,
         cwd=tempfile.mkdtemp(prefix="meshtex-bench-api-"),
         stdout=subprocess.DEVNULL,

@@ -84,7 +84,7 @@ def main() -> None:
             "MESHTEX_LOG_LEVEL": "warning",
         }
         server = subprocess.Popen(
-            [sys.executable, "-m", "service.cli.main", "serve", "--host", "127.0.0.1", "--port", str(port)],
+            [sys.executable, "-m", "cli.main", "serve", "--host", "127.0.0.1", "--port", str(port)],
             cwd=args.tree,
             env=env,
             stdout=subprocess.DEVNULL,

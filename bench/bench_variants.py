@@ -112,8 +112,8 @@ def compare(name: str, mesh, uv: str, base: dict, backend, glctx, fill) -> dict:
     s_stage = {s: sum(_stage_seconds(r.timings)[s] for r in single_results) for s in STAGES}
     v_stage = _stage_seconds(joint_result.timings)
     diffs = [
-        float((look.texture - single.texture).abs().max())
-        for look, single in zip(joint_result.variants, single_results, strict=True)
+        float((look.texture() - single.texture).abs().max())
+        for look, single in zip(joint_result.looks, single_results, strict=True)
     ]
     row = {
         "mesh": name,
@@ -404,7 +404,7 @@ def alignment_mode(values: list[float]) -> list[dict]:
             uv="keep",
         )
         result = texture_mesh(red, params, backend=backend, glctx=glctx)
-        a, b = result.variants[0].texture, result.variants[1].texture
+        a, b = result.looks[0].texture(), result.looks[1].texture()
         agreement = float(torch.corrcoef(torch.stack([edges(a), edges(b)]))[0, 1])
         separation = float((a.mean((1, 2)) - b.mean((1, 2))).abs().sum())
         rows.append({"variant_alpha": alpha, "edge_agreement": agreement, "colour_separation": separation})

@@ -36,7 +36,7 @@ def main() -> int:
     from engine.geometry.raster import GLContext
     from engine.geometry.render import grid, render_textured
     from engine.geometry.uv import prepare_uv
-    from engine.io.export import png_bytes
+    from engine.io.png import png_bytes
     from engine.io.mesh import load_mesh
     from engine.params import TextureParams
     from engine.pipeline.fill_plan import surface_agreement

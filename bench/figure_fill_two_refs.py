@@ -37,7 +37,7 @@ def main() -> int:
     from engine.geometry.cameras import make_cameras
     from engine.geometry.raster import GLContext, rasterize, rasterize_uv
     from engine.geometry.render import grid, render_textured
-    from engine.io.export import png_bytes
+    from engine.io.png import png_bytes
     from engine.io.samples import two_reference_torus
     from engine.params import TextureParams
     from engine.pipeline.fill_plan import (

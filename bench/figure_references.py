@@ -33,7 +33,7 @@ def main() -> int:
     from engine.geometry.cameras import make_cameras
     from engine.geometry.raster import GLContext
     from engine.geometry.render import grid, render_textured
-    from engine.io.export import png_bytes
+    from engine.io.png import png_bytes
     from engine.io.samples import concept_art, cup, procedural_texture
     from engine.meshdata import Material
     from engine.params import TextureParams

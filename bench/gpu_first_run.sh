@@ -82,7 +82,7 @@ missing=$("$VPY" -P - <<'EOF' 2>>"$LOG"
 import importlib
 names = ["diffusers", "moderngl", "glcontext", "trimesh", "xatlas", "pydantic", "pydantic_settings",
          "fastapi", "uvicorn", "redis", "rq", "fakeredis", "pygltflib", "httpx", "transformers",
-         "accelerate", "safetensors", "PIL", "pytest", "engine.pipeline.texture", "service.cli.main"]
+         "accelerate", "safetensors", "PIL", "pytest", "engine.pipeline.texture", "cli.main"]
 gone = []
 for name in names:
     try:

@@ -39,13 +39,13 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="meshtex-real-") as tmp:
         mesh = args.mesh
         if mesh is None:
-            from engine.io.export import glb_bytes
+            from engine.io.glb import mesh_glb_bytes
             from engine.io.samples import cup
 
             shape = cup()
             mesh = str(Path(tmp) / "cup.glb")
-            Path(mesh).write_bytes(glb_bytes(shape, shape.materials[0].image[..., :3]))
-        cmd = [sys.executable, "-m", "service.cli.main", "texture", mesh, "--prompt", "a glazed ceramic cup"]
+            Path(mesh).write_bytes(mesh_glb_bytes(shape, shape.materials[0].image[..., :3]))
+        cmd = [sys.executable, "-m", "cli.main", "texture", mesh, "--prompt", "a glazed ceramic cup"]
         cmd += ["--model", "sd2-depth", "--quality", args.quality, "--device", args.device]
         cmd += ["--outputs", "png", "--out", str(Path(tmp) / "out")]
         proc = subprocess.run(cmd, env={**os.environ, "HF_HUB_OFFLINE": "1"})

@@ -84,7 +84,7 @@ def main() -> None:
     import torch
 
     from engine.backends import deterministic_cuda
-    from engine.backends.sd2 import make_scheduler
+    from engine.backends.schedulers import make_scheduler
     from engine.backends.tiny import sd2_depth_architecture
     from engine.chunks import MemoryBudget
     from engine.geometry.raster import GLContext

@@ -71,7 +71,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for name, argv in jobs(args.meshes).items():
             out = Path(tmp) / name
-            cmd = [sys.executable, "-m", "service.cli.main", "texture", *argv, "--out", str(out)]
+            cmd = [sys.executable, "-m", "cli.main", "texture", *argv, "--out", str(out)]
             subprocess.run(cmd, env=env, check=True, capture_output=True)
         print("\n".join(hashes(Path(tmp))))
     return 0

@@ -48,6 +48,7 @@ COPY pyproject.toml README.md ./
 COPY engine ./engine
 COPY service ./service
 COPY worker ./worker
+COPY cli ./cli
 RUN pip install --no-deps . \
  && rm -rf /app/build
 USER 10001

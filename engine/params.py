@@ -10,17 +10,18 @@ from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
-from pydantic_core import PydanticCustomError
+from pydantic_core import InitErrorDetails, PydanticCustomError
 
 from engine.errors import ParamError
+from engine.presets import PRESET_FIELDS, PRESETS, QUALITIES, preset_description
+from engine.registry import AUTO, IMAGES, TEXTURE, check_backend, names
 
-MODELS = ("sd2-depth", "tiny", "oracle")  # the diffusion backends, as jobs and GET /v1/models name them
+MODELS = names()  # the diffusion backends (engine.registry), as jobs and GET /v1/models name them
 LAYOUTS = ("sphere", "hemisphere", "ring", "list")
 UV_MODES = ("auto", "keep", "unwrap")
 SCHEDULERS = ("ddim", "euler", "dpmsolver++", "unipc")
 BACKGROUNDS = ("noise", "fixed")
 FILL_MODES = ("joint", "sequential")
-QUALITIES = ("draft", "standard", "high")
 # the formats a job can write: model.glb, model.zip (OBJ + MTL + PNGs), texture.png, model.usdz
 OUTPUT_FORMATS = ("glb", "zip", "png", "usdz")
 DEFAULT_OUTPUTS = ("glb", "zip", "png")
@@ -70,39 +71,6 @@ def texture_name(look: str | None = None, material: str | None = None) -> str:
 
 # the stages of a texturing job in order, as its progress names them (texture_mesh reports the middle ones)
 JOB_STAGES = ("load", "uv", "cameras", "rasterize", "diffuse", "invert", "fill", "bake", "export")
-
-# Each quality preset sets these together; a parameter given explicitly wins over its preset.
-# standard is the paper's defaults; draft is for previews and CPU hosts; high for final assets.
-PRESETS: dict[str, dict[str, int | str]] = {
-    "draft": {
-        "steps": 20,
-        "views": 6,
-        "resolution": 256,
-        "invert_steps": 10,
-        "texture_size": 512,
-        "latent_texture_size": 128,
-        "fill_views": 0,
-    },
-    "standard": {
-        "steps": 50,
-        "views": 8,
-        "resolution": 512,
-        "invert_steps": 40,
-        "texture_size": 1024,
-        "latent_texture_size": "auto",
-        "fill_views": "auto",
-    },
-    "high": {
-        "steps": 75,
-        "views": 16,
-        "resolution": 512,
-        "invert_steps": 80,
-        "texture_size": 2048,
-        "latent_texture_size": 196,
-        "fill_views": "auto",
-    },
-}
-PRESET_FIELDS = tuple(PRESETS["standard"])
 
 BOUNDS: dict[str, tuple[float, float]] = {  # name: (low, high), inclusive
     "seed": (0, 2**63 - 1),
@@ -204,11 +172,6 @@ def _b(name: str, description: str = "", default: Any = ...) -> Any:
     return Field(default, ge=lo, le=hi, description=description or None)
 
 
-def _preset(name: str, what: str) -> str:
-    values = ", ".join(f"{q} {p[name]}" for q, p in PRESETS.items())
-    return f"{what}; unset: from the quality preset ({values}), and a value given here wins"
-
-
 def plain_message(msg: str) -> str:
     """A validation message as a sentence: without pydantic's "Value error, " and the like."""
     for prefix in ("Value error, ", "Assertion failed, "):
@@ -226,6 +189,20 @@ def param_errors(exc: ValidationError) -> list[dict[str, str]]:
         }
         for e in exc.errors()
     ]
+
+
+def as_validation_error(exc: ParamError, title: str) -> ValidationError:
+    """A :class:`ParamError` as pydantic's ``ValidationError``, each problem at its field's location
+    (raised from a model validator, it keeps those locations)."""
+    details = [
+        InitErrorDetails(
+            type=PydanticCustomError(e.get("type") or exc.code, "{reason}", {"reason": e["message"]}),
+            loc=tuple(int(p) if p.isdigit() else p for p in e["field"].split(".")),
+            input=None,
+        )
+        for e in exc.errors or [{"field": "params", "message": exc.message}]
+    ]
+    return ValidationError.from_exception_data(title, details)
 
 
 class Params(BaseModel):
@@ -404,13 +381,13 @@ class TextureFields(Params):
     )
     seed: int = _b("seed", "the seed of every random draw: the same inputs and seed give the same texture", 0)
     steps: Annotated[int, _b("steps")] | None = Field(
-        default=None, description=_preset("steps", "denoising steps")
+        default=None, description=preset_description("steps", "denoising steps")
     )
     guidance_scale: float = _b("guidance_scale", "classifier-free guidance", 7.5)
     scheduler: Scheduler = Field(default="ddim", description="the diffusion scheduler")
     eta: float = _b("eta", "DDIM eta (its noise is drawn in texture space)", 0.0)
     views: Annotated[int, _b("views")] | None = Field(
-        default=None, description=_preset("views", "views around the mesh")
+        default=None, description=preset_description("views", "views around the mesh")
     )
     camera_layout: Layout = Field(default="sphere", description="where the cameras are")
     angles: tuple[tuple[float, Annotated[float, Field(ge=-90.0, le=90.0)]], ...] | None = Field(
@@ -428,14 +405,15 @@ class TextureFields(Params):
     )
     alpha: float = _b("alpha", "how strongly the views are pulled to the latent texture at each step", 0.9)
     latent_texture_size: Literal["auto"] | Annotated[int, _b("latent_texture_size")] | None = Field(
-        default=None, description=_preset("latent_texture_size", "side of the latent texture, or auto")
+        default=None,
+        description=preset_description("latent_texture_size", "side of the latent texture, or auto"),
     )
     weight_power: float = _b("weight_power", "exponent of the view-angle weights", 1.0)
     resolution: Annotated[int, _b("resolution")] | None = Field(
-        default=None, description=_preset("resolution", "side of each view in pixels")
+        default=None, description=preset_description("resolution", "side of each view in pixels")
     )
     texture_size: Annotated[int, _b("texture_size")] | None = Field(
-        default=None, description=_preset("texture_size", "side of the baked texture in pixels")
+        default=None, description=preset_description("texture_size", "side of the baked texture in pixels")
     )
     uv: UvMode = Field(
         default="auto", description="keep the mesh's UVs, unwrap new ones, or auto (keep when usable)"
@@ -443,7 +421,7 @@ class TextureFields(Params):
     background: Background = Field(default="noise", description="the background behind the mesh")
     invert: bool = Field(default=True, description="GAN inversion of the views into the latent texture")
     invert_steps: Annotated[int, _b("invert_steps")] | None = Field(
-        default=None, description=_preset("invert_steps", "steps of the inversion")
+        default=None, description=preset_description("invert_steps", "steps of the inversion")
     )
     invert_lr: float = _b("invert_lr", "learning rate of the inversion", 0.02)
     invert_tol: float = _b(
@@ -452,7 +430,7 @@ class TextureFields(Params):
     invert_texture_size: int = _b("invert_texture_size", "side of the texture the inversion fits", 512)
     fill_views: Literal["auto"] | Annotated[int, _b("fill_views")] | None = Field(
         default=None,
-        description=_preset(
+        description=preset_description(
             "fill_views",
             "the most extra views that paint what the job's views missed but some exterior camera "
             "sees (0: none; auto: as many as the job has views), picked greedily after the main pass",
@@ -598,3 +576,24 @@ class ImagesParams(RaisesParamError, ImagesFields):
     def crop(self) -> int:
         """The side of the shared centred square."""
         return min(self.center_crop or self.resolution // 2, self.resolution)
+
+
+def texture_params(
+    fields: TextureFields, model: str = AUTO, quality: str | None = None, **host: Any
+) -> TextureParams:
+    """The engine's parameters of a job's ``fields`` (the API's model, or the engine's own) for
+    ``model``: the preset of their quality (unset: ``quality``, else standard) filled, every check of
+    :class:`TextureParams`, then the backend's rules (:func:`engine.registry.check_backend`; ``auto``:
+    those of every backend it may mean). ``host``: the worker's own settings (``uv_budget_s``).
+    Raises :class:`ParamError` naming the field: what the worker refuses, the API refuses at submit."""
+    data = fields.model_dump(include=set(TextureFields.model_fields))
+    params = TextureParams(**{**data, "quality": fields.quality or quality}, **host)
+    check_backend(model, scheduler=params.scheduler, resolution=params.resolution, capability=TEXTURE)
+    return params
+
+
+def images_params(fields: ImagesFields, model: str = AUTO) -> ImagesParams:
+    """The engine's parameters of an images job's ``fields`` for ``model``, as :func:`texture_params`."""
+    params = ImagesParams(**fields.model_dump(include=set(ImagesFields.model_fields)))
+    check_backend(model, resolution=params.resolution, capability=IMAGES)
+    return params

@@ -1,4 +1,5 @@
-"""Shared fixtures: one GL context per test session, generated meshes, the optional shared meshes."""
+"""Shared fixtures: one GL context per test session, generated meshes, the optional shared meshes; the
+artifacts a texture job writes."""
 
 from __future__ import annotations
 
@@ -34,6 +35,31 @@ def shared_meshes() -> Path:
 def artifacts() -> Path:
     ARTIFACTS.mkdir(exist_ok=True)
     return ARTIFACTS
+
+
+@pytest.fixture(scope="session")
+def glb() -> bytes:
+    """A small textured torus as a GLB upload (bytes: nothing a test does changes it)."""
+    from engine.io.glb import mesh_glb_bytes
+    from engine.io.samples import torus
+
+    mesh = torus(segments=16, rings=8, texture_size=32)
+    return mesh_glb_bytes(mesh, mesh.materials[0].image[..., :3])
+
+
+# the artifacts of engine.params.ARTIFACTS that only some texture jobs write: the references' picture
+# (a job with concept art), a reference that did not fit, and an images job's grid
+SOME_JOBS_ONLY = frozenset({"references.png", "reference_overlap.png", "grid.png"})
+
+
+def texture_artifacts(outputs=None) -> set[str]:
+    """The artifacts a texture job without references writes for ``outputs`` (its formats; None: the
+    default ones), from engine.params: the formats' files and every artifact that comes with each job."""
+    from engine.params import ARTIFACTS, DEFAULT_OUTPUTS, OUTPUT_ARTIFACTS
+
+    formats = DEFAULT_OUTPUTS if outputs is None else tuple(outputs)
+    unasked = {name for fmt, name in OUTPUT_ARTIFACTS.items() if fmt not in formats}
+    return set(ARTIFACTS) - unasked - SOME_JOBS_ONLY
 
 
 def pytest_configure(config):

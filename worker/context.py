@@ -46,51 +46,73 @@ class WorkerContext:
         return self.glctx
 
     def default_quality(self, model: str) -> str:
-        """The preset of jobs that name none (``MESHTEX_DEFAULT_QUALITY``; auto: draft for tiny)."""
-        configured = self.settings.default_quality
-        if configured != "auto":
-            return configured
-        return "draft" if model == "tiny" else "standard"
+        """The preset of jobs that name none (``MESHTEX_DEFAULT_QUALITY``; auto: the model's own, e.g.
+        draft for a model that makes noise)."""
+        from engine.registry import default_quality
+
+        return default_quality(model, self.settings.default_quality)
 
     def resolve_model(self, name: str, *, for_fleet: bool = False) -> str:
-        """The model ``auto`` means: ``MESHTEX_DEFAULT_MODEL``, else sd2-depth where its weights are.
-        ``for_fleet`` (a preparation step, which runs no model): where a live model worker has them."""
-        if name != "auto":
+        """The model ``auto`` means: ``MESHTEX_DEFAULT_MODEL``, else the first of the registry's auto
+        candidates whose weights are here (the last needs none). ``for_fleet`` (a preparation step,
+        which runs no model): or whose weights a live model worker has."""
+        from engine.registry import AUTO, auto_candidates
+
+        if name != AUTO:
             return name
         configured = self.settings.default_model
-        if configured != "auto":
+        if configured != AUTO:
             return configured
-        if self.sd2_available():
-            return "sd2-depth"
-        if for_fleet:
-            workers = self.store.live_workers()
-            if any((w.get("models") or {}).get("sd2-depth") for w in workers if w.get("role") != "prep"):
-                return "sd2-depth"
-        return "tiny"
+        candidates = auto_candidates()
+        workers = self.store.live_workers() if for_fleet else []
+        for spec in candidates[:-1]:
+            if self.has_weights(spec.name) or any(
+                (w.get("models") or {}).get(spec.name) for w in workers if w.get("role") != "prep"
+            ):
+                return spec.name
+        return candidates[-1].name
 
-    def sd2_available(self) -> bool:
-        from engine.backends.sd2 import ModelNotFoundError, find_sd2_depth
+    def has_weights(self, name: str) -> bool:
+        """Whether backend ``name`` can load on this host (its weights found, or it needs none)."""
+        from engine.backends.loading import has_weights
+        from engine.registry import backend_spec
 
-        try:
-            find_sd2_depth(self.settings.model_path)
-            return True
-        except ModelNotFoundError:
-            return False
+        return has_weights(backend_spec(name), self.settings.model_path)
+
+    def models(self) -> dict[str, bool]:
+        """What this worker runs, by backend name, for its heartbeat: a preparation worker none."""
+        from engine.registry import BACKENDS
+
+        if self.role == "prep":
+            return dict.fromkeys(BACKENDS, False)
+        return {name: name in self.backends or self.has_weights(name) for name in BACKENDS}
 
     def backend(self, name: str):
-        """A resident backend (loaded once per worker); the oracle is built per job by the task."""
+        """A resident backend (loaded once per worker)."""
         with self.lock:
             if name not in self.backends:
-                from engine.pipeline.job import load_backend
+                from engine.backends.loading import load_backend
+                from engine.registry import backend_spec
 
-                if name == "tiny":
-                    log.warning(
-                        "using the 'tiny' model: it makes noise, not textures (no SD2-depth weights here)"
-                    )
+                spec = backend_spec(name)
+                if spec.warning:
+                    log.warning("using the %r model: %s", name, spec.warning)
                 self.backends[name] = load_backend(
                     name, device=self.device, model_path=self.settings.model_path
                 )
             return self.backends[name]
+
+    def job_backend(self, name: str, scheduler: str, mesh):
+        """The backend of one texture job: a backend that paints a reference (the oracle) built on the
+        job's own ``mesh``, else the resident one given the job's ``scheduler``. Raises
+        :class:`engine.errors.ParamError` for a scheduler the backend does not run."""
+        from engine.backends.loading import check_scheduler, load_backend, with_scheduler
+        from engine.registry import backend_spec
+
+        check_scheduler(name, scheduler)
+        if backend_spec(name).reference:
+            return load_backend(name, device=self.device, scheduler=scheduler, reference=mesh)
+        return with_scheduler(self.backend(name), scheduler)
 
     def memory_budget(self, device):
         """A fresh budget for one job on ``device`` (``MESHTEX_MEMORY_BUDGET``; auto: the device's
@@ -135,12 +157,12 @@ class WorkerContext:
             torch.cuda.empty_cache()
 
     def images_backend(self, name: str):
-        """The resident backend for Alg. 1 and its warnings: a text-to-image SD 2.x model when there is
-        one (else sd2-depth, warned), the tiny text-to-image model for ``tiny``."""
+        """The resident backend for Alg. 1 and its warnings (the registry's images loader of ``name``:
+        e.g. a text-to-image model where the depth model's family has one)."""
         key = f"images:{name}"
         with self.lock:
             if key not in self.backends:
-                from engine.pipeline.job import load_images_backend
+                from engine.backends.loading import load_images_backend
 
                 self.backends[key] = load_images_backend(
                     name,

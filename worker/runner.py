@@ -14,6 +14,7 @@ import uuid
 
 from rq.serializers import JSONSerializer
 
+from engine.registry import backend_spec
 from service.domain.queue import reap_lost_jobs, rq_queue
 from service.domain.scratch import sweep_leftovers
 from service.domain.settings import Settings
@@ -29,21 +30,16 @@ log = logging.getLogger("meshtex.worker")
 def heartbeat(ctx: WorkerContext, model_loaded: bool, store: JobStore | None = None) -> None:
     """Say this worker is alive (and refresh its current job's heartbeat_at) for worker_ttl_s. A
     preparation-only worker runs no model: it offers none."""
-    prep_only = ctx.role == "prep"
     info = {
         "name": ctx.name,
         "pid": os.getpid(),
         "host": socket.gethostname(),
         "device": ctx.device,
         "gl_renderer": ctx.glctx.renderer if ctx.glctx is not None else None,
-        "model_loaded": model_loaded and not prep_only,
+        "model_loaded": model_loaded and ctx.role != "prep",
         "role": ctx.role,
         "queues": list(ctx.queues),
-        "models": {
-            "sd2-depth": not prep_only and ("sd2-depth" in ctx.backends or ctx.sd2_available()),
-            "tiny": not prep_only,
-            "oracle": not prep_only,
-        },
+        "models": ctx.models(),
         "current_job": ctx.current_job,
         "memory": ctx.memory_room(),
         "jobs_done": ctx.jobs_done,
@@ -127,6 +123,7 @@ def _load_model(ctx: WorkerContext, preload: bool) -> None:
     if preload and ctx.role != "prep":
         ctx.backend(model)
     quality = ctx.default_quality(model)
+    warning = backend_spec(model).warning
     if ctx.role == "prep":
         log.warning("worker %s: preparation only (queue %s), no model", ctx.name, ctx.queues[0])
     else:
@@ -135,9 +132,7 @@ def _load_model(ctx: WorkerContext, preload: bool) -> None:
             ctx.name,
             model,
             quality,
-            " (the tiny model makes noise, not textures: draft keeps a first job to seconds)"
-            if model == "tiny" and quality == "draft"
-            else "",
+            f" ({model}: {warning})" if warning else "",
         )
 
 

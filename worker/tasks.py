@@ -402,10 +402,10 @@ def _references(ctx: WorkerContext, rec: dict, tmp: Path) -> dict[str, bytes]:
 
 
 def _texture(ctx, rec, params, mesh, tmp: Path, report, should_cancel, step: str = "all"):
-    from engine.backends.oracle import OracleBackend
+    from engine.backends.loading import check_scheduler
     from engine.costs import stage_work
     from engine.params import TextureParams
-    from engine.pipeline.job import check_scheduler, run_texture_job, with_scheduler
+    from engine.pipeline.job import run_texture_job
     from engine.pipeline.prepare import prepare, save_prepared
 
     # the model step decides "auto" itself (the preparation's guess from the live workers may be stale;
@@ -436,11 +436,7 @@ def _texture(ctx, rec, params, mesh, tmp: Path, report, should_cancel, step: str
     if step == "gpu" and prepared is None:
         log.warning("job %s: its prepared result is gone or does not fit; preparing here", rec["id"])
     # the oracle's reference is the job's own mesh; a resident model gets the job's own scheduler
-    backend = (
-        OracleBackend(mesh, device=ctx.device)
-        if model == "oracle"
-        else with_scheduler(ctx.backend(model), tp.scheduler)
-    )
+    backend = ctx.job_backend(model, tp.scheduler, mesh)
     result, manifest = run_texture_job(
         mesh,
         tp,
@@ -487,41 +483,29 @@ def _stored_prepared(ctx, rec: dict, key: str, path: Path, tp, mesh):
 
 
 def _images(ctx, rec, params, tmp: Path, report, should_cancel):
-    import json
-
-    from engine.geometry.render import grid
-    from engine.io.export import png_bytes
+    """An images job: the resident backend, the mask from the store (else the centred square), then
+    the engine's images job into ``tmp``."""
     from engine.params import ImagesParams
-    from engine.pipeline.images import center_crop_mask, consistent_images
+    from engine.pipeline.images_job import read_mask, run_images_job
 
     model = ctx.resolve_model(params.pop("model", "auto"))
     ip = ImagesParams(**params)
     backend, warnings = ctx.images_backend(model)
     mp = ip.resolution * ip.resolution / 1e6
     report.plan(model, {"load": 1.0, "diffuse": ip.steps * len(ip.prompts) * mp, "export": 1.0})
+    mask = None
     if rec.get("input_key"):
-        import numpy as np
-        import torch
-        from PIL import Image
-
         mask_path = tmp / "mask.bin"
         ctx.storage.get_file(rec["input_key"], mask_path)
-        with Image.open(mask_path) as im:
-            gray = im.convert("L").resize((ip.resolution, ip.resolution), Image.NEAREST)
-        mask = torch.from_numpy(np.asarray(gray) > 127)
-    else:
-        mask = center_crop_mask(ip.resolution, ip.crop())
-    memory = ctx.memory_budget(backend.device)
-    images = consistent_images(backend, ip, mask, progress=report, should_cancel=should_cancel, memory=memory)
-    report("export", 0, 1)
-    (tmp / "grid.png").write_bytes(png_bytes(grid(images, columns=len(images))))
-    manifest = {
-        "kind": "images",
-        "model": backend.describe(),
-        "params": rec["params"],
-        "warnings": warnings,
-        "memory": memory.report(),
-    }
-    (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2, default=str) + "\n")
-    report("export", 1, 1)
-    return ("grid.png", "manifest.json"), {"images": len(images), "warnings": warnings}
+        mask = read_mask(mask_path, ip.resolution)
+    job = run_images_job(
+        backend,
+        ip,
+        out_dir=tmp,
+        mask=mask,
+        memory_budget=ctx.settings.memory_budget,
+        progress=report,
+        should_cancel=should_cancel,
+        manifest={"params": rec["params"], "warnings": warnings},  # the parameters as submitted
+    )
+    return job.artifacts, {"images": len(job.images), "warnings": job.warnings}

@@ -1,14 +1,12 @@
-"""Diffusion backends: ``sd2-depth`` (the real model, :mod:`engine.backends.sd2`), ``tiny`` (small
-random components, :mod:`engine.backends.tiny`) and the oracle (a test instrument,
-:mod:`engine.backends.oracle`). A backend is chosen from its name by
-:func:`engine.pipeline.job.load_backend`."""
+"""Diffusion backends, one module each, named in :mod:`engine.registry` and loaded by name by
+:func:`engine.backends.loading.load_backend`; the interface is :mod:`engine.backends.base`, the
+schedulers :mod:`engine.backends.schedulers`, the diffusers latent model :mod:`engine.backends.unet`."""
 
 from __future__ import annotations
 
 import os
 
 from engine.backends.base import DiffusionBackend, ViewSet, depth_condition
-from engine.params import MODELS
 
 
 def deterministic_cuda(device: str) -> bool:
@@ -27,7 +25,6 @@ def deterministic_cuda(device: str) -> bool:
 
 
 __all__ = [
-    "MODELS",
     "DiffusionBackend",
     "ViewSet",
     "depth_condition",

@@ -1,13 +1,18 @@
-"""The diffusion backend interface shared by ``sd2-depth``, ``tiny`` and ``oracle``."""
+"""The diffusion backend interface every backend of :mod:`engine.registry` implements, and what its
+loader is given (:class:`LoadRequest`)."""
 
 from __future__ import annotations
 
+import os
 from abc import ABC, abstractmethod
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 import torch.nn.functional as F
+
+from engine.meshdata import Mesh
 
 
 @dataclass(frozen=True)
@@ -22,6 +27,22 @@ class ViewSet:
     latent_resolution: int
     glctx: object
     prompts: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class LoadRequest:
+    """What a backend's loader (:attr:`engine.registry.BackendSpec.loader`) is given: the device, the
+    weights' folders (None: the environment's, then the Hugging Face cache), the scheduler, the seed of
+    random weights, the reference mesh of a backend that paints one (the oracle), and the backend's own
+    ``options`` (the oracle's: scale_factor, color_shift, offset_px, perturb; others take none)."""
+
+    device: str = "cpu"
+    model_path: str | os.PathLike[str] | None = None
+    t2i_model_path: str | os.PathLike[str] | None = None
+    scheduler: str = "ddim"
+    seed: int = 0
+    reference: Mesh | None = None
+    options: Mapping[str, Any] = field(default_factory=dict)
 
 
 class DiffusionBackend(ABC):

@@ -18,7 +18,7 @@ from collections.abc import Sequence
 import torch
 import torch.nn.functional as F
 
-from engine.backends.base import DiffusionBackend, ViewSet
+from engine.backends.base import DiffusionBackend, LoadRequest, ViewSet
 from engine.meshdata import Mesh
 
 BACKGROUND = 0.5
@@ -41,7 +41,7 @@ class OracleBackend(DiffusionBackend):
         looks: dict[str, Mesh] | None = None,
         later_reference: Mesh | None = None,
     ) -> None:
-        from engine.backends.sd2 import sd2_ddim
+        from engine.backends.schedulers import sd2_ddim
 
         if scale_factor not in (1, 2):
             raise ValueError(f"scale_factor must be 1 or 2, got {scale_factor}")
@@ -157,3 +157,19 @@ class OracleBackend(DiffusionBackend):
             f"{self.vae_scale_factor}:{self.color_shift}:{self.offset_px}:{self.seed}:{self.perturb}".encode()
         )
         return h.hexdigest()
+
+
+ORACLE_OPTIONS = ("scale_factor", "color_shift", "offset_px", "perturb")
+
+
+def load(request: LoadRequest) -> OracleBackend:
+    """The registry's loader of ``oracle``: on ``request.reference`` (a job's own mesh, or the reference
+    the command line names as ``oracle:PATH``), with the options of :data:`ORACLE_OPTIONS`."""
+    if request.reference is None:
+        raise ValueError(
+            "model 'oracle' paints a reference mesh: give it one (oracle:PATH on the command line)"
+        )
+    unknown = sorted(set(request.options) - set(ORACLE_OPTIONS))
+    if unknown:
+        raise ValueError(f"the oracle's options are {', '.join(ORACLE_OPTIONS)}, got {unknown}")
+    return OracleBackend(request.reference, seed=request.seed, device=request.device, **request.options)

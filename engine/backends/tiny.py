@@ -1,4 +1,4 @@
-"""``tiny``: Stable Diffusion 2 depth's code path (:class:`engine.backends.sd2.DepthUNetBackend`) with small
+"""``tiny``: Stable Diffusion 2 depth's code path (:class:`engine.backends.unet.DepthUNetBackend`) with small
 random-initialised components built in code, for tests and CPU machines (it makes noise, not textures);
 and :func:`sd2_depth_architecture`, the full-size architecture with random weights, for what needs SD2's
 real shapes and costs without its weights."""
@@ -12,7 +12,9 @@ from pathlib import Path
 
 import torch
 
-from engine.backends.sd2 import DepthUNetBackend, make_scheduler, sd2_ddim
+from engine.backends.base import LoadRequest
+from engine.backends.schedulers import make_scheduler, sd2_ddim
+from engine.backends.unet import DepthUNetBackend
 
 
 def _bytes_to_unicode() -> dict[int, str]:
@@ -269,3 +271,13 @@ def sd2_depth_architecture(
         weights_hash="random",
     )
     return backend, counts
+
+
+def load(request: LoadRequest) -> DepthUNetBackend:
+    """The registry's loader of ``tiny`` (its random weights from ``request.seed``)."""
+    return load_tiny(seed=request.seed, device=request.device, scheduler=request.scheduler)
+
+
+def load_images(request: LoadRequest) -> tuple[DepthUNetBackend, list[str]]:
+    """The registry's images loader of ``tiny``: the tiny text-to-image model, no warnings."""
+    return load_tiny(seed=request.seed, device=request.device, scheduler=request.scheduler, depth=False), []

@@ -564,16 +564,18 @@ def obj_text(mesh, layout: ObjLayout, *, mtllib: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def mtl_text(mesh, layout: ObjLayout, textures: dict[int, str]) -> str:
-    """The MTL: each slot's input block with its other maps and values, ``Kd`` white and ``map_Kd``
-    naming its generated texture (``textures``: {slot: file name}; slots without one keep theirs)."""
+def mtl_text(mesh, layout: ObjLayout, maps: dict[int, dict[str, str]]) -> str:
+    """The MTL: each slot's input block with its other maps and values; a slot in ``maps`` ({slot:
+    {map statement: file name}}) gets ``Kd`` white and its generated files in place of its own
+    statements of those maps (slots without one keep theirs)."""
     out = ["# meshtex"]
     for slot, material in enumerate(mesh.materials):
         block = layout.mtl.get(material.name, [])
         out.append(f"newmtl {material.name}")
-        if slot in textures:
-            out += [ln for ln in block if ln.split()[0].lower() not in ("kd", "map_kd")]
-            out += ["Kd 1 1 1", f"map_Kd {textures[slot]}"]
+        if slot in maps:
+            replaced = {"kd"} | {statement.lower() for statement in maps[slot]}
+            out += [ln for ln in block if ln.split()[0].lower() not in replaced]
+            out += ["Kd 1 1 1"] + [f"{statement} {file}" for statement, file in maps[slot].items()]
         else:
             out += block or ["Kd 1 1 1"]
         out.append("")

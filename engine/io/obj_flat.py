@@ -7,8 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from engine.io.result import slot_of_faces, texture_name
 from engine.meshdata import Mesh
-from engine.params import texture_name
 
 
 def flat_obj(
@@ -38,10 +38,10 @@ def flat_obj(
     return "\n".join(lines) + "\n"
 
 
-def flat_mtl(mesh: Mesh, look: str | None, *, keep: frozenset[int] = frozenset()) -> tuple[str, dict]:
-    """``stem``.mtl's text for one look and the {file name: image} it names: every used slot a
-    ``newmtl`` under its name; a textured slot names the look's texture, a kept slot its own image
-    (or only its colour when it has none)."""
+def flat_mtl(mesh: Mesh, maps: dict[str, str], *, keep: frozenset[int] = frozenset()) -> tuple[str, dict]:
+    """``stem``.mtl's text for one look and the {file name: image} of the kept slots' own images: every
+    used slot a ``newmtl`` under its name; a textured slot names the look's files (``maps``: {map
+    statement: file name}), a kept slot its own image (or only its colour when it has none)."""
     blocks, images = [], {}
     for slot in sorted(set(slot_of_faces(mesh).tolist())):
         material = mesh.materials[slot] if mesh.materials else None
@@ -49,8 +49,7 @@ def flat_mtl(mesh: Mesh, look: str | None, *, keep: frozenset[int] = frozenset()
         block = [f"newmtl {slot_name(mesh, slot)}", "Ka 1 1 1", f"Kd {r:.6g} {g:.6g} {b:.6g}", "Ks 0 0 0"]
         block += ["d 1", "illum 1"]
         if slot not in keep:
-            images[texture_name(look)] = None  # the look's texture: the caller's
-            block.append(f"map_Kd {texture_name(look)}")
+            block += [f"{statement} {file}" for statement, file in maps.items()]
         elif material is not None and material.image is not None:
             own = texture_name(None, material.name)
             images[own] = material.image
@@ -64,13 +63,6 @@ def kept_uv(keep: frozenset[int], source: Mesh | None) -> np.ndarray | None:
     if not keep or source is None or source.uv is None:
         return None
     return np.nan_to_num(source.uv, nan=0.0)
-
-
-def slot_of_faces(mesh: Mesh) -> np.ndarray:
-    """(F,) each face's material slot (0 for a mesh of one)."""
-    if len(mesh.materials) > 1:
-        return np.asarray(mesh.face_material, np.int64)
-    return np.zeros(mesh.num_faces, np.int64)
 
 
 def slot_name(mesh: Mesh, slot: int) -> str:

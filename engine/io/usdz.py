@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from engine.io.channels import BASE_COLOR
+from engine.io.result import ATLAS, JOB_UV, TextureResult, object_name, texture_name
 from engine.scratch import scratch_prefix
 
 
@@ -33,14 +35,16 @@ def _identifier(name: str, used: set[str], fallback: str) -> str:
 
 
 class _Writer:
-    def __init__(self, stage, tmp: Path) -> None:
+    def __init__(self, stage, tmp: Path, result) -> None:
         from pxr import UsdGeom
 
-        self.stage, self.tmp = stage, tmp
+        from engine.io.result import texture_files
+
+        self.stage, self.tmp, self.result = stage, tmp, result
+        self.files = texture_files(result)
         self.images: list[str] = []
-        self.written: dict[int, str] = {}
         self.material_names: set[str] = set()
-        self.look = ""  # the look being written, in its materials' names
+        self.look = 0  # the index of the look being written
         self.deferred: list | None = None  # a job with variants: (prim path, material) to bind in a variant
         UsdGeom.Scope.Define(stage, "/Root/Materials")
 
@@ -50,52 +54,78 @@ class _Writer:
         else:
             self.deferred.append((prim.GetPath(), mat))
 
-    def texture_file(self, texture, material: str | None = None) -> str:
-        """The packaged file of ``texture``, named by :func:`engine.params.texture_name` after the
-        look being written and ``material`` (None: the look's atlas)."""
-        from engine.io.export import texture_png
-        from engine.params import texture_name
+    def texture_file(self, texture, name: str) -> str:
+        """The packaged file ``name`` of ``texture`` (a texture several materials share is packaged
+        once), anchored to the layer (a bare name is a search path)."""
+        from engine.io.png import texture_png
 
-        if id(texture) in self.written:  # a texture several materials share is packaged once
-            return self.written[id(texture)]
-        name = texture_name(self.look or None, material)
-        if name in self.images:  # two materials whose names reduce alike
-            name = name.removesuffix(".png") + f"_{len(self.images)}.png"
-        (self.tmp / name).write_bytes(texture_png(texture))
-        self.images.append(name)
-        self.written[id(texture)] = f"./{name}"  # anchored to the layer (a bare name is a search path)
-        return self.written[id(texture)]
+        if name not in self.images:
+            (self.tmp / name).write_bytes(texture_png(texture))
+            self.images.append(name)
+        return f"./{name}"
+
+    def look_files(self, surface) -> dict[str, str]:
+        """{channel: packaged file} of the look being written on ``surface``."""
+        textures = self.result.looks[self.look].textures[surface]
+        return {ch: self.texture_file(t, self.files[(self.look, surface, ch)]) for ch, t in textures.items()}
 
     def material(
-        self, name: str, *, texture_file: str | None, color=(1.0, 1.0, 1.0), metallic=0.0, rough=1.0
+        self,
+        name: str,
+        *,
+        files: dict[str, str] | None = None,
+        color=(1.0, 1.0, 1.0),
+        metallic=0.0,
+        rough=1.0,
     ):
+        """A ``UsdPreviewSurface`` material: each channel of ``files`` ({channel: file}) a
+        ``UsdUVTexture`` into its input, the other inputs the values given."""
         from pxr import Sdf, UsdShade
 
-        name = f"{name}_{self.look}" if self.look else name
+        from engine.io.channels import channel
+
+        look = self.result.looks[self.look].name if self.result.named_looks else ""
+        name = f"{name}_{look}" if look else name
         path = f"/Root/Materials/{_identifier(name, self.material_names, 'material')}"
         mat = UsdShade.Material.Define(self.stage, path)
         surface = UsdShade.Shader.Define(self.stage, f"{path}/PreviewSurface")
         surface.CreateIdAttr("UsdPreviewSurface")
-        surface.CreateInput("metallic", Sdf.ValueTypeNames.Float).Set(float(metallic))
-        surface.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(float(rough))
+        values = {"metallic": float(metallic), "roughness": float(rough)}
+        files = files or {}
+        for input_name, value in values.items():
+            if not any(channel(c).usd == input_name for c in files):
+                surface.CreateInput(input_name, Sdf.ValueTypeNames.Float).Set(value)
         mat.CreateSurfaceOutput().ConnectToSource(surface.ConnectableAPI(), "surface")
-        diffuse = surface.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f)
-        if texture_file is None:
+        if not any(channel(c).usd == "diffuseColor" for c in files):
+            diffuse = surface.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f)
             diffuse.Set(tuple(float(c) for c in color[:3]))
+        if not files:
             return mat
         reader = UsdShade.Shader.Define(self.stage, f"{path}/stReader")
         reader.CreateIdAttr("UsdPrimvarReader_float2")
         reader.CreateInput("varname", Sdf.ValueTypeNames.String).Set("st")
         reader.CreateOutput("result", Sdf.ValueTypeNames.Float2)
-        tex = UsdShade.Shader.Define(self.stage, f"{path}/baseColor")
-        tex.CreateIdAttr("UsdUVTexture")
-        tex.CreateInput("file", Sdf.ValueTypeNames.Asset).Set(texture_file)
-        tex.CreateInput("sourceColorSpace", Sdf.ValueTypeNames.Token).Set("sRGB")
-        tex.CreateInput("wrapS", Sdf.ValueTypeNames.Token).Set("repeat")
-        tex.CreateInput("wrapT", Sdf.ValueTypeNames.Token).Set("repeat")
-        tex.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(reader.ConnectableAPI(), "result")
-        tex.CreateOutput("rgb", Sdf.ValueTypeNames.Float3)
-        diffuse.ConnectToSource(tex.ConnectableAPI(), "rgb")
+        for name_, file in files.items():
+            ch = channel(name_)
+            words = ch.name.split("_")  # base_color -> baseColor
+            tex = UsdShade.Shader.Define(
+                self.stage, f"{path}/{words[0]}{''.join(w.title() for w in words[1:])}"
+            )
+            tex.CreateIdAttr("UsdUVTexture")
+            tex.CreateInput("file", Sdf.ValueTypeNames.Asset).Set(file)
+            tex.CreateInput("sourceColorSpace", Sdf.ValueTypeNames.Token).Set("sRGB" if ch.srgb else "raw")
+            tex.CreateInput("wrapS", Sdf.ValueTypeNames.Token).Set("repeat")
+            tex.CreateInput("wrapT", Sdf.ValueTypeNames.Token).Set("repeat")
+            tex.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(
+                reader.ConnectableAPI(), "result"
+            )
+            kind, output = (
+                (Sdf.ValueTypeNames.Color3f, "rgb") if ch.components == 3 else (Sdf.ValueTypeNames.Float, "r")
+            )
+            tex.CreateOutput(
+                output, Sdf.ValueTypeNames.Float3 if output == "rgb" else Sdf.ValueTypeNames.Float
+            )
+            surface.CreateInput(ch.usd, kind).ConnectToSource(tex.ConnectableAPI(), output)
         return mat
 
     def mesh(self, path: str, points: np.ndarray, faces: np.ndarray, uv: np.ndarray | None):
@@ -125,8 +155,8 @@ def _bind(prim, mat) -> None:
     UsdShade.MaterialBindingAPI.Apply(prim).Bind(mat)
 
 
-def usdz_bytes(result) -> bytes:
-    """model.usdz of a :class:`engine.pipeline.result.TextureResult`."""
+def usdz_bytes(result: TextureResult) -> bytes:
+    """model.usdz of ``result``."""
     from pxr import Usd, UsdGeom, UsdUtils
 
     with tempfile.TemporaryDirectory(prefix=scratch_prefix("usdz")) as tmp_name:
@@ -136,27 +166,27 @@ def usdz_bytes(result) -> bytes:
         UsdGeom.SetStageMetersPerUnit(stage, 1.0)
         root = UsdGeom.Xform.Define(stage, "/Root")
         stage.SetDefaultPrim(root.GetPrim())
-        writer = _Writer(stage, tmp)
-        write = _scene if result.mesh.scene is not None and result.scene_uv is not None else _single
-        if not result.variants:
+        writer = _Writer(stage, tmp, result)
+        write = _scene if result.kind == "scene" else _single
+        if not result.named_looks:
             write(writer, result)
         else:
             # every look written over the same prims (the geometry once), its bindings kept, then bound
             # inside its variant of the root's variant set "texture"
             bindings = []
-            for look in result.variants:
-                writer.deferred, writer.look = [], look.name
-                write(writer, _look_result(result, look))
+            for j in range(len(result.looks)):
+                writer.deferred, writer.look = [], j
+                write(writer, result)
                 bindings.append(writer.deferred)
-            writer.deferred, writer.look = None, ""
+            writer.deferred, writer.look = None, 0
             vset = root.GetPrim().GetVariantSets().AddVariantSet(VARIANT_SET)
-            for look, bound in zip(result.variants, bindings, strict=True):
+            for look, bound in zip(result.looks, bindings, strict=True):
                 vset.AddVariant(look.name)
                 vset.SetVariantSelection(look.name)
                 with vset.GetVariantEditContext():
                     for path, mat in bound:
                         _bind(stage.GetPrimAtPath(path), mat)
-            vset.SetVariantSelection(result.variants[0].name)
+            vset.SetVariantSelection(result.looks[0].name)
         stage.GetRootLayer().Save()
         out = tmp / "model.usdz"
         if not UsdUtils.CreateNewUsdzPackage(str(tmp / "model.usdc"), str(out)):
@@ -167,31 +197,18 @@ def usdz_bytes(result) -> bytes:
 VARIANT_SET = "texture"
 
 
-def _look_result(result, look):
-    """``result`` with one look's textures in its fields."""
-    import dataclasses
-
-    return dataclasses.replace(
-        result,
-        texture=look.texture,
-        material_textures=look.material_textures,
-        atlas_texture=look.atlas_texture,
-    )
-
-
-def _single(writer: _Writer, result) -> None:
+def _single(writer: _Writer, result: TextureResult) -> None:
     from pxr import UsdGeom, UsdShade, Vt
 
-    textures = result.material_textures if result.source is not None and result.mesh.obj else {}
-    geo = result.source if textures else result.mesh
-    from engine.io.export import object_name
-
+    own_slots = result.kind == "slots"
+    geo = result.source if own_slots else result.mesh
     name = _identifier(object_name(geo), {"Materials"}, "mesh")
     m = writer.mesh(f"/Root/{name}", geo.vertices, geo.faces, geo.uv)
-    if not textures:
+    if not own_slots:
         material = geo.materials[0].name if len(geo.materials) == 1 else object_name(geo)
-        writer.bind(m.GetPrim(), writer.material(material, texture_file=writer.texture_file(result.texture)))
+        writer.bind(m.GetPrim(), writer.material(material, files=writer.look_files(JOB_UV)))
         return
+    textured = result.looks[writer.look].slots()
     used: set[str] = set()
     for slot, material in enumerate(geo.materials):
         faces = np.flatnonzero(geo.face_material == slot).astype(np.int32)
@@ -203,10 +220,8 @@ def _single(writer: _Writer, result) -> None:
         subset.CreateElementTypeAttr(UsdGeom.Tokens.face)
         subset.CreateFamilyNameAttr(UsdShade.Tokens.materialBind)
         subset.CreateIndicesAttr(Vt.IntArray.FromNumpy(faces))
-        file = writer.texture_file(textures[slot], material.name) if slot in textures else None
-        writer.bind(
-            subset.GetPrim(), writer.material(material.name, texture_file=file, color=material.base_color)
-        )
+        files = writer.look_files(slot) if slot in textured else None
+        writer.bind(subset.GetPrim(), writer.material(material.name, files=files, color=material.base_color))
 
 
 def kept_image(result, material: int | None):
@@ -220,7 +235,7 @@ def kept_image(result, material: int | None):
     return source.materials[material].image
 
 
-def _scene(writer: _Writer, result) -> None:
+def _scene(writer: _Writer, result: TextureResult) -> None:
     from pxr import Gf, Sdf, UsdGeom
     from pygltflib import GLTF2
 
@@ -248,25 +263,22 @@ def _scene(writer: _Writer, result) -> None:
                 scene.material_names.get(info.material, "default") if info.material is not None else "default"
             )
             own = kept_image(result, info.material)
+            textures = result.looks[writer.look].textures
             if own is not None:  # a material the selection left as it came in: its own image
-                file = writer.texture_file(own, name)
-            elif p.mode == "keep" and info.material in result.material_textures:
-                file = writer.texture_file(result.material_textures[info.material], name)
-            elif p.mode == "unwrap" and result.atlas_texture is not None:
-                if "atlas" not in materials:
-                    materials["atlas"] = writer.texture_file(result.atlas_texture)
-                file, name = (
-                    materials["atlas"],
-                    name if info.material is not None else "meshtex_atlas",
-                )
+                files = {BASE_COLOR: writer.texture_file(own, texture_name(None, name))}
+            elif p.mode == "keep" and info.material in textures:
+                files = writer.look_files(info.material)
+            elif p.mode == "unwrap" and ATLAS in textures:
+                files = writer.look_files(ATLAS)
+                name = name if info.material is not None else "meshtex_atlas"
             else:
-                file = None
-            materials[key] = writer.material(name, texture_file=file, **factors(info.material))
+                files = None
+            materials[key] = writer.material(name, files=files, **factors(info.material))
         return materials[key]
 
     # one prototype per glTF mesh, a class prim so that only its instances are drawn (under the root
     # when a variant set there must switch its bindings)
-    top = "/Root/Prototypes" if result.variants else "/Prototypes"
+    top = "/Root/Prototypes" if result.named_looks else "/Prototypes"
     stage.CreateClassPrim(top)
     prototypes: dict[int, str] = {}
     proto_names: set[str] = set()

@@ -20,6 +20,9 @@ from engine.geometry.raster import GLContext, rasterize, rasterize_uv
 from engine.geometry.render import as_stored
 from engine.geometry.scene_uv import ATLAS, UNTEXTURED, SceneUV
 from engine.geometry.uv import UVReport
+from engine.io.channels import BASE_COLOR
+from engine.io.result import ATLAS as ATLAS_SURFACE
+from engine.io.result import JOB_UV
 from engine.meshdata import Mesh
 from engine.params import (
     TextureParams,
@@ -35,13 +38,29 @@ MAX_SHARED_OVERLAP = 0.02  # share of texels two materials' own UVs may both cov
 
 @dataclass(frozen=True)
 class LookOutcome:
-    texture: torch.Tensor
+    """One look baked. textures: {surface: {channel: (C, T, T)}} (:class:`engine.io.result.Look`'s);
+    views: (N, 3, H, W); fill_views: (F, 3, H, W) or None; metrics: the look's figures."""
+
+    textures: dict
     views: torch.Tensor
-    material_textures: dict
-    atlas_texture: torch.Tensor | None
     fill_cameras: list[Camera]
     fill_views: torch.Tensor | None
     metrics: dict
+
+    @property
+    def texture(self) -> torch.Tensor:
+        """The base colour on the job's UVs: (3, T, T)."""
+        return self.textures[JOB_UV][BASE_COLOR]
+
+
+def surfaces(texture: torch.Tensor, material_textures: dict, atlas: torch.Tensor | None) -> dict:
+    """{surface: {channel: texture}} of a look's base colour on the job's UVs, its materials' own
+    (a texture several materials share stays one tensor) and a scene's atlas."""
+    out: dict = {JOB_UV: {BASE_COLOR: texture}}
+    out.update({m: {BASE_COLOR: t} for m, t in sorted(material_textures.items())})
+    if atlas is not None:
+        out[ATLAS_SURFACE] = {BASE_COLOR: atlas}
+    return out
 
 
 def bake_look(
@@ -141,10 +160,8 @@ def bake_look(
     }
     report("bake", 1, 1)
     return LookOutcome(
-        texture,
+        surfaces(texture, material_textures, atlas_texture),
         views,
-        material_textures,
-        atlas_texture,
         fill.cameras,
         fill.views.cpu() if fill.views is not None else None,
         metrics,

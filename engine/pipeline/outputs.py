@@ -12,12 +12,9 @@ import torch.nn.functional as F
 
 from engine.geometry.cameras import preview_cameras
 from engine.geometry.raster import GLContext
-from engine.params import (
-    OUTPUT_ARTIFACTS,
-    OUTPUT_FORMATS,
-    variant_texture_name,
-)
-from engine.pipeline.result import TextureResult
+from engine.io.png import atomic_write, png_bytes, texture_png
+from engine.io.result import JOB_UV, TextureResult, texture_files
+from engine.params import OUTPUT_ARTIFACTS, OUTPUT_FORMATS
 
 
 def manifest(result: TextureResult, mesh_name: str, glctx: GLContext, peak_memory: dict) -> dict:
@@ -90,86 +87,51 @@ def mark_fill(images: torch.Tensor, width: int | None = None) -> torch.Tensor:
     return out
 
 
+def format_writers() -> dict:
+    """{output format: writer(result) -> bytes} of the model files (the PNGs are the textures' own)."""
+    from engine.io.glb import glb_bytes
+    from engine.io.obj_zip import obj_zip_bytes
+    from engine.io.usdz import usdz_bytes
+
+    return {"glb": glb_bytes, "zip": obj_zip_bytes, "usdz": usdz_bytes}
+
+
+def texture_artifacts(result: TextureResult) -> dict[str, object]:
+    """{file name: texture} of the ``png`` format: every look's channels on the job's UVs, named as
+    in every other format (``texture.png``; with variants ``texture_<look>.png``)."""
+    files = texture_files(result)
+    return {
+        files[(j, JOB_UV, ch)]: texture
+        for j, look in enumerate(result.looks)
+        for ch, texture in look.textures[JOB_UV].items()
+    }
+
+
 def write_outputs(
     glctx: GLContext, result: TextureResult, out_dir, *, mesh_name: str = "mesh", preview_res: int = 384
 ) -> dict:
-    """Write the formats of ``params.outputs`` (model.glb, model.zip, texture.png, model.usdz), then
-    preview.png, views.png, metrics.json and manifest.json (each written then renamed). Returns the
-    manifest, whose ``artifacts`` lists what was written. For a glTF scene, model.glb is the input
-    document with its materials' base colours replaced; the others hold the flattened atlas result."""
+    """Write the formats of ``params.outputs`` (model.glb, model.zip, the textures' PNGs, model.usdz),
+    then preview.png, views.png, references.png, metrics.json and manifest.json (each written then
+    renamed). Returns the manifest, whose ``artifacts`` lists what was written."""
     import json
     from pathlib import Path
 
     from engine.geometry.render import grid
-    from engine.io.export import (
-        atomic_write,
-        glb_bytes,
-        obj_structure,
-        obj_zip_bytes,
-        png_bytes,
-        scene_glb_bytes,
-        texture_png,
-        variants_glb_bytes,
-    )
-    from engine.io.glb_slots import slots_glb_bytes
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     formats = result.params.outputs
+    writers = format_writers()
     written = []
-    looks = result.variants
-    if "glb" in formats:
-        if result.mesh.scene is not None and result.scene_uv is not None:  # an edit of the input document
-            glb = scene_glb_bytes(
-                result.mesh.scene,
-                result.material_textures,
-                plan=result.scene_uv,
-                atlas=result.atlas_texture,
-                variants=[(v.name, {**v.material_textures, "atlas": v.atlas_texture}) for v in looks] or None,
-            )
-        elif result.mesh.obj is not None and result.source is not None and result.material_textures:
-            # an OBJ's slots as loaded, each its own texture at its own UVs (the zip's and USDZ's scene)
-            chosen = result.chosen_materials
-            keep = frozenset() if chosen is None else frozenset(range(len(result.source.materials))) - chosen
-            glb = slots_glb_bytes(
-                result.source,
-                result.material_textures,
-                keep=keep,
-                looks=[(v.name, v.material_textures) for v in looks] or None,
-            )
-        elif looks:
-            glb = variants_glb_bytes(result.mesh, [(v.name, v.texture) for v in looks])
+    for fmt in (f for f in OUTPUT_FORMATS if f in formats):
+        if fmt == "png":
+            for name, texture in texture_artifacts(result).items():
+                atomic_write(out / name, texture_png(texture))
+                written.append(name)
         else:
-            glb = glb_bytes(result.mesh, result.texture)
-        atomic_write(out / "model.glb", glb)
-    if "zip" in formats:
-        structure = obj_structure(
-            result.mesh,
-            material_textures=result.material_textures,
-            source=result.source,
-            chosen=result.chosen_materials,
-        )
-        per_look = None
-        if looks:
-            own = "textures" in structure  # an OBJ's slots with their own textures
-            per_look = [(v.name, v.texture, v.material_textures if own else None) for v in looks]
-        atomic_write(
-            out / "model.zip", obj_zip_bytes(result.mesh, result.texture, **structure, variants=per_look)
-        )
-    written += [OUTPUT_ARTIFACTS[f] for f in OUTPUT_FORMATS if f in formats and f not in ("png", "usdz")]
-    if "png" in formats and not looks:
-        atomic_write(out / "texture.png", texture_png(result.texture))
-        written.append(OUTPUT_ARTIFACTS["png"])
-    elif "png" in formats:  # a job with variants: each look's texture, named by the look (none twice)
-        for v in looks:
-            atomic_write(out / variant_texture_name(v.name), texture_png(v.texture))
-            written.append(variant_texture_name(v.name))
-    if "usdz" in formats:
-        from engine.io.usdz import usdz_bytes
-
-        atomic_write(out / "model.usdz", usdz_bytes(result))
-        written.append(OUTPUT_ARTIFACTS["usdz"])
+            atomic_write(out / OUTPUT_ARTIFACTS[fmt], writers[fmt](result))
+            written.append(OUTPUT_ARTIFACTS[fmt])
     # the job's views, then its fill views (framed in orange), then four previews
     nv, nf = len(result.cameras), len(result.fill_cameras)
     cams = list(result.cameras) + list(result.fill_cameras) + preview_cameras(4)

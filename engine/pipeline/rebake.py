@@ -19,7 +19,8 @@ from engine.geometry.project import psnr, sample_texture, view_weights
 from engine.geometry.raster import GLContext, rasterize, rasterize_uv
 from engine.geometry.render import grid, material_colors, render_textured, shade
 from engine.geometry.uv import UV_MODES, UVReport, prepare_uv
-from engine.io.export import atomic_write, glb_bytes, png_bytes, texture_png
+from engine.io.glb import mesh_glb_bytes
+from engine.io.png import atomic_write, png_bytes, texture_png
 from engine.meshdata import Mesh
 from engine.pipeline.outputs import jsonable
 
@@ -179,7 +180,7 @@ def write_outputs(glctx: GLContext, result: RebakeResult, out_dir: str | Path, r
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t = time.perf_counter()
-    atomic_write(out / "model.glb", glb_bytes(result.mesh, result.texture))
+    atomic_write(out / "model.glb", mesh_glb_bytes(result.mesh, result.texture))
     atomic_write(out / "texture.png", texture_png(result.texture))
     cams = preview_cameras()
     renders = render_textured(glctx, result.mesh, cams, resolution, texture=result.texture)

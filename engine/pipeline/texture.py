@@ -24,9 +24,11 @@ from engine.geometry.project import view_weights
 from engine.geometry.raster import GBuffers, GLContext, rasterize, rasterize_uv
 from engine.geometry.scene_uv import SceneUV
 from engine.geometry.uv import UVReport
+from engine.io.channels import BASE_COLOR
+from engine.io.result import ATLAS, Look, TextureResult
 from engine.meshdata import Mesh
 from engine.params import JOB_STAGES, LookSpec, TextureParams
-from engine.pipeline.bake import LookOutcome, bake_look
+from engine.pipeline.bake import LookOutcome, bake_look, surfaces
 from engine.pipeline.diffusion import CancelCheck, Progress, cancel_checked, multiview_diffusion
 from engine.pipeline.fill import FillOutcome, fill_look, fill_looks
 from engine.pipeline.inversion import Inverted, invert_look
@@ -42,7 +44,7 @@ from engine.pipeline.references import (
     reference_known,
     with_references,
 )
-from engine.pipeline.result import JobGeometry, Look, TextureResult, look_figures
+from engine.pipeline.result import JobGeometry, look_figures
 from engine.pipeline.selection import MaterialSelection, kept_pixels
 
 STAGES = JOB_STAGES[1:-1]  # the stages texture_mesh reports; the job adds load and export
@@ -220,15 +222,15 @@ def invert_fill_bake(
                 return baked
             texture, share = overlay_references(baked.texture, aligned, geometry, looks[j].name)
             figures = {"texels_from_references": round(float(share.mean()), 4)}
-            materials, atlas = baked.material_textures, baked.atlas_texture
+            materials = {k: v[BASE_COLOR] for k, v in baked.textures.items() if isinstance(k, int)}
+            atlas = baked.textures.get(ATLAS, {}).get(BASE_COLOR)
             if scene_uv is not None:  # a scene's (or a multi-material OBJ's) textures in their own UVs
                 materials, atlas = overlay_scene_references(
                     glctx, mesh, scene_uv, materials, atlas, aligned, geometry, looks[j].name
                 )
             return replace(
-                baked, texture=texture, material_textures=materials, atlas_texture=atlas,
-                metrics={**baked.metrics, **figures},
-            )  # fmt: skip
+                baked, textures=surfaces(texture, materials, atlas), metrics={**baked.metrics, **figures}
+            )
 
     if not coupled:
         return [fill_and_bake(j, invert(j), None) for j in range(nl)]
@@ -311,11 +313,10 @@ def assemble_result(
     timings: dict[str, float],
     memory: MemoryBudget,
 ) -> TextureResult:
-    """The :class:`TextureResult` of the looks' outcomes: the first look in its fields, every look in
-    ``variants`` for a job with variants, the job's memory report in the metrics."""
+    """The :class:`TextureResult` of the looks' outcomes, the job's memory report in the metrics
+    (and every look's figures, for a job with variants)."""
     first = done[0]
     metrics = {**first.metrics, "memory": memory.report()}  # the job's peak, every look's work in it
-    variants = []
     if params.variants:
         metrics = {
             **metrics,
@@ -325,36 +326,22 @@ def assemble_result(
                 for look, d in zip(looks, done, strict=True)
             ],
         }
-        variants = [
-            Look(
-                look.name,
-                look.prompt,
-                look.seed,
-                d.texture,
-                d.views,
-                d.material_textures,
-                d.atlas_texture,
-                d.fill_views,
-            )
-            for look, d in zip(looks, done, strict=True)
-        ]
     return TextureResult(
         geometry.target,
-        first.texture,
-        first.views,
-        geometry.cameras,
-        metrics,
-        timings,
-        uv_report,
-        geometry.latent_size,
-        params,
-        backend.describe(),
-        first.material_textures,
-        first.atlas_texture,
-        scene_uv,
-        mesh,
-        first.fill_cameras,
-        first.fill_views,
-        variants,
-        geometry.selection.chosen,
+        [
+            Look(look.name, look.prompt, look.seed, d.textures, d.views, d.fill_views)
+            for look, d in zip(looks, done, strict=True)
+        ],
+        named_looks=bool(params.variants),
+        source=mesh,
+        scene_uv=scene_uv,
+        chosen_materials=geometry.selection.chosen,
+        cameras=geometry.cameras,
+        fill_cameras=first.fill_cameras,
+        metrics=metrics,
+        timings=timings,
+        uv_report=uv_report,
+        latent_texture_size=geometry.latent_size,
+        params=params,
+        backend=backend.describe(),
     )

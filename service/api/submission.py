@@ -15,6 +15,7 @@ from starlette.concurrency import run_in_threadpool
 from engine.costs import check_memory_fits
 from engine.errors import MaterialSelectionError, OverMemoryBudget
 from engine.params import plain_message
+from engine.registry import default_quality
 from service.api.admission import quota_exceeded, too_many_active
 from service.api.problems import (
     ProblemError,
@@ -362,9 +363,9 @@ def check_memory(store, settings: Settings, params: TextureJobParams, choices: l
     """422 ``over_memory_budget`` when what the job needs whatever its chunks (its latent texture, its
     bake's solve and its textures: :func:`engine.costs.memory_floor`) fits no live worker's memory
     budget (:func:`service.domain.submit.memory_room`). Nothing is queued that would fail there."""
-    model, engine = engine_params(params)
+    model, engine = engine_params(params, default_quality(params.model, settings.default_quality))
     room = memory_room(store, settings.memory_budget, model)
-    if engine is None or room is None:
+    if room is None:
         return
     try:
         check_memory_fits(engine, len(choices) if choices else 1, room)

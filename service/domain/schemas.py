@@ -5,33 +5,68 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Literal
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, model_validator
 
+from engine.errors import ParamError
 from engine.params import ARTIFACT_NAME as ARTIFACT_NAME  # re-exported: the API serves these names
 from engine.params import ARTIFACTS as ARTIFACTS
-from engine.params import MODELS, ImagesFields, TextureFields
+from engine.params import (
+    MODELS,
+    QUALITIES,
+    ImagesFields,
+    TextureFields,
+    as_validation_error,
+    images_params,
+    texture_params,
+)
 from engine.params import artifact_media_type as artifact_media_type
+from engine.registry import AUTO, IMAGES, auto_candidates, names
 
 STATUSES = ("queued", "running", "succeeded", "failed", "canceled")
 Status = Literal["queued", "running", "succeeded", "failed", "canceled"]
 EVENTS = ("status", "stage", "progress", "log", "terminal")
 
 
-ModelName = Literal[("auto", *MODELS)]  # type: ignore[valid-type]  # one home: engine.params.MODELS
-ImagesModelName = Literal[("auto", *(m for m in MODELS if m != "oracle"))]  # type: ignore[valid-type]
+ModelName = Literal[(AUTO, *MODELS)]  # type: ignore[valid-type]  # one home: engine.registry
+ImagesModelName = Literal[(AUTO, *names(IMAGES))]  # type: ignore[valid-type]
+AUTO_TEXT = "auto: the server's MESHTEX_DEFAULT_MODEL, else the first that its workers run of " + ", ".join(
+    s.name for s in auto_candidates()
+)
 
 
 class TextureJobParams(TextureFields):
-    """The engine's texturing parameters (declared once, in engine.params) and the model to run."""
+    """The engine's texturing parameters (declared once, in engine.params) and the model to run, checked
+    as the engine checks them, presets filled and the backend's rules kept, before a job is queued."""
 
-    model: ModelName = Field(default="auto", description="the backend; auto: sd2-depth where it is loaded")
+    model: ModelName = Field(default=AUTO, description=f"the backend (GET /v1/models); {AUTO_TEXT}")
+
+    @model_validator(mode="after")
+    def _engine_accepts(self) -> TextureJobParams:
+        """What the worker would refuse (engine.params.texture_params), under each preset it may pick."""
+        for quality in (self.quality,) if self.quality else QUALITIES:
+            try:
+                texture_params(self, self.model, quality)
+            except ParamError as exc:
+                raise as_validation_error(exc, type(self).__name__) from None
+        return self
 
 
 class ImagesJobParams(ImagesFields):
     """Consistent 2D diffusion (Alg. 1): N prompts, a centred shared square (half the resolution when
-    ``center_crop`` is unset) or an uploaded mask."""
+    ``center_crop`` is unset) or an uploaded mask; checked as the engine checks them."""
 
-    model: ImagesModelName = Field(default="auto", description="the backend (the oracle needs a mesh)")
+    model: ImagesModelName = Field(
+        default=AUTO, description=f"the backend, one with the images capability; {AUTO_TEXT}"
+    )
+
+    @model_validator(mode="after")
+    def _engine_accepts(self) -> ImagesJobParams:
+        """What the worker would refuse (engine.params.images_params)."""
+        try:
+            images_params(self, self.model)
+        except ParamError as exc:
+            raise as_validation_error(exc, type(self).__name__) from None
+        return self
 
 
 class Progress(BaseModel):
@@ -129,6 +164,9 @@ class ModelInfo(BaseModel):
     available: bool
     detail: str = ""
     description: str = Field("", description="what the backend is, and what it is for")
+    capabilities: list[str] = Field(
+        [], description="the jobs it runs: texture (a mesh, Alg. 3), images (Alg. 1, no mesh)"
+    )
 
 
 class ModelList(BaseModel):

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from engine.costs import texture_size_advice
-from engine.params import TextureParams
+from engine.params import TextureParams, texture_params
 from service.domain.queue import enqueue_or_fail
 from service.domain.schemas import ImagesJobParams, TextureJobParams
 from service.domain.store import JobStore, now
@@ -188,15 +188,11 @@ def _create(
     return store.get(job_id) or rec
 
 
-def engine_params(params) -> tuple[str, TextureParams | None]:
-    """(the model named, the engine's parameters) of a texture job's params; None where the engine
-    would refuse them (the worker then fails the job with its own code)."""
-    fields = params.model_dump()
-    model = fields.pop("model", "auto")
-    try:
-        return model, TextureParams(**fields)
-    except ValueError:
-        return model, None
+def engine_params(params: TextureJobParams, quality: str = "standard") -> tuple[str, TextureParams]:
+    """(the model named, the engine's parameters) of a texture job's params: their quality's preset
+    filled (unset: ``quality``). The API's model refused at submit what the engine would refuse, so
+    this never fails (:func:`engine.params.texture_params`)."""
+    return params.model, texture_params(params, params.model, quality)
 
 
 def job_warnings(store: JobStore, submission: Submission) -> list[dict]:
@@ -205,8 +201,6 @@ def job_warnings(store: JobStore, submission: Submission) -> list[dict]:
     if submission.kind != "texture":
         return []
     model, params = engine_params(submission.params)
-    if params is None:
-        return []
     advice = texture_size_advice(params, store.stage_rates(model) if model != "auto" else None)
     return [advice] if advice else []
 

@@ -18,6 +18,8 @@ from pathlib import Path
 
 import httpx
 
+from engine.registry import quick_model
+
 ROOT = Path(__file__).resolve().parents[2]
 PORT_BASE = 20_000  # below Linux's ephemeral range (32768-60999): bind(0) never hands these out
 PORT_BLOCK = 500
@@ -113,7 +115,7 @@ def proc_state(pid: int) -> str:
 
 
 class Proc:
-    """``python -m service.cli.main ARGS`` with its output in ``log``."""
+    """``python -m cli.main ARGS`` with its output in ``log``."""
 
     def __init__(self, args: list[str], env: dict, log: Path, cwd: Path = ROOT) -> None:
         self.args, self.env, self.log, self.cwd = args, env, log, cwd
@@ -122,7 +124,7 @@ class Proc:
     def start(self) -> Proc:
         with open(self.log, "ab") as fh:  # the child keeps its own descriptor
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "service.cli.main", *self.args],
+                [sys.executable, "-m", "cli.main", *self.args],
                 env=self.env,
                 cwd=self.cwd,
                 stdout=fh,
@@ -210,7 +212,7 @@ def service_env(redis_url: str | None, storage_url: str, **extra: str) -> dict[s
         **os.environ,
         "PYTHONPATH": str(ROOT),
         "MESHTEX_STORAGE_URL": storage_url,
-        "MESHTEX_DEFAULT_MODEL": "tiny",
+        "MESHTEX_DEFAULT_MODEL": quick_model(),
         "MESHTEX_DEVICE": "cpu",
         **extra,
     }

@@ -29,6 +29,7 @@ from pathlib import Path
 
 import httpx
 
+from engine.registry import IMAGES, quick_model
 from service.testing.harness import Hold, free_port
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -39,7 +40,7 @@ EXPECTED = {
 }
 TEXTURE_PARAMS = {
     "prompt": "a painted torus",
-    "model": "tiny",
+    "model": quick_model(),
     "quality": "draft",
     "steps": 2,
     "views": 2,
@@ -51,7 +52,7 @@ TEXTURE_PARAMS = {
     "latent_texture_size": 64,
     "outputs": ["glb", "png"],
 }
-IMAGES_PARAMS = {"prompts": ["a", "b"], "model": "tiny", "steps": 2, "resolution": 64}
+IMAGES_PARAMS = {"prompts": ["a", "b"], "model": quick_model(IMAGES), "steps": 2, "resolution": 64}
 
 
 @dataclass(frozen=True)
@@ -151,7 +152,7 @@ def _worker_env(tmp: Path, rport: int, jobs: int, prep_workers: int, hold: Hold)
         "MESHTEX_WORKER_TTL_S": "3",
         "MESHTEX_REAP_STALE_S": "3",  # a killed worker's job is requeued soon
         "MESHTEX_MAX_ATTEMPTS": "10",
-        "MESHTEX_DEFAULT_MODEL": "tiny",
+        "MESHTEX_DEFAULT_MODEL": quick_model(),
         "MESHTEX_DEVICE": "cpu",
         # workers share two cores here: one thread each, so that four do not thrash
         "OMP_NUM_THREADS": "1",
@@ -175,7 +176,7 @@ def _spawn(procs: list[subprocess.Popen], env: dict[str, str], log_path: Path, *
     """Start ``meshtex CMD...`` with ``env``, its output appended to ``log_path``; it joins ``procs``."""
     with open(log_path, "ab") as fh:
         p = subprocess.Popen(
-            [sys.executable, "-m", "service.cli.main", *cmd],
+            [sys.executable, "-m", "cli.main", *cmd],
             env=env,
             cwd=ROOT,
             stdout=fh,

@@ -9,12 +9,13 @@ from dataclasses import dataclass
 
 from fastapi.testclient import TestClient
 
+from engine.registry import quick_model
 from service.domain.settings import Settings, hash_key
 from service.testing.harness import Hold
 
 KEYS = {"alice": "alice-key-123", "bob": "bob-key-456", "root": "root-key-789"}
 FAST = {
-    "model": "tiny",
+    "model": quick_model(),
     "steps": 3,
     "resolution": 128,
     "texture_size": 512,
@@ -74,8 +75,8 @@ class Stack:
 
 
 def make_stack(tmp_path, **overrides) -> Stack:
+    from cli.serve import embedded_clients
     from service.api.app import create_app
-    from service.cli.serve import embedded_clients
 
     values = {
         "storage_url": f"file://{tmp_path / 'data'}",

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from engine.io.export import glb_bytes
+from engine.io.glb import mesh_glb_bytes
 from engine.io.samples import torus
 from service.domain.settings import hash_key
 from service.testing.harness import service_env, start_api
@@ -93,7 +93,7 @@ def page(browser, server, artifacts):
 def mesh_file(tmp_path_factory) -> Path:
     mesh = torus(segments=16, rings=8, texture_size=32)
     path = tmp_path_factory.mktemp("m") / "donut.glb"
-    path.write_bytes(glb_bytes(mesh, mesh.materials[0].image[..., :3]))
+    path.write_bytes(mesh_glb_bytes(mesh, mesh.materials[0].image[..., :3]))
     return path
 
 
@@ -338,7 +338,7 @@ def test_concept_art_for_a_view_goes_with_the_job_and_comes_back_beside_the_resu
 
     shape = cup(segments=24)
     mesh = tmp_path / "cup.glb"
-    mesh.write_bytes(glb_bytes(shape, shape.materials[0].image[..., :3]))
+    mesh.write_bytes(mesh_glb_bytes(shape, shape.materials[0].image[..., :3]))
     (tmp_path / "front.png").write_bytes(render(glctx, shape, (0, 0)))
     fill_fast(page, mesh, "a glazed cup")
     page.set_input_files("#reference-inputs input[data-view=front]", str(tmp_path / "front.png"))

@@ -15,18 +15,29 @@ NODE_MODULES = ROOT / "tools" / "node" / "node_modules"
 SCRIPT = Path(__file__).resolve().parents[1] / "tools" / "validate_gltf.js"
 
 
-def validate_glb(path: Path) -> dict:
-    """The validator's issues object; fails the test when the GLB has errors."""
+def validate_glb(path: Path, *, input: Path | None = None) -> dict:
+    """The validator's issues object; fails the test when the GLB has an error, a warning or an
+    object nothing uses (``UNUSED_OBJECT``): of those, only the warnings the ``input`` it was made
+    from has itself (e.g. a normal map without tangents) are let through."""
     node = shutil.which("node")
     if node is None or not (NODE_MODULES / "gltf-validator").is_dir():
         if os.environ.get("CI"):
             pytest.fail("the glTF validator is missing: scripts/bootstrap.sh --dev installs it")
         pytest.skip("node or gltf-validator not installed (scripts/bootstrap.sh --dev installs them)")
     env = {**os.environ, "NODE_PATH": str(NODE_MODULES)}
+    issues = _issues(node, path, env)
+    assert issues["numErrors"] == 0, issues["messages"]
+    inherited = {m["code"] for m in _issues(node, input, env)["messages"]} if input is not None else set()
+    warnings = [m for m in issues["messages"] if m["severity"] == 1 and m["code"] not in inherited]
+    assert warnings == [], warnings
+    unused = [m for m in issues["messages"] if m["code"] == "UNUSED_OBJECT"]
+    assert unused == [], unused
+    return issues
+
+
+def _issues(node: str, path: Path, env: dict) -> dict:
     proc = subprocess.run(
         [node, str(SCRIPT), str(path)], capture_output=True, text=True, env=env, timeout=120
     )
     assert proc.returncode in (0, 1), proc.stderr
-    issues = json.loads(proc.stdout)
-    assert issues["numErrors"] == 0, issues["messages"]
-    return issues
+    return json.loads(proc.stdout)

@@ -93,3 +93,20 @@ def write_two_slot_obj(folder: Path) -> Path:
     _ramp_png((200, 30, 30), folder / "paint.png")
     _ramp_png((128, 128, 255), folder / "normal.png")
     return folder / "parts.obj"
+
+
+def glb_with(doc_update: dict, mesh: Mesh) -> bytes:
+    """A GLB of ``mesh`` whose JSON chunk gets ``doc_update`` merged in (re-padded, lengths fixed)."""
+    import json
+    import struct
+
+    from engine.io.glb import mesh_glb_bytes
+
+    data = mesh_glb_bytes(mesh, mesh.materials[0].image[..., :3])
+    json_len = struct.unpack("<I", data[12:16])[0]
+    doc = {**json.loads(data[20 : 20 + json_len]), **doc_update}
+    body = json.dumps(doc).encode()
+    body += b" " * (-len(body) % 4)
+    rest = data[20 + json_len :]
+    head = struct.pack("<4sII", b"glTF", 2, 12 + 8 + len(body) + len(rest))
+    return head + struct.pack("<II", len(body), 0x4E4F534A) + body + rest

@@ -11,20 +11,12 @@ import torch
 from engine.backends.oracle import OracleBackend
 from engine.backends.tiny import load_tiny
 from engine.chunks import Chunker, HostProbe, MemoryBudget, MemoryProbe, slices
-from engine.io.samples import torus
 from engine.params import TextureParams, parse_memory
 from engine.pipeline.texture import texture_mesh
+from tests.engine.conftest import fast
 
-FAST = {
-    "steps": 3,
-    "resolution": 64,
-    "texture_size": 512,
-    "views": 4,
-    "invert_steps": 6,
-    "invert_texture_size": 64,
-    "latent_texture_size": 32,
-    "fill_views": 0,  # the fill has its own tests (test_fill.py)
-}
+# small views and latents, and enough inversion steps to compare a chunked inversion with a whole one
+FAST = fast(resolution=64, invert_steps=6, invert_texture_size=64, latent_texture_size=32)
 
 
 class Spy:
@@ -52,21 +44,16 @@ class Spy:
         backend.decode, backend.predict_noise = spy_decode, spy_predict
 
 
-@pytest.fixture(scope="module")
-def donut():
-    return torus(segments=24, rings=12, texture_size=64)
-
-
 def _run(glctx, backend, mesh, memory=None, **extra):
     params = TextureParams(prompt="a donut", **{**FAST, **extra})
     return texture_mesh(mesh, params, backend=backend, glctx=glctx, memory=memory)
 
 
-def test_one_view_at_a_time_gives_the_all_views_result_with_tiny(glctx, donut):
+def test_one_view_at_a_time_gives_the_all_views_result_with_tiny(glctx, small_donut):
     whole, one = load_tiny(seed=0), load_tiny(seed=0)
     spy_whole, spy_one = Spy(whole), Spy(one)
-    a = _run(glctx, whole, donut, view_chunk=4)
-    b = _run(glctx, one, donut, view_chunk=1)
+    a = _run(glctx, whole, small_donut, view_chunk=4)
+    b = _run(glctx, one, small_donut, view_chunk=1)
     assert max(spy_whole.decode_sizes) == 4 and max(spy_whole.unet_sizes) == 4
     assert max(spy_one.decode_sizes) == 1 and max(spy_one.unet_sizes) == 1
     assert a.metrics["inversion"]["steps_run"] == b.metrics["inversion"]["steps_run"] == 6
@@ -80,7 +67,7 @@ def test_one_view_at_a_time_gives_the_all_views_result_with_tiny(glctx, donut):
         assert float(diff.mean()) < 1e-4 and float(diff.max()) < 2e-2
 
 
-def _inversion_inputs(glctx, donut):
+def _inversion_inputs(glctx, small_donut):
     """tiny, the texels of 4 views at 64², random latents and their decodes."""
     from engine.geometry.cameras import make_cameras
     from engine.geometry.project import view_weights
@@ -89,18 +76,20 @@ def _inversion_inputs(glctx, donut):
     from engine.pipeline.inversion import ViewTexels
 
     tiny = load_tiny(seed=0)
-    buf = rasterize(glctx, donut.normalized_vertices(), donut.faces, make_cameras(4), 64, uv=donut.uv)
+    buf = rasterize(
+        glctx, small_donut.normalized_vertices(), small_donut.faces, make_cameras(4), 64, uv=small_donut.uv
+    )
     texels = ViewTexels(buf.uv, view_weights(buf.normal, buf.mask, buf.view_dirs), 64, torch.device("cpu"))
     latents = torch.randn(4, 4, 8, 8, generator=torch.Generator().manual_seed(0))
     return tiny, texels, latents, decode_views(tiny, latents, Chunker(4, 4, torch.device("cpu")))
 
 
-def test_one_pass_gradient_in_chunks_equals_the_whole_batch(glctx, donut):
+def test_one_pass_gradient_in_chunks_equals_the_whole_batch(glctx, small_donut):
     """The inversion's gradient is a sum over views: chunking changes only the float rounding."""
     from engine.pipeline.diffusion import decode_views
     from engine.pipeline.inversion import inversion_pass
 
-    tiny, texels, latents, initial = _inversion_inputs(glctx, donut)
+    tiny, texels, latents, initial = _inversion_inputs(glctx, small_donut)
     cpu = torch.device("cpu")
     average = texels.sums(initial, slice(0, 4))[0].sum(0) / texels.total.clamp_min(1e-8)[:, None]
     grads, losses = {}, {}
@@ -121,14 +110,14 @@ def test_one_pass_gradient_in_chunks_equals_the_whole_batch(glctx, donut):
 
 
 @pytest.mark.slow  # about 7 s or more alone: the full tier
-def test_inversion_in_chunks_of_one_view_follows_all_views_at_once(glctx, donut):
+def test_inversion_in_chunks_of_one_view_follows_all_views_at_once(glctx, small_donut):
     """20 Adam steps chunked and not. Adam's first steps are sign-like where a residual is near 0, so
     float32 rounding (~1e-7 relative) can flip single entries by a step of ``lr``: the latents agree
     far closer than lr on average and within a few steps at the worst entry. (In fp16 on CUDA the
     same holds with fp16's rounding; the exact check is one pass's gradient, above.)"""
     from engine.pipeline.inversion import gan_inversion
 
-    tiny, texels, latents, initial = _inversion_inputs(glctx, donut)
+    tiny, texels, latents, initial = _inversion_inputs(glctx, small_donut)
     out = {}
     for chunk in (4, 2, 1):
         params = TextureParams(prompt="x", **{**FAST, "invert_steps": 20}, view_chunk=chunk)
@@ -189,14 +178,14 @@ def costed(backend, probe: FakeCudaProbe) -> Spy:
     return spy
 
 
-def test_auto_chunks_follow_the_budget_from_each_stages_measured_cost(glctx, donut):
+def test_auto_chunks_follow_the_budget_from_each_stages_measured_cost(glctx, small_donut):
     """A 6-view job whose budget leaves 1 GiB above the resident model: 0.9 GiB of room holds 9 UNet
     views, 18 decodes, 2 plain decode-and-backward views, or 4 checkpointed ones."""
     probe = FakeCudaProbe(resident=3 * 2**30)
     budget = MemoryBudget(probe.live + 2**30, probe)
     backend = load_tiny(seed=0)
     spy = costed(backend, probe)
-    result = _run(glctx, backend, donut, views=6, memory=budget)
+    result = _run(glctx, backend, small_donut, views=6, memory=budget)
     stages = result.metrics["memory"]["stages"]
     assert stages["unet"]["per_view_bytes"] == COSTS["unet"] and stages["unet"]["chunk"] == 6
     assert stages["decode"]["per_view_bytes"] == COSTS["decode"] and stages["decode"]["chunk"] == 6
@@ -214,11 +203,11 @@ def test_auto_chunks_follow_the_budget_from_each_stages_measured_cost(glctx, don
     assert report["peak_bytes"] <= budget.limit and report["within_budget"]
 
 
-def test_a_tighter_budget_gives_smaller_chunks_and_the_same_texture(glctx, donut):
+def test_a_tighter_budget_gives_smaller_chunks_and_the_same_texture(glctx, small_donut):
     probe = FakeCudaProbe(resident=3 * 2**30)
     roomy = load_tiny(seed=0)
     costed(roomy, probe)
-    wide = _run(glctx, roomy, donut, memory=MemoryBudget(probe.live + 8 * 2**30, probe))
+    wide = _run(glctx, roomy, small_donut, memory=MemoryBudget(probe.live + 8 * 2**30, probe))
     assert wide.metrics["memory"]["stages"]["invert"]["chunk"] == 4
     assert not wide.metrics["memory"]["stages"]["invert"]["checkpointing"]
 
@@ -227,7 +216,7 @@ def test_a_tighter_budget_gives_smaller_chunks_and_the_same_texture(glctx, donut
     spy = costed(tight, probe)
     # 0.9 x 300 MiB of room: 2 UNet views, 5 decodes, no plain decode-and-backward view (so 1, the
     # least) and 1 checkpointed one: checkpointing fits no more, so it is not kept
-    narrow = _run(glctx, tight, donut, memory=MemoryBudget(probe.live + 300 * MiB, probe))
+    narrow = _run(glctx, tight, small_donut, memory=MemoryBudget(probe.live + 300 * MiB, probe))
     stages = narrow.metrics["memory"]["stages"]
     assert stages["unet"]["chunk"] == 2 and max(spy.unet_sizes) == 2
     assert stages["decode"]["chunk"] == 4  # 5 fit; there are 4 views
@@ -263,14 +252,16 @@ def test_the_host_probe_sees_an_allocation_after_a_reset():
 
 
 @pytest.mark.slow  # >= 10 s: the full tier
-def test_a_real_cpu_budget_chunks_a_job_and_holds_its_peak(glctx, donut):
+def test_a_real_cpu_budget_chunks_a_job_and_holds_its_peak(glctx, small_donut):
     """The host probe on whole tiny jobs at 256²: after a warm-up, one with room to spare measures one
     view's decode-and-backward cost; a budget of the resident process plus 2.6 such views then makes the
     inversion run 2 views a chunk, and the process stays under the budget."""
     backend = load_tiny(seed=0)
     params = TextureParams(prompt="a donut", **{**FAST, "resolution": 256, "steps": 2, "invert_steps": 2})
-    texture_mesh(donut, params, backend=backend, glctx=glctx)  # warm: first-call kernels and caches
-    roomy = texture_mesh(donut, params, backend=backend, glctx=glctx, memory=MemoryBudget(2**40, HostProbe()))
+    texture_mesh(small_donut, params, backend=backend, glctx=glctx)  # warm: first-call kernels and caches
+    roomy = texture_mesh(
+        small_donut, params, backend=backend, glctx=glctx, memory=MemoryBudget(2**40, HostProbe())
+    )
     per_view = roomy.metrics["memory"]["stages"]["invert"]["per_view_bytes"]
     assert per_view > 16 * MiB  # a 256² decode-and-backward of tiny is over a hundred MiB
     assert roomy.metrics["memory"]["stages"]["invert"]["chunk"] == 4
@@ -278,19 +269,19 @@ def test_a_real_cpu_budget_chunks_a_job_and_holds_its_peak(glctx, donut):
     probe.reset_peak()
     limit = probe.current() + int(2.6 * per_view)
     result = texture_mesh(
-        donut, params, backend=backend, glctx=glctx, memory=MemoryBudget(limit, HostProbe())
+        small_donut, params, backend=backend, glctx=glctx, memory=MemoryBudget(limit, HostProbe())
     )
     report = result.metrics["memory"]
     assert 1 <= report["stages"]["invert"]["chunk"] < 4
     assert report["peak_bytes"] <= limit, report
 
 
-def test_chunks_keep_each_views_identity_with_the_oracle(glctx, donut):
+def test_chunks_keep_each_views_identity_with_the_oracle(glctx, small_donut):
     """The oracle's decoder shifts each view's colours its own way: a chunk must know its views."""
     runs = {}
     for chunk in (4, 3, 1):
-        backend = OracleBackend(donut, color_shift=0.08, perturb="decoder")
-        runs[chunk] = _run(glctx, backend, donut, view_chunk=chunk)
+        backend = OracleBackend(small_donut, color_shift=0.08, perturb="decoder")
+        runs[chunk] = _run(glctx, backend, small_donut, view_chunk=chunk)
     for chunk in (3, 1):
         torch.testing.assert_close(runs[chunk].views, runs[4].views, atol=1e-5, rtol=0)
         assert runs[chunk].metrics["cross_view_spread_before_inversion"] == pytest.approx(
@@ -301,18 +292,18 @@ def test_chunks_keep_each_views_identity_with_the_oracle(glctx, donut):
     assert m["cross_view_spread"] < m["cross_view_spread_before_inversion"]
 
 
-def test_fresh_and_previous_iteration_averages_both_reduce_the_spread(glctx, donut):
+def test_fresh_and_previous_iteration_averages_both_reduce_the_spread(glctx, small_donut):
     from engine.pipeline.diffusion import decode_views
     from engine.pipeline.inversion import ViewTexels, gan_inversion
 
-    backend = OracleBackend(donut, color_shift=0.08, perturb="decoder")
-    result = _run(glctx, backend, donut, invert=False)
+    backend = OracleBackend(small_donut, color_shift=0.08, perturb="decoder")
+    result = _run(glctx, backend, small_donut, invert=False)
     from engine.geometry.cameras import make_cameras
     from engine.geometry.project import view_weights
     from engine.geometry.raster import rasterize
 
     cams = make_cameras(4)
-    buf = rasterize(glctx, donut.normalized_vertices(), donut.faces, cams, 64, uv=donut.uv)
+    buf = rasterize(glctx, small_donut.normalized_vertices(), small_donut.faces, cams, 64, uv=small_donut.uv)
     w = view_weights(buf.normal, buf.mask, buf.view_dirs)
     texels = ViewTexels(buf.uv, w, 64, torch.device("cpu"))
     latents = backend.encode(result.views)
@@ -372,10 +363,10 @@ def test_memory_sizes_parse_with_units_and_refuse_nonsense():
     assert MemoryBudget.for_device("cpu").limit == MemoryBudget.for_device("cpu", "auto").limit
 
 
-def test_an_inversion_that_overflows_keeps_its_last_finite_latents(glctx, donut):
+def test_an_inversion_that_overflows_keeps_its_last_finite_latents(glctx, small_donut):
     from engine.pipeline.inversion import gan_inversion
 
-    tiny, texels, latents, initial = _inversion_inputs(glctx, donut)
+    tiny, texels, latents, initial = _inversion_inputs(glctx, small_donut)
     decode, calls = tiny.decode, []
 
     def overflowing(z, views=None):  # as an fp16 backward can: the 8th decode with grad is inf

@@ -11,20 +11,12 @@ from engine.backends import deterministic_cuda
 from engine.backends.sd2 import load_sd2_depth
 from engine.backends.tiny import load_tiny, save_tiny_pipeline
 from engine.chunks import CudaProbe, MemoryBudget
-from engine.io.samples import torus
 from engine.params import TextureParams
 from engine.pipeline.texture import texture_mesh
+from tests.engine.conftest import fast
 
 pytestmark = pytest.mark.gpu
-SMALL = {
-    "steps": 3,
-    "resolution": 128,
-    "texture_size": 512,
-    "views": 4,
-    "invert_steps": 4,
-    "invert_texture_size": 128,
-    "latent_texture_size": 64,
-}
+SMALL = fast(invert_steps=4, latent_texture_size=64, drop=("fill_views",))  # the fill: the job's default
 
 
 @pytest.fixture(scope="module")
@@ -36,53 +28,54 @@ def gpu_gl():
     ctx.release()
 
 
-@pytest.fixture(scope="module")
-def donut():
-    return torus(segments=24, rings=12, texture_size=64)
-
-
 def test_egl_renders_on_the_nvidia_device(gpu_gl):
     assert gpu_gl.on_requested_gpu, f"rendering on {gpu_gl.renderer}: no NVIDIA EGL device matched"
     assert "llvmpipe" not in gpu_gl.renderer.lower()
 
 
-def test_deterministic_kernels_give_the_same_texture_twice(gpu_gl, donut):
+def test_deterministic_kernels_give_the_same_texture_twice(gpu_gl, small_donut):
     assert deterministic_cuda("cuda") and torch.are_deterministic_algorithms_enabled()
     results = []
     for _ in range(2):
         backend = load_tiny(seed=0, device="cuda")
         params = TextureParams(prompt="a donut", **SMALL)
-        results.append(texture_mesh(donut, params, backend=backend, glctx=gpu_gl))
+        results.append(texture_mesh(small_donut, params, backend=backend, glctx=gpu_gl))
     assert torch.equal(results[0].texture, results[1].texture)
     assert torch.equal(results[0].views, results[1].views)
 
 
-def test_an_fp16_snapshot_loads_in_fp16_on_the_gpu(tmp_path, gpu_gl, donut):
+def test_an_fp16_snapshot_loads_in_fp16_on_the_gpu(tmp_path, gpu_gl, small_donut):
     save_tiny_pipeline(tmp_path / "model", variant="fp16")
     backend = load_sd2_depth(tmp_path / "model", device="cuda")
     assert backend.dtype == torch.float16 and backend.device.type == "cuda"
     assert all(p.dtype == torch.float16 and p.is_cuda for p in backend.unet.parameters())
-    result = texture_mesh(donut, TextureParams(prompt="a donut", **SMALL), backend=backend, glctx=gpu_gl)
+    result = texture_mesh(
+        small_donut, TextureParams(prompt="a donut", **SMALL), backend=backend, glctx=gpu_gl
+    )
     assert bool(torch.isfinite(result.texture).all())
 
 
-def test_the_budget_holds_torchs_peak_on_the_gpu(gpu_gl, donut):
+def test_the_budget_holds_torchs_peak_on_the_gpu(gpu_gl, small_donut):
     backend = load_tiny(seed=0, device="cuda", dtype=torch.float16)
     device = backend.device
     probe = CudaProbe(device)
     torch.cuda.empty_cache()
     params = TextureParams(prompt="a donut", **{**SMALL, "resolution": 512, "views": 8})
-    roomy = texture_mesh(donut, params, backend=backend, glctx=gpu_gl, memory=MemoryBudget(2**40, probe))
+    roomy = texture_mesh(
+        small_donut, params, backend=backend, glctx=gpu_gl, memory=MemoryBudget(2**40, probe)
+    )
     per_view = roomy.metrics["memory"]["stages"]["invert"]["per_view_bytes"]
     limit = torch.cuda.memory_allocated(device) + int(3.5 * per_view)
-    tight = texture_mesh(donut, params, backend=backend, glctx=gpu_gl, memory=MemoryBudget(limit, probe))
+    tight = texture_mesh(
+        small_donut, params, backend=backend, glctx=gpu_gl, memory=MemoryBudget(limit, probe)
+    )
     report = tight.metrics["memory"]
     assert report["stages"]["invert"]["chunk"] < 8
     assert report["peak_bytes"] <= limit and torch.cuda.max_memory_allocated(device) <= limit
     torch.testing.assert_close(tight.texture, roomy.texture, atol=2e-3, rtol=0)
 
 
-def test_the_unet_gets_its_timesteps_on_the_device(gpu_gl, donut):
+def test_the_unet_gets_its_timesteps_on_the_device(gpu_gl, small_donut):
     backend = load_tiny(seed=0, device="cuda")
     seen, predict = [], backend.predict_noise
 
@@ -91,24 +84,24 @@ def test_the_unet_gets_its_timesteps_on_the_device(gpu_gl, donut):
         return predict(latents, timestep, *args, **kwargs)
 
     backend.predict_noise = spy
-    texture_mesh(donut, TextureParams(prompt="a donut", **SMALL), backend=backend, glctx=gpu_gl)
+    texture_mesh(small_donut, TextureParams(prompt="a donut", **SMALL), backend=backend, glctx=gpu_gl)
     assert seen and all(torch.is_tensor(t) and t.is_cuda for t in seen)
 
 
-def test_looks_on_the_gpu_are_their_own_jobs_and_coupled_looks_share_unet_calls(gpu_gl, donut):
+def test_looks_on_the_gpu_are_their_own_jobs_and_coupled_looks_share_unet_calls(gpu_gl, small_donut):
     assert deterministic_cuda("cuda")
     looks = [{"name": "wood", "prompt": "wood", "seed": 1}, {"name": "jade", "prompt": "jade", "seed": 2}]
     fill = {"fill_views": 2, "fill_candidates": 16}
     backend = load_tiny(seed=0, device="cuda")
     params = TextureParams(variants=looks, **SMALL, **fill)
-    result = texture_mesh(donut, params, backend=backend, glctx=gpu_gl)
+    result = texture_mesh(small_donut, params, backend=backend, glctx=gpu_gl)
     alone = texture_mesh(
-        donut, TextureParams(prompt="jade", seed=2, **SMALL, **fill), backend=backend, glctx=gpu_gl
+        small_donut, TextureParams(prompt="jade", seed=2, **SMALL, **fill), backend=backend, glctx=gpu_gl
     )
     coupled = texture_mesh(
-        donut, params.model_copy(update={"variant_alpha": 0.3}), backend=backend, glctx=gpu_gl
+        small_donut, params.model_copy(update={"variant_alpha": 0.3}), backend=backend, glctx=gpu_gl
     )
     # the budget may size a look's chunks other than its own job's on a GPU: equal up to rounding
-    assert float((result.variants[1].texture - alone.texture).abs().max()) < 1e-3
-    assert all(bool(torch.isfinite(v.texture).all()) for v in coupled.variants)
-    assert float((coupled.variants[1].texture - alone.texture).abs().max()) > 1e-3
+    assert float((result.looks[1].texture() - alone.texture).abs().max()) < 1e-3
+    assert all(bool(torch.isfinite(v.texture()).all()) for v in coupled.looks)
+    assert float((coupled.looks[1].texture() - alone.texture).abs().max()) > 1e-3

@@ -6,7 +6,8 @@ import pytest
 
 from engine.costs import stage_work
 from engine.errors import ParamError
-from engine.params import PRESET_FIELDS, PRESETS, TextureParams
+from engine.params import TextureParams
+from engine.presets import PRESET_FIELDS, PRESETS
 
 
 def test_standard_is_the_papers_defaults():

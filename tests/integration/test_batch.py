@@ -10,7 +10,7 @@ import sys
 
 import pytest
 
-from engine.io.export import glb_bytes
+from engine.io.glb import mesh_glb_bytes
 from engine.io.samples import torus
 from service.testing.harness import ROOT, wait_job, wait_until
 from service.testing.stack import FAST
@@ -29,7 +29,7 @@ def env(redis_url, tmp_path_factory):
 
 def command(api: str, folder, out) -> list[str]:
     return [
-        sys.executable, "-m", "service.cli.main", "submit", str(folder), "--prompt", "a donut",
+        sys.executable, "-m", "cli.main", "submit", str(folder), "--prompt", "a donut",
         "--server", api, "--api-key", KEYS["alice"], "--params", json.dumps(LIGHT),
         "--concurrency", "2", "--out", str(out),
     ]  # fmt: skip
@@ -49,7 +49,7 @@ def test_a_batch_killed_half_way_resumes_and_submits_nothing_twice(api, workers,
     folder.mkdir()
     for i in range(4):
         mesh = torus(segments=12 + 2 * i, rings=6, texture_size=32)
-        (folder / f"m{i}.glb").write_bytes(glb_bytes(mesh, mesh.materials[0].image[..., :3]))
+        (folder / f"m{i}.glb").write_bytes(mesh_glb_bytes(mesh, mesh.materials[0].image[..., :3]))
     (folder / "broken.glb").write_bytes(b"glTF\x02\x00\x00\x00" + b"\x00" * 16)  # a header, nothing behind
     workers.start("w-batch")
     c = client(api)

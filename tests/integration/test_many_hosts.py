@@ -19,7 +19,7 @@ import time
 import pytest
 import yaml
 
-from engine.io.export import glb_bytes
+from engine.io.glb import mesh_glb_bytes
 from engine.io.samples import rough_torus
 from service.domain.settings import hash_key
 from service.testing.harness import ROOT, Hold, Proc, free_port, wait_http
@@ -110,7 +110,7 @@ def test_jobs_flow_through_both_queues_and_survive_a_killed_worker_of_each_kind(
     base, store, workers, hosts, start, hold = farm
     c = client(base)
     mesh = rough_torus(8_000)  # xatlas takes seconds: its child is polled, so the hold reaches the unwrap
-    glb = glb_bytes(mesh, mesh.materials[0].image[..., :3])
+    glb = mesh_glb_bytes(mesh, mesh.materials[0].image[..., :3])
     wait_http(base, "/readyz", 120)
     hold.on("uv")  # the preparation waits in its unwrap
     ids = []

@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from engine.io.export import glb_bytes
+from engine.io.glb import mesh_glb_bytes
 from engine.io.samples import torus
 from service.domain.settings import hash_key
 from service.testing.harness import Hold, Proc, RedisServer, free_port, service_env, wait_http, wait_until
@@ -38,7 +38,7 @@ def test_a_redis_restart_loses_no_job_and_the_api_comes_back(tmp_path):
         wait_http(base, "/readyz", 120)
         c = client(base)
         mesh = torus(segments=16, rings=8, texture_size=32)
-        data = glb_bytes(mesh, mesh.materials[0].image[..., :3])
+        data = mesh_glb_bytes(mesh, mesh.materials[0].image[..., :3])
         params = {"prompt": "x", **FAST}
         hold.on("diffuse")  # the job is mid-diffusion all the while Redis is away
         job = c.post("/v1/jobs", files={"file": ("m.glb", data), "params": (None, json.dumps(params))}).json()

@@ -9,20 +9,12 @@ import time
 import httpx
 import pytest
 
-from engine.io.export import glb_bytes
-from engine.io.samples import torus
 from service.testing.harness import TERMINAL, wait_job
 from service.testing.stack import FAST
 from tests.integration.conftest import client
 from tests.sse import parse_sse
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
-
-
-@pytest.fixture(scope="module")
-def glb() -> bytes:
-    mesh = torus(segments=16, rings=8, texture_size=32)
-    return glb_bytes(mesh, mesh.materials[0].image[..., :3])
 
 
 def submit(c: httpx.Client, glb: bytes, **params) -> dict:
@@ -133,7 +125,7 @@ def test_submit_command_follows_and_downloads(api, workers, glb, tmp_path):
         [
             sys.executable,
             "-m",
-            "service.cli.main",
+            "cli.main",
             "submit",
             str(mesh),
             "--prompt",

@@ -10,7 +10,7 @@ import pytest
 
 from service.domain.settings import Settings
 from service.domain.store import JobStore
-from tests.service.domain.test_queue import _running_job
+from tests.service.helpers import running_job
 from worker import progress as reporting
 from worker import tasks
 from worker.context import WorkerContext
@@ -34,7 +34,7 @@ def ctx():
 def test_the_eta_covers_every_stage_left_and_the_fraction_is_of_the_whole_job(ctx, monkeypatch):
     clock = Clock()
     monkeypatch.setattr(tasks.time, "monotonic", clock)
-    job_id = _running_job(ctx.store, attempts=1, worker="w")
+    job_id = running_job(ctx.store, attempts=1, worker="w")
     report = reporting.Reporter(ctx, ctx.store.get(job_id), clock())
     report("load", 0, 1)
     assert ctx.store.get(job_id)["progress"]["eta_s"] is None  # nothing planned yet
@@ -63,7 +63,7 @@ def test_the_eta_covers_every_stage_left_and_the_fraction_is_of_the_whole_job(ct
 def test_finished_stages_teach_their_model_its_seconds_per_unit(ctx, monkeypatch):
     clock = Clock()
     monkeypatch.setattr(tasks.time, "monotonic", clock)
-    job_id = _running_job(ctx.store, attempts=1, worker="w")
+    job_id = running_job(ctx.store, attempts=1, worker="w")
     report = reporting.Reporter(ctx, ctx.store.get(job_id), clock())
     report.plan("tiny", {"load": 1.0, "diffuse": 10.0, "export": 1.0})
     report("diffuse", 0, 10)
@@ -86,7 +86,7 @@ def test_a_stage_that_comes_back_for_each_look_counts_its_whole_time(ctx, monkey
     from the first (its ETA, what is left of the later stages) and its rate is learnt from both."""
     clock = Clock()
     monkeypatch.setattr(tasks.time, "monotonic", clock)
-    job_id = _running_job(ctx.store, attempts=1, worker="w")
+    job_id = running_job(ctx.store, attempts=1, worker="w")
     report = reporting.Reporter(ctx, ctx.store.get(job_id), clock())
     report.plan("tiny", {"load": 1.0, "invert": 10.0, "bake": 2.0, "export": 1.0})
     report("invert", 0, 20)

@@ -6,24 +6,16 @@ from __future__ import annotations
 import fakeredis
 import pytest
 
-from engine.io.export import glb_bytes
-from engine.io.samples import torus
 from service.domain.queue import enqueue_or_fail, reap_lost_jobs, rq_queue
 from service.domain.settings import Settings
 from service.domain.store import JobStore, now
 from service.testing.harness import wait_until
 from service.testing.stack import FAST, auth, make_stack
-from tests.service.api.routes.test_jobs import post, wait_for
+from tests.service.helpers import post, wait_for, wait_gone
 from worker import tasks
 
 PREP = "meshtex-prep"
 PARAMS = {"prompt": "a ring", **FAST, "uv": "unwrap", "views": 2, "steps": 2, "invert": False}
-
-
-@pytest.fixture(scope="module")
-def glb() -> bytes:
-    mesh = torus(segments=16, rings=8, texture_size=32)
-    return glb_bytes(mesh, mesh.materials[0].image[..., :3])
 
 
 @pytest.fixture
@@ -75,9 +67,9 @@ def test_a_texture_job_is_prepared_on_one_worker_and_textured_on_another(farm, g
     # the uv stage ran on the preparation worker only; the progress never went back
     fractions = [d["fraction"] for e, d in events if e == "progress"]
     assert fractions == sorted(fractions) and fractions[-1] > 0.9
-    # the prepared file went with the job's end; the outputs stay
+    # the prepared file went with the job's end (just after the record's); the outputs stay
     storage = farm.app.state.storage
-    assert not storage.exists(tasks.prepared_key(job["id"]))
+    wait_gone(lambda: storage.exists(tasks.prepared_key(job["id"])))
     assert storage.exists(f"jobs/{job['id']}/out/model.glb")
     # the preparation worker offers no model and loaded none
     workers = {w["name"]: w for w in store.live_workers()}
@@ -150,7 +142,7 @@ def test_a_stale_queue_entry_is_skipped_and_the_reaper_requeues_a_step_where_it_
 
 
 def test_worker_queue_options():
-    from service.cli.main import worker_queues
+    from cli.main import worker_queues
     from worker.runner import default_queues
 
     plain = Settings()
@@ -169,7 +161,7 @@ def test_worker_queue_options():
 
 
 def test_embedded_serve_runs_a_preparation_and_a_model_thread(tmp_path):
-    from service.cli.serve import build
+    from cli.serve import build
 
     settings = Settings(storage_url=f"file://{tmp_path / 'data'}", worker_heartbeat_s=0.2)
     app, threads, stop = build(settings, device="cpu")

@@ -11,7 +11,7 @@ from fastapi import APIRouter, Request
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from starlette.concurrency import run_in_threadpool
 
-from engine.params import MODELS
+from engine.registry import BACKENDS
 from service.api import metrics as prom
 from service.api.deps import PrincipalDep, SettingsDep, StoreDep, presented_key, principal_for
 from service.domain.queue import rq_queue
@@ -21,14 +21,6 @@ log = logging.getLogger("meshtex")
 STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
 
 router = APIRouter(prefix="/v1")
-MODEL_TEXT = {
-    "sd2-depth": "Stable Diffusion 2 depth, the paper's model: real textures (its weights on the worker: "
-    "MESHTEX_MODEL_PATH or the Hugging Face cache)",
-    "tiny": "a small SD2-shaped network with random weights: a job ends in seconds and makes noise; for "
-    "tests and CPU hosts without the weights, not for textures",
-    "oracle": "a test instrument: it paints the uploaded mesh's own texture back (its answer is known), "
-    "to measure the pipeline; not for textures",
-}
 root = APIRouter()
 
 
@@ -36,14 +28,22 @@ root = APIRouter()
 def list_models(store: StoreDep, who: PrincipalDep) -> ModelList:
     workers = store.live_workers()
     out = []
-    for name in MODELS:
+    for name, spec in BACKENDS.items():
         able = [w for w in workers if (w.get("models") or {}).get(name)]
         detail = (
             f"{len(able)} live worker(s)"
             if able
             else ("no live worker" if not workers else "not on any worker")
         )
-        out.append(ModelInfo(name=name, available=bool(able), detail=detail, description=MODEL_TEXT[name]))
+        out.append(
+            ModelInfo(
+                name=name,
+                available=bool(able),
+                detail=detail,
+                description=spec.description,
+                capabilities=sorted(spec.capabilities),
+            )
+        )
     return ModelList(items=out)
 
 

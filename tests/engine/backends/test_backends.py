@@ -10,17 +10,12 @@ import pytest
 import torch
 
 from engine.backends import depth_condition
+from engine.backends.loading import load_backend
 from engine.backends.oracle import OracleBackend
 from engine.backends.sd2 import ModelNotFoundError, load_sd2_depth
-from engine.backends.tiny import load_tiny, save_tiny_pipeline
+from engine.backends.tiny import save_tiny_pipeline
 from engine.io.samples import torus
 from engine.params import SCHEDULERS
-from engine.pipeline.job import load_backend
-
-
-@pytest.fixture(scope="module")
-def tiny():
-    return load_tiny(seed=0)
 
 
 def test_depth_condition_near_is_high_and_background_is_minus_one():
@@ -183,8 +178,8 @@ def test_a_snapshot_with_both_variants_loads_the_full_precision_files_on_cpu(tmp
 
 
 def test_images_use_a_text_to_image_model_when_there_is_one(tmp_path, monkeypatch):
+    from engine.backends.loading import load_images_backend
     from engine.backends.sd2 import load_sd2_t2i
-    from engine.pipeline.job import load_images_backend
 
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "hf"))
@@ -242,7 +237,7 @@ def test_every_scheduler_steps_from_the_sample_it_is_given(name):
     """The pipeline hands ``step()`` the fused latents rendered from the texture, not what the
     scheduler returned last time. A sampler that rebuilds the sample from its own history (UniPC's
     corrector, from ``last_sample``) would discard the fusion: its output would not follow the input."""
-    from engine.backends.sd2 import make_scheduler, sd2_ddim
+    from engine.backends.schedulers import make_scheduler, sd2_ddim
 
     scheduler = make_scheduler(name, sd2_ddim().config)
     scheduler.set_timesteps(10)
@@ -264,7 +259,7 @@ def test_every_scheduler_steps_from_the_sample_it_is_given(name):
 
 
 def test_ddim_never_clips_whatever_the_snapshot_says():
-    from engine.backends.sd2 import make_scheduler, sd2_ddim
+    from engine.backends.schedulers import make_scheduler, sd2_ddim
 
     config = {**sd2_ddim().config, "clip_sample": True, "thresholding": True}
     scheduler = make_scheduler("ddim", config)

@@ -14,7 +14,7 @@ from engine.errors import MeshError, UnsafePathError
 from engine.io.mesh import load_mesh, sniff_format
 from engine.io.samples import torus
 from engine.meshdata import Mesh, MeshLimits
-from tests.engine.meshfiles import write_format, write_obj_bundle, zip_folder
+from tests.engine.meshfiles import glb_with, write_format, write_obj_bundle, zip_folder
 
 
 @pytest.fixture(scope="module")
@@ -295,30 +295,13 @@ def test_shared_obj_uvs_do_not_overlap(glctx, shared_meshes):
         assert overlap < 0.01, rel
 
 
-def _glb_with(doc_update: dict, mesh: Mesh) -> bytes:
-    """A GLB of ``mesh`` whose JSON chunk gets ``doc_update`` merged in (re-padded, lengths fixed)."""
-    import json
-    import struct
-
-    from engine.io.export import glb_bytes
-
-    data = glb_bytes(mesh, mesh.materials[0].image[..., :3])
-    json_len = struct.unpack("<I", data[12:16])[0]
-    doc = {**json.loads(data[20 : 20 + json_len]), **doc_update}
-    body = json.dumps(doc).encode()
-    body += b" " * (-len(body) % 4)
-    rest = data[20 + json_len :]
-    head = struct.pack("<4sII", b"glTF", 2, 12 + 8 + len(body) + len(rest))
-    return head + struct.pack("<II", len(body), 0x4E4F534A) + body + rest
-
-
 @pytest.mark.parametrize(
     "extension", ["KHR_draco_mesh_compression", "EXT_meshopt_compression", "KHR_mesh_quantization"]
 )
 def test_a_required_extension_the_loader_cannot_read_is_refused_by_name(tmp_path, small_torus, extension):
     path = tmp_path / "compressed.glb"
     doc = {"extensionsUsed": [extension], "extensionsRequired": [extension]}
-    path.write_bytes(_glb_with(doc, small_torus))
+    path.write_bytes(glb_with(doc, small_torus))
     with pytest.raises(MeshError) as err:
         load_mesh(path)
     assert err.value.code == "unsupported_extension" and extension in err.value.message
@@ -328,7 +311,7 @@ def test_required_material_extensions_and_used_unknown_ones_still_load(tmp_path,
     path = tmp_path / "unlit.glb"
     ext = {"extensionsUsed": ["KHR_materials_unlit", "VENDOR_x"]}
     ext["extensionsRequired"] = ["KHR_materials_unlit"]
-    path.write_bytes(_glb_with(ext, small_torus))
+    path.write_bytes(glb_with(ext, small_torus))
     assert load_mesh(path).num_faces == small_torus.num_faces
 
 

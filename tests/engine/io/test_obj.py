@@ -10,17 +10,16 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from engine.backends.tiny import load_tiny
 from engine.errors import MeshError
 from engine.io.mesh import load_mesh
 from engine.io.obj import parse_mtl_blocks
 from engine.params import TextureParams
 from engine.pipeline.outputs import write_outputs
 from engine.pipeline.texture import texture_mesh
+from tests.engine.conftest import fast
 from tests.engine.meshfiles import write_two_slot_obj
 
-FAST = {"steps": 3, "resolution": 128, "texture_size": 512, "views": 6, "invert_steps": 2, "fill_views": 0}
-FAST["invert_texture_size"] = 128
+FAST = fast(views=6)
 
 
 @pytest.fixture
@@ -63,10 +62,12 @@ def _reload(files, tmp_path):
 
 @pytest.mark.slow  # about 7 s or more alone: the full tier
 @pytest.mark.parametrize("uv", ["keep", "unwrap"])
-def test_the_obj_zip_keeps_objects_groups_slots_and_the_mtls_other_maps(glctx, two_slot_obj, tmp_path, uv):
+def test_the_obj_zip_keeps_objects_groups_slots_and_the_mtls_other_maps(
+    tiny, glctx, two_slot_obj, tmp_path, uv
+):
     mesh = load_mesh(two_slot_obj)
     params = TextureParams(prompt="a toy", uv=uv, outputs=("glb", "zip", "png", "usdz"), **FAST)
-    result = texture_mesh(mesh, params, backend=load_tiny(), glctx=glctx)
+    result = texture_mesh(mesh, params, backend=tiny, glctx=glctx)
     write_outputs(glctx, result, tmp_path / "out", mesh_name="parts.obj")
     files = _zip(tmp_path / "out" / "model.zip")
     again = _reload(files, tmp_path)
@@ -84,7 +85,7 @@ def test_the_obj_zip_keeps_objects_groups_slots_and_the_mtls_other_maps(glctx, t
     if uv == "keep":  # each slot its own texture, in its own (overlapping) 0..1 layout
         assert maps == {"paint": ["texture_paint.png"], "rubber": ["texture_rubber.png"]}
         np.testing.assert_allclose(again.uv[again.faces], mesh.uv[mesh.faces], atol=1e-6)
-        assert set(result.material_textures) == {0, 1}
+        assert set(result.looks[0].slots()) == {0, 1}
         assert {m["name"]: m["texture"] for m in result.metrics["materials"]} == {
             "paint": "own",
             "rubber": "own",
@@ -224,7 +225,7 @@ def test_slots_naming_one_map_kd_decode_it_once(tmp_path, monkeypatch):
     assert sum(name != "ndarray" for name in calls) == 1  # one decode, and 24 slots within one image's cap
 
 
-def test_faces_naming_texture_vertices_the_file_lacks_read_without_uvs(glctx, tmp_path):
+def test_faces_naming_texture_vertices_the_file_lacks_read_without_uvs(tiny, glctx, tmp_path):
     """A tolerant reader: no vt lines at all, yet f 1/1/1 ... -> the geometry without UVs, and a note
     in the manifest; an index past vt lines that do exist stays a parse_error."""
     path = tmp_path / "novt.obj"
@@ -238,6 +239,6 @@ def test_faces_naming_texture_vertices_the_file_lacks_read_without_uvs(glctx, tm
         load_mesh(bad)
     assert exc.value.code == "parse_error"
     params = TextureParams(prompt="x", steps=1, resolution=64, texture_size=512, views=2, invert_steps=1)
-    result = texture_mesh(mesh, params, backend=load_tiny(seed=0), glctx=glctx)
+    result = texture_mesh(mesh, params, backend=tiny, glctx=glctx)
     out = write_outputs(glctx, result, tmp_path / "out", mesh_name="novt")
     assert out["input_notes"] == list(mesh.obj.notes)

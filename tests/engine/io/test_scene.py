@@ -12,29 +12,21 @@ import torch
 from pygltflib import GLTF2
 
 from engine.backends.oracle import OracleBackend
-from engine.backends.tiny import load_tiny
 from engine.errors import MeshError
 from engine.geometry.project import backproject, psnr
 from engine.geometry.raster import rasterize
 from engine.io.mesh import load_mesh
+from engine.io.result import ATLAS
 from engine.io.scene import glb_parts, read_accessor
 from engine.meshdata import MeshLimits
 from engine.params import TextureParams
 from engine.pipeline.outputs import write_outputs
 from engine.pipeline.texture import texture_mesh
+from tests.engine.conftest import fast
 from tests.engine.gltf import validate_glb
 from tests.engine.scenes import write_scene_glb
 
-FAST = {
-    "steps": 3,
-    "resolution": 128,
-    "texture_size": 512,
-    "views": 6,
-    "invert_steps": 2,
-    "invert_texture_size": 128,
-    "uv": "keep",
-    "fill_views": 0,  # the fill has its own tests (test_fill.py)
-}
+FAST = fast(views=6, uv="keep")  # the scene's own UVs unless a test asks for others
 
 
 def _doc(path):
@@ -63,10 +55,10 @@ def test_a_scene_flattens_every_instance_and_remembers_its_primitives(scene_glb)
 
 
 @pytest.mark.slow  # about 7 s or more alone: the full tier
-def test_a_textured_scene_comes_back_as_an_edit_of_its_document(glctx, scene_glb, tmp_path):
+def test_a_textured_scene_comes_back_as_an_edit_of_its_document(tiny, glctx, scene_glb, tmp_path):
     mesh = load_mesh(scene_glb)
-    result = texture_mesh(mesh, TextureParams(prompt="a toy truck", **FAST), backend=load_tiny(), glctx=glctx)
-    assert set(result.material_textures) == {0, 1}
+    result = texture_mesh(mesh, TextureParams(prompt="a toy truck", **FAST), backend=tiny, glctx=glctx)
+    assert set(result.looks[0].slots()) == {0, 1}
     report = {m["name"]: m for m in result.metrics["materials"]}
     assert report["paint"]["textured"] and report["rubber"]["textured"]
     assert 0 < report["rubber"]["coverage"] <= 1 and report["paint"]["uv"] == "keep"
@@ -121,11 +113,13 @@ def _triangles(doc, blob, prim, attribute: str) -> np.ndarray:
 
 
 @pytest.mark.slow  # about 7 s or more alone: the full tier
-def test_uv_unwrap_packs_every_primitive_into_one_atlas_as_a_new_texcoord_set(glctx, scene_glb, tmp_path):
+def test_uv_unwrap_packs_every_primitive_into_one_atlas_as_a_new_texcoord_set(
+    tiny, glctx, scene_glb, tmp_path
+):
     mesh = load_mesh(scene_glb)
     params = TextureParams(prompt="a toy truck", **{**FAST, "uv": "unwrap"})
-    result = texture_mesh(mesh, params, backend=load_tiny(), glctx=glctx)
-    assert result.material_textures == {} and result.atlas_texture is not None
+    result = texture_mesh(mesh, params, backend=tiny, glctx=glctx)
+    assert result.looks[0].slots() == {} and ATLAS in result.looks[0].textures
     assert [p["uv"] for p in result.metrics["primitives"]] == ["unwrap", "unwrap"]
     assert [p["instances"] for p in result.metrics["primitives"]] == [1, 3]
     atlas = result.metrics["scene_atlas"]
@@ -168,11 +162,11 @@ def test_uv_unwrap_packs_every_primitive_into_one_atlas_as_a_new_texcoord_set(gl
 
 
 @pytest.mark.slow  # about 7 s or more alone: the full tier
-def test_uv_auto_keeps_usable_uvs_and_unwraps_a_primitive_without_them(glctx, tmp_path):
+def test_uv_auto_keeps_usable_uvs_and_unwraps_a_primitive_without_them(tiny, glctx, tmp_path):
     path = write_scene_glb(tmp_path / "no_wheel_uv.glb", wheel_uv=False)
     mesh = load_mesh(path)
     params = TextureParams(prompt="a toy truck", **{**FAST, "uv": "auto"})
-    result = texture_mesh(mesh, params, backend=load_tiny(), glctx=glctx)
+    result = texture_mesh(mesh, params, backend=tiny, glctx=glctx)
     primitives = result.metrics["primitives"]
     assert [p["uv"] for p in primitives] == ["keep", "unwrap"]
     assert "usable TEXCOORD_0" in primitives[0]["reason"] and "no TEXCOORD" in primitives[1]["reason"]
@@ -191,7 +185,7 @@ def test_uv_auto_keeps_usable_uvs_and_unwraps_a_primitive_without_them(glctx, tm
     )
     assert set(vars(after.meshes[1].primitives[0].attributes)) >= {"POSITION", "COLOR_0", "TEXCOORD_0"}
     # under keep, the wheel without UVs is left as it was, and the report says how to texture it
-    keep = texture_mesh(mesh, TextureParams(prompt="x", **FAST), backend=load_tiny(), glctx=glctx)
+    keep = texture_mesh(mesh, TextureParams(prompt="x", **FAST), backend=tiny, glctx=glctx)
     rubber_keep = {m["name"]: m for m in keep.metrics["materials"]}["rubber"]
     assert not rubber_keep["textured"] and "uv=auto" in rubber_keep["reason"]
 
@@ -210,7 +204,7 @@ def test_oracle_retexturing_of_the_milk_truck_reproduces_each_material(glctx, sh
     assert report["truck"]["textured"] and report["wheels"]["textured"]
     # as in the input, truck and wheels (UVs apart in one square) share one texture
     assert report["truck"]["texture"] == report["wheels"]["texture"] == "shared"
-    assert result.material_textures[0] is result.material_textures[3]
+    assert result.looks[0].texture(0) is result.looks[0].texture(3)
     # glass and window trim have no UVs: uv=auto gives them the scene's atlas
     assert report["glass"]["textured"] and report["glass"]["texture"] == "atlas"
     write_outputs(glctx, result, tmp_path, mesh_name="truck.glb")
@@ -239,7 +233,7 @@ def test_oracle_retexturing_of_the_milk_truck_reproduces_each_material(glctx, sh
         faces = torch.from_numpy(scene.material_faces(material))
         pick = faces[buf.face_id.clamp_min(0)] & (buf.face_id >= 0)
         seen = backproject(torch.zeros(len(cams), 1, 256, 256), buf.uv, pick.float(), 512, "nearest").seen
-        figure = psnr(result.material_textures[material].float() / 255.0, reference, seen)
+        figure = psnr(result.looks[0].texture(material).float() / 255.0, reference, seen)
         print(f"{name}: {figure:.2f} dB over {int(seen.sum())} seen texels")
         assert figure >= 24.0, name
     # glass and trim: the atlas agrees with their base colour over their seen texels
@@ -253,7 +247,7 @@ def test_oracle_retexturing_of_the_milk_truck_reproduces_each_material(glctx, sh
         faces = torch.from_numpy(scene.material_faces(material))
         pick = faces[buf.face_id.clamp_min(0)] & (buf.face_id >= 0)
         seen = backproject(torch.zeros(len(cams), 1, 256, 256), buf.uv, pick.float(), 512, "nearest").seen
-        figure = psnr(result.atlas_texture.float() / 255.0, colour, seen)
+        figure = psnr(result.looks[0].texture(ATLAS).float() / 255.0, colour, seen)
         print(f"{name} (atlas): {figure:.2f} dB over {int(seen.sum())} seen texels")
         assert figure >= 24.0, name
 
@@ -286,7 +280,9 @@ def _as_gltf(glb: Path, folder: Path, *, embed: bool) -> Path:
 
 @pytest.mark.slow  # >= 10 s: the full tier
 @pytest.mark.parametrize("embed", [True, False])
-def test_a_gltf_with_data_uris_or_its_files_in_a_bundle_is_the_same_scene(glctx, scene_glb, tmp_path, embed):
+def test_a_gltf_with_data_uris_or_its_files_in_a_bundle_is_the_same_scene(
+    tiny, glctx, scene_glb, tmp_path, embed
+):
     from tests.engine.meshfiles import zip_folder
 
     gltf = _as_gltf(scene_glb, tmp_path / "src", embed=embed)
@@ -295,7 +291,7 @@ def test_a_gltf_with_data_uris_or_its_files_in_a_bundle_is_the_same_scene(glctx,
     assert mesh.scene is not None and mesh.num_faces == reference.num_faces
     np.testing.assert_array_equal(mesh.vertices, reference.vertices)
     np.testing.assert_array_equal(mesh.materials[0].image, reference.materials[0].image)
-    result = texture_mesh(mesh, TextureParams(prompt="a toy truck", **FAST), backend=load_tiny(), glctx=glctx)
+    result = texture_mesh(mesh, TextureParams(prompt="a toy truck", **FAST), backend=tiny, glctx=glctx)
     write_outputs(glctx, result, tmp_path / "out", mesh_name="scene.gltf")
     validate_glb(tmp_path / "out" / "model.glb")
     _, _, raw_out = _doc(tmp_path / "out" / "model.glb")

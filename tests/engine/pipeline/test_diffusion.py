@@ -10,7 +10,6 @@ from engine.backends.oracle import OracleBackend
 from engine.geometry.cameras import make_cameras
 from engine.geometry.project import SHProjector, view_weights
 from engine.geometry.raster import rasterize
-from engine.io.samples import torus
 from engine.params import TextureParams
 from engine.pipeline.diffusion import KnownPixels, NoiseDraws, multiview_diffusion
 from engine.pipeline.fill_plan import soft_mask
@@ -26,11 +25,6 @@ class FirstInput(Exception):
 class Recording(OracleBackend):
     def predict_noise(self, latents, timestep, embeds, depth, guidance_scale, views=None):
         raise FirstInput(latents.detach().clone())
-
-
-@pytest.fixture(scope="module")
-def donut():
-    return torus(segments=32, rings=16, texture_size=128)
 
 
 def _first_input(glctx, donut, known: KnownPixels | None, params: TextureParams):

@@ -40,26 +40,10 @@ from engine.pipeline.fill_plan import (
 )
 from engine.pipeline.outputs import write_outputs
 from engine.pipeline.texture import texture_mesh
+from tests.engine.conftest import fast
 
-FAST = {
-    "steps": 3,
-    "resolution": 128,
-    "texture_size": 512,
-    "views": 2,
-    "invert_steps": 2,
-    "invert_texture_size": 128,
-    "fill_candidates": 24,
-}
-
-
-@pytest.fixture(scope="module")
-def tiny():
-    return load_tiny(seed=0)
-
-
-@pytest.fixture(scope="module")
-def donut():
-    return torus(segments=32, rings=16, texture_size=128)
+# two views leave holes for the fill, which runs as the job's default would have it
+FAST = fast(views=2, fill_candidates=24, drop=("fill_views",))
 
 
 def _box_in_a_box() -> Mesh:
@@ -424,7 +408,7 @@ def test_coupled_looks_paint_their_fill_together(glctx):
         result = texture_mesh(red, params, backend=backend, glctx=glctx)
         assert result.fill_cameras
         _, painted = _hole_texels(glctx, result, 96, 1)
-        a, b = result.variants[0].texture, result.variants[1].texture
+        a, b = result.looks[0].texture(), result.looks[1].texture()
         gaps[alpha] = float((a - b).abs().amax(0)[painted].mean())
         assert result.metrics["fill"]["coupled_looks"] == (2 if alpha else 1)
     assert gaps[0.0] > 0.5, gaps  # red against blue

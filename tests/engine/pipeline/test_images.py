@@ -5,15 +5,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from engine.backends.tiny import load_tiny
 from engine.pipeline.images import ImagesParams, center_crop_mask, consistent_images, independent_images
 
 PROMPTS = ("a jungle", "an angel", "gears")
-
-
-@pytest.fixture(scope="module")
-def tiny():
-    return load_tiny(seed=0)
 
 
 def _initial(params: ImagesParams, mask: torch.Tensor, c: int = 4) -> torch.Tensor:

@@ -18,32 +18,22 @@ from engine.io.samples import rough_torus, torus
 from engine.params import TextureParams
 from engine.pipeline.prepare import PreparedMismatch, load_prepared, prepare, save_prepared
 from engine.pipeline.texture import texture_mesh
+from tests.engine.conftest import fast
 from tests.engine.scenes import write_scene_glb
 
-FAST = {
-    "steps": 3,
-    "resolution": 64,
-    "texture_size": 512,
-    "views": 2,
-    "invert_steps": 2,
-    "invert_texture_size": 64,
-    "fill_views": 0,
-    "latent_texture_size": 64,
-}
-
-
-@pytest.fixture(scope="module")
-def tiny():
-    return load_tiny(seed=0)
+FAST = fast(resolution=64, views=2, invert_texture_size=64, latent_texture_size=64)
 
 
 def _same(a, b) -> None:
     assert torch.equal(a.texture, b.texture)
     assert torch.equal(a.views, b.views)
     assert np.array_equal(a.mesh.uv, b.mesh.uv) and np.array_equal(a.mesh.faces, b.mesh.faces)
-    assert set(a.material_textures) == set(b.material_textures)
-    for k in a.material_textures:
-        assert torch.equal(a.material_textures[k], b.material_textures[k])
+    for look_a, look_b in zip(a.looks, b.looks, strict=True):  # every surface and channel of each look
+        assert look_a.textures.keys() == look_b.textures.keys()
+        for surface, channels in look_a.textures.items():
+            assert channels.keys() == look_b.textures[surface].keys()
+            for name, texture in channels.items():
+                assert torch.equal(texture, look_b.textures[surface][name]), (surface, name)
 
 
 def test_a_job_from_a_stored_preparation_is_the_job_run_in_one_go(glctx, tiny, tmp_path):

@@ -63,7 +63,7 @@ def _shared_case(shared_meshes, name):
 @pytest.mark.parametrize("name", ["spot", "blub", "sneaker"])
 @pytest.mark.parametrize(("uv", "floor_db"), [("keep", 35.0), ("unwrap", 30.0)])
 def test_rebake_real_meshes(glctx, shared_meshes, artifacts, name, uv, floor_db):
-    from engine.io.export import png_bytes
+    from engine.io.png import png_bytes
     from engine.pipeline.rebake import comparison_image
 
     source = _shared_case(shared_meshes, name)

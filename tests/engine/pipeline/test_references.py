@@ -198,7 +198,7 @@ def test_a_reference_given_to_one_look_paints_that_look_only(glctx, shapes, art)
     result = texture_mesh(base, params, backend=OracleBackend(b), glctx=glctx, references=refs)
     seen, _ = seen_and_ceiling(glctx, a, result)
     reference = truth(a, 512)
-    red, blue = (look.texture for look in result.variants)
+    red, blue = (look.texture() for look in result.looks)
     assert float((red - reference).abs().mean(0)[seen].mean()) < 0.02
     assert float((blue - reference).abs().mean(0)[seen].mean()) > 0.1  # the oracle's own texture there
     assert result.metrics["references"][0]["look"] == "red"
@@ -226,7 +226,7 @@ def test_a_scenes_chosen_material_takes_the_art_in_its_own_uvs_and_the_others_ke
     params = TextureParams(prompt="a toy truck", **JOB, references=REFS, materials=["paint"])
     refs = read_references(params.references, images, 2**26)
     result = texture_mesh(b, params, backend=OracleBackend(b), glctx=glctx, references=refs)
-    assert set(result.material_textures) == {0}  # the rubber keeps its own texture
+    assert set(result.looks[0].slots()) == {0}  # the rubber keeps its own texture
 
     cams = [c for c in result.cameras if c.label.startswith("reference")]
     g = rasterize(glctx, a.normalized_vertices(), a.faces, cams, 128, uv=a.uv, face_mask=a.valid_faces())
@@ -235,7 +235,7 @@ def test_a_scenes_chosen_material_takes_the_art_in_its_own_uvs_and_the_others_ke
     seen = backproject(torch.zeros(len(cams), 1, 128, 128), g.uv, w, 512, "nearest").weight >= KEEP_WEIGHT
     ceiling = fit_texture(material_colors(a, g), g.uv, w, 512).texture
     reference = truth(a, 512)
-    error = (result.material_textures[0].float() / 255.0 - reference).abs().mean(0)
+    error = (result.looks[0].texture(0).float() / 255.0 - reference).abs().mean(0)
     best = float((ceiling - reference).abs().mean(0)[seen].mean())
     assert int(seen.sum()) > 1500
     assert float(error[seen].mean()) <= best + 0.01  # 0.006 against 0.0015; 0.047 without the overlay

@@ -17,7 +17,7 @@ from PIL import Image
 from engine.backends.oracle import OracleBackend
 from engine.backends.tiny import load_tiny
 from engine.errors import MaterialSelectionError, ParamError
-from engine.io.export import texture_image
+from engine.io.png import texture_image
 from engine.io.mesh import load_mesh
 from engine.io.samples import torus
 from engine.io.scene import glb_parts
@@ -84,15 +84,15 @@ def test_independent_looks_are_their_own_jobs_bit_for_bit(glctx, tiny, ring):
     params = TextureParams(prompt="a glazed ring", seed=5, variants=LOOKS[:2], **FAST)
     assert [look.name for look in params.look_specs()] == ["default", "wood", "metal"]
     result = texture_mesh(ring, params, backend=tiny, glctx=glctx)
-    assert [v.name for v in result.variants] == ["default", "wood", "metal"]
-    for look in result.variants:
+    assert [v.name for v in result.looks] == ["default", "wood", "metal"]
+    for look in result.looks:
         alone = TextureParams(prompt=look.prompt, seed=look.seed, **FAST)
         single = texture_mesh(ring, alone, backend=tiny, glctx=glctx)
-        assert torch.equal(look.texture, single.texture), look.name
+        assert torch.equal(look.texture(), single.texture), look.name
         assert torch.equal(look.views, single.views), look.name
     # the first look is the result's own texture; the looks differ from one another
-    assert torch.equal(result.texture, result.variants[0].texture)
-    assert not torch.equal(result.variants[1].texture, result.variants[2].texture)
+    assert torch.equal(result.texture, result.looks[0].texture())
+    assert not torch.equal(result.looks[1].texture(), result.looks[2].texture())
     # the geometry stages ran once: their timings are one run's, and metrics list every look
     entries = result.metrics["variants"]
     assert [e["name"] for e in entries] == ["default", "wood", "metal"]
@@ -158,7 +158,7 @@ def test_a_scene_with_variants_maps_each_primitive_and_keeps_the_rest(glctx, tin
     params = TextureParams(prompt="a red toy", variants=LOOKS[:1], outputs=("glb", "usdz"), **FAST)
     result = texture_mesh(load_mesh(path), params, backend=tiny, glctx=glctx)
     write_outputs(glctx, result, tmp_path / "out", mesh_name="scene.glb")
-    validate_glb(tmp_path / "out" / "model.glb")
+    validate_glb(tmp_path / "out" / "model.glb", input=path)
     doc, blob = _doc(tmp_path / "out" / "model.glb")
     source_doc, source_blob = _doc(path)
     assert blob[: len(source_blob)] == source_blob  # the input's buffer, byte for byte
@@ -185,9 +185,9 @@ def test_materials_textures_only_the_chosen_parts(glctx, tiny, tmp_path):
     mesh = load_mesh(path)
     params = TextureParams(prompt="a red toy", materials=["paint"], outputs=("glb",), **FAST)
     result = texture_mesh(mesh, params, backend=tiny, glctx=glctx)
-    assert sorted(result.material_textures) == [0] and result.chosen_materials == {0}
+    assert sorted(result.looks[0].slots()) == [0] and result.chosen_materials == {0}
     write_outputs(glctx, result, tmp_path / "out")
-    validate_glb(tmp_path / "out" / "model.glb")
+    validate_glb(tmp_path / "out" / "model.glb", input=path)
     doc, blob = _doc(tmp_path / "out" / "model.glb")
     source_doc, source_blob = _doc(path)
     assert doc["materials"][1] == source_doc["materials"][1]  # rubber: every value as it was
@@ -256,7 +256,7 @@ def test_materials_on_an_obj_keeps_the_other_slots_file_for_file(glctx, tiny, tm
             prompt="red", materials=chosen, variants=LOOKS[:1], outputs=("zip", "glb"), uv="keep", **FAST
         )
         result = texture_mesh(mesh, params, backend=tiny, glctx=glctx)
-        assert sorted(result.material_textures) == [0 if chosen == ["paint"] else 1]
+        assert sorted(result.looks[0].slots()) == [0 if chosen == ["paint"] else 1]
         out = tmp_path / f"out_{kept}"
         write_outputs(glctx, result, out)
         with zipfile.ZipFile(out / "model.zip") as zf:
@@ -283,7 +283,7 @@ def test_materials_on_an_obj_keeps_the_other_slots_file_for_file(glctx, tiny, tm
         images = [_glb_image(glb, doc, i) for i in range(len(doc["images"]))]
         new = images[materials[f"{textured} (default)"]["baseColorTexture"]["index"]]
         slot = 0 if textured == "paint" else 1
-        assert np.array_equal(new, texture_image(result.material_textures[slot]))
+        assert np.array_equal(new, texture_image(result.looks[0].texture(slot)))
         if kept == "paint":  # its own image, at its own UVs
             own = images[materials["paint"]["baseColorTexture"]["index"]]
             assert np.array_equal(own, np.asarray(Image.open(tmp_path / "paint.png").convert("RGB")))
@@ -360,7 +360,7 @@ def test_coupled_looks_line_their_edges_up_with_the_oracle(glctx):
         backend = OracleBackend(red, looks={"red": red, "blue": blue}, offset_px=4, seed=1)
         p = TextureParams(variants=looks, variant_alpha=alpha, latent_texture_size=128, uv="keep", **params)
         result = texture_mesh(red, p, backend=backend, glctx=glctx)
-        a, b = result.variants[0].texture, result.variants[1].texture
+        a, b = result.looks[0].texture(), result.looks[1].texture()
         colour = float((a.mean((1, 2)) - b.mean((1, 2))).abs().sum())
         figures[alpha] = (edge_agreement(a, b), colour)
     (edges0, colour0), (edges3, colour3) = figures[0.0], figures[0.3]

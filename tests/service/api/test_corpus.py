@@ -14,7 +14,7 @@ import pytest
 
 from service.testing.hostile_corpus import write
 from service.testing.stack import FAST, auth, make_stack
-from tests.service.api.routes.test_jobs import post
+from tests.service.helpers import post
 
 pytestmark = pytest.mark.slow
 

@@ -16,7 +16,7 @@ from engine.errors import MeshError
 from engine.io.mesh import load_mesh
 from engine.io.samples import torus
 from service.testing.stack import FAST, auth, make_stack
-from tests.service.api.routes.test_jobs import assert_problem, post
+from tests.service.helpers import OBJ, assert_problem, post
 
 
 def _glb(nodes: int, materials: int = 1, image: bytes | None = None) -> bytes:
@@ -162,9 +162,6 @@ def _zip(members: dict[str, bytes]) -> bytes:
     return buf.getvalue()
 
 
-OBJ = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"
-
-
 def test_nested_zips_are_one_level_only(api):
     nested = OBJ
     for _ in range(30):
@@ -259,7 +256,7 @@ def test_a_long_webhook_url_is_refused(api):
 
 
 def test_unsafe_exposure_settings_refuse_to_start():
-    from service.cli.serve import serve
+    from cli.serve import serve
     from service.domain.settings import Settings
 
     with pytest.raises(ValueError, match="empty"):

@@ -8,7 +8,7 @@ from redis.exceptions import OutOfMemoryError, ReadOnlyError, ResponseError
 
 from service.api.problems import install_redis_refusals, redis_transient
 from service.testing.stack import FAST, auth, make_stack
-from tests.service.api.routes.test_jobs import assert_problem, glb, post  # noqa: F401 - glb: a fixture
+from tests.service.helpers import assert_problem, post
 
 WRITES = {"INCR", "HSET", "EVALSHA", "EVAL", "RPUSH", "SET", "XADD", "SADD", "ZADD", "MULTI", "EXEC"}
 
@@ -43,7 +43,7 @@ def refusing(tmp_path, monkeypatch):
     ],
     ids=["oom", "readonly", "misconf"],
 )
-def test_a_redis_that_refuses_writes_is_a_503_with_retry_after(refusing, glb, error):  # noqa: F811
+def test_a_redis_that_refuses_writes_is_a_503_with_retry_after(refusing, glb, error):
     refusing.refuse["error"] = error
     resp = post(refusing.client, glb, {"prompt": "x", **FAST})
     body = assert_problem(resp, 503, "redis_unavailable")
@@ -53,7 +53,7 @@ def test_a_redis_that_refuses_writes_is_a_503_with_retry_after(refusing, glb, er
     assert refusing.client.get("/v1/jobs", headers=auth("alice")).status_code == 200
 
 
-def test_other_error_replies_stay_internal_errors(refusing, glb):  # noqa: F811
+def test_other_error_replies_stay_internal_errors(refusing, glb):
     refusing.refuse["error"] = ResponseError(
         "WRONGTYPE Operation against a key holding the wrong kind of value"
     )

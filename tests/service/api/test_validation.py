@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from service.testing.stack import FAST, auth, make_stack
-from tests.service.api.routes.test_jobs import post
+from tests.service.helpers import post
 
 FAULTY = "tests.service.api.faults:faulty_load_mesh"
 

@@ -16,29 +16,13 @@ from service.domain.settings import Settings
 from service.domain.store import JobStore, now
 from service.domain.webhooks import build_delivery, check_webhook_url, sign, verify
 from service.domain.webhooks_sender import WebhookSender
-
-
-def _running_job(store: JobStore, attempts: int, worker: str = "ghost") -> str:
-    job_id = "5b0f1c3e-0000-4000-8000-000000000001"
-    store.create(
-        {
-            "id": job_id,
-            "owner": "o",
-            "kind": "texture",
-            "status": "queued",
-            "created_at": now(),
-            "params": {},
-            "attempts": 0,
-        }
-    )
-    assert store.transition(job_id, ["queued"], "running", worker=worker, attempts=attempts)
-    return job_id
+from tests.service.helpers import running_job
 
 
 def test_reaper_requeues_a_job_whose_worker_died():
     r = fakeredis.FakeStrictRedis()
     store = JobStore(r)
-    job_id = _running_job(store, attempts=1)
+    job_id = running_job(store, attempts=1)
     assert reap_lost_jobs(store, "meshtex", max_attempts=3) == [job_id]
     rec = store.get(job_id)
     assert rec["status"] == "queued" and rec["attempts"] == 1
@@ -49,14 +33,14 @@ def test_reaper_requeues_a_job_whose_worker_died():
 def test_reaper_fails_a_job_lost_too_often_and_spares_live_workers():
     r = fakeredis.FakeStrictRedis()
     store = JobStore(r)
-    job_id = _running_job(store, attempts=3)
+    job_id = running_job(store, attempts=3)
     reap_lost_jobs(store, "meshtex", max_attempts=3)
     rec = store.get(job_id)
     assert rec["status"] == "failed" and rec["error"]["code"] == "worker_lost"
     assert [e[1] for e in store.read_events(job_id)] == ["terminal"]
     r2 = fakeredis.FakeStrictRedis()
     store2 = JobStore(r2)
-    alive = _running_job(store2, attempts=1, worker="w1")
+    alive = running_job(store2, attempts=1, worker="w1")
     r2.set(store2.k_worker("w1"), json.dumps({"name": "w1"}), ex=10)
     assert reap_lost_jobs(store2, "meshtex", max_attempts=3) == []
     assert store2.get(alive)["status"] == "running"
@@ -64,7 +48,7 @@ def test_reaper_fails_a_job_lost_too_often_and_spares_live_workers():
 
 def test_status_changes_are_exclusive():
     store = JobStore(fakeredis.FakeStrictRedis())
-    job_id = _running_job(store, attempts=1)
+    job_id = running_job(store, attempts=1)
     assert store.transition(job_id, ["running"], "canceled")
     assert not store.transition(job_id, ["running"], "succeeded")  # a late finisher loses
     assert store.get(job_id)["status"] == "canceled"
@@ -154,7 +138,7 @@ def test_rq_failure_of_an_old_attempt_leaves_the_record_alone():
 
     r = fakeredis.FakeStrictRedis()
     store = JobStore(r)
-    job_id = _running_job(store, attempts=1)
+    job_id = running_job(store, attempts=1)
     store.update(job_id, rq_id="current-attempt")
     ctx = SimpleNamespace(store=store)
     context.register(ctx)

@@ -13,7 +13,7 @@ import pytest
 from service.domain.storage import StorageError, StorageUnavailable, open_storage
 from service.testing.s3server import s3_server
 from service.testing.stack import FAST, auth, make_stack
-from tests.service.api.routes.test_jobs import assert_problem, post, wait_for
+from tests.service.helpers import assert_problem, post, wait_for
 
 BUCKET = "meshtex-test"
 
@@ -76,16 +76,8 @@ def s3_stack(s3, tmp_path):
     stack.close()
 
 
-def _glb() -> bytes:
-    from engine.io.export import glb_bytes
-    from engine.io.samples import torus
-
-    mesh = torus(segments=16, rings=8, texture_size=32)
-    return glb_bytes(mesh, mesh.materials[0].image[..., :3])
-
-
-def test_a_job_on_s3_keeps_nothing_on_local_disk_and_serves_ranges(s3_stack, tmp_path):
-    stack, glb = s3_stack, _glb()
+def test_a_job_on_s3_keeps_nothing_on_local_disk_and_serves_ranges(s3_stack, glb, tmp_path):
+    stack = s3_stack
     spools = _spools()
     stack.start_worker()
     done = wait_for(stack.client, post(stack.client, glb, {"prompt": "a donut", **FAST}).json()["id"])
@@ -113,11 +105,11 @@ def test_a_job_on_s3_keeps_nothing_on_local_disk_and_serves_ranges(s3_stack, tmp
     assert f"jobs/{done['id']}" not in storage.children("jobs")
 
 
-def test_artifacts_can_be_a_redirect_to_a_presigned_url(s3, tmp_path):
+def test_artifacts_can_be_a_redirect_to_a_presigned_url(s3, glb, tmp_path):
     stack = make_stack(tmp_path, storage_url=f"s3://{BUCKET}/redirect", artifact_redirect=True)
     try:
         stack.start_worker()
-        done = wait_for(stack.client, post(stack.client, _glb(), {"prompt": "x", **FAST}).json()["id"])
+        done = wait_for(stack.client, post(stack.client, glb, {"prompt": "x", **FAST}).json()["id"])
         resp = stack.client.get(
             done["artifacts"]["texture.png"], headers=auth("alice"), follow_redirects=False
         )
@@ -130,12 +122,12 @@ def test_artifacts_can_be_a_redirect_to_a_presigned_url(s3, tmp_path):
         stack.close()
 
 
-def test_orphaned_objects_are_swept_and_live_ones_kept(s3_stack):
+def test_orphaned_objects_are_swept_and_live_ones_kept(s3_stack, glb):
     from service.domain.queue import sweep_orphans
 
     stack = s3_stack
     storage, store = stack.app.state.storage, stack.app.state.store
-    job = post(stack.client, _glb(), {"prompt": "kept", **FAST}).json()
+    job = post(stack.client, glb, {"prompt": "kept", **FAST}).json()
     storage.put_bytes("jobs/gone-job/input/mesh.glb", b"x")  # a record that expired
     store.mark_upload("in-flight")
     storage.put_bytes("jobs/in-flight/input/mesh.glb", b"x")
@@ -144,8 +136,8 @@ def test_orphaned_objects_are_swept_and_live_ones_kept(s3_stack):
 
 
 @pytest.mark.slow  # >= 10 s: the full tier
-def test_a_store_that_goes_down_gives_503_and_loses_no_job(s3, s3_stack):
-    stack, glb = s3_stack, _glb()
+def test_a_store_that_goes_down_gives_503_and_loses_no_job(s3, s3_stack, glb):
+    stack = s3_stack
     job = post(stack.client, glb, {"prompt": "patient", **FAST}).json()
     s3.stop()
     try:

@@ -8,7 +8,7 @@ import re
 import pytest
 
 from service.testing.stack import FAST, auth
-from tests.service.api.routes.test_jobs import post
+from tests.service.helpers import post
 
 TRIANGLE = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"
 BODY = bytes(range(256)) * 4  # 1024 bytes

@@ -4,8 +4,7 @@ stream ends."""
 from __future__ import annotations
 
 from service.testing.stack import FAST, auth, make_stack
-from tests.service.api.routes.test_jobs import assert_problem, post
-from tests.service.api.test_hostile import OBJ
+from tests.service.helpers import OBJ, assert_problem, post
 
 
 def test_event_streams_are_capped_per_key_and_a_closed_stream_frees_its_slot(tmp_path):

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from service.testing.stack import auth
-from tests.service.api.routes.test_jobs import assert_problem
+from tests.service.helpers import assert_problem
 
 
 def _inspect(client, data: bytes, name: str, who: str = "alice"):

@@ -8,58 +8,11 @@ import time
 
 import pytest
 
-from engine.io.export import glb_bytes
 from engine.io.samples import torus
-from service.testing.harness import wait_job
 from service.testing.stack import FAST, auth
+from tests.conftest import texture_artifacts
+from tests.service.helpers import assert_problem, post, wait_for, wait_gone
 from tests.sse import parse_sse
-
-
-@pytest.fixture(scope="module")
-def glb() -> bytes:
-    mesh = torus(segments=16, rings=8, texture_size=32)
-    return glb_bytes(mesh, mesh.materials[0].image[..., :3])
-
-
-def post(
-    client,
-    data: bytes | None,
-    params: dict | None,
-    who="alice",
-    name="mesh.glb",
-    headers=None,
-    part: str | None = None,
-    **fields,
-):
-    """A multipart POST /v1/jobs (always multipart, even without a file part); the file goes in the
-    part ``file`` (a mesh) or, for an images job, ``mask``."""
-    parts = {k: (None, v) for k, v in fields.items()}
-    if params is not None:
-        parts["params"] = (None, json.dumps(params))
-    if data is not None:
-        part = part or ("mask" if fields.get("kind") == "images" else "file")
-        parts[part] = (name, io.BytesIO(data), "application/octet-stream")
-    return client.post("/v1/jobs", files=parts, headers={**auth(who), **(headers or {})})
-
-
-def wait_for(
-    client,
-    job_id: str,
-    statuses=("succeeded", "failed", "canceled"),
-    who="alice",
-    timeout=120,
-    stage: str | None = None,
-) -> dict:
-    """The job's record once its status is one of ``statuses`` (and, with ``stage``, its stage that one)."""
-    return wait_job(client, job_id, tuple(statuses), stage=stage, timeout=timeout, headers=auth(who))
-
-
-def assert_problem(resp, status: int, code: str) -> dict:
-    assert resp.status_code == status, resp.text
-    assert resp.headers["content-type"].startswith("application/problem+json")
-    body = resp.json()
-    assert body["code"] == code and body["status"] == status and body["detail"]
-    return body
 
 
 def test_submit_queues_a_job_with_location(stack, glb):
@@ -110,15 +63,7 @@ def test_a_job_runs_to_success_with_events_and_artifacts(live, glb):
     done = wait_for(client, job["id"])
     assert done["status"] == "succeeded", done
     assert done["progress"]["fraction"] == 1.0 and done["started_at"] and done["finished_at"]
-    assert set(done["artifacts"]) == {
-        "model.glb",
-        "model.zip",
-        "texture.png",
-        "preview.png",
-        "views.png",
-        "metrics.json",
-        "manifest.json",
-    }
+    assert set(done["artifacts"]) == texture_artifacts()
     assert done["metrics"]["coverage"] > 0
     glb_resp = client.get(done["artifacts"]["model.glb"], headers=auth("alice"))
     assert glb_resp.status_code == 200 and glb_resp.headers["content-type"] == "model/gltf-binary"
@@ -200,8 +145,10 @@ def test_cancel_queued_never_runs_and_cancel_running_stops(live, glb):
     time.sleep(0.5)
     after = client.get(f"/v1/jobs/{queued['id']}", headers=auth("alice")).json()
     assert after["status"] == "canceled" and after["started_at"] is None and after["artifacts"] == {}
-    for job in (queued, running):  # a canceled job keeps no upload: it would only fill the store
-        assert not (live.settings.storage_root / "jobs" / job["id"] / "input").exists()
+    # a canceled job keeps no upload: it would only fill the store (the API drops a queued job's at
+    # once; the worker a running job's, after it has ended the record)
+    assert not (live.settings.storage_root / "jobs" / queued["id"] / "input").exists()
+    wait_gone(live.settings.storage_root / "jobs" / running["id"] / "input")
     # cancelling a finished job is a no-op, and says so with a 200
     again = client.post(f"/v1/jobs/{queued['id']}/cancel", headers=auth("alice"))
     assert again.status_code == 200 and again.json()["status"] == "canceled"
@@ -213,7 +160,8 @@ def test_a_failing_job_ends_failed_with_a_code(live):
     job = post(live.client, obj, {"prompt": "x", **FAST, "uv": "keep"}, name="t.obj").json()
     final = wait_for(live.client, job["id"])
     assert final["status"] == "failed" and final["error"]["code"] == "no_uv"
-    assert not (live.settings.storage_root / "jobs" / job["id"] / "input").exists()  # its upload went
+    # its upload went (the worker drops it once the record has ended: wait_gone)
+    wait_gone(live.settings.storage_root / "jobs" / job["id"] / "input")
 
 
 def test_delete_removes_record_and_artifacts(stack, glb):
@@ -250,10 +198,10 @@ def test_bad_input_is_a_4xx_problem(stack, glb, data, params, status, code):
 
 
 def test_a_draco_compressed_glb_is_refused_with_its_extension_named(stack):
-    from tests.engine.io.test_mesh import _glb_with
+    from tests.engine.meshfiles import glb_with
 
     ext = "KHR_draco_mesh_compression"
-    data = _glb_with({"extensionsUsed": [ext], "extensionsRequired": [ext]}, torus(segments=8, rings=4))
+    data = glb_with({"extensionsUsed": [ext], "extensionsRequired": [ext]}, torus(segments=8, rings=4))
     body = assert_problem(post(stack.client, data, {"prompt": "x"}), 422, "unsupported_extension")
     assert ext in body["detail"]
 
@@ -548,9 +496,9 @@ def test_each_job_gets_the_scheduler_it_asked_for(live, glb):
     assert done["status"] == "succeeded", done
     manifest = live.client.get(done["artifacts"]["manifest.json"], headers=auth("alice")).json()
     assert manifest["params"]["scheduler"] == "euler"
-    oracle = post(live.client, glb, {"prompt": "x", **FAST, "model": "oracle", "scheduler": "euler"}).json()
-    failed = wait_for(live.client, oracle["id"])
-    assert failed["status"] == "failed" and failed["error"]["code"] == "invalid_params"
+    # a scheduler the backend does not run is refused at submit (test_jobs_params.py)
+    oracle = post(live.client, glb, {"prompt": "x", **FAST, "model": "oracle", "scheduler": "euler"})
+    assert assert_problem(oracle, 422, "invalid_params")["errors"][0]["field"] == "params.scheduler"
 
 
 @pytest.mark.slow  # about 7 s or more alone: the full tier
@@ -579,10 +527,7 @@ def test_outputs_choose_the_formats_and_the_job_lists_only_what_was_written(live
     params = {"prompt": "a toy truck", **FAST, "outputs": ["glb", "usdz"]}
     done = wait_for(live.client, post(live.client, data, params, name="scene.glb").json()["id"])
     assert done["status"] == "succeeded", done
-    assert set(done["artifacts"]) == {"model.glb", "model.usdz", "preview.png", "views.png"} | {
-        "metrics.json",
-        "manifest.json",
-    }
+    assert set(done["artifacts"]) == texture_artifacts(["glb", "usdz"])
     usdz = live.client.get(done["artifacts"]["model.usdz"], headers=auth("alice"))
     assert usdz.status_code == 200 and usdz.headers["content-type"] == "model/vnd.usdz+zip"
     assert usdz.content[:2] == b"PK"  # a usdz is a zip package
@@ -614,11 +559,11 @@ def test_an_accepted_job_keeps_its_upload_when_its_answer_fails(stack, glb, monk
     )  # the worker finds it
 
 
-def test_a_resolution_the_model_cannot_take_fails_the_job_as_invalid_params(live, glb):
-    job = post(live.client, glb, {"prompt": "x", **FAST, "resolution": 100}).json()
-    failed = wait_for(live.client, job["id"])
-    assert failed["status"] == "failed" and failed["error"]["code"] == "invalid_params"
-    assert "multiple of" in failed["error"]["message"]
+def test_a_resolution_the_model_cannot_take_is_refused_at_submit(stack, glb):
+    problem = assert_problem(
+        post(stack.client, glb, {"prompt": "x", **FAST, "resolution": 100}), 422, "invalid_params"
+    )
+    assert "multiple of" in problem["errors"][0]["message"]
 
 
 def test_a_webhook_without_a_signing_secret_is_refused(stack, glb):
@@ -629,7 +574,7 @@ def test_a_webhook_without_a_signing_secret_is_refused(stack, glb):
 
 
 def test_the_cli_prints_a_new_webhook_secret(capsys):
-    from service.cli.main import main
+    from cli.main import main
     from service.domain.webhooks import check_secret
 
     assert main(["webhook-secret"]) == 0

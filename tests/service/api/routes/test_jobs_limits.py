@@ -9,21 +9,13 @@ import json
 import time
 from pathlib import Path
 
-import pytest
 from PIL import Image
 
-from engine.io.export import glb_bytes
-from engine.io.samples import torus
+from engine.io.glb import mesh_glb_bytes
 from service.testing.stack import FAST, auth, make_stack
-from tests.service.api.routes.test_jobs import assert_problem, post
+from tests.service.helpers import assert_problem, post
 
 GIB = 2**30
-
-
-@pytest.fixture(scope="module")
-def glb() -> bytes:
-    mesh = torus(segments=16, rings=8, texture_size=32)
-    return glb_bytes(mesh, mesh.materials[0].image[..., :3])
 
 
 # 8 looks of an order-2 SH latent texture at 2048: about 13 GiB before any chunk is planned
@@ -131,7 +123,7 @@ def _cup_and_front(glctx):
     from engine.io.samples import cup
 
     shape = cup(segments=24)
-    return glb_bytes(shape, shape.materials[0].image[..., :3]), render(glctx, shape, (0, 0))
+    return mesh_glb_bytes(shape, shape.materials[0].image[..., :3]), render(glctx, shape, (0, 0))
 
 
 def post_with_references(

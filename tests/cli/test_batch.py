@@ -7,8 +7,8 @@ import json
 
 import httpx
 
-from service.cli.batch import expand, idempotency_key, out_names, run_batch
-from service.cli.main import build_parser
+from cli.batch import expand, idempotency_key, out_names, run_batch
+from cli.main import build_parser
 
 
 def test_paths_folders_and_globs_name_each_mesh_once(tmp_path):

@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[3]
 
 def meshtex(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "service.cli.main", *args],
+        [sys.executable, "-m", "cli.main", *args],
         capture_output=True,
         text=True,
         timeout=timeout,
@@ -237,7 +237,7 @@ def test_render_grid_and_turntable(tmp_path):
 def test_a_bad_memory_budget_is_a_usage_error_naming_the_option():
     import argparse
 
-    from service.cli.main import _memory_arg
+    from cli.main import _memory_arg
 
     assert _memory_arg("11.5GiB") == "11.5GiB" and _memory_arg("auto") == "auto"
     with pytest.raises(argparse.ArgumentTypeError, match="--memory-budget"):
@@ -297,12 +297,12 @@ def test_a_half_sent_request_head_and_a_stalled_body_are_closed(tmp_path):
 
 
 def test_texture_takes_concept_art_for_named_views_and_refuses_art_of_another_object(tmp_path, glctx):
-    from engine.io.export import glb_bytes
+    from engine.io.glb import mesh_glb_bytes
     from engine.io.samples import concept_art as render
     from engine.io.samples import cup
 
     shape = cup(segments=24)
-    (tmp_path / "cup.glb").write_bytes(glb_bytes(shape, shape.materials[0].image[..., :3]))
+    (tmp_path / "cup.glb").write_bytes(mesh_glb_bytes(shape, shape.materials[0].image[..., :3]))
     (tmp_path / "front.png").write_bytes(render(glctx, shape, (0, 0)))
     (tmp_path / "donut.png").write_bytes(render(glctx, torus(segments=24, rings=12), (-90, 0)))
     job = ["texture", str(tmp_path / "cup.glb"), "--prompt", "a cup", "--model", "tiny", "--steps", "1"]

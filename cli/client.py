@@ -68,7 +68,7 @@ def _headers(args) -> dict[str, str]:
 
 def job_params(args) -> dict:
     """The job's parameters: the options given (derived from TextureJobParams) over ``--params`` JSON."""
-    from service.cli.params import param_values
+    from cli.params import param_values
     from service.domain.schemas import TextureJobParams
 
     return {**json.loads(args.params), **param_values(args, TextureJobParams)}
@@ -248,7 +248,7 @@ def safe_artifacts(artifacts: dict[str, str], out: Path) -> dict[str, str]:
 def follow(client, job_id: str, *, sleep=None) -> dict:
     """Read the job's SSE stream until its terminal event, resuming with Last-Event-ID when it drops,
     backing off (:func:`retrying`) while the server cannot be reached or answers 5xx/429."""
-    from service.cli.progress import ProgressBar
+    from cli.progress import ProgressBar
 
     bar = ProgressBar()
     seen: dict[str, str] = {}

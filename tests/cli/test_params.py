@@ -5,9 +5,9 @@ from __future__ import annotations
 
 import pytest
 
+from cli.main import build_parser
+from cli.params import pairs, param_values
 from engine.params import ImagesFields, ImagesParams, TextureFields, TextureParams
-from service.cli.main import build_parser
-from service.cli.params import pairs, param_values
 from service.domain.schemas import ImagesJobParams, TextureJobParams
 
 

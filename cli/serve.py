@@ -88,7 +88,7 @@ def keep_state(settings: Settings, redis):
     seconds and at shutdown, so the jobs outlive a restart. Returns the keeper, or None."""
     if not settings.embedded_state or not settings.storage_url.startswith("file://"):
         return None
-    from service.cli.embedded_state import Keeper, restore
+    from cli.embedded_state import Keeper, restore
 
     path = settings.storage_root / ".embedded" / "redis.json"
     restore(redis, path)

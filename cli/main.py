@@ -9,10 +9,10 @@ import sys
 import time
 from pathlib import Path
 
+from cli.jobs import add_job_commands, add_server_options
+from cli.params import add_param_options, pairs, param_values
+from cli.progress import ProgressBar
 from engine.params import SCHEDULERS, ImagesParams, TextureParams
-from service.cli.jobs import add_job_commands, add_server_options
-from service.cli.params import add_param_options, pairs, param_values
-from service.cli.progress import ProgressBar
 from service.domain.schemas import TextureJobParams
 
 MESH_FORMATS = "OBJ (+MTL), a .zip bundle, GLB/glTF, PLY, STL or OFF"
@@ -39,7 +39,7 @@ def cmd_rebake(args: argparse.Namespace) -> int:
 
 def _rebake_and_write(source, args: argparse.Namespace) -> int:
     from engine.geometry.raster import GLContext
-    from engine.io.export import atomic_write, png_bytes
+    from engine.io.png import atomic_write, png_bytes
     from engine.pipeline.rebake import RebakeOptions, comparison_image, rebake, write_outputs
 
     glctx = GLContext.create()
@@ -67,8 +67,11 @@ def _rebake_and_write(source, args: argparse.Namespace) -> int:
 
 
 def _backend(args: argparse.Namespace, scheduler: str):
+    """The texturing backend ``--model`` names (``oracle:PATH``: its reference read, with the
+    ``--oracle-*`` options)."""
     from engine.backends import deterministic_cuda
-    from engine.pipeline.job import load_backend
+    from engine.backends.loading import load_backend
+    from engine.pipeline.job import read_reference
 
     deterministic_cuda(args.device)
     return load_backend(
@@ -76,11 +79,13 @@ def _backend(args: argparse.Namespace, scheduler: str):
         device=args.device,
         model_path=args.model_path,
         scheduler=scheduler,
-        oracle_shift=args.oracle_shift,
-        oracle_offset=args.oracle_offset,
-        oracle_scale=args.oracle_scale,
-        oracle_texture=args.oracle_texture,
-        oracle_perturb=args.oracle_perturb,
+        reference=read_reference(args.model, args.oracle_texture),
+        options={
+            "color_shift": args.oracle_shift,
+            "offset_px": args.oracle_offset,
+            "scale_factor": args.oracle_scale,
+            "perturb": args.oracle_perturb,
+        },
     )
 
 
@@ -158,25 +163,16 @@ def cmd_texture(args: argparse.Namespace) -> int:
 
 
 def cmd_images(args: argparse.Namespace) -> int:
-    import numpy as np
-    import torch
-    from PIL import Image
-
-    from engine.geometry.render import grid, tensor_to_image
-    from engine.io.export import atomic_write, png_bytes
-    from engine.pipeline.images import center_crop_mask, consistent_images
+    from engine.backends import deterministic_cuda
+    from engine.backends.loading import load_images_backend
+    from engine.geometry.render import tensor_to_image
+    from engine.io.png import atomic_write, png_bytes
+    from engine.pipeline.images_job import read_mask, run_images_job
 
     params = ImagesParams(**param_values(args, ImagesParams))
     if args.mask is not None and args.center_crop is not None:
         raise ValueError("give --mask or --center-crop, not both")
-    if args.mask is not None:
-        img = Image.open(args.mask).convert("L").resize((params.resolution, params.resolution), Image.NEAREST)
-        mask = torch.from_numpy(np.asarray(img) > 127)
-    else:
-        mask = center_crop_mask(params.resolution, params.crop())
-    from engine.backends import deterministic_cuda
-    from engine.pipeline.job import load_images_backend
-
+    mask = None if args.mask is None else read_mask(args.mask, params.resolution)
     deterministic_cuda(args.device)
     backend, warnings = load_images_backend(
         args.model,
@@ -187,28 +183,23 @@ def cmd_images(args: argparse.Namespace) -> int:
     )
     for warning in warnings:
         print(f"warning: {warning}", file=sys.stderr)
-    from engine.chunks import MemoryBudget
-
-    memory = MemoryBudget.for_device(backend.device, args.memory_budget)
     bar = ProgressBar()
     try:
-        images = consistent_images(backend, params, mask, progress=bar, memory=memory)
+        job = run_images_job(
+            backend,
+            params,
+            out_dir=args.out,
+            mask=mask,
+            memory_budget=args.memory_budget,
+            progress=bar,
+            manifest={"warnings": warnings},
+        )
     finally:
         bar.close()
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    for i, image in enumerate(images):
-        atomic_write(out / f"image_{i:02d}.png", png_bytes(tensor_to_image(image)))
-    atomic_write(out / "grid.png", png_bytes(grid(images, columns=len(images))))
-    manifest = {
-        "kind": "images",
-        "model": backend.describe(),
-        "params": params.model_dump(mode="json"),
-        "warnings": warnings,
-        "memory": memory.report(),
-    }
-    atomic_write(out / "manifest.json", (json.dumps(manifest, indent=2, default=str) + "\n").encode())
-    print(json.dumps({"out": str(out), "images": len(images), "model": backend.name, "warnings": warnings}))
+    for i, image in enumerate(job.images):  # beside the job's grid, each image alone
+        atomic_write(Path(args.out) / f"image_{i:02d}.png", png_bytes(tensor_to_image(image)))
+    summary = {"out": str(args.out), "images": len(job.images), "model": backend.name, "warnings": warnings}
+    print(json.dumps(summary))
     return 0
 
 
@@ -269,8 +260,8 @@ def cmd_render(args: argparse.Namespace) -> int:
     from engine.geometry.cameras import make_cameras
     from engine.geometry.raster import GLContext
     from engine.geometry.render import grid, render_textured
-    from engine.io.export import atomic_write, png_bytes
     from engine.io.mesh import load_mesh
+    from engine.io.png import atomic_write, png_bytes
     from engine.meshdata import MeshLimits
 
     mesh = load_mesh(args.mesh, limits=MeshLimits(max_faces=args.max_faces))
@@ -300,12 +291,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def cmd_sample(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from engine.io.export import atomic_write, glb_bytes
+    from engine.io.glb import mesh_glb_bytes
+    from engine.io.png import atomic_write
     from engine.io.samples import torus
 
     mesh = torus()
     image = mesh.materials[0].image
-    atomic_write(args.out, glb_bytes(mesh, np.asarray(image)[..., :3]))
+    atomic_write(args.out, mesh_glb_bytes(mesh, np.asarray(image)[..., :3]))
     print(args.out)
     return 0
 
@@ -313,7 +305,7 @@ def cmd_sample(args: argparse.Namespace) -> int:
 def cmd_serve(args: argparse.Namespace) -> int:
     import logging
 
-    from service.cli.serve import serve
+    from cli.serve import serve
     from service.domain.settings import Settings
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -398,8 +390,8 @@ def cmd_hash_key(args: argparse.Namespace) -> int:
 
 
 def cmd_submit(args: argparse.Namespace) -> int:
-    from service.cli.batch import expand, run_batch
-    from service.cli.client import submit
+    from cli.batch import expand, run_batch
+    from cli.client import submit
 
     one = args.mesh[0] if len(args.mesh) == 1 else None
     if one is not None and not Path(one).is_dir() and not any(c in one for c in "*?["):
@@ -418,9 +410,16 @@ def _add_rebake_options(p: argparse.ArgumentParser, default_uv: str = "keep") ->
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``meshtex`` parser: the engine's commands, then the service's."""
     parser = argparse.ArgumentParser(prog="meshtex", description="Text-to-texture for existing 3D meshes.")
     sub = parser.add_subparsers(dest="command", required=True)
+    _add_engine_commands(sub)
+    _add_service_commands(sub)
+    return parser
 
+
+def _add_engine_commands(sub) -> None:
+    """The commands that run the engine in this process: rebake, render, demo, texture, images, sample."""
     p = sub.add_parser("rebake", help="render a textured mesh from the views and bake it onto UVs")
     p.add_argument("source", type=Path, help="textured mesh: OBJ(+MTL), .zip bundle, GLB/glTF, PLY, STL, OFF")
     p.add_argument("--texture", type=Path, default=None, help="attach this image as the source's texture")
@@ -461,6 +460,13 @@ def build_parser() -> argparse.ArgumentParser:
     _add_model_options(p)
     p.set_defaults(func=cmd_images)
 
+    p = sub.add_parser("sample", help="write the generated sample mesh as a textured GLB")
+    p.add_argument("out", type=Path)
+    p.set_defaults(func=cmd_sample)
+
+
+def _add_service_commands(sub) -> None:
+    """The service's commands: serve, worker, submit and the job commands, openapi, the key helpers."""
     p = sub.add_parser(
         "serve", help="run the HTTP API (embedded: with a preparation and a model thread, no Redis needed)"
     )
@@ -519,11 +525,6 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("webhook-secret", help="print a new whsec_ signing secret, for MESHTEX_WEBHOOK_SECRET")
     p.set_defaults(func=cmd_webhook_secret)
-
-    p = sub.add_parser("sample", help="write the generated sample mesh as a textured GLB")
-    p.add_argument("out", type=Path)
-    p.set_defaults(func=cmd_sample)
-    return parser
 
 
 def main(argv: list[str] | None = None) -> int:

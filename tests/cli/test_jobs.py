@@ -10,9 +10,9 @@ import json
 import httpx
 import pytest
 
-from service.cli.client import OutInUse, claim_out, problem_text
-from service.cli.main import build_parser, main
-from service.cli.progress import ProgressBar
+from cli.client import OutInUse, claim_out, problem_text
+from cli.main import build_parser, main
+from cli.progress import ProgressBar
 
 JOB = "11111111-2222-3333-4444-555555555555"
 DONE = {
@@ -120,7 +120,7 @@ def test_a_submit_into_a_used_folder_is_refused_before_anything_is_sent(tmp_path
     args = build_parser().parse_args(
         ["submit", str(mesh), "--prompt", "x", "--wait", "--out", str(tmp_path / "o")]
     )
-    from service.cli.client import submit
+    from cli.client import submit
 
     assert submit(args, transport=fake_server(DONE, asked)) == 2
     assert asked == [] and "error [out_in_use]" in capsys.readouterr().err

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import httpx
 
-from service.cli.client import follow, safe_artifacts
+from cli.client import follow, safe_artifacts
 
 
 def test_only_known_artifact_names_inside_out_from_the_same_server_are_downloaded(tmp_path):
@@ -40,8 +40,8 @@ def test_submit_retries_a_refused_post_with_one_idempotency_key_and_the_options_
     import argparse
     import json
 
-    from service.cli.client import submit
-    from service.cli.main import build_parser
+    from cli.client import submit
+    from cli.main import build_parser
 
     mesh = tmp_path / "m.obj"
     mesh.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
@@ -71,7 +71,7 @@ def test_submit_retries_a_refused_post_with_one_idempotency_key_and_the_options_
 def test_a_bad_option_is_refused_by_the_parser_before_any_request():
     import pytest
 
-    from service.cli.main import build_parser
+    from cli.main import build_parser
 
     with pytest.raises(SystemExit):
         build_parser().parse_args(["submit", "m.obj", "--prompt", "x", "--scheduler", "bogus"])
@@ -82,7 +82,7 @@ def test_a_bad_option_is_refused_by_the_parser_before_any_request():
 def test_downloads_follow_a_redirect_to_a_presigned_url_without_the_api_key(tmp_path):
     """MESHTEX_ARTIFACT_REDIRECT: the artifact is a 307 to the object store; the download follows it,
     and the API key does not travel to the store's origin."""
-    from service.cli.client import _download
+    from cli.client import _download
 
     seen: list[httpx.Request] = []
 
@@ -106,10 +106,10 @@ def test_downloads_follow_a_redirect_to_a_presigned_url_without_the_api_key(tmp_
 
 
 def test_submit_says_the_servers_warnings_before_the_job_runs(tmp_path, capsys):
+    from cli.client import submit
+    from cli.main import build_parser
     from engine.costs import texture_size_advice
     from engine.params import TextureParams
-    from service.cli.client import submit
-    from service.cli.main import build_parser
 
     mesh = tmp_path / "m.obj"
     mesh.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
@@ -130,16 +130,16 @@ def test_submit_sends_concept_art_as_parts_named_by_file_name_alone(tmp_path, st
     name, never the local path, and checks the image before it queues the job."""
     import json
 
-    from engine.io.export import glb_bytes
+    from cli.client import submit
+    from cli.main import build_parser
+    from engine.io.glb import mesh_glb_bytes
     from engine.io.samples import concept_art as render
     from engine.io.samples import cup
-    from service.cli.client import submit
-    from service.cli.main import build_parser
     from service.testing.stack import KEYS
 
     shape = cup(segments=24)
     mesh = tmp_path / "cup.glb"
-    mesh.write_bytes(glb_bytes(shape, shape.materials[0].image[..., :3]))
+    mesh.write_bytes(mesh_glb_bytes(shape, shape.materials[0].image[..., :3]))
     art = tmp_path / "art" / "front.png"
     art.parent.mkdir()
     art.write_bytes(render(glctx, shape, (0, 0)))

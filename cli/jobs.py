@@ -8,7 +8,7 @@ import json
 import sys
 from pathlib import Path
 
-from service.cli.client import (
+from cli.client import (
     TERMINAL,
     OutInUse,
     claim_out,

@@ -7,7 +7,7 @@ import json
 
 import fakeredis
 
-from service.cli.embedded_state import restore, save
+from cli.embedded_state import restore, save
 
 
 def test_every_kind_of_key_and_its_ttl_round_trips(tmp_path):
@@ -43,7 +43,7 @@ def test_an_unreadable_state_file_is_set_aside_not_fatal(tmp_path):
 def test_a_job_submitted_before_a_restart_is_there_after_it(tmp_path):
     from fastapi.testclient import TestClient
 
-    from service.cli.serve import build
+    from cli.serve import build
     from service.domain.settings import Settings
 
     settings = Settings(storage_url=f"file://{tmp_path / 'data'}", embedded_state_s=60)

@@ -16,7 +16,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from service.cli.client import (
+from cli.client import (
     MARKER,
     POST_ATTEMPTS,
     TERMINAL,
