@@ -75,6 +75,7 @@ def _mesh(name: str):
 def coverage(glctx) -> list[dict]:
     from engine.backends.oracle import OracleBackend
     from engine.params import TextureParams
+    from engine.pipeline.context import JobContext
     from engine.pipeline.texture import texture_mesh
 
     rows = []
@@ -84,7 +85,7 @@ def coverage(glctx) -> list[dict]:
         for label, extra in (("standard (defaults)", {}), ("standard, fill_views=4", {"fill_views": 4})):
             params = TextureParams(prompt="oracle", quality="standard", **extra)
             t0 = time.perf_counter()
-            result = texture_mesh(mesh, params, backend=OracleBackend(mesh), glctx=glctx)
+            result = texture_mesh(mesh, JobContext(OracleBackend(mesh), glctx, params))
             wall = time.perf_counter() - t0
             m = result.metrics
             fill = m["fill"]
@@ -116,6 +117,7 @@ def coverage(glctx) -> list[dict]:
 def agreement(glctx, meshes: list[str]) -> list[dict]:
     from engine.backends.oracle import OracleBackend
     from engine.params import TextureParams
+    from engine.pipeline.context import JobContext
     from engine.pipeline.fill_plan import surface_agreement
     from engine.pipeline.texture import texture_mesh
 
@@ -135,7 +137,7 @@ def agreement(glctx, meshes: list[str]) -> list[dict]:
                 views=views, fill_views=fill, fill_mode=mode, fill_invert="off" not in label, **base
             )
             t0 = time.perf_counter()
-            result = texture_mesh(mesh, params, backend=OracleBackend(mesh), glctx=glctx)
+            result = texture_mesh(mesh, JobContext(OracleBackend(mesh), glctx, params))
             wall = time.perf_counter() - t0
             row = {
                 "mesh": name,
@@ -153,8 +155,9 @@ def agreement(glctx, meshes: list[str]) -> list[dict]:
 
 
 def inversion(glctx, meshes: list[str], invert_steps: int) -> list[dict]:
-    from engine.backends.oracle import OracleBackend
+    from engine.backends.oracle import OracleBackend, OracleOptions
     from engine.params import TextureParams
+    from engine.pipeline.context import JobContext
     from engine.pipeline.fill_plan import surface_agreement
     from engine.pipeline.texture import texture_mesh
 
@@ -168,9 +171,11 @@ def inversion(glctx, meshes: list[str], invert_steps: int) -> list[dict]:
             params = TextureParams(
                 views=views, fill_views=fill, fill_invert=inside, invert_steps=invert_steps, **base
             )
-            backend = OracleBackend(mesh, color_shift=0.08, offset_px=1, seed=3, perturb="decoder")
+            backend = OracleBackend(
+                mesh, OracleOptions(color_shift=0.08, offset_px=1, seed=3, perturb="decoder")
+            )
             t0 = time.perf_counter()
-            result = texture_mesh(mesh, params, backend=backend, glctx=glctx)
+            result = texture_mesh(mesh, JobContext(backend, glctx, params))
             wall = time.perf_counter() - t0
             groups = result.metrics["fill"].get("inversion", {}).get("groups", [])
             row = {
@@ -217,7 +222,7 @@ def flops() -> dict:
     }
     per_fill_view = steps * counts["unet_call_cfg"] + counts["vae_decode"] + counts["vae_encode"]
     # with fill_invert (the default): a decode before its inversion and three per step, at half the
-    # main inversion's steps (engine/pipeline/fill.py: fill_invert_steps)
+    # main inversion's steps (engine/pipeline/fill_plan.py: fill_invert_steps)
     inverted = per_fill_view + (1 + 3 * (invert_steps // 2)) * counts["vae_decode"]
     out = {
         "tflops": {k: round(v / 1e12, 3) for k, v in counts.items()},

@@ -46,8 +46,9 @@ def measure(views: int, chunk: str, resolution: int, steps: int) -> dict:
     from engine.geometry.raster import GLContext, rasterize
     from engine.io.samples import torus
     from engine.params import TextureParams
-    from engine.pipeline.diffusion import decode_views
-    from engine.pipeline.inversion import ViewTexels, gan_inversion
+    from engine.pipeline.context import JobContext
+    from engine.pipeline.inversion import gan_inversion
+    from engine.pipeline.views import ViewTexels, decode_views
 
     torch.set_num_threads(2)
     backend = load_tiny(seed=0)
@@ -73,7 +74,7 @@ def measure(views: int, chunk: str, resolution: int, steps: int) -> dict:
         fh.write("5")
     base = _status_kib("VmRSS")
     t0 = time.perf_counter()
-    _, info = gan_inversion(backend, latents, texels, params, lambda *a: None, None, initial=initial)
+    _, info = gan_inversion(JobContext(backend, None, params), latents, texels, initial=initial)
     seconds = time.perf_counter() - t0
     peak = _status_kib("VmHWM")
     return {

@@ -49,6 +49,7 @@ def main() -> int:
     from engine.io.samples import concept_art, cup, procedural_texture
     from engine.meshdata import Material
     from engine.params import TextureParams
+    from engine.pipeline.context import JobContext
     from engine.pipeline.references import align, read_references
     from engine.pipeline.texture import texture_mesh
 
@@ -89,7 +90,7 @@ def main() -> int:
         for _ in range(args.repeat):
             refs = read_references(p.references or (), images, 2**26)
             t0 = time.perf_counter()
-            result = texture_mesh(base, p, backend=backend, glctx=glctx, references=refs)
+            result = texture_mesh(base, JobContext(backend, glctx, p), references=refs)
             times.append(time.perf_counter() - t0)
         jobs.append(
             {

@@ -49,6 +49,7 @@ def main() -> None:
     from engine.io.mesh import load_mesh
     from engine.io.samples import torus
     from engine.params import TextureParams
+    from engine.pipeline.context import JobContext
     from engine.pipeline.outputs import write_outputs
     from engine.pipeline.texture import STAGES, texture_mesh
 
@@ -71,7 +72,7 @@ def main() -> None:
             **chosen,
         )
         t0 = time.perf_counter()
-        result = texture_mesh(mesh, params, backend=backend, glctx=glctx)
+        result = texture_mesh(mesh, JobContext(backend, glctx, params))
         wall_s = time.perf_counter() - t0
         write_s = None
         if not args.no_write:

@@ -85,10 +85,11 @@ def _stage_seconds(timings: dict) -> dict:
 
 
 def _run(mesh, params, backend, glctx) -> tuple[object, float]:
+    from engine.pipeline.context import JobContext
     from engine.pipeline.texture import texture_mesh
 
     t0 = time.perf_counter()
-    result = texture_mesh(mesh, params, backend=backend, glctx=glctx)
+    result = texture_mesh(mesh, JobContext(backend, glctx, params))
     return result, time.perf_counter() - t0
 
 
@@ -365,11 +366,12 @@ def alignment_mode(values: list[float]) -> list[dict]:
     import numpy as np
     import torch
 
-    from engine.backends.oracle import OracleBackend
+    from engine.backends.oracle import OracleBackend, OracleOptions
     from engine.geometry.raster import GLContext
     from engine.io.samples import torus
     from engine.meshdata import Material
     from engine.params import TextureParams
+    from engine.pipeline.context import JobContext
     from engine.pipeline.texture import texture_mesh
 
     base = torus(segments=48, rings=24, texture_size=64)
@@ -390,7 +392,7 @@ def alignment_mode(values: list[float]) -> list[dict]:
     rows = []
     print(f"{'variant_alpha':>13} {'edge agreement':>15} {'colour separation':>18}")
     for alpha in values:
-        backend = OracleBackend(red, looks={"red": red, "blue": blue}, offset_px=4, seed=1)
+        backend = OracleBackend(red, OracleOptions(offset_px=4, seed=1), looks={"red": red, "blue": blue})
         params = TextureParams(
             variants=looks,
             variant_alpha=alpha,
@@ -403,7 +405,7 @@ def alignment_mode(values: list[float]) -> list[dict]:
             latent_texture_size=128,
             uv="keep",
         )
-        result = texture_mesh(red, params, backend=backend, glctx=glctx)
+        result = texture_mesh(red, JobContext(backend, glctx, params))
         a, b = result.looks[0].texture(), result.looks[1].texture()
         agreement = float(torch.corrcoef(torch.stack([edges(a), edges(b)]))[0, 1])
         separation = float((a.mean((1, 2)) - b.mean((1, 2))).abs().sum())

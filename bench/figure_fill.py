@@ -36,9 +36,10 @@ def main() -> int:
     from engine.geometry.raster import GLContext
     from engine.geometry.render import grid, render_textured
     from engine.geometry.uv import prepare_uv
-    from engine.io.png import png_bytes
     from engine.io.mesh import load_mesh
+    from engine.io.png import png_bytes
     from engine.params import TextureParams
+    from engine.pipeline.context import JobContext
     from engine.pipeline.fill_plan import surface_agreement
     from engine.pipeline.texture import texture_mesh
 
@@ -52,7 +53,7 @@ def main() -> int:
         results = {}
         for label, fill in (("without fill", 0), ("with fill", "auto")):
             params = TextureParams(prompt="oracle", steps=10, invert_steps=5, fill_views=fill)
-            result = texture_mesh(mesh, params, backend=OracleBackend(mesh), glctx=glctx)
+            result = texture_mesh(mesh, JobContext(OracleBackend(mesh), glctx, params))
             results[label] = result
             figures[f"{name}, {label}"] = {
                 "agreement": round(surface_agreement(glctx, result.mesh, result.texture, mesh), 4),

@@ -40,6 +40,7 @@ def main() -> int:
     from engine.io.png import png_bytes
     from engine.io.samples import two_reference_torus
     from engine.params import TextureParams
+    from engine.pipeline.context import JobContext
     from engine.pipeline.fill_plan import (
         candidate_cameras,
         grid_size,
@@ -54,10 +55,10 @@ def main() -> int:
     base = dict(prompt="oracle", views=4, steps=8, resolution=192, texture_size=512, invert_steps=2)
     base.update(invert_texture_size=192, fill_candidates=32)
     alone = texture_mesh(
-        a, TextureParams(**base, fill_views=0), backend=OracleBackend(a, later_reference=b), glctx=glctx
+        a, JobContext(OracleBackend(a, later_reference=b), glctx, TextureParams(**base, fill_views=0))
     )
     filled = texture_mesh(
-        a, TextureParams(**base, fill_views="auto"), backend=OracleBackend(a, later_reference=b), glctx=glctx
+        a, JobContext(OracleBackend(a, later_reference=b), glctx, TextureParams(**base, fill_views="auto"))
     )
 
     target, t, size = filled.mesh, 512, grid_size(512, 192)

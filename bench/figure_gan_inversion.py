@@ -33,12 +33,13 @@ def main() -> None:
     import functools
 
     import engine.pipeline.inversion as texture_module
-    from engine.backends.oracle import OracleBackend
+    from engine.backends.oracle import OracleBackend, OracleOptions
     from engine.geometry.project import psnr
     from engine.geometry.raster import GLContext, rasterize
     from engine.geometry.render import render_textured
     from engine.io.samples import torus
     from engine.params import TextureParams
+    from engine.pipeline.context import JobContext
     from engine.pipeline.texture import texture_mesh
 
     mesh = torus(segments=48, rings=24, texture_size=256)
@@ -49,7 +50,9 @@ def main() -> None:
         plain = texture_module.gan_inversion
         for invert, average in ((False, "-"), (True, "previous_iteration"), (True, "fresh")):
             texture_module.gan_inversion = functools.partial(plain, fresh_average=average == "fresh")
-            oracle = OracleBackend(mesh, color_shift=0.08, offset_px=1, seed=3, perturb="decoder")
+            oracle = OracleBackend(
+                mesh, OracleOptions(color_shift=0.08, offset_px=1, seed=3, perturb="decoder")
+            )
             params = TextureParams(
                 prompt="oracle",
                 steps=args.steps,
@@ -61,7 +64,7 @@ def main() -> None:
                 invert_texture_size=args.invert_texture_size,
             )
             t0 = time.perf_counter()
-            result = texture_mesh(mesh, params, backend=oracle, glctx=glctx)
+            result = texture_mesh(mesh, JobContext(oracle, glctx, params))
             seconds = time.perf_counter() - t0
             reference = render_textured(glctx, mesh, result.cameras, res, lit=False)
             baked = render_textured(

@@ -37,6 +37,7 @@ def main() -> int:
     from engine.io.samples import concept_art, cup, procedural_texture
     from engine.meshdata import Material
     from engine.params import TextureParams
+    from engine.pipeline.context import JobContext
     from engine.pipeline.references import read_references
     from engine.pipeline.texture import texture_mesh
 
@@ -52,7 +53,7 @@ def main() -> int:
         fill_views=0, references=[f"{v}={v}.png" for v in views],
     )  # fmt: skip
     refs = read_references(params.references, images, 2**26)
-    result = texture_mesh(base, params, backend=OracleBackend(b), glctx=glctx, references=refs)
+    result = texture_mesh(base, JobContext(OracleBackend(b), glctx, params), references=refs)
     print(json.dumps({"references": result.metrics["references"], "looks": result.metrics.get("looks")}))
 
     tiles = []

@@ -29,12 +29,13 @@ def main() -> None:
     ap.add_argument("--texture-size", type=int, default=512)
     args = ap.parse_args()
 
-    from engine.backends.oracle import OracleBackend
+    from engine.backends.oracle import OracleBackend, OracleOptions
     from engine.geometry.project import psnr
     from engine.geometry.raster import GLContext, rasterize
     from engine.geometry.render import render_textured
     from engine.io.samples import torus
     from engine.params import TextureParams
+    from engine.pipeline.context import JobContext
     from engine.pipeline.texture import texture_mesh
 
     mesh = torus(segments=48, rings=24, texture_size=256)
@@ -43,7 +44,9 @@ def main() -> None:
     glctx = GLContext.create()
     try:
         for order, alpha in CASES:
-            oracle = OracleBackend(mesh, color_shift=0.1, offset_px=0, seed=1, perturb="targets")
+            oracle = OracleBackend(
+                mesh, OracleOptions(color_shift=0.1, offset_px=0, seed=1, perturb="targets")
+            )
             params = TextureParams(
                 prompt="oracle",
                 steps=args.steps,
@@ -54,7 +57,7 @@ def main() -> None:
                 invert=False,
             )
             t0 = time.perf_counter()
-            result = texture_mesh(mesh, params, backend=oracle, glctx=glctx)
+            result = texture_mesh(mesh, JobContext(oracle, glctx, params))
             seconds = time.perf_counter() - t0
             reference = render_textured(glctx, mesh, result.cameras, res, lit=False)
             own_target = (reference + oracle._shift).clamp(0.0, 1.0)

@@ -90,6 +90,7 @@ def main() -> None:
     from engine.geometry.raster import GLContext
     from engine.io.mesh import load_mesh
     from engine.io.samples import cup
+    from engine.pipeline.context import JobContext
     from engine.pipeline.texture import STAGES, texture_mesh
     from service.domain.settings import Settings
 
@@ -141,7 +142,7 @@ def main() -> None:
     def job(params, budget: str | None = None):
         backend.scheduler = make_scheduler(params.scheduler, backend.scheduler.config)  # as the worker
         memory = MemoryBudget.for_device(device, budget or budget_setting)
-        return texture_mesh(mesh, params, backend=backend, glctx=glctx, progress=progress, memory=memory)
+        return texture_mesh(mesh, JobContext(backend, glctx, params, memory=memory, progress=progress))
 
     runs: list[dict] = []
     failures: list[str] = []

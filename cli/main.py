@@ -114,6 +114,7 @@ def cmd_texture(args: argparse.Namespace) -> int:
     from engine.geometry.raster import GLContext
     from engine.io.mesh import load_mesh
     from engine.meshdata import MeshLimits
+    from engine.pipeline.context import JobContext
     from engine.pipeline.job import run_texture_job
 
     params = TextureParams(**param_values(args, TextureParams))
@@ -133,16 +134,9 @@ def cmd_texture(args: argparse.Namespace) -> int:
     bar = ProgressBar()
     start = time.perf_counter()
     try:
+        job = JobContext.create(backend, glctx, params, memory_budget=args.memory_budget, progress=bar)
         result, _ = run_texture_job(
-            mesh,
-            params,
-            backend=backend,
-            glctx=glctx,
-            out_dir=args.out,
-            mesh_name=Path(args.mesh).name,
-            memory_budget=args.memory_budget,
-            progress=bar,
-            references=references,
+            mesh, job, out_dir=args.out, mesh_name=Path(args.mesh).name, references=references
         )
     finally:
         bar.close()

@@ -40,7 +40,9 @@ ARTIFACTS: dict[str, str] = {
     "metrics.json": "application/json",
     "manifest.json": "application/json",
 }
-# a job with variants also writes each look's texture as texture_<name>.png
+# what every texture job writes beside its formats, in this order
+ALWAYS_WRITTEN = ("preview.png", "views.png", "metrics.json", "manifest.json")
+# a job with variants also writes each look's texture as texture_<name>.png (engine.io.result.texture_name)
 VARIANT_TEXTURE = r"texture_[A-Za-z0-9][A-Za-z0-9_-]{0,63}\.png"
 ARTIFACT_NAME = "^(" + "|".join(re.escape(n) for n in ARTIFACTS) + "|" + VARIANT_TEXTURE + ")$"
 
@@ -50,23 +52,6 @@ def artifact_media_type(name: str) -> str | None:
     if name in ARTIFACTS:
         return ARTIFACTS[name]
     return "image/png" if re.fullmatch(VARIANT_TEXTURE, name) else None
-
-
-def variant_texture_name(look: str) -> str:
-    """The artifact of a look's texture (every look of a job with variants has one)."""
-    return texture_name(look)
-
-
-def texture_name(look: str | None = None, material: str | None = None) -> str:
-    """The one naming scheme of a texture file in every output (artifacts, the zip, the USDZ, the
-    GLB's image names): ``texture[_LOOK][_MATERIAL].png``, the material's name reduced to letters,
-    digits, ``-`` and ``_``."""
-    parts = ["texture"]
-    if look:
-        parts.append(look)
-    if material is not None:
-        parts.append(re.sub(r"[^A-Za-z0-9_-]+", "-", material).strip("-") or "material")
-    return "_".join(parts) + ".png"
 
 
 # the stages of a texturing job in order, as its progress names them (texture_mesh reports the middle ones)

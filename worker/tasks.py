@@ -405,6 +405,7 @@ def _texture(ctx, rec, params, mesh, tmp: Path, report, should_cancel, step: str
     from engine.backends.loading import check_scheduler
     from engine.costs import stage_work
     from engine.params import TextureParams
+    from engine.pipeline.context import JobContext
     from engine.pipeline.job import run_texture_job
     from engine.pipeline.prepare import prepare, save_prepared
 
@@ -437,16 +438,15 @@ def _texture(ctx, rec, params, mesh, tmp: Path, report, should_cancel, step: str
         log.warning("job %s: its prepared result is gone or does not fit; preparing here", rec["id"])
     # the oracle's reference is the job's own mesh; a resident model gets the job's own scheduler
     backend = ctx.job_backend(model, tp.scheduler, mesh)
+    job = JobContext.create(
+        backend, ctx.gl(), tp, memory_budget=ctx.settings.memory_budget, progress=report,
+        should_cancel=should_cancel,
+    )  # fmt: skip
     result, manifest = run_texture_job(
         mesh,
-        tp,
-        backend=backend,
-        glctx=ctx.gl(),
+        job,
         out_dir=tmp,
         mesh_name=rec.get("input_name") or "mesh",
-        memory_budget=ctx.settings.memory_budget,
-        progress=report,
-        should_cancel=should_cancel,
         prepared=prepared,
         references=_references(ctx, rec, tmp),
         max_image_pixels=ctx.settings.max_image_pixels,

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -24,6 +25,29 @@ from engine.meshdata import Mesh
 BACKGROUND = 0.5
 
 
+@dataclass(frozen=True)
+class OracleOptions:
+    """How the oracle errs, as a real model would: its VAE's ``scale_factor`` (1 or 2), a per-view
+    ``color_shift`` (0 to 0.5), a per-view ``offset_px`` (0 to 8), drawn from ``seed``, and what they
+    ``perturb``: the "targets" it denoises to, or the "decoder" (so Alg. 2 has something to repair)."""
+
+    scale_factor: int = 1
+    color_shift: float = 0.0
+    offset_px: int = 0
+    seed: int = 0
+    perturb: str = "targets"
+
+    def __post_init__(self) -> None:
+        if self.scale_factor not in (1, 2):
+            raise ValueError(f"scale_factor must be 1 or 2, got {self.scale_factor}")
+        if not 0.0 <= self.color_shift <= 0.5:
+            raise ValueError(f"color_shift must be in [0, 0.5], got {self.color_shift}")
+        if not 0 <= self.offset_px <= 8:
+            raise ValueError(f"offset_px must be in [0, 8], got {self.offset_px}")
+        if self.perturb not in ("targets", "decoder"):
+            raise ValueError(f"perturb must be 'targets' or 'decoder', got {self.perturb!r}")
+
+
 class OracleBackend(DiffusionBackend):
     name = "oracle"
     latent_channels = 3
@@ -31,26 +55,18 @@ class OracleBackend(DiffusionBackend):
     def __init__(
         self,
         reference: Mesh,
+        options: OracleOptions = OracleOptions(),
         *,
-        scale_factor: int = 1,
-        color_shift: float = 0.0,
-        offset_px: int = 0,
-        seed: int = 0,
-        perturb: str = "targets",
         device: str | torch.device = "cpu",
         looks: dict[str, Mesh] | None = None,
         later_reference: Mesh | None = None,
     ) -> None:
         from engine.backends.schedulers import sd2_ddim
 
-        if scale_factor not in (1, 2):
-            raise ValueError(f"scale_factor must be 1 or 2, got {scale_factor}")
-        if not 0.0 <= color_shift <= 0.5:
-            raise ValueError(f"color_shift must be in [0, 0.5], got {color_shift}")
-        if not 0 <= offset_px <= 8:
-            raise ValueError(f"offset_px must be in [0, 8], got {offset_px}")
-        if perturb not in ("targets", "decoder"):
-            raise ValueError(f"perturb must be 'targets' or 'decoder', got {perturb!r}")
+        scale_factor, color_shift, offset_px, seed = (
+            options.scale_factor, options.color_shift, options.offset_px, options.seed
+        )  # fmt: skip
+        perturb = options.perturb
         self.reference = reference
         # the reference of every diffusion after the first (the fill's), so that a test sees which
         # pass painted what
@@ -172,4 +188,5 @@ def load(request: LoadRequest) -> OracleBackend:
     unknown = sorted(set(request.options) - set(ORACLE_OPTIONS))
     if unknown:
         raise ValueError(f"the oracle's options are {', '.join(ORACLE_OPTIONS)}, got {unknown}")
-    return OracleBackend(request.reference, seed=request.seed, device=request.device, **request.options)
+    options = OracleOptions(seed=request.seed, **request.options)
+    return OracleBackend(request.reference, options, device=request.device)

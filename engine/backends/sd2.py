@@ -18,7 +18,7 @@ import torch
 
 from engine.backends.base import LoadRequest
 from engine.backends.schedulers import make_scheduler
-from engine.backends.unet import DepthUNetBackend
+from engine.backends.unet import Components, DepthUNetBackend
 from engine.errors import EngineError
 
 SD2_DEPTH_REPO = "stabilityai/stable-diffusion-2-depth"
@@ -170,8 +170,7 @@ def _load_pipeline(path: Path, device, dtype, scheduler: str, name: str, *, dept
         dtype = torch.float16 if device.type == "cuda" else torch.float32
     parts, config = _load_components(path, device, dtype)
     return DepthUNetBackend(
-        **parts,
-        scheduler=make_scheduler(scheduler, config),
+        Components(**parts, scheduler=make_scheduler(scheduler, config)),
         name=name,
         model_id=str(path),
         device=device,

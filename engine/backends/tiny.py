@@ -14,7 +14,7 @@ import torch
 
 from engine.backends.base import LoadRequest
 from engine.backends.schedulers import make_scheduler, sd2_ddim
-from engine.backends.unet import DepthUNetBackend
+from engine.backends.unet import Components, DepthUNetBackend
 
 
 def _bytes_to_unicode() -> dict[int, str]:
@@ -152,7 +152,7 @@ def load_tiny(
     parts["scheduler"] = make_scheduler(scheduler, parts["scheduler"].config)
     device = torch.device(device)
     return DepthUNetBackend(
-        **parts,
+        Components(**parts),
         name="tiny" if depth else "tiny-t2i",
         model_id=f"meshtex/tiny{'' if depth else '-t2i'}-seed{seed}",
         device=device,
@@ -259,11 +259,7 @@ def sd2_depth_architecture(
         for name, m in (("unet", unet), ("vae", vae), ("text_encoder", text_encoder))
     }
     backend = DepthUNetBackend(
-        unet=unet,
-        vae=vae,
-        text_encoder=text_encoder,
-        tokenizer=tokenizer,
-        scheduler=make_scheduler("ddim", sd2_ddim("epsilon").config),
+        Components(unet, vae, text_encoder, tokenizer, make_scheduler("ddim", sd2_ddim("epsilon").config)),
         name="sd2-depth-random" + ("" if scale == "full" else f"-{scale}"),
         model_id=f"random-init-{scale}-seed{seed}",
         device=device,

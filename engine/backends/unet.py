@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
 
 import torch
 
@@ -21,6 +23,18 @@ def _placed(module, device: torch.device, dtype: torch.dtype):
     return module.eval().requires_grad_(False)
 
 
+@dataclass(frozen=True)
+class Components:
+    """A latent diffusion model's diffusers components: the UNet, the VAE, the CLIP text encoder and its
+    tokenizer, and the scheduler."""
+
+    unet: Any
+    vae: Any
+    text_encoder: Any
+    tokenizer: Any
+    scheduler: Any
+
+
 class DepthUNetBackend(DiffusionBackend):
     """A latent diffusion model (UNet, VAE, CLIP text encoder): depth-conditioned (the UNet takes the
     latents plus one depth channel, as SD2-depth) or, with ``depth=False``, plain text-to-image (as SD
@@ -28,12 +42,8 @@ class DepthUNetBackend(DiffusionBackend):
 
     def __init__(
         self,
+        parts: Components,
         *,
-        unet,
-        vae,
-        text_encoder,
-        tokenizer,
-        scheduler,
         name: str,
         model_id: str,
         device: torch.device,
@@ -41,6 +51,7 @@ class DepthUNetBackend(DiffusionBackend):
         weights_hash: str = "",
         depth: bool = True,
     ) -> None:
+        unet, vae, text_encoder = parts.unet, parts.vae, parts.text_encoder
         want = vae.config.latent_channels + (1 if depth else 0)
         if unet.config.in_channels != want:
             kind = (
@@ -62,8 +73,8 @@ class DepthUNetBackend(DiffusionBackend):
         self.unet, self.vae, self.text_encoder = (
             _placed(m, self.device, dtype) for m in (unet, vae, text_encoder)
         )
-        self.tokenizer = tokenizer
-        self.scheduler = scheduler
+        self.tokenizer = parts.tokenizer
+        self.scheduler = parts.scheduler
         self.latent_channels = int(vae.config.latent_channels)
         self.vae_scale_factor = 2 ** (len(vae.config.block_out_channels) - 1)
         self.resolution_multiple = self.vae_scale_factor * 2 ** (len(unet.config.block_out_channels) - 1)

@@ -57,6 +57,17 @@ class BakeChunks:
         )
 
 
+@dataclass(frozen=True)
+class FitOptions:
+    """How :func:`fit_texture` solves: at most ``iterations`` CG steps, or until the residual is ``tol``
+    of the right-hand side's; the ``smoothness`` of its regularizer; the gutter's ``dilate_px``."""
+
+    iterations: int = 40
+    tol: float = 5e-6
+    smoothness: float = 1e-3
+    dilate_px: int = 8
+
+
 def fit_texture(
     images: torch.Tensor,
     uv: torch.Tensor,
@@ -64,10 +75,7 @@ def fit_texture(
     size: int,
     *,
     chart_mask: torch.Tensor | None = None,
-    iterations: int = 40,
-    tol: float = 5e-6,
-    smoothness: float = 1e-3,
-    dilate_px: int = 8,
+    options: FitOptions = FitOptions(),
     room: int | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> BakeResult:
@@ -75,11 +83,17 @@ def fit_texture(
 
     chart_mask: (T, T) bool texels inside UV charts; gutters outside it are dilated from the charts.
     The normal equations over the touched texels are solved by conjugate gradients with a Jacobi
-    preconditioner, from the back-projected average, for at most ``iterations`` steps or until the
-    residual is ``tol`` of the right-hand side's. ``room``: the bytes it may take (None: no limit);
-    ``progress(done, total)`` after each chunk of views, CG step and band. The plain CG it is tested
+    preconditioner, from the back-projected average, for at most ``options.iterations`` steps or until
+    the residual is ``options.tol`` of the right-hand side's. ``room``: the bytes it may take (None: no
+    limit); ``progress(done, total)`` after each chunk of views, CG step and band. The plain CG it is tested
     against is :func:`engine.geometry.reference.fit_texture_cg`.
     """
+    iterations, tol, smoothness, dilate_px = (
+        options.iterations,
+        options.tol,
+        options.smoothness,
+        options.dilate_px,
+    )
     if not 1 <= size <= 8192:
         raise ValueError(f"size must be in [1, 8192], got {size}")
     if iterations < 0:

@@ -275,7 +275,16 @@ def sh_lstsq(
     where W is the texel's total weight: the ridge touches only l > 0, so a texel seen from too few
     directions falls back to the order-0 (view-independent) answer instead of an arbitrary one.
     """
-    return sh_fuse(images, uv, weights, view_dirs, size, order, 0.0, mode=mode, ridge=ridge)
+    return sh_fuse(images, uv, weights, view_dirs, size, order, 0.0, SHSolve(mode, ridge))
+
+
+@dataclass(frozen=True)
+class SHSolve:
+    """How the SH least squares solve: the taps' ``mode`` and the ``ridge`` on the l > 0 coefficients
+    (:func:`sh_lstsq`)."""
+
+    mode: str = "nearest"
+    ridge: float = 1e-3
 
 
 def sh_fuse(
@@ -286,11 +295,10 @@ def sh_fuse(
     size: int,
     order: int,
     alpha: float,
-    *,
-    mode: str = "nearest",
-    ridge: float = 1e-3,
+    solve: SHSolve = SHSolve(),
 ) -> SHTexture:
     """The paper's update ``U = (1 - alpha) * LSQ_order_N + alpha * LSQ_order_0`` from one accumulation."""
+    mode, ridge = solve.mode, solve.ridge
     if not 0.0 <= alpha <= 1.0:
         raise ValueError(f"alpha must be in [0, 1], got {alpha}")
     sh_num_coeffs(order)

@@ -1,8 +1,8 @@
 """The GLB of a glTF scene as an edit of the input document: every node, mesh, primitive, material
-property, extension, animation and skin is the input's, the input's buffer comes first; the materials
-a job textures are pointed at their surfaces, and each primitive it unwrapped is re-indexed at the
-atlas seams with the atlas UVs as a new TEXCOORD set. The looks' textures are the GLB writer's
-(:mod:`engine.io.glb`)."""
+property, extension, animation and skin is the input's; the materials a job textures are pointed at
+their surfaces, and each primitive it unwrapped is re-indexed at the atlas seams with the atlas UVs as
+a new TEXCOORD set. The looks' textures, and the pruning of what the edit left unreferenced (the
+replaced images, the old attributes), are the GLB writer's (:mod:`engine.io.glb`)."""
 
 from __future__ import annotations
 

@@ -11,7 +11,6 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from engine.backends.base import DiffusionBackend
 from engine.chunks import MemoryBudget
 from engine.geometry.bake import BakeResult, fit_texture
 from engine.geometry.cameras import Camera
@@ -19,90 +18,54 @@ from engine.geometry.project import psnr, sample_texture
 from engine.geometry.raster import GLContext, rasterize, rasterize_uv
 from engine.geometry.render import as_stored
 from engine.geometry.scene_uv import ATLAS, UNTEXTURED, SceneUV
-from engine.geometry.uv import UVReport
-from engine.io.channels import BASE_COLOR
-from engine.io.result import ATLAS as ATLAS_SURFACE
-from engine.io.result import JOB_UV
 from engine.meshdata import Mesh
-from engine.params import (
-    TextureParams,
-)
-from engine.pipeline.diffusion import Progress
-from engine.pipeline.fill import FillOutcome, grid_weights
-from engine.pipeline.fill_plan import grid_size, seen_by, soft_mask
-from engine.pipeline.inversion import Inverted
-from engine.pipeline.result import JobGeometry
+from engine.pipeline.context import JobContext
+from engine.pipeline.fill_plan import grid_size, grid_weights, seen_by, soft_mask
+from engine.pipeline.progress import Progress
+from engine.pipeline.selection import material_sources
+from engine.pipeline.types import FillOutcome, Inverted, JobGeometry, LookOutcome, surfaces
 
 MAX_SHARED_OVERLAP = 0.02  # share of texels two materials' own UVs may both cover and still share a texture
 
 
 @dataclass(frozen=True)
-class LookOutcome:
-    """One look baked. textures: {surface: {channel: (C, T, T)}} (:class:`engine.io.result.Look`'s);
-    views: (N, 3, H, W); fill_views: (F, 3, H, W) or None; metrics: the look's figures."""
+class BakeViews:
+    """The views a look bakes, the job's ``main`` views first and then its fill views: their cameras,
+    images (N, 3, H, W) on the backend's device, uv buffers (N, H, W, 2) and weights (N, H, W)."""
 
-    textures: dict
-    views: torch.Tensor
-    fill_cameras: list[Camera]
-    fill_views: torch.Tensor | None
-    metrics: dict
+    cameras: list[Camera]
+    images: torch.Tensor
+    uv: torch.Tensor
+    weights: torch.Tensor
+    main: int
 
-    @property
-    def texture(self) -> torch.Tensor:
-        """The base colour on the job's UVs: (3, T, T)."""
-        return self.textures[JOB_UV][BASE_COLOR]
-
-
-def surfaces(texture: torch.Tensor, material_textures: dict, atlas: torch.Tensor | None) -> dict:
-    """{surface: {channel: texture}} of a look's base colour on the job's UVs, its materials' own
-    (a texture several materials share stays one tensor) and a scene's atlas."""
-    out: dict = {JOB_UV: {BASE_COLOR: texture}}
-    out.update({m: {BASE_COLOR: t} for m, t in sorted(material_textures.items())})
-    if atlas is not None:
-        out[ATLAS_SURFACE] = {BASE_COLOR: atlas}
-    return out
+    @classmethod
+    def of(cls, geo: JobGeometry, views: torch.Tensor, fill: FillOutcome) -> BakeViews:
+        """A look's decoded ``views`` (N, 3, H, W, on the device) and its fill's views."""
+        if not fill.cameras:
+            return cls(list(geo.cameras), views, geo.img_buf.uv, geo.img_w, len(geo.cameras))
+        images = torch.cat([views, fill.views.to(views.device)])
+        uv, weights = torch.cat([geo.img_buf.uv, fill.uv]), torch.cat([geo.img_w, fill.weights])
+        return cls(list(geo.cameras) + fill.cameras, images, uv, weights, len(geo.cameras))
 
 
-def bake_look(
-    backend: DiffusionBackend,
-    glctx: GLContext,
-    params: TextureParams,
-    mesh: Mesh,
-    scene_uv: SceneUV | None,
-    uv_report: UVReport,
-    geo: JobGeometry,
-    inverted: Inverted,
-    fill: FillOutcome,
-    report: Progress,
-    memory: MemoryBudget,
-) -> LookOutcome:
-    """Stage 7 for one look: the bake of its views and fill views; its metrics."""
-    device = backend.device
-    target, cameras, img_buf, img_w, charts = geo.target, geo.cameras, geo.img_buf, geo.img_w, geo.charts
-    latent_size = geo.latent_size
-    views, spread, spread_before, inversion = (
-        inverted.views.to(device),
-        inverted.spread,
-        inverted.spread_before,
-        inverted.inversion,
-    )
-    all_cameras = list(cameras) + fill.cameras
-    all_views, all_uv, all_w = views, img_buf.uv, img_w
-    if fill.cameras:
-        all_views = torch.cat([views, fill.views.to(views.device)])
-        all_uv, all_w = torch.cat([img_buf.uv, fill.uv]), torch.cat([img_w, fill.weights])
-
-    # 7. bake the decoded views (and the fill views) into the output texture (on the backend's device),
-    # within the memory budget, with progress through each fit
+def bake_look(ctx: JobContext, geo: JobGeometry, inverted: Inverted, fill: FillOutcome) -> LookOutcome:
+    """Stage 7 for one look: the bake of its views and fill views (on the backend's device, within the
+    memory budget, with progress through each fit); its metrics."""
+    memory, scene_uv, device = ctx.memory, geo.scene_uv, ctx.device
+    views = inverted.views.to(device)
+    baking = BakeViews.of(geo, views, fill)
     base = memory.begin_measure()
-    steps = FitSteps(report, fits=(2 if fill.cameras else 1) + (scene_fits(scene_uv) if scene_uv else 0))
+    steps = FitSteps(
+        ctx.progress, fits=(2 if fill.cameras else 1) + (scene_fits(scene_uv) if scene_uv else 0)
+    )
     texture, observed = fit_keeping_main(
-        all_views,
-        all_uv.to(device),
-        all_w.to(device),
-        params.texture_size,
-        charts.to(device),
-        len(cameras),
+        baking.images,
+        baking.uv.to(device),
+        baking.weights.to(device),
+        ctx.params.texture_size,
+        geo.charts.to(device),
+        baking.main,
         memory=memory,
         steps=steps,
     )
@@ -111,38 +74,50 @@ def bake_look(
     material_textures, atlas_texture, material_report = {}, None, []
     if scene_uv is not None:
         material_textures, atlas_texture, material_report = bake_scene(
-            glctx,
-            mesh,
-            scene_uv,
-            all_cameras,
-            all_views,
-            all_w,
-            params.texture_size,
-            fallback=texture,
-            chosen=geo.selection.chosen,
-            main=len(cameras),
-            memory=memory,
-            steps=steps,
+            ctx, geo, baking, fallback=texture, steps=steps
         )
     memory.record("bake", peak_above_start_bytes=memory.end_measure(base))
     views = views.cpu()
+    metrics = look_metrics(ctx, geo, inverted, fill, views, texture, observed, material_report)
+    ctx.progress("bake", 1, 1)
+    return LookOutcome(
+        surfaces(texture, material_textures, atlas_texture),
+        views,
+        fill.cameras,
+        fill.views.cpu() if fill.views is not None else None,
+        metrics,
+    )
 
-    reproj = sample_texture(texture, img_buf.uv)
+
+def look_metrics(
+    ctx: JobContext,
+    geo: JobGeometry,
+    inverted: Inverted,
+    fill: FillOutcome,
+    views: torch.Tensor,
+    texture: torch.Tensor,
+    observed: torch.Tensor,
+    material_report: list[dict],
+) -> dict:
+    """A look's figures in metrics.json, from its baked ``texture`` (3, T, T) and ``observed`` (T, T)
+    texels, its ``views`` (N, 3, H, W) on the CPU and its materials' report."""
+    mesh, scene_uv, uv_report, charts = geo.source, geo.scene_uv, geo.uv_report, geo.charts
+    reproj = sample_texture(texture, geo.img_buf.uv)
     chart_texels = int(charts.sum())
     fill_metrics = fill.metrics(geo.selection.face_material, material_report)
-    metrics = {
+    return {
         "coverage": float((observed & charts).sum()) / chart_texels if chart_texels else 0.0,
         "coverage_before_fill": fill.coverage_before,
         "visible_coverage": fill_metrics.pop("visible_coverage"),
         "visible_coverage_after_fill": fill_metrics.pop("visible_coverage_after_fill"),
         "fill": fill_metrics,
-        "cross_view_spread": spread,
-        "cross_view_spread_before_inversion": spread_before,
-        "seam": seam_figure(target, texture),
-        "reprojection_psnr_db": psnr(reproj, views, img_w > 0),
-        "latent_texture_size": latent_size,
-        "inversion": inversion,
-        "memory": memory.report(),
+        "cross_view_spread": inverted.spread,
+        "cross_view_spread_before_inversion": inverted.spread_before,
+        "seam": seam_figure(geo.target, texture),
+        "reprojection_psnr_db": psnr(reproj, views, geo.img_w > 0),
+        "latent_texture_size": geo.latent_size,
+        "inversion": inverted.inversion,
+        "memory": ctx.memory.report(),
         "uv": {
             "mode": uv_report.mode,
             "method": uv_report.method,
@@ -155,45 +130,32 @@ def bake_look(
         "scene_atlas": asdict(scene_uv.atlas) if scene_uv is not None and scene_uv.atlas else None,
         "views": [
             {"label": c.label, "azimuth": c.azimuth, "elevation": c.elevation, "weight": c.weight}
-            for c in cameras
+            for c in geo.cameras
         ],
     }
-    report("bake", 1, 1)
-    return LookOutcome(
-        surfaces(texture, material_textures, atlas_texture),
-        views,
-        fill.cameras,
-        fill.views.cpu() if fill.views is not None else None,
-        metrics,
-    )
 
 
 def bake_scene(
-    glctx: GLContext,
-    mesh: Mesh,
-    plan: SceneUV,
-    cameras: list[Camera],
-    views: torch.Tensor,
-    weights: torch.Tensor,
-    size: int,
+    ctx: JobContext,
+    geo: JobGeometry,
+    baking: BakeViews,
     *,
     fallback: torch.Tensor,
-    chosen: frozenset[int] | set[int] | None = None,
-    main: int | None = None,
-    memory: MemoryBudget | None = None,
     steps: FitSteps | None = None,
 ) -> tuple[dict[int, torch.Tensor], torch.Tensor | None, list[dict]]:
-    """The textures of a glTF scene or a multi-material OBJ, baked from the decoded views (N, 3, H, W)
-    in its output UVs (``plan``): one per material (glTF material, or OBJ slot) for the faces that keep
-    their own UVs, one shared atlas for a scene's unwrapped primitives. Instances of a mesh share its
-    texels, so every place a primitive is seen counts. A texture no view saw is filled with the mean
-    colour of ``fallback`` (the diffusion's atlas). ``main``: the count of the job's own views among
-    ``cameras`` (the rest are fill views: :func:`fit_keeping_main`; None: all are the job's).
+    """The textures of a glTF scene or a multi-material OBJ, baked from a look's views (``baking``) in
+    its output UVs (``geo.scene_uv``): one per material (glTF material, or OBJ slot) for the faces that
+    keep their own UVs, one shared atlas for a scene's unwrapped primitives. Instances of a mesh share
+    its texels, so every place a primitive is seen counts. A texture no view saw is filled with the
+    mean colour of ``fallback`` (the diffusion's atlas). The fill views among them keep to what they
+    paint (:func:`fit_keeping_main`).
 
     Returns ({material: (3, size, size) uint8 CPU texture}, the atlas (the same) or None, a report per
     material). Each finished texture is kept as the outputs write it (uint8), so a scene of many
     materials holds a quarter of their float32 bytes until the export."""
-    names, faces_of, why = material_sources(mesh, plan, chosen)
+    glctx, mesh, plan, memory, size = ctx.glctx, geo.source, geo.scene_uv, ctx.memory, ctx.params.texture_size
+    cameras, views, weights, main = baking.cameras, baking.images, baking.weights, baking.main
+    names, faces_of, why = material_sources(mesh, plan, geo.selection.chosen)
     device = views.device
     valid = mesh.valid_faces()
     f = mesh.num_faces
@@ -253,21 +215,23 @@ def bake_scene(
             charts = rasterize_uv(glctx, uv, corners[atlased], size).mask
             seen, covered = seen + int((atlas_seen & charts).sum()), covered + int(charts.sum())
             modes.append("unwrap")
-        report.append(
-            {
-                **entry,
-                "textured": True,
-                "uv": "+".join(modes),
-                "texture": "+".join(
-                    ("atlas" if x == "unwrap" else "shared" if shared is not None else "own") for x in modes
-                ),
-                "texture_size": size,
-                "coverage": seen / max(1, covered),
-                "seen": seen > 0,
-                "filled": seen == 0,
-            }
-        )
+        report.append(textured_entry(entry, modes, shared is not None, size, seen, covered))
     return textures, atlas, report
+
+
+def textured_entry(entry: dict, modes: list[str], shared: bool, size: int, seen: int, covered: int) -> dict:
+    """A textured material's entry in the scene's report: how its UVs were made (``modes``), which
+    texture it has, and the share of its chart texels the views saw."""
+    return {
+        **entry,
+        "textured": True,
+        "uv": "+".join(modes),
+        "texture": "+".join(("atlas" if x == "unwrap" else "shared" if shared else "own") for x in modes),
+        "texture_size": size,
+        "coverage": seen / max(1, covered),
+        "seen": seen > 0,
+        "filled": seen == 0,
+    }
 
 
 KEEP_MARGIN_CELLS = 2  # grid cells around a fill's paint that take the joint fit (docs/benchmarks.md §18)
@@ -355,34 +319,6 @@ def scene_fits(plan: SceneUV) -> int:
     """The fits a scene's bake plans: one for the atlas and about one a material that keeps its UVs."""
     targets = set(np.unique(plan.face_target).tolist()) - {UNTEXTURED}
     return max(1, len(targets))
-
-
-def material_sources(
-    mesh: Mesh, plan: SceneUV, chosen: frozenset[int] | set[int] | None
-) -> tuple[dict[int, str], Callable[[int], np.ndarray], Callable[[int], str]]:
-    """What :func:`bake_scene` bakes per material: {material: name}, each material's faces (F,) bool,
-    and why a material with faces got no texture (its primitives' UV reasons, or for an OBJ slot the
-    selection or its missing UVs)."""
-    scene = mesh.scene
-    if scene is not None:
-        names = {m: scene.material_names.get(m, str(m)) for m in scene.materials}
-        faces_of = scene.material_faces
-
-        def why(m: int) -> str:
-            prims = (k for k, p in enumerate(scene.primitives) if p.material == m)
-            return "; ".join(sorted({plan.primitives[k].reason for k in prims}))
-    else:
-        names = {i: material.name for i, material in enumerate(mesh.materials)}
-
-        def faces_of(m: int) -> np.ndarray:
-            return mesh.face_material == m
-
-        def why(m: int) -> str:
-            if chosen is not None and m not in chosen:
-                return "its material is not among the materials asked for"
-            return "its faces have no texture coordinates"
-
-    return names, faces_of, why
 
 
 def layouts_share(glctx: GLContext, uv: np.ndarray, corners: np.ndarray, faces: list[np.ndarray]) -> bool:

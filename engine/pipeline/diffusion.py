@@ -1,58 +1,22 @@
 """Alg. 3's denoising loop: MultiDiffusion of N views on a spherical-harmonic latent texture, with
-known pixels blended in (a ``materials`` selection's kept parts, the fill's painted texture), and the
-decode of the views. The cancel check every stage polls lives here too."""
+known pixels blended in (a ``materials`` selection's kept parts, the references, the fill's painted
+texture)."""
 
 from __future__ import annotations
 
 import dataclasses
 import math
-import time
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import torch
 
 from engine.backends.base import DiffusionBackend, ViewSet
 from engine.chunks import Chunker, MemoryBudget
-from engine.errors import CanceledError
 from engine.geometry.cameras import Camera
 from engine.geometry.project import SHProjector, SHTexture
-from engine.geometry.raster import GBuffers, GLContext
-from engine.params import (
-    LookSpec,
-    TextureParams,
-)
-
-Progress = Callable[[str, int, int], None]
-
-
-CancelCheck = Callable[[], bool]
-
-
-def check_cancel(should_cancel: CancelCheck | None) -> None:
-    if should_cancel is not None and should_cancel():
-        raise CanceledError("the job was canceled")
-
-
-CANCEL_EVERY_S = 0.5  # a worker's cancel check reads Redis: at most this often from a stage's reports
-
-
-def cancel_checked(report: Progress, should_cancel: CancelCheck | None) -> Progress:
-    """``report`` that also checks ``should_cancel`` (at most every :data:`CANCEL_EVERY_S`),
-    for stages with no denoising steps of their own (the bake's fits, a scene's materials): they stop
-    at their next report after a cancel or the deadline."""
-    if should_cancel is None:
-        return report
-    last = [float("-inf")]
-
-    def checked(stage: str, step: int, total: int) -> None:
-        report(stage, step, total)
-        now = time.monotonic()
-        if now - last[0] >= CANCEL_EVERY_S:
-            last[0] = now
-            check_cancel(should_cancel)
-
-    return checked
+from engine.params import LookSpec, TextureParams
+from engine.pipeline.context import JobContext
+from engine.pipeline.types import KnownPixels, LatentViews
 
 
 def view_prompt(prompt: str, label: str, enabled: bool) -> str:
@@ -60,17 +24,8 @@ def view_prompt(prompt: str, label: str, enabled: bool) -> str:
 
 
 def multiview_diffusion(
-    backend: DiffusionBackend,
-    glctx: GLContext,
-    params: TextureParams,
-    cameras: list[Camera],
-    lat_buf: GBuffers,
-    lat_w: torch.Tensor,
-    depth: torch.Tensor,
-    latent_size: int,
-    report: Progress,
-    should_cancel: CancelCheck | None,
-    memory: MemoryBudget | None = None,
+    ctx: JobContext,
+    views: LatentViews,
     *,
     known: KnownPixels | None = None,
     seed: int | None = None,
@@ -78,10 +33,11 @@ def multiview_diffusion(
     looks: list[LookSpec] | None = None,
     variant_alpha: float = 0.0,
 ) -> torch.Tensor:
-    """Alg. 3's loop: render U per view, one guided UNet call over the views (in chunks of views that
-    fit ``memory``), a scheduler step per view, back-project and solve the SH least squares. Everything
-    stays on the backend's device, in float32 (the UNet runs in the model's dtype inside the backend);
-    the timesteps go to the device once, so the loop makes no host-to-device copy per UNet call.
+    """Alg. 3's loop over ``views``: render U per view, one guided UNet call over the views (in chunks
+    of views that fit the job's memory budget), a scheduler step per view, back-project and solve the
+    SH least squares. Everything stays on the backend's device, in float32 (the UNet runs in the
+    model's dtype inside the backend); the timesteps go to the device once, so the loop makes no
+    host-to-device copy per UNet call.
 
     ``looks`` (a job with variants): L looks denoised together, one SH latent texture each, their
     L x N views through the same chunked UNet calls; each look draws from its own seed, so with
@@ -94,28 +50,29 @@ def multiview_diffusion(
     diffusion), so only the unknown pixels are generated, to match. ``seed`` (default: the job's) seeds
     the draws of a single look; ``stage`` names the progress reports. Returns the views' final latents
     (L x N, C, h, w), look by look."""
+    backend, params, device = ctx.backend, ctx.params, ctx.device
     seed = params.seed if seed is None else seed
     looks = looks or [LookSpec("", params.prompt or "", params.negative_prompt, seed)]
-    n, c, nl = len(cameras), backend.latent_channels, len(looks)
-    h = lat_buf.resolution
-    device = backend.device
+    cameras, lat_buf = views.cameras, views.buf
+    n, c, nl, h = len(cameras), backend.latent_channels, len(looks), lat_buf.resolution
     mask = lat_buf.mask[:, None].to(device)
-    depth = depth.to(device)
+    depth = views.depth.to(device)
     rows_depth = depth.repeat(nl, 1, 1, 1) if nl > 1 else depth
     gens = [torch.Generator(device=device).manual_seed(look.seed) for look in looks]
     shared = variant_alpha > 0 and nl > 1
     backend.prepare(
-        ViewSet(list(cameras) * nl, h, glctx, tuple(look.prompt for look in looks for _ in cameras))
+        ViewSet(list(cameras) * nl, h, ctx.glctx, tuple(look.prompt for look in looks for _ in cameras))
     )
     embeds = encode_look_prompts(backend, params, cameras, looks)
-    unets = unet_chunkers(n, nl, shared, params, device, memory, stage)
+    unets = unet_chunkers(n, nl, shared, params, device, ctx.memory, stage)
 
     scheduler = backend.scheduler
     scheduler.set_timesteps(params.steps)
-    draw = NoiseDraws(c, latent_size, params.sh_order, device)
+    draw = NoiseDraws(c, views.texture_size, params.sh_order, device)
     projector = SHProjector(
-        lat_buf.uv, lat_w, lat_buf.view_dirs, latent_size, params.sh_order, params.alpha, device=device
-    )
+        lat_buf.uv, views.weights, lat_buf.view_dirs, views.texture_size, params.sh_order, params.alpha,
+        device=device,
+    )  # fmt: skip
     render = projector.render
     us, backgrounds, fixed_bg, bg_noises = draw.initial(backend, params, gens, n, h, shared)
 
@@ -133,8 +90,8 @@ def multiview_diffusion(
     timesteps = list(scheduler.timesteps)
     on_device = scheduler.timesteps.to(device)
     for i, t in enumerate(timesteps):
-        check_cancel(should_cancel)
-        report(stage, i, len(timesteps))
+        ctx.check_cancel()
+        ctx.progress(stage, i, len(timesteps))
         t_dev = on_device[i]
         # a. every view's latent from its look's shared texture; off-mesh pixels keep their own
         if fixed_bg is not None:
@@ -161,7 +118,7 @@ def multiview_diffusion(
             mean = torch.stack([u.coeffs for u in us]).mean(0)
             us = [SHTexture((1.0 - variant_alpha) * u.coeffs + variant_alpha * mean, u.weight) for u in us]
         backgrounds = blocks
-    report(stage, len(timesteps), len(timesteps))
+    ctx.progress(stage, len(timesteps), len(timesteps))
     final = views_of(us, backgrounds)
     return final if known is None else known.blend(final, None, None)
 
@@ -271,39 +228,6 @@ class NoiseDraws:
             if fixed_bg is not None:
                 bg_noises = [bg_noises[0]] * nl
         return us, backgrounds, fixed_bg, bg_noises
-
-
-@dataclass(frozen=True)
-class KnownPixels:
-    """Pixels of the views being denoised that must come out as they are (the fill pass).
-
-    latents: (N, C, h, w) the known rendering's clean latents, or (L x N, C, h, w) each look's own.
-    mask: (N, 1, h, w) float in [0, 1]: 1 known, 0 generated, soft across the edge (both repeated for
-    L looks' L x N rows where they hold N). noise: (L x N, C,
-    h, w) the fixed noise that takes the known latents to each step (with DDIM's deterministic steps,
-    one draw keeps them on one trajectory); None (the default): the views' own starting noise, which
-    :func:`multiview_diffusion` fills in, so that the blend keeps the noise's variance across the band.
-    """
-
-    latents: torch.Tensor
-    mask: torch.Tensor
-    noise: torch.Tensor | None = None
-
-    def blend(self, x: torch.Tensor, scheduler, t: torch.Tensor | None) -> torch.Tensor:
-        """``x`` with the known pixels replaced by their latents noised to step ``t`` (clean: None)."""
-        latents, mask = self.latents, self.mask
-        if x.shape[0] > latents.shape[0]:  # several looks: the same known pixels for each
-            latents = latents.repeat(x.shape[0] // latents.shape[0], 1, 1, 1)
-        if x.shape[0] > mask.shape[0]:  # one mask for every look's known pixels
-            mask = mask.repeat(x.shape[0] // mask.shape[0], 1, 1, 1)
-        z = latents if t is None else scheduler.add_noise(latents, self.noise, t.reshape(1))
-        return mask * z + (1.0 - mask) * x
-
-
-def decode_views(backend: DiffusionBackend, latents: torch.Tensor, chunker: Chunker) -> torch.Tensor:
-    """(N, 3, H, W) float32 images of (N, C, h, w) latents, decoded in chunks of views, no grad."""
-    with torch.no_grad():
-        return chunker.map(lambda s: backend.decode(latents[s], views=s).float())
 
 
 def encode_look_prompts(

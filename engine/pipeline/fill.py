@@ -1,6 +1,8 @@
 """Stage 6, the fill: extra views, zoomed on what the job's views missed, painted by a MultiDiffusion
-with the main pass's texture as known pixels (the known mask here: :func:`known_pixels`). The visibility
-and the choice of views are :mod:`engine.pipeline.fill_plan`."""
+with the main pass's texture as known pixels (the known mask here: :func:`known_pixels`) and inverted
+against the main views. This module plans the fill and keeps its books (the visibility and the choice
+of views are :mod:`engine.pipeline.fill_plan`); each group of views is painted by the pipeline's own
+diffusion and inversion, which :func:`engine.pipeline.texture.paint_group` composes and hands in."""
 
 from __future__ import annotations
 
@@ -14,140 +16,106 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from engine.backends.base import DiffusionBackend, depth_condition
-from engine.chunks import Chunker, MemoryBudget
+from engine.backends.base import depth_condition
+from engine.chunks import Chunker
 from engine.costs import fill_cap
 from engine.geometry.bake import fit_texture
 from engine.geometry.cameras import Camera
-from engine.geometry.project import gather, sample_texture, splat, taps, view_weights
-from engine.geometry.raster import GBuffers, GLContext, rasterize, rasterize_uv
-from engine.meshdata import Mesh
+from engine.geometry.project import gather, sample_texture, taps, view_weights
+from engine.geometry.raster import GBuffers, rasterize, rasterize_uv
 from engine.params import LookSpec, TextureParams
-from engine.pipeline.diffusion import (
-    CancelCheck,
-    KnownPixels,
-    Progress,
-    check_cancel,
-    decode_views,
-    multiview_diffusion,
-)
+from engine.pipeline.context import JobContext
 from engine.pipeline.fill_plan import (
     FillPlan,
     Visibility,
     candidate_cameras,
     chart_cells,
+    fill_invert_steps,
     grid_size,
+    grid_weights,
     measure_visibility,
     plan_fill,
     seen_by,
     soft_mask,
     texel_weights,
 )
-from engine.pipeline.inversion import Anchor, ViewTexels, anchor_gap, gan_inversion
-from engine.pipeline.result import JobGeometry
+from engine.pipeline.progress import offset
+from engine.pipeline.types import FillOutcome, JobGeometry, KnownPixels, LatentViews
+from engine.pipeline.views import Anchor, ViewTexels
 
 
 @dataclass(frozen=True)
-class FillOutcome:
-    """What the fill stage did (:func:`fill_unseen`).
+class FillGroup:
+    """One group ``g`` of fill views ``cams`` to paint (all of them in ``joint`` mode), for L looks:
+    each look's main-pass texture (3, T, T) in ``textures`` and the ``known`` (G*G,) bool grid cells it
+    keeps; each look's anchor, its main views held fixed in the fill's inversion (None: no
+    inversion); the ``looks`` painted together (None: the job's one) and their ``variant_alpha``."""
 
-    cameras: the F fill views. views: (F, 3, H, W) their decoded images, or None. uv, weights: (F, H, W,
-    2) and (F, H, W) their uv buffers and bake weights (0 where the main pass's texture is kept).
-    visible, seen_before, seen_after: (G*G,) bool cells of the visibility grid (None when the fill is
-    off). cell_face: (G*G,) int64 face under each cell, -1 outside the charts. info: the plan's report.
-    coverage_before: the chart coverage of the main views' own bake.
-    """
+    g: int
+    cams: list[Camera]
+    textures: list[torch.Tensor]
+    known: torch.Tensor
+    anchors: list[Anchor] | None
+    looks: list[LookSpec] | None
+    variant_alpha: float
 
-    cameras: list[Camera]
-    views: torch.Tensor | None
-    uv: torch.Tensor | None
-    weights: torch.Tensor | None
-    visible: torch.Tensor | None
-    seen_before: torch.Tensor | None
-    seen_after: torch.Tensor | None
-    cell_face: torch.Tensor | None
-    info: dict
-    coverage_before: float | None
+    def seed(self, params: TextureParams) -> int:
+        """The single look's fill seed."""
+        return params.seed + 2 + self.g
 
-    @classmethod
-    def none(cls, params: TextureParams) -> FillOutcome:
-        return cls([], None, None, None, None, None, None, None, {"mode": params.fill_mode, "cap": 0}, None)
+    def specs(self) -> list[LookSpec] | None:
+        """Each look's own fill seed, as the single-look fill draws it (None: one look)."""
+        if not self.looks:
+            return None
+        return [LookSpec(k.name, k.prompt, k.negative_prompt, k.seed + 2 + self.g) for k in self.looks]
 
-    def metrics(self, face_material: np.ndarray, material_report: list[dict]) -> dict:
-        """metrics.json's visibility figures and ``fill`` section; adds each material's own visible
-        coverage to its entry of ``material_report``."""
-        if self.visible is None:
-            return {"visible_coverage": None, "visible_coverage_after_fill": None, **self.info, "views": []}
-        total = max(1, int(self.visible.sum()))
-        before = int(self.seen_before.sum()) / total
-        after = int(self.seen_after.sum()) / total
-        cell_mat = torch.full_like(self.cell_face, -1)
-        inside = self.cell_face >= 0
-        cell_mat[inside] = torch.from_numpy(face_material)[self.cell_face[inside]]
-        for entry in material_report:
-            cells = self.visible & (cell_mat == int(entry["material"]))
-            n = int(cells.sum())
-            entry["visible_texels"] = n
-            entry["visible_coverage"] = int((self.seen_before & cells).sum()) / n if n else None
-            entry["visible_coverage_after_fill"] = int((self.seen_after & cells).sum()) / n if n else None
-        return {"visible_coverage": before, "visible_coverage_after_fill": after, **self.info}
+
+@dataclass(frozen=True)
+class Painted:
+    """One group of F fill views painted for L looks.
+
+    views: L tensors (F, 3, H, W), each look's decoded fill views. uv, weights: (F, H, W, 2) and (F, H,
+    W), their uv buffers and bake weights (geometry: one for every look). latent_size: the side of the
+    group's latent texture. inversions: each look's inversion report (None where it did not run)."""
+
+    views: list[torch.Tensor]
+    uv: torch.Tensor
+    weights: torch.Tensor
+    latent_size: int
+    inversions: list[dict | None]
+
+
+Lap = Callable[[str], None]
+PaintGroup = Callable[[JobContext, JobGeometry, FillGroup, Lap], Painted]  # stages 6d to 6f of a group
 
 
 def fill_look(
-    backend: DiffusionBackend,
-    glctx: GLContext,
-    params: TextureParams,
-    geo: JobGeometry,
-    views: torch.Tensor,
-    report: Progress,
-    should_cancel: CancelCheck | None,
-    memory: MemoryBudget,
-    fill_cache: dict,
+    ctx: JobContext, geo: JobGeometry, views: torch.Tensor, cache: dict, paint: PaintGroup
 ) -> FillOutcome:
-    """Stage 6 for one look's decoded views; ``fill_cache`` keeps the visibility and the plan, which
-    are geometry, from the first look for the others."""
-    if fill_cap(params) == 0:
-        return FillOutcome.none(params)
-    return fill_unseen(
-        backend, glctx, params, geo, [views], report, should_cancel, memory, cache=fill_cache
-    )[0]  # fmt: skip
+    """Stage 6 for one look's decoded views; ``cache`` keeps the visibility and the plan, which are
+    geometry, from the first look for the others."""
+    if fill_cap(ctx.params) == 0:
+        return FillOutcome.none(ctx.params)
+    return fill_unseen(ctx, geo, [views], paint, cache=cache)[0]
 
 
 def fill_looks(
-    backend: DiffusionBackend,
-    glctx: GLContext,
-    params: TextureParams,
-    geo: JobGeometry,
-    views: list[torch.Tensor],
-    looks: list[LookSpec],
-    report: Progress,
-    should_cancel: CancelCheck | None,
-    memory: MemoryBudget,
+    ctx: JobContext, geo: JobGeometry, views: list[torch.Tensor], looks: list[LookSpec], paint: PaintGroup
 ) -> list[FillOutcome]:
     """Stage 6 for L coupled looks (``variant_alpha`` > 0): one MultiDiffusion over every look's fill
     views with Alg. 1's joint update, as their main pass ran; ``views``: each look's decoded views."""
-    if fill_cap(params) == 0:
-        return [FillOutcome.none(params) for _ in looks]
-    return fill_unseen(
-        backend, glctx, params, geo, views, report, should_cancel, memory, looks=looks,
-        variant_alpha=params.variant_alpha,
-    )  # fmt: skip
+    if fill_cap(ctx.params) == 0:
+        return [FillOutcome.none(ctx.params) for _ in looks]
+    return fill_unseen(ctx, geo, views, paint, looks=looks)
 
 
-def known_pixels(
-    backend: DiffusionBackend,
-    gbuf: GBuffers,
-    texture: torch.Tensor,
-    known: torch.Tensor,
-    params: TextureParams,
-    memory: MemoryBudget | None,
-) -> KnownPixels:
+def known_pixels(ctx: JobContext, gbuf: GBuffers, texture: torch.Tensor, known: torch.Tensor) -> KnownPixels:
     """The fill views' known pixels: the main pass's texture where the views saw the surface, encoded,
     with a mask softened by a Gaussian of one latent pixel. The known region is ``known``, (G*G,) bool
     cells of the fill plan's gap-free grid, sampled nearest (the texture-resolution map of what the bake
     observed has gaps between a view's pixels, and a fill view would repaint through them). Their noise
     is the views' own (:class:`KnownPixels`)."""
-    device = backend.device
+    backend, params, device = ctx.backend, ctx.params, ctx.device
     n, h = gbuf.num_views, gbuf.resolution
     scale = backend.vae_scale_factor
     size = math.isqrt(known.numel())
@@ -164,7 +132,7 @@ def known_pixels(
         images = torch.where(on[:, None], sample_texture(texture, uv), 0.5)
         return backend.encode(images).float()
 
-    encoder = Chunker(n, params.view_chunk, device, budget=memory, stage="fill_encode")
+    encoder = Chunker(n, params.view_chunk, device, budget=ctx.memory, stage="fill_encode")
     with torch.no_grad():
         latents = encoder.map(encode)
     lat_mask = F.avg_pool2d(soft, scale) if scale > 1 else soft
@@ -172,18 +140,13 @@ def known_pixels(
 
 
 def fill_unseen(
-    backend: DiffusionBackend,
-    glctx: GLContext,
-    params: TextureParams,
+    ctx: JobContext,
     geo: JobGeometry,
     views: list[torch.Tensor],
-    report: Progress,
-    should_cancel: CancelCheck | None,
-    memory: MemoryBudget | None,
+    paint: PaintGroup,
     *,
     cache: dict | None = None,
     looks: list[LookSpec] | None = None,
-    variant_alpha: float = 0.0,
 ) -> list[FillOutcome]:
     """Stage 6: the texels some exterior camera sees but no view of the job did, painted by the model.
 
@@ -196,18 +159,17 @@ def fill_unseen(
     f. with ``invert`` and ``fill_invert``, Alg. 2 over the fill views' latents, the main views held
        fixed: the fill fitted through the decoder against every view that painted where it paints.
 
-    ``views``: each look's decoded views (N, 3, H, W); one look, or with ``looks`` L looks painted
-    together (``variant_alpha``: Alg. 1's coupling). a and b are geometry: ``cache`` (a dict) keeps
-    them for the next look of a job with variants. Only the ``geo.selection``'s faces are painted.
-    Returns each look's :class:`FillOutcome`."""
-    device = backend.device
+    d to f are ``paint``'s, a :class:`FillGroup` at a time. ``views``: each look's decoded views (N, 3,
+    H, W); one look, or with ``looks`` L looks painted together (coupled by ``variant_alpha``: Alg. 1).
+    a and b are geometry: ``cache`` (a dict) keeps them for the next look of a job with variants. Only
+    the ``geo.selection``'s faces are painted. Returns each look's :class:`FillOutcome`."""
+    params, device = ctx.params, ctx.device
     size = grid_size(params.texture_size, params.resolution)
-    report("fill", 0, 1)
+    ctx.progress("fill", 0, 1)
     lap = Laps()
     cache = {} if cache is None else cache
     if "plan" not in cache:
-        faces = geo.selection.faces
-        cache.update(plan_views(glctx, params, geo.target, geo.cameras, geo.img_buf, size, faces, lap))
+        cache.update(plan_views(ctx, geo, size, lap))
     vis, seen, cell_face, plan = cache["vis"], cache["seen"], cache["cell_face"], cache["plan"]
     info = {"mode": params.fill_mode, "cap": fill_cap(params), "target": params.fill_target}
     info.update(candidates=len(vis.candidates), grid=size, visible_texels=vis.count, stopped=plan.reason)
@@ -221,7 +183,7 @@ def fill_unseen(
         for j in range(nl):
             textures[j], coverage_before[j] = known_texture(params, geo, views[j], device)
         if inverting:  # the main views, fixed in the fill's inversion
-            anchors = anchors_of(views, geo.img_buf.uv, geo.img_w, params, memory, device)
+            anchors = anchors_of(ctx, views, geo.img_buf.uv, geo.img_w)
     known = cache["known"].clone()  # what the main views saw, on the plan's gap-free grid
     lap("known_bake")
     # d. to f. paint them
@@ -230,35 +192,68 @@ def fill_unseen(
     per_group = params.steps + (nl * fill_invert_steps(params) if inverting else 0)
     total = max(1, len(groups) * per_group)
     done = Groups([[] for _ in range(nl)], [], [], [[] for _ in range(nl)])
+    alpha = params.variant_alpha if looks else 0.0
     for g, cams in enumerate(groups):
-        check_cancel(should_cancel)
-        offset = g * per_group
-        painted = paint_group(
-            backend, glctx, params, geo.target, cams, geo.cameras, textures, known, geo.latent_size, g,
-            lambda _s, i, _n, offset=offset: report("fill", offset + i, total), should_cancel, memory, lap,
-            looks=looks, variant_alpha=variant_alpha, anchors=anchors if inverting else None,
-        )  # fmt: skip
+        ctx.check_cancel()
+        group = FillGroup(g, cams, textures, known, anchors if inverting else None, looks, alpha)
+        painted = paint(
+            ctx.with_progress(offset(ctx.progress, "fill", g * per_group, total)), geo, group, lap
+        )
         info["latent_texture_sizes"].append(painted.latent_size)
         done.add(painted)
         if params.fill_mode == "sequential" and g < len(groups) - 1:
             # the next group sees what this one painted: in the known texture, its grid and the anchor
-            uv_all, w_all = torch.cat([geo.img_buf.uv, *done.uv]), torch.cat([geo.img_w, *done.weights])
-            for j in range(nl):
-                all_views = torch.cat([views[j], *[v.to(views[j].device) for v in done.views[j]]])
-                textures[j] = fit_texture(
-                    all_views, uv_all.to(device), w_all.to(device), params.texture_size,
-                    chart_mask=geo.charts.to(device),
-                ).texture  # fmt: skip
+            textures = done.known_textures(params, geo, views, device)
             if inverting:
-                more = anchors_of(painted.views, painted.uv, painted.weights, params, memory, device)
+                more = anchors_of(ctx, painted.views, painted.uv, painted.weights)
                 anchors = [a.plus(b) for a, b in zip(anchors, more, strict=True)]
             known |= seen_by(grid_weights(painted.uv, painted.weights, size))
             lap("known_bake")
-    report("fill", total, total)
+    ctx.progress("fill", total, total)
     info["views"] = views_report(plan)
     info["unet_calls"] = len(plan.cameras) * params.steps  # view-steps, each 2 batch rows with CFG
     info["coupled_looks"] = nl if looks else 1
     return done.outcomes(plan, vis, seen, cell_face, {**info, "seconds": lap.seconds}, coverage_before)
+
+
+def group_views(
+    ctx: JobContext, geo: JobGeometry, group: FillGroup, lap: Lap
+) -> tuple[GBuffers, KnownPixels, LatentViews]:
+    """Stage 6d's inputs for one group: the fill views' G-buffers at image resolution, the known
+    pixels of each look's main-pass texture in the group's ``known`` cells (each look's own latents,
+    one mask), and the views at latent resolution, on a latent texture finer than the job's by the
+    views' zoom over the job's cameras."""
+    backend, params, device, glctx = ctx.backend, ctx.params, ctx.device, ctx.glctx
+    res, power, target, cams = params.resolution, params.weight_power, geo.target, group.cams
+    latent_res = res // backend.vae_scale_factor
+    verts, valid = target.normalized_vertices(), target.valid_faces()
+    fb = rasterize(glctx, verts, target.faces, cams, res, uv=target.uv, face_mask=valid)
+    parts = [known_pixels(ctx, fb, texture, group.known) for texture in group.textures]
+    known_px = parts[0]
+    if len(parts) > 1:  # each look's own known latents, one mask
+        known_px = KnownPixels(torch.cat([k.latents for k in parts]), parts[0].mask)
+    del parts
+    lap("encode")
+    lat_buf = rasterize(glctx, verts, target.faces, cams, latent_res, uv=target.uv, face_mask=valid)
+    lat_w = view_weights(lat_buf.normal, lat_buf.mask, lat_buf.view_dirs, power=power)
+    depth = depth_condition(fb.depth, fb.mask, latent_res).to(device)
+    # a zoomed view puts more pixels on each texel: its latent texture is finer by the zoom
+    zoom = max(geo.cameras[0].half_extent / c.half_extent for c in cams) if geo.cameras else 1.0
+    latent = geo.latent_size
+    fill_latent = int(min(2048, max(latent, 4 * round(latent * zoom / 4))))
+    return fb, known_px, LatentViews(cams, lat_buf, lat_w, depth, fill_latent)
+
+
+def fill_weights(ctx: JobContext, geo: JobGeometry, fb: GBuffers, known: torch.Tensor) -> torch.Tensor:
+    """Stage 6e: the fill views' own bake weights (F, H, W): none on what the main views saw, ramping
+    up across the ``known`` region's edge on the surface (on the grid: the image's soft band would
+    cross depth edges)."""
+    w = view_weights(fb.normal, fb.mask, fb.view_dirs, power=ctx.params.weight_power)
+    keep = surface_keep(known, chart_cells(ctx.glctx, geo.target, math.isqrt(known.numel())))
+    on = fb.mask
+    # sampled bilinearly: a pixel at a hole's edge keeps some weight, and its taps reach the hole cells
+    w[on] = w[on] * (1.0 - gather(keep[None], taps(fb.uv[on], math.isqrt(known.numel()), "bilinear"))[0])
+    return w
 
 
 @dataclass
@@ -277,6 +272,23 @@ class Groups:
             self.inversions[j].append(painted.inversions[j])
         self.uv.append(painted.uv)
         self.weights.append(painted.weights)
+
+    def known_textures(
+        self, params: TextureParams, geo: JobGeometry, views: list[torch.Tensor], device: torch.device
+    ) -> list[torch.Tensor]:
+        """Each look's known texture (3, T, T) again: the bake of its main ``views`` and the groups so
+        far (a sequential fill's next group sees what these painted)."""
+        uv_all, w_all = torch.cat([geo.img_buf.uv, *self.uv]), torch.cat([geo.img_w, *self.weights])
+        out = []
+        for j, own in enumerate(views):
+            all_views = torch.cat([own, *[v.to(own.device) for v in self.views[j]]])
+            out.append(
+                fit_texture(
+                    all_views, uv_all.to(device), w_all.to(device), params.texture_size,
+                    chart_mask=geo.charts.to(device),
+                ).texture
+            )  # fmt: skip
+        return out
 
     def outcomes(
         self,
@@ -304,17 +316,13 @@ class Groups:
 
 
 def anchors_of(
-    views: list[torch.Tensor],
-    uv: torch.Tensor,
-    weights: torch.Tensor,
-    params: TextureParams,
-    memory: MemoryBudget | None,
-    device: torch.device,
+    ctx: JobContext, views: list[torch.Tensor], uv: torch.Tensor, weights: torch.Tensor
 ) -> list[Anchor]:
     """Each look's :class:`Anchor` of its ``views`` (N, 3, H, W) with their ``uv`` (N, H, W, 2) and
     bake ``weights`` (N, H, W), on the inversion's texel grid."""
+    params, device = ctx.params, ctx.device
     texels = ViewTexels(uv, weights, params.invert_texture_size, device)
-    chunker = Chunker(len(weights), params.view_chunk, device, budget=memory, stage="spread")
+    chunker = Chunker(len(weights), params.view_chunk, device, budget=ctx.memory, stage="spread")
     return [Anchor.of(v, texels, chunker) for v in views]
 
 
@@ -353,27 +361,19 @@ class Laps:
         self.clock = now
 
 
-def plan_views(
-    glctx: GLContext,
-    params: TextureParams,
-    target: Mesh,
-    cameras: list[Camera],
-    img_buf: GBuffers,
-    size: int,
-    only_faces: np.ndarray | None,
-    lap: Callable[[str], None],
-) -> dict:
+def plan_views(ctx: JobContext, geo: JobGeometry, size: int, lap: Lap) -> dict:
     """Stages 6a and 6b, geometry only: the visibility grid (G*G cells) from ``fill_candidates``
     directions and the job's views, what the views saw, each cell's face, and the fill views picked
     (:func:`engine.pipeline.fill_plan.plan_fill`). Returns {"vis", "seen", "known", "cell_face", "plan"}:
     ``seen`` the visible cells the views saw, ``known`` every cell they saw (the known pixels' region)."""
+    glctx, params, target, only_faces = ctx.glctx, ctx.params, geo.target, geo.selection.faces
     res, power = params.resolution, params.weight_power
     valid = target.valid_faces()
     # a. visibility
     vis = measure_visibility(
-        glctx, target, candidate_cameras(params.fill_candidates, cameras), res, size, power
+        glctx, target, candidate_cameras(params.fill_candidates, geo.cameras), res, size, power
     )
-    known = seen_by(texel_weights(img_buf, size, power))  # the fill's known pixels, over every material
+    known = seen_by(texel_weights(geo.img_buf, size, power))  # the fill's known pixels, over every material
     seen = known & vis.visible
     cell_face = rasterize_uv(glctx, target.uv, target.faces[valid], size).face_id.reshape(-1)
     cell_face = torch.where(
@@ -415,136 +415,6 @@ def views_report(plan: FillPlan) -> list[dict]:
     ]
 
 
-@dataclass(frozen=True)
-class Painted:
-    """One group of F fill views painted (:func:`paint_group`) for L looks.
-
-    views: L tensors (F, 3, H, W), each look's decoded fill views. uv, weights: (F, H, W, 2) and (F, H,
-    W), their uv buffers and bake weights (geometry: one for every look). latent_size: the side of the
-    group's latent texture. inversions: each look's inversion report (None where it did not run)."""
-
-    views: list[torch.Tensor]
-    uv: torch.Tensor
-    weights: torch.Tensor
-    latent_size: int
-    inversions: list[dict | None]
-
-
-def paint_group(
-    backend: DiffusionBackend,
-    glctx: GLContext,
-    params: TextureParams,
-    target: Mesh,
-    cams: list[Camera],
-    cameras: list[Camera],
-    textures: list[torch.Tensor],
-    known: torch.Tensor,
-    latent_size: int,
-    g: int,
-    report: Progress,
-    should_cancel: CancelCheck | None,
-    memory: MemoryBudget | None,
-    lap: Callable[[str], None],
-    *,
-    looks: list[LookSpec] | None = None,
-    variant_alpha: float = 0.0,
-    anchors: list[Anchor] | None = None,
-) -> Painted:
-    """Stage 6d to 6f for one group ``g`` of fill views ``cams`` (all of them in ``joint`` mode): the
-    known pixels of each look's main-pass texture (``textures``) in the ``known`` grid cells, a
-    MultiDiffusion over the group with them blended in (on a latent texture finer by the views' zoom
-    over the job's ``cameras``; with ``looks``, every look's views together, coupled by
-    ``variant_alpha``), the bake weights: 0 where the main pass's texture is kept
-    (:func:`surface_keep`), and with ``anchors`` (each look's main views, held fixed) Alg. 2 over each
-    look's fill latents before the decode."""
-    device, res, power = backend.device, params.resolution, params.weight_power
-    latent_res = res // backend.vae_scale_factor
-    verts, valid = target.normalized_vertices(), target.valid_faces()
-    fb = rasterize(glctx, verts, target.faces, cams, res, uv=target.uv, face_mask=valid)
-    parts = [known_pixels(backend, fb, texture, known, params, memory) for texture in textures]
-    known_px = parts[0]
-    if len(parts) > 1:  # each look's own known latents, one mask
-        known_px = KnownPixels(torch.cat([k.latents for k in parts]), parts[0].mask)
-    del parts
-    lap("encode")
-    lat_buf = rasterize(glctx, verts, target.faces, cams, latent_res, uv=target.uv, face_mask=valid)
-    lat_w = view_weights(lat_buf.normal, lat_buf.mask, lat_buf.view_dirs, power=power)
-    depth = depth_condition(fb.depth, fb.mask, latent_res).to(device)
-    # a zoomed view puts more pixels on each texel: its latent texture is finer by the zoom
-    zoom = max(cameras[0].half_extent / c.half_extent for c in cams) if cameras else 1.0
-    fill_latent = int(min(2048, max(latent_size, 4 * round(latent_size * zoom / 4))))
-    fill_specs = None
-    if looks:  # each look's own fill seed, as the single-look fill draws it
-        fill_specs = [LookSpec(k.name, k.prompt, k.negative_prompt, k.seed + 2 + g) for k in looks]
-    latents = multiview_diffusion(
-        backend, glctx, params, cams, lat_buf, lat_w, depth, fill_latent, report, should_cancel, memory,
-        known=known_px, seed=params.seed + 2 + g, stage="fill", looks=fill_specs, variant_alpha=variant_alpha,
-    )  # fmt: skip
-    del known_px, lat_buf, lat_w, depth
-    lap("diffuse")
-    # e. the fill view's own weight: none on what the main views saw, ramping up across the known
-    #    region's edge on the surface (on the grid: the image's soft band would cross depth edges)
-    w = view_weights(fb.normal, fb.mask, fb.view_dirs, power=power)
-    keep = surface_keep(known, chart_cells(glctx, target, math.isqrt(known.numel())))
-    on = fb.mask
-    # sampled bilinearly: a pixel at a hole's edge keeps some weight, and its taps reach the hole cells
-    w[on] = w[on] * (1.0 - gather(keep[None], taps(fb.uv[on], math.isqrt(known.numel()), "bilinear"))[0])
-    # f. Alg. 2 over each look's fill latents, the main views fixed; then the decode
-    f = len(cams)
-    decoder = Chunker(f, params.view_chunk, device, budget=memory, stage="fill_decode")
-    texels = ViewTexels(fb.uv, w, params.invert_texture_size, device) if anchors else None
-    views, inversions = [], []
-    for j, block in enumerate(latents.split(f)):
-        info = None
-        if texels is not None and texels.weight_sum > 0:
-            at = params.steps + j * fill_invert_steps(params)  # the progress after the diffusion
-            look_report = lambda _s, i, n, at=at: report("fill", at + i, n)  # noqa: E731
-            block, info = invert_fill(
-                backend, params, block, texels, anchors[j], look_report, should_cancel, memory, decoder
-            )
-        views.append(decode_views(backend, block, decoder))
-        if info is not None:
-            info["gap_after"] = anchor_gap(views[-1], texels, anchors[j], decoder)
-        inversions.append(info)
-    lap("invert" if texels is not None else "decode")
-    return Painted(views, fb.uv, w, fill_latent, inversions)
-
-
-FILL_INVERT_SHARE = 0.5
-
-
-def fill_invert_steps(params: TextureParams) -> int:
-    """The fill inversion's steps: ``FILL_INVERT_SHARE`` of the main one's. Its views start close to
-    the main views (they were painted around their texture) and only their edges have to meet; each
-    step is a decode and its backward per fill view, which would otherwise make the fill at its cap
-    cost as much again as the main pass (docs/benchmarks.md, section 18.5)."""
-    steps = int(params.invert_steps or 0)
-    return max(1, round(steps * FILL_INVERT_SHARE)) if steps > 0 else 0
-
-
-def invert_fill(
-    backend: DiffusionBackend,
-    params: TextureParams,
-    latents: torch.Tensor,
-    texels: ViewTexels,
-    anchor: Anchor,
-    report: Progress,
-    should_cancel: CancelCheck | None,
-    memory: MemoryBudget | None,
-    decoder: Chunker,
-) -> tuple[torch.Tensor, dict]:
-    """Stage 6f for one look: the fill views' latents (F, C, h, w) after :func:`fill_invert_steps` of
-    Alg. 2 with the main views as the fixed ``anchor``, and the report (with the gap before it)."""
-    before = decode_views(backend, latents, decoder)
-    gap_before = anchor_gap(before, texels, anchor, decoder)
-    own = params.model_copy(update={"invert_steps": fill_invert_steps(params)})
-    inverted, info = gan_inversion(
-        backend, latents, texels, own, report, should_cancel, initial=before, memory=memory,
-        anchor=anchor, stage="fill_invert",
-    )  # fmt: skip
-    return inverted, {**info, "gap_before": gap_before}
-
-
 def surface_keep(known: torch.Tensor, charts: torch.Tensor, radius: float = 1.0) -> torch.Tensor:
     """(G*G,) float in [0, 1]: how much of each grid cell the main pass keeps: 1 on the ``known`` (G*G,)
     cells, 0 well outside them, a Gaussian ramp of ``radius`` cells into the holes, normalized over the
@@ -553,14 +423,3 @@ def surface_keep(known: torch.Tensor, charts: torch.Tensor, radius: float = 1.0)
     grid = known.reshape(1, size, size)
     soft = soft_mask(grid, radius, within=charts.reshape(1, size, size)).reshape(-1)
     return torch.maximum(soft, known.float())  # all of a known cell: the ramp runs into the holes
-
-
-def grid_weights(uv: torch.Tensor, weights: torch.Tensor, size: int) -> torch.Tensor:
-    """(F, G*G) each view's bake weight splatted onto the visibility grid, from its uv (F, H, W, 2)
-    and weights (F, H, W)."""
-    out = torch.zeros(len(weights), size * size)
-    for i in range(len(weights)):
-        sel = weights[i] > 0
-        if bool(sel.any()):
-            out[i] = splat(weights[i][sel][None], taps(uv[i][sel], size, "bilinear"))[0]
-    return out

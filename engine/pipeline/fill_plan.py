@@ -5,7 +5,7 @@ Visibility is measured on a G x G grid over the diffusion's UV atlas (G = min(te
 resolution, :data:`MAX_GRID`)) with the bake's own rule: a texel is seen by a view when a bilinear tap
 of one of its weighted pixels (``|cos|^power`` on the mesh, as the bake weighs them) lands on it. The
 candidates are :func:`engine.geometry.cameras.fibonacci_directions` over the whole sphere plus the job's
-views.
+views. Also the fill's inversion's share of the main one's steps, and the splat of views onto the grid.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ from engine.geometry.cameras import Camera, camera_from_direction, fibonacci_dir
 from engine.geometry.project import splat, taps, view_weights
 from engine.geometry.raster import GBuffers, GLContext, rasterize, rasterize_uv
 from engine.meshdata import Mesh
+from engine.params import TextureParams
 
 MAX_GRID = 512  # side of the visibility grid: one cell per 2 x 2 texels of a 1024 texture
 RASTER_CHUNK = 8  # candidate views rasterized at once (their G-buffers are dropped after each chunk)
@@ -179,7 +180,6 @@ def plan_fill(
     target: float,
     resolution: int,
     power: float,
-    zoom: bool = True,
 ) -> FillPlan:
     """Pick fill views greedily from the candidates: each pick maximizes the bake weight of the visible
     texels not seen yet; stop at ``target`` (share of visible texels seen), at ``cap`` views, or when a
@@ -208,8 +208,7 @@ def plan_fill(
             break
         used[best] = True
         cam = replace(visibility.candidates[best], weight=1.0, framing="full", center=(0.0, 0.0, 0.0))
-        if zoom:
-            cam = frame_view(glctx, mesh, cam, unseen, resolution, size)
+        cam = frame_view(glctx, mesh, cam, unseen, resolution, size)
         gbuf = rasterize(glctx, verts, mesh.faces, [cam], resolution, uv=mesh.uv, face_mask=valid)
         now = seen_by(texel_weights(gbuf, size, power)) & visible
         new = int((now & ~seen).sum())
@@ -221,6 +220,18 @@ def plan_fill(
         if int(seen.sum()) / total >= target:
             reason = "target"
     return FillPlan(cams, added, start, seen, reason)
+
+
+FILL_INVERT_SHARE = 0.5
+
+
+def fill_invert_steps(params: TextureParams) -> int:
+    """The fill inversion's steps: ``FILL_INVERT_SHARE`` of the main one's. Its views start close to
+    the main views (they were painted around their texture) and only their edges have to meet; each
+    step is a decode and its backward per fill view, which would otherwise make the fill at its cap
+    cost as much again as the main pass (docs/benchmarks.md, section 18.5)."""
+    steps = int(params.invert_steps or 0)
+    return max(1, round(steps * FILL_INVERT_SHARE)) if steps > 0 else 0
 
 
 def soft_mask(known: torch.Tensor, radius: float, within: torch.Tensor | None = None) -> torch.Tensor:
@@ -270,3 +281,14 @@ def surface_agreement(
     on = rasterize(glctx, verts, mesh.faces, cams, resolution, face_mask=mesh.valid_faces()).mask
     close = ((out - ref).abs().amax(1) <= tol) & on
     return float(close.sum()) / max(1, int(on.sum()))
+
+
+def grid_weights(uv: torch.Tensor, weights: torch.Tensor, size: int) -> torch.Tensor:
+    """(F, G*G) each view's bake weight splatted onto the visibility grid, from its uv (F, H, W, 2)
+    and weights (F, H, W)."""
+    out = torch.zeros(len(weights), size * size)
+    for i in range(len(weights)):
+        sel = weights[i] > 0
+        if bool(sel.any()):
+            out[i] = splat(weights[i][sel][None], taps(uv[i][sel], size, "bilinear"))[0]
+    return out

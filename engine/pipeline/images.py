@@ -14,7 +14,8 @@ from engine.backends.base import DiffusionBackend
 from engine.chunks import Chunker, MemoryBudget
 from engine.errors import ParamError
 from engine.params import ImagesParams
-from engine.pipeline.diffusion import CancelCheck, Progress, check_cancel, decode_views
+from engine.pipeline.progress import CancelCheck, Progress, check_cancel
+from engine.pipeline.views import decode_views
 
 
 def center_crop_mask(resolution: int, pixels: int) -> torch.Tensor:

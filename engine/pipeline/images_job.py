@@ -15,8 +15,8 @@ import torch
 from engine.backends.base import DiffusionBackend
 from engine.chunks import MemoryBudget
 from engine.params import ImagesParams
-from engine.pipeline.diffusion import CancelCheck, Progress
 from engine.pipeline.images import center_crop_mask, consistent_images
+from engine.pipeline.progress import CancelCheck, Progress
 
 
 @dataclass(frozen=True)

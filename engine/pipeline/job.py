@@ -1,22 +1,20 @@
-"""One texture job assembled and run from its parameters, for the CLI and the worker alike: the memory
-budget, the pipeline and the outputs (the backend comes loaded: :mod:`engine.backends.loading`; the
-reference mesh an ``oracle:PATH`` spec names is read here)."""
+"""One texture job assembled and run in its :class:`JobContext`, for the CLI and the worker alike: the
+memory check, the references, the pipeline and the outputs (the backend comes loaded:
+:mod:`engine.backends.loading`; the reference mesh an ``oracle:PATH`` spec names is read here)."""
 
 from __future__ import annotations
 
 import logging
 import os
 from collections.abc import Mapping
+from dataclasses import replace
 from pathlib import Path
 
-from engine.backends.base import DiffusionBackend
 from engine.chunks import MemoryBudget, resident_bytes
 from engine.costs import check_memory_fits
-from engine.geometry.raster import GLContext
 from engine.io.result import TextureResult
 from engine.meshdata import Mesh
-from engine.params import TextureParams
-from engine.pipeline.diffusion import CancelCheck, Progress, check_cancel
+from engine.pipeline.context import JobContext
 from engine.pipeline.outputs import write_outputs
 from engine.pipeline.prepare import Prepared
 from engine.pipeline.references import ReferenceMisaligned, read_references
@@ -46,51 +44,38 @@ def read_reference(model: str, texture: str | os.PathLike[str] | None = None) ->
 
 def run_texture_job(
     mesh: Mesh,
-    params: TextureParams,
+    ctx: JobContext,
     *,
-    backend: DiffusionBackend,
-    glctx: GLContext,
     out_dir: str | os.PathLike[str],
     mesh_name: str,
-    memory_budget: str | None = None,
-    progress: Progress | None = None,
-    should_cancel: CancelCheck | None = None,
     prepared: Prepared | None = None,
     references: Mapping[str, bytes] | None = None,
     max_image_pixels: int = MAX_REFERENCE_PIXELS,
 ) -> tuple[TextureResult, dict]:
-    """Texture ``mesh`` and write the outputs ``params`` asks for into ``out_dir``, under a fresh
-    memory budget on the backend's device (``memory_budget``: "auto", a size such as "6GiB", or None
-    for auto). ``references``: the images ``params.references`` names, by name (read under
-    ``max_image_pixels``); a reference that does not fit the mesh leaves ``reference_overlap.png`` in
-    ``out_dir``. Returns the result and the manifest (its ``artifacts``: what was written)."""
-    report = progress or (lambda stage, step, total: None)
-    memory = MemoryBudget.for_device(backend.device, memory_budget)
+    """Texture ``mesh`` in the job ``ctx`` and write the outputs its parameters ask for into
+    ``out_dir``, under the context's memory budget (None: a fresh "auto" one on the backend's device:
+    :meth:`JobContext.create` makes one from a setting). ``references``: the images
+    ``params.references`` names, by name (read under ``max_image_pixels``); a reference that does not
+    fit the mesh leaves ``reference_overlap.png`` in ``out_dir``. Returns the result and the manifest
+    (its ``artifacts``: what was written)."""
+    if ctx.memory is None:
+        ctx = replace(ctx, memory=MemoryBudget.for_device(ctx.device))
+    params, memory = ctx.params, ctx.memory
     # what no chunking can shrink must fit what the budget leaves (the API checks it at submit too)
     check_memory_fits(params, len(mesh.materials), memory.limit - resident_bytes(memory))
     refs = read_references(params.references, references or {}, max_image_pixels) if params.references else []
     try:
-        result = texture_mesh(
-            mesh,
-            params,
-            backend=backend,
-            glctx=glctx,
-            progress=report,
-            should_cancel=should_cancel,
-            memory=memory,
-            prepared=prepared,
-            references=refs,
-        )
+        result = texture_mesh(mesh, ctx, prepared=prepared, references=refs)
     except ReferenceMisaligned as exc:  # the overlap, drawn, for whoever sent the art
         from engine.io.png import atomic_write, png_bytes
 
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         atomic_write(Path(out_dir) / "reference_overlap.png", png_bytes(exc.overlap))
         raise
-    check_cancel(should_cancel)  # nothing is written for a job canceled (or past its deadline) by now
-    report("export", 0, 1)
-    manifest = write_outputs(glctx, result, Path(out_dir), mesh_name=mesh_name)
-    report("export", 1, 1)
+    ctx.check_cancel()  # nothing is written for a job canceled (or past its deadline) by now
+    ctx.progress("export", 0, 1)
+    manifest = write_outputs(ctx.glctx, result, Path(out_dir), mesh_name=mesh_name)
+    ctx.progress("export", 1, 1)
     peak = result.metrics["memory"]
     if not peak["within_budget"]:
         log.warning(

@@ -14,7 +14,7 @@ from engine.geometry.cameras import preview_cameras
 from engine.geometry.raster import GLContext
 from engine.io.png import atomic_write, png_bytes, texture_png
 from engine.io.result import JOB_UV, TextureResult, texture_files
-from engine.params import OUTPUT_ARTIFACTS, OUTPUT_FORMATS
+from engine.params import ALWAYS_WRITTEN, OUTPUT_ARTIFACTS, OUTPUT_FORMATS
 
 
 def manifest(result: TextureResult, mesh_name: str, glctx: GLContext, peak_memory: dict) -> dict:
@@ -155,7 +155,7 @@ def write_outputs(
     device = torch.device(result.backend.get("device", "cpu"))
     man = manifest(result, mesh_name, glctx, peak_memory(device, result.metrics.get("memory")))
     man["seconds"] = timings
-    man["artifacts"] = written + ["preview.png", "views.png", "metrics.json", "manifest.json"]
+    man["artifacts"] = written + list(ALWAYS_WRITTEN)
     atomic_write(out / "manifest.json", (json.dumps(jsonable(man), indent=2, default=str) + "\n").encode())
     return man
 

@@ -135,12 +135,11 @@ def rebake(
     timings["rasterize"] = time.perf_counter() - t
 
     # 5. bake
-    from engine.geometry.bake import fit_texture
+    from engine.geometry.bake import FitOptions, fit_texture
 
     t = stage("bake", 4)
-    baked = fit_texture(
-        source_views, tgt_buf.uv, weights, opts.texture_size, chart_mask=charts, iterations=opts.iterations
-    )
+    fit = FitOptions(iterations=opts.iterations)
+    baked = fit_texture(source_views, tgt_buf.uv, weights, opts.texture_size, chart_mask=charts, options=fit)
     timings["bake"] = time.perf_counter() - t
 
     # 6. measure

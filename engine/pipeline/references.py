@@ -19,12 +19,11 @@ from engine.backends.base import DiffusionBackend
 from engine.geometry.cameras import Camera, camera_from_direction, direction_from_angles
 from engine.geometry.raster import GLContext, rasterize, rasterize_uv
 from engine.geometry.render import as_stored
-from engine.geometry.scene_uv import ATLAS, SceneUV
+from engine.geometry.scene_uv import ATLAS
 from engine.io.reference_image import ReferenceError, read_reference_bytes, subject_mask
-from engine.meshdata import Mesh
 from engine.params import LookSpec, Reference
-from engine.pipeline.diffusion import KnownPixels
-from engine.pipeline.result import JobGeometry
+from engine.pipeline.selection import material_sources
+from engine.pipeline.types import JobGeometry, KnownPixels
 
 REFERENCE_WEIGHT = 20.0  # a reference pixel's bake weight against a generated view's at the same angle
 SEAM_PX = 6  # the band (pixels at the view's resolution) across which the art blends into the views
@@ -331,8 +330,6 @@ def overlay_references(
 
 def overlay_scene_references(
     glctx: GLContext,
-    mesh: Mesh,
-    plan: SceneUV,
     textures: dict[int, torch.Tensor],
     atlas: torch.Tensor | None,
     aligned: list[AlignedReference],
@@ -341,10 +338,9 @@ def overlay_scene_references(
 ) -> tuple[dict[int, torch.Tensor], torch.Tensor | None]:
     """A scene's (or a multi-material OBJ's) finished textures (3, T, T) uint8, per material and its
     atlas (:func:`engine.pipeline.bake.bake_scene`), with the look's references' own bake in their own
-    UVs, as :func:`overlay_references` does for the job's texture. Materials sharing one texture are
-    overlaid once, over all their faces."""
-    from engine.pipeline.bake import material_sources
-
+    UVs (``geometry.scene_uv``), as :func:`overlay_references` does for the job's texture. Materials
+    sharing one texture are overlaid once, over all their faces."""
+    mesh, plan = geometry.source, geometry.scene_uv
     mine = [ref for ref in aligned if ref.applies_to(look)]
     if not mine or (not textures and atlas is None):
         return textures, atlas

@@ -1,27 +1,15 @@
-"""A ``materials`` selection, one value for the whole job: the chosen materials, the faces they cover,
-and the known pixels of the parts that keep their own textures."""
+"""A job's materials: the ``materials`` selection (one value for the whole job: the chosen materials and
+the faces they cover), each face's material, and what the bake bakes per material."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-import torch
-import torch.nn.functional as F
 
-from engine.backends.base import DiffusionBackend
-from engine.chunks import Chunker, MemoryBudget
-from engine.geometry.cameras import Camera
-from engine.geometry.raster import GLContext, rasterize
-from engine.geometry.render import material_colors
+from engine.geometry.scene_uv import SceneUV
 from engine.meshdata import Mesh
-from engine.params import (
-    TextureParams,
-)
-from engine.pipeline.diffusion import KnownPixels
-from engine.pipeline.fill_plan import (
-    soft_mask,
-)
 
 
 def face_materials(mesh: Mesh) -> np.ndarray:
@@ -63,39 +51,29 @@ class MaterialSelection:
         return ~self.faces
 
 
-def kept_pixels(
-    backend: DiffusionBackend,
-    glctx: GLContext,
-    mesh: Mesh,
-    selection: MaterialSelection,
-    cameras: list[Camera],
-    params: TextureParams,
-    memory: MemoryBudget | None,
-    latent_res: int,
-) -> KnownPixels:
-    """The main views' known pixels for a ``materials`` selection: its kept faces with
-    their own materials (the input's textures and factors, in its own UVs), encoded, with a mask
-    softened by a Gaussian of one latent pixel; every look takes them to each step with its own views'
-    starting noise (:class:`KnownPixels`)."""
-    device = backend.device
-    res, scale = params.resolution, backend.vae_scale_factor
-    n = len(cameras)
-    buf = rasterize(
-        glctx, mesh.normalized_vertices(), mesh.faces, cameras, res, uv=mesh.uv, face_mask=mesh.valid_faces()
-    )
-    colors = material_colors(mesh, buf)
-    kept_t = torch.from_numpy(selection.kept)
-    hard_all = buf.mask & kept_t[buf.face_id.clamp_min(0)]
-    soft = torch.zeros(n, 1, res, res)
+def material_sources(
+    mesh: Mesh, plan: SceneUV, chosen: frozenset[int] | set[int] | None
+) -> tuple[dict[int, str], Callable[[int], np.ndarray], Callable[[int], str]]:
+    """What :func:`engine.pipeline.bake.bake_scene` bakes per material: {material: name}, each
+    material's faces (F,) bool, and why a material with faces got no texture (its primitives' UV
+    reasons, or for an OBJ slot the selection or its missing UVs)."""
+    scene = mesh.scene
+    if scene is not None:
+        names = {m: scene.material_names.get(m, str(m)) for m in scene.materials}
+        faces_of = scene.material_faces
 
-    def encode(s: slice) -> torch.Tensor:
-        on, hard = buf.mask[s].to(device), hard_all[s].to(device)
-        soft[s] = soft_mask(hard, radius=float(max(1, scale)), within=on).cpu()
-        images = torch.where(hard[:, None], colors[s].to(device), 0.5)
-        return backend.encode(images).float()
+        def why(m: int) -> str:
+            prims = (k for k, p in enumerate(scene.primitives) if p.material == m)
+            return "; ".join(sorted({plan.primitives[k].reason for k in prims}))
+    else:
+        names = {i: material.name for i, material in enumerate(mesh.materials)}
 
-    encoder = Chunker(n, params.view_chunk, device, budget=memory, stage="known_encode")
-    with torch.no_grad():
-        latents = encoder.map(encode)
-    lat_mask = F.avg_pool2d(soft, scale) if scale > 1 else soft
-    return KnownPixels(latents, lat_mask.to(device))  # each look's noise: its views' own
+        def faces_of(m: int) -> np.ndarray:
+            return mesh.face_material == m
+
+        def why(m: int) -> str:
+            if chosen is not None and m not in chosen:
+                return "its material is not among the materials asked for"
+            return "its faces have no texture coordinates"
+
+    return names, faces_of, why

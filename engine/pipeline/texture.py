@@ -14,24 +14,26 @@ from dataclasses import replace
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from engine.backends.base import DiffusionBackend, depth_condition
-from engine.chunks import MemoryBudget
+from engine.chunks import Chunker, MemoryBudget
 from engine.costs import fill_cap
 from engine.errors import ParamError
 from engine.geometry.cameras import Camera, make_cameras
 from engine.geometry.project import view_weights
-from engine.geometry.raster import GBuffers, GLContext, rasterize, rasterize_uv
-from engine.geometry.scene_uv import SceneUV
-from engine.geometry.uv import UVReport
+from engine.geometry.raster import GBuffers, rasterize, rasterize_uv
+from engine.geometry.render import material_colors
 from engine.io.channels import BASE_COLOR
 from engine.io.result import ATLAS, Look, TextureResult
 from engine.meshdata import Mesh
 from engine.params import JOB_STAGES, LookSpec, TextureParams
-from engine.pipeline.bake import LookOutcome, bake_look, surfaces
-from engine.pipeline.diffusion import CancelCheck, Progress, cancel_checked, multiview_diffusion
-from engine.pipeline.fill import FillOutcome, fill_look, fill_looks
-from engine.pipeline.inversion import Inverted, invert_look
+from engine.pipeline.bake import bake_look
+from engine.pipeline.context import JobContext
+from engine.pipeline.diffusion import multiview_diffusion
+from engine.pipeline.fill import FillGroup, Lap, Painted, fill_look, fill_looks, fill_weights, group_views
+from engine.pipeline.fill_plan import soft_mask
+from engine.pipeline.inversion import decode_fill, invert_look
 from engine.pipeline.prepare import Prepared, PreparedMismatch, prep_key, prepare
 from engine.pipeline.references import (
     AlignedReference,
@@ -44,8 +46,17 @@ from engine.pipeline.references import (
     reference_known,
     with_references,
 )
-from engine.pipeline.result import JobGeometry, look_figures
-from engine.pipeline.selection import MaterialSelection, kept_pixels
+from engine.pipeline.selection import MaterialSelection
+from engine.pipeline.types import (
+    FillOutcome,
+    Inverted,
+    JobGeometry,
+    KnownPixels,
+    LatentViews,
+    LookOutcome,
+    surfaces,
+)
+from engine.pipeline.views import ViewTexels
 
 STAGES = JOB_STAGES[1:-1]  # the stages texture_mesh reports; the job adds load and export
 
@@ -74,43 +85,41 @@ def auto_latent_size(gbuf: GBuffers, mesh: Mesh, utilization: float, texels_per_
 
 def texture_mesh(
     mesh: Mesh,
-    params: TextureParams,
+    ctx: JobContext,
     *,
-    backend: DiffusionBackend,
-    glctx: GLContext,
-    progress: Progress | None = None,
-    should_cancel: CancelCheck | None = None,
-    memory: MemoryBudget | None = None,
     prepared: Prepared | None = None,
     references: Sequence[ReferenceImage] = (),
 ) -> TextureResult:
-    """Texture a loaded mesh from a prompt (Alg. 3). Raises :class:`ParamError` for bad parameters,
-    :class:`engine.errors.EngineError` subclasses for unusable input, :class:`CanceledError` when
-    ``should_cancel`` turns true (checked at every diffusion and inversion step).
+    """Texture a loaded mesh from a prompt (Alg. 3) in the job ``ctx`` (its backend, GL context,
+    parameters, memory budget, progress and cancel check). Raises :class:`ParamError` for bad
+    parameters, :class:`engine.errors.EngineError` subclasses for unusable input, :class:`CanceledError`
+    when the cancel check turns true (checked at every diffusion and inversion step).
 
-    ``memory`` is the job's memory budget on the backend's device (default: the device's "auto"
+    ``ctx.memory`` is the job's memory budget on the backend's device (None: the device's "auto"
     budget): with ``view_chunk`` "auto" every batched op over views is chunked to stay within it.
     ``prepared``: stage 1 as :func:`engine.pipeline.prepare.prepare` made it for this mesh and these
     parameters (maybe on another host); without it, stage 1 runs here. ``references``: the images of
     ``params.references``, read (:func:`engine.pipeline.references.read_references`)."""
+    params, backend = ctx.params, ctx.backend
     check_inputs(params, backend)
-    report = progress or (lambda stage, step, total: None)
     timings: dict[str, float] = {}
-    memory = memory or MemoryBudget.for_device(backend.device)
-    memory.start()  # the manifest's peak is this job's, not the resident worker's
+    if ctx.memory is None:
+        ctx = replace(ctx, memory=MemoryBudget.for_device(backend.device))
+    ctx.memory.start()  # the manifest's peak is this job's, not the resident worker's
 
     # 1. UVs: the materials check and both layouts (done by the preparation step when it ran apart)
     if prepared is None:
-        prepared = prepare(mesh, params, glctx=glctx, progress=report, should_cancel=should_cancel)
+        prepared = prepare(
+            mesh, params, glctx=ctx.glctx, progress=ctx.progress, should_cancel=ctx.should_cancel
+        )
     elif prepared.key != prep_key(params):
         raise PreparedMismatch("prepared was made for other UV or material parameters")
-    target, uv_report, scene_uv = prepared.target(mesh), prepared.uv_report, prepared.scene_uv
     selection = prepared.selection or MaterialSelection.of(mesh, prepared.chosen)
     timings["uv"] = prepared.seconds  # where it ran, here or on a preparation host
 
     # 2. cameras
     with timed(timings, "cameras"):
-        report("cameras", 0, 1)
+        ctx.progress("cameras", 0, 1)
         cameras = make_cameras(
             params.views, params.camera_layout, angles=params.angles, front_weight=params.front_weight
         )
@@ -119,40 +128,29 @@ def texture_mesh(
 
     # 3. rasterize at image and latent resolution; weights; a materials selection's known pixels
     with timed(timings, "rasterize"):
-        report("rasterize", 0, 1)
-        geometry, lat_buf, lat_w, depth = rasterize_job(
-            glctx, target, cameras, params, backend, uv_report, selection
-        )
-        known = None
-        if selection.kept is not None:
-            known = kept_pixels(backend, glctx, mesh, selection, cameras, params, memory, lat_buf.resolution)
+        ctx.progress("rasterize", 0, 1)
+        geometry, latent_views = rasterize_job(ctx, mesh, prepared, selection, cameras)
+        known = kept_pixels(ctx, mesh, selection, cameras) if selection.kept is not None else None
         # the references aligned in their views, and held as known pixels of their looks
         looks = params.look_specs()
         aligned = place_references(geometry, list(references), n_main, params.reference_min_iou)
         if aligned:
-            known = merge_known(
-                known, reference_known(backend, aligned, looks, len(cameras), lat_buf.resolution)
-            )
+            latent = latent_views.buf.resolution
+            known = merge_known(known, reference_known(backend, aligned, looks, len(cameras), latent))
 
     # 4. diffuse: MultiDiffusion on the SH latent texture, every look together
     with timed(timings, "diffuse"):
         latents_all = multiview_diffusion(
-            backend, glctx, params, cameras, lat_buf, lat_w, depth, geometry.latent_size, report,
-            should_cancel, memory, looks=looks, variant_alpha=params.variant_alpha, known=known,
-        )  # fmt: skip
-    del known, lat_buf, lat_w, depth
+            ctx, latent_views, looks=looks, variant_alpha=params.variant_alpha, known=known
+        )
+    del known, latent_views
 
     # 5 to 7, look by look: invert, fill, bake
-    done = invert_fill_bake(
-        backend, glctx, params, mesh, scene_uv, uv_report, geometry, looks, latents_all, report,
-        should_cancel, memory, timings, aligned,
-    )  # fmt: skip
+    done = invert_fill_bake(ctx, geometry, looks, latents_all, timings, aligned)
     del latents_all
     if fill_cap(params) == 0:
         del timings["fill"]
-    result = assemble_result(
-        params, backend, mesh, geometry, uv_report, scene_uv, looks, done, timings, memory
-    )
+    result = assemble_result(ctx, geometry, looks, done, timings)
     result.metrics["references"] = [
         {"view": r.spec.view, "look": r.spec.look, "image": r.spec.image, **r.alignment.as_dict()}
         for r in aligned
@@ -164,18 +162,10 @@ def texture_mesh(
 
 
 def invert_fill_bake(
-    backend: DiffusionBackend,
-    glctx: GLContext,
-    params: TextureParams,
-    mesh: Mesh,
-    scene_uv: SceneUV | None,
-    uv_report: UVReport,
+    ctx: JobContext,
     geometry: JobGeometry,
     looks: list[LookSpec],
     latents_all: torch.Tensor,
-    report: Progress,
-    should_cancel: CancelCheck | None,
-    memory: MemoryBudget,
     timings: dict[str, float],
     aligned: list[AlignedReference] = (),
 ) -> list[LookOutcome]:
@@ -183,50 +173,40 @@ def invert_fill_bake(
     device from its inversion to its bake; coupled looks (Alg. 1) paint their fill together, as their
     main pass ran, so all of them are inverted first."""
     n, nl = len(geometry.cameras), len(looks)
-    coupled = params.variant_alpha > 0 and nl > 1 and fill_cap(params) > 0
+    coupled = ctx.params.variant_alpha > 0 and nl > 1 and fill_cap(ctx.params) > 0
     fill_cache: dict = {}  # the fill's visibility and plan are geometry: made for the first look only
-    owns = [
-        params.model_copy(update={"prompt": k.prompt, "negative_prompt": k.negative_prompt, "seed": k.seed})
-        for k in looks
+    owns = [  # each look's own prompt and seed, and its share of every stage's progress
+        ctx.with_params(prompt=k.prompt, negative_prompt=k.negative_prompt, seed=k.seed).of_look(j, nl)
+        for j, k in enumerate(looks)
     ]
 
     def invert(j: int) -> Inverted:
         # 5. invert (Alg. 2): make the look's decoded views agree in texture space
         with timed(timings, "invert"):
-            latents = latents_all[j * n : (j + 1) * n]
-            return invert_look(
-                backend, owns[j], geometry, latents, of_look(report, j, nl), should_cancel, memory
-            )
+            return invert_look(owns[j], geometry, latents_all[j * n : (j + 1) * n])
 
     def fill_and_bake(j: int, inverted: Inverted, fill: FillOutcome | None) -> LookOutcome:
-        look_report = of_look(report, j, nl)
         # 6. fill: extra views paint what the job's views missed but some exterior camera sees
         if fill is None:
             with timed(timings, "fill"):
-                fill = fill_look(
-                    backend, glctx, owns[j], geometry, inverted.views, look_report, should_cancel, memory,
-                    fill_cache,
-                )  # fmt: skip
+                fill = fill_look(owns[j], geometry, inverted.views, fill_cache, paint_group)
         # 7. bake: its decoded views (and fill views) into its textures, on the backend's device; its
         # references' own pixels ahead of the generated views
-        geo = geometry
-        if any(ref.applies_to(looks[j].name) for ref in aligned):
-            views, weights = with_references(inverted.views, geometry.img_w, aligned, looks[j].name)
+        geo, name = geometry, looks[j].name
+        if any(ref.applies_to(name) for ref in aligned):
+            views, weights = with_references(inverted.views, geometry.img_w, aligned, name)
             inverted, geo = replace(inverted, views=views), replace(geometry, img_w=weights)
         with timed(timings, "bake"):
-            baked = bake_look(
-                backend, glctx, owns[j], mesh, scene_uv, uv_report, geo, inverted, fill,
-                cancel_checked(look_report, should_cancel), memory,
-            )  # fmt: skip
+            baked = bake_look(owns[j].checked(), geo, inverted, fill)
             if geo is geometry:
                 return baked
-            texture, share = overlay_references(baked.texture, aligned, geometry, looks[j].name)
+            texture, share = overlay_references(baked.texture, aligned, geometry, name)
             figures = {"texels_from_references": round(float(share.mean()), 4)}
             materials = {k: v[BASE_COLOR] for k, v in baked.textures.items() if isinstance(k, int)}
             atlas = baked.textures.get(ATLAS, {}).get(BASE_COLOR)
-            if scene_uv is not None:  # a scene's (or a multi-material OBJ's) textures in their own UVs
+            if geometry.scene_uv is not None:  # a scene's (or multi-material OBJ's) textures, own UVs
                 materials, atlas = overlay_scene_references(
-                    glctx, mesh, scene_uv, materials, atlas, aligned, geometry, looks[j].name
+                    ctx.glctx, materials, atlas, aligned, geometry, name
                 )
             return replace(
                 baked, textures=surfaces(texture, materials, atlas), metrics={**baked.metrics, **figures}
@@ -236,9 +216,30 @@ def invert_fill_bake(
         return [fill_and_bake(j, invert(j), None) for j in range(nl)]
     inverted_all = [invert(j) for j in range(nl)]
     with timed(timings, "fill"):
-        views = [v.views for v in inverted_all]
-        fills = fill_looks(backend, glctx, params, geometry, views, looks, report, should_cancel, memory)
+        fills = fill_looks(ctx, geometry, [v.views for v in inverted_all], looks, paint_group)
     return [fill_and_bake(j, inverted_all[j], fills[j]) for j in range(nl)]
+
+
+def paint_group(ctx: JobContext, geo: JobGeometry, group: FillGroup, lap: Lap) -> Painted:
+    """Stage 6d to 6f for one group of fill views (:func:`engine.pipeline.fill.fill_unseen` hands
+    each in): a MultiDiffusion over the group with the known pixels of each look's main-pass texture
+    blended in (with several looks, every look's views together, coupled by their ``variant_alpha``),
+    the views' bake weights (0 where the main pass's texture is kept), and with the group's anchors
+    (each look's main views, held fixed) Alg. 2 over each look's fill latents before the decode."""
+    fb, known, views = group_views(ctx, geo, group, lap)
+    latents = multiview_diffusion(
+        ctx, views, known=known, seed=group.seed(ctx.params), stage="fill", looks=group.specs(),
+        variant_alpha=group.variant_alpha,
+    )  # fmt: skip
+    latent_size = views.texture_size
+    del known, views
+    lap("diffuse")
+    w = fill_weights(ctx, geo, fb, group.known)
+    anchors = group.anchors
+    texels = ViewTexels(fb.uv, w, ctx.params.invert_texture_size, ctx.device) if anchors else None
+    decoded, inversions = decode_fill(ctx, latents, len(group.cams), texels, anchors)
+    lap("invert" if texels is not None else "decode")
+    return Painted(decoded, fb.uv, w, latent_size, inversions)
 
 
 @contextmanager
@@ -261,24 +262,14 @@ def check_inputs(params: TextureParams, backend: DiffusionBackend) -> None:
         )
 
 
-def of_look(report: Progress, j: int, looks: int) -> Progress:
-    """The progress of look ``j`` of ``looks`` as one stage's progress over every look."""
-    return lambda stage, i, total: report(stage, j * total + i, looks * total)
-
-
 def rasterize_job(
-    glctx: GLContext,
-    target: Mesh,
-    cameras: list[Camera],
-    params: TextureParams,
-    backend: DiffusionBackend,
-    uv_report: UVReport,
-    selection: MaterialSelection,
-) -> tuple[JobGeometry, GBuffers, torch.Tensor, torch.Tensor]:
+    ctx: JobContext, mesh: Mesh, prepared: Prepared, selection: MaterialSelection, cameras: list[Camera]
+) -> tuple[JobGeometry, LatentViews]:
     """Stage 3: the views' G-buffers at image resolution (with their bake weights and the chart mask:
     :class:`JobGeometry`), and at latent resolution with their weights (N, h, w) and the depth
-    condition (N, 1, h, w) on the backend's device, for the diffusion."""
-    device = backend.device
+    condition (N, 1, h, w) on the backend's device, for the diffusion (:class:`LatentViews`)."""
+    backend, glctx, params, device = ctx.backend, ctx.glctx, ctx.params, ctx.device
+    target, uv_report = prepared.target(mesh), prepared.uv_report
     latent_res = params.resolution // backend.vae_scale_factor
     verts, valid = target.normalized_vertices(), target.valid_faces()
     img_buf = rasterize(glctx, verts, target.faces, cameras, params.resolution, uv=target.uv, face_mask=valid)
@@ -297,26 +288,23 @@ def rasterize_job(
         if params.latent_texture_size == "auto"
         else int(params.latent_texture_size)
     )
-    geometry = JobGeometry(target, cameras, img_buf, img_w, charts, latent_size, selection)
-    return geometry, lat_buf, lat_w, depth
+    geometry = JobGeometry(
+        mesh, target, cameras, img_buf, img_w, charts, latent_size, selection, uv_report, prepared.scene_uv
+    )
+    return geometry, LatentViews(cameras, lat_buf, lat_w, depth, latent_size)
 
 
 def assemble_result(
-    params: TextureParams,
-    backend: DiffusionBackend,
-    mesh: Mesh,
+    ctx: JobContext,
     geometry: JobGeometry,
-    uv_report: UVReport,
-    scene_uv: SceneUV | None,
     looks: list[LookSpec],
     done: list[LookOutcome],
     timings: dict[str, float],
-    memory: MemoryBudget,
 ) -> TextureResult:
     """The :class:`TextureResult` of the looks' outcomes, the job's memory report in the metrics
     (and every look's figures, for a job with variants)."""
-    first = done[0]
-    metrics = {**first.metrics, "memory": memory.report()}  # the job's peak, every look's work in it
+    params, first = ctx.params, done[0]
+    metrics = {**first.metrics, "memory": ctx.memory.report()}  # the job's peak, every look's work in it
     if params.variants:
         metrics = {
             **metrics,
@@ -333,15 +321,66 @@ def assemble_result(
             for look, d in zip(looks, done, strict=True)
         ],
         named_looks=bool(params.variants),
-        source=mesh,
-        scene_uv=scene_uv,
+        source=geometry.source,
+        scene_uv=geometry.scene_uv,
         chosen_materials=geometry.selection.chosen,
         cameras=geometry.cameras,
         fill_cameras=first.fill_cameras,
         metrics=metrics,
         timings=timings,
-        uv_report=uv_report,
+        uv_report=geometry.uv_report,
         latent_texture_size=geometry.latent_size,
         params=params,
-        backend=backend.describe(),
+        backend=ctx.backend.describe(),
     )
+
+
+LOOK_FIGURES = (
+    "coverage",
+    "visible_coverage",
+    "visible_coverage_after_fill",
+    "cross_view_spread",
+    "cross_view_spread_before_inversion",
+    "seam",
+    "reprojection_psnr_db",
+)
+
+
+def look_figures(metrics: dict) -> dict:
+    """A look's own entry in metrics.json's ``variants``: its quality figures and material report."""
+    out = {k: metrics.get(k) for k in LOOK_FIGURES}
+    out["inversion"] = metrics.get("inversion")
+    out["materials"] = metrics.get("materials")
+    out["fill_views"] = len((metrics.get("fill") or {}).get("views") or [])
+    return out
+
+
+def kept_pixels(
+    ctx: JobContext, mesh: Mesh, selection: MaterialSelection, cameras: list[Camera]
+) -> KnownPixels:
+    """The main views' known pixels for a ``materials`` selection: its kept faces with
+    their own materials (the input's textures and factors, in its own UVs), encoded, with a mask
+    softened by a Gaussian of one latent pixel; every look takes them to each step with its own views'
+    starting noise (:class:`KnownPixels`)."""
+    backend, glctx, params, device = ctx.backend, ctx.glctx, ctx.params, ctx.device
+    res, scale = params.resolution, backend.vae_scale_factor
+    n = len(cameras)
+    buf = rasterize(
+        glctx, mesh.normalized_vertices(), mesh.faces, cameras, res, uv=mesh.uv, face_mask=mesh.valid_faces()
+    )
+    colors = material_colors(mesh, buf)
+    kept_t = torch.from_numpy(selection.kept)
+    hard_all = buf.mask & kept_t[buf.face_id.clamp_min(0)]
+    soft = torch.zeros(n, 1, res, res)
+
+    def encode(s: slice) -> torch.Tensor:
+        on, hard = buf.mask[s].to(device), hard_all[s].to(device)
+        soft[s] = soft_mask(hard, radius=float(max(1, scale)), within=on).cpu()
+        images = torch.where(hard[:, None], colors[s].to(device), 0.5)
+        return backend.encode(images).float()
+
+    encoder = Chunker(n, params.view_chunk, device, budget=ctx.memory, stage="known_encode")
+    with torch.no_grad():
+        latents = encoder.map(encode)
+    lat_mask = F.avg_pool2d(soft, scale) if scale > 1 else soft
+    return KnownPixels(latents, lat_mask.to(device))  # each look's noise: its views' own

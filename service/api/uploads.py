@@ -87,6 +87,19 @@ def discard_spools(upload: ParsedUpload | None) -> None:
             remove_spool(f.spool)
 
 
+def part_key(result: ParsedUpload, field: str, name: str, key_prefix: str) -> str:
+    """The storage key of a file part: ``key_prefix/name``, a reference beside the mesh under a name of
+    its own (at most ``MAX_REFERENCE_PARTS``)."""
+    if field != "reference":
+        return f"{key_prefix}/{name}"
+    taken = [f for f in result.files if f.field == "reference"]
+    if len(taken) >= MAX_REFERENCE_PARTS:
+        raise BadUpload(f"at most {MAX_REFERENCE_PARTS} reference parts")
+    # a second part of one name is stored apart (the submission refuses it, 422); the folder's
+    # leading dot keeps it from any file part's name (safe_filename strips dots)
+    return f"{key_prefix}/.references/{len(taken)}-{name}"
+
+
 async def parse_upload(
     request: Request,
     storage: Storage,
@@ -132,15 +145,7 @@ async def parse_upload(
             if state["field"] not in FILE_PARTS:
                 raise BadUpload(ONE_FILE)
             name = safe_filename(params[b"filename"].decode("utf-8", "replace"))
-            key = f"{key_prefix}/{name}"
-            if state["field"] == "reference":  # beside the mesh, under a name of their own
-                taken = [f for f in result.files if f.field == "reference"]
-                if len(taken) >= MAX_REFERENCE_PARTS:
-                    raise BadUpload(f"at most {MAX_REFERENCE_PARTS} reference parts")
-                # a second part of one name is stored apart (the submission refuses it, 422); the
-                # folder's leading dot keeps it from any file part's name (safe_filename strips dots)
-                key = f"{key_prefix}/.references/{len(taken)}-{name}"
-            up = UploadedFile(state["field"], name, key)
+            up = UploadedFile(state["field"], name, part_key(result, state["field"], name, key_prefix))
             _open_file_part(up, storage, state, writers, ops, spools)
 
     def on_part_data(data: bytes, start: int, end: int) -> None:

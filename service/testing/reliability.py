@@ -29,13 +29,14 @@ from pathlib import Path
 
 import httpx
 
+from engine.params import ALWAYS_WRITTEN, OUTPUT_ARTIFACTS
 from engine.registry import IMAGES, quick_model
 from service.testing.harness import Hold, free_port
 
 ROOT = Path(__file__).resolve().parents[2]
 TERMINAL = ("succeeded", "failed", "canceled")
-EXPECTED = {
-    "texture": {"model.glb", "texture.png", "preview.png", "views.png", "metrics.json", "manifest.json"},
+EXPECTED = {  # the artifacts of TEXTURE_PARAMS's formats and of an images job
+    "texture": {OUTPUT_ARTIFACTS[f] for f in ("glb", "png")} | set(ALWAYS_WRITTEN),
     "images": {"grid.png", "manifest.json"},
 }
 TEXTURE_PARAMS = {

@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from engine.io.samples import torus
+from tests.conftest import texture_artifacts
 from tests.engine.meshfiles import write_obj_bundle, zip_folder
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -113,16 +114,7 @@ def test_texture_with_tiny_writes_every_artifact(tmp_path):
         "glb,zip,png,usdz",
     )
     assert proc.returncode == 0, proc.stderr
-    for name in (
-        "model.glb",
-        "model.zip",
-        "model.usdz",
-        "texture.png",
-        "preview.png",
-        "views.png",
-        "metrics.json",
-        "manifest.json",
-    ):
+    for name in texture_artifacts(("glb", "zip", "png", "usdz")):
         assert (out / name).is_file(), name
     assert "diffuse:" in proc.stderr and "3/3" in proc.stderr  # the tqdm progress bar
     manifest = json.loads((out / "manifest.json").read_text())

@@ -19,6 +19,7 @@ from engine.io.glb import mesh_glb_bytes
 from engine.io.samples import torus
 from service.domain.settings import hash_key
 from service.testing.harness import service_env, start_api
+from tests.conftest import texture_artifacts
 
 pytestmark = pytest.mark.slow
 CHROMIUM = "/usr/bin/chromium"
@@ -164,16 +165,7 @@ def test_submit_watch_and_inspect_a_job(page, server, mesh_file, artifacts):
     assert pixels.std() > 5.0, "the 3D viewer drew a blank canvas"
     links = page.locator("a.download")
     names = links.all_inner_texts()
-    assert set(names) >= {
-        "model.glb",
-        "model.usdz",
-        "model.zip",
-        "texture.png",
-        "preview.png",
-        "views.png",
-        "metrics.json",
-        "manifest.json",
-    }
+    assert set(names) >= texture_artifacts(("glb", "zip", "png", "usdz"))
     for i in range(links.count()):
         resp = page.request.get(
             server + links.nth(i).get_attribute("href"), headers={"Authorization": f"Bearer {KEY}"}

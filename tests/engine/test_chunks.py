@@ -8,10 +8,11 @@ from __future__ import annotations
 import pytest
 import torch
 
-from engine.backends.oracle import OracleBackend
+from engine.backends.oracle import OracleBackend, OracleOptions
 from engine.backends.tiny import load_tiny
 from engine.chunks import Chunker, HostProbe, MemoryBudget, MemoryProbe, slices
 from engine.params import TextureParams, parse_memory
+from engine.pipeline.context import JobContext
 from engine.pipeline.texture import texture_mesh
 from tests.engine.conftest import fast
 
@@ -46,7 +47,7 @@ class Spy:
 
 def _run(glctx, backend, mesh, memory=None, **extra):
     params = TextureParams(prompt="a donut", **{**FAST, **extra})
-    return texture_mesh(mesh, params, backend=backend, glctx=glctx, memory=memory)
+    return texture_mesh(mesh, JobContext(backend, glctx, params, memory=memory))
 
 
 def test_one_view_at_a_time_gives_the_all_views_result_with_tiny(glctx, small_donut):
@@ -72,8 +73,7 @@ def _inversion_inputs(glctx, small_donut):
     from engine.geometry.cameras import make_cameras
     from engine.geometry.project import view_weights
     from engine.geometry.raster import rasterize
-    from engine.pipeline.diffusion import decode_views
-    from engine.pipeline.inversion import ViewTexels
+    from engine.pipeline.views import ViewTexels, decode_views
 
     tiny = load_tiny(seed=0)
     buf = rasterize(
@@ -86,8 +86,8 @@ def _inversion_inputs(glctx, small_donut):
 
 def test_one_pass_gradient_in_chunks_equals_the_whole_batch(glctx, small_donut):
     """The inversion's gradient is a sum over views: chunking changes only the float rounding."""
-    from engine.pipeline.diffusion import decode_views
     from engine.pipeline.inversion import inversion_pass
+    from engine.pipeline.views import decode_views
 
     tiny, texels, latents, initial = _inversion_inputs(glctx, small_donut)
     cpu = torch.device("cpu")
@@ -121,7 +121,7 @@ def test_inversion_in_chunks_of_one_view_follows_all_views_at_once(glctx, small_
     out = {}
     for chunk in (4, 2, 1):
         params = TextureParams(prompt="x", **{**FAST, "invert_steps": 20}, view_chunk=chunk)
-        out[chunk] = gan_inversion(tiny, latents, texels, params, lambda *a: None, None, initial=initial)
+        out[chunk] = gan_inversion(JobContext(tiny, None, params), latents, texels, initial=initial)
         assert out[chunk][1]["view_chunk"] == chunk
     lr = TextureParams(prompt="x").invert_lr
     for chunk in (2, 1):
@@ -258,9 +258,9 @@ def test_a_real_cpu_budget_chunks_a_job_and_holds_its_peak(glctx, small_donut):
     inversion run 2 views a chunk, and the process stays under the budget."""
     backend = load_tiny(seed=0)
     params = TextureParams(prompt="a donut", **{**FAST, "resolution": 256, "steps": 2, "invert_steps": 2})
-    texture_mesh(small_donut, params, backend=backend, glctx=glctx)  # warm: first-call kernels and caches
+    texture_mesh(small_donut, JobContext(backend, glctx, params))  # warm: first-call kernels and caches
     roomy = texture_mesh(
-        small_donut, params, backend=backend, glctx=glctx, memory=MemoryBudget(2**40, HostProbe())
+        small_donut, JobContext(backend, glctx, params, memory=MemoryBudget(2**40, HostProbe()))
     )
     per_view = roomy.metrics["memory"]["stages"]["invert"]["per_view_bytes"]
     assert per_view > 16 * MiB  # a 256² decode-and-backward of tiny is over a hundred MiB
@@ -269,7 +269,7 @@ def test_a_real_cpu_budget_chunks_a_job_and_holds_its_peak(glctx, small_donut):
     probe.reset_peak()
     limit = probe.current() + int(2.6 * per_view)
     result = texture_mesh(
-        small_donut, params, backend=backend, glctx=glctx, memory=MemoryBudget(limit, HostProbe())
+        small_donut, JobContext(backend, glctx, params, memory=MemoryBudget(limit, HostProbe()))
     )
     report = result.metrics["memory"]
     assert 1 <= report["stages"]["invert"]["chunk"] < 4
@@ -280,7 +280,7 @@ def test_chunks_keep_each_views_identity_with_the_oracle(glctx, small_donut):
     """The oracle's decoder shifts each view's colours its own way: a chunk must know its views."""
     runs = {}
     for chunk in (4, 3, 1):
-        backend = OracleBackend(small_donut, color_shift=0.08, perturb="decoder")
+        backend = OracleBackend(small_donut, OracleOptions(color_shift=0.08, perturb="decoder"))
         runs[chunk] = _run(glctx, backend, small_donut, view_chunk=chunk)
     for chunk in (3, 1):
         torch.testing.assert_close(runs[chunk].views, runs[4].views, atol=1e-5, rtol=0)
@@ -293,10 +293,10 @@ def test_chunks_keep_each_views_identity_with_the_oracle(glctx, small_donut):
 
 
 def test_fresh_and_previous_iteration_averages_both_reduce_the_spread(glctx, small_donut):
-    from engine.pipeline.diffusion import decode_views
-    from engine.pipeline.inversion import ViewTexels, gan_inversion
+    from engine.pipeline.inversion import gan_inversion
+    from engine.pipeline.views import ViewTexels, decode_views
 
-    backend = OracleBackend(small_donut, color_shift=0.08, perturb="decoder")
+    backend = OracleBackend(small_donut, OracleOptions(color_shift=0.08, perturb="decoder"))
     result = _run(glctx, backend, small_donut, invert=False)
     from engine.geometry.cameras import make_cameras
     from engine.geometry.project import view_weights
@@ -310,9 +310,7 @@ def test_fresh_and_previous_iteration_averages_both_reduce_the_spread(glctx, sma
     params = TextureParams(prompt="x", **{**FAST, "invert_steps": 10})
     losses = {}
     for fresh in (False, True):
-        out, info = gan_inversion(
-            backend, latents, texels, params, lambda *a: None, None, fresh_average=fresh
-        )
+        out, info = gan_inversion(JobContext(backend, None, params), latents, texels, fresh_average=fresh)
         assert info["loss_last"] < info["loss_first"]
         losses[fresh] = info["loss_last"]
         assert decode_views(backend, out, Chunker(4, 4, torch.device("cpu"))).shape == (4, 3, 64, 64)
@@ -379,7 +377,7 @@ def test_an_inversion_that_overflows_keeps_its_last_finite_latents(glctx, small_
 
     tiny.decode = overflowing
     params = TextureParams(prompt="x", **{**FAST, "invert_steps": 20, "invert_tol": 0.0})
-    out, info = gan_inversion(tiny, latents, texels, params, lambda *a: None, None, initial=initial)
+    out, info = gan_inversion(JobContext(tiny, None, params), latents, texels, initial=initial)
     assert info["stopped_nonfinite"] and info["steps_run"] == 10
     assert bool(torch.isfinite(out).all()) and not torch.equal(out, latents)  # the 5 good steps stay
 

@@ -12,6 +12,7 @@ from engine.backends.sd2 import load_sd2_depth
 from engine.backends.tiny import load_tiny, save_tiny_pipeline
 from engine.chunks import CudaProbe, MemoryBudget
 from engine.params import TextureParams
+from engine.pipeline.context import JobContext
 from engine.pipeline.texture import texture_mesh
 from tests.engine.conftest import fast
 
@@ -39,7 +40,7 @@ def test_deterministic_kernels_give_the_same_texture_twice(gpu_gl, small_donut):
     for _ in range(2):
         backend = load_tiny(seed=0, device="cuda")
         params = TextureParams(prompt="a donut", **SMALL)
-        results.append(texture_mesh(small_donut, params, backend=backend, glctx=gpu_gl))
+        results.append(texture_mesh(small_donut, JobContext(backend, gpu_gl, params)))
     assert torch.equal(results[0].texture, results[1].texture)
     assert torch.equal(results[0].views, results[1].views)
 
@@ -49,9 +50,7 @@ def test_an_fp16_snapshot_loads_in_fp16_on_the_gpu(tmp_path, gpu_gl, small_donut
     backend = load_sd2_depth(tmp_path / "model", device="cuda")
     assert backend.dtype == torch.float16 and backend.device.type == "cuda"
     assert all(p.dtype == torch.float16 and p.is_cuda for p in backend.unet.parameters())
-    result = texture_mesh(
-        small_donut, TextureParams(prompt="a donut", **SMALL), backend=backend, glctx=gpu_gl
-    )
+    result = texture_mesh(small_donut, JobContext(backend, gpu_gl, TextureParams(prompt="a donut", **SMALL)))
     assert bool(torch.isfinite(result.texture).all())
 
 
@@ -61,14 +60,10 @@ def test_the_budget_holds_torchs_peak_on_the_gpu(gpu_gl, small_donut):
     probe = CudaProbe(device)
     torch.cuda.empty_cache()
     params = TextureParams(prompt="a donut", **{**SMALL, "resolution": 512, "views": 8})
-    roomy = texture_mesh(
-        small_donut, params, backend=backend, glctx=gpu_gl, memory=MemoryBudget(2**40, probe)
-    )
+    roomy = texture_mesh(small_donut, JobContext(backend, gpu_gl, params, memory=MemoryBudget(2**40, probe)))
     per_view = roomy.metrics["memory"]["stages"]["invert"]["per_view_bytes"]
     limit = torch.cuda.memory_allocated(device) + int(3.5 * per_view)
-    tight = texture_mesh(
-        small_donut, params, backend=backend, glctx=gpu_gl, memory=MemoryBudget(limit, probe)
-    )
+    tight = texture_mesh(small_donut, JobContext(backend, gpu_gl, params, memory=MemoryBudget(limit, probe)))
     report = tight.metrics["memory"]
     assert report["stages"]["invert"]["chunk"] < 8
     assert report["peak_bytes"] <= limit and torch.cuda.max_memory_allocated(device) <= limit
@@ -84,7 +79,7 @@ def test_the_unet_gets_its_timesteps_on_the_device(gpu_gl, small_donut):
         return predict(latents, timestep, *args, **kwargs)
 
     backend.predict_noise = spy
-    texture_mesh(small_donut, TextureParams(prompt="a donut", **SMALL), backend=backend, glctx=gpu_gl)
+    texture_mesh(small_donut, JobContext(backend, gpu_gl, TextureParams(prompt="a donut", **SMALL)))
     assert seen and all(torch.is_tensor(t) and t.is_cuda for t in seen)
 
 
@@ -94,12 +89,12 @@ def test_looks_on_the_gpu_are_their_own_jobs_and_coupled_looks_share_unet_calls(
     fill = {"fill_views": 2, "fill_candidates": 16}
     backend = load_tiny(seed=0, device="cuda")
     params = TextureParams(variants=looks, **SMALL, **fill)
-    result = texture_mesh(small_donut, params, backend=backend, glctx=gpu_gl)
+    result = texture_mesh(small_donut, JobContext(backend, gpu_gl, params))
     alone = texture_mesh(
-        small_donut, TextureParams(prompt="jade", seed=2, **SMALL, **fill), backend=backend, glctx=gpu_gl
+        small_donut, JobContext(backend, gpu_gl, TextureParams(prompt="jade", seed=2, **SMALL, **fill))
     )
     coupled = texture_mesh(
-        small_donut, params.model_copy(update={"variant_alpha": 0.3}), backend=backend, glctx=gpu_gl
+        small_donut, JobContext(backend, gpu_gl, params.model_copy(update={"variant_alpha": 0.3}))
     )
     # the budget may size a look's chunks other than its own job's on a GPU: equal up to rounding
     assert float((result.looks[1].texture() - alone.texture).abs().max()) < 1e-3

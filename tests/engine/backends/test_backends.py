@@ -11,7 +11,7 @@ import torch
 
 from engine.backends import depth_condition
 from engine.backends.loading import load_backend
-from engine.backends.oracle import OracleBackend
+from engine.backends.oracle import OracleBackend, OracleOptions
 from engine.backends.sd2 import ModelNotFoundError, load_sd2_depth
 from engine.backends.tiny import save_tiny_pipeline
 from engine.io.samples import torus
@@ -112,7 +112,7 @@ def test_oracle_predicts_the_noise_that_leads_to_its_reference(glctx):
     img = torch.rand(1, 3, 8, 8)
     torch.testing.assert_close(oracle.decode(oracle.encode(img)), img)
     with pytest.raises(ValueError, match="color_shift"):
-        OracleBackend(oracle.reference, color_shift=2.0)
+        OracleBackend(oracle.reference, OracleOptions(color_shift=2.0))
 
 
 def test_unknown_model_and_scheduler_are_clear_errors():

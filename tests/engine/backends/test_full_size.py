@@ -17,6 +17,7 @@ import torch
 from engine.backends.tiny import sd2_depth_architecture
 from engine.io.samples import torus
 from engine.params import ImagesParams, TextureParams
+from engine.pipeline.context import JobContext
 from engine.pipeline.images import center_crop_mask, consistent_images
 from engine.pipeline.texture import texture_mesh
 
@@ -99,7 +100,7 @@ def test_a_whole_texture_job_runs(model, glctx):
         invert_texture_size=64,
         latent_texture_size=32,
     )
-    result = texture_mesh(mesh, params, backend=backend, glctx=glctx)
+    result = texture_mesh(mesh, JobContext(backend, glctx, params))
     assert result.texture.dtype == torch.float32 and bool(torch.isfinite(result.texture).all())
     assert result.views.shape == (2, 3, 64, 64) and bool(torch.isfinite(result.views).all())
     assert result.metrics["inversion"]["steps_run"] == 1

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from engine.geometry.bake import dilate_gutters, fit_texture, push_pull_fill
+from engine.geometry.bake import FitOptions, dilate_gutters, fit_texture, push_pull_fill
 from engine.geometry.cameras import make_cameras
 from engine.geometry.project import psnr, sample_texture, view_weights
 from engine.geometry.raster import rasterize, rasterize_uv
@@ -21,7 +21,7 @@ def test_fit_reproduces_the_views_of_a_known_texture(glctx):
     views = sample_texture(truth, gb.uv) * gb.mask[:, None]
     w = view_weights(gb.normal, gb.mask, gb.view_dirs)
     charts = rasterize_uv(glctx, mesh.uv, mesh.faces, 128).mask
-    baked = fit_texture(views, gb.uv, w, 128, chart_mask=charts, iterations=40)
+    baked = fit_texture(views, gb.uv, w, 128, chart_mask=charts, options=FitOptions(iterations=40))
     again = sample_texture(baked.texture, gb.uv)
     assert psnr(again, views, gb.mask) >= 35.0
     # where the views saw the surface the texture is the truth
@@ -134,7 +134,7 @@ def test_the_preconditioned_fit_matches_plain_cg(glctx):
 
     views, gb, w, charts = _case(glctx)
     # both solved to convergence: the same minimizer
-    fast = fit_texture(views, gb.uv, w, 96, chart_mask=charts, iterations=2000, tol=1e-9)
+    fast = fit_texture(views, gb.uv, w, 96, chart_mask=charts, options=FitOptions(iterations=2000, tol=1e-9))
     slow = fit_texture_cg(views, gb.uv, w, 96, chart_mask=charts, iterations=2000)
     torch.testing.assert_close(fast.texture, slow.texture, rtol=0, atol=2e-3)
     assert torch.equal(fast.observed, slow.observed)

@@ -4,6 +4,7 @@ texture in its own UVs, and the MTL's other maps and values carried into the OBJ
 from __future__ import annotations
 
 import io
+import json
 import zipfile
 
 import numpy as np
@@ -13,7 +14,9 @@ from PIL import Image
 from engine.errors import MeshError
 from engine.io.mesh import load_mesh
 from engine.io.obj import parse_mtl_blocks
+from engine.io.scene import glb_parts
 from engine.params import TextureParams
+from engine.pipeline.context import JobContext
 from engine.pipeline.outputs import write_outputs
 from engine.pipeline.texture import texture_mesh
 from tests.engine.conftest import fast
@@ -67,7 +70,7 @@ def test_the_obj_zip_keeps_objects_groups_slots_and_the_mtls_other_maps(
 ):
     mesh = load_mesh(two_slot_obj)
     params = TextureParams(prompt="a toy", uv=uv, outputs=("glb", "zip", "png", "usdz"), **FAST)
-    result = texture_mesh(mesh, params, backend=tiny, glctx=glctx)
+    result = texture_mesh(mesh, JobContext(tiny, glctx, params))
     write_outputs(glctx, result, tmp_path / "out", mesh_name="parts.obj")
     files = _zip(tmp_path / "out" / "model.zip")
     again = _reload(files, tmp_path)
@@ -107,6 +110,10 @@ def test_the_obj_zip_keeps_objects_groups_slots_and_the_mtls_other_maps(
         assert counts == [int((mesh.face_material == k).sum()) for k in (0, 1)]
         bound = [UsdShade.MaterialBindingAPI(s.GetPrim()).ComputeBoundMaterial()[0] for s in subsets]
         assert [m.GetPrim().GetName() for m in bound] == ["paint", "rubber"]
+        # one name per texture in every format: the zip's maps, the GLB's images, the USDZ's files
+        in_usdz = {n for n in _zip(tmp_path / "out" / "model.usdz") if n.endswith(".png")}
+        doc = json.loads(glb_parts((tmp_path / "out" / "model.glb").read_bytes())[0])
+        assert {i["name"] for i in doc["images"]} == in_usdz == {"texture_paint.png", "texture_rubber.png"}
 
 
 CASES = {
@@ -239,6 +246,6 @@ def test_faces_naming_texture_vertices_the_file_lacks_read_without_uvs(tiny, glc
         load_mesh(bad)
     assert exc.value.code == "parse_error"
     params = TextureParams(prompt="x", steps=1, resolution=64, texture_size=512, views=2, invert_steps=1)
-    result = texture_mesh(mesh, params, backend=tiny, glctx=glctx)
+    result = texture_mesh(mesh, JobContext(tiny, glctx, params))
     out = write_outputs(glctx, result, tmp_path / "out", mesh_name="novt")
     assert out["input_notes"] == list(mesh.obj.notes)

@@ -20,6 +20,7 @@ from engine.io.result import ATLAS
 from engine.io.scene import glb_parts, read_accessor
 from engine.meshdata import MeshLimits
 from engine.params import TextureParams
+from engine.pipeline.context import JobContext
 from engine.pipeline.outputs import write_outputs
 from engine.pipeline.texture import texture_mesh
 from tests.engine.conftest import fast
@@ -33,6 +34,40 @@ def _doc(path):
     data = path.read_bytes()
     json_chunk, blob = glb_parts(data)
     return GLTF2.from_json(json_chunk.decode()), blob, json.loads(json_chunk)
+
+
+def _content(raw: dict, blob: bytes, value, key: str = ""):
+    """``value`` (JSON of a document ``raw``) with what an index names in place of the index: a
+    texture info's image bytes, an accessor's description and data, so that two documents that hold
+    the same things under other numbers compare equal."""
+    if isinstance(value, list):
+        return [_content(raw, blob, v, key) for v in value]
+    if not isinstance(value, dict):
+        return value
+    if key.endswith("Texture") and "index" in value:
+        image = raw["images"][raw["textures"][value["index"]]["source"]]
+        view = raw["bufferViews"][image["bufferView"]]
+        start = view.get("byteOffset", 0)
+        return {**value, "index": bytes(blob[start : start + view["byteLength"]])}
+    out = {}
+    for k, v in value.items():
+        accessor = key in ("attributes", "targets") or k in ("indices", "input", "output")
+        out[k] = _accessor(raw, blob, v) if accessor and isinstance(v, int) else _content(raw, blob, v, k)
+    return out
+
+
+def _accessor(raw: dict, blob: bytes, index: int) -> tuple:
+    acc = raw["accessors"][index]
+    data = read_accessor(GLTF2.from_json(json.dumps(raw)), blob, index, raw=True).tobytes()
+    return tuple(sorted((k, str(v)) for k, v in acc.items() if k not in ("bufferView", "byteOffset"))), data
+
+
+def _image_bytes(raw: dict, blob: bytes) -> list[bytes]:
+    out = []
+    for image in raw.get("images") or []:
+        view = raw["bufferViews"][image["bufferView"]]
+        out.append(bytes(blob[view.get("byteOffset", 0) : view.get("byteOffset", 0) + view["byteLength"]]))
+    return out
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +92,7 @@ def test_a_scene_flattens_every_instance_and_remembers_its_primitives(scene_glb)
 @pytest.mark.slow  # about 7 s or more alone: the full tier
 def test_a_textured_scene_comes_back_as_an_edit_of_its_document(tiny, glctx, scene_glb, tmp_path):
     mesh = load_mesh(scene_glb)
-    result = texture_mesh(mesh, TextureParams(prompt="a toy truck", **FAST), backend=tiny, glctx=glctx)
+    result = texture_mesh(mesh, JobContext(tiny, glctx, TextureParams(prompt="a toy truck", **FAST)))
     assert set(result.looks[0].slots()) == {0, 1}
     report = {m["name"]: m for m in result.metrics["materials"]}
     assert report["paint"]["textured"] and report["rubber"]["textured"]
@@ -65,40 +100,45 @@ def test_a_textured_scene_comes_back_as_an_edit_of_its_document(tiny, glctx, sce
     # body and wheel share the 0..1 UV square: the diffusion works on its own atlas of the scene
     assert result.metrics["uv"]["mode"] == "unwrap" and "overlap" in result.uv_report.reason
     write_outputs(glctx, result, tmp_path, mesh_name="scene.glb")
-    validate_glb(tmp_path / "model.glb")
+    validate_glb(tmp_path / "model.glb", input=scene_glb)
 
     before, blob_in, raw_in = _doc(scene_glb)
     after, blob_out, raw_out = _doc(tmp_path / "model.glb")
     # the hierarchy, names, transforms and extras are the input's; the instanced mesh is stored once
     assert raw_out["nodes"] == raw_in["nodes"] and raw_out["scenes"] == raw_in["scenes"]
-    assert raw_out["meshes"] == raw_in["meshes"] and len(after.meshes) == 2
-    assert raw_out["accessors"] == raw_in["accessors"]
+    assert _content(raw_out, blob_out, raw_out["meshes"]) == _content(raw_in, blob_in, raw_in["meshes"])
+    assert len(after.meshes) == 2 and len(raw_out["accessors"]) == len(raw_in["accessors"])
     assert raw_out["extensionsUsed"] == raw_in["extensionsUsed"]
-    # untouched buffer bytes are carried over byte for byte; positions and indices read the same
-    assert blob_out[: len(blob_in)] == blob_in
+    # positions and indices read the same
     for prim_in, prim_out in zip(before.meshes[0].primitives, after.meshes[0].primitives):
         for accessor in (prim_in.attributes.POSITION, prim_in.indices):
             np.testing.assert_array_equal(
                 read_accessor(after, blob_out, accessor), read_accessor(before, blob_in, accessor)
             )
         assert prim_out.indices == prim_in.indices
-    # only the base colour changed: it points at a new image, its factor is white
+    # only the base colour changed: it points at a new image named by its material, its factor is white
     for m_in, m_out, raw_m_in, raw_m_out in zip(
         before.materials, after.materials, raw_in["materials"], raw_out["materials"]
     ):
         assert m_out.name == m_in.name
-        assert m_out.pbrMetallicRoughness.baseColorTexture.index >= len(before.textures)
+        image = after.images[after.textures[m_out.pbrMetallicRoughness.baseColorTexture.index].source]
+        assert image.name == f"texture_{m_in.name}.png"
         assert m_out.pbrMetallicRoughness.baseColorFactor == [1.0, 1.0, 1.0, 1.0]
         kept = {k: v for k, v in raw_m_in.items() if k != "pbrMetallicRoughness"}
-        assert {k: v for k, v in raw_m_out.items() if k != "pbrMetallicRoughness"} == kept
+        out = {k: v for k, v in raw_m_out.items() if k != "pbrMetallicRoughness"}
+        assert _content(raw_out, blob_out, out) == _content(raw_in, blob_in, kept)
         pbr_in = {k: v for k, v in raw_m_in["pbrMetallicRoughness"].items() if not k.startswith("baseColor")}
         pbr_out = {
             k: v for k, v in raw_m_out["pbrMetallicRoughness"].items() if not k.startswith("baseColor")
         }
         assert pbr_out == pbr_in
-    assert raw_out["materials"][0]["normalTexture"] == raw_in["materials"][0]["normalTexture"]
     assert raw_out["materials"][0]["extensions"] == raw_in["materials"][0]["extensions"]
-    assert len(after.images) == len(before.images) + 2
+    # the old base colours are gone with nothing left to use them; the normal map stays
+    old_base = {
+        _content(raw_in, blob_in, m["pbrMetallicRoughness"]["baseColorTexture"], "baseColorTexture")["index"]
+        for m in raw_in["materials"]
+    }
+    assert not old_base & set(_image_bytes(raw_out, blob_out)) and len(after.images) == len(before.images)
     # and it loads back as the same scene, with the generated texture on each material
     again = load_mesh(tmp_path / "model.glb")
     assert again.num_faces == mesh.num_faces
@@ -118,7 +158,7 @@ def test_uv_unwrap_packs_every_primitive_into_one_atlas_as_a_new_texcoord_set(
 ):
     mesh = load_mesh(scene_glb)
     params = TextureParams(prompt="a toy truck", **{**FAST, "uv": "unwrap"})
-    result = texture_mesh(mesh, params, backend=tiny, glctx=glctx)
+    result = texture_mesh(mesh, JobContext(tiny, glctx, params))
     assert result.looks[0].slots() == {} and ATLAS in result.looks[0].textures
     assert [p["uv"] for p in result.metrics["primitives"]] == ["unwrap", "unwrap"]
     assert [p["instances"] for p in result.metrics["primitives"]] == [1, 3]
@@ -126,18 +166,19 @@ def test_uv_unwrap_packs_every_primitive_into_one_atlas_as_a_new_texcoord_set(
     assert atlas["utilization"] > 0.3 and atlas["overlap"] < 0.01
     assert all(m["textured"] and m["texture"] == "atlas" for m in result.metrics["materials"])
     write_outputs(glctx, result, tmp_path, mesh_name="scene.glb")
-    validate_glb(tmp_path / "model.glb")
+    validate_glb(tmp_path / "model.glb", input=scene_glb)
 
     before, blob_in, raw_in = _doc(scene_glb)
     after, blob_out, raw_out = _doc(tmp_path / "model.glb")
     assert raw_out["nodes"] == raw_in["nodes"] and raw_out["scenes"] == raw_in["scenes"]
     assert len(after.meshes) == 2 and [m.name for m in after.meshes] == ["body", "wheel"]
-    assert blob_out[: len(blob_in)] == blob_in
     # both materials read the one atlas, on the new set TEXCOORD_1 (body) / TEXCOORD_0 (uv-less wheel)
     atlas_textures = {m.pbrMetallicRoughness.baseColorTexture.index for m in after.materials}
     assert len(atlas_textures) == 1 and len(after.materials) == 2
     for m_in, m_out in zip(raw_in["materials"], raw_out["materials"]):
-        assert m_out["normalTexture"] == m_in["normalTexture"] and m_out["name"] == m_in["name"]
+        normal_in = _content(raw_in, blob_in, m_in["normalTexture"], "normalTexture")
+        assert _content(raw_out, blob_out, m_out["normalTexture"], "normalTexture") == normal_in
+        assert m_out["name"] == m_in["name"]
     for mesh_in, mesh_out in zip(before.meshes, after.meshes):
         prim_in, prim_out = mesh_in.primitives[0], mesh_out.primitives[0]
         new_set = 1 if prim_in.attributes.TEXCOORD_0 is not None else 0
@@ -166,7 +207,7 @@ def test_uv_auto_keeps_usable_uvs_and_unwraps_a_primitive_without_them(tiny, glc
     path = write_scene_glb(tmp_path / "no_wheel_uv.glb", wheel_uv=False)
     mesh = load_mesh(path)
     params = TextureParams(prompt="a toy truck", **{**FAST, "uv": "auto"})
-    result = texture_mesh(mesh, params, backend=tiny, glctx=glctx)
+    result = texture_mesh(mesh, JobContext(tiny, glctx, params))
     primitives = result.metrics["primitives"]
     assert [p["uv"] for p in primitives] == ["keep", "unwrap"]
     assert "usable TEXCOORD_0" in primitives[0]["reason"] and "no TEXCOORD" in primitives[1]["reason"]
@@ -176,7 +217,7 @@ def test_uv_auto_keeps_usable_uvs_and_unwraps_a_primitive_without_them(tiny, glc
     manifest = write_outputs(glctx, result, tmp_path / "out", mesh_name="scene.glb")
     assert [p["uv"] for p in manifest["primitives"]] == ["keep", "unwrap"]
     assert [m["name"] for m in manifest["materials"]] == ["paint", "rubber"]
-    validate_glb(tmp_path / "out" / "model.glb")
+    validate_glb(tmp_path / "out" / "model.glb", input=path)
     after, _, _ = _doc(tmp_path / "out" / "model.glb")
     paint, rubber = after.materials
     assert (
@@ -185,7 +226,7 @@ def test_uv_auto_keeps_usable_uvs_and_unwraps_a_primitive_without_them(tiny, glc
     )
     assert set(vars(after.meshes[1].primitives[0].attributes)) >= {"POSITION", "COLOR_0", "TEXCOORD_0"}
     # under keep, the wheel without UVs is left as it was, and the report says how to texture it
-    keep = texture_mesh(mesh, TextureParams(prompt="x", **FAST), backend=tiny, glctx=glctx)
+    keep = texture_mesh(mesh, JobContext(tiny, glctx, TextureParams(prompt="x", **FAST)))
     rubber_keep = {m["name"]: m for m in keep.metrics["materials"]}["rubber"]
     assert not rubber_keep["textured"] and "uv=auto" in rubber_keep["reason"]
 
@@ -199,7 +240,7 @@ def test_oracle_retexturing_of_the_milk_truck_reproduces_each_material(glctx, sh
     params = TextureParams(
         prompt="oracle", steps=4, views=8, resolution=256, texture_size=512, invert=False, uv="auto"
     )
-    result = texture_mesh(mesh, params, backend=OracleBackend(mesh), glctx=glctx)
+    result = texture_mesh(mesh, JobContext(OracleBackend(mesh), glctx, params))
     report = {m["name"]: m for m in result.metrics["materials"]}
     assert report["truck"]["textured"] and report["wheels"]["textured"]
     # as in the input, truck and wheels (UVs apart in one square) share one texture
@@ -208,15 +249,19 @@ def test_oracle_retexturing_of_the_milk_truck_reproduces_each_material(glctx, sh
     # glass and window trim have no UVs: uv=auto gives them the scene's atlas
     assert report["glass"]["textured"] and report["glass"]["texture"] == "atlas"
     write_outputs(glctx, result, tmp_path, mesh_name="truck.glb")
-    validate_glb(tmp_path / "model.glb")
-    _, _, raw_in = _doc(shared_meshes / "milk_truck" / "CesiumMilkTruck.glb")
-    _, _, raw_out = _doc(tmp_path / "model.glb")
-    assert raw_out["nodes"] == raw_in["nodes"] and raw_out["meshes"][1] == raw_in["meshes"][1]
-    assert raw_out["animations"] == raw_in["animations"]
-    assert raw_out["accessors"][: len(raw_in["accessors"])] == raw_in["accessors"]
-    assert len(raw_out["images"]) == len(raw_in["images"]) + 2  # the shared texture and the atlas
+    validate_glb(tmp_path / "model.glb", input=shared_meshes / "milk_truck" / "CesiumMilkTruck.glb")
+    _, blob_in, raw_in = _doc(shared_meshes / "milk_truck" / "CesiumMilkTruck.glb")
+    _, blob_out, raw_out = _doc(tmp_path / "model.glb")
+    assert raw_out["nodes"] == raw_in["nodes"]
+    assert _content(raw_out, blob_out, raw_out["meshes"][1]) == _content(raw_in, blob_in, raw_in["meshes"][1])
+    assert _content(raw_out, blob_out, raw_out["animations"]) == _content(
+        raw_in, blob_in, raw_in["animations"]
+    )
+    # the shared texture and the atlas; the input's own image is used by nothing now, and gone
+    names = {i["name"] for i in raw_out["images"]}
+    assert names == {f"texture_{raw_in['materials'][0]['name']}.png", "texture_atlas.png"}
     truck_in, truck_out = raw_in["meshes"][0]["primitives"], raw_out["meshes"][0]["primitives"]
-    assert truck_out[0] == truck_in[0]  # the body keeps its own UVs
+    assert _content(raw_out, blob_out, truck_out[0]) == _content(raw_in, blob_in, truck_in[0])  # own UVs
     for p_in, p_out in zip(truck_in[1:], truck_out[1:]):
         assert "TEXCOORD_0" not in p_in["attributes"] and "TEXCOORD_0" in p_out["attributes"]
         assert p_out["material"] == p_in["material"]  # only these use glass and trim: edited in place
@@ -291,9 +336,9 @@ def test_a_gltf_with_data_uris_or_its_files_in_a_bundle_is_the_same_scene(
     assert mesh.scene is not None and mesh.num_faces == reference.num_faces
     np.testing.assert_array_equal(mesh.vertices, reference.vertices)
     np.testing.assert_array_equal(mesh.materials[0].image, reference.materials[0].image)
-    result = texture_mesh(mesh, TextureParams(prompt="a toy truck", **FAST), backend=tiny, glctx=glctx)
+    result = texture_mesh(mesh, JobContext(tiny, glctx, TextureParams(prompt="a toy truck", **FAST)))
     write_outputs(glctx, result, tmp_path / "out", mesh_name="scene.gltf")
-    validate_glb(tmp_path / "out" / "model.glb")
+    validate_glb(tmp_path / "out" / "model.glb", input=scene_glb)
     _, _, raw_out = _doc(tmp_path / "out" / "model.glb")
     raw_in = json.loads(gltf.read_text())
     assert raw_out["nodes"] == raw_in["nodes"] and raw_out["meshes"] == raw_in["meshes"]

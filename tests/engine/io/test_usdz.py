@@ -3,23 +3,25 @@ a package that USD's own validators accept."""
 
 from __future__ import annotations
 
+import json
 import zipfile
 
 import numpy as np
 import pytest
 
-from engine.backends.tiny import load_tiny
 from engine.io.mesh import load_mesh
+from engine.io.scene import glb_parts
 from engine.params import TextureParams
+from engine.pipeline.context import JobContext
 from engine.pipeline.outputs import write_outputs
 from engine.pipeline.texture import texture_mesh
+from tests.engine.conftest import fast
 from tests.engine.scenes import write_scene_glb
 
 pxr = pytest.importorskip("pxr")
 from pxr import Usd, UsdGeom, UsdShade, UsdValidation  # noqa: E402
 
-FAST = {"steps": 2, "resolution": 128, "texture_size": 512, "views": 4, "invert_steps": 1, "fill_views": 0}
-FAST["invert_texture_size"] = 128
+FAST = fast(steps=2, invert_steps=1)
 
 
 def _validate(stage) -> None:
@@ -47,11 +49,11 @@ def _meshes(stage):
 
 
 @pytest.mark.slow  # >= 10 s: the full tier
-def test_a_scene_as_usdz_keeps_its_hierarchy_instances_and_materials(glctx, tmp_path):
+def test_a_scene_as_usdz_keeps_its_hierarchy_instances_and_materials(glctx, tiny, tmp_path):
     path = write_scene_glb(tmp_path / "scene.glb", wheel_uv=False)
     mesh = load_mesh(path)
     params = TextureParams(prompt="a toy truck", outputs=("glb", "usdz"), **FAST)
-    result = texture_mesh(mesh, params, backend=load_tiny(), glctx=glctx)
+    result = texture_mesh(mesh, JobContext(tiny, glctx, params))
     manifest = write_outputs(glctx, result, tmp_path / "out", mesh_name="scene.glb")
     assert manifest["artifacts"][:2] == ["model.glb", "model.usdz"]
     assert not (tmp_path / "out" / "model.zip").exists() and not (tmp_path / "out" / "texture.png").exists()
@@ -96,15 +98,19 @@ def test_a_scene_as_usdz_keeps_its_hierarchy_instances_and_materials(glctx, tmp_
     for prim, _, _, file in drawn:
         assert file.lstrip("./") in files
         assert UsdGeom.PrimvarsAPI(prim).GetPrimvar("st").IsDefined()
+    # the GLB names each texture as the USDZ does: the materials' own and the scene's atlas
+    doc = json.loads(glb_parts((tmp_path / "out" / "model.glb").read_bytes())[0])
+    in_glb = {image["name"] for image in doc["images"]}
+    assert in_glb == {f for f in files if f.endswith(".png")} and "texture_atlas.png" in in_glb
 
 
 @pytest.mark.slow  # >= 10 s: the full tier
-def test_an_untextured_input_as_usdz_is_one_textured_mesh(glctx, tmp_path):
+def test_an_untextured_input_as_usdz_is_one_textured_mesh(glctx, tiny, tmp_path):
     from engine.io.samples import torus
 
     mesh = torus(segments=16, rings=8, texture_size=8)
     params = TextureParams(prompt="a donut", outputs=("usdz",), **FAST)
-    result = texture_mesh(mesh, params, backend=load_tiny(), glctx=glctx)
+    result = texture_mesh(mesh, JobContext(tiny, glctx, params))
     manifest = write_outputs(glctx, result, tmp_path, mesh_name="torus.obj")
     assert manifest["artifacts"] == [
         "model.usdz",

@@ -11,8 +11,10 @@ from engine.geometry.cameras import make_cameras
 from engine.geometry.project import SHProjector, view_weights
 from engine.geometry.raster import rasterize
 from engine.params import TextureParams
-from engine.pipeline.diffusion import KnownPixels, NoiseDraws, multiview_diffusion
+from engine.pipeline.context import JobContext
+from engine.pipeline.diffusion import NoiseDraws, multiview_diffusion
 from engine.pipeline.fill_plan import soft_mask
+from engine.pipeline.types import KnownPixels, LatentViews
 
 
 class FirstInput(Exception):
@@ -34,7 +36,7 @@ def _first_input(glctx, donut, known: KnownPixels | None, params: TextureParams)
     depth = torch.zeros(2, 1, 64, 64)
     with pytest.raises(FirstInput) as got:
         multiview_diffusion(
-            Recording(donut), glctx, params, cams, buf, w, depth, 128, lambda *a: None, None, known=known
+            JobContext(Recording(donut), glctx, params), LatentViews(cams, buf, w, depth, 128), known=known
         )
     return got.value.latents, buf
 

@@ -10,7 +10,7 @@ import pytest
 import torch
 from PIL import Image
 
-from engine.backends.oracle import OracleBackend
+from engine.backends.oracle import OracleBackend, OracleOptions
 from engine.backends.tiny import load_tiny
 from engine.costs import fill_cap, stage_work
 from engine.geometry.bake import fit_texture
@@ -26,6 +26,7 @@ from engine.io.samples import (
 )
 from engine.meshdata import Material, Mesh
 from engine.params import TextureParams
+from engine.pipeline.context import JobContext
 from engine.pipeline.fill_plan import (
     candidate_cameras,
     chart_cells,
@@ -161,7 +162,7 @@ def test_a_fill_job_reports_its_stage_views_and_is_deterministic(glctx, tiny, do
     events = []
     params = TextureParams(prompt="a donut", seed=3, **FAST)
     a = texture_mesh(
-        donut, params, backend=tiny, glctx=glctx, progress=lambda s, i, n: events.append((s, i, n))
+        donut, JobContext(tiny, glctx, params, progress=lambda s, i, n: events.append((s, i, n)))
     )
     stages = list(dict.fromkeys(s for s, _, _ in events))
     assert stages == ["uv", "cameras", "rasterize", "diffuse", "invert", "fill", "bake"]
@@ -176,9 +177,9 @@ def test_a_fill_job_reports_its_stage_views_and_is_deterministic(glctx, tiny, do
     )
     # the fill's batched ops run under the job's memory budget, chunked like the main pass's
     assert {"fill_unet", "fill_decode", "fill_encode"} <= set(m["memory"]["stages"])
-    b = texture_mesh(donut, params, backend=tiny, glctx=glctx)
+    b = texture_mesh(donut, JobContext(tiny, glctx, params))
     assert torch.equal(a.texture, b.texture) and torch.equal(a.fill_views, b.fill_views)
-    other = texture_mesh(donut, TextureParams(prompt="a donut", seed=4, **FAST), backend=tiny, glctx=glctx)
+    other = texture_mesh(donut, JobContext(tiny, glctx, TextureParams(prompt="a donut", seed=4, **FAST)))
     assert not torch.equal(a.fill_views, other.fill_views)
     # the manifest lists the fill views; views.png and preview.png show them, framed in orange
     write_outputs(glctx, a, tmp_path, mesh_name="donut.obj", preview_res=64)
@@ -204,13 +205,13 @@ def test_a_fill_job_reports_its_stage_views_and_is_deterministic(glctx, tiny, do
 def test_the_fill_runs_sequentially_and_with_other_schedulers(glctx, donut, mode, scheduler):
     params = TextureParams(prompt="a donut", fill_mode=mode, scheduler=scheduler, **FAST)
     backend = load_tiny(seed=0, scheduler=scheduler)
-    a = texture_mesh(donut, params, backend=backend, glctx=glctx)
+    a = texture_mesh(donut, JobContext(backend, glctx, params))
     assert len(a.fill_cameras) >= 2 and bool(torch.isfinite(a.fill_views).all())
     assert a.metrics["fill"]["mode"] == mode and len(a.metrics["fill"]["latent_texture_sizes"]) == (
         len(a.fill_cameras) if mode == "sequential" else 1
     )
     assert a.metrics["visible_coverage_after_fill"] > a.metrics["visible_coverage"]
-    b = texture_mesh(donut, params, backend=load_tiny(seed=0, scheduler=scheduler), glctx=glctx)
+    b = texture_mesh(donut, JobContext(load_tiny(seed=0, scheduler=scheduler), glctx, params))
     assert torch.equal(a.texture, b.texture)
 
 
@@ -226,7 +227,7 @@ def test_scene_materials_are_numbered_as_the_materials_report_numbers_them(share
 
 def test_without_fill_views_the_texture_is_the_bake_of_the_jobs_views_alone(glctx, tiny, donut):
     result = texture_mesh(
-        donut, TextureParams(prompt="a donut", fill_views=0, **FAST), backend=tiny, glctx=glctx
+        donut, JobContext(tiny, glctx, TextureParams(prompt="a donut", fill_views=0, **FAST))
     )
     assert result.fill_cameras == [] and result.fill_views is None and "fill" not in result.timings
     assert result.metrics["visible_coverage"] is None and result.metrics["fill"]["cap"] == 0
@@ -267,7 +268,7 @@ def test_the_oracle_fill_reproduces_the_reference_where_four_views_cannot(glctx)
     figures = {}
     for name, views, fill in (("4", 4, 0), ("16", 16, 0), ("4+fill", 4, "auto")):
         params = TextureParams(views=views, fill_views=fill, **base)
-        result = texture_mesh(mesh, params, backend=OracleBackend(mesh), glctx=glctx)
+        result = texture_mesh(mesh, JobContext(OracleBackend(mesh), glctx, params))
         figures[name] = surface_agreement(
             glctx, result.mesh, result.texture, mesh, directions=32, resolution=192
         )
@@ -297,10 +298,7 @@ def test_the_oracle_fill_on_the_milk_truck_matches_sixteen_views(glctx, shared_m
     figures, materials = {}, {}
     for name, views, fill in (("4", 4, 0), ("16", 16, 0), ("4+fill", 4, "auto")):
         result = texture_mesh(
-            mesh,
-            TextureParams(views=views, fill_views=fill, **base),
-            backend=OracleBackend(mesh),
-            glctx=glctx,
+            mesh, JobContext(OracleBackend(mesh), glctx, TextureParams(views=views, fill_views=fill, **base))
         )
         figures[name] = surface_agreement(glctx, result.mesh, result.texture, mesh)
         materials[name] = {m["name"]: m for m in result.metrics["materials"]}
@@ -348,10 +346,10 @@ def test_the_fill_paints_the_holes_and_leaves_what_the_main_views_painted(glctx)
     base = dict(prompt="oracle", views=4, steps=8, resolution=192, texture_size=512, invert_steps=2)
     base.update(invert_texture_size=192, fill_candidates=32)
     alone = texture_mesh(
-        a, TextureParams(**base, fill_views=0), backend=OracleBackend(a, later_reference=b), glctx=glctx
+        a, JobContext(OracleBackend(a, later_reference=b), glctx, TextureParams(**base, fill_views=0))
     )
     filled = texture_mesh(
-        a, TextureParams(**base, fill_views="auto"), backend=OracleBackend(a, later_reference=b), glctx=glctx
+        a, JobContext(OracleBackend(a, later_reference=b), glctx, TextureParams(**base, fill_views="auto"))
     )
     assert filled.fill_cameras, "the 4 views leave holes for the fill"
     assert filled.metrics["fill"]["inversion"]["ran"], "the fill ran inside the inversion (the default)"
@@ -374,9 +372,9 @@ def test_the_fill_inside_the_inversion_closes_its_gap_to_the_main_views(glctx):
     base.update(invert_texture_size=96, fill_candidates=16, fill_views=1)
     runs = {}
     for inside in (True, False):
-        backend = OracleBackend(ref, color_shift=0.15, seed=3, perturb="decoder")
+        backend = OracleBackend(ref, OracleOptions(color_shift=0.15, seed=3, perturb="decoder"))
         params = TextureParams(**base, fill_invert=inside)
-        runs[inside] = texture_mesh(ref, params, backend=backend, glctx=glctx).metrics["fill"]
+        runs[inside] = texture_mesh(ref, JobContext(backend, glctx, params)).metrics["fill"]
     assert runs[False]["inversion"] == {"ran": False}
     group = runs[True]["inversion"]["groups"][0]
     assert group["steps_run"] == 10  # half the main inversion's 20
@@ -405,7 +403,7 @@ def test_coupled_looks_paint_their_fill_together(glctx):
     for alpha in (0.0, 0.97):
         backend = OracleBackend(red, looks={"red": red, "blue": blue})
         params = TextureParams(variants=looks, variant_alpha=alpha, **base)
-        result = texture_mesh(red, params, backend=backend, glctx=glctx)
+        result = texture_mesh(red, JobContext(backend, glctx, params))
         assert result.fill_cameras
         _, painted = _hole_texels(glctx, result, 96, 1)
         a, b = result.looks[0].texture(), result.looks[1].texture()

@@ -9,6 +9,7 @@ from engine.backends.tiny import load_tiny
 from engine.errors import OverMemoryBudget
 from engine.io.samples import torus
 from engine.params import TextureParams
+from engine.pipeline.context import JobContext
 from engine.pipeline.job import run_texture_job
 
 
@@ -18,12 +19,14 @@ def test_a_job_over_its_budget_stops_before_any_stage_and_writes_nothing(glctx, 
     with pytest.raises(OverMemoryBudget, match="lower texture_size"):
         run_texture_job(
             torus(segments=8, rings=4, texture_size=8),
-            params,
-            backend=load_tiny(seed=0),
-            glctx=glctx,
+            JobContext.create(
+                load_tiny(seed=0),
+                glctx,
+                params,
+                memory_budget="64MiB",
+                progress=lambda stage, step, total: stages.append(stage),
+            ),
             out_dir=tmp_path,
             mesh_name="donut",
-            memory_budget="64MiB",  # less than a 2048² texture's bake needs at the least
-            progress=lambda stage, step, total: stages.append(stage),
         )
     assert stages == [] and list(tmp_path.iterdir()) == []

@@ -16,6 +16,7 @@ from engine.errors import CanceledError
 from engine.io.mesh import load_mesh
 from engine.io.samples import rough_torus, torus
 from engine.params import TextureParams
+from engine.pipeline.context import JobContext
 from engine.pipeline.prepare import PreparedMismatch, load_prepared, prepare, save_prepared
 from engine.pipeline.texture import texture_mesh
 from tests.engine.conftest import fast
@@ -49,9 +50,9 @@ def test_a_job_from_a_stored_preparation_is_the_job_run_in_one_go(glctx, tiny, t
     for x, y in zip(loaded.unwrap, prep.unwrap):
         assert np.array_equal(x, y) and x.dtype == y.dtype
 
-    whole = texture_mesh(mesh, params, backend=tiny, glctx=glctx)
+    whole = texture_mesh(mesh, JobContext(tiny, glctx, params))
     tiny2 = load_tiny(seed=0)
-    apart = texture_mesh(mesh, params, backend=tiny2, glctx=glctx, prepared=loaded)
+    apart = texture_mesh(mesh, JobContext(tiny2, glctx, params), prepared=loaded)
     _same(whole, apart)
     assert apart.timings["uv"] == pytest.approx(prep.seconds)
 
@@ -66,8 +67,8 @@ def test_a_scene_and_a_materials_selection_keep_their_plan_through_the_file(glct
     loaded = load_prepared(tmp_path / "p.npz", params)
     assert [p.mode for p in loaded.scene_uv.primitives] == [p.mode for p in prep.scene_uv.primitives]
     assert np.array_equal(loaded.scene_uv.corner_uv, prep.scene_uv.corner_uv)
-    whole = texture_mesh(mesh, params, backend=tiny, glctx=glctx)
-    apart = texture_mesh(mesh, params, backend=load_tiny(seed=0), glctx=glctx, prepared=loaded)
+    whole = texture_mesh(mesh, JobContext(tiny, glctx, params))
+    apart = texture_mesh(mesh, JobContext(load_tiny(seed=0), glctx, params), prepared=loaded)
     _same(whole, apart)
     assert apart.chosen_materials == frozenset({0})
 
@@ -83,7 +84,7 @@ def test_a_preparation_is_refused_for_other_parameters_another_mesh_or_a_pickle(
     with pytest.raises(PreparedMismatch, match="faces"):
         prep.target(torus(segments=20, rings=8))
     with pytest.raises(PreparedMismatch):  # through texture_mesh too
-        texture_mesh(mesh, other, backend=load_tiny(seed=0), glctx=glctx, prepared=prep)
+        texture_mesh(mesh, JobContext(load_tiny(seed=0), glctx, other), prepared=prep)
     # an object array needs pickle: never loaded
     np.savez(tmp_path / "evil.npz", header=np.array([{"format": 1}], dtype=object))
     with pytest.raises(PreparedMismatch, match="does not read"):

@@ -20,6 +20,7 @@ from engine.geometry.render import material_colors
 from engine.io.samples import concept_art, cup, procedural_texture, torus
 from engine.meshdata import Material
 from engine.params import TextureParams
+from engine.pipeline.context import JobContext
 from engine.pipeline.references import KEEP_WEIGHT, ReferenceError, ReferenceMisaligned, read_references
 from engine.pipeline.texture import texture_mesh
 
@@ -46,7 +47,7 @@ def job(glctx, shapes, images: dict | None, **extra):
     base, _, b = shapes
     params = TextureParams(prompt="a cup", **{**JOB, **extra}, **({"references": REFS} if images else {}))
     refs = read_references(params.references, images, 2**26) if images else []
-    return texture_mesh(base, params, backend=OracleBackend(b), glctx=glctx, references=refs)
+    return texture_mesh(base, JobContext(OracleBackend(b), glctx, params), references=refs)
 
 
 def truth(mesh, size: int) -> torch.Tensor:
@@ -195,7 +196,7 @@ def test_a_reference_given_to_one_look_paints_that_look_only(glctx, shapes, art)
     looks = [{"name": "red", "prompt": "a red cup"}, {"name": "blue", "prompt": "a blue cup"}]
     params = TextureParams(variants=looks, **JOB, references=["red:front=front.png"])
     refs = read_references(params.references, art, 2**26)
-    result = texture_mesh(base, params, backend=OracleBackend(b), glctx=glctx, references=refs)
+    result = texture_mesh(base, JobContext(OracleBackend(b), glctx, params), references=refs)
     seen, _ = seen_and_ceiling(glctx, a, result)
     reference = truth(a, 512)
     red, blue = (look.texture() for look in result.looks)
@@ -225,7 +226,7 @@ def test_a_scenes_chosen_material_takes_the_art_in_its_own_uvs_and_the_others_ke
     images = {"front.png": render(glctx, a, (0, 0)), "left.png": render(glctx, a, (-90, 0))}
     params = TextureParams(prompt="a toy truck", **JOB, references=REFS, materials=["paint"])
     refs = read_references(params.references, images, 2**26)
-    result = texture_mesh(b, params, backend=OracleBackend(b), glctx=glctx, references=refs)
+    result = texture_mesh(b, JobContext(OracleBackend(b), glctx, params), references=refs)
     assert set(result.looks[0].slots()) == {0}  # the rubber keeps its own texture
 
     cams = [c for c in result.cameras if c.label.startswith("reference")]

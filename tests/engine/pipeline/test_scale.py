@@ -10,6 +10,7 @@ import pytest
 from engine.backends.tiny import load_tiny
 from engine.io.samples import rough_torus
 from engine.params import TextureParams
+from engine.pipeline.context import JobContext
 from engine.pipeline.outputs import write_outputs
 from engine.pipeline.texture import texture_mesh
 
@@ -34,7 +35,7 @@ def test_a_500k_face_scan_goes_through_the_whole_tiny_job(glctx, tmp_path):
         outputs=("glb", "png"),
     )
     start = time.perf_counter()
-    result = texture_mesh(mesh, params, backend=load_tiny(seed=0), glctx=glctx)
+    result = texture_mesh(mesh, JobContext(load_tiny(seed=0), glctx, params))
     written = write_outputs(glctx, result, tmp_path, mesh_name="scan")
     report = result.uv_report
     # xatlas cannot unwrap this in 8 s: it is not even started, and the projection atlas, made first,

@@ -9,8 +9,7 @@ import pytest
 import torch
 from PIL import Image
 
-from engine.backends.oracle import OracleBackend
-from engine.backends.tiny import load_tiny
+from engine.backends.oracle import OracleBackend, OracleOptions
 from engine.errors import CanceledError
 from engine.geometry.project import psnr
 from engine.geometry.raster import rasterize
@@ -18,39 +17,26 @@ from engine.geometry.render import render_textured
 from engine.io.mesh import load_mesh
 from engine.io.samples import torus
 from engine.params import TextureParams
+from engine.pipeline.context import JobContext
 from engine.pipeline.outputs import write_outputs
 from engine.pipeline.texture import texture_mesh
+from tests.conftest import texture_artifacts
+from tests.engine.conftest import fast
 from tests.engine.gltf import validate_glb
 
-FAST = {
-    "steps": 4,
-    "resolution": 128,
-    "texture_size": 512,
-    "views": 4,
-    "invert_steps": 3,
-    "invert_texture_size": 128,
-    "fill_views": 0,  # the fill has its own tests (test_fill.py)
-}
-
-
-@pytest.fixture(scope="module")
-def tiny():
-    return load_tiny(seed=0)
-
-
-@pytest.fixture(scope="module")
-def donut():
-    return torus(segments=32, rings=16, texture_size=128)
+FAST = fast(steps=4, invert_steps=3)  # no fill: it has its own tests (test_fill.py)
 
 
 def test_tiny_job_runs_every_stage_and_reports_progress(glctx, tiny, donut):
     events = []
     result = texture_mesh(
         donut,
-        TextureParams(prompt="a glazed donut", **FAST),
-        backend=tiny,
-        glctx=glctx,
-        progress=lambda s, i, n: events.append((s, i, n)),
+        JobContext(
+            tiny,
+            glctx,
+            TextureParams(prompt="a glazed donut", **FAST),
+            progress=lambda s, i, n: events.append((s, i, n)),
+        ),
     )
     stages = list(dict.fromkeys(s for s, _, _ in events))
     assert stages == ["uv", "cameras", "rasterize", "diffuse", "invert", "bake"]
@@ -66,10 +52,10 @@ def test_tiny_job_runs_every_stage_and_reports_progress(glctx, tiny, donut):
 @pytest.mark.slow  # about 7 s or more alone: the full tier
 def test_same_seed_same_texture_other_seed_other_texture(glctx, tiny, donut):
     params = TextureParams(prompt="a glazed donut", seed=5, **FAST)
-    a = texture_mesh(donut, params, backend=tiny, glctx=glctx).texture
-    b = texture_mesh(donut, params, backend=tiny, glctx=glctx).texture
+    a = texture_mesh(donut, JobContext(tiny, glctx, params)).texture
+    b = texture_mesh(donut, JobContext(tiny, glctx, params)).texture
     c = texture_mesh(
-        donut, TextureParams(prompt="a glazed donut", seed=6, **FAST), backend=tiny, glctx=glctx
+        donut, JobContext(tiny, glctx, TextureParams(prompt="a glazed donut", seed=6, **FAST))
     ).texture
     assert torch.equal(a, b)
     assert not torch.equal(a, c)
@@ -77,14 +63,14 @@ def test_same_seed_same_texture_other_seed_other_texture(glctx, tiny, donut):
 
 def test_stochastic_ddim_draws_its_noise_in_texture_space_and_stays_deterministic(glctx, tiny, donut):
     params = TextureParams(prompt="a donut", eta=0.5, background="fixed", **FAST)
-    a = texture_mesh(donut, params, backend=tiny, glctx=glctx).texture
-    b = texture_mesh(donut, params, backend=tiny, glctx=glctx).texture
+    a = texture_mesh(donut, JobContext(tiny, glctx, params)).texture
+    b = texture_mesh(donut, JobContext(tiny, glctx, params)).texture
     assert torch.equal(a, b)
 
 
 @pytest.mark.parametrize("stage", ["diffuse", "invert", "bake"])
 def test_cancel_stops_at_the_next_step(glctx, tiny, donut, stage, monkeypatch):
-    monkeypatch.setattr("engine.pipeline.diffusion.CANCEL_EVERY_S", 0.0)  # every report checks
+    monkeypatch.setattr("engine.pipeline.progress.CANCEL_EVERY_S", 0.0)  # every report checks
     seen = []
 
     def progress(s, i, n):
@@ -96,11 +82,9 @@ def test_cancel_stops_at_the_next_step(glctx, tiny, donut, stage, monkeypatch):
     with pytest.raises(CanceledError):
         texture_mesh(
             donut,
-            TextureParams(prompt="x", **FAST),
-            backend=tiny,
-            glctx=glctx,
-            progress=progress,
-            should_cancel=should_cancel,
+            JobContext(
+                tiny, glctx, TextureParams(prompt="x", **FAST), progress=progress, should_cancel=should_cancel
+            ),
         )
     if stage == "bake":  # a stage with no denoising steps stops within its fit, before its end
         assert seen.count("bake") >= 2 and seen[-1] == "bake"
@@ -126,21 +110,14 @@ def test_cancel_stops_at_the_next_step(glctx, tiny, donut, stage, monkeypatch):
 def test_bad_parameters_name_themselves(glctx, tiny, donut, change, name):
     params = {**FAST, "prompt": "x", **change}
     with pytest.raises(ValueError, match=name):
-        texture_mesh(donut, TextureParams(**params), backend=tiny, glctx=glctx)
+        texture_mesh(donut, JobContext(tiny, glctx, TextureParams(**params)))
 
 
 def test_outputs_and_manifest(glctx, tiny, donut, tmp_path):
-    result = texture_mesh(donut, TextureParams(prompt="a donut", **FAST), backend=tiny, glctx=glctx)
+    result = texture_mesh(donut, JobContext(tiny, glctx, TextureParams(prompt="a donut", **FAST)))
     manifest = write_outputs(glctx, result, tmp_path, mesh_name="donut.obj", preview_res=64)
-    for name in (
-        "model.glb",
-        "model.zip",
-        "texture.png",
-        "preview.png",
-        "views.png",
-        "metrics.json",
-        "manifest.json",
-    ):
+    assert set(manifest["artifacts"]) == texture_artifacts()
+    for name in manifest["artifacts"]:
         assert (tmp_path / name).stat().st_size > 0, name
     validate_glb(tmp_path / "model.glb")
     saved = json.loads((tmp_path / "manifest.json").read_text())
@@ -176,7 +153,7 @@ def _oracle_psnr(glctx, mesh, backend, **overrides):
             **overrides,
         },
     )
-    result = texture_mesh(mesh, params, backend=backend, glctx=glctx)
+    result = texture_mesh(mesh, JobContext(backend, glctx, params))
     res = params.resolution
     ref = render_textured(glctx, mesh, result.cameras, res, lit=False)
     out = render_textured(glctx, result.mesh, result.cameras, res, texture=result.texture, lit=False)
@@ -188,7 +165,7 @@ def _oracle_psnr(glctx, mesh, backend, **overrides):
 @pytest.mark.parametrize("scale", [1, 2])
 def test_oracle_texture_reproduces_the_reference(glctx, scale):
     mesh = torus(segments=48, rings=24, texture_size=256)
-    value, result = _oracle_psnr(glctx, mesh, OracleBackend(mesh, scale_factor=scale))
+    value, result = _oracle_psnr(glctx, mesh, OracleBackend(mesh, OracleOptions(scale_factor=scale)))
     assert value >= 28.0, value
     assert result.metrics["cross_view_spread"] < 0.02
 
@@ -198,7 +175,7 @@ def test_gan_inversion_repairs_views_that_decode_differently(glctx):
     mesh = torus(segments=48, rings=24, texture_size=256)
     figures = {}
     for invert in (False, True):
-        oracle = OracleBackend(mesh, color_shift=0.08, offset_px=1, seed=3, perturb="decoder")
+        oracle = OracleBackend(mesh, OracleOptions(color_shift=0.08, offset_px=1, seed=3, perturb="decoder"))
         _, result = _oracle_psnr(glctx, mesh, oracle, uv="unwrap", invert=invert, invert_steps=40)
         figures[invert] = result.metrics
     assert figures[True]["cross_view_spread"] < 0.5 * figures[False]["cross_view_spread"]

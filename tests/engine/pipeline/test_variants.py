@@ -14,33 +14,28 @@ import pytest
 import torch
 from PIL import Image
 
-from engine.backends.oracle import OracleBackend
-from engine.backends.tiny import load_tiny
+from engine.backends.oracle import OracleBackend, OracleOptions
 from engine.errors import MaterialSelectionError, ParamError
-from engine.io.png import texture_image
 from engine.io.mesh import load_mesh
+from engine.io.png import texture_image
 from engine.io.samples import torus
 from engine.io.scene import glb_parts
 from engine.meshdata import Material
 from engine.params import TextureParams
+from engine.pipeline.context import JobContext
 from engine.pipeline.outputs import write_outputs
 from engine.pipeline.texture import texture_mesh
+from tests.engine.conftest import fast
 from tests.engine.gltf import validate_glb
 from tests.engine.meshfiles import write_two_slot_obj
 from tests.engine.scenes import write_scene_glb
 
-FAST = {"steps": 3, "resolution": 128, "texture_size": 512, "views": 4, "invert_steps": 2, "fill_views": 0}
-FAST["invert_texture_size"] = 128
+FAST = fast()
 LOOKS = [
     {"name": "wood", "prompt": "a wooden ring", "seed": 3},
     {"name": "metal", "prompt": "a brushed metal ring", "seed": 4},
     {"name": "jade", "prompt": "a jade ring"},
 ]
-
-
-@pytest.fixture(scope="module")
-def tiny():
-    return load_tiny(seed=0)
 
 
 @pytest.fixture(scope="module")
@@ -57,6 +52,23 @@ def _image_bytes(doc: dict, blob: bytes, texture: int) -> bytes:
     view = doc["bufferViews"][doc["images"][doc["textures"][texture]["source"]]["bufferView"]]
     start = view.get("byteOffset", 0)
     return blob[start : start + view["byteLength"]]
+
+
+def _resolved(doc: dict, blob: bytes, value, key: str = ""):
+    """``value`` (a material's JSON) with every texture info's index replaced by its image's bytes."""
+    if isinstance(value, dict):
+        if key.endswith("Texture") and "index" in value:
+            return {**value, "index": _image_bytes(doc, blob, value["index"])}
+        return {k: _resolved(doc, blob, v, k) for k, v in value.items()}
+    return value
+
+
+def _accessor_data(doc: dict, blob: bytes, accessor: int) -> bytes:
+    from pygltflib import GLTF2
+
+    from engine.io.scene import read_accessor
+
+    return read_accessor(GLTF2.from_json(json.dumps(doc)), blob, accessor, raw=True).tobytes()
 
 
 def _pixels(png: bytes) -> np.ndarray:
@@ -83,11 +95,11 @@ def _variant_materials(doc: dict) -> list[dict[int, int]]:
 def test_independent_looks_are_their_own_jobs_bit_for_bit(glctx, tiny, ring):
     params = TextureParams(prompt="a glazed ring", seed=5, variants=LOOKS[:2], **FAST)
     assert [look.name for look in params.look_specs()] == ["default", "wood", "metal"]
-    result = texture_mesh(ring, params, backend=tiny, glctx=glctx)
+    result = texture_mesh(ring, JobContext(tiny, glctx, params))
     assert [v.name for v in result.looks] == ["default", "wood", "metal"]
     for look in result.looks:
         alone = TextureParams(prompt=look.prompt, seed=look.seed, **FAST)
-        single = texture_mesh(ring, alone, backend=tiny, glctx=glctx)
+        single = texture_mesh(ring, JobContext(tiny, glctx, alone))
         assert torch.equal(look.texture(), single.texture), look.name
         assert torch.equal(look.views, single.views), look.name
     # the first look is the result's own texture; the looks differ from one another
@@ -102,7 +114,7 @@ def test_independent_looks_are_their_own_jobs_bit_for_bit(glctx, tiny, ring):
 @pytest.mark.slow  # >= 10 s: the full tier
 def test_every_format_holds_every_look(glctx, tiny, ring, tmp_path):
     params = TextureParams(variants=LOOKS, outputs=("glb", "zip", "png", "usdz"), **FAST)
-    result = texture_mesh(ring, params, backend=tiny, glctx=glctx)
+    result = texture_mesh(ring, JobContext(tiny, glctx, params))
     manifest = write_outputs(glctx, result, tmp_path, mesh_name="ring")
     names = [look["name"] for look in LOOKS]
     assert [f"texture_{n}.png" for n in names] == [
@@ -156,12 +168,18 @@ def test_every_format_holds_every_look(glctx, tiny, ring, tmp_path):
 def test_a_scene_with_variants_maps_each_primitive_and_keeps_the_rest(glctx, tiny, tmp_path):
     path = write_scene_glb(tmp_path / "scene.glb")
     params = TextureParams(prompt="a red toy", variants=LOOKS[:1], outputs=("glb", "usdz"), **FAST)
-    result = texture_mesh(load_mesh(path), params, backend=tiny, glctx=glctx)
+    result = texture_mesh(load_mesh(path), JobContext(tiny, glctx, params))
     write_outputs(glctx, result, tmp_path / "out", mesh_name="scene.glb")
     validate_glb(tmp_path / "out" / "model.glb", input=path)
     doc, blob = _doc(tmp_path / "out" / "model.glb")
     source_doc, source_blob = _doc(path)
-    assert blob[: len(source_blob)] == source_blob  # the input's buffer, byte for byte
+    # every primitive's geometry is the input's, and nothing the input had is left unused (validated)
+    for mesh, source_mesh in zip(doc["meshes"], source_doc["meshes"], strict=True):
+        for prim, source_prim in zip(mesh["primitives"], source_mesh["primitives"], strict=True):
+            assert prim["attributes"].keys() == source_prim["attributes"].keys()
+            for name, accessor in prim["attributes"].items():
+                before = _accessor_data(source_doc, source_blob, source_prim["attributes"][name])
+                assert _accessor_data(doc, blob, accessor) == before
     per_variant = _variant_materials(doc)
     for (m, p), default in per_variant[0].items():
         prim = doc["meshes"][m]["primitives"][p]
@@ -184,24 +202,25 @@ def test_materials_textures_only_the_chosen_parts(glctx, tiny, tmp_path):
     path = write_scene_glb(tmp_path / "scene.glb")
     mesh = load_mesh(path)
     params = TextureParams(prompt="a red toy", materials=["paint"], outputs=("glb",), **FAST)
-    result = texture_mesh(mesh, params, backend=tiny, glctx=glctx)
+    result = texture_mesh(mesh, JobContext(tiny, glctx, params))
     assert sorted(result.looks[0].slots()) == [0] and result.chosen_materials == {0}
     write_outputs(glctx, result, tmp_path / "out")
     validate_glb(tmp_path / "out" / "model.glb", input=path)
     doc, blob = _doc(tmp_path / "out" / "model.glb")
     source_doc, source_blob = _doc(path)
-    assert doc["materials"][1] == source_doc["materials"][1]  # rubber: every value as it was
-    rubber_base = source_doc["materials"][1]["pbrMetallicRoughness"]["baseColorTexture"]["index"]
-    assert _image_bytes(doc, blob, rubber_base) == _image_bytes(source_doc, source_blob, rubber_base)
+    # rubber: every value and image as it was
+    assert _resolved(doc, blob, doc["materials"][1]) == _resolved(
+        source_doc, source_blob, source_doc["materials"][1]
+    )
     assert doc["materials"][0] != source_doc["materials"][0]  # paint got its new texture
     for prim in (p for m in doc["meshes"] for p in m["primitives"] if p.get("material") == 1):
         assert prim in [p for m in source_doc["meshes"] for p in m["primitives"]]
     # an index selects the same; a name the file lacks is refused with the file's names
     _kept_parts_look_the_same_in_every_output(glctx, result, mesh, tmp_path / "all")
     by_index = TextureParams(prompt="a red toy", materials=[0], outputs=("glb",), **FAST)
-    assert texture_mesh(mesh, by_index, backend=tiny, glctx=glctx).chosen_materials == {0}
+    assert texture_mesh(mesh, JobContext(tiny, glctx, by_index)).chosen_materials == {0}
     with pytest.raises(MaterialSelectionError, match=r"'paint'.*'rubber'") as info:
-        texture_mesh(mesh, TextureParams(prompt="x", materials=["chrome"], **FAST), backend=tiny, glctx=glctx)
+        texture_mesh(mesh, JobContext(tiny, glctx, TextureParams(prompt="x", materials=["chrome"], **FAST)))
     assert info.value.code == "unknown_material" and info.value.choices == [(0, "paint"), (1, "rubber")]
 
 
@@ -255,7 +274,7 @@ def test_materials_on_an_obj_keeps_the_other_slots_file_for_file(glctx, tiny, tm
         params = TextureParams(
             prompt="red", materials=chosen, variants=LOOKS[:1], outputs=("zip", "glb"), uv="keep", **FAST
         )
-        result = texture_mesh(mesh, params, backend=tiny, glctx=glctx)
+        result = texture_mesh(mesh, JobContext(tiny, glctx, params))
         assert sorted(result.looks[0].slots()) == [0 if chosen == ["paint"] else 1]
         out = tmp_path / f"out_{kept}"
         write_outputs(glctx, result, out)
@@ -293,10 +312,7 @@ def test_materials_on_an_obj_keeps_the_other_slots_file_for_file(glctx, tiny, tm
     # without the slots' own UVs the other parts cannot be kept: a clear refusal, before any work
     with pytest.raises(MaterialSelectionError) as info:
         texture_mesh(
-            mesh,
-            TextureParams(prompt="x", materials=["paint"], uv="unwrap", **FAST),
-            backend=tiny,
-            glctx=glctx,
+            mesh, JobContext(tiny, glctx, TextureParams(prompt="x", materials=["paint"], uv="unwrap", **FAST))
         )
     assert info.value.code == "materials_need_uvs"
 
@@ -357,9 +373,9 @@ def test_coupled_looks_line_their_edges_up_with_the_oracle(glctx):
     params = dict(steps=8, resolution=128, texture_size=512, views=6, invert=False, fill_views=0)
     figures = {}
     for alpha in (0.0, 0.3):
-        backend = OracleBackend(red, looks={"red": red, "blue": blue}, offset_px=4, seed=1)
+        backend = OracleBackend(red, OracleOptions(offset_px=4, seed=1), looks={"red": red, "blue": blue})
         p = TextureParams(variants=looks, variant_alpha=alpha, latent_texture_size=128, uv="keep", **params)
-        result = texture_mesh(red, p, backend=backend, glctx=glctx)
+        result = texture_mesh(red, JobContext(backend, glctx, p))
         a, b = result.looks[0].texture(), result.looks[1].texture()
         colour = float((a.mean((1, 2)) - b.mean((1, 2))).abs().sum())
         figures[alpha] = (edge_agreement(a, b), colour)

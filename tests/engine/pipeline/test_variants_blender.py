@@ -60,6 +60,7 @@ def test_blender_lists_the_variants_and_switching_one_swaps_the_material(glctx, 
     from engine.backends.tiny import load_tiny
     from engine.io.samples import torus
     from engine.params import TextureParams
+    from engine.pipeline.context import JobContext
     from engine.pipeline.outputs import write_outputs
     from engine.pipeline.texture import texture_mesh
 
@@ -67,7 +68,7 @@ def test_blender_lists_the_variants_and_switching_one_swaps_the_material(glctx, 
         variants=[{"name": name, "prompt": f"a {name} donut"} for name in LOOKS], outputs=("glb",), **TINY
     )
     mesh = torus(segments=32, rings=16, texture_size=128)
-    result = texture_mesh(mesh, params, backend=load_tiny(seed=0), glctx=glctx)
+    result = texture_mesh(mesh, JobContext(load_tiny(seed=0), glctx, params))
     write_outputs(glctx, result, tmp_path, mesh_name="donut")
 
     report = blender_variants(tmp_path / "model.glb")

@@ -9,8 +9,6 @@ import json
 
 import pytest
 
-from engine.io.glb import mesh_glb_bytes
-from engine.io.samples import torus
 from engine.params import TextureFields, texture_params
 from engine.registry import BACKENDS, quick_model
 from service.domain.queue import rq_queue
@@ -20,12 +18,6 @@ from service.testing.stack import FAST, auth
 # the reference-painting backend (the oracle) runs one scheduler only
 REFERENCE = next(s for s in BACKENDS.values() if s.reference and s.schedulers)
 OTHER_SCHEDULER = "euler"
-
-
-@pytest.fixture(scope="module")
-def glb() -> bytes:
-    mesh = torus(segments=16, rings=8, texture_size=32)
-    return mesh_glb_bytes(mesh, mesh.materials[0].image[..., :3])
 
 
 def submit(client, params: dict, data: bytes | None, kind: str = "texture"):
