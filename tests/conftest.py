@@ -15,6 +15,17 @@ SHARED_MESHES = Path(os.environ.get("MESHTEX_SHARED_MESHES", ROOT.parent / "shar
 ARTIFACTS = ROOT / "test-artifacts"
 
 
+@pytest.fixture
+def stack(tmp_path):
+    """The app over fakeredis, no worker (``service/testing/stack.py``): what the service's and the
+    CLI's tests post to."""
+    from service.testing.stack import make_stack
+
+    s = make_stack(tmp_path)
+    yield s
+    s.close()
+
+
 @pytest.fixture(scope="session")
 def glctx():
     from engine.geometry.raster import GLContext

@@ -20,7 +20,7 @@ def test_the_import_contracts_hold():
     assert lint, "import-linter is missing: scripts/bootstrap.sh --dev installs it"
     proc = subprocess.run([lint], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-2000:]
-    assert "6 kept, 0 broken" in proc.stdout
+    assert "7 kept, 0 broken" in proc.stdout
 
 
 @pytest.mark.parametrize(

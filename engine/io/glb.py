@@ -49,20 +49,7 @@ def flat_document(result: TextureResult) -> tuple[dict, bytearray, Pointed]:
     name = object_name(mesh)
     doc, out = one_mesh_document(name), bytearray()
     append, _ = appenders(doc, out)
-    positions = np.ascontiguousarray(mesh.vertices, dtype=np.float32)
-    doc["accessors"].append(
-        {
-            "bufferView": append(positions.tobytes(), target=34962),
-            "componentType": 5126,
-            "count": len(positions),
-            "type": "VEC3",
-            "min": positions.min(0).tolist(),
-            "max": positions.max(0).tolist(),
-        }
-    )
-    uv = np.ascontiguousarray(np.stack([mesh.uv[:, 0], 1.0 - mesh.uv[:, 1]], 1), dtype=np.float32)
-    view = append(uv.tobytes(), target=34962)
-    doc["accessors"].append({"bufferView": view, "componentType": 5126, "count": len(uv), "type": "VEC2"})
+    add_vertices(doc, append, mesh.vertices, mesh.uv)
     slots = slot_of_faces(mesh)
     pointed: Pointed = {}
     for slot in np.unique(slots):
@@ -140,7 +127,19 @@ def slot_primitive(doc: dict, append, geo: Mesh, uv: np.ndarray | None, faces: n
     indices, appended as accessors (the indices last); the primitive's attributes."""
     used = geo.faces[faces]
     verts, local = np.unique(used.reshape(-1), return_inverse=True)
-    positions = np.ascontiguousarray(geo.vertices[verts], dtype=np.float32)
+    attributes = add_vertices(doc, append, geo.vertices[verts], None if uv is None else uv[verts])
+    indices = np.ascontiguousarray(local, dtype=np.uint32)
+    view = append(indices.tobytes(), target=34963)
+    doc["accessors"].append(
+        {"bufferView": view, "componentType": 5125, "count": len(indices), "type": "SCALAR"}
+    )
+    return attributes
+
+
+def add_vertices(doc: dict, append, vertices: np.ndarray, uv: np.ndarray | None) -> dict:
+    """Accessors of (V, 3) ``vertices`` and (V, 2) ``uv`` (v up, as the mesh holds them; None: none);
+    the attributes of a primitive that reads them."""
+    positions = np.ascontiguousarray(vertices, dtype=np.float32)
     doc["accessors"].append(
         {
             "bufferView": append(positions.tobytes(), target=34962),
@@ -153,17 +152,12 @@ def slot_primitive(doc: dict, append, geo: Mesh, uv: np.ndarray | None, faces: n
     )
     attributes = {"POSITION": len(doc["accessors"]) - 1}
     if uv is not None:
-        tex = np.ascontiguousarray(np.stack([uv[verts, 0], 1.0 - uv[verts, 1]], 1), dtype=np.float32)
+        tex = np.ascontiguousarray(np.stack([uv[:, 0], 1.0 - uv[:, 1]], 1), dtype=np.float32)
         view = append(tex.tobytes(), target=34962)
         doc["accessors"].append(
             {"bufferView": view, "componentType": 5126, "count": len(tex), "type": "VEC2"}
         )
         attributes["TEXCOORD_0"] = len(doc["accessors"]) - 1
-    indices = np.ascontiguousarray(local, dtype=np.uint32)
-    view = append(indices.tobytes(), target=34963)
-    doc["accessors"].append(
-        {"bufferView": view, "componentType": 5125, "count": len(indices), "type": "SCALAR"}
-    )
     return attributes
 
 

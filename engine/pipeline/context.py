@@ -18,7 +18,8 @@ class JobContext:
     """One texture job's context: the loaded ``backend`` (its device is the job's), the GL context,
     the parameters, the memory budget on the device (None: none, every chunk at its given size; a job
     has one: :func:`engine.pipeline.texture.texture_mesh` makes the device's "auto" budget where none
-    is given), the progress report ``(stage, step, total)`` and the cancel check (None: never)."""
+    is given), the progress report ``(stage, step, total)`` (None: none) and the cancel check (None:
+    never)."""
 
     backend: DiffusionBackend
     glctx: GLContext
@@ -26,6 +27,10 @@ class JobContext:
     memory: MemoryBudget | None = None
     progress: Progress = no_progress
     should_cancel: CancelCheck | None = None
+
+    def __post_init__(self) -> None:
+        if self.progress is None:  # None is "no report", as for every other optional part
+            object.__setattr__(self, "progress", no_progress)
 
     @classmethod
     def create(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import shutil
@@ -27,12 +28,23 @@ def validate_glb(path: Path, *, input: Path | None = None) -> dict:
     env = {**os.environ, "NODE_PATH": str(NODE_MODULES)}
     issues = _issues(node, path, env)
     assert issues["numErrors"] == 0, issues["messages"]
-    inherited = {m["code"] for m in _issues(node, input, env)["messages"]} if input is not None else set()
+    inherited = _codes(node, input, env) if input is not None else set()
     warnings = [m for m in issues["messages"] if m["severity"] == 1 and m["code"] not in inherited]
     assert warnings == [], warnings
     unused = [m for m in issues["messages"] if m["code"] == "UNUSED_OBJECT"]
     assert unused == [], unused
     return issues
+
+
+@functools.cache
+def _input_codes(node: str, path: Path, mtime: float) -> frozenset[str]:
+    env = {**os.environ, "NODE_PATH": str(NODE_MODULES)}
+    return frozenset(m["code"] for m in _issues(node, path, env)["messages"])
+
+
+def _codes(node: str, path: Path, env: dict) -> frozenset[str]:
+    """The codes of an input's own issues (read once a file: several tests validate against one)."""
+    return _input_codes(node, Path(path).resolve(), Path(path).stat().st_mtime)
 
 
 def _issues(node: str, path: Path, env: dict) -> dict:

@@ -1,18 +1,11 @@
-"""Service fixtures: the app over fakeredis, optionally with a real worker thread running ``tiny``
-(``service/testing/stack.py``)."""
+"""Service fixtures: the app over fakeredis with a real worker thread running ``tiny``
+(``service/testing/stack.py``; the bare ``stack`` is in tests/conftest.py)."""
 
 from __future__ import annotations
 
 import pytest
 
 from service.testing.stack import make_stack
-
-
-@pytest.fixture
-def stack(tmp_path):
-    s = make_stack(tmp_path)
-    yield s
-    s.close()
 
 
 @pytest.fixture(scope="module")

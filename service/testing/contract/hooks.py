@@ -134,6 +134,8 @@ def spec_allowed_is_accepted(ctx, response, case) -> bool | None:
     if isinstance(body, dict) and {"file", "mask"} <= body.keys():
         return None  # the spec's oneOf forbids both parts; the coverage phase draws them as valid anyway
     allowed = DOCUMENTED.get((case.method.upper(), case.operation.path), {})
+    if response.status_code == 422 and _model_rules_only(response):
+        return None
     if response.status_code in allowed:
         code = allowed[response.status_code]
         if code is None or _code(response) in code:
@@ -141,6 +143,24 @@ def spec_allowed_is_accepted(ctx, response, case) -> bool | None:
     raise AssertionError(
         f"{case.method} {case.formatted_path}: a request the spec allows was refused with "
         f"{response.status_code} {_code(response)}"
+    )
+
+
+# the rules a backend keeps beyond the schema (a scheduler it cannot run, a resolution that is not a
+# multiple of its own; engine/registry.py: check_backend): 422 invalid_params, every error of this type
+MODEL_RULE = "unsupported_by_model"
+
+
+def _model_rules_only(response) -> bool:
+    try:
+        problem = json.loads(response.content)
+    except (ValueError, AttributeError):
+        return False
+    errors = problem.get("errors") or []
+    return (
+        problem.get("code") == "invalid_params"
+        and bool(errors)
+        and all(e.get("type") == MODEL_RULE for e in errors)
     )
 
 

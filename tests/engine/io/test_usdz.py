@@ -100,8 +100,8 @@ def test_a_scene_as_usdz_keeps_its_hierarchy_instances_and_materials(glctx, tiny
         assert UsdGeom.PrimvarsAPI(prim).GetPrimvar("st").IsDefined()
     # the GLB names each texture as the USDZ does: the materials' own and the scene's atlas
     doc = json.loads(glb_parts((tmp_path / "out" / "model.glb").read_bytes())[0])
-    in_glb = {image["name"] for image in doc["images"]}
-    assert in_glb == {f for f in files if f.endswith(".png")} and "texture_atlas.png" in in_glb
+    generated = {image["name"] for image in doc["images"] if image["name"].startswith("texture")}
+    assert generated == {f for f in files if f.endswith(".png")} and "texture_atlas.png" in generated
 
 
 @pytest.mark.slow  # >= 10 s: the full tier

@@ -14,20 +14,14 @@ from pathlib import Path
 
 import pytest
 
+from tests.engine.conftest import fast
+
 ROOT = Path(__file__).resolve().parents[3]
 BPY_PYTHON = ROOT / "tools" / "bpy-venv" / "bin" / "python"
 SCRIPT = ROOT / "tests" / "tools" / "blender_variants.py"
 MARKER = "VARIANTS_JSON: "
 
-TINY = {
-    "steps": 2,
-    "resolution": 128,
-    "texture_size": 512,
-    "views": 4,
-    "invert_steps": 2,
-    "invert_texture_size": 128,
-    "fill_views": 0,
-}
+TINY = fast(steps=2)
 LOOKS = ["wood", "metal", "gold"]
 
 

@@ -513,10 +513,11 @@ def test_a_glb_scene_job_returns_the_scene_with_new_base_colours(live, tmp_path)
     assert [m["name"] for m in done["metrics"]["materials"]] == ["paint", "rubber"]
     assert all(m["textured"] for m in done["metrics"]["materials"])
     out = live.client.get(done["artifacts"]["model.glb"], headers=auth("alice")).content
-    (json_in, blob_in), (json_out, blob_out) = glb_parts(data), glb_parts(out)
-    doc_in, doc_out = json.loads(json_in), json.loads(json_out)
+    doc_in, doc_out = json.loads(glb_parts(data)[0]), json.loads(glb_parts(out)[0])
     assert doc_out["nodes"] == doc_in["nodes"] and doc_out["meshes"] == doc_in["meshes"]
-    assert blob_out[: len(blob_in)] == blob_in and len(doc_out["images"]) == len(doc_in["images"]) + 2
+    # the two new base colours replace the old ones, which nothing uses any more (so they are gone)
+    names = [image.get("name") for image in doc_out["images"]]
+    assert {"texture_paint.png", "texture_rubber.png"} <= set(names) and len(names) == len(doc_in["images"])
 
 
 @pytest.mark.slow  # about 7 s or more alone: the full tier
@@ -582,6 +583,17 @@ def test_the_cli_prints_a_new_webhook_secret(capsys):
     check_secret(secret, "printed")  # a valid whsec_ secret, accepted by the settings
 
 
+def _with_images(doc: dict, blob: bytes, value, key: str = ""):
+    """A material's JSON with each texture info's index replaced by its image's bytes."""
+    if not isinstance(value, dict):
+        return value
+    if key.endswith("Texture") and "index" in value:
+        view = doc["bufferViews"][doc["images"][doc["textures"][value["index"]]["source"]]["bufferView"]]
+        start = view.get("byteOffset", 0)
+        return {**value, "index": bytes(blob[start : start + view["byteLength"]])}
+    return {k: _with_images(doc, blob, v, k) for k, v in value.items()}
+
+
 @pytest.mark.slow  # about 7 s or more alone: the full tier
 def test_a_job_with_variants_returns_every_look_and_an_eta_for_them_all(live, tmp_path):
     from engine.io.scene import glb_parts
@@ -599,12 +611,16 @@ def test_a_job_with_variants_returns_every_look_and_an_eta_for_them_all(live, tm
     png = live.client.get(done["artifacts"]["texture_chrome.png"], headers=auth("alice"))
     assert png.status_code == 200 and png.headers["content-type"] == "image/png"
     out = live.client.get(done["artifacts"]["model.glb"], headers=auth("alice")).content
-    doc_in, doc_out = json.loads(glb_parts(data)[0]), json.loads(glb_parts(out)[0])
+    (json_in, blob_in), (json_out, blob_out) = glb_parts(data), glb_parts(out)
+    doc_in, doc_out = json.loads(json_in), json.loads(json_out)
     assert [v["name"] for v in doc_out["extensions"]["KHR_materials_variants"]["variants"]] == [
         "red",
         "chrome",
     ]
-    assert doc_out["materials"][1] == doc_in["materials"][1]  # rubber was not chosen: kept as it was
+    # rubber was not chosen: kept as it was, every value and image (its textures renumbered)
+    assert _with_images(doc_out, blob_out, doc_out["materials"][1]) == _with_images(
+        doc_in, blob_in, doc_in["materials"][1]
+    )
     assert "texture_gold.png" not in done["artifacts"]
     missing = live.client.get(done["links"]["self"] + "/artifacts/texture_gold.png", headers=auth("alice"))
     assert_problem(missing, 404, "artifact_not_found")
