@@ -198,7 +198,11 @@ def cmd_images(args: argparse.Namespace) -> int:
 
 
 def _add_model_options(p: argparse.ArgumentParser, *, scheduler: bool = True) -> None:
-    p.add_argument("--model", default="sd2-depth", help="sd2-depth | tiny | oracle:REFERENCE_MESH")
+    from engine.registry import BACKENDS, auto_candidates
+
+    # the first choice of "auto" (the real model); a backend that paints a reference takes NAME:MESH
+    choices = [f"{n}:REFERENCE_MESH" if spec.reference else n for n, spec in BACKENDS.items()]
+    p.add_argument("--model", default=auto_candidates()[0].name, help=" | ".join(choices))
     p.add_argument(
         "--model-path",
         default=None,
