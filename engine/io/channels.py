@@ -15,11 +15,10 @@ class Channel:
     """One material channel. name: its key in a look's textures and its file-name suffix (none for
     ``base_color``). components: 3 (colour) or 1 (a scalar map). srgb: colour data (sRGB in every
     format) or linear data. gltf: the path of its texture info in a glTF material (e.g.
-    ``("pbrMetallicRoughness", "baseColorTexture")``); gltf_component: the component it takes in a
-    texture it shares with other channels (glTF's metallicRoughness packs roughness in G and metallic
-    in B), None for a texture of its own; gltf_factor: (path, value) of the factor a texture of it is
-    multiplied by, set so the texture holds the value. mtl: its MTL map statement. usd: its
-    ``UsdPreviewSurface`` input."""
+    ``("pbrMetallicRoughness", "baseColorTexture")``), a texture of its own (channels that glTF packs
+    into one, as metallicRoughness does, need the GLB writer to pack them first); gltf_factor: (path,
+    value) of the factor a texture of it is multiplied by, set so the texture holds the value. mtl: its
+    MTL map statement. usd: its ``UsdPreviewSurface`` input."""
 
     name: str
     components: int
@@ -27,7 +26,6 @@ class Channel:
     gltf: tuple[str, ...]
     mtl: str
     usd: str
-    gltf_component: int | None = None
     gltf_factor: tuple[tuple[str, ...], object] | None = None
 
 

@@ -13,7 +13,7 @@ import copy
 
 import numpy as np
 
-from engine.io.channels import channel
+from engine.io.channels import BASE_COLOR, channel
 from engine.io.gltf_doc import (
     VARIANTS_EXT,
     appenders,
@@ -23,7 +23,7 @@ from engine.io.gltf_doc import (
     set_path,
 )
 from engine.io.gltf_scene_edit import Pointed, scene_document
-from engine.io.result import JOB_UV, TextureResult, object_name, slot_of_faces, texture_files, texture_name
+from engine.io.result import JOB_UV, KEPT, TextureResult, object_name, slot_of_faces, texture_files
 from engine.meshdata import Mesh
 
 
@@ -86,7 +86,7 @@ def slots_document(result: TextureResult) -> tuple[dict, bytearray, Pointed]:
     name = object_name(geo)
     doc, out = one_mesh_document(name), bytearray()
     append, add_texture = appenders(doc, out)
-    textured, keep = result.looks[0].slots(), result.kept()
+    textured, keep, files = result.looks[0].slots(), result.kept(), texture_files(result)
     slots = slot_of_faces(geo)
     uv = np.nan_to_num(geo.uv, nan=0.0) if geo.uv is not None else None
     pointed: Pointed = {}
@@ -105,9 +105,8 @@ def slots_document(result: TextureResult) -> tuple[dict, bytearray, Pointed]:
         else:
             pbr["baseColorFactor"] = [float(c) for c in (material.base_color if material else (1, 1, 1, 1))]
             if own:
-                pbr["baseColorTexture"] = {
-                    "index": add_texture(material.image, texture_name(None, slot_name))
-                }
+                own_file = files[(KEPT, slot, BASE_COLOR)]
+                pbr["baseColorTexture"] = {"index": add_texture(material.image, own_file)}
         doc["materials"].append(mat)
         shown = uv if (slot in textured or own) else None
         attributes = slot_primitive(doc, append, geo, shown, slots == slot)

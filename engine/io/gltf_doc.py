@@ -203,6 +203,8 @@ def _texture_infos(value) -> Iterator[tuple[dict, str]]:
     extension's ``...Texture``): (the info, "index")."""
     if isinstance(value, dict):
         for key, item in value.items():
+            if key == "extras":  # an application's own data, not glTF's
+                continue
             if key.endswith("Texture") and isinstance(item, dict) and "index" in item:
                 yield item, "index"
             yield from _texture_infos(item)

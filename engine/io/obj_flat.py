@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from engine.io.result import slot_of_faces, texture_name
+from engine.io.result import slot_of_faces
 from engine.meshdata import Mesh
 
 
@@ -38,22 +38,25 @@ def flat_obj(
     return "\n".join(lines) + "\n"
 
 
-def flat_mtl(mesh: Mesh, maps: dict[str, str], *, keep: frozenset[int] = frozenset()) -> tuple[str, dict]:
+def flat_mtl(
+    mesh: Mesh, maps: dict[str, str], *, kept: dict[int, str | None] | None = None
+) -> tuple[str, dict]:
     """``stem``.mtl's text for one look and the {file name: image} of the kept slots' own images: every
     used slot a ``newmtl`` under its name; a textured slot names the look's files (``maps``: {map
-    statement: file name}), a kept slot its own image (or only its colour when it has none)."""
+    statement: file name}), a kept slot (``kept``: {slot: its own image's file name, or None}) its own
+    image, or only its colour when it has none."""
+    kept = kept or {}
     blocks, images = [], {}
     for slot in sorted(set(slot_of_faces(mesh).tolist())):
         material = mesh.materials[slot] if mesh.materials else None
-        r, g, b = material.base_color[:3] if material is not None and slot in keep else (1.0, 1.0, 1.0)
+        r, g, b = material.base_color[:3] if material is not None and slot in kept else (1.0, 1.0, 1.0)
         block = [f"newmtl {slot_name(mesh, slot)}", "Ka 1 1 1", f"Kd {r:.6g} {g:.6g} {b:.6g}", "Ks 0 0 0"]
         block += ["d 1", "illum 1"]
-        if slot not in keep:
+        if slot not in kept:
             block += [f"{statement} {file}" for statement, file in maps.items()]
-        elif material is not None and material.image is not None:
-            own = texture_name(None, material.name)
-            images[own] = material.image
-            block.append(f"map_Kd {own}")
+        elif kept[slot] is not None and material is not None and material.image is not None:
+            images[kept[slot]] = material.image
+            block.append(f"map_Kd {kept[slot]}")
         blocks.append("\n".join(block))
     return "\n\n".join(blocks) + "\n", images
 

@@ -15,10 +15,10 @@ import zipfile
 
 import numpy as np
 
-from engine.io.channels import channel
+from engine.io.channels import BASE_COLOR, channel
 from engine.io.obj_flat import flat_mtl, flat_obj
 from engine.io.png import texture_png
-from engine.io.result import JOB_UV, TextureResult, object_name, texture_files
+from engine.io.result import JOB_UV, KEPT, TextureResult, object_name, texture_files
 
 
 def obj_zip_bytes(result: TextureResult, *, stem: str = "model") -> bytes:
@@ -42,8 +42,9 @@ def obj_zip_bytes(result: TextureResult, *, stem: str = "model") -> bytes:
                 maps[surface][channel(name).mtl] = file
                 images[file] = texture
         if layout is None:
-            text, own = flat_mtl(mesh, maps[JOB_UV], keep=keep)
-            images.update({n: image for n, image in own.items() if n not in images})
+            own_files = {slot: files.get((KEPT, slot, BASE_COLOR)) for slot in keep}
+            text, own = flat_mtl(mesh, maps[JOB_UV], kept=own_files)
+            images.update(own)
         else:
             from engine.io.obj import mtl_text
 

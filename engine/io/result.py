@@ -158,28 +158,38 @@ def slot_of_faces(mesh: Mesh) -> np.ndarray:
     return np.zeros(mesh.num_faces, np.int64)
 
 
-TextureKey = tuple[int, SurfaceKey, str]  # (look index, surface, channel)
+TextureKey = tuple[int, SurfaceKey, str]  # (look index, surface, channel); KEPT: a kept slot's own image
+KEPT = -1  # the "look" of a slot's own image that a ``materials`` selection kept
 
 
 def texture_files(result: TextureResult) -> dict[TextureKey, str]:
     """The file name of every texture of ``result``, the same in every format (each writer takes the
-    ones it holds): a texture that several slots share (one tensor) has one file, named after
-    the first slot; two names that reduce alike are told apart by a number."""
+    ones it holds): a texture that several slots share (one tensor) has one file, named after the
+    first slot; a kept slot's own image is ``(KEPT, slot, BASE_COLOR)``; two names that reduce alike
+    are told apart by a number."""
     names: dict[TextureKey, str] = {}
     by_tensor: dict[int, str] = {}
     taken: set[str] = set()
+
+    def allocate(name: str) -> str:
+        stem, i = name.removesuffix(".png"), 1
+        while name in taken:
+            i += 1
+            name = f"{stem}_{i}.png"
+        taken.add(name)
+        return name
+
+    materials = (result.source or result.mesh).materials
+    for slot in sorted(result.kept()):
+        if 0 <= slot < len(materials) and materials[slot].image is not None:
+            names[(KEPT, slot, BASE_COLOR)] = allocate(texture_name(None, materials[slot].name))
     for j, look in enumerate(result.looks):
         look_name = look.name if result.named_looks else None
         for surface in sorted(look.textures, key=_surface_order):
             for ch, tensor in look.textures[surface].items():
                 name = by_tensor.get(id(tensor))
                 if name is None:
-                    name = texture_name(look_name, result.slot_name(surface), ch)
-                    stem, i = name.removesuffix(".png"), 1
-                    while name in taken:
-                        i += 1
-                        name = f"{stem}_{i}.png"
-                    taken.add(name)
+                    name = allocate(texture_name(look_name, result.slot_name(surface), ch))
                     by_tensor[id(tensor)] = name
                 names[(j, surface, ch)] = name
     return names

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from engine.io.channels import BASE_COLOR
-from engine.io.result import ATLAS, JOB_UV, TextureResult, object_name, texture_name
+from engine.io.result import ATLAS, JOB_UV, KEPT, TextureResult, object_name, texture_name
 from engine.scratch import scratch_prefix
 
 
@@ -265,7 +265,8 @@ def _scene(writer: _Writer, result: TextureResult) -> None:
             own = kept_image(result, info.material)
             textures = result.looks[writer.look].textures
             if own is not None:  # a material the selection left as it came in: its own image
-                files = {BASE_COLOR: writer.texture_file(own, texture_name(None, name))}
+                own_file = writer.files.get((KEPT, info.material, BASE_COLOR)) or texture_name(None, name)
+                files = {BASE_COLOR: writer.texture_file(own, own_file)}
             elif p.mode == "keep" and info.material in textures:
                 files = writer.look_files(info.material)
             elif p.mode == "unwrap" and ATLAS in textures:

@@ -3,6 +3,7 @@ pixels, one name per texture in every format, and a channel added as data reache
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import zipfile
@@ -161,3 +162,26 @@ def test_a_channel_added_as_data_reaches_the_glb_the_zip_and_the_usdz(tmp_path, 
     source = pxr.UsdShade.Shader(surface).GetInput("occlusion").GetConnectedSources()[0][0].source
     assert source.GetInput("file").Get().path == "./texture_occlusion.png"
     assert source.GetInput("sourceColorSpace").Get() == "raw"
+
+
+def test_kept_slots_whose_names_reduce_alike_keep_their_own_images(tmp_path):
+    """A ``materials`` selection's kept slots are named by the one scheme too: two names that reduce
+    alike (no letter of either is ASCII) get two files, and neither takes the job's texture's name."""
+    from engine.meshdata import Material
+
+    mesh, image = _mesh_and_texture()
+    thirds = np.arange(mesh.num_faces) % 3
+    wood, stone = (np.full((8, 8, 4), v, np.uint8) for v in (40, 200))
+    materials = (Material("texture"), Material("木", image=wood), Material("石", image=stone))
+    mesh = type(mesh)(mesh.vertices, mesh.faces, mesh.uv, thirds, materials)
+    result = dataclasses.replace(
+        _result(mesh, ("default", image)), source=mesh, chosen_materials=frozenset({0})
+    )
+    with zipfile.ZipFile(io.BytesIO(obj_zip_bytes(result))) as zf:
+        blocks = zf.read("model.mtl").decode().split("\n\n")
+        files = [next(ln.split()[-1] for ln in b.splitlines() if ln.startswith("map_Kd")) for b in blocks]
+        assert len(set(files)) == 3 and files[0] == "texture.png"
+        for file, own in zip(files[1:], (wood, stone), strict=True):
+            np.testing.assert_array_equal(
+                np.asarray(Image.open(io.BytesIO(zf.read(file))))[..., :3], own[..., :3]
+            )
